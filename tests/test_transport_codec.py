@@ -1,0 +1,297 @@
+"""The wire codec: round trips, every rejection reason with its wording, fuzzed decode."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from transport.codec import (
+    KINDS,
+    REJECT_REASONS,
+    SCHEMA_VERSION,
+    CodecError,
+    FloatField,
+    Message,
+    RejectCounter,
+    SequenceFilter,
+    decode,
+    describe_kinds,
+    encode,
+    make_message,
+    register_kind,
+)
+
+Q_OK = [0.1, -0.2, 0.3, 1.0, 2.0, 3.0, 0.01, 0.02, 0.03]
+
+
+def header(kind: str, **overrides) -> dict:
+    base = {"v": SCHEMA_VERSION, "kind": kind, "sender": "sensor", "seq": 7, "t_s": 1.5, "deliver_s": 1.55}
+    base.update(overrides)
+    return base
+
+
+def measurement(**overrides) -> dict:
+    msg = header("measurement") | {"h": 3, "t_sample_s": 1.5, "q": list(Q_OK)}
+    msg.update(overrides)
+    return msg
+
+
+def command(**overrides) -> dict:
+    msg = header("command", sender="planner") | {
+        "robot": 2,
+        "h": 3,
+        "u": [0.5, -1, 0.0],
+        "gain_per_s": 2.0,
+        "hold_s": 0.1,
+    }
+    msg.update(overrides)
+    return msg
+
+
+def truth(**overrides) -> dict:
+    msg = header("truth", sender="plant") | {"h": 0, "q": Q_OK, "p": [0.0] * 9, "u": list(range(9))}
+    msg.update(overrides)
+    return msg
+
+
+def event(**overrides) -> dict:
+    msg = header("event", sender="agent-1") | {"level": "warning", "text": "near singularity", "node": "agent-1"}
+    msg.update(overrides)
+    return msg
+
+
+# --------------------------------------------------------------------------- round trips
+
+
+@pytest.mark.parametrize("build", [measurement, command, truth, event])
+def test_round_trip_keeps_every_value(build):
+    wire = build()
+    message = decode(encode(wire))
+    assert isinstance(message, Message)
+    back = message.to_wire()
+    assert back.keys() == wire.keys()
+    for key, value in wire.items():
+        if isinstance(value, list):
+            assert back[key] == [float(x) for x in value]
+        else:
+            assert back[key] == value
+    assert decode(encode(message)).to_wire() == back
+
+
+def test_vectors_are_read_only_float64_and_body_is_read_only():
+    message = decode(encode(measurement()))
+    q = message.body["q"]
+    assert q.dtype == np.float64 and q.shape == (9,)
+    assert not q.flags.writeable
+    with pytest.raises(ValueError):
+        q[0] = 1.0
+    with pytest.raises(TypeError):
+        message.body["q"] = None  # type: ignore[index]
+    with pytest.raises(AttributeError):
+        message.seq = 8  # type: ignore[misc]
+
+
+def test_ints_in_vectors_become_floats_and_numpy_input_is_accepted():
+    message = decode(encode(command(u=np.array([1, 2, 3]))))
+    assert message.body["u"].tolist() == [1.0, 2.0, 3.0]
+    assert isinstance(decode(encode(truth())).body["u"][3], np.floating)
+
+
+def test_make_message_fills_the_version():
+    message = make_message(
+        "event", sender="orchestrator", seq=0, t_s=0.0, deliver_s=0.0, body={"level": "info", "text": "", "node": "x"}
+    )
+    assert decode(encode(message)).body["level"] == "info"
+
+
+def test_describe_kinds_lists_every_field():
+    text = describe_kinds()
+    for kind, fields in KINDS.items():
+        for name in fields:
+            assert f"{kind}.{name}:" in text
+
+
+# --------------------------------------------------------------------------- rejections
+
+
+REJECTIONS = [
+    (measurement(v=2), "version", r"message\.v: expected schema version 1, got 2"),
+    (measurement(v=True), "version", r"message\.v"),
+    ({k: v for k, v in measurement().items() if k != "v"}, "version", r"got None"),
+    (measurement(kind="telemetry"), "kind", r"message\.kind: expected one of .*got 'telemetry'"),
+    ({k: v for k, v in measurement().items() if k != "q"}, "field", r"measurement: missing fields \['q'\]"),
+    (measurement(extra=1), "field", r"measurement: unexpected fields \['extra'\]"),
+    (measurement(q=Q_OK[:8]), "shape", r"measurement\.q: expected 9 numbers, got 8"),
+    (measurement(q="not a vector"), "type", r"measurement\.q: expected an array of 9 numbers, got str"),
+    (measurement(q=Q_OK[:8] + ["x"]), "type", r"measurement\.q\[8\] \(psi\): expected a number, got str"),
+    (measurement(q=Q_OK[:8] + [True]), "type", r"got bool"),
+    (measurement(q=Q_OK[:8] + [math.nan]), "non_finite", r"measurement\.q\[8\] \(psi\): expected a finite number, got nan"),
+    (measurement(t_sample_s=math.inf), "non_finite", r"measurement\.t_sample_s: expected a finite number, got inf"),
+    (measurement(q=[4.0] + Q_OK[1:]), "range", r"q\[0\] \(alpha_1\): expected \|value\| <= 3\.14\d* rad, got 4\.0"),
+    (measurement(q=Q_OK[:7] + [math.pi / 2, 0.0]), "range", r"q\[7\] \(theta\): expected \|value\| < 1\.57\d* rad"),
+    (measurement(q=Q_OK[:5] + [1e3 + 1] + Q_OK[6:]), "range", r"q\[5\] \(z\): expected \|value\| <= 1000\.0 m"),
+    (measurement(q=Q_OK[:6] + [7.0] + Q_OK[7:]), "range", r"q\[6\] \(phi\)"),
+    (measurement(h=-1), "range", r"measurement\.h: expected an int in \[0, "),
+    (measurement(h=1.0), "type", r"measurement\.h: expected an int, got float"),
+    (measurement(sender=""), "range", r"measurement\.sender: expected 1\.\.64 characters, got 0"),
+    (measurement(sender="s" * 65), "range", r"expected 1\.\.64 characters, got 65"),
+    (measurement(sender=5), "type", r"measurement\.sender: expected a str, got int"),
+    (measurement(seq=-1), "range", r"measurement\.seq"),
+    (measurement(t_s=-0.1), "range", r"measurement\.t_s: expected a float >= 0\.0, got -0\.1"),
+    (measurement(deliver_s=1.4), "range", r"measurement\.deliver_s: expected a float >= 1\.5, got 1\.4"),
+    (command(robot=4), "range", r"command\.robot: expected one of \(1, 2, 3\), got 4"),
+    (command(u=[100.5, 0, 0]), "range", r"command\.u\[0\]: expected \|value\| <= 100\.0 m/s, got 100\.5"),
+    (command(gain_per_s=2e6), "range", r"command\.gain_per_s: expected a float >= 0\.0 and <= 1000000\.0"),
+    (command(gain_per_s=-1.0), "range", r"command\.gain_per_s"),
+    (command(hold_s=0.0), "range", r"command\.hold_s: expected a float > 0\.0, got 0\.0"),
+    (event(level="debug"), "range", r"event\.level: expected one of \('info', 'warning', 'error'\), got 'debug'"),
+    (event(text="x" * 2001), "range", r"event\.text: expected 0\.\.2000 characters, got 2001"),
+    (truth(p=[0.0] * 10), "shape", r"truth\.p: expected 9 numbers, got 10"),
+    (truth(u=np.zeros((3, 3))), "shape", r"truth\.u: expected shape \(9,\), got \(3, 3\)"),
+]
+
+
+@pytest.mark.parametrize(("wire", "reason", "pattern"), REJECTIONS)
+def test_encode_rejects_with_reason_and_wording(wire, reason, pattern):
+    with pytest.raises(CodecError, match=pattern) as caught:
+        encode(wire)
+    assert caught.value.reason == reason
+
+
+@pytest.mark.parametrize(("wire", "reason", "pattern"), REJECTIONS)
+def test_decode_rejects_the_same_bytes_the_same_way(wire, reason, pattern):
+    if isinstance(wire.get("u"), np.ndarray):
+        wire = wire | {"u": wire["u"].tolist()}
+    data = msgpack.packb(wire, use_bin_type=True)
+    with pytest.raises(CodecError) as caught:
+        decode(data)
+    assert caught.value.reason == reason
+
+
+GARBAGE = [
+    b"",
+    b"\xc1",  # never-used msgpack byte
+    msgpack.packb(measurement())[:-3],  # truncated
+    msgpack.packb(measurement()) + b"\x00",  # trailing bytes
+    msgpack.packb([1, 2, 3]),  # not a map
+    msgpack.packb(7),
+    msgpack.packb({b"v": 1}, use_bin_type=True),  # bytes keys
+    msgpack.packb({1: 1}),  # int keys
+    msgpack.packb(measurement(q=[[1.0]] * 9)),  # nested garbage
+    msgpack.packb(measurement(h=2**64 - 1, seq=2**63)),  # huge ints are fine types but...
+    b"\x91" * 100_000,  # deep nesting beyond the size limit
+    b"\x91" * 60_000 + b"\xc0",  # deep nesting within it
+    msgpack.packb(measurement(sender=b"bytes")),
+    msgpack.packb(measurement(q=msgpack.ExtType(5, b"x"))),  # a namedtuple of length 2 in Python
+    b"\xa3\xff\xfe\xfd",  # invalid utf-8 str
+]
+
+
+@pytest.mark.parametrize("data", GARBAGE)
+def test_decode_raises_only_codec_error_on_garbage(data):
+    try:
+        decode(data)
+    except CodecError as error:
+        assert error.reason in REJECT_REASONS
+
+
+def test_decode_refuses_ext_types_as_vectors():
+    with pytest.raises(CodecError, match=r"measurement\.q: expected an array of 9 numbers, got ExtType") as caught:
+        decode(msgpack.packb(measurement(q=msgpack.ExtType(5, b"x"))))
+    assert caught.value.reason == "type"
+
+
+def test_decode_rejects_non_bytes():
+    with pytest.raises(CodecError, match="decode: expected bytes, got str") as caught:
+        decode("text")  # type: ignore[arg-type]
+    assert caught.value.reason == "malformed"
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.binary(max_size=300))
+def test_decode_fuzz_random_bytes(data):
+    try:
+        decode(data)
+    except CodecError:
+        pass
+
+
+msgpack_values = st.recursive(
+    st.none()
+    | st.booleans()
+    | st.integers(min_value=-(2**63), max_value=2**64 - 1)
+    | st.floats(allow_nan=True, allow_infinity=True)
+    | st.text(max_size=20)
+    | st.binary(max_size=20),
+    lambda children: st.lists(children, max_size=10) | st.dictionaries(st.text(max_size=8), children, max_size=8),
+    max_leaves=30,
+)
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.dictionaries(st.sampled_from(sorted(measurement()) + ["x"]), msgpack_values))
+def test_decode_fuzz_near_miss_maps(fields):
+    wire = measurement() | fields
+    try:
+        message = decode(msgpack.packb(wire, use_bin_type=True))
+    except CodecError:
+        return
+    assert message.kind in KINDS
+
+
+# --------------------------------------------------------------------------- registry
+
+
+def test_register_kind_adds_and_guards():
+    register_kind("clock_grant", {"until_s": FloatField(min_value=0.0)})
+    try:
+        wire = header("clock_grant", sender="orchestrator") | {"until_s": 2.0}
+        assert decode(encode(wire)).body["until_s"] == 2.0
+        with pytest.raises(ValueError, match="exists already; pass replace=True"):
+            register_kind("clock_grant", {"until_s": FloatField()})
+        with pytest.raises(ValueError, match=r"clash with the header fields"):
+            register_kind("bad", {"seq": FloatField()})
+        with pytest.raises(ValueError, match=r"needs a FieldSpec"):
+            register_kind("bad", {"a": 3})  # type: ignore[dict-item]
+    finally:
+        from transport import codec
+
+        codec._KINDS.pop("clock_grant", None)
+
+
+# --------------------------------------------------------------------------- sequence filter
+
+
+def test_sequence_filter_accepts_rising_rejects_duplicate_and_stale():
+    filt = SequenceFilter()
+    counter = RejectCounter()
+    for seq in (0, 1, 5):
+        filt.check(decode(encode(measurement(seq=seq))))
+    for seq, reason in ((5, "duplicate"), (3, "stale")):
+        with pytest.raises(CodecError, match=rf"measurement\.seq from 'sensor': expected > 5, got {seq}") as caught:
+            filt.check(decode(encode(measurement(seq=seq))))
+        assert caught.value.reason == reason
+        counter.record(caught.value)
+    assert filt.last_accepted("sensor", "measurement") == 5
+    assert counter.as_dict() == {"duplicate": 1, "stale": 1}
+    assert counter.total == 2
+
+
+def test_sequence_filter_keys_by_sender_kind_and_stream():
+    filt = SequenceFilter()
+    filt.check(decode(encode(command(seq=4))), stream="1")
+    filt.check(decode(encode(command(seq=4))), stream="2")
+    filt.check(decode(encode(command(seq=4, sender="agent-1"))), stream="1")
+    filt.check(decode(encode(event(seq=4))))
+    with pytest.raises(CodecError, match="got 4 again"):
+        filt.check(decode(encode(command(seq=4))), stream="2")
+
+
+def test_codec_error_rejects_unknown_reason():
+    with pytest.raises(ValueError, match="CodecError reason: expected one of"):
+        CodecError("nope", "x")

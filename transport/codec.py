@@ -1,0 +1,520 @@
+"""Versioned msgpack messages: the one place the wire format is defined.
+
+Wire format (schema version 1)
+------------------------------
+Every message is a single msgpack map with string keys. The header and the payload fields
+share the top level (a flat map, no nesting):
+
+=============  =======  ==============================================================
+key            type     meaning
+=============  =======  ==============================================================
+``v``          int      schema version, must equal :data:`SCHEMA_VERSION`
+``kind``       str      one of the kinds in :data:`KINDS` (``truth``, ``measurement``,
+                        ``command``, ``event``; more via :func:`register_kind`)
+``sender``     str      node name, 1..64 characters
+``seq``        int      >= 0, per sender, per stream; rises by one per message sent
+``t_s``        float    simulated send time, s, finite, >= 0
+``deliver_s``  float    simulated time at which the receiver may apply it, s, finite,
+                        >= ``t_s``; set by the sender's link model (:mod:`transport.link`)
+=============  =======  ==============================================================
+
+Payload fields per kind are in the table :data:`KINDS` (printed by :func:`describe_kinds`).
+Vectors are msgpack arrays of floats (ints are accepted and converted). The load
+configuration is ``q = [alpha_1, alpha_2, alpha_3, x, y, z, phi, theta, psi]`` (rad, m).
+Simulated time travels here, never in Zenoh's own timestamp.
+
+Decoded representation
+----------------------
+:func:`decode` returns a :class:`Message`, a frozen dataclass whose ``body`` is a read-only
+mapping. Vector fields are numpy ``float64`` arrays of shape ``(n,)`` with
+``writeable=False`` (ready for numerics, immutable in place); scalars are Python ``int``,
+``float`` or ``str``. Because numpy arrays have no single truth value, ``Message`` compares
+by identity; compare ``m.to_wire()`` dictionaries instead.
+
+Errors
+------
+Anything wrong raises :class:`CodecError` (a ``ValueError``) whose ``reason`` is one of
+:data:`REJECT_REASONS`; :func:`decode` raises nothing else, for any input bytes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Mapping
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Any, Protocol
+
+import msgpack
+import numpy as np
+
+SCHEMA_VERSION = 1
+
+# A message is at most a few kilobytes (an event text is <= 2000 characters); anything much
+# larger is garbage or an attack, refused before msgpack allocates for it.
+MAX_MESSAGE_BYTES = 64 * 1024
+MAX_SENDER_CHARS = 64
+MAX_EVENT_TEXT_CHARS = 2000
+MAX_NODE_CHARS = 64
+# Largest integer msgpack can carry (uint64).
+MAX_WIRE_INT = 2**64 - 1
+
+MAX_ROBOT_SPEED_M_PER_S = 100.0
+MAX_GAIN_PER_S = 1.0e6
+MAX_POSITION_M = 1.0e3
+ROBOT_IDS = (1, 2, 3)
+EVENT_LEVELS = ("info", "warning", "error")
+
+REJECT_REASONS = (
+    "malformed",  # not msgpack, not a map, trailing bytes, too large, non-string keys
+    "version",  # v missing or not SCHEMA_VERSION
+    "kind",  # unknown kind
+    "field",  # missing or extra field
+    "type",  # wrong type (e.g. str where a number belongs, bool for int)
+    "shape",  # vector of the wrong length
+    "non_finite",  # NaN or inf
+    "range",  # a value out of its documented range
+    "stale",  # seq lower than the last accepted one (SequenceFilter)
+    "duplicate",  # seq equal to the last accepted one (SequenceFilter)
+)
+
+HEADER_FIELDS = ("v", "kind", "sender", "seq", "t_s", "deliver_s")
+
+
+class CodecError(ValueError):
+    """A message could not be encoded, decoded or accepted.
+
+    Attributes
+    ----------
+    reason : str
+        A short stable code, one of :data:`REJECT_REASONS`; use it for counters.
+    """
+
+    def __init__(self, reason: str, message: str) -> None:
+        if reason not in REJECT_REASONS:
+            raise ValueError(f"CodecError reason: expected one of {REJECT_REASONS}, got {reason!r}")
+        super().__init__(message)
+        self.reason = reason
+
+
+# --------------------------------------------------------------------------- field specs
+
+
+def _is_number(value: Any) -> bool:
+    """True for ints and floats (Python or numpy), never for bools."""
+    if isinstance(value, (bool, np.bool_)):
+        return False
+    return isinstance(value, (int, float, np.integer, np.floating))
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def _to_float(path: str, value: Any) -> float:
+    """Convert a number to a finite float, or raise ``type`` / ``non_finite``."""
+    if not _is_number(value):
+        raise CodecError("type", f"{path}: expected a number, got {type(value).__name__}")
+    try:
+        number = float(value)
+    except OverflowError:
+        raise CodecError("range", f"{path}: expected a float-sized number, got {value}") from None
+    if not math.isfinite(number):
+        raise CodecError("non_finite", f"{path}: expected a finite number, got {number}")
+    return number
+
+
+class FieldSpec(Protocol):
+    """A payload field: validates and normalises one value, raising CodecError."""
+
+    def validate(self, path: str, value: Any) -> Any: ...
+
+    def describe(self) -> str: ...
+
+
+@dataclass(frozen=True)
+class IntField:
+    """An integer in ``[min_value, max_value]``, or one of ``choices`` when given."""
+
+    min_value: int = 0
+    max_value: int = MAX_WIRE_INT
+    choices: tuple[int, ...] | None = None
+
+    def validate(self, path: str, value: Any) -> int:
+        if not _is_int(value):
+            raise CodecError("type", f"{path}: expected an int, got {type(value).__name__}")
+        number = int(value)
+        if self.choices is not None and number not in self.choices:
+            raise CodecError("range", f"{path}: expected one of {self.choices}, got {number}")
+        if not self.min_value <= number <= self.max_value:
+            raise CodecError(
+                "range", f"{path}: expected an int in [{self.min_value}, {self.max_value}], got {number}"
+            )
+        return number
+
+    def describe(self) -> str:
+        if self.choices is not None:
+            return f"int in {set(self.choices)}"
+        upper = "" if self.max_value == MAX_WIRE_INT else f" and <= {self.max_value}"
+        return f"int >= {self.min_value}{upper}"
+
+
+@dataclass(frozen=True)
+class FloatField:
+    """A finite float with optional bounds; ``*_exclusive`` makes a bound strict."""
+
+    min_value: float | None = None
+    max_value: float | None = None
+    min_exclusive: bool = False
+    max_exclusive: bool = False
+
+    def validate(self, path: str, value: Any) -> float:
+        number = _to_float(path, value)
+        too_low = self.min_value is not None and (
+            number < self.min_value or (self.min_exclusive and number == self.min_value)
+        )
+        too_high = self.max_value is not None and (
+            number > self.max_value or (self.max_exclusive and number == self.max_value)
+        )
+        if too_low or too_high:
+            raise CodecError("range", f"{path}: expected a float {self.describe_bounds()}, got {number!r}")
+        return number
+
+    def describe_bounds(self) -> str:
+        parts = []
+        if self.min_value is not None:
+            parts.append(f"{'>' if self.min_exclusive else '>='} {self.min_value}")
+        if self.max_value is not None:
+            parts.append(f"{'<' if self.max_exclusive else '<='} {self.max_value}")
+        return " and ".join(parts) if parts else "(any finite)"
+
+    def describe(self) -> str:
+        return f"float {self.describe_bounds()}"
+
+
+@dataclass(frozen=True)
+class StrField:
+    """A string of ``min_chars..max_chars`` characters, or one of ``choices`` when given."""
+
+    max_chars: int
+    min_chars: int = 0
+    choices: tuple[str, ...] | None = None
+
+    def validate(self, path: str, value: Any) -> str:
+        if not isinstance(value, str):
+            raise CodecError("type", f"{path}: expected a str, got {type(value).__name__}")
+        if self.choices is not None and value not in self.choices:
+            raise CodecError("range", f"{path}: expected one of {self.choices}, got {value[:80]!r}")
+        if not self.min_chars <= len(value) <= self.max_chars:
+            raise CodecError(
+                "range",
+                f"{path}: expected {self.min_chars}..{self.max_chars} characters, got {len(value)}",
+            )
+        return value
+
+    def describe(self) -> str:
+        if self.choices is not None:
+            return f"str in {set(self.choices)}"
+        return f"str of {self.min_chars}..{self.max_chars} chars"
+
+
+@dataclass(frozen=True)
+class Bound:
+    """``|value| <= limit`` (or ``< limit`` when ``strict``), with a unit for messages."""
+
+    limit: float
+    strict: bool = False
+    unit: str = ""
+
+    def holds(self, number: float) -> bool:
+        return abs(number) < self.limit if self.strict else abs(number) <= self.limit
+
+    def describe(self) -> str:
+        unit = f" {self.unit}" if self.unit else ""
+        return f"|value| {'<' if self.strict else '<='} {self.limit}{unit}"
+
+
+@dataclass(frozen=True)
+class VectorField:
+    """An array of ``length`` finite numbers, decoded as a read-only float64 array.
+
+    ``bounds`` is None (finite only) or one :class:`Bound` per element; ``names`` labels
+    the elements in error messages.
+    """
+
+    length: int
+    bounds: tuple[Bound, ...] | None = None
+    names: tuple[str, ...] | None = None
+
+    def validate(self, path: str, value: Any) -> np.ndarray:
+        items = self._items(path, value)
+        numbers = np.empty(self.length, dtype=np.float64)
+        for index, item in enumerate(items):
+            label = f"{path}[{index}]" + (f" ({self.names[index]})" if self.names else "")
+            number = _to_float(label, item)
+            if self.bounds is not None and not self.bounds[index].holds(number):
+                raise CodecError("range", f"{label}: expected {self.bounds[index].describe()}, got {number!r}")
+            numbers[index] = number
+        numbers.setflags(write=False)
+        return numbers
+
+    def _items(self, path: str, value: Any) -> list[Any]:
+        if isinstance(value, np.ndarray):
+            if value.ndim != 1:
+                raise CodecError("shape", f"{path}: expected shape ({self.length},), got {value.shape}")
+            value = value.tolist()
+        # msgpack's ExtType is a namedtuple: refuse it before it passes for a 2-vector.
+        if not isinstance(value, (list, tuple)) or isinstance(value, msgpack.ExtType):
+            raise CodecError("type", f"{path}: expected an array of {self.length} numbers, got {type(value).__name__}")
+        if len(value) != self.length:
+            raise CodecError("shape", f"{path}: expected {self.length} numbers, got {len(value)}")
+        return list(value)
+
+    def describe(self) -> str:
+        return f"{self.length} floats" + (" (bounded)" if self.bounds else "")
+
+
+# --------------------------------------------------------------------------- the kinds table
+
+_ALPHA = Bound(math.pi, unit="rad")
+_POSITION = Bound(MAX_POSITION_M, unit="m")
+_ROLL_YAW = Bound(2.0 * math.pi, unit="rad")
+_PITCH = Bound(math.pi / 2.0, strict=True, unit="rad")
+Q_BOUNDS = (_ALPHA, _ALPHA, _ALPHA, _POSITION, _POSITION, _POSITION, _ROLL_YAW, _PITCH, _ROLL_YAW)
+Q_NAMES = ("alpha_1", "alpha_2", "alpha_3", "x", "y", "z", "phi", "theta", "psi")
+Q_FIELD = VectorField(9, bounds=Q_BOUNDS, names=Q_NAMES)
+SAMPLE_INDEX_FIELD = IntField(min_value=0)
+
+_KINDS: dict[str, Mapping[str, FieldSpec]] = {
+    "truth": {
+        "h": SAMPLE_INDEX_FIELD,
+        "q": Q_FIELD,
+        "p": VectorField(9),
+        "u": VectorField(9),
+    },
+    "measurement": {
+        "h": SAMPLE_INDEX_FIELD,
+        "t_sample_s": FloatField(min_value=0.0),
+        "q": Q_FIELD,
+    },
+    "command": {
+        "robot": IntField(choices=ROBOT_IDS),
+        "h": SAMPLE_INDEX_FIELD,
+        "u": VectorField(3, bounds=(Bound(MAX_ROBOT_SPEED_M_PER_S, unit="m/s"),) * 3),
+        "gain_per_s": FloatField(min_value=0.0, max_value=MAX_GAIN_PER_S),
+        "hold_s": FloatField(min_value=0.0, min_exclusive=True),
+    },
+    "event": {
+        "level": StrField(max_chars=max(map(len, EVENT_LEVELS)), choices=EVENT_LEVELS),
+        "text": StrField(max_chars=MAX_EVENT_TEXT_CHARS),
+        "node": StrField(max_chars=MAX_NODE_CHARS),
+    },
+}
+
+KINDS: Mapping[str, Mapping[str, FieldSpec]] = MappingProxyType(_KINDS)
+"""Read-only view of the kinds table: kind -> {field name -> FieldSpec}."""
+
+
+def register_kind(kind: str, fields: Mapping[str, FieldSpec], *, replace: bool = False) -> None:
+    """Add a message kind (or replace one with ``replace=True``) to the kinds table.
+
+    Parameters
+    ----------
+    kind : str
+        The new kind's name, as it appears in the ``kind`` header field.
+    fields : Mapping[str, FieldSpec]
+        Payload field name -> spec; names must not clash with :data:`HEADER_FIELDS`.
+    """
+    if not isinstance(kind, str) or not kind:
+        raise ValueError(f"register_kind: expected a non-empty str kind, got {kind!r}")
+    if kind in _KINDS and not replace:
+        raise ValueError(f"register_kind: kind {kind!r} exists already; pass replace=True to redefine it")
+    clashes = sorted(set(fields) & set(HEADER_FIELDS))
+    if clashes:
+        raise ValueError(f"register_kind: fields {clashes} clash with the header fields {HEADER_FIELDS}; rename them")
+    for name, spec in fields.items():
+        if not callable(getattr(spec, "validate", None)):
+            raise ValueError(f"register_kind: field {name!r} needs a FieldSpec with validate(), got {spec!r}")
+    _KINDS[kind] = MappingProxyType(dict(fields))
+
+
+def describe_kinds() -> str:
+    """The kinds table as text, one ``kind.field: spec`` line per field (for docs)."""
+    lines = []
+    for kind, fields in _KINDS.items():
+        lines.extend(f"{kind}.{name}: {spec.describe()}" for name, spec in fields.items())
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- messages
+
+
+@dataclass(frozen=True, eq=False)
+class Message:
+    """A validated message.
+
+    Attributes
+    ----------
+    kind, sender : str
+    seq : int
+        Per-sender, per-stream sequence number, >= 0.
+    t_s : float
+        Simulated send time, s.
+    deliver_s : float
+        Simulated time at which the receiver may apply the message, s (>= t_s).
+    body : Mapping[str, Any]
+        Read-only payload; vectors are read-only ``float64`` arrays, shape ``(n,)``.
+    """
+
+    kind: str
+    sender: str
+    seq: int
+    t_s: float
+    deliver_s: float
+    body: Mapping[str, Any]
+
+    def to_wire(self) -> dict[str, Any]:
+        """The flat msgpack-ready map (vectors as lists of floats), version included."""
+        wire: dict[str, Any] = {
+            "v": SCHEMA_VERSION,
+            "kind": self.kind,
+            "sender": self.sender,
+            "seq": self.seq,
+            "t_s": self.t_s,
+            "deliver_s": self.deliver_s,
+        }
+        for name, value in self.body.items():
+            wire[name] = value.tolist() if isinstance(value, np.ndarray) else value
+        return wire
+
+
+def make_message(
+    kind: str, *, sender: str, seq: int, t_s: float, deliver_s: float, body: Mapping[str, Any]
+) -> Message:
+    """Build and validate a message (the version is filled in); raises CodecError."""
+    wire = {"v": SCHEMA_VERSION, "kind": kind, "sender": sender, "seq": seq, "t_s": t_s, "deliver_s": deliver_s}
+    wire.update(body)
+    return validate(wire)
+
+
+def _check_version_and_kind(msg: Mapping[str, Any]) -> str:
+    version = msg.get("v")
+    if not _is_int(version) or int(version) != SCHEMA_VERSION:
+        raise CodecError("version", f"message.v: expected schema version {SCHEMA_VERSION}, got {version!r}")
+    kind = msg.get("kind")
+    if not isinstance(kind, str) or kind not in _KINDS:
+        shown = kind[:80] if isinstance(kind, str) else kind
+        raise CodecError("kind", f"message.kind: expected one of {sorted(_KINDS)}, got {shown!r}")
+    return kind
+
+
+def _check_field_set(kind: str, msg: Mapping[str, Any]) -> None:
+    expected = set(HEADER_FIELDS) | set(_KINDS[kind])
+    missing = sorted(expected - set(msg))
+    if missing:
+        raise CodecError("field", f"{kind}: missing fields {missing}; a {kind} needs {sorted(expected)}")
+    extra = sorted(map(repr, set(msg) - expected))
+    if extra:
+        raise CodecError("field", f"{kind}: unexpected fields [{', '.join(extra)}]; a {kind} has {sorted(expected)}")
+
+
+_SENDER_FIELD = StrField(max_chars=MAX_SENDER_CHARS, min_chars=1)
+_SEQ_FIELD = IntField(min_value=0)
+_TIME_FIELD = FloatField(min_value=0.0)
+
+
+def validate(msg: Mapping[str, Any]) -> Message:
+    """Check a flat message map against the schema and return the immutable Message.
+
+    Raises
+    ------
+    CodecError
+        With ``reason`` in :data:`REJECT_REASONS` and a message naming the field.
+    """
+    if not isinstance(msg, Mapping):
+        raise CodecError("malformed", f"message: expected a map, got {type(msg).__name__}")
+    non_str_keys = [key for key in msg if not isinstance(key, str)]
+    if non_str_keys:
+        raise CodecError("malformed", f"message: expected str keys, got {non_str_keys[0]!r}")
+    kind = _check_version_and_kind(msg)
+    _check_field_set(kind, msg)
+    sender = _SENDER_FIELD.validate(f"{kind}.sender", msg["sender"])
+    seq = _SEQ_FIELD.validate(f"{kind}.seq", msg["seq"])
+    t_s = _TIME_FIELD.validate(f"{kind}.t_s", msg["t_s"])
+    deliver_s = FloatField(min_value=t_s).validate(f"{kind}.deliver_s", msg["deliver_s"])
+    body = {name: spec.validate(f"{kind}.{name}", msg[name]) for name, spec in _KINDS[kind].items()}
+    return Message(kind, sender, seq, t_s, deliver_s, MappingProxyType(body))
+
+
+def encode(msg: Mapping[str, Any] | Message) -> bytes:
+    """Validate a message (a flat map with ``v``, or a Message) and pack it to msgpack bytes."""
+    message = msg if isinstance(msg, Message) else validate(msg)
+    return msgpack.packb(message.to_wire(), use_bin_type=True)
+
+
+def decode(data: bytes) -> Message:
+    """Unpack and validate msgpack bytes; raises only CodecError, whatever the input."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise CodecError("malformed", f"decode: expected bytes, got {type(data).__name__}")
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise CodecError("malformed", f"decode: expected at most {MAX_MESSAGE_BYTES} bytes, got {len(data)}")
+    try:
+        unpacked = msgpack.unpackb(bytes(data), raw=False, strict_map_key=False)
+    except Exception as error:  # msgpack raises many types for garbage; all mean "malformed"
+        raise CodecError("malformed", f"decode: expected one msgpack map, got bytes that fail: {error}") from None
+    try:
+        return validate(unpacked)
+    except CodecError:
+        raise
+    except Exception as error:  # a defence in depth: decode's contract is CodecError only
+        raise CodecError("malformed", f"decode: unexpected content ({type(error).__name__}: {error})") from None
+
+
+# --------------------------------------------------------------------------- receiver-side checks
+
+
+class SequenceFilter:
+    """Rejects stale and duplicate messages per (sender, kind, stream).
+
+    ``stream`` separates independent sequences of one sender and kind, e.g. the planner's
+    command streams to robots 1, 2 and 3 (``stream=str(robot)``).
+    """
+
+    def __init__(self) -> None:
+        self._last_seq: dict[tuple[str, str, str], int] = {}
+
+    def check(self, msg: Message, stream: str = "") -> None:
+        """Accept ``msg`` (remember its seq) or raise CodecError("stale" | "duplicate")."""
+        key = (msg.sender, msg.kind, stream)
+        last = self._last_seq.get(key)
+        if last is not None and msg.seq == last:
+            raise CodecError("duplicate", f"{msg.kind}.seq from {msg.sender!r}: expected > {last}, got {msg.seq} again")
+        if last is not None and msg.seq < last:
+            raise CodecError("stale", f"{msg.kind}.seq from {msg.sender!r}: expected > {last}, got {msg.seq}")
+        self._last_seq[key] = msg.seq
+
+    def last_accepted(self, sender: str, kind: str, stream: str = "") -> int | None:
+        """The last accepted seq for that stream, or None if none yet."""
+        return self._last_seq.get((sender, kind, stream))
+
+
+class RejectCounter:
+    """Counts rejected messages by reason."""
+
+    def __init__(self) -> None:
+        self._counts: Counter[str] = Counter()
+
+    def record(self, error: CodecError) -> None:
+        self._counts[error.reason] += 1
+
+    def count(self, reason: str) -> int:
+        return self._counts[reason]
+
+    @property
+    def total(self) -> int:
+        return sum(self._counts.values())
+
+    def as_dict(self) -> dict[str, int]:
+        """Reason -> count, only reasons seen, sorted by reason (for summary.json)."""
+        return dict(sorted(self._counts.items()))
