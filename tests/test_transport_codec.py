@@ -295,3 +295,12 @@ def test_sequence_filter_keys_by_sender_kind_and_stream():
 def test_codec_error_rejects_unknown_reason():
     with pytest.raises(ValueError, match="CodecError reason: expected one of"):
         CodecError("nope", "x")
+
+
+def test_package_surface_keeps_zenoh_out_of_pure_imports():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = "import sys, transport; assert 'zenoh' not in sys.modules; transport.make_config; assert 'zenoh' in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60, cwd=Path(__file__).resolve().parents[1])
