@@ -1,0 +1,152 @@
+"""From a scenario to the objects that run it: the model, the offline gain, each node's
+behaviour and runner, and the wiring (who publishes on which stream, which links are wireless).
+
+The in-process simulation and the node processes both build their nodes here, so the two
+runners drive identical objects.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import Callable
+
+from agents.gain import estimate_mu, offline_gain_per_s, rho, tau_o_bar, tau_s_bar
+from agents.laws import OfflineAgentLaw, OnlinePlannerLaw
+from agents.node import AgentBehaviour
+from agents.planner import PlannerBehaviour
+from orchestrator.scenario import Scenario, ScenarioError
+from plant.model import FlyCrane
+from plant.node import PlantBehaviour
+from sensor.node import SensorBehaviour, sample_time_s
+from transport.behaviour import Behaviour
+from transport.link import LinkModel, LinkSpec
+from transport.runner import NodeRunner
+
+ROBOTS = (1, 2, 3)
+SAMPLED_STRATEGIES = ("offline", "online")
+# The streams that cross the wireless link; everything else is onboard or physical (clean).
+WIRELESS_STREAMS = ("measurement",) + tuple(f"command/planner/{i}" for i in ROBOTS)
+PUBLISHERS = {
+    "truth": ("plant",),
+    "measurement": ("sensor",),
+    **{f"command/planner/{i}": ("planner",) for i in ROBOTS},
+    **{f"command/robot/{i}": (f"agent-{i}",) for i in ROBOTS},
+}
+
+
+def node_names(strategy: str) -> tuple[str, ...]:
+    """The processes a sampled run needs: the planner only for ``online``."""
+    if strategy not in SAMPLED_STRATEGIES:
+        raise ScenarioError(f"strategy: a run needs one of {', '.join(SAMPLED_STRATEGIES)}, got {strategy!r}")
+    agents = tuple(f"agent-{i}" for i in ROBOTS)
+    return ("plant", "sensor") + agents + (("planner",) if strategy == "online" else ())
+
+
+def model_for(scenario: Scenario) -> FlyCrane:
+    system = scenario.system
+    return FlyCrane(edge_m=system.edge_m, cable_m=system.cable_m, load_mass_kg=system.load_mass_kg)
+
+
+@dataclass(frozen=True)
+class GainDesign:
+    """The offline gain of Sec. IV-A and where ``mu`` came from (``"scenario"`` or ``"estimate"``)."""
+
+    mu: float
+    source: str
+    samples: int | None
+    seed: int | None
+    radius: float | None
+    tau_s_bar: float
+    tau_o_bar: float
+    rho: float
+    gain_per_s: float
+    estimate_s: float
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@functools.lru_cache(maxsize=16)
+def _estimate(edge_m, cable_m, load_mass_kg, q_ref, radius, samples, seed):
+    model = FlyCrane(edge_m=edge_m, cable_m=cable_m, load_mass_kg=load_mass_kg)
+    return estimate_mu(model, list(q_ref), radius=radius, samples=samples, seed=seed)
+
+
+def design_gain(scenario: Scenario, *, progress: Callable[[int, int], None] | None = None) -> GainDesign:
+    """``k* = tau_o_bar(mu) / T`` with ``mu`` from ``[control] mu`` or estimated by (19)."""
+    control = scenario.control
+    if control.mu is not None:
+        mu, source, samples, seed, radius, elapsed = control.mu, "scenario", None, None, None, 0.0
+    else:
+        system = scenario.system
+        key = (system.edge_m, system.cable_m, system.load_mass_kg, tuple(scenario.q_ref.tolist()),
+               control.radius, control.samples, control.seed)
+        if progress is not None and _estimate.cache_info().currsize == 0:
+            progress(0, control.samples)
+        estimate = _estimate(*key)
+        mu, source, elapsed = estimate.mu_hat, "estimate", estimate.elapsed_s
+        samples, seed, radius = control.samples, control.seed, control.radius
+        if progress is not None:
+            progress(control.samples, control.samples)
+    return GainDesign(
+        mu=mu, source=source, samples=samples, seed=seed, radius=radius,
+        tau_s_bar=tau_s_bar(mu), tau_o_bar=tau_o_bar(mu), rho=rho(mu),
+        gain_per_s=offline_gain_per_s(mu, control.period_s), estimate_s=elapsed,
+    )
+
+
+def hold_s(scenario: Scenario) -> float:
+    """How long a command lives: one period, or (``hold = "last"``) until the watchdog."""
+    control = scenario.control
+    periods = 1.0 if control.hold == "period" else control.watchdog_periods
+    return periods * control.period_s
+
+
+def sample_schedule(scenario: Scenario) -> Callable[[int], float]:
+    return functools.partial(
+        sample_time_s, period_s=scenario.control.period_s,
+        jitter_s=scenario.sensor.sampling_jitter_ms * 1e-3, seed=scenario.sensor.seed,
+    )
+
+
+def end_time_s(scenario: Scenario) -> float:
+    return sample_schedule(scenario)(scenario.control.periods)
+
+
+def behaviour(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -> Behaviour:
+    """The behaviour of node ``name`` (``plant``, ``sensor``, ``agent-<i>``, ``planner``)."""
+    model, control = model_for(scenario), scenario.control
+    if name == "plant":
+        return PlantBehaviour(model, scenario.q0, periods=control.periods, sample_time_s=sample_schedule(scenario))
+    if name == "sensor":
+        return SensorBehaviour(noise_std=scenario.sensor.noise_std, seed=scenario.sensor.seed)
+    if name == "planner":
+        law = OnlinePlannerLaw(model, scenario.q_ref, control.period_s)
+        return PlannerBehaviour(law, hold_s=hold_s(scenario))
+    if name.startswith("agent-") and name[6:] in {str(i) for i in ROBOTS}:
+        law = OfflineAgentLaw(model, scenario.q_ref, gain_per_s, int(name[6:]))
+        fallback = control.fallback_periods * control.period_s if control.fallback else None
+        return AgentBehaviour(
+            law, mode=strategy, hold_s=hold_s(scenario),
+            watchdog_s=control.watchdog_periods * control.period_s, fallback_after_s=fallback,
+        )
+    raise ScenarioError(f"node: expected plant, sensor, agent-1, agent-2, agent-3 or planner, got {name!r}")
+
+
+def wireless_link(scenario: Scenario) -> LinkSpec:
+    network = scenario.network
+    return LinkSpec(
+        latency_s=network.latency_ms * 1e-3, jitter_s=network.jitter_ms * 1e-3,
+        jitter_dist=network.jitter_dist, loss=network.loss, loss_model=network.loss_model,
+        ge_burst_len=network.ge_burst_len, duplicate=network.duplicate,
+    )
+
+
+def runner(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -> NodeRunner:
+    """A :class:`NodeRunner` for node ``name`` with its links and allowed senders."""
+    node = behaviour(name, scenario, strategy, gain_per_s)
+    spec = wireless_link(scenario)
+    links = {stream: LinkModel(spec, scenario.network.seed, stream) for stream in WIRELESS_STREAMS}
+    senders = {stream: PUBLISHERS[stream] for stream in node.subscriptions}
+    return NodeRunner(node, links=links, senders=senders, late_after_s=scenario.control.period_s)

@@ -1,0 +1,211 @@
+"""The ``skytow`` command line.
+
+    skytow gain --radius R [--samples N] [--seed S] [--period T] [--json]
+    skytow simulate [SCENARIO.toml] [--strategy continuous|offline|online] [--q0 ...] ...
+    skytow figures [--out DIR]
+    skytow run [SCENARIO.toml] [--strategy offline|online|both] [--clock sim|wall] ...
+    skytow node plant|sensor|agent|planner [--index i] --scenario FILE ...
+
+Every mistake a user can make on the command line (an unknown key, a bad ``--q0``, a missing
+file) ends with one line on stderr that says what was wrong and how to fix it, and exit
+status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from orchestrator.scenario import Scenario, ScenarioError
+
+EXIT_USAGE = 2
+DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper-far-online.toml"
+PAPER_SCENARIOS = ("paper-near", "paper-far")
+
+
+class Progress:
+    """A progress line on stderr: rewritten in place on a terminal, a few lines otherwise."""
+
+    def __init__(self, label: str, *, quiet: bool = False):
+        self.label, self.quiet = label, quiet
+        self.tty = sys.stderr.isatty()
+        self.start = time.perf_counter()
+        self.last_print = -1.0
+
+    def __call__(self, done: int, total: int) -> None:
+        if self.quiet:
+            return
+        now = time.perf_counter() - self.start
+        final = done >= total
+        if not final and not self.tty and now - self.last_print < 2.0:
+            return
+        self.last_print = now
+        line = f"{self.label}: {done}/{total} ({100 * done / max(total, 1):.0f}%, {now:.1f} s)"
+        end = "\n" if final or not self.tty else ""
+        print(("\r" if self.tty else "") + line, end=end, file=sys.stderr, flush=True)
+
+
+def parse_q0(text: str) -> list[float]:
+    parts = [part.strip() for part in text.split(",")]
+    try:
+        values = [float(part) for part in parts]
+    except ValueError:
+        raise ScenarioError(
+            f"--q0: expected nine comma-separated numbers (alpha_1,alpha_2,alpha_3,x,y,z,phi,theta,psi "
+            f"in rad and m), got {text!r}"
+        ) from None
+    if len(values) != 9 or not all(np.isfinite(values)):
+        raise ScenarioError(f"--q0: expected nine finite numbers (rad, m), got {len(values)}: {text!r}")
+    return values
+
+
+def load_scenario(path: str | None, overrides: dict) -> Scenario:
+    from orchestrator import scenario as scenarios
+
+    base = scenarios.load(path if path else DEFAULT_SCENARIO)
+    clean = {section: {k: v for k, v in table.items() if v is not None} for section, table in overrides.items()}
+    return scenarios.with_overrides(base, {s: t for s, t in clean.items() if t})
+
+
+# -- skytow gain --------------------------------------------------------------------------
+def cmd_gain(args) -> int:
+    from agents.gain import estimate_mu, offline_gain_per_s, rho, tau_o_bar, tau_s_bar
+    from plant.model import FlyCrane
+
+    scenario = load_scenario(None, {})
+    estimate = estimate_mu(FlyCrane(), scenario.q_ref, radius=args.radius, samples=args.samples,
+                           seed=args.seed, progress=Progress("mu_hat (19)", quiet=args.json))
+    mu = estimate.mu_hat
+    result = {
+        "mu_hat": mu, "tau_s_bar": tau_s_bar(mu), "tau_o_bar": tau_o_bar(mu), "rho": rho(mu),
+        "k": offline_gain_per_s(mu, args.period), "period_s": args.period,
+        "samples": args.samples, "seed": args.seed, "radius": args.radius,
+    }
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(f"offline gain design (Sec. IV-A) for the ball of radius r = {args.radius} around q^r")
+    print(f"  mu_hat     = {mu:.6f}   (19), {args.samples} samples, seed {args.seed}, {estimate.elapsed_s:.1f} s")
+    print(f"  tau_s_bar  = {result['tau_s_bar']:.6f}   (21)")
+    print(f"  tau_o_bar  = {result['tau_o_bar']:.6f}   (25)")
+    print(f"  rho        = {result['rho']:.6f}   (26)")
+    print(f"  k*         = {result['k']:.6f} 1/s   (22), T = {args.period} s")
+    return 0
+
+
+# -- skytow simulate -----------------------------------------------------------------------
+def cmd_simulate(args) -> int:
+    from orchestrator import build, plots, simulate
+    from orchestrator.trace import write_json
+
+    control = {"strategy": args.strategy, "periods": args.periods, "period_s": args.period,
+               "mu": args.mu, "radius": args.radius}
+    initial = {"q0": tuple(parse_q0(args.q0))} if args.q0 else {}
+    scenario = load_scenario(args.scenario, {"control": control, "initial": initial})
+    strategy = scenario.control.strategy
+    design = None
+    if strategy == "continuous":
+        trace = simulate.simulate_continuous(scenario)
+    else:
+        design = build.design_gain(scenario, progress=Progress("mu_hat (19)", quiet=args.json))
+        trace, _ = simulate.simulate_sampled(scenario, strategy, design.gain_per_s)
+    result = trace.to_dict() | {"scenario": scenario.scenario.name,
+                                "offline_gain": design.to_dict() if design else None,
+                                "time_to_1e-6_s": trace.time_to_error_s()}
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "scenario.json").write_text(scenario.to_json())
+        write_json(out / "trace.json", result)
+        trace.write_csv(out / "trace.csv")
+        plots.figure_5(out / "error.png", [(scenario.scenario.name, [trace])])
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(f"{scenario.scenario.name}: {strategy}, T = {scenario.control.period_s} s, {scenario.control.periods} periods")
+    if design is not None and strategy == "offline":
+        print(f"  offline gain k* = {design.gain_per_s:.4f} 1/s (mu = {design.mu:.4f}, {design.source})")
+    errors = trace.error_norm
+    print(f"  |e(0)| = {errors[0]:.4g}   |e(NT)| = {errors[-1]:.4g}   "
+          f"time to |e| < 1e-6: {_seconds(trace.time_to_error_s())}")
+    if args.out:
+        print(f"  wrote {args.out}/trace.csv, trace.json, error.png")
+    return 0
+
+
+def _seconds(value: float | None) -> str:
+    return "never" if value is None else f"{value:.2f} s"
+
+
+# -- skytow figures ------------------------------------------------------------------------
+def cmd_figures(args) -> int:
+    from orchestrator import build, plots, simulate
+    from orchestrator import scenario as scenarios
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    panels, marks = [], {}
+    for name in PAPER_SCENARIOS:
+        scenario = scenarios.load(DEFAULT_SCENARIO.parent / f"{name}-online.toml")
+        design = build.design_gain(scenario, progress=Progress(f"mu_hat (19), r = {scenario.control.radius}"))
+        marks[f"mu_hat(r={scenario.control.radius}) = {design.mu:.3f}"] = design.mu
+        traces = [simulate.simulate_sampled(scenario, strategy, design.gain_per_s)[0] for strategy in ("offline", "online")]
+        title = f"|e(0)| = {traces[0].error_norm[0]:.3f}, mu_hat = {design.mu:.3f} (r = {scenario.control.radius})"
+        panels.append((title, traces))
+    fig4 = plots.figure_4(out / "fig4-gain-design.png", mu_marks=marks)
+    fig5 = plots.figure_5(out / "fig5-error-offline-vs-online.png", panels)
+    print(f"wrote {fig4}\nwrote {fig5}")
+    return 0
+
+
+# -- argument parsing ----------------------------------------------------------------------
+def parser() -> argparse.ArgumentParser:
+    top = argparse.ArgumentParser(prog="skytow", description=__doc__.split("\n\n")[0])
+    sub = top.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    gain = sub.add_parser("gain", help="design the offline gain k* (Sec. IV-A) for a ball of radius R")
+    gain.add_argument("--radius", type=float, required=True, help="radius r of the ball B_r(q^r) (rad and m)")
+    gain.add_argument("--samples", type=int, default=2000, help="samples for mu_hat (19) (default 2000)")
+    gain.add_argument("--seed", type=int, default=0, help="seed of the sample stream (default 0)")
+    gain.add_argument("--period", type=float, default=0.01, help="sampling period T in s (default 0.01)")
+    gain.add_argument("--json", action="store_true", help="print one JSON object")
+    gain.set_defaults(func=cmd_gain)
+
+    sim = sub.add_parser("simulate", help="the closed loop in one process")
+    sim.add_argument("scenario", nargs="?", help=f"scenario TOML (default {DEFAULT_SCENARIO.name})")
+    sim.add_argument("--strategy", choices=("continuous", "offline", "online"))
+    sim.add_argument("--q0", help="initial configuration: nine comma-separated numbers, rad and m")
+    gain_source = sim.add_mutually_exclusive_group()
+    gain_source.add_argument("--mu", type=float, help="offline gain from this mu (skips the estimate)")
+    gain_source.add_argument("--radius", type=float, help="estimate mu_hat on the ball of this radius")
+    sim.add_argument("--periods", type=int, help="number of sampling periods N")
+    sim.add_argument("--period", type=float, help="sampling period T in s")
+    sim.add_argument("--json", action="store_true", help="print one JSON object (the trace)")
+    sim.add_argument("--out", help="write trace.csv, trace.json, scenario.json and error.png here")
+    sim.set_defaults(func=cmd_simulate)
+
+    figures = sub.add_parser("figures", help="reproduce the paper's Fig. 4 and Fig. 5 as PNG")
+    figures.add_argument("--out", default="runs/figures", help="output folder (default runs/figures)")
+    figures.set_defaults(func=cmd_figures)
+    return top
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ScenarioError as error:
+        print(f"skytow {args.command}: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"skytow {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,67 @@
+"""Plots (PNG): the paper's Fig. 4 and Fig. 5, and the comparison plot of a run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from agents.gain import rho, tau_o_bar, tau_s_bar  # noqa: E402
+
+STRATEGY_STYLE = {
+    "offline": {"color": "tab:blue", "marker": "o", "label": "offline, k* = tau_o_bar(mu_hat)/T (22)"},
+    "online": {"color": "tab:red", "marker": "s", "label": "online, k_h = tau_o(e_h)/T (23)"},
+    "continuous": {"color": "tab:gray", "marker": None, "label": "continuous time (8)"},
+}
+# |e| is plotted down to about float64 resolution of q; below it the curve is rounding noise.
+ERROR_FLOOR = 1e-16
+
+
+def figure_4(path: Path, *, mu_max: float = 3.0, mu_marks: Mapping[str, float] | None = None) -> Path:
+    """Fig. 4: ``tau_s_bar`` (21), ``tau_o_bar`` (25) and ``rho`` (26) against ``mu``."""
+    mu = np.linspace(0.0, mu_max, 1201)
+    fig, ax = plt.subplots(figsize=(7, 4.2), layout="constrained")
+    ax.plot(mu, [tau_s_bar(m) for m in mu], label=r"$\bar\tau_s(\mu)$ (21): $g < 1$ on $(0, \bar\tau_s)$")
+    ax.plot(mu, [tau_o_bar(m) for m in mu], label=r"$\bar\tau_o(\mu)$ (25): minimiser of $g$")
+    ax.plot(mu, [rho(m) for m in mu], label=r"$\rho(\mu)$ (26): contraction rate")
+    for name, value in (mu_marks or {}).items():
+        ax.axvline(value, color="0.5", linestyle=":", linewidth=1)
+        ax.annotate(name, (value, 1.9), rotation=90, va="top", ha="right", fontsize=8, color="0.3")
+    ax.axvline(0.5, color="0.8", linewidth=0.8)
+    ax.axvline(1.0, color="0.8", linewidth=0.8)
+    ax.set(xlabel=r"$\mu$ (dimensionless)", ylabel=r"$\tau$ (dimensionless) and $\rho$",
+           title="Fig. 4: stability time, optimal time and rate of the offline gain", ylim=(0, 2.05), xlim=(0, mu_max))
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper right")
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def error_panel(ax, traces: Sequence, title: str) -> None:
+    for trace in traces:
+        style = STRATEGY_STYLE[trace.strategy]
+        error = np.maximum(np.asarray(trace.error_norm), ERROR_FLOOR)
+        ax.semilogy(trace.t_s, error, color=style["color"], marker=style["marker"], markersize=3,
+                    linewidth=1.2, label=style["label"])
+    ax.axhline(1e-6, color="0.6", linestyle="--", linewidth=0.8, label="|e| = 1e-6")
+    ax.set(xlabel="t (s)", ylabel="|e(hT)| (rad and m, as in the paper)", title=title, ylim=(ERROR_FLOOR / 2, 2))
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+
+
+def figure_5(path: Path, panels: Sequence[tuple[str, Sequence]]) -> Path:
+    """Fig. 5: ``|e|`` against time, log scale, offline against online, one panel per
+    initial condition (``panels`` is a list of ``(title, traces)``)."""
+    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4.4), layout="constrained", squeeze=False)
+    for ax, (title, traces) in zip(axes[0], panels):
+        error_panel(ax, traces, title)
+    fig.suptitle("Fig. 5: sampled local planner, offline (22) against online (23), T = 10 ms")
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path

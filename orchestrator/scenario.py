@@ -1,0 +1,281 @@
+"""Scenarios: typed, validated, loaded from TOML, with overrides on top.
+
+A scenario file has up to eight tables; every key is optional and has the default shown in
+the dataclasses below (and in the README's scenario reference). An unknown table or key is
+an error that names it and lists the known ones; a value of the wrong type or out of range
+is an error that names the key and says what was expected.
+
+    [scenario]   name, description
+    [system]     edge_m, cable_m, load_mass_kg
+    [reference]  alpha_deg (3 numbers), load (x, y, z m; phi, theta, psi rad)
+    [initial]    q0 (9 numbers, rad and m)  or  e0 (9 numbers: q0 = q_ref + e0)
+    [control]    strategy, period_s, periods, mu, radius, samples, seed, hold,
+                 watchdog_periods, fallback, fallback_periods, continuous_gain_per_s
+    [network]    latency_ms, jitter_ms, jitter_dist, loss, loss_model, ge_burst_len,
+                 duplicate, seed
+    [sensor]     noise_std, sampling_jitter_ms, seed
+    [run]        clock
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+STRATEGIES = ("continuous", "offline", "online")
+HOLD_POLICIES = ("period", "last")
+CLOCKS = ("sim", "wall")
+JITTER_DISTRIBUTIONS = ("uniform", "normal", "exponential")
+LOSS_MODELS = ("bernoulli", "gilbert-elliott")
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be run as written; the message says which key and why."""
+
+
+@dataclass(frozen=True)
+class ScenarioInfo:
+    name: str = "unnamed"
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class SystemConfig:
+    edge_m: float = 1.0
+    cable_m: float = 1.5
+    load_mass_kg: float = 1.0
+
+
+@dataclass(frozen=True)
+class ReferenceConfig:
+    alpha_deg: tuple[float, ...] = (75.0, 75.0, 75.0)
+    load: tuple[float, ...] = (0.5, 0.5, 0.0, 0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class InitialConfig:
+    q0: tuple[float, ...] | None = None
+    e0: tuple[float, ...] | None = None
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    strategy: str = "offline"
+    period_s: float = 0.01
+    periods: int = 40
+    mu: float | None = None
+    radius: float = 0.5
+    samples: int = 2000
+    seed: int = 0
+    hold: str = "period"
+    watchdog_periods: float = 2.0
+    fallback: bool = True
+    fallback_periods: float = 3.0
+    continuous_gain_per_s: float = 100.0
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    latency_ms: float = 0.0
+    jitter_ms: float = 0.0
+    jitter_dist: str = "uniform"
+    loss: float = 0.0
+    loss_model: str = "bernoulli"
+    ge_burst_len: float = 4.0
+    duplicate: float = 0.0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    noise_std: float = 0.0
+    sampling_jitter_ms: float = 0.0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    clock: str = "sim"
+
+
+@dataclass(frozen=True)
+class Scenario:
+    scenario: ScenarioInfo = field(default_factory=ScenarioInfo)
+    system: SystemConfig = field(default_factory=SystemConfig)
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+    initial: InitialConfig = field(default_factory=InitialConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    sensor: SensorConfig = field(default_factory=SensorConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+
+    # -- derived quantities ------------------------------------------------------------
+    @property
+    def q_ref(self) -> np.ndarray:
+        """``q^r``, shape (9,), rad and m."""
+        return np.concatenate([np.deg2rad(self.reference.alpha_deg), self.reference.load])
+
+    @property
+    def q0(self) -> np.ndarray:
+        """The initial configuration, shape (9,): ``[initial] q0``, or ``q^r + e0``."""
+        if self.initial.q0 is not None:
+            return np.asarray(self.initial.q0, dtype=float)
+        if self.initial.e0 is not None:
+            return self.q_ref + np.asarray(self.initial.e0, dtype=float)
+        raise ScenarioError("[initial]: give q0 (9 numbers) or e0 (9 numbers)")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2)
+
+
+SECTIONS: dict[str, type] = {f.name: f.type for f in fields(Scenario)}
+_SECTION_TYPES = {
+    "scenario": ScenarioInfo, "system": SystemConfig, "reference": ReferenceConfig,
+    "initial": InitialConfig, "control": ControlConfig, "network": NetworkConfig,
+    "sensor": SensorConfig, "run": RunConfig,
+}
+_VECTOR_LENGTHS = {("reference", "alpha_deg"): 3, ("reference", "load"): 6,
+                   ("initial", "q0"): 9, ("initial", "e0"): 9}
+_CHOICES = {("control", "strategy"): STRATEGIES, ("control", "hold"): HOLD_POLICIES,
+            ("run", "clock"): CLOCKS, ("network", "jitter_dist"): JITTER_DISTRIBUTIONS,
+            ("network", "loss_model"): LOSS_MODELS}
+_POSITIVE = {("system", "edge_m"), ("system", "cable_m"), ("system", "load_mass_kg"),
+             ("control", "period_s"), ("control", "periods"), ("control", "radius"),
+             ("control", "samples"), ("control", "watchdog_periods"),
+             ("control", "fallback_periods"), ("control", "continuous_gain_per_s"),
+             ("network", "ge_burst_len")}
+_NON_NEGATIVE = {("control", "mu"), ("network", "latency_ms"), ("network", "jitter_ms"),
+                 ("sensor", "noise_std"), ("sensor", "sampling_jitter_ms"),
+                 ("control", "seed"), ("network", "seed"), ("sensor", "seed")}
+_PROBABILITIES = {("network", "loss"), ("network", "duplicate")}
+
+
+def _coerce(section: str, key: str, value: Any, default: Any) -> Any:
+    where = f"[{section}] {key}"
+    if (section, key) in _VECTOR_LENGTHS:
+        length = _VECTOR_LENGTHS[(section, key)]
+        if value is None and default is None:
+            return None
+        if not isinstance(value, (list, tuple)) or len(value) != length:
+            raise ScenarioError(f"{where}: expected a list of {length} numbers, got {value!r}")
+        return tuple(_number(where, item) for item in value)
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ScenarioError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise ScenarioError(f"{where}: expected a string, got {value!r}")
+        return value
+    if isinstance(default, int) and key in ("periods", "samples", "seed"):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ScenarioError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if value is None and default is None:
+        return None
+    return _number(where, value)
+
+
+def _number(where: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ScenarioError(f"{where}: expected a finite number, got {value!r}")
+    return float(value)
+
+
+def _check_ranges(scenario: Scenario) -> None:
+    for section, key in _POSITIVE | _NON_NEGATIVE | _PROBABILITIES | set(_CHOICES):
+        value = getattr(getattr(scenario, section), key)
+        where = f"[{section}] {key}"
+        if (section, key) in _CHOICES and value not in _CHOICES[(section, key)]:
+            choices = ", ".join(_CHOICES[(section, key)])
+            raise ScenarioError(f"{where}: expected one of {choices}, got {value!r}")
+        if value is None or isinstance(value, str):
+            continue
+        if (section, key) in _POSITIVE and not value > 0:
+            raise ScenarioError(f"{where}: expected a positive number, got {value!r}")
+        if (section, key) in _NON_NEGATIVE and not value >= 0:
+            raise ScenarioError(f"{where}: expected a number >= 0, got {value!r}")
+        if (section, key) in _PROBABILITIES and not 0 <= value <= 1:
+            raise ScenarioError(f"{where}: expected a probability in [0, 1], got {value!r}")
+    if scenario.initial.q0 is not None and scenario.initial.e0 is not None:
+        raise ScenarioError("[initial]: give q0 or e0, not both")
+    if scenario.system.cable_m <= scenario.system.edge_m / 2:
+        raise ScenarioError(
+            f"[system] cable_m = {scenario.system.cable_m} cannot reach both ends of a "
+            f"{scenario.system.edge_m} m edge: use cable_m > edge_m / 2"
+        )
+
+
+def from_dict(data: dict[str, Any], *, source: str = "scenario") -> Scenario:
+    """Build and validate a :class:`Scenario` from nested tables (as TOML gives them)."""
+    if not isinstance(data, dict):
+        raise ScenarioError(f"{source}: expected tables of keys, got {type(data).__name__}")
+    unknown = sorted(set(data) - set(_SECTION_TYPES))
+    if unknown:
+        raise ScenarioError(
+            f"{source}: unknown table [{unknown[0]}]; known tables are "
+            + ", ".join(f"[{name}]" for name in _SECTION_TYPES)
+        )
+    sections = {}
+    for section, section_type in _SECTION_TYPES.items():
+        table = data.get(section, {})
+        if not isinstance(table, dict):
+            raise ScenarioError(f"{source}: [{section}] must be a table, got {table!r}")
+        known = {f.name: f.default for f in fields(section_type)}
+        bad = sorted(set(table) - set(known))
+        if bad:
+            raise ScenarioError(
+                f"{source}: unknown key {bad[0]!r} in [{section}]; known keys are "
+                + ", ".join(known)
+            )
+        values = {key: _coerce(section, key, table[key], known[key]) for key in table}
+        sections[section] = section_type(**values)
+    scenario = Scenario(**sections)
+    _check_ranges(scenario)
+    scenario.q0  # an initial condition is required
+    return scenario
+
+
+def load(path: str | Path) -> Scenario:
+    """Load a scenario from a TOML file (or a resolved ``scenario.json`` from a run)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ScenarioError(
+            f"scenario file {str(path)!r} not found; the shipped ones are in scenarios/ "
+            "(for example scenarios/paper-far-online.toml)"
+        )
+    text = path.read_text()
+    try:
+        data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as error:
+        raise ScenarioError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'TOML'}: {error}") from None
+    if path.suffix == ".json":
+        data = _drop_nones(data)
+    return from_dict(data, source=str(path))
+
+
+def _drop_nones(data: dict) -> dict:
+    return {section: {k: v for k, v in table.items() if v is not None} for section, table in data.items()}
+
+
+def with_overrides(scenario: Scenario, overrides: dict[str, dict[str, Any]]) -> Scenario:
+    """A new scenario with ``{section: {key: value}}`` replaced and everything re-validated."""
+    data = _drop_nones(scenario.to_dict())
+    for section, table in overrides.items():
+        data.setdefault(section, {}).update(table)
+        if section == "initial":
+            # q0 and e0 are alternatives: an override of one replaces the other.
+            for key in ("q0", "e0"):
+                if key not in table:
+                    data["initial"].pop(key, None)
+    return from_dict(data, source="overrides")

@@ -1,0 +1,65 @@
+"""``skytow simulate``: the closed loop in one process.
+
+The sampled strategies drive the very node objects a multi-process run drives (built by
+:mod:`orchestrator.build`, wrapped in :class:`transport.runner.NodeRunner`), on an in-memory
+bus, under the same sim-time :class:`transport.runner.Scheduler`: the bytes on the bus are the
+bytes Zenoh would carry. The continuous strategy (8) integrates ``q_dot = A_q^-1 u(q)`` with
+``solve_ivp`` and samples it at ``hT``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from agents.laws import ContinuousLaw
+from orchestrator import build
+from orchestrator.scenario import Scenario
+from orchestrator.trace import Trace, TraceRecorder
+from transport.runner import NodeRunner, Scheduler
+
+CONTINUOUS_RTOL = 1e-10
+CONTINUOUS_ATOL = 1e-12
+
+
+def simulate_sampled(scenario: Scenario, strategy: str, gain_per_s: float) -> tuple[Trace, dict[str, NodeRunner]]:
+    """Run ``strategy`` (offline or online) in sim time, all nodes in this process."""
+    runners = {name: build.runner(name, scenario, strategy, gain_per_s) for name in build.node_names(strategy)}
+    control = scenario.control
+    recorder = TraceRecorder(strategy=strategy, period_s=control.period_s, periods=control.periods, q_ref=scenario.q_ref)
+    scheduler = Scheduler({name: r.behaviour.subscriptions for name, r in runners.items()},
+                          end_s=build.end_time_s(scenario))
+    receivers: dict[str, list[NodeRunner]] = {}
+    for node in runners.values():
+        for stream in node.behaviour.subscriptions:
+            receivers.setdefault(stream, []).append(node)
+    while (grant := scheduler.next_grant()) is not None:
+        for name, keys in grant.work.items():
+            sent = runners[name].step(grant.t_s, keys)
+            for copy in sent:
+                recorder.receive(copy.stream, copy.data)
+                for receiver in receivers.get(copy.stream, ()):
+                    receiver.receive(copy.stream, copy.data)
+            scheduler.done(name, [copy.key for copy in sent], runners[name].behaviour.next_wakeup_s())
+    return recorder.trace(), runners
+
+
+def simulate_continuous(scenario: Scenario) -> Trace:
+    """(8) with ``K = k I`` (``[control] continuous_gain_per_s``), sampled at ``hT``."""
+    model = build.model_for(scenario)
+    control = scenario.control
+    law = ContinuousLaw(model, scenario.q_ref, np.full(9, control.continuous_gain_per_s))
+
+    def q_dot(_t, q):
+        return np.linalg.solve(model.jacobian(q), law.velocity(q))
+
+    times = control.period_s * np.arange(control.periods + 1)
+    solution = solve_ivp(q_dot, (0.0, times[-1]), scenario.q0, t_eval=times,
+                         rtol=CONTINUOUS_RTOL, atol=CONTINUOUS_ATOL, method="DOP853")
+    q = solution.y.T
+    return Trace(
+        strategy="continuous", period_s=control.period_s, t_s=times.tolist(), q=q.tolist(),
+        error_norm=np.linalg.norm(q - scenario.q_ref, axis=1).tolist(),
+        gain_per_s=[control.continuous_gain_per_s] * control.periods,
+        u=[law.velocity(row).tolist() for row in q[:-1]],
+    )

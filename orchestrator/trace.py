@@ -1,0 +1,114 @@
+"""The trace of a run: what the plant really did at each sampling instant, and the commands.
+
+Rows are samples ``h = 0..N``. A :class:`TraceRecorder` listens to the bus (the in-process
+bus or Zenoh: the same bytes) and builds the :class:`Trace` from ``truth`` and
+``command/robot/<i>`` messages, so both runners produce their traces the same way.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from transport.codec import CodecError, decode
+
+# |e| below which a run counts as converged (the issue's "time to |e| < 1e-6").
+CONVERGED_ERROR = 1e-6
+
+
+@dataclass
+class Trace:
+    """Per sample ``h = 0..N``: ``t_s`` (N+1,), ``q`` (N+1, 9), ``error_norm`` (N+1,);
+    per period ``h = 0..N-1``: ``gain_per_s`` (N,) the gain of robot 1's command for sample h
+    (None where no command for h reached the robot) and ``u`` (N, 9) the commanded velocities
+    (NaN where missing)."""
+
+    strategy: str
+    period_s: float
+    t_s: list[float]
+    q: list[list[float]]
+    error_norm: list[float]
+    gain_per_s: list[float | None]
+    u: list[list[float]]
+    events: list[dict] = field(default_factory=list)
+
+    def time_to_error_s(self, threshold: float = CONVERGED_ERROR) -> float | None:
+        """The first sampling instant with ``|e| < threshold``, or None if never."""
+        for t, error in zip(self.t_s, self.error_norm):
+            if error < threshold:
+                return t
+        return None
+
+    def to_dict(self) -> dict:
+        return {
+            "strategy": self.strategy, "period_s": self.period_s, "t_s": self.t_s,
+            "error_norm": self.error_norm, "gain": self.gain_per_s, "q": self.q,
+            "u": [[None if math.isnan(x) else x for x in row] for row in self.u],
+        }
+
+    def write_csv(self, path: Path) -> None:
+        names = ["alpha_1", "alpha_2", "alpha_3", "x", "y", "z", "phi", "theta", "psi"]
+        with open(path, "w", newline="") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(["h", "t_s", "error_norm", "gain_per_s", *[f"q_{n}" for n in names],
+                             *[f"u_{i}_{a}" for i in (1, 2, 3) for a in "xyz"]])
+            for h, (t, q, error) in enumerate(zip(self.t_s, self.q, self.error_norm)):
+                gain = self.gain_per_s[h] if h < len(self.gain_per_s) else None
+                u = self.u[h] if h < len(self.u) else [math.nan] * 9
+                writer.writerow([h, repr(t), repr(error), "" if gain is None else repr(gain),
+                                 *map(repr, q), *map(repr, u)])
+
+
+class TraceRecorder:
+    """Collects ``truth``, ``command/robot/<i>`` and ``event`` messages into a :class:`Trace`."""
+
+    def __init__(self, *, strategy: str, period_s: float, periods: int, q_ref: np.ndarray):
+        self.strategy, self.period_s, self.periods = strategy, period_s, periods
+        self.q_ref = np.asarray(q_ref, dtype=float)
+        self.truth: dict[int, tuple[float, np.ndarray]] = {}
+        self.gain: dict[int, float] = {}
+        self.u = np.full((periods, 9), np.nan)
+        self.events: list[dict] = []
+        self.undecodable = 0
+
+    def receive(self, stream: str, data: bytes) -> None:
+        try:
+            message = decode(data)
+        except CodecError:
+            self.undecodable += 1
+            return
+        body = message.body
+        if stream == "truth":
+            self.truth.setdefault(int(body["h"]), (message.t_s, np.asarray(body["q"], dtype=float)))
+        elif stream.startswith("command/robot/"):
+            h, robot = int(body["h"]), int(body["robot"])
+            # A watchdog stop carries gain 0: it is not the command of sample h.
+            if 0 <= h < self.periods and body["gain_per_s"] > 0:
+                self.u[h, 3 * robot - 3 : 3 * robot] = body["u"]
+                if robot == 1:
+                    self.gain.setdefault(h, float(body["gain_per_s"]))
+        elif stream == "event":
+            self.events.append({"t_s": message.t_s, "node": body["node"], "level": body["level"], "text": body["text"]})
+
+    def trace(self) -> Trace:
+        missing = [h for h in range(self.periods + 1) if h not in self.truth]
+        if missing:
+            raise RuntimeError(f"the trace lacks the plant's truth for samples {missing[:5]}...")
+        rows = [self.truth[h] for h in range(self.periods + 1)]
+        q = [row[1] for row in rows]
+        return Trace(
+            strategy=self.strategy, period_s=self.period_s,
+            t_s=[row[0] for row in rows], q=[x.tolist() for x in q],
+            error_norm=[float(np.linalg.norm(x - self.q_ref)) for x in q],
+            gain_per_s=[self.gain.get(h) for h in range(self.periods)],
+            u=self.u.tolist(), events=self.events,
+        )
+
+
+def write_json(path: Path, data) -> None:
+    path.write_text(json.dumps(data, indent=2, allow_nan=False))

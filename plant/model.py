@@ -1,0 +1,315 @@
+"""The Fly-Crane: three point robots carrying a rigid triangle on six cables.
+
+This module is the reference implementation of ``MODEL.md``: the kinematics ``p = h(q)`` (1),
+the analytic Jacobian ``A_q`` (2)-(3) with its star structure, inverse kinematics continued
+from a nearby configuration, and the static cable tensions.
+
+Conventions (one place, used everywhere):
+
+- ``q : ndarray, shape (9,)`` is ``[alpha_1, alpha_2, alpha_3, x, y, z, phi, theta, psi]``
+  (rad, m), roll-pitch-yaw with ``R = Rz(psi) Ry(theta) Rx(phi)``.
+- ``p : ndarray, shape (9,)`` is ``[p_1; p_2; p_3]``, each robot's position in the world (m).
+- Batched functions take ``q : ndarray, shape (M, 9)`` and return a leading ``M`` axis.
+
+Numerical failures that the world can cause (an inverse kinematics that does not converge
+near a singularity) raise :class:`KinematicsError`, whose message says where and why.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+GRAVITY_M_S2 = 9.81
+N_ROBOTS = 3
+N_COORDS = 9
+VERTEX_ANGLES_DEG = (90.0, 210.0, 330.0)
+
+# Newton's method on h(q) = p: the residual is in metres; 1e-12 m is far below any
+# physical meaning and a few ulps above what float64 reaches for |p| ~ 1 m.
+IK_TOLERANCE_M = 1e-12
+IK_MAX_ITERATIONS = 30
+# Continuation along a straight robot path: the largest robot displacement per Newton
+# solve. Small enough that Newton from the previous point stays on the same branch.
+IK_CONTINUATION_STEP_M = 0.05
+
+
+class ModelShapeError(ValueError):
+    """An array argument with the wrong shape or non-finite entries."""
+
+
+class KinematicsError(ArithmeticError):
+    """Inverse kinematics failed: no convergence, or a singular Jacobian on the way."""
+
+
+def _as_vector(name: str, value, length: int = N_COORDS) -> np.ndarray:
+    array = np.asarray(value, dtype=float)
+    if array.shape != (length,):
+        raise ModelShapeError(f"{name}: expected shape ({length},), got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ModelShapeError(f"{name}: expected finite numbers, got {array.tolist()}")
+    return array
+
+
+def _as_batch(name: str, value) -> np.ndarray:
+    array = np.asarray(value, dtype=float)
+    if array.ndim != 2 or array.shape[1] != N_COORDS:
+        raise ModelShapeError(f"{name}: expected shape (M, {N_COORDS}), got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ModelShapeError(f"{name}: expected finite numbers")
+    return array
+
+
+def rotation_and_derivatives(phi, theta, psi) -> tuple[np.ndarray, np.ndarray]:
+    """``R = Rz(psi) Ry(theta) Rx(phi)`` and ``[dR/dphi, dR/dtheta, dR/dpsi]``.
+
+    Angles are scalars or arrays of shape (M,); returns ``R`` of shape (..., 3, 3) and the
+    derivatives of shape (..., 3, 3, 3) with the angle index first after the batch axes.
+    """
+    cf, sf = np.cos(phi), np.sin(phi)
+    ct, st = np.cos(theta), np.sin(theta)
+    cp, sp = np.cos(psi), np.sin(psi)
+    zero, one = np.zeros_like(cf), np.ones_like(cf)
+
+    def mat(rows):
+        return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+
+    rx = mat([[one, zero, zero], [zero, cf, -sf], [zero, sf, cf]])
+    ry = mat([[ct, zero, st], [zero, one, zero], [-st, zero, ct]])
+    rz = mat([[cp, -sp, zero], [sp, cp, zero], [zero, zero, one]])
+    drx = mat([[zero, zero, zero], [zero, -sf, -cf], [zero, cf, -sf]])
+    dry = mat([[-st, zero, ct], [zero, zero, zero], [-ct, zero, -st]])
+    drz = mat([[-sp, -cp, zero], [cp, -sp, zero], [zero, zero, zero]])
+    rzy = rz @ ry
+    rotation = rzy @ rx
+    derivatives = np.stack([rzy @ drx, rz @ dry @ rx, drz @ ry @ rx], axis=-3)
+    return rotation, derivatives
+
+
+@dataclass(frozen=True)
+class FlyCrane:
+    """Geometry of the platform and cables (MODEL.md, "Geometry").
+
+    Parameters
+    ----------
+    edge_m : float
+        Edge length ``l`` of the equilateral platform.
+    cable_m : float
+        Length ``L`` of each of the six cables.
+    load_mass_kg : float
+        Platform mass ``m_L``, used only for the cable tensions.
+    """
+
+    edge_m: float = 1.0
+    cable_m: float = 1.5
+    load_mass_kg: float = 1.0
+    vertices_b: np.ndarray = field(init=False, repr=False)
+    midpoints_b: np.ndarray = field(init=False, repr=False)
+    normals_b: np.ndarray = field(init=False, repr=False)
+    radius_m: float = field(init=False)
+
+    def __post_init__(self):
+        for name in ("edge_m", "cable_m", "load_mass_kg"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"FlyCrane.{name}: expected a positive number, got {value!r}")
+        if self.cable_m <= self.edge_m / 2:
+            raise ValueError(
+                f"FlyCrane.cable_m: a cable of {self.cable_m} m cannot reach both ends of a "
+                f"{self.edge_m} m edge; use cable_m > edge_m / 2"
+            )
+        angles = np.deg2rad(VERTEX_ANGLES_DEG)
+        vertices = (self.edge_m / np.sqrt(3.0)) * np.stack(
+            [np.cos(angles), np.sin(angles), np.zeros(3)], axis=1
+        )
+        midpoints = 0.5 * (vertices + np.roll(vertices, -1, axis=0))
+        normals = midpoints / np.linalg.norm(midpoints, axis=1, keepdims=True)
+        object.__setattr__(self, "vertices_b", vertices)
+        object.__setattr__(self, "midpoints_b", midpoints)
+        object.__setattr__(self, "normals_b", normals)
+        object.__setattr__(self, "radius_m", float(np.sqrt(self.cable_m**2 - (self.edge_m / 2) ** 2)))
+
+    # -- forward kinematics ------------------------------------------------------------
+    def _anchor_b(self, alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``s_i(alpha_i)`` and ``ds_i/dalpha_i`` in B, shapes (..., 3, 3) (robot, xyz)."""
+        ca, sa = np.cos(alpha)[..., None], np.sin(alpha)[..., None]
+        e_z = np.array([0.0, 0.0, 1.0])
+        s = self.midpoints_b + self.radius_m * (ca * self.normals_b + sa * e_z)
+        ds = self.radius_m * (-sa * self.normals_b + ca * e_z)
+        return s, ds
+
+    def positions_batch(self, q: np.ndarray) -> np.ndarray:
+        """``h(q)`` for ``q`` of shape (M, 9); returns ``p`` of shape (M, 9)."""
+        return self.positions_and_jacobian_batch(q, with_jacobian=False)[0]
+
+    def positions_and_jacobian_batch(self, q: np.ndarray, *, with_jacobian: bool = True):
+        """``h(q)`` and ``A_q`` for ``q`` of shape (M, 9): shapes (M, 9) and (M, 9, 9).
+
+        The fast path: every entry written out elementwise over the batch. With ``w_i = R s_i``
+        the arm from the centroid to robot i, the orientation columns are cross products,
+        ``dR/dphi s = R[:, 0] x w``, ``dR/dtheta s = (-sin psi, cos psi, 0) x w`` and
+        ``dR/dpsi s = e_z x w``; :meth:`positions_and_jacobian_reference` is the slow,
+        obvious version the tests hold it to.
+        """
+        m = q.shape[0]
+        cf, sf = np.cos(q[:, 6]), np.sin(q[:, 6])
+        ct, st = np.cos(q[:, 7]), np.sin(q[:, 7])
+        cp, sp = np.cos(q[:, 8]), np.sin(q[:, 8])
+        r00, r10, r20 = cp * ct, sp * ct, -st
+        r01, r11, r21 = cp * st * sf - sp * cf, sp * st * sf + cp * cf, ct * sf
+        r02, r12, r22 = cp * st * cf + sp * sf, sp * st * cf - cp * sf, ct * cf
+        p = np.empty((m, N_COORDS))
+        jac = np.zeros((m, N_COORDS, N_COORDS)) if with_jacobian else None
+        d = self.radius_m
+        for i in range(N_ROBOTS):
+            ca, sa = np.cos(q[:, i]), np.sin(q[:, i])
+            (cx, cy, _), (nx, ny, _) = self.midpoints_b[i], self.normals_b[i]
+            sx, sy, sz = cx + d * ca * nx, cy + d * ca * ny, d * sa
+            wx = r00 * sx + r01 * sy + r02 * sz
+            wy = r10 * sx + r11 * sy + r12 * sz
+            wz = r20 * sx + r21 * sy + r22 * sz
+            row = 3 * i
+            p[:, row], p[:, row + 1], p[:, row + 2] = q[:, 3] + wx, q[:, 4] + wy, q[:, 5] + wz
+            if jac is None:
+                continue
+            dx, dy, dz = -d * sa * nx, -d * sa * ny, d * ca
+            jac[:, row, i] = r00 * dx + r01 * dy + r02 * dz
+            jac[:, row + 1, i] = r10 * dx + r11 * dy + r12 * dz
+            jac[:, row + 2, i] = r20 * dx + r21 * dy + r22 * dz
+            jac[:, row, 3] = jac[:, row + 1, 4] = jac[:, row + 2, 5] = 1.0
+            # roll: (R e_x) x w
+            jac[:, row, 6] = r10 * wz - r20 * wy
+            jac[:, row + 1, 6] = r20 * wx - r00 * wz
+            jac[:, row + 2, 6] = r00 * wy - r10 * wx
+            # pitch: (Rz e_y) x w, Rz e_y = (-sin psi, cos psi, 0)
+            jac[:, row, 7] = cp * wz
+            jac[:, row + 1, 7] = sp * wz
+            jac[:, row + 2, 7] = -sp * wy - cp * wx
+            # yaw: e_z x w
+            jac[:, row, 8] = -wy
+            jac[:, row + 1, 8] = wx
+        return p, jac
+
+    def positions_and_jacobian_reference(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The slow, obvious ``h(q)`` and ``A_q`` (rotation matrices and their derivatives
+        multiplied out), kept as the reference for the fast path. Shapes (M, 9), (M, 9, 9)."""
+        m = q.shape[0]
+        rotation, d_rotation = rotation_and_derivatives(q[:, 6], q[:, 7], q[:, 8])
+        s, ds = self._anchor_b(q[:, :3])
+        p = q[:, None, 3:6] + np.einsum("mab,mib->mia", rotation, s)
+        jac = np.zeros((m, N_ROBOTS, 3, N_COORDS))
+        d_alpha = np.einsum("mab,mib->mia", rotation, ds)
+        for i in range(N_ROBOTS):
+            jac[:, i, :, i] = d_alpha[:, i]
+        jac[:, :, :, 3:6] = np.eye(3)
+        jac[:, :, :, 6:9] = np.einsum("mkab,mib->miak", d_rotation, s)
+        return p.reshape(m, N_COORDS), jac.reshape(m, N_COORDS, N_COORDS)
+
+    def positions(self, q) -> np.ndarray:
+        """``p = h(q)``, shape (9,), for ``q`` of shape (9,)."""
+        return self.positions_batch(_as_vector("q", q)[None])[0]
+
+    def jacobian(self, q) -> np.ndarray:
+        """``A_q = dh/dq``, shape (9, 9): robot ``i``'s rows are ``3i:3i+3`` (0-based i)."""
+        return self.positions_and_jacobian_batch(_as_vector("q", q)[None])[1][0]
+
+    def robot_rows(self, q, robot: int) -> np.ndarray:
+        """Robot ``robot``'s (1-based) own three rows of ``A_q``, shape (3, 9).
+
+        Only column ``robot - 1`` among the cable angles is non-zero (the star structure),
+        so a robot needs its own ``alpha_i`` and the load pose ``q_L`` and nothing else.
+        """
+        if robot not in (1, 2, 3):
+            raise ValueError(f"robot: expected 1, 2 or 3, got {robot!r}")
+        rows = slice(3 * (robot - 1), 3 * robot)
+        return self.jacobian(q)[rows]
+
+    def sigma_min(self, q) -> float:
+        """Smallest singular value of ``A_q`` (distance to a singularity)."""
+        return float(np.linalg.svd(self.jacobian(q), compute_uv=False)[-1])
+
+    # -- inverse kinematics -------------------------------------------------------------
+    def inverse(self, p, q_near, *, max_step_m: float = IK_CONTINUATION_STEP_M) -> np.ndarray:
+        """``q = h^-1(p)`` on the branch continuously connected to ``q_near``.
+
+        The robots are moved from ``h(q_near)`` to ``p`` on a straight line in steps of at
+        most ``max_step_m``, each step solved by Newton's method from the previous one.
+        Raises :class:`KinematicsError` naming the step and the reason when it fails.
+        """
+        p = _as_vector("p", p)
+        q = _as_vector("q_near", q_near).copy()
+        start = self.positions(q)
+        distance = float(np.max(np.abs(p - start)))
+        steps = max(1, int(np.ceil(distance / max_step_m)))
+        for step in range(1, steps + 1):
+            target = start + (step / steps) * (p - start)
+            q = self.newton(target, q, context=f"continuation step {step}/{steps}")
+        return q
+
+    def newton(self, p: np.ndarray, q0: np.ndarray, *, context: str = "") -> np.ndarray:
+        """Newton's method for ``h(q) = p`` from ``q0`` (no continuation)."""
+        q = q0.copy()
+        for _ in range(IK_MAX_ITERATIONS):
+            position, jac = self.positions_and_jacobian_batch(q[None])
+            residual = position[0] - p
+            converged = np.max(np.abs(residual)) <= IK_TOLERANCE_M
+            try:
+                q -= np.linalg.solve(jac[0], residual)
+            except np.linalg.LinAlgError as error:
+                raise KinematicsError(
+                    f"inverse kinematics ({context}): singular Jacobian at q={q.tolist()}"
+                ) from error
+            if converged:
+                # One more step after convergence polishes q to rounding level, so that
+                # motions far below the tolerance (the last samples of a converging run)
+                # still move q instead of stalling at the tolerance.
+                return q
+        position = self.positions_batch(q[None])[0]
+        raise KinematicsError(
+            f"inverse kinematics ({context}) did not converge in {IK_MAX_ITERATIONS} Newton "
+            f"iterations: residual {np.max(np.abs(position - p)):.3g} m at q={q.tolist()}; "
+            "the target is probably near a singularity or out of reach"
+        )
+
+    # -- statics ------------------------------------------------------------------------
+    def cable_tensions(self, q) -> np.ndarray:
+        """Static tensions of the six cables (N), shape (6,), robots holding still.
+
+        Cable ``2(i-1)`` joins robot ``i`` to vertex ``v_i``, cable ``2(i-1)+1`` to
+        ``v_(i+1)``. Solves ``sum t_j u_j = [0, 0, m_L g]`` and the torque balance about
+        the centroid. A negative entry means the configuration cannot hang as modelled.
+        """
+        q = _as_vector("q", q)
+        rotation, _ = rotation_and_derivatives(q[6], q[7], q[8])
+        robots = self.positions(q).reshape(N_ROBOTS, 3)
+        arms = self.vertices_b @ rotation.T
+        wrench = np.zeros((6, 6))
+        for i in range(N_ROBOTS):
+            for j, vertex in enumerate((i, (i + 1) % N_ROBOTS)):
+                direction = robots[i] - (q[3:6] + arms[vertex])
+                direction /= np.linalg.norm(direction)
+                column = 2 * i + j
+                wrench[:3, column] = direction
+                wrench[3:, column] = np.cross(arms[vertex], direction)
+        load = np.array([0.0, 0.0, self.load_mass_kg * GRAVITY_M_S2, 0.0, 0.0, 0.0])
+        return np.linalg.solve(wrench, load)
+
+
+def robot_position_and_rows(model: FlyCrane, q: np.ndarray, robot: int) -> tuple[np.ndarray, np.ndarray]:
+    """Robot ``robot``'s (1-based) position ``h_i(alpha_i, q_L)``, shape (3,), and its own
+    three rows of ``A_q``, shape (3, 9), computed from ``alpha_i`` and ``q_L`` alone.
+
+    This is what an onboard computer evaluates: it never touches another robot's angle.
+    """
+    i = robot - 1
+    rotation, d_rotation = rotation_and_derivatives(q[6], q[7], q[8])
+    alpha = q[i]
+    e_z = np.array([0.0, 0.0, 1.0])
+    s = model.midpoints_b[i] + model.radius_m * (np.cos(alpha) * model.normals_b[i] + np.sin(alpha) * e_z)
+    ds = model.radius_m * (-np.sin(alpha) * model.normals_b[i] + np.cos(alpha) * e_z)
+    rows = np.zeros((3, N_COORDS))
+    rows[:, i] = rotation @ ds
+    rows[:, 3:6] = np.eye(3)
+    rows[:, 6:9] = (d_rotation @ s).T
+    return q[3:6] + rotation @ s, rows

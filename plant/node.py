@@ -1,0 +1,104 @@
+"""The plant node: the physical world, and the truth about it.
+
+Subscribes (onboard link, clean):
+    ``command/robot/<i>`` (i = 1, 2, 3), kind ``command``: ``robot`` i, ``h`` sample index,
+    ``u`` (3,) robot i's velocity in m/s, ``gain_per_s`` the gain that produced it,
+    ``hold_s`` how long the command lives from its delivery.
+Publishes:
+    ``truth``, kind ``truth``, at every sampling instant ``t_h``: ``h``, ``q`` (9,) the true
+    configuration (rad, m), ``p`` (9,) the robots' positions (m), ``u`` (9,) the velocities
+    in force right after the instant (m/s). The sensor turns it into a measurement.
+    ``event``: tension or singularity warnings, on change.
+
+The robots' inner loops are fast (4): ``p_dot = u``, with ``u`` piecewise constant between
+events, so ``p`` moves on straight lines and ``q`` follows by inverse kinematics continued
+from the previous ``q``: the motion is exact, there is no integration step.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import numpy as np
+
+from plant.model import FlyCrane, N_ROBOTS
+from transport.behaviour import Outgoing, Received, event
+
+# Warn (once per crossing) when A_q gets this close to singular, or a cable goes slack.
+SIGMA_MIN_WARNING = 0.05
+TENSION_WARNING_N = 0.0
+
+
+class PlantBehaviour:
+    name = "plant"
+    subscriptions = tuple(f"command/robot/{i}" for i in (1, 2, 3))
+
+    def __init__(
+        self,
+        model: FlyCrane,
+        q0: np.ndarray,
+        *,
+        periods: int,
+        sample_time_s: Callable[[int], float],
+    ):
+        self.model = model
+        self.q = np.array(q0, dtype=float)
+        self.p = model.positions(self.q)
+        self.u = np.zeros(3 * N_ROBOTS)
+        self.expires_s = np.full(N_ROBOTS, np.inf)
+        self.t_s = 0.0
+        self.periods = periods
+        self.sample_time_s = sample_time_s
+        self.next_sample = 0
+        self.applied = [0] * N_ROBOTS
+        self._warned = {"singular": False, "slack": False}
+
+    def next_wakeup_s(self) -> float | None:
+        candidates = [t for t in self.expires_s if np.isfinite(t) and t > self.t_s]
+        if self.next_sample <= self.periods:
+            candidates.append(self.sample_time_s(self.next_sample))
+        return min(candidates) if candidates else None
+
+    def step(self, now_s: float, inbox: Sequence[Received]) -> list[Outgoing]:
+        self._advance(now_s)
+        for robot in range(N_ROBOTS):
+            if self.expires_s[robot] <= now_s:
+                self.u[3 * robot : 3 * robot + 3] = 0.0
+                self.expires_s[robot] = np.inf
+        for message in inbox:
+            robot = int(message.body["robot"]) - 1
+            self.u[3 * robot : 3 * robot + 3] = np.asarray(message.body["u"], dtype=float)
+            self.expires_s[robot] = message.deliver_s + float(message.body["hold_s"])
+            self.applied[robot] += 1
+        out: list[Outgoing] = []
+        if self.next_sample <= self.periods and self.sample_time_s(self.next_sample) <= now_s:
+            out.append(Outgoing("truth", "truth", {
+                "h": self.next_sample, "q": self.q.tolist(), "p": self.p.tolist(), "u": self.u.tolist(),
+            }))
+            out.extend(self._warnings())
+            self.next_sample += 1
+        return out
+
+    def _advance(self, now_s: float) -> None:
+        """Move the robots on straight lines from ``t_s`` to ``now_s`` and follow ``q``."""
+        if now_s > self.t_s and np.any(self.u):
+            self.p = self.p + (now_s - self.t_s) * self.u
+            self.q = self.model.inverse(self.p, self.q)
+        self.t_s = max(self.t_s, now_s)
+
+    def _warnings(self) -> list[Outgoing]:
+        out = []
+        sigma = self.model.sigma_min(self.q)
+        tension = float(np.min(self.model.cable_tensions(self.q)))
+        for flag, bad, text in (
+            ("singular", sigma < SIGMA_MIN_WARNING, f"near a singularity: sigma_min(A_q) = {sigma:.3g}"),
+            ("slack", tension < TENSION_WARNING_N, f"a cable would go slack: min tension {tension:.3g} N"),
+        ):
+            if bad != self._warned[flag]:
+                self._warned[flag] = bad
+                out.append(event(self.name, "warning" if bad else "info",
+                                 text if bad else f"cleared: {text}"))
+        return out
+
+    def stats(self) -> dict:
+        return {"commands_applied": list(self.applied)}

@@ -1,0 +1,235 @@
+"""What every node does around its behaviour, with no network in it.
+
+:class:`NodeRunner` decodes and checks what arrives, hands the behaviour the messages whose
+time has come in a deterministic order, and turns what the behaviour returns into wire
+messages: it numbers them per stream and applies each stream's link model (loss, delay,
+duplication). The in-process simulation and the Zenoh node process both drive this class,
+so a message goes through exactly the same code in both.
+
+A message is identified by its :data:`MessageKey` ``(stream, sender, seq, deliver_s)``:
+two copies of one duplicated message differ in ``deliver_s`` only.
+
+:class:`Scheduler` is the sim-time clock owner (DESIGN.md, "Time"): a conservative
+discrete-event scheme. It grants an instant ``t`` to the nodes that have something due at
+``t`` (a message whose delivery time has come, or a wake-up), listing exactly which messages
+each must apply; it computes the next grant only once every granted node has reported what
+it sent. Messages sent at ``t`` that are due at ``t`` (zero delay) are applied in a further
+grant at the same ``t`` (a micro-step), so zero latency means the ideal sampled system (11).
+"""
+
+from __future__ import annotations
+
+import heapq
+from collections import Counter, defaultdict
+from dataclasses import dataclass, field
+from typing import Iterable, Mapping, Sequence
+
+from transport.behaviour import Behaviour
+from transport.codec import CodecError, Message, RejectCounter, SequenceFilter, decode, encode, make_message
+from transport.link import LinkModel
+
+MessageKey = tuple[str, str, int, float]
+
+
+def message_key(stream: str, message: Message) -> MessageKey:
+    return (stream, message.sender, message.seq, message.deliver_s)
+
+
+@dataclass
+class LinkStats:
+    """Per-stream counts at the sender: messages sent, lost, extra copies, and late
+    (delayed by more than one sampling period)."""
+
+    sent: int = 0
+    lost: int = 0
+    duplicated: int = 0
+    late: int = 0
+    delays_s: list[float] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class Sent:
+    """One copy put on the bus: where, the wire bytes, and its key."""
+
+    stream: str
+    data: bytes
+    key: MessageKey
+
+
+class NodeRunner:
+    """Runs one behaviour: receive, order, filter, step, number, impair, encode.
+
+    Parameters
+    ----------
+    behaviour : Behaviour
+    links : Mapping[str, LinkModel]
+        The link model of each stream the behaviour publishes on; a stream not listed
+        uses the clean onboard link.
+    senders : Mapping[str, Iterable[str]]
+        For each subscribed stream, the node names allowed to publish on it. A message from
+        anyone else is rejected (reason ``sender``) and never applied.
+    late_after_s : float
+        A copy delayed by more than this is counted as late (one sampling period).
+    """
+
+    def __init__(
+        self,
+        behaviour: Behaviour,
+        *,
+        links: Mapping[str, LinkModel],
+        senders: Mapping[str, Iterable[str]],
+        late_after_s: float,
+    ):
+        self.behaviour = behaviour
+        self.name = behaviour.name
+        self.links = dict(links)
+        self.senders = {stream: frozenset(names) for stream, names in senders.items()}
+        self.late_after_s = late_after_s
+        self.inbox: dict[MessageKey, Message] = {}
+        self.sequence = SequenceFilter()
+        self.rejects = RejectCounter()
+        self.next_seq: Counter[str] = Counter()
+        self.link_stats: dict[str, LinkStats] = defaultdict(LinkStats)
+        self.applied = 0
+
+    # -- receiving ----------------------------------------------------------------------
+    def receive(self, stream: str, data: bytes) -> MessageKey | None:
+        """Decode and check one arrival; keep it for its delivery time. Never raises."""
+        try:
+            message = decode(data)
+            allowed = self.senders.get(stream)
+            if allowed is None or message.sender not in allowed:
+                raise CodecError("sender", f"{stream}: sender {message.sender!r} may not publish here")
+        except CodecError as error:
+            self.rejects.record(error)
+            return None
+        key = message_key(stream, message)
+        if key in self.inbox:
+            self.rejects.record(CodecError("duplicate", f"{stream}: {key} arrived twice"))
+            return None
+        self.inbox[key] = message
+        return key
+
+    def has_all(self, keys: Iterable[MessageKey]) -> bool:
+        return all(tuple(key) in self.inbox for key in keys)
+
+    # -- stepping -----------------------------------------------------------------------
+    def step(self, now_s: float, keys: Sequence[MessageKey]) -> list[Sent]:
+        """Apply exactly the messages ``keys`` at ``now_s`` (sim time) and return the copies
+        to put on the bus. ``keys`` must all have been received (:meth:`has_all`)."""
+        due = sorted((tuple(key) for key in keys), key=lambda key: (key[3], key[0], key[1], key[2]))
+        return self._step(now_s, [(key[0], self.inbox.pop(key)) for key in due])
+
+    def step_arrivals(self, now_s: float) -> list[Sent]:
+        """Wall-clock mode: apply everything received so far, in delivery order."""
+        due = sorted(self.inbox, key=lambda key: (key[3], key[0], key[1], key[2]))
+        return self._step(now_s, [(key[0], self.inbox.pop(key)) for key in due])
+
+    def _step(self, now_s: float, arrivals: list[tuple[str, Message]]) -> list[Sent]:
+        accepted = []
+        for stream, message in arrivals:
+            try:
+                self.sequence.check(message, stream)
+            except CodecError as error:
+                self.rejects.record(error)
+                continue
+            accepted.append(message)
+        self.applied += len(accepted)
+        out = []
+        for outgoing in self.behaviour.step(now_s, accepted):
+            out.extend(self._send(now_s, outgoing.stream, outgoing.kind, outgoing.body))
+        return out
+
+    def _send(self, now_s: float, stream: str, kind: str, body: Mapping) -> list[Sent]:
+        seq = self.next_seq[stream]
+        self.next_seq[stream] += 1
+        stats = self.link_stats[stream]
+        stats.sent += 1
+        link = self.links.get(stream)
+        delays = link.draw(seq).delays_s if link is not None else (0.0,)
+        if not delays:
+            stats.lost += 1
+            return []
+        stats.duplicated += len(delays) - 1
+        copies = []
+        for delay in delays:
+            stats.late += delay > self.late_after_s
+            stats.delays_s.append(delay)
+            message = make_message(kind, sender=self.name, seq=seq, t_s=now_s, deliver_s=now_s + delay, body=body)
+            copies.append(Sent(stream, encode(message), message_key(stream, message)))
+        return copies
+
+    def counters(self) -> dict:
+        """What this node saw and did, for the run summary."""
+        return {
+            "applied": self.applied,
+            "rejected": self.rejects.as_dict(),
+            "links": {
+                stream: {"sent": s.sent, "lost": s.lost, "duplicated": s.duplicated, "late": s.late}
+                for stream, s in sorted(self.link_stats.items())
+            },
+            "behaviour": self.behaviour.stats(),
+        }
+
+
+@dataclass(frozen=True)
+class Grant:
+    """Sim time ``t_s`` granted to ``work``: node -> the keys it must apply now."""
+
+    step: int
+    t_s: float
+    work: Mapping[str, tuple[MessageKey, ...]]
+
+
+class Scheduler:
+    """The conservative sim-time clock: see the module docstring.
+
+    Parameters
+    ----------
+    subscriptions : Mapping[str, Sequence[str]]
+        Node name -> the streams it subscribes to.
+    end_s : float
+        Nothing after this sim time is granted.
+    """
+
+    def __init__(self, subscriptions: Mapping[str, Sequence[str]], *, end_s: float):
+        self.nodes = tuple(subscriptions)
+        self.receivers: dict[str, list[str]] = defaultdict(list)
+        for node, streams in subscriptions.items():
+            for stream in streams:
+                self.receivers[stream].append(node)
+        self.end_s = end_s
+        self.pending: list[tuple[float, str, MessageKey]] = []
+        # Every node is stepped once at t = 0, before anything was sent.
+        self.wakeups: dict[str, float | None] = {node: 0.0 for node in self.nodes}
+        self.step = 0
+        self.outstanding: set[str] = set()
+
+    def next_grant(self) -> Grant | None:
+        """The next instant and who works at it, or None when the run is over."""
+        if self.outstanding:
+            raise RuntimeError(f"grant {self.step} still waits for {sorted(self.outstanding)}")
+        times = [t for t in self.wakeups.values() if t is not None]
+        if self.pending:
+            times.append(self.pending[0][0])
+        if not times or min(times) > self.end_s:
+            return None
+        now = min(times)
+        work: dict[str, list[MessageKey]] = {node: [] for node, t in self.wakeups.items() if t is not None and t <= now}
+        while self.pending and self.pending[0][0] <= now:
+            _, node, key = heapq.heappop(self.pending)
+            work.setdefault(node, []).append(key)
+        self.step += 1
+        self.outstanding = set(work)
+        return Grant(self.step, now, {node: tuple(keys) for node, keys in sorted(work.items())})
+
+    def done(self, node: str, sent: Iterable[MessageKey], next_wakeup_s: float | None) -> None:
+        """``node`` finished the current grant, having put ``sent`` on the bus."""
+        if node not in self.outstanding:
+            raise RuntimeError(f"{node!r} reported for grant {self.step} but was not granted")
+        self.outstanding.discard(node)
+        self.wakeups[node] = next_wakeup_s
+        for key in sent:
+            stream, deliver_s = key[0], key[3]
+            for receiver in self.receivers.get(stream, ()):
+                heapq.heappush(self.pending, (deliver_s, receiver, tuple(key)))
