@@ -31,7 +31,7 @@ def figure_4(path: Path, *, mu_max: float = 3.0, mu_marks: Mapping[str, float] |
     ax.plot(mu, [rho(m) for m in mu], label=r"$\rho(\mu)$ (26): contraction rate")
     for name, value in (mu_marks or {}).items():
         ax.axvline(value, color="0.5", linestyle=":", linewidth=1)
-        ax.annotate(name, (value, 1.9), rotation=90, va="top", ha="right", fontsize=8, color="0.3")
+        ax.annotate(name, (value, 0.04), rotation=90, va="bottom", ha="right", fontsize=8, color="0.3")
     ax.axvline(0.5, color="0.8", linewidth=0.8)
     ax.axvline(1.0, color="0.8", linewidth=0.8)
     ax.set(xlabel=r"$\mu$ (dimensionless)", ylabel=r"$\tau$ (dimensionless) and $\rho$",

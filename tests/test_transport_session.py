@@ -268,3 +268,26 @@ def test_liveliness_token_appears_and_disappears(children, run_id, stop):
         watcher.close()
     # SIGTERM unwinds the child's `with zenoh.open(...)` and it exits 0.
     assert status == (0 if stop == signal.SIGTERM else -signal.SIGKILL)
+
+
+@pytest.mark.parametrize(("password", "delivered"), [("s3cret", True), ("wrong", False)])
+def test_usrpwd_auth_admits_only_the_right_password(tmp_path, password, delivered):
+    init_quiet_logging()
+    dictionary = tmp_path / "users.txt"
+    dictionary.write_text("agent:s3cret\n")
+    endpoint = loopback_endpoint(free_tcp_port())
+    listener_config = make_config("peer", listen=[endpoint], auth_dictionary_file=str(dictionary))
+    with zenoh.open(listener_config) as listener:
+        inbox: queue.Queue = queue.Queue()
+        subscribe_to_queue(listener, "skytow/auth/probe", inbox)
+        # A refused peer does not fail zenoh.open: the link is refused and retried.
+        with zenoh.open(make_config("peer", connect=[endpoint], user="agent", password=password)) as node:
+            deadline = time.monotonic() + NEGATIVE_TIMEOUT_S
+            got = None
+            while got is None and time.monotonic() < deadline:
+                node.put("skytow/auth/probe", b"x")
+                try:
+                    got = inbox.get(timeout=0.2)
+                except queue.Empty:
+                    pass
+    assert (got is not None) == delivered

@@ -22,6 +22,13 @@ Delivery
 Use :func:`declare_reliable_publisher`: reliable and ``CongestionControl.BLOCK``; Zenoh's
 default for puts is ``DROP``, and Zenoh's own drops must never stand in for the link model.
 
+Authentication
+--------------
+``user``/``password`` go to ``transport/auth/usrpwd``; the listening node also needs
+``auth_dictionary_file`` (``user:password`` lines). Measured: a peer with the wrong password
+is refused at link set-up (Zenoh logs an ERROR and retries) but its ``zenoh.open`` does not
+fail; nothing it publishes arrives.
+
 Liveliness
 ----------
 ``session.liveliness().declare_token(key)`` works in 1.10; a liveliness subscriber with
