@@ -163,6 +163,32 @@ def cmd_figures(args) -> int:
     return 0
 
 
+# -- skytow node ---------------------------------------------------------------------------
+def cmd_node(args) -> int:
+    from orchestrator import build, scenario as scenarios
+    from transport.process import NodeProcess
+    from transport.session import make_config
+
+    name = args.kind if args.kind in ("plant", "sensor", "planner") else f"agent-{args.index}"
+    if args.kind == "agent" and args.index not in (1, 2, 3):
+        raise ScenarioError("skytow node agent: give --index 1, 2 or 3 (which robot this agent flies)")
+    scenario = scenarios.load(args.scenario)
+    strategy = args.strategy or scenario.control.strategy
+    gain = args.gain_per_s
+    if gain is None:
+        gain = build.design_gain(scenario, progress=Progress(f"{name}: mu_hat (19)")).gain_per_s
+    runner = build.runner(name, scenario, strategy, gain)
+    config = make_config(args.mode, listen=args.listen or (), connect=args.connect or ())
+    return NodeProcess(runner, run_id=args.run_id, config=config, clock=args.clock).run()
+
+
+# -- skytow run ----------------------------------------------------------------------------
+def cmd_run(args) -> int:
+    from orchestrator.runs import run_command
+
+    return run_command(args)
+
+
 # -- argument parsing ----------------------------------------------------------------------
 def parser() -> argparse.ArgumentParser:
     top = argparse.ArgumentParser(prog="skytow", description=__doc__.split("\n\n")[0])
@@ -192,6 +218,39 @@ def parser() -> argparse.ArgumentParser:
     figures = sub.add_parser("figures", help="reproduce the paper's Fig. 4 and Fig. 5 as PNG")
     figures.add_argument("--out", default="runs/figures", help="output folder (default runs/figures)")
     figures.set_defaults(func=cmd_figures)
+
+    run = sub.add_parser("run", help="a scenario as real processes over Zenoh (default: the paper's comparison)")
+    run.add_argument("scenario", nargs="?", help="scenario TOML (default: the paper's two initial conditions)")
+    run.add_argument("--strategy", choices=("offline", "online", "both"), default="both")
+    run.add_argument("--clock", choices=("sim", "wall"), help="sim (deterministic, fast) or wall (real time)")
+    run.add_argument("--latency-ms", type=float, help="wireless latency, fixed part (ms)")
+    run.add_argument("--jitter-ms", type=float, help="wireless latency jitter (ms)")
+    run.add_argument("--jitter-dist", choices=("uniform", "normal", "exponential"))
+    run.add_argument("--loss", type=float, help="wireless loss probability (or stationary rate)")
+    run.add_argument("--loss-model", choices=("bernoulli", "gilbert-elliott"))
+    run.add_argument("--duplicate", type=float, help="probability that a delivered message arrives twice")
+    run.add_argument("--hold", choices=("period", "last"), help="command hold policy")
+    run.add_argument("--seed", type=int, help="network seed (every loss and delay draw derives from it)")
+    run.add_argument("--periods", type=int, help="number of sampling periods N")
+    run.add_argument("--period", type=float, help="sampling period T in s")
+    run.add_argument("--out", default="runs", help="runs folder (default runs/); the run goes in <out>/<run-id>")
+    run.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    run.add_argument("--quiet", action="store_true", help="no live status on stderr")
+    run.set_defaults(func=cmd_run)
+
+    node = sub.add_parser("node", help="one node process (the orchestrator starts these; so can you)")
+    node.add_argument("kind", choices=("plant", "sensor", "agent", "planner"))
+    node.add_argument("--index", type=int, help="the robot of an agent: 1, 2 or 3")
+    node.add_argument("--scenario", required=True, help="scenario TOML or a run's resolved scenario.json")
+    node.add_argument("--strategy", choices=("offline", "online"), help="default: the scenario's")
+    node.add_argument("--run-id", required=True, help="the run's id: keys live under skytow/<run-id>/")
+    node.add_argument("--clock", choices=("sim", "wall"), default="sim")
+    node.add_argument("--mode", choices=("peer", "client"),
+                      help="Zenoh mode (default: client of $SKYTOW_ZENOH_ROUTER if set, else peer)")
+    node.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (repeatable)")
+    node.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (repeatable, peer mode)")
+    node.add_argument("--gain-per-s", type=float, help="offline gain k* (default: designed from the scenario)")
+    node.set_defaults(func=cmd_node)
     return top
 
 

@@ -51,6 +51,9 @@ class PlantBehaviour:
         self.sample_time_s = sample_time_s
         self.next_sample = 0
         self.applied = [0] * N_ROBOTS
+        # Control-loop delay of each applied command: from its sample instant to now (s).
+        self.loop_delay_s: list[list[float]] = [[] for _ in range(N_ROBOTS)]
+        self.sample_lateness_s: list[float] = []
         self._warned = {"singular": False, "slack": False}
 
     def next_wakeup_s(self) -> float | None:
@@ -70,8 +73,12 @@ class PlantBehaviour:
             self.u[3 * robot : 3 * robot + 3] = np.asarray(message.body["u"], dtype=float)
             self.expires_s[robot] = message.deliver_s + float(message.body["hold_s"])
             self.applied[robot] += 1
+            h = int(message.body["h"])
+            if 0 <= h <= self.periods and message.body["gain_per_s"] > 0:
+                self.loop_delay_s[robot].append(now_s - self.sample_time_s(h))
         out: list[Outgoing] = []
         if self.next_sample <= self.periods and self.sample_time_s(self.next_sample) <= now_s:
+            self.sample_lateness_s.append(now_s - self.sample_time_s(self.next_sample))
             out.append(Outgoing("truth", "truth", {
                 "h": self.next_sample, "q": self.q.tolist(), "p": self.p.tolist(), "u": self.u.tolist(),
             }))
@@ -101,4 +108,8 @@ class PlantBehaviour:
         return out
 
     def stats(self) -> dict:
-        return {"commands_applied": list(self.applied)}
+        return {
+            "commands_applied": list(self.applied),
+            "loop_delay_s": self.loop_delay_s,
+            "sample_lateness_s": self.sample_lateness_s,
+        }

@@ -77,6 +77,7 @@ REJECT_REASONS = (
     "range",  # a value out of its documented range
     "stale",  # seq lower than the last accepted one (SequenceFilter)
     "duplicate",  # seq equal to the last accepted one (SequenceFilter)
+    "sender",  # a sender not allowed on that stream (transport.runner.NodeRunner)
 )
 
 HEADER_FIELDS = ("v", "kind", "sender", "seq", "t_s", "deliver_s")

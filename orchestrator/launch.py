@@ -1,0 +1,102 @@
+"""Starting and stopping node processes: no orphans, whatever happens.
+
+Each node is ``python -m orchestrator.cli node ...`` started with :class:`subprocess.Popen`
+(fork-and-exec before anything else runs in the child: never a Python-level fork after a
+Zenoh session is open). Its stdout and stderr go to ``<run>/logs/<node>.log``. Stopping is
+SIGTERM, a grace period, then SIGKILL, always by the pid we started. The nodes also exit on
+their own when their parent goes away (:mod:`transport.process`).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+STOP_GRACE_S = 5.0
+
+
+@dataclass
+class NodeSpec:
+    """One node to start: its name (``agent-2``), the ``skytow node`` arguments, environment."""
+
+    name: str
+    args: list[str]
+    env: dict[str, str] = field(default_factory=dict)
+
+
+def node_command(name: str, *, scenario_path: Path, strategy: str, run_id: str, clock: str,
+                 connect: str, gain_per_s: float) -> list[str]:
+    kind, _, index = name.partition("-")
+    command = [sys.executable, "-m", "orchestrator.cli", "node", kind]
+    if index:
+        command += ["--index", index]
+    return command + [
+        "--scenario", str(scenario_path), "--strategy", strategy, "--run-id", run_id,
+        "--clock", clock, "--mode", "client", "--connect", connect, "--gain-per-s", repr(gain_per_s),
+    ]
+
+
+class ProcessGroup:
+    """The node processes of one run; a context manager that always stops them all."""
+
+    def __init__(self, log_dir: Path):
+        self.log_dir = log_dir
+        self.processes: dict[str, subprocess.Popen] = {}
+        self.logs = {}
+
+    def start(self, spec: NodeSpec) -> subprocess.Popen:
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        log = open(self.log_dir / f"{spec.name}.log", "wb")
+        self.logs[spec.name] = log
+        env = os.environ | {"PYTHONUNBUFFERED": "1"} | spec.env
+        process = subprocess.Popen(spec.args, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
+        self.processes[spec.name] = process
+        return process
+
+    def exited(self) -> dict[str, int]:
+        """Nodes that have exited, with their exit status."""
+        return {name: p.returncode for name, p in self.processes.items() if p.poll() is not None}
+
+    def log_tail(self, name: str, lines: int = 8) -> str:
+        path = self.log_dir / f"{name}.log"
+        if not path.exists():
+            return ""
+        return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
+
+    def stop(self, grace_s: float = STOP_GRACE_S) -> dict[str, int]:
+        """SIGTERM every live node, wait up to ``grace_s``, SIGKILL the rest; exit statuses."""
+        for process in self.processes.values():
+            if process.poll() is None:
+                process.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        for process in self.processes.values():
+            try:
+                process.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+        for log in self.logs.values():
+            log.close()
+        return {name: p.returncode for name, p in self.processes.items()}
+
+    def wait(self, timeout_s: float) -> bool:
+        """Wait for every node to exit by itself; True if they all did in time."""
+        deadline = time.monotonic() + timeout_s
+        for process in self.processes.values():
+            try:
+                process.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                return False
+        return True
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.stop()
+        return False

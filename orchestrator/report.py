@@ -1,0 +1,103 @@
+"""The summary of a run (``summary.json``) and the comparison table ``skytow run`` prints."""
+
+from __future__ import annotations
+
+from typing import Iterable
+
+import numpy as np
+
+from orchestrator.trace import CONVERGED_ERROR
+
+
+def _percentiles_ms(values: Iterable[float]) -> dict | None:
+    values = np.asarray(list(values), dtype=float)
+    if values.size == 0:
+        return None
+    return {"p50": float(np.percentile(values, 50) * 1e3), "p99": float(np.percentile(values, 99) * 1e3),
+            "max": float(values.max() * 1e3), "count": int(values.size)}
+
+
+def _link(counters: dict, node: str, prefix: str) -> dict:
+    totals = {"sent": 0, "lost": 0, "late": 0, "duplicated": 0}
+    for stream, link in counters.get(node, {}).get("links", {}).items():
+        if stream.startswith(prefix):
+            for key in totals:
+                totals[key] += link[key]
+    return totals
+
+
+def strategy_summary(result, *, period_s: float, periods: int, clock: str) -> dict:
+    """One strategy's figures: the true ``|e(hT)|`` and what crossed the network."""
+    trace, counters = result.trace, result.counters
+    errors = trace.error_norm
+    plant = counters.get("plant", {}).get("behaviour", {})
+    applied = plant.get("commands_applied", [])
+    summary = {
+        "strategy": result.strategy,
+        "error_norm": errors,
+        "gain": trace.gain_per_s,
+        "final_error": errors[-1],
+        "max_error": max(errors),
+        "left_ball": max(errors) > errors[0],
+        "time_to_1e-6_s": trace.time_to_error_s(CONVERGED_ERROR),
+        "converged": errors[-1] < CONVERGED_ERROR,
+        "samples": _link(counters, "sensor", "measurement"),
+        "planner_commands": _link(counters, "planner", "command/planner") if "planner" in counters else None,
+        "commands_applied": int(sum(applied)),
+        "rejected": {node: c.get("rejected", {}) for node, c in counters.items() if c.get("rejected")},
+        "agents": {node: c.get("behaviour", {}) for node, c in counters.items() if node.startswith("agent-")},
+        "planner": counters.get("planner", {}).get("behaviour"),
+        "wall_s": result.wall_s,
+        "events": trace.events,
+    }
+    if clock == "wall":
+        latencies = [x for node, c in counters.items() for x in c.get("latencies_s", [])]
+        delays = plant.get("loop_delay_s", [[]])
+        first = np.asarray(delays[0] if delays else [])
+        summary["wall"] = {
+            "one_way_latency_ms": _percentiles_ms(latencies),
+            "loop_delay_ms": _percentiles_ms(x for robot in delays for x in robot),
+            "sample_lateness_ms": _percentiles_ms(plant.get("sample_lateness_s", [])),
+            "missed_periods": int(periods - np.sum(first < period_s)),
+        }
+    return summary
+
+
+def _fmt(value, spec: str = ".3g", none: str = "never") -> str:
+    return none if value is None else format(value, spec)
+
+
+def comparison_table(rows: list[tuple[str, dict]]) -> str:
+    """The table ``skytow run`` prints: one row per (scenario, strategy)."""
+    header = ["scenario", "strategy", "|e(0)|", "final |e|", "t(|e|<1e-6)", "samples", "lost", "late",
+              "applied", "planner ms p50/p99"]
+    lines = []
+    for name, summary in rows:
+        planner = summary.get("planner")
+        timing = "-" if not planner else f"{planner['compute_ms_median']:.3f}/{planner['compute_ms_p99']:.3f}"
+        samples = summary["samples"]
+        lines.append([name, summary["strategy"], f"{summary['error_norm'][0]:.3g}", f"{summary['final_error']:.3g}",
+                      _fmt(summary["time_to_1e-6_s"], ".2f") + ("" if summary["time_to_1e-6_s"] is None else " s"),
+                      str(samples["sent"]), str(samples["lost"]), str(samples["late"]),
+                      str(summary["commands_applied"]), timing])
+    widths = [max(len(h), *(len(row[i]) for row in lines)) for i, h in enumerate(header)]
+    out = ["  ".join(h.ljust(w) for h, w in zip(header, widths)),
+           "  ".join("-" * w for w in widths)]
+    out += ["  ".join(cell.ljust(w) for cell, w in zip(row, widths)) for row in lines]
+    return "\n".join(out)
+
+
+def wall_lines(rows: list[tuple[str, dict]]) -> list[str]:
+    out = []
+    for name, summary in rows:
+        wall = summary.get("wall")
+        if not wall:
+            continue
+        latency, delay = wall["one_way_latency_ms"], wall["loop_delay_ms"]
+        out.append(
+            f"{name} {summary['strategy']}: one-way latency p50/p99 "
+            f"{_fmt(latency and latency['p50'], '.3f', '-')}/{_fmt(latency and latency['p99'], '.3f', '-')} ms, "
+            f"loop delay p50/p99 {_fmt(delay and delay['p50'], '.3f', '-')}/{_fmt(delay and delay['p99'], '.3f', '-')} ms, "
+            f"missed periods {wall['missed_periods']}"
+        )
+    return out

@@ -1,0 +1,156 @@
+"""The ``skytow run`` command: scenarios in, ``runs/<id>/`` and a comparison table out.
+
+``runs/<id>/`` holds ``summary.json`` (everything below, one object), and per scenario a
+folder with the resolved ``scenario.json`` (the offline ``mu`` filled in), one
+``trace-<strategy>.csv`` per strategy, ``comparison.png`` and the nodes' logs.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import time
+from pathlib import Path
+
+from orchestrator import build, plots, report
+from orchestrator import scenario as scenarios
+from orchestrator.run import BusRun, RunFailure, new_run_id
+from orchestrator.scenario import ScenarioError
+from orchestrator.trace import write_json
+
+PAPER_SCENARIOS = ("paper-near-online", "paper-far-online")
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+EXIT_FAILED = 1
+
+
+class _Terminated(Exception):
+    pass
+
+
+def _terminate(_signum, _frame):
+    raise _Terminated()
+
+
+def _overrides(args) -> dict:
+    network = {"latency_ms": args.latency_ms, "jitter_ms": args.jitter_ms, "jitter_dist": args.jitter_dist,
+               "loss": args.loss, "loss_model": args.loss_model, "duplicate": args.duplicate, "seed": args.seed}
+    control = {"periods": args.periods, "period_s": args.period, "hold": args.hold}
+    run = {"clock": args.clock}
+    tables = {"network": network, "control": control, "run": run}
+    return {name: {k: v for k, v in table.items() if v is not None} for name, table in tables.items()}
+
+
+def _scenario_paths(args) -> list[Path]:
+    if args.scenario:
+        return [Path(args.scenario)]
+    return [SCENARIO_DIR / f"{name}.toml" for name in PAPER_SCENARIOS]
+
+
+def status_printer(quiet: bool):
+    tty = sys.stderr.isatty()
+    last = {"t": 0.0}
+
+    def status(text: str) -> None:
+        if quiet:
+            return
+        now = time.monotonic()
+        if tty:
+            print("\r\033[K" + text, end="", file=sys.stderr, flush=True)
+        elif now - last["t"] > 2.0:
+            print(text, file=sys.stderr, flush=True)
+        last["t"] = now
+
+    def done() -> None:
+        if tty and not quiet:
+            print("\r\033[K", end="", file=sys.stderr, flush=True)
+
+    return status, done
+
+
+def run_scenario(path: Path, args, run_dir: Path, status) -> dict:
+    """Both (or one) strategies of one scenario; returns its part of the summary."""
+    scenario = scenarios.with_overrides(scenarios.load(path), _overrides(args))
+    name = scenario.scenario.name
+    out = run_dir / name
+    out.mkdir(parents=True, exist_ok=True)
+    from orchestrator.cli import Progress
+
+    design = build.design_gain(scenario, progress=Progress(f"{name}: mu_hat (19)", quiet=args.quiet))
+    resolved = scenarios.with_overrides(scenario, {"control": {"mu": design.mu}})
+    scenario_path = out / "scenario.json"
+    scenario_path.write_text(resolved.to_json())
+    strategies = ("offline", "online") if args.strategy == "both" else (args.strategy,)
+    results = {}
+    for strategy in strategies:
+        bus = BusRun(resolved, strategy, gain_per_s=design.gain_per_s, clock=resolved.run.clock,
+                     run_id=f"{run_dir.name}-{name}-{strategy}", scenario_path=scenario_path,
+                     log_dir=out / "logs" / strategy, status=lambda text, n=name: status(f"{n} {text}"))
+        result = bus.execute()
+        result.trace.write_csv(out / f"trace-{strategy}.csv")
+        results[strategy] = result
+    first = results[strategies[0]].trace
+    title = f"{name}: |e(0)| = {first.error_norm[0]:.3g}, {resolved.run.clock} time"
+    plots.figure_5(out / "comparison.png", [(title, [r.trace for r in results.values()])])
+    control = resolved.control
+    return {
+        "scenario": name,
+        "scenario_file": str(path),
+        "clock": resolved.run.clock,
+        "network": resolved.to_dict()["network"],
+        "offline_gain": design.to_dict(),
+        "period_s": control.period_s,
+        "strategies": {s: report.strategy_summary(r, period_s=control.period_s, periods=control.periods,
+                                                  clock=resolved.run.clock) for s, r in results.items()},
+        "plot": str(out / "comparison.png"),
+    }
+
+
+def run_command(args) -> int:
+    paths = _scenario_paths(args)
+    for path in paths:
+        scenarios.load(path)  # a typo fails now, before anything starts
+    run_id = new_run_id("paper" if not args.scenario else Path(args.scenario).stem)
+    run_dir = Path(args.out) / run_id
+    run_dir.mkdir(parents=True, exist_ok=True)
+    status, clear = status_printer(args.quiet or args.json)
+    previous = signal.signal(signal.SIGTERM, _terminate)
+    start = time.perf_counter()
+    parts, failure = [], None
+    try:
+        for path in paths:
+            parts.append(run_scenario(path, args, run_dir, status))
+    except RunFailure as error:
+        failure = str(error)
+    except (_Terminated, KeyboardInterrupt):
+        failure = "stopped by a signal; every node was stopped"
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        clear()
+    summary = {"run_id": run_id, "run_dir": str(run_dir), "wall_s": time.perf_counter() - start,
+               "status": "failed" if failure else "ok", "error": failure, "scenarios": parts}
+    write_json(run_dir / "summary.json", summary)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        _print_human(summary)
+    if failure:
+        print(f"skytow run: {failure}", file=sys.stderr)
+        return EXIT_FAILED
+    return 0
+
+
+def _print_human(summary: dict) -> None:
+    rows = [(part["scenario"], s) for part in summary["scenarios"] for s in part["strategies"].values()]
+    if rows:
+        print(report.comparison_table(rows))
+        for line in report.wall_lines(rows):
+            print(line)
+    for part in summary["scenarios"]:
+        gain = part["offline_gain"]
+        print(f"{part['scenario']}: offline k* = {gain['gain_per_s']:.4g} 1/s from mu = {gain['mu']:.4g} "
+              f"({gain['source']}); plot {part['plot']}")
+    print(f"run {summary['run_id']}: {summary['wall_s']:.1f} s, results in {summary['run_dir']}/ (summary.json)")
+
+
+__all__ = ["run_command", "ScenarioError"]

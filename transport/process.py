@@ -1,0 +1,209 @@
+"""A node as an OS process on the Zenoh bus: the thin runner around a :class:`NodeRunner`.
+
+Keys (all under ``skytow/<run>/``): the node subscribes to each stream of its behaviour and
+to the control keys of :mod:`transport.control`; it publishes on the streams its behaviour
+returns, on ``clock/done/<node>`` and ``ctl/final/<node>``, and holds the liveliness token
+``alive/<node>`` while it is up.
+
+Clocks:
+- ``sim``: nothing happens until the clock owner grants an instant. The node waits until
+  every message the grant lists has arrived, applies them, publishes what it sent and
+  reports ``done``. The trace is a function of the scenario and seeds alone.
+- ``wall``: after ``ctl/start`` the node runs in real time on ``time.time() - t0``: it
+  applies each message as it arrives and wakes at its behaviour's wake-up times. The link
+  delay is served at the sender, which holds each copy until its delivery time.
+
+A Zenoh callback only queues ``(key, bytes)``; all work happens in the main thread. SIGTERM
+and SIGINT end the loop, and the ``with`` block closes the session (a callback subscriber on a
+session never closed would keep the process alive). The node also exits when its parent
+(the orchestrator) goes away, so a ``kill -9`` of the orchestrator leaves no orphans.
+"""
+
+from __future__ import annotations
+
+import heapq
+import os
+import queue
+import signal
+import sys
+import time
+from typing import Any
+
+import zenoh
+
+from transport import control
+from transport.codec import CodecError
+from transport.runner import NodeRunner, Sent
+from transport.session import declare_liveliness_token, declare_reliable_publisher, init_quiet_logging
+
+# How long a granted node waits for the messages the grant lists before it gives up:
+# far above any loopback delivery, short enough that a lost message fails the run clearly.
+GRANT_WAIT_TIMEOUT_S = 20.0
+IDLE_POLL_S = 0.05
+# Samples of measured one-way latency kept for the summary (wall clock only).
+MAX_LATENCY_SAMPLES = 100_000
+
+
+class NodeFailure(RuntimeError):
+    """The node cannot go on (a message it was told to apply never came)."""
+
+
+class _Stop(Exception):
+    pass
+
+
+def _raise_stop(_signum, _frame):
+    raise _Stop()
+
+
+class NodeProcess:
+    """The bus side of one node; :meth:`run` is the process's main loop."""
+
+    def __init__(self, runner: NodeRunner, *, run_id: str, config: zenoh.Config, clock: str):
+        if clock not in ("sim", "wall"):
+            raise ValueError(f"clock: expected 'sim' or 'wall', got {clock!r}")
+        self.runner, self.run_id, self.config, self.clock = runner, run_id, config, clock
+        self.name = runner.name
+        self.prefix = f"skytow/{run_id}/"
+        self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
+        self.publishers: dict[str, Any] = {}
+        self.parent = os.getppid()
+        self.control_rejects = 0
+        self.latencies_s: list[float] = []
+        self.t0_unix_s: float | None = None
+        self.delayed: list[tuple[float, int, Sent]] = []
+        self.sequence = 0
+
+    # -- plumbing -----------------------------------------------------------------------
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        self.inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
+
+    def _publish(self, session: zenoh.Session, key: str, data: bytes) -> None:
+        publisher = self.publishers.get(key)
+        if publisher is None:
+            publisher = self.publishers[key] = declare_reliable_publisher(session, self.prefix + key)
+        publisher.put(data)
+
+    def run(self) -> int:
+        init_quiet_logging()
+        signal.signal(signal.SIGTERM, _raise_stop)
+        signal.signal(signal.SIGINT, _raise_stop)
+        try:
+            with zenoh.open(self.config) as session:
+                subscribers = [session.declare_subscriber(self.prefix + stream, self._on_sample)
+                               for stream in self.runner.behaviour.subscriptions]
+                subscribers.append(session.declare_subscriber(self.prefix + "clock/grant", self._on_sample))
+                subscribers.append(session.declare_subscriber(self.prefix + "ctl/*", self._on_sample))
+                token = declare_liveliness_token(session, self.prefix + f"alive/{self.name}")
+                try:
+                    self._loop(session)
+                finally:
+                    token.undeclare()
+                    for subscriber in subscribers:
+                        subscriber.undeclare()
+        except _Stop:
+            return 0
+        except NodeFailure as error:
+            print(f"{self.name}: {error}", file=sys.stderr, flush=True)
+            return 1
+        return 0
+
+    def _loop(self, session: zenoh.Session) -> None:
+        grant = None
+        while True:
+            if os.getppid() != self.parent:
+                raise _Stop()
+            try:
+                key, data = self.inbox.get(timeout=self._timeout_s(grant))
+            except queue.Empty:
+                key, data = None, None
+            if key is not None:
+                item = key[len(self.prefix):]
+                if item == "clock/grant" or item.startswith("ctl/"):
+                    message = self._control(item, data)
+                    if message is None:
+                        continue
+                    if message["kind"] == "stop":
+                        self._publish(session, f"ctl/final/{self.name}", control.pack(
+                            "final", node=self.name, counters=self.counters()))
+                        return
+                    if message["kind"] == "start":
+                        self.t0_unix_s = message["t0_unix_s"]
+                    if message["kind"] == "grant" and self.name in message["work"]:
+                        grant = (message, time.monotonic())
+                else:
+                    self._arrival(item, data)
+            grant = self._serve_grant(session, grant)
+            self._serve_wall(session)
+
+    def _control(self, item: str, data: bytes) -> dict | None:
+        try:
+            message = control.unpack(data)
+        except CodecError:
+            self.control_rejects += 1
+            return None
+        # Our own final and other nodes' reports travel on ctl/* too: not for us.
+        return message if message["kind"] in ("grant", "start", "stop") else None
+
+    def _arrival(self, stream: str, data: bytes) -> None:
+        key = self.runner.receive(stream, data)
+        if key is not None and self.clock == "wall" and self.t0_unix_s is not None:
+            if len(self.latencies_s) < MAX_LATENCY_SAMPLES:
+                message = self.runner.inbox[key]
+                self.latencies_s.append(self._now_s() - message.t_s)
+
+    # -- sim clock ----------------------------------------------------------------------
+    def _serve_grant(self, session: zenoh.Session, grant):
+        if grant is None:
+            return None
+        message, since = grant
+        keys = message["work"][self.name]
+        if not self.runner.has_all(keys):
+            if time.monotonic() - since > GRANT_WAIT_TIMEOUT_S:
+                missing = [key for key in keys if tuple(key) not in self.runner.inbox]
+                raise NodeFailure(f"grant {message['step']} at t = {message['t_s']} s: "
+                                  f"{len(missing)} message(s) never arrived, first {missing[0]}")
+            return grant
+        sent = self.runner.step(message["t_s"], keys)
+        for copy in sent:
+            self._publish(session, copy.stream, copy.data)
+        self._publish(session, f"clock/done/{self.name}", control.pack(
+            "done", node=self.name, step=message["step"], sent=[list(copy.key) for copy in sent],
+            next_wakeup_s=self.runner.behaviour.next_wakeup_s()))
+        return None
+
+    def _timeout_s(self, grant) -> float:
+        if grant is not None:
+            return 0.01
+        if self.clock != "wall" or self.t0_unix_s is None:
+            return IDLE_POLL_S
+        deadlines = [t for t in (self.runner.behaviour.next_wakeup_s(),) if t is not None]
+        if self.delayed:
+            deadlines.append(self.delayed[0][0])
+        if not deadlines:
+            return IDLE_POLL_S
+        return min(IDLE_POLL_S, max(0.0, min(deadlines) - self._now_s()))
+
+    # -- wall clock ---------------------------------------------------------------------
+    def _now_s(self) -> float:
+        return time.time() - self.t0_unix_s
+
+    def _serve_wall(self, session: zenoh.Session) -> None:
+        if self.clock != "wall" or self.t0_unix_s is None:
+            return
+        now = self._now_s()
+        wake = self.runner.behaviour.next_wakeup_s()
+        if self.runner.inbox or (wake is not None and wake <= now):
+            for copy in self.runner.step_arrivals(now):
+                self.sequence += 1
+                heapq.heappush(self.delayed, (copy.key[3], self.sequence, copy))
+        while self.delayed and self.delayed[0][0] <= self._now_s():
+            copy = heapq.heappop(self.delayed)[2]
+            self._publish(session, copy.stream, copy.data)
+
+    def counters(self) -> dict:
+        counters = self.runner.counters()
+        counters["control_rejected"] = self.control_rejects
+        if self.latencies_s:
+            counters["latencies_s"] = self.latencies_s
+        return counters
