@@ -94,11 +94,11 @@ class LineSearchResult:
 def _solve_on_line(model: FlyCrane, target: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Newton for ``h(q) = target`` from a good predictor; returns ``(q, A_q)``."""
     for _ in range(NEWTON_MAX_ITERATIONS):
-        position, jac = model.positions_and_jacobian_batch(q[None])
-        residual = position[0] - target
+        position, jac = model.positions_and_jacobian_single(q)
+        residual = position - target
         if np.max(np.abs(residual)) <= NEWTON_TOLERANCE_M:
-            return q, jac[0]
-        q = q - np.linalg.solve(jac[0], residual)
+            return q, jac
+        q = q - np.linalg.solve(jac, residual)
     raise KinematicsError(f"inverse kinematics on the line did not converge near q={q.tolist()}")
 
 
@@ -114,13 +114,13 @@ def tau_o_line_search(model: FlyCrane, q_h: np.ndarray, q_ref: np.ndarray) -> Li
     norm_h = float(np.linalg.norm(e_h))
     if norm_h < ZERO_ERROR:
         return LineSearchResult(1.0, norm_h, q_h.copy(), "zero", 0)
-    p_h, a_h = model.positions_and_jacobian_batch(q_h[None])
-    w = -(a_h[0] @ e_h)
+    p_h, a_h = model.positions_and_jacobian_single(q_h)
+    w = -(a_h @ e_h)
     tau, q = 1.0, q_ref.copy()
     previous = None
     try:
         for iteration in range(1, LINE_SEARCH_MAX_ITERATIONS + 1):
-            q, jac = _solve_on_line(model, p_h[0] + tau * w, q)
+            q, jac = _solve_on_line(model, p_h + tau * w, q)
             velocity = np.linalg.solve(jac, w)
             slope = float((q - q_ref) @ velocity)
             curvature = float(velocity @ velocity)
@@ -169,7 +169,7 @@ class OnlinePlannerLaw:
     def plan(self, q_h: np.ndarray) -> OnlinePlan:
         search = tau_o_line_search(self.model, q_h, self.q_ref)
         gain = search.tau_o / self.period_s
-        jac = self.model.positions_and_jacobian_batch(q_h[None])[1][0]
+        jac = self.model.positions_and_jacobian_single(q_h)[1]
         return OnlinePlan(gain, search, -gain * (jac @ (q_h - self.q_ref)))
 
 

@@ -46,6 +46,7 @@ class AgentBehaviour:
         self.robot = law.robot
         self.name = f"agent-{self.robot}"
         self.subscriptions = ("measurement", f"command/planner/{self.robot}")
+        self.publications = (f"command/robot/{self.robot}", "event")
         self.mode = mode
         self.hold_s = hold_s
         self.watchdog_s = watchdog_s
@@ -56,6 +57,10 @@ class AgentBehaviour:
         self.moving = False
         self.falling_back = False
         self.counts = {"commands": 0, "watchdog_stops": 0, "fallback_commands": 0, "stale": 0}
+
+    def warm_up(self) -> None:
+        """One command computed before the run, so the first sample pays no first-call costs."""
+        self.law.command(self.law.q_ref + 0.01)
 
     def next_wakeup_s(self) -> float | None:
         if self.moving and self.last_input_s is not None:

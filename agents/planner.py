@@ -27,6 +27,7 @@ from transport.behaviour import Outgoing, Received, event
 class PlannerBehaviour:
     name = "planner"
     subscriptions = ("measurement",)
+    publications = tuple(f"command/planner/{i}" for i in (1, 2, 3)) + ("event",)
 
     def __init__(self, law: OnlinePlannerLaw, *, hold_s: float):
         self.law = law
@@ -37,6 +38,10 @@ class PlannerBehaviour:
 
     def next_wakeup_s(self) -> float | None:
         return None
+
+    def warm_up(self) -> None:
+        """One plan away from the reference, so the first real sample pays no first-call costs."""
+        self.law.plan(self.law.q_ref + 0.01)
 
     def step(self, now_s: float, inbox: Sequence[Received]) -> list[Outgoing]:
         out: list[Outgoing] = []

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import math
+
 import numpy as np
 
 GRAVITY_M_S2 = 9.81
@@ -108,6 +110,7 @@ class FlyCrane:
     midpoints_b: np.ndarray = field(init=False, repr=False)
     normals_b: np.ndarray = field(init=False, repr=False)
     radius_m: float = field(init=False)
+    _planar: tuple = field(init=False, repr=False)
 
     def __post_init__(self):
         for name in ("edge_m", "cable_m", "load_mass_kg"):
@@ -129,6 +132,8 @@ class FlyCrane:
         object.__setattr__(self, "midpoints_b", midpoints)
         object.__setattr__(self, "normals_b", normals)
         object.__setattr__(self, "radius_m", float(np.sqrt(self.cable_m**2 - (self.edge_m / 2) ** 2)))
+        planar = tuple((float(c[0]), float(c[1]), float(n[0]), float(n[1])) for c, n in zip(midpoints, normals))
+        object.__setattr__(self, "_planar", planar)
 
     # -- forward kinematics ------------------------------------------------------------
     def _anchor_b(self, alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -191,6 +196,21 @@ class FlyCrane:
             jac[:, row + 1, 8] = wx
         return p, jac
 
+    def positions_and_jacobian_single(self, q, *, with_jacobian: bool = True):
+        """``h(q)`` (9,) and ``A_q`` (9, 9) for one ``q`` (9,): the per-sample hot path.
+
+        The same formulas as :meth:`positions_and_jacobian_batch`, in plain floats: for a
+        single configuration numpy's per-call overhead costs ten times the arithmetic.
+        """
+        values = [float(v) for v in q]
+        frame = _Frame(*values[3:])
+        p, rows = [], []
+        for i in range(N_ROBOTS):
+            position, robot_rows = _robot_terms(self, frame, i, values[i], with_jacobian)
+            p += position
+            rows += robot_rows
+        return np.array(p), (np.array(rows) if with_jacobian else None)
+
     def positions_and_jacobian_reference(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The slow, obvious ``h(q)`` and ``A_q`` (rotation matrices and their derivatives
         multiplied out), kept as the reference for the fast path. Shapes (M, 9), (M, 9, 9)."""
@@ -208,11 +228,11 @@ class FlyCrane:
 
     def positions(self, q) -> np.ndarray:
         """``p = h(q)``, shape (9,), for ``q`` of shape (9,)."""
-        return self.positions_batch(_as_vector("q", q)[None])[0]
+        return self.positions_and_jacobian_single(_as_vector("q", q), with_jacobian=False)[0]
 
     def jacobian(self, q) -> np.ndarray:
         """``A_q = dh/dq``, shape (9, 9): robot ``i``'s rows are ``3i:3i+3`` (0-based i)."""
-        return self.positions_and_jacobian_batch(_as_vector("q", q)[None])[1][0]
+        return self.positions_and_jacobian_single(_as_vector("q", q))[1]
 
     def robot_rows(self, q, robot: int) -> np.ndarray:
         """Robot ``robot``'s (1-based) own three rows of ``A_q``, shape (3, 9).
@@ -251,11 +271,11 @@ class FlyCrane:
         """Newton's method for ``h(q) = p`` from ``q0`` (no continuation)."""
         q = q0.copy()
         for _ in range(IK_MAX_ITERATIONS):
-            position, jac = self.positions_and_jacobian_batch(q[None])
-            residual = position[0] - p
+            position, jac = self.positions_and_jacobian_single(q)
+            residual = position - p
             converged = np.max(np.abs(residual)) <= IK_TOLERANCE_M
             try:
-                q -= np.linalg.solve(jac[0], residual)
+                q -= np.linalg.solve(jac, residual)
             except np.linalg.LinAlgError as error:
                 raise KinematicsError(
                     f"inverse kinematics ({context}): singular Jacobian at q={q.tolist()}"
@@ -265,7 +285,7 @@ class FlyCrane:
                 # motions far below the tolerance (the last samples of a converging run)
                 # still move q instead of stalling at the tolerance.
                 return q
-        position = self.positions_batch(q[None])[0]
+        position = self.positions_and_jacobian_single(q, with_jacobian=False)[0]
         raise KinematicsError(
             f"inverse kinematics ({context}) did not converge in {IK_MAX_ITERATIONS} Newton "
             f"iterations: residual {np.max(np.abs(position - p)):.3g} m at q={q.tolist()}; "
@@ -296,20 +316,59 @@ class FlyCrane:
         return np.linalg.solve(wrench, load)
 
 
+class _Frame:
+    """The load pose as plain floats: position and the entries of ``R`` (MODEL.md)."""
+
+    __slots__ = ("x", "y", "z", "cp", "sp", "r")
+
+    def __init__(self, x, y, z, phi, theta, psi):
+        cf, sf = math.cos(phi), math.sin(phi)
+        ct, st = math.cos(theta), math.sin(theta)
+        cp, sp = math.cos(psi), math.sin(psi)
+        self.x, self.y, self.z, self.cp, self.sp = x, y, z, cp, sp
+        self.r = (
+            (cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf),
+            (sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf),
+            (-st, ct * sf, ct * cf),
+        )
+
+
+def _robot_terms(model: FlyCrane, frame: _Frame, i: int, alpha: float, with_rows: bool):
+    """Robot ``i``'s (0-based) position (3 floats) and its three rows of ``A_q`` (lists)."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = frame.r
+    d = model.radius_m
+    ca, sa = math.cos(alpha), math.sin(alpha)
+    cx, cy, nx, ny = model._planar[i]
+    sx, sy, sz = cx + d * ca * nx, cy + d * ca * ny, d * sa
+    wx = r00 * sx + r01 * sy + r02 * sz
+    wy = r10 * sx + r11 * sy + r12 * sz
+    wz = r20 * sx + r21 * sy + r22 * sz
+    position = [frame.x + wx, frame.y + wy, frame.z + wz]
+    if not with_rows:
+        return position, []
+    dx, dy, dz = -d * sa * nx, -d * sa * ny, d * ca
+    d_alpha = (r00 * dx + r01 * dy + r02 * dz, r10 * dx + r11 * dy + r12 * dz, r20 * dx + r21 * dy + r22 * dz)
+    cp, sp = frame.cp, frame.sp
+    # roll: (R e_x) x w; pitch: (-sin psi, cos psi, 0) x w; yaw: e_z x w
+    roll = (r10 * wz - r20 * wy, r20 * wx - r00 * wz, r00 * wy - r10 * wx)
+    pitch = (cp * wz, sp * wz, -sp * wy - cp * wx)
+    yaw = (-wy, wx, 0.0)
+    rows = []
+    for axis in range(3):
+        row = [0.0] * N_COORDS
+        row[i] = d_alpha[axis]
+        row[3 + axis] = 1.0
+        row[6], row[7], row[8] = roll[axis], pitch[axis], yaw[axis]
+        rows.append(row)
+    return position, rows
+
+
 def robot_position_and_rows(model: FlyCrane, q: np.ndarray, robot: int) -> tuple[np.ndarray, np.ndarray]:
     """Robot ``robot``'s (1-based) position ``h_i(alpha_i, q_L)``, shape (3,), and its own
     three rows of ``A_q``, shape (3, 9), computed from ``alpha_i`` and ``q_L`` alone.
 
     This is what an onboard computer evaluates: it never touches another robot's angle.
     """
-    i = robot - 1
-    rotation, d_rotation = rotation_and_derivatives(q[6], q[7], q[8])
-    alpha = q[i]
-    e_z = np.array([0.0, 0.0, 1.0])
-    s = model.midpoints_b[i] + model.radius_m * (np.cos(alpha) * model.normals_b[i] + np.sin(alpha) * e_z)
-    ds = model.radius_m * (-np.sin(alpha) * model.normals_b[i] + np.cos(alpha) * e_z)
-    rows = np.zeros((3, N_COORDS))
-    rows[:, i] = rotation @ ds
-    rows[:, 3:6] = np.eye(3)
-    rows[:, 6:9] = (d_rotation @ s).T
-    return q[3:6] + rotation @ s, rows
+    frame = _Frame(*(float(v) for v in q[3:]))
+    position, rows = _robot_terms(model, frame, robot - 1, float(q[robot - 1]), True)
+    return np.array(position), np.array(rows)

@@ -32,6 +32,7 @@ TENSION_WARNING_N = 0.0
 class PlantBehaviour:
     name = "plant"
     subscriptions = tuple(f"command/robot/{i}" for i in (1, 2, 3))
+    publications = ("truth", "event")
 
     def __init__(
         self,

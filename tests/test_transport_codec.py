@@ -145,7 +145,7 @@ REJECTIONS = [
     (measurement(t_s=-0.1), "range", r"measurement\.t_s: expected a float >= 0\.0, got -0\.1"),
     (measurement(deliver_s=1.4), "range", r"measurement\.deliver_s: expected a float >= 1\.5, got 1\.4"),
     (command(robot=4), "range", r"command\.robot: expected one of \(1, 2, 3\), got 4"),
-    (command(u=[100.5, 0, 0]), "range", r"command\.u\[0\]: expected \|value\| <= 100\.0 m/s, got 100\.5"),
+    (command(u=[1000.5, 0, 0]), "range", r"command\.u\[0\]: expected \|value\| <= 1000\.0 m/s, got 1000\.5"),
     (command(gain_per_s=2e6), "range", r"command\.gain_per_s: expected a float >= 0\.0 and <= 1000000\.0"),
     (command(gain_per_s=-1.0), "range", r"command\.gain_per_s"),
     (command(hold_s=0.0), "range", r"command\.hold_s: expected a float > 0\.0, got 0\.0"),

@@ -37,6 +37,7 @@ class Received(Protocol):
 class Behaviour(Protocol):
     name: str
     subscriptions: tuple[str, ...]
+    publications: tuple[str, ...]
 
     def step(self, now_s: float, inbox: Sequence[Received]) -> list[Outgoing]: ...
 

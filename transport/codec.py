@@ -60,7 +60,9 @@ MAX_NODE_CHARS = 64
 # Largest integer msgpack can carry (uint64).
 MAX_WIRE_INT = 2**64 - 1
 
-MAX_ROBOT_SPEED_M_PER_S = 100.0
+# The paper's kinematic planner asks for k |A e| with k up to 1/T = 100/s: tens of m/s far
+# from the reference. The bound only refuses garbage.
+MAX_ROBOT_SPEED_M_PER_S = 1000.0
 MAX_GAIN_PER_S = 1.0e6
 MAX_POSITION_M = 1.0e3
 ROBOT_IDS = (1, 2, 3)

@@ -78,11 +78,14 @@ class NodeProcess:
     def _on_sample(self, sample: zenoh.Sample) -> None:
         self.inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
 
-    def _publish(self, session: zenoh.Session, key: str, data: bytes) -> None:
+    def _publisher(self, session: zenoh.Session, key: str):
         publisher = self.publishers.get(key)
         if publisher is None:
             publisher = self.publishers[key] = declare_reliable_publisher(session, self.prefix + key)
-        publisher.put(data)
+        return publisher
+
+    def _publish(self, session: zenoh.Session, key: str, data: bytes) -> None:
+        self._publisher(session, key).put(data)
 
     def run(self) -> int:
         init_quiet_logging()
@@ -94,6 +97,12 @@ class NodeProcess:
                                for stream in self.runner.behaviour.subscriptions]
                 subscribers.append(session.declare_subscriber(self.prefix + "clock/grant", self._on_sample))
                 subscribers.append(session.declare_subscriber(self.prefix + "ctl/*", self._on_sample))
+                for stream in self.runner.behaviour.publications:
+                    self._publisher(session, stream)
+                self._publisher(session, f"clock/done/{self.name}")
+                warm_up = getattr(self.runner.behaviour, "warm_up", None)
+                if warm_up is not None:
+                    warm_up()
                 token = declare_liveliness_token(session, self.prefix + f"alive/{self.name}")
                 try:
                     self._loop(session)

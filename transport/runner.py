@@ -91,6 +91,7 @@ class NodeRunner:
         self.next_seq: Counter[str] = Counter()
         self.link_stats: dict[str, LinkStats] = defaultdict(LinkStats)
         self.applied = 0
+        self.unsendable: list[str] = []
 
     # -- receiving ----------------------------------------------------------------------
     def receive(self, stream: str, data: bytes) -> MessageKey | None:
@@ -152,10 +153,17 @@ class NodeRunner:
             return []
         stats.duplicated += len(delays) - 1
         copies = []
-        for delay in delays:
-            stats.late += delay > self.late_after_s
+        for delay in map(float, delays):
+            stats.late += int(delay > self.late_after_s)
             stats.delays_s.append(delay)
-            message = make_message(kind, sender=self.name, seq=seq, t_s=now_s, deliver_s=now_s + delay, body=body)
+            try:
+                message = make_message(kind, sender=self.name, seq=seq, t_s=now_s, deliver_s=now_s + delay, body=body)
+            except CodecError as error:
+                # Our own behaviour produced something the schema refuses (a velocity out of
+                # range, say): it is counted and not sent, and the node carries on.
+                self.rejects.record(CodecError(error.reason, f"outgoing {stream}: {error}"))
+                self.unsendable.append(str(error))
+                return []
             copies.append(Sent(stream, encode(message), message_key(stream, message)))
         return copies
 
@@ -164,6 +172,7 @@ class NodeRunner:
         return {
             "applied": self.applied,
             "rejected": self.rejects.as_dict(),
+            "unsendable": self.unsendable[:20],
             "links": {
                 stream: {"sent": s.sent, "lost": s.lost, "duplicated": s.duplicated, "late": s.late}
                 for stream, s in sorted(self.link_stats.items())

@@ -252,7 +252,10 @@ def install_sigterm_exit() -> None:
 def declare_reliable_publisher(session: zenoh.Session, key_expr: str) -> zenoh.Publisher:
     """A publisher that never lets Zenoh drop a sample (reliable, blocking when congested)."""
     return session.declare_publisher(
-        key_expr, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
+        key_expr,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+        express=True,
     )
 
 
