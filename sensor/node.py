@@ -37,6 +37,7 @@ def sample_time_s(h: int, *, period_s: float, jitter_s: float = 0.0, seed: int =
 class SensorBehaviour:
     name = "sensor"
     subscriptions = ("truth",)
+    publications = ("measurement",)
 
     def __init__(self, *, noise_std: float = 0.0, seed: int = 0):
         self.noise_std = noise_std
