@@ -1,0 +1,184 @@
+"""agents.gain: g, (21), (25), (26), the offline gain (22) and the estimate mu_hat (19).
+
+The closed forms are held to their defining properties rather than to themselves:
+``g(tau_s_bar; mu) = 1`` to 1e-12, ``g < 1`` strictly inside ``(0, tau_s_bar)`` and ``> 1``
+beyond it, ``tau_o_bar`` the minimiser of ``g`` against a grid of step 1e-4 (so to 1e-4 in
+tau and 1e-7 in g), ``rho = g(tau_o_bar)`` to 1e-14. mu_hat is checked against an
+independent ``solve_ivp`` of (12) at the sample that set it (relative 1e-6), with 100-400
+samples per estimate.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agents.gain import (
+    MU_BLOCK,
+    estimate_mu,
+    g,
+    offline_gain_per_s,
+    rho,
+    sample_ball,
+    tau_o_bar,
+    tau_s_bar,
+)
+from agents.laws import auxiliary_trajectory_ivp
+from conftest import PERIOD_S
+
+# (0, 3] with both branches of (21) (mu < 1, mu >= 1) and of (25)-(26) (mu < 1/2, >= 1/2).
+MU_GRID = np.concatenate([np.linspace(0.05, 3.0, 30), [0.25, 0.5, 0.75, 1.0, 2.0, 3.0]])
+TAU_GRID_STEP = 1e-4
+EDGE = 1e-9
+
+
+@pytest.mark.parametrize("mu", MU_GRID)
+def test_g_equals_one_at_tau_s_bar(mu):
+    assert g(tau_s_bar(mu), mu) == pytest.approx(1.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("mu", MU_GRID)
+def test_g_below_one_exactly_on_the_open_interval(mu):
+    end = tau_s_bar(mu)
+    inside = np.linspace(0.0, end, 2001)[1:-1]
+    assert np.all(g(inside, mu) < 1.0)
+    beyond = np.linspace(end, 4.0 * end, 2001)[1:]
+    assert np.all(g(beyond, mu) > 1.0)
+
+
+@pytest.mark.parametrize("mu", MU_GRID)
+def test_tau_o_bar_minimises_g_and_rho_is_the_minimum(mu):
+    taus = np.arange(0.0, 3.0, TAU_GRID_STEP)
+    values = g(taus, mu)
+    assert tau_o_bar(mu) == pytest.approx(taus[np.argmin(values)], abs=TAU_GRID_STEP)
+    assert g(tau_o_bar(mu), mu) <= values.min() + 1e-15
+    assert g(tau_o_bar(mu), mu) >= values.min() - 1e-7
+    assert rho(mu) == pytest.approx(float(g(tau_o_bar(mu), mu)), abs=1e-14)
+    assert 0.0 < rho(mu) < 1.0
+    assert 0.0 < tau_o_bar(mu) < tau_s_bar(mu)
+
+
+def test_closed_forms_of_prop_4_and_5():
+    assert (tau_s_bar(0.0), tau_o_bar(0.0), rho(0.0)) == (2.0, 1.0, 0.0)  # dead-beat
+    assert tau_s_bar(2.0) == 0.5
+    assert tau_s_bar(0.75) == pytest.approx(4.0 / (1.0 + np.sqrt(7.0)), rel=1e-15)
+    assert (tau_o_bar(0.3), rho(0.3)) == (1.0, 0.3)
+    assert (tau_o_bar(2.0), rho(2.0)) == (0.25, 0.875)
+
+
+@pytest.mark.parametrize("function", [tau_s_bar, tau_o_bar, rho])
+@pytest.mark.parametrize("mu", [0.5, 1.0])
+def test_continuous_at_the_branch_points(function, mu):
+    assert function(mu - EDGE) == pytest.approx(function(mu + EDGE), abs=1e-8)
+    assert function(mu) == pytest.approx(function(mu + EDGE), abs=1e-8)
+
+
+@pytest.mark.parametrize("mu", [0.0, 0.1, 0.3, 0.4999])
+def test_offline_gain_below_one_half_is_one_over_t(mu):
+    assert offline_gain_per_s(mu, PERIOD_S) == 1.0 / PERIOD_S
+    assert offline_gain_per_s(mu, 0.02) == 50.0
+
+
+def test_offline_gain_above_one_half():
+    mu = 0.8
+    assert offline_gain_per_s(mu, PERIOD_S) == pytest.approx(1.0 / (2 * mu * PERIOD_S), rel=1e-15)
+
+
+@pytest.mark.parametrize("function", [tau_s_bar, tau_o_bar, rho])
+@pytest.mark.parametrize("mu", [-0.1, np.nan, np.inf])
+def test_bad_mu_is_a_value_error(function, mu):
+    with pytest.raises(ValueError, match=r"^mu: expected a finite number >= 0, got "):
+        function(mu)
+
+
+@pytest.mark.parametrize("period_s", [0.0, -0.01, np.nan, np.inf])
+def test_bad_period_is_a_value_error(period_s):
+    with pytest.raises(ValueError, match=r"^period_s: expected a positive number of seconds, got "):
+        offline_gain_per_s(0.3, period_s)
+
+
+def test_offline_gain_with_bad_mu_names_mu():
+    with pytest.raises(ValueError, match=r"^mu: expected a finite number >= 0, got -1"):
+        offline_gain_per_s(-1.0, PERIOD_S)
+
+
+# -- sampling the ball ---------------------------------------------------------------------
+def test_sample_ball_points_lie_within_the_radius():
+    points = sample_ball(0.3, 700, seed=5)
+    assert points.shape == (700, 9)
+    assert np.all(np.linalg.norm(points, axis=1) <= 0.3)
+    assert sample_ball(0.3, 0, seed=5).shape == (0, 9)
+
+
+def test_sample_ball_is_uniform_in_volume():
+    # For a uniform 9-ball, (|x| / r)^9 is uniform on [0, 1]: mean 1/2, std 0.29/sqrt(n).
+    points = sample_ball(2.0, 2000, seed=1)
+    assert np.mean((np.linalg.norm(points, axis=1) / 2.0) ** 9) == pytest.approx(0.5, abs=0.03)
+    directions = points / np.linalg.norm(points, axis=1, keepdims=True)
+    np.testing.assert_allclose(directions.mean(axis=0), 0.0, atol=0.08)
+
+
+@pytest.mark.parametrize("first", [1, 100, MU_BLOCK, MU_BLOCK + 1])
+def test_first_samples_do_not_depend_on_the_total(first):
+    total = sample_ball(0.5, 3 * MU_BLOCK + 7, seed=3)
+    np.testing.assert_array_equal(sample_ball(0.5, first, seed=3), total[:first])
+
+
+def test_seed_changes_the_samples():
+    assert not np.allclose(sample_ball(0.5, 10, seed=0), sample_ball(0.5, 10, seed=1))
+
+
+# -- the estimate mu_hat (19) ----------------------------------------------------------------
+@pytest.mark.parametrize("radius", [0.08, 0.5])
+def test_mu_hat_grows_weakly_with_the_sample_count(model, q_ref, radius):
+    estimates = [estimate_mu(model, q_ref, radius=radius, samples=n, seed=0) for n in (100, 200, 400)]
+    values = [e.mu_hat for e in estimates]
+    assert values[0] <= values[1] <= values[2], values
+    assert [e.samples for e in estimates] == [100, 200, 400]
+    assert all(e.seed == 0 and e.radius == radius and e.unconverged == 0 for e in estimates)
+
+
+@pytest.fixture(scope="module")
+def estimates(model):
+    from conftest import reference_q
+
+    return {radius: estimate_mu(model, reference_q(), radius=radius, samples=300, seed=0) for radius in (0.08, 0.5)}
+
+
+def test_mu_hat_on_the_paper_balls(estimates):
+    # Sec. V: r1 = 0.08 gives mu_hat < 1/2, r2 = 0.5 gives mu_hat > 1/2.
+    assert 0.0 < estimates[0.08].mu_hat < 0.5
+    assert estimates[0.5].mu_hat > 0.5
+
+
+@pytest.mark.parametrize("radius", [0.08, 0.5])
+def test_mu_hat_matches_solve_ivp_at_the_sample_that_set_it(model, q_ref, estimates, radius):
+    estimate = estimates[radius]
+    e_h, tau = estimate.e_h_at_max, estimate.tau_at_max
+    assert np.linalg.norm(e_h) <= radius
+    assert 0.0 < tau <= 3.0
+    solution, _ = auxiliary_trajectory_ivp(model, q_ref + e_h, q_ref, tau, rtol=1e-11, atol=1e-13)
+    e_prime = solution.sol(tau)
+    assert np.linalg.norm(e_prime) < np.linalg.norm(e_h)  # tau is inside (0, tau_s(e_h))
+    ratio = np.linalg.norm(e_prime - (1.0 - tau) * e_h) / (tau**2 * np.linalg.norm(e_h))
+    assert estimate.mu_hat == pytest.approx(ratio, rel=1e-6)
+
+
+def test_progress_is_reported(model, q_ref):
+    calls = []
+    estimate_mu(model, q_ref, radius=0.08, samples=20, seed=0, progress=lambda done, total: calls.append((done, total)))
+    assert calls == [(20, 20)]
+
+
+@pytest.mark.parametrize(
+    ("options", "match"),
+    [
+        ({"radius": 0.0, "samples": 10}, r"^radius: expected a positive number, got 0.0"),
+        ({"radius": np.nan, "samples": 10}, r"^radius: expected a positive number, got nan"),
+        ({"radius": 0.1, "samples": 0}, r"^samples: expected a positive integer, got 0"),
+        ({"radius": 0.1, "samples": 2.5}, r"^samples: expected a positive integer, got 2.5"),
+    ],
+)
+def test_estimate_mu_rejects_bad_options(model, q_ref, options, match):
+    with pytest.raises(ValueError, match=match):
+        estimate_mu(model, q_ref, **options)
