@@ -169,6 +169,8 @@ class OnlinePlannerLaw:
     def plan(self, q_h: np.ndarray) -> OnlinePlan:
         search = tau_o_line_search(self.model, q_h, self.q_ref)
         gain = search.tau_o / self.period_s
+        if search.status == "zero":
+            return OnlinePlan(gain, search, np.zeros(len(q_h)))
         jac = self.model.positions_and_jacobian_single(q_h)[1]
         return OnlinePlan(gain, search, -gain * (jac @ (q_h - self.q_ref)))
 

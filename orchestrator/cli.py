@@ -4,6 +4,7 @@
     skytow simulate [SCENARIO.toml] [--strategy continuous|offline|online] [--q0 ...] ...
     skytow figures [--out DIR]
     skytow run [SCENARIO.toml] [--strategy offline|online|both] [--clock sim|wall] ...
+    skytow sweep [SCENARIO.toml] --latency-ms 0,5,10,20 --loss 0,0.1,0.3,0.5 [--loss-model ...] ...
     skytow node plant|sensor|agent|planner [--index i] --scenario FILE ...
 
 Every mistake a user can make on the command line (an unknown key, a bad ``--q0``, a missing
@@ -77,6 +78,10 @@ def cmd_gain(args) -> int:
     from agents.gain import estimate_mu, offline_gain_per_s, rho, tau_o_bar, tau_s_bar
     from plant.model import FlyCrane
 
+    for name, value, ok in (("--radius", args.radius, args.radius > 0), ("--samples", args.samples, args.samples >= 1),
+                            ("--period", args.period, args.period > 0), ("--seed", args.seed, args.seed >= 0)):
+        if not (ok and np.isfinite(value)):
+            raise ScenarioError(f"{name}: expected a positive number{' or 0' if name == '--seed' else ''}, got {value}")
     scenario = load_scenario(None, {})
     estimate = estimate_mu(FlyCrane(), scenario.q_ref, radius=args.radius, samples=args.samples,
                            seed=args.seed, progress=Progress("mu_hat (19)", quiet=args.json))
@@ -189,6 +194,13 @@ def cmd_run(args) -> int:
     return run_command(args)
 
 
+# -- skytow sweep --------------------------------------------------------------------------
+def cmd_sweep(args) -> int:
+    from orchestrator.sweep import sweep_command
+
+    return sweep_command(args)
+
+
 # -- argument parsing ----------------------------------------------------------------------
 def parser() -> argparse.ArgumentParser:
     top = argparse.ArgumentParser(prog="skytow", description=__doc__.split("\n\n")[0])
@@ -237,6 +249,23 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     run.add_argument("--quiet", action="store_true", help="no live status on stderr")
     run.set_defaults(func=cmd_run)
+
+    sweep = sub.add_parser("sweep", help="each strategy over a latency x loss grid, every cell a real sim-time run")
+    sweep.add_argument("scenario", nargs="?", help=f"scenario TOML (default {DEFAULT_SCENARIO.name})")
+    sweep.add_argument("--latency-ms", default="0,5,10,20", help="one-way latencies, comma-separated ms (default 0,5,10,20)")
+    sweep.add_argument("--loss", default="0,0.1,0.3,0.5", help="loss probabilities, comma-separated (default 0,0.1,0.3,0.5)")
+    sweep.add_argument("--loss-model", default="bernoulli",
+                       help="bernoulli, gilbert-elliott or both comma-separated (default bernoulli)")
+    sweep.add_argument("--hold", default="period", help="command hold: period, last or period,last (default period)")
+    sweep.add_argument("--strategy", choices=("offline", "online", "both"), default="both")
+    sweep.add_argument("--seeds", type=int, default=1, help="network seeds 0..N-1, a row each (default 1)")
+    sweep.add_argument("--jobs", type=int, help="cells run at once (default: the number of CPUs)")
+    sweep.add_argument("--periods", type=int, help="number of sampling periods N")
+    sweep.add_argument("--period", type=float, help="sampling period T in s")
+    sweep.add_argument("--out", default="runs", help="runs folder (default runs/); the sweep goes in <out>/<sweep-id>")
+    sweep.add_argument("--json", action="store_true", help="print the rows as one JSON list")
+    sweep.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    sweep.set_defaults(func=cmd_sweep)
 
     node = sub.add_parser("node", help="one node process (the orchestrator starts these; so can you)")
     node.add_argument("kind", choices=("plant", "sensor", "agent", "planner"))

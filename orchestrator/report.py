@@ -26,6 +26,16 @@ def _link(counters: dict, node: str, prefix: str) -> dict:
     return totals
 
 
+def missed_periods(loop_delays: list, *, period_s: float, periods: int) -> int:
+    """Periods ``h < N`` in which the loop did not close: some robot had no command for
+    sample ``h`` applied within one period of ``t_h``."""
+    closed = None
+    for robot in loop_delays:
+        on_time = {int(h) for h, delay in robot if delay < period_s and 0 <= h < periods}
+        closed = on_time if closed is None else closed & on_time
+    return periods - len(closed or ())
+
+
 def strategy_summary(result, *, period_s: float, periods: int, clock: str) -> dict:
     """One strategy's figures: the true ``|e(hT)|`` and what crossed the network."""
     trace, counters = result.trace, result.counters
@@ -52,13 +62,12 @@ def strategy_summary(result, *, period_s: float, periods: int, clock: str) -> di
     }
     if clock == "wall":
         latencies = [x for node, c in counters.items() for x in c.get("latencies_s", [])]
-        delays = plant.get("loop_delay_s", [[]])
-        first = np.asarray(delays[0] if delays else [])
+        delays = plant.get("loop_delay_s", [])
         summary["wall"] = {
             "one_way_latency_ms": _percentiles_ms(latencies),
-            "loop_delay_ms": _percentiles_ms(x for robot in delays for x in robot),
+            "loop_delay_ms": _percentiles_ms(delay for robot in delays for _, delay in robot),
             "sample_lateness_ms": _percentiles_ms(plant.get("sample_lateness_s", [])),
-            "missed_periods": int(periods - np.sum(first < period_s)),
+            "missed_periods": missed_periods(delays, period_s=period_s, periods=periods),
         }
     return summary
 

@@ -1,7 +1,8 @@
 """Scenarios: typed, validated, loaded from TOML, with overrides on top.
 
-A scenario file has up to eight tables; every key is optional and has the default shown in
-the dataclasses below (and in the README's scenario reference). An unknown table or key is
+A scenario file has up to eight tables; every key has the default shown in the dataclasses
+below (and in the README's scenario reference), except the initial condition: ``[initial]``
+needs ``q0`` or ``e0``. An unknown table or key is
 an error that names it and lists the known ones; a value of the wrong type or out of range
 is an error that names the key and says what was expected.
 
@@ -238,11 +239,17 @@ def from_dict(data: dict[str, Any], *, source: str = "scenario") -> Scenario:
                 f"{source}: unknown key {bad[0]!r} in [{section}]; known keys are "
                 + ", ".join(known)
             )
-        values = {key: _coerce(section, key, table[key], known[key]) for key in table}
+        try:
+            values = {key: _coerce(section, key, table[key], known[key]) for key in table}
+        except ScenarioError as error:
+            raise ScenarioError(f"{source}: {error}") from None
         sections[section] = section_type(**values)
     scenario = Scenario(**sections)
-    _check_ranges(scenario)
-    scenario.q0  # an initial condition is required
+    try:
+        _check_ranges(scenario)
+        scenario.q0  # an initial condition is required
+    except ScenarioError as error:
+        raise ScenarioError(f"{source}: {error}") from None
     return scenario
 
 

@@ -32,8 +32,8 @@ VERTEX_ANGLES_DEG = (90.0, 210.0, 330.0)
 # physical meaning and a few ulps above what float64 reaches for |p| ~ 1 m.
 IK_TOLERANCE_M = 1e-12
 IK_MAX_ITERATIONS = 30
-# Continuation along a straight robot path: the largest robot displacement per Newton
-# solve. Small enough that Newton from the previous point stays on the same branch.
+# Continuation along a straight robot path: the largest change of any one coordinate of p
+# per Newton solve. Small enough that Newton from the previous point stays on the branch.
 IK_CONTINUATION_STEP_M = 0.05
 
 

@@ -52,8 +52,8 @@ class PlantBehaviour:
         self.sample_time_s = sample_time_s
         self.next_sample = 0
         self.applied = [0] * N_ROBOTS
-        # Control-loop delay of each applied command: from its sample instant to now (s).
-        self.loop_delay_s: list[list[float]] = [[] for _ in range(N_ROBOTS)]
+        # Control-loop delay of each applied command, per robot: [h, from t_h to now (s)].
+        self.loop_delay_s: list[list[list[float]]] = [[] for _ in range(N_ROBOTS)]
         self.sample_lateness_s: list[float] = []
         self._warned = {"singular": False, "slack": False}
 
@@ -76,7 +76,7 @@ class PlantBehaviour:
             self.applied[robot] += 1
             h = int(message.body["h"])
             if 0 <= h <= self.periods and message.body["gain_per_s"] > 0:
-                self.loop_delay_s[robot].append(now_s - self.sample_time_s(h))
+                self.loop_delay_s[robot].append([h, now_s - self.sample_time_s(h)])
         out: list[Outgoing] = []
         if self.next_sample <= self.periods and self.sample_time_s(self.next_sample) <= now_s:
             self.sample_lateness_s.append(now_s - self.sample_time_s(self.next_sample))

@@ -68,10 +68,6 @@ def test_gain_text_report(run_cli):
     assert "k*         = 100.000000 1/s" in result.stdout
 
 
-@pytest.mark.xfail(strict=True, reason="skytow gain does not validate --radius/--samples/--period/"
-                                       "--seed: the ValueError of estimate_mu, offline_gain_per_s or numpy's "
-                                       "SeedSequence escapes as a traceback with exit 1, not the one line and "
-                                       "exit 2 that cli.py promises")
 @pytest.mark.parametrize(
     ("args", "match"),
     [

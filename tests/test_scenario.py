@@ -96,15 +96,15 @@ def test_unknown_key_is_named_and_known_ones_listed(tmp_path):
 @pytest.mark.parametrize(
     ("text", "match"),
     [
-        ("[control]\nperiods = 2.5\n", r"^\[control\] periods: expected an integer, got 2.5$"),
-        ("[control]\nsamples = true\n", r"^\[control\] samples: expected an integer, got True$"),
-        ("[control]\nperiod_s = \"fast\"\n", r"^\[control\] period_s: expected a finite number, got 'fast'$"),
-        ("[control]\nfallback = 1\n", r"^\[control\] fallback: expected true or false, got 1$"),
-        ("[control]\nstrategy = 3\n", r"^\[control\] strategy: expected a string, got 3$"),
-        ("[scenario]\nname = 5\n", r"^\[scenario\] name: expected a string, got 5$"),
-        ("[reference]\nalpha_deg = [75, 75]\n", r"^\[reference\] alpha_deg: expected a list of 3 numbers, got \[75, 75\]$"),
-        ("[reference]\nload = 0.5\n", r"^\[reference\] load: expected a list of 6 numbers, got 0.5$"),
-        ("[network]\nlatency_ms = true\n", r"^\[network\] latency_ms: expected a finite number, got True$"),
+        ("[control]\nperiods = 2.5\n", r"\.toml: \[control\] periods: expected an integer, got 2.5$"),
+        ("[control]\nsamples = true\n", r"\.toml: \[control\] samples: expected an integer, got True$"),
+        ("[control]\nperiod_s = \"fast\"\n", r"\.toml: \[control\] period_s: expected a finite number, got 'fast'$"),
+        ("[control]\nfallback = 1\n", r"\.toml: \[control\] fallback: expected true or false, got 1$"),
+        ("[control]\nstrategy = 3\n", r"\.toml: \[control\] strategy: expected a string, got 3$"),
+        ("[scenario]\nname = 5\n", r"\.toml: \[scenario\] name: expected a string, got 5$"),
+        ("[reference]\nalpha_deg = [75, 75]\n", r"\.toml: \[reference\] alpha_deg: expected a list of 3 numbers, got \[75, 75\]$"),
+        ("[reference]\nload = 0.5\n", r"\.toml: \[reference\] load: expected a list of 6 numbers, got 0.5$"),
+        ("[network]\nlatency_ms = true\n", r"\.toml: \[network\] latency_ms: expected a finite number, got True$"),
     ],
 )
 def test_wrong_types_are_named(tmp_path, text, match):
@@ -122,16 +122,16 @@ def test_a_table_that_is_not_a_table(tmp_path):
 @pytest.mark.parametrize(
     ("text", "match"),
     [
-        ("[network]\nloss = 1.5\n", r"^\[network\] loss: expected a probability in \[0, 1\], got 1.5$"),
-        ("[network]\nduplicate = -0.1\n", r"^\[network\] duplicate: expected a probability in \[0, 1\], got -0.1$"),
-        ("[control]\nperiod_s = -0.01\n", r"^\[control\] period_s: expected a positive number, got -0.01$"),
-        ("[control]\nperiods = 0\n", r"^\[control\] periods: expected a positive number, got 0$"),
-        ("[control]\nmu = -1\n", r"^\[control\] mu: expected a number >= 0, got -1.0$"),
-        ("[control]\nmu = nan\n", r"^\[control\] mu: expected a finite number, got nan$"),
-        ("[sensor]\nnoise_std = -1e-3\n", r"^\[sensor\] noise_std: expected a number >= 0, got -0.001$"),
-        ("[control]\nstrategy = \"pid\"\n", r"^\[control\] strategy: expected one of continuous, offline, online, got 'pid'$"),
-        ("[run]\nclock = \"gps\"\n", r"^\[run\] clock: expected one of sim, wall, got 'gps'$"),
-        ("[system]\ncable_m = 0.4\n", r"^\[system\] cable_m = 0.4 cannot reach both ends of a 1.0 m edge: use cable_m > edge_m / 2$"),
+        ("[network]\nloss = 1.5\n", r"\.toml: \[network\] loss: expected a probability in \[0, 1\], got 1.5$"),
+        ("[network]\nduplicate = -0.1\n", r"\.toml: \[network\] duplicate: expected a probability in \[0, 1\], got -0.1$"),
+        ("[control]\nperiod_s = -0.01\n", r"\.toml: \[control\] period_s: expected a positive number, got -0.01$"),
+        ("[control]\nperiods = 0\n", r"\.toml: \[control\] periods: expected a positive number, got 0$"),
+        ("[control]\nmu = -1\n", r"\.toml: \[control\] mu: expected a number >= 0, got -1.0$"),
+        ("[control]\nmu = nan\n", r"\.toml: \[control\] mu: expected a finite number, got nan$"),
+        ("[sensor]\nnoise_std = -1e-3\n", r"\.toml: \[sensor\] noise_std: expected a number >= 0, got -0.001$"),
+        ("[control]\nstrategy = \"pid\"\n", r"\.toml: \[control\] strategy: expected one of continuous, offline, online, got 'pid'$"),
+        ("[run]\nclock = \"gps\"\n", r"\.toml: \[run\] clock: expected one of sim, wall, got 'gps'$"),
+        ("[system]\ncable_m = 0.4\n", r"\.toml: \[system\] cable_m = 0.4 cannot reach both ends of a 1.0 m edge: use cable_m > edge_m / 2$"),
     ],
 )
 def test_out_of_range_values_are_named(tmp_path, text, match):
@@ -140,17 +140,17 @@ def test_out_of_range_values_are_named(tmp_path, text, match):
 
 
 def test_both_q0_and_e0_is_an_error(tmp_path):
-    with pytest.raises(ScenarioError, match=r"^\[initial\]: give q0 or e0, not both$"):
+    with pytest.raises(ScenarioError, match=r"\.toml: \[initial\]: give q0 or e0, not both$"):
         scenarios.load(write(tmp_path, E0 + "q0 = [0, 0, 0, 0, 0, 0, 0, 0, 0]\n"))
 
 
 def test_no_initial_condition_is_an_error(tmp_path):
-    with pytest.raises(ScenarioError, match=r"^\[initial\]: give q0 \(9 numbers\) or e0 \(9 numbers\)$"):
+    with pytest.raises(ScenarioError, match=r"\.toml: \[initial\]: give q0 \(9 numbers\) or e0 \(9 numbers\)$"):
         scenarios.load(write(tmp_path, "[control]\nperiods = 3\n"))
 
 
 def test_initial_vector_of_the_wrong_length(tmp_path):
-    with pytest.raises(ScenarioError, match=r"^\[initial\] e0: expected a list of 9 numbers, got \[0, 0\]$"):
+    with pytest.raises(ScenarioError, match=r"\.toml: \[initial\] e0: expected a list of 9 numbers, got \[0, 0\]$"):
         scenarios.load(write(tmp_path, "[initial]\ne0 = [0, 0]\n"))
 
 
@@ -167,7 +167,7 @@ def test_invalid_toml_is_a_scenario_error(tmp_path):
 
 def test_overrides_are_validated_too():
     base = scenarios.load(SCENARIOS / "paper-near-offline.toml")
-    with pytest.raises(ScenarioError, match=r"^\[control\] period_s: expected a positive number, got 0.0$"):
+    with pytest.raises(ScenarioError, match=r"^overrides: \[control\] period_s: expected a positive number, got 0.0$"):
         scenarios.with_overrides(base, {"control": {"period_s": 0.0}})
     with pytest.raises(ScenarioError, match=r"^overrides: unknown key 'gain' in \[control\]"):
         scenarios.with_overrides(base, {"control": {"gain": 1.0}})

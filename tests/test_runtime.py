@@ -1,0 +1,181 @@
+"""The distributed runtime with real processes: same numbers as the in-process loop,
+determinism under impairment, wall time, process hygiene, and bad messages counted."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from orchestrator import build, scenario as scenarios, simulate
+from transport.codec import SCHEMA_VERSION, encode, make_message
+from transport.runner import NodeRunner
+
+ROOT = Path(__file__).resolve().parent.parent
+FAR = ROOT / "scenarios" / "paper-far-online.toml"
+RUN_TIMEOUT_S = 240
+
+
+def skytow(*args: str, timeout: float = RUN_TIMEOUT_S) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "orchestrator.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+def run_json(tmp_path: Path, *args: str) -> dict:
+    result = skytow("run", str(FAR), "--out", str(tmp_path), "--json", *args)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return json.loads(result.stdout)
+
+
+def strategies(summary: dict) -> dict:
+    (part,) = summary["scenarios"]
+    return part["strategies"]
+
+
+def test_multiprocess_run_equals_in_process_simulation(tmp_path):
+    """Same law, same numbers: no impairment, sim time, to 1e-12 (in fact bit for bit)."""
+    summary = run_json(tmp_path, "--periods", "20")
+    scenario = scenarios.with_overrides(scenarios.load(FAR), {"control": {"periods": 20}})
+    gain = summary["scenarios"][0]["offline_gain"]["gain_per_s"]
+    assert gain == build.design_gain(scenario).gain_per_s
+    for strategy, part in strategies(summary).items():
+        trace, _ = simulate.simulate_sampled(scenario, strategy, gain)
+        assert len(part["error_norm"]) == 21
+        np.testing.assert_allclose(part["error_norm"], trace.error_norm, rtol=0, atol=1e-12)
+        assert part["gain"] == trace.gain_per_s
+    assert strategies(summary)["online"]["final_error"] < 1e-12 < strategies(summary)["offline"]["final_error"]
+
+
+def test_same_seed_same_trace_other_seed_other_realisation(tmp_path):
+    impaired = ("--strategy", "offline", "--periods", "25", "--loss", "0.2", "--latency-ms", "5", "--jitter-ms", "2")
+    first = strategies(run_json(tmp_path / "a", *impaired, "--seed", "7"))["offline"]
+    again = strategies(run_json(tmp_path / "b", *impaired, "--seed", "7"))["offline"]
+    other = strategies(run_json(tmp_path / "c", *impaired, "--seed", "8"))["offline"]
+    assert first["error_norm"] == again["error_norm"]  # bit-identical, not merely close
+    assert first["samples"] == again["samples"]
+    assert first["samples"]["lost"] > 0
+    assert other["error_norm"] != first["error_norm"]
+    assert (other["samples"]["lost"], other["error_norm"]) != (first["samples"]["lost"], first["error_norm"])
+    trace_a = (tmp_path / "a").glob("*/paper-far-online/trace-offline.csv")
+    trace_b = (tmp_path / "b").glob("*/paper-far-online/trace-offline.csv")
+    assert next(trace_a).read_text() == next(trace_b).read_text()
+
+
+def test_wall_clock_run_reports_latency_and_missed_periods(tmp_path):
+    part = strategies(run_json(tmp_path, "--clock", "wall", "--strategy", "offline", "--periods", "40"))["offline"]
+    wall = part["wall"]
+    latency = wall["one_way_latency_ms"]
+    assert latency["count"] > 40 * 3
+    assert 0 < latency["p50"] <= latency["p99"] < 1000
+    assert isinstance(wall["missed_periods"], int) and 0 <= wall["missed_periods"] <= 40
+    assert wall["loop_delay_ms"]["p50"] > 0
+    assert len(part["error_norm"]) == 41
+    assert part["final_error"] < part["error_norm"][0]
+
+
+def _children(pid: int) -> list[int]:
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                found.append(int(entry.name))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.parametrize("stop_signal", [signal.SIGTERM, signal.SIGINT])
+def test_stopping_the_orchestrator_mid_run_leaves_no_node(tmp_path, stop_signal):
+    orchestrator = subprocess.Popen(
+        [sys.executable, "-m", "orchestrator.cli", "run", str(FAR), "--clock", "wall", "--periods", "2000",
+         "--strategy", "offline", "--out", str(tmp_path), "--quiet"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    nodes: list[int] = []
+    try:
+        deadline = time.monotonic() + 90
+        while len(nodes) < 5 and time.monotonic() < deadline:
+            nodes = _children(orchestrator.pid)
+            time.sleep(0.2)
+        assert len(nodes) == 5, "the five node processes never started"
+        time.sleep(2.0)  # mid-run: the nodes are up and the clock is running
+        orchestrator.send_signal(stop_signal)
+        _, stderr = orchestrator.communicate(timeout=30)
+        assert orchestrator.returncode != 0
+        assert "stopped by a signal" in stderr
+        deadline = time.monotonic() + 10
+        while any(_alive(pid) for pid in nodes) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not [pid for pid in nodes if _alive(pid)]
+    finally:
+        if orchestrator.poll() is None:
+            orchestrator.kill()
+            orchestrator.wait()
+        for pid in nodes:
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+    summary = json.loads(next(tmp_path.glob("*/summary.json")).read_text())
+    assert summary["status"] == "failed"
+
+
+# -- bad messages: rejected with a reason, counted, never applied ---------------------------
+def _agent_runner(strategy: str = "offline") -> NodeRunner:
+    scenario = scenarios.load(FAR)
+    return build.runner("agent-1", scenario, strategy, 25.0)
+
+
+def _measurement(**changes) -> dict:
+    wire = {"v": SCHEMA_VERSION, "kind": "measurement", "sender": "sensor", "seq": 0, "t_s": 0.0,
+            "deliver_s": 0.0, "h": 0, "t_sample_s": 0.0, "q": [1.3, 1.3, 1.3, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0]}
+    wire.update(changes)
+    return wire
+
+
+@pytest.mark.parametrize("payload, reason", [
+    (b"\xc1 not msgpack", "malformed"),
+    (msgpack.packb(_measurement(v=2)), "version"),
+    (msgpack.packb(_measurement(q=[1.0] * 8)), "shape"),
+    (msgpack.packb(_measurement(q=[math.nan] + [1.0] * 8)), "non_finite"),
+    (msgpack.packb(_measurement(q=[math.inf] + [1.0] * 8)), "non_finite"),
+    (msgpack.packb(_measurement(h=-1)), "range"),
+    (msgpack.packb(_measurement(sender="intruder")), "sender"),
+])
+def test_a_bad_measurement_is_rejected_counted_and_never_applied(payload, reason):
+    runner = _agent_runner()
+    assert runner.receive("measurement", payload) is None
+    assert runner.rejects.as_dict() == {reason: 1}
+    assert runner.inbox == {}
+    assert runner.step(0.0, []) == []
+
+
+def test_stale_and_repeated_sequence_numbers_are_rejected_at_apply_time():
+    runner = _agent_runner()
+    fresh = [make_message("measurement", sender="sensor", seq=seq, t_s=0.01 * seq, deliver_s=0.01 * seq,
+                          body={"h": seq, "t_sample_s": 0.01 * seq, "q": _measurement()["q"]}) for seq in range(3)]
+    keys = [runner.receive("measurement", encode(message)) for message in fresh]
+    assert runner.receive("measurement", encode(fresh[1])) is None  # the same copy again: a replay
+    assert runner.rejects.as_dict() == {"duplicate": 1}
+    sent = runner.step(0.02, [keys[2]])
+    assert len(sent) == 1  # the newest measurement drives one command
+    sent = runner.step(0.02, [keys[0], keys[1]])  # older ones come late: stale
+    assert sent == []
+    assert runner.rejects.as_dict() == {"duplicate": 1, "stale": 2}
+    assert runner.counters()["rejected"] == {"duplicate": 1, "stale": 2}
