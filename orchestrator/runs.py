@@ -2,7 +2,8 @@
 
 ``runs/<id>/`` holds ``summary.json`` (everything below, one object), and per scenario a
 folder with the resolved ``scenario.json`` (the offline ``mu`` filled in), one
-``trace-<strategy>.csv`` per strategy, ``comparison.png`` and the nodes' logs.
+``trace-<strategy>.csv`` per strategy, ``comparison.png`` and the nodes' logs; and one Rerun
+recording of every scenario and strategy, ``recording.rrd`` (:mod:`orchestrator.recording`).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-from orchestrator import build, plots, report
+from orchestrator import build, plots, recording, report
 from orchestrator import scenario as scenarios
 from orchestrator.run import BusRun, RunFailure, new_run_id
 from orchestrator.scenario import ScenarioError
@@ -68,8 +69,9 @@ def status_printer(quiet: bool):
     return status, done
 
 
-def run_scenario(path: Path, args, run_dir: Path, status) -> dict:
-    """Both (or one) strategies of one scenario; returns its part of the summary."""
+def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None = None) -> dict:
+    """Both (or one) strategies of one scenario; returns its part of the summary and appends
+    what the recording needs to ``recorded``."""
     scenario = scenarios.with_overrides(scenarios.load(path), _overrides(args))
     name = scenario.scenario.name
     out = run_dir / name
@@ -82,6 +84,8 @@ def run_scenario(path: Path, args, run_dir: Path, status) -> dict:
     scenario_path.write_text(resolved.to_json())
     strategies = ("offline", "online") if args.strategy == "both" else (args.strategy,)
     results = {}
+    if recorded is not None:
+        recorded.append(recording.RecordedScenario(name, build.model_for(resolved), resolved.q_ref))
     for strategy in strategies:
         bus = BusRun(resolved, strategy, gain_per_s=design.gain_per_s, clock=resolved.run.clock,
                      run_id=f"{run_dir.name}-{name}-{strategy}", scenario_path=scenario_path,
@@ -89,6 +93,9 @@ def run_scenario(path: Path, args, run_dir: Path, status) -> dict:
         result = bus.execute()
         result.trace.write_csv(out / f"trace-{strategy}.csv")
         results[strategy] = result
+        if recorded is not None:
+            recorded[-1].traces[strategy] = result.trace
+            recorded[-1].counters[strategy] = result.counters
     first = results[strategies[0]].trace
     title = f"{name}: |e(0)| = {first.error_norm[0]:.3g}, {resolved.run.clock} time"
     plots.figure_5(out / "comparison.png", [(title, [r.trace for r in results.values()])])
@@ -116,10 +123,10 @@ def run_command(args) -> int:
     status, clear = status_printer(args.quiet or args.json)
     previous = signal.signal(signal.SIGTERM, _terminate)
     start = time.perf_counter()
-    parts, failure = [], None
+    parts, recorded, failure = [], [], None
     try:
         for path in paths:
-            parts.append(run_scenario(path, args, run_dir, status))
+            parts.append(run_scenario(path, args, run_dir, status, recorded))
     except RunFailure as error:
         failure = str(error)
     except (_Terminated, KeyboardInterrupt):
@@ -127,8 +134,12 @@ def run_command(args) -> int:
     finally:
         signal.signal(signal.SIGTERM, previous)
         clear()
+    # What completed is recorded even when a later part failed.
+    recorded = [part for part in recorded if part.traces]
+    rrd = recording.write_recording(run_dir / recording.RECORDING_NAME, recorded, recording_id=run_id) if recorded else None
     summary = {"run_id": run_id, "run_dir": str(run_dir), "wall_s": time.perf_counter() - start,
-               "status": "failed" if failure else "ok", "error": failure, "scenarios": parts}
+               "status": "failed" if failure else "ok", "error": failure, "scenarios": parts,
+               "recording": None if rrd is None else str(rrd)}
     write_json(run_dir / "summary.json", summary)
     if args.json:
         print(json.dumps(summary))
@@ -150,6 +161,8 @@ def _print_human(summary: dict) -> None:
         gain = part["offline_gain"]
         print(f"{part['scenario']}: offline k* = {gain['gain_per_s']:.4g} 1/s from mu = {gain['mu']:.4g} "
               f"({gain['source']}); plot {part['plot']}")
+    if summary.get("recording"):
+        print(f"recording {summary['recording']} (open it with: skytow view {summary['run_dir']})")
     print(f"run {summary['run_id']}: {summary['wall_s']:.1f} s, results in {summary['run_dir']}/ (summary.json)")
 
 

@@ -36,6 +36,9 @@ class Trace:
     gain_per_s: list[float | None]
     u: list[list[float]]
     events: list[dict] = field(default_factory=list)
+    # Every data message the recorder saw, in arrival order: (stream, sender, seq, t_s,
+    # deliver_s); the link latency of a copy is deliver_s - t_s (sim time).
+    deliveries: list[tuple[str, str, int, float, float]] = field(default_factory=list)
 
     def time_to_error_s(self, threshold: float = CONVERGED_ERROR) -> float | None:
         """The first sampling instant with ``|e| < threshold``, or None if never."""
@@ -74,6 +77,7 @@ class TraceRecorder:
         self.gain: dict[int, float] = {}
         self.u = np.full((periods, 9), np.nan)
         self.events: list[dict] = []
+        self.deliveries: list[tuple[str, str, int, float, float]] = []
         self.undecodable = 0
 
     def receive(self, stream: str, data: bytes) -> None:
@@ -83,6 +87,7 @@ class TraceRecorder:
             self.undecodable += 1
             return
         body = message.body
+        self.deliveries.append((stream, message.sender, message.seq, message.t_s, message.deliver_s))
         if stream == "truth":
             self.truth.setdefault(int(body["h"]), (message.t_s, np.asarray(body["q"], dtype=float)))
         elif stream.startswith("command/robot/"):
@@ -107,6 +112,7 @@ class TraceRecorder:
             error_norm=[float(np.linalg.norm(x - self.q_ref)) for x in q],
             gain_per_s=[self.gain.get(h) for h in range(self.periods)],
             u=self.u.tolist(), events=self.events,
+            deliveries=sorted(self.deliveries, key=lambda d: (d[3], d[0], d[1], d[2], d[4])),
         )
 
 

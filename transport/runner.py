@@ -25,10 +25,16 @@ from dataclasses import dataclass, field
 from typing import Iterable, Mapping, Sequence
 
 from transport.behaviour import Behaviour
-from transport.codec import CodecError, Message, RejectCounter, SequenceFilter, decode, encode, make_message
+from transport.codec import (
+    CodecError, Message, RejectCounter, SequenceFilter, decode, encode, make_message, sender_id, split_sender,
+)
 from transport.link import LinkModel
 
 MessageKey = tuple[str, str, int, float]
+# Refused keys remembered for the grants that may list them; far above a run's late copies.
+MAX_REFUSED_KEPT = 10_000
+# Losses kept one by one per stream (the count is always exact); bounds a node's final report.
+MAX_LOST_EVENTS = 10_000
 
 
 def message_key(stream: str, message: Message) -> MessageKey:
@@ -38,13 +44,15 @@ def message_key(stream: str, message: Message) -> MessageKey:
 @dataclass
 class LinkStats:
     """Per-stream counts at the sender: messages sent, lost, extra copies, and late
-    (delayed by more than one sampling period)."""
+    (delayed by more than one sampling period); ``lost_events`` lists ``(seq, t_s)`` of the
+    first ``MAX_LOST_EVENTS`` losses (for the run's recording)."""
 
     sent: int = 0
     lost: int = 0
     duplicated: int = 0
     late: int = 0
     delays_s: list[float] = field(default_factory=list)
+    lost_events: list[tuple[int, float]] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -66,8 +74,9 @@ class NodeRunner:
         The link model of each stream the behaviour publishes on; a stream not listed
         uses the clean onboard link.
     senders : Mapping[str, Iterable[str]]
-        For each subscribed stream, the node names allowed to publish on it. A message from
-        anyone else is rejected (reason ``sender``) and never applied.
+        For each subscribed stream, the node names allowed to publish on it (in any
+        incarnation). A message from anyone else is rejected (reason ``sender``) and never
+        applied.
     late_after_s : float
         A copy delayed by more than this is counted as late (one sampling period).
     """
@@ -92,37 +101,66 @@ class NodeRunner:
         self.link_stats: dict[str, LinkStats] = defaultdict(LinkStats)
         self.applied = 0
         self.unsendable: list[str] = []
+        self.sender = self.name
+        # Well-formed arrivals refused on receipt (stale or duplicate): a grant may still list
+        # one (a legitimate late copy), and then it counts as present and is skipped.
+        self.refused: dict[MessageKey, None] = {}
+
+    def set_incarnation(self, incarnation: int) -> None:
+        """Sign outgoing messages as incarnation ``incarnation`` of this node (a restart)."""
+        self.sender = sender_id(self.name, incarnation)
 
     # -- receiving ----------------------------------------------------------------------
     def receive(self, stream: str, data: bytes) -> MessageKey | None:
-        """Decode and check one arrival; keep it for its delivery time. Never raises."""
+        """Decode and check one arrival; keep it for its delivery time. Never raises.
+
+        A message older than what was applied already (a replay, a late duplicate) is
+        rejected and counted now, so nothing unapplied lingers in the inbox.
+        """
         try:
             message = decode(data)
             allowed = self.senders.get(stream)
-            if allowed is None or message.sender not in allowed:
+            if allowed is None or split_sender(message.sender)[0] not in allowed:
                 raise CodecError("sender", f"{stream}: sender {message.sender!r} may not publish here")
         except CodecError as error:
             self.rejects.record(error)
             return None
         key = message_key(stream, message)
-        if key in self.inbox:
+        if key in self.inbox or key in self.refused:
             self.rejects.record(CodecError("duplicate", f"{stream}: {key} arrived twice"))
+            return None
+        verdict = self.sequence.verdict(message, stream)
+        if verdict is not None:
+            self.rejects.record(verdict)
+            self._refuse(key)
             return None
         self.inbox[key] = message
         return key
 
+    def _refuse(self, key: MessageKey) -> None:
+        self.refused[key] = None
+        if len(self.refused) > MAX_REFUSED_KEPT:
+            del self.refused[next(iter(self.refused))]
+
     def has_all(self, keys: Iterable[MessageKey]) -> bool:
-        return all(tuple(key) in self.inbox for key in keys)
+        return all(tuple(key) in self.inbox or tuple(key) in self.refused for key in keys)
 
     # -- stepping -----------------------------------------------------------------------
     def step(self, now_s: float, keys: Sequence[MessageKey]) -> list[Sent]:
         """Apply exactly the messages ``keys`` at ``now_s`` (sim time) and return the copies
         to put on the bus. ``keys`` must all have been received (:meth:`has_all`)."""
         due = sorted((tuple(key) for key in keys), key=lambda key: (key[3], key[0], key[1], key[2]))
-        return self._step(now_s, [(key[0], self.inbox.pop(key)) for key in due])
+        arrivals = []
+        for key in due:
+            if key in self.refused:
+                del self.refused[key]  # rejected and counted on receipt
+            else:
+                arrivals.append((key[0], self.inbox.pop(key)))
+        return self._step(now_s, arrivals)
 
     def step_arrivals(self, now_s: float) -> list[Sent]:
         """Wall-clock mode: apply everything received so far, in delivery order."""
+        self.refused.clear()
         due = sorted(self.inbox, key=lambda key: (key[3], key[0], key[1], key[2]))
         return self._step(now_s, [(key[0], self.inbox.pop(key)) for key in due])
 
@@ -150,6 +188,8 @@ class NodeRunner:
         delays = link.draw(seq).delays_s if link is not None else (0.0,)
         if not delays:
             stats.lost += 1
+            if len(stats.lost_events) < MAX_LOST_EVENTS:
+                stats.lost_events.append((seq, now_s))
             return []
         stats.duplicated += len(delays) - 1
         copies = []
@@ -157,7 +197,7 @@ class NodeRunner:
             stats.late += int(delay > self.late_after_s)
             stats.delays_s.append(delay)
             try:
-                message = make_message(kind, sender=self.name, seq=seq, t_s=now_s, deliver_s=now_s + delay, body=body)
+                message = make_message(kind, sender=self.sender, seq=seq, t_s=now_s, deliver_s=now_s + delay, body=body)
             except CodecError as error:
                 # Our own behaviour produced something the schema refuses (a velocity out of
                 # range, say): it is counted and not sent, and the node carries on.
@@ -171,10 +211,13 @@ class NodeRunner:
         """What this node saw and did, for the run summary."""
         return {
             "applied": self.applied,
+            # Accepted on receipt but never applied (sim time: never granted, e.g. due after the end).
+            "unapplied": len(self.inbox),
             "rejected": self.rejects.as_dict(),
             "unsendable": self.unsendable[:20],
             "links": {
-                stream: {"sent": s.sent, "lost": s.lost, "duplicated": s.duplicated, "late": s.late}
+                stream: {"sent": s.sent, "lost": s.lost, "duplicated": s.duplicated, "late": s.late,
+                         "lost_events": [list(event) for event in s.lost_events]}
                 for stream, s in sorted(self.link_stats.items())
             },
             "behaviour": self.behaviour.stats(),
@@ -231,6 +274,24 @@ class Scheduler:
         self.step += 1
         self.outstanding = set(work)
         return Grant(self.step, now, {node: tuple(keys) for node, keys in sorted(work.items())})
+
+    def drop(self, node: str) -> None:
+        """``node`` died: it is granted nothing more and what was due to it is discarded."""
+        self.wakeups.pop(node, None)
+        self.outstanding.discard(node)
+        for receivers in self.receivers.values():
+            if node in receivers:
+                receivers.remove(node)
+        self.pending = [entry for entry in self.pending if entry[1] != node]
+        heapq.heapify(self.pending)
+
+    def add(self, node: str, subscriptions: Sequence[str], *, at_s: float) -> None:
+        """``node`` (re)joined: it is stepped at ``at_s`` and receives what is sent from then on."""
+        if node in self.wakeups:
+            raise RuntimeError(f"{node!r} is scheduled already; drop it before adding it again")
+        self.wakeups[node] = at_s
+        for stream in subscriptions:
+            self.receivers[stream].append(node)
 
     def done(self, node: str, sent: Iterable[MessageKey], next_wakeup_s: float | None) -> None:
         """``node`` finished the current grant, having put ``sent`` on the bus."""

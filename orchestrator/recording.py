@@ -1,0 +1,222 @@
+"""The Rerun recording of a run: ``runs/<id>/recording.rrd`` (rerun-sdk 0.41).
+
+One file per ``skytow run``, holding every scenario and strategy of the run on one timeline,
+``sim_time`` (a duration, s of simulated time). Entity paths, with ``<sc>`` the scenario's
+name and ``<st>`` the strategy (``offline`` / ``online``):
+
+==========================================  ==================================================
+``/<sc>/<st>/world/platform``               the load as a closed triangle (LineStrips3D)
+``/<sc>/<st>/world/cables``                 the six cables, vertex to robot (LineStrips3D)
+``/<sc>/<st>/world/robots``                 the three robots (Points3D, labelled 1, 2, 3)
+``/<sc>/<st>/world/velocity``               each robot's commanded step ``u_i T`` (Arrows3D)
+``/<sc>/<st>/world/reference/...``          ``q^r`` as a grey ghost (static): platform,
+                                            cables, robots
+``/<sc>/error_norm/<st>``                   ``|e(hT)|`` (Scalars), equal to the trace
+``/<sc>/log10_error_norm/<st>``             ``log10 |e(hT)|`` (the viewer has no log axis)
+``/<sc>/gain_per_s/<st>``                   the gain of robot 1's command for sample h (1/s)
+``/<sc>/latency_ms/<st>/<stream>``          each wireless copy's latency at its send time
+``/<sc>/lost/<st>/<stream>``                cumulative losses, one point per lost message
+``/<sc>/events/<st>``                       the run's events (TextLog): nodes up, watchdog
+                                            stops, warnings, errors
+==========================================  ==================================================
+
+Offline and online sit side by side under one scenario, so one plot overlays their ``|e|``
+(the paper's Fig. 5). The default blueprint has a tab per scenario: the two 3D views beside
+the plots and the event log.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from plant.model import FlyCrane, rotation_and_derivatives
+
+RECORDING_NAME = "recording.rrd"
+APPLICATION_ID = "skytow"
+TIMELINE = "sim_time"
+# log10 of an exact zero would be -inf; the plots floor |e| here (far below 1e-16 round-off).
+LOG_FLOOR = 1e-20
+COLORS = {"offline": (31, 119, 180), "online": (214, 39, 40)}
+GHOST_COLOR = (160, 160, 160, 110)
+CABLE_COLOR = (90, 90, 90)
+ARROW_COLOR = (40, 160, 40)
+ROBOT_RADIUS_M = 0.06
+LEVELS = {"info": "INFO", "warning": "WARN", "error": "ERROR", "debug": "DEBUG"}
+# Streams whose latency and losses the link model makes (the wireless ones).
+WIRELESS_PREFIXES = ("measurement", "command/planner/")
+
+
+@dataclass
+class RecordedScenario:
+    """One scenario of a run, ready to record: its name, the model, ``q^r``, and per strategy
+    the trace (``orchestrator.trace.Trace``) and the nodes' final counters."""
+
+    name: str
+    model: FlyCrane
+    q_ref: np.ndarray
+    traces: dict = field(default_factory=dict)
+    counters: dict = field(default_factory=dict)
+
+
+def geometry(model: FlyCrane, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Platform vertices and robot positions in W for ``q`` of shape (M, 9): both (M, 3, 3)
+    (sample, vertex or robot, xyz)."""
+    q = np.atleast_2d(np.asarray(q, dtype=float))
+    rotation, _ = rotation_and_derivatives(q[:, 6], q[:, 7], q[:, 8])
+    vertices = q[:, None, 3:6] + np.einsum("mij,kj->mki", rotation, model.vertices_b)
+    robots = model.positions_batch(q).reshape(-1, 3, 3)
+    return vertices, robots
+
+
+def cable_strips(vertices: np.ndarray, robots: np.ndarray) -> np.ndarray:
+    """Robot i hangs from the two ends of edge i (vertices i and i+1): six segments per
+    sample, shape (M, 6, 2, 3)."""
+    ends = [np.stack([vertices[:, (i + k) % 3], robots[:, i]], axis=1) for i in range(3) for k in (0, 1)]
+    return np.stack(ends, axis=1)
+
+
+def _style(rec, path: str, color, radius: float, *, points: bool = False) -> None:
+    import rerun as rr
+
+    if points:
+        rec.log(path, rr.Points3D.from_fields(colors=[color], radii=radius, labels=["1", "2", "3"]), static=True)
+    else:
+        rec.log(path, rr.LineStrips3D.from_fields(colors=[color], radii=radius), static=True)
+
+
+def _log_world(rec, scenario: RecordedScenario, strategy: str, trace) -> None:
+    """The moving Fly-Crane as columns (one row per sample) and the static ghost of q^r."""
+    import rerun as rr
+
+    world = f"/{scenario.name}/{strategy}/world"
+    rec.log(world, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    ghost_vertices, ghost_robots = geometry(scenario.model, scenario.q_ref)
+    rec.log(f"{world}/reference/platform", rr.LineStrips3D([np.vstack([ghost_vertices[0], ghost_vertices[0, :1]])],
+                                                           colors=[GHOST_COLOR], radii=0.012), static=True)
+    rec.log(f"{world}/reference/cables", rr.LineStrips3D(cable_strips(ghost_vertices, ghost_robots)[0],
+                                                         colors=[GHOST_COLOR], radii=0.003), static=True)
+    rec.log(f"{world}/reference/robots", rr.Points3D(ghost_robots[0], colors=[GHOST_COLOR], radii=ROBOT_RADIUS_M),
+            static=True)
+    color = COLORS[strategy]
+    _style(rec, f"{world}/platform", color, 0.015)
+    _style(rec, f"{world}/cables", CABLE_COLOR, 0.004)
+    _style(rec, f"{world}/robots", color, ROBOT_RADIUS_M, points=True)
+    rec.log(f"{world}/velocity", rr.Arrows3D.from_fields(colors=[ARROW_COLOR]), static=True)
+
+    vertices, robots = geometry(scenario.model, np.asarray(trace.q))
+    samples = len(trace.t_s)
+    times = [rr.TimeColumn(TIMELINE, duration=np.asarray(trace.t_s, dtype=float))]
+    rec.send_columns(f"{world}/platform", indexes=times, columns=rr.LineStrips3D.columns(
+        strips=list(np.concatenate([vertices, vertices[:, :1]], axis=1))).partition([1] * samples))
+    rec.send_columns(f"{world}/cables", indexes=times, columns=rr.LineStrips3D.columns(
+        strips=list(cable_strips(vertices, robots).reshape(-1, 2, 3))).partition([6] * samples))
+    rec.send_columns(f"{world}/robots", indexes=times, columns=rr.Points3D.columns(
+        positions=robots.reshape(-1, 3)).partition([3] * samples))
+    # The arrow of sample h is the step robot i was told to make until the next sample, u_i T.
+    steps = np.full((samples, 3, 3), math.nan)
+    steps[: len(trace.u)] = np.asarray(trace.u, dtype=float).reshape(-1, 3, 3) * trace.period_s
+    known = np.all(np.isfinite(steps), axis=2)
+    rec.send_columns(f"{world}/velocity", indexes=times, columns=rr.Arrows3D.columns(
+        origins=robots[known], vectors=steps[known]).partition(known.sum(axis=1).tolist()))
+
+
+def _series(rec, path: str, times_s, values, *, name: str, color, points: bool = False) -> None:
+    import rerun as rr
+
+    style = rr.SeriesPoints(names=name, colors=[color], markers="cross", marker_sizes=4.0) if points \
+        else rr.SeriesLines(names=name, colors=[color], widths=1.5)
+    rec.log(path, style, static=True)
+    if len(times_s):
+        rec.send_columns(path, indexes=[rr.TimeColumn(TIMELINE, duration=np.asarray(times_s, dtype=float))],
+                         columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=float)))
+
+
+def _log_links(rec, scenario: RecordedScenario, strategy: str, trace) -> None:
+    latencies: dict[str, tuple[list, list]] = {}
+    for stream, _sender, _seq, t_s, deliver_s in trace.deliveries:
+        if stream.startswith(WIRELESS_PREFIXES):
+            times, values = latencies.setdefault(stream, ([], []))
+            times.append(t_s)
+            values.append((deliver_s - t_s) * 1e3)
+    color = COLORS[strategy]
+    for stream, (times, values) in sorted(latencies.items()):
+        _series(rec, f"/{scenario.name}/latency_ms/{strategy}/{stream}", times, values,
+                name=f"{strategy} {stream}", color=color, points=True)
+    for node, counters in sorted(scenario.counters.get(strategy, {}).items()):
+        for stream, link in sorted(counters.get("links", {}).items()):
+            if not stream.startswith(WIRELESS_PREFIXES):
+                continue
+            events = sorted(link.get("lost_events", []), key=lambda event: event[1])
+            times = [trace.t_s[0]] + [event[1] for event in events]
+            _series(rec, f"/{scenario.name}/lost/{strategy}/{stream}", times, list(range(len(times))),
+                    name=f"{strategy} {stream} lost", color=color, points=True)
+
+
+def _log_events(rec, scenario: RecordedScenario, strategy: str, trace) -> None:
+    import rerun as rr
+
+    path = f"/{scenario.name}/events/{strategy}"
+    for event in trace.events:
+        # Orchestrator events (nodes up, a node that died) carry no sim time: show them at t = 0.
+        t_s = event.get("t_s")
+        rec.set_time(TIMELINE, duration=trace.t_s[0] if t_s is None else t_s)
+        level = LEVELS.get(event.get("level", "info"), "INFO")
+        rec.log(path, rr.TextLog(f"[{strategy}] {event.get('node', '?')}: {event.get('text', '')}", level=level))
+
+
+def _log_series(rec, scenario: RecordedScenario, strategy: str, trace) -> None:
+    color = COLORS[strategy]
+    errors = np.asarray(trace.error_norm, dtype=float)
+    _series(rec, f"/{scenario.name}/error_norm/{strategy}", trace.t_s, errors, name=f"|e| {strategy}", color=color)
+    _series(rec, f"/{scenario.name}/log10_error_norm/{strategy}", trace.t_s, np.log10(np.maximum(errors, LOG_FLOOR)),
+            name=f"log10 |e| {strategy}", color=color)
+    gains = [(trace.t_s[h], g) for h, g in enumerate(trace.gain_per_s) if g is not None]
+    _series(rec, f"/{scenario.name}/gain_per_s/{strategy}", [t for t, _ in gains], [g for _, g in gains],
+            name=f"k_h {strategy} (1/s)", color=color)
+
+
+def blueprint(scenarios: list[RecordedScenario]):
+    """A tab per scenario: the 3D views (one per strategy) beside the plots and the log."""
+    import rerun.blueprint as rrb
+
+    tabs = []
+    for scenario in scenarios:
+        name = scenario.name
+        views_3d = [rrb.Spatial3DView(origin=f"/{name}/{strategy}/world", name=f"{name}: {strategy}")
+                    for strategy in scenario.traces]
+        plots = rrb.Vertical(
+            rrb.TimeSeriesView(origin=f"/{name}/log10_error_norm", name="log10 |e| (rad, m)"),
+            rrb.TimeSeriesView(origin=f"/{name}/gain_per_s", name="gain k_h (1/s)"),
+            rrb.TimeSeriesView(origin=f"/{name}/latency_ms", name="link latency (ms)"),
+            rrb.TimeSeriesView(origin=f"/{name}/lost", name="lost messages (cumulative)"),
+        )
+        tabs.append(rrb.Horizontal(
+            rrb.Vertical(*views_3d),
+            rrb.Vertical(plots, rrb.TextLogView(origin=f"/{name}/events", name="events"), row_shares=[3, 1]),
+            column_shares=[1, 1], name=name,
+        ))
+    return rrb.Blueprint(rrb.Tabs(*tabs), collapse_panels=False)
+
+
+def write_recording(path: Path, scenarios: list[RecordedScenario], *, recording_id: str) -> Path:
+    """Write ``scenarios`` into the ``.rrd`` at ``path`` (with the default blueprint)."""
+    import rerun as rr
+
+    path = Path(path)
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
+    rec.save(path, default_blueprint=blueprint(scenarios))
+    try:
+        for scenario in scenarios:
+            for strategy, trace in scenario.traces.items():
+                _log_world(rec, scenario, strategy, trace)
+                _log_series(rec, scenario, strategy, trace)
+                _log_links(rec, scenario, strategy, trace)
+                _log_events(rec, scenario, strategy, trace)
+    finally:
+        rec.flush()
+        rec.disconnect()
+    return path

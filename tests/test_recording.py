@@ -1,0 +1,125 @@
+"""The Rerun recording of ``skytow run``: written for every run, accepted by ``rerun rrd verify``,
+and read back with the rerun-sdk reader (entities present, ``|e|`` equal to the trace)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from orchestrator.recording import RECORDING_NAME
+
+REPO = Path(__file__).resolve().parents[1]
+RUN_TIMEOUT_S = 240.0
+VERIFY_TIMEOUT_S = 60.0
+# A short, lossy far-start run: watchdog stops and lost messages show up in a few periods.
+SCENARIO = """
+[scenario]
+name = "rec-lossy"
+[initial]
+e0 = [0.1, -0.08, 0.06, 0.05, -0.04, 0.03, 0.04, -0.03, 0.05]
+[control]
+mu = 1.98
+periods = 12
+[network]
+latency_ms = 2.0
+jitter_ms = 1.0
+loss = 0.3
+seed = 3
+"""
+STRATEGIES = ("offline", "online")
+
+
+def rerun_cli() -> Path:
+    return Path(sys.executable).parent / "rerun"
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("recording")
+    scenario = root / "rec-lossy.toml"
+    scenario.write_text(SCENARIO)
+    done = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", str(scenario), "--out", str(root / "runs"),
+                           "--json", "--quiet"], cwd=REPO, capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = json.loads(done.stdout)
+    assert summary["recording"] == str(Path(summary["run_dir"]) / RECORDING_NAME)
+    return Path(summary["run_dir"])
+
+
+def read_chunks(path: Path) -> dict[str, list]:
+    from rerun.chunk import RrdReader
+
+    chunks: dict[str, list] = {}
+    for chunk in RrdReader(path).stream():
+        chunks.setdefault(chunk.entity_path, []).append(chunk)
+    return chunks
+
+
+def series(chunks: list) -> tuple[np.ndarray, np.ndarray]:
+    """The (time s, value) rows of a Scalars entity, in time order."""
+    times, values = [], []
+    for chunk in chunks:
+        batch = chunk.to_record_batch().to_pydict()
+        if "sim_time" not in batch:
+            continue
+        times += [t.total_seconds() for t in batch["sim_time"]]
+        values += [row[0] for row in batch["Scalars:scalars"]]
+    order = np.argsort(times, kind="stable")
+    return np.asarray(times)[order], np.asarray(values)[order]
+
+
+def trace_errors(run_dir: Path, strategy: str) -> tuple[np.ndarray, np.ndarray]:
+    with open(run_dir / "rec-lossy" / f"trace-{strategy}.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    return np.array([float(r["t_s"]) for r in rows]), np.array([float(r["error_norm"]) for r in rows])
+
+
+def test_rrd_verify_accepts_the_recording(run_dir):
+    done = subprocess.run([str(rerun_cli()), "rrd", "verify", str(run_dir / RECORDING_NAME)],
+                          capture_output=True, text=True, timeout=VERIFY_TIMEOUT_S)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "without error" in done.stdout + done.stderr
+
+
+def test_recording_has_every_entity(run_dir):
+    chunks = read_chunks(run_dir / RECORDING_NAME)
+    for strategy in STRATEGIES:
+        for item in ("platform", "cables", "robots", "velocity", "reference/platform", "reference/cables",
+                     "reference/robots"):
+            assert f"/rec-lossy/{strategy}/world/{item}" in chunks, item
+        for item in ("error_norm", "log10_error_norm", "gain_per_s", "events", "latency_ms/{}/measurement",
+                     "lost/{}/measurement"):
+            path = f"/rec-lossy/{item.format(strategy)}" + ("" if "{}" in item else f"/{strategy}")
+            assert path in chunks, path
+    for robot in (1, 2, 3):
+        assert f"/rec-lossy/latency_ms/online/command/planner/{robot}" in chunks
+    from rerun.chunk import RrdReader
+
+    assert len(RrdReader(run_dir / RECORDING_NAME).blueprints()) == 1
+
+
+def test_error_series_equals_the_trace(run_dir):
+    chunks = read_chunks(run_dir / RECORDING_NAME)
+    for strategy in STRATEGIES:
+        times, values = series(chunks[f"/rec-lossy/error_norm/{strategy}"])
+        trace_t, trace_e = trace_errors(run_dir, strategy)
+        # The timeline is in integer nanoseconds; the values are the trace's float64, exactly.
+        np.testing.assert_allclose(times, trace_t, rtol=0, atol=1e-9)
+        np.testing.assert_array_equal(values, trace_e)
+
+
+def test_robots_move_and_losses_are_counted(run_dir):
+    chunks = read_chunks(run_dir / RECORDING_NAME)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    lost = summary["scenarios"][0]["strategies"]["offline"]["samples"]["lost"]
+    times, counts = series(chunks["/rec-lossy/lost/offline/measurement"])
+    assert lost > 0, "the lossy scenario should lose some samples"
+    assert counts[-1] == lost and counts[0] == 0
+    rows = sum(chunk.num_rows for chunk in chunks["/rec-lossy/offline/world/robots"] if not chunk.is_static)
+    assert rows == len(trace_errors(run_dir, "offline")[0])
