@@ -101,7 +101,114 @@ def sample_ball(radius: float, count: int, seed: int) -> np.ndarray:
     return np.concatenate(blocks)[:count] if blocks else np.zeros((0, N_COORDS))
 
 
+# Chord Newton on the line: the Jacobian is factorised at the predictor and reused; it is
+# refreshed every this many iterations in case a sample converges slowly.
+NEWTON_JACOBIAN_REFRESH = 3
+_EYE3 = np.eye(3)[:, :, None]
+
+
+def _star_terms(model: FlyCrane, q: np.ndarray, *, with_jacobian: bool = True):
+    """``h(q)`` and the star blocks of ``A_q``, batch axis last (contiguous per entry).
+
+    ``q`` has shape (9, M); returns ``p`` (9, M) and, with the Jacobian, robot i's alpha
+    column ``d_alpha[i]`` (3, M) and its orientation columns ``d_orient[i]`` (3, 3, M), the
+    angle index second; the position columns are the identity (MODEL.md). The same formulas
+    as :meth:`FlyCrane.positions_and_jacobian_batch`.
+    """
+    cf, sf = np.cos(q[6]), np.sin(q[6])
+    ct, st = np.cos(q[7]), np.sin(q[7])
+    cp, sp = np.cos(q[8]), np.sin(q[8])
+    r = ((cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf),
+         (sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf),
+         (-st, ct * sf, ct * cf))
+    d = model.radius_m
+    p = np.empty_like(q)
+    d_alpha = np.empty((3, 3) + q.shape[1:])
+    d_orient = np.zeros((3, 3, 3) + q.shape[1:])
+    for i, (cx, cy, nx, ny) in enumerate(model._planar):
+        ca, sa = np.cos(q[i]), np.sin(q[i])
+        sx, sy, sz = cx + (d * nx) * ca, cy + (d * ny) * ca, d * sa
+        w = [r[k][0] * sx + r[k][1] * sy + r[k][2] * sz for k in range(3)]
+        for k in range(3):
+            p[3 * i + k] = q[3 + k] + w[k]
+        if not with_jacobian:
+            continue
+        dx, dy, dz = (-d * nx) * sa, (-d * ny) * sa, d * ca
+        for k in range(3):
+            d_alpha[i, k] = r[k][0] * dx + r[k][1] * dy + r[k][2] * dz
+        # roll: (R e_x) x w; pitch: (-sin psi, cos psi, 0) x w; yaw: e_z x w
+        o = d_orient[i]
+        o[0, 0], o[1, 0], o[2, 0] = r[1][0] * w[2] - r[2][0] * w[1], r[2][0] * w[0] - r[0][0] * w[2], \
+            r[0][0] * w[1] - r[1][0] * w[0]
+        o[0, 1], o[1, 1], o[2, 1] = cp * w[2], sp * w[2], -sp * w[1] - cp * w[0]
+        o[0, 2], o[1, 2] = -w[1], w[0]
+    return p, ((d_alpha, d_orient) if with_jacobian else None)
+
+
+class _StarFactor:
+    """``A_q x = b`` for a batch, solved through the star structure of ``A_q``.
+
+    Robot i's rows read ``a_i x_alpha_i + x_pos + C_i x_orient = b_i``: projecting them on
+    the plane normal to ``a_i`` removes ``alpha_i``, and the six load unknowns solve the
+    normal equations ``sum_i G_i^T P_i G_i y = sum_i G_i^T P_i b_i`` (``G_i = [I, C_i]``,
+    symmetric positive definite while ``A_q`` is regular), eliminated without pivoting over
+    the whole batch at once. Then ``x_alpha_i = a_i . (b_i - x_pos - C_i x_orient) / |a_i|^2``.
+    """
+
+    def __init__(self, d_alpha: np.ndarray, d_orient: np.ndarray):
+        self.d_alpha, self.d_orient = d_alpha, d_orient
+        self.norm2 = np.einsum("ixm,ixm->im", d_alpha, d_alpha)
+        self.projectors = _EYE3 - d_alpha[:, :, None] * d_alpha[:, None, :] / self.norm2[:, None, None]
+        normal = np.zeros((6, 6) + d_alpha.shape[2:])
+        normal[:3, :3] = self.projectors.sum(axis=0)
+        pc = np.einsum("ixym,iyam->ixam", self.projectors, d_orient)
+        normal[:3, 3:] = pc.sum(axis=0)
+        normal[3:, :3] = normal[:3, 3:].transpose(1, 0, 2)
+        normal[3:, 3:] = np.einsum("ixam,ixbm->abm", d_orient, pc)
+        self.multipliers = []
+        for k in range(5):
+            factor = normal[k + 1:, k] / normal[k, k]
+            normal[k + 1:, k:] -= factor[:, None] * normal[k, k:][None]
+            self.multipliers.append(factor)
+        self.upper = normal
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        """``x`` (9, M) with ``A_q x = rhs`` for ``rhs`` of shape (9, M)."""
+        blocks = rhs.reshape((3, 3) + rhs.shape[1:])
+        projected = np.einsum("ixym,iym->ixm", self.projectors, blocks)
+        g = np.concatenate([projected.sum(axis=0), np.einsum("ixam,ixm->am", self.d_orient, projected)])
+        for k, factor in enumerate(self.multipliers):
+            g[k + 1:] -= factor * g[k]
+        y = np.empty_like(g)
+        for k in range(5, -1, -1):
+            y[k] = (g[k] - np.einsum("jm,jm->m", self.upper[k, k + 1:], y[k + 1:])) / self.upper[k, k]
+        load = y[:3][None] + np.einsum("ixam,am->ixm", self.d_orient, y[3:])
+        alpha = np.einsum("ixm,ixm->im", self.d_alpha, blocks - load) / self.norm2
+        return np.concatenate([alpha, y])
+
+
 def _newton_batch(model: FlyCrane, q: np.ndarray, target: np.ndarray):
+    """Batched chord Newton for ``h(q) = target`` (shapes (M, 9)); returns ``(q, converged)``.
+
+    The fast path: star-structured solves (:class:`_StarFactor`), one Jacobian per
+    ``NEWTON_JACOBIAN_REFRESH`` iterations. Same stopping rule as the reference.
+    """
+    q_t, target_t = np.ascontiguousarray(q.T), np.ascontiguousarray(target.T)
+    for iteration in range(NEWTON_MAX_ITERATIONS):
+        refresh = iteration % NEWTON_JACOBIAN_REFRESH == 0
+        position, blocks = _star_terms(model, q_t, with_jacobian=refresh)
+        residual = position - target_t
+        converged = np.max(np.abs(residual), axis=0) <= NEWTON_TOLERANCE_M
+        if converged.all():
+            return q_t.T, converged
+        if refresh:
+            factor = _StarFactor(*blocks)
+        q_t = q_t - factor.solve(residual)
+    position = _star_terms(model, q_t, with_jacobian=False)[0]
+    return q_t.T, np.max(np.abs(position - target_t), axis=0) <= NEWTON_TOLERANCE_M
+
+
+def _newton_batch_reference(model: FlyCrane, q: np.ndarray, target: np.ndarray):
     """Batched Newton for ``h(q) = target``; returns ``(q, converged mask)``."""
     for _ in range(NEWTON_MAX_ITERATIONS):
         position, jac = model.positions_and_jacobian_batch(q)
@@ -114,8 +221,13 @@ def _newton_batch(model: FlyCrane, q: np.ndarray, target: np.ndarray):
     return q, np.max(np.abs(position - target), axis=1) <= NEWTON_TOLERANCE_M
 
 
-def _mu_batch(model: FlyCrane, q_ref: np.ndarray, e_h: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-    """Per sample, the largest (19) ratio on ``(0, tau_s)`` and where it was reached."""
+def _mu_batch(
+    model: FlyCrane, q_ref: np.ndarray, e_h: np.ndarray, *, reference: bool = False
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Per sample, the largest (19) ratio on ``(0, tau_s)`` and where it was reached.
+
+    With ``reference=True`` each Newton step is the slow, obvious one (dense 9x9 Jacobians,
+    ``np.linalg.solve``) that the tests hold the fast :func:`_newton_batch` to."""
     q = q_ref + e_h
     p_h, a_h = model.positions_and_jacobian_batch(q)
     w = -np.einsum("mab,mb->ma", a_h, e_h)
@@ -123,21 +235,28 @@ def _mu_batch(model: FlyCrane, q_ref: np.ndarray, e_h: np.ndarray) -> tuple[np.n
     active = norm_h > 0
     best = np.zeros(len(e_h))
     best_tau = np.zeros(len(e_h))
-    velocity = -e_h
+    # The last step of each sample's path, and (fast path) its change from the step before:
+    # the quadratic predictor q + delta + bend is accurate to O(step^3), so one Newton step
+    # from it converges. The first step is the tangent, de'/dtau(0) = -e_h.
+    delta = -MU_TAU_STEP * e_h
+    bend = np.zeros_like(e_h)
     failed = 0
+    newton = _newton_batch_reference if reference else _newton_batch
     for step in range(1, int(round(MU_TAU_MAX / MU_TAU_STEP)) + 1):
         if not active.any():
             break
         tau = step * MU_TAU_STEP
         index = np.flatnonzero(active)
-        predicted = q[index] + MU_TAU_STEP * velocity[index]
-        q_new, converged = _newton_batch(model, predicted, p_h[index] + tau * w[index])
+        predicted = q[index] + delta[index] + bend[index]
+        q_new, converged = newton(model, predicted, p_h[index] + tau * w[index])
         failed += int((~converged).sum())
         active[index[~converged]] = False
         index, q_new = index[converged], q_new[converged]
-        # Secant predictor for the next step: as accurate as the tangent A^-1 w to O(step^2)
-        # and one batched solve cheaper.
-        velocity[index] = (q_new - q[index]) / MU_TAU_STEP
+        # The reference predicts on the secant (O(step^2)), as it always has.
+        change = q_new - q[index]
+        if not reference:
+            bend[index] = change - delta[index]
+        delta[index] = change
         q[index] = q_new
         e_prime = q_new - q_ref
         still_inside = np.linalg.norm(e_prime, axis=1) < norm_h[index]

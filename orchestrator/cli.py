@@ -5,6 +5,7 @@
     skytow figures [--out DIR]
     skytow run [SCENARIO.toml] [--strategy offline|online|both] [--clock sim|wall] ...
     skytow sweep [SCENARIO.toml] --latency-ms 0,5,10,20 --loss 0,0.1,0.3,0.5 [--loss-model ...] ...
+    skytow bench [--quick] [--json]
     skytow node plant|sensor|agent|planner [--index i] --scenario FILE ...
 
 Every mistake a user can make on the command line (an unknown key, a bad ``--q0``, a missing
@@ -168,6 +169,13 @@ def cmd_figures(args) -> int:
     return 0
 
 
+# -- skytow bench --------------------------------------------------------------------------
+def cmd_bench(args) -> int:
+    from orchestrator.bench import bench_command
+
+    return bench_command(args)
+
+
 # -- skytow node ---------------------------------------------------------------------------
 def cmd_node(args) -> int:
     from orchestrator import build, scenario as scenarios
@@ -266,6 +274,11 @@ def parser() -> argparse.ArgumentParser:
     sweep.add_argument("--json", action="store_true", help="print the rows as one JSON list")
     sweep.add_argument("--quiet", action="store_true", help="no progress on stderr")
     sweep.set_defaults(func=cmd_sweep)
+
+    bench = sub.add_parser("bench", help="the performance figures, each against its baseline (README, Performance)")
+    bench.add_argument("--quick", action="store_true", help="fewer repeats and a shorter period sweep (about a minute)")
+    bench.add_argument("--json", action="store_true", help="print one JSON object keyed by figure name")
+    bench.set_defaults(func=cmd_bench)
 
     node = sub.add_parser("node", help="one node process (the orchestrator starts these; so can you)")
     node.add_argument("kind", choices=("plant", "sensor", "agent", "planner"))

@@ -1,0 +1,130 @@
+"""Figures 4 to 6 of ``skytow bench``: the closed loop as real processes (``skytow run``'s
+:class:`orchestrator.run.BusRun`), in wall time and in sim time, and each node's memory."""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+from orchestrator import build, report
+from orchestrator import scenario as scenarios
+from orchestrator.bench.figures import Figure, failed
+from orchestrator.run import BusRun, RunFailure
+
+SCENARIO_DIR = Path(__file__).resolve().parent.parent.parent / "scenarios"
+PAPER_SCENARIO = SCENARIO_DIR / "paper-far-online.toml"
+# The period sweep starts near the reference, so a fast loop stays inside the ball.
+SWEEP_SCENARIO = SCENARIO_DIR / "paper-near-online.toml"
+MISSED_GOAL = 0.01
+PERIOD_GOAL_MS = 2.0
+SIM_SPEED_GOAL = 5.0
+
+
+class _MeasuredRun(BusRun):
+    """A :class:`BusRun` that also times the clock-driven part and reads each node's peak RSS."""
+
+    drive_s: float = 0.0
+    rss_mb: dict[str, float] = {}
+
+    def _measure(self, drive, session, watcher, group) -> None:
+        start = time.perf_counter()
+        drive(session, watcher, group)
+        self.drive_s = time.perf_counter() - start
+        self.rss_mb = {name: _peak_rss_mb(process.pid) for name, process in group.processes.items()}
+
+    def _drive_sim(self, session, watcher, group) -> None:
+        self._measure(super()._drive_sim, session, watcher, group)
+
+    def _drive_wall(self, session, watcher, group) -> None:
+        self._measure(super()._drive_wall, session, watcher, group)
+
+
+def _peak_rss_mb(pid: int) -> float | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
+def _run(path: Path, strategy: str, clock: str, work: Path, **control) -> tuple[_MeasuredRun, dict]:
+    scenario = scenarios.with_overrides(scenarios.load(path), {"control": control, "run": {"clock": clock}})
+    design = build.design_gain(scenario)
+    resolved = scenarios.with_overrides(scenario, {"control": {"mu": design.mu}})
+    tag = f"{strategy}-{clock}-{len(list(work.iterdir()))}"
+    scenario_path = work / f"{tag}.json"
+    scenario_path.write_text(resolved.to_json())
+    bus = _MeasuredRun(resolved, strategy, gain_per_s=design.gain_per_s, clock=clock,
+                       run_id=f"bench-{tag}-{int(time.time())}", scenario_path=scenario_path, log_dir=work / tag)
+    result = bus.execute()
+    summary = report.strategy_summary(result, period_s=resolved.control.period_s, periods=resolved.control.periods,
+                                      clock=clock)
+    return bus, summary
+
+
+def loop_delay(strategy: str, work: Path) -> Figure:
+    """Sample instant to the plant applying the command, wall time, T = 10 ms, paper's far run."""
+    name, title = f"loop_delay_{strategy}", f"control-loop delay, {strategy}, T = 10 ms (wall)"
+    goal = "p99 < T = 10 ms"
+    try:
+        _, summary = _run(PAPER_SCENARIO, strategy, "wall", work)
+    except RunFailure as error:
+        return failed(name, title, "ms", goal, str(error))
+    wall = summary["wall"]
+    delay = wall["loop_delay_ms"] or {}
+    p99 = delay.get("p99")
+    return Figure(name, title, delay.get("p50"), "ms", p99=p99, goal=goal, met=p99 is not None and p99 < 10.0,
+                  detail={"missed_periods": wall["missed_periods"], "one_way_latency_ms": wall["one_way_latency_ms"],
+                          "final_error": summary.get("final_error")})
+
+
+def smallest_period(periods_ms: list[float], work: Path, *, duration_s: float) -> Figure:
+    """The smallest period (online, all processes, wall time) with < 1% of periods missed."""
+    name, title = "smallest_period", "smallest period with < 1% missed (online, wall)"
+    goal = f"<= {PERIOD_GOAL_MS:g} ms"
+    tried, holding = {}, []
+    for period_ms in sorted(periods_ms, reverse=True):
+        periods = max(20, int(round(duration_s / (period_ms * 1e-3))))
+        try:
+            _, summary = _run(SWEEP_SCENARIO, "online", "wall", work, period_s=period_ms * 1e-3, periods=periods)
+        except RunFailure as error:
+            tried[f"{period_ms:g} ms"] = {"error": str(error)[:200]}
+            continue
+        fraction = summary["wall"]["missed_periods"] / periods
+        delay = summary["wall"]["loop_delay_ms"] or {}
+        tried[f"{period_ms:g} ms"] = {"missed_fraction": fraction, "loop_delay_ms": delay}
+        if fraction < MISSED_GOAL:
+            holding.append(period_ms)
+    if not holding:
+        return failed(name, title, "ms", goal, f"no period held: {tried}")
+    best = min(holding)
+    return Figure(name, title, best, "ms", goal=goal, met=best <= PERIOD_GOAL_MS, detail={"tried": tried})
+
+
+def sim_throughput(work: Path) -> tuple[Figure, Figure]:
+    """Simulated s per wall s of the paper's far scenario, online (all six processes), and
+    the peak RSS of each node in that run."""
+    title = "sim-time throughput, paper's far scenario, online"
+    try:
+        bus, summary = _run(PAPER_SCENARIO, "online", "sim", work)
+    except RunFailure as error:
+        return (failed("sim_throughput", title, "sim s / wall s", f">= {SIM_SPEED_GOAL:g}", str(error)),
+                failed("rss", "peak RSS per node", "MB", None, str(error)))
+    simulated_s = build.end_time_s(bus.scenario)
+    speed = simulated_s / bus.drive_s
+    throughput = Figure("sim_throughput", title, speed, "sim s / wall s", baseline=1.0, ratio=speed,
+                        ratio_kind="x real time", goal=f">= {SIM_SPEED_GOAL:g}x real time",
+                        met=speed >= SIM_SPEED_GOAL,
+                        detail={"simulated_s": simulated_s, "clock_driven_wall_s": bus.drive_s,
+                                "whole_run_wall_s_with_startup": summary["wall_s"]})
+    rss = {name: value for name, value in bus.rss_mb.items() if value is not None}
+    memory = Figure("rss", "peak RSS per node (largest)", max(rss.values()) if rss else None, "MB",
+                    detail={"per_node_mb": rss})
+    return throughput, memory
+
+
+def work_dir() -> tempfile.TemporaryDirectory:
+    return tempfile.TemporaryDirectory(prefix="skytow-bench-")

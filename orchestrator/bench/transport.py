@@ -1,0 +1,232 @@
+"""Figure 3 of ``skytow bench``: one-way latency between two processes on loopback.
+
+Two pairs of real processes, both connected as clients to a Zenoh peer that the bench opens
+on 127.0.0.1 (the star ``skytow run`` uses), timed in the same invocation:
+
+- ``raw``: a Zenoh publisher puts a small msgpack map carrying ``time.time()``; the other
+  process's callback takes the difference. Nothing of ours in between.
+- ``skytow``: a source and a sink node, each a :class:`transport.process.NodeProcess` in
+  wall-clock mode around a :class:`transport.runner.NodeRunner`: the behaviour's message is
+  numbered, passed through the link model (clean: no injected delay), validated and encoded,
+  queued from the callback, decoded and validated, and its latency taken on arrival.
+
+Run as ``python -m orchestrator.bench.transport ROLE ...``: the roles are the child
+processes; :func:`latency` is the parent.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+import uuid
+
+import msgpack
+import numpy as np
+import zenoh
+
+from orchestrator.bench.figures import Figure, failed, percentiles
+from transport import control
+from transport.codec import CodecError
+from transport.behaviour import Outgoing
+from transport.session import (LivelinessWatcher, declare_reliable_publisher, free_tcp_port, init_quiet_logging,
+                               loopback_endpoint, make_config, wait_for_matching)
+
+OVERHEAD_GOAL = 1.5
+START_DELAY_S = 0.5
+READY_TIMEOUT_S = 60.0
+CHILD_TIMEOUT_S = 60.0
+Q_REF = [1.309, 1.309, 1.309, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0]
+
+
+class SourceBehaviour:
+    """Publishes one ``measurement`` every ``period_s`` until ``count`` were sent."""
+
+    name = "source"
+    subscriptions = ()
+    publications = ("measurement",)
+
+    def __init__(self, *, period_s: float, count: int):
+        self.period_s, self.count, self.h = period_s, count, 0
+
+    def next_wakeup_s(self) -> float | None:
+        return self.h * self.period_s if self.h < self.count else None
+
+    def step(self, now_s, inbox):
+        if self.h >= self.count or now_s < self.h * self.period_s:
+            return []
+        self.h += 1
+        return [Outgoing("measurement", "measurement", {"h": self.h, "t_sample_s": now_s, "q": Q_REF})]
+
+    def stats(self) -> dict:
+        return {"sent": self.h}
+
+
+class SinkBehaviour:
+    """Takes every ``measurement`` and does nothing with it."""
+
+    name = "sink"
+    subscriptions = ("measurement",)
+    publications = ()
+
+    def next_wakeup_s(self):
+        return None
+
+    def step(self, now_s, inbox):
+        return []
+
+    def stats(self) -> dict:
+        return {}
+
+
+# -- the child processes ------------------------------------------------------------------
+def _node(args) -> int:
+    from transport.process import NodeProcess
+    from transport.runner import NodeRunner
+
+    period_s = 1.0 / args.rate_hz
+    behaviour = (SourceBehaviour(period_s=period_s, count=args.count) if args.role == "source" else SinkBehaviour())
+    runner = NodeRunner(behaviour, links={}, senders={"measurement": ["source"]}, late_after_s=period_s)
+    config = make_config("client", connect=[args.connect])
+    return NodeProcess(runner, run_id=args.run_id, config=config, clock="wall").run()
+
+
+def _raw_sub(args) -> int:
+    latencies: list[float] = []
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        now = time.time()
+        latencies.append(now - msgpack.unpackb(sample.payload.to_bytes())["t"])
+
+    init_quiet_logging()
+    with zenoh.open(make_config("client", connect=[args.connect])) as session:
+        subscriber = session.declare_subscriber(args.key, on_sample)
+        print("ready", flush=True)
+        deadline = time.monotonic() + CHILD_TIMEOUT_S
+        while len(latencies) < args.count and time.monotonic() < deadline:
+            time.sleep(0.01)
+        subscriber.undeclare()
+    print(json.dumps(latencies), flush=True)
+    return 0
+
+
+def _raw_pub(args) -> int:
+    init_quiet_logging()
+    period_s = 1.0 / args.rate_hz
+    with zenoh.open(make_config("client", connect=[args.connect])) as session:
+        publisher = declare_reliable_publisher(session, args.key)
+        if not wait_for_matching(publisher, READY_TIMEOUT_S):
+            return 1
+        time.sleep(START_DELAY_S)
+        start = time.monotonic()
+        for h in range(args.count):
+            time.sleep(max(0.0, start + h * period_s - time.monotonic()))
+            publisher.put(msgpack.packb({"t": time.time(), "h": h, "q": Q_REF}))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m orchestrator.bench.transport")
+    parser.add_argument("role", choices=("source", "sink", "raw-pub", "raw-sub"))
+    parser.add_argument("--connect", required=True)
+    parser.add_argument("--run-id", default="bench")
+    parser.add_argument("--key", default="")
+    parser.add_argument("--rate-hz", type=float, default=100.0)
+    parser.add_argument("--count", type=int, default=100)
+    args = parser.parse_args(argv)
+    if args.role in ("source", "sink"):
+        return _node(args)
+    return _raw_sub(args) if args.role == "raw-sub" else _raw_pub(args)
+
+
+# -- the parent -----------------------------------------------------------------------------
+def _child(role: str, endpoint: str, **options) -> subprocess.Popen:
+    command = [sys.executable, "-m", "orchestrator.bench.transport", role, "--connect", endpoint]
+    for name, value in options.items():
+        command += [f"--{name.replace('_', '-')}", str(value)]
+    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
+                            text=True)
+
+
+def _stop_all(children: list[subprocess.Popen]) -> None:
+    for child in children:
+        if child.poll() is None:
+            child.terminate()
+    for child in children:
+        try:
+            child.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            child.kill()
+            child.wait()
+
+
+def _raw_latencies(endpoint: str, rate_hz: float, count: int) -> list[float]:
+    key = f"skytow/bench-{uuid.uuid4().hex[:6]}/raw"
+    children = [_child("raw-sub", endpoint, key=key, count=count)]
+    try:
+        children[0].stdout.readline()
+        children.append(_child("raw-pub", endpoint, key=key, count=count, rate_hz=rate_hz))
+        out, _ = children[0].communicate(timeout=CHILD_TIMEOUT_S + READY_TIMEOUT_S)
+        return json.loads(out.strip().splitlines()[-1])
+    finally:
+        _stop_all(children)
+
+
+def _skytow_latencies(session: zenoh.Session, endpoint: str, rate_hz: float, count: int) -> list[float]:
+    run_id = f"bench-{uuid.uuid4().hex[:6]}"
+    prefix = f"skytow/{run_id}/"
+    finals: dict[str, dict] = {}
+
+    def on_final(sample: zenoh.Sample) -> None:
+        try:
+            message = control.unpack(sample.payload.to_bytes())
+        except CodecError:
+            return
+        if message["kind"] == "final":
+            finals[message["node"]] = message["counters"]
+
+    subscriber = session.declare_subscriber(prefix + "ctl/final/*", on_final)
+    watcher = LivelinessWatcher(session, prefix + "alive/*")
+    children = [_child(role, endpoint, run_id=run_id, rate_hz=rate_hz, count=count) for role in ("sink", "source")]
+    try:
+        for name in ("sink", "source"):
+            if not watcher.wait_for(prefix + f"alive/{name}", alive=True, timeout_s=READY_TIMEOUT_S):
+                raise RuntimeError(f"transport bench: node {name} did not come up in {READY_TIMEOUT_S:.0f} s")
+        session.put(prefix + "ctl/start", control.pack("start", t0_unix_s=time.time() + START_DELAY_S))
+        time.sleep(START_DELAY_S + count / rate_hz + 0.3)
+        session.put(prefix + "ctl/stop", control.pack("stop"))
+        deadline = time.monotonic() + 10.0
+        while "sink" not in finals and time.monotonic() < deadline:
+            time.sleep(0.02)
+        return list(finals.get("sink", {}).get("latencies_s", []))
+    finally:
+        _stop_all(children)
+        watcher.close()
+        subscriber.undeclare()
+
+
+def latency(rate_hz: float, *, count: int) -> Figure:
+    """One-way latency at ``rate_hz``: ours (value) against raw Zenoh (baseline), in ms."""
+    name, title = f"transport_{rate_hz:g}hz", f"one-way latency at {rate_hz:g} Hz, ours vs raw Zenoh"
+    goal = f"p50 <= {OVERHEAD_GOAL} x raw"
+    init_quiet_logging()
+    endpoint = loopback_endpoint(free_tcp_port())
+    with zenoh.open(make_config("peer", listen=[endpoint])) as session:
+        try:
+            raw = _raw_latencies(endpoint, rate_hz, count)
+            ours = _skytow_latencies(session, endpoint, rate_hz, count)
+        except (RuntimeError, subprocess.TimeoutExpired, ValueError, IndexError) as error:
+            return failed(name, title, "ms", goal, str(error))
+    if not raw or not ours:
+        return failed(name, title, "ms", goal, f"no latencies (raw {len(raw)}, ours {len(ours)})")
+    mine, theirs = percentiles(ours), percentiles(raw)
+    ratio = mine["p50"] / theirs["p50"]
+    return Figure(name, title, mine["p50"], "ms", p99=mine["p99"], baseline=theirs["p50"],
+                  baseline_p99=theirs["p99"], ratio=ratio, ratio_kind="x raw", goal=goal, met=ratio <= OVERHEAD_GOAL,
+                  detail={"messages": len(ours), "raw_messages": len(raw), "max_ms": float(np.max(ours) * 1e3)})
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,81 @@
+"""skytow bench: the fast paths it calls for against their slow twins, and its output shape.
+
+Known answers with stated tolerances; no test asserts a time.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from agents import gain
+from orchestrator.bench import figures, numerics
+from orchestrator.bench.transport import SourceBehaviour
+from orchestrator.cli import parser
+from plant.model import FlyCrane
+
+Q_REF = np.array([np.deg2rad(75.0)] * 3 + [0.5, 0.5, 0.0, 0.0, 0.0, 0.0])
+MODEL = FlyCrane()
+REQUIRED = {"value", "unit", "baseline", "ratio", "goal", "met"}
+
+
+def test_star_terms_match_the_reference_kinematics():
+    q = Q_REF + gain.sample_ball(0.5, 64, seed=3)
+    p_ref, jac_ref = MODEL.positions_and_jacobian_reference(q)
+    p, (d_alpha, d_orient) = gain._star_terms(MODEL, np.ascontiguousarray(q.T))
+    assert np.max(np.abs(p.T - p_ref)) < 1e-14
+    for i in range(3):
+        assert np.max(np.abs(d_alpha[i].T - jac_ref[:, 3 * i : 3 * i + 3, i])) < 1e-14
+        assert np.max(np.abs(np.moveaxis(d_orient[i], -1, 0) - jac_ref[:, 3 * i : 3 * i + 3, 6:])) < 1e-14
+
+
+def test_star_solve_matches_a_dense_solve():
+    q = Q_REF + gain.sample_ball(0.5, 64, seed=4)
+    _, jac = MODEL.positions_and_jacobian_reference(q)
+    rhs = np.random.default_rng(0).normal(size=(64, 9))
+    _, blocks = gain._star_terms(MODEL, np.ascontiguousarray(q.T))
+    x = gain._StarFactor(*blocks).solve(np.ascontiguousarray(rhs.T)).T
+    # cond(A_q) <= ~50 in this ball; the normal equations square it: 1e-11 is ample.
+    assert np.max(np.abs(x - np.linalg.solve(jac, rhs[..., None])[..., 0])) < 1e-11
+
+
+def test_fast_mu_batch_matches_the_reference_on_the_same_samples():
+    points = gain.sample_ball(0.5, 96, seed=0)
+    fast, fast_tau, fast_failed = gain._mu_batch(MODEL, Q_REF, points)
+    slow, slow_tau, slow_failed = gain._mu_batch(MODEL, Q_REF, points, reference=True)
+    # Both stop Newton at 1e-12 m: the ratios agree far below mu_hat's sampling error.
+    assert np.max(np.abs(fast - slow) / np.maximum(slow, 1e-300)) < 1e-6
+    assert np.array_equal(fast_tau, slow_tau)
+    assert fast_failed == slow_failed == 0
+
+
+def test_online_gain_figure_agrees_with_the_ivp_baseline():
+    figure = numerics.online_gain(MODEL, Q_REF, 0.01, samples=3, baseline_samples=2, repeats=1)
+    assert figure.detail["max_tau_difference"] <= numerics.TAU_AGREEMENT
+    assert figure.baseline is not None and figure.ratio is not None
+
+
+def test_figure_json_has_the_required_keys_and_the_table_a_row_each():
+    rows = [figures.Figure("a", "first", 1.5, "ms", p99=2.0, baseline=3.0, ratio=2.0, goal="<= 2", met=True),
+            figures.failed("b", "second", "s", "<= 5 s", "it broke")]
+    encoded = json.loads(json.dumps({f.name: f.as_json() for f in rows}))
+    assert all(REQUIRED <= set(value) for value in encoded.values())
+    assert encoded["b"]["met"] is False and encoded["b"]["value"] is None
+    text = figures.table(rows).splitlines()
+    assert len(text) == 4 and "NO" in text[-1] and "yes" in text[-2]
+
+
+def test_source_behaviour_sends_on_its_schedule_and_stops():
+    source = SourceBehaviour(period_s=0.01, count=2)
+    assert source.next_wakeup_s() == 0.0
+    assert len(source.step(0.0, [])) == 1 and source.step(0.005, []) == []
+    assert len(source.step(0.01, [])) == 1
+    assert source.next_wakeup_s() is None and source.step(0.02, []) == []
+
+
+@pytest.mark.parametrize("argv", [["bench"], ["bench", "--quick", "--json"]])
+def test_bench_subcommand_parses(argv):
+    args = parser().parse_args(argv)
+    assert args.func.__name__ == "cmd_bench" and args.quick == ("--quick" in argv)
