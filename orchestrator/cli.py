@@ -179,6 +179,7 @@ def cmd_bench(args) -> int:
 # -- skytow node ---------------------------------------------------------------------------
 def cmd_node(args) -> int:
     from orchestrator import build, scenario as scenarios
+    from transport import access
     from transport.process import NodeProcess
     from transport.session import make_config
 
@@ -191,7 +192,9 @@ def cmd_node(args) -> int:
     if gain is None:
         gain = build.design_gain(scenario, progress=Progress(f"{name}: mu_hat (19)")).gain_per_s
     runner = build.runner(name, scenario, strategy, gain)
-    config = make_config(args.mode, listen=args.listen or (), connect=args.connect or ())
+    runner.set_incarnation(args.incarnation)
+    user, password = access.credentials_from_env()
+    config = make_config(args.mode, listen=args.listen or (), connect=args.connect or (), user=user, password=password)
     return NodeProcess(runner, run_id=args.run_id, config=config, clock=args.clock).run()
 
 
@@ -256,6 +259,12 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--out", default="runs", help="runs folder (default runs/); the run goes in <out>/<run-id>")
     run.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     run.add_argument("--quiet", action="store_true", help="no live status on stderr")
+    run.add_argument("--fault", action="append", metavar="ACTION:NODE@SECONDS",
+                     help="inject a fault: kill:agent-1@0.2 (kill -9 at t = 0.2 s), restart:agent-1@0.3 (repeatable)")
+    run.add_argument("--listen", action="append", metavar="ENDPOINT",
+                     help="also listen on this Zenoh endpoint (repeatable), e.g. tcp/10.0.0.1:7447")
+    run.add_argument("--secure", action="store_true", default=None,
+                     help="Zenoh user/password authentication and access-control rules (also: SKYTOW_SECURE=1)")
     run.set_defaults(func=cmd_run)
 
     sweep = sub.add_parser("sweep", help="each strategy over a latency x loss grid, every cell a real sim-time run")
@@ -292,6 +301,8 @@ def parser() -> argparse.ArgumentParser:
     node.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (repeatable)")
     node.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (repeatable, peer mode)")
     node.add_argument("--gain-per-s", type=float, help="offline gain k* (default: designed from the scenario)")
+    node.add_argument("--incarnation", type=int, default=0,
+                      help="how many times this node was started before in this run (a restart: default 0)")
     node.set_defaults(func=cmd_node)
     return top
 

@@ -5,6 +5,10 @@ Each node is ``python -m orchestrator.cli node ...`` started with :class:`subpro
 Zenoh session is open). Its stdout and stderr go to ``<run>/logs/<node>.log``. Stopping is
 SIGTERM, a grace period, then SIGKILL, always by the pid we started. The nodes also exit on
 their own when their parent goes away (:mod:`transport.process`).
+
+A node can be started again under the same name (a restart after a fault): its log is
+appended to, and every pid the group ever started stays listed in :attr:`ProcessGroup.started`
+so a caller can check that none is left behind.
 """
 
 from __future__ import annotations
@@ -22,17 +26,25 @@ STOP_GRACE_S = 5.0
 
 @dataclass
 class NodeSpec:
-    """One node to start: its name (``agent-2``), the ``skytow node`` arguments, environment."""
+    """One node to start: its name (``agent-2``), the ``skytow node`` arguments, environment.
+
+    ``wrapper`` is put before the arguments, e.g. ``["ip", "netns", "exec", "ns-sensor"]``
+    to start the node in a network namespace of its own (the wrapper must exec the node, so
+    the pid we hold is the node's).
+    """
 
     name: str
     args: list[str]
     env: dict[str, str] = field(default_factory=dict)
+    wrapper: tuple[str, ...] = ()
 
 
 def node_command(name: str, *, scenario_path: Path, strategy: str, run_id: str, clock: str,
-                 connect: str, gain_per_s: float) -> list[str]:
+                 connect: str, gain_per_s: float, incarnation: int = 0) -> list[str]:
     kind, _, index = name.partition("-")
     command = [sys.executable, "-m", "orchestrator.cli", "node", kind]
+    if incarnation:
+        command += ["--incarnation", str(incarnation)]
     if index:
         command += ["--index", index]
     return command + [
@@ -48,15 +60,32 @@ class ProcessGroup:
         self.log_dir = log_dir
         self.processes: dict[str, subprocess.Popen] = {}
         self.logs = {}
+        self.started: list[tuple[str, int]] = []  # (name, pid) of every process ever started
 
     def start(self, spec: NodeSpec) -> subprocess.Popen:
+        """Start ``spec`` (again, if a process of that name ran before and has exited)."""
+        previous = self.processes.get(spec.name)
+        if previous is not None and previous.poll() is None:
+            raise RuntimeError(f"node {spec.name} is still running (pid {previous.pid}); kill it before a restart")
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        log = open(self.log_dir / f"{spec.name}.log", "wb")
+        if spec.name in self.logs:
+            self.logs[spec.name].close()
+        log = open(self.log_dir / f"{spec.name}.log", "ab")
         self.logs[spec.name] = log
         env = os.environ | {"PYTHONUNBUFFERED": "1"} | spec.env
-        process = subprocess.Popen(spec.args, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
+        process = subprocess.Popen([*spec.wrapper, *spec.args], stdout=log, stderr=subprocess.STDOUT,
+                                   stdin=subprocess.DEVNULL, env=env)
         self.processes[spec.name] = process
+        self.started.append((spec.name, process.pid))
         return process
+
+    def kill(self, name: str) -> int:
+        """``kill -9`` node ``name`` by the pid we started, reap it; its pid."""
+        process = self.processes[name]
+        if process.poll() is None:
+            process.send_signal(signal.SIGKILL)
+        process.wait()
+        return process.pid
 
     def exited(self) -> dict[str, int]:
         """Nodes that have exited, with their exit status."""

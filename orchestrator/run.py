@@ -9,15 +9,34 @@ For each strategy the orchestrator:
    (:class:`transport.runner.Scheduler`), in ``wall`` time it publishes the time origin and
    waits; meanwhile it records everything on the bus (the trace is built from the plant's
    truth as it crossed the bus, by the same :class:`TraceRecorder` as ``skytow simulate``);
-4. watches liveliness: a node that dies ends the run with a clear error naming it and when;
+4. watches liveliness (tokens, and the exit of the processes it started): see "Faults";
 5. stops every node (``ctl/stop``, then SIGTERM, then SIGKILL) and collects their counters.
+
+Faults
+------
+A node that dies (its token goes, or its process exits) is reported at once, as an error
+event naming it and the time (sim time of the current grant, or wall time since t = 0), and
+in :attr:`StrategyResult.deaths`; the run goes on so the survivors can be watched (agents
+whose inputs go silent stop their robots by their watchdog), and ends failed. In sim time
+the dead node is dropped from the schedule: it is granted nothing more and whatever was
+due to it is gone, so the clock keeps moving for the others. A node whose token comes
+back (restarted by hand, or by a ``restart`` fault) rejoins: in sim time it is stepped from
+the current instant on. A restarted node signs its messages with its incarnation
+(``agent-2@1``, :func:`transport.codec.split_sender`), so receivers accept its fresh
+sequence numbers and refuse anything from its earlier life.
+
+:class:`Fault` schedules a fault for experiments and tests: ``kill`` (``kill -9`` by pid) or
+``restart`` of a node at a given time. In sim time it takes effect between two grants, so a
+faulty run is as reproducible as a clean one.
 """
 
 from __future__ import annotations
 
+import os
 import queue
 import time
 import uuid
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -29,6 +48,7 @@ from orchestrator.launch import NodeSpec, ProcessGroup, node_command
 from orchestrator.scenario import Scenario
 from orchestrator.trace import Trace, TraceRecorder
 from transport import control
+from transport.access import AUTH_FILE_ENV, Access
 from transport.codec import CodecError
 from transport.runner import Scheduler
 from transport.session import LivelinessWatcher, free_tcp_port, init_quiet_logging, loopback_endpoint, make_config
@@ -36,13 +56,42 @@ from transport.session import LivelinessWatcher, free_tcp_port, init_quiet_loggi
 READY_TIMEOUT_S = 60.0
 STEP_TIMEOUT_S = 30.0
 FINAL_TIMEOUT_S = 10.0
+# A killed node's token is gone within milliseconds on a live link; bound the wait anyway.
+DEATH_NOTICE_TIMEOUT_S = 10.0
+FAULT_ACTIONS = ("kill", "restart")
+AUTH_DICTIONARY_NAME = "zenoh-auth.txt"
 # Wall clock: the nodes get this long between the start message and t = 0.
 WALL_START_DELAY_S = 0.5
 WALL_END_MARGIN_S = 0.2
 
 
 class RunFailure(RuntimeError):
-    """A run that could not complete: a node did not come up, died, or stopped answering."""
+    """A run that could not complete: a node did not come up, or stopped answering."""
+
+
+@dataclass(frozen=True)
+class Fault:
+    """``action`` (``kill`` or ``restart``) on node ``node`` at time ``at_s`` (s, the run's clock)."""
+
+    action: str
+    node: str
+    at_s: float
+
+    def __post_init__(self) -> None:
+        if self.action not in FAULT_ACTIONS:
+            raise ValueError(f"fault action: expected one of {FAULT_ACTIONS}, got {self.action!r}")
+        if not self.at_s >= 0.0:
+            raise ValueError(f"fault time: expected a time >= 0 s, got {self.at_s!r}")
+
+    @classmethod
+    def parse(cls, text: str) -> "Fault":
+        """``"kill:agent-1@0.2"`` -> ``Fault("kill", "agent-1", 0.2)``."""
+        action, _, rest = text.partition(":")
+        node, _, at = rest.partition("@")
+        try:
+            return cls(action, node, float(at))
+        except ValueError as error:
+            raise ValueError(f"--fault: expected ACTION:NODE@SECONDS like kill:agent-1@0.2, got {text!r} ({error})") from None
 
 
 @dataclass
@@ -52,6 +101,27 @@ class StrategyResult:
     counters: dict[str, dict]
     wall_s: float
     events: list[dict] = field(default_factory=list)
+    # One entry per death: node, t_s (the run's clock), clock, exit_status (None if unknown).
+    deaths: list[dict] = field(default_factory=list)
+    # One entry per rejoin: node, t_s, incarnation.
+    rejoins: list[dict] = field(default_factory=list)
+    # Every node pid the orchestrator started, restarts included.
+    pids: dict[str, list[int]] = field(default_factory=dict)
+
+
+def secure_access(scenario: Scenario, strategy: str, *, gain_per_s: float, run_id: str) -> Access:
+    """User/password and access rules for one run's nodes (``skytow run --secure``).
+
+    Passwords come from ``$SKYTOW_ZENOH_AUTH_FILE`` (``user:password`` lines) when set, else
+    they are drawn afresh; the rules cover this run's keys only.
+    """
+    behaviours = {name: build.behaviour(name, scenario, strategy, gain_per_s) for name in build.node_names(strategy)}
+    publications = {name: node.publications for name, node in behaviours.items()}
+    subscriptions = {name: node.subscriptions for name, node in behaviours.items()}
+    path = os.environ.get(AUTH_FILE_ENV)
+    if path:
+        return Access.from_dictionary(path, publications, subscriptions, run_pattern=run_id)
+    return Access.generate(publications, subscriptions, run_pattern=run_id)
 
 
 def new_run_id(name: str) -> str:
@@ -65,12 +135,25 @@ class BusRun:
 
     def __init__(self, scenario: Scenario, strategy: str, *, gain_per_s: float, clock: str, run_id: str,
                  scenario_path: Path, log_dir: Path, status: Callable[[str], None] | None = None,
-                 launch: bool = True, listen: str | None = None):
+                 launch: bool = True, listen: str | None = None, extra_listen: Sequence[str] = (),
+                 faults: Sequence[Fault] = (), wrappers: Mapping[str, Sequence[str]] | None = None,
+                 connect_of: Mapping[str, str] | None = None, access=None):
         self.scenario, self.strategy, self.gain_per_s, self.clock = scenario, strategy, gain_per_s, clock
         self.run_id, self.scenario_path, self.log_dir = run_id, scenario_path, log_dir
         self.status = status or (lambda text: None)
         self.launch = launch
         self.listen = listen
+        # More endpoints to listen on (e.g. a veth address a namespaced node connects to),
+        # and per node a launch wrapper and the endpoint it connects to instead of ours.
+        self.extra_listen = tuple(extra_listen)
+        self.wrappers = {name: tuple(wrapper) for name, wrapper in (wrappers or {}).items()}
+        self.connect_of = dict(connect_of or {})
+        # User/password and access-control rules (secure_access), or None.
+        self.access = access
+        unknown = sorted({fault.node for fault in faults} - set(build.node_names(strategy)))
+        if unknown:
+            raise ValueError(f"fault: no node {unknown[0]!r} in a {strategy} run; nodes: {', '.join(build.node_names(strategy))}")
+        self.faults = sorted(faults, key=lambda fault: fault.at_s)
         self.nodes = build.node_names(strategy)
         self.prefix = f"skytow/{run_id}/"
         self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
@@ -80,24 +163,27 @@ class BusRun:
         self.dones: dict[str, dict] = {}
         self.finals: dict[str, dict] = {}
         self.events: list[dict] = []
+        self.dead: dict[str, bool] = {}  # dead node -> its token has been seen gone since
+        self.buried: set[int] = set()  # pids whose death was recorded
+        self.deaths: list[dict] = []
+        self.rejoins: list[dict] = []
+        self.incarnations = {name: 0 for name in self.nodes}
+        self.endpoint = ""
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         self.inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
 
     def execute(self) -> StrategyResult:
         init_quiet_logging()
-        endpoint = self.listen or loopback_endpoint(free_tcp_port())
+        endpoint = self.endpoint = self.listen or loopback_endpoint(free_tcp_port())
         start = time.perf_counter()
-        config = make_config("peer", listen=[endpoint]) if self.launch else make_config(connect=[endpoint])
-        with zenoh.open(config) as session, ProcessGroup(self.log_dir) as group:
+        with zenoh.open(self._config(endpoint)) as session, ProcessGroup(self.log_dir) as group:
             subscriber = session.declare_subscriber(self.prefix + "**", self._on_sample)
             watcher = LivelinessWatcher(session, self.prefix + "alive/*")
             try:
                 if self.launch:
                     for name in self.nodes:
-                        group.start(NodeSpec(name, node_command(
-                            name, scenario_path=self.scenario_path, strategy=self.strategy, run_id=self.run_id,
-                            clock=self.clock, connect=endpoint, gain_per_s=self.gain_per_s)))
+                        self._start_node(group, name)
                 self._wait_ready(watcher, group)
                 self._event("orchestrator", "info", f"all {len(self.nodes)} nodes up: {', '.join(self.nodes)}")
                 if self.clock == "sim":
@@ -110,7 +196,28 @@ class BusRun:
                 subscriber.undeclare()
         trace = self.recorder.trace()
         trace.events = self.events + self.recorder.events
-        return StrategyResult(self.strategy, trace, self.finals, time.perf_counter() - start, trace.events)
+        pids: dict[str, list[int]] = {}
+        for name, pid in group.started:
+            pids.setdefault(name, []).append(pid)
+        return StrategyResult(self.strategy, trace, self.finals, time.perf_counter() - start, trace.events,
+                              deaths=self.deaths, rejoins=self.rejoins, pids=pids)
+
+    def _config(self, endpoint: str) -> zenoh.Config:
+        if not self.launch:
+            return make_config(connect=[endpoint])
+        listen = [endpoint, *self.extra_listen]
+        if self.access is None:
+            return make_config("peer", listen=listen)
+        dictionary = self.access.write_dictionary(self.log_dir / AUTH_DICTIONARY_NAME)
+        return self.access.listener_config(listen, dictionary)
+
+    def _start_node(self, group: ProcessGroup, name: str) -> None:
+        command = node_command(
+            name, scenario_path=self.scenario_path, strategy=self.strategy, run_id=self.run_id, clock=self.clock,
+            connect=self.connect_of.get(name, self.endpoint), gain_per_s=self.gain_per_s,
+            incarnation=self.incarnations[name])
+        env = self.access.node_env(name) if self.access is not None else {}
+        group.start(NodeSpec(name, command, env=env, wrapper=self.wrappers.get(name, ())))
 
     # -- readiness and liveliness --------------------------------------------------------
     def _alive_key(self, name: str) -> str:
@@ -133,13 +240,63 @@ class BusRun:
                                  f"see their logs in {self.log_dir}")
             watcher.next_event(0.1)
 
-    def _check_alive(self, watcher: LivelinessWatcher, now_s: float) -> None:
-        alive = watcher.alive()
-        dead = [name for name in self.nodes if self._alive_key(name) not in alive]
-        if dead:
-            text = f"node {', '.join(dead)} died at t = {now_s:.4f} s (sim time of the last grant)"
-            self._event("orchestrator", "error", text)
-            raise RunFailure(text)
+    def _watch(self, watcher: LivelinessWatcher, group: ProcessGroup, now_s: float) -> tuple[list[str], list[str]]:
+        """Deaths and rejoins since the last look, recorded and reported: (died, rejoined).
+
+        :attr:`dead` holds the outcome: a node is in it from its death to its rejoin."""
+        alive, exited = watcher.alive(), group.exited() if self.launch else {}
+        died, rejoined = [], []
+        for name in self.nodes:
+            token = self._alive_key(name) in alive
+            process_died = name in exited and group.processes[name].pid not in self.buried
+            if name not in self.dead:
+                if not token or process_died:
+                    died.append(name)
+                    self._record_death(name, now_s, exited.get(name))
+                    self.dead[name] = not token
+                    if name in group.processes:
+                        self.buried.add(group.processes[name].pid)
+            elif not token:
+                self.dead[name] = True
+            elif self.dead[name] and not process_died:
+                rejoined.append(name)
+                del self.dead[name]
+                self.rejoins.append({"node": name, "t_s": now_s, "incarnation": self.incarnations[name]})
+                self._event("orchestrator", "info", f"node {name} rejoined at t = {now_s:.4f} s ({self.clock} time), "
+                                                    f"incarnation {self.incarnations[name]}", t_s=now_s)
+        return died, rejoined
+
+    def _record_death(self, name: str, now_s: float, exit_status: int | None) -> None:
+        how = "" if exit_status is None else f", exit status {exit_status}"
+        self.deaths.append({"node": name, "t_s": now_s, "clock": self.clock, "exit_status": exit_status})
+        self._event("orchestrator", "error", f"node {name} died at t = {now_s:.4f} s ({self.clock} time{how}); "
+                                             "the others go on, the run will end failed", t_s=now_s)
+        self.status(f"{self.strategy}: node {name} died at t = {now_s:.4f} s")
+
+    def _due_faults(self, now_s: float) -> list[Fault]:
+        due = [fault for fault in self.faults if fault.at_s <= now_s]
+        self.faults = [fault for fault in self.faults if fault.at_s > now_s]
+        return due
+
+    def _inject(self, fault: Fault, watcher: LivelinessWatcher, group: ProcessGroup, now_s: float) -> None:
+        """Carry out one scheduled fault and wait until the orchestrator has seen its effect."""
+        if fault.action == "kill":
+            pid = group.kill(fault.node)
+            self._event("orchestrator", "warning", f"fault: kill -9 of {fault.node} (pid {pid}) at t = {now_s:.4f} s",
+                        t_s=now_s)
+        else:
+            if group.processes[fault.node].poll() is None:
+                raise RunFailure(f"fault restart:{fault.node}: the node is still running; kill it first")
+            self.incarnations[fault.node] += 1
+            self._start_node(group, fault.node)
+        deadline = time.monotonic() + (DEATH_NOTICE_TIMEOUT_S if fault.action == "kill" else READY_TIMEOUT_S)
+        while time.monotonic() < deadline:
+            self._watch(watcher, group, now_s)
+            settled = self.dead.get(fault.node) is True if fault.action == "kill" else fault.node not in self.dead
+            if settled:
+                return
+            self._drain(0.05)
+        raise RunFailure(f"fault {fault.action}:{fault.node}: no effect seen within the bound; see {self.log_dir}")
 
     # -- the bus ---------------------------------------------------------------------------
     def _drain(self, timeout_s: float) -> None:
@@ -174,36 +331,77 @@ class BusRun:
         grant_publisher = session.declare_publisher(self.prefix + "clock/grant",
                                                     congestion_control=zenoh.CongestionControl.BLOCK)
         end_s = build.end_time_s(self.scenario)
-        last_status = 0.0
-        while (grant := scheduler.next_grant()) is not None:
+        last_status, now_s = 0.0, 0.0
+        while True:
+            self._sim_faults(scheduler, subscriptions, watcher, group, now_s)
+            grant = scheduler.next_grant()
+            if grant is None:
+                break
+            now_s = grant.t_s
             self.dones.clear()
             grant_publisher.put(control.pack("grant", step=grant.step, t_s=grant.t_s,
                                              work={n: [list(k) for k in keys] for n, keys in grant.work.items()}))
-            deadline = time.monotonic() + STEP_TIMEOUT_S
-            while any(name not in self.dones or self.dones[name]["step"] != grant.step for name in grant.work):
-                self._drain(0.05)
-                self._check_alive(watcher, grant.t_s)
-                if time.monotonic() > deadline:
-                    waiting = [n for n in grant.work if n not in self.dones]
-                    raise RunFailure(f"grant {grant.step} at t = {grant.t_s} s: no answer from {', '.join(waiting)} "
-                                     f"within {STEP_TIMEOUT_S:.0f} s")
-            for name in grant.work:
-                report = self.dones[name]
-                scheduler.done(name, report["sent"], report["next_wakeup_s"])
+            self._await_dones(grant, scheduler, subscriptions, watcher, group)
             if time.perf_counter() - last_status > 0.25:
                 last_status = time.perf_counter()
                 self.status(self._status_line(grant.t_s, end_s))
         self._drain(0.05)
 
+    def _await_dones(self, grant, scheduler: Scheduler, subscriptions, watcher: LivelinessWatcher,
+                     group: ProcessGroup) -> None:
+        """Wait for every granted node's report; a node that dies meanwhile is dropped."""
+        waiting = set(grant.work)
+        deadline = time.monotonic() + STEP_TIMEOUT_S
+        while waiting:
+            self._drain(0.05)
+            for name in sorted(waiting):
+                report = self.dones.get(name)
+                if report is not None and report["step"] == grant.step:
+                    scheduler.done(name, report["sent"], report["next_wakeup_s"])
+                    waiting.discard(name)
+            self._sim_membership(scheduler, subscriptions, watcher, group, grant.t_s)
+            waiting -= set(self.dead)
+            if waiting and time.monotonic() > deadline:
+                raise RunFailure(f"grant {grant.step} at t = {grant.t_s} s: no answer from {', '.join(sorted(waiting))} "
+                                 f"within {STEP_TIMEOUT_S:.0f} s")
+
+    def _sim_membership(self, scheduler: Scheduler, subscriptions, watcher: LivelinessWatcher,
+                        group: ProcessGroup, now_s: float) -> None:
+        self._watch(watcher, group, now_s)
+        for name in self.nodes:
+            scheduled = name in scheduler.wakeups
+            if scheduled and name in self.dead:
+                scheduler.drop(name)
+            elif not scheduled and name not in self.dead:
+                scheduler.add(name, subscriptions[name], at_s=now_s)
+
+    def _sim_faults(self, scheduler: Scheduler, subscriptions, watcher: LivelinessWatcher, group: ProcessGroup,
+                    now_s: float) -> None:
+        """Between two grants: apply the faults due by the next instant, and any death seen."""
+        upcoming = scheduler.peek_time_s()
+        for fault in self._due_faults(now_s if upcoming is None else upcoming):
+            # The clock stands still while the fault takes effect: the run stays reproducible.
+            self._inject(fault, watcher, group, fault.at_s)
+            self._sim_membership(scheduler, subscriptions, watcher, group, fault.at_s)
+        self._sim_membership(scheduler, subscriptions, watcher, group, now_s)
+
     def _drive_wall(self, session: zenoh.Session, watcher: LivelinessWatcher, group: ProcessGroup) -> None:
         t0 = time.time() + WALL_START_DELAY_S
         session.put(self.prefix + "ctl/start", control.pack("start", t0_unix_s=t0))
         end_s = build.end_time_s(self.scenario)
+        rejoins_told = 0
         while time.time() < t0 + end_s + WALL_END_MARGIN_S:
             self._drain(0.05)
-            now = time.time() - t0
-            self._check_alive(watcher, max(now, 0.0))
-            self.status(self._status_line(max(now, 0.0), end_s))
+            now = max(time.time() - t0, 0.0)
+            for fault in self._due_faults(now):
+                self._inject(fault, watcher, group, now)
+            self._watch(watcher, group, now)
+            if len(self.rejoins) > rejoins_told:
+                # A node that (re)joined missed the time origin: say it again (the nodes up
+                # already just set the same t0).
+                rejoins_told = len(self.rejoins)
+                session.put(self.prefix + "ctl/start", control.pack("start", t0_unix_s=t0))
+            self.status(self._status_line(now, end_s))
 
     def _status_line(self, t_s: float, end_s: float) -> str:
         truths = self.recorder.truth
@@ -218,14 +416,15 @@ class BusRun:
     def _stop_nodes(self, session: zenoh.Session, group: ProcessGroup) -> None:
         session.put(self.prefix + "ctl/stop", control.pack("stop"))
         deadline = time.monotonic() + FINAL_TIMEOUT_S
-        while any(name not in self.finals for name in self.nodes) and time.monotonic() < deadline:
+        alive = [name for name in self.nodes if name not in self.dead]
+        while any(name not in self.finals for name in alive) and time.monotonic() < deadline:
             self._drain(0.05)
-        missing = [name for name in self.nodes if name not in self.finals]
+        missing = [name for name in alive if name not in self.finals]
         if missing:
             self._event("orchestrator", "warning", f"no final counters from {', '.join(missing)}")
         if self.launch:
             group.wait(FINAL_TIMEOUT_S)
         self.finals = {name: self.finals[name]["counters"] for name in self.nodes if name in self.finals}
 
-    def _event(self, node: str, level: str, text: str) -> None:
-        self.events.append({"t_s": None, "node": node, "level": level, "text": text})
+    def _event(self, node: str, level: str, text: str, *, t_s: float | None = None) -> None:
+        self.events.append({"t_s": t_s, "node": node, "level": level, "text": text})

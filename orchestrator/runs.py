@@ -16,13 +16,16 @@ from pathlib import Path
 
 from orchestrator import build, plots, recording, report
 from orchestrator import scenario as scenarios
-from orchestrator.run import BusRun, RunFailure, new_run_id
+from orchestrator.run import BusRun, Fault, RunFailure, new_run_id, secure_access
 from orchestrator.scenario import ScenarioError
 from orchestrator.trace import write_json
+from transport import access
 
 PAPER_SCENARIOS = ("paper-near-online", "paper-far-online")
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 EXIT_FAILED = 1
+# The run went to its end, but a node died on the way (summary.json: "deaths").
+EXIT_NODE_DIED = 3
 
 
 class _Terminated(Exception):
@@ -87,9 +90,12 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
     if recorded is not None:
         recorded.append(recording.RecordedScenario(name, build.model_for(resolved), resolved.q_ref))
     for strategy in strategies:
+        part = f"{run_dir.name}-{name}-{strategy}"
+        access = secure_access(resolved, strategy, gain_per_s=design.gain_per_s, run_id=part) if _secure(args) else None
         bus = BusRun(resolved, strategy, gain_per_s=design.gain_per_s, clock=resolved.run.clock,
-                     run_id=f"{run_dir.name}-{name}-{strategy}", scenario_path=scenario_path,
-                     log_dir=out / "logs" / strategy, status=lambda text, n=name: status(f"{n} {text}"))
+                     run_id=part, scenario_path=scenario_path,
+                     log_dir=out / "logs" / strategy, status=lambda text, n=name: status(f"{n} {text}"),
+                     extra_listen=getattr(args, "listen", None) or (), faults=_faults(args), access=access)
         result = bus.execute()
         result.trace.write_csv(out / f"trace-{strategy}.csv")
         results[strategy] = result
@@ -108,9 +114,30 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
         "offline_gain": design.to_dict(),
         "period_s": control.period_s,
         "strategies": {s: report.strategy_summary(r, period_s=control.period_s, periods=control.periods,
-                                                  clock=resolved.run.clock) for s, r in results.items()},
+                                                  clock=resolved.run.clock)
+                       | {"deaths": r.deaths, "rejoins": r.rejoins, "pids": r.pids} for s, r in results.items()},
         "plot": str(out / "comparison.png"),
     }
+
+
+def _faults(args) -> list[Fault]:
+    try:
+        return [Fault.parse(text) for text in getattr(args, "fault", None) or ()]
+    except ValueError as error:
+        raise ScenarioError(str(error)) from None
+
+
+def _secure(args) -> bool:
+    flag = getattr(args, "secure", None)
+    return access.secure_from_env() if flag is None else flag
+
+
+def _deaths_failure(parts: list[dict]) -> str | None:
+    """One line naming every node that died, and when; None if none did."""
+    deaths = [f"{death['node']} at t = {death['t_s']:.4f} s ({part['scenario']} {strategy}, {death['clock']} time)"
+              for part in parts for strategy, summary in part["strategies"].items()
+              for death in summary.get("deaths", ())]
+    return f"node(s) died: {'; '.join(deaths)}" if deaths else None
 
 
 def run_command(args) -> int:
@@ -134,11 +161,15 @@ def run_command(args) -> int:
     finally:
         signal.signal(signal.SIGTERM, previous)
         clear()
+    died = _deaths_failure(parts)
+    failure = failure or died
     # What completed is recorded even when a later part failed.
     recorded = [part for part in recorded if part.traces]
     rrd = recording.write_recording(run_dir / recording.RECORDING_NAME, recorded, recording_id=run_id) if recorded else None
     summary = {"run_id": run_id, "run_dir": str(run_dir), "wall_s": time.perf_counter() - start,
                "status": "failed" if failure else "ok", "error": failure, "scenarios": parts,
+               "deaths": [death | {"scenario": part["scenario"], "strategy": strategy} for part in parts
+                          for strategy, summary in part["strategies"].items() for death in summary["deaths"]],
                "recording": None if rrd is None else str(rrd)}
     write_json(run_dir / "summary.json", summary)
     if args.json:
@@ -147,7 +178,7 @@ def run_command(args) -> int:
         _print_human(summary)
     if failure:
         print(f"skytow run: {failure}", file=sys.stderr)
-        return EXIT_FAILED
+        return EXIT_NODE_DIED if failure == died else EXIT_FAILED
     return 0
 
 

@@ -11,7 +11,8 @@ key            type     meaning
 ``v``          int      schema version, must equal :data:`SCHEMA_VERSION`
 ``kind``       str      one of the kinds in :data:`KINDS` (``truth``, ``measurement``,
                         ``command``, ``event``; more via :func:`register_kind`)
-``sender``     str      node name, 1..64 characters
+``sender``     str      node name, 1..64 characters; a restarted node adds its
+                        incarnation: ``agent-2@1`` (see :func:`split_sender`)
 ``seq``        int      >= 0, per sender, per stream; rises by one per message sent
 ``t_s``        float    simulated send time, s, finite, >= 0
 ``deliver_s``  float    simulated time at which the receiver may apply it, s, finite,
@@ -477,29 +478,67 @@ def decode(data: bytes) -> Message:
 # --------------------------------------------------------------------------- receiver-side checks
 
 
+INCARNATION_MARK = "@"
+
+
+def split_sender(sender: str) -> tuple[str, int]:
+    """``"agent-2@3"`` -> ``("agent-2", 3)``; a sender without a mark is incarnation 0.
+
+    A node process that is restarted numbers its messages from 0 again; its incarnation
+    (how many times it was started before, or any larger number) keeps its new messages
+    ahead of the old ones: a receiver orders a sender's messages by ``(incarnation, seq)``.
+    A mark not followed by a plain decimal number is part of the name (an unknown sender).
+    """
+    name, mark, number = sender.rpartition(INCARNATION_MARK)
+    if mark and number.isascii() and number.isdigit() and (number == "0" or not number.startswith("0")) and name:
+        return name, int(number)
+    return sender, 0
+
+
+def sender_id(node: str, incarnation: int = 0) -> str:
+    """The ``sender`` field of node ``node`` in its ``incarnation`` (0: the plain name)."""
+    if incarnation < 0:
+        raise ValueError(f"incarnation: expected an int >= 0, got {incarnation}")
+    return node if incarnation == 0 else f"{node}{INCARNATION_MARK}{incarnation}"
+
+
 class SequenceFilter:
-    """Rejects stale and duplicate messages per (sender, kind, stream).
+    """Rejects stale and duplicate messages per (sender node, kind, stream).
 
     ``stream`` separates independent sequences of one sender and kind, e.g. the planner's
-    command streams to robots 1, 2 and 3 (``stream=str(robot)``).
+    command streams to robots 1, 2 and 3 (``stream=str(robot)``). A sender's messages are
+    ordered by ``(incarnation, seq)`` (:func:`split_sender`): a restarted node is accepted
+    from its first message on, and anything from its earlier life is stale from then on.
     """
 
     def __init__(self) -> None:
-        self._last_seq: dict[tuple[str, str, str], int] = {}
+        self._last: dict[tuple[str, str, str], tuple[int, int]] = {}
+
+    def verdict(self, msg: Message, stream: str = "") -> CodecError | None:
+        """What :meth:`check` would raise for ``msg`` now, without remembering anything."""
+        node, incarnation = split_sender(msg.sender)
+        last = self._last.get((node, msg.kind, stream))
+        if last is None or (incarnation, msg.seq) > last:
+            return None
+        if (incarnation, msg.seq) == last:
+            return CodecError("duplicate", f"{msg.kind}.seq from {msg.sender!r}: expected > {last[1]}, got {msg.seq} again")
+        if incarnation < last[0]:
+            return CodecError("stale", f"{msg.kind} from {msg.sender!r}: incarnation {incarnation} of {node!r} "
+                                       f"was replaced by incarnation {last[0]}")
+        return CodecError("stale", f"{msg.kind}.seq from {msg.sender!r}: expected > {last[1]}, got {msg.seq}")
 
     def check(self, msg: Message, stream: str = "") -> None:
         """Accept ``msg`` (remember its seq) or raise CodecError("stale" | "duplicate")."""
-        key = (msg.sender, msg.kind, stream)
-        last = self._last_seq.get(key)
-        if last is not None and msg.seq == last:
-            raise CodecError("duplicate", f"{msg.kind}.seq from {msg.sender!r}: expected > {last}, got {msg.seq} again")
-        if last is not None and msg.seq < last:
-            raise CodecError("stale", f"{msg.kind}.seq from {msg.sender!r}: expected > {last}, got {msg.seq}")
-        self._last_seq[key] = msg.seq
+        error = self.verdict(msg, stream)
+        if error is not None:
+            raise error
+        node, incarnation = split_sender(msg.sender)
+        self._last[(node, msg.kind, stream)] = (incarnation, msg.seq)
 
     def last_accepted(self, sender: str, kind: str, stream: str = "") -> int | None:
-        """The last accepted seq for that stream, or None if none yet."""
-        return self._last_seq.get((sender, kind, stream))
+        """The last accepted seq of ``sender``'s node for that stream, or None if none yet."""
+        last = self._last.get((split_sender(sender)[0], kind, stream))
+        return None if last is None else last[1]
 
 
 class RejectCounter:

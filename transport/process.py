@@ -27,6 +27,7 @@ import queue
 import signal
 import sys
 import time
+from collections import Counter
 from typing import Any
 
 import zenoh
@@ -42,6 +43,10 @@ GRANT_WAIT_TIMEOUT_S = 20.0
 IDLE_POLL_S = 0.05
 # Samples of measured one-way latency kept for the summary (wall clock only).
 MAX_LATENCY_SAMPLES = 100_000
+
+
+# The control keys a node obeys, each with the one kind it may carry.
+_CONTROL_KEYS = {"clock/grant": "grant", "ctl/start": "start", "ctl/stop": "stop"}
 
 
 class NodeFailure(RuntimeError):
@@ -68,7 +73,10 @@ class NodeProcess:
         self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
         self.publishers: dict[str, Any] = {}
         self.parent = os.getppid()
-        self.control_rejects = 0
+        self.control_rejects: Counter[str] = Counter()
+        # Grants are numbered by the clock owner; one not newer than the last seen is a
+        # replay (or garbage) and is never served.
+        self.last_grant_step = 0
         self.latencies_s: list[float] = []
         self.t0_unix_s: float | None = None
         self.delayed: list[tuple[float, int, Sent]] = []
@@ -146,13 +154,26 @@ class NodeProcess:
             self._serve_wall(session)
 
     def _control(self, item: str, data: bytes) -> dict | None:
+        expected = _CONTROL_KEYS.get(item)
+        if expected is None:
+            return None  # our own final and other nodes' reports travel on ctl/* too: not for us
         try:
             message = control.unpack(data)
-        except CodecError:
-            self.control_rejects += 1
+            if message["kind"] != expected:
+                raise CodecError("kind", f"{item}: expected a {expected} message, got {message['kind']!r}")
+            if expected == "grant":
+                self._check_grant_step(message.get("step"))
+        except CodecError as error:
+            self.control_rejects[error.reason] += 1
             return None
-        # Our own final and other nodes' reports travel on ctl/* too: not for us.
-        return message if message["kind"] in ("grant", "start", "stop") else None
+        return message
+
+    def _check_grant_step(self, step: Any) -> None:
+        if isinstance(step, bool) or not isinstance(step, int):
+            raise CodecError("type", f"grant.step: expected an int, got {type(step).__name__}")
+        if step <= self.last_grant_step:
+            raise CodecError("stale", f"grant.step: expected > {self.last_grant_step}, got {step}")
+        self.last_grant_step = step
 
     def _arrival(self, stream: str, data: bytes) -> None:
         key = self.runner.receive(stream, data)
@@ -212,7 +233,8 @@ class NodeProcess:
 
     def counters(self) -> dict:
         counters = self.runner.counters()
-        counters["control_rejected"] = self.control_rejects
+        counters["control_rejected"] = sum(self.control_rejects.values())
+        counters["control_rejected_by_reason"] = dict(sorted(self.control_rejects.items()))
         if self.latencies_s:
             counters["latencies_s"] = self.latencies_s
         return counters

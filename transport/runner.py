@@ -257,6 +257,13 @@ class Scheduler:
         self.step = 0
         self.outstanding: set[str] = set()
 
+    def peek_time_s(self) -> float | None:
+        """The instant :meth:`next_grant` would grant now, or None when the run is over."""
+        times = [t for t in self.wakeups.values() if t is not None]
+        if self.pending:
+            times.append(self.pending[0][0])
+        return min(times) if times and min(times) <= self.end_s else None
+
     def next_grant(self) -> Grant | None:
         """The next instant and who works at it, or None when the run is over."""
         if self.outstanding:

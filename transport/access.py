@@ -1,0 +1,196 @@
+"""Zenoh authentication and access control for skytow, generated in one place.
+
+Every node is a Zenoh user of its own name (``plant``, ``sensor``, ``planner``,
+``agent-1..3``, and ``orchestrator`` when it is a client of a router) with a password, and
+the node that carries the rules (the orchestrator's listening peer in ``skytow run``, the
+router under compose) checks them (``transport/auth/usrpwd``) and enforces an
+``access_control`` policy with ``default_permission = "deny"`` that allows exactly:
+
+==============  ==========================================================================
+who             may put on (``skytow/*/...``)                 and is sent (subscribes to)
+==============  ==========================================================================
+a node          its behaviour's publications, ``clock/done/   its behaviour's subscriptions,
+                <node>``, ``ctl/final/<node>``; a liveliness  ``clock/grant``, ``ctl/*``
+                token ``alive/<node>``
+orchestrator    ``clock/grant``, ``ctl/start``, ``ctl/stop``  everything under ``skytow/**``
+                                                              and the liveliness tokens
+==============  ==========================================================================
+
+So only the sensor may publish measurements, only the planner the planner's commands, and
+only agent i robot i's command: a peer with a wrong password never gets a link, and one
+with valid credentials that puts on a key it may not is dropped at the listening node
+(ingress), before any subscriber sees it. Declarations (who subscribes to what) reach
+everyone; they carry no data.
+
+Zenoh enforces a rule only at the node that carries it (DESIGN.md): in ``skytow run`` all
+traffic crosses the orchestrator's peer (the nodes are its clients), under compose the
+router. The table of who publishes and subscribes what comes from the caller (the
+orchestrator knows the behaviours), so this module stays free of node code.
+
+Passwords are random per run (:func:`Access.generate`) or read from an auth dictionary of
+``user:password`` lines (``$SKYTOW_ZENOH_AUTH_FILE``, :func:`Access.from_dictionary`). A node
+gets its own from ``$SKYTOW_ZENOH_USER`` / ``$SKYTOW_ZENOH_PASSWORD``, never on its command
+line.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from transport.session import KEY_ROOT, ZenohEndpoints
+
+USER_ENV = "SKYTOW_ZENOH_USER"
+PASSWORD_ENV = "SKYTOW_ZENOH_PASSWORD"
+AUTH_FILE_ENV = "SKYTOW_ZENOH_AUTH_FILE"
+SECURE_ENV = "SKYTOW_SECURE"
+ORCHESTRATOR = "orchestrator"
+PASSWORD_BYTES = 18
+# The keys every node uses to talk to the clock owner, with {node} for its own name.
+NODE_PUTS = ("clock/done/{node}", "ctl/final/{node}")
+NODE_SUBSCRIPTIONS = ("clock/grant", "ctl/*")
+ORCHESTRATOR_PUTS = ("clock/grant", "ctl/start", "ctl/stop")
+
+
+class AccessConfigError(ValueError):
+    """Credentials or rules that cannot be used; the message says which and how to fix it."""
+
+
+def secure_from_env() -> bool:
+    """``$SKYTOW_SECURE`` set to 1/true/yes/on."""
+    return os.environ.get(SECURE_ENV, "").strip().lower() in ("1", "true", "yes", "on")
+
+
+def credentials_from_env() -> tuple[str | None, str | None]:
+    """This node's ``(user, password)`` from the environment, or ``(None, None)``."""
+    user, password = os.environ.get(USER_ENV) or None, os.environ.get(PASSWORD_ENV) or None
+    if (user is None) != (password is None):
+        raise AccessConfigError(f"set both ${USER_ENV} and ${PASSWORD_ENV}, or neither")
+    return user, password
+
+
+def _key(run_pattern: str, stream: str) -> str:
+    return f"{KEY_ROOT}/{run_pattern}/{stream}"
+
+
+@dataclass(frozen=True)
+class Access:
+    """Users, passwords and who may put and receive what.
+
+    Parameters
+    ----------
+    passwords : Mapping[str, str]
+        User (node name, or ``orchestrator``) -> password.
+    publications, subscriptions : Mapping[str, Sequence[str]]
+        Node -> the streams (keys below ``skytow/<run>/``) it puts on / subscribes to.
+    run_pattern : str
+        The run-id chunk of the keys the rules cover: ``*`` (any run) or one run id.
+    """
+
+    passwords: Mapping[str, str]
+    publications: Mapping[str, Sequence[str]]
+    subscriptions: Mapping[str, Sequence[str]]
+    run_pattern: str = "*"
+
+    def __post_init__(self) -> None:
+        missing = sorted(set(self.publications) - set(self.passwords))
+        if missing:
+            raise AccessConfigError(f"no password for node {missing[0]!r}; the auth dictionary has "
+                                    f"{sorted(self.passwords)}: add a '{missing[0]}:<password>' line")
+        for user, password in self.passwords.items():
+            if not user or ":" in user or not password or "\n" in password or "\n" in user:
+                raise AccessConfigError(f"user {user!r}: expected a name without ':' and a non-empty one-line password")
+
+    @classmethod
+    def generate(cls, publications: Mapping[str, Sequence[str]], subscriptions: Mapping[str, Sequence[str]],
+                 *, run_pattern: str = "*") -> "Access":
+        """Fresh random passwords for every node and the orchestrator."""
+        users = [*publications, ORCHESTRATOR]
+        return cls({user: secrets.token_urlsafe(PASSWORD_BYTES) for user in users}, publications, subscriptions,
+                   run_pattern)
+
+    @classmethod
+    def from_dictionary(cls, path: str | Path, publications: Mapping[str, Sequence[str]],
+                        subscriptions: Mapping[str, Sequence[str]], *, run_pattern: str = "*") -> "Access":
+        """Passwords from an auth dictionary file (``user:password`` lines)."""
+        passwords = {}
+        for number, line in enumerate(Path(path).read_text().splitlines(), start=1):
+            if not line.strip() or line.lstrip().startswith("#"):
+                continue
+            user, colon, password = line.strip().partition(":")
+            if not colon:
+                raise AccessConfigError(f"{path}:{number}: expected 'user:password', got {line.strip()[:40]!r}")
+            passwords[user] = password
+        return cls(passwords, publications, subscriptions, run_pattern)
+
+    # -- what a node and the listening node get -----------------------------------------
+    def node_env(self, node: str) -> dict[str, str]:
+        """The environment that gives ``node`` its credentials."""
+        return {USER_ENV: node, PASSWORD_ENV: self.passwords[node]}
+
+    def write_dictionary(self, path: str | Path) -> Path:
+        """The ``user:password`` file the listening node checks newcomers against (mode 0600)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        descriptor = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(descriptor, "w") as file:
+            file.writelines(f"{user}:{password}\n" for user, password in self.passwords.items())
+        return path
+
+    def listener_json(self, listen: Sequence[str], dictionary_file: str | Path, *, mode: str = "peer") -> dict[str, Any]:
+        """The Zenoh config (as JSON) of the node that checks passwords and enforces the rules."""
+        config = ZenohEndpoints(mode=mode, listen=tuple(listen), auth_dictionary_file=str(dictionary_file)).as_json()
+        config["access_control"] = self.acl_json()
+        return config
+
+    def listener_config(self, listen: Sequence[str], dictionary_file: str | Path):
+        import zenoh
+
+        return zenoh.Config.from_json5(json.dumps(self.listener_json(listen, dictionary_file)))
+
+    # -- the rules ------------------------------------------------------------------------
+    def acl_json(self) -> dict[str, Any]:
+        """The ``access_control`` section: deny by default, allow what the table says."""
+        rules, subjects, policies = [], [], []
+        for user in [*self.publications, ORCHESTRATOR]:
+            user_rules = self._rules(user)
+            rules.extend(user_rules)
+            subjects.append({"id": f"user {user}", "usernames": [user]})
+            policies.append({"id": f"policy {user}", "rules": [rule["id"] for rule in user_rules],
+                             "subjects": [f"user {user}"]})
+        everyone = {"id": "everyone: declarations", "permission": "allow", "flows": ["egress", "ingress"],
+                    "messages": ["declare_subscriber", "declare_liveliness_subscriber"],
+                    "key_exprs": [f"{KEY_ROOT}/**"]}
+        rules.append(everyone)
+        for policy in policies:
+            policy["rules"].append(everyone["id"])
+        return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+                "policies": policies}
+
+    def _rules(self, user: str) -> list[dict[str, Any]]:
+        if user == ORCHESTRATOR:
+            puts, receives = list(ORCHESTRATOR_PUTS), ["**"]
+            tokens_out, tokens_in = ["alive/*"], []
+        else:
+            puts = [*self.publications[user], *(key.format(node=user) for key in NODE_PUTS)]
+            receives = [*self.subscriptions.get(user, ()), *NODE_SUBSCRIPTIONS]
+            tokens_out, tokens_in = [], [f"alive/{user}"]
+        rules = [
+            {"id": f"{user}: put", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
+             "key_exprs": [_key(self.run_pattern, key) for key in puts]},
+            {"id": f"{user}: receive", "permission": "allow", "flows": ["egress"], "messages": ["put"],
+             "key_exprs": [_key(self.run_pattern, key) for key in receives]},
+        ]
+        if tokens_in:
+            rules.append({"id": f"{user}: token", "permission": "allow", "flows": ["ingress"],
+                          "messages": ["liveliness_token"], "key_exprs": [_key(self.run_pattern, k) for k in tokens_in]})
+        if tokens_out:
+            rules.append({"id": f"{user}: tokens", "permission": "allow", "flows": ["egress"],
+                          "messages": ["liveliness_token", "liveliness_query", "reply"],
+                          "key_exprs": [_key(self.run_pattern, k) for k in tokens_out]})
+        return rules
