@@ -186,6 +186,10 @@ def cmd_node(args) -> int:
     name = args.kind if args.kind in ("plant", "sensor", "planner") else f"agent-{args.index}"
     if args.kind == "agent" and args.index not in (1, 2, 3):
         raise ScenarioError("skytow node agent: give --index 1, 2 or 3 (which robot this agent flies)")
+    if args.external:
+        return _serve_external(name, args)
+    if args.scenario is None:
+        raise ScenarioError("skytow node: give --scenario FILE (or --external to take it from the orchestrator)")
     scenario = scenarios.load(args.scenario)
     strategy = args.strategy or scenario.control.strategy
     gain = args.gain_per_s
@@ -196,6 +200,23 @@ def cmd_node(args) -> int:
     user, password = access.credentials_from_env()
     config = make_config(args.mode, listen=args.listen or (), connect=args.connect or (), user=user, password=password)
     return NodeProcess(runner, run_id=args.run_id, config=config, clock=args.clock).run()
+
+
+def _serve_external(name: str, args) -> int:
+    from orchestrator.external import ExternalError, serve_node
+
+    try:
+        return serve_node(name, run_id=args.run_id, router=(args.connect or [None])[0])
+    except ExternalError as error:
+        print(f"skytow node {name}: {error}", file=sys.stderr)
+        return 1
+
+
+# -- skytow view ---------------------------------------------------------------------------
+def cmd_view(args) -> int:
+    from orchestrator.view import view_command
+
+    return view_command(args.run_dir, screenshot=args.screenshot, window_size=args.window_size)
 
 
 # -- skytow run ----------------------------------------------------------------------------
@@ -265,7 +286,17 @@ def parser() -> argparse.ArgumentParser:
                      help="also listen on this Zenoh endpoint (repeatable), e.g. tcp/10.0.0.1:7447")
     run.add_argument("--secure", action="store_true", default=None,
                      help="Zenoh user/password authentication and access-control rules (also: SKYTOW_SECURE=1)")
+    run.add_argument("--run-id", help="use this run id (results in <out>/<run-id>, replaced if present)")
+    run.add_argument("--external-nodes", action="store_true",
+                     help="start no nodes: wait for 'skytow node KIND --external --run-id ID' services, "
+                          "through the router in $SKYTOW_ZENOH_ROUTER (docker compose)")
     run.set_defaults(func=cmd_run)
+
+    view = sub.add_parser("view", help="open a run's Rerun recording in the viewer")
+    view.add_argument("run_dir", help="a run folder (runs/<id>) or its recording.rrd")
+    view.add_argument("--screenshot", help="render headless to this PNG instead of opening a window")
+    view.add_argument("--window-size", default="1600x900", help="viewer size for --screenshot (default 1600x900)")
+    view.set_defaults(func=cmd_view)
 
     sweep = sub.add_parser("sweep", help="each strategy over a latency x loss grid, every cell a real sim-time run")
     sweep.add_argument("scenario", nargs="?", help=f"scenario TOML (default {DEFAULT_SCENARIO.name})")
@@ -292,7 +323,10 @@ def parser() -> argparse.ArgumentParser:
     node = sub.add_parser("node", help="one node process (the orchestrator starts these; so can you)")
     node.add_argument("kind", choices=("plant", "sensor", "agent", "planner"))
     node.add_argument("--index", type=int, help="the robot of an agent: 1, 2 or 3")
-    node.add_argument("--scenario", required=True, help="scenario TOML or a run's resolved scenario.json")
+    node.add_argument("--scenario", help="scenario TOML or a run's resolved scenario.json (not with --external)")
+    node.add_argument("--external", action="store_true",
+                      help="take scenario, strategy and gain from the orchestrator of --run-id "
+                           "(skytow run --external-nodes) and serve every part of that run")
     node.add_argument("--strategy", choices=("offline", "online"), help="default: the scenario's")
     node.add_argument("--run-id", required=True, help="the run's id: keys live under skytow/<run-id>/")
     node.add_argument("--clock", choices=("sim", "wall"), default="sim")

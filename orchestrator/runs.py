@@ -9,6 +9,7 @@ recording of every scenario and strategy, ``recording.rrd`` (:mod:`orchestrator.
 from __future__ import annotations
 
 import json
+import os
 import signal
 import sys
 import time
@@ -20,6 +21,7 @@ from orchestrator.run import BusRun, Fault, RunFailure, new_run_id, secure_acces
 from orchestrator.scenario import ScenarioError
 from orchestrator.trace import write_json
 from transport import access
+from transport.session import ROUTER_ENV, SessionConfigError, node_key
 
 PAPER_SCENARIOS = ("paper-near-online", "paper-far-online")
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
@@ -72,9 +74,11 @@ def status_printer(quiet: bool):
     return status, done
 
 
-def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None = None) -> dict:
+def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None = None, board=None) -> dict:
     """Both (or one) strategies of one scenario; returns its part of the summary and appends
-    what the recording needs to ``recorded``."""
+    what the recording needs to ``recorded``. With a ``board``
+    (:class:`orchestrator.external.PlanBoard`) the nodes are external: each part is announced
+    on it and the orchestrator joins them through the router instead of launching them."""
     scenario = scenarios.with_overrides(scenarios.load(path), _overrides(args))
     name = scenario.scenario.name
     out = run_dir / name
@@ -91,11 +95,17 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
         recorded.append(recording.RecordedScenario(name, build.model_for(resolved), resolved.q_ref))
     for strategy in strategies:
         part = f"{run_dir.name}-{name}-{strategy}"
+        external = {}
+        if board is not None:
+            board.announce(part=part, strategy=strategy, clock=resolved.run.clock, nodes=build.node_names(strategy),
+                           gain_per_s=design.gain_per_s, scenario_json=resolved.to_json())
+            # Not launching: BusRun connects to this endpoint (the router) as a client.
+            external = {"launch": False, "listen": os.environ[ROUTER_ENV]}
         access = secure_access(resolved, strategy, gain_per_s=design.gain_per_s, run_id=part) if _secure(args) else None
         bus = BusRun(resolved, strategy, gain_per_s=design.gain_per_s, clock=resolved.run.clock,
                      run_id=part, scenario_path=scenario_path,
                      log_dir=out / "logs" / strategy, status=lambda text, n=name: status(f"{n} {text}"),
-                     extra_listen=getattr(args, "listen", None) or (), faults=_faults(args), access=access)
+                     extra_listen=getattr(args, "listen", None) or (), faults=_faults(args), access=access, **external)
         result = bus.execute()
         result.trace.write_csv(out / f"trace-{strategy}.csv")
         results[strategy] = result
@@ -140,20 +150,46 @@ def _deaths_failure(parts: list[dict]) -> str | None:
     return f"node(s) died: {'; '.join(deaths)}" if deaths else None
 
 
+def _external_run_id(args) -> str | None:
+    """``--run-id`` checked; with ``--external-nodes`` it is required, and so is the router."""
+    run_id, external = getattr(args, "run_id", None), getattr(args, "external_nodes", False)
+    if run_id is not None:
+        try:
+            node_key(run_id)
+        except SessionConfigError:
+            raise ScenarioError(f"--run-id: expected one word of letters, digits, '-' or '_', got {run_id!r}") from None
+    if external and run_id is None:
+        raise ScenarioError("--external-nodes: give --run-id ID, the id the node services were started with")
+    if external and not os.environ.get(ROUTER_ENV, "").strip():
+        raise ScenarioError(f"--external-nodes: set {ROUTER_ENV}=tcp/HOST:7447, the Zenoh router the nodes connect to")
+    return run_id
+
+
 def run_command(args) -> int:
     paths = _scenario_paths(args)
     for path in paths:
         scenarios.load(path)  # a typo fails now, before anything starts
-    run_id = new_run_id("paper" if not args.scenario else Path(args.scenario).stem)
+    fixed_id = _external_run_id(args)
+    run_id = fixed_id or new_run_id("paper" if not args.scenario else Path(args.scenario).stem)
     run_dir = Path(args.out) / run_id
     run_dir.mkdir(parents=True, exist_ok=True)
+    if getattr(args, "external_nodes", False):
+        from orchestrator.external import PlanBoard
+
+        # The board's token goes last: the node services exit once the results are written.
+        with PlanBoard(run_id) as board:
+            return _run_parts(args, paths, run_id, run_dir, board)
+    return _run_parts(args, paths, run_id, run_dir, None)
+
+
+def _run_parts(args, paths: list[Path], run_id: str, run_dir: Path, board) -> int:
     status, clear = status_printer(args.quiet or args.json)
     previous = signal.signal(signal.SIGTERM, _terminate)
     start = time.perf_counter()
     parts, recorded, failure = [], [], None
     try:
         for path in paths:
-            parts.append(run_scenario(path, args, run_dir, status, recorded))
+            parts.append(run_scenario(path, args, run_dir, status, recorded, board))
     except RunFailure as error:
         failure = str(error)
     except (_Terminated, KeyboardInterrupt):

@@ -1,0 +1,186 @@
+"""Nodes started by someone else (docker compose, another host): how they learn what to run.
+
+``skytow run --external-nodes --run-id ID`` does not start node processes. It joins the Zenoh
+network as a client of ``$SKYTOW_ZENOH_ROUTER`` and, for the whole command, holds the
+liveliness token ``skytow/ID/alive/orchestrator`` and answers queries on ``skytow/ID/plan``
+with the part of the run under way: one strategy of one scenario, as a JSON object
+
+    {"part": "ID-<scenario>-<strategy>", "strategy": "offline", "clock": "sim",
+     "nodes": ["plant", "sensor", "agent-1", ...], "gain_per_s": 25.2,
+     "scenario": "<the resolved scenario, JSON>"}
+
+or ``{"part": null}`` before the first part. Each part then runs exactly as a local
+``skytow run`` would, under ``skytow/<part>/...``.
+
+``skytow node KIND --external --run-id ID`` (one per compose service) is the other side: it
+waits for the orchestrator's token, polls the plan, and for every part that needs it starts
+the ordinary node process (``skytow node KIND --scenario ... --run-id <part>``, the very
+command a local run launches) and waits for it to finish. It exits 0 once the orchestrator
+has gone (a short grace later, so the orchestrator's exit is the first one compose sees);
+it exits 1 if the orchestrator never comes or vanishes in the middle of a part, after
+stopping its node process. So one set of services runs the whole comparison, both strategies
+and every scenario, in sequence; the planner's service simply sits out the offline parts.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import zenoh
+
+from orchestrator.launch import node_command
+from transport.session import (ROUTER_ENV, LivelinessWatcher, declare_liveliness_token, init_quiet_logging,
+                               install_sigterm_exit, make_config)
+
+PLAN_KEY = "plan"
+ORCHESTRATOR = "orchestrator"
+# How long a node service waits for the orchestrator to appear (image start, the mu estimate).
+ORCHESTRATOR_WAIT_S = 300.0
+# Zenoh client sessions retry while the router is still starting.
+OPEN_RETRY_S = 60.0
+OPEN_RETRY_PAUSE_S = 1.0
+PLAN_QUERY_TIMEOUT_S = 2.0
+PLAN_POLL_S = 0.2
+CHILD_STOP_GRACE_S = 5.0
+# After the orchestrator left: let it exit first (compose's --abort-on-container-exit).
+EXIT_GRACE_S = 2.0
+PLAN_FIELDS = ("part", "strategy", "clock", "nodes", "gain_per_s", "scenario")
+
+
+class ExternalError(RuntimeError):
+    """An external node service cannot go on; the message says why."""
+
+
+def open_session(config_factory, *, retry_s: float = OPEN_RETRY_S) -> zenoh.Session:
+    """``zenoh.open``, retried while the router is not up yet (a compose start race)."""
+    deadline = time.monotonic() + retry_s
+    while True:
+        try:
+            return zenoh.open(config_factory())
+        except zenoh.ZError as error:
+            if time.monotonic() > deadline:
+                raise ExternalError(f"cannot reach the Zenoh router (${ROUTER_ENV}) within {retry_s:.0f} s: {error}") from None
+            time.sleep(OPEN_RETRY_PAUSE_S)
+
+
+class PlanBoard:
+    """The orchestrator's side (module docstring): its token and the ``plan`` queryable."""
+
+    def __init__(self, run_id: str):
+        self.run_id = run_id
+        self.plan: dict = {"part": None}
+        self.session = None
+
+    def __enter__(self) -> PlanBoard:
+        init_quiet_logging()
+        self.session = open_session(make_config)
+        prefix = f"skytow/{self.run_id}/"
+        self.queryable = self.session.declare_queryable(prefix + PLAN_KEY, self._on_query)
+        self.token = declare_liveliness_token(self.session, prefix + f"alive/{ORCHESTRATOR}")
+        return self
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        query.reply(query.key_expr, json.dumps(self.plan).encode())
+
+    def announce(self, *, part: str, strategy: str, clock: str, nodes, gain_per_s: float, scenario_json: str) -> None:
+        self.plan = {"part": part, "strategy": strategy, "clock": clock, "nodes": list(nodes),
+                     "gain_per_s": gain_per_s, "scenario": scenario_json}
+
+    def __exit__(self, *exc) -> bool:
+        self.token.undeclare()
+        self.queryable.undeclare()
+        self.session.close()
+        return False
+
+
+def _query_plan(session: zenoh.Session, key: str) -> dict | None:
+    for reply in session.get(key, timeout=PLAN_QUERY_TIMEOUT_S):
+        if reply.ok is None:
+            continue
+        try:
+            plan = json.loads(reply.ok.payload.to_bytes())
+        except ValueError:
+            return None
+        if isinstance(plan, dict) and (plan.get("part") is None or all(name in plan for name in PLAN_FIELDS)):
+            return plan
+    return None
+
+
+def _stop(child: subprocess.Popen) -> None:
+    if child.poll() is None:
+        child.send_signal(signal.SIGTERM)
+        try:
+            child.wait(timeout=CHILD_STOP_GRACE_S)
+        except subprocess.TimeoutExpired:
+            child.kill()
+            child.wait()
+
+
+class NodeService:
+    """One node's external service (module docstring)."""
+
+    def __init__(self, name: str, *, run_id: str, router: str, workdir: Path):
+        self.name, self.run_id, self.router, self.workdir = name, run_id, router, workdir
+        self.prefix = f"skytow/{run_id}/"
+        self.done: set[str] = set()
+
+    def log(self, text: str) -> None:
+        print(f"{self.name} [{self.run_id}]: {text}", file=sys.stderr, flush=True)
+
+    def serve(self) -> int:
+        init_quiet_logging()
+        with open_session(lambda: make_config("client", connect=[self.router])) as session:
+            watcher = LivelinessWatcher(session, self.prefix + f"alive/{ORCHESTRATOR}")
+            try:
+                if not watcher.wait_for(self.prefix + f"alive/{ORCHESTRATOR}", alive=True, timeout_s=ORCHESTRATOR_WAIT_S):
+                    raise ExternalError(f"no orchestrator for run {self.run_id} within {ORCHESTRATOR_WAIT_S:.0f} s; "
+                                        f"start 'skytow run --external-nodes --run-id {self.run_id}'")
+                self.log("orchestrator is up")
+                while self._orchestrator_up(watcher):
+                    plan = _query_plan(session, self.prefix + PLAN_KEY)
+                    if plan and plan["part"] and plan["part"] not in self.done:
+                        self.done.add(plan["part"])
+                        if self.name in plan["nodes"]:
+                            self._run_part(plan, watcher)
+                    time.sleep(PLAN_POLL_S)
+            finally:
+                watcher.close()
+        self.log(f"orchestrator has gone; {len(self.done)} part(s) seen, exiting")
+        time.sleep(EXIT_GRACE_S)
+        return 0
+
+    def _orchestrator_up(self, watcher: LivelinessWatcher) -> bool:
+        return self.prefix + f"alive/{ORCHESTRATOR}" in watcher.alive()
+
+    def _run_part(self, plan: dict, watcher: LivelinessWatcher) -> None:
+        scenario_path = self.workdir / f"{plan['part']}.json"
+        scenario_path.write_text(plan["scenario"])
+        command = node_command(self.name, scenario_path=scenario_path, strategy=plan["strategy"], run_id=plan["part"],
+                               clock=plan["clock"], connect=self.router, gain_per_s=float(plan["gain_per_s"]))
+        self.log(f"part {plan['part']}: starting the {plan['strategy']} node")
+        child = subprocess.Popen(command, stdin=subprocess.DEVNULL)
+        try:
+            while child.poll() is None:
+                if not self._orchestrator_up(watcher):
+                    raise ExternalError(f"the orchestrator went away during part {plan['part']}")
+                time.sleep(PLAN_POLL_S)
+        finally:
+            _stop(child)
+        self.log(f"part {plan['part']}: node exited with status {child.returncode}")
+
+
+def serve_node(name: str, *, run_id: str, router: str | None) -> int:
+    """``skytow node KIND --external``: 0 when the orchestrator finished, 1 on failure."""
+    router = router or os.environ.get(ROUTER_ENV, "").strip()
+    if not router:
+        raise ExternalError(f"--external: no router to connect to; set ${ROUTER_ENV}=tcp/HOST:7447 or give --connect")
+    install_sigterm_exit()  # docker stop: unwind, stopping the node process we started
+    with tempfile.TemporaryDirectory(prefix=f"skytow-{name}-") as workdir:
+        return NodeService(name, run_id=run_id, router=router, workdir=Path(workdir)).serve()

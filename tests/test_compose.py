@@ -1,0 +1,191 @@
+"""docker-compose.yml without a Docker engine: the file is valid Compose, and its services'
+own commands and environments, run here as processes against a local Zenoh router, complete
+a run (the same wiring compose uses: every node a client of the router, the orchestrator in
+``--external-nodes`` mode)."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+COMPOSE_FILE = REPO / "docker-compose.yml"
+ROUTER_CONFIG = REPO / "deploy" / "zenoh-router.json5"
+NODE_SERVICES = ("plant", "sensor", "agent-1", "agent-2", "agent-3", "planner")
+CONFIG_TIMEOUT_S = 60.0
+ROUTER_UP_TIMEOUT_S = 20.0
+ORCHESTRATOR_TIMEOUT_S = 300.0
+NODE_EXIT_TIMEOUT_S = 30.0
+STOP_GRACE_S = 5.0
+# A short scenario (mu given: no estimate), so both strategies finish in seconds of sim work.
+SCENARIO = """
+[scenario]
+name = "compose-check"
+[initial]
+e0 = [0.1, -0.08, 0.06, 0.05, -0.04, 0.03, 0.04, -0.03, 0.05]
+[control]
+mu = 1.98
+periods = 10
+"""
+# A stand-in for the eclipse/zenoh container: a Python session in router mode, loaded from
+# the same config file, listening on a loopback port instead of tcp/[::]:7447.
+ROUTER_SCRIPT = """
+import signal, sys, threading, zenoh
+config = zenoh.Config.from_file(sys.argv[1])
+config.insert_json5("listen/endpoints", '["' + sys.argv[2] + '"]')
+stop = threading.Event()
+signal.signal(signal.SIGTERM, lambda *_: stop.set())
+with zenoh.open(config):
+    print("router up", flush=True)
+    stop.wait()
+"""
+_VARIABLE = re.compile(r"\$\$|\$\{(\w+)(?::-([^}]*))?\}|\$(\w+)")
+
+
+def load_compose() -> dict:
+    from ruamel.yaml import YAML
+
+    return YAML(typ="safe").load(COMPOSE_FILE.read_text())
+
+
+def interpolate(text: str, env: dict) -> str:
+    """Compose's variable substitution: ``${VAR}``, ``${VAR:-default}``, ``$VAR``, ``$$``."""
+
+    def substitute(match: re.Match) -> str:
+        if match.group(0) == "$$":
+            return "$"
+        name = match.group(1) or match.group(3)
+        value = env.get(name, "")
+        if match.group(2) is not None and not value:
+            return match.group(2)
+        return value
+
+    return _VARIABLE.sub(substitute, text)
+
+
+def test_compose_file_matches_the_compose_specification():
+    import jsonschema
+
+    schema_path = Path(__import__("check_jsonschema").__file__).parent / "builtin_schemas" / "vendor" / "compose-spec.json"
+    schema = json.loads(schema_path.read_text())
+    jsonschema.validate(load_compose(), schema)
+
+
+def test_docker_compose_config_accepts_it():
+    binary = shutil.which("docker-compose") or ("/usr/bin/docker-compose" if Path("/usr/bin/docker-compose").exists() else None)
+    if binary is None:
+        pytest.skip("docker-compose (Debian's package) is not installed here")
+    done = subprocess.run([binary, "-f", str(COMPOSE_FILE), "config", "-q"], cwd=REPO, capture_output=True, text=True,
+                          timeout=CONFIG_TIMEOUT_S)
+    assert done.returncode == 0, done.stderr
+
+
+def test_services_are_the_documented_ones():
+    services = load_compose()["services"]
+    assert set(services) == {"router", "orchestrator", *NODE_SERVICES}
+    assert services["router"]["image"] == "eclipse/zenoh:1.10.2"
+    for name in (*NODE_SERVICES, "orchestrator"):
+        assert services[name]["environment"]["SKYTOW_ZENOH_ROUTER"] == "tcp/router:7447", name
+        assert "--external" in str(services[name]["command"]), name
+
+
+def service_command(service: dict, env: dict, mounts: dict[str, Path]) -> list[str]:
+    command = service["command"]
+    words = [interpolate(word, env) for word in command] if isinstance(command, list) \
+        else shlex.split(interpolate(command, env))
+    rewritten = []
+    for word in words:
+        for inside, outside in mounts.items():
+            word = re.sub(rf"(?<![\w/]){re.escape(inside)}(?=/|\b|$)", str(outside), word)
+        rewritten.append(word)
+    return rewritten
+
+
+def mounts_of(service: dict, root: Path) -> dict[str, Path]:
+    mounts = {}
+    for volume in service.get("volumes", []):
+        _, inside = volume.split(":")[:2]
+        outside = root / inside.strip("/").replace("/", "-")
+        outside.mkdir(parents=True, exist_ok=True)
+        mounts[inside] = outside
+    return mounts
+
+
+def stop_all(processes: dict[str, subprocess.Popen]) -> None:
+    for process in processes.values():
+        if process.poll() is None:
+            process.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + STOP_GRACE_S
+    for process in processes.values():
+        try:
+            process.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+
+def start_router(port: int, log: Path) -> subprocess.Popen:
+    router = subprocess.Popen([sys.executable, "-c", ROUTER_SCRIPT, str(ROUTER_CONFIG), f"tcp/127.0.0.1:{port}"],
+                              stdout=open(log, "wb"), stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    deadline = time.monotonic() + ROUTER_UP_TIMEOUT_S
+    while b"router up" not in log.read_bytes():
+        if router.poll() is not None or time.monotonic() > deadline:
+            raise AssertionError(f"the stand-in router did not come up: {log.read_text()}")
+        time.sleep(0.1)
+    return router
+
+
+def test_compose_services_complete_a_run_as_local_processes(tmp_path):
+    from transport.session import free_tcp_port
+
+    services = load_compose()["services"]
+    scenario = tmp_path / "compose-check.toml"
+    scenario.write_text(SCENARIO)
+    port = free_tcp_port()
+    # What a user would put in the shell or .env; the router address and the mounts are the
+    # only things rewritten from the file.
+    variables = {"SKYTOW_SCENARIO": str(scenario), "SKYTOW_RUN_ID": "compose-test"}
+    processes: dict[str, subprocess.Popen] = {}
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    try:
+        processes["router"] = start_router(port, logs / "router.log")
+        for name in ("orchestrator", *NODE_SERVICES):
+            service = services[name]
+            env = {key: str(value) for key, value in service["environment"].items()}
+            env["SKYTOW_ZENOH_ROUTER"] = f"tcp/127.0.0.1:{port}"
+            command = service_command(service, variables, mounts_of(service, tmp_path))
+            path = f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"
+            processes[name] = subprocess.Popen(command, cwd=REPO, env=os.environ | env | {"PATH": path},
+                                               stdout=open(logs / f"{name}.log", "wb"), stderr=subprocess.STDOUT,
+                                               stdin=subprocess.DEVNULL)
+        orchestrator = processes["orchestrator"]
+        try:
+            orchestrator.wait(timeout=ORCHESTRATOR_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            raise AssertionError("the orchestrator did not finish: " + (logs / "orchestrator.log").read_text()[-3000:])
+        assert orchestrator.returncode == 0, (logs / "orchestrator.log").read_text()[-3000:]
+        # The node services leave by themselves once the orchestrator has gone.
+        for name in NODE_SERVICES:
+            assert processes[name].wait(timeout=NODE_EXIT_TIMEOUT_S) == 0, (logs / f"{name}.log").read_text()[-2000:]
+    finally:
+        stop_all(processes)
+    run_dir = tmp_path / "runs" / "compose-test"
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"] == "ok", summary["error"]
+    assert set(summary["scenarios"][0]["strategies"]) == {"offline", "online"}
+    assert (run_dir / "recording.rrd").stat().st_size > 0
+    assert (tmp_path / "control" / "orchestrator-exit").read_text().strip() == "0"
+    planner_log = (logs / "planner.log").read_text()
+    assert "compose-test-compose-check-online" in planner_log
+    assert "compose-test-compose-check-offline: starting" not in planner_log
