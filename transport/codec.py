@@ -251,8 +251,31 @@ class VectorField:
     bounds: tuple[Bound, ...] | None = None
     names: tuple[str, ...] | None = None
 
+    def __post_init__(self) -> None:
+        # The fast path's limits: |x| <= limit, a strict bound as the float just below it.
+        limits = None
+        if self.bounds is not None:
+            limits = tuple(math.nextafter(b.limit, 0.0) if b.strict else b.limit for b in self.bounds)
+        object.__setattr__(self, "_limits", limits)
+
     def validate(self, path: str, value: Any) -> np.ndarray:
         items = self._items(path, value)
+        # The wire's own case, floats all finite and in bounds, checked in a few C-level
+        # passes; anything else (ints, a bad value) takes the element-by-element path below,
+        # which names the offending element. :meth:`validate_reference` is that path alone.
+        if all(type(item) is float for item in items) and all(map(math.isfinite, items)) and (
+            self._limits is None or all(abs(item) <= limit for item, limit in zip(items, self._limits))
+        ):
+            numbers = np.array(items, dtype=np.float64)
+            numbers.setflags(write=False)
+            return numbers
+        return self._validate_items(path, items)
+
+    def validate_reference(self, path: str, value: Any) -> np.ndarray:
+        """The slow, obvious validation, element by element (the tests' reference)."""
+        return self._validate_items(path, self._items(path, value))
+
+    def _validate_items(self, path: str, items: list[Any]) -> np.ndarray:
         numbers = np.empty(self.length, dtype=np.float64)
         for index, item in enumerate(items):
             label = f"{path}[{index}]" + (f" ({self.names[index]})" if self.names else "")

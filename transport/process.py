@@ -70,7 +70,8 @@ class NodeProcess:
         self.runner, self.run_id, self.config, self.clock = runner, run_id, config, clock
         self.name = runner.name
         self.prefix = f"skytow/{run_id}/"
-        self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
+        # SimpleQueue: a C queue whose blocking get wakes faster than queue.Queue's Condition.
+        self.inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
         self.publishers: dict[str, Any] = {}
         self.parent = os.getppid()
         self.control_rejects: Counter[str] = Counter()

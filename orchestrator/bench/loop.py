@@ -71,7 +71,7 @@ def loop_delay(strategy: str, work: Path) -> Figure:
     goal = "p99 < T = 10 ms"
     try:
         _, summary = _run(PAPER_SCENARIO, strategy, "wall", work)
-    except RunFailure as error:
+    except (RunFailure, RuntimeError) as error:
         return failed(name, title, "ms", goal, str(error))
     wall = summary["wall"]
     delay = wall["loop_delay_ms"] or {}
@@ -90,7 +90,7 @@ def smallest_period(periods_ms: list[float], work: Path, *, duration_s: float) -
         periods = max(20, int(round(duration_s / (period_ms * 1e-3))))
         try:
             _, summary = _run(SWEEP_SCENARIO, "online", "wall", work, period_s=period_ms * 1e-3, periods=periods)
-        except RunFailure as error:
+        except (RunFailure, RuntimeError) as error:
             tried[f"{period_ms:g} ms"] = {"error": str(error)[:200]}
             continue
         fraction = summary["wall"]["missed_periods"] / periods
@@ -110,7 +110,7 @@ def sim_throughput(work: Path) -> tuple[Figure, Figure]:
     title = "sim-time throughput, paper's far scenario, online"
     try:
         bus, summary = _run(PAPER_SCENARIO, "online", "sim", work)
-    except RunFailure as error:
+    except (RunFailure, RuntimeError) as error:
         return (failed("sim_throughput", title, "sim s / wall s", f">= {SIM_SPEED_GOAL:g}", str(error)),
                 failed("rss", "peak RSS per node", "MB", None, str(error)))
     simulated_s = build.end_time_s(bus.scenario)
