@@ -169,6 +169,7 @@ class BusRun:
         self.rejoins: list[dict] = []
         self.incarnations = {name: 0 for name in self.nodes}
         self.endpoint = ""
+        self.group: ProcessGroup | None = None
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         self.inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
@@ -178,6 +179,7 @@ class BusRun:
         endpoint = self.endpoint = self.listen or loopback_endpoint(free_tcp_port())
         start = time.perf_counter()
         with zenoh.open(self._config(endpoint)) as session, ProcessGroup(self.log_dir) as group:
+            self.group = group  # the node processes, by name (tests kill one by its pid)
             subscriber = session.declare_subscriber(self.prefix + "**", self._on_sample)
             watcher = LivelinessWatcher(session, self.prefix + "alive/*")
             try:
@@ -194,6 +196,8 @@ class BusRun:
             finally:
                 watcher.close()
                 subscriber.undeclare()
+        if any(death["node"] == "plant" for death in self.deaths):
+            self._end_trace_with_the_plant()
         trace = self.recorder.trace()
         trace.events = self.events + self.recorder.events
         pids: dict[str, list[int]] = {}
@@ -201,6 +205,14 @@ class BusRun:
             pids.setdefault(name, []).append(pid)
         return StrategyResult(self.strategy, trace, self.finals, time.perf_counter() - start, trace.events,
                               deaths=self.deaths, rejoins=self.rejoins, pids=pids)
+
+    def _end_trace_with_the_plant(self) -> None:
+        """No truth after the plant died: the trace stops at its last sample."""
+        recorder = self.recorder
+        last = max(recorder.truth, default=0)
+        recorder.periods = min(recorder.periods, last)
+        recorder.u = recorder.u[: recorder.periods]
+        recorder.truth = {h: truth for h, truth in recorder.truth.items() if h <= recorder.periods}
 
     def _config(self, endpoint: str) -> zenoh.Config:
         if not self.launch:
