@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -17,6 +19,8 @@ from orchestrator.recording import RECORDING_NAME
 REPO = Path(__file__).resolve().parents[1]
 RUN_TIMEOUT_S = 240.0
 VERIFY_TIMEOUT_S = 60.0
+# Software rendering (llvmpipe) of the viewer's first frames, plus a bound for its start.
+SCREENSHOT_TIMEOUT_S = 240.0
 # A short, lossy far-start run: watchdog stops and lost messages show up in a few periods.
 SCENARIO = """
 [scenario]
@@ -123,3 +127,29 @@ def test_robots_move_and_losses_are_counted(run_dir):
     assert counts[-1] == lost and counts[0] == 0
     rows = sum(chunk.num_rows for chunk in chunks["/rec-lossy/offline/world/robots"] if not chunk.is_static)
     assert rows == len(trace_errors(run_dir, "offline")[0])
+
+
+def test_view_names_a_missing_recording(tmp_path):
+    done = subprocess.run([sys.executable, "-m", "orchestrator.cli", "view", str(tmp_path)], cwd=REPO,
+                          capture_output=True, text=True, timeout=VERIFY_TIMEOUT_S)
+    assert done.returncode == 2
+    assert f"no recording at {tmp_path / RECORDING_NAME}" in done.stderr
+
+
+def test_view_without_a_display_says_so(run_dir):
+    env = {key: value for key, value in os.environ.items() if key not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    done = subprocess.run([sys.executable, "-m", "orchestrator.cli", "view", str(run_dir)], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=VERIFY_TIMEOUT_S)
+    assert done.returncode == 1
+    assert "no display here" in done.stderr and "--screenshot" in done.stderr
+
+
+@pytest.mark.skipif(shutil.which("xvfb-run") is None, reason="no xvfb-run (apt-get install xvfb mesa-vulkan-drivers)")
+def test_view_screenshot_renders_headless(run_dir, tmp_path):
+    png = tmp_path / "view.png"
+    env = {key: value for key, value in os.environ.items() if key not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    done = subprocess.run([sys.executable, "-m", "orchestrator.cli", "view", str(run_dir), "--screenshot", str(png),
+                           "--window-size", "1200x700"], cwd=REPO, env=env, capture_output=True, text=True,
+                          timeout=SCREENSHOT_TIMEOUT_S)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
