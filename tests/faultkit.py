@@ -27,6 +27,7 @@ def scenario_file(tmp_path: Path, **control) -> tuple[scenarios.Scenario, Path]:
     """The far scenario with ``mu`` fixed and ``[control]`` overrides, written as JSON."""
     clock = control.pop("clock", "sim")
     scenario = scenarios.with_overrides(scenarios.load(FAR), {"control": {"mu": MU, **control}, "run": {"clock": clock}})
+    tmp_path.mkdir(parents=True, exist_ok=True)
     path = tmp_path / "scenario.json"
     path.write_text(scenario.to_json())
     return scenario, path
