@@ -17,7 +17,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.integrate import solve_ivp
 
 from plant.model import FlyCrane, KinematicsError, N_COORDS, robot_position_and_rows
 
@@ -181,6 +180,10 @@ def auxiliary_trajectory_ivp(
     """Integrate (12), ``de'/dtau = -A_(e')^-1 A_(e_h) e_h`` from ``e'(0) = e_h``, to
     ``tau_end`` with RK45; returns scipy's ``OdeResult`` (``dense_output`` on, ``y`` is ``e'``)
     and the right-hand side used, as ``(solution, rhs)``."""
+    # scipy is imported here, not at the top: node processes never need it, and it costs
+    # them a second of start-up.
+    from scipy.integrate import solve_ivp
+
     e_h = q_h - q_ref
     w = -(model.jacobian(q_h) @ e_h)
 

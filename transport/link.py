@@ -58,7 +58,7 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
-from scipy.special import ndtri
+from statistics import NormalDist
 
 JITTER_DISTRIBUTIONS = ("uniform", "normal", "exponential")
 LOSS_MODELS = ("bernoulli", "gilbert-elliott")
@@ -71,6 +71,9 @@ _PURPOSE_CHANNEL_STATE = 1
 _UNIFORMS_PER_MESSAGE = 4
 # Keeps the inverse normal CDF finite for a uniform of exactly 0.
 _SMALLEST_UNIFORM = 1e-300
+# The inverse normal CDF from the standard library: scipy's costs node processes a second of
+# start-up for one function.
+_STANDARD_NORMAL = NormalDist()
 
 
 class LinkConfigError(ValueError):
@@ -309,7 +312,7 @@ class LinkModel:
         if spec.jitter_dist == "uniform":
             offset = spec.jitter_s * (2.0 * uniform - 1.0)
         elif spec.jitter_dist == "normal":
-            offset = spec.jitter_s * float(ndtri(max(uniform, _SMALLEST_UNIFORM)))
+            offset = spec.jitter_s * _STANDARD_NORMAL.inv_cdf(max(uniform, _SMALLEST_UNIFORM))
         else:
             offset = -spec.jitter_s * math.log1p(-uniform)
         return max(0.0, spec.latency_s + offset)
