@@ -1,0 +1,601 @@
+"""``skytow sweep``: the strategies across a grid of network impairments, every cell a real run.
+
+A *cell* is one ``(latency_ms, loss, loss_model, hold, seed)``. It runs as one
+``skytow run --json`` subprocess in sim time on the cell's resolved scenario: the offline
+``mu`` is designed once for the whole sweep and written into every cell's scenario, so no cell
+re-estimates it. All requested strategies of a cell run in that subprocess on the same network
+seed; every loss and delay draw is a pure function of ``(seed, link, seq)``
+(:mod:`transport.link`), so both strategies meet the same network realisation: the same
+measurements lost, each delayed by the same amount.
+
+Cells run ``jobs`` at a time (default: the CPUs this process may use), each its own group of
+node processes. A cell is a subprocess rather than a thread because that isolates it (its own
+Zenoh session, plotting state and signal handling), lets a stuck cell be stopped by its pid
+(its nodes follow their parent), and leaves the same ``runs/<id>/`` folder as ``skytow run``
+(traces, logs, comparison plot) for a closer look at any cell.
+
+Results, in ``<out>/<sweep-id>/``:
+    ``sweep.json``  the axes, the base scenario and every row (one per cell and strategy)
+    ``sweep.csv``   the rows
+    ``heatmap-<strategy>-<loss model>-hold-<hold>.png``  final ``|e|`` and the time to
+                    ``|e| < 1e-6`` over latency x loss
+    ``cells/``      each cell's scenario JSON and its ``skytow run`` folder
+
+A cell that fails (a node that does not come up, say) is retried once; a cell that fails
+twice gives rows with ``status = "failed"`` and the error, the sweep goes on, and the
+command exits with status 1.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+
+from orchestrator import build
+from orchestrator import scenario as scenarios
+from orchestrator.run import new_run_id
+from orchestrator.scenario import HOLD_POLICIES, LOSS_MODELS, Scenario, ScenarioError
+from orchestrator.trace import CONVERGED_ERROR, write_json
+from transport.link import LinkConfigError, LinkModel
+
+DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper-far-online.toml"
+STRATEGY_CHOICES = ("offline", "online", "both")
+# One cell (all its strategies) never runs longer than this; its run bounds each step itself.
+CELL_TIMEOUT_S = 900.0
+CELL_ATTEMPTS = 2
+STOP_GRACE_S = 15.0
+EXIT_FAILED = 1
+EXIT_STOPPED = 130
+STOPPED_ERROR = "the sweep was stopped"
+# The columns of sweep.csv, and the keys every row of --json has (in this order).
+ROW_KEYS = (
+    "strategy", "latency_ms", "loss", "loss_model", "hold", "seed", "status",
+    "error_0", "final_error", "time_to_1e-6_s", "max_error", "left_ball", "outside_radius", "converged",
+    "sent", "lost", "late", "duplicated", "commands_lost", "commands_applied", "watchdog_stops",
+    "fallback_commands", "wall_s", "run_dir", "error",
+)
+
+
+class SweepStopped(Exception):
+    """SIGTERM or Ctrl-C: the live cells were stopped."""
+
+
+# -- the axes --------------------------------------------------------------------------------
+def _numbers(option: str, text: str, *, low: float, high: float, what: str) -> tuple[float, ...]:
+    values = []
+    for part in text.split(","):
+        try:
+            value = float(part)
+        except ValueError:
+            raise ScenarioError(f"{option}: expected comma-separated {what}, got {part.strip()!r} in {text!r} "
+                                f"(for example {option} 0,0.1,0.3)") from None
+        if not (math.isfinite(value) and low <= value <= high):
+            raise ScenarioError(f"{option}: expected {what}, got {value:g} in {text!r}")
+        values.append(value)
+    if len(set(values)) != len(values):
+        raise ScenarioError(f"{option}: a value is given twice in {text!r}; give each once")
+    return tuple(values)
+
+
+def _choices(option: str, text: str, known: tuple[str, ...]) -> tuple[str, ...]:
+    values = tuple(part.strip() for part in text.split(","))
+    for value in values:
+        if value not in known:
+            raise ScenarioError(f"{option}: expected one or more of {', '.join(known)} (comma-separated), "
+                                f"got {value!r}")
+    if len(set(values)) != len(values):
+        raise ScenarioError(f"{option}: a value is given twice in {text!r}; give each once")
+    return values
+
+
+@dataclass(frozen=True)
+class SweepAxes:
+    """What a sweep varies. Every cell is one element of the product; rows are per strategy."""
+
+    latencies_ms: tuple[float, ...]
+    losses: tuple[float, ...]
+    loss_models: tuple[str, ...]
+    holds: tuple[str, ...]
+    seeds: tuple[int, ...]
+    strategies: tuple[str, ...]
+
+    @classmethod
+    def from_args(cls, args) -> "SweepAxes":
+        """The axes from the command line; a bad value raises :class:`ScenarioError`."""
+        if args.seeds < 1:
+            raise ScenarioError(f"--seeds: expected a number of seeds >= 1, got {args.seeds}")
+        strategies = ("offline", "online") if args.strategy == "both" else (args.strategy,)
+        return cls(
+            latencies_ms=_numbers("--latency-ms", args.latency_ms, low=0.0, high=math.inf,
+                                  what="latencies in ms (numbers >= 0)"),
+            losses=_numbers("--loss", args.loss, low=0.0, high=1.0, what="loss probabilities in [0, 1]"),
+            loss_models=_choices("--loss-model", args.loss_model, LOSS_MODELS),
+            holds=_choices("--hold", args.hold, HOLD_POLICIES),
+            seeds=tuple(range(args.seeds)), strategies=strategies,
+        )
+
+    def cells(self) -> list["Cell"]:
+        return [Cell(latency, loss, model, hold, seed)
+                for model in self.loss_models for hold in self.holds for seed in self.seeds
+                for latency in self.latencies_ms for loss in self.losses]
+
+    def to_dict(self) -> dict:
+        return {"latency_ms": list(self.latencies_ms), "loss": list(self.losses),
+                "loss_model": list(self.loss_models), "hold": list(self.holds),
+                "seed": list(self.seeds), "strategy": list(self.strategies)}
+
+
+@dataclass(frozen=True)
+class Cell:
+    latency_ms: float
+    loss: float
+    loss_model: str
+    hold: str
+    seed: int
+
+    @property
+    def label(self) -> str:
+        model = "ge" if self.loss_model == "gilbert-elliott" else "bern"
+        return f"{model}-{self.hold}-lat{self.latency_ms:g}-loss{self.loss:g}-seed{self.seed}"
+
+    def overrides(self) -> dict:
+        return {"network": {"latency_ms": self.latency_ms, "loss": self.loss, "loss_model": self.loss_model,
+                            "seed": self.seed},
+                "control": {"hold": self.hold}}
+
+
+def cell_scenario(base: Scenario, cell: Cell) -> Scenario:
+    """The cell's scenario, checked down to its link model before anything starts."""
+    try:
+        scenario = scenarios.with_overrides(base, cell.overrides())
+        LinkModel(build.wireless_link(scenario), scenario.network.seed, "measurement")
+    except (ScenarioError, LinkConfigError) as error:
+        raise ScenarioError(f"cell latency {cell.latency_ms:g} ms, loss {cell.loss:g}, {cell.loss_model}: "
+                            f"{error}") from None
+    return scenario
+
+
+# -- one cell -----------------------------------------------------------------------------------
+def _row(cell: Cell, strategy: str, summary: dict | None, *, radius: float, run_dir: str | None,
+         error: str | None) -> dict:
+    row = dict.fromkeys(ROW_KEYS)
+    row.update(strategy=strategy, latency_ms=cell.latency_ms, loss=cell.loss, loss_model=cell.loss_model,
+               hold=cell.hold, seed=cell.seed, run_dir=run_dir, status="failed" if summary is None else "ok",
+               error=error)
+    if summary is None:
+        return row
+    samples, planner = summary["samples"], summary.get("planner_commands")
+    agents = summary.get("agents", {}).values()
+    row.update({
+        "error_0": summary["error_norm"][0], "final_error": summary["final_error"],
+        "time_to_1e-6_s": summary["time_to_1e-6_s"], "max_error": summary["max_error"],
+        "left_ball": summary["left_ball"], "outside_radius": summary["max_error"] > radius,
+        "converged": summary["converged"], "sent": samples["sent"], "lost": samples["lost"],
+        "late": samples["late"], "duplicated": samples["duplicated"],
+        "commands_lost": planner["lost"] if planner else None,
+        "commands_applied": summary["commands_applied"],
+        "watchdog_stops": sum(a.get("watchdog_stops", 0) for a in agents),
+        "fallback_commands": sum(a.get("fallback_commands", 0) for a in agents),
+        "wall_s": summary["wall_s"],
+    })
+    return row
+
+
+class CellRunner:
+    """Runs cells as ``skytow run`` subprocesses; :meth:`stop` ends every live one."""
+
+    def __init__(self, *, strategies: tuple[str, ...], radius: float, cells_dir: Path):
+        self.strategy = strategies[0] if len(strategies) == 1 else "both"
+        self.strategies, self.radius, self.cells_dir = strategies, radius, cells_dir
+        self.lock = threading.Lock()
+        self.live: set[subprocess.Popen] = set()
+        self.stopped = False
+
+    def run(self, cell: Cell, scenario_path: Path) -> list[dict]:
+        """The rows of one cell (one per strategy), after up to :data:`CELL_ATTEMPTS` tries."""
+        error = "not started"
+        for _attempt in range(CELL_ATTEMPTS):
+            summary, error = self._attempt(scenario_path)
+            if summary is not None:
+                part = summary["scenarios"][0]
+                return [_row(cell, s, part["strategies"][s], radius=self.radius, run_dir=summary["run_dir"],
+                             error=None) for s in self.strategies]
+            if self.stopped:
+                break
+        return [_row(cell, s, None, radius=self.radius, run_dir=None, error=error) for s in self.strategies]
+
+    def _attempt(self, scenario_path: Path) -> tuple[dict | None, str]:
+        command = [sys.executable, "-m", "orchestrator.cli", "run", str(scenario_path), "--strategy", self.strategy,
+                   "--clock", "sim", "--out", str(self.cells_dir), "--json", "--quiet"]
+        with self.lock:
+            if self.stopped:
+                return None, STOPPED_ERROR
+            process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                       stdin=subprocess.DEVNULL)
+            self.live.add(process)
+        try:
+            stdout, stderr = process.communicate(timeout=CELL_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            self._end(process)
+            return None, f"the cell did not finish within {CELL_TIMEOUT_S:.0f} s and was stopped"
+        finally:
+            with self.lock:
+                self.live.discard(process)
+        try:
+            summary = json.loads(stdout.strip().splitlines()[-1])
+        except (IndexError, json.JSONDecodeError):
+            tail = " | ".join(stderr.strip().splitlines()[-3:])
+            return None, f"skytow run exited with status {process.returncode}: {tail or 'no output'}"
+        if summary["status"] != "ok":
+            return None, summary["error"]
+        return summary, ""
+
+    @staticmethod
+    def _end(process: subprocess.Popen) -> None:
+        """SIGTERM (the run stops its nodes), then SIGKILL (its nodes follow their parent)."""
+        if process.poll() is None:
+            process.send_signal(signal.SIGTERM)
+        try:
+            process.communicate(timeout=STOP_GRACE_S)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.communicate()
+
+    def stop(self) -> None:
+        with self.lock:
+            self.stopped = True
+            live = list(self.live)
+        for process in live:
+            if process.poll() is None:
+                process.send_signal(signal.SIGTERM)
+
+
+# -- the grid -----------------------------------------------------------------------------------
+def default_jobs() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
+def _duration(seconds: float) -> str:
+    seconds = int(round(seconds))
+    return f"{seconds // 60} min {seconds % 60:02d} s" if seconds >= 60 else f"{seconds} s"
+
+
+class SweepProgress:
+    """``sweep: 5/32 cells (16%), 1 min 02 s, ETA 5 min 20 s; last ...`` on stderr."""
+
+    def __init__(self, total: int, *, quiet: bool):
+        self.total, self.quiet, self.done = total, quiet, 0
+        self.start = time.perf_counter()
+        self.tty = sys.stderr.isatty()
+
+    def __call__(self, cell: Cell, rows: list[dict]) -> None:
+        self.done += 1
+        if self.quiet:
+            return
+        elapsed = time.perf_counter() - self.start
+        eta = elapsed / self.done * (self.total - self.done)
+        results = ", ".join(f"{r['strategy']} {_brief(r)}" for r in rows)
+        line = (f"sweep: {self.done}/{self.total} cells ({100 * self.done / self.total:.0f}%), "
+                f"{_duration(elapsed)}, ETA {_duration(eta)}; last: {cell.loss_model} hold={cell.hold} "
+                f"latency {cell.latency_ms:g} ms loss {cell.loss:g} seed {cell.seed}: {results}")
+        final = self.done == self.total
+        print(("\r\033[K" if self.tty else "") + line, end="\n" if final or not self.tty else "",
+              file=sys.stderr, flush=True)
+
+
+def _brief(row: dict) -> str:
+    if row["status"] != "ok":
+        return "FAILED"
+    t = row["time_to_1e-6_s"]
+    return f"|e| {row['final_error']:.2g}" + (f" at {t:.2f} s" if t is not None else ", never < 1e-6")
+
+
+def run_cells(runner: CellRunner, cells: list[tuple[Cell, Path]], *, jobs: int,
+              progress) -> tuple[list[dict], bool]:
+    """Every cell, ``jobs`` at a time: the rows in the cells' order whatever order they finish
+    in, and whether a signal stopped the sweep (then the rows are those of the cells done)."""
+    results: dict[int, list[dict]] = {}
+
+    def stop_signal(_signum, _frame):
+        raise SweepStopped()
+
+    previous = signal.signal(signal.SIGTERM, stop_signal)
+    pool = ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="sweep-cell")
+    stopped = False
+    try:
+        futures = {pool.submit(runner.run, cell, path): i for i, (cell, path) in enumerate(cells)}
+        for future in as_completed(futures):
+            index = futures[future]
+            results[index] = future.result()
+            progress(cells[index][0], results[index])
+    except (SweepStopped, KeyboardInterrupt):
+        stopped = True
+        runner.stop()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+        signal.signal(signal.SIGTERM, previous)
+    rows = [row for i in sorted(results) for row in results[i]]
+    return ([r for r in rows if r["error"] != STOPPED_ERROR] if stopped else rows), stopped
+
+
+# -- outputs ------------------------------------------------------------------------------------
+def write_csv(path: Path, rows: list[dict]) -> None:
+    with open(path, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=ROW_KEYS)
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: ("" if row[k] is None else repr(row[k]) if isinstance(row[k], float) else row[k])
+                             for k in ROW_KEYS})
+
+
+def _fmt(value, spec: str, none: str = "never") -> str:
+    return none if value is None else format(value, spec)
+
+
+def _table(header: list[str], lines: list[list[str]]) -> list[str]:
+    widths = [max(len(h), *(len(row[i]) for row in lines)) for i, h in enumerate(header)]
+    out = ["  ".join(h.ljust(w) for h, w in zip(header, widths)).rstrip(), "  ".join("-" * w for w in widths)]
+    return out + ["  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip() for row in lines]
+
+
+def cell_table(rows: list[dict]) -> str:
+    """One line per row: what ``skytow sweep`` prints for a (loss model, hold) block."""
+    header = ["strategy", "latency", "loss", "seed", "final |e|", "t(|e|<1e-6)", "max |e|", "left ball",
+              "converged", "lost/sent", "late", "stops"]
+    lines = []
+    for row in rows:
+        if row["status"] != "ok":
+            lines.append([row["strategy"], f"{row['latency_ms']:g} ms", f"{row['loss']:g}", str(row["seed"]),
+                          "FAILED", "-", "-", "-", "-", "-", "-", "-"])
+            continue
+        lines.append([row["strategy"], f"{row['latency_ms']:g} ms", f"{row['loss']:g}", str(row["seed"]),
+                      f"{row['final_error']:.3g}", _fmt(row["time_to_1e-6_s"], ".2f") +
+                      ("" if row["time_to_1e-6_s"] is None else " s"), f"{row['max_error']:.3g}",
+                      "yes" if row["left_ball"] else "no", "yes" if row["converged"] else "no",
+                      f"{row['lost']}/{row['sent']}", str(row["late"]), str(row["watchdog_stops"])])
+    return "\n".join(_table(header, lines))
+
+
+def grid_table(rows: list[dict], strategy: str, axes: SweepAxes) -> str:
+    """Latency down, loss across: the time to ``|e| < 1e-6`` (worst seed), else ``never (|e|)``."""
+    header = [f"{strategy}: t(|e|<1e-6)"] + [f"loss {p:g}" for p in axes.losses]
+    lines = []
+    for latency in axes.latencies_ms:
+        line = [f"latency {latency:g} ms"]
+        for loss in axes.losses:
+            cell = [r for r in rows if r["strategy"] == strategy and r["latency_ms"] == latency and r["loss"] == loss]
+            line.append(_grid_text(cell))
+        lines.append(line)
+    return "\n".join(_table(header, lines))
+
+
+def _grid_text(cell_rows: list[dict]) -> str:
+    if not cell_rows or any(r["status"] != "ok" for r in cell_rows):
+        return "FAILED"
+    worst = _worst(cell_rows)
+    if worst["time_to_1e-6_s"] is None:
+        return f"never ({worst['final_error']:.1e})"
+    return f"{worst['time_to_1e-6_s']:.2f} s"
+
+
+def _worst(cell_rows: list[dict]) -> dict:
+    """The seed that did worst: never converged beats slow, slow beats fast; then final |e|."""
+    return max(cell_rows, key=lambda r: (r["time_to_1e-6_s"] is None, r["time_to_1e-6_s"] or 0.0,
+                                         r["final_error"]))
+
+
+def hold_table(rows: list[dict], axes: SweepAxes) -> str:
+    """Both hold policies side by side, cell by cell (worst seed), per loss model and strategy."""
+    header = ["loss model", "strategy", "latency", "loss", "t period", "t last", "final period", "final last",
+              "max period", "max last", "faster"]
+    lines = []
+    for model in axes.loss_models:
+        for strategy in axes.strategies:
+            for latency in axes.latencies_ms:
+                for loss in axes.losses:
+                    pair = {}
+                    for hold in HOLD_POLICIES:
+                        cell = [r for r in rows if (r["loss_model"], r["strategy"], r["latency_ms"], r["loss"],
+                                                    r["hold"]) == (model, strategy, latency, loss, hold)]
+                        if not cell or any(r["status"] != "ok" for r in cell):
+                            break
+                        pair[hold] = _worst(cell)
+                    if len(pair) != 2:
+                        continue
+                    p, q = pair["period"], pair["last"]
+                    lines.append([model, strategy, f"{latency:g} ms", f"{loss:g}",
+                                  _fmt(p["time_to_1e-6_s"], ".2f"), _fmt(q["time_to_1e-6_s"], ".2f"),
+                                  f"{p['final_error']:.2g}", f"{q['final_error']:.2g}",
+                                  f"{p['max_error']:.3g}", f"{q['max_error']:.3g}", _faster(p, q)])
+    return "\n".join(_table(header, lines)) if lines else ""
+
+
+def _faster(period: dict, last: dict) -> str:
+    key = [(r["time_to_1e-6_s"] is None, r["time_to_1e-6_s"] or 0.0, r["final_error"]) for r in (period, last)]
+    if key[0] == key[1]:
+        return "same"
+    return "period" if key[0] < key[1] else "last"
+
+
+# -- the heatmaps -------------------------------------------------------------------------------
+def heatmaps(sweep_dir: Path, rows: list[dict], axes: SweepAxes, *, title: str) -> list[Path]:
+    """One PNG per (strategy, loss model, hold), colour scales shared so they compare."""
+    ok = [r for r in rows if r["status"] == "ok"]
+    if not ok:
+        return []
+    error_range = (max(min(r["final_error"] for r in ok), 1e-16), max(max(r["final_error"] for r in ok), 1e-15))
+    times = [r["time_to_1e-6_s"] for r in ok if r["time_to_1e-6_s"] is not None]
+    time_range = (min(times, default=0.0), max(times, default=1.0))
+    paths = []
+    for strategy in axes.strategies:
+        for model in axes.loss_models:
+            for hold in axes.holds:
+                block = [r for r in rows if (r["strategy"], r["loss_model"], r["hold"]) == (strategy, model, hold)]
+                path = sweep_dir / f"heatmap-{strategy}-{model}-hold-{hold}.png"
+                _heatmap(path, block, axes, error_range=error_range, time_range=time_range,
+                         title=f"{title}: {strategy}, {model} loss, hold = {hold}")
+                paths.append(path)
+    return paths
+
+
+def _grid_values(block: list[dict], axes: SweepAxes):
+    import numpy as np
+
+    final = np.full((len(axes.latencies_ms), len(axes.losses)), np.nan)
+    reach = np.full_like(final, np.nan)
+    never = np.zeros(final.shape, dtype=bool)
+    for i, latency in enumerate(axes.latencies_ms):
+        for j, loss in enumerate(axes.losses):
+            cell = [r for r in block if r["latency_ms"] == latency and r["loss"] == loss]
+            if not cell or any(r["status"] != "ok" for r in cell):
+                continue
+            worst = _worst(cell)
+            final[i, j] = max(worst["final_error"], 1e-16)
+            never[i, j] = worst["time_to_1e-6_s"] is None
+            reach[i, j] = np.nan if never[i, j] else worst["time_to_1e-6_s"]
+    return final, reach, never
+
+
+def _heatmap(path: Path, block: list[dict], axes: SweepAxes, *, error_range, time_range, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm, Normalize
+
+    final, reach, never = _grid_values(block, axes)
+    seeds = len(axes.seeds)
+    fig, panels = plt.subplots(1, 2, figsize=(11.5, 0.9 * len(axes.latencies_ms) + 2.6), layout="constrained")
+    error_norm = LogNorm(*error_range)
+    time_norm = Normalize(*time_range) if time_range[1] > time_range[0] else Normalize(time_range[0] - 0.01,
+                                                                                         time_range[1] + 0.01)
+    worst = f", worst of {seeds} seeds" if seeds > 1 else ""
+    specs = [
+        (panels[0], final, error_norm, r"final $|e(NT)|$ (rad and m)", r"final $|e(NT)|$" + worst,
+         lambda i, j: f"{final[i, j]:.1e}"),
+        (panels[1], reach, time_norm, r"time to $|e| < 10^{-6}$ (s)",
+         r"time to $|e| < 10^{-6}$" + worst + r" (grey: never within $NT$)",
+         lambda i, j: "never" if never[i, j] else f"{reach[i, j]:.2f} s"),
+    ]
+    for ax, values, norm, label, heading, text in specs:
+        ax.set_facecolor("0.82")  # "never" (and failed) cells: no colour
+        image = ax.imshow(values, norm=norm, cmap="viridis", origin="lower", aspect="auto")
+        fig.colorbar(image, ax=ax, label=label)
+        for i in range(values.shape[0]):
+            for j in range(values.shape[1]):
+                if math.isnan(final[i, j]):
+                    words, colour = "failed", "black"
+                else:
+                    words = text(i, j)
+                    colour = "black" if math.isnan(values[i, j]) or norm(values[i, j]) > 0.6 else "white"
+                ax.text(j, i, words, ha="center", va="center", fontsize=9, color=colour)
+        ax.set_xticks(range(len(axes.losses)), [f"{p:g}" for p in axes.losses])
+        ax.set_yticks(range(len(axes.latencies_ms)), [f"{x:g}" for x in axes.latencies_ms])
+        ax.set(xlabel="loss probability (per message, stationary rate)", ylabel="one-way latency (ms)",
+               title=heading)
+    fig.suptitle(title, fontsize=11)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# -- the command --------------------------------------------------------------------------------
+def _base_scenario(args) -> Scenario:
+    """The scenario every cell starts from; its offline ``mu`` is designed by :func:`_with_gain`."""
+    base = scenarios.load(args.scenario or DEFAULT_SCENARIO)
+    control = {k: v for k, v in {"periods": args.periods, "period_s": args.period}.items() if v is not None}
+    return scenarios.with_overrides(base, {"control": control, "run": {"clock": "sim"}})
+
+
+def _with_gain(base: Scenario, *, quiet: bool) -> Scenario:
+    from orchestrator.cli import Progress
+
+    design = build.design_gain(base, progress=Progress(f"{base.scenario.name}: mu_hat (19)", quiet=quiet))
+    return scenarios.with_overrides(base, {"control": {"mu": design.mu}})
+
+
+def _prepare_cells(base: Scenario, axes: SweepAxes, cells_dir: Path) -> list[tuple[Cell, Path]]:
+    cells_dir.mkdir(parents=True, exist_ok=True)
+    prepared = []
+    for cell in axes.cells():
+        path = cells_dir / f"{cell.label}.json"
+        path.write_text(cell_scenario(base, cell).to_json())
+        prepared.append((cell, path))
+    return prepared
+
+
+def sweep_command(args) -> int:
+    axes = SweepAxes.from_args(args)
+    jobs = args.jobs if args.jobs is not None else default_jobs()
+    if jobs < 1:
+        raise ScenarioError(f"--jobs: expected a number of parallel cells >= 1, got {jobs}")
+    base = _base_scenario(args)
+    for cell in axes.cells():
+        cell_scenario(base, cell)  # a bad cell fails now, before the gain design and any run
+    base = _with_gain(base, quiet=args.json or args.quiet)
+    name = base.scenario.name
+    sweep_dir = Path(args.out) / new_run_id(f"sweep-{name}")
+    cells = _prepare_cells(base, axes, sweep_dir / "cells")
+    runner = CellRunner(strategies=axes.strategies, radius=base.control.radius, cells_dir=sweep_dir / "cells")
+    start = time.perf_counter()
+    rows, stopped = run_cells(runner, cells, jobs=min(jobs, len(cells)),
+                              progress=SweepProgress(len(cells), quiet=args.json or args.quiet))
+    failed = sum(r["status"] != "ok" for r in rows)
+    status = "stopped" if stopped else "failed" if failed else "ok"
+    title = f"{name}, N = {base.control.periods} x T = {base.control.period_s * 1e3:g} ms"
+    pngs = [str(p) for p in heatmaps(sweep_dir, rows, axes, title=title)]
+    write_json(sweep_dir / "sweep.json", {
+        "sweep_dir": str(sweep_dir), "status": status, "wall_s": time.perf_counter() - start, "jobs": jobs,
+        "scenario": base.to_dict(), "axes": axes.to_dict(), "converged_error": CONVERGED_ERROR,
+        "heatmaps": pngs, "rows": rows,
+    })
+    write_csv(sweep_dir / "sweep.csv", rows)
+    if args.json:
+        print(json.dumps(rows, allow_nan=False))
+    else:
+        _print_human(rows, axes, title=title, sweep_dir=sweep_dir, pngs=pngs, wall_s=time.perf_counter() - start)
+    if stopped:
+        print(f"skytow sweep: stopped by a signal; every live cell was stopped; the {len(rows)} rows done "
+              f"are in {sweep_dir}/sweep.json", file=sys.stderr)
+        return EXIT_STOPPED
+    if failed:
+        print(f"skytow sweep: {failed} of {len(rows)} rows failed; see their 'error' in {sweep_dir}/sweep.json",
+              file=sys.stderr)
+        return EXIT_FAILED
+    return 0
+
+
+def _print_human(rows: list[dict], axes: SweepAxes, *, title: str, sweep_dir: Path, pngs: list[str],
+                 wall_s: float) -> None:
+    for model in axes.loss_models:
+        for hold in axes.holds:
+            block = [r for r in rows if r["loss_model"] == model and r["hold"] == hold]
+            if not block:
+                continue
+            print(f"\n{title}, {model} loss, hold = {hold}")
+            print(cell_table(block))
+            for strategy in axes.strategies:
+                print()
+                print(grid_table(block, strategy, axes))
+    if len(axes.holds) == 2:
+        print("\nhold policies side by side (worst seed per cell): time to |e| < 1e-6 (s), final and max |e|")
+        print(hold_table(rows, axes))
+    print()
+    for png in pngs:
+        print(f"heatmap {png}")
+    print(f"sweep: {len(rows)} rows in {_duration(wall_s)}, results in {sweep_dir}/ (sweep.json, sweep.csv)")
+
+
+__all__ = ["SweepAxes", "Cell", "sweep_command", "ROW_KEYS"]
