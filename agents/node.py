@@ -15,7 +15,8 @@ Modes:
   ``fallback_after_s`` while measurements keep coming, and fallback is on, compute the offline
   command instead until the planner is heard again.
 
-Either way the agent owns safety. A command lives for ``hold_s`` (one period by default: a
+Either way the agent owns safety. A measurement older than ``max_age_s`` when it arrives
+(a backlog after a partition) is dropped, not acted on. A command lives for ``hold_s`` (one period by default: a
 lost sample stops the robot rather than doubling a step). The watchdog sends an explicit stop
 when no input has arrived for ``watchdog_s``.
 """
@@ -39,6 +40,7 @@ class AgentBehaviour:
         hold_s: float,
         watchdog_s: float,
         fallback_after_s: float | None,
+        max_age_s: float = float("inf"),
     ):
         if mode not in ("offline", "online"):
             raise ValueError(f"mode: expected 'offline' or 'online', got {mode!r}")
@@ -51,12 +53,13 @@ class AgentBehaviour:
         self.hold_s = hold_s
         self.watchdog_s = watchdog_s
         self.fallback_after_s = fallback_after_s
+        self.max_age_s = max_age_s
         self.last_input_s: float | None = None
         self.last_planner_s: float | None = None
         self.last_h = -1
         self.moving = False
         self.falling_back = False
-        self.counts = {"commands": 0, "watchdog_stops": 0, "fallback_commands": 0, "stale": 0}
+        self.counts = {"commands": 0, "watchdog_stops": 0, "fallback_commands": 0, "stale": 0, "too_old": 0}
 
     def warm_up(self) -> None:
         """One command computed before the run, so the first sample pays no first-call costs."""
@@ -74,6 +77,11 @@ class AgentBehaviour:
                 self.last_planner_s = now_s
                 out.extend(self._from_planner(now_s, message))
             elif message.kind == "measurement":
+                if now_s - float(message.body["t_sample_s"]) > self.max_age_s:
+                    # A sample that waited out a partition describes where the load was,
+                    # not where it is: acting on it would undo the motion since.
+                    self.counts["too_old"] += 1
+                    continue
                 out.extend(self._from_measurement(now_s, message))
         if self.moving and self.last_input_s is not None and now_s >= self.last_input_s + self.watchdog_s:
             self.moving = False

@@ -130,6 +130,7 @@ def behaviour(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -
         return AgentBehaviour(
             law, mode=strategy, hold_s=hold_s(scenario),
             watchdog_s=control.watchdog_periods * control.period_s, fallback_after_s=fallback,
+            max_age_s=control.max_age_periods * control.period_s,
         )
     raise ScenarioError(f"node: expected plant, sensor, agent-1, agent-2, agent-3 or planner, got {name!r}")
 

@@ -11,7 +11,8 @@ is an error that names the key and says what was expected.
     [reference]  alpha_deg (3 numbers), load (x, y, z m; phi, theta, psi rad)
     [initial]    q0 (9 numbers, rad and m)  or  e0 (9 numbers: q0 = q_ref + e0)
     [control]    strategy, period_s, periods, mu, radius, samples, seed, hold,
-                 watchdog_periods, fallback, fallback_periods, continuous_gain_per_s
+                 watchdog_periods, fallback, fallback_periods, max_age_periods,
+                 continuous_gain_per_s
     [network]    latency_ms, jitter_ms, jitter_dist, loss, loss_model, ge_burst_len,
                  duplicate, seed
     [sensor]     noise_std, sampling_jitter_ms, seed
@@ -79,6 +80,7 @@ class ControlConfig:
     watchdog_periods: float = 2.0
     fallback: bool = True
     fallback_periods: float = 3.0
+    max_age_periods: float = 5.0
     continuous_gain_per_s: float = 100.0
 
 
@@ -153,7 +155,7 @@ _CHOICES = {("control", "strategy"): STRATEGIES, ("control", "hold"): HOLD_POLIC
 _POSITIVE = {("system", "edge_m"), ("system", "cable_m"), ("system", "load_mass_kg"),
              ("control", "period_s"), ("control", "periods"), ("control", "radius"),
              ("control", "samples"), ("control", "watchdog_periods"),
-             ("control", "fallback_periods"), ("control", "continuous_gain_per_s"),
+             ("control", "fallback_periods"), ("control", "max_age_periods"), ("control", "continuous_gain_per_s"),
              ("network", "ge_burst_len")}
 _NON_NEGATIVE = {("control", "mu"), ("network", "latency_ms"), ("network", "jitter_ms"),
                  ("sensor", "noise_std"), ("sensor", "sampling_jitter_ms"),

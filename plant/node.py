@@ -21,7 +21,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from plant.model import FlyCrane, N_ROBOTS
+from plant.model import FlyCrane, KinematicsError, N_ROBOTS
 from transport.behaviour import Outgoing, Received, event
 
 # Warn (once per crossing) when A_q gets this close to singular, or a cable goes slack.
@@ -55,6 +55,7 @@ class PlantBehaviour:
         # Control-loop delay of each applied command, per robot: [h, from t_h to now (s)].
         self.loop_delay_s: list[list[list[float]]] = [[] for _ in range(N_ROBOTS)]
         self.sample_lateness_s: list[float] = []
+        self.kinematics_failures = 0
         self._warned = {"singular": False, "slack": False}
 
     def next_wakeup_s(self) -> float | None:
@@ -64,7 +65,7 @@ class PlantBehaviour:
         return min(candidates) if candidates else None
 
     def step(self, now_s: float, inbox: Sequence[Received]) -> list[Outgoing]:
-        self._advance(now_s)
+        out = self._advance(now_s)
         for robot in range(N_ROBOTS):
             if self.expires_s[robot] <= now_s:
                 self.u[3 * robot : 3 * robot + 3] = 0.0
@@ -77,7 +78,6 @@ class PlantBehaviour:
             h = int(message.body["h"])
             if 0 <= h <= self.periods and message.body["gain_per_s"] > 0:
                 self.loop_delay_s[robot].append([h, now_s - self.sample_time_s(h)])
-        out: list[Outgoing] = []
         if self.next_sample <= self.periods and self.sample_time_s(self.next_sample) <= now_s:
             self.sample_lateness_s.append(now_s - self.sample_time_s(self.next_sample))
             out.append(Outgoing("truth", "truth", {
@@ -87,12 +87,26 @@ class PlantBehaviour:
             self.next_sample += 1
         return out
 
-    def _advance(self, now_s: float) -> None:
-        """Move the robots on straight lines from ``t_s`` to ``now_s`` and follow ``q``."""
+    def _advance(self, now_s: float) -> list[Outgoing]:
+        """Move the robots on straight lines from ``t_s`` to ``now_s`` and follow ``q``.
+
+        Where the cables cannot follow (inverse kinematics fails: a singularity, or a
+        configuration out of reach), the robots are stopped where the model last held and
+        the failure becomes an error event; the plant itself carries on.
+        """
+        out = []
         if now_s > self.t_s and np.any(self.u):
-            self.p = self.p + (now_s - self.t_s) * self.u
-            self.q = self.model.inverse(self.p, self.q)
+            target = self.p + (now_s - self.t_s) * self.u
+            try:
+                self.q = self.model.inverse(target, self.q)
+                self.p = target
+            except KinematicsError as error:
+                self.u[:] = 0.0
+                self.expires_s[:] = np.inf
+                self.kinematics_failures += 1
+                out.append(event(self.name, "error", f"robots stopped: {error}"))
         self.t_s = max(self.t_s, now_s)
+        return out
 
     def _warnings(self) -> list[Outgoing]:
         out = []
@@ -111,6 +125,7 @@ class PlantBehaviour:
     def stats(self) -> dict:
         return {
             "commands_applied": list(self.applied),
+            "kinematics_failures": self.kinematics_failures,
             "loop_delay_s": self.loop_delay_s,
             "sample_lateness_s": self.sample_lateness_s,
         }

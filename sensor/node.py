@@ -54,7 +54,9 @@ class SensorBehaviour:
             q = np.asarray(message.body["q"], dtype=float)
             if self.noise_std > 0.0:
                 q = q + self.noise_std * _rng(self.seed, 2, h).normal(size=q.shape)
-            out.append(Outgoing("measurement", "measurement", {"h": h, "t_sample_s": now_s, "q": q.tolist()}))
+            # The sampling instant is the truth's, not our clock's: a sample that waited (a
+            # partition, a busy host) must not pass for a fresh one.
+            out.append(Outgoing("measurement", "measurement", {"h": h, "t_sample_s": message.t_s, "q": q.tolist()}))
             self.samples += 1
         return out
 
