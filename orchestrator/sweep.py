@@ -1,29 +1,32 @@
 """``skytow sweep``: the strategies across a grid of network impairments, every cell a real run.
 
-A *cell* is one ``(latency_ms, loss, loss_model, hold, seed)``. It runs as one
-``skytow run --json`` subprocess in sim time on the cell's resolved scenario: the offline
-``mu`` is designed once for the whole sweep and written into every cell's scenario, so no cell
-re-estimates it. All requested strategies of a cell run in that subprocess on the same network
-seed; every loss and delay draw is a pure function of ``(seed, link, seq)``
-(:mod:`transport.link`), so both strategies meet the same network realisation: the same
-measurements lost, each delayed by the same amount.
+A *cell* is one ``(latency_ms, loss, loss_model, hold, seed)``; each strategy of a cell is one
+``skytow run --strategy S --json`` subprocess in sim time on the cell's resolved scenario (the
+offline ``mu`` is designed once for the whole sweep and written into every cell's scenario, so
+no run re-estimates it). The strategies of a cell share its network seed, and every loss and
+delay draw is a pure function of ``(seed, link, seq)`` (:mod:`transport.link`), so both meet
+the same network realisation: the same measurements lost, each delayed by the same amount.
 
-Cells run ``jobs`` at a time (default: the CPUs this process may use), each its own group of
-node processes. A cell is a subprocess rather than a thread because that isolates it (its own
-Zenoh session, plotting state and signal handling), lets a stuck cell be stopped by its pid
+Runs go ``jobs`` at a time (default: the CPUs this process may use), each its own group of
+node processes. A run is a subprocess rather than a thread because that isolates it (its own
+Zenoh session, plotting state and signal handling), lets a stuck run be stopped by its pid
 (its nodes follow their parent), and leaves the same ``runs/<id>/`` folder as ``skytow run``
 (traces, logs, comparison plot) for a closer look at any cell.
+
+Outcomes (``status`` of a row):
+    ``ok``        the run finished: final ``|e|``, time to ``|e| < 1e-6`` (None if never), ...
+    ``diverged``  the robots drove the load out of the Fly-Crane's workspace: the plant's
+                  inverse kinematics failed and it stopped the robots (its error event, at
+                  ``diverged_after_s``); the numbers are those of the stopped run.
+    ``failed``    anything else (a node that never came up, say), after one retry; the sweep
+                  goes on and exits with status 1.
 
 Results, in ``<out>/<sweep-id>/``:
     ``sweep.json``  the axes, the base scenario and every row (one per cell and strategy)
     ``sweep.csv``   the rows
     ``heatmap-<strategy>-<loss model>-hold-<hold>.png``  final ``|e|`` and the time to
                     ``|e| < 1e-6`` over latency x loss
-    ``cells/``      each cell's scenario JSON and its ``skytow run`` folder
-
-A cell that fails (a node that does not come up, say) is retried once; a cell that fails
-twice gives rows with ``status = "failed"`` and the error, the sweep goes on, and the
-command exits with status 1.
+    ``cells/``      each cell's scenario JSON and its runs' folders
 """
 
 from __future__ import annotations
@@ -62,7 +65,7 @@ ROW_KEYS = (
     "strategy", "latency_ms", "loss", "loss_model", "hold", "seed", "status",
     "error_0", "final_error", "time_to_1e-6_s", "max_error", "left_ball", "outside_radius", "converged",
     "sent", "lost", "late", "duplicated", "commands_lost", "commands_applied", "watchdog_stops",
-    "fallback_commands", "wall_s", "run_dir", "error",
+    "fallback_commands", "diverged_after_s", "wall_s", "run_dir", "error",
 )
 
 
@@ -165,17 +168,23 @@ def cell_scenario(base: Scenario, cell: Cell) -> Scenario:
     return scenario
 
 
-# -- one cell -----------------------------------------------------------------------------------
+# -- one run --------------------------------------------------------------------------------
 def _row(cell: Cell, strategy: str, summary: dict | None, *, radius: float, run_dir: str | None,
          error: str | None) -> dict:
+    """One row from a strategy's run summary (:func:`orchestrator.report.strategy_summary`)."""
     row = dict.fromkeys(ROW_KEYS)
     row.update(strategy=strategy, latency_ms=cell.latency_ms, loss=cell.loss, loss_model=cell.loss_model,
                hold=cell.hold, seed=cell.seed, run_dir=run_dir, status="failed" if summary is None else "ok",
                error=error)
     if summary is None:
         return row
+    # The plant's only error event: the cables could not follow the robots (inverse kinematics
+    # failed), so it stopped them. The load has left the workspace: the run diverged.
+    failure = next((e for e in summary.get("events", []) if e["node"] == "plant" and e["level"] == "error"), None)
+    if failure is not None:
+        row.update(status="diverged", diverged_after_s=failure["t_s"], error=failure["text"])
     samples, planner = summary["samples"], summary.get("planner_commands")
-    agents = summary.get("agents", {}).values()
+    agents = list(summary.get("agents", {}).values())
     row.update({
         "error_0": summary["error_norm"][0], "final_error": summary["final_error"],
         "time_to_1e-6_s": summary["time_to_1e-6_s"], "max_error": summary["max_error"],
@@ -186,37 +195,44 @@ def _row(cell: Cell, strategy: str, summary: dict | None, *, radius: float, run_
         "commands_applied": summary["commands_applied"],
         "watchdog_stops": sum(a.get("watchdog_stops", 0) for a in agents),
         "fallback_commands": sum(a.get("fallback_commands", 0) for a in agents),
-        "wall_s": summary["wall_s"],
+        "wall_s": summary.get("wall_s"),
     })
     return row
 
 
 class CellRunner:
-    """Runs cells as ``skytow run`` subprocesses; :meth:`stop` ends every live one."""
+    """Runs (cell, strategy) pairs as ``skytow run`` subprocesses; :meth:`stop` ends every live one."""
 
-    def __init__(self, *, strategies: tuple[str, ...], radius: float, cells_dir: Path):
-        self.strategy = strategies[0] if len(strategies) == 1 else "both"
-        self.strategies, self.radius, self.cells_dir = strategies, radius, cells_dir
+    def __init__(self, *, radius: float, cells_dir: Path):
+        self.radius, self.cells_dir = radius, cells_dir
         self.lock = threading.Lock()
         self.live: set[subprocess.Popen] = set()
         self.stopped = False
 
-    def run(self, cell: Cell, scenario_path: Path) -> list[dict]:
-        """The rows of one cell (one per strategy), after up to :data:`CELL_ATTEMPTS` tries."""
+    def run(self, cell: Cell, strategy: str, scenario_path: Path) -> dict:
+        """The row of one strategy in one cell; whatever goes wrong, a row with the reason."""
+        try:
+            return self._run(cell, strategy, scenario_path)
+        except Exception as error:  # noqa: BLE001 - one broken run must not end the sweep
+            return _row(cell, strategy, None, radius=self.radius, run_dir=None,
+                        error=f"{type(error).__name__}: {error}")
+
+    def _run(self, cell: Cell, strategy: str, scenario_path: Path) -> dict:
+        """The row of one strategy in one cell, after up to :data:`CELL_ATTEMPTS` tries."""
         error = "not started"
+        out = self.cells_dir / f"{cell.label}-{strategy}"
         for _attempt in range(CELL_ATTEMPTS):
-            summary, error = self._attempt(scenario_path)
+            summary, error = self._attempt(scenario_path, strategy, out)
             if summary is not None:
-                part = summary["scenarios"][0]
-                return [_row(cell, s, part["strategies"][s], radius=self.radius, run_dir=summary["run_dir"],
-                             error=None) for s in self.strategies]
+                return _row(cell, strategy, summary["scenarios"][0]["strategies"][strategy], radius=self.radius,
+                            run_dir=summary["run_dir"], error=None)
             if self.stopped:
                 break
-        return [_row(cell, s, None, radius=self.radius, run_dir=None, error=error) for s in self.strategies]
+        return _row(cell, strategy, None, radius=self.radius, run_dir=None, error=error)
 
-    def _attempt(self, scenario_path: Path) -> tuple[dict | None, str]:
-        command = [sys.executable, "-m", "orchestrator.cli", "run", str(scenario_path), "--strategy", self.strategy,
-                   "--clock", "sim", "--out", str(self.cells_dir), "--json", "--quiet"]
+    def _attempt(self, scenario_path: Path, strategy: str, out: Path) -> tuple[dict | None, str]:
+        command = [sys.executable, "-m", "orchestrator.cli", "run", str(scenario_path), "--strategy", strategy,
+                   "--clock", "sim", "--out", str(out), "--json", "--quiet"]
         with self.lock:
             if self.stopped:
                 return None, STOPPED_ERROR
@@ -227,7 +243,7 @@ class CellRunner:
             stdout, stderr = process.communicate(timeout=CELL_TIMEOUT_S)
         except subprocess.TimeoutExpired:
             self._end(process)
-            return None, f"the cell did not finish within {CELL_TIMEOUT_S:.0f} s and was stopped"
+            return None, f"the run did not finish within {CELL_TIMEOUT_S:.0f} s and was stopped"
         finally:
             with self.lock:
                 self.live.discard(process)
@@ -274,60 +290,61 @@ def _duration(seconds: float) -> str:
 
 
 class SweepProgress:
-    """``sweep: 5/32 cells (16%), 1 min 02 s, ETA 5 min 20 s; last ...`` on stderr."""
+    """``sweep: 5/32 runs (16%), 1 min 02 s, ETA 5 min 20 s; last ...`` on stderr."""
 
     def __init__(self, total: int, *, quiet: bool):
         self.total, self.quiet, self.done = total, quiet, 0
         self.start = time.perf_counter()
         self.tty = sys.stderr.isatty()
 
-    def __call__(self, cell: Cell, rows: list[dict]) -> None:
+    def __call__(self, cell: Cell, row: dict) -> None:
         self.done += 1
         if self.quiet:
             return
         elapsed = time.perf_counter() - self.start
         eta = elapsed / self.done * (self.total - self.done)
-        results = ", ".join(f"{r['strategy']} {_brief(r)}" for r in rows)
-        line = (f"sweep: {self.done}/{self.total} cells ({100 * self.done / self.total:.0f}%), "
-                f"{_duration(elapsed)}, ETA {_duration(eta)}; last: {cell.loss_model} hold={cell.hold} "
-                f"latency {cell.latency_ms:g} ms loss {cell.loss:g} seed {cell.seed}: {results}")
+        line = (f"sweep: {self.done}/{self.total} runs ({100 * self.done / self.total:.0f}%), "
+                f"{_duration(elapsed)}, ETA {_duration(eta)}; last: {row['strategy']} {cell.loss_model} "
+                f"hold={cell.hold} latency {cell.latency_ms:g} ms loss {cell.loss:g} seed {cell.seed}: {_brief(row)}")
         final = self.done == self.total
         print(("\r\033[K" if self.tty else "") + line, end="\n" if final or not self.tty else "",
               file=sys.stderr, flush=True)
 
 
 def _brief(row: dict) -> str:
+    if row["status"] == "diverged":
+        return f"DIVERGED after {row['diverged_after_s']:.2f} s"
     if row["status"] != "ok":
         return "FAILED"
     t = row["time_to_1e-6_s"]
     return f"|e| {row['final_error']:.2g}" + (f" at {t:.2f} s" if t is not None else ", never < 1e-6")
 
 
-def run_cells(runner: CellRunner, cells: list[tuple[Cell, Path]], *, jobs: int,
+def run_cells(runner: CellRunner, tasks: list[tuple[Cell, str, Path]], *, jobs: int,
               progress) -> tuple[list[dict], bool]:
-    """Every cell, ``jobs`` at a time: the rows in the cells' order whatever order they finish
-    in, and whether a signal stopped the sweep (then the rows are those of the cells done)."""
-    results: dict[int, list[dict]] = {}
+    """Every (cell, strategy), ``jobs`` at a time: the rows in the tasks' order whatever order
+    they finish in, and whether a signal stopped the sweep (then the rows are those done)."""
+    results: dict[int, dict] = {}
 
     def stop_signal(_signum, _frame):
         raise SweepStopped()
 
     previous = signal.signal(signal.SIGTERM, stop_signal)
-    pool = ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="sweep-cell")
+    pool = ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="sweep-run")
     stopped = False
     try:
-        futures = {pool.submit(runner.run, cell, path): i for i, (cell, path) in enumerate(cells)}
+        futures = {pool.submit(runner.run, *task): i for i, task in enumerate(tasks)}
         for future in as_completed(futures):
             index = futures[future]
             results[index] = future.result()
-            progress(cells[index][0], results[index])
+            progress(tasks[index][0], results[index])
     except (SweepStopped, KeyboardInterrupt):
         stopped = True
         runner.stop()
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
         signal.signal(signal.SIGTERM, previous)
-    rows = [row for i in sorted(results) for row in results[i]]
+    rows = [results[i] for i in sorted(results)]
     return ([r for r in rows if r["error"] != STOPPED_ERROR] if stopped else rows), stopped
 
 
@@ -357,13 +374,15 @@ def cell_table(rows: list[dict]) -> str:
               "converged", "lost/sent", "late", "stops"]
     lines = []
     for row in rows:
-        if row["status"] != "ok":
+        if row["status"] == "failed":
             lines.append([row["strategy"], f"{row['latency_ms']:g} ms", f"{row['loss']:g}", str(row["seed"]),
                           "FAILED", "-", "-", "-", "-", "-", "-", "-"])
             continue
+        diverged = row["status"] == "diverged"
         lines.append([row["strategy"], f"{row['latency_ms']:g} ms", f"{row['loss']:g}", str(row["seed"]),
-                      f"{row['final_error']:.3g}", _fmt(row["time_to_1e-6_s"], ".2f") +
-                      ("" if row["time_to_1e-6_s"] is None else " s"), f"{row['max_error']:.3g}",
+                      f"DIVERGED {row['diverged_after_s']:.2f} s" if diverged else f"{row['final_error']:.3g}",
+                      _fmt(row["time_to_1e-6_s"], ".2f") + ("" if row["time_to_1e-6_s"] is None else " s"),
+                      (">" if diverged else "") + f"{row['max_error']:.3g}",
                       "yes" if row["left_ball"] else "no", "yes" if row["converged"] else "no",
                       f"{row['lost']}/{row['sent']}", str(row["late"]), str(row["watchdog_stops"])])
     return "\n".join(_table(header, lines))
@@ -383,18 +402,26 @@ def grid_table(rows: list[dict], strategy: str, axes: SweepAxes) -> str:
 
 
 def _grid_text(cell_rows: list[dict]) -> str:
-    if not cell_rows or any(r["status"] != "ok" for r in cell_rows):
+    if not cell_rows or any(r["status"] == "failed" for r in cell_rows):
         return "FAILED"
     worst = _worst(cell_rows)
+    if worst["status"] == "diverged":
+        return f"DIVERGED ({worst['diverged_after_s']:.2f} s)"
     if worst["time_to_1e-6_s"] is None:
         return f"never ({worst['final_error']:.1e})"
     return f"{worst['time_to_1e-6_s']:.2f} s"
 
 
 def _worst(cell_rows: list[dict]) -> dict:
-    """The seed that did worst: never converged beats slow, slow beats fast; then final |e|."""
-    return max(cell_rows, key=lambda r: (r["time_to_1e-6_s"] is None, r["time_to_1e-6_s"] or 0.0,
-                                         r["final_error"]))
+    """The seed that did worst: diverged, then never converged, then slow; then final ``|e|``."""
+    return max(cell_rows, key=_badness)
+
+
+def _badness(row: dict) -> tuple:
+    diverged = row["status"] == "diverged"
+    never = diverged or row["time_to_1e-6_s"] is None
+    return (diverged, never, 0.0 if never else row["time_to_1e-6_s"],
+            -row["diverged_after_s"] if diverged else row["final_error"])
 
 
 def hold_table(rows: list[dict], axes: SweepAxes) -> str:
@@ -410,7 +437,7 @@ def hold_table(rows: list[dict], axes: SweepAxes) -> str:
                     for hold in HOLD_POLICIES:
                         cell = [r for r in rows if (r["loss_model"], r["strategy"], r["latency_ms"], r["loss"],
                                                     r["hold"]) == (model, strategy, latency, loss, hold)]
-                        if not cell or any(r["status"] != "ok" for r in cell):
+                        if not cell or any(r["status"] == "failed" for r in cell):
                             break
                         pair[hold] = _worst(cell)
                     if len(pair) != 2:
@@ -418,25 +445,40 @@ def hold_table(rows: list[dict], axes: SweepAxes) -> str:
                     p, q = pair["period"], pair["last"]
                     lines.append([model, strategy, f"{latency:g} ms", f"{loss:g}",
                                   _fmt(p["time_to_1e-6_s"], ".2f"), _fmt(q["time_to_1e-6_s"], ".2f"),
-                                  f"{p['final_error']:.2g}", f"{q['final_error']:.2g}",
-                                  f"{p['max_error']:.3g}", f"{q['max_error']:.3g}", _faster(p, q)])
+                                  _final_text(p), _final_text(q), _max_text(p), _max_text(q), _faster(p, q)])
     return "\n".join(_table(header, lines)) if lines else ""
 
 
+def _final_text(row: dict) -> str:
+    return "diverged" if row["status"] == "diverged" else f"{row['final_error']:.2g}"
+
+
+def _max_text(row: dict) -> str:
+    return (">" if row["status"] == "diverged" else "") + f"{row['max_error']:.3g}"
+
+
+# Final errors closer than this (relative) count as a tie when neither reached 1e-6 sooner.
+TIE_RELATIVE = 0.05
+
+
 def _faster(period: dict, last: dict) -> str:
-    key = [(r["time_to_1e-6_s"] is None, r["time_to_1e-6_s"] or 0.0, r["final_error"]) for r in (period, last)]
-    if key[0] == key[1]:
-        return "same"
-    return "period" if key[0] < key[1] else "last"
+    """Which hold did better: sooner below 1e-6 (or not diverged, or converged at all), else a
+    clearly smaller final ``|e|``."""
+    a, b = _badness(period), _badness(last)
+    if a[:3] == b[:3]:
+        if a[0] or abs(a[3] - b[3]) <= TIE_RELATIVE * max(abs(a[3]), abs(b[3])):
+            return "same"
+    return "period" if a < b else "last"
 
 
 # -- the heatmaps -------------------------------------------------------------------------------
 def heatmaps(sweep_dir: Path, rows: list[dict], axes: SweepAxes, *, title: str) -> list[Path]:
     """One PNG per (strategy, loss model, hold), colour scales shared so they compare."""
     ok = [r for r in rows if r["status"] == "ok"]
-    if not ok:
+    if not any(r["status"] != "failed" for r in rows):
         return []
-    error_range = (max(min(r["final_error"] for r in ok), 1e-16), max(max(r["final_error"] for r in ok), 1e-15))
+    finals = [r["final_error"] for r in ok] or [1e-16, 1.0]
+    error_range = (max(min(finals), 1e-16), max(max(finals), 1e-15))
     times = [r["time_to_1e-6_s"] for r in ok if r["time_to_1e-6_s"] is not None]
     time_range = (min(times, default=0.0), max(times, default=1.0))
     paths = []
@@ -456,17 +498,25 @@ def _grid_values(block: list[dict], axes: SweepAxes):
 
     final = np.full((len(axes.latencies_ms), len(axes.losses)), np.nan)
     reach = np.full_like(final, np.nan)
-    never = np.zeros(final.shape, dtype=bool)
+    words = np.full(final.shape, "failed", dtype=object)  # what each cell says, panel by panel
+    times = np.full(final.shape, "failed", dtype=object)
     for i, latency in enumerate(axes.latencies_ms):
         for j, loss in enumerate(axes.losses):
             cell = [r for r in block if r["latency_ms"] == latency and r["loss"] == loss]
-            if not cell or any(r["status"] != "ok" for r in cell):
+            if not cell or any(r["status"] == "failed" for r in cell):
                 continue
             worst = _worst(cell)
+            if worst["status"] == "diverged":
+                words[i, j] = times[i, j] = f"diverged\nafter {worst['diverged_after_s']:.2f} s"
+                continue
             final[i, j] = max(worst["final_error"], 1e-16)
-            never[i, j] = worst["time_to_1e-6_s"] is None
-            reach[i, j] = np.nan if never[i, j] else worst["time_to_1e-6_s"]
-    return final, reach, never
+            words[i, j] = f"{final[i, j]:.1e}"
+            if worst["time_to_1e-6_s"] is None:
+                times[i, j] = "never"
+            else:
+                reach[i, j] = worst["time_to_1e-6_s"]
+                times[i, j] = f"{reach[i, j]:.2f} s"
+    return final, reach, words, times
 
 
 def _heatmap(path: Path, block: list[dict], axes: SweepAxes, *, error_range, time_range, title: str) -> None:
@@ -476,7 +526,7 @@ def _heatmap(path: Path, block: list[dict], axes: SweepAxes, *, error_range, tim
     import matplotlib.pyplot as plt
     from matplotlib.colors import LogNorm, Normalize
 
-    final, reach, never = _grid_values(block, axes)
+    final, reach, words, times = _grid_values(block, axes)
     seeds = len(axes.seeds)
     fig, panels = plt.subplots(1, 2, figsize=(11.5, 0.9 * len(axes.latencies_ms) + 2.6), layout="constrained")
     error_norm = LogNorm(*error_range)
@@ -484,27 +534,21 @@ def _heatmap(path: Path, block: list[dict], axes: SweepAxes, *, error_range, tim
                                                                                          time_range[1] + 0.01)
     worst = f", worst of {seeds} seeds" if seeds > 1 else ""
     specs = [
-        (panels[0], final, error_norm, r"final $|e(NT)|$ (rad and m)", r"final $|e(NT)|$" + worst,
-         lambda i, j: f"{final[i, j]:.1e}"),
+        (panels[0], final, error_norm, r"final $|e(NT)|$ (rad and m)", r"final $|e(NT)|$" + worst, words),
         (panels[1], reach, time_norm, r"time to $|e| < 10^{-6}$ (s)",
-         r"time to $|e| < 10^{-6}$" + worst + r" (grey: never within $NT$)",
-         lambda i, j: "never" if never[i, j] else f"{reach[i, j]:.2f} s"),
+         r"time to $|e| < 10^{-6}$" + worst + r" (grey: never within $NT$)", times),
     ]
     for ax, values, norm, label, heading, text in specs:
-        ax.set_facecolor("0.82")  # "never" (and failed) cells: no colour
+        ax.set_facecolor("0.82")  # never, diverged (the load left the workspace) or failed: no colour
         image = ax.imshow(values, norm=norm, cmap="viridis", origin="lower", aspect="auto")
         fig.colorbar(image, ax=ax, label=label)
         for i in range(values.shape[0]):
             for j in range(values.shape[1]):
-                if math.isnan(final[i, j]):
-                    words, colour = "failed", "black"
-                else:
-                    words = text(i, j)
-                    colour = "black" if math.isnan(values[i, j]) or norm(values[i, j]) > 0.6 else "white"
-                ax.text(j, i, words, ha="center", va="center", fontsize=9, color=colour)
+                colour = "black" if math.isnan(values[i, j]) or norm(values[i, j]) > 0.6 else "white"
+                ax.text(j, i, text[i, j], ha="center", va="center", fontsize=9, color=colour)
         ax.set_xticks(range(len(axes.losses)), [f"{p:g}" for p in axes.losses])
         ax.set_yticks(range(len(axes.latencies_ms)), [f"{x:g}" for x in axes.latencies_ms])
-        ax.set(xlabel="loss probability (per message, stationary rate)", ylabel="one-way latency (ms)",
+        ax.set(xlabel="loss probability (per message, stationary rate)", ylabel="latency per wireless hop (ms)",
                title=heading)
     fig.suptitle(title, fontsize=11)
     fig.savefig(path, dpi=120)
@@ -547,12 +591,13 @@ def sweep_command(args) -> int:
     base = _with_gain(base, quiet=args.json or args.quiet)
     name = base.scenario.name
     sweep_dir = Path(args.out) / new_run_id(f"sweep-{name}")
-    cells = _prepare_cells(base, axes, sweep_dir / "cells")
-    runner = CellRunner(strategies=axes.strategies, radius=base.control.radius, cells_dir=sweep_dir / "cells")
+    tasks = [(cell, strategy, path) for cell, path in _prepare_cells(base, axes, sweep_dir / "cells")
+             for strategy in axes.strategies]
+    runner = CellRunner(radius=base.control.radius, cells_dir=sweep_dir / "cells")
     start = time.perf_counter()
-    rows, stopped = run_cells(runner, cells, jobs=min(jobs, len(cells)),
-                              progress=SweepProgress(len(cells), quiet=args.json or args.quiet))
-    failed = sum(r["status"] != "ok" for r in rows)
+    rows, stopped = run_cells(runner, tasks, jobs=min(jobs, len(tasks)),
+                              progress=SweepProgress(len(tasks), quiet=args.json or args.quiet))
+    failed = sum(r["status"] == "failed" for r in rows)
     status = "stopped" if stopped else "failed" if failed else "ok"
     title = f"{name}, N = {base.control.periods} x T = {base.control.period_s * 1e3:g} ms"
     pngs = [str(p) for p in heatmaps(sweep_dir, rows, axes, title=title)]

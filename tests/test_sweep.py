@@ -15,7 +15,7 @@ import pytest
 from conftest import SCENARIOS
 from orchestrator import scenario as scenarios
 from orchestrator.cli import main
-from orchestrator.sweep import ROW_KEYS
+from orchestrator.sweep import ROW_KEYS, Cell, _row
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 USAGE = 2
@@ -102,7 +102,7 @@ def test_tiny_sweep_files(tiny_sweep):
     assert png.read_bytes()[:8] == PNG_MAGIC
     for row in rows:  # each cell leaves a skytow run folder with its trace
         run_dir = Path(row["run_dir"])
-        assert run_dir.parent == sweep_dir / "cells"
+        assert run_dir.parent.parent == sweep_dir / "cells"
         assert (run_dir / "paper-far-online" / "trace-offline.csv").is_file()
 
 
@@ -119,6 +119,24 @@ def test_repeat_same_seed_same_numbers_and_one_realisation(run_cli, far_scenario
     assert (online["sent"], online["lost"], online["late"]) == (offline["sent"], offline["lost"], offline["late"])
     assert online["commands_lost"] is not None and offline["commands_lost"] is None
     assert online["final_error"] != offline["final_error"]  # two laws, one network
+
+
+def test_a_plant_error_event_marks_the_row_diverged():
+    """The plant stops the robots with an error event when its inverse kinematics fails (the
+    load has left the workspace): that row is ``diverged``, at the event's time."""
+    summary = {"error_norm": [0.39, 0.5, 3.1], "final_error": 3.1, "time_to_1e-6_s": None, "max_error": 3.1,
+               "left_ball": True, "converged": False, "commands_applied": 6, "wall_s": 1.0,
+               "samples": {"sent": 3, "lost": 0, "late": 0, "duplicated": 0},
+               "planner_commands": {"sent": 9, "lost": 0, "late": 0, "duplicated": 0},
+               "agents": {"agent-1": {"watchdog_stops": 1, "fallback_commands": 0}},
+               "events": [{"t_s": 0.0, "node": "plant", "level": "warning", "text": "near a singularity"},
+                          {"t_s": 0.17, "node": "plant", "level": "error", "text": "robots stopped: ..."}]}
+    row = _row(Cell(10.0, 0.0, "bernoulli", "period", 0), "online", summary, radius=0.5, run_dir="x", error=None)
+    assert (row["status"], row["diverged_after_s"], row["error"]) == ("diverged", 0.17, "robots stopped: ...")
+    assert (row["outside_radius"], row["commands_lost"], row["watchdog_stops"]) == (True, 0, 1)
+    summary["events"] = summary["events"][:1]
+    assert _row(Cell(10.0, 0.0, "bernoulli", "period", 0), "online", summary, radius=0.5, run_dir="x",
+                error=None)["status"] == "ok"
 
 
 @pytest.mark.parametrize("args, message", [
