@@ -15,6 +15,10 @@
 # Offline agents alone, no planner service:
 #   SKYTOW_STRATEGY=offline docker compose up --scale planner=0 --abort-on-container-exit --exit-code-from orchestrator
 #
+# With Zenoh authentication and access control (the router checks every client's password
+# and lets each node put only on its own streams): `skytow access`, then add
+# `-f docker-compose.yml -f docker-compose.secure.yml` to the commands above (that file says more).
+#
 # The node services take everything (scenario, strategy, gain, clock) from the orchestrator
 # over Zenoh (orchestrator/external.py) and serve each part of the run in turn, so their
 # commands never change.

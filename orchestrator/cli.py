@@ -7,6 +7,7 @@
     skytow sweep [SCENARIO.toml] --latency-ms 0,5,10,20 --loss 0,0.1,0.3,0.5 [--loss-model ...] ...
     skytow bench [--quick] [--json]
     skytow node plant|sensor|agent|planner [--index i] --scenario FILE ...
+    skytow access [DIR] [--new-passwords]
 
 Every mistake a user can make on the command line (an unknown key, a bad ``--q0``, a missing
 file) ends with one line on stderr that says what was wrong and how to fix it, and exit
@@ -27,6 +28,8 @@ from orchestrator.scenario import Scenario, ScenarioError
 
 EXIT_USAGE = 2
 DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper-far-online.toml"
+# Where `skytow access` writes (from the folder of docker-compose.yml) and the override looks.
+DEFAULT_ACCESS_DIR = "deploy/secure"
 PAPER_SCENARIOS = ("paper-near", "paper-far")
 
 
@@ -219,6 +222,18 @@ def cmd_view(args) -> int:
     return view_command(args.run_dir, screenshot=args.screenshot, window_size=args.window_size)
 
 
+# -- skytow access -------------------------------------------------------------------------
+def cmd_access(args) -> int:
+    from orchestrator.external import write_compose_access
+
+    for path in write_compose_access(args.directory, new_passwords=args.new_passwords):
+        print(f"wrote {path}")
+    hint = "" if Path(args.directory) == Path(DEFAULT_ACCESS_DIR) else f"SKYTOW_ACCESS_DIR={args.directory} "
+    print(f"then: {hint}docker compose -f docker-compose.yml -f docker-compose.secure.yml up --build "
+          "--abort-on-container-exit --exit-code-from orchestrator")
+    return 0
+
+
 # -- skytow run ----------------------------------------------------------------------------
 def cmd_run(args) -> int:
     from orchestrator.runs import run_command
@@ -314,6 +329,14 @@ def parser() -> argparse.ArgumentParser:
     sweep.add_argument("--json", action="store_true", help="print the rows as one JSON list")
     sweep.add_argument("--quiet", action="store_true", help="no progress on stderr")
     sweep.set_defaults(func=cmd_sweep)
+
+    access = sub.add_parser("access", help="the secure compose deployment's router config, auth dictionary and "
+                                           "per-service credentials (docker-compose.secure.yml)")
+    access.add_argument("directory", nargs="?", default=DEFAULT_ACCESS_DIR,
+                        help=f"where to write them (default {DEFAULT_ACCESS_DIR}, what the override file mounts)")
+    access.add_argument("--new-passwords", action="store_true",
+                        help="draw fresh passwords (default: keep those already in DIR/auth.txt)")
+    access.set_defaults(func=cmd_access)
 
     bench = sub.add_parser("bench", help="the performance figures, each against its baseline (README, Performance)")
     bench.add_argument("--quick", action="store_true", help="fewer repeats and a shorter period sweep (about a minute)")

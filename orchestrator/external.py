@@ -20,6 +20,16 @@ has gone (a short grace later, so the orchestrator's exit is the first one compo
 it exits 1 if the orchestrator never comes or vanishes in the middle of a part, after
 stopping its node process. So one set of services runs the whole comparison, both strategies
 and every scenario, in sequence; the planner's service simply sits out the offline parts.
+
+Access control under compose
+----------------------------
+Every session here (and the node processes a service starts, which inherit its environment)
+authenticates with ``$SKYTOW_ZENOH_USER`` / ``$SKYTOW_ZENOH_PASSWORD`` when they are set.
+:func:`write_compose_access` (``skytow access DIR``) writes what the secure deployment
+(``docker-compose.secure.yml``) mounts: the router's config with the auth dictionary and the
+access rules of :mod:`transport.access` for every node of either strategy plus the plan
+board (``plan_board=True``), the dictionary itself, and one ``<service>.env`` per service.
+The rules cover every run id (``skytow/*/...``), so ``SKYTOW_RUN_ID`` may change freely.
 """
 
 from __future__ import annotations
@@ -35,7 +45,10 @@ from pathlib import Path
 
 import zenoh
 
+from orchestrator import build
+from orchestrator import scenario as scenarios
 from orchestrator.launch import node_command
+from transport.access import Access, credentials_from_env
 from transport.session import (ROUTER_ENV, LivelinessWatcher, declare_liveliness_token, init_quiet_logging,
                                install_sigterm_exit, make_config)
 
@@ -52,10 +65,24 @@ CHILD_STOP_GRACE_S = 5.0
 # After the orchestrator left: let it exit first (compose's --abort-on-container-exit).
 EXIT_GRACE_S = 2.0
 PLAN_FIELDS = ("part", "strategy", "clock", "nodes", "gain_per_s", "scenario")
+# What write_compose_access writes, and where the router container finds the dictionary.
+ROUTER_CONFIG_NAME = "zenoh-router.json5"
+DICTIONARY_NAME = "auth.txt"
+ROUTER_DICTIONARY_PATH = "/etc/zenoh/auth.txt"
+# Any scenario gives the same streams; this one is in the image and the repository.
+STREAMS_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper-near-online.toml"
+# The streams do not depend on the gain; the behaviours only need one to be built.
+PLACEHOLDER_GAIN_PER_S = 1.0
 
 
 class ExternalError(RuntimeError):
     """An external node service cannot go on; the message says why."""
+
+
+def client_config(connect: tuple[str, ...] = ()) -> zenoh.Config:
+    """A client of ``connect`` (default ``$SKYTOW_ZENOH_ROUTER``) with this service's credentials."""
+    user, password = credentials_from_env()
+    return make_config("client" if connect else None, connect=connect, user=user, password=password)
 
 
 def open_session(config_factory, *, retry_s: float = OPEN_RETRY_S) -> zenoh.Session:
@@ -80,7 +107,7 @@ class PlanBoard:
 
     def __enter__(self) -> PlanBoard:
         init_quiet_logging()
-        self.session = open_session(make_config)
+        self.session = open_session(client_config)
         prefix = f"skytow/{self.run_id}/"
         self.queryable = self.session.declare_queryable(prefix + PLAN_KEY, self._on_query)
         self.token = declare_liveliness_token(self.session, prefix + f"alive/{ORCHESTRATOR}")
@@ -136,7 +163,7 @@ class NodeService:
 
     def serve(self) -> int:
         init_quiet_logging()
-        with open_session(lambda: make_config("client", connect=[self.router])) as session:
+        with open_session(lambda: client_config((self.router,))) as session:
             watcher = LivelinessWatcher(session, self.prefix + f"alive/{ORCHESTRATOR}")
             try:
                 if not watcher.wait_for(self.prefix + f"alive/{ORCHESTRATOR}", alive=True, timeout_s=ORCHESTRATOR_WAIT_S):
@@ -184,3 +211,43 @@ def serve_node(name: str, *, run_id: str, router: str | None) -> int:
     install_sigterm_exit()  # docker stop: unwind, stopping the node process we started
     with tempfile.TemporaryDirectory(prefix=f"skytow-{name}-") as workdir:
         return NodeService(name, run_id=run_id, router=router, workdir=Path(workdir)).serve()
+
+
+# -- access control under compose ------------------------------------------------------------
+def compose_streams() -> tuple[dict[str, tuple[str, ...]], dict[str, tuple[str, ...]]]:
+    """Node -> the streams it puts on, and subscribes to, in either strategy."""
+    scenario = scenarios.load(STREAMS_SCENARIO)
+    publications: dict[str, dict[str, None]] = {}
+    subscriptions: dict[str, dict[str, None]] = {}
+    for strategy in ("offline", "online"):
+        for name in build.node_names(strategy):
+            node = build.behaviour(name, scenario, strategy, PLACEHOLDER_GAIN_PER_S)
+            publications.setdefault(name, {}).update(dict.fromkeys(node.publications))
+            subscriptions.setdefault(name, {}).update(dict.fromkeys(node.subscriptions))
+    return ({name: tuple(streams) for name, streams in publications.items()},
+            {name: tuple(streams) for name, streams in subscriptions.items()})
+
+
+def write_compose_access(directory: str | Path, *, new_passwords: bool = False,
+                         dictionary_path: str = ROUTER_DICTIONARY_PATH) -> list[Path]:
+    """The secure compose deployment's files in ``directory`` (module docstring); the paths.
+
+    Passwords already in ``directory``'s dictionary are kept unless ``new_passwords``; the
+    router config names the dictionary by its path inside the router container.
+    """
+    directory = Path(directory)
+    publications, subscriptions = compose_streams()
+    dictionary = directory / DICTIONARY_NAME
+    if dictionary.exists() and not new_passwords:
+        access = Access.from_dictionary(dictionary, publications, subscriptions, plan_board=True)
+    else:
+        access = Access.generate(publications, subscriptions, plan_board=True)
+    directory.mkdir(parents=True, exist_ok=True)
+    (directory / ".gitignore").write_text("# Secrets written by 'skytow access': never commit them.\n*\n")
+    written = [access.write_dictionary(dictionary)]
+    router = directory / ROUTER_CONFIG_NAME
+    router.write_text("// Written by 'skytow access' (transport/access.py): regenerate, do not edit.\n"
+                      + json.dumps(access.router_json(dictionary_path), indent=2) + "\n")
+    written.append(router)
+    written.extend(access.write_env_file(user, directory / f"{user}.env") for user in access.passwords)
+    return written

@@ -133,3 +133,17 @@ def test_a_dictionary_without_a_node_is_refused_with_the_fix(tmp_path):
     path.write_text("sensor:secret\n")
     with pytest.raises(ValueError, match=r"no password for node 'agent-1'.*add a 'agent-1:<password>' line"):
         Access.from_dictionary(path, {"agent-1": ("command/robot/1",), "sensor": ("measurement",)}, {})
+
+
+def test_the_plan_board_rules_come_only_with_plan_board_and_only_the_orchestrator_serves_the_plan():
+    streams = {"sensor": ("measurement",)}
+    plain = {rule["id"] for rule in Access.generate(streams, {}).acl_json()["rules"]}
+    rules = {rule["id"]: rule for rule in Access.generate(streams, {}, plan_board=True).acl_json()["rules"]}
+    assert not any("plan" in rule_id for rule_id in plain) and "orchestrator: own token" not in plain
+    assert rules["orchestrator: plan board"]["messages"] == ["declare_queryable", "reply"]
+    assert rules["orchestrator: plan board"]["flows"] == ["ingress"]
+    assert rules["orchestrator: own token"]["key_exprs"] == ["skytow/*/alive/orchestrator"]
+    assert rules["sensor: plan query"] == {"id": "sensor: plan query", "permission": "allow", "flows": ["ingress"],
+                                           "messages": ["query"], "key_exprs": ["skytow/*/plan"]}
+    served = [rule for rule in rules.values() if "declare_queryable" in rule["messages"] and "ingress" in rule["flows"]]
+    assert [rule["id"] for rule in served] == ["orchestrator: plan board"]

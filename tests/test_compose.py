@@ -39,10 +39,13 @@ periods = 10
 """
 # A stand-in for the eclipse/zenoh container: a Python session in router mode, loaded from
 # the same config file, listening on a loopback port instead of tcp/[::]:7447.
+# With a third argument: the auth dictionary's path here (the container has it mounted).
 ROUTER_SCRIPT = """
-import signal, sys, threading, zenoh
+import json, signal, sys, threading, zenoh
 config = zenoh.Config.from_file(sys.argv[1])
 config.insert_json5("listen/endpoints", '["' + sys.argv[2] + '"]')
+if len(sys.argv) > 3:
+    config.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(sys.argv[3]))
 stop = threading.Event()
 signal.signal(signal.SIGTERM, lambda *_: stop.set())
 with zenoh.open(config):
@@ -134,8 +137,10 @@ def stop_all(processes: dict[str, subprocess.Popen]) -> None:
             process.wait()
 
 
-def start_router(port: int, log: Path) -> subprocess.Popen:
-    router = subprocess.Popen([sys.executable, "-c", ROUTER_SCRIPT, str(ROUTER_CONFIG), f"tcp/127.0.0.1:{port}"],
+def start_router(port: int, log: Path, *, config: Path = ROUTER_CONFIG,
+                 dictionary: Path | None = None) -> subprocess.Popen:
+    extra = [str(dictionary)] if dictionary is not None else []
+    router = subprocess.Popen([sys.executable, "-c", ROUTER_SCRIPT, str(config), f"tcp/127.0.0.1:{port}", *extra],
                               stdout=open(log, "wb"), stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
     deadline = time.monotonic() + ROUTER_UP_TIMEOUT_S
     while b"router up" not in log.read_bytes():
@@ -143,6 +148,18 @@ def start_router(port: int, log: Path) -> subprocess.Popen:
             raise AssertionError(f"the stand-in router did not come up: {log.read_text()}")
         time.sleep(0.1)
     return router
+
+
+def start_service(name: str, service: dict, variables: dict, *, root: Path, port: int,
+                  env_file: dict[str, str] | None = None) -> subprocess.Popen:
+    """One compose service's command as a process, logging to ``root/logs/<name>.log``."""
+    env = {key: str(value) for key, value in service["environment"].items()} | (env_file or {})
+    env["SKYTOW_ZENOH_ROUTER"] = f"tcp/127.0.0.1:{port}"
+    command = service_command(service, variables, mounts_of(service, root))
+    path = f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"
+    return subprocess.Popen(command, cwd=REPO, env=os.environ | env | {"PATH": path},
+                            stdout=open(root / "logs" / f"{name}.log", "wb"), stderr=subprocess.STDOUT,
+                            stdin=subprocess.DEVNULL)
 
 
 def test_compose_services_complete_a_run_as_local_processes(tmp_path):
@@ -161,14 +178,7 @@ def test_compose_services_complete_a_run_as_local_processes(tmp_path):
     try:
         processes["router"] = start_router(port, logs / "router.log")
         for name in ("orchestrator", *NODE_SERVICES):
-            service = services[name]
-            env = {key: str(value) for key, value in service["environment"].items()}
-            env["SKYTOW_ZENOH_ROUTER"] = f"tcp/127.0.0.1:{port}"
-            command = service_command(service, variables, mounts_of(service, tmp_path))
-            path = f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"
-            processes[name] = subprocess.Popen(command, cwd=REPO, env=os.environ | env | {"PATH": path},
-                                               stdout=open(logs / f"{name}.log", "wb"), stderr=subprocess.STDOUT,
-                                               stdin=subprocess.DEVNULL)
+            processes[name] = start_service(name, services[name], variables, root=tmp_path, port=port)
         orchestrator = processes["orchestrator"]
         try:
             orchestrator.wait(timeout=ORCHESTRATOR_TIMEOUT_S)

@@ -16,6 +16,14 @@ orchestrator    ``clock/grant``, ``ctl/start``, ``ctl/stop``  everything under `
                                                               and the liveliness tokens
 ==============  ==========================================================================
 
+With ``plan_board=True`` (compose: the orchestrator is a client of the router, ``skytow run
+--external-nodes``) the rules also allow what :mod:`orchestrator.external` adds: the
+orchestrator's queryable and its replies on ``skytow/*/plan`` and its token
+``alive/orchestrator``; the nodes' queries on the plan, its replies and that token (their
+liveliness subscribers are declarations, allowed to everyone).
+:meth:`Access.router_json` is the router's config, :meth:`Access.write_env_file` a
+service's credentials (``docker compose`` ``env_file``).
+
 So only the sensor may publish measurements, only the planner the planner's commands, and
 only agent i robot i's command: a peer with a wrong password never gets a link, and one
 with valid credentials that puts on a key it may not is dropped at the listening node
@@ -55,6 +63,11 @@ PASSWORD_BYTES = 18
 NODE_PUTS = ("clock/done/{node}", "ctl/final/{node}")
 NODE_SUBSCRIPTIONS = ("clock/grant", "ctl/*")
 ORCHESTRATOR_PUTS = ("clock/grant", "ctl/start", "ctl/stop")
+# orchestrator.external: the part under way is queried here, the orchestrator's token there.
+PLAN_STREAM = "plan"
+ORCHESTRATOR_TOKEN = "alive/orchestrator"
+# The router of the compose deployment, as deploy/zenoh-router.json5 has it.
+ROUTER_LISTEN = ("tcp/[::]:7447",)
 
 
 class AccessConfigError(ValueError):
@@ -90,12 +103,16 @@ class Access:
         Node -> the streams (keys below ``skytow/<run>/``) it puts on / subscribes to.
     run_pattern : str
         The run-id chunk of the keys the rules cover: ``*`` (any run) or one run id.
+    plan_board : bool
+        Also allow the plan queries and the orchestrator's token of ``--external-nodes``
+        (module docstring), for a router between every node and the orchestrator.
     """
 
     passwords: Mapping[str, str]
     publications: Mapping[str, Sequence[str]]
     subscriptions: Mapping[str, Sequence[str]]
     run_pattern: str = "*"
+    plan_board: bool = False
 
     def __post_init__(self) -> None:
         missing = sorted(set(self.publications) - set(self.passwords))
@@ -108,15 +125,16 @@ class Access:
 
     @classmethod
     def generate(cls, publications: Mapping[str, Sequence[str]], subscriptions: Mapping[str, Sequence[str]],
-                 *, run_pattern: str = "*") -> "Access":
+                 *, run_pattern: str = "*", plan_board: bool = False) -> "Access":
         """Fresh random passwords for every node and the orchestrator."""
         users = [*publications, ORCHESTRATOR]
         return cls({user: secrets.token_urlsafe(PASSWORD_BYTES) for user in users}, publications, subscriptions,
-                   run_pattern)
+                   run_pattern, plan_board)
 
     @classmethod
     def from_dictionary(cls, path: str | Path, publications: Mapping[str, Sequence[str]],
-                        subscriptions: Mapping[str, Sequence[str]], *, run_pattern: str = "*") -> "Access":
+                        subscriptions: Mapping[str, Sequence[str]], *, run_pattern: str = "*",
+                        plan_board: bool = False) -> "Access":
         """Passwords from an auth dictionary file (``user:password`` lines)."""
         passwords = {}
         for number, line in enumerate(Path(path).read_text().splitlines(), start=1):
@@ -126,7 +144,7 @@ class Access:
             if not colon:
                 raise AccessConfigError(f"{path}:{number}: expected 'user:password', got {line.strip()[:40]!r}")
             passwords[user] = password
-        return cls(passwords, publications, subscriptions, run_pattern)
+        return cls(passwords, publications, subscriptions, run_pattern, plan_board)
 
     # -- what a node and the listening node get -----------------------------------------
     def node_env(self, node: str) -> dict[str, str]:
@@ -135,12 +153,18 @@ class Access:
 
     def write_dictionary(self, path: str | Path) -> Path:
         """The ``user:password`` file the listening node checks newcomers against (mode 0600)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        descriptor = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(descriptor, "w") as file:
-            file.writelines(f"{user}:{password}\n" for user, password in self.passwords.items())
-        return path
+        return _write_private(path, "".join(f"{user}:{password}\n" for user, password in self.passwords.items()))
+
+    def write_env_file(self, user: str, path: str | Path) -> Path:
+        """``user``'s credentials as ``KEY=value`` lines (a compose ``env_file``, mode 0600)."""
+        return _write_private(path, "".join(f"{key}={value}\n" for key, value in self.node_env(user).items()))
+
+    def router_json(self, dictionary_file: str | Path, *, listen: Sequence[str] = ROUTER_LISTEN) -> dict[str, Any]:
+        """A Zenoh router's config (as JSON) that checks passwords and enforces the rules."""
+        return {"mode": "router", "listen": {"endpoints": list(listen)},
+                "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": True}},
+                "transport": {"auth": {"usrpwd": {"dictionary_file": str(dictionary_file)}}},
+                "access_control": self.acl_json()}
 
     def listener_json(self, listen: Sequence[str], dictionary_file: str | Path, *, mode: str = "peer") -> dict[str, Any]:
         """The Zenoh config (as JSON) of the node that checks passwords and enforces the rules."""
@@ -172,6 +196,23 @@ class Access:
         return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
                 "policies": policies}
 
+    def _rule(self, rule_id: str, flow: str, messages: Sequence[str], streams: Sequence[str]) -> dict[str, Any]:
+        return {"id": rule_id, "permission": "allow", "flows": [flow], "messages": list(messages),
+                "key_exprs": [_key(self.run_pattern, stream) for stream in streams]}
+
+    def _plan_board_rules(self, user: str) -> list[dict[str, Any]]:
+        """What orchestrator.external adds, seen from the router (ingress: from ``user``).
+
+        Measured with zenoh 1.10.2: a liveliness subscriber with history learns of a token
+        declared before it without any ``liveliness_query``, so none is allowed."""
+        if user == ORCHESTRATOR:
+            return [self._rule(f"{user}: plan board", "ingress", ["declare_queryable", "reply"], [PLAN_STREAM]),
+                    self._rule(f"{user}: plan queries", "egress", ["query"], [PLAN_STREAM]),
+                    self._rule(f"{user}: own token", "ingress", ["liveliness_token"], [ORCHESTRATOR_TOKEN])]
+        return [self._rule(f"{user}: plan query", "ingress", ["query"], [PLAN_STREAM]),
+                self._rule(f"{user}: plan", "egress", ["reply"], [PLAN_STREAM]),
+                self._rule(f"{user}: orchestrator token", "egress", ["liveliness_token"], [ORCHESTRATOR_TOKEN])]
+
     def _rules(self, user: str) -> list[dict[str, Any]]:
         if user == ORCHESTRATOR:
             puts, receives = list(ORCHESTRATOR_PUTS), ["**"]
@@ -193,4 +234,15 @@ class Access:
             rules.append({"id": f"{user}: tokens", "permission": "allow", "flows": ["egress"],
                           "messages": ["liveliness_token", "liveliness_query", "reply"],
                           "key_exprs": [_key(self.run_pattern, k) for k in tokens_out]})
-        return rules
+        return rules + (self._plan_board_rules(user) if self.plan_board else [])
+
+
+def _write_private(path: str | Path, text: str) -> Path:
+    """``text`` to ``path``, readable by its owner only (secrets)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    descriptor = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(descriptor, "w") as file:
+        file.write(text)
+    os.chmod(path, 0o600)  # an existing file keeps its mode through O_CREAT
+    return path
