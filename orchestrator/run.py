@@ -48,7 +48,7 @@ from orchestrator.launch import NodeSpec, ProcessGroup, node_command
 from orchestrator.scenario import Scenario
 from orchestrator.trace import Trace, TraceRecorder
 from transport import control
-from transport.access import AUTH_FILE_ENV, Access
+from transport.access import AUTH_FILE_ENV, Access, credentials_from_env
 from transport.codec import CodecError
 from transport.runner import Scheduler
 from transport.session import LivelinessWatcher, free_tcp_port, init_quiet_logging, loopback_endpoint, make_config
@@ -216,7 +216,8 @@ class BusRun:
 
     def _config(self, endpoint: str) -> zenoh.Config:
         if not self.launch:
-            return make_config(connect=[endpoint])
+            user, password = credentials_from_env()  # a client of the router (compose): its credentials
+            return make_config(connect=[endpoint], user=user, password=password)
         listen = [endpoint, *self.extra_listen]
         if self.access is None:
             return make_config("peer", listen=listen)
