@@ -382,7 +382,7 @@ def cell_table(rows: list[dict]) -> str:
         lines.append([row["strategy"], f"{row['latency_ms']:g} ms", f"{row['loss']:g}", str(row["seed"]),
                       f"DIVERGED {row['diverged_after_s']:.2f} s" if diverged else f"{row['final_error']:.3g}",
                       _fmt(row["time_to_1e-6_s"], ".2f") + ("" if row["time_to_1e-6_s"] is None else " s"),
-                      (">" if diverged else "") + f"{row['max_error']:.3g}",
+                      f"{row['max_error']:.3g}",
                       "yes" if row["left_ball"] else "no", "yes" if row["converged"] else "no",
                       f"{row['lost']}/{row['sent']}", str(row["late"]), str(row["watchdog_stops"])])
     return "\n".join(_table(header, lines))
@@ -454,7 +454,7 @@ def _final_text(row: dict) -> str:
 
 
 def _max_text(row: dict) -> str:
-    return (">" if row["status"] == "diverged" else "") + f"{row['max_error']:.3g}"
+    return f"{row['max_error']:.3g}"
 
 
 # Final errors closer than this (relative) count as a tie when neither reached 1e-6 sooner.
