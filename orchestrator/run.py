@@ -198,7 +198,10 @@ class BusRun:
                 subscriber.undeclare()
         if any(death["node"] == "plant" for death in self.deaths):
             self._end_trace_with_the_plant()
-        trace = self.recorder.trace()
+        try:
+            trace = self.recorder.trace()
+        except RuntimeError as error:
+            raise RunFailure(f"{self.strategy}: {error}; the nodes' logs are in {self.log_dir}") from None
         trace.events = self.events + self.recorder.events
         pids: dict[str, list[int]] = {}
         for name, pid in group.started:
