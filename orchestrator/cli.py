@@ -196,6 +196,8 @@ def cmd_node(args) -> int:
     scenario = scenarios.load(args.scenario)
     strategy = args.strategy or scenario.control.strategy
     gain = args.gain_per_s
+    if gain is None and not name.startswith("agent-"):
+        gain = 0.0  # only the agents apply the offline gain
     if gain is None:
         gain = build.design_gain(scenario, progress=Progress(f"{name}: mu_hat (19)")).gain_per_s
     runner = build.runner(name, scenario, strategy, gain)
@@ -250,7 +252,10 @@ def cmd_sweep(args) -> int:
 
 # -- argument parsing ----------------------------------------------------------------------
 def parser() -> argparse.ArgumentParser:
-    top = argparse.ArgumentParser(prog="skytow", description=__doc__.split("\n\n")[0])
+    top = argparse.ArgumentParser(
+        prog="skytow",
+        description="Cooperative aerial load transport over sampled, imperfect networks (the Fly-Crane).",
+    )
     sub = top.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     gain = sub.add_parser("gain", help="design the offline gain k* (Sec. IV-A) for a ball of radius R")

@@ -40,6 +40,8 @@ from transport.session import declare_liveliness_token, declare_reliable_publish
 # How long a granted node waits for the messages the grant lists before it gives up:
 # far above any loopback delivery, short enough that a lost message fails the run clearly.
 GRANT_WAIT_TIMEOUT_S = 20.0
+# Exit status of a node that could not open its Zenoh session (a port in use, no router).
+EXIT_NO_NETWORK = 2
 IDLE_POLL_S = 0.05
 # Samples of measured one-way latency kept for the summary (wall clock only).
 MAX_LATENCY_SAMPLES = 100_000
@@ -101,7 +103,14 @@ class NodeProcess:
         signal.signal(signal.SIGTERM, _raise_stop)
         signal.signal(signal.SIGINT, _raise_stop)
         try:
-            with zenoh.open(self.config) as session:
+            session_context = zenoh.open(self.config)
+        except zenoh.ZError as error:
+            print(f"{self.name}: could not join the Zenoh network: {error}\n"
+                  f"{self.name}: if an address is in use, pick another --listen port; if a router or "
+                  "peer is unreachable, check --connect or $SKYTOW_ZENOH_ROUTER", file=sys.stderr, flush=True)
+            return EXIT_NO_NETWORK
+        try:
+            with session_context as session:
                 subscribers = [session.declare_subscriber(self.prefix + stream, self._on_sample)
                                for stream in self.runner.behaviour.subscriptions]
                 subscribers.append(session.declare_subscriber(self.prefix + "clock/grant", self._on_sample))
