@@ -51,7 +51,7 @@ from transport import control
 from transport.access import AUTH_FILE_ENV, Access, credentials_from_env
 from transport.codec import CodecError
 from transport.runner import Scheduler
-from transport.session import LivelinessWatcher, free_tcp_port, init_quiet_logging, loopback_endpoint, make_config
+from transport.session import LivelinessWatcher, declare_reliable_publisher, free_tcp_port, init_quiet_logging, loopback_endpoint, make_config
 
 READY_TIMEOUT_S = 60.0
 STEP_TIMEOUT_S = 30.0
@@ -344,8 +344,7 @@ class BusRun:
         subscriptions = {name: build.behaviour(name, self.scenario, self.strategy, self.gain_per_s).subscriptions
                          for name in self.nodes}
         scheduler = Scheduler(subscriptions, end_s=build.end_time_s(self.scenario))
-        grant_publisher = session.declare_publisher(self.prefix + "clock/grant",
-                                                    congestion_control=zenoh.CongestionControl.BLOCK)
+        grant_publisher = declare_reliable_publisher(session, self.prefix + "clock/grant")
         end_s = build.end_time_s(self.scenario)
         last_status, now_s = 0.0, 0.0
         while True:
