@@ -13,11 +13,11 @@ $(STAMP): pyproject.toml
 
 # The main job: the paper's offline-vs-online comparison as real processes over Zenoh.
 run: $(STAMP)
-	$(BIN)/skytow run
+	@$(BIN)/skytow run
 
 # The test suite (starts every process it needs itself).
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	@$(BIN)/python -m pytest
 
 # The paper's Fig. 4 and Fig. 5 as PNG in runs/figures/.
 figures: $(STAMP)
