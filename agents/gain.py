@@ -26,6 +26,9 @@ MU_TAU_MAX = 3.0
 # Samples are drawn in fixed blocks, each block from its own (seed, block) stream, so the
 # first N samples are the same whatever the total: mu_hat can only grow with the count.
 MU_BLOCK = 256
+# Samples processed together: each tau step costs a fixed Python overhead per batch, so
+# bigger batches are cheaper per sample (the per-sample numbers do not depend on it).
+MU_CHUNK = 16 * MU_BLOCK
 NEWTON_TOLERANCE_M = 1e-12
 NEWTON_MAX_ITERATIONS = 12
 
@@ -290,7 +293,7 @@ def estimate_mu(
     q_ref = np.asarray(q_ref, dtype=float)
     points = sample_ball(radius, int(samples), int(seed))
     best, best_tau, failed = np.zeros(0), np.zeros(0), 0
-    chunk = 8 * MU_BLOCK
+    chunk = MU_CHUNK
     for first in range(0, len(points), chunk):
         ratio, tau, bad = _mu_batch(model, q_ref, points[first : first + chunk])
         best, best_tau, failed = np.concatenate([best, ratio]), np.concatenate([best_tau, tau]), failed + bad

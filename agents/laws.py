@@ -14,6 +14,7 @@ with ``d e'/d tau = A^-1 w``. :func:`auxiliary_trajectory_ivp` integrates (12) w
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,7 +25,7 @@ from plant.model import FlyCrane, KinematicsError, N_COORDS, robot_position_and_
 # u = 0 and k_h takes its limit 1/T (Prop. 7).
 ZERO_ERROR = 1e-14
 LINE_SEARCH_TOLERANCE = 1e-13
-LINE_SEARCH_MAX_ITERATIONS = 40
+LINE_SEARCH_MAX_ITERATIONS = 60
 NEWTON_TOLERANCE_M = 1e-13
 NEWTON_MAX_ITERATIONS = 20
 
@@ -90,49 +91,68 @@ class LineSearchResult:
     message: str = ""
 
 
-def _solve_on_line(model: FlyCrane, target: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Newton for ``h(q) = target`` from a good predictor; returns ``(q, A_q)``."""
-    for _ in range(NEWTON_MAX_ITERATIONS):
-        position, jac = model.positions_and_jacobian_single(q)
-        residual = position - target
-        if np.max(np.abs(residual)) <= NEWTON_TOLERANCE_M:
-            return q, jac
-        q = q - np.linalg.solve(jac, residual)
-    raise KinematicsError(f"inverse kinematics on the line did not converge near q={q.tolist()}")
+try:  # numpy's gufunc behind np.linalg.solve, without the Python wrapper's checks
+    from numpy.linalg._umath_linalg import solve as _lapack_solve
+except ImportError:  # pragma: no cover - other numpy layouts
+    _lapack_solve = np.linalg.solve
+
+
+def _solve(jac: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """``jac^-1 rhs`` for a 9x9 ``jac`` and a (9, k) ``rhs``; singular raises LinAlgError."""
+    solution = _lapack_solve(jac, rhs)
+    if not math.isfinite(solution.sum()):  # a NaN or an infinity anywhere shows in the sum
+        raise np.linalg.LinAlgError("singular Jacobian on the line")
+    return solution
 
 
 def tau_o_line_search(model: FlyCrane, q_h: np.ndarray, q_ref: np.ndarray) -> LineSearchResult:
     """``tau_o(e_h) = argmin |e'(tau; e_h)|`` on the inverse-kinematics line.
 
-    Starts at ``tau = 1`` (the minimiser of the first-order expansion ``(1 - tau) e_h``) and
-    solves ``f'(tau) = e' . v = 0`` for ``f = |e'|^2 / 2`` and ``v = de'/dtau = A^-1 w``: a
-    Gauss-Newton step (``f'' ~ v . v``) first, then secant steps. Every iterate is a point
-    of the line itself, solved by Newton's method from the previous one.
+    Solves, together, ``h(q) = h(q_h) + tau w`` (the line, ``w = -A_(q_h) e_h``) and
+    ``f'(tau) = e' . v = 0`` for ``f = |e'|^2 / 2`` and ``v = de'/dtau = A^-1 w``. Each
+    iteration takes one Newton step of ``q`` onto the line at the current ``tau`` and, with
+    the same factorised Jacobian, the tangent ``v``; then a step in ``tau``: Gauss-Newton
+    (``f'' ~ v . v``) first, secant after. It starts at ``tau = 1``, ``q = q^r`` (the
+    first-order solution) and stops when ``q`` is on the line to ``NEWTON_TOLERANCE_M`` and
+    the ``tau`` step is below ``LINE_SEARCH_TOLERANCE``. :func:`tau_o_ivp` is the slow,
+    obvious reference.
     """
+    p_h, a_h = model.positions_and_jacobian_single(q_h)
+    return _line_search(model, q_h, q_ref, p_h, -(a_h @ (q_h - q_ref)))
+
+
+def _line_search(model: FlyCrane, q_h, q_ref, p_h: np.ndarray, w: np.ndarray) -> LineSearchResult:
+    """:func:`tau_o_line_search` given ``p_h = h(q_h)`` and ``w = -A_(q_h) e_h``."""
     e_h = q_h - q_ref
     norm_h = float(np.linalg.norm(e_h))
     if norm_h < ZERO_ERROR:
         return LineSearchResult(1.0, norm_h, q_h.copy(), "zero", 0)
-    p_h, a_h = model.positions_and_jacobian_single(q_h)
-    w = -(a_h @ e_h)
     tau, q = 1.0, q_ref.copy()
     previous = None
+    rhs = np.empty((len(w), 2))  # column 0: the residual of the line, column 1: w
+    rhs[:, 1] = w
     try:
         for iteration in range(1, LINE_SEARCH_MAX_ITERATIONS + 1):
-            q, jac = _solve_on_line(model, p_h + tau * w, q)
-            velocity = np.linalg.solve(jac, w)
+            position, jac = model.positions_and_jacobian_single(q)
+            residual = position - p_h - tau * w
+            rhs[:, 0] = residual
+            both = _solve(jac, rhs)
+            q = q - both[:, 0]
+            velocity = both[:, 1]
             slope = float((q - q_ref) @ velocity)
             curvature = float(velocity @ velocity)
-            if previous is not None and slope != previous[1]:
+            if previous is not None and slope != previous[1] and tau != previous[0]:
                 # Secant on f'(tau) = 0: superlinear, and it picks up the e'.dv/dtau term
                 # that the Gauss-Newton curvature v.v leaves out.
                 curvature = (slope - previous[1]) / (tau - previous[0])
             step = -slope / curvature
-            if abs(step) <= LINE_SEARCH_TOLERANCE:
+            if abs(residual).max() <= NEWTON_TOLERANCE_M and abs(step) <= LINE_SEARCH_TOLERANCE:
                 break
             previous = (tau, slope)
             tau += step
             q = q + step * velocity
+        else:
+            raise KinematicsError(f"no convergence in {LINE_SEARCH_MAX_ITERATIONS} iterations (tau = {tau:.6g})")
     except (KinematicsError, np.linalg.LinAlgError) as error:
         return LineSearchResult(1.0, norm_h, q_h.copy(), "failed", 0, str(error))
     e_norm = float(np.linalg.norm(q - q_ref))
@@ -166,12 +186,13 @@ class OnlinePlannerLaw:
     period_s: float
 
     def plan(self, q_h: np.ndarray) -> OnlinePlan:
-        search = tau_o_line_search(self.model, q_h, self.q_ref)
+        p_h, a_h = self.model.positions_and_jacobian_single(q_h)
+        w = -(a_h @ (q_h - self.q_ref))  # the robots' direction: u_h = k_h w = -k_h A e_h
+        search = _line_search(self.model, q_h, self.q_ref, p_h, w)
         gain = search.tau_o / self.period_s
         if search.status == "zero":
             return OnlinePlan(gain, search, np.zeros(len(q_h)))
-        jac = self.model.positions_and_jacobian_single(q_h)[1]
-        return OnlinePlan(gain, search, -gain * (jac @ (q_h - self.q_ref)))
+        return OnlinePlan(gain, search, gain * w)
 
 
 def auxiliary_trajectory_ivp(

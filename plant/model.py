@@ -199,17 +199,44 @@ class FlyCrane:
     def positions_and_jacobian_single(self, q, *, with_jacobian: bool = True):
         """``h(q)`` (9,) and ``A_q`` (9, 9) for one ``q`` (9,): the per-sample hot path.
 
-        The same formulas as :meth:`positions_and_jacobian_batch`, in plain floats: for a
-        single configuration numpy's per-call overhead costs ten times the arithmetic.
+        The formulas of :meth:`positions_and_jacobian_batch`, written out in plain floats
+        into one flat row-major list: for a single configuration numpy's per-call overhead
+        would cost ten times the arithmetic.
         """
-        values = [float(v) for v in q]
-        frame = _Frame(*values[3:])
-        p, rows = [], []
-        for i in range(N_ROBOTS):
-            position, robot_rows = _robot_terms(self, frame, i, values[i], with_jacobian)
-            p += position
-            rows += robot_rows
-        return np.array(p), (np.array(rows) if with_jacobian else None)
+        a1, a2, a3, x, y, z, phi, theta, psi = q.tolist() if isinstance(q, np.ndarray) else map(float, q)
+        cf, sf = math.cos(phi), math.sin(phi)
+        ct, st = math.cos(theta), math.sin(theta)
+        cp, sp = math.cos(psi), math.sin(psi)
+        r00, r10, r20 = cp * ct, sp * ct, -st
+        r01, r11, r21 = cp * st * sf - sp * cf, sp * st * sf + cp * cf, ct * sf
+        r02, r12, r22 = cp * st * cf + sp * sf, sp * st * cf - cp * sf, ct * cf
+        d = self.radius_m
+        p = [0.0] * N_COORDS
+        jac = [0.0] * (N_COORDS * N_COORDS) if with_jacobian else None
+        for i, alpha in enumerate((a1, a2, a3)):
+            ca, sa = math.cos(alpha), math.sin(alpha)
+            cx, cy, nx, ny = self._planar[i]
+            sx, sy, sz = cx + d * ca * nx, cy + d * ca * ny, d * sa
+            wx = r00 * sx + r01 * sy + r02 * sz
+            wy = r10 * sx + r11 * sy + r12 * sz
+            wz = r20 * sx + r21 * sy + r22 * sz
+            row = 3 * i
+            p[row], p[row + 1], p[row + 2] = x + wx, y + wy, z + wz
+            if jac is None:
+                continue
+            dx, dy, dz = -d * sa * nx, -d * sa * ny, d * ca
+            k = 9 * row  # flat index of (row, 0)
+            jac[k + i] = r00 * dx + r01 * dy + r02 * dz
+            jac[k + 9 + i] = r10 * dx + r11 * dy + r12 * dz
+            jac[k + 18 + i] = r20 * dx + r21 * dy + r22 * dz
+            jac[k + 3] = jac[k + 13] = jac[k + 23] = 1.0
+            # roll: (R e_x) x w; pitch: (-sin psi, cos psi, 0) x w; yaw: e_z x w
+            jac[k + 6], jac[k + 15], jac[k + 24] = r10 * wz - r20 * wy, r20 * wx - r00 * wz, r00 * wy - r10 * wx
+            jac[k + 7], jac[k + 16], jac[k + 25] = cp * wz, sp * wz, -sp * wy - cp * wx
+            jac[k + 8], jac[k + 17] = -wy, wx
+        if jac is None:
+            return np.array(p), None
+        return np.array(p), np.array(jac).reshape(N_COORDS, N_COORDS)
 
     def positions_and_jacobian_reference(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The slow, obvious ``h(q)`` and ``A_q`` (rotation matrices and their derivatives
