@@ -35,6 +35,10 @@ IK_MAX_ITERATIONS = 30
 # Continuation along a straight robot path: the largest change of any one coordinate of p
 # per Newton solve. Small enough that Newton from the previous point stays on the branch.
 IK_CONTINUATION_STEP_M = 0.05
+# The largest change of any coordinate of q (rad or m) one continuation step may make. On the
+# branch it is about |dp| / sigma_min(A_q), below 1 wherever sigma_min > 0.15; a larger jump
+# means Newton left the branch (near a singularity) and the answer is not the continuation.
+IK_MAX_JUMP = 1.0
 
 
 class ModelShapeError(ValueError):
@@ -291,7 +295,15 @@ class FlyCrane:
         steps = max(1, int(np.ceil(distance / max_step_m)))
         for step in range(1, steps + 1):
             target = start + (step / steps) * (p - start)
+            previous = q
             q = self.newton(target, q, context=f"continuation step {step}/{steps}")
+            jump = float(np.max(np.abs(q - previous)))
+            if jump > IK_MAX_JUMP:
+                raise KinematicsError(
+                    f"inverse kinematics (continuation step {step}/{steps}) jumped by {jump:.3g} in q for a "
+                    f"robot step of at most {max_step_m} m: another branch, near a singularity "
+                    f"(sigma_min(A_q) = {self.sigma_min(previous):.3g} where it left)"
+                )
         return q
 
     def newton(self, p: np.ndarray, q0: np.ndarray, *, context: str = "") -> np.ndarray:
