@@ -24,9 +24,14 @@ from plant.model import FlyCrane, KinematicsError, N_COORDS, robot_position_and_
 # Below this |e_h| (mixed rad/m) the configuration is the reference to float64 precision:
 # u = 0 and k_h takes its limit 1/T (Prop. 7).
 ZERO_ERROR = 1e-14
-LINE_SEARCH_TOLERANCE = 1e-13
+LINE_SEARCH_TOLERANCE = 1e-9
 LINE_SEARCH_MAX_ITERATIONS = 60
 NEWTON_TOLERANCE_M = 1e-13
+# Below this |e_h| the line search returns tau_o = 1 (Prop. 7): |tau_o - 1| is then below
+# about 0.2 |e_h| = 2e-10, finer than rounding lets the iteration resolve.
+LINEAR_REGIME_ERROR = 1e-9
+# The line search's last iteration: the residual (m) before its Newton correction.
+LINE_GATE_M = 1e-7
 NEWTON_MAX_ITERATIONS = 20
 
 
@@ -113,8 +118,8 @@ def tau_o_line_search(model: FlyCrane, q_h: np.ndarray, q_ref: np.ndarray) -> Li
     iteration takes one Newton step of ``q`` onto the line at the current ``tau`` and, with
     the same factorised Jacobian, the tangent ``v``; then a step in ``tau``: Gauss-Newton
     (``f'' ~ v . v``) first, secant after. It starts at ``tau = 1``, ``q = q^r`` (the
-    first-order solution) and stops when ``q`` is on the line to ``NEWTON_TOLERANCE_M`` and
-    the ``tau`` step is below ``LINE_SEARCH_TOLERANCE``. :func:`tau_o_ivp` is the slow,
+    first-order solution) and stops once the residual before a correction is below
+    ``LINE_GATE_M`` and the ``tau`` step below ``LINE_SEARCH_TOLERANCE`` (both applied). :func:`tau_o_ivp` is the slow,
     obvious reference.
     """
     p_h, a_h = model.positions_and_jacobian_single(q_h)
@@ -127,6 +132,12 @@ def _line_search(model: FlyCrane, q_h, q_ref, p_h: np.ndarray, w: np.ndarray) ->
     norm_h = float(np.linalg.norm(e_h))
     if norm_h < ZERO_ERROR:
         return LineSearchResult(1.0, norm_h, q_h.copy(), "zero", 0)
+    if norm_h < LINEAR_REGIME_ERROR:
+        # tau_o = 1 + O(|e_h|) (Prop. 7), while the slope e'.v is only known to rounding over
+        # |e_h|^2: tau = 1 is the answer to better than the iteration could give.
+        position, jac = model.positions_and_jacobian_single(q_ref)
+        q = q_ref - _solve(jac, (position - p_h - w)[:, None])[:, 0]
+        return LineSearchResult(1.0, float(np.linalg.norm(q - q_ref)), q, "ok", 1)
     tau, q = 1.0, q_ref.copy()
     previous = None
     rhs = np.empty((len(w), 2))  # column 0: the residual of the line, column 1: w
@@ -146,11 +157,14 @@ def _line_search(model: FlyCrane, q_h, q_ref, p_h: np.ndarray, w: np.ndarray) ->
                 # that the Gauss-Newton curvature v.v leaves out.
                 curvature = (slope - previous[1]) / (tau - previous[0])
             step = -slope / curvature
-            if abs(residual).max() <= NEWTON_TOLERANCE_M and abs(step) <= LINE_SEARCH_TOLERANCE:
-                break
             previous = (tau, slope)
             tau += step
             q = q + step * velocity
+            # Both updates converge superlinearly: a residual r measured before the Newton
+            # correction leaves O(r^2) after it, a tau step s leaves O(s^1.6). Stopping here,
+            # after applying them, puts q on the line and tau at tau_o to far below 1e-12.
+            if abs(residual).max() <= LINE_GATE_M and abs(step) <= LINE_SEARCH_TOLERANCE:
+                break
         else:
             raise KinematicsError(f"no convergence in {LINE_SEARCH_MAX_ITERATIONS} iterations (tau = {tau:.6g})")
     except (KinematicsError, np.linalg.LinAlgError) as error:
