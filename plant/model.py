@@ -207,37 +207,7 @@ class FlyCrane:
         into one flat row-major list: for a single configuration numpy's per-call overhead
         would cost ten times the arithmetic.
         """
-        a1, a2, a3, x, y, z, phi, theta, psi = q.tolist() if isinstance(q, np.ndarray) else map(float, q)
-        cf, sf = math.cos(phi), math.sin(phi)
-        ct, st = math.cos(theta), math.sin(theta)
-        cp, sp = math.cos(psi), math.sin(psi)
-        r00, r10, r20 = cp * ct, sp * ct, -st
-        r01, r11, r21 = cp * st * sf - sp * cf, sp * st * sf + cp * cf, ct * sf
-        r02, r12, r22 = cp * st * cf + sp * sf, sp * st * cf - cp * sf, ct * cf
-        d = self.radius_m
-        p = [0.0] * N_COORDS
-        jac = [0.0] * (N_COORDS * N_COORDS) if with_jacobian else None
-        for i, alpha in enumerate((a1, a2, a3)):
-            ca, sa = math.cos(alpha), math.sin(alpha)
-            cx, cy, nx, ny = self._planar[i]
-            sx, sy, sz = cx + d * ca * nx, cy + d * ca * ny, d * sa
-            wx = r00 * sx + r01 * sy + r02 * sz
-            wy = r10 * sx + r11 * sy + r12 * sz
-            wz = r20 * sx + r21 * sy + r22 * sz
-            row = 3 * i
-            p[row], p[row + 1], p[row + 2] = x + wx, y + wy, z + wz
-            if jac is None:
-                continue
-            dx, dy, dz = -d * sa * nx, -d * sa * ny, d * ca
-            k = 9 * row  # flat index of (row, 0)
-            jac[k + i] = r00 * dx + r01 * dy + r02 * dz
-            jac[k + 9 + i] = r10 * dx + r11 * dy + r12 * dz
-            jac[k + 18 + i] = r20 * dx + r21 * dy + r22 * dz
-            jac[k + 3] = jac[k + 13] = jac[k + 23] = 1.0
-            # roll: (R e_x) x w; pitch: (-sin psi, cos psi, 0) x w; yaw: e_z x w
-            jac[k + 6], jac[k + 15], jac[k + 24] = r10 * wz - r20 * wy, r20 * wx - r00 * wz, r00 * wy - r10 * wx
-            jac[k + 7], jac[k + 16], jac[k + 25] = cp * wz, sp * wz, -sp * wy - cp * wx
-            jac[k + 8], jac[k + 17] = -wy, wx
+        p, jac = _flat_kinematics(self, q, (0, 1, 2), with_jacobian)
         if jac is None:
             return np.array(p), None
         return np.array(p), np.array(jac).reshape(N_COORDS, N_COORDS)
@@ -355,51 +325,43 @@ class FlyCrane:
         return np.linalg.solve(wrench, load)
 
 
-class _Frame:
-    """The load pose as plain floats: position and the entries of ``R`` (MODEL.md)."""
-
-    __slots__ = ("x", "y", "z", "cp", "sp", "r")
-
-    def __init__(self, x, y, z, phi, theta, psi):
-        cf, sf = math.cos(phi), math.sin(phi)
-        ct, st = math.cos(theta), math.sin(theta)
-        cp, sp = math.cos(psi), math.sin(psi)
-        self.x, self.y, self.z, self.cp, self.sp = x, y, z, cp, sp
-        self.r = (
-            (cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf),
-            (sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf),
-            (-st, ct * sf, ct * cf),
-        )
-
-
-def _robot_terms(model: FlyCrane, frame: _Frame, i: int, alpha: float, with_rows: bool):
-    """Robot ``i``'s (0-based) position (3 floats) and its three rows of ``A_q`` (lists)."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = frame.r
+def _flat_kinematics(model: FlyCrane, q, robots: tuple[int, ...], with_jacobian: bool):
+    """The scalar kernel: ``h(q)`` and ``A_q`` as flat row-major lists of floats, filled in
+    for the (0-based) ``robots`` only; the other entries stay 0. Robot ``i`` reads only
+    ``alpha_i`` and ``q_L``."""
+    a1, a2, a3, x, y, z, phi, theta, psi = q.tolist() if isinstance(q, np.ndarray) else map(float, q)
+    cf, sf = math.cos(phi), math.sin(phi)
+    ct, st = math.cos(theta), math.sin(theta)
+    cp, sp = math.cos(psi), math.sin(psi)
+    r00, r10, r20 = cp * ct, sp * ct, -st
+    r01, r11, r21 = cp * st * sf - sp * cf, sp * st * sf + cp * cf, ct * sf
+    r02, r12, r22 = cp * st * cf + sp * sf, sp * st * cf - cp * sf, ct * cf
     d = model.radius_m
-    ca, sa = math.cos(alpha), math.sin(alpha)
-    cx, cy, nx, ny = model._planar[i]
-    sx, sy, sz = cx + d * ca * nx, cy + d * ca * ny, d * sa
-    wx = r00 * sx + r01 * sy + r02 * sz
-    wy = r10 * sx + r11 * sy + r12 * sz
-    wz = r20 * sx + r21 * sy + r22 * sz
-    position = [frame.x + wx, frame.y + wy, frame.z + wz]
-    if not with_rows:
-        return position, []
-    dx, dy, dz = -d * sa * nx, -d * sa * ny, d * ca
-    d_alpha = (r00 * dx + r01 * dy + r02 * dz, r10 * dx + r11 * dy + r12 * dz, r20 * dx + r21 * dy + r22 * dz)
-    cp, sp = frame.cp, frame.sp
-    # roll: (R e_x) x w; pitch: (-sin psi, cos psi, 0) x w; yaw: e_z x w
-    roll = (r10 * wz - r20 * wy, r20 * wx - r00 * wz, r00 * wy - r10 * wx)
-    pitch = (cp * wz, sp * wz, -sp * wy - cp * wx)
-    yaw = (-wy, wx, 0.0)
-    rows = []
-    for axis in range(3):
-        row = [0.0] * N_COORDS
-        row[i] = d_alpha[axis]
-        row[3 + axis] = 1.0
-        row[6], row[7], row[8] = roll[axis], pitch[axis], yaw[axis]
-        rows.append(row)
-    return position, rows
+    alphas = (a1, a2, a3)
+    p = [0.0] * N_COORDS
+    jac = [0.0] * (N_COORDS * N_COORDS) if with_jacobian else None
+    for i in robots:
+        ca, sa = math.cos(alphas[i]), math.sin(alphas[i])
+        cx, cy, nx, ny = model._planar[i]
+        sx, sy, sz = cx + d * ca * nx, cy + d * ca * ny, d * sa
+        wx = r00 * sx + r01 * sy + r02 * sz
+        wy = r10 * sx + r11 * sy + r12 * sz
+        wz = r20 * sx + r21 * sy + r22 * sz
+        row = 3 * i
+        p[row], p[row + 1], p[row + 2] = x + wx, y + wy, z + wz
+        if jac is None:
+            continue
+        dx, dy, dz = -d * sa * nx, -d * sa * ny, d * ca
+        k = 9 * row  # flat index of (row, 0)
+        jac[k + i] = r00 * dx + r01 * dy + r02 * dz
+        jac[k + 9 + i] = r10 * dx + r11 * dy + r12 * dz
+        jac[k + 18 + i] = r20 * dx + r21 * dy + r22 * dz
+        jac[k + 3] = jac[k + 13] = jac[k + 23] = 1.0
+        # roll: (R e_x) x w; pitch: (-sin psi, cos psi, 0) x w; yaw: e_z x w
+        jac[k + 6], jac[k + 15], jac[k + 24] = r10 * wz - r20 * wy, r20 * wx - r00 * wz, r00 * wy - r10 * wx
+        jac[k + 7], jac[k + 16], jac[k + 25] = cp * wz, sp * wz, -sp * wy - cp * wx
+        jac[k + 8], jac[k + 17] = -wy, wx
+    return p, jac
 
 
 def robot_position_and_rows(model: FlyCrane, q: np.ndarray, robot: int) -> tuple[np.ndarray, np.ndarray]:
@@ -408,6 +370,6 @@ def robot_position_and_rows(model: FlyCrane, q: np.ndarray, robot: int) -> tuple
 
     This is what an onboard computer evaluates: it never touches another robot's angle.
     """
-    frame = _Frame(*(float(v) for v in q[3:]))
-    position, rows = _robot_terms(model, frame, robot - 1, float(q[robot - 1]), True)
-    return np.array(position), np.array(rows)
+    i = robot - 1
+    p, jac = _flat_kinematics(model, q, (i,), True)
+    return np.array(p[3 * i : 3 * i + 3]), np.array(jac[27 * i : 27 * i + 27]).reshape(3, N_COORDS)
