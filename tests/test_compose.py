@@ -162,6 +162,18 @@ def start_service(name: str, service: dict, variables: dict, *, root: Path, port
                             stdin=subprocess.DEVNULL)
 
 
+def await_orchestrator_then_services(processes: dict[str, subprocess.Popen], logs: Path) -> None:
+    """The orchestrator ends with 0 within its budget, then every node service exits 0."""
+    orchestrator = processes["orchestrator"]
+    try:
+        orchestrator.wait(timeout=ORCHESTRATOR_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        raise AssertionError("the orchestrator did not finish: " + (logs / "orchestrator.log").read_text()[-3000:])
+    assert orchestrator.returncode == 0, (logs / "orchestrator.log").read_text()[-3000:]
+    for name in NODE_SERVICES:
+        assert processes[name].wait(timeout=NODE_EXIT_TIMEOUT_S) == 0, (logs / f"{name}.log").read_text()[-2000:]
+
+
 def test_compose_services_complete_a_run_as_local_processes(tmp_path):
     from transport.session import free_tcp_port
 
@@ -179,15 +191,8 @@ def test_compose_services_complete_a_run_as_local_processes(tmp_path):
         processes["router"] = start_router(port, logs / "router.log")
         for name in ("orchestrator", *NODE_SERVICES):
             processes[name] = start_service(name, services[name], variables, root=tmp_path, port=port)
-        orchestrator = processes["orchestrator"]
-        try:
-            orchestrator.wait(timeout=ORCHESTRATOR_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            raise AssertionError("the orchestrator did not finish: " + (logs / "orchestrator.log").read_text()[-3000:])
-        assert orchestrator.returncode == 0, (logs / "orchestrator.log").read_text()[-3000:]
         # The node services leave by themselves once the orchestrator has gone.
-        for name in NODE_SERVICES:
-            assert processes[name].wait(timeout=NODE_EXIT_TIMEOUT_S) == 0, (logs / f"{name}.log").read_text()[-2000:]
+        await_orchestrator_then_services(processes, logs)
     finally:
         stop_all(processes)
     run_dir = tmp_path / "runs" / "compose-test"

@@ -20,9 +20,9 @@ import msgpack
 import pytest
 import zenoh
 
-from test_compose import (COMPOSE_FILE, CONFIG_TIMEOUT_S, NODE_EXIT_TIMEOUT_S, NODE_SERVICES, ORCHESTRATOR_TIMEOUT_S,
-                          REPO, ROUTER_CONFIG, SCENARIO, interpolate, load_compose, start_router, start_service,
-                          stop_all)
+from test_compose import (COMPOSE_FILE, CONFIG_TIMEOUT_S, NODE_SERVICES, REPO, ROUTER_CONFIG, SCENARIO,
+                          await_orchestrator_then_services, interpolate, load_compose, start_router,
+                          start_service, stop_all)
 from transport.access import PASSWORD_ENV, USER_ENV
 from transport.codec import make_message
 from transport.session import make_config
@@ -212,15 +212,8 @@ def test_secure_compose_services_complete_a_run_and_intruders_reach_no_robot(tmp
                 processes[name] = start_service(name, services[name], variables, root=tmp_path, port=port,
                                                 env_file=credentials[name])
                 assert credentials[name][PASSWORD_ENV] not in " ".join(processes[name].args), name
-            orchestrator = processes["orchestrator"]
-            try:
-                orchestrator.wait(timeout=ORCHESTRATOR_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                raise AssertionError("the orchestrator did not finish: " + (logs / "orchestrator.log").read_text()[-3000:])
-            assert orchestrator.returncode == 0, (logs / "orchestrator.log").read_text()[-3000:]
             # The forged orchestrator token holds no service: they leave once the real one went.
-            for name in NODE_SERVICES:
-                assert processes[name].wait(timeout=NODE_EXIT_TIMEOUT_S) == 0, (logs / f"{name}.log").read_text()[-2000:]
+            await_orchestrator_then_services(processes, logs)
     finally:
         stop_all(processes)
     assert intruders.report == {"wrong_password": "refused", "no_password": "refused", "puts": True}, intruders.report
