@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -47,7 +46,7 @@ import zenoh
 
 from orchestrator import build
 from orchestrator import scenario as scenarios
-from orchestrator.launch import node_command
+from orchestrator.launch import node_command, terminate
 from transport.access import Access, credentials_from_env
 from transport.session import (ROUTER_ENV, LivelinessWatcher, declare_liveliness_token, init_quiet_logging,
                                install_sigterm_exit, make_config)
@@ -140,16 +139,6 @@ def _query_plan(session: zenoh.Session, key: str) -> dict | None:
     return None
 
 
-def _stop(child: subprocess.Popen) -> None:
-    if child.poll() is None:
-        child.send_signal(signal.SIGTERM)
-        try:
-            child.wait(timeout=CHILD_STOP_GRACE_S)
-        except subprocess.TimeoutExpired:
-            child.kill()
-            child.wait()
-
-
 class NodeService:
     """One node's external service (module docstring)."""
 
@@ -199,7 +188,7 @@ class NodeService:
                     raise ExternalError(f"the orchestrator went away during part {plan['part']}")
                 time.sleep(PLAN_POLL_S)
         finally:
-            _stop(child)
+            terminate(child, CHILD_STOP_GRACE_S)
         self.log(f"part {plan['part']}: node exited with status {child.returncode}")
 
 

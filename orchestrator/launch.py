@@ -53,6 +53,20 @@ def node_command(name: str, *, scenario_path: Path, strategy: str, run_id: str, 
     ]
 
 
+def terminate(process: subprocess.Popen, grace_s: float = STOP_GRACE_S) -> None:
+    """Stop one process we started: SIGTERM, up to ``grace_s`` to exit, then SIGKILL.
+
+    ``communicate`` rather than ``wait``, so a child writing into our pipes cannot block
+    its own exit."""
+    if process.poll() is None:
+        process.send_signal(signal.SIGTERM)
+    try:
+        process.communicate(timeout=grace_s)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.communicate()
+
+
 class ProcessGroup:
     """The node processes of one run; a context manager that always stops them all."""
 

@@ -45,6 +45,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from orchestrator import build
+from orchestrator.launch import terminate
 from orchestrator import scenario as scenarios
 from orchestrator.run import new_run_id
 from orchestrator.scenario import HOLD_POLICIES, LOSS_MODELS, Scenario, ScenarioError
@@ -242,7 +243,8 @@ class CellRunner:
         try:
             stdout, stderr = process.communicate(timeout=CELL_TIMEOUT_S)
         except subprocess.TimeoutExpired:
-            self._end(process)
+            # SIGTERM (the run stops its nodes), then SIGKILL (its nodes follow their parent).
+            terminate(process, STOP_GRACE_S)
             return None, f"the run did not finish within {CELL_TIMEOUT_S:.0f} s and was stopped"
         finally:
             with self.lock:
@@ -255,17 +257,6 @@ class CellRunner:
         if summary["status"] != "ok":
             return None, summary["error"]
         return summary, ""
-
-    @staticmethod
-    def _end(process: subprocess.Popen) -> None:
-        """SIGTERM (the run stops its nodes), then SIGKILL (its nodes follow their parent)."""
-        if process.poll() is None:
-            process.send_signal(signal.SIGTERM)
-        try:
-            process.communicate(timeout=STOP_GRACE_S)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.communicate()
 
     def stop(self) -> None:
         with self.lock:
