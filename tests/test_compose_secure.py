@@ -13,7 +13,6 @@ import sys
 import shutil
 import subprocess
 import threading
-import time
 from pathlib import Path
 
 import msgpack

@@ -17,7 +17,6 @@ import threading
 import time
 
 import numpy as np
-import pytest
 
 from faultkit import PERIOD_S, ROOT, assert_no_process_left, bus_run, last_moving_s, scenario_file
 
