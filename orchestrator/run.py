@@ -50,6 +50,7 @@ from orchestrator.trace import Trace, TraceRecorder
 from transport import control
 from transport.access import AUTH_FILE_ENV, Access, credentials_from_env
 from transport.codec import CodecError
+from transport.process import grant_key
 from transport.runner import Scheduler
 from transport.session import LivelinessWatcher, declare_reliable_publisher, free_tcp_port, init_quiet_logging, loopback_endpoint, make_config
 
@@ -60,6 +61,9 @@ FINAL_TIMEOUT_S = 10.0
 DEATH_NOTICE_TIMEOUT_S = 10.0
 FAULT_ACTIONS = ("kill", "restart")
 AUTH_DICTIONARY_NAME = "zenoh-auth.txt"
+# Sim clock: between grants, who is alive is looked at on every liveliness event and at
+# least this often (a process's exit is polled, and polling six of them each grant costs).
+MEMBERSHIP_POLL_S = 0.05
 # Wall clock: the nodes get this long between the start message and t = 0.
 WALL_START_DELAY_S = 0.5
 WALL_END_MARGIN_S = 0.2
@@ -156,7 +160,11 @@ class BusRun:
         self.faults = sorted(faults, key=lambda fault: fault.at_s)
         self.nodes = build.node_names(strategy)
         self.prefix = f"skytow/{run_id}/"
-        self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
+        # SimpleQueue: a C queue whose blocking get wakes faster than queue.Queue's Condition.
+        self.inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+        # Sim time: what the nodes reported they sent, not yet decoded into the recorder.
+        self.undecoded: list[tuple[str, bytes]] = []
+        self.membership_seen: tuple[int, float] = (-1, 0.0)
         control_ = scenario.control
         self.recorder = TraceRecorder(strategy=strategy, period_s=control_.period_s, periods=control_.periods,
                                       q_ref=scenario.q_ref)
@@ -180,7 +188,11 @@ class BusRun:
         start = time.perf_counter()
         with zenoh.open(self._config(endpoint)) as session, ProcessGroup(self.log_dir) as group:
             self.group = group  # the node processes, by name (tests kill one by its pid)
-            subscriber = session.declare_subscriber(self.prefix + "**", self._on_sample)
+            # Sim time: the reports carry what each node sent, so the orchestrator takes only the
+            # control plane. Were it to take every data stream too, its callbacks would hold up the
+            # very messages its peer routes between the nodes (measured: twice the time per grant).
+            subscribers = [session.declare_subscriber(self.prefix + key, self._on_sample)
+                           for key in (("clock/done/*", "ctl/final/*") if self.clock == "sim" else ("**",))]
             watcher = LivelinessWatcher(session, self.prefix + "alive/*")
             try:
                 if self.launch:
@@ -195,7 +207,9 @@ class BusRun:
                 self._stop_nodes(session, group)
             finally:
                 watcher.close()
-                subscriber.undeclare()
+                for subscriber in subscribers:
+                    subscriber.undeclare()
+        self._flush_recorder()
         if any(death["node"] == "plant" for death in self.deaths):
             self._end_trace_with_the_plant()
         try:
@@ -338,13 +352,20 @@ class BusRun:
             if message["kind"] in ("done", "final") and isinstance(message.get("node"), str):
                 table[message["node"]] = message
         elif not (item.startswith("clock/") or item.startswith("ctl/") or item.startswith("alive/")):
+            self.recorder.receive(item, data)  # wall time: data comes straight off the bus
+
+    def _flush_recorder(self) -> None:
+        """Decode what the bus carried so far into the trace recorder."""
+        undecoded, self.undecoded = self.undecoded, []
+        for item, data in undecoded:
             self.recorder.receive(item, data)
 
     def _drive_sim(self, session: zenoh.Session, watcher: LivelinessWatcher, group: ProcessGroup) -> None:
         subscriptions = {name: build.behaviour(name, self.scenario, self.strategy, self.gain_per_s).subscriptions
                          for name in self.nodes}
         scheduler = Scheduler(subscriptions, end_s=build.end_time_s(self.scenario))
-        grant_publisher = declare_reliable_publisher(session, self.prefix + "clock/grant")
+        grant_publishers = {name: declare_reliable_publisher(session, self.prefix + grant_key(name))
+                            for name in self.nodes}
         end_s = build.end_time_s(self.scenario)
         last_status, now_s = 0.0, 0.0
         while True:
@@ -354,8 +375,9 @@ class BusRun:
                 break
             now_s = grant.t_s
             self.dones.clear()
-            grant_publisher.put(control.pack("grant", step=grant.step, t_s=grant.t_s,
-                                             work={n: [list(k) for k in keys] for n, keys in grant.work.items()}))
+            for name, keys in grant.work.items():
+                grant_publishers[name].put(control.pack("grant", step=grant.step, t_s=grant.t_s,
+                                                        work={name: [list(key) for key in keys]}))
             self._await_dones(grant, scheduler, subscriptions, watcher, group)
             if time.perf_counter() - last_status > 0.25:
                 last_status = time.perf_counter()
@@ -373,8 +395,11 @@ class BusRun:
                 report = self.dones.get(name)
                 if report is not None and report["step"] == grant.step:
                     scheduler.done(name, report["sent"], report["next_wakeup_s"])
+                    # Decoded between status lines and at the end, off the clock's critical path.
+                    self.undecoded.extend((key[0], data) for key, data in zip(report["sent"], report["data"]))
                     waiting.discard(name)
-            self._sim_membership(scheduler, subscriptions, watcher, group, grant.t_s)
+            if self._membership_due(watcher):
+                self._sim_membership(scheduler, subscriptions, watcher, group, grant.t_s)
             waiting -= set(self.dead)
             if waiting and time.monotonic() > deadline:
                 raise RunFailure(f"grant {grant.step} at t = {grant.t_s} s: no answer from {', '.join(sorted(waiting))} "
@@ -398,7 +423,17 @@ class BusRun:
             # The clock stands still while the fault takes effect: the run stays reproducible.
             self._inject(fault, watcher, group, fault.at_s)
             self._sim_membership(scheduler, subscriptions, watcher, group, fault.at_s)
-        self._sim_membership(scheduler, subscriptions, watcher, group, now_s)
+        if self._membership_due(watcher):
+            self._sim_membership(scheduler, subscriptions, watcher, group, now_s)
+
+    def _membership_due(self, watcher: LivelinessWatcher) -> bool:
+        """A liveliness event came, or :data:`MEMBERSHIP_POLL_S` passed, since the last look."""
+        events, last = self.membership_seen
+        now = time.monotonic()
+        if watcher.events_seen != events or now - last >= MEMBERSHIP_POLL_S:
+            self.membership_seen = (watcher.events_seen, now)
+            return True
+        return False
 
     def _drive_wall(self, session: zenoh.Session, watcher: LivelinessWatcher, group: ProcessGroup) -> None:
         t0 = time.time() + WALL_START_DELAY_S
@@ -419,6 +454,7 @@ class BusRun:
             self.status(self._status_line(now, end_s))
 
     def _status_line(self, t_s: float, end_s: float) -> str:
+        self._flush_recorder()
         truths = self.recorder.truth
         error = ""
         if truths:

@@ -93,6 +93,19 @@ def rotation_and_derivatives(phi, theta, psi) -> tuple[np.ndarray, np.ndarray]:
     return rotation, derivatives
 
 
+def rotation_matrix(phi: float, theta: float, psi: float) -> np.ndarray:
+    """``R = Rz(psi) Ry(theta) Rx(phi)`` for one attitude, multiplied out by hand (a tenth of
+    :func:`rotation_and_derivatives`'s time, which it is tested against)."""
+    cf, sf = math.cos(phi), math.sin(phi)
+    ct, st = math.cos(theta), math.sin(theta)
+    cp, sp = math.cos(psi), math.sin(psi)
+    return np.array([
+        [cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf],
+        [sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf],
+        [-st, ct * sf, ct * cf],
+    ])
+
+
 @dataclass(frozen=True)
 class FlyCrane:
     """Geometry of the platform and cables (MODEL.md, "Geometry").
@@ -308,7 +321,26 @@ class FlyCrane:
         Cable ``2(i-1)`` joins robot ``i`` to vertex ``v_i``, cable ``2(i-1)+1`` to
         ``v_(i+1)``. Solves ``sum t_j u_j = [0, 0, m_L g]`` and the torque balance about
         the centroid. A negative entry means the configuration cannot hang as modelled.
+        All six columns at once (the plant calls this every sample);
+        :meth:`cable_tensions_reference` is the column-by-column version it is tested against.
         """
+        q = _as_vector("q", q)
+        rotation = rotation_matrix(*q[6:9].tolist())
+        robots = self.positions(q).reshape(N_ROBOTS, 3)[_CABLE_ROBOT]
+        arms = (self.vertices_b @ rotation.T)[_CABLE_VERTEX]
+        directions = robots - (q[3:6] + arms)
+        directions /= np.sqrt(np.einsum("ij,ij->i", directions, directions))[:, None]
+        wrench = np.empty((6, 6))
+        wrench[:3] = directions.T
+        ax, ay, az = arms.T
+        dx, dy, dz = directions.T
+        wrench[3] = ay * dz - az * dy  # arms x directions, row by row
+        wrench[4] = az * dx - ax * dz
+        wrench[5] = ax * dy - ay * dx
+        return np.linalg.solve(wrench, self._load_wrench)
+
+    def cable_tensions_reference(self, q) -> np.ndarray:
+        """:meth:`cable_tensions` one cable at a time, as the statics read (the tests' reference)."""
         q = _as_vector("q", q)
         rotation, _ = rotation_and_derivatives(q[6], q[7], q[8])
         robots = self.positions(q).reshape(N_ROBOTS, 3)
@@ -323,6 +355,15 @@ class FlyCrane:
                 wrench[3:, column] = np.cross(arms[vertex], direction)
         load = np.array([0.0, 0.0, self.load_mass_kg * GRAVITY_M_S2, 0.0, 0.0, 0.0])
         return np.linalg.solve(wrench, load)
+
+    @property
+    def _load_wrench(self) -> np.ndarray:
+        return np.array([0.0, 0.0, self.load_mass_kg * GRAVITY_M_S2, 0.0, 0.0, 0.0])
+
+
+# Cable 2(i-1) + j joins robot i to vertex v_(i+j) (0-based below).
+_CABLE_ROBOT = np.array([0, 0, 1, 1, 2, 2])
+_CABLE_VERTEX = np.array([0, 1, 1, 2, 2, 0])
 
 
 def _flat_kinematics(model: FlyCrane, q, robots: tuple[int, ...], with_jacobian: bool):

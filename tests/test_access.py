@@ -35,7 +35,8 @@ def forged_puts() -> dict[str, bytes]:
     return {"measurement": wire("measurement", "sensor", measurement),
             "command/robot/2": wire("command", "agent-2", command),
             "command/planner/1": wire("command", "planner", command | {"robot": 1}),
-            "clock/grant": msgpack.packb({"v": 1, "kind": "grant", "step": INTRUDER_SEQ, "t_s": 0.0, "work": {}})}
+            "clock/grant/plant": msgpack.packb({"v": 1, "kind": "grant", "step": INTRUDER_SEQ, "t_s": 0.0,
+                                                 "work": {"plant": []}})}
 
 
 def connect(endpoint: str, mode: str, user: str, password: str) -> zenoh.Session:
@@ -125,7 +126,10 @@ def test_the_rules_allow_each_node_only_its_own_streams():
                                                  "skytow/r1/ctl/final/sensor"]
     assert "skytow/r1/measurement" not in rules["agent-1: put"]["key_exprs"]
     assert "skytow/r1/command/robot/2" not in rules["agent-1: put"]["key_exprs"]
-    assert rules["orchestrator: put"]["key_exprs"] == ["skytow/r1/clock/grant", "skytow/r1/ctl/start", "skytow/r1/ctl/stop"]
+    assert rules["orchestrator: put"]["key_exprs"] == ["skytow/r1/clock/grant/*", "skytow/r1/ctl/start", "skytow/r1/ctl/stop"]
+    # A node is sent its own grants only.
+    assert rules["sensor: receive"]["key_exprs"] == ["skytow/r1/truth", "skytow/r1/clock/grant/sensor", "skytow/r1/ctl/*"]
+    assert "skytow/r1/clock/grant/sensor" not in rules["agent-1: receive"]["key_exprs"]
 
 
 def test_a_dictionary_without_a_node_is_refused_with_the_fix(tmp_path):

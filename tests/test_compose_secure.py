@@ -120,7 +120,8 @@ def forged_puts() -> dict[str, bytes]:
     return {"measurement": wire("measurement", "sensor", measurement),
             "command/robot/2": wire("command", "agent-2", command),
             "command/planner/1": wire("command", "planner", command | {"robot": 1}),
-            "clock/grant": msgpack.packb({"v": 1, "kind": "grant", "step": INTRUDER_SEQ, "t_s": 0.0, "work": {}})}
+            "clock/grant/plant": msgpack.packb({"v": 1, "kind": "grant", "step": INTRUDER_SEQ, "t_s": 0.0,
+                                                 "work": {"plant": []}})}
 
 
 def open_client(endpoint: str, user: str | None, password: str | None) -> zenoh.Session:

@@ -1,7 +1,8 @@
 """A live injector during a sim-time multi-process run: malformed msgpack, wrong shapes, NaN,
 out-of-range values, replays of old messages and sequence numbers, unknown senders, on the
-run's own keys (measurement, command/..., clock/grant). Every one is rejected and counted by
-every node that receives it, and the trajectory is bit-identical to the clean run."""
+run's own keys (measurement, command/..., each node's clock/grant/<node>). Every one is
+rejected and counted by every node that receives it, and the trajectory is bit-identical to
+the clean run."""
 
 from __future__ import annotations
 
@@ -14,11 +15,14 @@ import numpy as np
 import zenoh
 
 from faultkit import bus_run, scenario_file
+from orchestrator import build
 from transport import control
 from transport.codec import decode, make_message
 from transport.session import declare_reliable_publisher, make_config, subscribe_to_queue
 
 Q_REF = [1.309, 1.309, 1.309, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0]
+NODES = build.node_names("offline")
+GRANT_KEYS = tuple(f"clock/grant/{node}" for node in NODES)
 CAPTURE_TIMEOUT_S = 60.0
 SETTLE_S = 0.5
 
@@ -55,7 +59,7 @@ def grant_attacks(captured: list[bytes]) -> list[bytes]:
     return [b"\xc1", msgpack.packb(grant | {"t_s": float("nan")}), msgpack.packb(grant | {"work": [1, 2]}),
             msgpack.packb(grant | {"work": {"plant": [["truth", "x"]]}}), msgpack.packb(grant | {"step": "9"}),
             msgpack.packb(grant | {"v": 9}), control.pack("stop"),  # a stop where only grants belong
-            *captured[:2]]  # replays of old grants
+            *captured[:2]]  # replays of this node's old grants
 
 
 class Injector:
@@ -66,7 +70,7 @@ class Injector:
         self.session = self._connect(endpoint)
         self.seen: queue.Queue = queue.Queue()
         self.subscribers = [subscribe_to_queue(self.session, self.prefix + key, self.seen)
-                            for key in ("measurement", "command/robot/2", "clock/grant")]
+                            for key in ("measurement", "command/robot/2", "clock/grant/*")]
         self.sent: dict[str, int] = {}
 
     @staticmethod
@@ -82,7 +86,7 @@ class Injector:
                 time.sleep(0.1)
 
     def capture(self, count: int = 3) -> dict[str, list[bytes]]:
-        captured = {"measurement": [], "command/robot/2": [], "clock/grant": []}
+        captured = {key: [] for key in ("measurement", "command/robot/2", *GRANT_KEYS)}
         deadline = time.monotonic() + CAPTURE_TIMEOUT_S
         while min(map(len, captured.values())) < count and time.monotonic() < deadline:
             try:
@@ -96,7 +100,7 @@ class Injector:
         plan = {"measurement": measurement_attacks(captured["measurement"]),
                 "command/planner/1": command_attacks(1, "planner", []),
                 "command/robot/2": command_attacks(2, "agent-2", captured["command/robot/2"]),
-                "clock/grant": grant_attacks(captured["clock/grant"])}
+                **{key: grant_attacks(captured[key]) for key in GRANT_KEYS}}
         for key, attacks in plan.items():
             publisher = declare_reliable_publisher(self.session, self.prefix + key)
             for data in attacks:
@@ -141,17 +145,18 @@ def test_injected_garbage_is_rejected_counted_and_changes_nothing(tmp_path):
     clean, _ = run(tmp_path / "clean", hostile=False)
     attacked, injector = run(tmp_path / "hostile", hostile=True)
     assert attacked.deaths == [] and clean.deaths == []
-    assert set(injector.sent) == {"measurement", "command/planner/1", "command/robot/2", "clock/grant"}
+    assert set(injector.sent) == {"measurement", "command/planner/1", "command/robot/2", *GRANT_KEYS}
     counters = attacked.counters
-    measurement, planner, robot, grants = (injector.sent[k] for k in
-                                           ("measurement", "command/planner/1", "command/robot/2", "clock/grant"))
+    assert set(counters) == set(NODES)
+    measurement, planner, robot = (injector.sent[k] for k in ("measurement", "command/planner/1", "command/robot/2"))
     # Every hostile message, counted by every node it reached, and nothing else rejected.
     assert rejected(counters["agent-1"]) == measurement + planner
     assert rejected(counters["agent-2"]) == rejected(counters["agent-3"]) == measurement
     assert rejected(counters["plant"]) == robot
     assert {"malformed", "version", "shape", "non_finite", "range", "sender", "stale"} <= set(counters["agent-2"]["rejected"])
     for node in counters:
-        assert counters[node]["control_rejected"] == grants, node
+        # Each node hears only its own grant key: it counts exactly what was put there.
+        assert counters[node]["control_rejected"] == injector.sent[f"clock/grant/{node}"], node
         assert counters[node]["applied"] == clean.counters[node]["applied"], node
         assert counters[node]["unapplied"] == clean.counters[node]["unapplied"], node
     # The trajectory is the clean one, bit for bit.

@@ -21,6 +21,8 @@ from plant.model import (
     KinematicsError,
     ModelShapeError,
     robot_position_and_rows,
+    rotation_and_derivatives,
+    rotation_matrix,
 )
 
 FD_STEP = 1e-5
@@ -185,6 +187,19 @@ def test_tensions_balance_the_load_at_random_configurations(q_ref, rng):
             torque += np.cross(vertices[vertex] - q[3:6], pull)
         np.testing.assert_allclose(force, [0.0, 0.0, 2.0 * GRAVITY_M_S2], rtol=0, atol=1e-12)
         np.testing.assert_allclose(torque, 0.0, rtol=0, atol=1e-12)
+
+
+def test_rotation_matrix_matches_the_product_of_the_three_rotations(rng):
+    for phi, theta, psi in rng.uniform(-np.pi, np.pi, size=(50, 3)):
+        np.testing.assert_allclose(rotation_matrix(phi, theta, psi), rotation_and_derivatives(phi, theta, psi)[0],
+                                   rtol=0, atol=1e-15)
+        np.testing.assert_allclose(rotation_matrix(phi, theta, psi), _rotation(phi, theta, psi), rtol=0, atol=1e-15)
+
+
+def test_tensions_all_columns_at_once_match_the_cable_by_cable_reference(q_ref, rng):
+    model = FlyCrane(edge_m=0.9, cable_m=1.3, load_mass_kg=2.0)
+    for q in [q_ref, *(q_ref + 0.3 * rng.uniform(-1.0, 1.0, size=(20, 9)))]:
+        np.testing.assert_allclose(model.cable_tensions(q), model.cable_tensions_reference(q), rtol=1e-12, atol=1e-12)
 
 
 def test_tensions_are_negative_on_the_inverted_branch(model, q_ref):

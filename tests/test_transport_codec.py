@@ -24,7 +24,10 @@ from transport.codec import (
     encode,
     make_message,
     register_kind,
+    validate,
+    validate_reference,
 )
+from transport.codec import _validate_fast
 
 Q_OK = [0.1, -0.2, 0.3, 1.0, 2.0, 3.0, 0.01, 0.02, 0.03]
 
@@ -242,6 +245,57 @@ def test_decode_fuzz_near_miss_maps(fields):
     except CodecError:
         return
     assert message.kind in KINDS
+
+
+# --------------------------------------------------------------------------- fast path
+
+
+def outcome(check, wire):
+    """What ``check`` makes of ``wire``: the message's fields and body types, or the error."""
+    try:
+        message = check(wire)
+    except CodecError as error:
+        return ("error", error.reason, str(error))
+    body = {name: (type(value), value.tolist() if isinstance(value, np.ndarray) else value,
+                   getattr(value, "flags", None) is not None and not value.flags.writeable)
+            for name, value in message.body.items()}
+    return ("ok", message.kind, message.sender, type(message.seq), message.seq, type(message.t_s), message.t_s,
+            type(message.deliver_s), message.deliver_s, body)
+
+
+@pytest.mark.parametrize("build", [measurement, command, truth, event])
+def test_the_fast_path_takes_the_wire_s_own_case_and_agrees_with_the_full_path(build):
+    # What a node sends: floats as floats, ints as ints, vectors as lists of floats.
+    wire = build()
+    wire = {key: [float(x) for x in value] if isinstance(value, list) else value for key, value in wire.items()}
+    assert _validate_fast(wire) is not None
+    assert outcome(validate, wire) == outcome(validate_reference, wire)
+    decoded = msgpack.unpackb(msgpack.packb(wire, use_bin_type=True), raw=False)
+    assert _validate_fast(decoded) is not None
+
+
+edge_values = (st.none() | st.booleans() | st.integers(min_value=-3, max_value=2**64 + 1)
+               | st.sampled_from([0.0, -0.0, 1e-300, 1.5, 1.55, 3.0, math.pi, math.pi / 2, 1e3, 1e3 + 1e-9, 1e6, 2e6,
+                                  -1.0, math.inf, -math.inf, math.nan, 2**64, float(2**64)])
+               | st.floats(allow_nan=True, allow_infinity=True)
+               | st.sampled_from(["", "x", "sensor", "agent-2@1", "info", "warning", "error", "e" * 65, "t" * 2001])
+               | st.lists(st.floats(allow_nan=True, allow_infinity=True) | st.integers(-5, 5) | st.booleans(),
+                          min_size=2, max_size=10)
+               | st.tuples(st.floats(), st.floats(), st.floats()))
+
+
+@settings(max_examples=1500, deadline=None)
+@given(st.sampled_from([measurement, command, truth, event]),
+       st.dictionaries(st.sampled_from(sorted(set(measurement()) | set(command()) | set(truth()) | set(event()))
+                                       + ["x"]), edge_values, max_size=4),
+       st.lists(st.sampled_from(sorted(set(measurement()) | set(command()) | set(truth()) | set(event()))),
+                max_size=2))
+def test_fast_and_full_paths_agree_on_near_misses(build, changes, dropped):
+    """Same message or the same error, reason and words, whatever the mutation."""
+    wire = build() | changes
+    for key in dropped:
+        wire.pop(key, None)
+    assert outcome(validate, wire) == outcome(validate_reference, wire)
 
 
 # --------------------------------------------------------------------------- registry

@@ -6,15 +6,16 @@ the node that carries the rules (the orchestrator's listening peer in ``skytow r
 router under compose) checks them (``transport/auth/usrpwd``) and enforces an
 ``access_control`` policy with ``default_permission = "deny"`` that allows exactly:
 
-==============  ==========================================================================
-who             may put on (``skytow/*/...``)                 and is sent (subscribes to)
-==============  ==========================================================================
-a node          its behaviour's publications, ``clock/done/   its behaviour's subscriptions,
-                <node>``, ``ctl/final/<node>``; a liveliness  ``clock/grant``, ``ctl/*``
-                token ``alive/<node>``
-orchestrator    ``clock/grant``, ``ctl/start``, ``ctl/stop``  everything under ``skytow/**``
-                                                              and the liveliness tokens
-==============  ==========================================================================
+================  ==========================================  ==============================
+who               may put on (``skytow/*/...``)               and is sent (subscribes to)
+================  ==========================================  ==============================
+a node            its behaviour's publications,               its behaviour's subscriptions,
+                  ``clock/done/<node>``,                      ``clock/grant/<node>`` (its
+                  ``ctl/final/<node>``; a liveliness token    own grants only), ``ctl/*``
+                  ``alive/<node>``
+orchestrator      ``clock/grant/*``, ``ctl/start``,           everything under ``skytow/**``
+                  ``ctl/stop``                                and the liveliness tokens
+================  ==========================================  ==============================
 
 With ``plan_board=True`` (compose: the orchestrator is a client of the router, ``skytow run
 --external-nodes``) the rules also allow what :mod:`orchestrator.external` adds: the
@@ -61,8 +62,8 @@ ORCHESTRATOR = "orchestrator"
 PASSWORD_BYTES = 18
 # The keys every node uses to talk to the clock owner, with {node} for its own name.
 NODE_PUTS = ("clock/done/{node}", "ctl/final/{node}")
-NODE_SUBSCRIPTIONS = ("clock/grant", "ctl/*")
-ORCHESTRATOR_PUTS = ("clock/grant", "ctl/start", "ctl/stop")
+NODE_SUBSCRIPTIONS = ("clock/grant/{node}", "ctl/*")
+ORCHESTRATOR_PUTS = ("clock/grant/*", "ctl/start", "ctl/stop")
 # orchestrator.external: the part under way is queried here, the orchestrator's token there.
 PLAN_STREAM = "plan"
 ORCHESTRATOR_TOKEN = "alive/orchestrator"
@@ -219,7 +220,7 @@ class Access:
             tokens_out, tokens_in = ["alive/*"], []
         else:
             puts = [*self.publications[user], *(key.format(node=user) for key in NODE_PUTS)]
-            receives = [*self.subscriptions.get(user, ()), *NODE_SUBSCRIPTIONS]
+            receives = [*self.subscriptions.get(user, ()), *(key.format(node=user) for key in NODE_SUBSCRIPTIONS)]
             tokens_out, tokens_in = [], [f"alive/{user}"]
         rules = [
             {"id": f"{user}: put", "permission": "allow", "flows": ["ingress"], "messages": ["put"],

@@ -41,6 +41,7 @@ Anything wrong raises :class:`CodecError` (a ``ValueError``) whose ``reason`` is
 from __future__ import annotations
 
 import math
+import operator
 from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -130,11 +131,21 @@ def _to_float(path: str, value: Any) -> float:
 
 
 class FieldSpec(Protocol):
-    """A payload field: validates and normalises one value, raising CodecError."""
+    """A payload field: validates and normalises one value, raising CodecError.
+
+    A spec may also have ``fast(value)``: the same result for the wire's common case
+    (exact Python types, in range), or :data:`SLOW` whenever it is not sure; then
+    :func:`validate` takes the full path, which names what is wrong.
+    """
 
     def validate(self, path: str, value: Any) -> Any: ...
 
     def describe(self) -> str: ...
+
+
+# "Not sure: take the full path" (FieldSpec.fast).
+SLOW = object()
+_JUST_FLOAT = {float}
 
 
 @dataclass(frozen=True)
@@ -156,6 +167,12 @@ class IntField:
                 "range", f"{path}: expected an int in [{self.min_value}, {self.max_value}], got {number}"
             )
         return number
+
+    def fast(self, value: Any) -> Any:
+        if type(value) is int and self.min_value <= value <= self.max_value and (
+                self.choices is None or value in self.choices):
+            return value
+        return SLOW
 
     def describe(self) -> str:
         if self.choices is not None:
@@ -184,6 +201,16 @@ class FloatField:
         if too_low or too_high:
             raise CodecError("range", f"{path}: expected a float {self.describe_bounds()}, got {number!r}")
         return number
+
+    def fast(self, value: Any) -> Any:
+        # Comparisons with NaN are false, so a NaN never passes; inf fails isfinite.
+        if type(value) is not float or not math.isfinite(value):
+            return SLOW
+        if self.min_value is not None and not (value > self.min_value if self.min_exclusive else value >= self.min_value):
+            return SLOW
+        if self.max_value is not None and not (value < self.max_value if self.max_exclusive else value <= self.max_value):
+            return SLOW
+        return value
 
     def describe_bounds(self) -> str:
         parts = []
@@ -216,6 +243,12 @@ class StrField:
                 f"{path}: expected {self.min_chars}..{self.max_chars} characters, got {len(value)}",
             )
         return value
+
+    def fast(self, value: Any) -> Any:
+        if type(value) is str and self.min_chars <= len(value) <= self.max_chars and (
+                self.choices is None or value in self.choices):
+            return value
+        return SLOW
 
     def describe(self) -> str:
         if self.choices is not None:
@@ -270,6 +303,16 @@ class VectorField:
             numbers.setflags(write=False)
             return numbers
         return self._validate_items(path, items)
+
+    def fast(self, value: Any) -> Any:
+        # Every pass below runs in C (map over builtins): a few hundred ns for nine floats.
+        if (type(value) is not list or len(value) != self.length or set(map(type, value)) != _JUST_FLOAT
+                or not all(map(math.isfinite, value))
+                or (self._limits is not None and not all(map(operator.le, map(abs, value), self._limits)))):
+            return SLOW
+        numbers = np.array(value, dtype=np.float64)
+        numbers.setflags(write=False)
+        return numbers
 
     def validate_reference(self, path: str, value: Any) -> np.ndarray:
         """The slow, obvious validation, element by element (the tests' reference)."""
@@ -364,6 +407,7 @@ def register_kind(kind: str, fields: Mapping[str, FieldSpec], *, replace: bool =
         if not callable(getattr(spec, "validate", None)):
             raise ValueError(f"register_kind: field {name!r} needs a FieldSpec with validate(), got {spec!r}")
     _KINDS[kind] = MappingProxyType(dict(fields))
+    _FAST_PLANS.pop(kind, None)
 
 
 def describe_kinds() -> str:
@@ -447,6 +491,8 @@ def _check_field_set(kind: str, msg: Mapping[str, Any]) -> None:
 
 
 _SENDER_FIELD = StrField(max_chars=MAX_SENDER_CHARS, min_chars=1)
+# kind -> (field set, fast checks), built on first use (and dropped by register_kind).
+_FAST_PLANS: dict[str, tuple[frozenset, tuple]] = {}
 _SEQ_FIELD = IntField(min_value=0)
 _TIME_FIELD = FloatField(min_value=0.0)
 
@@ -454,11 +500,53 @@ _TIME_FIELD = FloatField(min_value=0.0)
 def validate(msg: Mapping[str, Any]) -> Message:
     """Check a flat message map against the schema and return the immutable Message.
 
+    The wire's common case (a ``dict`` with the exact fields, exact Python types, every
+    value in range) is checked by one pass over per-kind fast checks; anything else, and
+    every error, goes through :func:`validate_reference`, so the result and the error are
+    the same either way (the tests hold the two paths against each other).
+
     Raises
     ------
     CodecError
         With ``reason`` in :data:`REJECT_REASONS` and a message naming the field.
     """
+    message = _validate_fast(msg)
+    return validate_reference(msg) if message is None else message
+
+
+def _fast_plan(kind: str) -> tuple[frozenset, tuple] | None:
+    """Kind -> (its exact field set, its ``(name, fast)`` checks), None if a spec has no fast path."""
+    plan = _FAST_PLANS.get(kind)
+    if plan is None and kind in _KINDS:
+        fields = _KINDS[kind]
+        checks = tuple((name, getattr(spec, "fast", None)) for name, spec in fields.items())
+        if all(callable(check) for _, check in checks):
+            plan = _FAST_PLANS[kind] = (frozenset(HEADER_FIELDS) | frozenset(fields), checks)
+    return plan
+
+
+def _validate_fast(msg: Any) -> Message | None:
+    if type(msg) is not dict:
+        return None
+    kind = msg.get("kind")
+    plan = _fast_plan(kind) if type(kind) is str else None
+    if plan is None or msg.keys() != plan[0] or type(msg["v"]) is not int or msg["v"] != SCHEMA_VERSION:
+        return None
+    sender, seq, t_s, deliver_s = msg["sender"], msg["seq"], msg["t_s"], msg["deliver_s"]
+    if (_SENDER_FIELD.fast(sender) is SLOW or _SEQ_FIELD.fast(seq) is SLOW or _TIME_FIELD.fast(t_s) is SLOW
+            or type(deliver_s) is not float or not t_s <= deliver_s < math.inf):
+        return None
+    body = {}
+    for name, check in plan[1]:
+        value = check(msg[name])
+        if value is SLOW:
+            return None
+        body[name] = value
+    return Message(kind, sender, seq, t_s, deliver_s, MappingProxyType(body))
+
+
+def validate_reference(msg: Mapping[str, Any]) -> Message:
+    """:func:`validate` field by field, every case (the full path, and the tests' reference)."""
     if not isinstance(msg, Mapping):
         raise CodecError("malformed", f"message: expected a map, got {type(msg).__name__}")
     non_str_keys = [key for key in msg if not isinstance(key, str)]

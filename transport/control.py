@@ -7,10 +7,12 @@ malformed control message raises :class:`transport.codec.CodecError` and is igno
 =========  ===========================  ===================================================
 kind       key                          fields
 =========  ===========================  ===================================================
-grant      ``clock/grant``              ``step`` int, ``t_s`` float, ``work`` map node ->
+grant      ``clock/grant/<node>``       ``step`` int, ``t_s`` float, ``work`` map node ->
                                         list of message keys ``[stream, sender, seq,
-                                        deliver_s]`` the node must apply at ``t_s``
+                                        deliver_s]`` the node must apply at ``t_s`` (only
+                                        ``<node>``'s entry: each granted node gets its own)
 done       ``clock/done/<node>``        ``node``, ``step``, ``sent`` list of message keys,
+                                        ``data`` the wire bytes of each (same order),
                                         ``next_wakeup_s`` float or nil
 start      ``ctl/start``                ``t0_unix_s`` float: wall-clock runs' time origin
 stop       ``ctl/stop``                 (none): publish ``final`` and exit
@@ -72,6 +74,11 @@ def unpack(data: bytes) -> dict[str, Any]:
             message["work"] = {node: [_key(f"grant.work.{node}", key) for key in keys] for node, keys in work.items()}
         elif kind == "done":
             message["sent"] = [_key("done.sent", key) for key in message["sent"]]
+            data = message["data"]
+            if (not isinstance(data, list) or len(data) != len(message["sent"])
+                    or not all(isinstance(item, bytes) and len(item) <= MAX_MESSAGE_BYTES for item in data)):
+                raise CodecError("shape", f"done.data: expected {len(message['sent'])} byte strings of at most "
+                                          f"{MAX_MESSAGE_BYTES} bytes, one per sent key")
             wake = message["next_wakeup_s"]
             message["next_wakeup_s"] = None if wake is None else _number("done.next_wakeup_s", wake)
         elif kind == "start":

@@ -8,7 +8,9 @@ returns, on ``clock/done/<node>`` and ``ctl/final/<node>``, and holds the liveli
 Clocks:
 - ``sim``: nothing happens until the clock owner grants an instant. The node waits until
   every message the grant lists has arrived, applies them, publishes what it sent and
-  reports ``done``. The trace is a function of the scenario and seeds alone.
+  reports ``done`` (with a copy of what it sent: the clock owner records the run from the
+  reports and never has to take the data streams). The trace is a function of the
+  scenario and seeds alone.
 - ``wall``: after ``ctl/start`` the node runs in real time on ``time.time() - t0``: it
   applies each message as it arrives and wakes at its behaviour's wake-up times. The link
   delay is served at the sender, which holds each copy until its delivery time.
@@ -47,8 +49,14 @@ IDLE_POLL_S = 0.05
 MAX_LATENCY_SAMPLES = 100_000
 
 
-# The control keys a node obeys, each with the one kind it may carry.
-_CONTROL_KEYS = {"clock/grant": "grant", "ctl/start": "start", "ctl/stop": "stop"}
+# The control keys a node obeys, each with the one kind it may carry; grants come on
+# ``clock/grant/<node>``, so a node wakes only for the instants it works at.
+_CONTROL_KEYS = {"ctl/start": "start", "ctl/stop": "stop"}
+
+
+def grant_key(node: str) -> str:
+    """Where the clock owner grants ``node`` its instants (below ``skytow/<run>/``)."""
+    return f"clock/grant/{node}"
 
 
 class NodeFailure(RuntimeError):
@@ -72,6 +80,8 @@ class NodeProcess:
         self.runner, self.run_id, self.config, self.clock = runner, run_id, config, clock
         self.name = runner.name
         self.prefix = f"skytow/{run_id}/"
+        self.grant_item = grant_key(self.name)
+        self.control_keys = {**_CONTROL_KEYS, self.grant_item: "grant"}
         # SimpleQueue: a C queue whose blocking get wakes faster than queue.Queue's Condition.
         self.inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
         self.publishers: dict[str, Any] = {}
@@ -113,7 +123,7 @@ class NodeProcess:
             with session_context as session:
                 subscribers = [session.declare_subscriber(self.prefix + stream, self._on_sample)
                                for stream in self.runner.behaviour.subscriptions]
-                subscribers.append(session.declare_subscriber(self.prefix + "clock/grant", self._on_sample))
+                subscribers.append(session.declare_subscriber(self.prefix + self.grant_item, self._on_sample))
                 subscribers.append(session.declare_subscriber(self.prefix + "ctl/*", self._on_sample))
                 for stream in self.runner.behaviour.publications:
                     self._publisher(session, stream)
@@ -146,7 +156,7 @@ class NodeProcess:
                 key, data = None, None
             if key is not None:
                 item = key[len(self.prefix):]
-                if item == "clock/grant" or item.startswith("ctl/"):
+                if item == self.grant_item or item.startswith("ctl/"):
                     message = self._control(item, data)
                     if message is None:
                         continue
@@ -164,7 +174,7 @@ class NodeProcess:
             self._serve_wall(session)
 
     def _control(self, item: str, data: bytes) -> dict | None:
-        expected = _CONTROL_KEYS.get(item)
+        expected = self.control_keys.get(item)
         if expected is None:
             return None  # our own final and other nodes' reports travel on ctl/* too: not for us
         try:
@@ -209,7 +219,7 @@ class NodeProcess:
             self._publish(session, copy.stream, copy.data)
         self._publish(session, f"clock/done/{self.name}", control.pack(
             "done", node=self.name, step=message["step"], sent=[list(copy.key) for copy in sent],
-            next_wakeup_s=self.runner.behaviour.next_wakeup_s()))
+            data=[copy.data for copy in sent], next_wakeup_s=self.runner.behaviour.next_wakeup_s()))
         return None
 
     def _timeout_s(self, grant) -> float:

@@ -305,6 +305,8 @@ class LivelinessWatcher:
         self._events: queue.Queue[LivelinessEvent] = queue.Queue()
         self._alive: set[str] = set()
         self._changed = threading.Condition()
+        # How many events have come so far: a cheap "anything new?" for pollers.
+        self.events_seen = 0
         self._subscriber = session.liveliness().declare_subscriber(key_expr, self._on_sample, history=True)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -314,6 +316,7 @@ class LivelinessWatcher:
                 self._alive.add(event.key)
             else:
                 self._alive.discard(event.key)
+            self.events_seen += 1
             self._changed.notify_all()
         self._events.put_nowait(event)
 
