@@ -32,6 +32,7 @@ faulty run is as reproducible as a clean one.
 
 from __future__ import annotations
 
+import math
 import os
 import queue
 import time
@@ -370,24 +371,25 @@ class BusRun:
         last_status, now_s = 0.0, 0.0
         while True:
             self._sim_faults(scheduler, subscriptions, watcher, group, now_s)
-            grant = scheduler.next_grant()
+            grant = scheduler.next_grant(limit_s=self.faults[0].at_s if self.faults else math.inf)
             if grant is None:
                 break
             now_s = grant.t_s
             self.dones.clear()
             for name, keys in grant.work.items():
-                grant_publishers[name].put(control.pack("grant", step=grant.step, t_s=grant.t_s,
+                grant_publishers[name].put(control.pack("grant", step=grant.step, t_s=grant.t_s, until_s=grant.until_s,
                                                         work={name: [list(key) for key in keys]}))
-            self._await_dones(grant, scheduler, subscriptions, watcher, group)
+            # A lone node may have gone on past the grant's instant (its horizon).
+            now_s = max([now_s, *(report["t_s"] for report in self._await_dones(grant, scheduler, subscriptions,
+                                                                                 watcher, group))])
             if time.perf_counter() - last_status > 0.25:
                 last_status = time.perf_counter()
-                self.status(self._status_line(grant.t_s, end_s))
-        self._drain(0.05)
+                self.status(self._status_line(now_s, end_s))
 
     def _await_dones(self, grant, scheduler: Scheduler, subscriptions, watcher: LivelinessWatcher,
                      group: ProcessGroup) -> None:
-        """Wait for every granted node's report; a node that dies meanwhile is dropped."""
-        waiting = set(grant.work)
+        """Wait for every granted node's report, and return them; a node that dies meanwhile is dropped."""
+        waiting, reports = set(grant.work), []
         deadline = time.monotonic() + STEP_TIMEOUT_S
         while waiting:
             self._drain(0.05)
@@ -395,6 +397,7 @@ class BusRun:
                 report = self.dones.get(name)
                 if report is not None and report["step"] == grant.step:
                     scheduler.done(name, report["sent"], report["next_wakeup_s"])
+                    reports.append(report)
                     # Decoded between status lines and at the end, off the clock's critical path.
                     self.undecoded.extend((key[0], data) for key, data in zip(report["sent"], report["data"]))
                     waiting.discard(name)
@@ -404,6 +407,7 @@ class BusRun:
             if waiting and time.monotonic() > deadline:
                 raise RunFailure(f"grant {grant.step} at t = {grant.t_s} s: no answer from {', '.join(sorted(waiting))} "
                                  f"within {STEP_TIMEOUT_S:.0f} s")
+        return reports
 
     def _sim_membership(self, scheduler: Scheduler, subscriptions, watcher: LivelinessWatcher,
                         group: ProcessGroup, now_s: float) -> None:

@@ -22,8 +22,13 @@ CONTINUOUS_RTOL = 1e-10
 CONTINUOUS_ATOL = 1e-12
 
 
-def simulate_sampled(scenario: Scenario, strategy: str, gain_per_s: float) -> tuple[Trace, dict[str, NodeRunner]]:
-    """Run ``strategy`` (offline or online) in sim time, all nodes in this process."""
+def simulate_sampled(scenario: Scenario, strategy: str, gain_per_s: float, *,
+                     lone_horizon: bool = True) -> tuple[Trace, dict[str, NodeRunner]]:
+    """Run ``strategy`` (offline or online) in sim time, all nodes in this process.
+
+    ``lone_horizon`` lets a node granted alone go on to its next wake-ups as the node
+    processes do (:class:`transport.runner.Scheduler`); False grants every instant one by
+    one, the plain schedule it must equal."""
     runners = {name: build.runner(name, scenario, strategy, gain_per_s) for name in build.node_names(strategy)}
     control = scenario.control
     recorder = TraceRecorder(strategy=strategy, period_s=control.period_s, periods=control.periods, q_ref=scenario.q_ref)
@@ -35,7 +40,7 @@ def simulate_sampled(scenario: Scenario, strategy: str, gain_per_s: float) -> tu
             receivers.setdefault(stream, []).append(node)
     while (grant := scheduler.next_grant()) is not None:
         for name, keys in grant.work.items():
-            sent = runners[name].step(grant.t_s, keys)
+            sent, _ = runners[name].step_until(grant.t_s, keys, grant.until_s if lone_horizon else None)
             for copy in sent:
                 recorder.receive(copy.stream, copy.data)
                 for receiver in receivers.get(copy.stream, ()):

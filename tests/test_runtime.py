@@ -18,7 +18,7 @@ import pytest
 
 from orchestrator import build, scenario as scenarios, simulate
 from transport.codec import SCHEMA_VERSION, encode, make_message
-from transport.runner import NodeRunner
+from transport.runner import NodeRunner, Scheduler
 
 ROOT = Path(__file__).resolve().parent.parent
 FAR = ROOT / "scenarios" / "paper-far-online.toml"
@@ -53,6 +53,49 @@ def test_multiprocess_run_equals_in_process_simulation(tmp_path):
         np.testing.assert_allclose(part["error_norm"], trace.error_norm, rtol=0, atol=1e-12)
         assert part["gain"] == trace.gain_per_s
     assert strategies(summary)["online"]["final_error"] < 1e-12 < strategies(summary)["offline"]["final_error"]
+
+
+@pytest.mark.parametrize("strategy", ["offline", "online"])
+@pytest.mark.parametrize("network", [
+    {},
+    {"latency_ms": 4.0, "jitter_ms": 3.0, "loss": 0.2, "duplicate": 0.1, "seed": 3},
+    {"latency_ms": 12.0, "jitter_ms": 9.0, "jitter_dist": "exponential", "loss": 0.3, "loss_model": "gilbert-elliott"},
+])
+def test_a_lone_node_going_on_to_its_own_wake_ups_is_the_plain_schedule(strategy, network, monkeypatch):
+    """The horizon of a lone grant saves round trips and changes nothing: same trace, same
+    deliveries, same counters as granting every instant one by one."""
+    scenario = scenarios.with_overrides(scenarios.load(FAR), {
+        "control": {"periods": 40}, "network": network, "sensor": {"sampling_jitter_ms": 2.0, "seed": 5}})
+    gain = build.design_gain(scenario).gain_per_s
+    grants, next_grant = [], Scheduler.next_grant
+    monkeypatch.setattr(Scheduler, "next_grant", lambda self, **kw: grants.append(1) or next_grant(self, **kw))
+    fast, fast_runners = simulate.simulate_sampled(scenario, strategy, gain)
+    fast_grants = len(grants)
+    plain, plain_runners = simulate.simulate_sampled(scenario, strategy, gain, lone_horizon=False)
+    assert fast_grants < len(grants) - fast_grants  # round trips saved
+    assert fast.error_norm == plain.error_norm
+    assert fast.q == plain.q and fast.t_s == plain.t_s
+    np.testing.assert_array_equal(np.asarray(fast.u), np.asarray(plain.u))
+    assert fast.deliveries == plain.deliveries
+    untimed = lambda counters: counters | {"behaviour": {key: value for key, value in counters["behaviour"].items()  # noqa: E731
+                                                         if not key.startswith("compute_ms")}}
+    for name, runner in fast_runners.items():
+        assert untimed(runner.counters()) == untimed(plain_runners[name].counters()), name
+
+
+def test_lone_grants_carry_a_horizon_that_stops_before_anything_else():
+    scheduler = Scheduler({"plant": ["command"], "sensor": ["truth"]}, end_s=1.0)
+    first = scheduler.next_grant()
+    assert set(first.work) == {"plant", "sensor"} and first.until_s is None  # two nodes: no horizon
+    scheduler.done("plant", [], 0.1)
+    scheduler.done("sensor", [("truth", "plant", 0, 0.25)], None)
+    lone = scheduler.next_grant(limit_s=0.5)
+    assert (lone.t_s, set(lone.work), lone.until_s) == (0.1, {"plant"}, 0.25)  # the message to the sensor
+    scheduler.done("plant", [], 0.3)
+    assert scheduler.next_grant(limit_s=0.2).until_s == 0.2  # a fault comes first
+    scheduler.done("sensor", [], None)
+    last = scheduler.next_grant()
+    assert (set(last.work), last.until_s) == ({"plant"}, math.nextafter(1.0, math.inf))  # up to the end, inclusive
 
 
 def test_same_seed_same_trace_other_seed_other_realisation(tmp_path):

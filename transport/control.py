@@ -10,10 +10,14 @@ kind       key                          fields
 grant      ``clock/grant/<node>``       ``step`` int, ``t_s`` float, ``work`` map node ->
                                         list of message keys ``[stream, sender, seq,
                                         deliver_s]`` the node must apply at ``t_s`` (only
-                                        ``<node>``'s entry: each granted node gets its own)
+                                        ``<node>``'s entry: each granted node gets its own),
+                                        ``until_s`` float or nil: a lone node's horizon
+                                        (:class:`transport.runner.Scheduler`)
 done       ``clock/done/<node>``        ``node``, ``step``, ``sent`` list of message keys,
                                         ``data`` the wire bytes of each (same order),
-                                        ``next_wakeup_s`` float or nil
+                                        ``t_s`` the last instant stepped (past the
+                                        grant's under a horizon), ``next_wakeup_s``
+                                        float or nil
 start      ``ctl/start``                ``t0_unix_s`` float: wall-clock runs' time origin
 stop       ``ctl/stop``                 (none): publish ``final`` and exit
 final      ``ctl/final/<node>``         ``node``, ``counters`` map (the node's statistics)
@@ -72,6 +76,8 @@ def unpack(data: bytes) -> dict[str, Any]:
             if not isinstance(work, dict):
                 raise CodecError("type", "grant.work: expected a map")
             message["work"] = {node: [_key(f"grant.work.{node}", key) for key in keys] for node, keys in work.items()}
+            until = message.get("until_s")
+            message["until_s"] = None if until is None else _number("grant.until_s", until)
         elif kind == "done":
             message["sent"] = [_key("done.sent", key) for key in message["sent"]]
             data = message["data"]
@@ -79,6 +85,7 @@ def unpack(data: bytes) -> dict[str, Any]:
                     or not all(isinstance(item, bytes) and len(item) <= MAX_MESSAGE_BYTES for item in data)):
                 raise CodecError("shape", f"done.data: expected {len(message['sent'])} byte strings of at most "
                                           f"{MAX_MESSAGE_BYTES} bytes, one per sent key")
+            message["t_s"] = _number("done.t_s", message["t_s"])
             wake = message["next_wakeup_s"]
             message["next_wakeup_s"] = None if wake is None else _number("done.next_wakeup_s", wake)
         elif kind == "start":

@@ -7,10 +7,11 @@ returns, on ``clock/done/<node>`` and ``ctl/final/<node>``, and holds the liveli
 
 Clocks:
 - ``sim``: nothing happens until the clock owner grants an instant. The node waits until
-  every message the grant lists has arrived, applies them, publishes what it sent and
-  reports ``done`` (with a copy of what it sent: the clock owner records the run from the
-  reports and never has to take the data streams). The trace is a function of the
-  scenario and seeds alone.
+  every message the grant lists has arrived, applies them (and, granted alone, goes on to
+  its own wake-ups before the grant's horizon while it sends nothing), publishes what it
+  sent and reports ``done`` with a copy of it: the clock owner records the run from the
+  reports and never has to take the data streams. The trace is a function of the scenario
+  and seeds alone.
 - ``wall``: after ``ctl/start`` the node runs in real time on ``time.time() - t0``: it
   applies each message as it arrives and wakes at its behaviour's wake-up times. The link
   delay is served at the sender, which holds each copy until its delivery time.
@@ -214,12 +215,12 @@ class NodeProcess:
                 raise NodeFailure(f"grant {message['step']} at t = {message['t_s']} s: "
                                   f"{len(missing)} message(s) never arrived, first {missing[0]}")
             return grant
-        sent = self.runner.step(message["t_s"], keys)
+        sent, t_s = self.runner.step_until(message["t_s"], keys, message.get("until_s"))
         for copy in sent:
             self._publish(session, copy.stream, copy.data)
         self._publish(session, f"clock/done/{self.name}", control.pack(
             "done", node=self.name, step=message["step"], sent=[list(copy.key) for copy in sent],
-            data=[copy.data for copy in sent], next_wakeup_s=self.runner.behaviour.next_wakeup_s()))
+            data=[copy.data for copy in sent], t_s=t_s, next_wakeup_s=self.runner.behaviour.next_wakeup_s()))
         return None
 
     def _timeout_s(self, grant) -> float:

@@ -15,11 +15,19 @@ discrete-event scheme. It grants an instant ``t`` to the nodes that have somethi
 each must apply; it computes the next grant only once every granted node has reported what
 it sent. Messages sent at ``t`` that are due at ``t`` (zero delay) are applied in a further
 grant at the same ``t`` (a micro-step), so zero latency means the ideal sampled system (11).
+
+A node granted alone also gets a horizon ``until_s``: the earliest instant at which anything
+else could happen (another node's wake-up, a message due, the end, a fault). As long as it
+sends nothing, it may step again at each of its own wake-ups before the horizon without
+asking (:meth:`NodeRunner.step_until`): exactly the grants the clock would have sent it, one
+round trip each, saved (the plant applying the robots' commands at ``t_h`` and then sampling
+at ``t_(h+1)`` is one grant, not two).
 """
 
 from __future__ import annotations
 
 import heapq
+import math
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from typing import Iterable, Mapping, Sequence
@@ -158,6 +166,19 @@ class NodeRunner:
                 arrivals.append((key[0], self.inbox.pop(key)))
         return self._step(now_s, arrivals)
 
+    def step_until(self, now_s: float, keys: Sequence[MessageKey], until_s: float | None) -> tuple[list[Sent], float]:
+        """:meth:`step`, then, while nothing was sent, :meth:`step` again with no messages at
+        each own wake-up strictly between the last instant and ``until_s`` (a lone grant's
+        horizon; None: no horizon). Returns what the last step sent and its instant."""
+        sent = self.step(now_s, keys)
+        while until_s is not None and not sent:
+            wake = self.behaviour.next_wakeup_s()
+            if wake is None or not now_s < wake < until_s:
+                break
+            now_s = wake
+            sent = self.step(now_s, ())
+        return sent, now_s
+
     def step_arrivals(self, now_s: float) -> list[Sent]:
         """Wall-clock mode: apply everything received so far, in delivery order."""
         self.refused.clear()
@@ -226,11 +247,13 @@ class NodeRunner:
 
 @dataclass(frozen=True)
 class Grant:
-    """Sim time ``t_s`` granted to ``work``: node -> the keys it must apply now."""
+    """Sim time ``t_s`` granted to ``work``: node -> the keys it must apply now; with one node,
+    ``until_s`` is its horizon (module docstring), else None."""
 
     step: int
     t_s: float
     work: Mapping[str, tuple[MessageKey, ...]]
+    until_s: float | None = None
 
 
 class Scheduler:
@@ -264,8 +287,11 @@ class Scheduler:
             times.append(self.pending[0][0])
         return min(times) if times and min(times) <= self.end_s else None
 
-    def next_grant(self) -> Grant | None:
-        """The next instant and who works at it, or None when the run is over."""
+    def next_grant(self, *, limit_s: float = math.inf) -> Grant | None:
+        """The next instant and who works at it, or None when the run is over.
+
+        ``limit_s`` caps a lone node's horizon (the clock owner's next fault: nothing may be
+        stepped at or after it before the fault has taken effect)."""
         if self.outstanding:
             raise RuntimeError(f"grant {self.step} still waits for {sorted(self.outstanding)}")
         times = [t for t in self.wakeups.values() if t is not None]
@@ -278,9 +304,17 @@ class Scheduler:
         while self.pending and self.pending[0][0] <= now:
             _, node, key = heapq.heappop(self.pending)
             work.setdefault(node, []).append(key)
+        until = None
+        if len(work) == 1:
+            (alone,) = work
+            others = [t for node, t in self.wakeups.items() if t is not None and node != alone]
+            if self.pending:
+                others.append(self.pending[0][0])
+            # Stepping at w < nextafter(end) is stepping at w <= end, as next_grant would.
+            until = min([*others, limit_s, math.nextafter(self.end_s, math.inf)])
         self.step += 1
         self.outstanding = set(work)
-        return Grant(self.step, now, {node: tuple(keys) for node, keys in sorted(work.items())})
+        return Grant(self.step, now, {node: tuple(keys) for node, keys in sorted(work.items())}, until)
 
     def drop(self, node: str) -> None:
         """``node`` died: it is granted nothing more and what was due to it is discarded."""
