@@ -62,7 +62,7 @@ class PlantBehaviour:
         candidates = [t for t in self.expires_s if np.isfinite(t) and t > self.t_s]
         if self.next_sample <= self.periods:
             candidates.append(self.sample_time_s(self.next_sample))
-        return min(candidates) if candidates else None
+        return float(min(candidates)) if candidates else None
 
     def step(self, now_s: float, inbox: Sequence[Received]) -> list[Outgoing]:
         out = self._advance(now_s)

@@ -24,6 +24,7 @@ from transport.codec import (
     encode,
     make_message,
     register_kind,
+    encode_new,
     validate,
     validate_reference,
 )
@@ -296,6 +297,39 @@ def test_fast_and_full_paths_agree_on_near_misses(build, changes, dropped):
     for key in dropped:
         wire.pop(key, None)
     assert outcome(validate, wire) == outcome(validate_reference, wire)
+
+
+def sent(check, wire):
+    """What sending ``wire`` (a flat map) through ``check`` gives: the bytes, or the error."""
+    header = {key: wire[key] for key in ("sender", "seq", "t_s", "deliver_s") if key in wire}
+    body = {key: value for key, value in wire.items() if key not in ("v", "kind", "sender", "seq", "t_s", "deliver_s")}
+    try:
+        return ("ok", check(wire.get("kind"), body=body, **header))
+    except (CodecError, TypeError) as error:
+        return ("error", type(error).__name__, getattr(error, "reason", None), str(error))
+
+
+def encode_made(kind, **fields):
+    return encode(make_message(kind, **fields))
+
+
+@pytest.mark.parametrize("build", [measurement, command, truth, event])
+def test_the_send_path_packs_the_same_bytes_as_make_message_then_encode(build):
+    wire = {key: [float(x) for x in value] if isinstance(value, list) else value for key, value in build().items()}
+    # The behaviour's own field order does not matter: the bytes follow the schema's.
+    shuffled = dict(reversed(list(wire.items())))
+    assert sent(encode_new, shuffled) == sent(encode_made, shuffled) == sent(encode_made, wire)
+    assert sent(encode_new, shuffled)[0] == "ok"
+
+
+@settings(max_examples=1000, deadline=None)
+@given(st.sampled_from([measurement, command, truth, event]),
+       st.dictionaries(st.sampled_from(sorted(set(measurement()) | set(command()) | set(truth()) | set(event()))
+                                       + ["x"]), edge_values, max_size=4))
+def test_the_send_path_agrees_with_make_message_then_encode_on_near_misses(build, changes):
+    wire = build() | changes
+    wire.pop("v", None)
+    assert sent(encode_new, wire) == sent(encode_made, wire)
 
 
 # --------------------------------------------------------------------------- registry

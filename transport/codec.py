@@ -305,14 +305,18 @@ class VectorField:
         return self._validate_items(path, items)
 
     def fast(self, value: Any) -> Any:
-        # Every pass below runs in C (map over builtins): a few hundred ns for nine floats.
-        if (type(value) is not list or len(value) != self.length or set(map(type, value)) != _JUST_FLOAT
-                or not all(map(math.isfinite, value))
-                or (self._limits is not None and not all(map(operator.le, map(abs, value), self._limits)))):
+        if not self.accepts(value):
             return SLOW
         numbers = np.array(value, dtype=np.float64)
         numbers.setflags(write=False)
         return numbers
+
+    def accepts(self, value: Any) -> bool:
+        """True when ``value`` is a list of ``length`` finite floats within bounds: what it
+        decodes to is then exactly its own items. Every pass runs in C (map over builtins)."""
+        return not (type(value) is not list or len(value) != self.length or set(map(type, value)) != _JUST_FLOAT
+                    or not all(map(math.isfinite, value))
+                    or (self._limits is not None and not all(map(operator.le, map(abs, value), self._limits))))
 
     def validate_reference(self, path: str, value: Any) -> np.ndarray:
         """The slow, obvious validation, element by element (the tests' reference)."""
@@ -491,8 +495,8 @@ def _check_field_set(kind: str, msg: Mapping[str, Any]) -> None:
 
 
 _SENDER_FIELD = StrField(max_chars=MAX_SENDER_CHARS, min_chars=1)
-# kind -> (field set, fast checks), built on first use (and dropped by register_kind).
-_FAST_PLANS: dict[str, tuple[frozenset, tuple]] = {}
+# kind -> fast-path plan (:func:`_fast_plan`), built on first use (dropped by register_kind).
+_FAST_PLANS: dict[str, tuple] = {}
 _SEQ_FIELD = IntField(min_value=0)
 _TIME_FIELD = FloatField(min_value=0.0)
 
@@ -514,14 +518,25 @@ def validate(msg: Mapping[str, Any]) -> Message:
     return validate_reference(msg) if message is None else message
 
 
-def _fast_plan(kind: str) -> tuple[frozenset, tuple] | None:
-    """Kind -> (its exact field set, its ``(name, fast)`` checks), None if a spec has no fast path."""
+def _accepts(spec: Any):
+    """``value -> bool``: the spec's fast path takes ``value`` and gives it back unchanged."""
+    accepts = getattr(spec, "accepts", None)
+    if callable(accepts):
+        return accepts
+    fast = spec.fast
+    return lambda value: fast(value) is value
+
+
+def _fast_plan(kind: str) -> tuple | None:
+    """Kind -> (its exact field set, its ``(name, fast)`` checks, its payload field set, its
+    ``(name, accepts)`` checks), None if a spec has no fast path."""
     plan = _FAST_PLANS.get(kind)
     if plan is None and kind in _KINDS:
         fields = _KINDS[kind]
         checks = tuple((name, getattr(spec, "fast", None)) for name, spec in fields.items())
         if all(callable(check) for _, check in checks):
-            plan = _FAST_PLANS[kind] = (frozenset(HEADER_FIELDS) | frozenset(fields), checks)
+            plan = _FAST_PLANS[kind] = (frozenset(HEADER_FIELDS) | frozenset(fields), checks, fields.keys(),
+                                        tuple((name, _accepts(spec)) for name, spec in fields.items()))
     return plan
 
 
@@ -560,6 +575,29 @@ def validate_reference(msg: Mapping[str, Any]) -> Message:
     deliver_s = FloatField(min_value=t_s).validate(f"{kind}.deliver_s", msg["deliver_s"])
     body = {name: spec.validate(f"{kind}.{name}", msg[name]) for name, spec in _KINDS[kind].items()}
     return Message(kind, sender, seq, t_s, deliver_s, MappingProxyType(body))
+
+
+def encode_new(kind: str, *, sender: str, seq: int, t_s: float, deliver_s: float, body: Mapping[str, Any]) -> bytes:
+    """``encode(make_message(...))``, the same bytes, for a message a node builds itself.
+
+    The sender's common case (exact Python types, in range) is checked in place and packed
+    as is, in the schema's field order, without building the decoded :class:`Message` and
+    its arrays only to turn them back into lists; anything else takes
+    ``encode(make_message(...))`` and raises what it raises.
+    """
+    plan = _fast_plan(kind) if type(kind) is str else None
+    if (plan is not None and type(body) is dict and body.keys() == plan[2] and _SENDER_FIELD.fast(sender) is not SLOW
+            and _SEQ_FIELD.fast(seq) is not SLOW and _TIME_FIELD.fast(t_s) is not SLOW
+            and type(deliver_s) is float and t_s <= deliver_s < math.inf):
+        wire = {"v": SCHEMA_VERSION, "kind": kind, "sender": sender, "seq": seq, "t_s": t_s, "deliver_s": deliver_s}
+        for name, accepts in plan[3]:
+            value = body[name]
+            if not accepts(value):
+                break
+            wire[name] = value
+        else:
+            return msgpack.packb(wire, use_bin_type=True)
+    return encode(make_message(kind, sender=sender, seq=seq, t_s=t_s, deliver_s=deliver_s, body=body))
 
 
 def encode(msg: Mapping[str, Any] | Message) -> bytes:

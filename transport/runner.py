@@ -33,9 +33,7 @@ from dataclasses import dataclass, field
 from typing import Iterable, Mapping, Sequence
 
 from transport.behaviour import Behaviour
-from transport.codec import (
-    CodecError, Message, RejectCounter, SequenceFilter, decode, encode, make_message, sender_id, split_sender,
-)
+from transport.codec import CodecError, Message, RejectCounter, SequenceFilter, decode, encode_new, sender_id, split_sender
 from transport.link import LinkModel
 
 MessageKey = tuple[str, str, int, float]
@@ -217,15 +215,16 @@ class NodeRunner:
         for delay in map(float, delays):
             stats.late += int(delay > self.late_after_s)
             stats.delays_s.append(delay)
+            deliver_s = float(now_s + delay)
             try:
-                message = make_message(kind, sender=self.sender, seq=seq, t_s=now_s, deliver_s=now_s + delay, body=body)
+                data = encode_new(kind, sender=self.sender, seq=seq, t_s=now_s, deliver_s=deliver_s, body=body)
             except CodecError as error:
                 # Our own behaviour produced something the schema refuses (a velocity out of
                 # range, say): it is counted and not sent, and the node carries on.
                 self.rejects.record(CodecError(error.reason, f"outgoing {stream}: {error}"))
                 self.unsendable.append(str(error))
                 return []
-            copies.append(Sent(stream, encode(message), message_key(stream, message)))
+            copies.append(Sent(stream, data, (stream, self.sender, seq, deliver_s)))
         return copies
 
     def counters(self) -> dict:
