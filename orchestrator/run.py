@@ -53,8 +53,8 @@ from transport.access import AUTH_FILE_ENV, Access, credentials_from_env
 from transport.codec import CodecError
 from transport.process import grant_key
 from transport.runner import Scheduler
-from transport.session import (LivelinessWatcher, declare_reliable_publisher, direct_callback, free_tcp_port,
-                               init_quiet_logging, loopback_endpoint, make_config)
+from transport.session import (LivelinessWatcher, declare_reliable_publisher, free_tcp_port, init_quiet_logging,
+                               loopback_endpoint, make_config)
 
 READY_TIMEOUT_S = 60.0
 STEP_TIMEOUT_S = 30.0
@@ -193,7 +193,7 @@ class BusRun:
             # Sim time: the reports carry what each node sent, so the orchestrator takes only the
             # control plane. Were it to take every data stream too, its callbacks would hold up the
             # very messages its peer routes between the nodes (measured: twice the time per grant).
-            subscribers = [session.declare_subscriber(self.prefix + key, direct_callback(self._on_sample))
+            subscribers = [session.declare_subscriber(self.prefix + key, self._on_sample)
                            for key in (("clock/done/*", "ctl/final/*") if self.clock == "sim" else ("**",))]
             watcher = LivelinessWatcher(session, self.prefix + "alive/*")
             try:

@@ -38,7 +38,7 @@ import zenoh
 from transport import control
 from transport.codec import CodecError
 from transport.runner import NodeRunner, Sent
-from transport.session import declare_liveliness_token, declare_reliable_publisher, direct_callback, init_quiet_logging
+from transport.session import declare_liveliness_token, declare_reliable_publisher, init_quiet_logging
 
 # How long a granted node waits for the messages the grant lists before it gives up:
 # far above any loopback delivery, short enough that a lost message fails the run clearly.
@@ -122,7 +122,7 @@ class NodeProcess:
             return EXIT_NO_NETWORK
         try:
             with session_context as session:
-                on_sample = direct_callback(self._on_sample)
+                on_sample = self._on_sample
                 subscribers = [session.declare_subscriber(self.prefix + stream, on_sample)
                                for stream in self.runner.behaviour.subscriptions]
                 subscribers.append(session.declare_subscriber(self.prefix + self.grant_item, on_sample))

@@ -269,16 +269,6 @@ def wait_for_matching(publisher: zenoh.Publisher, timeout_s: float) -> bool:
     return True
 
 
-def direct_callback(callback) -> "zenoh.handlers.Callback":
-    """``callback`` run on the Zenoh thread that received the sample.
-
-    zenoh-python's default (``indirect=True``) hands every sample to a Python thread of
-    its own, which then calls the callback: one more thread hop and GIL hand-over per
-    message. Our callbacks only queue ``(key, bytes)``, so running them in place is safe.
-    """
-    return zenoh.handlers.Callback(callback, indirect=False)
-
-
 def subscribe_to_queue(session: zenoh.Session, key_expr: str, sink: queue.Queue) -> zenoh.Subscriber:
     """Subscribe, putting ``(key: str, payload: bytes)`` on ``sink`` from Zenoh's thread.
 
