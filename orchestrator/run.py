@@ -69,6 +69,9 @@ MEMBERSHIP_POLL_S = 0.05
 # Wall clock: the nodes get this long between the start message and t = 0.
 WALL_START_DELAY_S = 0.5
 WALL_END_MARGIN_S = 0.2
+# Wall clock: faults, deaths and the status line are looked at this often, not on every
+# message (at a thousand messages a second that work competes with the nodes for the cores).
+WALL_LOOK_S = 0.01
 
 
 class RunFailure(RuntimeError):
@@ -444,9 +447,12 @@ class BusRun:
         t0 = time.time() + WALL_START_DELAY_S
         session.put(self.prefix + "ctl/start", control.pack("start", t0_unix_s=t0))
         end_s = build.end_time_s(self.scenario)
-        rejoins_told = 0
+        rejoins_told, next_look = 0, 0.0
         while time.time() < t0 + end_s + WALL_END_MARGIN_S:
-            self._drain(0.05)
+            self._drain(max(0.0, min(WALL_LOOK_S, next_look - time.monotonic())))
+            if time.monotonic() < next_look:
+                continue  # the recorder took what came; faults and deaths are looked at on a timer
+            next_look = time.monotonic() + WALL_LOOK_S
             now = max(time.time() - t0, 0.0)
             for fault in self._due_faults(now):
                 self._inject(fault, watcher, group, now)
@@ -465,7 +471,7 @@ class BusRun:
         if truths:
             import numpy as np
 
-            h = max(truths)
+            h = next(reversed(truths))  # the latest sample (the plant sends them in order)
             error = f"  |e| = {np.linalg.norm(truths[h][1] - self.recorder.q_ref):.3g}"
         return f"{self.strategy}: t = {t_s:.3f} / {end_s:.3f} s ({self.clock} time){error}"
 

@@ -20,6 +20,8 @@ PAPER_SCENARIO = SCENARIO_DIR / "paper-far-online.toml"
 SWEEP_SCENARIO = SCENARIO_DIR / "paper-near-online.toml"
 AT_REFERENCE = {"e0": [0.0] * 9}
 MISSED_GOAL = 0.01
+# Enough periods that "fewer than 1% missed" is not decided by a single period (300: < 3).
+MIN_SWEEP_PERIODS = 300
 PERIOD_GOAL_MS = 2.0
 SIM_SPEED_GOAL = 5.0
 
@@ -92,7 +94,7 @@ def smallest_period(periods_ms: list[float], work: Path, *, duration_s: float) -
     goal = f"<= {PERIOD_GOAL_MS:g} ms"
     tried, holding = {}, []
     for period_ms in sorted(periods_ms, reverse=True):
-        periods = max(20, int(round(duration_s / (period_ms * 1e-3))))
+        periods = max(MIN_SWEEP_PERIODS, int(round(duration_s / (period_ms * 1e-3))))
         try:
             _, summary = _run(SWEEP_SCENARIO, "online", "wall", work, initial=AT_REFERENCE,
                               period_s=period_ms * 1e-3, periods=periods)
