@@ -190,6 +190,13 @@ def test_bad_endpoints_raise_clear_errors(fields, pattern):
         ZenohEndpoints(**fields)
 
 
+@pytest.mark.parametrize("endpoint", ["tcp/127.0.0.1:7447", "udp/[::1]:7447", "unixsock-stream//tmp/skytow.sock",
+                                      "tls/router.local:7447", "quic/10.0.0.2:7447"])
+def test_every_zenoh_link_protocol_is_an_endpoint(endpoint):
+    # Zenoh's protocol names include hyphens (unixsock-stream): all of them pass the check.
+    assert ZenohEndpoints(mode="client", connect=(endpoint,)).connect == (endpoint,)
+
+
 def test_node_key_and_its_errors():
     assert node_key("run1", "alive", "agent-1") == "skytow/run1/alive/agent-1"
     with pytest.raises(SessionConfigError, match=r"key chunk: expected a non-empty word .*got 'a/b'"):

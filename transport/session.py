@@ -84,7 +84,7 @@ MODES = ("peer", "client")
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
 KEY_ROOT = "skytow"
 DEFAULT_LOG_LEVEL = "error"
-_ENDPOINT_PATTERN = re.compile(r"^[a-z][a-z0-9]*/\S+$")
+_ENDPOINT_PATTERN = re.compile(r"^[a-z][a-z0-9-]*/\S+$")
 # Characters with a meaning in Zenoh key expressions; never inside one of our chunks.
 _KEY_CHUNK_FORBIDDEN = re.compile(r"[*$?#/\s]")
 _WILDCARD_CHUNKS = ("*", "**")
