@@ -6,6 +6,7 @@ Known answers with stated tolerances; no test asserts a time.
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -65,6 +66,15 @@ def test_figure_json_has_the_required_keys_and_the_table_a_row_each():
     assert encoded["b"]["met"] is False and encoded["b"]["value"] is None
     text = figures.table(rows).splitlines()
     assert len(text) == 4 and "NO" in text[-1] and "yes" in text[-2]
+
+
+def test_cpu_time_of_a_process_comes_from_proc_and_a_gone_one_is_none():
+    from orchestrator.bench import loop
+
+    spent = loop._cpu_time_s(os.getpid())
+    busy = sum(i * i for i in range(2_000_000))  # some CPU of our own, so the count moves on
+    assert busy > 0 and spent is not None and loop._cpu_time_s(os.getpid()) >= spent
+    assert loop._cpu_time_s(2**22 + 12345) is None  # above Linux's pid_max default: no such process
 
 
 def test_source_behaviour_sends_on_its_schedule_and_stops():

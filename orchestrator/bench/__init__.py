@@ -51,7 +51,7 @@ def run_bench(*, quick: bool, quiet: bool = False) -> list[Figure]:
         sweep = [2.0] if quick else [20.0, 10.0, 5.0, 2.0, 1.0]
         figures.append(loop.smallest_period(sweep, work, duration_s=0.5 if quick else 1.0))
         _say(quiet, "bench: sim-time throughput")
-        figures.extend(loop.sim_throughput(work))
+        figures.extend(loop.sim_throughput(work, repeats=1 if quick else 3))
     return figures
 
 

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import os
+import resource
 import tempfile
 import time
 from pathlib import Path
@@ -27,22 +29,43 @@ SIM_SPEED_GOAL = 5.0
 
 
 class _MeasuredRun(BusRun):
-    """A :class:`BusRun` that also times the clock-driven part and reads each node's peak RSS."""
+    """A :class:`BusRun` that also times the clock-driven part, and reads each node's peak RSS
+    and the CPU time every process (the orchestrator too) spent in it."""
 
     drive_s: float = 0.0
     rss_mb: dict[str, float] = {}
+    cpu_s: dict[str, float] = {}
 
     def _measure(self, drive, session, watcher, group) -> None:
+        before = self._cpu_s(group)
         start = time.perf_counter()
         drive(session, watcher, group)
         self.drive_s = time.perf_counter() - start
+        after = self._cpu_s(group)
+        self.cpu_s = {name: after[name] - before[name] for name in before if after.get(name) is not None
+                      and before[name] is not None}
         self.rss_mb = {name: _peak_rss_mb(process.pid) for name, process in group.processes.items()}
+
+    @staticmethod
+    def _cpu_s(group) -> dict[str, float | None]:
+        usage = resource.getrusage(resource.RUSAGE_SELF)  # every thread of this process
+        return {"orchestrator": usage.ru_utime + usage.ru_stime,
+                **{name: _cpu_time_s(process.pid) for name, process in group.processes.items()}}
 
     def _drive_sim(self, session, watcher, group) -> None:
         self._measure(super()._drive_sim, session, watcher, group)
 
     def _drive_wall(self, session, watcher, group) -> None:
         self._measure(super()._drive_wall, session, watcher, group)
+
+
+def _cpu_time_s(pid: int) -> float | None:
+    """User + system CPU time of process ``pid`` (all its threads) so far, from /proc."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _peak_rss_mb(pid: int) -> float | None:
@@ -112,14 +135,19 @@ def smallest_period(periods_ms: list[float], work: Path, *, duration_s: float) -
     return Figure(name, title, best, "ms", goal=goal, met=best <= PERIOD_GOAL_MS, detail={"tried": tried})
 
 
-def sim_throughput(work: Path) -> tuple[Figure, Figure]:
-    """Simulated s per wall s of the paper's far scenario, online (all six processes), and
-    the peak RSS of each node in that run."""
+def sim_throughput(work: Path, *, repeats: int = 1) -> tuple[Figure, Figure, Figure]:
+    """Simulated s per wall s of the paper's far scenario, online (all six processes), the
+    median of ``repeats`` runs; over those runs, the CPU time all processes spend per
+    simulated period; and the peak RSS of each node in the median run."""
     title = "sim-time throughput, paper's far scenario, online"
+    cpu_title = "CPU per simulated period, all 7 processes (vs wall)"
     try:
-        bus, summary = _run(PAPER_SCENARIO, "online", "sim", work)
+        runs = sorted((_run(PAPER_SCENARIO, "online", "sim", work) for _ in range(repeats)),
+                      key=lambda run: run[0].drive_s)
+        bus, summary = runs[len(runs) // 2]
     except (RunFailure, RuntimeError) as error:
         return (failed("sim_throughput", title, "sim s / wall s", f">= {SIM_SPEED_GOAL:g}", str(error)),
+                failed("cpu_per_period", cpu_title, "ms", None, str(error)),
                 failed("rss", "peak RSS per node", "MB", None, str(error)))
     simulated_s = build.end_time_s(bus.scenario)
     speed = simulated_s / bus.drive_s
@@ -127,11 +155,26 @@ def sim_throughput(work: Path) -> tuple[Figure, Figure]:
                         ratio_kind="x real time", goal=f">= {SIM_SPEED_GOAL:g}x real time",
                         met=speed >= SIM_SPEED_GOAL,
                         detail={"simulated_s": simulated_s, "clock_driven_wall_s": bus.drive_s,
-                                "whole_run_wall_s_with_startup": summary["wall_s"]})
+                                "whole_run_wall_s_with_startup": summary["wall_s"], "runs": repeats,
+                                "speeds": [simulated_s / run[0].drive_s for run in runs]})
     rss = {name: value for name, value in bus.rss_mb.items() if value is not None}
     memory = Figure("rss", "peak RSS per node (largest)", max(rss.values()) if rss else None, "MB",
                     detail={"per_node_mb": rss})
-    return throughput, memory
+    # Two cores can give at most 2 s of CPU per wall s: CPU per period over 2 bounds the wall
+    # time per period from below, whatever the latencies.
+    # Summed over every run: /proc counts CPU time in clock ticks (10 ms).
+    count = sum(run.scenario.control.periods for run, _ in runs)
+    cpu_s: dict[str, float] = {}
+    for run, _ in runs:
+        for name, seconds in run.cpu_s.items():
+            cpu_s[name] = cpu_s.get(name, 0.0) + seconds
+    per_period_ms = {name: 1e3 * seconds / count for name, seconds in sorted(cpu_s.items())}
+    total_ms = sum(per_period_ms.values()) if per_period_ms else None
+    wall_ms = 1e3 * sum(run.drive_s for run, _ in runs) / count
+    cpu = Figure("cpu_per_period", cpu_title, total_ms, "ms", baseline=wall_ms, ratio=(total_ms / wall_ms) if total_ms else None,
+                 ratio_kind="cores busy", detail={"per_process_ms": per_period_ms, "wall_ms_per_period": wall_ms,
+                                                  "cores": os.cpu_count()})
+    return throughput, cpu, memory
 
 
 def work_dir() -> tempfile.TemporaryDirectory:
