@@ -5,7 +5,7 @@
     skytow figures [--out DIR]
     skytow run [SCENARIO.toml] [--strategy offline|online|both] [--clock sim|wall] ...
     skytow sweep [SCENARIO.toml] --latency-ms 0,5,10,20 --loss 0,0.1,0.3,0.5 [--loss-model ...] ...
-    skytow bench [--quick] [--json]
+    skytow bench [--quick] [--json] [--only GROUPS]
     skytow node plant|sensor|agent|planner [--index i] --scenario FILE ...
     skytow access [DIR] [--new-passwords]
 
@@ -344,8 +344,10 @@ def parser() -> argparse.ArgumentParser:
     access.set_defaults(func=cmd_access)
 
     bench = sub.add_parser("bench", help="the performance figures, each against its baseline (README, Performance)")
-    bench.add_argument("--quick", action="store_true", help="fewer repeats and a shorter period sweep (about a minute)")
+    bench.add_argument("--quick", action="store_true", help="fewer repeats and a shorter period sweep (about half a minute)")
     bench.add_argument("--json", action="store_true", help="print one JSON object keyed by figure name")
+    bench.add_argument("--only", metavar="GROUPS", help="comma-separated figure groups to run: online_gain, mu_hat, "
+                                                        "transport, loop_delay, smallest_period, sim_throughput")
     bench.set_defaults(func=cmd_bench)
 
     node = sub.add_parser("node", help="one node process (the orchestrator starts these; so can you)")

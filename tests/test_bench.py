@@ -85,7 +85,15 @@ def test_source_behaviour_sends_on_its_schedule_and_stops():
     assert source.next_wakeup_s() is None and source.step(0.02, []) == []
 
 
-@pytest.mark.parametrize("argv", [["bench"], ["bench", "--quick", "--json"]])
+def test_bench_only_refuses_an_unknown_group_by_name_and_runs_nothing(capsys):
+    from orchestrator.bench import bench_command
+
+    args = parser().parse_args(["bench", "--only", "mu_hat,transprot"])
+    assert bench_command(args) == 2
+    assert "no figure group 'transprot'; the groups are online_gain, mu_hat, transport" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv", [["bench"], ["bench", "--quick", "--json"], ["bench", "--only", "mu_hat"]])
 def test_bench_subcommand_parses(argv):
     args = parser().parse_args(argv)
     assert args.func.__name__ == "cmd_bench" and args.quick == ("--quick" in argv)

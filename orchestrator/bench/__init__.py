@@ -1,11 +1,12 @@
-"""``skytow bench [--quick] [--json]``: what users pay, each figure against its baseline.
+"""``skytow bench [--quick] [--json] [--only GROUPS]``: what users pay, each figure against its baseline.
 
-Six groups of figures (README, "Performance"): the online gain per sample, the ``mu_hat``
-design, the transport's one-way latency, the control-loop delay in wall time and the
-smallest period that holds, the sim-time throughput, and each node's memory. Every figure
-is a median (and p99 where it is a distribution) and its baseline is measured in the same
-invocation: the machine is shared and noisy, so ratios mean more than absolute times.
-``--quick`` uses fewer repeats and a shorter period sweep. Nothing here asserts a time.
+Six groups of figures (README, "Performance"; :data:`GROUPS` names them for ``--only``):
+the online gain per sample, the ``mu_hat`` design, the transport's one-way latency, the
+control-loop delay in wall time, the smallest period that holds, and the sim-time
+throughput (with the CPU per simulated period and each node's memory from the same runs).
+Every figure is a median (and p99 where it is a distribution) and its baseline is measured
+in the same invocation: the machine is shared and noisy, so ratios mean more than absolute
+times. ``--quick`` uses fewer repeats and a shorter period sweep. Nothing here asserts a time.
 """
 
 from __future__ import annotations
@@ -29,34 +30,54 @@ def _say(quiet: bool, text: str) -> None:
         print(text, file=sys.stderr, flush=True)
 
 
-def run_bench(*, quick: bool, quiet: bool = False) -> list[Figure]:
-    """Every figure, in the issue's order."""
+# The figure groups, in the issue's order, as ``skytow bench --only`` names them.
+GROUPS = ("online_gain", "mu_hat", "transport", "loop_delay", "smallest_period", "sim_throughput")
+
+
+def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUPS) -> list[Figure]:
+    """Every figure of the groups in ``only`` (default: all), in the issue's order.
+
+    ``sim_throughput`` also gives the CPU per simulated period and each node's memory."""
+    unknown = sorted(set(only) - set(GROUPS))
+    if unknown:
+        raise ValueError(f"--only: no figure group {unknown[0]!r}; the groups are {', '.join(GROUPS)}")
     model = FlyCrane()
     figures = []
-    _say(quiet, "bench: online gain")
-    figures.append(numerics.online_gain(model, Q_REF, PERIOD_S, samples=50 if quick else 200,
-                                        baseline_samples=5 if quick else 20, repeats=2 if quick else 5))
-    _say(quiet, "bench: mu_hat")
-    figures.append(numerics.mu_rate(model, Q_REF, batch=1024 if quick else 4096, loop=8 if quick else 32))
-    figures.append(numerics.mu_goal(model, Q_REF, reference_samples=256 if quick else 2048))
-    for rate_hz in (100.0, 1000.0):
-        _say(quiet, f"bench: transport at {rate_hz:g} Hz")
-        figures.append(transport.latency(rate_hz, count=int(rate_hz * (1.0 if quick else 4.0))))
+    if "online_gain" in only:
+        _say(quiet, "bench: online gain")
+        figures.append(numerics.online_gain(model, Q_REF, PERIOD_S, samples=50 if quick else 200,
+                                            baseline_samples=5 if quick else 20, repeats=2 if quick else 5))
+    if "mu_hat" in only:
+        _say(quiet, "bench: mu_hat")
+        figures.append(numerics.mu_rate(model, Q_REF, batch=1024 if quick else 4096, loop=8 if quick else 32))
+        figures.append(numerics.mu_goal(model, Q_REF, reference_samples=256 if quick else 2048))
+    if "transport" in only:
+        for rate_hz in (100.0, 1000.0):
+            _say(quiet, f"bench: transport at {rate_hz:g} Hz")
+            figures.append(transport.latency(rate_hz, count=int(rate_hz * (1.0 if quick else 4.0))))
     with loop.work_dir() as work:
         work = Path(work)
-        for strategy in ("offline", "online"):
-            _say(quiet, f"bench: loop delay {strategy}")
-            figures.append(loop.loop_delay(strategy, work))
-        _say(quiet, "bench: period sweep")
-        sweep = [2.0] if quick else [20.0, 10.0, 5.0, 2.0, 1.0]
-        figures.append(loop.smallest_period(sweep, work, duration_s=0.5 if quick else 1.0))
-        _say(quiet, "bench: sim-time throughput")
-        figures.extend(loop.sim_throughput(work, repeats=1 if quick else 3))
+        if "loop_delay" in only:
+            for strategy in ("offline", "online"):
+                _say(quiet, f"bench: loop delay {strategy}")
+                figures.append(loop.loop_delay(strategy, work))
+        if "smallest_period" in only:
+            _say(quiet, "bench: period sweep")
+            sweep = [2.0] if quick else [20.0, 10.0, 5.0, 2.0, 1.0]
+            figures.append(loop.smallest_period(sweep, work, duration_s=0.5 if quick else 1.0))
+        if "sim_throughput" in only:
+            _say(quiet, "bench: sim-time throughput")
+            figures.extend(loop.sim_throughput(work, repeats=1 if quick else 3))
     return figures
 
 
 def bench_command(args) -> int:
-    figures = run_bench(quick=args.quick, quiet=args.json)
+    only = tuple(name.strip() for name in args.only.split(",") if name.strip()) if args.only else GROUPS
+    try:
+        figures = run_bench(quick=args.quick, quiet=args.json, only=only)
+    except ValueError as error:
+        print(f"skytow bench: {error}", file=sys.stderr)
+        return 2
     if args.json:
         print(json.dumps({figure.name: figure.as_json() for figure in figures}))
     else:
