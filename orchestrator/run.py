@@ -6,9 +6,11 @@ For each strategy the orchestrator:
    in client mode, so it routes for them: a star, as a router does under compose);
 2. starts every node as its own process and waits until each holds its liveliness token;
 3. drives the clock: in ``sim`` time it grants instant after instant
-   (:class:`transport.runner.Scheduler`), in ``wall`` time it publishes the time origin and
-   waits; meanwhile it records everything on the bus (the trace is built from the plant's
-   truth as it crossed the bus, by the same :class:`TraceRecorder` as ``skytow simulate``);
+   (:class:`transport.runner.Scheduler`, each node on its own key), in ``wall`` time it
+   publishes the time origin and waits; meanwhile it records what the nodes sent, by the
+   same :class:`TraceRecorder` as ``skytow simulate`` (sim time: from the bytes each report
+   carries, so it never takes the data streams whose routing it serves; wall time: from
+   the bus);
 4. watches liveliness (tokens, and the exit of the processes it started): see "Faults";
 5. stops every node (``ctl/stop``, then SIGTERM, then SIGKILL) and collects their counters.
 
