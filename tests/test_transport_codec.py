@@ -24,7 +24,7 @@ from transport.codec import (
     encode,
     make_message,
     register_kind,
-    encode_new,
+    encode_outgoing,
     validate,
     validate_reference,
 )
@@ -318,8 +318,8 @@ def test_the_send_path_packs_the_same_bytes_as_make_message_then_encode(build):
     wire = {key: [float(x) for x in value] if isinstance(value, list) else value for key, value in build().items()}
     # The behaviour's own field order does not matter: the bytes follow the schema's.
     shuffled = dict(reversed(list(wire.items())))
-    assert sent(encode_new, shuffled) == sent(encode_made, shuffled) == sent(encode_made, wire)
-    assert sent(encode_new, shuffled)[0] == "ok"
+    assert sent(encode_outgoing, shuffled) == sent(encode_made, shuffled) == sent(encode_made, wire)
+    assert sent(encode_outgoing, shuffled)[0] == "ok"
 
 
 @settings(max_examples=1000, deadline=None)
@@ -329,7 +329,7 @@ def test_the_send_path_packs_the_same_bytes_as_make_message_then_encode(build):
 def test_the_send_path_agrees_with_make_message_then_encode_on_near_misses(build, changes):
     wire = build() | changes
     wire.pop("v", None)
-    assert sent(encode_new, wire) == sent(encode_made, wire)
+    assert sent(encode_outgoing, wire) == sent(encode_made, wire)
 
 
 # --------------------------------------------------------------------------- registry

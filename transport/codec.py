@@ -206,9 +206,10 @@ class FloatField:
         # Comparisons with NaN are false, so a NaN never passes; inf fails isfinite.
         if type(value) is not float or not math.isfinite(value):
             return SLOW
-        if self.min_value is not None and not (value > self.min_value if self.min_exclusive else value >= self.min_value):
+        low, high = self.min_value, self.max_value
+        if low is not None and not (value > low if self.min_exclusive else value >= low):
             return SLOW
-        if self.max_value is not None and not (value < self.max_value if self.max_exclusive else value <= self.max_value):
+        if high is not None and not (value < high if self.max_exclusive else value <= high):
             return SLOW
         return value
 
@@ -577,7 +578,8 @@ def validate_reference(msg: Mapping[str, Any]) -> Message:
     return Message(kind, sender, seq, t_s, deliver_s, MappingProxyType(body))
 
 
-def encode_new(kind: str, *, sender: str, seq: int, t_s: float, deliver_s: float, body: Mapping[str, Any]) -> bytes:
+def encode_outgoing(kind: str, *, sender: str, seq: int, t_s: float, deliver_s: float,
+                    body: Mapping[str, Any]) -> bytes:
     """``encode(make_message(...))``, the same bytes, for a message a node builds itself.
 
     The sender's common case (exact Python types, in range) is checked in place and packed

@@ -33,7 +33,9 @@ from dataclasses import dataclass, field
 from typing import Iterable, Mapping, Sequence
 
 from transport.behaviour import Behaviour
-from transport.codec import CodecError, Message, RejectCounter, SequenceFilter, decode, encode_new, sender_id, split_sender
+from transport.codec import (
+    CodecError, Message, RejectCounter, SequenceFilter, decode, encode_outgoing, sender_id, split_sender,
+)
 from transport.link import LinkModel
 
 MessageKey = tuple[str, str, int, float]
@@ -217,7 +219,7 @@ class NodeRunner:
             stats.delays_s.append(delay)
             deliver_s = float(now_s + delay)
             try:
-                data = encode_new(kind, sender=self.sender, seq=seq, t_s=now_s, deliver_s=deliver_s, body=body)
+                data = encode_outgoing(kind, sender=self.sender, seq=seq, t_s=now_s, deliver_s=deliver_s, body=body)
             except CodecError as error:
                 # Our own behaviour produced something the schema refuses (a velocity out of
                 # range, say): it is counted and not sent, and the node carries on.
