@@ -54,7 +54,8 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
     if "transport" in only:
         for rate_hz in (100.0, 1000.0):
             _say(quiet, f"bench: transport at {rate_hz:g} Hz")
-            figures.append(transport.latency(rate_hz, count=int(rate_hz * (1.0 if quick else 4.0))))
+            figures.append(transport.latency(rate_hz, count=int(rate_hz * (1.0 if quick else 4.0)),
+                                             rounds=1 if quick else 2))
     with loop.work_dir() as work:
         work = Path(work)
         if "loop_delay" in only:

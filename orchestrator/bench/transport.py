@@ -1,7 +1,8 @@
 """Figure 3 of ``skytow bench``: one-way latency between two processes on loopback.
 
 Two pairs of real processes, both connected as clients to a Zenoh peer that the bench opens
-on 127.0.0.1 (the star ``skytow run`` uses), timed in the same invocation:
+on 127.0.0.1 (the star ``skytow run`` uses), timed in the same invocation, in alternating
+rounds (:func:`latency`):
 
 - ``raw``: a Zenoh publisher puts a small msgpack map carrying ``time.time()``; the other
   process's callback takes the difference. Nothing of ours in between.
@@ -207,16 +208,33 @@ def _skytow_latencies(session: zenoh.Session, endpoint: str, rate_hz: float, cou
         subscriber.undeclare()
 
 
-def latency(rate_hz: float, *, count: int) -> Figure:
-    """One-way latency at ``rate_hz``: ours (value) against raw Zenoh (baseline), in ms."""
+def latency(rate_hz: float, *, count: int, rounds: int = 1) -> Figure:
+    """One-way latency at ``rate_hz``: ours (value) against raw Zenoh (baseline), in ms.
+
+    ``count`` messages each, in ``rounds`` rounds taken in the order raw, ours, ours, raw,
+    raw, ours, ... (so a slow drift of the shared machine weighs on both alike); the
+    figures pool every round. The ratio of each round is in ``detail``.
+    """
     name, title = f"transport_{rate_hz:g}hz", f"one-way latency at {rate_hz:g} Hz, ours vs raw Zenoh"
     goal = f"p50 <= {OVERHEAD_GOAL} x raw"
     init_quiet_logging()
     endpoint = loopback_endpoint(free_tcp_port())
+    per_round = max(1, count // rounds)
+    raw: list[float] = []
+    ours: list[float] = []
+    round_ratios = []
     with zenoh.open(make_config("peer", listen=[endpoint])) as session:
         try:
-            raw = _raw_latencies(endpoint, rate_hz, count)
-            ours = _skytow_latencies(session, endpoint, rate_hz, count)
+            for index in range(rounds):
+                order = ("raw", "ours") if index % 2 == 0 else ("ours", "raw")
+                taken = {}
+                for kind in order:
+                    taken[kind] = (_raw_latencies(endpoint, rate_hz, per_round) if kind == "raw"
+                                   else _skytow_latencies(session, endpoint, rate_hz, per_round))
+                raw += taken["raw"]
+                ours += taken["ours"]
+                if taken["raw"] and taken["ours"]:
+                    round_ratios.append(float(np.median(taken["ours"]) / np.median(taken["raw"])))
         except (RuntimeError, subprocess.TimeoutExpired, ValueError, IndexError) as error:
             return failed(name, title, "ms", goal, str(error))
     if not raw or not ours:
@@ -225,7 +243,8 @@ def latency(rate_hz: float, *, count: int) -> Figure:
     ratio = mine["p50"] / theirs["p50"]
     return Figure(name, title, mine["p50"], "ms", p99=mine["p99"], baseline=theirs["p50"],
                   baseline_p99=theirs["p99"], ratio=ratio, ratio_kind="x raw", goal=goal, met=ratio <= OVERHEAD_GOAL,
-                  detail={"messages": len(ours), "raw_messages": len(raw), "max_ms": float(np.max(ours) * 1e3)})
+                  detail={"messages": len(ours), "raw_messages": len(raw), "max_ms": float(np.max(ours) * 1e3),
+                          "rounds": rounds, "round_ratios": round_ratios})
 
 
 if __name__ == "__main__":
