@@ -362,7 +362,7 @@ class BusRun:
             self.recorder.receive(item, data)  # wall time: data comes straight off the bus
 
     def _flush_recorder(self) -> None:
-        """Decode what the bus carried so far into the trace recorder."""
+        """Decode into the trace recorder what the sim-time reports carried so far."""
         undecoded, self.undecoded = self.undecoded, []
         for item, data in undecoded:
             self.recorder.receive(item, data)

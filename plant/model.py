@@ -353,8 +353,7 @@ class FlyCrane:
                 column = 2 * i + j
                 wrench[:3, column] = direction
                 wrench[3:, column] = np.cross(arms[vertex], direction)
-        load = np.array([0.0, 0.0, self.load_mass_kg * GRAVITY_M_S2, 0.0, 0.0, 0.0])
-        return np.linalg.solve(wrench, load)
+        return np.linalg.solve(wrench, self._load_wrench)
 
     @property
     def _load_wrench(self) -> np.ndarray:

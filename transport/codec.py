@@ -46,7 +46,7 @@ from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import msgpack
 import numpy as np
@@ -497,7 +497,7 @@ def _check_field_set(kind: str, msg: Mapping[str, Any]) -> None:
 
 _SENDER_FIELD = StrField(max_chars=MAX_SENDER_CHARS, min_chars=1)
 # kind -> fast-path plan (:func:`_fast_plan`), built on first use (dropped by register_kind).
-_FAST_PLANS: dict[str, tuple] = {}
+_FAST_PLANS: dict[str, "_FastPlan"] = {}
 _SEQ_FIELD = IntField(min_value=0)
 _TIME_FIELD = FloatField(min_value=0.0)
 
@@ -528,17 +528,32 @@ def _accepts(spec: Any):
     return lambda value: fast(value) is value
 
 
-def _fast_plan(kind: str) -> tuple | None:
-    """Kind -> (its exact field set, its ``(name, fast)`` checks, its payload field set, its
-    ``(name, accepts)`` checks), None if a spec has no fast path."""
+class _FastPlan(NamedTuple):
+    """A kind's fast path: its exact field set, its ``(name, fast)`` checks, its payload
+    field names, its ``(name, accepts)`` checks (:func:`_accepts`)."""
+
+    fields: frozenset
+    checks: tuple
+    payload: Any
+    accepts: tuple
+
+
+def _fast_plan(kind: str) -> _FastPlan | None:
+    """Kind -> its :class:`_FastPlan`, None if a spec has no fast path."""
     plan = _FAST_PLANS.get(kind)
     if plan is None and kind in _KINDS:
         fields = _KINDS[kind]
         checks = tuple((name, getattr(spec, "fast", None)) for name, spec in fields.items())
         if all(callable(check) for _, check in checks):
-            plan = _FAST_PLANS[kind] = (frozenset(HEADER_FIELDS) | frozenset(fields), checks, fields.keys(),
-                                        tuple((name, _accepts(spec)) for name, spec in fields.items()))
+            plan = _FAST_PLANS[kind] = _FastPlan(frozenset(HEADER_FIELDS) | frozenset(fields), checks, fields.keys(),
+                                                 tuple((name, _accepts(spec)) for name, spec in fields.items()))
     return plan
+
+
+def _plain_header(sender: Any, seq: Any, t_s: Any, deliver_s: Any) -> bool:
+    """The header's common case: what the full checks accept and return unchanged."""
+    return (_SENDER_FIELD.fast(sender) is not SLOW and _SEQ_FIELD.fast(seq) is not SLOW
+            and _TIME_FIELD.fast(t_s) is not SLOW and type(deliver_s) is float and t_s <= deliver_s < math.inf)
 
 
 def _validate_fast(msg: Any) -> Message | None:
@@ -546,14 +561,13 @@ def _validate_fast(msg: Any) -> Message | None:
         return None
     kind = msg.get("kind")
     plan = _fast_plan(kind) if type(kind) is str else None
-    if plan is None or msg.keys() != plan[0] or type(msg["v"]) is not int or msg["v"] != SCHEMA_VERSION:
+    if plan is None or msg.keys() != plan.fields or type(msg["v"]) is not int or msg["v"] != SCHEMA_VERSION:
         return None
     sender, seq, t_s, deliver_s = msg["sender"], msg["seq"], msg["t_s"], msg["deliver_s"]
-    if (_SENDER_FIELD.fast(sender) is SLOW or _SEQ_FIELD.fast(seq) is SLOW or _TIME_FIELD.fast(t_s) is SLOW
-            or type(deliver_s) is not float or not t_s <= deliver_s < math.inf):
+    if not _plain_header(sender, seq, t_s, deliver_s):
         return None
     body = {}
-    for name, check in plan[1]:
+    for name, check in plan.checks:
         value = check(msg[name])
         if value is SLOW:
             return None
@@ -588,11 +602,10 @@ def encode_outgoing(kind: str, *, sender: str, seq: int, t_s: float, deliver_s: 
     ``encode(make_message(...))`` and raises what it raises.
     """
     plan = _fast_plan(kind) if type(kind) is str else None
-    if (plan is not None and type(body) is dict and body.keys() == plan[2] and _SENDER_FIELD.fast(sender) is not SLOW
-            and _SEQ_FIELD.fast(seq) is not SLOW and _TIME_FIELD.fast(t_s) is not SLOW
-            and type(deliver_s) is float and t_s <= deliver_s < math.inf):
+    if (plan is not None and type(body) is dict and body.keys() == plan.payload
+            and _plain_header(sender, seq, t_s, deliver_s)):
         wire = {"v": SCHEMA_VERSION, "kind": kind, "sender": sender, "seq": seq, "t_s": t_s, "deliver_s": deliver_s}
-        for name, accepts in plan[3]:
+        for name, accepts in plan.accepts:
             value = body[name]
             if not accepts(value):
                 break

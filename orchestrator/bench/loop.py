@@ -160,9 +160,9 @@ def sim_throughput(work: Path, *, repeats: int = 1) -> tuple[Figure, Figure, Fig
     rss = {name: value for name, value in bus.rss_mb.items() if value is not None}
     memory = Figure("rss", "peak RSS per node (largest)", max(rss.values()) if rss else None, "MB",
                     detail={"per_node_mb": rss})
-    # Two cores can give at most 2 s of CPU per wall s: CPU per period over 2 bounds the wall
-    # time per period from below, whatever the latencies.
-    # Summed over every run: /proc counts CPU time in clock ticks (10 ms).
+    # n cores give at most n s of CPU per wall s: CPU per period over n bounds the wall time
+    # per period from below, whatever the latencies. Summed over every run: /proc counts CPU
+    # time in clock ticks (10 ms).
     count = sum(run.scenario.control.periods for run, _ in runs)
     cpu_s: dict[str, float] = {}
     for run, _ in runs:
@@ -171,9 +171,9 @@ def sim_throughput(work: Path, *, repeats: int = 1) -> tuple[Figure, Figure, Fig
     per_period_ms = {name: 1e3 * seconds / count for name, seconds in sorted(cpu_s.items())}
     total_ms = sum(per_period_ms.values()) if per_period_ms else None
     wall_ms = 1e3 * sum(run.drive_s for run, _ in runs) / count
-    cpu = Figure("cpu_per_period", cpu_title, total_ms, "ms", baseline=wall_ms, ratio=(total_ms / wall_ms) if total_ms else None,
-                 ratio_kind="cores busy", detail={"per_process_ms": per_period_ms, "wall_ms_per_period": wall_ms,
-                                                  "cores": os.cpu_count()})
+    cpu = Figure("cpu_per_period", cpu_title, total_ms, "ms", baseline=wall_ms,
+                 ratio=(total_ms / wall_ms) if total_ms else None, ratio_kind="cores busy",
+                 detail={"per_process_ms": per_period_ms, "wall_ms_per_period": wall_ms, "cores": os.cpu_count()})
     return throughput, cpu, memory
 
 
