@@ -176,6 +176,8 @@ class BusRun:
         self.recorder = TraceRecorder(strategy=strategy, period_s=control_.period_s, periods=control_.periods,
                                       q_ref=scenario.q_ref)
         self.dones: dict[str, dict] = {}
+        # Node -> the error of its last report refused for its control version.
+        self.foreign_versions: dict[str, str] = {}
         self.finals: dict[str, dict] = {}
         self.events: list[dict] = []
         self.dead: dict[str, bool] = {}  # dead node -> its token has been seen gone since
@@ -353,13 +355,27 @@ class BusRun:
         if item.startswith("clock/done/") or item.startswith("ctl/final/"):
             try:
                 message = control.unpack(data)
-            except CodecError:
+            except CodecError as error:
+                if error.reason == "version":  # named when that node's answer is missed
+                    self.foreign_versions[item.rsplit("/", 1)[-1]] = str(error)
                 return
             table = self.dones if message["kind"] == "done" else self.finals
             if message["kind"] in ("done", "final") and isinstance(message.get("node"), str):
                 table[message["node"]] = message
         elif not (item.startswith("clock/") or item.startswith("ctl/") or item.startswith("alive/")):
             self.recorder.receive(item, data)  # wall time: data comes straight off the bus
+
+    def _foreign_note(self, nodes) -> str:
+        """What the reports refused for their control version said, for ``nodes``."""
+        said = [f"{name}: {self.foreign_versions[name]}" for name in sorted(nodes) if name in self.foreign_versions]
+        return f" (refused reports: {'; '.join(said)})" if said else ""
+
+    @staticmethod
+    def _tails(group: ProcessGroup, nodes) -> str:
+        """The last lines the silent ``nodes`` we started logged (an external node's log is not ours)."""
+        tails = [(name, group.log_tail(name, 3)) for name in sorted(nodes) if name in group.processes]
+        return "".join(f"\n  {name}'s log ends with:\n    " + tail.replace("\n", "\n    ")
+                       for name, tail in tails if tail)
 
     def _flush_recorder(self) -> None:
         """Decode into the trace recorder what the sim-time reports carried so far."""
@@ -412,7 +428,8 @@ class BusRun:
             waiting -= set(self.dead)
             if waiting and time.monotonic() > deadline:
                 raise RunFailure(f"grant {grant.step} at t = {grant.t_s} s: no answer from {', '.join(sorted(waiting))} "
-                                 f"within {STEP_TIMEOUT_S:.0f} s")
+                                 f"within {STEP_TIMEOUT_S:.0f} s{self._foreign_note(waiting)}"
+                                 f"{self._tails(group, waiting)}")
         return reports
 
     def _sim_membership(self, scheduler: Scheduler, subscriptions, watcher: LivelinessWatcher,
@@ -485,7 +502,8 @@ class BusRun:
             self._drain(0.05)
         missing = [name for name in alive if name not in self.finals]
         if missing:
-            self._event("orchestrator", "warning", f"no final counters from {', '.join(missing)}")
+            self._event("orchestrator", "warning", f"no final counters from {', '.join(missing)}"
+                                                   f"{self._foreign_note(missing)}")
         if self.launch:
             group.wait(FINAL_TIMEOUT_S)
         self.finals = {name: self.finals[name]["counters"] for name in self.nodes if name in self.finals}

@@ -18,6 +18,7 @@ from faultkit import bus_run, scenario_file
 from orchestrator import build
 from orchestrator.run import secure_access
 from transport.access import AUTH_FILE_ENV, ORCHESTRATOR, Access
+from transport import control
 from transport.codec import make_message
 from transport.session import declare_reliable_publisher, make_config
 
@@ -35,8 +36,8 @@ def forged_puts() -> dict[str, bytes]:
     return {"measurement": wire("measurement", "sensor", measurement),
             "command/robot/2": wire("command", "agent-2", command),
             "command/planner/1": wire("command", "planner", command | {"robot": 1}),
-            "clock/grant/plant": msgpack.packb({"v": 1, "kind": "grant", "step": INTRUDER_SEQ, "t_s": 0.0,
-                                                 "work": {"plant": []}})}
+            "clock/grant/plant": msgpack.packb({"v": control.CONTROL_VERSION, "kind": "grant",
+                                                 "step": INTRUDER_SEQ, "t_s": 0.0, "work": {"plant": []}})}
 
 
 def connect(endpoint: str, mode: str, user: str, password: str) -> zenoh.Session:

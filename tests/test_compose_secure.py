@@ -23,6 +23,7 @@ from test_compose import (COMPOSE_FILE, CONFIG_TIMEOUT_S, NODE_SERVICES, REPO, R
                           await_orchestrator_then_services, interpolate, load_compose, start_router,
                           start_service, stop_all)
 from transport.access import PASSWORD_ENV, USER_ENV
+from transport import control
 from transport.codec import make_message
 from transport.session import make_config
 
@@ -120,8 +121,8 @@ def forged_puts() -> dict[str, bytes]:
     return {"measurement": wire("measurement", "sensor", measurement),
             "command/robot/2": wire("command", "agent-2", command),
             "command/planner/1": wire("command", "planner", command | {"robot": 1}),
-            "clock/grant/plant": msgpack.packb({"v": 1, "kind": "grant", "step": INTRUDER_SEQ, "t_s": 0.0,
-                                                 "work": {"plant": []}})}
+            "clock/grant/plant": msgpack.packb({"v": control.CONTROL_VERSION, "kind": "grant",
+                                                 "step": INTRUDER_SEQ, "t_s": 0.0, "work": {"plant": []}})}
 
 
 def open_client(endpoint: str, user: str | None, password: str | None) -> zenoh.Session:

@@ -55,7 +55,7 @@ def command_attacks(robot: int, sender: str, captured: list[bytes]) -> list[byte
 
 
 def grant_attacks(captured: list[bytes]) -> list[bytes]:
-    grant = {"v": 1, "kind": "grant", "step": 10**6, "t_s": 0.5, "work": {}}
+    grant = {"v": control.CONTROL_VERSION, "kind": "grant", "step": 10**6, "t_s": 0.5, "work": {}}
     return [b"\xc1", msgpack.packb(grant | {"t_s": float("nan")}), msgpack.packb(grant | {"work": [1, 2]}),
             msgpack.packb(grant | {"work": {"plant": [["truth", "x"]]}}), msgpack.packb(grant | {"step": "9"}),
             msgpack.packb(grant | {"v": 9}), control.pack("stop"),  # a stop where only grants belong

@@ -4,6 +4,13 @@ They travel on ``skytow/<run>/clock/...`` and ``skytow/<run>/ctl/...`` as msgpac
 ``v`` and ``kind``, like the data messages, and are validated on decode the same way: a
 malformed control message raises :class:`transport.codec.CodecError` and is ignored.
 
+``v`` is the control plane's own version, :data:`CONTROL_VERSION`, apart from the data
+messages' :data:`transport.codec.SCHEMA_VERSION`: the clock protocol can change while the
+data stays the same. Version 2 added ``done.data``, ``done.t_s`` and ``grant.until_s``. A
+message of another version is refused with an error that names both versions, so an
+orchestrator and nodes from different builds say what is wrong instead of timing out in
+silence.
+
 =========  ===========================  ===================================================
 kind       key                          fields
 =========  ===========================  ===================================================
@@ -31,15 +38,17 @@ from typing import Any
 
 import msgpack
 
-from transport.codec import MAX_MESSAGE_BYTES, SCHEMA_VERSION, CodecError
+from transport.codec import MAX_MESSAGE_BYTES, CodecError
 
+# The control plane's version (module docstring); bump it with any change of its fields.
+CONTROL_VERSION = 2
 CONTROL_KINDS = ("grant", "done", "start", "stop", "final")
 # A grant lists every message due at one instant; bounded so garbage cannot exhaust memory.
 MAX_CONTROL_BYTES = 16 * MAX_MESSAGE_BYTES
 
 
 def pack(kind: str, **fields: Any) -> bytes:
-    return msgpack.packb({"v": SCHEMA_VERSION, "kind": kind, **fields}, use_bin_type=True)
+    return msgpack.packb({"v": CONTROL_VERSION, "kind": kind, **fields}, use_bin_type=True)
 
 
 def _key(path: str, value: Any) -> tuple[str, str, int, float]:
@@ -64,8 +73,13 @@ def unpack(data: bytes) -> dict[str, Any]:
         message = msgpack.unpackb(bytes(data), raw=False)
     except Exception as error:
         raise CodecError("malformed", f"control: not msgpack ({error})") from None
-    if not isinstance(message, dict) or message.get("v") != SCHEMA_VERSION:
-        raise CodecError("version", f"control: expected a map with v = {SCHEMA_VERSION}")
+    if not isinstance(message, dict):
+        raise CodecError("malformed", f"control: expected a map, got {type(message).__name__}")
+    version = message.get("v")
+    if type(version) is not int or version != CONTROL_VERSION:
+        raise CodecError("version", f"control: version {version!r}, this build speaks {CONTROL_VERSION}: run the "
+                                    "orchestrator and every node from the same skytow (compose: rebuild the image; "
+                                    "nodes on other hosts: install this version there)")
     kind = message.get("kind")
     if kind not in CONTROL_KINDS:
         raise CodecError("kind", f"control: expected kind in {CONTROL_KINDS}, got {kind!r}")

@@ -187,6 +187,9 @@ class NodeProcess:
                 self._check_grant_step(message.get("step"))
         except CodecError as error:
             self.control_rejects[error.reason] += 1
+            if error.reason == "version" and self.control_rejects["version"] == 1:
+                # Said once: an orchestrator of another build would otherwise only time out.
+                print(f"{self.name}: refused a control message on {item}: {error}", file=sys.stderr, flush=True)
             return None
         return message
 
