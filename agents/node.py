@@ -72,7 +72,9 @@ class AgentBehaviour:
 
     def step(self, now_s: float, inbox: Sequence[Received]) -> list[Outgoing]:
         out: list[Outgoing] = []
-        for message in inbox:
+        # At one delivery instant the measurement comes before the planner's command, which
+        # answers it: a step that has both sees them in the order they were caused.
+        for message in sorted(inbox, key=lambda message: (message.deliver_s, message.kind != "measurement")):
             if message.kind == "command":
                 self.last_planner_s = now_s
                 out.extend(self._from_planner(now_s, message))

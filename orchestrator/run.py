@@ -384,9 +384,9 @@ class BusRun:
             self.recorder.receive(item, data)
 
     def _drive_sim(self, session: zenoh.Session, watcher: LivelinessWatcher, group: ProcessGroup) -> None:
-        subscriptions = {name: build.behaviour(name, self.scenario, self.strategy, self.gain_per_s).subscriptions
-                         for name in self.nodes}
-        scheduler = Scheduler(subscriptions, end_s=build.end_time_s(self.scenario))
+        behaviours = {name: build.behaviour(name, self.scenario, self.strategy, self.gain_per_s) for name in self.nodes}
+        subscriptions = {name: behaviour.subscriptions for name, behaviour in behaviours.items()}
+        scheduler = Scheduler.for_behaviours(behaviours, end_s=build.end_time_s(self.scenario))
         grant_publishers = {name: declare_reliable_publisher(session, self.prefix + grant_key(name))
                             for name in self.nodes}
         end_s = build.end_time_s(self.scenario)

@@ -22,18 +22,22 @@ CONTINUOUS_RTOL = 1e-10
 CONTINUOUS_ATOL = 1e-12
 
 
-def simulate_sampled(scenario: Scenario, strategy: str, gain_per_s: float, *,
-                     lone_horizon: bool = True) -> tuple[Trace, dict[str, NodeRunner]]:
+def simulate_sampled(scenario: Scenario, strategy: str, gain_per_s: float, *, lone_horizon: bool = True,
+                     same_instant_graph: bool = True) -> tuple[Trace, dict[str, NodeRunner]]:
     """Run ``strategy`` (offline or online) in sim time, all nodes in this process.
 
     ``lone_horizon`` lets a node granted alone go on to its next wake-ups as the node
     processes do (:class:`transport.runner.Scheduler`); False grants every instant one by
-    one, the plain schedule it must equal."""
+    one, the plain schedule it must equal. ``same_instant_graph`` holds a node back while
+    another node due at the same instant may still send it something, as the node processes'
+    clock does; False grants every due node at once (a further grant per zero-delay hop)."""
     runners = {name: build.runner(name, scenario, strategy, gain_per_s) for name in build.node_names(strategy)}
     control = scenario.control
     recorder = TraceRecorder(strategy=strategy, period_s=control.period_s, periods=control.periods, q_ref=scenario.q_ref)
-    scheduler = Scheduler({name: r.behaviour.subscriptions for name, r in runners.items()},
-                          end_s=build.end_time_s(scenario))
+    behaviours = {name: r.behaviour for name, r in runners.items()}
+    end_s = build.end_time_s(scenario)
+    scheduler = (Scheduler.for_behaviours(behaviours, end_s=end_s) if same_instant_graph
+                 else Scheduler({name: b.subscriptions for name, b in behaviours.items()}, end_s=end_s))
     receivers: dict[str, list[NodeRunner]] = {}
     for node in runners.values():
         for stream in node.behaviour.subscriptions:

@@ -33,6 +33,9 @@ class PlantBehaviour:
     name = "plant"
     subscriptions = tuple(f"command/robot/{i}" for i in (1, 2, 3))
     publications = ("truth", "event")
+    # A command is applied, never answered at the same instant: the truth goes out at the
+    # sample instants, which are wake-ups (transport.runner: the same-instant graph).
+    same_instant_reactions = {stream: ("event",) for stream in subscriptions}
 
     def __init__(
         self,

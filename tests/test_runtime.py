@@ -36,6 +36,12 @@ def run_json(tmp_path: Path, *args: str) -> dict:
     return json.loads(result.stdout)
 
 
+def _untimed(counters: dict) -> dict:
+    """A node's counters without its compute times (the only part that is not reproducible)."""
+    return counters | {"behaviour": {key: value for key, value in counters["behaviour"].items()
+                                     if not key.startswith("compute_ms")}}
+
+
 def strategies(summary: dict) -> dict:
     (part,) = summary["scenarios"]
     return part["strategies"]
@@ -77,10 +83,71 @@ def test_a_lone_node_going_on_to_its_own_wake_ups_is_the_plain_schedule(strategy
     assert fast.q == plain.q and fast.t_s == plain.t_s
     np.testing.assert_array_equal(np.asarray(fast.u), np.asarray(plain.u))
     assert fast.deliveries == plain.deliveries
-    untimed = lambda counters: counters | {"behaviour": {key: value for key, value in counters["behaviour"].items()  # noqa: E731
-                                                         if not key.startswith("compute_ms")}}
     for name, runner in fast_runners.items():
-        assert untimed(runner.counters()) == untimed(plain_runners[name].counters()), name
+        assert _untimed(runner.counters()) == _untimed(plain_runners[name].counters()), name
+
+
+@pytest.mark.parametrize("strategy", ["offline", "online"])
+@pytest.mark.parametrize("network", [
+    {},
+    {"latency_ms": 4.0, "jitter_ms": 3.0, "loss": 0.2, "duplicate": 0.1, "seed": 3},
+    {"loss": 0.5, "loss_model": "gilbert-elliott", "ge_burst_len": 6.0, "seed": 11},
+])
+def test_holding_a_node_back_for_what_is_still_coming_at_its_instant_changes_nothing(strategy, network, monkeypatch):
+    """The same-instant graph grants each agent the measurement and the planner's command in
+    one step instead of two: same trace, deliveries and counters, fewer node grants."""
+    scenario = scenarios.with_overrides(scenarios.load(FAR), {
+        "control": {"periods": 40}, "network": network, "sensor": {"sampling_jitter_ms": 2.0, "seed": 5}})
+    gain = build.design_gain(scenario).gain_per_s
+    node_grants, next_grant = [], Scheduler.next_grant
+
+    def counting(self, **kw):
+        grant = next_grant(self, **kw)
+        node_grants.append(0 if grant is None else len(grant.work))
+        return grant
+
+    monkeypatch.setattr(Scheduler, "next_grant", counting)
+    graph, graph_runners = simulate.simulate_sampled(scenario, strategy, gain)
+    with_graph = sum(node_grants)
+    node_grants.clear()
+    flat, flat_runners = simulate.simulate_sampled(scenario, strategy, gain, same_instant_graph=False)
+    if strategy == "online" and not network.get("latency_ms"):
+        assert with_graph < sum(node_grants)  # zero delay: the agents' measurement-only steps are gone
+    assert with_graph <= sum(node_grants)
+    assert graph.error_norm == flat.error_norm and graph.q == flat.q and graph.t_s == flat.t_s
+    np.testing.assert_array_equal(np.asarray(graph.u), np.asarray(flat.u))
+    assert graph.deliveries == flat.deliveries
+    for name, runner in graph_runners.items():
+        assert _untimed(runner.counters()) == _untimed(flat_runners[name].counters()), name
+
+
+def test_the_same_instant_graph_holds_back_what_may_still_be_fed_and_never_deadlocks():
+    subscriptions = {"sensor": ["truth"], "planner": ["measurement"], "agent": ["measurement", "gain"],
+                     "plant": ["command"]}
+    publications = {"sensor": ["measurement"], "planner": ["gain"], "agent": ["command"], "plant": ["truth"]}
+    reactions = {node: {stream: publications[node] for stream in streams} for node, streams in subscriptions.items()}
+    # The plant answers no command at the same instant: without that, all four form a cycle.
+    scheduler = Scheduler(subscriptions, end_s=1.0, publications=publications,
+                          reactions=reactions | {"plant": {"command": []}})
+    first = scheduler.next_grant()  # all woken at t = 0, each may send anything: they feed
+    assert set(first.work) == set(subscriptions)  # each other, so all go at once
+    for node in ("agent", "planner"):
+        scheduler.done(node, [], None)
+    scheduler.done("plant", [], 0.5)
+    scheduler.done("sensor", [("measurement", "sensor", 0, 0.0)], None)
+    planner = scheduler.next_grant()
+    assert set(planner.work) == {"planner"} and planner.until_s == 0.0  # the agent waits at t = 0
+    scheduler.done("planner", [("gain", "planner", 0, 0.0)], None)
+    agent = scheduler.next_grant()
+    assert (agent.t_s, agent.work) == (0.0, {"agent": (("gain", "planner", 0, 0.0), ("measurement", "sensor", 0, 0.0))})
+    scheduler.done("agent", [("command", "agent", 0, 0.0)], None)
+    assert scheduler.next_grant().work == {"plant": (("command", "agent", 0, 0.0),)}
+    # Where the due nodes may all feed each other, they are granted together, as without the graph.
+    cycle = Scheduler({"a": ["x"], "b": ["y"]}, end_s=1.0, publications={"a": ["y"], "b": ["x"]},
+                      reactions={"a": {"x": ["y"]}, "b": {"y": ["x"]}})
+    assert set(cycle.next_grant().work) == {"a", "b"}
+    with pytest.raises(ValueError, match="together"):
+        Scheduler(subscriptions, end_s=1.0, publications=publications)
 
 
 def test_lone_grants_carry_a_horizon_that_stops_before_anything_else():

@@ -16,6 +16,16 @@ each must apply; it computes the next grant only once every granted node has rep
 it sent. Messages sent at ``t`` that are due at ``t`` (zero delay) are applied in a further
 grant at the same ``t`` (a micro-step), so zero latency means the ideal sampled system (11).
 
+A node is granted an instant only once nothing else due at that instant can still send it
+something for the same instant: if the planner and the agents are both due at ``t_h`` (the
+measurement), the planner goes first and each agent then applies the measurement and the
+planner's command in one step, instead of one grant for each. What may cause what at the
+same instant is the graph of the streams: a message on a stream a node subscribes to may make
+it send on any of its publications, unless its behaviour narrows that with
+``same_instant_reactions`` (the plant never answers a command at the same instant: its truth
+goes out at its sample instants, which are wake-ups). Where the nodes due at ``t`` could all
+feed each other, all of them are granted together, as without the graph.
+
 A node granted alone also gets a horizon ``until_s``: the earliest instant at which anything
 else could happen (another node's wake-up, a message due, the end, a fault). As long as it
 sends nothing, it may step again at each of its own wake-ups before the horizon without
@@ -246,6 +256,17 @@ class NodeRunner:
         }
 
 
+def same_instant_reactions(behaviour: Behaviour) -> dict[str, tuple[str, ...]]:
+    """Subscribed stream -> the publications a message on it may make ``behaviour`` send at the
+    same instant: every publication, unless the behaviour says less (``same_instant_reactions``)."""
+    narrowed = getattr(behaviour, "same_instant_reactions", {})
+    unknown = set(narrowed) - set(behaviour.subscriptions)
+    if unknown:
+        raise ValueError(f"{behaviour.name}: same_instant_reactions names streams it does not subscribe to: "
+                         f"{sorted(unknown)}")
+    return {stream: tuple(narrowed.get(stream, behaviour.publications)) for stream in behaviour.subscriptions}
+
+
 @dataclass(frozen=True)
 class Grant:
     """Sim time ``t_s`` granted to ``work``: node -> the keys it must apply now; with one node,
@@ -266,9 +287,20 @@ class Scheduler:
         Node name -> the streams it subscribes to.
     end_s : float
         Nothing after this sim time is granted.
+    publications, reactions : Mapping or None
+        Node name -> the streams it publishes, and -> :func:`same_instant_reactions`: what
+        may cause what at one instant (module docstring). Without them every node due at an
+        instant is granted at once. :meth:`for_behaviours` gives all three.
     """
 
-    def __init__(self, subscriptions: Mapping[str, Sequence[str]], *, end_s: float):
+    def __init__(self, subscriptions: Mapping[str, Sequence[str]], *, end_s: float,
+                 publications: Mapping[str, Sequence[str]] | None = None,
+                 reactions: Mapping[str, Mapping[str, Sequence[str]]] | None = None):
+        if (publications is None) != (reactions is None):
+            raise ValueError("Scheduler: give publications and reactions together, or neither")
+        self.publications = {node: tuple(streams) for node, streams in (publications or {}).items()}
+        self.reactions = {node: {stream: tuple(out) for stream, out in table.items()}
+                          for node, table in (reactions or {}).items()}
         self.nodes = tuple(subscriptions)
         self.receivers: dict[str, list[str]] = defaultdict(list)
         for node, streams in subscriptions.items():
@@ -280,6 +312,41 @@ class Scheduler:
         self.wakeups: dict[str, float | None] = {node: 0.0 for node in self.nodes}
         self.step = 0
         self.outstanding: set[str] = set()
+
+    @classmethod
+    def for_behaviours(cls, behaviours: Mapping[str, Behaviour], *, end_s: float) -> "Scheduler":
+        """The scheduler of these nodes (name -> behaviour), with their same-instant graph."""
+        return cls({name: b.subscriptions for name, b in behaviours.items()}, end_s=end_s,
+                   publications={name: b.publications for name, b in behaviours.items()},
+                   reactions={name: same_instant_reactions(b) for name, b in behaviours.items()})
+
+    def _reached(self, node: str, streams: Iterable[str]) -> set[str]:
+        """The nodes that ``node`` sending on ``streams`` may lead to a message for at this instant."""
+        reached: set[str] = set()
+        seen: set[tuple[str, str]] = set()
+        frontier = [stream for stream in streams]
+        while frontier:
+            stream = frontier.pop()
+            for receiver in self.receivers.get(stream, ()):
+                if (receiver, stream) not in seen:
+                    seen.add((receiver, stream))
+                    reached.add(receiver)
+                    frontier.extend(self.reactions.get(receiver, {}).get(stream, self.publications.get(receiver, ())))
+        return reached
+
+    def _held_back(self, woken: set[str], work: Mapping[str, Sequence[MessageKey]]) -> set[str]:
+        """The due nodes another due node may still send something for this instant: they wait."""
+        if not self.reactions or len(work) < 2:
+            return set()
+        fed = set()
+        for node in work:
+            if node in woken or node not in self.reactions:
+                streams = self.publications.get(node, ())
+            else:
+                streams = {out for key in work[node] for out in self.reactions[node].get(key[0], ())}
+            fed |= self._reached(node, streams) - {node}
+        held = fed & set(work)
+        return set() if held == set(work) else held  # all feeding each other: all at once
 
     def peek_time_s(self) -> float | None:
         """The instant :meth:`next_grant` would grant now, or None when the run is over."""
@@ -301,10 +368,19 @@ class Scheduler:
         if not times or min(times) > self.end_s:
             return None
         now = min(times)
-        work: dict[str, list[MessageKey]] = {node: [] for node, t in self.wakeups.items() if t is not None and t <= now}
+        woken = {node for node, t in self.wakeups.items() if t is not None and t <= now}
+        work: dict[str, list[MessageKey]] = {node: [] for node in woken}
+        due = []
         while self.pending and self.pending[0][0] <= now:
-            _, node, key = heapq.heappop(self.pending)
-            work.setdefault(node, []).append(key)
+            entry = heapq.heappop(self.pending)
+            due.append(entry)
+            work.setdefault(entry[1], []).append(entry[2])
+        held = self._held_back(woken, work)
+        for entry in due:
+            if entry[1] in held:
+                heapq.heappush(self.pending, entry)  # applied in a later grant at this instant
+        for node in held:
+            del work[node]
         until = None
         if len(work) == 1:
             (alone,) = work
