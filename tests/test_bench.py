@@ -77,6 +77,15 @@ def test_cpu_time_of_a_process_comes_from_proc_and_a_gone_one_is_none():
     assert loop._cpu_time_s(2**22 + 12345) is None  # above Linux's pid_max default: no such process
 
 
+def test_decode_after_idle_times_the_same_decode_both_ways():
+    from orchestrator.bench import transport
+
+    figure = transport.decode_after_idle(count=5, idle_s=0.0005)
+    assert figure.value > 0 and figure.baseline > 0 and figure.ratio == figure.value / figure.baseline
+    assert figure.goal is None and figure.met is None and figure.detail == {"count": 5, "idle_s": 0.0005}
+    assert "0.5 ms idle" in figure.title
+
+
 def test_source_behaviour_sends_on_its_schedule_and_stops():
     source = SourceBehaviour(period_s=0.01, count=2)
     assert source.next_wakeup_s() == 0.0

@@ -52,6 +52,8 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
         figures.append(numerics.mu_rate(model, Q_REF, batch=1024 if quick else 4096, loop=8 if quick else 32))
         figures.append(numerics.mu_goal(model, Q_REF, reference_samples=256 if quick else 2048))
     if "transport" in only:
+        _say(quiet, "bench: decode after idle")
+        figures.append(transport.decode_after_idle(count=300 if quick else 1000))
         for rate_hz in (100.0, 1000.0):
             _say(quiet, f"bench: transport at {rate_hz:g} Hz")
             figures.append(transport.latency(rate_hz, count=int(rate_hz * (1.0 if quick else 4.0)),
