@@ -9,6 +9,8 @@ bytes Zenoh would carry. The continuous strategy (8) integrates ``q_dot = A_q^-1
 
 from __future__ import annotations
 
+from typing import Callable
+
 import numpy as np
 from scipy.integrate import solve_ivp
 
@@ -16,21 +18,24 @@ from agents.laws import ContinuousLaw
 from orchestrator import build
 from orchestrator.scenario import Scenario
 from orchestrator.trace import Trace, TraceRecorder
-from transport.runner import NodeRunner, Scheduler
+from transport.runner import Grant, NodeRunner, Scheduler, Sent
 
 CONTINUOUS_RTOL = 1e-10
 CONTINUOUS_ATOL = 1e-12
 
 
 def simulate_sampled(scenario: Scenario, strategy: str, gain_per_s: float, *, lone_horizon: bool = True,
-                     same_instant_graph: bool = True) -> tuple[Trace, dict[str, NodeRunner]]:
+                     same_instant_graph: bool = True,
+                     observe: Callable[[Grant, dict[str, list[Sent]]], None] | None = None,
+                     ) -> tuple[Trace, dict[str, NodeRunner]]:
     """Run ``strategy`` (offline or online) in sim time, all nodes in this process.
 
     ``lone_horizon`` lets a node granted alone go on to its next wake-ups as the node
     processes do (:class:`transport.runner.Scheduler`); False grants every instant one by
     one, the plain schedule it must equal. ``same_instant_graph`` holds a node back while
     another node due at the same instant may still send it something, as the node processes'
-    clock does; False grants every due node at once (a further grant per zero-delay hop)."""
+    clock does; False grants every due node at once (a further grant per zero-delay hop).
+    ``observe`` is called after each grant with what each granted node sent."""
     runners = {name: build.runner(name, scenario, strategy, gain_per_s) for name in build.node_names(strategy)}
     control = scenario.control
     recorder = TraceRecorder(strategy=strategy, period_s=control.period_s, periods=control.periods, q_ref=scenario.q_ref)
@@ -43,13 +48,17 @@ def simulate_sampled(scenario: Scenario, strategy: str, gain_per_s: float, *, lo
         for stream in node.behaviour.subscriptions:
             receivers.setdefault(stream, []).append(node)
     while (grant := scheduler.next_grant()) is not None:
+        sent_by: dict[str, list[Sent]] = {}
         for name, keys in grant.work.items():
             sent, _ = runners[name].step_until(grant.t_s, keys, grant.until_s if lone_horizon else None)
+            sent_by[name] = sent
             for copy in sent:
                 recorder.receive(copy.stream, copy.data)
                 for receiver in receivers.get(copy.stream, ()):
                     receiver.receive(copy.stream, copy.data)
             scheduler.done(name, [copy.key for copy in sent], runners[name].behaviour.next_wakeup_s())
+        if observe is not None:
+            observe(grant, sent_by)
     return recorder.trace(), runners
 
 

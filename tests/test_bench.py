@@ -124,3 +124,24 @@ def test_vector_fast_path_matches_the_element_by_element_reference():
         with pytest.raises(CodecError) as slow:
             Q_FIELD.validate_reference("q", bad)
         assert fast.value.reason == slow.value.reason == reason and str(fast.value) == str(slow.value)
+
+
+def test_the_sim_ceiling_replays_a_runs_messages_with_no_work(tmp_path):
+    """The skeleton's pattern is the simulated run's grants, and its six processes replay it
+    to the end and exit (a figure, not a failure)."""
+    from orchestrator import scenario as scenarios
+    from orchestrator.bench import loop, skeleton
+
+    path = tmp_path / "short.json"
+    path.write_text(scenarios.with_overrides(scenarios.load(loop.PAPER_SCENARIO), {"control": {"periods": 4}}).to_json())
+    grants, payloads, subscriptions, simulated_s = skeleton.pattern(path)
+    assert simulated_s == pytest.approx(0.04)
+    assert grants[1:5] == [[("sensor", ["measurement"])],
+                           [("planner", [f"command/planner/{i}" for i in (1, 2, 3)])],
+                           [(f"agent-{i}", [f"command/robot/{i}"]) for i in (1, 2, 3)],
+                           [("plant", ["truth"])]]
+    assert set(payloads) == {stream for grant in grants for _, streams in grant for stream in streams}
+    assert set(subscriptions) == {"plant", "sensor", "planner", "agent-1", "agent-2", "agent-3"}
+    figure = skeleton.ceiling(path, tmp_path, repeats=2)
+    assert "error" not in figure.detail, figure.detail
+    assert figure.value > 0 and len(figure.detail["speeds"]) == 2 and figure.detail["grants"] == len(grants)

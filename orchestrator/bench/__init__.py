@@ -1,9 +1,10 @@
 """``skytow bench [--quick] [--json] [--only GROUPS]``: what users pay, each figure against its baseline.
 
 Six groups of figures (README, "Performance"; :data:`GROUPS` names them for ``--only``):
-the online gain per sample, the ``mu_hat`` design, the transport's one-way latency, the
-control-loop delay in wall time, the smallest period that holds, and the sim-time
-throughput (with the CPU per simulated period and each node's memory from the same runs).
+the online gain per sample, the ``mu_hat`` design, the transport's one-way latency (with what
+a decode costs a node that slept), the control-loop delay in wall time, the smallest period
+that holds, and the sim-time throughput (with its ceiling, the same messages with no work,
+and the CPU per simulated period and each node's memory from the same runs).
 Every figure is a median (and p99 where it is a distribution) and its baseline is measured
 in the same invocation: the machine is shared and noisy, so ratios mean more than absolute
 times. ``--quick`` uses fewer repeats and a shorter period sweep. Nothing here asserts a time.
@@ -17,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from orchestrator.bench import loop, numerics, transport
+from orchestrator.bench import loop, numerics, skeleton, transport
 from orchestrator.bench.figures import Figure, table
 from plant.model import FlyCrane
 
@@ -70,7 +71,10 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
             figures.append(loop.smallest_period(sweep, work, duration_s=0.5 if quick else 1.0))
         if "sim_throughput" in only:
             _say(quiet, "bench: sim-time throughput")
-            figures.extend(loop.sim_throughput(work, repeats=1 if quick else 3))
+            throughput, cpu, memory = loop.sim_throughput(work, repeats=1 if quick else 3)
+            _say(quiet, "bench: sim-time ceiling (the same messages, no work)")
+            ceiling = skeleton.ceiling(loop.PAPER_SCENARIO, work, repeats=3 if quick else 9)
+            figures += [throughput, ceiling, cpu, memory]
     return figures
 
 

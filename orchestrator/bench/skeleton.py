@@ -1,0 +1,192 @@
+"""The sim-time throughput's ceiling: a run's message pattern over raw Zenoh, with no work.
+
+The paper's far scenario is simulated in this process first (:func:`pattern`), recording each
+grant: which nodes it went to, and the streams each of them then sent on. Six child processes,
+one per node, then replay exactly that over Zenoh, in the topology of ``skytow run`` (peers
+meshed through the parent's listening peer): a grant on the node's own key, the node puts the
+same wire bytes on the same streams, to the same subscribers, then a report with copies of
+them; the parent sends the next grant when every granted node has reported. The nodes' Zenoh
+callbacks queue what arrives for the main thread, as the real nodes' do. Nothing is decoded,
+checked, computed or recorded: what is left is what the design's messages cost on this
+machine, so the real run can be no faster than this.
+
+Run as ``python -m orchestrator.bench.skeleton node ...``: that is a child process;
+:func:`ceiling` is the parent.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import queue
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import msgpack
+import zenoh
+
+from orchestrator import build, simulate
+from orchestrator import scenario as scenarios
+from orchestrator.bench.figures import Figure, failed
+from transport.session import (LivelinessWatcher, declare_liveliness_token, declare_reliable_publisher,
+                               free_tcp_port, init_quiet_logging, loopback_endpoint, make_config)
+
+READY_TIMEOUT_S = 60.0
+REPORT_TIMEOUT_S = 10.0
+SETTLE_S = 0.5
+
+# One grant: (node, the streams of what it sent, in order) for each node granted.
+Grant = list[tuple[str, list[str]]]
+
+
+def pattern(scenario_path: Path, strategy: str = "online") -> tuple[list[Grant], dict[str, bytes],
+                                                                     dict[str, tuple[str, ...]], float]:
+    """The grants of ``scenario_path`` simulated in process, a wire message of each stream,
+    each node's subscriptions, and the simulated time."""
+    scenario = scenarios.load(scenario_path)
+    gain = build.design_gain(scenario).gain_per_s
+    grants: list[Grant] = []
+    payloads: dict[str, bytes] = {}
+
+    def observe(grant, sent_by) -> None:
+        grants.append([(name, [copy.stream for copy in sent_by[name]]) for name in grant.work])
+        for sent in sent_by.values():
+            for copy in sent:
+                payloads.setdefault(copy.stream, copy.data)
+
+    simulate.simulate_sampled(scenario, strategy, gain, observe=observe)
+    subscriptions = {name: build.behaviour(name, scenario, strategy, gain).subscriptions
+                     for name in build.node_names(strategy)}
+    return grants, payloads, subscriptions, build.end_time_s(scenario)
+
+
+# -- the child: one node ------------------------------------------------------------------
+def _node(args) -> int:
+    spec = json.loads(Path(args.spec).read_text())
+    payloads = {stream: bytes.fromhex(data) for stream, data in spec["payloads"].items()}
+    prefix = f"skytow/{args.run_id}/"
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
+
+    init_quiet_logging()
+    grant_key, stop_key = prefix + f"clock/grant/{args.name}", prefix + "ctl/stop"
+    with zenoh.open(make_config("peer", connect=[args.connect])) as session:
+        keys = [prefix + stream for stream in spec["subscriptions"]] + [grant_key, stop_key]
+        subscribers = [session.declare_subscriber(key, on_sample) for key in keys]
+        publishers = {stream: declare_reliable_publisher(session, prefix + stream) for stream in spec["publishes"]}
+        done = declare_reliable_publisher(session, prefix + f"clock/done/{args.name}")
+        token = declare_liveliness_token(session, prefix + f"alive/{args.name}")
+        received = 0
+        while True:
+            key, data = inbox.get(timeout=READY_TIMEOUT_S + REPORT_TIMEOUT_S)
+            if key == stop_key:
+                break
+            if key != grant_key:
+                received += 1  # data: held for a grant that would apply it
+                continue
+            grant = msgpack.unpackb(data)
+            sent = [payloads[stream] for stream in grant["send"]]
+            for stream, payload in zip(grant["send"], sent):
+                publishers[stream].put(payload)
+            done.put(msgpack.packb({"step": grant["step"], "data": sent, "received": received}))
+        token.undeclare()
+        for subscriber in subscribers:
+            subscriber.undeclare()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m orchestrator.bench.skeleton")
+    parser.add_argument("role", choices=("node",))
+    parser.add_argument("--name", required=True)
+    parser.add_argument("--connect", required=True)
+    parser.add_argument("--run-id", required=True)
+    parser.add_argument("--spec", required=True)
+    return _node(parser.parse_args(argv))
+
+
+# -- the parent -----------------------------------------------------------------------------
+def _replay(grants: list[Grant], reports: queue.SimpleQueue, publishers: dict, first_step: int) -> int:
+    """Each grant in turn, the next one once every granted node reported; the last step."""
+    step = first_step
+    for grant in grants:
+        step += 1
+        for name, streams in grant:
+            publishers[name].put(msgpack.packb({"step": step, "send": streams}))
+        waiting = {name for name, _ in grant}
+        while waiting:
+            key, data = reports.get(timeout=REPORT_TIMEOUT_S)
+            if msgpack.unpackb(data)["step"] == step:
+                waiting.discard(key.rsplit("/", 1)[-1])
+    return step
+
+
+def ceiling(scenario_path: Path, work: Path, *, repeats: int = 3, title: str | None = None) -> Figure:
+    """Simulated s per wall s of ``scenario_path``'s message pattern with no work (module
+    docstring): the median of ``repeats`` replays."""
+    name = "sim_ceiling"
+    title = title or "sim-time ceiling: the same messages, raw Zenoh, no work"
+    try:
+        grants, payloads, subscriptions, simulated_s = pattern(scenario_path)
+    except (OSError, ValueError) as error:
+        return failed(name, title, "sim s / wall s", None, str(error))
+    run_id = f"bench-skeleton-{uuid.uuid4().hex[:6]}"
+    prefix = f"skytow/{run_id}/"
+    endpoint = loopback_endpoint(free_tcp_port())
+    publishes = {node: sorted({stream for grant in grants for name, streams in grant if name == node
+                               for stream in streams}) for node in subscriptions}
+    children = []
+    init_quiet_logging()
+    with zenoh.open(make_config("peer", listen=[endpoint])) as session:
+        reports: queue.SimpleQueue = queue.SimpleQueue()
+        subscriber = session.declare_subscriber(
+            prefix + "clock/done/*", lambda sample: reports.put_nowait((str(sample.key_expr), sample.payload.to_bytes())))
+        watcher = LivelinessWatcher(session, prefix + "alive/*")
+        try:
+            for node, streams in subscriptions.items():
+                spec = work / f"skeleton-{node}.json"
+                spec.write_text(json.dumps({"subscriptions": list(streams), "publishes": publishes[node],
+                                            "payloads": {s: payloads[s].hex() for s in publishes[node]}}))
+                children.append(subprocess.Popen(
+                    [sys.executable, "-m", "orchestrator.bench.skeleton", "node", "--name", node, "--connect", endpoint,
+                     "--run-id", run_id, "--spec", str(spec)],
+                    stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+            for node in subscriptions:
+                if not watcher.wait_for(prefix + f"alive/{node}", alive=True, timeout_s=READY_TIMEOUT_S):
+                    raise RuntimeError(f"skeleton node {node} did not come up in {READY_TIMEOUT_S:.0f} s")
+            publishers = {node: declare_reliable_publisher(session, prefix + f"clock/grant/{node}")
+                          for node in subscriptions}
+            time.sleep(SETTLE_S)  # the peers mesh after their tokens are seen
+            step, speeds = 0, []
+            for _ in range(repeats):
+                start = time.perf_counter()
+                step = _replay(grants, reports, publishers, step)
+                speeds.append(simulated_s / (time.perf_counter() - start))
+        except (RuntimeError, queue.Empty) as error:
+            return failed(name, title, "sim s / wall s", None, f"skeleton: {error or 'a report never came'}")
+        finally:
+            session.put(prefix + "ctl/stop", b"")
+            for child in children:
+                try:
+                    child.wait(timeout=5.0)
+                except subprocess.TimeoutExpired:
+                    child.kill()
+                    child.wait()
+            watcher.close()
+            subscriber.undeclare()
+    speeds.sort()
+    speed = speeds[len(speeds) // 2]
+    node_grants = sum(len(grant) for grant in grants)
+    return Figure(name, title, speed, "sim s / wall s", baseline=1.0, ratio=speed, ratio_kind="x real time",
+                  detail={"grants": len(grants), "node_grants": node_grants,
+                          "data_messages": sum(len(streams) for grant in grants for _, streams in grant),
+                          "simulated_s": simulated_s, "replays": repeats, "speeds": speeds})
+
+
+if __name__ == "__main__":
+    sys.exit(main())
