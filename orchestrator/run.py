@@ -44,6 +44,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
 import zenoh
 
 from orchestrator import build
@@ -52,7 +53,7 @@ from orchestrator.scenario import Scenario
 from orchestrator.trace import Trace, TraceRecorder
 from transport import control
 from transport.access import AUTH_FILE_ENV, Access, credentials_from_env
-from transport.codec import CodecError
+from transport.codec import CodecError, decode
 from transport.process import grant_key
 from transport.runner import Scheduler
 from transport.session import (LivelinessWatcher, declare_reliable_publisher, free_tcp_port, init_quiet_logging,
@@ -398,9 +399,13 @@ class BusRun:
                 break
             now_s = grant.t_s
             self.dones.clear()
-            for name, keys in grant.work.items():
-                grant_publishers[name].put(control.pack("grant", step=grant.step, t_s=grant.t_s, until_s=grant.until_s,
-                                                        work={name: [list(key) for key in keys]}))
+            # Packed first, then put back to back: the nodes woken by the first grants would
+            # otherwise hold up the packing of the last on two cores.
+            packed = [(grant_publishers[name], control.pack("grant", step=grant.step, t_s=grant.t_s,
+                                                            until_s=grant.until_s, work={name: [list(k) for k in keys]}))
+                      for name, keys in grant.work.items()]
+            for publisher, data in packed:
+                publisher.put(data)
             # A lone node may have gone on past the grant's instant (its horizon).
             now_s = max([now_s, *(report["t_s"] for report in self._await_dones(grant, scheduler, subscriptions,
                                                                                  watcher, group))])
@@ -484,15 +489,22 @@ class BusRun:
             self.status(self._status_line(now, end_s))
 
     def _status_line(self, t_s: float, end_s: float) -> str:
-        self._flush_recorder()
-        truths = self.recorder.truth
-        error = ""
-        if truths:
-            import numpy as np
-
-            h = next(reversed(truths))  # the latest sample (the plant sends them in order)
-            error = f"  |e| = {np.linalg.norm(truths[h][1] - self.recorder.q_ref):.3g}"
+        q = self._latest_q()
+        error = "" if q is None else f"  |e| = {np.linalg.norm(q - self.recorder.q_ref):.3g}"
         return f"{self.strategy}: t = {t_s:.3f} / {end_s:.3f} s ({self.clock} time){error}"
+
+    def _latest_q(self) -> np.ndarray | None:
+        """The latest sampled configuration (the plant sends its samples in order). In sim time
+        only that one report is decoded here: the rest waits for the end of the run, off the
+        clock's critical path."""
+        for item, data in reversed(self.undecoded):
+            if item == "truth":
+                try:
+                    return np.asarray(decode(data).body["q"], dtype=float)
+                except CodecError:
+                    break
+        truths = self.recorder.truth
+        return truths[next(reversed(truths))][1] if truths else None
 
     def _stop_nodes(self, session: zenoh.Session, group: ProcessGroup) -> None:
         session.put(self.prefix + "ctl/stop", control.pack("stop"))
