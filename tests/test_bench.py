@@ -145,3 +145,19 @@ def test_the_sim_ceiling_replays_a_runs_messages_with_no_work(tmp_path):
     figure = skeleton.ceiling(path, tmp_path, repeats=2)
     assert "error" not in figure.detail, figure.detail
     assert figure.value > 0 and len(figure.detail["speeds"]) == 2 and figure.detail["grants"] == len(grants)
+
+
+def test_cpu_per_period_sums_every_process_over_every_run():
+    from types import SimpleNamespace
+
+    from orchestrator.bench import loop
+
+    run = lambda periods, drive_s, **cpu: SimpleNamespace(  # noqa: E731
+        scenario=SimpleNamespace(control=SimpleNamespace(periods=periods)), drive_s=drive_s, cpu_s=cpu)
+    runs = [run(100, 0.5, plant=0.2, orchestrator=0.1), run(300, 1.5, plant=0.4, orchestrator=0.3)]
+    sim = loop._cpu_per_period("cpu", "cpu", runs)
+    assert sim.value == pytest.approx(1e3 * 1.0 / 400) and sim.baseline == pytest.approx(5.0)
+    assert sim.detail["per_process_ms"] == {"orchestrator": pytest.approx(1.0), "plant": pytest.approx(1.5)}
+    assert sim.ratio == pytest.approx(0.5) and sim.ratio_kind == "cores busy"
+    wall = loop._cpu_per_period("cpu", "cpu", runs, period_ms=2.0)  # against the period itself
+    assert wall.baseline == 2.0 and wall.ratio == pytest.approx(1.25) and wall.ratio_kind == "cores at this period"

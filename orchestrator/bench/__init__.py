@@ -62,9 +62,13 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
     with loop.work_dir() as work:
         work = Path(work)
         if "loop_delay" in only:
+            cpu = []
             for strategy in ("offline", "online"):
                 _say(quiet, f"bench: loop delay {strategy}")
-                figures.append(loop.loop_delay(strategy, work))
+                delay, spent = loop.loop_delay(strategy, work)
+                figures.append(delay)
+                cpu.append(spent)
+            figures += cpu
         if "smallest_period" in only:
             _say(quiet, "bench: period sweep")
             sweep = [2.0] if quick else [20.0, 10.0, 5.0, 2.0, 1.0]

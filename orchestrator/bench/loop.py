@@ -95,20 +95,44 @@ def _run(path: Path, strategy: str, clock: str, work: Path, *, initial: dict | N
     return bus, summary
 
 
-def loop_delay(strategy: str, work: Path) -> Figure:
-    """Sample instant to the plant applying the command, wall time, T = 10 ms, paper's far run."""
+def loop_delay(strategy: str, work: Path) -> tuple[Figure, Figure]:
+    """Sample instant to the plant applying the command, wall time, T = 10 ms, paper's far run;
+    and the CPU time every process spent per period in that run."""
     name, title = f"loop_delay_{strategy}", f"control-loop delay, {strategy}, T = 10 ms (wall)"
+    cpu_name, cpu_title = f"wall_cpu_{strategy}", f"CPU per period, {strategy}, all processes, T = 10 ms (wall)"
     goal = "p99 < T = 10 ms"
     try:
-        _, summary = _run(PAPER_SCENARIO, strategy, "wall", work)
+        bus, summary = _run(PAPER_SCENARIO, strategy, "wall", work)
     except (RunFailure, RuntimeError) as error:
-        return failed(name, title, "ms", goal, str(error))
+        return failed(name, title, "ms", goal, str(error)), failed(cpu_name, cpu_title, "ms", None, str(error))
     wall = summary["wall"]
     delay = wall["loop_delay_ms"] or {}
     p99 = delay.get("p99")
-    return Figure(name, title, delay.get("p50"), "ms", p99=p99, goal=goal, met=p99 is not None and p99 < 10.0,
-                  detail={"missed_periods": wall["missed_periods"], "one_way_latency_ms": wall["one_way_latency_ms"],
-                          "final_error": summary.get("final_error")})
+    figure = Figure(name, title, delay.get("p50"), "ms", p99=p99, goal=goal, met=p99 is not None and p99 < 10.0,
+                    detail={"missed_periods": wall["missed_periods"], "one_way_latency_ms": wall["one_way_latency_ms"],
+                            "final_error": summary.get("final_error")})
+    return figure, _cpu_per_period(cpu_name, cpu_title, [bus], period_ms=bus.scenario.control.period_s * 1e3)
+
+
+def _cpu_per_period(name: str, title: str, runs: list[_MeasuredRun], *, period_ms: float | None = None) -> Figure:
+    """User + system CPU of every process per period over ``runs``, against the wall time per
+    period (or, in wall time, the period itself): n cores give at most n s of CPU per wall s,
+    so CPU per period over n bounds the wall time a period can take from below, whatever the
+    latencies. /proc counts CPU time in clock ticks (10 ms): the runs are summed. A wall-time
+    run's count includes its start delay and end margin, when the nodes only idle."""
+    count = sum(run.scenario.control.periods for run in runs)
+    cpu_s: dict[str, float] = {}
+    for run in runs:
+        for process, seconds in run.cpu_s.items():
+            cpu_s[process] = cpu_s.get(process, 0.0) + seconds
+    per_period_ms = {process: 1e3 * seconds / count for process, seconds in sorted(cpu_s.items())}
+    total_ms = sum(per_period_ms.values()) if per_period_ms else None
+    wall_ms = 1e3 * sum(run.drive_s for run in runs) / count
+    per_ms = wall_ms if period_ms is None else period_ms
+    return Figure(name, title, total_ms, "ms", baseline=per_ms, ratio=(total_ms / per_ms) if total_ms else None,
+                  ratio_kind="cores busy" if period_ms is None else "cores at this period",
+                  detail={"per_process_ms": per_period_ms, "wall_ms_per_period": wall_ms, "cores": os.cpu_count(),
+                          "periods": count})
 
 
 def smallest_period(periods_ms: list[float], work: Path, *, duration_s: float) -> Figure:
@@ -160,21 +184,7 @@ def sim_throughput(work: Path, *, repeats: int = 1) -> tuple[Figure, Figure, Fig
     rss = {name: value for name, value in bus.rss_mb.items() if value is not None}
     memory = Figure("rss", "peak RSS per node (largest)", max(rss.values()) if rss else None, "MB",
                     detail={"per_node_mb": rss})
-    # n cores give at most n s of CPU per wall s: CPU per period over n bounds the wall time
-    # per period from below, whatever the latencies. Summed over every run: /proc counts CPU
-    # time in clock ticks (10 ms).
-    count = sum(run.scenario.control.periods for run, _ in runs)
-    cpu_s: dict[str, float] = {}
-    for run, _ in runs:
-        for name, seconds in run.cpu_s.items():
-            cpu_s[name] = cpu_s.get(name, 0.0) + seconds
-    per_period_ms = {name: 1e3 * seconds / count for name, seconds in sorted(cpu_s.items())}
-    total_ms = sum(per_period_ms.values()) if per_period_ms else None
-    wall_ms = 1e3 * sum(run.drive_s for run, _ in runs) / count
-    cpu = Figure("cpu_per_period", cpu_title, total_ms, "ms", baseline=wall_ms,
-                 ratio=(total_ms / wall_ms) if total_ms else None, ratio_kind="cores busy",
-                 detail={"per_process_ms": per_period_ms, "wall_ms_per_period": wall_ms, "cores": os.cpu_count()})
-    return throughput, cpu, memory
+    return throughput, _cpu_per_period("cpu_per_period", cpu_title, [run for run, _ in runs]), memory
 
 
 def work_dir() -> tempfile.TemporaryDirectory:
