@@ -148,6 +148,13 @@ def test_the_same_instant_graph_holds_back_what_may_still_be_fed_and_never_deadl
     assert set(cycle.next_grant().work) == {"a", "b"}
     with pytest.raises(ValueError, match="together"):
         Scheduler(subscriptions, end_s=1.0, publications=publications)
+    # A node the graph does not know (added later, no reactions given) may feed anyone: the
+    # known node that it may feed waits for it.
+    unknown = Scheduler({"a": ["x"]}, end_s=1.0, publications={"a": []}, reactions={"a": {"x": []}})
+    unknown.add("b", ["y"], at_s=0.0)
+    assert set(unknown.next_grant().work) == {"b"}
+    unknown.done("b", [], None)
+    assert set(unknown.next_grant().work) == {"a"}
 
 
 def test_lone_grants_carry_a_horizon_that_stops_before_anything_else():

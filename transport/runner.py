@@ -324,14 +324,16 @@ class Scheduler:
         """The nodes that ``node`` sending on ``streams`` may lead to a message for at this instant."""
         reached: set[str] = set()
         seen: set[tuple[str, str]] = set()
-        frontier = [stream for stream in streams]
+        frontier = list(streams)
         while frontier:
             stream = frontier.pop()
             for receiver in self.receivers.get(stream, ()):
                 if (receiver, stream) not in seen:
                     seen.add((receiver, stream))
                     reached.add(receiver)
-                    frontier.extend(self.reactions.get(receiver, {}).get(stream, self.publications.get(receiver, ())))
+                    if receiver not in self.reactions:  # what it may send is unknown: anything
+                        return {node for receivers in self.receivers.values() for node in receivers}
+                    frontier.extend(self.reactions[receiver].get(stream, self.publications[receiver]))
         return reached
 
     def _held_back(self, woken: set[str], work: Mapping[str, Sequence[MessageKey]]) -> set[str]:
@@ -340,8 +342,11 @@ class Scheduler:
             return set()
         fed = set()
         for node in work:
-            if node in woken or node not in self.reactions:
-                streams = self.publications.get(node, ())
+            if node not in self.reactions:
+                fed |= set(work) - {node}  # a node the graph does not know may feed anyone
+                continue
+            if node in woken:
+                streams = self.publications[node]
             else:
                 streams = {out for key in work[node] for out in self.reactions[node].get(key[0], ())}
             fed |= self._reached(node, streams) - {node}
