@@ -31,6 +31,7 @@ import zenoh
 from orchestrator import build, simulate
 from orchestrator import scenario as scenarios
 from orchestrator.bench.figures import Figure, failed
+from orchestrator.bench.transport import stop_all
 from transport.session import (LivelinessWatcher, declare_liveliness_token, declare_reliable_publisher,
                                free_tcp_port, init_quiet_logging, loopback_endpoint, make_config)
 
@@ -171,12 +172,8 @@ def ceiling(scenario_path: Path, work: Path, *, repeats: int = 3, title: str | N
             return failed(name, title, "sim s / wall s", None, f"skeleton: {error or 'a report never came'}")
         finally:
             session.put(prefix + "ctl/stop", b"")
-            for child in children:
-                try:
-                    child.wait(timeout=5.0)
-                except subprocess.TimeoutExpired:
-                    child.kill()
-                    child.wait()
+            time.sleep(SETTLE_S)  # time to leave by themselves, before the rest are stopped
+            stop_all(children)
             watcher.close()
             subscriber.undeclare()
     speeds.sort()

@@ -151,7 +151,8 @@ def _child(role: str, endpoint: str, **options) -> subprocess.Popen:
                             text=True)
 
 
-def _stop_all(children: list[subprocess.Popen]) -> None:
+def stop_all(children: list[subprocess.Popen]) -> None:
+    """SIGTERM each child still running, then SIGKILL any that has not gone within 5 s."""
     for child in children:
         if child.poll() is None:
             child.terminate()
@@ -172,7 +173,7 @@ def _raw_latencies(endpoint: str, rate_hz: float, count: int) -> list[float]:
         out, _ = children[0].communicate(timeout=CHILD_TIMEOUT_S + READY_TIMEOUT_S)
         return json.loads(out.strip().splitlines()[-1])
     finally:
-        _stop_all(children)
+        stop_all(children)
 
 
 def _skytow_latencies(session: zenoh.Session, endpoint: str, rate_hz: float, count: int) -> list[float]:
@@ -203,7 +204,7 @@ def _skytow_latencies(session: zenoh.Session, endpoint: str, rate_hz: float, cou
             time.sleep(0.02)
         return list(finals.get("sink", {}).get("latencies_s", []))
     finally:
-        _stop_all(children)
+        stop_all(children)
         watcher.close()
         subscriber.undeclare()
 
