@@ -69,7 +69,6 @@ class LinkStats:
     lost: int = 0
     duplicated: int = 0
     late: int = 0
-    delays_s: list[float] = field(default_factory=list)
     lost_events: list[tuple[int, float]] = field(default_factory=list)
 
 
@@ -226,7 +225,6 @@ class NodeRunner:
         copies = []
         for delay in map(float, delays):
             stats.late += int(delay > self.late_after_s)
-            stats.delays_s.append(delay)
             deliver_s = float(now_s + delay)
             try:
                 data = encode_outgoing(kind, sender=self.sender, seq=seq, t_s=now_s, deliver_s=deliver_s, body=body)
