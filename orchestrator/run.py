@@ -425,7 +425,7 @@ class BusRun:
                 if report is not None and report["step"] == grant.step:
                     scheduler.done(name, report["sent"], report["next_wakeup_s"])
                     reports.append(report)
-                    # Decoded between status lines and at the end, off the clock's critical path.
+                    # Decoded at the end of the run, off the clock's critical path.
                     self.undecoded.extend((key[0], data) for key, data in zip(report["sent"], report["data"]))
                     waiting.discard(name)
             if self._membership_due(watcher):

@@ -330,7 +330,7 @@ class Scheduler:
                     seen.add((receiver, stream))
                     reached.add(receiver)
                     if receiver not in self.reactions:  # what it may send is unknown: anything
-                        return {node for receivers in self.receivers.values() for node in receivers}
+                        return {name for receivers in self.receivers.values() for name in receivers}
                     frontier.extend(self.reactions[receiver].get(stream, self.publications[receiver]))
         return reached
 
