@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import queue
 import subprocess
 import sys
@@ -38,6 +39,7 @@ from transport.session import (LivelinessWatcher, declare_liveliness_token, decl
 READY_TIMEOUT_S = 60.0
 REPORT_TIMEOUT_S = 10.0
 SETTLE_S = 0.5
+PARENT_POLL_S = 0.5
 
 # One grant: (node, the streams of what it sent, in order) for each node granted.
 Grant = list[tuple[str, list[str]]]
@@ -82,9 +84,14 @@ def _node(args) -> int:
         publishers = {stream: declare_reliable_publisher(session, prefix + stream) for stream in spec["publishes"]}
         done = declare_reliable_publisher(session, prefix + f"clock/done/{args.name}")
         token = declare_liveliness_token(session, prefix + f"alive/{args.name}")
-        received = 0
+        received, parent = 0, os.getppid()
         while True:
-            key, data = inbox.get(timeout=READY_TIMEOUT_S + REPORT_TIMEOUT_S)
+            try:
+                key, data = inbox.get(timeout=PARENT_POLL_S)
+            except queue.Empty:
+                if os.getppid() != parent:
+                    break  # the bench went away: no orphan
+                continue
             if key == stop_key:
                 break
             if key != grant_key:
