@@ -71,7 +71,7 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
             figures += cpu
         if "smallest_period" in only:
             _say(quiet, "bench: period sweep")
-            sweep = [2.0] if quick else [20.0, 10.0, 5.0, 2.0, 1.0]
+            sweep = [2.0] if quick else [20.0, 10.0, 7.0, 5.0, 3.5, 2.0, 1.0]
             figures.append(loop.smallest_period(sweep, work, duration_s=0.5 if quick else 1.0))
         if "sim_throughput" in only:
             _say(quiet, "bench: sim-time throughput")
