@@ -16,6 +16,7 @@ from transport.codec import (
     SCHEMA_VERSION,
     CodecError,
     FloatField,
+    IntField,
     Message,
     RejectCounter,
     SequenceFilter,
@@ -28,6 +29,7 @@ from transport.codec import (
     validate,
     validate_reference,
 )
+from transport import codec
 from transport.codec import _validate_fast
 
 Q_OK = [0.1, -0.2, 0.3, 1.0, 2.0, 3.0, 0.01, 0.02, 0.03]
@@ -350,6 +352,52 @@ def test_register_kind_adds_and_guards():
         from transport import codec
 
         codec._KINDS.pop("clock_grant", None)
+
+
+class _Rounded:
+    """A spec of a user's own with ``fast`` and no ``fast_source``: rounds floats to 0.1."""
+
+    def validate(self, path, value):
+        if type(value) is not float:
+            raise CodecError("type", f"{path}: expected a float, got {type(value).__name__}")
+        return round(value, 1)
+
+    def fast(self, value):
+        return round(value, 1) if type(value) is float else codec.SLOW
+
+    def describe(self):
+        return "float, rounded"
+
+
+class _NoFastPath:
+    def validate(self, path, value):
+        return FloatField().validate(path, value)
+
+    def describe(self):
+        return "float"
+
+
+@pytest.mark.parametrize("spec, fast", [(_Rounded(), True), (_NoFastPath(), False)])
+def test_the_generated_fast_paths_serve_a_user_s_own_specs_as_the_full_path_does(spec, fast):
+    register_kind("custom", {"x": spec, "n": IntField()})
+    try:
+        plan = codec._fast_plan("custom")
+        assert "def decode(msg):" in plan.source and "def encode(" in plan.source
+        for x in (0.25, 1.0, -3.14159):
+            wire = header("custom") | {"x": x, "n": 3}
+            assert (_validate_fast(wire) is not None) is fast
+            assert outcome(validate, wire) == outcome(validate_reference, wire)
+            assert validate(wire).body["x"] == (round(x, 1) if fast else x)
+            # The sender's own message packs as itself only where the spec leaves it unchanged.
+            made = encode(make_message("custom", sender="sensor", seq=7, t_s=1.5, deliver_s=1.55,
+                                       body={"x": x, "n": 3}))
+            assert encode_outgoing("custom", sender="sensor", seq=7, t_s=1.5, deliver_s=1.55,
+                                   body={"x": x, "n": 3}) == made
+        assert outcome(validate, header("custom") | {"x": 1, "n": 3}) == outcome(
+            validate_reference, header("custom") | {"x": 1, "n": 3})
+    finally:
+        codec._KINDS.pop("custom", None)
+        codec._FAST_PLANS.pop("custom", None)
 
 
 # --------------------------------------------------------------------------- sequence filter

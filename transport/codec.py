@@ -135,7 +135,9 @@ class FieldSpec(Protocol):
 
     A spec may also have ``fast(value)``: the same result for the wire's common case
     (exact Python types, in range), or :data:`SLOW` whenever it is not sure; then
-    :func:`validate` takes the full path, which names what is wrong.
+    :func:`validate` takes the full path, which names what is wrong. The built-in specs also
+    give that test as Python source (``fast_source(v, const)``), which the per-kind fast
+    paths inline (:class:`_FastPlan`); a spec with ``fast`` alone is called from them.
     """
 
     def validate(self, path: str, value: Any) -> Any: ...
@@ -173,6 +175,12 @@ class IntField:
                 self.choices is None or value in self.choices):
             return value
         return SLOW
+
+    def fast_source(self, v: str, const) -> str:
+        """:meth:`fast`'s test as a Python expression on the variable ``v`` (the value is then
+        its own result); ``const(x)`` names a constant for the generated code."""
+        test = f"type({v}) is int and {const(self.min_value)} <= {v} <= {const(self.max_value)}"
+        return test if self.choices is None else f"{test} and {v} in {const(self.choices)}"
 
     def describe(self) -> str:
         if self.choices is not None:
@@ -213,6 +221,15 @@ class FloatField:
             return SLOW
         return value
 
+    def fast_source(self, v: str, const) -> str:
+        """:meth:`fast`'s test as an expression on ``v`` (see :meth:`IntField.fast_source`)."""
+        test = f"type({v}) is float and isfinite({v})"
+        if self.min_value is not None:
+            test += f" and {v} {'>' if self.min_exclusive else '>='} {const(self.min_value)}"
+        if self.max_value is not None:
+            test += f" and {v} {'<' if self.max_exclusive else '<='} {const(self.max_value)}"
+        return test
+
     def describe_bounds(self) -> str:
         parts = []
         if self.min_value is not None:
@@ -250,6 +267,11 @@ class StrField:
                 self.choices is None or value in self.choices):
             return value
         return SLOW
+
+    def fast_source(self, v: str, const) -> str:
+        """:meth:`fast`'s test as an expression on ``v`` (see :meth:`IntField.fast_source`)."""
+        test = f"type({v}) is str and {const(self.min_chars)} <= len({v}) <= {const(self.max_chars)}"
+        return test if self.choices is None else f"{test} and {v} in {const(self.choices)}"
 
     def describe(self) -> str:
         if self.choices is not None:
@@ -318,6 +340,15 @@ class VectorField:
         return not (type(value) is not list or len(value) != self.length or set(map(type, value)) != _JUST_FLOAT
                     or not all(map(math.isfinite, value))
                     or (self._limits is not None and not all(map(operator.le, map(abs, value), self._limits))))
+
+    def fast_source(self, v: str, const) -> str:
+        """:meth:`accepts` as an expression on ``v``; what it decodes to is
+        ``frozen_array(v)`` (see :meth:`IntField.fast_source`)."""
+        test = (f"type({v}) is list and len({v}) == {const(self.length)} and set(map(type, {v})) == JUST_FLOAT"
+                f" and all(map(isfinite, {v}))")
+        return test if self._limits is None else f"{test} and all(map(le, map(abs, {v}), {const(self._limits)}))"
+
+    fast_result = staticmethod(lambda v: f"frozen_array({v})")
 
     def validate_reference(self, path: str, value: Any) -> np.ndarray:
         """The slow, obvious validation, element by element (the tests' reference)."""
@@ -519,60 +550,104 @@ def validate(msg: Mapping[str, Any]) -> Message:
     return validate_reference(msg) if message is None else message
 
 
-def _accepts(spec: Any):
-    """``value -> bool``: the spec's fast path takes ``value`` and gives it back unchanged."""
-    accepts = getattr(spec, "accepts", None)
-    if callable(accepts):
-        return accepts
-    fast = spec.fast
-    return lambda value: fast(value) is value
+def _frozen_array(items: list) -> np.ndarray:
+    numbers = np.array(items, dtype=np.float64)
+    numbers.setflags(write=False)
+    return numbers
 
 
 class _FastPlan(NamedTuple):
-    """A kind's fast path: its exact field set, its ``(name, fast)`` checks, its payload
-    field names, its ``(name, accepts)`` checks (:func:`_accepts`)."""
+    """A kind's fast paths, generated from its specs by :func:`_fast_plan`.
 
-    fields: frozenset
-    checks: tuple
-    payload: Any
-    accepts: tuple
+    ``decode(msg)``: the :class:`Message` of a ``dict`` in the wire's common case (exactly
+    the kind's fields, exact Python types, every value in range), else None; ``encode(sender,
+    seq, t_s, deliver_s, body)``: the msgpack bytes of such a message, else None. None means
+    "take the full path", which gives the same result or names the error. ``source`` is the
+    generated code, one function each, every test in one expression: on a machine that
+    evicts a sleeping process's caches, each Python call the common case makes costs several
+    microseconds (``skytow bench``'s decode-after-idle row), so it makes as few as it can.
+    """
+
+    decode: Any
+    encode: Any
+    source: str
 
 
 def _fast_plan(kind: str) -> _FastPlan | None:
-    """Kind -> its :class:`_FastPlan`, None if a spec has no fast path."""
+    """Kind -> its :class:`_FastPlan`, built on first use (dropped by :func:`register_kind`);
+    None for a kind that is not registered."""
     plan = _FAST_PLANS.get(kind)
     if plan is None and kind in _KINDS:
-        fields = _KINDS[kind]
-        checks = tuple((name, getattr(spec, "fast", None)) for name, spec in fields.items())
-        if all(callable(check) for _, check in checks):
-            plan = _FAST_PLANS[kind] = _FastPlan(frozenset(HEADER_FIELDS) | frozenset(fields), checks, fields.keys(),
-                                                 tuple((name, _accepts(spec)) for name, spec in fields.items()))
+        plan = _FAST_PLANS[kind] = _generate_plan(kind, _KINDS[kind])
     return plan
 
 
-def _plain_header(sender: Any, seq: Any, t_s: Any, deliver_s: Any) -> bool:
-    """The header's common case: what the full checks accept and return unchanged."""
-    return (_SENDER_FIELD.fast(sender) is not SLOW and _SEQ_FIELD.fast(seq) is not SLOW
-            and _TIME_FIELD.fast(t_s) is not SLOW and type(deliver_s) is float and t_s <= deliver_s < math.inf)
+def _generate_plan(kind: str, fields: Mapping[str, Any]) -> _FastPlan:
+    names: dict[str, Any] = {"isfinite": math.isfinite, "le": operator.le, "inf": math.inf, "JUST_FLOAT": _JUST_FLOAT,
+                             "frozen_array": _frozen_array, "Message": Message, "MappingProxyType": MappingProxyType,
+                             "packb": msgpack.packb, "SLOW": SLOW}
+
+    def const(value: Any) -> str:
+        name = f"c{len(names)}"
+        names[name] = value
+        return name
+
+    def tests_and_result(spec: Any, v: str) -> tuple[str, str, str]:
+        """The decoder's test on ``v``, the encoder's (``v`` packs as its own result), and
+        the decoded value."""
+        source = getattr(spec, "fast_source", None)
+        if callable(source):
+            result = getattr(spec, "fast_result", None)
+            test = f"({source(v, const)})"
+            return test, test, (result(v) if callable(result) else v)
+        fast = getattr(spec, "fast", None)
+        if callable(fast):  # a spec of a user's own with fast() only: called, not inlined
+            fast_name = const(fast)
+            return f"({v}_ := {fast_name}({v})) is not SLOW", f"{fast_name}({v}) is {v}", f"{v}_"
+        return "False", "False", v  # no fast path at all: always the full path
+
+    header = " and ".join([
+        f"({_SENDER_FIELD.fast_source('sender', const)})", f"({_SEQ_FIELD.fast_source('seq', const)})",
+        f"({_TIME_FIELD.fast_source('t_s', const)})", "type(deliver_s) is float and t_s <= deliver_s < inf"])
+    variables = [f"f{index}" for index in range(len(fields))]
+    tests = [tests_and_result(spec, v) for spec, v in zip(fields.values(), variables)]
+    decode_tests = "".join(f" and {test}" for test, _, _ in tests)
+    encode_tests = "".join(f" and {test}" for _, test, _ in tests)
+    kind_name, all_fields, payload = const(kind), const(frozenset(HEADER_FIELDS) | frozenset(fields)), const(fields.keys())
+    take = lambda source: "".join(f"    {v} = {source}[{name!r}]\n" for name, v in zip(fields, variables))  # noqa: E731
+    decoded = ", ".join(f"{name!r}: {result}" for name, (_, _, result) in zip(fields, tests))
+    packed = "".join(f", {name!r}: {v}" for name, v in zip(fields, variables))
+    source = (
+        f"def decode(msg):\n"
+        f"    if msg.keys() != {all_fields}:\n"
+        f"        return None\n"
+        f"    v, sender, seq, t_s, deliver_s = msg['v'], msg['sender'], msg['seq'], msg['t_s'], msg['deliver_s']\n"
+        f"{take('msg')}"
+        f"    if type(v) is int and v == {const(SCHEMA_VERSION)} and {header}{decode_tests}:\n"
+        f"        return Message({kind_name}, sender, seq, t_s, deliver_s, MappingProxyType({{{decoded}}}))\n"
+        f"    return None\n"
+        f"\n"
+        f"def encode(sender, seq, t_s, deliver_s, body):\n"
+        f"    if body.keys() != {payload}:\n"
+        f"        return None\n"
+        f"{take('body')}"
+        f"    if {header}{encode_tests}:\n"
+        f"        return packb({{'v': {const(SCHEMA_VERSION)}, 'kind': {kind_name}, 'sender': sender, 'seq': seq, "
+        f"'t_s': t_s, 'deliver_s': deliver_s{packed}}}, use_bin_type=True)\n"
+        f"    return None\n"
+    )
+    exec(compile(source, f"<fast paths of {kind!r}>", "exec"), names)
+    return _FastPlan(names["decode"], names["encode"], source)
 
 
 def _validate_fast(msg: Any) -> Message | None:
     if type(msg) is not dict:
         return None
     kind = msg.get("kind")
-    plan = _fast_plan(kind) if type(kind) is str else None
-    if plan is None or msg.keys() != plan.fields or type(msg["v"]) is not int or msg["v"] != SCHEMA_VERSION:
+    if type(kind) is not str:
         return None
-    sender, seq, t_s, deliver_s = msg["sender"], msg["seq"], msg["t_s"], msg["deliver_s"]
-    if not _plain_header(sender, seq, t_s, deliver_s):
-        return None
-    body = {}
-    for name, check in plan.checks:
-        value = check(msg[name])
-        if value is SLOW:
-            return None
-        body[name] = value
-    return Message(kind, sender, seq, t_s, deliver_s, MappingProxyType(body))
+    plan = _FAST_PLANS.get(kind) or _fast_plan(kind)
+    return None if plan is None else plan.decode(msg)
 
 
 def validate_reference(msg: Mapping[str, Any]) -> Message:
@@ -601,17 +676,11 @@ def encode_outgoing(kind: str, *, sender: str, seq: int, t_s: float, deliver_s: 
     its arrays only to turn them back into lists; anything else takes
     ``encode(make_message(...))`` and raises what it raises.
     """
-    plan = _fast_plan(kind) if type(kind) is str else None
-    if (plan is not None and type(body) is dict and body.keys() == plan.payload
-            and _plain_header(sender, seq, t_s, deliver_s)):
-        wire = {"v": SCHEMA_VERSION, "kind": kind, "sender": sender, "seq": seq, "t_s": t_s, "deliver_s": deliver_s}
-        for name, accepts in plan.accepts:
-            value = body[name]
-            if not accepts(value):
-                break
-            wire[name] = value
-        else:
-            return msgpack.packb(wire, use_bin_type=True)
+    plan = (_FAST_PLANS.get(kind) or _fast_plan(kind)) if type(kind) is str else None
+    if plan is not None and type(body) is dict:
+        data = plan.encode(sender, seq, t_s, deliver_s, body)
+        if data is not None:
+            return data
     return encode(make_message(kind, sender=sender, seq=seq, t_s=t_s, deliver_s=deliver_s, body=body))
 
 
@@ -632,7 +701,8 @@ def decode(data: bytes) -> Message:
     except Exception as error:  # msgpack raises many types for garbage; all mean "malformed"
         raise CodecError("malformed", f"decode: expected one msgpack map, got bytes that fail: {error}") from None
     try:
-        return validate(unpacked)
+        message = _validate_fast(unpacked)  # validate(), one call less on every message
+        return validate_reference(unpacked) if message is None else message
     except CodecError:
         raise
     except Exception as error:  # a defence in depth: decode's contract is CodecError only
