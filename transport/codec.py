@@ -640,6 +640,14 @@ def _generate_plan(kind: str, fields: Mapping[str, Any]) -> _FastPlan:
     return _FastPlan(names["decode"], names["encode"], source)
 
 
+# The built-in kinds' fast paths are generated here, at import: generating one takes about a
+# millisecond, which the first message of each kind in each process would otherwise pay
+# (measured: the first period's loop delay in wall time, the p99 of a 60-period run).
+for _kind in _KINDS:
+    _fast_plan(_kind)
+del _kind
+
+
 def _validate_fast(msg: Any) -> Message | None:
     if type(msg) is not dict:
         return None
