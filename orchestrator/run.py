@@ -387,10 +387,10 @@ class BusRun:
     def _drive_sim(self, session: zenoh.Session, watcher: LivelinessWatcher, group: ProcessGroup) -> None:
         behaviours = {name: build.behaviour(name, self.scenario, self.strategy, self.gain_per_s) for name in self.nodes}
         subscriptions = {name: behaviour.subscriptions for name, behaviour in behaviours.items()}
-        scheduler = Scheduler.for_behaviours(behaviours, end_s=build.end_time_s(self.scenario))
+        end_s = build.end_time_s(self.scenario)
+        scheduler = Scheduler.for_behaviours(behaviours, end_s=end_s)
         grant_publishers = {name: declare_reliable_publisher(session, self.prefix + grant_key(name))
                             for name in self.nodes}
-        end_s = build.end_time_s(self.scenario)
         last_status, now_s = 0.0, 0.0
         while True:
             self._sim_faults(scheduler, subscriptions, watcher, group, now_s)
@@ -414,7 +414,7 @@ class BusRun:
                 self.status(self._status_line(now_s, end_s))
 
     def _await_dones(self, grant, scheduler: Scheduler, subscriptions, watcher: LivelinessWatcher,
-                     group: ProcessGroup) -> None:
+                     group: ProcessGroup) -> list[dict]:
         """Wait for every granted node's report, and return them; a node that dies meanwhile is dropped."""
         waiting, reports = set(grant.work), []
         deadline = time.monotonic() + STEP_TIMEOUT_S

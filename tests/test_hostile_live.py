@@ -18,11 +18,12 @@ from faultkit import bus_run, scenario_file
 from orchestrator import build
 from transport import control
 from transport.codec import decode, make_message
+from transport.process import grant_key
 from transport.session import declare_reliable_publisher, make_config, subscribe_to_queue
 
 Q_REF = [1.309, 1.309, 1.309, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0]
 NODES = build.node_names("offline")
-GRANT_KEYS = tuple(f"clock/grant/{node}" for node in NODES)
+GRANT_KEYS = tuple(grant_key(node) for node in NODES)
 CAPTURE_TIMEOUT_S = 60.0
 SETTLE_S = 0.5
 
@@ -156,7 +157,7 @@ def test_injected_garbage_is_rejected_counted_and_changes_nothing(tmp_path):
     assert {"malformed", "version", "shape", "non_finite", "range", "sender", "stale"} <= set(counters["agent-2"]["rejected"])
     for node in counters:
         # Each node hears only its own grant key: it counts exactly what was put there.
-        assert counters[node]["control_rejected"] == injector.sent[f"clock/grant/{node}"], node
+        assert counters[node]["control_rejected"] == injector.sent[grant_key(node)], node
         assert counters[node]["applied"] == clean.counters[node]["applied"], node
         assert counters[node]["unapplied"] == clean.counters[node]["unapplied"], node
     # The trajectory is the clean one, bit for bit.

@@ -133,11 +133,11 @@ def _to_float(path: str, value: Any) -> float:
 class FieldSpec(Protocol):
     """A payload field: validates and normalises one value, raising CodecError.
 
-    A spec may also have ``fast(value)``: the same result for the wire's common case
-    (exact Python types, in range), or :data:`SLOW` whenever it is not sure; then
-    :func:`validate` takes the full path, which names what is wrong. The built-in specs also
-    give that test as Python source (``fast_source(v, const)``), which the per-kind fast
-    paths inline (:class:`_FastPlan`); a spec with ``fast`` alone is called from them.
+    A spec may also say what the wire's common case is (exact Python types, in range), so
+    that such values skip the full path: as Python source, ``fast_source(v, const)``, which
+    the per-kind fast paths inline (:class:`_FastPlan`; the built-in specs do this), or as
+    ``fast(value)``, called from them: the same result as :meth:`validate`, or :data:`SLOW`
+    whenever it is not sure. Anything else takes the full path, which names what is wrong.
     """
 
     def validate(self, path: str, value: Any) -> Any: ...
@@ -170,15 +170,10 @@ class IntField:
             )
         return number
 
-    def fast(self, value: Any) -> Any:
-        if type(value) is int and self.min_value <= value <= self.max_value and (
-                self.choices is None or value in self.choices):
-            return value
-        return SLOW
-
     def fast_source(self, v: str, const) -> str:
-        """:meth:`fast`'s test as a Python expression on the variable ``v`` (the value is then
-        its own result); ``const(x)`` names a constant for the generated code."""
+        """The wire's common case as a Python expression on the variable ``v``, which is then
+        its own decoded value (:class:`FieldSpec`); ``const(x)`` names a constant for the
+        generated code. NaN fails every comparison and inf fails ``isfinite``."""
         test = f"type({v}) is int and {const(self.min_value)} <= {v} <= {const(self.max_value)}"
         return test if self.choices is None else f"{test} and {v} in {const(self.choices)}"
 
@@ -210,19 +205,8 @@ class FloatField:
             raise CodecError("range", f"{path}: expected a float {self.describe_bounds()}, got {number!r}")
         return number
 
-    def fast(self, value: Any) -> Any:
-        # Comparisons with NaN are false, so a NaN never passes; inf fails isfinite.
-        if type(value) is not float or not math.isfinite(value):
-            return SLOW
-        low, high = self.min_value, self.max_value
-        if low is not None and not (value > low if self.min_exclusive else value >= low):
-            return SLOW
-        if high is not None and not (value < high if self.max_exclusive else value <= high):
-            return SLOW
-        return value
-
     def fast_source(self, v: str, const) -> str:
-        """:meth:`fast`'s test as an expression on ``v`` (see :meth:`IntField.fast_source`)."""
+        """The common case as an expression on ``v`` (see :meth:`IntField.fast_source`)."""
         test = f"type({v}) is float and isfinite({v})"
         if self.min_value is not None:
             test += f" and {v} {'>' if self.min_exclusive else '>='} {const(self.min_value)}"
@@ -262,14 +246,8 @@ class StrField:
             )
         return value
 
-    def fast(self, value: Any) -> Any:
-        if type(value) is str and self.min_chars <= len(value) <= self.max_chars and (
-                self.choices is None or value in self.choices):
-            return value
-        return SLOW
-
     def fast_source(self, v: str, const) -> str:
-        """:meth:`fast`'s test as an expression on ``v`` (see :meth:`IntField.fast_source`)."""
+        """The common case as an expression on ``v`` (see :meth:`IntField.fast_source`)."""
         test = f"type({v}) is str and {const(self.min_chars)} <= len({v}) <= {const(self.max_chars)}"
         return test if self.choices is None else f"{test} and {v} in {const(self.choices)}"
 
@@ -327,23 +305,10 @@ class VectorField:
             return numbers
         return self._validate_items(path, items)
 
-    def fast(self, value: Any) -> Any:
-        if not self.accepts(value):
-            return SLOW
-        numbers = np.array(value, dtype=np.float64)
-        numbers.setflags(write=False)
-        return numbers
-
-    def accepts(self, value: Any) -> bool:
-        """True when ``value`` is a list of ``length`` finite floats within bounds: what it
-        decodes to is then exactly its own items. Every pass runs in C (map over builtins)."""
-        return not (type(value) is not list or len(value) != self.length or set(map(type, value)) != _JUST_FLOAT
-                    or not all(map(math.isfinite, value))
-                    or (self._limits is not None and not all(map(operator.le, map(abs, value), self._limits))))
-
     def fast_source(self, v: str, const) -> str:
-        """:meth:`accepts` as an expression on ``v``; what it decodes to is
-        ``frozen_array(v)`` (see :meth:`IntField.fast_source`)."""
+        """A list of ``length`` finite floats within bounds, as an expression on ``v``, every
+        pass in C (map over builtins); it decodes to ``frozen_array(v)``, exactly its items
+        (see :meth:`IntField.fast_source`)."""
         test = (f"type({v}) is list and len({v}) == {const(self.length)} and set(map(type, {v})) == JUST_FLOAT"
                 f" and all(map(isfinite, {v}))")
         return test if self._limits is None else f"{test} and all(map(le, map(abs, {v}), {const(self._limits)}))"
@@ -527,7 +492,8 @@ def _check_field_set(kind: str, msg: Mapping[str, Any]) -> None:
 
 
 _SENDER_FIELD = StrField(max_chars=MAX_SENDER_CHARS, min_chars=1)
-# kind -> fast-path plan (:func:`_fast_plan`), built on first use (dropped by register_kind).
+# kind -> fast-path plan (:func:`_fast_plan`): the built-in kinds' at import, a registered
+# kind's on first use (dropped by register_kind).
 _FAST_PLANS: dict[str, "_FastPlan"] = {}
 _SEQ_FIELD = IntField(min_value=0)
 _TIME_FIELD = FloatField(min_value=0.0)
@@ -654,7 +620,7 @@ def _validate_fast(msg: Any) -> Message | None:
     kind = msg.get("kind")
     if type(kind) is not str:
         return None
-    plan = _FAST_PLANS.get(kind) or _fast_plan(kind)
+    plan = _fast_plan(kind)
     return None if plan is None else plan.decode(msg)
 
 
@@ -684,7 +650,7 @@ def encode_outgoing(kind: str, *, sender: str, seq: int, t_s: float, deliver_s: 
     its arrays only to turn them back into lists; anything else takes
     ``encode(make_message(...))`` and raises what it raises.
     """
-    plan = (_FAST_PLANS.get(kind) or _fast_plan(kind)) if type(kind) is str else None
+    plan = _fast_plan(kind) if type(kind) is str else None
     if plan is not None and type(body) is dict:
         data = plan.encode(sender, seq, t_s, deliver_s, body)
         if data is not None:
@@ -709,8 +675,7 @@ def decode(data: bytes) -> Message:
     except Exception as error:  # msgpack raises many types for garbage; all mean "malformed"
         raise CodecError("malformed", f"decode: expected one msgpack map, got bytes that fail: {error}") from None
     try:
-        message = _validate_fast(unpacked)  # validate(), one call less on every message
-        return validate_reference(unpacked) if message is None else message
+        return validate(unpacked)
     except CodecError:
         raise
     except Exception as error:  # a defence in depth: decode's contract is CodecError only

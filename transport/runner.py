@@ -310,6 +310,7 @@ class Scheduler:
         self.wakeups: dict[str, float | None] = {node: 0.0 for node in self.nodes}
         self.step = 0
         self.outstanding: set[str] = set()
+        self._reach: dict[frozenset[str], frozenset[str]] = {}  # :meth:`_reached`
 
     @classmethod
     def for_behaviours(cls, behaviours: Mapping[str, Behaviour], *, end_s: float) -> "Scheduler":
@@ -318,8 +319,15 @@ class Scheduler:
                    publications={name: b.publications for name, b in behaviours.items()},
                    reactions={name: same_instant_reactions(b) for name, b in behaviours.items()})
 
-    def _reached(self, node: str, streams: Iterable[str]) -> set[str]:
-        """The nodes that ``node`` sending on ``streams`` may lead to a message for at this instant."""
+    def _reached(self, streams: frozenset[str]) -> frozenset[str]:
+        """The nodes that sending on ``streams`` may lead to a message for at this instant.
+        The same few questions come every period: each is answered once, until the
+        membership changes (:meth:`drop`, :meth:`add`)."""
+        if streams not in self._reach:
+            self._reach[streams] = frozenset(self._walk(streams))
+        return self._reach[streams]
+
+    def _walk(self, streams: Iterable[str]) -> set[str]:
         reached: set[str] = set()
         seen: set[tuple[str, str]] = set()
         frontier = list(streams)
@@ -344,10 +352,10 @@ class Scheduler:
                 fed |= set(work) - {node}  # a node the graph does not know may feed anyone
                 continue
             if node in woken:
-                streams = self.publications[node]
+                streams = frozenset(self.publications[node])
             else:
-                streams = {out for key in work[node] for out in self.reactions[node].get(key[0], ())}
-            fed |= self._reached(node, streams) - {node}
+                streams = frozenset(out for key in work[node] for out in self.reactions[node].get(key[0], ()))
+            fed |= self._reached(streams) - {node}
         held = fed & set(work)
         return set() if held == set(work) else held  # all feeding each other: all at once
 
@@ -400,6 +408,7 @@ class Scheduler:
         """``node`` died: it is granted nothing more and what was due to it is discarded."""
         self.wakeups.pop(node, None)
         self.outstanding.discard(node)
+        self._reach.clear()
         for receivers in self.receivers.values():
             if node in receivers:
                 receivers.remove(node)
@@ -411,6 +420,7 @@ class Scheduler:
         if node in self.wakeups:
             raise RuntimeError(f"{node!r} is scheduled already; drop it before adding it again")
         self.wakeups[node] = at_s
+        self._reach.clear()
         for stream in subscriptions:
             self.receivers[stream].append(node)
 

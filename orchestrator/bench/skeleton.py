@@ -33,6 +33,7 @@ from orchestrator import build, simulate
 from orchestrator import scenario as scenarios
 from orchestrator.bench.figures import Figure, failed
 from orchestrator.bench.transport import stop_all
+from transport.process import grant_key
 from transport.session import (LivelinessWatcher, declare_liveliness_token, declare_reliable_publisher,
                                free_tcp_port, init_quiet_logging, loopback_endpoint, make_config)
 
@@ -60,9 +61,8 @@ def pattern(scenario_path: Path, strategy: str = "online") -> tuple[list[Grant],
             for copy in sent:
                 payloads.setdefault(copy.stream, copy.data)
 
-    simulate.simulate_sampled(scenario, strategy, gain, observe=observe)
-    subscriptions = {name: build.behaviour(name, scenario, strategy, gain).subscriptions
-                     for name in build.node_names(strategy)}
+    _, runners = simulate.simulate_sampled(scenario, strategy, gain, observe=observe)
+    subscriptions = {name: runner.behaviour.subscriptions for name, runner in runners.items()}
     return grants, payloads, subscriptions, build.end_time_s(scenario)
 
 
@@ -77,9 +77,9 @@ def _node(args) -> int:
         inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
 
     init_quiet_logging()
-    grant_key, stop_key = prefix + f"clock/grant/{args.name}", prefix + "ctl/stop"
+    granted, stop_key = prefix + grant_key(args.name), prefix + "ctl/stop"
     with zenoh.open(make_config("peer", connect=[args.connect])) as session:
-        keys = [prefix + stream for stream in spec["subscriptions"]] + [grant_key, stop_key]
+        keys = [prefix + stream for stream in spec["subscriptions"]] + [granted, stop_key]
         subscribers = [session.declare_subscriber(key, on_sample) for key in keys]
         publishers = {stream: declare_reliable_publisher(session, prefix + stream) for stream in spec["publishes"]}
         done = declare_reliable_publisher(session, prefix + f"clock/done/{args.name}")
@@ -94,7 +94,7 @@ def _node(args) -> int:
                 continue
             if key == stop_key:
                 break
-            if key != grant_key:
+            if key != granted:
                 received += 1  # data: held for a grant that would apply it
                 continue
             grant = msgpack.unpackb(data)
@@ -134,11 +134,10 @@ def _replay(grants: list[Grant], reports: queue.SimpleQueue, publishers: dict, f
     return step
 
 
-def ceiling(scenario_path: Path, work: Path, *, repeats: int = 3, title: str | None = None) -> Figure:
+def ceiling(scenario_path: Path, work: Path, *, repeats: int = 3) -> Figure:
     """Simulated s per wall s of ``scenario_path``'s message pattern with no work (module
     docstring): the median of ``repeats`` replays."""
-    name = "sim_ceiling"
-    title = title or "sim-time ceiling: the same messages, raw Zenoh, no work"
+    name, title = "sim_ceiling", "sim-time ceiling: the same messages, raw Zenoh, no work"
     try:
         grants, payloads, subscriptions, simulated_s = pattern(scenario_path)
     except (OSError, ValueError) as error:
@@ -167,7 +166,7 @@ def ceiling(scenario_path: Path, work: Path, *, repeats: int = 3, title: str | N
             for node in subscriptions:
                 if not watcher.wait_for(prefix + f"alive/{node}", alive=True, timeout_s=READY_TIMEOUT_S):
                     raise RuntimeError(f"skeleton node {node} did not come up in {READY_TIMEOUT_S:.0f} s")
-            publishers = {node: declare_reliable_publisher(session, prefix + f"clock/grant/{node}")
+            publishers = {node: declare_reliable_publisher(session, prefix + grant_key(node))
                           for node in subscriptions}
             time.sleep(SETTLE_S)  # the peers mesh after their tokens are seen
             step, speeds = 0, []
@@ -176,7 +175,7 @@ def ceiling(scenario_path: Path, work: Path, *, repeats: int = 3, title: str | N
                 step = _replay(grants, reports, publishers, step)
                 speeds.append(simulated_s / (time.perf_counter() - start))
         except (RuntimeError, queue.Empty) as error:
-            return failed(name, title, "sim s / wall s", None, f"skeleton: {error or 'a report never came'}")
+            return failed(name, title, "sim s / wall s", None, f"skeleton: {str(error) or 'a report never came'}")
         finally:
             session.put(prefix + "ctl/stop", b"")
             time.sleep(SETTLE_S)  # time to leave by themselves, before the rest are stopped

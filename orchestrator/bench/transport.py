@@ -30,7 +30,7 @@ import zenoh
 
 from orchestrator.bench.figures import Figure, failed, percentiles
 from transport import control
-from transport.codec import CodecError
+from transport.codec import CodecError, decode, encode_outgoing
 from transport.behaviour import Outgoing
 from transport.session import (LivelinessWatcher, declare_reliable_publisher, free_tcp_port, init_quiet_logging,
                                loopback_endpoint, make_config, wait_for_matching)
@@ -211,8 +211,6 @@ def _skytow_latencies(session: zenoh.Session, endpoint: str, rate_hz: float, cou
 
 def _decode_times(data: bytes, *, count: int, idle_s: float) -> list[float]:
     """Seconds per :func:`transport.codec.decode` of ``data``, each after ``idle_s`` of sleep."""
-    from transport.codec import decode
-
     times = []
     for _ in range(count):
         if idle_s:
@@ -228,17 +226,16 @@ def decode_after_idle(*, count: int, idle_s: float = 0.001) -> Figure:
     messages: one ``measurement`` decoded after ``idle_s`` of sleep (value) against the same
     decode back to back (baseline), in microseconds. A machine where the two differ much
     evicts a sleeping process's caches; every per-message cost of the runtime pays that."""
-    from transport.codec import encode_outgoing
-
     data = encode_outgoing("measurement", sender="sensor", seq=1, t_s=0.1, deliver_s=0.1,
                            body={"h": 1, "t_sample_s": 0.1, "q": list(Q_REF)})
     _decode_times(data, count=200, idle_s=0.0)  # imports and first calls
     hot = np.asarray(_decode_times(data, count=count, idle_s=0.0)) * 1e6
     idle = np.asarray(_decode_times(data, count=count, idle_s=idle_s)) * 1e6
+    idle_p50, hot_p50 = float(np.median(idle)), float(np.median(hot))
     return Figure("decode_after_idle", f"decode of one measurement after {idle_s * 1e3:g} ms idle vs back to back",
-                  float(np.median(idle)), "us", p99=float(np.percentile(idle, 99)), baseline=float(np.median(hot)),
-                  baseline_p99=float(np.percentile(hot, 99)), ratio=float(np.median(idle) / np.median(hot)),
-                  ratio_kind="x slower", detail={"count": count, "idle_s": idle_s})
+                  idle_p50, "us", p99=float(np.percentile(idle, 99)), baseline=hot_p50,
+                  baseline_p99=float(np.percentile(hot, 99)), ratio=idle_p50 / hot_p50, ratio_kind="x slower",
+                  detail={"count": count, "idle_s": idle_s})
 
 
 def latency(rate_hz: float, *, count: int, rounds: int = 1) -> Figure:
