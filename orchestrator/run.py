@@ -471,12 +471,14 @@ class BusRun:
         t0 = time.time() + WALL_START_DELAY_S
         session.put(self.prefix + "ctl/start", control.pack("start", t0_unix_s=t0))
         end_s = build.end_time_s(self.scenario)
-        rejoins_told, next_look = 0, 0.0
+        rejoins_told, next_look = 0, time.monotonic()
         while time.time() < t0 + end_s + WALL_END_MARGIN_S:
-            self._drain(max(0.0, min(WALL_LOOK_S, next_look - time.monotonic())))
-            if time.monotonic() < next_look:
-                continue  # the recorder took what came; faults and deaths are looked at on a timer
+            # Nothing here is on the loop's path: the bus is taken in batches, once a look, not
+            # woken for each message (a process that sleeps between messages pays this
+            # machine's after-idle cost on each; back to back, the decodes stay cheap).
+            time.sleep(max(0.0, next_look - time.monotonic()))
             next_look = time.monotonic() + WALL_LOOK_S
+            self._drain(0.0)
             now = max(time.time() - t0, 0.0)
             for fault in self._due_faults(now):
                 self._inject(fault, watcher, group, now)
