@@ -96,14 +96,17 @@ def rotation_and_derivatives(phi, theta, psi) -> tuple[np.ndarray, np.ndarray]:
 def rotation_matrix(phi: float, theta: float, psi: float) -> np.ndarray:
     """``R = Rz(psi) Ry(theta) Rx(phi)`` for one attitude, multiplied out by hand (a tenth of
     :func:`rotation_and_derivatives`'s time, which it is tested against)."""
+    return np.array(_flat_rotation(phi, theta, psi)).reshape(3, 3)
+
+
+def _flat_rotation(phi: float, theta: float, psi: float) -> tuple[float, ...]:
+    """The nine entries of ``R = Rz(psi) Ry(theta) Rx(phi)``, row-major, in plain floats."""
     cf, sf = math.cos(phi), math.sin(phi)
     ct, st = math.cos(theta), math.sin(theta)
     cp, sp = math.cos(psi), math.sin(psi)
-    return np.array([
-        [cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf],
-        [sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf],
-        [-st, ct * sf, ct * cf],
-    ])
+    return (cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf,
+            sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf,
+            -st, ct * sf, ct * cf)
 
 
 @dataclass(frozen=True)
@@ -128,6 +131,7 @@ class FlyCrane:
     normals_b: np.ndarray = field(init=False, repr=False)
     radius_m: float = field(init=False)
     _planar: tuple = field(init=False, repr=False)
+    _vertices_xy: tuple = field(init=False, repr=False)
 
     def __post_init__(self):
         for name in ("edge_m", "cable_m", "load_mass_kg"):
@@ -151,6 +155,7 @@ class FlyCrane:
         object.__setattr__(self, "radius_m", float(np.sqrt(self.cable_m**2 - (self.edge_m / 2) ** 2)))
         planar = tuple((float(c[0]), float(c[1]), float(n[0]), float(n[1])) for c, n in zip(midpoints, normals))
         object.__setattr__(self, "_planar", planar)
+        object.__setattr__(self, "_vertices_xy", tuple((float(v[0]), float(v[1])) for v in vertices))
 
     # -- forward kinematics ------------------------------------------------------------
     def _anchor_b(self, alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -321,23 +326,27 @@ class FlyCrane:
         Cable ``2(i-1)`` joins robot ``i`` to vertex ``v_i``, cable ``2(i-1)+1`` to
         ``v_(i+1)``. Solves ``sum t_j u_j = [0, 0, m_L g]`` and the torque balance about
         the centroid. A negative entry means the configuration cannot hang as modelled.
-        All six columns at once (the plant calls this every sample);
+        The plant calls this every sample: the wrench matrix is written out in plain floats
+        (for one 6x6 system numpy's per-call overhead costs more than the arithmetic);
         :meth:`cable_tensions_reference` is the column-by-column version it is tested against.
         """
         q = _as_vector("q", q)
-        rotation = rotation_matrix(*q[6:9].tolist())
-        robots = self.positions(q).reshape(N_ROBOTS, 3)[_CABLE_ROBOT]
-        arms = (self.vertices_b @ rotation.T)[_CABLE_VERTEX]
-        directions = robots - (q[3:6] + arms)
-        directions /= np.sqrt(np.einsum("ij,ij->i", directions, directions))[:, None]
-        wrench = np.empty((6, 6))
-        wrench[:3] = directions.T
-        ax, ay, az = arms.T
-        dx, dy, dz = directions.T
-        wrench[3] = ay * dz - az * dy  # arms x directions, row by row
-        wrench[4] = az * dx - ax * dz
-        wrench[5] = ax * dy - ay * dx
-        return np.linalg.solve(wrench, self._load_wrench)
+        p, _ = _flat_kinematics(self, q, (0, 1, 2), False)
+        _, _, _, x, y, z, phi, theta, psi = q.tolist()
+        r00, r01, _, r10, r11, _, r20, r21, _ = _flat_rotation(phi, theta, psi)
+        # The vertices lie in the platform's plane (z = 0 in B): arm = R[:, :2] v_xy.
+        arms = [(r00 * vx + r01 * vy, r10 * vx + r11 * vy, r20 * vx + r21 * vy) for vx, vy in self._vertices_xy]
+        wrench = [0.0] * 36  # row-major: rows force x, y, z, torque x, y, z; a column per cable
+        for column, (robot, vertex) in enumerate(zip(_CABLE_ROBOT_LIST, _CABLE_VERTEX_LIST)):
+            ax, ay, az = arms[vertex]
+            dx, dy, dz = p[3 * robot] - x - ax, p[3 * robot + 1] - y - ay, p[3 * robot + 2] - z - az
+            norm = math.sqrt(dx * dx + dy * dy + dz * dz)
+            dx, dy, dz = dx / norm, dy / norm, dz / norm
+            wrench[column], wrench[6 + column], wrench[12 + column] = dx, dy, dz
+            # arm x direction
+            wrench[18 + column], wrench[24 + column], wrench[30 + column] = \
+                ay * dz - az * dy, az * dx - ax * dz, ax * dy - ay * dx
+        return np.linalg.solve(np.array(wrench).reshape(6, 6), self._load_wrench)
 
     def cable_tensions_reference(self, q) -> np.ndarray:
         """:meth:`cable_tensions` one cable at a time, as the statics read (the tests' reference)."""
@@ -361,8 +370,8 @@ class FlyCrane:
 
 
 # Cable 2(i-1) + j joins robot i to vertex v_(i+j) (0-based below).
-_CABLE_ROBOT = np.array([0, 0, 1, 1, 2, 2])
-_CABLE_VERTEX = np.array([0, 1, 1, 2, 2, 0])
+_CABLE_ROBOT_LIST = (0, 0, 1, 1, 2, 2)
+_CABLE_VERTEX_LIST = (0, 1, 1, 2, 2, 0)
 
 
 def _flat_kinematics(model: FlyCrane, q, robots: tuple[int, ...], with_jacobian: bool):

@@ -60,6 +60,8 @@ class PlantBehaviour:
         self.sample_lateness_s: list[float] = []
         self.kinematics_failures = 0
         self._warned = {"singular": False, "slack": False}
+        # sigma_min(A_q) and the smallest tension, and the q (its bytes) they are of (_health).
+        self._health_of, self._health_values = b"", (0.0, 0.0)
 
     def next_wakeup_s(self) -> float | None:
         candidates = [t for t in self.expires_s if np.isfinite(t) and t > self.t_s]
@@ -111,10 +113,19 @@ class PlantBehaviour:
         self.t_s = max(self.t_s, now_s)
         return out
 
+    def _health(self) -> tuple[float, float]:
+        """``sigma_min(A_q)`` and the smallest cable tension at the current ``q``, computed
+        once per ``q``: a run that has converged holds ``q`` still for many samples, and the
+        two are most of a sample's work (an SVD and a 6x6 solve)."""
+        key = self.q.tobytes()
+        if key != self._health_of:
+            self._health_of = key
+            self._health_values = self.model.sigma_min(self.q), float(np.min(self.model.cable_tensions(self.q)))
+        return self._health_values
+
     def _warnings(self) -> list[Outgoing]:
         out = []
-        sigma = self.model.sigma_min(self.q)
-        tension = float(np.min(self.model.cable_tensions(self.q)))
+        sigma, tension = self._health()
         for flag, bad, text in (
             ("singular", sigma < SIGMA_MIN_WARNING, f"near a singularity: sigma_min(A_q) = {sigma:.3g}"),
             ("slack", tension < TENSION_WARNING_N, f"a cable would go slack: min tension {tension:.3g} N"),
