@@ -40,6 +40,7 @@ Anything wrong raises :class:`CodecError` (a ``ValueError``) whose ``reason`` is
 
 from __future__ import annotations
 
+import functools
 import math
 import operator
 from collections import Counter
@@ -686,8 +687,12 @@ def decode(data: bytes) -> Message:
 
 
 INCARNATION_MARK = "@"
+# Distinct senders whose split is remembered: a run has a handful (node x incarnation); a
+# flood of forged names only cycles the cache.
+SPLIT_SENDER_CACHE = 1024
 
 
+@functools.lru_cache(maxsize=SPLIT_SENDER_CACHE)
 def split_sender(sender: str) -> tuple[str, int]:
     """``"agent-2@3"`` -> ``("agent-2", 3)``; a sender without a mark is incarnation 0.
 
@@ -695,6 +700,8 @@ def split_sender(sender: str) -> tuple[str, int]:
     (how many times it was started before, or any larger number) keeps its new messages
     ahead of the old ones: a receiver orders a sender's messages by ``(incarnation, seq)``.
     A mark not followed by a plain decimal number is part of the name (an unknown sender).
+    Each arrival asks this three times (the sender check, and the sequence filter on receipt
+    and when applied): the answers are cached, a C-level lookup instead of a Python call.
     """
     name, mark, number = sender.rpartition(INCARNATION_MARK)
     if mark and number.isascii() and number.isdigit() and (number == "0" or not number.startswith("0")) and name:
@@ -736,11 +743,12 @@ class SequenceFilter:
 
     def check(self, msg: Message, stream: str = "") -> None:
         """Accept ``msg`` (remember its seq) or raise CodecError("stale" | "duplicate")."""
-        error = self.verdict(msg, stream)
-        if error is not None:
-            raise error
         node, incarnation = split_sender(msg.sender)
-        self._last[(node, msg.kind, stream)] = (incarnation, msg.seq)
+        key = (node, msg.kind, stream)
+        last = self._last.get(key)
+        if last is not None and (incarnation, msg.seq) <= last:
+            raise self.verdict(msg, stream)  # which error, said in one place
+        self._last[key] = (incarnation, msg.seq)
 
     def last_accepted(self, sender: str, kind: str, stream: str = "") -> int | None:
         """The last accepted seq of ``sender``'s node for that stream, or None if none yet."""

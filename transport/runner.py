@@ -59,6 +59,12 @@ def message_key(stream: str, message: Message) -> MessageKey:
     return (stream, message.sender, message.seq, message.deliver_s)
 
 
+def _delivery_order(key: MessageKey) -> tuple:
+    """The order a node applies the messages of one step in: by delivery time, then stream,
+    sender and seq (deterministic whatever the order of arrival)."""
+    return (key[3], key[0], key[1], key[2])
+
+
 @dataclass
 class LinkStats:
     """Per-stream counts at the sender: messages sent, lost, extra copies, and late
@@ -166,7 +172,7 @@ class NodeRunner:
     def step(self, now_s: float, keys: Sequence[MessageKey]) -> list[Sent]:
         """Apply exactly the messages ``keys`` at ``now_s`` (sim time) and return the copies
         to put on the bus. ``keys`` must all have been received (:meth:`has_all`)."""
-        due = sorted((tuple(key) for key in keys), key=lambda key: (key[3], key[0], key[1], key[2]))
+        due = sorted((tuple(key) for key in keys), key=_delivery_order)
         arrivals = []
         for key in due:
             if key in self.refused:
@@ -191,7 +197,7 @@ class NodeRunner:
     def step_arrivals(self, now_s: float) -> list[Sent]:
         """Wall-clock mode: apply everything received so far, in delivery order."""
         self.refused.clear()
-        due = sorted(self.inbox, key=lambda key: (key[3], key[0], key[1], key[2]))
+        due = sorted(self.inbox, key=_delivery_order) if len(self.inbox) > 1 else list(self.inbox)
         return self._step(now_s, [(key[0], self.inbox.pop(key)) for key in due])
 
     def _step(self, now_s: float, arrivals: list[tuple[str, Message]]) -> list[Sent]:
