@@ -5,7 +5,9 @@ The closed forms are held to their defining properties rather than to themselves
 beyond it, ``tau_o_bar`` the minimiser of ``g`` against a grid of step 1e-4 (so to 1e-4 in
 tau and 1e-7 in g), ``rho = g(tau_o_bar)`` to 1e-14. mu_hat is checked against an
 independent ``solve_ivp`` of (12) at the sample that set it (relative 1e-6), with 100-400
-samples per estimate.
+samples per estimate. Its fast pieces are held to their slow twins: the star-structured
+solve to ``np.linalg.solve`` on the reference Jacobian (relative 1e-13), and the compacted
+tau loop to the reference loop on the same samples (relative 1e-7, the same tau).
 """
 
 from __future__ import annotations
@@ -15,6 +17,9 @@ import pytest
 
 from agents.gain import (
     MU_BLOCK,
+    _mu_batch,
+    _star_terms,
+    _StarFactor,
     estimate_mu,
     g,
     offline_gain_per_s,
@@ -182,3 +187,37 @@ def test_progress_is_reported(model, q_ref):
 def test_estimate_mu_rejects_bad_options(model, q_ref, options, match):
     with pytest.raises(ValueError, match=match):
         estimate_mu(model, q_ref, **options)
+
+
+# -- the fast pieces of (19) against their slow, obvious twins -------------------------------
+# Relative to the solution's size; measured <= 4e-15, also at cond(A_q) ~ 190 (alpha = 100 deg,
+# near the singular ~101.8 deg), so 1e-13 leaves a margin of 25.
+STAR_SOLVE_RTOL = 1e-13
+# Both loops stop Newton at 1e-12 m but predict differently (quadratic against secant);
+# measured <= 2e-9 on 1024 samples at r = 0.08 and at r = 0.5.
+MU_BATCH_RTOL = 1e-7
+
+
+@pytest.mark.parametrize(("alpha_deg", "radius", "count"), [(75.0, 0.5, 256), (75.0, 0.5, 1), (100.0, 0.02, 64)])
+def test_star_factor_solves_like_a_dense_solve(model, q_ref, alpha_deg, radius, count):
+    centre = q_ref.copy()
+    centre[:3] = np.deg2rad(alpha_deg)
+    q = centre + sample_ball(radius, count, seed=4)
+    _, jac = model.positions_and_jacobian_reference(q)
+    rhs = np.random.default_rng(0).normal(size=(count, 9))
+    exact = np.linalg.solve(jac, rhs[..., None])[..., 0]
+    _, blocks = _star_terms(model, np.ascontiguousarray(q.T))
+    x = _StarFactor(*blocks).solve(np.ascontiguousarray(rhs.T)).T
+    assert np.max(np.abs(x - exact) / np.abs(exact).max(axis=1, keepdims=True)) < STAR_SOLVE_RTOL
+
+
+def test_fast_mu_batch_follows_each_sample_like_the_reference(model, q_ref):
+    # Samples of very different sizes leave the ball at different steps, so the fast loop's
+    # working set is compressed many times; a zero sample has no path at all (0 at tau 0).
+    points = np.concatenate([sample_ball(0.5, 40, seed=2), np.zeros((1, 9)), sample_ball(0.08, 40, seed=3)])
+    fast, fast_tau, fast_failed = _mu_batch(model, q_ref, points)
+    slow, slow_tau, slow_failed = _mu_batch(model, q_ref, points, reference=True)
+    assert fast[40] == slow[40] == 0.0 and fast_tau[40] == slow_tau[40] == 0.0
+    np.testing.assert_allclose(fast, slow, rtol=MU_BATCH_RTOL, atol=0.0)
+    assert np.array_equal(fast_tau, slow_tau)
+    assert fast_failed == slow_failed == 0
