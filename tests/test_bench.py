@@ -161,3 +161,46 @@ def test_cpu_per_period_sums_every_process_over_every_run():
     assert sim.ratio == pytest.approx(0.5) and sim.ratio_kind == "cores busy"
     wall = loop._cpu_per_period("cpu", "cpu", runs, period_ms=2.0)  # against the period itself
     assert wall.baseline == 2.0 and wall.ratio == pytest.approx(1.25) and wall.ratio_kind == "cores at this period"
+
+
+def test_messages_per_period_count_each_copy_at_every_subscriber_and_the_orchestrator():
+    from types import SimpleNamespace
+
+    from orchestrator import build
+    from orchestrator import scenario as scenarios
+    from orchestrator.bench import loop
+
+    scenario = scenarios.with_overrides(scenarios.load(loop.PAPER_SCENARIO), {"control": {"periods": 10}})
+    link = lambda sent, lost=0, duplicated=0: {"sent": sent, "lost": lost, "duplicated": duplicated}  # noqa: E731
+    finals = {"plant": {"links": {"truth": link(11)}},
+              "sensor": {"links": {"measurement": link(11, lost=1, duplicated=2)}},
+              "planner": {"links": {f"command/planner/{i}": link(10) for i in (1, 2, 3)}},
+              **{f"agent-{i}": {"links": {f"command/robot/{i}": link(10)}} for i in (1, 2, 3)}}
+    bus = SimpleNamespace(nodes=build.node_names("online"), scenario=scenario, strategy="online", gain_per_s=25.0,
+                          finals=finals)
+    counted = loop.messages_per_period(bus)
+    # truth -> sensor; measurement -> planner and three agents; each command -> one node; + the orchestrator.
+    assert counted["puts"] == pytest.approx((11 + 12 + 30 + 30) / 10)
+    assert counted["deliveries"] == pytest.approx((11 * 2 + 12 * 5 + 30 * 2 + 30 * 2) / 10)
+
+
+def test_period_floor_is_puts_at_both_ends_and_deliveries_at_the_subscriber():
+    from orchestrator.bench import loop
+
+    raw = {"pub_s": 100e-6, "peer_s": 50e-6, "sub_s": 80e-6, "messages": 900, "rate_hz": 500.0}
+    floor = loop.period_floor(raw, {"puts": 8.0, "deliveries": 19.0})
+    assert floor.value == pytest.approx(8 * 0.15 + 19 * 0.08)
+    assert floor.baseline == loop.PERIOD_GOAL_MS and floor.ratio == pytest.approx(floor.value / loop.PERIOD_GOAL_MS)
+    assert floor.detail["cpu_per_message_us"] == {"pub": pytest.approx(100), "peer": pytest.approx(50),
+                                                  "sub": pytest.approx(80)}
+    assert loop.period_floor(raw, None).value is None
+    assert "not measured" in loop.period_floor({**raw, "sub_s": None}, {"puts": 8.0, "deliveries": 19.0}).detail["error"]
+
+
+def test_raw_message_cpu_is_measured_at_each_end():
+    from orchestrator.bench import transport
+
+    raw = transport.raw_message_cpu(500.0, count=60)
+    assert "error" not in raw, raw
+    assert raw["messages"] == 60
+    assert all(raw[end] > 0 for end in ("pub_s", "peer_s", "sub_s"))

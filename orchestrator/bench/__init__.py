@@ -3,7 +3,7 @@
 Six groups of figures (README, "Performance"; :data:`GROUPS` names them for ``--only``):
 the online gain per sample, the ``mu_hat`` design, the transport's one-way latency (with what
 a decode costs a node that slept), the control-loop delay in wall time, the smallest period
-that holds, and the sim-time throughput (with its ceiling, the same messages with no work,
+that holds (with its floor: raw Zenoh's CPU for one period's messages), and the sim-time throughput (with its ceiling, the same messages with no work,
 and the CPU per simulated period and each node's memory from the same runs).
 Every figure is a median (and p99 where it is a distribution) and its baseline is measured
 in the same invocation: the machine is shared and noisy, so ratios mean more than absolute
@@ -72,7 +72,11 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
         if "smallest_period" in only:
             _say(quiet, "bench: period sweep")
             sweep = [2.0] if quick else [20.0, 10.0, 7.0, 5.0, 3.5, 2.0, 1.0]
-            figures.append(loop.smallest_period(sweep, work, duration_s=0.5 if quick else 1.0))
+            smallest, messages = loop.smallest_period(sweep, work, duration_s=0.5 if quick else 1.0)
+            _say(quiet, "bench: raw Zenoh's CPU per message (the smallest period's floor)")
+            # At the goal's period each node sees a message about every period.
+            raw = transport.raw_message_cpu(1e3 / loop.PERIOD_GOAL_MS, count=300 if quick else 1000)
+            figures += [smallest, loop.period_floor(raw, messages)]
         if "sim_throughput" in only:
             _say(quiet, "bench: sim-time throughput")
             throughput, cpu, memory = loop.sim_throughput(work, repeats=1 if quick else 3)

@@ -135,28 +135,67 @@ def _cpu_per_period(name: str, title: str, runs: list[_MeasuredRun], *, period_m
                           "periods": count})
 
 
-def smallest_period(periods_ms: list[float], work: Path, *, duration_s: float) -> Figure:
-    """The smallest period (online, all processes, wall time) with < 1% of periods missed."""
+def messages_per_period(bus: BusRun) -> dict[str, float]:
+    """What a wall-time run put on the bus per period, from its nodes' counters: ``puts``
+    (copies sent) and ``deliveries`` (each copy reaches every subscriber of its stream, and
+    the orchestrator, which takes the whole bus in wall time)."""
+    subscribers: dict[str, int] = {}
+    for name in bus.nodes:
+        for stream in build.behaviour(name, bus.scenario, bus.strategy, bus.gain_per_s).subscriptions:
+            subscribers[stream] = subscribers.get(stream, 0) + 1
+    puts = deliveries = 0
+    for counters in bus.finals.values():
+        for stream, link in counters.get("links", {}).items():
+            copies = link["sent"] - link["lost"] + link["duplicated"]
+            puts += copies
+            deliveries += copies * (subscribers.get(stream, 0) + 1)
+    periods = bus.scenario.control.periods
+    return {"puts": puts / periods, "deliveries": deliveries / periods}
+
+
+def smallest_period(periods_ms: list[float], work: Path, *, duration_s: float) -> tuple[Figure, dict | None]:
+    """The smallest period (online, all processes, wall time) with < 1% of periods missed,
+    and the messages per period of the first run (:func:`messages_per_period`; None if none ran)."""
     name, title = "smallest_period", "smallest period with < 1% missed (online, at q^r, wall)"
     goal = f"<= {PERIOD_GOAL_MS:g} ms"
-    tried, holding = {}, []
+    tried, holding, messages = {}, [], None
     for period_ms in sorted(periods_ms, reverse=True):
         periods = max(MIN_SWEEP_PERIODS, int(round(duration_s / (period_ms * 1e-3))))
         try:
-            _, summary = _run(SWEEP_SCENARIO, "online", "wall", work, initial=AT_REFERENCE,
-                              period_s=period_ms * 1e-3, periods=periods)
+            bus, summary = _run(SWEEP_SCENARIO, "online", "wall", work, initial=AT_REFERENCE,
+                                period_s=period_ms * 1e-3, periods=periods)
         except (RunFailure, RuntimeError) as error:
             tried[f"{period_ms:g} ms"] = {"error": str(error)[:200]}
             continue
+        messages = messages or messages_per_period(bus)
         fraction = summary["wall"]["missed_periods"] / periods
         delay = summary["wall"]["loop_delay_ms"] or {}
         tried[f"{period_ms:g} ms"] = {"missed_fraction": fraction, "loop_delay_ms": delay}
         if fraction < MISSED_GOAL:
             holding.append(period_ms)
     if not holding:
-        return failed(name, title, "ms", goal, f"no period held: {tried}")
+        return failed(name, title, "ms", goal, f"no period held: {tried}"), messages
     best = min(holding)
-    return Figure(name, title, best, "ms", goal=goal, met=best <= PERIOD_GOAL_MS, detail={"tried": tried})
+    return Figure(name, title, best, "ms", goal=goal, met=best <= PERIOD_GOAL_MS, detail={"tried": tried}), messages
+
+
+def period_floor(raw: dict, messages: dict | None) -> Figure:
+    """The CPU raw Zenoh alone needs for one period's messages of the online loop: every put
+    pays the publisher's and the routing peer's cost per message, every delivery the
+    subscriber's (``raw``: :func:`orchestrator.bench.transport.raw_message_cpu`, at the rate a
+    node sees messages at the goal's period). A floor: the peer's fan-out to more than one
+    subscriber and all of our own work come on top. Against the goal's period, the ratio is
+    the cores the messages alone keep busy."""
+    name, title = "period_floor", f"floor at T = {PERIOD_GOAL_MS:g} ms: raw Zenoh CPU for one period's messages"
+    if messages is None or None in (raw.get("pub_s"), raw.get("sub_s")):
+        return failed(name, title, "ms", None, f"not measured: messages {messages}, raw {raw}")
+    per_put_s = raw["pub_s"] + raw["peer_s"]
+    floor_ms = 1e3 * (messages["puts"] * per_put_s + messages["deliveries"] * raw["sub_s"])
+    return Figure(name, title, floor_ms, "ms", baseline=PERIOD_GOAL_MS, ratio=floor_ms / PERIOD_GOAL_MS,
+                  ratio_kind=f"cores at {PERIOD_GOAL_MS:g} ms",
+                  detail={"cpu_per_message_us": {end: 1e6 * raw[f"{end}_s"] for end in ("pub", "peer", "sub")},
+                          "raw_rate_hz": raw["rate_hz"], "raw_messages": raw["messages"], **messages,
+                          "cores": os.cpu_count()})
 
 
 def sim_throughput(work: Path, *, repeats: int = 1) -> tuple[Figure, Figure, Figure]:

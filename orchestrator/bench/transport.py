@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import subprocess
 import sys
 import time
@@ -95,11 +96,16 @@ def _node(args) -> int:
 
 
 def _raw_sub(args) -> int:
+    """Prints the latencies and the process's CPU (all threads) from the first message to the
+    last, per message, as one JSON object."""
     latencies: list[float] = []
+    cpu_s: list[float] = []
 
     def on_sample(sample: zenoh.Sample) -> None:
         now = time.time()
         latencies.append(now - msgpack.unpackb(sample.payload.to_bytes())["t"])
+        if len(latencies) in (1, args.count):
+            cpu_s.append(time.process_time())
 
     init_quiet_logging()
     with zenoh.open(make_config("client", connect=[args.connect])) as session:
@@ -109,7 +115,8 @@ def _raw_sub(args) -> int:
         while len(latencies) < args.count and time.monotonic() < deadline:
             time.sleep(0.01)
         subscriber.undeclare()
-    print(json.dumps(latencies), flush=True)
+    per_message = (cpu_s[1] - cpu_s[0]) / (len(latencies) - 1) if len(cpu_s) == 2 else None
+    print(json.dumps({"latencies": latencies, "cpu_per_message_s": per_message}), flush=True)
     return 0
 
 
@@ -121,10 +128,11 @@ def _raw_pub(args) -> int:
         if not wait_for_matching(publisher, READY_TIMEOUT_S):
             return 1
         time.sleep(START_DELAY_S)
-        start = time.monotonic()
+        start, cpu_start = time.monotonic(), time.process_time()
         for h in range(args.count):
             time.sleep(max(0.0, start + h * period_s - time.monotonic()))
             publisher.put(msgpack.packb({"t": time.time(), "h": h, "q": Q_REF}))
+        print(json.dumps({"cpu_per_message_s": (time.process_time() - cpu_start) / max(1, args.count)}), flush=True)
     return 0
 
 
@@ -164,16 +172,49 @@ def stop_all(children: list[subprocess.Popen]) -> None:
             child.wait()
 
 
-def _raw_latencies(endpoint: str, rate_hz: float, count: int) -> list[float]:
+def _raw_pair(endpoint: str, rate_hz: float, count: int) -> dict:
+    """One raw publisher and subscriber through the peer at ``endpoint``: the subscriber's
+    ``latencies`` (s), and each end's CPU per message (``pub_cpu_s``, ``sub_cpu_s``; None
+    where a child could not say)."""
     key = f"skytow/bench-{uuid.uuid4().hex[:6]}/raw"
     children = [_child("raw-sub", endpoint, key=key, count=count)]
     try:
         children[0].stdout.readline()
         children.append(_child("raw-pub", endpoint, key=key, count=count, rate_hz=rate_hz))
         out, _ = children[0].communicate(timeout=CHILD_TIMEOUT_S + READY_TIMEOUT_S)
-        return json.loads(out.strip().splitlines()[-1])
+        sub = json.loads(out.strip().splitlines()[-1])
+        pub_out, _ = children[1].communicate(timeout=CHILD_TIMEOUT_S)
+        pub_lines = pub_out.strip().splitlines()
+        pub = json.loads(pub_lines[-1]) if pub_lines else {}
+        return {"latencies": sub["latencies"], "sub_cpu_s": sub["cpu_per_message_s"],
+                "pub_cpu_s": pub.get("cpu_per_message_s")}
     finally:
         stop_all(children)
+
+
+def _raw_latencies(endpoint: str, rate_hz: float, count: int) -> list[float]:
+    return _raw_pair(endpoint, rate_hz, count)["latencies"]
+
+
+def raw_message_cpu(rate_hz: float, *, count: int) -> dict:
+    """CPU time raw Zenoh spends per message on this machine, ``rate_hz`` messages a second
+    from one client to another through a routing peer (the star of ``skytow run``): at the
+    publisher (the put and the loop around it), at the routing peer (this process, all its
+    threads, over the whole exchange: an upper bound by the peer's set-up), and at the
+    subscriber (the callback and an unpack). Seconds per message, each end."""
+    init_quiet_logging()
+    endpoint = loopback_endpoint(free_tcp_port())
+    with zenoh.open(make_config("peer", listen=[endpoint])):  # it only routes
+        before = resource.getrusage(resource.RUSAGE_SELF)
+        try:
+            pair = _raw_pair(endpoint, rate_hz, count)
+        except (subprocess.TimeoutExpired, ValueError, IndexError, KeyError) as error:
+            return {"pub_s": None, "peer_s": None, "sub_s": None, "messages": 0, "rate_hz": rate_hz,
+                    "error": f"{type(error).__name__}: {error}"}
+        after = resource.getrusage(resource.RUSAGE_SELF)
+    peer_s = (after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime) / max(1, len(pair["latencies"]))
+    return {"pub_s": pair["pub_cpu_s"], "peer_s": peer_s, "sub_s": pair["sub_cpu_s"],
+            "messages": len(pair["latencies"]), "rate_hz": rate_hz}
 
 
 def _skytow_latencies(session: zenoh.Session, endpoint: str, rate_hz: float, count: int) -> list[float]:
