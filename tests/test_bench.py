@@ -142,9 +142,11 @@ def test_the_sim_ceiling_replays_a_runs_messages_with_no_work(tmp_path):
                            [("plant", ["truth"])]]
     assert set(payloads) == {stream for grant in grants for _, streams in grant for stream in streams}
     assert set(subscriptions) == {"plant", "sensor", "planner", "agent-1", "agent-2", "agent-3"}
-    figure = skeleton.ceiling(path, tmp_path, repeats=2)
+    between = []  # the real runs go here, between the replays, with the skeleton waiting
+    figure = skeleton.ceiling(path, tmp_path, repeats=4, between=lambda: between.append(len(between)), every=2)
     assert "error" not in figure.detail, figure.detail
-    assert figure.value > 0 and len(figure.detail["speeds"]) == 2 and figure.detail["grants"] == len(grants)
+    assert figure.value > 0 and len(figure.detail["speeds"]) == 4 and figure.detail["grants"] == len(grants)
+    assert between == [0, 1]
 
 
 def test_cpu_per_period_sums_every_process_over_every_run():

@@ -20,6 +20,7 @@ import numpy as np
 
 from orchestrator.bench import loop, numerics, skeleton, transport
 from orchestrator.bench.figures import Figure, table
+from orchestrator.run import RunFailure
 from plant.model import FlyCrane
 
 Q_REF = np.array([np.deg2rad(75.0)] * 3 + [0.5, 0.5, 0.0, 0.0, 0.0, 0.0])
@@ -78,10 +79,21 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
             raw = transport.raw_message_cpu(1e3 / loop.PERIOD_GOAL_MS, count=300 if quick else 1000)
             figures += [smallest, loop.period_floor(raw, messages)]
         if "sim_throughput" in only:
-            _say(quiet, "bench: sim-time throughput")
-            throughput, cpu, memory = loop.sim_throughput(work, repeats=1 if quick else 3)
-            _say(quiet, "bench: sim-time ceiling (the same messages, no work)")
-            ceiling = skeleton.ceiling(loop.PAPER_SCENARIO, work, repeats=3 if quick else 9)
+            _say(quiet, "bench: sim-time throughput, in rounds with its ceiling (the same messages, no work)")
+            runs, errors = [], []
+
+            def sim_run() -> None:
+                try:
+                    runs.append(loop.sim_run(work))
+                except (RunFailure, RuntimeError) as error:
+                    errors.append(str(error))
+
+            # Three replays of the ceiling, then a real run, and again: both see the same machine.
+            rounds = 1 if quick else 3
+            ceiling = skeleton.ceiling(loop.PAPER_SCENARIO, work, repeats=3 * rounds, between=sim_run, every=3)
+            while len(runs) + len(errors) < rounds:  # the ceiling failed before its rounds were done
+                sim_run()
+            throughput, cpu, memory = loop.sim_throughput(runs, error=errors[0] if errors else None)
             figures += [throughput, ceiling, cpu, memory]
     return figures
 

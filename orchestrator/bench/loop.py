@@ -198,15 +198,28 @@ def period_floor(raw: dict, messages: dict | None) -> Figure:
                           "cores": os.cpu_count()})
 
 
-def sim_throughput(work: Path, *, repeats: int = 1) -> tuple[Figure, Figure, Figure]:
+def sim_run(work: Path) -> tuple[_MeasuredRun, dict]:
+    """One sim-time run of the paper's far scenario, online, all six processes."""
+    return _run(PAPER_SCENARIO, "online", "sim", work)
+
+
+def sim_throughput(runs: list[tuple[_MeasuredRun, dict]] | None = None, *, work: Path | None = None,
+                   repeats: int = 1, error: str | None = None) -> tuple[Figure, Figure, Figure]:
     """Simulated s per wall s of the paper's far scenario, online (all six processes), the
-    median of ``repeats`` runs; over those runs, the CPU time all processes spend per
-    simulated period; and the peak RSS of each node in the median run."""
+    median of the ``runs`` given (:func:`sim_run`; else ``repeats`` runs made here in
+    ``work``); over those runs, the CPU time all processes spend per simulated period; and
+    the peak RSS of each node in the median run. ``error``: why the runs could not be made."""
     title = "sim-time throughput, paper's far scenario, online"
     cpu_title = "CPU per simulated period, all 7 processes (vs wall)"
     try:
-        runs = sorted((_run(PAPER_SCENARIO, "online", "sim", work) for _ in range(repeats)),
-                      key=lambda run: run[0].drive_s)
+        if error is not None:
+            raise RuntimeError(error)
+        if runs is None:
+            runs = [sim_run(work) for _ in range(repeats)]
+        if not runs:
+            raise RuntimeError("no sim-time run was made")
+        runs = sorted(runs, key=lambda run: run[0].drive_s)
+        repeats = len(runs)
         bus, summary = runs[len(runs) // 2]
     except (RunFailure, RuntimeError) as error:
         return (failed("sim_throughput", title, "sim s / wall s", f">= {SIM_SPEED_GOAL:g}", str(error)),

@@ -2,8 +2,8 @@
 
 The paper's far scenario is simulated in this process first (:func:`pattern`), recording each
 grant: which nodes it went to, and the streams each of them then sent on. Six child processes,
-one per node, then replay exactly that over Zenoh, in the topology of ``skytow run`` (peers
-meshed through the parent's listening peer): a grant on the node's own key, the node puts the
+one per node, then replay exactly that over Zenoh, in the topology of ``skytow run`` (clients
+of the parent's listening peer, which routes between them): a grant on the node's own key, the node puts the
 same wire bytes on the same streams, to the same subscribers, then a report with copies of
 them; the parent sends the next grant when every granted node has reported. The nodes' Zenoh
 callbacks queue what arrives for the main thread, as the real nodes' do. Nothing is decoded,
@@ -25,6 +25,7 @@ import sys
 import time
 import uuid
 from pathlib import Path
+from typing import Callable
 
 import msgpack
 import zenoh
@@ -78,7 +79,7 @@ def _node(args) -> int:
 
     init_quiet_logging()
     granted, stop_key = prefix + grant_key(args.name), prefix + "ctl/stop"
-    with zenoh.open(make_config("peer", connect=[args.connect])) as session:
+    with zenoh.open(make_config("client", connect=[args.connect])) as session:
         keys = [prefix + stream for stream in spec["subscriptions"]] + [granted, stop_key]
         subscribers = [session.declare_subscriber(key, on_sample) for key in keys]
         publishers = {stream: declare_reliable_publisher(session, prefix + stream) for stream in spec["publishes"]}
@@ -134,9 +135,12 @@ def _replay(grants: list[Grant], reports: queue.SimpleQueue, publishers: dict, f
     return step
 
 
-def ceiling(scenario_path: Path, work: Path, *, repeats: int = 3) -> Figure:
+def ceiling(scenario_path: Path, work: Path, *, repeats: int = 3, between: Callable[[], None] | None = None,
+            every: int = 1) -> Figure:
     """Simulated s per wall s of ``scenario_path``'s message pattern with no work (module
-    docstring): the median of ``repeats`` replays."""
+    docstring): the median of ``repeats`` replays. ``between()`` is called after every
+    ``every`` replays (the real runs, so that a shared machine's slow spells weigh on both
+    alike); the skeleton's processes wait meanwhile."""
     name, title = "sim_ceiling", "sim-time ceiling: the same messages, raw Zenoh, no work"
     try:
         grants, payloads, subscriptions, simulated_s = pattern(scenario_path)
@@ -170,10 +174,12 @@ def ceiling(scenario_path: Path, work: Path, *, repeats: int = 3) -> Figure:
                           for node in subscriptions}
             time.sleep(SETTLE_S)  # the peers mesh after their tokens are seen
             step, speeds = 0, []
-            for _ in range(repeats):
+            for replay in range(1, repeats + 1):
                 start = time.perf_counter()
                 step = _replay(grants, reports, publishers, step)
                 speeds.append(simulated_s / (time.perf_counter() - start))
+                if between is not None and replay % every == 0:
+                    between()
         except (RuntimeError, queue.Empty) as error:
             return failed(name, title, "sim s / wall s", None, f"skeleton: {str(error) or 'a report never came'}")
         finally:
