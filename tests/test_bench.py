@@ -206,3 +206,13 @@ def test_raw_message_cpu_is_measured_at_each_end():
     assert "error" not in raw, raw
     assert raw["messages"] == 60
     assert all(raw[end] > 0 for end in ("pub_s", "peer_s", "sub_s"))
+
+
+def test_sim_throughput_without_runs_says_why_in_all_three_figures():
+    from orchestrator.bench import loop
+
+    for figures, reason in ((loop.sim_throughput([]), "no sim-time run was made"),
+                            (loop.sim_throughput([], error="node plant exited with status 1"), "status 1")):
+        assert [f.name for f in figures] == ["sim_throughput", "cpu_per_period", "rss"]
+        assert all(f.value is None and reason in f.detail["error"] for f in figures)
+        assert figures[0].met is False

@@ -3,8 +3,9 @@
 Six groups of figures (README, "Performance"; :data:`GROUPS` names them for ``--only``):
 the online gain per sample, the ``mu_hat`` design, the transport's one-way latency (with what
 a decode costs a node that slept), the control-loop delay in wall time, the smallest period
-that holds (with its floor: raw Zenoh's CPU for one period's messages), and the sim-time throughput (with its ceiling, the same messages with no work,
-and the CPU per simulated period and each node's memory from the same runs).
+that holds (with its floor: raw Zenoh's CPU for one period's messages), and the sim-time
+throughput (with its ceiling, the same messages with no work, and the CPU per simulated
+period and each node's memory from the same runs).
 Every figure is a median (and p99 where it is a distribution) and its baseline is measured
 in the same invocation: the machine is shared and noisy, so ratios mean more than absolute
 times. ``--quick`` uses fewer repeats and a shorter period sweep. Nothing here asserts a time.

@@ -203,35 +203,28 @@ def sim_run(work: Path) -> tuple[_MeasuredRun, dict]:
     return _run(PAPER_SCENARIO, "online", "sim", work)
 
 
-def sim_throughput(runs: list[tuple[_MeasuredRun, dict]] | None = None, *, work: Path | None = None,
-                   repeats: int = 1, error: str | None = None) -> tuple[Figure, Figure, Figure]:
+def sim_throughput(runs: list[tuple[_MeasuredRun, dict]], *,
+                   error: str | None = None) -> tuple[Figure, Figure, Figure]:
     """Simulated s per wall s of the paper's far scenario, online (all six processes), the
-    median of the ``runs`` given (:func:`sim_run`; else ``repeats`` runs made here in
-    ``work``); over those runs, the CPU time all processes spend per simulated period; and
-    the peak RSS of each node in the median run. ``error``: why the runs could not be made."""
+    median of ``runs`` (:func:`sim_run`); over those runs, the CPU time all processes spend
+    per simulated period; and the peak RSS of each node in the median run. ``error``: why a
+    run could not be made (then all three figures say so)."""
     title = "sim-time throughput, paper's far scenario, online"
     cpu_title = "CPU per simulated period, all 7 processes (vs wall)"
-    try:
-        if error is not None:
-            raise RuntimeError(error)
-        if runs is None:
-            runs = [sim_run(work) for _ in range(repeats)]
-        if not runs:
-            raise RuntimeError("no sim-time run was made")
-        runs = sorted(runs, key=lambda run: run[0].drive_s)
-        repeats = len(runs)
-        bus, summary = runs[len(runs) // 2]
-    except (RunFailure, RuntimeError) as error:
-        return (failed("sim_throughput", title, "sim s / wall s", f">= {SIM_SPEED_GOAL:g}", str(error)),
-                failed("cpu_per_period", cpu_title, "ms", None, str(error)),
-                failed("rss", "peak RSS per node", "MB", None, str(error)))
+    problem = error if error is not None else (None if runs else "no sim-time run was made")
+    if problem is not None:
+        return (failed("sim_throughput", title, "sim s / wall s", f">= {SIM_SPEED_GOAL:g}", problem),
+                failed("cpu_per_period", cpu_title, "ms", None, problem),
+                failed("rss", "peak RSS per node", "MB", None, problem))
+    runs = sorted(runs, key=lambda run: run[0].drive_s)
+    bus, summary = runs[len(runs) // 2]
     simulated_s = build.end_time_s(bus.scenario)
     speed = simulated_s / bus.drive_s
     throughput = Figure("sim_throughput", title, speed, "sim s / wall s", baseline=1.0, ratio=speed,
                         ratio_kind="x real time", goal=f">= {SIM_SPEED_GOAL:g}x real time",
                         met=speed >= SIM_SPEED_GOAL,
                         detail={"simulated_s": simulated_s, "clock_driven_wall_s": bus.drive_s,
-                                "whole_run_wall_s_with_startup": summary["wall_s"], "runs": repeats,
+                                "whole_run_wall_s_with_startup": summary["wall_s"], "runs": len(runs),
                                 "speeds": [simulated_s / run[0].drive_s for run in runs]})
     rss = {name: value for name, value in bus.rss_mb.items() if value is not None}
     memory = Figure("rss", "peak RSS per node (largest)", max(rss.values()) if rss else None, "MB",

@@ -3,9 +3,9 @@
 The paper's far scenario is simulated in this process first (:func:`pattern`), recording each
 grant: which nodes it went to, and the streams each of them then sent on. Six child processes,
 one per node, then replay exactly that over Zenoh, in the topology of ``skytow run`` (clients
-of the parent's listening peer, which routes between them): a grant on the node's own key, the node puts the
-same wire bytes on the same streams, to the same subscribers, then a report with copies of
-them; the parent sends the next grant when every granted node has reported. The nodes' Zenoh
+of the parent's listening peer, which routes between them): a grant on the node's own key,
+the node puts the same wire bytes on the same streams, to the same subscribers, then a
+report with copies of them; the parent sends the next grant when every granted node has reported. The nodes' Zenoh
 callbacks queue what arrives for the main thread, as the real nodes' do. Nothing is decoded,
 checked, computed or recorded: what is left is what the design's messages cost on this
 machine, so the real run can be no faster than this.
@@ -172,7 +172,7 @@ def ceiling(scenario_path: Path, work: Path, *, repeats: int = 3, between: Calla
                     raise RuntimeError(f"skeleton node {node} did not come up in {READY_TIMEOUT_S:.0f} s")
             publishers = {node: declare_reliable_publisher(session, prefix + grant_key(node))
                           for node in subscriptions}
-            time.sleep(SETTLE_S)  # the peers mesh after their tokens are seen
+            time.sleep(SETTLE_S)  # the routes settle after the tokens are seen
             step, speeds = 0, []
             for replay in range(1, repeats + 1):
                 start = time.perf_counter()
