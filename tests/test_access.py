@@ -37,7 +37,10 @@ def forged_puts() -> dict[str, bytes]:
             "command/robot/2": wire("command", "agent-2", command),
             "command/planner/1": wire("command", "planner", command | {"robot": 1}),
             "clock/grant/plant": msgpack.packb({"v": control.CONTROL_VERSION, "kind": "grant",
-                                                 "step": INTRUDER_SEQ, "t_s": 0.0, "work": {"plant": []}})}
+                                                 "step": INTRUDER_SEQ, "t_s": 0.0, "work": {"plant": []}}),
+            # A report the orchestrator would take (it subscribes to clock/done/*): only the rules stop it.
+            "clock/done/plant": control.pack("done", node="plant", step=INTRUDER_SEQ, sent=[], data=[], t_s=0.0,
+                                             next_wakeup_s=None)}
 
 
 def connect(endpoint: str, mode: str, user: str, password: str) -> zenoh.Session:
@@ -86,6 +89,10 @@ def secure_run(tmp_path, monkeypatch, *, intruders: bool, secure: bool = True):
         except Exception as error:  # reported by the test
             report["error"] = error
 
+    # What reached the orchestrator's own subscriptions (its reports and finals in sim time).
+    report["orchestrator_took"] = taken = []
+    dispatch = bus._dispatch
+    bus._dispatch = lambda item, data: (taken.append((item, bytes(data))), dispatch(item, data))
     thread = threading.Thread(target=intrude, daemon=True)
     if intruders:
         thread.start()
@@ -102,10 +109,15 @@ def test_intruders_reach_no_robot_under_access_control(tmp_path, monkeypatch):
     clean, _, _ = secure_run(tmp_path / "clean", monkeypatch, intruders=False)
     attacked, bus, report = secure_run(tmp_path / "attacked", monkeypatch, intruders=True)
     assert "error" not in report, report
+    taken = report.pop("orchestrator_took")
     assert report == {"wrong_client": "refused", "puts": True}
     assert clean.deaths == attacked.deaths == []
     assert clean.trace.error_norm[-1] < 1e-3  # a secure run is a working run
-    # Nothing the intruders put arrived anywhere: not at the orchestrator, not at a node.
+    # Nothing the intruders put arrived anywhere: not at the orchestrator (which took the
+    # nodes' own reports all along), not at a node.
+    forged_report = forged_puts()["clock/done/plant"]
+    assert any(item == "clock/done/plant" for item, _ in taken)
+    assert all(data != forged_report for _, data in taken)
     assert all(seq != INTRUDER_SEQ for _, _, seq, _, _ in bus.recorder.deliveries)
     for node, counters in attacked.counters.items():
         assert counters["rejected"] == {}, node
