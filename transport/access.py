@@ -52,6 +52,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from transport.control import DONE_KEY, FINAL_KEY, GRANT_KEY
 from transport.session import KEY_ROOT, ZenohEndpoints
 
 USER_ENV = "SKYTOW_ZENOH_USER"
@@ -61,9 +62,9 @@ SECURE_ENV = "SKYTOW_SECURE"
 ORCHESTRATOR = "orchestrator"
 PASSWORD_BYTES = 18
 # The keys every node uses to talk to the clock owner, with {node} for its own name.
-NODE_PUTS = ("clock/done/{node}", "ctl/final/{node}")
-NODE_SUBSCRIPTIONS = ("clock/grant/{node}", "ctl/*")
-ORCHESTRATOR_PUTS = ("clock/grant/*", "ctl/start", "ctl/stop")
+NODE_PUTS = (DONE_KEY, FINAL_KEY)
+NODE_SUBSCRIPTIONS = (GRANT_KEY, "ctl/*")
+ORCHESTRATOR_PUTS = (GRANT_KEY.format(node="*"), "ctl/start", "ctl/stop")
 # orchestrator.external: the part under way is queried here, the orchestrator's token there.
 PLAN_STREAM = "plan"
 ORCHESTRATOR_TOKEN = "alive/orchestrator"

@@ -42,6 +42,10 @@ from transport.codec import MAX_MESSAGE_BYTES, CodecError
 
 # The control plane's version (module docstring); bump it with any change of its fields.
 CONTROL_VERSION = 2
+# The keys of the table above that belong to one node, below ``skytow/<run>/`` ({node}: its name).
+GRANT_KEY = "clock/grant/{node}"
+DONE_KEY = "clock/done/{node}"
+FINAL_KEY = "ctl/final/{node}"
 CONTROL_KINDS = ("grant", "done", "start", "stop", "final")
 # A grant lists every message due at one instant; bounded so garbage cannot exhaust memory.
 MAX_CONTROL_BYTES = 16 * MAX_MESSAGE_BYTES

@@ -57,7 +57,7 @@ _CONTROL_KEYS = {"ctl/start": "start", "ctl/stop": "stop"}
 
 def grant_key(node: str) -> str:
     """Where the clock owner grants ``node`` its instants (below ``skytow/<run>/``)."""
-    return f"clock/grant/{node}"
+    return control.GRANT_KEY.format(node=node)
 
 
 class NodeFailure(RuntimeError):
@@ -129,7 +129,7 @@ class NodeProcess:
                 subscribers.append(session.declare_subscriber(self.prefix + "ctl/*", on_sample))
                 for stream in self.runner.behaviour.publications:
                     self._publisher(session, stream)
-                self._publisher(session, f"clock/done/{self.name}")
+                self._publisher(session, control.DONE_KEY.format(node=self.name))
                 warm_up = getattr(self.runner.behaviour, "warm_up", None)
                 if warm_up is not None:
                     warm_up()
@@ -163,7 +163,7 @@ class NodeProcess:
                     if message is None:
                         continue
                     if message["kind"] == "stop":
-                        self._publish(session, f"ctl/final/{self.name}", control.pack(
+                        self._publish(session, control.FINAL_KEY.format(node=self.name), control.pack(
                             "final", node=self.name, counters=self.counters()))
                         return
                     if message["kind"] == "start":
@@ -219,10 +219,10 @@ class NodeProcess:
                 raise NodeFailure(f"grant {message['step']} at t = {message['t_s']} s: "
                                   f"{len(missing)} message(s) never arrived, first {missing[0]}")
             return grant
-        sent, t_s = self.runner.step_until(message["t_s"], keys, message.get("until_s"))
+        sent, t_s = self.runner.step_until(message["t_s"], keys, message["until_s"])
         for copy in sent:
             self._publish(session, copy.stream, copy.data)
-        self._publish(session, f"clock/done/{self.name}", control.pack(
+        self._publish(session, control.DONE_KEY.format(node=self.name), control.pack(
             "done", node=self.name, step=message["step"], sent=[list(copy.key) for copy in sent],
             data=[copy.data for copy in sent], t_s=t_s, next_wakeup_s=self.runner.behaviour.next_wakeup_s()))
         return None
