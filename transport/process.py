@@ -24,6 +24,7 @@ session never closed would keep the process alive). The node also exits when its
 
 from __future__ import annotations
 
+import gc
 import heapq
 import os
 import queue
@@ -58,6 +59,15 @@ _CONTROL_KEYS = {"ctl/start": "start", "ctl/stop": "stop"}
 def grant_key(node: str) -> str:
     """Where the clock owner grants ``node`` its instants (below ``skytow/<run>/``)."""
     return control.GRANT_KEY.format(node=node)
+
+
+def settle_heap() -> None:
+    """Collect what start-up left behind and freeze the rest out of the garbage collector's
+    view (:func:`gc.freeze`): the tens of thousands of objects the imports made would
+    otherwise be scanned again by the first collections of the run, which took up to 4.6 ms
+    at once in a node, most of a 5 ms period. The run's own objects are collected as usual."""
+    gc.collect()
+    gc.freeze()
 
 
 class NodeFailure(RuntimeError):
@@ -133,6 +143,7 @@ class NodeProcess:
                 warm_up = getattr(self.runner.behaviour, "warm_up", None)
                 if warm_up is not None:
                     warm_up()
+                settle_heap()
                 token = declare_liveliness_token(session, self.prefix + f"alive/{self.name}")
                 try:
                     self._loop(session)
