@@ -450,7 +450,7 @@ class BusRun:
     def _sim_faults(self, scheduler: Scheduler, subscriptions, watcher: LivelinessWatcher, group: ProcessGroup,
                     now_s: float) -> None:
         """Between two grants: apply the faults due by the next instant, and any death seen."""
-        upcoming = scheduler.peek_time_s()
+        upcoming = scheduler.peek_time_s() if self.faults else None  # no faults: nothing to look ahead for
         for fault in self._due_faults(now_s if upcoming is None else upcoming):
             # The clock stands still while the fault takes effect: the run stays reproducible.
             self._inject(fault, watcher, group, fault.at_s)

@@ -337,7 +337,7 @@ class FlyCrane:
         # The vertices lie in the platform's plane (z = 0 in B): arm = R[:, :2] v_xy.
         arms = [(r00 * vx + r01 * vy, r10 * vx + r11 * vy, r20 * vx + r21 * vy) for vx, vy in self._vertices_xy]
         wrench = [0.0] * 36  # row-major: rows force x, y, z, torque x, y, z; a column per cable
-        for column, (robot, vertex) in enumerate(zip(_CABLE_ROBOT_LIST, _CABLE_VERTEX_LIST)):
+        for column, (robot, vertex) in enumerate(zip(_CABLE_ROBOT, _CABLE_VERTEX)):
             ax, ay, az = arms[vertex]
             dx, dy, dz = p[3 * robot] - x - ax, p[3 * robot + 1] - y - ay, p[3 * robot + 2] - z - az
             norm = math.sqrt(dx * dx + dy * dy + dz * dz)
@@ -370,8 +370,8 @@ class FlyCrane:
 
 
 # Cable 2(i-1) + j joins robot i to vertex v_(i+j) (0-based below).
-_CABLE_ROBOT_LIST = (0, 0, 1, 1, 2, 2)
-_CABLE_VERTEX_LIST = (0, 1, 1, 2, 2, 0)
+_CABLE_ROBOT = (0, 0, 1, 1, 2, 2)
+_CABLE_VERTEX = (0, 1, 1, 2, 2, 0)
 
 
 def _flat_kinematics(model: FlyCrane, q, robots: tuple[int, ...], with_jacobian: bool):

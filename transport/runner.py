@@ -379,12 +379,9 @@ class Scheduler:
         stepped at or after it before the fault has taken effect)."""
         if self.outstanding:
             raise RuntimeError(f"grant {self.step} still waits for {sorted(self.outstanding)}")
-        times = [t for t in self.wakeups.values() if t is not None]
-        if self.pending:
-            times.append(self.pending[0][0])
-        if not times or min(times) > self.end_s:
+        now = self.peek_time_s()
+        if now is None:
             return None
-        now = min(times)
         woken = {node for node, t in self.wakeups.items() if t is not None and t <= now}
         work: dict[str, list[MessageKey]] = {node: [] for node in woken}
         due = []

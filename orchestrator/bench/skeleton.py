@@ -5,10 +5,10 @@ grant: which nodes it went to, and the streams each of them then sent on. Six ch
 one per node, then replay exactly that over Zenoh, in the topology of ``skytow run`` (clients
 of the parent's listening peer, which routes between them): a grant on the node's own key,
 the node puts the same wire bytes on the same streams, to the same subscribers, then a
-report with copies of them; the parent sends the next grant when every granted node has reported. The nodes' Zenoh
-callbacks queue what arrives for the main thread, as the real nodes' do. Nothing is decoded,
-checked, computed or recorded: what is left is what the design's messages cost on this
-machine, so the real run can be no faster than this.
+report with copies of them; the parent sends the next grant when every granted node has
+reported. The nodes' Zenoh callbacks queue what arrives for the main thread, as the real
+nodes' do. Nothing is decoded, checked, computed or recorded: what is left is what the
+design's messages cost on this machine, so the real run can be no faster than this.
 
 Run as ``python -m orchestrator.bench.skeleton node ...``: that is a child process;
 :func:`ceiling` is the parent.
@@ -34,6 +34,7 @@ from orchestrator import build, simulate
 from orchestrator import scenario as scenarios
 from orchestrator.bench.figures import Figure, failed
 from orchestrator.bench.transport import stop_all
+from transport import control
 from transport.process import grant_key
 from transport.session import (LivelinessWatcher, declare_liveliness_token, declare_reliable_publisher,
                                free_tcp_port, init_quiet_logging, loopback_endpoint, make_config)
@@ -83,7 +84,7 @@ def _node(args) -> int:
         keys = [prefix + stream for stream in spec["subscriptions"]] + [granted, stop_key]
         subscribers = [session.declare_subscriber(key, on_sample) for key in keys]
         publishers = {stream: declare_reliable_publisher(session, prefix + stream) for stream in spec["publishes"]}
-        done = declare_reliable_publisher(session, prefix + f"clock/done/{args.name}")
+        done = declare_reliable_publisher(session, prefix + control.DONE_KEY.format(node=args.name))
         token = declare_liveliness_token(session, prefix + f"alive/{args.name}")
         received, parent = 0, os.getppid()
         while True:
@@ -156,7 +157,7 @@ def ceiling(scenario_path: Path, work: Path, *, repeats: int = 3, between: Calla
     with zenoh.open(make_config("peer", listen=[endpoint])) as session:
         reports: queue.SimpleQueue = queue.SimpleQueue()
         subscriber = session.declare_subscriber(
-            prefix + "clock/done/*", lambda sample: reports.put_nowait((str(sample.key_expr), sample.payload.to_bytes())))
+            prefix + control.DONE_KEY.format(node="*"), lambda sample: reports.put_nowait((str(sample.key_expr), sample.payload.to_bytes())))
         watcher = LivelinessWatcher(session, prefix + "alive/*")
         try:
             for node, streams in subscriptions.items():
