@@ -7,7 +7,8 @@ duplication). The in-process simulation and the Zenoh node process both drive th
 so a message goes through exactly the same code in both.
 
 A message is identified by its :data:`MessageKey` ``(stream, sender, seq, deliver_s)``:
-two copies of one duplicated message differ in ``deliver_s`` only.
+two copies of one duplicated message differ in ``deliver_s`` only, or, with equal delays (a
+link without jitter), not at all: then the receiver refuses the second copy as a duplicate.
 
 :class:`Scheduler` is the sim-time clock owner (DESIGN.md, "Time"): a conservative
 discrete-event scheme. It grants an instant ``t`` to the nodes that have something due at
@@ -171,8 +172,12 @@ class NodeRunner:
     # -- stepping -----------------------------------------------------------------------
     def step(self, now_s: float, keys: Sequence[MessageKey]) -> list[Sent]:
         """Apply exactly the messages ``keys`` at ``now_s`` (sim time) and return the copies
-        to put on the bus. ``keys`` must all have been received (:meth:`has_all`)."""
-        due = sorted((tuple(key) for key in keys), key=_delivery_order)
+        to put on the bus. ``keys`` must all have been received (:meth:`has_all`).
+
+        A key listed twice is applied once: two copies of a duplicated message with equal
+        delays (a link without jitter) have one key, the second copy was refused and counted
+        as a duplicate on receipt, and the clock lists the key once for each copy sent."""
+        due = sorted(dict.fromkeys(tuple(key) for key in keys), key=_delivery_order)
         arrivals = []
         for key in due:
             if key in self.refused:
