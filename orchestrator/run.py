@@ -55,7 +55,7 @@ from transport import control
 from transport.access import AUTH_FILE_ENV, Access, credentials_from_env
 from transport.codec import CodecError, decode
 from transport.process import grant_key
-from transport.runner import Scheduler
+from transport.runner import ClockStuck, Scheduler
 from transport.session import (LivelinessWatcher, declare_reliable_publisher, free_tcp_port, init_quiet_logging,
                                loopback_endpoint, make_config)
 
@@ -394,7 +394,10 @@ class BusRun:
         last_status, now_s = 0.0, 0.0
         while True:
             self._sim_faults(scheduler, subscriptions, watcher, group, now_s)
-            grant = scheduler.next_grant(limit_s=self.faults[0].at_s if self.faults else math.inf)
+            try:
+                grant = scheduler.next_grant(limit_s=self.faults[0].at_s if self.faults else math.inf)
+            except ClockStuck as error:
+                raise RunFailure(f"{self.strategy}: {error}; the nodes' logs are in {self.log_dir}") from None
             if grant is None:
                 break
             now_s = grant.t_s

@@ -54,6 +54,15 @@ MessageKey = tuple[str, str, int, float]
 MAX_REFUSED_KEPT = 10_000
 # Losses kept one by one per stream (the count is always exact); bounds a node's final report.
 MAX_LOST_EVENTS = 10_000
+# Grants in a row at one instant before the clock calls it a livelock. A period takes about
+# six, a zero-delay chain one more per hop: only a node that keeps asking to be woken at the
+# instant it was just granted, sending nothing new, comes anywhere near this.
+MAX_GRANTS_PER_INSTANT = 1000
+
+
+class ClockStuck(RuntimeError):
+    """Sim time cannot advance: a node asks to be woken in the past, or at the same instant
+    again and again (a livelock). The message names the nodes and the instant."""
 
 
 def message_key(stream: str, message: Message) -> MessageKey:
@@ -320,6 +329,9 @@ class Scheduler:
         # Every node is stepped once at t = 0, before anything was sent.
         self.wakeups: dict[str, float | None] = {node: 0.0 for node in self.nodes}
         self.step = 0
+        # The last instant granted and how many grants in a row it has had (a livelock bound).
+        self.last_t_s = -math.inf
+        self.grants_at_last = 0
         self.outstanding: set[str] = set()
         self._reach: dict[frozenset[str], frozenset[str]] = {}  # :meth:`_reached`
 
@@ -388,6 +400,18 @@ class Scheduler:
         if now is None:
             return None
         woken = {node for node, t in self.wakeups.items() if t is not None and t <= now}
+        if now < self.last_t_s:
+            early = sorted(node for node in woken if self.wakeups[node] < self.last_t_s)
+            raise ClockStuck(f"sim time cannot go back: {', '.join(early) or 'a message'} due at t = {now!r} s, "
+                             f"after the clock granted t = {self.last_t_s!r} s (a behaviour's next_wakeup_s "
+                             "must lie ahead of the instant it was stepped at)")
+        self.grants_at_last = self.grants_at_last + 1 if now == self.last_t_s else 1
+        self.last_t_s = now
+        if self.grants_at_last > MAX_GRANTS_PER_INSTANT:
+            raise ClockStuck(f"sim time stuck at t = {now!r} s: {MAX_GRANTS_PER_INSTANT} grants in a row at this "
+                             f"instant, the last to {', '.join(sorted(woken)) or 'the receivers of its messages'} "
+                             "(a node that asks to be woken at the instant it was just stepped at, again and "
+                             "again, is a livelock: its next_wakeup_s must move on)")
         work: dict[str, list[MessageKey]] = {node: [] for node in woken}
         due = []
         while self.pending and self.pending[0][0] <= now:
