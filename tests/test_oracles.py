@@ -275,12 +275,15 @@ def test_hold_last_keeps_the_robots_moving_through_a_lost_sample(hold, expected_
 
 # -- 9: the lone horizon on exact ties ------------------------------------------------------------
 @pytest.mark.parametrize("strategy", ["offline", "online"])
-@pytest.mark.parametrize("seed", [1, 2, 3, 4])
-def test_lone_horizon_equals_the_plain_schedule_on_exact_ties(strategy, seed):
-    """No jitter anywhere and a delay of exactly one period: deliveries fall on sample
+@pytest.mark.parametrize("network", [{"loss": 0.3, "seed": 0}, {"loss": 0.5, "seed": 1},
+                                     {"loss": 0.5, "loss_model": "gilbert-elliott", "seed": 1}])
+def test_lone_horizon_equals_the_plain_schedule_on_exact_ties(strategy, network):
+    """No jitter anywhere and no delay: deliveries, watchdogs and samples fall on the same
     instants (exact ties), and losses make lone grants. Going on to one's own wake-ups must
-    stop strictly before the horizon: the same trace and counters as one grant per instant."""
-    scenario = far(control={"periods": 40, "mu": 1.983}, network={"latency_ms": 10.0, "loss": 0.3, "seed": seed})
+    stop strictly before the horizon: the same trace, deliveries and counters as one grant
+    per instant, and as granting every due node at once. (Stepping at the horizon too
+    differed in 10 of 64 such runs: all of them with no delay.)"""
+    scenario = far(control={"periods": 40, "mu": 1.983}, network=network)
     g = build.design_gain(scenario).gain_per_s
     fast, fast_runners = simulate.simulate_sampled(scenario, strategy, g)
     plain, plain_runners = simulate.simulate_sampled(scenario, strategy, g, lone_horizon=False)
