@@ -3,6 +3,7 @@ configuration q^r, the paper's sampling period, and a bounded ``skytow`` subproc
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -56,3 +57,28 @@ def run_cli():
         )
 
     return run
+
+
+# -- hypothesis: derandomised in CI -------------------------------------------------------
+# Locally the examples are random (new ones every run, failures kept in .hypothesis/); in CI
+# (CI set) they are derived from each test alone, so whether a change is caught never
+# depends on luck, and a CI failure reproduces bit for bit.
+from hypothesis import settings as _hypothesis_settings  # noqa: E402
+
+_hypothesis_settings.register_profile("ci", derandomize=True, database=None, print_blob=True)
+if os.environ.get("CI"):
+    _hypothesis_settings.load_profile("ci")
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    """In CI a skipped test is a finding, not a footnote: list every skip under a banner."""
+    if not os.environ.get("CI"):
+        return
+    skipped = terminalreporter.stats.get("skipped", [])
+    if not skipped:
+        return
+    terminalreporter.section(f"CI: {len(skipped)} TEST(S) SKIPPED: their checks did not run", sep="!", red=True)
+    for report in skipped:
+        location = report.nodeid or (report.location[0] if report.location else "?")
+        reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
+        terminalreporter.write_line(f"SKIPPED IN CI: {location}: {reason}", red=True, bold=True)

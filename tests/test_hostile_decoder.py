@@ -31,6 +31,21 @@ structures = st.recursive(
     max_leaves=40)
 
 
+DECODE_REASONS = ("malformed", "version", "kind", "field", "type", "shape", "non_finite", "range")
+MAX_MESSAGE_BYTES = 65536  # the codec's documented size limit
+
+
+def readable_map(data: bytes) -> bool:
+    """Whether msgpack (not the codec) reads ``data`` as one map with str keys, within the size limit."""
+    if len(data) > MAX_MESSAGE_BYTES:
+        return False
+    try:
+        value = msgpack.unpackb(data, raw=False, strict_map_key=False)
+    except Exception:
+        return False
+    return isinstance(value, dict) and all(isinstance(key, str) for key in value)
+
+
 def valid_wire(kind: str) -> dict:
     return make_message(kind, sender="sensor", seq=7, t_s=0.03, deliver_s=0.035, body=VALID_BODIES[kind]).to_wire()
 
@@ -40,7 +55,13 @@ def assert_sound(data: bytes) -> None:
     try:
         message = decode(data)
     except CodecError as error:
-        assert error.reason  # a reason for the counter, always
+        # Decoding judges one message alone: the receiver's reasons (stale, duplicate,
+        # sender) never come from it. Bytes that msgpack itself cannot read as one map with
+        # str keys are malformed, whatever else is wrong with them.
+        assert error.reason in DECODE_REASONS, error.reason
+        if not readable_map(data):
+            assert error.reason == "malformed", (error.reason, str(error))
+        assert str(error)
         return
     assert isinstance(message, Message)
     wire = message.to_wire()

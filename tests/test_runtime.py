@@ -193,10 +193,28 @@ def test_wall_clock_run_reports_latency_and_missed_periods(tmp_path):
     latency = wall["one_way_latency_ms"]
     assert latency["count"] > 40 * 3
     assert 0 < latency["p50"] <= latency["p99"] < 1000
-    assert isinstance(wall["missed_periods"], int) and 0 <= wall["missed_periods"] <= 40
+    assert isinstance(wall["missed_periods"], int)  # its value: the next test, by hand
     assert wall["loop_delay_ms"]["p50"] > 0
     assert len(part["error_norm"]) == 41
     assert part["final_error"] < part["error_norm"][0]
+
+
+def test_missed_periods_of_a_wall_run_is_the_hand_count_of_its_loop_delays(tmp_path):
+    """A period h < N closed when every robot had sample h's command applied less than T after
+    t_h: counted here from the plant's own record of each applied command."""
+    from faultkit import bus_run, scenario_file
+    from orchestrator import report
+
+    scenario, path = scenario_file(tmp_path, periods=40, clock="wall")
+    bus, _ = bus_run(tmp_path, scenario=scenario, scenario_path=path)
+    result = bus.execute()
+    delays = result.counters["plant"]["behaviour"]["loop_delay_s"]
+    assert len(delays) == 3 and all(len(robot) >= 30 for robot in delays)
+    closed = set(range(40))
+    for robot in delays:
+        closed &= {int(h) for h, delay in robot if delay < 0.01}
+    summary = report.strategy_summary(result, period_s=0.01, periods=40, clock="wall")
+    assert summary["wall"]["missed_periods"] == 40 - len(closed)
 
 
 def _children(pid: int) -> list[int]:

@@ -179,31 +179,37 @@ def test_decode_rejects_the_same_bytes_the_same_way(wire, reason, pattern):
     assert caught.value.reason == reason
 
 
+# Each garbage input and the reason its rejection must carry.
 GARBAGE = [
-    b"",
-    b"\xc1",  # never-used msgpack byte
-    msgpack.packb(measurement())[:-3],  # truncated
-    msgpack.packb(measurement()) + b"\x00",  # trailing bytes
-    msgpack.packb([1, 2, 3]),  # not a map
-    msgpack.packb(7),
-    msgpack.packb({b"v": 1}, use_bin_type=True),  # bytes keys
-    msgpack.packb({1: 1}),  # int keys
-    msgpack.packb(measurement(q=[[1.0]] * 9)),  # nested garbage
-    msgpack.packb(measurement(h=2**64 - 1, seq=2**63)),  # huge ints are fine types but...
-    b"\x91" * 100_000,  # deep nesting beyond the size limit
-    b"\x91" * 60_000 + b"\xc0",  # deep nesting within it
-    msgpack.packb(measurement(sender=b"bytes")),
-    msgpack.packb(measurement(q=msgpack.ExtType(5, b"x"))),  # a namedtuple of length 2 in Python
-    b"\xa3\xff\xfe\xfd",  # invalid utf-8 str
+    (b"", "malformed"),
+    (b"\xc1", "malformed"),  # never-used msgpack byte
+    (msgpack.packb(measurement())[:-3], "malformed"),  # truncated
+    (msgpack.packb(measurement()) + b"\x00", "malformed"),  # trailing bytes
+    (msgpack.packb([1, 2, 3]), "malformed"),  # not a map
+    (msgpack.packb(7), "malformed"),
+    (msgpack.packb({b"v": 1}, use_bin_type=True), "malformed"),  # bytes keys
+    (msgpack.packb({1: 1}), "malformed"),  # int keys
+    (msgpack.packb(measurement(q=[[1.0]] * 9)), "type"),  # nested garbage
+    (b"\x91" * 100_000, "malformed"),  # deep nesting beyond the size limit
+    (b"\x91" * 60_000 + b"\xc0", "malformed"),  # deep nesting within it
+    (msgpack.packb(measurement(sender=b"bytes")), "type"),
+    (msgpack.packb(measurement(q=msgpack.ExtType(5, b"x"))), "type"),  # a namedtuple of length 2 in Python
+    (b"\xa3\xff\xfe\xfd", "malformed"),  # invalid utf-8 str
 ]
 
 
-@pytest.mark.parametrize("data", GARBAGE)
-def test_decode_raises_only_codec_error_on_garbage(data):
-    try:
+@pytest.mark.parametrize("data, reason", GARBAGE)
+def test_decode_rejects_garbage_with_its_reason(data, reason):
+    with pytest.raises(CodecError) as caught:
         decode(data)
-    except CodecError as error:
-        assert error.reason in REJECT_REASONS
+    assert caught.value.reason == reason
+
+
+def test_huge_ints_are_well_formed_and_decode_exactly():
+    """``h`` and ``seq`` have no upper bound on the wire: 2**64 - 1 is a well-formed sample
+    index and comes out as exactly that (the receivers' policies deal with its meaning)."""
+    message = decode(msgpack.packb(measurement(h=2**64 - 1, seq=2**63)))
+    assert (message.body["h"], message.seq) == (2**64 - 1, 2**63)
 
 
 def test_decode_refuses_ext_types_as_vectors():
