@@ -10,6 +10,7 @@ import json
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from conftest import SCENARIOS
@@ -161,3 +162,25 @@ def test_bad_input_exits_2_with_one_line(args, message, far_scenario, tmp_path, 
     assert len(lines) == 1, captured.err
     assert re.search(message, lines[0]), lines[0]
     assert not any(tmp_path.iterdir())  # nothing started, nothing written
+
+
+def test_three_seeds_the_grid_and_heatmap_show_the_worst_one(run_cli, far_scenario, tmp_path):
+    """One cell, three network seeds: the printed grid shows the seed with the largest final
+    |e| (none reaches 1e-6 in 8 periods), read by hand from the three rows; the heatmap is a
+    real picture of the figure's size (not only a PNG header)."""
+    from matplotlib.image import imread
+
+    result = run_cli("sweep", far_scenario, "--latency-ms", "0", "--loss", "0.3", "--seeds", "3", "--strategy",
+                     "offline", "--periods", PERIODS, "--jobs", 2, "--out", tmp_path, timeout_s=SWEEP_TIMEOUT_S)
+    assert result.returncode == 0, result.stderr[-3000:]
+    (sweep_dir,) = tmp_path.iterdir()
+    rows = json.loads((sweep_dir / "sweep.json").read_text())["rows"]
+    assert sorted(r["seed"] for r in rows) == [0, 1, 2]
+    finals = [r["final_error"] for r in rows]
+    assert len(set(finals)) == 3  # three realisations of the losses
+    assert all(r["time_to_1e-6_s"] is None for r in rows)
+    grid = [line for line in result.stdout.splitlines() if line.startswith("latency 0 ms")]
+    assert grid[-1].split("  ")[-1].strip() == f"never ({max(finals):.1e})"
+    image = imread(sweep_dir / "heatmap-offline-bernoulli-hold-period.png")
+    assert image.shape[:2] == (round((0.9 * 1 + 2.6) * 120), round(11.5 * 120))  # figsize x dpi
+    assert len(np.unique(image.reshape(-1, image.shape[-1]), axis=0)) > 50  # not blank
