@@ -78,6 +78,12 @@ class OfflineAgentLaw:
         rows = robot_position_and_rows(self.model, q_h, self.robot)[1]
         return -self.gain_per_s * (rows @ (q_h - self.q_ref))
 
+    def command_all(self, q: np.ndarray) -> np.ndarray:
+        """Every robot's velocity (m/s), shape (9,), by the same law: what an agent's predictor
+        needs to know how the other robots move (the common law on the common broadcast)."""
+        jacobian = self.model.positions_and_jacobian_single(q)[1]
+        return -self.gain_per_s * (jacobian @ (q - self.q_ref))
+
 
 @dataclass(frozen=True)
 class LineSearchResult:

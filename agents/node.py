@@ -2,11 +2,12 @@
 
 Subscribes:
     ``measurement`` (wireless), kind ``measurement``: ``h``, ``t_sample_s`` (s), ``q`` (9,).
-    ``command/planner/<i>`` (wireless), kind ``command``: the online planner's command for
-    robot i: ``robot``, ``h``, ``u`` (3,) m/s, ``gain_per_s`` 1/s, ``hold_s`` s.
+    ``command/planner`` (wireless), kind ``plan``: the online planner's one broadcast per
+    sample: ``h``, ``t_sample_s``, ``apply_at_s`` (s), ``u`` (9,) every robot's velocity (m/s),
+    ``gain_per_s`` 1/s, ``hold_s`` s. The agent takes its own three rows.
 Publishes (onboard, clean):
     ``command/robot/<i>``, kind ``command``: the velocity robot i's inner loop tracks.
-    ``event``: watchdog stops, fallback to the offline gain and back.
+    ``event``: watchdog stops, fallback to the offline gain and back, late commands.
 
 Modes:
 - ``offline``: ``u_i = -k* A^(i)_(q_h) e_h`` from the measurement, with the static gain and
@@ -15,10 +16,21 @@ Modes:
   ``fallback_after_s`` while measurements keep coming, and fallback is on, compute the offline
   command instead until the planner is heard again.
 
+Compensation (``[control] compensation``, SCIENCE-NEXT 1.3-1.4):
+- ``none`` (the paper's): a command applies on arrival.
+- ``predict``: every command applies at its instant ``apply_at = t_h + d`` (``d`` the loop's
+  delay budget), held here until then and sent to the robot at that instant, for one hold.
+  One that arrives after its instant is late: dropped and counted (jitter becomes loss,
+  never a shifted step). The offline law (and the fallback) acts on the configuration
+  predicted at ``apply_at`` (:class:`agents.predict.CommandPredictor`): the agent computes the
+  common law for all three robots, remembers it for its prediction, and applies its own rows,
+  so the agents agree with no communication among them. In ``online`` mode the planner's
+  broadcasts feed the same predictor, so a fallback predicts too.
+
 Either way the agent owns safety. A measurement older than ``max_age_s`` when it arrives
 (a backlog after a partition) is dropped, not acted on. A command lives for ``hold_s`` (one period by default: a
 lost sample stops the robot rather than doubling a step). The watchdog sends an explicit stop
-when no input has arrived for ``watchdog_s``.
+when no command has gone to the robot for ``watchdog_s``.
 """
 
 from __future__ import annotations
@@ -28,6 +40,8 @@ from typing import Sequence
 import numpy as np
 
 from agents.laws import OfflineAgentLaw
+from agents.predict import COMPENSATIONS, CommandPredictor, is_late
+from plant.model import KinematicsError
 from transport.behaviour import Outgoing, Received, event
 
 
@@ -41,41 +55,58 @@ class AgentBehaviour:
         watchdog_s: float,
         fallback_after_s: float | None,
         max_age_s: float = float("inf"),
+        compensation: str = "none",
+        delay_budget_s: float = 0.0,
     ):
         if mode not in ("offline", "online"):
             raise ValueError(f"mode: expected 'offline' or 'online', got {mode!r}")
+        if compensation not in COMPENSATIONS:
+            raise ValueError(f"compensation: expected one of {', '.join(COMPENSATIONS)}, got {compensation!r}")
+        if not delay_budget_s >= 0.0:
+            raise ValueError(f"delay_budget_s: expected a number >= 0, got {delay_budget_s!r}")
         self.law = law
         self.robot = law.robot
         self.name = f"agent-{self.robot}"
-        self.subscriptions = ("measurement", f"command/planner/{self.robot}")
+        self.rows = slice(3 * self.robot - 3, 3 * self.robot)
+        self.subscriptions = ("measurement", "command/planner")
         self.publications = (f"command/robot/{self.robot}", "event")
         self.mode = mode
         self.hold_s = hold_s
         self.watchdog_s = watchdog_s
         self.fallback_after_s = fallback_after_s
         self.max_age_s = max_age_s
+        self.compensation = compensation
+        self.delay_budget_s = float(delay_budget_s)
+        self.predictor = CommandPredictor(law.model) if compensation == "predict" else None
+        # Commands waiting for their instant: (apply_at_s, h, u (3,), gain_per_s), by instant.
+        self.pending: list[tuple[float, int, np.ndarray, float]] = []
         self.last_input_s: float | None = None
         self.last_planner_s: float | None = None
         self.last_h = -1
         self.moving = False
         self.falling_back = False
-        self.counts = {"commands": 0, "watchdog_stops": 0, "fallback_commands": 0, "stale": 0, "too_old": 0}
+        self.counts = {"commands": 0, "watchdog_stops": 0, "fallback_commands": 0, "stale": 0, "too_old": 0,
+                       "late": 0}
 
     def warm_up(self) -> None:
         """One command computed before the run, so the first sample pays no first-call costs."""
         self.law.command(self.law.q_ref + 0.01)
+        if self.predictor is not None:
+            self.law.command_all(self.law.q_ref + 0.01)
+            CommandPredictor(self.law.model).predict(self.law.q_ref + 0.01, 0.0, 0.0)
 
     def next_wakeup_s(self) -> float | None:
+        times = [self.pending[0][0]] if self.pending else []
         if self.moving and self.last_input_s is not None:
-            return self.last_input_s + self.watchdog_s
-        return None
+            times.append(self.last_input_s + self.watchdog_s)
+        return min(times) if times else None
 
     def step(self, now_s: float, inbox: Sequence[Received]) -> list[Outgoing]:
         out: list[Outgoing] = []
         # At one delivery instant the measurement comes before the planner's command, which
         # answers it: a step that has both sees them in the order they were caused.
         for message in sorted(inbox, key=lambda message: (message.deliver_s, message.kind != "measurement")):
-            if message.kind == "command":
+            if message.kind == "plan":
                 self.last_planner_s = now_s
                 out.extend(self._from_planner(now_s, message))
             elif message.kind == "measurement":
@@ -85,6 +116,9 @@ class AgentBehaviour:
                     self.counts["too_old"] += 1
                     continue
                 out.extend(self._from_measurement(now_s, message))
+        while self.pending and not self.pending[0][0] > now_s:
+            _, h, u, gain = self.pending.pop(0)
+            out.append(self._release(now_s, h, u, gain))
         if self.moving and self.last_input_s is not None and now_s >= self.last_input_s + self.watchdog_s:
             self.moving = False
             self.counts["watchdog_stops"] += 1
@@ -101,38 +135,85 @@ class AgentBehaviour:
             self.falling_back = False
             out.append(event(self.name, "info", "planner heard again: relaying its commands"))
         body = message.body
-        if not self._accept(now_s, int(body["h"])):
+        h = int(body["h"])
+        if self.predictor is None:
+            if self._accept(h):
+                out.append(self._release(now_s, h, np.asarray(body["u"][self.rows], dtype=float),
+                                         float(body["gain_per_s"])))
             return out
-        out.append(self._command(int(body["h"]), np.asarray(body["u"], dtype=float), float(body["gain_per_s"])))
+        apply_at = float(body["apply_at_s"])
+        if self._late(now_s, apply_at, h, "the planner's command", out) or not self._accept(h):
+            return out
+        self.predictor.record(apply_at, float(body["hold_s"]), body["u"])
+        self._schedule(apply_at, h, np.asarray(body["u"][self.rows], dtype=float), float(body["gain_per_s"]))
         return out
 
     def _from_measurement(self, now_s: float, message: Received) -> list[Outgoing]:
         if self.mode == "online":
             silent_since = self.last_planner_s if self.last_planner_s is not None else 0.0
-            if self.fallback_after_s is None or now_s - silent_since < self.fallback_after_s:
+            # With scheduled application the planner's answer is due only at its instant, a
+            # delay budget after the sample: silence is counted from then.
+            patience = None if self.fallback_after_s is None else self.fallback_after_s + (
+                self.delay_budget_s if self.predictor is not None else 0.0)
+            if patience is None or now_s - silent_since < patience:
                 return []
         out = []
         if self.mode == "online" and not self.falling_back:
             self.falling_back = True
             out.append(event(self.name, "warning",
                              f"planner silent for {now_s - silent_since:.3g} s: falling back to the offline gain"))
-        h = int(message.body["h"])
-        if not self._accept(now_s, h):
+        body = message.body
+        h = int(body["h"])
+        q = np.asarray(body["q"], dtype=float)
+        if self.predictor is None:
+            if not self._accept(h):
+                return out
+            if self.falling_back:
+                self.counts["fallback_commands"] += 1
+            out.append(self._release(now_s, h, self.law.command(q), self.law.gain_per_s))
             return out
-        u = self.law.command(np.asarray(message.body["q"], dtype=float))
+        t_sample = float(body["t_sample_s"])
+        apply_at = t_sample + self.delay_budget_s
+        if self._late(now_s, apply_at, h, "a measurement", out) or not self._accept(h):
+            return out
+        try:
+            q_hat = self.predictor.predict(q, t_sample, apply_at)
+        except KinematicsError as error:
+            out.append(event(self.name, "error", f"sample {h}: no prediction ({error}); no command"))
+            return out
+        u = self.law.command_all(q_hat)
+        self.predictor.record(apply_at, self.hold_s, u)
         if self.falling_back:
             self.counts["fallback_commands"] += 1
-        out.append(self._command(h, u, self.law.gain_per_s))
+        self._schedule(apply_at, h, u[self.rows].copy(), self.law.gain_per_s)
         return out
 
-    def _accept(self, now_s: float, h: int) -> bool:
+    def _late(self, now_s: float, apply_at_s: float, h: int, what: str, out: list[Outgoing]) -> bool:
+        """True (and counted) when ``what`` for sample ``h`` came after its instant."""
+        if not is_late(now_s, apply_at_s):
+            return False
+        self.counts["late"] += 1
+        if self.counts["late"] == 1:
+            out.append(event(self.name, "warning",
+                             f"sample {h}: {what} arrived {1e3 * (now_s - apply_at_s):.3g} ms after its instant "
+                             f"(delay budget {1e3 * self.delay_budget_s:.3g} ms): dropped; later ones are counted"))
+        return True
+
+    def _accept(self, h: int) -> bool:
         """Inputs for a sample older than the last one acted on are stale: never applied."""
         if h <= self.last_h:
             self.counts["stale"] += 1
             return False
         self.last_h = h
-        self.last_input_s = now_s
         return True
+
+    def _schedule(self, apply_at_s: float, h: int, u: np.ndarray, gain_per_s: float) -> None:
+        self.pending.append((apply_at_s, h, u, gain_per_s))
+        self.pending.sort(key=lambda entry: entry[0])
+
+    def _release(self, now_s: float, h: int, u: np.ndarray, gain_per_s: float) -> Outgoing:
+        self.last_input_s = now_s
+        return self._command(h, u, gain_per_s)
 
     def _command(self, h: int, u: np.ndarray, gain_per_s: float) -> Outgoing:
         self.moving = bool(np.any(u))
@@ -142,4 +223,7 @@ class AgentBehaviour:
         })
 
     def stats(self) -> dict:
-        return dict(self.counts)
+        stats = dict(self.counts)
+        if self.predictor is not None:
+            stats["predictions"] = self.predictor.predictions
+        return stats

@@ -3,14 +3,25 @@
 Subscribes (wireless):
     ``measurement``, kind ``measurement``: ``h``, ``t_sample_s`` (s), ``q`` (9,) rad and m.
 Publishes (wireless):
-    ``command/planner/<i>`` for i = 1, 2, 3, kind ``command``: ``robot`` i, ``h``, ``u`` (3,)
-    m/s, ``gain_per_s`` the online gain ``k_h = tau_o(e_h) / T`` (23), ``hold_s`` s.
-    ``event``: a line search that failed (the first-order gain 1/T is used instead).
+    ``command/planner``, kind ``plan``: one broadcast per sample for all three robots (each
+    agent takes its own rows): ``h``, ``t_sample_s``, ``apply_at_s``, ``u`` (9,) m/s,
+    ``gain_per_s`` the online gain ``k_h = tau_o(e_h) / T`` (23), ``hold_s`` s.
+    ``event``: a line search that failed (the first-order gain 1/T is used instead), a
+    prediction that failed, the gain cap.
 
 It needs the whole ``q_h``: the one part of the system that cannot be distributed. It times
-each plan (wall clock, ``time.perf_counter``) and counts the plans that did not fit in the
-period; those timings are reported in ``stats()``, never in the messages, so that a sim-time
-run stays bit-identical.
+each plan (wall clock, ``time.perf_counter``, the prediction included) and counts the plans
+that did not fit in the period; those timings are reported in ``stats()``, never in the
+messages, so that a sim-time run stays bit-identical.
+
+With ``compensation = "predict"`` (SCIENCE-NEXT 1.4) the plan applies at
+``apply_at = t_h + d`` (``d`` the delay budget) and is computed on the configuration predicted
+for that instant from ``q_h`` and the plans already issued; without, it applies on arrival and
+``apply_at_s`` is the instant it was computed. A measurement that arrives after its instant
+is late: no plan for it. When the loop delay is uncertain by a period or more
+(``delay_uncertainty_s >= T``), the dead-beat gain loses its margin (SCIENCE-NEXT 1.5: one
+period of delay mismatch makes ``k T = 1`` unstable, ``k T = 0.5`` stays stable): ``k_h T`` is
+capped at :data:`UNCERTAIN_DELAY_MAX_KT`.
 """
 
 from __future__ import annotations
@@ -21,20 +32,36 @@ from typing import Sequence
 import numpy as np
 
 from agents.laws import OnlinePlannerLaw
+from agents.predict import COMPENSATIONS, CommandPredictor, is_late
+from plant.model import KinematicsError
 from transport.behaviour import Outgoing, Received, event
+
+
+UNCERTAIN_DELAY_MAX_KT = 0.5
 
 
 class PlannerBehaviour:
     name = "planner"
     subscriptions = ("measurement",)
-    publications = tuple(f"command/planner/{i}" for i in (1, 2, 3)) + ("event",)
+    publications = ("command/planner", "event")
 
-    def __init__(self, law: OnlinePlannerLaw, *, hold_s: float):
+    def __init__(self, law: OnlinePlannerLaw, *, hold_s: float, compensation: str = "none",
+                 delay_budget_s: float = 0.0, delay_uncertainty_s: float = 0.0):
+        if compensation not in COMPENSATIONS:
+            raise ValueError(f"compensation: expected one of {', '.join(COMPENSATIONS)}, got {compensation!r}")
         self.law = law
         self.hold_s = hold_s
+        self.compensation = compensation
+        self.delay_budget_s = float(delay_budget_s)
+        self.predictor = CommandPredictor(law.model) if compensation == "predict" else None
+        self.cap_per_s = (UNCERTAIN_DELAY_MAX_KT / law.period_s
+                          if delay_uncertainty_s >= law.period_s else None)
+        self.delay_uncertainty_s = delay_uncertainty_s
         self.compute_s: list[float] = []
         self.last_h = -1
         self.failed = 0
+        self.late = 0
+        self.capped = 0
 
     def next_wakeup_s(self) -> float | None:
         return None
@@ -42,6 +69,8 @@ class PlannerBehaviour:
     def warm_up(self) -> None:
         """One plan away from the reference, so the first real sample pays no first-call costs."""
         self.law.plan(self.law.q_ref + 0.01)
+        if self.predictor is not None:
+            CommandPredictor(self.law.model).predict(self.law.q_ref + 0.01, 0.0, 0.0)
 
     def step(self, now_s: float, inbox: Sequence[Received]) -> list[Outgoing]:
         out: list[Outgoing] = []
@@ -50,17 +79,44 @@ class PlannerBehaviour:
             if h <= self.last_h:
                 continue
             self.last_h = h
+            t_sample = float(message.body["t_sample_s"])
+            q = np.asarray(message.body["q"], dtype=float)
+            apply_at = now_s
             start = time.perf_counter()
-            plan = self.law.plan(np.asarray(message.body["q"], dtype=float))
+            if self.predictor is not None:
+                apply_at = t_sample + self.delay_budget_s
+                if is_late(now_s, apply_at):
+                    self.late += 1
+                    if self.late == 1:
+                        out.append(event(self.name, "warning",
+                                         f"sample {h}: the measurement arrived {1e3 * (now_s - apply_at):.3g} ms after "
+                                         f"its instant (delay budget {1e3 * self.delay_budget_s:.3g} ms): no plan; "
+                                         f"later ones are counted"))
+                    continue
+                try:
+                    q = self.predictor.predict(q, t_sample, apply_at)
+                except KinematicsError as error:
+                    out.append(event(self.name, "error", f"sample {h}: no prediction ({error}); no plan"))
+                    continue
+            plan = self.law.plan(q)
+            gain, u = plan.gain_per_s, plan.u
+            if self.cap_per_s is not None and gain > self.cap_per_s:
+                u, gain = u * (self.cap_per_s / gain), self.cap_per_s
+                self.capped += 1
+                if self.capped == 1:
+                    out.append(event(self.name, "info",
+                                     f"k_h T capped at {UNCERTAIN_DELAY_MAX_KT}: the loop delay is uncertain by "
+                                     f"{1e3 * self.delay_uncertainty_s:.3g} ms >= T (SCIENCE-NEXT 1.5)"))
+            if self.predictor is not None:
+                self.predictor.record(apply_at, self.hold_s, u)
             self.compute_s.append(time.perf_counter() - start)
             if plan.search.status == "failed":
                 self.failed += 1
                 out.append(event(self.name, "warning", f"sample {h}: {plan.search.message}; using k = 1/T"))
-            for robot in (1, 2, 3):
-                out.append(Outgoing(f"command/planner/{robot}", "command", {
-                    "robot": robot, "h": h, "u": plan.u[3 * robot - 3 : 3 * robot].tolist(),
-                    "gain_per_s": plan.gain_per_s, "hold_s": self.hold_s,
-                }))
+            out.append(Outgoing("command/planner", "plan", {
+                "h": h, "t_sample_s": t_sample, "apply_at_s": apply_at, "u": u.tolist(),
+                "gain_per_s": gain, "hold_s": self.hold_s,
+            }))
         return out
 
     def stats(self) -> dict:
@@ -68,6 +124,8 @@ class PlannerBehaviour:
         return {
             "plans": len(self.compute_s),
             "failed_line_searches": self.failed,
+            "late_measurements": self.late,
+            "capped_gains": self.capped,
             "compute_ms_median": float(np.median(times) * 1e3),
             "compute_ms_p99": float(np.percentile(times, 99) * 1e3),
             "compute_ms_max": float(np.max(times) * 1e3),

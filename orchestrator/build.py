@@ -26,11 +26,11 @@ from transport.runner import NodeRunner
 ROBOTS = (1, 2, 3)
 SAMPLED_STRATEGIES = ("offline", "online")
 # The streams that cross the wireless link; everything else is onboard or physical (clean).
-WIRELESS_STREAMS = ("measurement",) + tuple(f"command/planner/{i}" for i in ROBOTS)
+WIRELESS_STREAMS = ("measurement", "command/planner")
 PUBLISHERS = {
     "truth": ("plant",),
     "measurement": ("sensor",),
-    **{f"command/planner/{i}": ("planner",) for i in ROBOTS},
+    "command/planner": ("planner",),
     **{f"command/robot/{i}": (f"agent-{i}",) for i in ROBOTS},
 }
 
@@ -103,6 +103,26 @@ def hold_s(scenario: Scenario) -> float:
     return periods * control.period_s
 
 
+# Wireless hops between a sample and its command: the measurement, then (online) the plan.
+LOOP_HOPS = {"offline": 1, "online": 2}
+# A per-hop delay bound for the unbounded jitters: the quantile 0.99865 (normal: 3 standard
+# deviations; exponential: ln(1/0.00135) = 6.6 means). Copies beyond it are late and dropped.
+_JITTER_BOUND = {"uniform": 1.0, "normal": 3.0, "exponential": 6.6}
+
+
+def delay_budget_s(scenario: Scenario, strategy: str) -> float:
+    """The loop's delay budget ``d`` (s): ``[control] delay_budget_ms`` if given, else the
+    network's bound for the loop: ``hops x (latency + jitter bound)`` (1 hop offline, 2
+    online; the jitter bound is ``jitter_ms`` for uniform jitter, 3 standard deviations for
+    normal, 6.6 means for exponential), plus one period in wall time for the processing."""
+    control, network = scenario.control, scenario.network
+    if control.delay_budget_ms is not None:
+        return control.delay_budget_ms * 1e-3
+    hop_ms = network.latency_ms + _JITTER_BOUND[network.jitter_dist] * network.jitter_ms
+    budget = LOOP_HOPS[strategy] * hop_ms * 1e-3
+    return budget + (control.period_s if scenario.run.clock == "wall" else 0.0)
+
+
 def sample_schedule(scenario: Scenario) -> Callable[[int], float]:
     return functools.partial(
         sample_time_s, period_s=scenario.control.period_s,
@@ -123,7 +143,9 @@ def behaviour(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -
         return SensorBehaviour(noise_std=scenario.sensor.noise_std, seed=scenario.sensor.seed)
     if name == "planner":
         law = OnlinePlannerLaw(model, scenario.q_ref, control.period_s)
-        return PlannerBehaviour(law, hold_s=hold_s(scenario))
+        return PlannerBehaviour(law, hold_s=hold_s(scenario), compensation=control.compensation,
+                                delay_budget_s=delay_budget_s(scenario, "online"),
+                                delay_uncertainty_s=control.delay_uncertainty_ms * 1e-3)
     if name.startswith("agent-") and name[6:] in {str(i) for i in ROBOTS}:
         law = OfflineAgentLaw(model, scenario.q_ref, gain_per_s, int(name[6:]))
         fallback = control.fallback_periods * control.period_s if control.fallback else None
@@ -131,6 +153,7 @@ def behaviour(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -
             law, mode=strategy, hold_s=hold_s(scenario),
             watchdog_s=control.watchdog_periods * control.period_s, fallback_after_s=fallback,
             max_age_s=control.max_age_periods * control.period_s,
+            compensation=control.compensation, delay_budget_s=delay_budget_s(scenario, strategy),
         )
     raise ScenarioError(f"node: expected plant, sensor, agent-1, agent-2, agent-3 or planner, got {name!r}")
 

@@ -113,9 +113,11 @@ def cmd_simulate(args) -> int:
     from orchestrator.trace import write_json
 
     control = {"strategy": args.strategy, "periods": args.periods, "period_s": args.period,
-               "mu": args.mu, "radius": args.radius}
+               "mu": args.mu, "radius": args.radius, "compensation": args.compensation,
+               "delay_budget_ms": args.delay_budget_ms}
+    network = {"latency_ms": args.latency_ms, "loss": args.loss, "seed": args.seed}
     initial = {"q0": tuple(parse_q0(args.q0))} if args.q0 else {}
-    scenario = load_scenario(args.scenario, {"control": control, "initial": initial})
+    scenario = load_scenario(args.scenario, {"control": control, "initial": initial, "network": network})
     strategy = scenario.control.strategy
     design = None
     if strategy == "continuous":
@@ -137,6 +139,9 @@ def cmd_simulate(args) -> int:
         print(json.dumps(result))
         return 0
     print(f"{scenario.scenario.name}: {strategy}, T = {scenario.control.period_s} s, {scenario.control.periods} periods")
+    if strategy != "continuous" and scenario.control.compensation != "none":
+        print(f"  compensation {scenario.control.compensation}: commands apply at t_h + "
+              f"{1e3 * build.delay_budget_s(scenario, strategy):.4g} ms (the delay budget)")
     if design is not None and strategy == "offline":
         print(f"  offline gain k* = {design.gain_per_s:.4f} 1/s (mu = {design.mu:.4f}, {design.source})")
     errors = trace.error_norm
@@ -251,6 +256,18 @@ def cmd_sweep(args) -> int:
 
 
 # -- argument parsing ----------------------------------------------------------------------
+def _compensation_arguments(command: argparse.ArgumentParser, *, axis: bool = False) -> None:
+    if axis:
+        command.add_argument("--compensation", default="none",
+                             help="delay compensation: none, predict or none,predict (default none)")
+    else:
+        command.add_argument("--compensation", choices=("none", "predict"),
+                             help="delay compensation: none (apply on arrival) or predict (apply at t_h + the "
+                                  "delay budget, on the configuration predicted for then)")
+    command.add_argument("--delay-budget-ms", type=float, metavar="MS",
+                         help="the loop's delay budget d (default: the network's bound, see docs)")
+
+
 def parser() -> argparse.ArgumentParser:
     top = argparse.ArgumentParser(
         prog="skytow",
@@ -275,6 +292,10 @@ def parser() -> argparse.ArgumentParser:
     gain_source.add_argument("--radius", type=float, help="estimate mu_hat on the ball of this radius")
     sim.add_argument("--periods", type=int, help="number of sampling periods N")
     sim.add_argument("--period", type=float, help="sampling period T in s")
+    sim.add_argument("--latency-ms", type=float, help="wireless latency per hop (ms)")
+    sim.add_argument("--loss", type=float, help="wireless loss probability")
+    sim.add_argument("--seed", type=int, help="network seed")
+    _compensation_arguments(sim)
     sim.add_argument("--json", action="store_true", help="print one JSON object (the trace)")
     sim.add_argument("--out", help="write trace.csv, trace.json, scenario.json and error.png here")
     sim.set_defaults(func=cmd_simulate)
@@ -294,6 +315,7 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--loss-model", choices=("bernoulli", "gilbert-elliott"))
     run.add_argument("--duplicate", type=float, help="probability that a delivered message arrives twice")
     run.add_argument("--hold", choices=("period", "last"), help="command hold policy")
+    _compensation_arguments(run)
     run.add_argument("--seed", type=int, help="network seed (every loss and delay draw derives from it)")
     run.add_argument("--periods", type=int, help="number of sampling periods N")
     run.add_argument("--period", type=float, help="sampling period T in s")
@@ -325,6 +347,7 @@ def parser() -> argparse.ArgumentParser:
     sweep.add_argument("--loss-model", default="bernoulli",
                        help="bernoulli, gilbert-elliott or both comma-separated (default bernoulli)")
     sweep.add_argument("--hold", default="period", help="command hold: period, last or period,last (default period)")
+    _compensation_arguments(sweep, axis=True)
     sweep.add_argument("--strategy", choices=("offline", "online", "both"), default="both")
     sweep.add_argument("--seeds", type=int, default=1, help="network seeds 0..N-1, a row each (default 1)")
     sweep.add_argument("--jobs", type=int, help="cells run at once (default: the number of CPUs)")

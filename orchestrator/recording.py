@@ -47,7 +47,7 @@ ARROW_COLOR = (40, 160, 40)
 ROBOT_RADIUS_M = 0.06
 LEVELS = {"info": "INFO", "warning": "WARN", "error": "ERROR", "debug": "DEBUG"}
 # Streams whose latency and losses the link model makes (the wireless ones).
-WIRELESS_PREFIXES = ("measurement", "command/planner/")
+WIRELESS_PREFIXES = ("measurement", "command/planner")
 
 
 @dataclass

@@ -41,7 +41,8 @@ def _terminate(_signum, _frame):
 def _overrides(args) -> dict:
     network = {"latency_ms": args.latency_ms, "jitter_ms": args.jitter_ms, "jitter_dist": args.jitter_dist,
                "loss": args.loss, "loss_model": args.loss_model, "duplicate": args.duplicate, "seed": args.seed}
-    control = {"periods": args.periods, "period_s": args.period, "hold": args.hold}
+    control = {"periods": args.periods, "period_s": args.period, "hold": args.hold,
+               "compensation": args.compensation, "delay_budget_ms": args.delay_budget_ms}
     run = {"clock": args.clock}
     tables = {"network": network, "control": control, "run": run}
     return {name: {k: v for k, v in table.items() if v is not None} for name, table in tables.items()}

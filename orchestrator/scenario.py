@@ -12,7 +12,8 @@ is an error that names the key and says what was expected.
     [initial]    q0 (9 numbers, rad and m)  or  e0 (9 numbers: q0 = q_ref + e0)
     [control]    strategy, period_s, periods, mu, radius, samples, seed, hold,
                  watchdog_periods, fallback, fallback_periods, max_age_periods,
-                 continuous_gain_per_s
+                 continuous_gain_per_s, compensation, delay_budget_ms,
+                 delay_uncertainty_ms
     [network]    latency_ms, jitter_ms, jitter_dist, loss, loss_model, ge_burst_len,
                  duplicate, seed
     [sensor]     noise_std, sampling_jitter_ms, seed
@@ -30,6 +31,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from agents.predict import COMPENSATIONS
 
 STRATEGIES = ("continuous", "offline", "online")
 HOLD_POLICIES = ("period", "last")
@@ -82,6 +85,14 @@ class ControlConfig:
     fallback_periods: float = 3.0
     max_age_periods: float = 5.0
     continuous_gain_per_s: float = 100.0
+    # Delay compensation (SCIENCE-NEXT 1): "none" applies commands on arrival (the paper);
+    # "predict" applies each at t_h + delay budget, computed on the configuration predicted
+    # for that instant. The budget (ms) defaults to the network's bound for the loop
+    # (orchestrator.build.delay_budget_s); the uncertainty (ms) caps the online k_h T at 0.5
+    # from one period on.
+    compensation: str = "none"
+    delay_budget_ms: float | None = None
+    delay_uncertainty_ms: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -150,6 +161,7 @@ _SECTION_TYPES = {
 _VECTOR_LENGTHS = {("reference", "alpha_deg"): 3, ("reference", "load"): 6,
                    ("initial", "q0"): 9, ("initial", "e0"): 9}
 _CHOICES = {("control", "strategy"): STRATEGIES, ("control", "hold"): HOLD_POLICIES,
+            ("control", "compensation"): COMPENSATIONS,
             ("run", "clock"): CLOCKS, ("network", "jitter_dist"): JITTER_DISTRIBUTIONS,
             ("network", "loss_model"): LOSS_MODELS}
 _POSITIVE = {("system", "edge_m"), ("system", "cable_m"), ("system", "load_mass_kg"),
@@ -157,7 +169,8 @@ _POSITIVE = {("system", "edge_m"), ("system", "cable_m"), ("system", "load_mass_
              ("control", "samples"), ("control", "watchdog_periods"),
              ("control", "fallback_periods"), ("control", "max_age_periods"), ("control", "continuous_gain_per_s"),
              ("network", "ge_burst_len")}
-_NON_NEGATIVE = {("control", "mu"), ("network", "latency_ms"), ("network", "jitter_ms"),
+_NON_NEGATIVE = {("control", "mu"), ("control", "delay_budget_ms"), ("control", "delay_uncertainty_ms"),
+                 ("network", "latency_ms"), ("network", "jitter_ms"),
                  ("sensor", "noise_std"), ("sensor", "sampling_jitter_ms"),
                  ("control", "seed"), ("network", "seed"), ("sensor", "seed")}
 _PROBABILITIES = {("network", "loss"), ("network", "duplicate")}

@@ -35,7 +35,7 @@ def forged_puts() -> dict[str, bytes]:
         kind, sender=sender, seq=INTRUDER_SEQ, t_s=0.03, deliver_s=0.03, body=body).to_wire())
     return {"measurement": wire("measurement", "sensor", measurement),
             "command/robot/2": wire("command", "agent-2", command),
-            "command/planner/1": wire("command", "planner", command | {"robot": 1}),
+            "command/planner": wire("plan", "planner", {"h": 3, "t_sample_s": 0.03, "apply_at_s": 0.03, "u": [0.5] * 9, "gain_per_s": 25.0, "hold_s": 0.01}),
             "clock/grant/plant": msgpack.packb({"v": control.CONTROL_VERSION, "kind": "grant",
                                                  "step": INTRUDER_SEQ, "t_s": 0.0, "work": {"plant": []}}),
             # A report the orchestrator would take (it subscribes to clock/done/*): only the rules stop it.
@@ -131,7 +131,7 @@ def test_intruders_reach_no_robot_under_access_control(tmp_path, monkeypatch):
 
 def test_the_rules_allow_each_node_only_its_own_streams():
     scenario_nodes = {"sensor": ("measurement",), "agent-1": ("command/robot/1", "event"),
-                      "planner": tuple(f"command/planner/{i}" for i in (1, 2, 3)) + ("event",)}
+                      "planner": ("command/planner", "event")}
     access = Access.generate(scenario_nodes, {"sensor": ("truth",)}, run_pattern="r1")
     rules = {rule["id"]: rule for rule in access.acl_json()["rules"]}
     assert access.acl_json()["default_permission"] == "deny"

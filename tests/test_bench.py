@@ -137,7 +137,7 @@ def test_the_sim_ceiling_replays_a_runs_messages_with_no_work(tmp_path):
     grants, payloads, subscriptions, simulated_s = skeleton.pattern(path)
     assert simulated_s == pytest.approx(0.04)
     assert grants[1:5] == [[("sensor", ["measurement"])],
-                           [("planner", [f"command/planner/{i}" for i in (1, 2, 3)])],
+                           [("planner", ["command/planner"])],
                            [(f"agent-{i}", [f"command/robot/{i}"]) for i in (1, 2, 3)],
                            [("plant", ["truth"])]]
     assert set(payloads) == {stream for grant in grants for _, streams in grant for stream in streams}
@@ -176,14 +176,15 @@ def test_messages_per_period_count_each_copy_at_every_subscriber_and_the_orchest
     link = lambda sent, lost=0, duplicated=0: {"sent": sent, "lost": lost, "duplicated": duplicated}  # noqa: E731
     finals = {"plant": {"links": {"truth": link(11)}},
               "sensor": {"links": {"measurement": link(11, lost=1, duplicated=2)}},
-              "planner": {"links": {f"command/planner/{i}": link(10) for i in (1, 2, 3)}},
+              "planner": {"links": {"command/planner": link(10)}},
               **{f"agent-{i}": {"links": {f"command/robot/{i}": link(10)}} for i in (1, 2, 3)}}
     bus = SimpleNamespace(nodes=build.node_names("online"), scenario=scenario, strategy="online", gain_per_s=25.0,
                           finals=finals)
     counted = loop.messages_per_period(bus)
-    # truth -> sensor; measurement -> planner and three agents; each command -> one node; + the orchestrator.
-    assert counted["puts"] == pytest.approx((11 + 12 + 30 + 30) / 10)
-    assert counted["deliveries"] == pytest.approx((11 * 2 + 12 * 5 + 30 * 2 + 30 * 2) / 10)
+    # truth -> sensor; measurement -> planner and three agents; the plan (one broadcast) -> three
+    # agents; each robot command -> the plant; + the orchestrator.
+    assert counted["puts"] == pytest.approx((11 + 12 + 10 + 30) / 10)
+    assert counted["deliveries"] == pytest.approx((11 * 2 + 12 * 5 + 10 * 4 + 30 * 2) / 10)
 
 
 def test_period_floor_is_puts_at_both_ends_and_deliveries_at_the_subscriber():

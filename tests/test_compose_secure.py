@@ -120,7 +120,7 @@ def forged_puts() -> dict[str, bytes]:
 
     return {"measurement": wire("measurement", "sensor", measurement),
             "command/robot/2": wire("command", "agent-2", command),
-            "command/planner/1": wire("command", "planner", command | {"robot": 1}),
+            "command/planner": wire("plan", "planner", {"h": 3, "t_sample_s": 0.03, "apply_at_s": 0.03, "u": [0.5] * 9, "gain_per_s": 25.0, "hold_s": 0.01}),
             "clock/grant/plant": msgpack.packb({"v": control.CONTROL_VERSION, "kind": "grant",
                                                  "step": INTRUDER_SEQ, "t_s": 0.0, "work": {"plant": []}})}
 

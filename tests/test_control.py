@@ -10,11 +10,11 @@ from orchestrator import run as run_module
 from orchestrator.run import RunFailure
 from faultkit import bus_run
 from transport import control
-from transport.codec import SCHEMA_VERSION, CodecError
+from transport.codec import CodecError
 
 
 def test_control_messages_carry_their_own_version():
-    assert control.CONTROL_VERSION != SCHEMA_VERSION  # the clock protocol moved on, the data did not
+    # The clock protocol and the data have versions of their own (both 2 today, by coincidence).
     message = control.unpack(control.pack("grant", step=3, t_s=0.5, until_s=None, work={"plant": []}))
     assert message["v"] == control.CONTROL_VERSION and message["work"] == {"plant": []}
 

@@ -37,7 +37,7 @@ def forged(kind: str, sender: str, seq: int, body: dict) -> bytes:
 def measurement_attacks(captured: list[bytes]) -> list[bytes]:
     good = decode(captured[0]).to_wire()
     attacks = [b"\xc1", b"\x93\x01\x02", b"garbage" * 10, captured[0][:-3], msgpack.packb([1, 2, 3]),
-               msgpack.packb(good | {"v": 2}), msgpack.packb(good | {"q": Q_REF[:8]}),
+               msgpack.packb(good | {"v": 1}), msgpack.packb(good | {"q": Q_REF[:8]}),
                msgpack.packb(good | {"q": [float("nan")] + Q_REF[1:]}),
                msgpack.packb(good | {"q": [4.0] + Q_REF[1:]}), msgpack.packb(good | {"h": -1}),
                msgpack.packb(good | {"sender": "intruder", "seq": 10**6}),
@@ -51,6 +51,15 @@ def command_attacks(robot: int, sender: str, captured: list[bytes]) -> list[byte
     good = make_message("command", sender=sender, seq=10**6, t_s=0.0, deliver_s=0.0, body=body).to_wire()
     attacks = [b"\xff\xff", msgpack.packb(good | {"u": [0.1, 0.1]}), msgpack.packb(good | {"u": [float("inf")] * 3}),
                msgpack.packb(good | {"u": [5000.0, 0.0, 0.0]}), msgpack.packb(good | {"robot": 7}),
+               msgpack.packb(good | {"hold_s": 0.0}), msgpack.packb(good | {"sender": "intruder"})]
+    return attacks + captured[:2]
+
+
+def plan_attacks(captured: list[bytes]) -> list[bytes]:
+    body = {"h": 1, "t_sample_s": 0.01, "apply_at_s": 0.01, "u": [0.1] * 9, "gain_per_s": 25.0, "hold_s": 0.01}
+    good = make_message("plan", sender="planner", seq=10**6, t_s=0.0, deliver_s=0.0, body=body).to_wire()
+    attacks = [b"\xff\xff", msgpack.packb(good | {"u": [0.1] * 3}), msgpack.packb(good | {"u": [float("inf")] * 9}),
+               msgpack.packb(good | {"u": [5000.0] + [0.0] * 8}), msgpack.packb(good | {"apply_at_s": -1.0}),
                msgpack.packb(good | {"hold_s": 0.0}), msgpack.packb(good | {"sender": "intruder"})]
     return attacks + captured[:2]
 
@@ -99,7 +108,7 @@ class Injector:
 
     def attack(self, captured: dict[str, list[bytes]]) -> None:
         plan = {"measurement": measurement_attacks(captured["measurement"]),
-                "command/planner/1": command_attacks(1, "planner", []),
+                "command/planner": plan_attacks([]),
                 "command/robot/2": command_attacks(2, "agent-2", captured["command/robot/2"]),
                 **{key: grant_attacks(captured[key]) for key in GRANT_KEYS}}
         for key, attacks in plan.items():
@@ -146,13 +155,14 @@ def test_injected_garbage_is_rejected_counted_and_changes_nothing(tmp_path):
     clean, _ = run(tmp_path / "clean", hostile=False)
     attacked, injector = run(tmp_path / "hostile", hostile=True)
     assert attacked.deaths == [] and clean.deaths == []
-    assert set(injector.sent) == {"measurement", "command/planner/1", "command/robot/2", *GRANT_KEYS}
+    assert set(injector.sent) == {"measurement", "command/planner", "command/robot/2", *GRANT_KEYS}
     counters = attacked.counters
     assert set(counters) == set(NODES)
-    measurement, planner, robot = (injector.sent[k] for k in ("measurement", "command/planner/1", "command/robot/2"))
+    measurement, planner, robot = (injector.sent[k] for k in ("measurement", "command/planner", "command/robot/2"))
     # Every hostile message, counted by every node it reached, and nothing else rejected.
-    assert rejected(counters["agent-1"]) == measurement + planner
-    assert rejected(counters["agent-2"]) == rejected(counters["agent-3"]) == measurement
+    # The planner's broadcast reaches every agent.
+    assert rejected(counters["agent-1"]) == rejected(counters["agent-2"]) == rejected(counters["agent-3"]) \
+        == measurement + planner
     assert rejected(counters["plant"]) == robot
     assert {"malformed", "version", "shape", "non_finite", "range", "sender", "stale"} <= set(counters["agent-2"]["rejected"])
     for node in counters:

@@ -101,8 +101,7 @@ def test_recording_has_every_entity(run_dir):
                      "lost/{}/measurement"):
             path = f"/rec-lossy/{item.format(strategy)}" + ("" if "{}" in item else f"/{strategy}")
             assert path in chunks, path
-    for robot in (1, 2, 3):
-        assert f"/rec-lossy/latency_ms/online/command/planner/{robot}" in chunks
+    assert "/rec-lossy/latency_ms/online/command/planner" in chunks
     from rerun.chunk import RrdReader
 
     assert len(RrdReader(run_dir / RECORDING_NAME).blueprints()) == 1

@@ -268,7 +268,7 @@ def _measurement(**changes) -> dict:
 
 @pytest.mark.parametrize("payload, reason", [
     (b"\xc1 not msgpack", "malformed"),
-    (msgpack.packb(_measurement(v=2)), "version"),
+    (msgpack.packb(_measurement(v=1)), "version"),
     (msgpack.packb(_measurement(q=[1.0] * 8)), "shape"),
     (msgpack.packb(_measurement(q=[math.nan] + [1.0] * 8)), "non_finite"),
     (msgpack.packb(_measurement(q=[math.inf] + [1.0] * 8)), "non_finite"),

@@ -1,6 +1,6 @@
 """Versioned msgpack messages: the one place the wire format is defined.
 
-Wire format (schema version 1)
+Wire format (schema version 2)
 ------------------------------
 Every message is a single msgpack map with string keys. The header and the payload fields
 share the top level (a flat map, no nesting):
@@ -10,7 +10,7 @@ key            type     meaning
 =============  =======  ==============================================================
 ``v``          int      schema version, must equal :data:`SCHEMA_VERSION`
 ``kind``       str      one of the kinds in :data:`KINDS` (``truth``, ``measurement``,
-                        ``command``, ``event``; more via :func:`register_kind`)
+                        ``command``, ``plan``, ``event``; more via :func:`register_kind`)
 ``sender``     str      node name, 1..64 characters; a restarted node adds its
                         incarnation: ``agent-2@1`` (see :func:`split_sender`)
 ``seq``        int      >= 0, per sender, per stream; rises by one per message sent
@@ -52,7 +52,12 @@ from typing import Any, NamedTuple, Protocol
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+# What each earlier version lacked, for the reason a message of that version is refused.
+RETIRED_VERSIONS = {
+    1: "version 1 (skytow before delay compensation) sent the planner's commands as three "
+       "'command' messages on command/planner/<i>, without the instant they apply at",
+}
 
 # A message is at most a few kilobytes (an event text is <= 2000 characters); anything much
 # larger is garbage or an attack, refused before msgpack allocates for it.
@@ -377,6 +382,17 @@ _KINDS: dict[str, Mapping[str, FieldSpec]] = {
         "gain_per_s": FloatField(min_value=0.0, max_value=MAX_GAIN_PER_S),
         "hold_s": FloatField(min_value=0.0, min_exclusive=True),
     },
+    # The online planner's one broadcast per sample (command/planner): every robot's velocity,
+    # and the instant it applies at (t_sample_s plus the loop's delay budget; with
+    # compensation "none" the instant it was computed, applied on arrival).
+    "plan": {
+        "h": SAMPLE_INDEX_FIELD,
+        "t_sample_s": FloatField(min_value=0.0),
+        "apply_at_s": FloatField(min_value=0.0),
+        "u": VectorField(9, bounds=(Bound(MAX_ROBOT_SPEED_M_PER_S, unit="m/s"),) * 9),
+        "gain_per_s": FloatField(min_value=0.0, max_value=MAX_GAIN_PER_S),
+        "hold_s": FloatField(min_value=0.0, min_exclusive=True),
+    },
     "event": {
         "level": StrField(max_chars=max(map(len, EVENT_LEVELS)), choices=EVENT_LEVELS),
         "text": StrField(max_chars=MAX_EVENT_TEXT_CHARS),
@@ -474,7 +490,9 @@ def make_message(
 def _check_version_and_kind(msg: Mapping[str, Any]) -> str:
     version = msg.get("v")
     if not _is_int(version) or int(version) != SCHEMA_VERSION:
-        raise CodecError("version", f"message.v: expected schema version {SCHEMA_VERSION}, got {version!r}")
+        why = RETIRED_VERSIONS.get(int(version)) if _is_int(version) else None
+        hint = f" ({why}); run every node from the same skytow build" if why else ""
+        raise CodecError("version", f"message.v: expected schema version {SCHEMA_VERSION}, got {version!r}{hint}")
     kind = msg.get("kind")
     if not isinstance(kind, str) or kind not in _KINDS:
         shown = kind[:80] if isinstance(kind, str) else kind

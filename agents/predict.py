@@ -1,0 +1,117 @@
+"""Prediction to the instant a command applies (SCIENCE-NEXT 1.4).
+
+A command computed from the measurement ``q_h`` (sampled at ``t_h``) reaches the robots only
+after the loop's delay; applied at once, it acts on a configuration that has moved on, and
+the paper's gains lose their guarantees (the online gain diverges beyond one period of
+delay). Scheduled application makes the delay known: every command applies at
+``apply_at = t_h + d`` (``d`` the loop's delay budget), for one hold. Then the robots'
+positions at ``apply_at`` are known exactly for the kinematic plant, since ``p`` integrates
+the piecewise-constant commands already issued:
+
+    p_hat = h(q_h) + sum over the pieces in force on [t_h, apply_at) of u * (time in force)
+    q_hat = h^-1(p_hat), continued from q_h
+
+and the unchanged law on ``q_hat`` makes ``e(t_h + d)`` follow the undelayed recursion
+(Props. 6-7 carry over for every ``d``).
+
+:class:`CommandPredictor` keeps the pieces ``(apply_at, apply_at + hold, u)`` it was told
+about (all robots' velocities, shape (9,)); a piece is in force from its start until its
+hold ends or the next piece starts, as the robots apply them. The online planner feeds it its
+own plans; each offline agent feeds it the commands it computes for all three robots from
+the common broadcast (so the agents agree on the prediction bit for bit, with no
+communication among them). A sample whose command was never issued (its measurement lost or
+late) leaves a gap, in which the robots are at rest after their hold: the prediction holds
+there too.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from plant.model import FlyCrane, N_COORDS
+
+COMPENSATIONS = ("none", "predict")
+# A command that arrives this little after its instant is on time: the instants are sums of
+# floats (t_h + latency + latency against t_h + budget) that differ in the last bits. 1 ns is
+# far below any network's resolution and far above the rounding of instants of a long run.
+ON_TIME_TOLERANCE_S = 1e-9
+
+
+def is_late(now_s: float, apply_at_s: float) -> bool:
+    """Whether something for ``apply_at_s`` that arrives at ``now_s`` missed its instant."""
+    return now_s > apply_at_s + ON_TIME_TOLERANCE_S
+
+
+@dataclass(frozen=True)
+class Piece:
+    """All robots' velocities ``u`` (m/s, shape (9,)) applied from ``start_s`` for ``hold_s``."""
+
+    start_s: float
+    hold_s: float
+    u: np.ndarray
+
+
+class CommandPredictor:
+    """The robots' motion from the commands issued, and the configuration it leads to.
+
+    Parameters
+    ----------
+    model : FlyCrane
+        The kinematics used for ``h`` and its inverse (the plant's own model: exact).
+    """
+
+    def __init__(self, model: FlyCrane):
+        self.model = model
+        self.pieces: list[Piece] = []  # by start, ascending
+        self.predictions = 0
+
+    def record(self, start_s: float, hold_s: float, u: np.ndarray) -> None:
+        """A command for all robots that applies from ``start_s`` for ``hold_s`` (or until the
+        next one starts)."""
+        piece = Piece(float(start_s), float(hold_s), np.array(u, dtype=float).reshape(N_COORDS))
+        if self.pieces and piece.start_s < self.pieces[-1].start_s:
+            # Pieces arrive in the order of their samples, whose instants rise; kept sorted anyway.
+            self.pieces.append(piece)
+            self.pieces.sort(key=lambda p: p.start_s)
+        else:
+            self.pieces.append(piece)
+
+    def displacement(self, from_s: float, to_s: float) -> np.ndarray:
+        """``integral of u dt`` over ``[from_s, to_s)`` (m, shape (9,))."""
+        total = np.zeros(N_COORDS)
+        for index, piece in enumerate(self.pieces):
+            end = piece.start_s + piece.hold_s
+            if index + 1 < len(self.pieces):
+                end = min(end, self.pieces[index + 1].start_s)
+            overlap = min(end, to_s) - max(piece.start_s, from_s)
+            if overlap > 0.0:
+                total += overlap * piece.u
+        return total
+
+    def predict(self, q: np.ndarray, t_s: float, to_s: float) -> np.ndarray:
+        """The configuration at ``to_s`` given ``q`` measured at ``t_s`` (shape (9,)).
+
+        Forgets the pieces that ended before ``t_s``: the measurement holds their effect.
+        Raises :class:`plant.model.KinematicsError` where the inverse kinematics cannot follow.
+        """
+        self._forget_before(t_s)
+        q = np.asarray(q, dtype=float)
+        moved = self.displacement(t_s, to_s)
+        self.predictions += 1
+        if not np.any(moved):
+            return q.copy()
+        return self.model.inverse(self.model.positions(q) + moved, q)
+
+    def _forget_before(self, t_s: float) -> None:
+        keep = 0
+        for index, piece in enumerate(self.pieces):
+            end = piece.start_s + piece.hold_s
+            if index + 1 < len(self.pieces):
+                end = min(end, self.pieces[index + 1].start_s)
+            if end > t_s:
+                break
+            keep = index + 1
+        if keep:
+            del self.pieces[:keep]
