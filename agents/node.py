@@ -25,7 +25,10 @@ Compensation (``[control] compensation``, SCIENCE-NEXT 1.3-1.4):
   predicted at ``apply_at`` (:class:`agents.predict.CommandPredictor`): the agent computes the
   common law for all three robots, remembers it for its prediction, and applies its own rows,
   so the agents agree with no communication among them. In ``online`` mode the planner's
-  broadcasts feed the same predictor, so a fallback predicts too.
+  broadcasts feed the same predictor, so a fallback predicts too. A sample whose measurement
+  has not come by its instant (lost, or late) is filled in: predicted from the last
+  measurement over the longer horizon (exact for the kinematic plant), at most
+  :data:`FILL_IN_LIMIT` in a row.
 
 Either way the agent owns safety. A measurement older than ``max_age_s`` when it arrives
 (a backlog after a partition) is dropped, not acted on. A command lives for ``hold_s`` (one period by default: a
@@ -35,7 +38,7 @@ when no command has gone to the robot for ``watchdog_s``.
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -43,6 +46,12 @@ from agents.laws import OfflineAgentLaw
 from agents.predict import COMPENSATIONS, CommandPredictor, is_late
 from plant.model import KinematicsError
 from transport.behaviour import Outgoing, Received, event
+
+
+# Samples in a row an agent (or the planner) fills in from its last measurement before it
+# stops and lets the hold and the watchdog act: the prediction is exact for the kinematic
+# plant, but open loop.
+FILL_IN_LIMIT = 3
 
 
 class AgentBehaviour:
@@ -57,6 +66,7 @@ class AgentBehaviour:
         max_age_s: float = float("inf"),
         compensation: str = "none",
         delay_budget_s: float = 0.0,
+        sample_time_s: Callable[[int], float] | None = None,
     ):
         if mode not in ("offline", "online"):
             raise ValueError(f"mode: expected 'offline' or 'online', got {mode!r}")
@@ -78,6 +88,11 @@ class AgentBehaviour:
         self.compensation = compensation
         self.delay_budget_s = float(delay_budget_s)
         self.predictor = CommandPredictor(law.model) if compensation == "predict" else None
+        # The sampling instants t_h (the sensor's schedule, known to all): with prediction, a
+        # sample whose measurement has not come by its instant t_h + d is filled in.
+        self.sample_time_s = sample_time_s
+        self.last_measurement: tuple[float, np.ndarray] | None = None  # (t_sample_s, q)
+        self.filled_in_a_row = 0
         # Commands waiting for their instant: (apply_at_s, h, u (3,), gain_per_s), by instant.
         self.pending: list[tuple[float, int, np.ndarray, float]] = []
         self.last_input_s: float | None = None
@@ -86,7 +101,7 @@ class AgentBehaviour:
         self.moving = False
         self.falling_back = False
         self.counts = {"commands": 0, "watchdog_stops": 0, "fallback_commands": 0, "stale": 0, "too_old": 0,
-                       "late": 0}
+                       "late": 0, "filled_in": 0}
 
     def warm_up(self) -> None:
         """One command computed before the run, so the first sample pays no first-call costs."""
@@ -97,6 +112,9 @@ class AgentBehaviour:
 
     def next_wakeup_s(self) -> float | None:
         times = [self.pending[0][0]] if self.pending else []
+        fill_in = self._fill_in_due_s()
+        if fill_in is not None:
+            times.append(fill_in)
         if self.moving and self.last_input_s is not None:
             times.append(self.last_input_s + self.watchdog_s)
         return min(times) if times else None
@@ -110,12 +128,14 @@ class AgentBehaviour:
                 self.last_planner_s = now_s
                 out.extend(self._from_planner(now_s, message))
             elif message.kind == "measurement":
-                if now_s - float(message.body["t_sample_s"]) > self.max_age_s:
+                if now_s - float(message.body["t_sample_s"]) > self.max_age_s and not self._in_budget(now_s, message):
                     # A sample that waited out a partition describes where the load was,
                     # not where it is: acting on it would undo the motion since.
                     self.counts["too_old"] += 1
                     continue
                 out.extend(self._from_measurement(now_s, message))
+        while (due := self._fill_in_due_s()) is not None and not is_late(due, now_s):
+            out.extend(self._fill_in(now_s, due))
         while self.pending and not self.pending[0][0] > now_s:
             _, h, u, gain = self.pending.pop(0)
             out.append(self._release(now_s, h, u, gain))
@@ -174,6 +194,10 @@ class AgentBehaviour:
             return out
         t_sample = float(body["t_sample_s"])
         apply_at = t_sample + self.delay_budget_s
+        if self.last_measurement is None or t_sample > self.last_measurement[0]:
+            # Even a late measurement is the newest knowledge of q: later fill-ins start from it.
+            self.last_measurement = (t_sample, q)
+            self.filled_in_a_row = 0
         if self._late(now_s, apply_at, h, "a measurement", out) or not self._accept(h):
             return out
         try:
@@ -187,6 +211,38 @@ class AgentBehaviour:
             self.counts["fallback_commands"] += 1
         self._schedule(apply_at, h, u[self.rows].copy(), self.law.gain_per_s)
         return out
+
+    def _fill_in_due_s(self) -> float | None:
+        """The instant by which the next sample's command must exist, when this agent computes
+        commands (offline, or falling back) and would fill a missing one in: None otherwise."""
+        if (self.predictor is None or self.sample_time_s is None or self.last_measurement is None
+                or self.filled_in_a_row >= FILL_IN_LIMIT or (self.mode == "online" and not self.falling_back)):
+            return None
+        return self.sample_time_s(self.last_h + 1) + self.delay_budget_s
+
+    def _fill_in(self, now_s: float, apply_at_s: float) -> list[Outgoing]:
+        """The command of a sample whose measurement did not come in time (lost, or late):
+        predicted from the last measurement over the longer horizon, exact for the kinematic
+        plant, so the robots go on as if it had come and the agents stay in agreement."""
+        h = self.last_h + 1
+        self.last_h = h
+        self.filled_in_a_row += 1
+        self.counts["filled_in"] += 1
+        t_sample, q = self.last_measurement
+        try:
+            q_hat = self.predictor.predict(q, t_sample, apply_at_s)
+        except KinematicsError as error:
+            return [event(self.name, "error", f"sample {h}: no prediction ({error}); no command")]
+        u = self.law.command_all(q_hat)
+        self.predictor.record(apply_at_s, self.hold_s, u)
+        if self.falling_back:
+            self.counts["fallback_commands"] += 1
+        return [self._release(now_s, h, u[self.rows].copy(), self.law.gain_per_s)]
+
+    def _in_budget(self, now_s: float, message: Received) -> bool:
+        """With scheduled application a measurement within the delay budget is never too old:
+        the budget, not ``max_age_s``, says how old a sample may be (beyond it, it is late)."""
+        return self.predictor is not None and not is_late(now_s, float(message.body["t_sample_s"]) + self.delay_budget_s)
 
     def _late(self, now_s: float, apply_at_s: float, h: int, what: str, out: list[Outgoing]) -> bool:
         """True (and counted) when ``what`` for sample ``h`` came after its instant."""

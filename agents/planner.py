@@ -18,7 +18,9 @@ With ``compensation = "predict"`` (SCIENCE-NEXT 1.4) the plan applies at
 ``apply_at = t_h + d`` (``d`` the delay budget) and is computed on the configuration predicted
 for that instant from ``q_h`` and the plans already issued; without, it applies on arrival and
 ``apply_at_s`` is the instant it was computed. A measurement that arrives after its instant
-is late: no plan for it. When the loop delay is uncertain by a period or more
+is late: no plan for it. A sample whose measurement has not come by ``t_h + d / 2`` (the
+measurement's share of the budget) is filled in: planned on the configuration predicted from
+the last measurement, at most :data:`agents.node.FILL_IN_LIMIT` in a row. When the loop delay is uncertain by a period or more
 (``delay_uncertainty_s >= T``), the dead-beat gain loses its margin (SCIENCE-NEXT 1.5: one
 period of delay mismatch makes ``k T = 1`` unstable, ``k T = 0.5`` stays stable): ``k_h T`` is
 capped at :data:`UNCERTAIN_DELAY_MAX_KT`.
@@ -27,11 +29,12 @@ capped at :data:`UNCERTAIN_DELAY_MAX_KT`.
 from __future__ import annotations
 
 import time
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
 from agents.laws import OnlinePlannerLaw
+from agents.node import FILL_IN_LIMIT
 from agents.predict import COMPENSATIONS, CommandPredictor, is_late
 from plant.model import KinematicsError
 from transport.behaviour import Outgoing, Received, event
@@ -46,7 +49,8 @@ class PlannerBehaviour:
     publications = ("command/planner", "event")
 
     def __init__(self, law: OnlinePlannerLaw, *, hold_s: float, compensation: str = "none",
-                 delay_budget_s: float = 0.0, delay_uncertainty_s: float = 0.0):
+                 delay_budget_s: float = 0.0, delay_uncertainty_s: float = 0.0,
+                 sample_time_s: Callable[[int], float] | None = None):
         if compensation not in COMPENSATIONS:
             raise ValueError(f"compensation: expected one of {', '.join(COMPENSATIONS)}, got {compensation!r}")
         self.law = law
@@ -57,6 +61,10 @@ class PlannerBehaviour:
         self.cap_per_s = (UNCERTAIN_DELAY_MAX_KT / law.period_s
                           if delay_uncertainty_s >= law.period_s else None)
         self.delay_uncertainty_s = delay_uncertainty_s
+        self.sample_time_s = sample_time_s
+        self.last_measurement: tuple[float, np.ndarray] | None = None  # (t_sample_s, q)
+        self.filled_in_a_row = 0
+        self.filled_in = 0
         self.compute_s: list[float] = []
         self.last_h = -1
         self.failed = 0
@@ -64,7 +72,13 @@ class PlannerBehaviour:
         self.capped = 0
 
     def next_wakeup_s(self) -> float | None:
-        return None
+        return self._fill_in_due_s()
+
+    def _fill_in_due_s(self) -> float | None:
+        if (self.predictor is None or self.sample_time_s is None or self.last_measurement is None
+                or self.filled_in_a_row >= FILL_IN_LIMIT):
+            return None
+        return self.sample_time_s(self.last_h + 1) + self.delay_budget_s / 2
 
     def warm_up(self) -> None:
         """One plan away from the reference, so the first real sample pays no first-call costs."""
@@ -81,42 +95,58 @@ class PlannerBehaviour:
             self.last_h = h
             t_sample = float(message.body["t_sample_s"])
             q = np.asarray(message.body["q"], dtype=float)
-            apply_at = now_s
-            start = time.perf_counter()
             if self.predictor is not None:
-                apply_at = t_sample + self.delay_budget_s
-                if is_late(now_s, apply_at):
-                    self.late += 1
-                    if self.late == 1:
-                        out.append(event(self.name, "warning",
-                                         f"sample {h}: the measurement arrived {1e3 * (now_s - apply_at):.3g} ms after "
-                                         f"its instant (delay budget {1e3 * self.delay_budget_s:.3g} ms): no plan; "
-                                         f"later ones are counted"))
-                    continue
-                try:
-                    q = self.predictor.predict(q, t_sample, apply_at)
-                except KinematicsError as error:
-                    out.append(event(self.name, "error", f"sample {h}: no prediction ({error}); no plan"))
-                    continue
-            plan = self.law.plan(q)
-            gain, u = plan.gain_per_s, plan.u
-            if self.cap_per_s is not None and gain > self.cap_per_s:
-                u, gain = u * (self.cap_per_s / gain), self.cap_per_s
-                self.capped += 1
-                if self.capped == 1:
-                    out.append(event(self.name, "info",
-                                     f"k_h T capped at {UNCERTAIN_DELAY_MAX_KT}: the loop delay is uncertain by "
-                                     f"{1e3 * self.delay_uncertainty_s:.3g} ms >= T (SCIENCE-NEXT 1.5)"))
-            if self.predictor is not None:
-                self.predictor.record(apply_at, self.hold_s, u)
-            self.compute_s.append(time.perf_counter() - start)
-            if plan.search.status == "failed":
-                self.failed += 1
-                out.append(event(self.name, "warning", f"sample {h}: {plan.search.message}; using k = 1/T"))
-            out.append(Outgoing("command/planner", "plan", {
-                "h": h, "t_sample_s": t_sample, "apply_at_s": apply_at, "u": u.tolist(),
-                "gain_per_s": gain, "hold_s": self.hold_s,
-            }))
+                self.last_measurement = (t_sample, q)
+                self.filled_in_a_row = 0
+            out.extend(self._plan(now_s, h, t_sample, q, t_sample))
+        while (due := self._fill_in_due_s()) is not None and not is_late(due, now_s):
+            self.last_h += 1
+            self.filled_in_a_row += 1
+            self.filled_in += 1
+            t_last, q_last = self.last_measurement
+            out.extend(self._plan(now_s, self.last_h, self.sample_time_s(self.last_h), q_last, t_last))
+        return out
+
+    def _plan(self, now_s: float, h: int, t_sample: float, q: np.ndarray, measured_s: float) -> list[Outgoing]:
+        """The plan of sample ``h`` (sampled at ``t_sample``) from ``q`` measured at ``measured_s``
+        (the sample's own instant, or an earlier one for a sample filled in)."""
+        out: list[Outgoing] = []
+        apply_at = now_s
+        start = time.perf_counter()
+        if self.predictor is not None:
+            apply_at = t_sample + self.delay_budget_s
+            if is_late(now_s, apply_at):
+                self.late += 1
+                if self.late == 1:
+                    out.append(event(self.name, "warning",
+                                     f"sample {h}: the measurement arrived {1e3 * (now_s - apply_at):.3g} ms after "
+                                     f"its instant (delay budget {1e3 * self.delay_budget_s:.3g} ms): no plan; "
+                                     f"later ones are counted"))
+                return out
+            try:
+                q = self.predictor.predict(q, measured_s, apply_at)
+            except KinematicsError as error:
+                out.append(event(self.name, "error", f"sample {h}: no prediction ({error}); no plan"))
+                return out
+        plan = self.law.plan(q)
+        gain, u = plan.gain_per_s, plan.u
+        if self.cap_per_s is not None and gain > self.cap_per_s:
+            u, gain = u * (self.cap_per_s / gain), self.cap_per_s
+            self.capped += 1
+            if self.capped == 1:
+                out.append(event(self.name, "info",
+                                 f"k_h T capped at {UNCERTAIN_DELAY_MAX_KT}: the loop delay is uncertain by "
+                                 f"{1e3 * self.delay_uncertainty_s:.3g} ms >= T (SCIENCE-NEXT 1.5)"))
+        if self.predictor is not None:
+            self.predictor.record(apply_at, self.hold_s, u)
+        self.compute_s.append(time.perf_counter() - start)
+        if plan.search.status == "failed":
+            self.failed += 1
+            out.append(event(self.name, "warning", f"sample {h}: {plan.search.message}; using k = 1/T"))
+        out.append(Outgoing("command/planner", "plan", {
+            "h": h, "t_sample_s": t_sample, "apply_at_s": apply_at, "u": u.tolist(),
+            "gain_per_s": gain, "hold_s": self.hold_s,
+        }))
         return out
 
     def stats(self) -> dict:
@@ -125,6 +155,7 @@ class PlannerBehaviour:
             "plans": len(self.compute_s),
             "failed_line_searches": self.failed,
             "late_measurements": self.late,
+            "filled_in": self.filled_in,
             "capped_gains": self.capped,
             "compute_ms_median": float(np.median(times) * 1e3),
             "compute_ms_p99": float(np.percentile(times, 99) * 1e3),

@@ -145,7 +145,8 @@ def behaviour(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -
         law = OnlinePlannerLaw(model, scenario.q_ref, control.period_s)
         return PlannerBehaviour(law, hold_s=hold_s(scenario), compensation=control.compensation,
                                 delay_budget_s=delay_budget_s(scenario, "online"),
-                                delay_uncertainty_s=control.delay_uncertainty_ms * 1e-3)
+                                delay_uncertainty_s=control.delay_uncertainty_ms * 1e-3,
+                                sample_time_s=sample_schedule(scenario))
     if name.startswith("agent-") and name[6:] in {str(i) for i in ROBOTS}:
         law = OfflineAgentLaw(model, scenario.q_ref, gain_per_s, int(name[6:]))
         fallback = control.fallback_periods * control.period_s if control.fallback else None
@@ -154,6 +155,7 @@ def behaviour(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -
             watchdog_s=control.watchdog_periods * control.period_s, fallback_after_s=fallback,
             max_age_s=control.max_age_periods * control.period_s,
             compensation=control.compensation, delay_budget_s=delay_budget_s(scenario, strategy),
+            sample_time_s=sample_schedule(scenario),
         )
     raise ScenarioError(f"node: expected plant, sensor, agent-1, agent-2, agent-3 or planner, got {name!r}")
 

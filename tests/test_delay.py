@@ -1,0 +1,310 @@
+"""Delay compensation (issue 14, SCIENCE-NEXT 1): scheduled application and prediction.
+
+The oracles are the model's own kinematics (the undelayed trajectory, shifted, rebuilt from
+its commands by the inverse kinematics alone), the rates of the scalar linearisation printed
+in SCIENCE-NEXT 1.2 and 1.5, and hand counts of the link model's draws.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agents.node import AgentBehaviour
+from agents.predict import CommandPredictor
+from orchestrator import build, simulate
+from orchestrator import scenario as scenarios
+from transport.link import LinkModel
+
+ROOT = Path(__file__).resolve().parent.parent
+FAR = ROOT / "scenarios" / "paper-far-online.toml"
+NEAR = ROOT / "scenarios" / "paper-near-online.toml"
+T = 0.01
+MU_FAR = 1.983  # the far ball's mu_hat (skytow run estimates 1.983), fixed to skip (19)
+SHIFT_TOLERANCE = 1e-9  # SCIENCE-NEXT 1.6, oracle 1
+ROUNDING_FLOOR = 1e-12  # |e| below this is float rounding: rates are fitted above it
+
+
+def far(**tables) -> scenarios.Scenario:
+    control = {"mu": MU_FAR, "compensation": "predict"} | tables.pop("control", {})
+    return scenarios.with_overrides(scenarios.load(FAR), {"control": control, **tables})
+
+
+def near_direction() -> np.ndarray:
+    """The unit direction of the near scenario's initial error."""
+    scenario = scenarios.load(NEAR)
+    e0 = scenario.q0 - scenario.q_ref
+    return e0 / np.linalg.norm(e0)
+
+
+def with_error(norm: float, **tables) -> scenarios.Scenario:
+    """The far scenario's system with ``|e(0)| = norm`` along the near scenario's direction."""
+    return far(initial={"e0": tuple((norm * near_direction()).tolist())}, **tables)
+
+
+def per_hop_ms(d_s: float, strategy: str) -> float:
+    return 1e3 * d_s / build.LOOP_HOPS[strategy]
+
+
+def undelayed_q_at(model, trace, t_s: float, q0: np.ndarray) -> np.ndarray:
+    """The undelayed trajectory at ``t_s``, rebuilt from the model alone: the robots move on a
+    straight line from the sample before ``t_s`` with that sample's command, and q follows by
+    inverse kinematics continued from the sample's q."""
+    if t_s < 0.0:
+        return q0
+    j = int(math.floor(t_s / T + 1e-9))
+    q_j = np.asarray(trace.q[j])
+    u_j = np.asarray(trace.u[j])
+    return model.inverse(model.positions(q_j) + u_j * (t_s - trace.t_s[j]), q_j)
+
+
+@pytest.mark.parametrize("strategy", ["offline", "online"])
+@pytest.mark.parametrize("d_periods", [0.0, 0.5, 1.0, 2.0, 3.7])
+def test_with_prediction_the_delayed_trajectory_is_the_undelayed_one_shifted(strategy, d_periods):
+    """Oracle 1: kinematic plant, constant latency, budget d: q(t + d) = q_0delay(t) to 1e-9."""
+    d = d_periods * T
+    periods = 40
+    extra = math.ceil(d_periods)
+    undelayed = far(control={"compensation": "none", "periods": periods + extra + 1})
+    delayed = far(control={"periods": periods + extra}, network={"latency_ms": per_hop_ms(d, strategy)})
+    assert build.delay_budget_s(delayed, strategy) == pytest.approx(d, abs=1e-15)
+    gain = build.design_gain(undelayed).gain_per_s
+    reference, _ = simulate.simulate_sampled(undelayed, strategy, gain)
+    shifted, runners = simulate.simulate_sampled(delayed, strategy, gain)
+    model = build.model_for(delayed)
+    worst = 0.0
+    for k, t_k in enumerate(shifted.t_s):
+        expected = undelayed_q_at(model, reference, t_k - d, undelayed.q0)
+        worst = max(worst, float(np.max(np.abs(np.asarray(shifted.q[k]) - expected))))
+    assert worst < SHIFT_TOLERANCE
+    # Every command applied exactly at its instant, none late.
+    plant = runners["plant"].behaviour
+    delays = [delay for robot in plant.loop_delay_s for _, delay in robot]
+    assert delays and max(abs(delay - d) for delay in delays) < 1e-9
+    assert all(r.behaviour.stats()["late"] == 0 for name, r in runners.items() if name.startswith("agent-"))
+
+
+def test_as_processes_in_sim_time_the_shift_holds_and_equals_the_in_process_run(tmp_path):
+    """The same oracle through ``skytow run``: 10 ms per hop is d = T offline, 2T online."""
+    periods = 24
+    scenario = far(control={"periods": periods}, network={"latency_ms": 10.0})
+    path = tmp_path / "scenario.json"
+    path.write_text(scenario.to_json())
+    result = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", str(path), "--json", "--quiet",
+                             "--out", str(tmp_path / "runs")], capture_output=True, text=True, cwd=ROOT, timeout=240)
+    assert result.returncode == 0, result.stderr[-3000:]
+    (part,) = json.loads(result.stdout)["scenarios"]
+    undelayed = far(control={"compensation": "none", "periods": periods})
+    gain = build.design_gain(undelayed).gain_per_s
+    for strategy, shift in (("offline", 1), ("online", 2)):
+        summary = part["strategies"][strategy]
+        in_process, _ = simulate.simulate_sampled(scenario, strategy, gain)
+        np.testing.assert_allclose(summary["error_norm"], in_process.error_norm, rtol=0, atol=1e-12)
+        reference, _ = simulate.simulate_sampled(undelayed, strategy, gain)
+        np.testing.assert_allclose(summary["error_norm"][shift:], reference.error_norm[:periods + 1 - shift],
+                                   rtol=0, atol=SHIFT_TOLERANCE)
+        assert summary["error_norm"][:shift + 1] == [summary["error_norm"][0]] * (shift + 1)  # at rest until d
+
+
+def growth_rate(errors, start: int, stop: int) -> float:
+    """The rate per sample of ``|e|`` over ``[start, stop)``: the slope of a least-squares fit
+    of log |e| (the envelope of an oscillating decay)."""
+    errors = np.asarray(errors[:stop])
+    floor = np.flatnonzero(errors[start:] < ROUNDING_FLOOR)
+    stop = start + int(floor[0]) if floor.size else len(errors)  # rounding, not the loop, below there
+    assert stop - start >= 8, f"too few samples above the rounding floor to fit a rate ({stop - start})"
+    h = np.arange(start, stop)
+    slope = np.polyfit(h, np.log(errors[start:stop]), 1)[0]
+    return float(np.exp(slope))
+
+
+def test_online_at_two_periods_diverges_without_prediction_and_converges_in_six_samples_with_it():
+    """Oracle 2: d = 2T, |e0| = 0.05: about 1.15 per step without, |e| < 1e-10 in 6 samples with."""
+    without = with_error(0.05, control={"compensation": "none", "periods": 30}, network={"latency_ms": 10.0})
+    trace, _ = simulate.simulate_sampled(without, "online", 25.0)
+    assert trace.error_norm[-1] > trace.error_norm[0]
+    assert growth_rate(trace.error_norm, 4, 20) == pytest.approx(1.15, abs=0.05)
+    predicted = with_error(0.05, control={"periods": 12}, network={"latency_ms": 10.0})
+    trace, _ = simulate.simulate_sampled(predicted, "online", 25.0)
+    # The first command applies at d = 2T; six samples later the error is gone.
+    assert trace.error_norm[2] == trace.error_norm[0]
+    assert trace.error_norm[2 + 6] < 1e-10
+
+
+@pytest.mark.parametrize(("d_periods", "rate_without"), [(1, 0.50), (2, 0.772), (5, 0.983), (8, None)])
+def test_offline_quarter_gain_contracts_at_three_quarters_with_prediction_at_any_delay(d_periods, rate_without):
+    """Oracle 3: kT = 0.25: 0.75 +- 0.01 with prediction for d/T in 1, 2, 5, 8; without, the
+    rates of the linearisation (0.50, 0.772, 0.983) and divergence at 8."""
+    gain = 0.25 / T
+    periods = 320
+    network = {"latency_ms": d_periods * T * 1e3}
+    control = {"periods": periods, "max_age_periods": 1000.0}
+    predicted = with_error(1e-3, control=control | {"periods": 60}, network=network)
+    trace, _ = simulate.simulate_sampled(predicted, "offline", gain)
+    start = d_periods + 5
+    assert growth_rate(trace.error_norm, start, start + 30) == pytest.approx(0.75, abs=0.01)
+    plain = with_error(1e-3, control=control | {"compensation": "none"}, network=network)
+    trace, _ = simulate.simulate_sampled(plain, "offline", gain)
+    if rate_without is None:
+        assert trace.error_norm[-1] > 10 * trace.error_norm[0]
+    else:
+        stop = 120 if rate_without < 0.9 else periods
+        # At d = T the two roots coincide (z = 0.5 twice): |e_h| ~ h 0.5^h, whose fitted rate
+        # sits above 0.5 by the factor (h + 1) / h over the window; hence the wider tolerance.
+        tolerance = 0.03 if d_periods == 1 else 0.015
+        assert growth_rate(trace.error_norm, 10, stop) == pytest.approx(rate_without, abs=tolerance)
+
+
+def mismatched_loop(model, q_ref, *, kT: float, delay: int, assumed_delay: int, gamma: float,
+                    periods: int = 90, error: float = 1e-3) -> list[float]:
+    """The sampled loop with the predictor told ``assumed_delay`` periods while commands apply
+    ``delay`` periods after their sample, and robots that realise ``gamma u``: the plant here
+    is the model's kinematics, integrated exactly (p moves on straight lines)."""
+    q = q_ref + error * near_direction()
+    p = model.positions(q)
+    predictor = CommandPredictor(model)
+    applied: dict[int, np.ndarray] = {}
+    errors = []
+    for h in range(periods):
+        errors.append(float(np.linalg.norm(q - q_ref)))
+        q_hat = predictor.predict(q, h * T, (h + assumed_delay) * T)
+        u = -(kT / T) * (model.jacobian(q_hat) @ (q_hat - q_ref))
+        predictor.record((h + assumed_delay) * T, T, u)
+        applied[h + delay] = u
+        p = p + gamma * T * applied.get(h, np.zeros(9))
+        q = model.inverse(p, q)
+    return errors
+
+
+@pytest.mark.parametrize(("kT", "delay", "assumed", "gamma", "rate"), [
+    (1.0, 2, 2, 1.2, 0.585),  # robots 20% faster than commanded
+    (1.0, 1, 1, 1.2, 0.447),
+    (0.25, 2, 1, 1.0, 0.677),  # the predictor one period short
+    (1.0, 2, 1, 1.0, 1.32),  # ... which a dead-beat gain does not survive
+])
+def test_gain_and_delay_mismatch_rates_are_those_of_the_linearisation(model, q_ref, kT, delay, assumed, gamma, rate):
+    """Oracle 4 (SCIENCE-NEXT 1.5), with the real predictor and kinematics."""
+    # A diverging loop starts at 1e-4 and stops at 22 samples, still in the linear regime (4e-3);
+    # its |e| then grows as the Padovan numbers 1, 1, 1, 2, 2, 3, 4, 5, 7, ... (the real root of
+    # z^3 = z + 1 is 1.3247, the rho of 1.5 for kT = 1, D = 2, D_hat = 1).
+    diverging = rate > 1
+    errors = mismatched_loop(model, q_ref, kT=kT, delay=delay, assumed_delay=assumed, gamma=gamma,
+                             periods=22 if diverging else 90, error=1e-4 if diverging else 1e-3)
+    start, stop = (8, 22) if diverging else (6, 40 if rate < 0.6 else 80)
+    assert growth_rate(errors, start, stop) == pytest.approx(rate, abs=0.02)
+
+
+def test_decentralised_agents_agree_on_the_prediction_and_resynchronise_after_a_lost_broadcast(monkeypatch):
+    """Oracle 5: identical broadcasts, identical q_hat (bit for bit); one lost at agent 2 only,
+    agreement again within ceil(d/T) + 1 samples."""
+    scenario = far(control={"periods": 20}, network={"latency_ms": 20.0})  # d = 2T, one hop
+    gain = build.design_gain(scenario).gain_per_s
+    predictions: dict[int, list[tuple[float, np.ndarray]]] = {}
+    deliveries: list[tuple[float, list]] = []
+    original_predict, original_step = CommandPredictor.predict, AgentBehaviour.step
+
+    def predict(self, q, t_s, to_s):
+        q_hat = original_predict(self, q, t_s, to_s)
+        predictions.setdefault(id(self), []).append((t_s, q_hat))
+        return q_hat
+
+    def step(self, now_s, inbox):
+        if self.robot == 1:
+            deliveries.append((now_s, list(inbox)))
+        return original_step(self, now_s, inbox)
+
+    monkeypatch.setattr(CommandPredictor, "predict", predict)
+    monkeypatch.setattr(AgentBehaviour, "step", step)
+    _, runners = simulate.simulate_sampled(scenario, "offline", gain)
+    agents = [runners[f"agent-{i}"].behaviour for i in (1, 2, 3)]
+    runs = [predictions[id(agent.predictor)] for agent in agents]
+    # A measurement arrives 2T after its sample: the last two arrive after the run's end.
+    assert len(runs[0]) == 21 - 2 and all(len(run) == len(runs[0]) for run in runs)
+    for (t1, q1), (t2, q2), (t3, q3) in zip(*runs):
+        assert t1 == t2 == t3
+        assert q1.tobytes() == q2.tobytes() == q3.tobytes()
+
+    # The same deliveries again, to fresh agents; agent 2 misses the measurement of sample 5.
+    lost = 5
+    fresh = [build.behaviour(f"agent-{i}", scenario, "offline", gain) for i in (1, 2)]
+    predictions.clear()
+    monkeypatch.setattr(AgentBehaviour, "step", original_step)
+    for now_s, inbox in deliveries:
+        fresh[0].step(now_s, inbox)
+        fresh[1].step(now_s, [m for m in inbox if not (m.kind == "measurement" and int(m.body["h"]) == lost)])
+    # Agent 2 fills the missing sample in at its instant t_5 + d, predicting from the sample
+    # before over the longer horizon: exact for this plant, so it agrees with agent 1 (which
+    # predicted from sample 5) to rounding, then and on every later sample.
+    assert fresh[0].stats()["filled_in"] == 0 and fresh[1].stats()["filled_in"] == 1
+    first = [q for _, q in predictions[id(fresh[0].predictor)]]
+    second = [q for _, q in predictions[id(fresh[1].predictor)]]
+    assert len(first) == len(second) == 19
+    for h, (q1, q2) in enumerate(zip(first, second)):
+        np.testing.assert_allclose(q2, q1, rtol=0, atol=1e-12, err_msg=f"sample {h}")
+        if h < lost:
+            assert q1.tobytes() == q2.tobytes()
+
+
+def test_jitter_beyond_the_budget_becomes_loss_never_a_shifted_step():
+    """Uniform jitter around 10 ms with a 12 ms budget: every measurement copy delayed more
+    than 12 ms is late at every agent (hand count from the link's draws), and every command
+    the plant applied came exactly 12 ms after its sample."""
+    scenario = far(control={"periods": 40, "delay_budget_ms": 12.0},
+                   network={"latency_ms": 10.0, "jitter_ms": 4.0, "seed": 7})
+    _, runners = simulate.simulate_sampled(scenario, "offline", build.design_gain(scenario).gain_per_s)
+    link = LinkModel(build.wireless_link(scenario), scenario.network.seed, "measurement")
+    end_s = 40 * T
+    # Measurement h leaves at hT; the copies that arrive by the end are the ones seen at all.
+    arrivals = [(h, delay) for h in range(41) for delay in link.draw(h).delays_s[:1] if h * T + delay <= end_s]
+    late = sum(1 for _, delay in arrivals if delay > 0.012 + 1e-9)
+    on_time = sum(1 for h, delay in arrivals if delay <= 0.012 + 1e-9 and h * T + 0.012 <= end_s)
+    assert 5 <= late <= 35 and on_time >= 5  # the case tests something: some late, some on time
+    agents = [runners[f"agent-{i}"].behaviour.stats() for i in (1, 2, 3)]
+    assert [a["late"] for a in agents] == [late] * 3
+    # A sample whose measurement is late is filled in (at most three in a row), never applied late.
+    filled = agents[0]["filled_in"]
+    assert 0 < filled <= late and [a["filled_in"] for a in agents] == [filled] * 3
+    plant = runners["plant"].behaviour
+    delays = [delay for robot in plant.loop_delay_s for _, delay in robot]
+    assert len(delays) == 3 * (on_time + filled)
+    assert max(abs(delay - 0.012) for delay in delays) < 1e-9
+
+
+def test_an_uncertain_delay_caps_the_online_gain_at_half_and_says_so():
+    scenario = far(control={"periods": 10, "delay_uncertainty_ms": 10.0}, network={"latency_ms": 5.0})
+    trace, runners = simulate.simulate_sampled(scenario, "online", 25.0)
+    gains = [g for g in trace.gain_per_s if g is not None]
+    assert gains and max(gains) == pytest.approx(0.5 / T, rel=1e-12)
+    assert runners["planner"].behaviour.stats()["capped_gains"] == len(gains)
+    assert any("capped at 0.5" in e["text"] for e in trace.events)
+    uncapped = far(control={"periods": 10, "delay_uncertainty_ms": 9.0}, network={"latency_ms": 5.0})
+    trace, _ = simulate.simulate_sampled(uncapped, "online", 25.0)
+    assert max(g for g in trace.gain_per_s if g is not None) > 0.9 / T
+
+
+def test_the_default_budget_is_the_networks_bound_for_the_loop():
+    s = far(network={"latency_ms": 4.0, "jitter_ms": 1.0})
+    assert build.delay_budget_s(s, "offline") == pytest.approx(0.005)
+    assert build.delay_budget_s(s, "online") == pytest.approx(0.010)
+    s = far(network={"latency_ms": 4.0, "jitter_ms": 1.0, "jitter_dist": "normal"})
+    assert build.delay_budget_s(s, "online") == pytest.approx(0.014)
+    s = far(network={"latency_ms": 4.0}, run={"clock": "wall"})
+    assert build.delay_budget_s(s, "offline") == pytest.approx(0.004 + T)  # a period for the processing
+    s = far(control={"delay_budget_ms": 30.0}, network={"latency_ms": 4.0})
+    assert build.delay_budget_s(s, "online") == pytest.approx(0.030)
+
+
+@pytest.mark.parametrize(("control", "match"), [
+    ({"compensation": "smith"}, r"\[control\] compensation: expected one of none, predict, got 'smith'"),
+    ({"delay_budget_ms": -1.0}, r"\[control\] delay_budget_ms: expected a number >= 0, got -1.0"),
+    ({"delay_uncertainty_ms": float("nan")}, r"\[control\] delay_uncertainty_ms: expected a finite number"),
+])
+def test_bad_compensation_settings_are_named(control, match):
+    with pytest.raises(scenarios.ScenarioError, match=match):
+        far(control=control)
