@@ -151,7 +151,7 @@ def test_in_process_duplication_without_jitter_changes_nothing_but_the_counts(st
     for i in (1, 2, 3):
         refused = runners[f"agent-{i}"].counters()["rejected"].get("duplicate", 0)
         if strategy == "online":
-            extra_commands = runners["planner"].counters()["links"][f"command/planner/{i}"]["duplicated"]
+            extra_commands = runners["planner"].counters()["links"]["command/planner"]["duplicated"]
             assert refused == extra + extra_commands
         else:
             assert refused == extra
