@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from transport.link import (
+    GilbertElliott,
     CLEAN_LINK,
     Draw,
     LinkConfigError,
@@ -222,3 +223,52 @@ def test_bad_model_arguments():
         LinkModel(CLEAN_LINK, 0, "")
     with pytest.raises(ValueError, match=r"LinkModel\.draw: expected seq an int >= 0, got -3"):
         LinkModel(IMPAIRED, 0, "x").draw(-3)
+
+
+# --------------------------------------------------------------------------- Gilbert-Elliott by hand
+def test_explicit_gilbert_elliott_state_loss_rates_default_to_zero_and_one():
+    chain = LinkSpec(loss_model="gilbert-elliott", ge_p_good_to_bad=0.1, ge_p_bad_to_good=0.3).gilbert_elliott()
+    assert chain == GilbertElliott(0.1, 0.3, 0.0, 1.0)
+    assert chain.stationary_loss == pytest.approx(0.1 / 0.4)  # p / (p + r)
+
+
+def test_explicit_gilbert_elliott_needs_both_transition_probabilities():
+    with pytest.raises(LinkConfigError) as caught:
+        LinkSpec(loss_model="gilbert-elliott", ge_p_good_to_bad=0.1)
+    assert str(caught.value) == "LinkSpec: explicit Gilbert-Elliott needs both ge_p_good_to_bad and ge_p_bad_to_good"
+
+
+def test_derived_gilbert_elliott_by_hand():
+    """loss 0.2, bursts of 4: r = 1/4, p = 0.2 r / 0.8 = 0.0625, loss 0 in Good and 1 in Bad."""
+    assert LinkSpec(loss=0.2, loss_model="gilbert-elliott").gilbert_elliott() == GilbertElliott(0.0625, 0.25, 0.0, 1.0)
+
+
+def test_gilbert_elliott_at_loss_one_loses_everything():
+    spec = LinkSpec(loss=1.0, loss_model="gilbert-elliott")
+    assert spec.gilbert_elliott() == GilbertElliott(1.0, 0.0, 0.0, 1.0)
+    assert all(d.lost and d.channel_bad for d in draws(spec, n=500))
+
+
+def test_gilbert_elliott_reach_boundary():
+    """Bursts of 1 reach at most loss B / (B + 1) = 0.5, where p = 1 exactly; beyond, an error."""
+    assert LinkSpec(loss=0.5, loss_model="gilbert-elliott", ge_burst_len=1.0).gilbert_elliott().p_good_to_bad == 1.0
+    with pytest.raises(LinkConfigError, match=r"loss=0\.6 is unreachable with ge_burst_len=1\.0 \(at most 0\.5\)"):
+        LinkSpec(loss=0.6, loss_model="gilbert-elliott", ge_burst_len=1.0)
+
+
+def test_a_bernoulli_link_is_never_in_the_bad_state():
+    assert not any(d.channel_bad for d in draws(LinkSpec(loss=0.5), n=500))
+
+
+def test_the_first_channel_state_is_drawn_from_the_stationary_distribution():
+    """p = 0.3, r = 0.1: the chain is Bad a fraction p / (p + r) = 0.75 of the time, and so is
+    the state at seq 0 over 2000 links (binomial std 0.0097; 5 sigma is 0.05)."""
+    spec = LinkSpec(loss_model="gilbert-elliott", ge_p_good_to_bad=0.3, ge_p_bad_to_good=0.1)
+    first = [LinkModel(spec, 5, f"link-{i}").channel_bad(0) for i in range(2000)]
+    assert abs(np.mean(first) - 0.75) < 0.05
+
+
+def test_a_jitter_of_one_second_is_a_jitter_like_any_other():
+    delays_s = np.array([d.delays_s[0] for d in draws(LinkSpec(latency_s=2.0, jitter_s=1.0), n=2000)])
+    assert 1.0 <= delays_s.min() < 1.1 and 2.9 < delays_s.max() <= 3.0
+    assert abs(delays_s.mean() - 2.0) < 0.05
