@@ -257,7 +257,7 @@ def test_gilbert_elliott_reach_boundary():
 
 
 def test_a_bernoulli_link_is_never_in_the_bad_state():
-    assert not any(d.channel_bad for d in draws(LinkSpec(loss=0.5), n=500))
+    assert all(d.channel_bad is False for d in draws(LinkSpec(loss=0.5), n=500))
 
 
 def test_the_first_channel_state_is_drawn_from_the_stationary_distribution():
@@ -272,3 +272,34 @@ def test_a_jitter_of_one_second_is_a_jitter_like_any_other():
     delays_s = np.array([d.delays_s[0] for d in draws(LinkSpec(latency_s=2.0, jitter_s=1.0), n=2000)])
     assert 1.0 <= delays_s.min() < 1.1 and 2.9 < delays_s.max() <= 3.0
     assert abs(delays_s.mean() - 2.0) < 0.05
+
+
+def test_every_draw_carries_its_seq_and_the_channel_state_it_was_sent_in():
+    spec = LinkSpec(loss_model="gilbert-elliott", ge_p_good_to_bad=0.2, ge_p_bad_to_good=0.2, ge_loss_bad=0.5)
+    model = LinkModel(spec, 3, "measurement")
+    realisation = [model.draw(seq) for seq in range(400)]
+    assert [d.seq for d in realisation] == list(range(400))
+    assert [d.channel_bad for d in realisation] == [model.channel_bad(seq) for seq in range(400)]
+    bad_delivered = [d for d in realisation if d.channel_bad and not d.lost]
+    assert bad_delivered and all(d.channel_bad is True for d in realisation if d.channel_bad)
+    assert model.link == "measurement" and model.seed == 3 and model.spec == spec
+
+
+@pytest.mark.parametrize("make", [
+    lambda: LinkSpec(loss=True), lambda: LinkSpec(duplicate=True), lambda: LinkSpec(latency_s=True),
+    lambda: LinkSpec(ge_burst_len=True), lambda: LinkModel(LinkSpec(), True, "m"),
+    lambda: LinkModel(LinkSpec(), 0, "m").draw(True),
+])
+def test_a_bool_is_not_a_number_here(make):
+    with pytest.raises((LinkConfigError, ValueError), match="True"):
+        make()
+
+
+def test_the_wording_of_two_more_spec_errors():
+    with pytest.raises(LinkConfigError) as caught:
+        LinkModel({"loss": 0.1}, 0, "m")
+    assert str(caught.value) == "LinkModel.spec: expected a LinkSpec, got dict"
+    with pytest.raises(LinkConfigError) as caught:
+        LinkSpec(ge_p_good_to_bad=0.1)
+    assert str(caught.value) == ("LinkSpec: ge_* parameters given with loss_model='bernoulli'; "
+                                 "set loss_model='gilbert-elliott' or drop them")
