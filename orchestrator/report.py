@@ -36,7 +36,21 @@ def missed_periods(loop_delays: list, *, period_s: float, periods: int) -> int:
     return periods - len(closed or ())
 
 
-def strategy_summary(result, *, period_s: float, periods: int, clock: str) -> dict:
+def compensation_summary(counters: dict, *, mode: str, delay_budget_s: float) -> dict:
+    """Delay compensation's figures: the budget, and what missed it. ``late`` counts inputs
+    dropped for arriving after their instant (at each agent, and the planner's late
+    measurements); ``filled_in`` the samples predicted from an earlier measurement instead."""
+    behaviours = {node: c.get("behaviour", {}) for node, c in counters.items()}
+    agents = [b for node, b in behaviours.items() if node.startswith("agent-")]
+    planner = behaviours.get("planner") or {}
+    return {"mode": mode, "delay_budget_ms": delay_budget_s * 1e3,
+            "late": sum(a.get("late", 0) for a in agents) + planner.get("late_measurements", 0),
+            "filled_in": sum(a.get("filled_in", 0) for a in agents) + planner.get("filled_in", 0),
+            "capped_gains": planner.get("capped_gains", 0)}
+
+
+def strategy_summary(result, *, period_s: float, periods: int, clock: str, compensation: str = "none",
+                     delay_budget_s: float = 0.0) -> dict:
     """One strategy's figures: the true ``|e(hT)|`` and what crossed the network."""
     trace, counters = result.trace, result.counters
     errors = trace.error_norm
@@ -59,6 +73,7 @@ def strategy_summary(result, *, period_s: float, periods: int, clock: str) -> di
         "planner": counters.get("planner", {}).get("behaviour"),
         "wall_s": result.wall_s,
         "events": trace.events,
+        "compensation": compensation_summary(counters, mode=compensation, delay_budget_s=delay_budget_s),
     }
     if clock == "wall":
         latencies = [x for node, c in counters.items() for x in c.get("latencies_s", [])]
@@ -69,6 +84,12 @@ def strategy_summary(result, *, period_s: float, periods: int, clock: str) -> di
             "sample_lateness_ms": _percentiles_ms(plant.get("sample_lateness_s", [])),
             "missed_periods": missed_periods(delays, period_s=period_s, periods=periods),
         }
+        if compensation != "none":
+            applied_delays = [delay for robot in delays for _, delay in robot]
+            summary["wall"]["delay_budget_ms"] = delay_budget_s * 1e3
+            summary["wall"]["late"] = summary["compensation"]["late"]
+            # Applied after its instant (the robot's own clock was late): should never happen.
+            summary["wall"]["applied_after_budget"] = sum(1 for d in applied_delays if d > delay_budget_s + period_s / 2)
     return summary
 
 
@@ -96,6 +117,20 @@ def comparison_table(rows: list[tuple[str, dict]]) -> str:
     return "\n".join(out)
 
 
+def compensation_lines(rows: list[tuple[str, dict]]) -> list[str]:
+    """One line per strategy run with delay compensation: its budget and what missed it."""
+    out = []
+    for name, summary in rows:
+        comp = summary.get("compensation") or {}
+        if comp.get("mode", "none") == "none":
+            continue
+        capped = f", k_h T capped {comp['capped_gains']} times" if comp.get("capped_gains") else ""
+        out.append(f"{name} {summary['strategy']}: compensation {comp['mode']}, delay budget "
+                   f"{comp['delay_budget_ms']:.4g} ms: {comp['late']} after their instant (dropped), {comp['filled_in']} filled in"
+                   f"{capped}")
+    return out
+
+
 def wall_lines(rows: list[tuple[str, dict]]) -> list[str]:
     out = []
     for name, summary in rows:
@@ -108,5 +143,6 @@ def wall_lines(rows: list[tuple[str, dict]]) -> list[str]:
             f"{_fmt(latency and latency['p50'], '.3f', '-')}/{_fmt(latency and latency['p99'], '.3f', '-')} ms, "
             f"loop delay p50/p99 {_fmt(delay and delay['p50'], '.3f', '-')}/{_fmt(delay and delay['p99'], '.3f', '-')} ms, "
             f"missed periods {wall['missed_periods']}"
+            + (f", budget {wall['delay_budget_ms']:.4g} ms, {wall['late']} late" if "delay_budget_ms" in wall else "")
         )
     return out

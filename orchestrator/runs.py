@@ -125,7 +125,8 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
         "offline_gain": design.to_dict(),
         "period_s": control.period_s,
         "strategies": {s: report.strategy_summary(r, period_s=control.period_s, periods=control.periods,
-                                                  clock=resolved.run.clock)
+                                                  clock=resolved.run.clock, compensation=control.compensation,
+                                                  delay_budget_s=build.delay_budget_s(resolved, s))
                        | {"deaths": r.deaths, "rejoins": r.rejoins, "pids": r.pids} for s, r in results.items()},
         "plot": str(out / "comparison.png"),
     }
@@ -223,7 +224,7 @@ def _print_human(summary: dict) -> None:
     rows = [(part["scenario"], s) for part in summary["scenarios"] for s in part["strategies"].values()]
     if rows:
         print(report.comparison_table(rows))
-        for line in report.wall_lines(rows):
+        for line in report.compensation_lines(rows) + report.wall_lines(rows):
             print(line)
     for part in summary["scenarios"]:
         gain = part["offline_gain"]

@@ -1,6 +1,6 @@
 """``skytow sweep``: the strategies across a grid of network impairments, every cell a real run.
 
-A *cell* is one ``(latency_ms, loss, loss_model, hold, seed)``; each strategy of a cell is one
+A *cell* is one ``(latency_ms, loss, loss_model, hold, compensation, seed)``; each strategy of a cell is one
 ``skytow run --strategy S --json`` subprocess in sim time on the cell's resolved scenario (the
 offline ``mu`` is designed once for the whole sweep and written into every cell's scenario, so
 no run re-estimates it). The strategies of a cell share its network seed, and every loss and
@@ -24,8 +24,8 @@ Outcomes (``status`` of a row):
 Results, in ``<out>/<sweep-id>/``:
     ``sweep.json``  the axes, the base scenario and every row (one per cell and strategy)
     ``sweep.csv``   the rows
-    ``heatmap-<strategy>-<loss model>-hold-<hold>.png``  final ``|e|`` and the time to
-                    ``|e| < 1e-6`` over latency x loss
+    ``heatmap-<strategy>-<loss model>-hold-<hold>[-predict].png``  final ``|e|`` and the time
+                    to ``|e| < 1e-6`` over latency x loss (``-predict``: with delay compensation)
     ``cells/``      each cell's scenario JSON and its runs' folders
 """
 
@@ -48,7 +48,7 @@ from orchestrator import build
 from orchestrator.launch import terminate
 from orchestrator import scenario as scenarios
 from orchestrator.run import new_run_id
-from orchestrator.scenario import HOLD_POLICIES, LOSS_MODELS, Scenario, ScenarioError
+from orchestrator.scenario import COMPENSATIONS, HOLD_POLICIES, LOSS_MODELS, Scenario, ScenarioError
 from orchestrator.trace import CONVERGED_ERROR, write_json
 from transport.link import LinkConfigError, LinkModel
 
@@ -63,10 +63,11 @@ EXIT_STOPPED = 130
 STOPPED_ERROR = "the sweep was stopped"
 # The columns of sweep.csv, and the keys every row of --json has (in this order).
 ROW_KEYS = (
-    "strategy", "latency_ms", "loss", "loss_model", "hold", "seed", "status",
+    "strategy", "latency_ms", "loss", "loss_model", "hold", "compensation", "seed", "status",
     "error_0", "final_error", "time_to_1e-6_s", "max_error", "left_ball", "outside_radius", "converged",
     "sent", "lost", "late", "duplicated", "commands_lost", "commands_applied", "watchdog_stops",
-    "fallback_commands", "diverged_after_s", "wall_s", "run_dir", "error",
+    "fallback_commands", "delay_budget_ms", "late_inputs", "filled_in", "diverged_after_s", "wall_s", "run_dir",
+    "error",
 )
 
 
@@ -112,6 +113,8 @@ class SweepAxes:
     holds: tuple[str, ...]
     seeds: tuple[int, ...]
     strategies: tuple[str, ...]
+    compensations: tuple[str, ...] = ("none",)
+    delay_budget_ms: float | None = None
 
     @classmethod
     def from_args(cls, args) -> "SweepAxes":
@@ -126,17 +129,35 @@ class SweepAxes:
             loss_models=_choices("--loss-model", args.loss_model, LOSS_MODELS),
             holds=_choices("--hold", args.hold, HOLD_POLICIES),
             seeds=tuple(range(args.seeds)), strategies=strategies,
+            compensations=_choices("--compensation", getattr(args, "compensation", None) or "none", COMPENSATIONS),
+            delay_budget_ms=_budget(getattr(args, "delay_budget_ms", None)),
         )
 
     def cells(self) -> list["Cell"]:
-        return [Cell(latency, loss, model, hold, seed)
-                for model in self.loss_models for hold in self.holds for seed in self.seeds
-                for latency in self.latencies_ms for loss in self.losses]
+        return [Cell(latency, loss, model, hold, seed, compensation, self.delay_budget_ms)
+                for model in self.loss_models for hold in self.holds for compensation in self.compensations
+                for seed in self.seeds for latency in self.latencies_ms for loss in self.losses]
+
+    def blocks(self) -> list[tuple[str, str, str]]:
+        """The (loss model, hold, compensation) blocks a sweep prints and plots, in order."""
+        return [(model, hold, compensation) for model in self.loss_models for hold in self.holds
+                for compensation in self.compensations]
 
     def to_dict(self) -> dict:
         return {"latency_ms": list(self.latencies_ms), "loss": list(self.losses),
                 "loss_model": list(self.loss_models), "hold": list(self.holds),
+                "compensation": list(self.compensations), "delay_budget_ms": self.delay_budget_ms,
                 "seed": list(self.seeds), "strategy": list(self.strategies)}
+
+
+def _budget(value: float | None) -> float | None:
+    if value is not None and not (math.isfinite(value) and value >= 0):
+        raise ScenarioError(f"--delay-budget-ms: expected a number of ms >= 0, got {value!r}")
+    return value
+
+
+def in_block(row: dict, block: tuple[str, str, str]) -> bool:
+    return (row["loss_model"], row["hold"], row.get("compensation", "none")) == block
 
 
 @dataclass(frozen=True)
@@ -146,16 +167,22 @@ class Cell:
     loss_model: str
     hold: str
     seed: int
+    compensation: str = "none"
+    delay_budget_ms: float | None = None
 
     @property
     def label(self) -> str:
         model = "ge" if self.loss_model == "gilbert-elliott" else "bern"
-        return f"{model}-{self.hold}-lat{self.latency_ms:g}-loss{self.loss:g}-seed{self.seed}"
+        compensation = "" if self.compensation == "none" else f"-{self.compensation}"
+        return f"{model}-{self.hold}{compensation}-lat{self.latency_ms:g}-loss{self.loss:g}-seed{self.seed}"
 
     def overrides(self) -> dict:
+        control = {"hold": self.hold, "compensation": self.compensation}
+        if self.delay_budget_ms is not None:
+            control["delay_budget_ms"] = self.delay_budget_ms
         return {"network": {"latency_ms": self.latency_ms, "loss": self.loss, "loss_model": self.loss_model,
                             "seed": self.seed},
-                "control": {"hold": self.hold}}
+                "control": control}
 
 
 def cell_scenario(base: Scenario, cell: Cell) -> Scenario:
@@ -175,7 +202,8 @@ def _row(cell: Cell, strategy: str, summary: dict | None, *, radius: float, run_
     """One row from a strategy's run summary (:func:`orchestrator.report.strategy_summary`)."""
     row = dict.fromkeys(ROW_KEYS)
     row.update(strategy=strategy, latency_ms=cell.latency_ms, loss=cell.loss, loss_model=cell.loss_model,
-               hold=cell.hold, seed=cell.seed, run_dir=run_dir, status="failed" if summary is None else "ok",
+               hold=cell.hold, compensation=cell.compensation, seed=cell.seed, run_dir=run_dir,
+               status="failed" if summary is None else "ok",
                error=error)
     if summary is None:
         return row
@@ -198,6 +226,10 @@ def _row(cell: Cell, strategy: str, summary: dict | None, *, radius: float, run_
         "fallback_commands": sum(a.get("fallback_commands", 0) for a in agents),
         "wall_s": summary.get("wall_s"),
     })
+    compensation = summary.get("compensation") or {}
+    if compensation:
+        row.update(delay_budget_ms=compensation["delay_budget_ms"], late_inputs=compensation["late"],
+                   filled_in=compensation["filled_in"])
     return row
 
 
@@ -296,7 +328,7 @@ class SweepProgress:
         eta = elapsed / self.done * (self.total - self.done)
         line = (f"sweep: {self.done}/{self.total} runs ({100 * self.done / self.total:.0f}%), "
                 f"{_duration(elapsed)}, ETA {_duration(eta)}; last: {row['strategy']} {cell.loss_model} "
-                f"hold={cell.hold} latency {cell.latency_ms:g} ms loss {cell.loss:g} seed {cell.seed}: {_brief(row)}")
+                f"hold={cell.hold} {cell.compensation} latency {cell.latency_ms:g} ms loss {cell.loss:g} seed {cell.seed}: {_brief(row)}")
         final = self.done == self.total
         print(("\r\033[K" if self.tty else "") + line, end="\n" if final or not self.tty else "",
               file=sys.stderr, flush=True)
@@ -417,26 +449,33 @@ def _badness(row: dict) -> tuple:
 
 def hold_table(rows: list[dict], axes: SweepAxes) -> str:
     """Both hold policies side by side, cell by cell (worst seed), per loss model and strategy."""
-    header = ["loss model", "strategy", "latency", "loss", "t period", "t last", "final period", "final last",
-              "max period", "max last", "faster"]
+    return pair_table(rows, axes, "hold", HOLD_POLICIES)
+
+
+def pair_table(rows: list[dict], axes: SweepAxes, axis: str, values: tuple[str, str]) -> str:
+    """The two values of ``axis`` (``hold``: period, last; ``compensation``: none, predict)
+    side by side, cell by cell (worst seed), per loss model and strategy."""
+    a, b = values
+    header = ["loss model", "strategy", "latency", "loss", f"t {a}", f"t {b}", f"final {a}", f"final {b}",
+              f"max {a}", f"max {b}", "better"]
     lines = []
     for model in axes.loss_models:
         for strategy in axes.strategies:
             for latency in axes.latencies_ms:
                 for loss in axes.losses:
                     pair = {}
-                    for hold in HOLD_POLICIES:
+                    for value in values:
                         cell = [r for r in rows if (r["loss_model"], r["strategy"], r["latency_ms"], r["loss"],
-                                                    r["hold"]) == (model, strategy, latency, loss, hold)]
+                                                    r.get(axis, "none")) == (model, strategy, latency, loss, value)]
                         if not cell or any(r["status"] == "failed" for r in cell):
                             break
-                        pair[hold] = _worst(cell)
+                        pair[value] = _worst(cell)
                     if len(pair) != 2:
                         continue
-                    p, q = pair["period"], pair["last"]
+                    p, q = pair[a], pair[b]
                     lines.append([model, strategy, f"{latency:g} ms", f"{loss:g}",
                                   _fmt(p["time_to_1e-6_s"], ".2f"), _fmt(q["time_to_1e-6_s"], ".2f"),
-                                  _final_text(p), _final_text(q), _max_text(p), _max_text(q), _faster(p, q)])
+                                  _final_text(p), _final_text(q), _max_text(p), _max_text(q), _faster(p, q, values)])
     return "\n".join(_table(header, lines)) if lines else ""
 
 
@@ -450,21 +489,24 @@ def _max_text(row: dict) -> str:
 
 # Final errors closer than this (relative) count as a tie when neither reached 1e-6 sooner.
 TIE_RELATIVE = 0.05
+# Final errors both below this are rounding (|q^r| is about 1.9): a tie whatever their ratio.
+ROUNDING_ERROR = 1e-12
 
 
-def _faster(period: dict, last: dict) -> str:
-    """Which hold did better: sooner below 1e-6 (or not diverged, or converged at all), else a
-    clearly smaller final ``|e|``."""
-    a, b = _badness(period), _badness(last)
+def _faster(first: dict, second: dict, names: tuple[str, str] = HOLD_POLICIES) -> str:
+    """Which of the pair did better: sooner below 1e-6 (or not diverged, or converged at all),
+    else a clearly smaller final ``|e|``."""
+    a, b = _badness(first), _badness(second)
     if a[:3] == b[:3]:
-        if a[0] or abs(a[3] - b[3]) <= TIE_RELATIVE * max(abs(a[3]), abs(b[3])):
+        rounding = max(a[3], b[3]) < ROUNDING_ERROR  # both at the reference to float precision
+        if a[0] or rounding or abs(a[3] - b[3]) <= TIE_RELATIVE * max(abs(a[3]), abs(b[3])):
             return "same"
-    return "period" if a < b else "last"
+    return names[0] if a < b else names[1]
 
 
 # -- the heatmaps -------------------------------------------------------------------------------
 def heatmaps(sweep_dir: Path, rows: list[dict], axes: SweepAxes, *, title: str) -> list[Path]:
-    """One PNG per (strategy, loss model, hold), colour scales shared so they compare."""
+    """One PNG per (strategy, loss model, hold, compensation), colour scales shared so they compare."""
     ok = [r for r in rows if r["status"] == "ok"]
     if not any(r["status"] != "failed" for r in rows):
         return []
@@ -474,13 +516,13 @@ def heatmaps(sweep_dir: Path, rows: list[dict], axes: SweepAxes, *, title: str) 
     time_range = (min(times, default=0.0), max(times, default=1.0))
     paths = []
     for strategy in axes.strategies:
-        for model in axes.loss_models:
-            for hold in axes.holds:
-                block = [r for r in rows if (r["strategy"], r["loss_model"], r["hold"]) == (strategy, model, hold)]
-                path = sweep_dir / f"heatmap-{strategy}-{model}-hold-{hold}.png"
-                _heatmap(path, block, axes, error_range=error_range, time_range=time_range,
-                         title=f"{title}: {strategy}, {model} loss, hold = {hold}")
-                paths.append(path)
+        for model, hold, compensation in axes.blocks():
+            block = [r for r in rows if r["strategy"] == strategy and in_block(r, (model, hold, compensation))]
+            suffix, label = ("", "") if compensation == "none" else (f"-{compensation}", f", compensation {compensation}")
+            path = sweep_dir / f"heatmap-{strategy}-{model}-hold-{hold}{suffix}.png"
+            _heatmap(path, block, axes, error_range=error_range, time_range=time_range,
+                     title=f"{title}: {strategy}, {model} loss, hold = {hold}{label}")
+            paths.append(path)
     return paths
 
 
@@ -615,19 +657,23 @@ def sweep_command(args) -> int:
 
 def _print_human(rows: list[dict], axes: SweepAxes, *, title: str, sweep_dir: Path, pngs: list[str],
                  wall_s: float) -> None:
-    for model in axes.loss_models:
-        for hold in axes.holds:
-            block = [r for r in rows if r["loss_model"] == model and r["hold"] == hold]
-            if not block:
-                continue
-            print(f"\n{title}, {model} loss, hold = {hold}")
-            print(cell_table(block))
-            for strategy in axes.strategies:
-                print()
-                print(grid_table(block, strategy, axes))
+    for model, hold, compensation in axes.blocks():
+        block = [r for r in rows if in_block(r, (model, hold, compensation))]
+        if not block:
+            continue
+        label = "" if len(axes.compensations) == 1 and compensation == "none" else f", compensation {compensation}"
+        print(f"\n{title}, {model} loss, hold = {hold}{label}")
+        print(cell_table(block))
+        for strategy in axes.strategies:
+            print()
+            print(grid_table(block, strategy, axes))
     if len(axes.holds) == 2:
         print("\nhold policies side by side (worst seed per cell): time to |e| < 1e-6 (s), final and max |e|")
-        print(hold_table(rows, axes))
+        print(pair_table([r for r in rows if r.get("compensation", "none") == axes.compensations[0]],
+                         axes, "hold", HOLD_POLICIES))
+    if len(axes.compensations) == 2:
+        print("\ncompensations side by side (worst seed per cell): time to |e| < 1e-6 (s), final and max |e|")
+        print(pair_table([r for r in rows if r["hold"] == axes.holds[0]], axes, "compensation", COMPENSATIONS))
     print()
     for png in pngs:
         print(f"heatmap {png}")
