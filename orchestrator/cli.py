@@ -6,6 +6,7 @@
     skytow run [SCENARIO.toml] [--strategy offline|online|both] [--clock sim|wall] ...
     skytow sweep [SCENARIO.toml] --latency-ms 0,5,10,20 --loss 0,0.1,0.3,0.5 [--loss-model ...] ...
     skytow bench [--quick] [--json] [--only GROUPS]
+    skytow stability [SCENARIO.toml] [--delay-budget-ms X] [--delay-uncertainty-ms U] [--period T] [--out DIR] [--json]
     skytow node plant|sensor|agent|planner [--index i] --scenario FILE ...
     skytow access [DIR] [--new-passwords]
 
@@ -179,6 +180,13 @@ def cmd_bench(args) -> int:
     return bench_command(args)
 
 
+# -- skytow stability ----------------------------------------------------------------------
+def cmd_stability(args) -> int:
+    from orchestrator.stability import stability_command
+
+    return stability_command(args, progress=lambda label: Progress(label, quiet=args.json))
+
+
 # -- skytow node ---------------------------------------------------------------------------
 def cmd_node(args) -> int:
     from orchestrator import build, scenario as scenarios
@@ -349,6 +357,19 @@ def parser() -> argparse.ArgumentParser:
     bench.add_argument("--only", metavar="GROUPS", help="comma-separated figure groups to run: online_gain, mu_hat, "
                                                         "transport, loop_delay, smallest_period, sim_throughput")
     bench.set_defaults(func=cmd_bench)
+
+    stab = sub.add_parser("stability", help="the largest stable kT and the rate against the loop delay, with and "
+                                            "without prediction, and the scenario's operating point")
+    stab.add_argument("scenario", nargs="?", help=f"scenario TOML (default {DEFAULT_SCENARIO.name})")
+    stab.add_argument("--delay-budget-ms", type=float,
+                      help="the loop delay d in ms (default: [network] latency_ms x the loop's wireless hops)")
+    stab.add_argument("--delay-uncertainty-ms", type=float,
+                      help="how far the true delay may be from d, ms (default: [network] jitter_ms x the hops)")
+    stab.add_argument("--period", type=float, help="sampling period T in s (default: the scenario's)")
+    stab.add_argument("--out", default="runs/stability", help="writes stability.png and stability.json here "
+                                                              "(default runs/stability)")
+    stab.add_argument("--json", action="store_true", help="print one JSON object")
+    stab.set_defaults(func=cmd_stability)
 
     node = sub.add_parser("node", help="one node process (the orchestrator starts these; so can you)")
     node.add_argument("kind", choices=("plant", "sensor", "agent", "planner"))
