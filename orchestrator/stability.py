@@ -3,7 +3,7 @@
 The numbers come from ``agents.stability`` (the scalar linearisation of both strategies).
 This module adds the scenario's operating point: its gain (offline ``k* T = tau_o_bar(mu)``,
 online ``k_h T = tau_o(e_h)``, 1 near ``q^r``) and its loop delay: ``--delay-budget-ms``, or
-else the scenario's ``[network] latency_ms`` per hop times the wireless hops of the loop (the
+the scenario's ``[control] delay_budget_ms`` where the scenario has one, or else the scenario's ``[network] latency_ms`` per hop times the wireless hops of the loop (the
 offline loop has one, the measurement; the online loop two, the measurement and the planner's
 command; the robots' own link is onboard). The delay's uncertainty is ``--delay-uncertainty-ms``,
 or else ``[network] jitter_ms`` per hop times the hops.
@@ -26,9 +26,9 @@ HOPS = {"offline": 1, "online": 2}
 HOP_NAMES = {"offline": "measurement", "online": "measurement + command"}
 # Near q^r the online gain k_h T = tau_o(e_h) is 1 (mu(e) < 1/2 there, (25)).
 ONLINE_KT = 1.0
-# The plot's curves: d/T in steps of this over [0, the table's last delay] (plus the table's rows).
-CURVE_STEP_PERIODS = 0.05
-# Only the offline kT and 1 get rate curves; the table also has kT = 0.25 (the design notes').
+# The plot's curves: this many steps of d/T over [0, 10] (or to past the operating point), plus
+# the table's rows (the curve of the largest stable kT has corners there).
+CURVE_STEPS = 200
 TABLE_HEADERS = {"none": "no prediction", "predict": "prediction, exact model",
                  "predict+-1T": "prediction, true d in d +- T"}
 
@@ -55,11 +55,21 @@ def _check_option(name: str, value: float | None, *, positive: bool = False) -> 
         raise ScenarioError(f"{name}: expected a finite number {'> 0' if positive else '>= 0'}, got {value}")
 
 
-def delay_source(scenario: Scenario, delay_budget_ms: float | None, delay_uncertainty_ms: float | None) -> list[str]:
+def delay_budget(scenario: Scenario, option_ms: float | None) -> tuple[float | None, str]:
+    """The loop's delay budget in ms and where it came from: the option, else the scenario's
+    ``[control] delay_budget_ms`` where the scenario has that key, else none (the delay then
+    comes from the network)."""
+    if option_ms is not None:
+        return option_ms, f"--delay-budget-ms {option_ms:g}"
+    scenario_ms = getattr(scenario.control, "delay_budget_ms", None)
+    return scenario_ms, f"[control] delay_budget_ms = {scenario_ms:g}" if scenario_ms is not None else ""
+
+
+def delay_source(scenario: Scenario, budget: tuple[float | None, str], delay_uncertainty_ms: float | None) -> list[str]:
     """Where the operating point's delay and its uncertainty come from: two lines."""
     network = scenario.network
-    if delay_budget_ms is not None:
-        delay = f"loop delay d: --delay-budget-ms {delay_budget_ms:g} (the loop's delay budget), both strategies"
+    if budget[0] is not None:
+        delay = f"loop delay d: {budget[1]} (the loop's delay budget), both strategies"
     else:
         delay = (f"loop delay d: [network] latency_ms = {network.latency_ms:g} ms per hop x the loop's wireless hops "
                  f"(offline 1: {HOP_NAMES['offline']}; online 2: {HOP_NAMES['online']}); --delay-budget-ms sets it")
@@ -106,16 +116,18 @@ def table_lines(rows: list[dict]) -> list[str]:
     return [line.rstrip() for line in lines]
 
 
-def curves(delays_periods: np.ndarray, kts: dict[str, float]) -> dict:
+def curves(delays_periods: np.ndarray, kts: dict[str, float], *, progress=None) -> dict:
     """The plot's lines: per compensation the largest stable kT and the rate at each of
     ``kts`` (``{label: kT}``) at each delay."""
     result = {"delay_periods": delays_periods.tolist()}
-    for compensation in stability.COMPENSATIONS:
+    for count, compensation in enumerate(stability.COMPENSATIONS):
         result[compensation] = {
             "kt_max": [stability.largest_stable_kt(d, compensation=compensation) for d in delays_periods],
             "rates": {label: [stability.rate(kt, d, compensation=compensation) for d in delays_periods]
                       for label, kt in kts.items()},
         }
+        if progress is not None:
+            progress(count + 1, len(stability.COMPENSATIONS))
     return result
 
 
@@ -177,17 +189,18 @@ def stability_command(args, *, progress: Callable[[str], Callable[[int, int], No
                                   ("--period", args.period, True)):
         _check_option(name, value, positive=positive)
     scenario = load_scenario(args.scenario, {"control": {"period_s": args.period}})
+    budget = delay_budget(scenario, args.delay_budget_ms)
     design = build.design_gain(scenario, progress=progress("mu_hat (19)"))
     offline_source = f"k* T = tau_o_bar(mu) (22), mu = {design.mu:.4g} ({design.source})"
-    points = operating_points(scenario, design.tau_o_bar, offline_source, delay_budget_ms=args.delay_budget_ms,
+    points = operating_points(scenario, design.tau_o_bar, offline_source, delay_budget_ms=budget[0],
                               delay_uncertainty_ms=args.delay_uncertainty_ms)
     rows = stability.delay_table(progress=progress("delay table"))
     last = max(stability.TABLE_DELAYS_PERIODS[-1], 1.1 * max(point.delay_s for point in points) / scenario.control.period_s)
-    grid = np.union1d(np.arange(0.0, last + CURVE_STEP_PERIODS / 2, CURVE_STEP_PERIODS), stability.TABLE_DELAYS_PERIODS)
-    lines = curves(grid, {point.strategy: point.kt for point in points})
+    grid = np.union1d(np.linspace(0.0, last, CURVE_STEPS + 1), stability.TABLE_DELAYS_PERIODS)
+    lines = curves(grid, {point.strategy: point.kt for point in points}, progress=progress("plot curves"))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    source = delay_source(scenario, args.delay_budget_ms, args.delay_uncertainty_ms)
+    source = delay_source(scenario, budget, args.delay_uncertainty_ms)
     delays = ", ".join(f"{point.strategy} d = {1e3 * point.delay_s:g} ms" for point in points)
     title = (f"{scenario.scenario.name}, T = {1e3 * scenario.control.period_s:g} ms ({delays}): the sampled loop "
              "under a loop delay d, scalar linearisation near q^r")
