@@ -6,7 +6,7 @@
     skytow run [SCENARIO.toml] [--strategy offline|online|both] [--clock sim|wall] ...
     skytow sweep [SCENARIO.toml] --latency-ms 0,5,10,20 --loss 0,0.1,0.3,0.5 [--loss-model ...] ...
     skytow bench [--quick] [--json] [--only GROUPS]
-    skytow stability [SCENARIO.toml] [--delay-budget-ms X] [--delay-uncertainty-ms U] [--period T] [--out DIR] [--json]
+    skytow stability [SCENARIO.toml] [--latency-ms L] [--delay-budget-ms X] [--delay-uncertainty-ms U] ...
     skytow node plant|sensor|agent|planner [--index i] --scenario FILE ...
     skytow access [DIR] [--new-passwords]
 
@@ -384,10 +384,12 @@ def parser() -> argparse.ArgumentParser:
     stab = sub.add_parser("stability", help="the largest stable kT and the rate against the loop delay, with and "
                                             "without prediction, and the scenario's operating point")
     stab.add_argument("scenario", nargs="?", help=f"scenario TOML (default {DEFAULT_SCENARIO.name})")
+    stab.add_argument("--latency-ms", type=float, help="wireless latency per hop, ms (default: the scenario's)")
     stab.add_argument("--delay-budget-ms", type=float,
-                      help="the loop delay d in ms (default: [network] latency_ms x the loop's wireless hops)")
+                      help="the delay budget d of the predicting loop, ms (default: the scenario's, else the "
+                           "network's bound)")
     stab.add_argument("--delay-uncertainty-ms", type=float,
-                      help="how far the true delay may be from d, ms (default: [network] jitter_ms x the hops)")
+                      help="how far the predicting loop's true delay may be from d, ms (default: the scenario's)")
     stab.add_argument("--period", type=float, help="sampling period T in s (default: the scenario's)")
     stab.add_argument("--out", default="runs/stability", help="writes stability.png and stability.json here "
                                                               "(default runs/stability)")

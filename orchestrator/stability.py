@@ -2,11 +2,15 @@
 
 The numbers come from ``agents.stability`` (the scalar linearisation of both strategies).
 This module adds the scenario's operating point: its gain (offline ``k* T = tau_o_bar(mu)``,
-online ``k_h T = tau_o(e_h)``, 1 near ``q^r``) and its loop delay: ``--delay-budget-ms``, or
-the scenario's ``[control] delay_budget_ms`` where the scenario has one, or else the scenario's ``[network] latency_ms`` per hop times the wireless hops of the loop (the
-offline loop has one, the measurement; the online loop two, the measurement and the planner's
-command; the robots' own link is onboard). The delay's uncertainty is ``--delay-uncertainty-ms``,
-or else ``[network] jitter_ms`` per hop times the hops.
+online ``k_h T = tau_o(e_h)``, 1 near ``q^r``, capped at 0.5 by the planner when the delay is
+uncertain by a period or more) and, per compensation, its loop delay as the runtime has it:
+without prediction a command applies on arrival, so ``d`` is ``[network] latency_ms`` per hop
+times the loop's wireless hops (offline one, the measurement; online two, the measurement and
+the planner's command; the robots' own link is onboard), uncertain by ``jitter_ms`` per hop
+times the hops; with prediction it applies at ``t_h`` plus the delay budget
+(``[control] delay_budget_ms``, else the network's bound), uncertain by
+``[control] delay_uncertainty_ms``. ``--latency-ms``, ``--delay-budget-ms`` and
+``--delay-uncertainty-ms`` override those keys.
 """
 
 from __future__ import annotations
@@ -22,26 +26,27 @@ import numpy as np
 from agents import stability
 from orchestrator.scenario import Scenario, ScenarioError
 
-HOPS = {"offline": 1, "online": 2}
 HOP_NAMES = {"offline": "measurement", "online": "measurement + command"}
 # Near q^r the online gain k_h T = tau_o(e_h) is 1 (mu(e) < 1/2 there, (25)).
 ONLINE_KT = 1.0
 # The plot's curves: this many steps of d/T over [0, 10] (or to past the operating point), plus
 # the table's rows (the curve of the largest stable kT has corners there).
 CURVE_STEPS = 200
+# The operating point's markers: a ring (with prediction) drawn first, around a dot (without).
+MARKERS = (("predict", "white", 13), ("none", None, 7))
 TABLE_HEADERS = {"none": "no prediction", "predict": "prediction, exact model",
                  "predict+-1T": "prediction, true d in d +- T"}
 
 
 @dataclass(frozen=True)
 class OperatingPoint:
-    """One strategy of a scenario as the stability analysis sees it (delays in s)."""
+    """One strategy of a scenario as the stability analysis sees it: its ``kT`` and, per
+    compensation, the verdict (``agents.stability.StabilityVerdict.to_dict``: the delay, its
+    uncertainty, the rate, the largest stable ``kT``, the message)."""
 
     strategy: str
     kt: float
     kt_source: str
-    delay_s: float
-    delay_uncertainty_s: float
     verdicts: dict
 
     def to_dict(self) -> dict:
@@ -55,47 +60,48 @@ def _check_option(name: str, value: float | None, *, positive: bool = False) -> 
         raise ScenarioError(f"{name}: expected a finite number {'> 0' if positive else '>= 0'}, got {value}")
 
 
-def delay_budget(scenario: Scenario, option_ms: float | None) -> tuple[float | None, str]:
-    """The loop's delay budget in ms and where it came from: the option, else the scenario's
-    ``[control] delay_budget_ms`` where the scenario has that key, else none (the delay then
-    comes from the network)."""
-    if option_ms is not None:
-        return option_ms, f"--delay-budget-ms {option_ms:g}"
-    scenario_ms = getattr(scenario.control, "delay_budget_ms", None)
-    return scenario_ms, f"[control] delay_budget_ms = {scenario_ms:g}" if scenario_ms is not None else ""
+def loop_delays_s(scenario: Scenario, strategy: str) -> dict[str, tuple[float, float]]:
+    """Per compensation the loop delay and its uncertainty (s), as the runtime has them.
+
+    Without prediction a command applies on arrival: ``d`` is the latency per hop times the
+    loop's wireless hops, uncertain by the jitter per hop times the hops. With prediction it
+    applies at ``t_h`` plus the delay budget (``orchestrator.build.delay_budget_s``, what
+    ``skytow run`` uses), uncertain by ``[control] delay_uncertainty_ms``.
+    """
+    from orchestrator import build
+
+    hops, network = build.LOOP_HOPS[strategy], scenario.network
+    return {"none": (1e-3 * hops * network.latency_ms, 1e-3 * hops * network.jitter_ms),
+            "predict": (build.delay_budget_s(scenario, strategy), 1e-3 * scenario.control.delay_uncertainty_ms)}
 
 
-def delay_source(scenario: Scenario, budget: tuple[float | None, str], delay_uncertainty_ms: float | None) -> list[str]:
-    """Where the operating point's delay and its uncertainty come from: two lines."""
-    network = scenario.network
-    if budget[0] is not None:
-        delay = f"loop delay d: {budget[1]} (the loop's delay budget), both strategies"
-    else:
-        delay = (f"loop delay d: [network] latency_ms = {network.latency_ms:g} ms per hop x the loop's wireless hops "
-                 f"(offline 1: {HOP_NAMES['offline']}; online 2: {HOP_NAMES['online']}); --delay-budget-ms sets it")
-    if delay_uncertainty_ms is not None:
-        spread = f"uncertainty of d: --delay-uncertainty-ms {delay_uncertainty_ms:g}"
-    else:
-        spread = (f"uncertainty of d: [network] jitter_ms = {network.jitter_ms:g} ms per hop x the hops; "
-                  "--delay-uncertainty-ms sets it")
-    return [delay, spread]
+def delay_source(scenario: Scenario) -> list[str]:
+    """Where the operating point's delays come from: a line per compensation."""
+    network, control = scenario.network, scenario.control
+    budget = (f"[control] delay_budget_ms {control.delay_budget_ms:g} ms" if control.delay_budget_ms is not None
+              else "the network's bound, hops x (latency + jitter bound), as skytow run sets it")
+    return [f"none:    applied on arrival: d = [network] latency_ms {network.latency_ms:g} ms x the wireless hops "
+            f"(offline 1: {HOP_NAMES['offline']}; online 2: {HOP_NAMES['online']}), "
+            f"+- jitter_ms {network.jitter_ms:g} ms x the hops",
+            f"predict: applied at t_h + the delay budget: d = {budget}, "
+            f"+- [control] delay_uncertainty_ms {control.delay_uncertainty_ms:g} ms"]
 
 
-def operating_points(scenario: Scenario, offline_kt: float, offline_source: str, *,
-                     delay_budget_ms: float | None, delay_uncertainty_ms: float | None) -> list[OperatingPoint]:
+def operating_points(scenario: Scenario, offline_kt: float, offline_source: str) -> list[OperatingPoint]:
     """The offline and online strategies of ``scenario`` with both compensations' verdicts."""
-    period_s, network = scenario.control.period_s, scenario.network
+    from agents.planner import UNCERTAIN_DELAY_MAX_KT
+
+    period_s = scenario.control.period_s
+    online_kt, online_source = ONLINE_KT, "k_h T = tau_o(e_h) (23), 1 near q^r"
+    if 1e-3 * scenario.control.delay_uncertainty_ms >= period_s:
+        online_kt = UNCERTAIN_DELAY_MAX_KT
+        online_source += f", capped at {UNCERTAIN_DELAY_MAX_KT} by the planner (delay uncertain by T or more)"
     points = []
-    for strategy, kt, source in (("offline", offline_kt, offline_source),
-                                 ("online", ONLINE_KT, "k_h T = tau_o(e_h) (23), 1 near q^r")):
-        hops = HOPS[strategy]
-        delay_ms = delay_budget_ms if delay_budget_ms is not None else hops * network.latency_ms
-        spread_ms = delay_uncertainty_ms if delay_uncertainty_ms is not None else hops * network.jitter_ms
-        verdicts = {compensation: stability.verdict(kt, 1e-3 * delay_ms, period_s, compensation=compensation,
-                                                    delay_uncertainty_s=1e-3 * spread_ms).to_dict()
-                    for compensation in stability.COMPENSATIONS}
-        points.append(OperatingPoint(strategy=strategy, kt=kt, kt_source=source, delay_s=1e-3 * delay_ms,
-                                     delay_uncertainty_s=1e-3 * spread_ms, verdicts=verdicts))
+    for strategy, kt, source in (("offline", offline_kt, offline_source), ("online", online_kt, online_source)):
+        verdicts = {compensation: stability.verdict(kt, delay_s, period_s, compensation=compensation,
+                                                    delay_uncertainty_s=uncertainty_s).to_dict()
+                    for compensation, (delay_s, uncertainty_s) in loop_delays_s(scenario, strategy).items()}
+        points.append(OperatingPoint(strategy=strategy, kt=kt, kt_source=source, verdicts=verdicts))
     return points
 
 
@@ -150,9 +156,11 @@ def plot(path: Path, lines: dict, rows: list[dict], points: list[OperatingPoint]
               marker="^", markersize=4, label="prediction, true delay in d +- T (worst; at the table's delays)")
     for point in points:
         style = STRATEGY_STYLE[point.strategy]
-        d = point.delay_s / point.verdicts["none"]["period_s"]
-        left.plot([d], [point.kt], linestyle="none", marker=style["marker"], markersize=9, color=style["color"],
-                  label=f"{point.strategy}: kT = {point.kt:.3g}, d = {d:.3g} T")
+        for compensation, fill, size in MARKERS:
+            d = _delay_periods(point.verdicts[compensation])
+            left.plot([d], [point.kt], linestyle="none", marker=style["marker"], markersize=size, color=style["color"],
+                      markerfacecolor=fill or style["color"],
+                      label=f"{point.strategy}, {compensation}: kT = {point.kt:.3g}, d = {d:.3g} T")
     xlim = (-0.02 * delays[-1], delays[-1])
     left.set(xlabel="loop delay d / T", ylabel="largest stable kT", ylim=(0, 4.3), xlim=xlim,
              title="stable below the curve")
@@ -164,12 +172,12 @@ def plot(path: Path, lines: dict, rows: list[dict], points: list[OperatingPoint]
                    label=f"{label}, no prediction")
         right.plot(delays, lines["predict"]["rates"][point.strategy], color=style["color"], linestyle="--",
                    label=f"{label}, prediction")
-        d = point.delay_s / point.verdicts["none"]["period_s"]
-        for compensation, fill in (("none", style["color"]), ("predict", "white")):
+        for compensation, fill, size in MARKERS:
+            d = _delay_periods(point.verdicts[compensation])
             right.plot([d], [point.verdicts[compensation]["rate"]], linestyle="none", marker=style["marker"],
-                       markersize=9, color=style["color"], markerfacecolor=fill)
+                       markersize=size, color=style["color"], markerfacecolor=fill or style["color"])
     right.set(xlabel="loop delay d / T", ylabel="rate rho (|e| per period; < 1 converges)", ylim=(-0.03, 1.4),
-              xlim=xlim, title="rate at the operating gains (markers: the operating point, open: with prediction)")
+              xlim=xlim, title="rate at the operating gains (filled: no prediction, ring: prediction)")
     for axis in (left, right):
         axis.grid(alpha=0.3)
         axis.legend(fontsize=8, loc="upper right")
@@ -179,6 +187,15 @@ def plot(path: Path, lines: dict, rows: list[dict], points: list[OperatingPoint]
     return path
 
 
+def _delays_text(point: OperatingPoint) -> str:
+    arrival, scheduled = (1e3 * point.verdicts[name]["delay_s"] for name in ("none", "predict"))
+    return f"{point.strategy} d = {arrival:g} ms" + (f" ({scheduled:g} ms predicted)" if scheduled != arrival else "")
+
+
+def _delay_periods(verdict: dict) -> float:
+    return verdict["delay_s"] / verdict["period_s"]
+
+
 def stability_command(args, *, progress: Callable[[str], Callable[[int, int], None]]) -> int:
     """``skytow stability``; ``progress(label)`` gives a ``(done, total)`` callback."""
     from orchestrator import build
@@ -186,22 +203,23 @@ def stability_command(args, *, progress: Callable[[str], Callable[[int, int], No
 
     for name, value, positive in (("--delay-budget-ms", args.delay_budget_ms, False),
                                   ("--delay-uncertainty-ms", args.delay_uncertainty_ms, False),
-                                  ("--period", args.period, True)):
+                                  ("--latency-ms", args.latency_ms, False), ("--period", args.period, True)):
         _check_option(name, value, positive=positive)
-    scenario = load_scenario(args.scenario, {"control": {"period_s": args.period}})
-    budget = delay_budget(scenario, args.delay_budget_ms)
+    control = {"period_s": args.period, "delay_budget_ms": args.delay_budget_ms,
+               "delay_uncertainty_ms": args.delay_uncertainty_ms}
+    scenario = load_scenario(args.scenario, {"control": control, "network": {"latency_ms": args.latency_ms}})
     design = build.design_gain(scenario, progress=progress("mu_hat (19)"))
     offline_source = f"k* T = tau_o_bar(mu) (22), mu = {design.mu:.4g} ({design.source})"
-    points = operating_points(scenario, design.tau_o_bar, offline_source, delay_budget_ms=budget[0],
-                              delay_uncertainty_ms=args.delay_uncertainty_ms)
+    points = operating_points(scenario, design.tau_o_bar, offline_source)
     rows = stability.delay_table(progress=progress("delay table"))
-    last = max(stability.TABLE_DELAYS_PERIODS[-1], 1.1 * max(point.delay_s for point in points) / scenario.control.period_s)
+    farthest = max(_delay_periods(verdict) for point in points for verdict in point.verdicts.values())
+    last = max(stability.TABLE_DELAYS_PERIODS[-1], 1.1 * farthest)
     grid = np.union1d(np.linspace(0.0, last, CURVE_STEPS + 1), stability.TABLE_DELAYS_PERIODS)
     lines = curves(grid, {point.strategy: point.kt for point in points}, progress=progress("plot curves"))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    source = delay_source(scenario, budget, args.delay_uncertainty_ms)
-    delays = ", ".join(f"{point.strategy} d = {1e3 * point.delay_s:g} ms" for point in points)
+    source = delay_source(scenario)
+    delays = ", ".join(_delays_text(point) for point in points)
     title = (f"{scenario.scenario.name}, T = {1e3 * scenario.control.period_s:g} ms ({delays}): the sampled loop "
              "under a loop delay d, scalar linearisation near q^r")
     png = plot(out / "stability.png", lines, rows, points, title=title)

@@ -41,26 +41,31 @@ def test_json_derives_the_operating_point_from_the_network(run_cli, lossy_scenar
     assert two["predict"]["rates"] == {"0.25": pytest.approx(0.75, abs=1e-9), "1.0": pytest.approx(0.0, abs=1e-9)}
     assert two["predict+-1T"]["kt_max"] == pytest.approx(0.682328, abs=1e-5)
     offline, online = data["operating_points"]
-    # one hop (the measurement) offline, two (measurement + command) online
-    assert (offline["strategy"], offline["delay_s"], offline["delay_uncertainty_s"]) == ("offline", 0.005, 0.001)
-    assert (online["strategy"], online["delay_s"], online["delay_uncertainty_s"]) == ("online", 0.01, 0.002)
-    assert offline["kt"] == pytest.approx(tau_o_bar(MU), rel=1e-12)
+    assert (offline["strategy"], online["strategy"]) == ("offline", "online")
+    assert offline["kt"] == pytest.approx(tau_o_bar(MU), rel=1e-12) and online["kt"] == 1.0
+
+    def delays(point, compensation):
+        verdict = point["verdicts"][compensation]
+        return pytest.approx((verdict["delay_s"], verdict["delay_uncertainty_s"]), abs=1e-15)
+
+    # applied on arrival: one hop (the measurement) offline, two (measurement + command) online,
+    # +- the jitter per hop; predicted: the delay budget, the network's bound (latency + jitter)
+    assert (delays(offline, "none"), delays(online, "none")) == ((0.005, 0.001), (0.01, 0.002))
+    assert (delays(offline, "predict"), delays(online, "predict")) == ((0.006, 0.0), (0.012, 0.0))
     expected = stability.verdict(tau_o_bar(MU), 0.005, 0.01, delay_uncertainty_s=0.001)
     assert offline["verdicts"]["none"] == pytest.approx(expected.to_dict())
-    # d = T +- 0.2 T at kT = 1: past the marginal d = T without prediction
+    # d = T +- 0.2 T at kT = 1: past the marginal d = T without prediction; scheduled, exact
     assert online["verdicts"]["none"]["status"] == "unstable"
     assert online["verdicts"]["none"]["worst_delay_s"] == pytest.approx(0.012)
-    # with prediction an error of 0.2 T in the delay costs the dead-beat gain its rate, not its stability
     assert online["verdicts"]["predict"]["status"] == "stable"
-    assert online["verdicts"]["predict"]["rate"] == pytest.approx(0.698, abs=1e-3)
-    assert online["verdicts"]["predict"]["worst_delay_s"] == pytest.approx(0.012)
+    assert online["verdicts"]["predict"]["rate"] == pytest.approx(0.0, abs=1e-9)
     png = (out / "stability.png").read_bytes()
     assert png[:8] == PNG_MAGIC and len(png) > 20_000
 
 
-def test_text_output_with_a_delay_budget(run_cli, tmp_path):
-    out = tmp_path / "budget"
-    result = run_cli("stability", "--delay-budget-ms", "20", "--out", out)
+def test_text_output_at_10_ms_per_hop(run_cli, tmp_path):
+    out = tmp_path / "latency"
+    result = run_cli("stability", "--latency-ms", "10", "--out", out)
     assert result.returncode == 0, result.stderr
     lines = result.stdout.splitlines()
     assert lines[0].startswith("loop stability under a loop delay d = D T + delta")
@@ -70,9 +75,11 @@ def test_text_output_with_a_delay_budget(run_cli, tmp_path):
     assert rows["2"] == ["0.618", "0.772", "1.151", "2.000", "0.750", "0.000", "0.682", "0.818", "1.211"]
     assert rows["6"][:3] == ["0.241", "1.004", "1.174"]
     assert "operating point of paper-far-online, T = 0.01 s" in lines
-    assert "  loop delay d: --delay-budget-ms 20 (the loop's delay budget), both strategies" in lines
+    assert any(line.startswith("  none:    applied on arrival: d = [network] latency_ms 10 ms x the wireless hops")
+               for line in lines)
     verdicts = [line.strip() for line in lines if line.startswith(("    none", "    predict"))]
-    assert verdicts[0].startswith("none     stable: kT = 0.252, d = 20 ms = 2 T, without prediction: rho = 0.774")
+    assert verdicts[0].startswith("none     stable: kT = 0.252, d = 10 ms = 1 T, without prediction: rho = 0.502")
+    assert verdicts[1].startswith("predict  stable: kT = 0.252, d = 10 ms = 1 T, with prediction: rho = 0.748")
     assert verdicts[2].startswith("none     UNSTABLE: kT = 1, d = 20 ms = 2 T, without prediction: rho = 1.15")
     assert verdicts[3].startswith("predict  stable: kT = 1, d = 20 ms = 2 T, with prediction: rho = 0 per period")
     assert lines[-1] == f"wrote {out / 'stability.png'}, {out / 'stability.json'}"
@@ -80,10 +87,24 @@ def test_text_output_with_a_delay_budget(run_cli, tmp_path):
     assert "delay table: 13/13" in result.stderr  # the progress line
 
 
+def test_uncertain_delay_caps_the_online_gain(run_cli, lossy_scenario, tmp_path):
+    result = run_cli("stability", lossy_scenario, "--delay-budget-ms", "20", "--delay-uncertainty-ms", "10",
+                     "--json", "--out", tmp_path / "capped")
+    assert result.returncode == 0, result.stderr
+    offline, online = json.loads(result.stdout)["operating_points"]
+    assert online["kt"] == 0.5 and "capped at 0.5 by the planner" in online["kt_source"]
+    predicted = online["verdicts"]["predict"]
+    assert (predicted["delay_s"], predicted["delay_uncertainty_s"]) == (0.02, 0.01)
+    assert predicted["status"] == "stable" and predicted["kt_max"] == pytest.approx(0.6823, abs=1e-4)
+    assert offline["kt"] == pytest.approx(tau_o_bar(MU), rel=1e-12)  # the offline gain is not capped
+    assert online["verdicts"]["none"]["delay_s"] == pytest.approx(0.01)  # the budget only schedules predicted ones
+
+
 @pytest.mark.parametrize("args,message", [
     (["--delay-budget-ms", "-1"], "skytow stability: --delay-budget-ms: expected a finite number >= 0, got -1.0"),
     (["--delay-uncertainty-ms", "nan"], "skytow stability: --delay-uncertainty-ms: expected a finite number >= 0"),
     (["--period", "0"], "skytow stability: --period: expected a finite number > 0, got 0.0"),
+    (["--latency-ms", "-5"], "skytow stability: --latency-ms: expected a finite number >= 0, got -5.0"),
     (["no-such.toml"], "skytow stability: scenario file 'no-such.toml' not found"),
 ])
 def test_usage_errors_are_one_line(run_cli, args, message):

@@ -275,3 +275,9 @@ def test_bad_arguments_name_the_parameter(call, match):
     with pytest.raises(StabilityError, match=match):
         call()
     assert issubclass(StabilityError, ValueError)
+
+
+def test_compensations_are_the_runtimes():
+    from agents.predict import COMPENSATIONS
+
+    assert stability.COMPENSATIONS == COMPENSATIONS
