@@ -202,7 +202,8 @@ class StabilityVerdict:
     ``status`` is ``"stable"``, ``"marginal"`` (``rho`` within ``MARGINAL_TOLERANCE`` of 1) or
     ``"unstable"``. ``rate`` and ``kt_max`` are the worst over the true delays in
     ``[delay_s - delay_uncertainty_s, delay_s + delay_uncertainty_s]`` (at ``worst_delay_s``);
-    with ``compensation = "predict"`` the predictor assumes ``delay_s``.
+    with ``compensation = "predict"`` the predictor assumes ``delay_s``. Each true delay is a
+    constant one: a delay that changes from sample to sample (jitter) is not covered.
     """
 
     stable: bool
