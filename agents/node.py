@@ -218,7 +218,11 @@ class AgentBehaviour:
         if (self.predictor is None or self.sample_time_s is None or self.last_measurement is None
                 or self.filled_in_a_row >= FILL_IN_LIMIT or (self.mode == "online" and not self.falling_back)):
             return None
-        return self.sample_time_s(self.last_h + 1) + self.delay_budget_s
+        due = self.sample_time_s(self.last_h + 1) + self.delay_budget_s
+        # Open loop from a measurement no older than the budget and the fill-ins allow.
+        if due - self.last_measurement[0] > self.delay_budget_s + (FILL_IN_LIMIT + 1) * self.hold_s:
+            return None
+        return due
 
     def _fill_in(self, now_s: float, apply_at_s: float) -> list[Outgoing]:
         """The command of a sample whose measurement did not come in time (lost, or late):

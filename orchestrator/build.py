@@ -107,6 +107,7 @@ def hold_s(scenario: Scenario) -> float:
 LOOP_HOPS = {"offline": 1, "online": 2}
 # A per-hop delay bound for the unbounded jitters: the quantile 0.99865 (normal: 3 standard
 # deviations; exponential: ln(1/0.00135) = 6.6 means). Copies beyond it are late and dropped.
+WALL_ALLOWANCE_PERIODS = 2
 _JITTER_BOUND = {"uniform": 1.0, "normal": 3.0, "exponential": 6.6}
 
 
@@ -114,13 +115,15 @@ def delay_budget_s(scenario: Scenario, strategy: str) -> float:
     """The loop's delay budget ``d`` (s): ``[control] delay_budget_ms`` if given, else the
     network's bound for the loop: ``hops x (latency + jitter bound)`` (1 hop offline, 2
     online; the jitter bound is ``jitter_ms`` for uniform jitter, 3 standard deviations for
-    normal, 6.6 means for exponential), plus one period in wall time for the processing."""
+    normal, 6.6 means for exponential), plus two periods in wall time for the processing and
+    the operating system's scheduling (a loaded 2-core machine here: the online loop's own
+    processing was 14 ms at p50 with T = 10 ms)."""
     control, network = scenario.control, scenario.network
     if control.delay_budget_ms is not None:
         return control.delay_budget_ms * 1e-3
     hop_ms = network.latency_ms + _JITTER_BOUND[network.jitter_dist] * network.jitter_ms
     budget = LOOP_HOPS[strategy] * hop_ms * 1e-3
-    return budget + (control.period_s if scenario.run.clock == "wall" else 0.0)
+    return budget + (WALL_ALLOWANCE_PERIODS * control.period_s if scenario.run.clock == "wall" else 0.0)
 
 
 def sample_schedule(scenario: Scenario) -> Callable[[int], float]:

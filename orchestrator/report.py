@@ -26,12 +26,13 @@ def _link(counters: dict, node: str, prefix: str) -> dict:
     return totals
 
 
-def missed_periods(loop_delays: list, *, period_s: float, periods: int) -> int:
+def missed_periods(loop_delays: list, *, period_s: float, periods: int, delay_budget_s: float = 0.0) -> int:
     """Periods ``h < N`` in which the loop did not close: some robot had no command for
-    sample ``h`` applied within one period of ``t_h``."""
+    sample ``h`` applied within one period of its instant (``t_h``, or with delay
+    compensation ``t_h`` plus the delay budget, when it is meant to apply)."""
     closed = None
     for robot in loop_delays:
-        on_time = {int(h) for h, delay in robot if delay < period_s and 0 <= h < periods}
+        on_time = {int(h) for h, delay in robot if delay < delay_budget_s + period_s and 0 <= h < periods}
         closed = on_time if closed is None else closed & on_time
     return periods - len(closed or ())
 
@@ -82,7 +83,8 @@ def strategy_summary(result, *, period_s: float, periods: int, clock: str, compe
             "one_way_latency_ms": _percentiles_ms(latencies),
             "loop_delay_ms": _percentiles_ms(delay for robot in delays for _, delay in robot),
             "sample_lateness_ms": _percentiles_ms(plant.get("sample_lateness_s", [])),
-            "missed_periods": missed_periods(delays, period_s=period_s, periods=periods),
+            "missed_periods": missed_periods(delays, period_s=period_s, periods=periods,
+                                             delay_budget_s=delay_budget_s if compensation != "none" else 0.0),
         }
         if compensation != "none":
             applied_delays = [delay for robot in delays for _, delay in robot]

@@ -72,6 +72,8 @@ MEMBERSHIP_POLL_S = 0.05
 # Wall clock: the nodes get this long between the start message and t = 0.
 WALL_START_DELAY_S = 0.5
 WALL_END_MARGIN_S = 0.2
+# How long past the end a wall-time run waits for the plant's last sample before it stops.
+WALL_END_GRACE_S = 10.0
 # Wall clock: faults, deaths and the status line are looked at this often, not on every
 # message (at a thousand messages a second that work competes with the nodes for the cores).
 WALL_LOOK_S = 0.01
@@ -472,7 +474,10 @@ class BusRun:
         session.put(self.prefix + "ctl/start", control.pack("start", t0_unix_s=t0))
         end_s = build.end_time_s(self.scenario)
         rejoins_told, next_look = 0, time.monotonic()
-        while time.time() < t0 + end_s + WALL_END_MARGIN_S:
+        # The end is the last sample's truth, or the end of time plus a grace: on a loaded
+        # machine the plant's last samples may go out well after their instants.
+        while time.time() < t0 + end_s + WALL_END_MARGIN_S or (
+                not self._has_last_truth() and time.time() < t0 + end_s + WALL_END_GRACE_S):
             # Nothing here is on the loop's path: the bus is taken in batches, once a look, not
             # woken for each message (a process that sleeps between messages pays this
             # machine's after-idle cost on each; back to back, the decodes stay cheap).
@@ -489,6 +494,11 @@ class BusRun:
                 rejoins_told = len(self.rejoins)
                 session.put(self.prefix + "ctl/start", control.pack("start", t0_unix_s=t0))
             self.status(self._status_line(now, end_s))
+
+    def _has_last_truth(self) -> bool:
+        """Whether the plant's truth of the last sample has been heard (wall time)."""
+        periods = self.scenario.control.periods
+        return periods in self.recorder.truth or any(d["node"] == "plant" for d in self.deaths)
 
     def _status_line(self, t_s: float, end_s: float) -> str:
         q = self._latest_q()

@@ -295,7 +295,7 @@ def test_the_default_budget_is_the_networks_bound_for_the_loop():
     s = far(network={"latency_ms": 4.0, "jitter_ms": 1.0, "jitter_dist": "normal"})
     assert build.delay_budget_s(s, "online") == pytest.approx(0.014)
     s = far(network={"latency_ms": 4.0}, run={"clock": "wall"})
-    assert build.delay_budget_s(s, "offline") == pytest.approx(0.004 + T)  # a period for the processing
+    assert build.delay_budget_s(s, "offline") == pytest.approx(0.004 + 2 * T)  # two periods for the processing
     s = far(control={"delay_budget_ms": 30.0}, network={"latency_ms": 4.0})
     assert build.delay_budget_s(s, "online") == pytest.approx(0.030)
 
@@ -308,3 +308,32 @@ def test_the_default_budget_is_the_networks_bound_for_the_loop():
 def test_bad_compensation_settings_are_named(control, match):
     with pytest.raises(scenarios.ScenarioError, match=match):
         far(control=control)
+
+
+def test_in_wall_time_on_a_loaded_machine_prediction_holds_the_online_strategy(tmp_path):
+    """Issue 14, item 5: two busy processes of the test's own (bounded, killed after) load both
+    cores while the online strategy runs in real time with prediction and a budget of five
+    periods (what a user sets from the loop delay the summary reports): it converges, never
+    leaves the ball, and the summary reports the late inputs and the loop delay against the
+    budget (without prediction this run was seen to end at |e| = 2.48 on the busy machine)."""
+    spin = "import time\nend = time.monotonic() + 240\nwhile time.monotonic() < end:\n    pass\n"
+    busy = [subprocess.Popen([sys.executable, "-c", spin]) for _ in range(2)]
+    try:
+        result = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", str(FAR), "--clock", "wall",
+                                 "--strategy", "online", "--compensation", "predict", "--delay-budget-ms", "50",
+                                 "--json", "--quiet",
+                                 "--out", str(tmp_path)], capture_output=True, text=True, cwd=ROOT, timeout=240)
+    finally:
+        for process in busy:
+            process.kill()
+            process.wait()
+    assert result.returncode == 0, result.stderr[-3000:]
+    (part,) = json.loads(result.stdout)["scenarios"]
+    online = part["strategies"]["online"]
+    assert online["final_error"] < 1e-3 * online["error_norm"][0]
+    assert online["max_error"] <= online["error_norm"][0] * (1 + 1e-9)
+    assert not any(e["node"] == "plant" and e["level"] == "error" for e in online["events"])
+    wall, compensation = online["wall"], online["compensation"]
+    assert wall["delay_budget_ms"] == compensation["delay_budget_ms"] == pytest.approx(50.0)
+    assert wall["late"] == compensation["late"] >= 0
+    assert wall["loop_delay_ms"]["p50"] >= wall["delay_budget_ms"] - 1e-6  # applied at its instant, not before
