@@ -91,6 +91,9 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
     scenario_path = out / "scenario.json"
     scenario_path.write_text(resolved.to_json())
     strategies = ("offline", "online") if args.strategy == "both" else (args.strategy,)
+    warnings = stability_warnings(resolved, design, strategies)
+    for text in warnings.values():
+        print(f"skytow run: warning: {name} {text}", file=sys.stderr, flush=True)
     results = {}
     if recorded is not None:
         recorded.append(recording.RecordedScenario(name, build.model_for(resolved), resolved.q_ref))
@@ -108,6 +111,9 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
                      log_dir=out / "logs" / strategy, status=lambda text, n=name: status(f"{n} {text}"),
                      extra_listen=getattr(args, "listen", None) or (), faults=_faults(args), access=access, **external)
         result = bus.execute()
+        if strategy in warnings:
+            result.trace.events.insert(0, {"t_s": None, "node": "orchestrator", "level": "warning",
+                                           "text": warnings[strategy]})
         result.trace.write_csv(out / f"trace-{strategy}.csv")
         results[strategy] = result
         if recorded is not None:
@@ -130,6 +136,17 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
                        | {"deaths": r.deaths, "rejoins": r.rejoins, "pids": r.pids} for s, r in results.items()},
         "plot": str(out / "comparison.png"),
     }
+
+
+def stability_warnings(scenario, design, strategies) -> dict[str, str]:
+    """Strategy -> what the linearised loop (``skytow stability``) says of its gain and delay,
+    for the strategies it calls unstable or marginal with the scenario's compensation."""
+    from orchestrator import stability
+
+    compensation = scenario.control.compensation
+    points = stability.operating_points(scenario, design.tau_o_bar, "k* T = tau_o_bar(mu) (22)")
+    return {point.strategy: f"{point.strategy}: {point.verdicts[compensation]['message']}"
+            for point in points if point.strategy in strategies and not point.verdicts[compensation]["stable"]}
 
 
 def _faults(args) -> list[Fault]:
