@@ -65,6 +65,9 @@ class PlannerBehaviour:
         self.last_measurement: tuple[float, np.ndarray] | None = None  # (t_sample_s, q)
         self.filled_in_a_row = 0
         self.filled_in = 0
+        # Where the last plan's line search ended: the configuration at the end of its hold if
+        # the robots follow it, within rounding of the next prediction (its warm start).
+        self.plan_end: np.ndarray | None = None
         self.compute_s: list[float] = []
         self.last_h = -1
         self.failed = 0
@@ -124,7 +127,7 @@ class PlannerBehaviour:
                                      f"later ones are counted"))
                 return out
             try:
-                q = self.predictor.predict(q, measured_s, apply_at)
+                q = self.predictor.predict(q, measured_s, apply_at, guess=self.plan_end)
             except KinematicsError as error:
                 out.append(event(self.name, "error", f"sample {h}: no prediction ({error}); no plan"))
                 return out
@@ -139,6 +142,7 @@ class PlannerBehaviour:
                                  f"{1e3 * self.delay_uncertainty_s:.3g} ms >= T (SCIENCE-NEXT 1.5)"))
         if self.predictor is not None:
             self.predictor.record(apply_at, self.hold_s, u)
+            self.plan_end = plan.search.q if plan.search.status == "ok" and u is plan.u else None
         self.compute_s.append(time.perf_counter() - start)
         if plan.search.status == "failed":
             self.failed += 1

@@ -30,7 +30,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plant.model import FlyCrane, N_COORDS
+from agents.laws import _solve  # the laws' LAPACK solve, without numpy's wrapper
+from plant.model import IK_CONTINUATION_STEP_M, IK_MAX_ITERATIONS, IK_MAX_JUMP, IK_TOLERANCE_M, FlyCrane, N_COORDS
+
+# A warm start (the configuration a plan's line search ended at) is used only this close to the
+# target: farther, it may not be on the branch of q, and the plain solve starts from q.
+GUESS_RESIDUAL_M = 1e-3
 
 COMPENSATIONS = ("none", "predict")
 # A command that arrives this little after its instant is on time: the instants are sums of
@@ -90,10 +95,12 @@ class CommandPredictor:
                 total += overlap * piece.u
         return total
 
-    def predict(self, q: np.ndarray, t_s: float, to_s: float) -> np.ndarray:
+    def predict(self, q: np.ndarray, t_s: float, to_s: float, *, guess: np.ndarray | None = None) -> np.ndarray:
         """The configuration at ``to_s`` given ``q`` measured at ``t_s`` (shape (9,)).
 
         Forgets the pieces that ended before ``t_s``: the measurement holds their effect.
+        ``guess`` (optional) is a configuration expected near the answer, a warm start for the
+        inverse kinematics (the planner passes where its last plan's line search ended).
         Raises :class:`plant.model.KinematicsError` where the inverse kinematics cannot follow.
         """
         self._forget_before(t_s)
@@ -102,7 +109,40 @@ class CommandPredictor:
         self.predictions += 1
         if not np.any(moved):
             return q.copy()
-        return self.model.inverse(self.model.positions(q) + moved, q)
+        return self._inverse(q, moved, guess)
+
+    def _inverse(self, q: np.ndarray, moved: np.ndarray, guess: np.ndarray | None) -> np.ndarray:
+        """``h^-1(h(q) + moved)`` on the branch of ``q``: what :meth:`FlyCrane.inverse` gives (to
+        rounding), with less work. A move within one continuation step is solved by Newton's
+        method from ``q`` reusing ``A_q`` (the model's would evaluate ``h(q)`` twice), or from
+        ``guess`` when that is within :data:`GUESS_RESIDUAL_M` of the target (a plan's end point
+        is within rounding of it when the model is exact: one Newton step); anything longer, or
+        a Newton that fails or leaves the branch, goes to the model's continuation."""
+        if float(np.max(np.abs(moved))) > IK_CONTINUATION_STEP_M:
+            return self.model.inverse(self.model.positions(q) + moved, q)
+        target = self.model.positions_and_jacobian_single(q, with_jacobian=False)[0] + moved
+        x = None
+        if guess is not None:
+            guess = np.asarray(guess, dtype=float)
+            position, jacobian = self.model.positions_and_jacobian_single(guess)
+            if float(np.max(np.abs(position - target))) <= GUESS_RESIDUAL_M:
+                x = guess
+        if x is None:
+            x = q
+            position, jacobian = self.model.positions_and_jacobian_single(q)
+        try:
+            for _ in range(IK_MAX_ITERATIONS):
+                residual = position - target
+                converged = float(np.max(np.abs(residual))) <= IK_TOLERANCE_M
+                x = x - _solve(jacobian, residual[:, None])[:, 0]
+                if converged:  # one more step polishes to rounding, as FlyCrane.newton does
+                    if float(np.max(np.abs(x - q))) <= IK_MAX_JUMP:
+                        return x
+                    break
+                position, jacobian = self.model.positions_and_jacobian_single(x)
+        except np.linalg.LinAlgError:
+            pass
+        return self.model.inverse(target, q)
 
     def _forget_before(self, t_s: float) -> None:
         keep = 0

@@ -377,7 +377,7 @@ def parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="the performance figures, each against its baseline (README, Performance)")
     bench.add_argument("--quick", action="store_true", help="fewer repeats and a shorter period sweep (about half a minute)")
     bench.add_argument("--json", action="store_true", help="print one JSON object keyed by figure name")
-    bench.add_argument("--only", metavar="GROUPS", help="comma-separated figure groups to run: online_gain, mu_hat, "
+    bench.add_argument("--only", metavar="GROUPS", help="comma-separated figure groups to run: online_gain, prediction, mu_hat, "
                                                         "transport, loop_delay, smallest_period, sim_throughput")
     bench.set_defaults(func=cmd_bench)
 

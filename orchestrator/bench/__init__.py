@@ -1,7 +1,7 @@
 """``skytow bench [--quick] [--json] [--only GROUPS]``: what users pay, each figure against its baseline.
 
-Six groups of figures (README, "Performance"; :data:`GROUPS` names them for ``--only``):
-the online gain per sample, the ``mu_hat`` design, the transport's one-way latency (with what
+Seven groups of figures (README, "Performance"; :data:`GROUPS` names them for ``--only``):
+the online gain per sample, delay compensation's cost per sample, the ``mu_hat`` design, the transport's one-way latency (with what
 a decode costs a node that slept), the control-loop delay in wall time, the smallest period
 that holds (with its floor: raw Zenoh's CPU for one period's messages), and the sim-time
 throughput (with its ceiling, the same messages with no work, and the CPU per simulated
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from orchestrator.bench import loop, numerics, skeleton, transport
+from orchestrator.bench import loop, numerics, prediction, skeleton, transport
 from orchestrator.bench.figures import Figure, table
 from orchestrator.run import RunFailure
 from plant.model import FlyCrane
@@ -34,7 +34,7 @@ def _say(quiet: bool, text: str) -> None:
 
 
 # The figure groups, in the issue's order, as ``skytow bench --only`` names them.
-GROUPS = ("online_gain", "mu_hat", "transport", "loop_delay", "smallest_period", "sim_throughput")
+GROUPS = ("online_gain", "prediction", "mu_hat", "transport", "loop_delay", "smallest_period", "sim_throughput")
 
 
 def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUPS) -> list[Figure]:
@@ -50,6 +50,10 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
         _say(quiet, "bench: online gain")
         figures.append(numerics.online_gain(model, Q_REF, PERIOD_S, samples=50 if quick else 200,
                                             baseline_samples=5 if quick else 20, repeats=2 if quick else 5))
+    if "prediction" in only:
+        _say(quiet, "bench: delay compensation's cost per sample (planner and offline agent, with and without)")
+        figures.append(prediction.planner_prediction(runs=4 if quick else 12, periods=12))
+        figures.append(prediction.agent_prediction(runs=4 if quick else 12, periods=12))
     if "mu_hat" in only:
         _say(quiet, "bench: mu_hat")
         figures.append(numerics.mu_rate(model, Q_REF, batch=1024 if quick else 4096, loop=8 if quick else 32))
