@@ -1,6 +1,6 @@
 """Scenarios: typed, validated, loaded from TOML, with overrides on top.
 
-A scenario file has up to eight tables; every key has the default shown in the dataclasses
+A scenario file has up to nine tables; every key has the default shown in the dataclasses
 below (and in the README's scenario reference), except the initial condition: ``[initial]``
 needs ``q0`` or ``e0``. An unknown table or key is
 an error that names it and lists the known ones; a value of the wrong type or out of range
@@ -17,6 +17,10 @@ is an error that names the key and says what was expected.
                  duplicate, seed
     [sensor]     noise_std, sampling_jitter_ms, seed
     [run]        clock
+    [plant]      model (kinematic | dynamic), and the dynamic plant's robot_mass_kg,
+                 thrust_max_n, cable_stiffness_n_per_m, cable_damping_n_s_per_m,
+                 damping_ramp_m, inner_loop_rad_s, inner_loop_damping, tracking_cap_m,
+                 step_s, tension_warning_n, load_inertia_kg_m2
 """
 
 from __future__ import annotations
@@ -36,6 +40,9 @@ HOLD_POLICIES = ("period", "last")
 CLOCKS = ("sim", "wall")
 JITTER_DISTRIBUTIONS = ("uniform", "normal", "exponential")
 LOSS_MODELS = ("bernoulli", "gilbert-elliott")
+PLANT_MODELS = ("kinematic", "dynamic")
+# RK4 is stable for h * omega < 2.78 on an oscillator; past this the step is refused.
+RK4_STEP_LIMIT = 2.0
 
 
 class ScenarioError(ValueError):
@@ -109,6 +116,25 @@ class RunConfig:
 
 
 @dataclass(frozen=True)
+class PlantConfig:
+    """The plant: the paper's kinematic one, or the dynamic one of SCIENCE-NEXT 2 (whose
+    parameters the kinematic plant ignores). Defaults: SCIENCE-NEXT 2.6."""
+
+    model: str = "kinematic"
+    robot_mass_kg: float = 1.145
+    thrust_max_n: float = 20.06
+    cable_stiffness_n_per_m: float = 1.0e4
+    cable_damping_n_s_per_m: float = 20.0
+    damping_ramp_m: float = 1.0e-4
+    inner_loop_rad_s: float = 20.0
+    inner_loop_damping: float = 1.0
+    tracking_cap_m: float = 0.3
+    step_s: float = 1.0e-4
+    tension_warning_n: float = 0.5
+    load_inertia_kg_m2: tuple[float, ...] | None = None
+
+
+@dataclass(frozen=True)
 class Scenario:
     scenario: ScenarioInfo = field(default_factory=ScenarioInfo)
     system: SystemConfig = field(default_factory=SystemConfig)
@@ -118,6 +144,7 @@ class Scenario:
     network: NetworkConfig = field(default_factory=NetworkConfig)
     sensor: SensorConfig = field(default_factory=SensorConfig)
     run: RunConfig = field(default_factory=RunConfig)
+    plant: PlantConfig = field(default_factory=PlantConfig)
 
     # -- derived quantities ------------------------------------------------------------
     @property
@@ -145,21 +172,25 @@ SECTIONS: dict[str, type] = {f.name: f.type for f in fields(Scenario)}
 _SECTION_TYPES = {
     "scenario": ScenarioInfo, "system": SystemConfig, "reference": ReferenceConfig,
     "initial": InitialConfig, "control": ControlConfig, "network": NetworkConfig,
-    "sensor": SensorConfig, "run": RunConfig,
+    "sensor": SensorConfig, "run": RunConfig, "plant": PlantConfig,
 }
 _VECTOR_LENGTHS = {("reference", "alpha_deg"): 3, ("reference", "load"): 6,
-                   ("initial", "q0"): 9, ("initial", "e0"): 9}
+                   ("initial", "q0"): 9, ("initial", "e0"): 9, ("plant", "load_inertia_kg_m2"): 3}
 _CHOICES = {("control", "strategy"): STRATEGIES, ("control", "hold"): HOLD_POLICIES,
             ("run", "clock"): CLOCKS, ("network", "jitter_dist"): JITTER_DISTRIBUTIONS,
-            ("network", "loss_model"): LOSS_MODELS}
+            ("network", "loss_model"): LOSS_MODELS, ("plant", "model"): PLANT_MODELS}
 _POSITIVE = {("system", "edge_m"), ("system", "cable_m"), ("system", "load_mass_kg"),
              ("control", "period_s"), ("control", "periods"), ("control", "radius"),
              ("control", "samples"), ("control", "watchdog_periods"),
              ("control", "fallback_periods"), ("control", "max_age_periods"), ("control", "continuous_gain_per_s"),
-             ("network", "ge_burst_len")}
+             ("network", "ge_burst_len"),
+             ("plant", "robot_mass_kg"), ("plant", "thrust_max_n"), ("plant", "cable_stiffness_n_per_m"),
+             ("plant", "damping_ramp_m"), ("plant", "inner_loop_rad_s"), ("plant", "inner_loop_damping"),
+             ("plant", "tracking_cap_m"), ("plant", "step_s")}
 _NON_NEGATIVE = {("control", "mu"), ("network", "latency_ms"), ("network", "jitter_ms"),
                  ("sensor", "noise_std"), ("sensor", "sampling_jitter_ms"),
-                 ("control", "seed"), ("network", "seed"), ("sensor", "seed")}
+                 ("control", "seed"), ("network", "seed"), ("sensor", "seed"),
+                 ("plant", "cable_damping_n_s_per_m"), ("plant", "tension_warning_n")}
 _PROBABILITIES = {("network", "loss"), ("network", "duplicate")}
 
 
@@ -212,11 +243,36 @@ def _check_ranges(scenario: Scenario) -> None:
             raise ScenarioError(f"{where}: expected a probability in [0, 1], got {value!r}")
     if scenario.initial.q0 is not None and scenario.initial.e0 is not None:
         raise ScenarioError("[initial]: give q0 or e0, not both")
+    _check_plant(scenario)
     if scenario.system.cable_m <= scenario.system.edge_m / 2:
         raise ScenarioError(
             f"[system] cable_m = {scenario.system.cable_m} cannot reach both ends of a "
             f"{scenario.system.edge_m} m edge: use cable_m > edge_m / 2"
         )
+
+
+def _check_plant(scenario: Scenario) -> None:
+    """What the dynamic plant needs beyond signs: a step that RK4 can take and a robot that
+    can lift its share of the load."""
+    plant, system = scenario.plant, scenario.system
+    if plant.load_inertia_kg_m2 is not None and not all(x > 0 for x in plant.load_inertia_kg_m2):
+        raise ScenarioError(f"[plant] load_inertia_kg_m2: expected three positive numbers (kg m^2), "
+                            f"got {list(plant.load_inertia_kg_m2)}")
+    if plant.step_s > scenario.control.period_s:
+        raise ScenarioError(f"[plant] step_s = {plant.step_s} s is longer than the period "
+                            f"[control] period_s = {scenario.control.period_s} s: use a step of at most the period")
+    # The stiffest modes: a robot on its two cables, the platform on six; the inner loop's 2 zeta w_n.
+    cable_rad_s = math.sqrt(plant.cable_stiffness_n_per_m * (2 / plant.robot_mass_kg + 6 / system.load_mass_kg))
+    loop_rad_s = 2 * plant.inner_loop_damping * plant.inner_loop_rad_s
+    if plant.step_s * max(cable_rad_s, loop_rad_s) > RK4_STEP_LIMIT:
+        largest = RK4_STEP_LIMIT / max(cable_rad_s, loop_rad_s)
+        raise ScenarioError(f"[plant] step_s = {plant.step_s} s is too long for RK4 with cable_stiffness_n_per_m = "
+                            f"{plant.cable_stiffness_n_per_m:g} and inner_loop_rad_s = {plant.inner_loop_rad_s:g} "
+                            f"(stiffest mode {max(cable_rad_s, loop_rad_s):.0f} rad/s): use step_s <= {largest:.2g}")
+    hover_n = 9.81 * (plant.robot_mass_kg + system.load_mass_kg / 3)
+    if plant.model == "dynamic" and plant.thrust_max_n <= hover_n:
+        raise ScenarioError(f"[plant] thrust_max_n = {plant.thrust_max_n} N cannot hover a {plant.robot_mass_kg} kg "
+                            f"robot with a third of a {system.load_mass_kg} kg load ({hover_n:.2f} N): raise it")
 
 
 def from_dict(data: dict[str, Any], *, source: str = "scenario") -> Scenario:

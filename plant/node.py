@@ -10,9 +10,13 @@ Publishes:
     in force right after the instant (m/s). The sensor turns it into a measurement.
     ``event``: tension or singularity warnings, on change.
 
-The robots' inner loops are fast (4): ``p_dot = u``, with ``u`` piecewise constant between
+The node keeps the commands (which ``u`` is in force and until when) and hands the motion
+between two instants to a physics object (:mod:`plant.physics`). The default is the paper's:
+the robots' inner loops are fast (4), ``p_dot = u``, with ``u`` piecewise constant between
 events, so ``p`` moves on straight lines and ``q`` follows by inverse kinematics continued
-from the previous ``q``: the motion is exact, there is no integration step.
+from the previous ``q``: the motion is exact, there is no integration step. The dynamic plant
+(:mod:`plant.dynamic_plant`) integrates masses, elastic cables and the inner loops instead,
+and its events (slack cables, saturated thrust) go out as ``event`` messages.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from plant.model import FlyCrane, KinematicsError, N_ROBOTS
+from plant.physics import KinematicPhysics
 from transport.behaviour import Outgoing, Received, event
 
 # Warn (once per crossing) when A_q gets this close to singular, or a cable goes slack.
@@ -44,10 +49,10 @@ class PlantBehaviour:
         *,
         periods: int,
         sample_time_s: Callable[[int], float],
+        physics=None,
     ):
         self.model = model
-        self.q = np.array(q0, dtype=float)
-        self.p = model.positions(self.q)
+        self.physics = physics if physics is not None else KinematicPhysics(model, q0)
         self.u = np.zeros(3 * N_ROBOTS)
         self.expires_s = np.full(N_ROBOTS, np.inf)
         self.t_s = 0.0
@@ -62,6 +67,18 @@ class PlantBehaviour:
         self._warned = {"singular": False, "slack": False}
         # sigma_min(A_q) and the smallest tension, and the q (its bytes) they are of (_health).
         self._health_of, self._health_values = b"", (0.0, 0.0)
+
+    @property
+    def q(self) -> np.ndarray:
+        return self.physics.q
+
+    @q.setter
+    def q(self, value: np.ndarray) -> None:
+        self.physics.q = value  # the kinematic plant's state is q itself (the tests set it)
+
+    @property
+    def p(self) -> np.ndarray:
+        return self.physics.p
 
     def next_wakeup_s(self) -> float | None:
         candidates = [t for t in self.expires_s if np.isfinite(t) and t > self.t_s]
@@ -85,26 +102,26 @@ class PlantBehaviour:
                 self.loop_delay_s[robot].append([h, now_s - self.sample_time_s(h)])
         if self.next_sample <= self.periods and self.sample_time_s(self.next_sample) <= now_s:
             self.sample_lateness_s.append(now_s - self.sample_time_s(self.next_sample))
+            self.physics.sample(self.next_sample, now_s)
             out.append(Outgoing("truth", "truth", {
-                "h": self.next_sample, "q": self.q.tolist(), "p": self.p.tolist(), "u": self.u.tolist(),
+                "h": self.next_sample, "q": self.q.tolist(), "p": self.p.tolist(),
+                "u": self.physics.truth_velocities(self.u).tolist(),
             }))
             out.extend(self._warnings())
             self.next_sample += 1
         return out
 
     def _advance(self, now_s: float) -> list[Outgoing]:
-        """Move the robots on straight lines from ``t_s`` to ``now_s`` and follow ``q``.
+        """Let the physics move the plant from ``t_s`` to ``now_s`` under the commands in force.
 
         Where the cables cannot follow (inverse kinematics fails: a singularity, or a
         configuration out of reach), the robots are stopped where the model last held and
         the failure becomes an error event; the plant itself carries on.
         """
         out = []
-        if now_s > self.t_s and np.any(self.u):
-            target = self.p + (now_s - self.t_s) * self.u
+        if now_s > self.t_s:
             try:
-                self.q = self.model.inverse(target, self.q)
-                self.p = target
+                out += [event(self.name, level, text) for level, text in self.physics.advance(now_s, self.u)]
             except KinematicsError as error:
                 self.u[:] = 0.0
                 self.expires_s[:] = np.inf
@@ -137,9 +154,10 @@ class PlantBehaviour:
         return out
 
     def stats(self) -> dict:
+        physics = self.physics.stats()
         return {
             "commands_applied": list(self.applied),
             "kinematics_failures": self.kinematics_failures,
             "loop_delay_s": self.loop_delay_s,
             "sample_lateness_s": self.sample_lateness_s,
-        }
+        } | ({"dynamic": physics} if physics else {})

@@ -14,7 +14,7 @@ from orchestrator.scenario import ScenarioError
 
 SHIPPED = sorted(SCENARIOS.glob("*.toml"))
 E0 = "[initial]\ne0 = [0, 0, 0, 0, 0, 0, 0, 0, 0]\n"
-KNOWN_TABLES = "[scenario], [system], [reference], [initial], [control], [network], [sensor], [run]"
+KNOWN_TABLES = "[scenario], [system], [reference], [initial], [control], [network], [sensor], [run], [plant]"
 KNOWN_CONTROL_KEYS = (
     "strategy, period_s, periods, mu, radius, samples, seed, hold, watchdog_periods, "
     "fallback, fallback_periods, max_age_periods, continuous_gain_per_s"

@@ -1,0 +1,357 @@
+"""The dynamic Fly-Crane (SCIENCE-NEXT 2.2, model D2): a rigid platform on six elastic cables
+that can go slack, three robots with mass, thrust limits and a velocity-tracking inner loop.
+
+State, ``y : ndarray, shape (40,)`` (``STATE_SIZE``), maximal coordinates in the world frame W:
+
+    y[0:3]   x_L    platform centroid (m)            y[3:6]   v_L      its velocity (m/s)
+    y[6:10]  eta_L  unit quaternion (w, x, y, z)     y[10:13] omega_B  body rate (rad/s, in B)
+    y[13:22] p      robot positions [p_1; p_2; p_3]  y[22:31] v        robot velocities
+    y[31:40] r      the inner loops' position references (``dr_i = u_i``, frozen while robot
+                    i's thrust is saturated: anti-windup)
+
+Cable ``j`` joins robot ``CABLE_ROBOT[j]`` to vertex ``CABLE_VERTEX[j]`` (0-based), the cable
+order of ``MODEL.md`` and :meth:`plant.model.FlyCrane.cable_tensions`. A cable is a unilateral
+spring-damper: with stretch ``delta = |p - a| - L``,
+``t = 0`` if ``delta <= 0``, else ``max(0, k_c delta + c_c min(delta / delta_s, 1) d delta/dt)``:
+continuous at ``delta = 0``, and it never pushes.
+
+Robot ``i``'s inner loop (the paper's "dynamical controller", SCIENCE-NEXT 2.5) tracks the
+velocity command ``u_i`` with the tension feedforward of the measured cable forces:
+``f_cmd = m_R [K_v (u_i - v_i) + K_p sat(r_i - p_i)] + m_R g e3 + sum_j t_j u_j``,
+``K_p = w_n^2``, ``K_v = 2 zeta w_n``, then saturated: ``|f_x|, |f_y| <= f_max / 3``,
+``0.1 m_L g <= f_z``, ``|f| <= f_max`` (the vertical part gives way first).
+
+Integration: fixed-step RK4 (:func:`integrate`), the quaternion renormalised after each step;
+the caller splits time at every instant a command changes, so the steps never straddle one.
+The kernel is written as scalar loops and compiled with numba when it is installed; the same
+source runs as plain Python otherwise (the tests hold it to :func:`rhs_reference`, the
+obvious numpy version).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+try:  # numba compiles the kernel; without it the same code runs (slowly) as Python
+    from numba import njit
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover - the project depends on numba
+    HAVE_NUMBA = False
+
+    def njit(*_args, **_kwargs):
+        return lambda function: function
+
+STATE_SIZE = 40
+N_CABLES = 6
+CABLE_ROBOT = (0, 0, 1, 1, 2, 2)
+CABLE_VERTEX = (0, 1, 1, 2, 2, 0)
+# Slices of the state.
+X_L, V_L, QUAT, OMEGA = slice(0, 3), slice(3, 6), slice(6, 10), slice(10, 13)
+P, V, R_REF = slice(13, 22), slice(22, 31), slice(31, 40)
+
+# The packed parameters of the kernel (a float array; the indices below name its entries).
+(PAR_ROBOT_MASS, PAR_LOAD_MASS, PAR_J1, PAR_J2, PAR_J3, PAR_STIFFNESS, PAR_DAMPING, PAR_RAMP,
+ PAR_KP, PAR_KV, PAR_CAP, PAR_FMAX, PAR_FXY, PAR_FZMIN, PAR_GRAVITY, PAR_CABLE, PAR_PASSIVE,
+ PAR_PASSIVE_FZ) = range(18)
+N_PARAMS = 18
+# Diagnostics the kernel writes per evaluation: tensions (6), thrusts (9), saturated (3).
+DIAG_TENSION, DIAG_THRUST, DIAG_SATURATED = slice(0, 6), slice(6, 15), slice(15, 18)
+N_DIAG = 18
+
+
+@njit(cache=True)
+def _rhs(y, u, par, verts, dy, diag):  # pragma: no cover - compiled; tested through rhs()
+    """``dy = f(y, u)`` and the diagnostics; ``verts`` (3, 3) the vertices in B."""
+    qw, qx, qy, qz = y[6], y[7], y[8], y[9]
+    r00 = 1 - 2 * (qy * qy + qz * qz)
+    r01 = 2 * (qx * qy - qw * qz)
+    r02 = 2 * (qx * qz + qw * qy)
+    r10 = 2 * (qx * qy + qw * qz)
+    r11 = 1 - 2 * (qx * qx + qz * qz)
+    r12 = 2 * (qy * qz - qw * qx)
+    r20 = 2 * (qx * qz - qw * qy)
+    r21 = 2 * (qy * qz + qw * qx)
+    r22 = 1 - 2 * (qx * qx + qy * qy)
+    wbx, wby, wbz = y[10], y[11], y[12]
+    wx = r00 * wbx + r01 * wby + r02 * wbz
+    wy = r10 * wbx + r11 * wby + r12 * wbz
+    wz = r20 * wbx + r21 * wby + r22 * wbz
+    k_c, c_c, ramp, length = par[PAR_STIFFNESS], par[PAR_DAMPING], par[PAR_RAMP], par[PAR_CABLE]
+    fl = np.zeros(3)
+    tau = np.zeros(3)
+    fc = np.zeros(9)
+    for j in range(6):
+        i = (0, 0, 1, 1, 2, 2)[j]
+        k = (0, 1, 1, 2, 2, 0)[j]
+        vx, vy, vz = verts[k, 0], verts[k, 1], verts[k, 2]
+        ax = r00 * vx + r01 * vy + r02 * vz
+        ay = r10 * vx + r11 * vy + r12 * vz
+        az = r20 * vx + r21 * vy + r22 * vz
+        dx = y[13 + 3 * i] - y[0] - ax
+        dyy = y[14 + 3 * i] - y[1] - ay
+        dz = y[15 + 3 * i] - y[2] - az
+        norm = math.sqrt(dx * dx + dyy * dyy + dz * dz)
+        ux, uy, uz = dx / norm, dyy / norm, dz / norm
+        delta = norm - length
+        t = 0.0
+        if delta > 0:
+            # the anchor's velocity: v_L + omega_W x arm
+            avx = y[3] + wy * az - wz * ay
+            avy = y[4] + wz * ax - wx * az
+            avz = y[5] + wx * ay - wy * ax
+            rate = ux * (y[22 + 3 * i] - avx) + uy * (y[23 + 3 * i] - avy) + uz * (y[24 + 3 * i] - avz)
+            t = k_c * delta + c_c * min(delta / ramp, 1.0) * rate
+            if t < 0:
+                t = 0.0
+        diag[j] = t
+        fx, fy, fz = t * ux, t * uy, t * uz
+        fl[0] += fx
+        fl[1] += fy
+        fl[2] += fz
+        tau[0] += ay * fz - az * fy
+        tau[1] += az * fx - ax * fz
+        tau[2] += ax * fy - ay * fx
+        fc[3 * i] += fx
+        fc[3 * i + 1] += fy
+        fc[3 * i + 2] += fz
+    m_r, m_l, g = par[PAR_ROBOT_MASS], par[PAR_LOAD_MASS], par[PAR_GRAVITY]
+    for i in range(3):
+        b = 3 * i
+        if par[PAR_PASSIVE] > 0:
+            f0, f1, f2 = 0.0, 0.0, par[PAR_PASSIVE_FZ]
+            saturated = 0.0
+        else:
+            ex = y[31 + b] - y[13 + b]
+            ey = y[32 + b] - y[14 + b]
+            ez = y[33 + b] - y[15 + b]
+            en = math.sqrt(ex * ex + ey * ey + ez * ez)
+            if en > par[PAR_CAP]:
+                scale = par[PAR_CAP] / en
+                ex, ey, ez = ex * scale, ey * scale, ez * scale
+            kp, kv = par[PAR_KP], par[PAR_KV]
+            f0 = m_r * (kv * (u[b] - y[22 + b]) + kp * ex) + fc[b]
+            f1 = m_r * (kv * (u[b + 1] - y[23 + b]) + kp * ey) + fc[b + 1]
+            f2 = m_r * (kv * (u[b + 2] - y[24 + b]) + kp * ez) + m_r * g + fc[b + 2]
+            saturated = 0.0
+            fxy, fmax = par[PAR_FXY], par[PAR_FMAX]
+            if f0 > fxy or f0 < -fxy:
+                f0 = fxy if f0 > 0 else -fxy
+                saturated = 1.0
+            if f1 > fxy or f1 < -fxy:
+                f1 = fxy if f1 > 0 else -fxy
+                saturated = 1.0
+            top = math.sqrt(max(fmax * fmax - f0 * f0 - f1 * f1, 0.0))
+            if f2 > top:
+                f2 = top
+                saturated = 1.0
+            if f2 < par[PAR_FZMIN]:
+                f2 = par[PAR_FZMIN]
+                saturated = 1.0
+        diag[6 + b], diag[7 + b], diag[8 + b] = f0, f1, f2
+        diag[15 + i] = saturated
+        dy[13 + b], dy[14 + b], dy[15 + b] = y[22 + b], y[23 + b], y[24 + b]
+        dy[22 + b] = (f0 - fc[b]) / m_r
+        dy[23 + b] = (f1 - fc[b + 1]) / m_r
+        dy[24 + b] = (f2 - fc[b + 2]) / m_r - g
+        free = 1.0 - saturated
+        dy[31 + b], dy[32 + b], dy[33 + b] = free * u[b], free * u[b + 1], free * u[b + 2]
+    dy[0], dy[1], dy[2] = y[3], y[4], y[5]
+    dy[3], dy[4], dy[5] = fl[0] / m_l, fl[1] / m_l, fl[2] / m_l - g
+    # the torque in B: R^T tau_W; Euler's equations
+    tbx = r00 * tau[0] + r10 * tau[1] + r20 * tau[2]
+    tby = r01 * tau[0] + r11 * tau[1] + r21 * tau[2]
+    tbz = r02 * tau[0] + r12 * tau[1] + r22 * tau[2]
+    j1, j2, j3 = par[PAR_J1], par[PAR_J2], par[PAR_J3]
+    dy[10] = (tbx - (j3 - j2) * wby * wbz) / j1
+    dy[11] = (tby - (j1 - j3) * wbz * wbx) / j2
+    dy[12] = (tbz - (j2 - j1) * wbx * wby) / j3
+    dy[6] = -0.5 * (qx * wbx + qy * wby + qz * wbz)
+    dy[7] = 0.5 * (qw * wbx + qy * wbz - qz * wby)
+    dy[8] = 0.5 * (qw * wby + qz * wbx - qx * wbz)
+    dy[9] = 0.5 * (qw * wbz + qx * wby - qy * wbx)
+
+
+@njit(cache=True)
+def _integrate(y, u, par, verts, t0, dt, steps, acc, events, n_events, taut):  # pragma: no cover
+    """``steps`` RK4 steps of ``dt`` from ``t0``, in place on ``y``.
+
+    ``acc`` accumulates (per evaluation of a step's first stage): [0:6] the smallest tension,
+    [6:9] the time each robot's thrust was saturated (s), [9] the largest |f| of any stage,
+    [10:13] the largest |p_i - r_i|, [13:16] the largest |v_i - u_i|, [16:19] the integral of
+    |p_i - r_i|^2 dt, [19:22] the integral of |v_i - u_i|^2 dt, [22:28] the largest stretch.
+    ``taut`` (6,) is each cable's state at the last step; a change is written to ``events``
+    (rows: time, cable, 1 taut / 0 slack) from row ``n_events`` on; returns the new count.
+    """
+    n = y.shape[0]
+    k1, k2, k3, k4 = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    tmp = np.empty(n)
+    diag = np.empty(18)
+    for step in range(steps):
+        t = t0 + step * dt
+        _rhs(y, u, par, verts, k1, diag)
+        for j in range(6):
+            if diag[j] < acc[j]:
+                acc[j] = diag[j]
+            now_taut = 1.0 if diag[j] > 0 else 0.0
+            if now_taut != taut[j]:
+                taut[j] = now_taut
+                if n_events < events.shape[0]:
+                    events[n_events, 0], events[n_events, 1], events[n_events, 2] = t, j, now_taut
+                n_events += 1
+        _track(y, u, diag, acc, dt, par, verts)
+        for m in range(n):
+            tmp[m] = y[m] + 0.5 * dt * k1[m]
+        _rhs(tmp, u, par, verts, k2, diag)
+        _largest_thrust(diag, acc)
+        for m in range(n):
+            tmp[m] = y[m] + 0.5 * dt * k2[m]
+        _rhs(tmp, u, par, verts, k3, diag)
+        _largest_thrust(diag, acc)
+        for m in range(n):
+            tmp[m] = y[m] + dt * k3[m]
+        _rhs(tmp, u, par, verts, k4, diag)
+        _largest_thrust(diag, acc)
+        for m in range(n):
+            y[m] += dt / 6.0 * (k1[m] + 2 * k2[m] + 2 * k3[m] + k4[m])
+        norm = math.sqrt(y[6] * y[6] + y[7] * y[7] + y[8] * y[8] + y[9] * y[9])
+        for m in range(6, 10):
+            y[m] /= norm
+    return n_events
+
+
+@njit(cache=True)
+def _largest_thrust(diag, acc):  # pragma: no cover
+    for i in range(3):
+        f = math.sqrt(diag[6 + 3 * i] ** 2 + diag[7 + 3 * i] ** 2 + diag[8 + 3 * i] ** 2)
+        if f > acc[9]:
+            acc[9] = f
+
+
+@njit(cache=True)
+def _track(y, u, diag, acc, dt, par, verts):  # pragma: no cover
+    """The first stage's share of ``acc`` (see :func:`_integrate`)."""
+    _largest_thrust(diag, acc)
+    for i in range(3):
+        b = 3 * i
+        acc[6 + i] += dt * diag[15 + i]
+        lag = 0.0
+        slip = 0.0
+        for a in range(3):
+            lag += (y[13 + b + a] - y[31 + b + a]) ** 2
+            slip += (y[22 + b + a] - u[b + a]) ** 2
+        if math.sqrt(lag) > acc[10 + i]:
+            acc[10 + i] = math.sqrt(lag)
+        if math.sqrt(slip) > acc[13 + i]:
+            acc[13 + i] = math.sqrt(slip)
+        acc[16 + i] += dt * lag
+        acc[19 + i] += dt * slip
+    for j in range(6):
+        stretch = diag[j] / par[PAR_STIFFNESS] if diag[j] > 0 else 0.0
+        if stretch > acc[22 + j]:
+            acc[22 + j] = stretch
+
+
+N_ACC = 28
+
+
+def new_accumulators() -> np.ndarray:
+    """Fresh accumulators for :func:`integrate` (the smallest tensions start at +inf)."""
+    acc = np.zeros(N_ACC)
+    acc[:6] = np.inf
+    return acc
+
+
+def integrate(y, u, par, verts, *, t0_s: float, dt_s: float, steps: int, acc, events, n_events: int, taut) -> int:
+    """RK4 on ``y`` (40,) in place; see :func:`_integrate`. Returns the event count."""
+    return int(_integrate(y, u, par, verts, float(t0_s), float(dt_s), int(steps), acc, events, int(n_events), taut))
+
+
+def rhs(y, u, par, verts) -> tuple[np.ndarray, np.ndarray]:
+    """``(dy, diagnostics)`` at ``y`` (40,) under the commands ``u`` (9,): the kernel's RHS."""
+    dy, diag = np.empty(STATE_SIZE), np.empty(N_DIAG)
+    _rhs(np.asarray(y, dtype=float), np.asarray(u, dtype=float), par, verts, dy, diag)
+    return dy, diag
+
+
+def rotation_from_quaternion(eta: np.ndarray) -> np.ndarray:
+    """``R`` (3, 3) of a unit quaternion ``(w, x, y, z)``."""
+    w, x, y, z = eta
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def quaternion_from_rotation(rotation: np.ndarray) -> np.ndarray:
+    """The unit quaternion ``(w, x, y, z)`` (w >= 0) of a rotation matrix (Shepperd's method)."""
+    m = rotation
+    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    if trace > 0:
+        s = 2.0 * math.sqrt(1.0 + trace)
+        eta = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+    else:
+        k = int(np.argmax(np.diag(m)))
+        i, j = (k + 1) % 3, (k + 2) % 3
+        s = 2.0 * math.sqrt(1.0 + m[k, k] - m[i, i] - m[j, j])
+        eta = [0.0] * 4
+        eta[0] = (m[j, i] - m[i, j]) / s
+        eta[1 + k] = 0.25 * s
+        eta[1 + i] = (m[i, k] + m[k, i]) / s
+        eta[1 + j] = (m[j, k] + m[k, j]) / s
+    eta = np.array(eta)
+    return eta if eta[0] >= 0 else -eta
+
+
+def rhs_reference(y, u, *, robot_mass_kg, load_mass_kg, inertia_kg_m2, stiffness_n_per_m, damping_n_s_per_m,
+                  ramp_m, kp, kv, cap_m, thrust_max_n, thrust_min_z_n, gravity_m_s2, cable_m, vertices_b,
+                  passive_thrust_z_n=None) -> tuple[np.ndarray, np.ndarray]:
+    """The RHS of D2 written the obvious way with numpy, one cable and one robot at a time,
+    the reference :func:`rhs` is tested against. Returns ``(dy, tensions (6,))``."""
+    y, u = np.asarray(y, dtype=float), np.asarray(u, dtype=float)
+    x_l, v_l, eta, omega_b = y[X_L], y[V_L], y[QUAT], y[OMEGA]
+    p, v, ref = y[P].reshape(3, 3), y[V].reshape(3, 3), y[R_REF].reshape(3, 3)
+    rotation = rotation_from_quaternion(eta)
+    omega_w = rotation @ omega_b
+    e3 = np.array([0.0, 0.0, 1.0])
+    force_load, torque_b, force_on_robot = np.zeros(3), np.zeros(3), np.zeros((3, 3))
+    tensions = np.zeros(6)
+    for j, (i, k) in enumerate(zip(CABLE_ROBOT, CABLE_VERTEX)):
+        arm = rotation @ vertices_b[k]
+        chord = p[i] - (x_l + arm)
+        direction = chord / np.linalg.norm(chord)
+        stretch = np.linalg.norm(chord) - cable_m
+        rate = direction @ (v[i] - v_l - np.cross(omega_w, arm))
+        if stretch > 0:
+            tensions[j] = max(0.0, stiffness_n_per_m * stretch + damping_n_s_per_m * min(stretch / ramp_m, 1) * rate)
+        force = tensions[j] * direction
+        force_load += force
+        torque_b += np.cross(vertices_b[k], rotation.T @ force)
+        force_on_robot[i] += force
+    dy = np.zeros(STATE_SIZE)
+    inertia = np.diag(inertia_kg_m2)
+    for i in range(3):
+        if passive_thrust_z_n is not None:
+            thrust, saturated = passive_thrust_z_n * e3, False
+        else:
+            error = ref[i] - p[i]
+            if np.linalg.norm(error) > cap_m:
+                error *= cap_m / np.linalg.norm(error)
+            wanted = robot_mass_kg * (kv * (u[3 * i:3 * i + 3] - v[i]) + kp * error + gravity_m_s2 * e3) + force_on_robot[i]
+            thrust = wanted.copy()
+            thrust[:2] = np.clip(thrust[:2], -thrust_max_n / 3, thrust_max_n / 3)
+            thrust[2] = min(thrust[2], math.sqrt(max(thrust_max_n**2 - thrust[0] ** 2 - thrust[1] ** 2, 0.0)))
+            thrust[2] = max(thrust[2], thrust_min_z_n)
+            saturated = not np.array_equal(thrust, wanted)
+        dy[P][3 * i:3 * i + 3] = v[i]
+        dy[V][3 * i:3 * i + 3] = (thrust - force_on_robot[i]) / robot_mass_kg - gravity_m_s2 * e3
+        dy[R_REF][3 * i:3 * i + 3] = 0.0 if saturated else u[3 * i:3 * i + 3]
+    dy[X_L], dy[V_L] = v_l, force_load / load_mass_kg - gravity_m_s2 * e3
+    dy[OMEGA] = np.linalg.solve(inertia, torque_b - np.cross(omega_b, inertia @ omega_b))
+    w, x, yq, z = eta
+    ox, oy, oz = omega_b
+    dy[QUAT] = 0.5 * np.array([-x * ox - yq * oy - z * oz, w * ox + yq * oz - z * oy,
+                               w * oy + z * ox - x * oz, w * oz + x * oy - yq * ox])
+    return dy, tensions
