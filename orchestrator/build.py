@@ -7,6 +7,7 @@ runners drive identical objects.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 from typing import Callable
@@ -114,11 +115,25 @@ def end_time_s(scenario: Scenario) -> float:
     return sample_schedule(scenario)(scenario.control.periods)
 
 
+def physics_for(scenario: Scenario, model: FlyCrane | None = None):
+    """The plant's physics (:mod:`plant.physics`): None for the kinematic plant (the node's
+    default), the dynamic plant of ``[plant]`` otherwise (imported only then: its kernel
+    loads a compiler)."""
+    plant = scenario.plant
+    if plant.model == "kinematic":
+        return None
+    from plant.dynamic_plant import DynamicParams, DynamicPhysics
+
+    params = DynamicParams(**{f.name: getattr(plant, f.name) for f in dataclasses.fields(plant) if f.name != "model"})
+    return DynamicPhysics(model or model_for(scenario), scenario.q0, params, period_s=scenario.control.period_s)
+
+
 def behaviour(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -> Behaviour:
     """The behaviour of node ``name`` (``plant``, ``sensor``, ``agent-<i>``, ``planner``)."""
     model, control = model_for(scenario), scenario.control
     if name == "plant":
-        return PlantBehaviour(model, scenario.q0, periods=control.periods, sample_time_s=sample_schedule(scenario))
+        return PlantBehaviour(model, scenario.q0, periods=control.periods, sample_time_s=sample_schedule(scenario),
+                              physics=physics_for(scenario, model))
     if name == "sensor":
         return SensorBehaviour(noise_std=scenario.sensor.noise_std, seed=scenario.sensor.seed)
     if name == "planner":

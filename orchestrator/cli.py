@@ -31,6 +31,9 @@ DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper
 # Where `skytow access` writes (from the folder of docker-compose.yml) and the override looks.
 DEFAULT_ACCESS_DIR = "deploy/secure"
 PAPER_SCENARIOS = ("paper-near", "paper-far")
+PLANT_CHOICES = ("kinematic", "dynamic")
+PLANT_HELP = ("the plant: kinematic (the paper's ideal velocity-controlled robots) or dynamic (masses, "
+              "elastic cables that can go slack, thrust limits, an inner loop; [plant] in the scenario)")
 
 
 class Progress:
@@ -109,39 +112,54 @@ def cmd_gain(args) -> int:
 
 # -- skytow simulate -----------------------------------------------------------------------
 def cmd_simulate(args) -> int:
-    from orchestrator import build, plots, simulate
+    from orchestrator import build, plots, report, simulate
     from orchestrator.trace import write_json
 
     control = {"strategy": args.strategy, "periods": args.periods, "period_s": args.period,
                "mu": args.mu, "radius": args.radius}
     initial = {"q0": tuple(parse_q0(args.q0))} if args.q0 else {}
-    scenario = load_scenario(args.scenario, {"control": control, "initial": initial})
+    scenario = load_scenario(args.scenario, {"control": control, "initial": initial, "plant": {"model": args.plant}})
     strategy = scenario.control.strategy
-    design = None
+    design, plant_stats = None, {}
     if strategy == "continuous":
+        if scenario.plant.model != "kinematic":
+            raise ScenarioError("--plant dynamic: the continuous strategy (8) is the kinematic plant's; "
+                                "use --strategy offline or online")
         trace = simulate.simulate_continuous(scenario)
     else:
         design = build.design_gain(scenario, progress=Progress("mu_hat (19)", quiet=args.json))
-        trace, _ = simulate.simulate_sampled(scenario, strategy, design.gain_per_s)
+        trace, runners = simulate.simulate_sampled(scenario, strategy, design.gain_per_s)
+        plant_stats = runners["plant"].behaviour.stats()
+    plant = report.plant_summary(plant_stats, trace.q, build.model_for(scenario))
     result = trace.to_dict() | {"scenario": scenario.scenario.name,
                                 "offline_gain": design.to_dict() if design else None,
-                                "time_to_1e-6_s": trace.time_to_error_s()}
+                                "time_to_1e-6_s": trace.time_to_error_s(),
+                                "plant": plant, "tensions_n": plant["tensions_n"],
+                                "slack_events": plant["slack_events"]}
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "scenario.json").write_text(scenario.to_json())
         write_json(out / "trace.json", result)
-        trace.write_csv(out / "trace.csv")
+        trace.write_csv(out / "trace.csv", dynamic=plant.get("dynamic"))
         plots.figure_5(out / "error.png", [(scenario.scenario.name, [trace])])
     if args.json:
         print(json.dumps(result))
         return 0
-    print(f"{scenario.scenario.name}: {strategy}, T = {scenario.control.period_s} s, {scenario.control.periods} periods")
+    plant_note = "" if scenario.plant.model == "kinematic" else f", dynamic plant (w_n = {scenario.plant.inner_loop_rad_s:g} rad/s)"
+    print(f"{scenario.scenario.name}: {strategy}, T = {scenario.control.period_s} s, "
+          f"{scenario.control.periods} periods{plant_note}")
     if design is not None and strategy == "offline":
         print(f"  offline gain k* = {design.gain_per_s:.4f} 1/s (mu = {design.mu:.4f}, {design.source})")
     errors = trace.error_norm
     print(f"  |e(0)| = {errors[0]:.4g}   |e(NT)| = {errors[-1]:.4g}   "
           f"time to |e| < 1e-6: {_seconds(trace.time_to_error_s())}")
+    if plant["model"] == "dynamic":
+        smallest = min(t for t in plant["min_tension_n"] if t is not None)
+        print(f"  min tension {smallest:.3g} N, thrust saturated {100 * max(plant['thrust_saturated_fraction']):.0f}% "
+              f"of the time, tracking lag max {max(plant['tracking_lag_max_m']):.3g} m")
+    for line in report.plant_lines([(scenario.scenario.name, {"strategy": strategy, "plant": plant})]):
+        print("  " + line)
     if args.out:
         print(f"  wrote {args.out}/trace.csv, trace.json, error.png")
     return 0
@@ -275,6 +293,7 @@ def parser() -> argparse.ArgumentParser:
     gain_source.add_argument("--radius", type=float, help="estimate mu_hat on the ball of this radius")
     sim.add_argument("--periods", type=int, help="number of sampling periods N")
     sim.add_argument("--period", type=float, help="sampling period T in s")
+    sim.add_argument("--plant", choices=PLANT_CHOICES, help=PLANT_HELP)
     sim.add_argument("--json", action="store_true", help="print one JSON object (the trace)")
     sim.add_argument("--out", help="write trace.csv, trace.json, scenario.json and error.png here")
     sim.set_defaults(func=cmd_simulate)
@@ -297,6 +316,7 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, help="network seed (every loss and delay draw derives from it)")
     run.add_argument("--periods", type=int, help="number of sampling periods N")
     run.add_argument("--period", type=float, help="sampling period T in s")
+    run.add_argument("--plant", choices=PLANT_CHOICES, help=PLANT_HELP)
     run.add_argument("--out", default="runs", help="runs folder (default runs/); the run goes in <out>/<run-id>")
     run.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     run.add_argument("--quiet", action="store_true", help="no live status on stderr")
@@ -330,6 +350,7 @@ def parser() -> argparse.ArgumentParser:
     sweep.add_argument("--jobs", type=int, help="cells run at once (default: the number of CPUs)")
     sweep.add_argument("--periods", type=int, help="number of sampling periods N")
     sweep.add_argument("--period", type=float, help="sampling period T in s")
+    sweep.add_argument("--plant", choices=PLANT_CHOICES, help=PLANT_HELP)
     sweep.add_argument("--out", default="runs", help="runs folder (default runs/); the sweep goes in <out>/<sweep-id>")
     sweep.add_argument("--json", action="store_true", help="print the rows as one JSON list")
     sweep.add_argument("--quiet", action="store_true", help="no progress on stderr")

@@ -36,8 +36,31 @@ def missed_periods(loop_delays: list, *, period_s: float, periods: int) -> int:
     return periods - len(closed or ())
 
 
-def strategy_summary(result, *, period_s: float, periods: int, clock: str) -> dict:
-    """One strategy's figures: the true ``|e(hT)|`` and what crossed the network."""
+def plant_summary(plant_stats: dict, q: list, model=None) -> dict:
+    """The plant's block of a strategy's summary: ``model``, ``tensions_n`` (one list of six
+    tensions in N per sample, MODEL.md's cable order) and ``slack_events`` (cable, start_s,
+    end_s), and for the dynamic plant everything it measured (``dynamic``). The kinematic
+    plant's tensions are the static ones of the taut model at each sampled ``q`` (a negative
+    one: that configuration cannot hang), its cables never slack."""
+    dynamic = plant_stats.get("dynamic")
+    if dynamic is not None:
+        brief = {key: dynamic[key] for key in (
+            "min_tension_n", "longest_slack_s", "thrust_max_n", "thrust_saturated_fraction", "tracking_lag_rms_m",
+            "tracking_lag_max_m", "velocity_lag_rms_m_s", "kinematic_distance_max", "circle_residual_max_m",
+            "feasible", "infeasible")}
+        return {"model": "dynamic", "tensions_n": dynamic["tensions_n"], "slack_events": dynamic["slack_events"],
+                **brief, "dynamic": dynamic}
+    tensions = [] if model is None else [model.cable_tensions(row).tolist() for row in q]
+    smallest = min((min(row) for row in tensions), default=None)
+    negative = smallest is not None and smallest < 0
+    return {"model": "kinematic", "tensions_n": tensions, "slack_events": [],
+            "min_tension_n": smallest, "feasible": not negative,
+            "infeasible": [f"negative tension in the taut model ({smallest:.3g} N)"] if negative else []}
+
+
+def strategy_summary(result, *, period_s: float, periods: int, clock: str, model=None) -> dict:
+    """One strategy's figures: the true ``|e(hT)|``, what crossed the network, and the plant
+    (:func:`plant_summary`; ``model`` the :class:`plant.model.FlyCrane` for the static tensions)."""
     trace, counters = result.trace, result.counters
     errors = trace.error_norm
     plant = counters.get("plant", {}).get("behaviour", {})
@@ -60,6 +83,9 @@ def strategy_summary(result, *, period_s: float, periods: int, clock: str) -> di
         "wall_s": result.wall_s,
         "events": trace.events,
     }
+    summary["plant"] = plant_summary(plant, trace.q, model)
+    summary["tensions_n"] = summary["plant"]["tensions_n"]
+    summary["slack_events"] = summary["plant"]["slack_events"]
     if clock == "wall":
         latencies = [x for node, c in counters.items() for x in c.get("latencies_s", [])]
         delays = plant.get("loop_delay_s", [])
@@ -80,6 +106,10 @@ def comparison_table(rows: list[tuple[str, dict]]) -> str:
     """The table ``skytow run`` prints: one row per (scenario, strategy)."""
     header = ["scenario", "strategy", "|e(0)|", "final |e|", "t(|e|<1e-6)", "samples", "lost", "late",
               "applied", "planner ms p50/p99"]
+    # The dynamic plant's two columns, only where a row has it (a kinematic table is unchanged).
+    dynamic = any(summary.get("plant", {}).get("model") == "dynamic" for _, summary in rows)
+    if dynamic:
+        header += ["min t N", "thrust sat"]
     lines = []
     for name, summary in rows:
         planner = summary.get("planner")
@@ -88,12 +118,35 @@ def comparison_table(rows: list[tuple[str, dict]]) -> str:
         lines.append([name, summary["strategy"], f"{summary['error_norm'][0]:.3g}", f"{summary['final_error']:.3g}",
                       _fmt(summary["time_to_1e-6_s"], ".2f") + ("" if summary["time_to_1e-6_s"] is None else " s"),
                       str(samples["sent"]), str(samples["lost"]), str(samples["late"]),
-                      str(summary["commands_applied"]), timing])
+                      str(summary["commands_applied"]), timing] + (_plant_cells(summary) if dynamic else []))
     widths = [max(len(h), *(len(row[i]) for row in lines)) for i, h in enumerate(header)]
     out = ["  ".join(h.ljust(w) for h, w in zip(header, widths)),
            "  ".join("-" * w for w in widths)]
     out += ["  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip() for row in lines]
     return "\n".join(out)
+
+
+def _plant_cells(summary: dict) -> list[str]:
+    plant = summary.get("plant", {})
+    if plant.get("model") != "dynamic":
+        return ["-", "-"]
+    smallest = min((t for t in plant["min_tension_n"] if t is not None), default=None)
+    return [_fmt(smallest, ".3g", "-"), f"{100 * max(plant['thrust_saturated_fraction']):.0f}%"]
+
+
+def plant_lines(rows: list[tuple[str, dict]]) -> list[str]:
+    """One line per dynamic-plant row: the feasibility verdict and the figures behind it."""
+    out = []
+    for name, summary in rows:
+        plant = summary.get("plant", {})
+        if plant.get("model") == "dynamic":
+            verdict = "feasible" if plant["feasible"] else "LEFT THE FEASIBLE SET: " + "; ".join(plant["infeasible"])
+            distance = plant["kinematic_distance_max"]
+            out.append(f"{name} {summary['strategy']} (dynamic plant): {len(plant['slack_events'])} slack event(s), "
+                       f"max |f| {plant['thrust_max_n']:.3g} N, max |q - q_kin| {_fmt(distance, '.3g', '-')}; {verdict}")
+        elif plant.get("infeasible"):
+            out.append(f"{name} {summary['strategy']}: LEFT THE FEASIBLE SET: " + "; ".join(plant["infeasible"]))
+    return out
 
 
 def wall_lines(rows: list[tuple[str, dict]]) -> list[str]:

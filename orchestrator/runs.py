@@ -43,7 +43,7 @@ def _overrides(args) -> dict:
                "loss": args.loss, "loss_model": args.loss_model, "duplicate": args.duplicate, "seed": args.seed}
     control = {"periods": args.periods, "period_s": args.period, "hold": args.hold}
     run = {"clock": args.clock}
-    tables = {"network": network, "control": control, "run": run}
+    tables = {"network": network, "control": control, "run": run, "plant": {"model": getattr(args, "plant", None)}}
     return {name: {k: v for k, v in table.items() if v is not None} for name, table in tables.items()}
 
 
@@ -107,7 +107,8 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
                      log_dir=out / "logs" / strategy, status=lambda text, n=name: status(f"{n} {text}"),
                      extra_listen=getattr(args, "listen", None) or (), faults=_faults(args), access=access, **external)
         result = bus.execute()
-        result.trace.write_csv(out / f"trace-{strategy}.csv")
+        result.trace.write_csv(out / f"trace-{strategy}.csv",
+                               dynamic=result.counters.get("plant", {}).get("behaviour", {}).get("dynamic"))
         results[strategy] = result
         if recorded is not None:
             recorded[-1].traces[strategy] = result.trace
@@ -124,7 +125,7 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
         "offline_gain": design.to_dict(),
         "period_s": control.period_s,
         "strategies": {s: report.strategy_summary(r, period_s=control.period_s, periods=control.periods,
-                                                  clock=resolved.run.clock)
+                                                  clock=resolved.run.clock, model=build.model_for(resolved))
                        | {"deaths": r.deaths, "rejoins": r.rejoins, "pids": r.pids} for s, r in results.items()},
         "plot": str(out / "comparison.png"),
     }
@@ -222,7 +223,7 @@ def _print_human(summary: dict) -> None:
     rows = [(part["scenario"], s) for part in summary["scenarios"] for s in part["strategies"].values()]
     if rows:
         print(report.comparison_table(rows))
-        for line in report.wall_lines(rows):
+        for line in report.wall_lines(rows) + report.plant_lines(rows):
             print(line)
     for part in summary["scenarios"]:
         gain = part["offline_gain"]

@@ -20,7 +20,8 @@ is an error that names the key and says what was expected.
     [plant]      model (kinematic | dynamic), and the dynamic plant's robot_mass_kg,
                  thrust_max_n, cable_stiffness_n_per_m, cable_damping_n_s_per_m,
                  damping_ramp_m, inner_loop_rad_s, inner_loop_damping, tracking_cap_m,
-                 step_s, tension_warning_n, load_inertia_kg_m2
+                 step_s, tension_warning_n, thrust_min_z_n, tension_observer_rad_s,
+                 load_inertia_kg_m2
 """
 
 from __future__ import annotations
@@ -131,6 +132,8 @@ class PlantConfig:
     tracking_cap_m: float = 0.3
     step_s: float = 1.0e-4
     tension_warning_n: float = 0.5
+    thrust_min_z_n: float | None = None
+    tension_observer_rad_s: float = 20.0
     load_inertia_kg_m2: tuple[float, ...] | None = None
 
 
@@ -190,7 +193,8 @@ _POSITIVE = {("system", "edge_m"), ("system", "cable_m"), ("system", "load_mass_
 _NON_NEGATIVE = {("control", "mu"), ("network", "latency_ms"), ("network", "jitter_ms"),
                  ("sensor", "noise_std"), ("sensor", "sampling_jitter_ms"),
                  ("control", "seed"), ("network", "seed"), ("sensor", "seed"),
-                 ("plant", "cable_damping_n_s_per_m"), ("plant", "tension_warning_n")}
+                 ("plant", "cable_damping_n_s_per_m"), ("plant", "tension_warning_n"),
+                 ("plant", "tension_observer_rad_s")}
 _PROBABILITIES = {("network", "loss"), ("network", "duplicate")}
 
 
@@ -263,7 +267,7 @@ def _check_plant(scenario: Scenario) -> None:
                             f"[control] period_s = {scenario.control.period_s} s: use a step of at most the period")
     # The stiffest modes: a robot on its two cables, the platform on six; the inner loop's 2 zeta w_n.
     cable_rad_s = math.sqrt(plant.cable_stiffness_n_per_m * (2 / plant.robot_mass_kg + 6 / system.load_mass_kg))
-    loop_rad_s = 2 * plant.inner_loop_damping * plant.inner_loop_rad_s
+    loop_rad_s = max(2 * plant.inner_loop_damping * plant.inner_loop_rad_s, plant.tension_observer_rad_s)
     if plant.step_s * max(cable_rad_s, loop_rad_s) > RK4_STEP_LIMIT:
         largest = RK4_STEP_LIMIT / max(cable_rad_s, loop_rad_s)
         raise ScenarioError(f"[plant] step_s = {plant.step_s} s is too long for RK4 with cable_stiffness_n_per_m = "

@@ -551,7 +551,8 @@ def _base_scenario(args) -> Scenario:
     """The scenario every cell starts from; its offline ``mu`` is designed by :func:`_with_gain`."""
     base = scenarios.load(args.scenario or DEFAULT_SCENARIO)
     control = {k: v for k, v in {"periods": args.periods, "period_s": args.period}.items() if v is not None}
-    return scenarios.with_overrides(base, {"control": control, "run": {"clock": "sim"}})
+    plant = {"model": args.plant} if getattr(args, "plant", None) else {}
+    return scenarios.with_overrides(base, {"control": control, "run": {"clock": "sim"}, "plant": plant})
 
 
 def _with_gain(base: Scenario, *, quiet: bool) -> Scenario:

@@ -54,17 +54,33 @@ class Trace:
             "u": [[None if math.isnan(x) else x for x in row] for row in self.u],
         }
 
-    def write_csv(self, path: Path) -> None:
+    def write_csv(self, path: Path, *, dynamic: dict | None = None) -> None:
+        """One row per sample. With the dynamic plant's report (``dynamic``, the plant's
+        ``stats()["dynamic"]``) the row also has the six tensions (N), the thrusts (N), which
+        robots were saturated at the sample and ``|q - q_kin|``."""
         names = ["alpha_1", "alpha_2", "alpha_3", "x", "y", "z", "phi", "theta", "psi"]
+        extra = [] if dynamic is None else [
+            *[f"tension_{j}_n" for j in range(1, 7)], *[f"thrust_{i}_{a}_n" for i in (1, 2, 3) for a in "xyz"],
+            *[f"saturated_{i}" for i in (1, 2, 3)], "kinematic_distance"]
         with open(path, "w", newline="") as handle:
             writer = csv.writer(handle)
             writer.writerow(["h", "t_s", "error_norm", "gain_per_s", *[f"q_{n}" for n in names],
-                             *[f"u_{i}_{a}" for i in (1, 2, 3) for a in "xyz"]])
+                             *[f"u_{i}_{a}" for i in (1, 2, 3) for a in "xyz"], *extra])
             for h, (t, q, error) in enumerate(zip(self.t_s, self.q, self.error_norm)):
                 gain = self.gain_per_s[h] if h < len(self.gain_per_s) else None
                 u = self.u[h] if h < len(self.u) else [math.nan] * 9
                 writer.writerow([h, repr(t), repr(error), "" if gain is None else repr(gain),
-                                 *map(repr, q), *map(repr, u)])
+                                 *map(repr, q), *map(repr, u), *_dynamic_cells(dynamic, h)])
+
+
+def _dynamic_cells(dynamic: dict | None, h: int) -> list[str]:
+    if dynamic is None:
+        return []
+    if h >= len(dynamic["tensions_n"]):
+        return [""] * 19
+    distance = dynamic["kinematic_distance"][h]
+    return [*map(repr, dynamic["tensions_n"][h]), *map(repr, dynamic["thrust_n"][h]),
+            *(str(int(x)) for x in dynamic["saturated"][h]), "" if distance is None else repr(distance)]
 
 
 class TraceRecorder:

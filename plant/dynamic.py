@@ -6,8 +6,10 @@ State, ``y : ndarray, shape (40,)`` (``STATE_SIZE``), maximal coordinates in the
     y[0:3]   x_L    platform centroid (m)            y[3:6]   v_L      its velocity (m/s)
     y[6:10]  eta_L  unit quaternion (w, x, y, z)     y[10:13] omega_B  body rate (rad/s, in B)
     y[13:22] p      robot positions [p_1; p_2; p_3]  y[22:31] v        robot velocities
-    y[31:40] r      the inner loops' position references (``dr_i = u_i``, frozen while robot
-                    i's thrust is saturated: anti-windup)
+    y[31:40] r      the inner loops' position references (``dr_i = u_i``; while robot i's
+                    thrust is saturated ``dr_i = v_i``, the error ``r_i - p_i`` frozen: anti-windup)
+    y[40:49] F_hat  the tension feedforward: each robot's cable force through a first-order
+                    observer, ``dF_hat = w_obs (F - F_hat)`` (``w_obs = 0``: the force itself)
 
 Cable ``j`` joins robot ``CABLE_ROBOT[j]`` to vertex ``CABLE_VERTEX[j]`` (0-based), the cable
 order of ``MODEL.md`` and :meth:`plant.model.FlyCrane.cable_tensions`. A cable is a unilateral
@@ -19,7 +21,8 @@ Robot ``i``'s inner loop (the paper's "dynamical controller", SCIENCE-NEXT 2.5) 
 velocity command ``u_i`` with the tension feedforward of the measured cable forces:
 ``f_cmd = m_R [K_v (u_i - v_i) + K_p sat(r_i - p_i)] + m_R g e3 + sum_j t_j u_j``,
 ``K_p = w_n^2``, ``K_v = 2 zeta w_n``, then saturated: ``|f_x|, |f_y| <= f_max / 3``,
-``0.1 m_L g <= f_z``, ``|f| <= f_max`` (the vertical part gives way first).
+``f_z >= f_z_min`` (default ``0.1 m_L g``: rotors push, never pull), ``|f| <= f_max`` (the
+vertical part gives way first).
 
 Integration: fixed-step RK4 (:func:`integrate`), the quaternion renormalised after each step;
 the caller splits time at every instant a command changes, so the steps never straddle one.
@@ -43,19 +46,19 @@ except ImportError:  # pragma: no cover - the project depends on numba
     def njit(*_args, **_kwargs):
         return lambda function: function
 
-STATE_SIZE = 40
+STATE_SIZE = 49
 N_CABLES = 6
 CABLE_ROBOT = (0, 0, 1, 1, 2, 2)
 CABLE_VERTEX = (0, 1, 1, 2, 2, 0)
 # Slices of the state.
 X_L, V_L, QUAT, OMEGA = slice(0, 3), slice(3, 6), slice(6, 10), slice(10, 13)
-P, V, R_REF = slice(13, 22), slice(22, 31), slice(31, 40)
+P, V, R_REF, F_HAT = slice(13, 22), slice(22, 31), slice(31, 40), slice(40, 49)
 
 # The packed parameters of the kernel (a float array; the indices below name its entries).
 (PAR_ROBOT_MASS, PAR_LOAD_MASS, PAR_J1, PAR_J2, PAR_J3, PAR_STIFFNESS, PAR_DAMPING, PAR_RAMP,
  PAR_KP, PAR_KV, PAR_CAP, PAR_FMAX, PAR_FXY, PAR_FZMIN, PAR_GRAVITY, PAR_CABLE, PAR_PASSIVE,
- PAR_PASSIVE_FZ) = range(18)
-N_PARAMS = 18
+ PAR_PASSIVE_FZ, PAR_OBSERVER) = range(19)
+N_PARAMS = 19
 # Diagnostics the kernel writes per evaluation: tensions (6), thrusts (9), saturated (3).
 DIAG_TENSION, DIAG_THRUST, DIAG_SATURATED = slice(0, 6), slice(6, 15), slice(15, 18)
 N_DIAG = 18
@@ -131,9 +134,13 @@ def _rhs(y, u, par, verts, dy, diag):  # pragma: no cover - compiled; tested thr
                 scale = par[PAR_CAP] / en
                 ex, ey, ez = ex * scale, ey * scale, ez * scale
             kp, kv = par[PAR_KP], par[PAR_KV]
-            f0 = m_r * (kv * (u[b] - y[22 + b]) + kp * ex) + fc[b]
-            f1 = m_r * (kv * (u[b + 1] - y[23 + b]) + kp * ey) + fc[b + 1]
-            f2 = m_r * (kv * (u[b + 2] - y[24 + b]) + kp * ez) + m_r * g + fc[b + 2]
+            if par[PAR_OBSERVER] > 0:
+                h0, h1, h2 = y[40 + b], y[41 + b], y[42 + b]
+            else:
+                h0, h1, h2 = fc[b], fc[b + 1], fc[b + 2]
+            f0 = m_r * (kv * (u[b] - y[22 + b]) + kp * ex) + h0
+            f1 = m_r * (kv * (u[b + 1] - y[23 + b]) + kp * ey) + h1
+            f2 = m_r * (kv * (u[b + 2] - y[24 + b]) + kp * ez) + m_r * g + h2
             saturated = 0.0
             fxy, fmax = par[PAR_FXY], par[PAR_FMAX]
             if f0 > fxy or f0 < -fxy:
@@ -152,11 +159,16 @@ def _rhs(y, u, par, verts, dy, diag):  # pragma: no cover - compiled; tested thr
         diag[6 + b], diag[7 + b], diag[8 + b] = f0, f1, f2
         diag[15 + i] = saturated
         dy[13 + b], dy[14 + b], dy[15 + b] = y[22 + b], y[23 + b], y[24 + b]
+        for a in range(3):
+            dy[40 + b + a] = par[PAR_OBSERVER] * (fc[b + a] - y[40 + b + a])
         dy[22 + b] = (f0 - fc[b]) / m_r
         dy[23 + b] = (f1 - fc[b + 1]) / m_r
         dy[24 + b] = (f2 - fc[b + 2]) / m_r - g
-        free = 1.0 - saturated
-        dy[31 + b], dy[32 + b], dy[33 + b] = free * u[b], free * u[b + 1], free * u[b + 2]
+        # anti-windup: while saturated the reference moves with the robot (r - p frozen)
+        if saturated > 0:
+            dy[31 + b], dy[32 + b], dy[33 + b] = y[22 + b], y[23 + b], y[24 + b]
+        else:
+            dy[31 + b], dy[32 + b], dy[33 + b] = u[b], u[b + 1], u[b + 2]
     dy[0], dy[1], dy[2] = y[3], y[4], y[5]
     dy[3], dy[4], dy[5] = fl[0] / m_l, fl[1] / m_l, fl[2] / m_l - g
     # the torque in B: R^T tau_W; Euler's equations
@@ -307,7 +319,7 @@ def quaternion_from_rotation(rotation: np.ndarray) -> np.ndarray:
 
 def rhs_reference(y, u, *, robot_mass_kg, load_mass_kg, inertia_kg_m2, stiffness_n_per_m, damping_n_s_per_m,
                   ramp_m, kp, kv, cap_m, thrust_max_n, thrust_min_z_n, gravity_m_s2, cable_m, vertices_b,
-                  passive_thrust_z_n=None) -> tuple[np.ndarray, np.ndarray]:
+                  passive_thrust_z_n=None, observer_rad_s=0.0) -> tuple[np.ndarray, np.ndarray]:
     """The RHS of D2 written the obvious way with numpy, one cable and one robot at a time,
     the reference :func:`rhs` is tested against. Returns ``(dy, tensions (6,))``."""
     y, u = np.asarray(y, dtype=float), np.asarray(u, dtype=float)
@@ -339,7 +351,8 @@ def rhs_reference(y, u, *, robot_mass_kg, load_mass_kg, inertia_kg_m2, stiffness
             error = ref[i] - p[i]
             if np.linalg.norm(error) > cap_m:
                 error *= cap_m / np.linalg.norm(error)
-            wanted = robot_mass_kg * (kv * (u[3 * i:3 * i + 3] - v[i]) + kp * error + gravity_m_s2 * e3) + force_on_robot[i]
+            feedforward = y[F_HAT][3 * i:3 * i + 3] if observer_rad_s > 0 else force_on_robot[i]
+            wanted = robot_mass_kg * (kv * (u[3 * i:3 * i + 3] - v[i]) + kp * error + gravity_m_s2 * e3) + feedforward
             thrust = wanted.copy()
             thrust[:2] = np.clip(thrust[:2], -thrust_max_n / 3, thrust_max_n / 3)
             thrust[2] = min(thrust[2], math.sqrt(max(thrust_max_n**2 - thrust[0] ** 2 - thrust[1] ** 2, 0.0)))
@@ -347,7 +360,8 @@ def rhs_reference(y, u, *, robot_mass_kg, load_mass_kg, inertia_kg_m2, stiffness
             saturated = not np.array_equal(thrust, wanted)
         dy[P][3 * i:3 * i + 3] = v[i]
         dy[V][3 * i:3 * i + 3] = (thrust - force_on_robot[i]) / robot_mass_kg - gravity_m_s2 * e3
-        dy[R_REF][3 * i:3 * i + 3] = 0.0 if saturated else u[3 * i:3 * i + 3]
+        dy[R_REF][3 * i:3 * i + 3] = v[i] if saturated else u[3 * i:3 * i + 3]
+    dy[F_HAT] = observer_rad_s * (force_on_robot.ravel() - y[F_HAT])
     dy[X_L], dy[V_L] = v_l, force_load / load_mass_kg - gravity_m_s2 * e3
     dy[OMEGA] = np.linalg.solve(inertia, torque_b - np.cross(omega_b, inertia @ omega_b))
     w, x, yq, z = eta

@@ -25,7 +25,8 @@ STEP_ROUNDING_S = 1e-12
 class DynamicParams:
     """The dynamic plant's parameters (``[plant]`` in a scenario; SCIENCE-NEXT 2.6).
 
-    ``load_inertia_kg_m2`` None: a thin triangular plate, ``diag(m l^2/24, m l^2/24, m l^2/12)``.
+    ``load_inertia_kg_m2`` None: a thin triangular plate, ``diag(m l^2/24, m l^2/24, m l^2/12)``;
+    ``thrust_min_z_n`` None: ``0.1 m_L g`` (SCIENCE-NEXT 2.5).
     """
 
     robot_mass_kg: float = 1.145
@@ -38,6 +39,8 @@ class DynamicParams:
     tracking_cap_m: float = 0.3
     step_s: float = 1.0e-4
     tension_warning_n: float = 0.5
+    thrust_min_z_n: float | None = None
+    tension_observer_rad_s: float = 20.0
     load_inertia_kg_m2: tuple[float, float, float] | None = None
     gravity_m_s2: float = GRAVITY_M_S2
     # Not from a scenario: the oracles' passive robots, a constant thrust m_R g e3 (or 0).
@@ -48,6 +51,11 @@ class DynamicParams:
             return tuple(float(x) for x in self.load_inertia_kg_m2)
         plate = model.load_mass_kg * model.edge_m**2 / 24.0
         return plate, plate, 2.0 * plate
+
+    def thrust_min_z(self, model: FlyCrane) -> float:
+        if self.thrust_min_z_n is not None:
+            return float(self.thrust_min_z_n)
+        return 0.1 * model.load_mass_kg * self.gravity_m_s2
 
     def packed(self, model: FlyCrane) -> np.ndarray:
         """The kernel's parameter array (:mod:`plant.dynamic`'s ``PAR_*`` indices)."""
@@ -60,10 +68,11 @@ class DynamicParams:
             self.cable_stiffness_n_per_m, self.cable_damping_n_s_per_m, self.damping_ramp_m
         par[[dynamic.PAR_KP, dynamic.PAR_KV, dynamic.PAR_CAP]] = w_n**2, 2 * self.inner_loop_damping * w_n, self.tracking_cap_m
         par[[dynamic.PAR_FMAX, dynamic.PAR_FXY, dynamic.PAR_FZMIN]] = \
-            self.thrust_max_n, self.thrust_max_n / 3.0, 0.1 * model.load_mass_kg * self.gravity_m_s2
+            self.thrust_max_n, self.thrust_max_n / 3.0, self.thrust_min_z(model)
         par[[dynamic.PAR_GRAVITY, dynamic.PAR_CABLE]] = self.gravity_m_s2, model.cable_m
         par[dynamic.PAR_PASSIVE] = 1.0 if self.passive else 0.0
         par[dynamic.PAR_PASSIVE_FZ] = self.robot_mass_kg * self.gravity_m_s2
+        par[dynamic.PAR_OBSERVER] = self.tension_observer_rad_s
         return par
 
 
@@ -96,6 +105,11 @@ def rest_state(model: FlyCrane, q0, params: DynamicParams) -> tuple[np.ndarray, 
     y[dynamic.QUAT] = dynamic.quaternion_from_rotation(rotation)
     y[dynamic.P] = robots.ravel()
     y[dynamic.R_REF] = robots.ravel()
+    forces = np.zeros((N_ROBOTS, 3))
+    chords = robots[list(dynamic.CABLE_ROBOT)] - anchors
+    for j, robot in enumerate(dynamic.CABLE_ROBOT):
+        forces[robot] += tensions[j] * chords[j] / np.linalg.norm(chords[j])
+    y[dynamic.F_HAT] = forces.ravel()  # the observer has settled on the static forces
     return y, tensions
 
 
@@ -290,6 +304,8 @@ class DynamicPhysics:
             "samples_t_s": samples["t_s"],
             "tensions_n": samples["tensions_n"],
             "thrust_n": samples["thrust_n"],
+            "saturated": samples["saturated"],
+            "tracking_lag_m": samples["tracking_lag_m"],
             "min_tension_n": [None if not math.isfinite(t) else float(t) for t in min_tension],
             "largest_stretch_m": acc[22:28].tolist(),
             "slack_events": slack,
