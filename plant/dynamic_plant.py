@@ -212,7 +212,7 @@ class DynamicPhysics:
                                           steps=steps, acc=self.acc, events=self.events,
                                           n_events=self.n_events, taut=self.taut)
         self._min_tension = np.minimum(getattr(self, "_min_tension", np.full(6, np.inf)), self.acc[:6])
-        out = self._cable_events(before_events) + self._tension_warnings() + self._thrust_events(before_saturated)
+        out = self._tension_warnings() + self._cable_events(before_events) + self._thrust_events(before_saturated)
         self.t_s = t_s
         out += self._shadow(t_s, self.u)
         return out

@@ -1,0 +1,237 @@
+"""The dynamic plant (SCIENCE-NEXT 2): the oracles of 2.8 and the plumbing around it."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from orchestrator import build, simulate
+from orchestrator import scenario as scenarios
+from orchestrator.cli import main
+from orchestrator.scenario import ScenarioError
+from plant import dynamic
+from plant.dynamic_plant import DynamicParams, DynamicPhysics, configuration, energy_j, rest_state
+from plant.model import FlyCrane
+
+MODEL = FlyCrane()
+Q_REF = np.array([np.deg2rad(75.0)] * 3 + [0.5, 0.5, 0.0, 0.0, 0.0, 0.0])
+FAR = "scenarios/paper-far-online.toml"
+# Thrust without limits, for the oracles about the loop rather than the actuators.
+UNLIMITED = {"thrust_max_n": 1e6, "thrust_min_z_n": -1e6}
+
+
+def _integrate(y, params, seconds, u=np.zeros(9), step_s=1e-4):
+    par, verts = params.packed(MODEL), np.ascontiguousarray(MODEL.vertices_b)
+    acc, events, taut = dynamic.new_accumulators(), np.zeros((64, 3)), np.ones(6)
+    dynamic.integrate(y, np.asarray(u, dtype=float), par, verts, t0_s=0.0, dt_s=step_s,
+                      steps=int(round(seconds / step_s)), acc=acc, events=events, n_events=0, taut=taut)
+    return acc
+
+
+def _kicked(params, speed=0.01):
+    y, _ = rest_state(MODEL, Q_REF, params)
+    y[dynamic.V] += np.random.default_rng(0).normal(0.0, speed, 9)
+    y[dynamic.OMEGA] += [0.02, -0.01, 0.03]
+    return y
+
+
+# -- the kernel against the obvious numpy version ------------------------------------------
+@pytest.mark.parametrize("observer", [0.0, 20.0])
+def test_the_compiled_rhs_is_the_reference_rhs(observer):
+    params = DynamicParams(inner_loop_rad_s=50.0, tension_observer_rad_s=observer, thrust_max_n=25.0)
+    y = _kicked(params, speed=0.3)
+    y[dynamic.P] += np.random.default_rng(1).normal(0.0, 2e-4, 9)  # some cables slack, some taut
+    u = np.random.default_rng(2).normal(0.0, 2.0, 9)
+    dy, diag = dynamic.rhs(y, u, params.packed(MODEL), np.ascontiguousarray(MODEL.vertices_b))
+    reference, tensions = dynamic.rhs_reference(
+        y, u, robot_mass_kg=1.145, load_mass_kg=1.0, inertia_kg_m2=params.inertia(MODEL), stiffness_n_per_m=1e4,
+        damping_n_s_per_m=20.0, ramp_m=1e-4, kp=2500.0, kv=100.0, cap_m=0.3, thrust_max_n=25.0,
+        thrust_min_z_n=0.981, gravity_m_s2=9.81, cable_m=1.5, vertices_b=MODEL.vertices_b, observer_rad_s=observer)
+    assert np.any(tensions == 0) and np.any(tensions > 0)
+    np.testing.assert_allclose(diag[:6], tensions, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(dy, reference, rtol=1e-10, atol=1e-9)
+
+
+# -- 1. rest ------------------------------------------------------------------------------
+def test_at_rest_at_q_ref_nothing_moves_and_the_tensions_are_model_md_s():
+    plant = DynamicPhysics(MODEL, Q_REF, DynamicParams(), period_s=0.01)
+    for k in range(1, 501):  # 5 s
+        plant.advance(0.01 * k, np.zeros(9))
+    assert np.max(np.abs(plant.q - Q_REF)) < 1e-6
+    assert np.max(np.abs(plant.p - rest_state(MODEL, Q_REF, DynamicParams())[0][dynamic.P])) < 1e-6
+    plant.sample(0, plant.t_s)
+    np.testing.assert_allclose(plant.samples["tensions_n"][-1], 1.7954, atol=1e-3)
+    np.testing.assert_allclose(plant.static_tensions_n, MODEL.cable_tensions(Q_REF), atol=1e-3)
+    thrust = np.array(plant.samples["thrust_n"][-1]).reshape(3, 3)
+    np.testing.assert_allclose(np.linalg.norm(thrust, axis=1), 14.53, atol=0.01)  # SCIENCE-NEXT 2.6
+    assert plant.stats()["slack_events"] == [] and plant.stats()["feasible"]
+
+
+def test_the_read_out_of_q_inverts_the_rest_state():
+    q0 = Q_REF + np.array([0.1, -0.05, 0.08, 0.2, -0.1, 0.05, 0.05, -0.04, 0.3])
+    y, _ = rest_state(MODEL, q0, DynamicParams())
+    q, residual = configuration(MODEL, y)
+    np.testing.assert_allclose(q, q0, atol=1e-12)
+    assert 1e-5 < residual < 1e-3  # the stretched cables: the robots are t / k_c outside the circle
+
+
+# -- 2. energy ------------------------------------------------------------------------------
+def test_energy_is_conserved_without_damping():
+    params = DynamicParams(passive=True, cable_damping_n_s_per_m=0.0)
+    y = _kicked(params)
+    y[dynamic.X_L][2] = 2.0  # E_0 well away from 0 (the platform's height enters it)
+    y[dynamic.P][2::3] += 2.0
+    start = energy_j(MODEL, y, params)
+    energies = [start]
+    for _ in range(20):  # 2 s
+        acc = _integrate(y, params, 0.1)
+        energies.append(energy_j(MODEL, y, params))
+        assert np.min(acc[:6]) > 0  # taut throughout: the cables' kink is not crossed
+    assert np.max(np.abs(np.array(energies) - start)) / abs(start) < 1e-6
+
+
+def test_energy_never_increases_with_damping():
+    params = DynamicParams(passive=True)
+    y = _kicked(params, speed=0.05)  # some cables go slack and taut again
+    energies = [energy_j(MODEL, y, params)]
+    for _ in range(2000):  # 0.2 s, one step at a time
+        _integrate(y, params, 1e-4, step_s=1e-4)
+        energies.append(energy_j(MODEL, y, params))
+    assert energies[-1] < energies[0] and np.max(np.diff(energies)) < 1e-9
+
+
+# -- 3. momentum ---------------------------------------------------------------------------
+def test_momentum_is_conserved_with_no_gravity_and_no_thrust():
+    params = DynamicParams(passive=True, gravity_m_s2=0.0, robot_mass_kg=1.145)
+    y = _kicked(params, speed=0.2)
+    y[dynamic.V] += 0.05  # a drift of the whole
+
+    def momenta(state):
+        rotation = dynamic.rotation_from_quaternion(state[dynamic.QUAT])
+        masses = np.array([1.145] * 3 + [1.0])
+        positions = np.vstack([state[dynamic.P].reshape(3, 3), state[dynamic.X_L]])
+        velocities = np.vstack([state[dynamic.V].reshape(3, 3), state[dynamic.V_L]])
+        linear = masses @ velocities
+        centre = masses @ positions / masses.sum()
+        angular = sum(m * np.cross(x - centre, v) for m, x, v in zip(masses, positions, velocities))
+        angular = angular + rotation @ (np.array(params.inertia(MODEL)) * state[dynamic.OMEGA])
+        return linear, angular
+
+    linear0, angular0 = momenta(y)
+    _integrate(y, params, 1.0)
+    linear1, angular1 = momenta(y)
+    assert np.linalg.norm(linear1 - linear0) <= 1e-9 * np.linalg.norm(linear0)
+    assert np.linalg.norm(angular1 - angular0) <= 1e-9 * max(np.linalg.norm(angular0), 1e-3)
+
+
+# -- 4./5. the loop: towards the kinematic plant, and the linear rates -----------------------
+def _small_error_run(w_n, gain_per_s, **plant):
+    base = scenarios.load(FAR)
+    s = scenarios.with_overrides(base, {
+        "initial": {"e0": tuple(np.full(9, 1e-4 / 3))}, "control": {"periods": 60, "mu": 0.1},
+        "plant": {"model": "dynamic", "inner_loop_rad_s": w_n, **UNLIMITED, **plant}})
+    trace, runners = simulate.simulate_sampled(s, "offline", gain_per_s)
+    return np.array(trace.error_norm), runners["plant"].behaviour.stats()["dynamic"]
+
+
+def _rate(errors, first=20):
+    h = np.arange(len(errors))
+    keep = (h >= first) & (errors > 1e-13)
+    return float(np.exp(np.polyfit(h[keep], np.log(errors[keep]), 1)[0]))
+
+
+# Stiff, well damped cables and the ideal tension feedforward: the scalar model of 2.5.
+STIFF = {"cable_stiffness_n_per_m": 1e6, "cable_damping_n_s_per_m": 200.0, "damping_ramp_m": 1e-7, "step_s": 2e-5,
+         "tension_observer_rad_s": 0.0}
+
+
+@pytest.mark.parametrize("w_n, k_t, table", [(200.0, 0.25, 0.755), (20.0, 1.0, 0.950)])
+def test_the_small_error_rate_is_the_linear_table_s_on_stiff_cables(w_n, k_t, table):
+    errors, _ = _small_error_run(w_n, k_t / 0.01, **STIFF)
+    assert _rate(errors) == pytest.approx(table, abs=0.02)
+
+
+def test_the_dynamic_plant_approaches_the_kinematic_one_as_the_inner_loop_gets_faster():
+    distances = [_small_error_run(w_n, 25.0, **STIFF)[1]["kinematic_distance_max"] for w_n in (50.0, 100.0, 200.0)]
+    assert distances[0] > distances[1] > distances[2]
+    assert distances[2] < 0.5 * 1e-4  # a fraction of |e(0)|
+
+
+# -- 6. slack -----------------------------------------------------------------------------
+def test_a_robot_commanded_down_slackens_its_cables_and_they_come_back():
+    params = DynamicParams(inner_loop_rad_s=20.0)
+    plant = DynamicPhysics(MODEL, Q_REF, params, period_s=0.01)
+    down = np.zeros(9)
+    down[2] = -0.5
+    events = []
+    for k in range(1, 41):
+        events += plant.advance(0.01 * k, down)
+        plant.sample(k, plant.t_s)
+    for k in range(41, 121):
+        events += plant.advance(0.01 * k, -down if k <= 80 else np.zeros(9))
+        plant.sample(k, plant.t_s)
+    stats = plant.stats()
+    slack_cables = {e["cable"] for e in stats["slack_events"]}
+    assert {1, 2} <= slack_cables
+    for cable in (1, 2):  # slack on the way down, taut again on the way up
+        first = next(e for e in stats["slack_events"] if e["cable"] == cable)
+        assert first["start_s"] < 0.4 < first["end_s"] < 0.8
+    assert any("went slack" in text for _, text in events) and any("taut again" in text for _, text in events)
+    assert any("tension below" in text for _, text in events)  # warned on the way down
+    assert min(min(row) for row in stats["tensions_n"]) >= 0.0
+    assert not stats["feasible"] and "longer than a period" in " ".join(stats["infeasible"])
+
+
+# -- 7. thrust ------------------------------------------------------------------------------
+def test_thrust_never_exceeds_its_limit_and_saturation_is_counted():
+    base = scenarios.load(FAR)
+    s = scenarios.with_overrides(base, {"control": {"periods": 20}, "plant": {"model": "dynamic"}})
+    trace, runners = simulate.simulate_sampled(s, "offline", build.design_gain(s).gain_per_s)
+    stats = runners["plant"].behaviour.stats()["dynamic"]
+    assert stats["thrust_max_n"] <= 20.06 + 1e-9
+    assert max(np.linalg.norm(np.reshape(row, (3, 3)), axis=1).max() for row in stats["thrust_n"]) <= 20.06 + 1e-9
+    assert max(stats["thrust_saturated_fraction"]) > 0 and "thrust saturated" in " ".join(stats["infeasible"])
+    assert any("thrust saturated" in e["text"] for e in trace.events)
+
+
+# -- scenario, command line ---------------------------------------------------------------
+@pytest.mark.parametrize("table, match", [
+    ({"model": "rigid"}, r"\[plant\] model: expected one of kinematic, dynamic, got 'rigid'"),
+    ({"robot_mass_kg": -1.0}, r"\[plant\] robot_mass_kg: expected a positive number"),
+    ({"stifness": 1.0}, r"unknown key 'stifness' in \[plant\]; known keys are model, robot_mass_kg"),
+    ({"step_s": 0.02}, r"\[plant\] step_s = 0.02 s is longer than the period"),
+    ({"step_s": 0.008}, r"\[plant\] step_s = 0.008 s is too long for RK4 .* use step_s <= "),
+    ({"model": "dynamic", "thrust_max_n": 10.0}, r"\[plant\] thrust_max_n = 10.0 N cannot hover"),
+    ({"load_inertia_kg_m2": [1.0, 0.0, 1.0]}, r"\[plant\] load_inertia_kg_m2: expected three positive numbers"),
+    ({"cable_damping_n_s_per_m": float("nan")}, r"\[plant\] cable_damping_n_s_per_m: expected a finite number"),
+])
+def test_a_bad_plant_key_is_named(table, match):
+    with pytest.raises(ScenarioError, match=match):
+        scenarios.with_overrides(scenarios.load(FAR), {"plant": table})
+
+
+def test_the_kinematic_default_is_the_paper_s_plant_bit_for_bit():
+    s = scenarios.with_overrides(scenarios.load(FAR), {"control": {"periods": 60}})
+    explicit = scenarios.with_overrides(s, {"plant": {"model": "kinematic", "cable_stiffness_n_per_m": 5e3}})
+    gain = build.design_gain(s).gain_per_s
+    assert simulate.simulate_sampled(s, "offline", gain)[0].error_norm == \
+        simulate.simulate_sampled(explicit, "offline", gain)[0].error_norm
+    assert simulate.simulate_sampled(s, "offline", gain)[0].error_norm[-1] == pytest.approx(1.034e-08, rel=1e-3)
+
+
+def test_simulate_json_carries_tensions_and_slack_events(capsys):
+    assert main(["simulate", FAR, "--strategy", "offline", "--plant", "dynamic", "--periods", "10", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert len(result["tensions_n"]) == 11 and all(len(row) == 6 for row in result["tensions_n"])
+    assert result["tensions_n"][0] == pytest.approx([1.795] * 6, abs=0.01) or min(result["tensions_n"][0]) > 0
+    assert isinstance(result["slack_events"], list) and result["plant"]["model"] == "dynamic"
+    assert main(["simulate", FAR, "--strategy", "offline", "--periods", "10", "--json"]) == 0
+    kinematic = json.loads(capsys.readouterr().out)
+    assert kinematic["slack_events"] == [] and len(kinematic["tensions_n"]) == 11
+
+
+def test_simulate_continuous_refuses_the_dynamic_plant(capsys):
+    assert main(["simulate", FAR, "--strategy", "continuous", "--plant", "dynamic"]) == 2
+    assert "--plant dynamic: the continuous strategy" in capsys.readouterr().err
