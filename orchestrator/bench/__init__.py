@@ -34,7 +34,7 @@ def _say(quiet: bool, text: str) -> None:
 
 
 # The figure groups, in the order, as ``skytow bench --only`` names them.
-GROUPS = ("online_gain", "mu_hat", "transport", "loop_delay", "smallest_period", "sim_throughput")
+GROUPS = ("online_gain", "mu_hat", "transport", "loop_delay", "smallest_period", "sim_throughput", "plant")
 
 
 def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUPS) -> list[Figure]:
@@ -54,6 +54,9 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
         _say(quiet, "bench: mu_hat")
         figures.append(numerics.mu_rate(model, Q_REF, batch=1024 if quick else 4096, loop=8 if quick else 32))
         figures.append(numerics.mu_goal(model, Q_REF, reference_samples=256 if quick else 2048))
+    if "plant" in only:
+        _say(quiet, "bench: the plant's period, dynamic vs kinematic")
+        figures.append(_plant_figure(model, quick=quick))
     if "transport" in only:
         _say(quiet, "bench: decode after idle")
         figures.append(transport.decode_after_idle(count=300 if quick else 1000))
@@ -97,6 +100,18 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
             throughput, cpu, memory = loop.sim_throughput(runs, error=errors[0] if errors else None)
             figures += [throughput, ceiling, cpu, memory]
     return figures
+
+
+def _plant_figure(model: FlyCrane, *, quick: bool):
+    from orchestrator import build, simulate
+    from orchestrator import scenario as scenarios
+    from orchestrator.bench import plant
+
+    far = Path(__file__).resolve().parents[2] / "scenarios" / "paper-far-online.toml"
+    scenario = scenarios.with_overrides(scenarios.load(far), {"control": {"periods": 60}})
+    trace, _ = simulate.simulate_sampled(scenario, "offline", build.design_gain(scenario).gain_per_s)
+    commands = np.nan_to_num(np.array(trace.u))
+    return plant.plant_period(model, scenario.q0, commands, scenario.control.period_s, repeats=1 if quick else 5)
 
 
 def bench_command(args) -> int:
