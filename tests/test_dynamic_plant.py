@@ -235,3 +235,19 @@ def test_simulate_json_carries_tensions_and_slack_events(capsys):
 def test_simulate_continuous_refuses_the_dynamic_plant(capsys):
     assert main(["simulate", FAR, "--strategy", "continuous", "--plant", "dynamic"]) == 2
     assert "--plant dynamic: the continuous strategy" in capsys.readouterr().err
+
+
+def test_run_as_processes_gives_the_in_process_bits(tmp_path):
+    """``skytow run --plant dynamic`` (six processes over Zenoh, sim time) against
+    ``simulate_sampled`` on the same scenario: the same |e(hT)| and tensions, bit for bit."""
+    assert main(["run", FAR, "--plant", "dynamic", "--strategy", "offline", "--periods", "10", "--quiet",
+                 "--out", str(tmp_path), "--run-id", "dynamic-bits"]) == 0
+    summary = json.loads((tmp_path / "dynamic-bits" / "summary.json").read_text())
+    run = summary["scenarios"][0]["strategies"]["offline"]
+    s = scenarios.with_overrides(scenarios.load(FAR), {"control": {"periods": 10}, "plant": {"model": "dynamic"}})
+    trace, runners = simulate.simulate_sampled(s, "offline", build.design_gain(s).gain_per_s)
+    assert run["error_norm"] == trace.error_norm
+    assert run["tensions_n"] == runners["plant"].behaviour.stats()["dynamic"]["tensions_n"]
+    assert run["plant"]["model"] == "dynamic" and "slack_events" in run
+    header = (tmp_path / "dynamic-bits" / "paper-far-online" / "trace-offline.csv").read_text().splitlines()[0]
+    assert "tension_1_n" in header and "kinematic_distance" in header
