@@ -67,6 +67,60 @@ def rate_runs(cables: dict, periods: int = 60) -> dict[float, tuple[float, float
     return out
 
 
+def period_map_radius(w_n: float, k_t: float, *, step_s: float = 1e-4, **plant) -> tuple[float, float]:
+    """The spectral radius of the sampled closed loop linearised at rest at ``q^r``, and the
+    angle of its dominant eigenvalue (rad per period): the one-period map of the dynamic plant
+    (49 states) under ``u = -(k_t / T) A_q (q - q^r)``, differentiated by central differences.
+    Eigenvalues at exactly 1 are the observer's states when it is off (``w_obs = 0``: unused)."""
+    from plant import dynamic
+    from plant.dynamic_plant import DynamicParams, configuration, rest_state
+    from plant.model import FlyCrane
+
+    model, period_s = FlyCrane(), 0.01
+    q_ref = np.array([np.deg2rad(75.0)] * 3 + [0.5, 0.5, 0.0, 0.0, 0.0, 0.0])
+    params = DynamicParams(inner_loop_rad_s=w_n, step_s=step_s, **plant)
+    par, verts = params.packed(model), np.ascontiguousarray(model.vertices_b)
+
+    def one_period(y):
+        y = y.copy()
+        y[dynamic.QUAT] /= np.linalg.norm(y[dynamic.QUAT])
+        q, _ = configuration(model, y)
+        u = -(k_t / period_s) * model.jacobian(q) @ (q - q_ref)
+        dynamic.integrate(y, u, par, verts, t0_s=0.0, dt_s=step_s, steps=int(round(period_s / step_s)),
+                          acc=dynamic.new_accumulators(), events=np.zeros((8, 3)), n_events=0, taut=np.ones(6))
+        return y
+
+    rest, _ = rest_state(model, q_ref, params)
+    jacobian = np.zeros((rest.size, rest.size))
+    for k in range(rest.size):
+        kick = np.zeros(rest.size)
+        kick[k] = FINITE_DIFFERENCE
+        jacobian[:, k] = (one_period(rest + kick) - one_period(rest - kick)) / (2 * FINITE_DIFFERENCE)
+    eigenvalues = np.linalg.eigvals(jacobian)
+    eigenvalues = eigenvalues[np.abs(eigenvalues - 1) > 1e-6]
+    dominant = eigenvalues[np.argmax(np.abs(eigenvalues))]
+    return float(abs(dominant)), float(abs(np.angle(dominant)))
+
+
+FINITE_DIFFERENCE = 1e-7
+
+
+def map_rates(cables: dict) -> dict[float, tuple[tuple[float, float], tuple[float, float]]]:
+    step = 2e-5 if cables else 1e-4
+    return {w_n: tuple(period_map_radius(w_n, k_t, step_s=step, thrust_max_n=1e6, thrust_min_z_n=-1e6, **cables)
+                       for k_t in (1.0, 0.25)) for w_n in BANDWIDTHS_RAD_S}
+
+
+def map_table(default: dict, stiff: dict) -> str:
+    lines = ["| w_n (rad/s) | kT = 1: table 2.5 | default cables (mode, rad/s) | stiff cables | kT = 0.25: table 2.5 "
+             "| default cables (mode, rad/s) | stiff cables |", "|" + "---|" * 7]
+    for w_n in BANDWIDTHS_RAD_S:
+        (t1, t25), ((d1, a1), (d25, a25)), ((s1, _), (s25, _)) = LINEAR_TABLE[w_n], default[w_n], stiff[w_n]
+        lines.append(f"| {w_n:g} | {t1:.3f} | {d1:.3f} ({a1 / 0.01:.0f}) | {s1:.3f} | {t25:.3f} | {d25:.3f} ({a25 / 0.01:.0f}) "
+                     f"| {s25:.3f} |")
+    return "\n".join(lines)
+
+
 def _cell(value, spec=".3g", none="never") -> str:
     return none if value is None else format(value, spec)
 
@@ -135,6 +189,8 @@ def main(argv=None) -> int:
     walls = ", ".join(f"{row['wall_s']:.2f}" for row in rows)
     print(f"\n(wall time per run, s: {walls})\n")
     print(rate_table(rate_runs({}), rate_runs(STIFF_CABLES)))
+    print()
+    print(map_table(map_rates({}), map_rates(STIFF_CABLES)))
     print(f"\nwrote {figure(out / 'dynamic-vs-kinematic.png', rows)} in {time.perf_counter() - start:.0f} s")
     return 0
 

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from orchestrator import build, simulate
+from orchestrator import build, dynamics_study, simulate
 from orchestrator import scenario as scenarios
 from orchestrator.cli import main
 from orchestrator.scenario import ScenarioError
@@ -147,10 +147,27 @@ STIFF = {"cable_stiffness_n_per_m": 1e6, "cable_damping_n_s_per_m": 200.0, "damp
          "tension_observer_rad_s": 0.0}
 
 
-@pytest.mark.parametrize("w_n, k_t, table", [(200.0, 0.25, 0.755), (20.0, 1.0, 0.950)])
-def test_the_small_error_rate_is_the_linear_table_s_on_stiff_cables(w_n, k_t, table):
-    errors, _ = _small_error_run(w_n, k_t / 0.01, **STIFF)
-    assert _rate(errors) == pytest.approx(table, abs=0.02)
+@pytest.mark.parametrize("w_n, k_t", [(5.0, 1.0), (20.0, 1.0), (20.0, 0.25), (50.0, 1.0), (50.0, 0.25),
+                                      (100.0, 1.0), (100.0, 0.25), (200.0, 0.25), (1000.0, 0.25)])
+def test_the_linearised_loop_on_stiff_cables_decays_at_the_rate_of_table_2_5(w_n, k_t):
+    """The one-period map's spectral radius (SCIENCE-NEXT 2.8, oracle 5, tolerance 0.02)."""
+    radius, _ = dynamics_study.period_map_radius(w_n, k_t, step_s=2e-5, **UNLIMITED, **dynamics_study.STIFF_CABLES)
+    table = dynamics_study.LINEAR_TABLE[w_n][0 if k_t == 1.0 else 1]
+    assert radius == pytest.approx(table, abs=0.02)
+
+
+def test_a_run_from_a_small_error_decays_at_the_linearised_rate():
+    errors, _ = _small_error_run(100.0, 100.0, **STIFF)
+    radius, _ = dynamics_study.period_map_radius(100.0, 1.0, step_s=2e-5, **UNLIMITED, **dynamics_study.STIFF_CABLES)
+    assert _rate(errors) == pytest.approx(radius, abs=0.01)
+
+
+@pytest.mark.parametrize("w_n, k_t", [(20.0, 1.0), (20.0, 0.25), (200.0, 0.25)])
+def test_on_the_default_cables_the_sampled_loop_excites_the_platform_s_sway(w_n, k_t):
+    """The measured finding of the README: k_c = 1e4 N/m gives the platform a sway mode at
+    65 rad/s (robots held), and the sampled loop is unstable near q^r, even at kT = 0.25."""
+    radius, angle = dynamics_study.period_map_radius(w_n, k_t, **UNLIMITED)
+    assert radius > 1.0 and 0.1 < angle < 1.0
 
 
 def test_the_dynamic_plant_approaches_the_kinematic_one_as_the_inner_loop_gets_faster():
@@ -251,3 +268,65 @@ def test_run_as_processes_gives_the_in_process_bits(tmp_path):
     assert run["plant"]["model"] == "dynamic" and "slack_events" in run
     header = (tmp_path / "dynamic-bits" / "paper-far-online" / "trace-offline.csv").read_text().splitlines()[0]
     assert "tension_1_n" in header and "kinematic_distance" in header
+
+
+# -- the cross-check model D1 (all cables taut, reduced coordinates) ---------------------------
+def _taut():
+    from plant.taut import TautModel
+
+    return TautModel(MODEL, robot_mass_kg=1.145, inertia_kg_m2=DynamicParams().inertia(MODEL))
+
+
+def _hover_thrust(q):
+    """Each robot's weight plus the pull of its two cables at MODEL.md's static tensions."""
+    tensions = MODEL.cable_tensions(q)
+    y, _ = rest_state(MODEL, q, DynamicParams(cable_stiffness_n_per_m=1e12))
+    _, diag = dynamic.rhs(y, np.zeros(9), DynamicParams(passive=True).packed(MODEL), np.ascontiguousarray(MODEL.vertices_b))
+    robots, anchors = MODEL.positions(q).reshape(3, 3), q[3:6] + MODEL.vertices_b @ _rotation(q).T
+    thrust = np.tile([0.0, 0.0, 1.145 * 9.81], 3)
+    for j, (robot, vertex) in enumerate(zip(dynamic.CABLE_ROBOT, dynamic.CABLE_VERTEX)):
+        chord = robots[robot] - anchors[vertex]
+        thrust[3 * robot:3 * robot + 3] += tensions[j] * chord / np.linalg.norm(chord)
+    return thrust
+
+
+def _rotation(q):
+    from plant.model import rotation_matrix
+
+    return rotation_matrix(q[6], q[7], q[8])
+
+
+def test_d1_at_rest_holds_still_with_model_md_s_tensions():
+    qdd, tensions, residual = _taut().accelerations(Q_REF, np.zeros(9), _hover_thrust(Q_REF))
+    assert np.max(np.abs(qdd)) < 1e-9 and residual < 1e-9
+    np.testing.assert_allclose(tensions, MODEL.cable_tensions(Q_REF), atol=1e-9)
+
+
+def test_d2_approaches_d1_as_its_cables_stiffen():
+    """Passive robots (thrust = their weight), a kick, 0.2 s: |q_D2 - q_D1| shrinks with k_c
+    (measured 1.2e-5, 1.0e-6, 6.1e-7 at 0.2 s; 2.7e-5, 6.1e-6, 1.3e-7 at 0.3 s)."""
+    from plant.taut import euler_rate_matrix
+
+    taut, qd0, end_s = _taut(), np.random.default_rng(3).normal(0.0, 0.05, 9), 0.2
+    q, qd = Q_REF.copy(), qd0.copy()
+    for _ in range(int(end_s / 1e-3)):
+        q, qd, tensions, negative = taut.step(q, qd, np.tile([0.0, 0.0, 1.145 * 9.81], 3), 1e-3)
+        assert not negative
+    distances = []
+    for stiffness, step in ((1e4, 1e-4), (1e5, 3e-5), (1e6, 1e-5)):
+        params = DynamicParams(passive=True, cable_stiffness_n_per_m=stiffness, cable_damping_n_s_per_m=0.0)
+        y, _ = rest_state(MODEL, Q_REF, params)
+        y[dynamic.V], y[dynamic.V_L] = MODEL.jacobian(Q_REF) @ qd0, qd0[3:6]
+        y[dynamic.OMEGA] = euler_rate_matrix(Q_REF[6], Q_REF[7]) @ qd0[6:9]
+        _integrate(y, params, end_s, step_s=step)
+        distances.append(float(np.max(np.abs(configuration(MODEL, y)[0] - q))))
+    # the stretch's oscillation sets the phase at the end: monotone, and two decades over the two
+    assert distances[0] < 1e-4 and distances[0] > distances[1] > distances[2] and distances[2] < 0.1 * distances[0]
+
+
+def test_d1_flags_a_cable_that_would_have_to_push():
+    thrust = _hover_thrust(Q_REF)
+    thrust[2] = -5.0  # robot 1 driven down harder than gravity: its cables would push
+    _, tensions, _ = _taut().accelerations(Q_REF, np.zeros(9), thrust)
+    assert np.min(tensions[:2]) < 0
+    assert _taut().step(Q_REF, np.zeros(9), thrust, 1e-3)[3]
