@@ -18,7 +18,14 @@ name and ``<st>`` the strategy (``offline`` / ``online``):
 ``/<sc>/lost/<st>/<stream>``                cumulative losses, one point per lost message
 ``/<sc>/events/<st>``                       the run's events (TextLog): nodes up, watchdog
                                             stops, warnings, errors
+``/<sc>/<st>/world/thrust``                 dynamic plant: each robot's thrust (Arrows3D,
+                                            ``THRUST_SCALE_M_PER_N`` m per N; red: saturated)
+``/<sc>/tension_n/<st>/cable_<j>``          dynamic plant: each cable's tension (N)
 ==========================================  ==================================================
+
+With the dynamic plant the robots are drawn where they really are, and each cable is coloured
+by its tension (light for slack-near, dark for the most loaded); a slack cable is drawn thin
+and red.
 
 Offline and online sit side by side under one scenario, so one plot overlays their ``|e|``
 (the paper's Fig. 5). The default blueprint has a tab per scenario: the two 3D views beside
@@ -46,6 +53,11 @@ CABLE_COLOR = (90, 90, 90)
 ARROW_COLOR = (40, 160, 40)
 ROBOT_RADIUS_M = 0.06
 LEVELS = {"info": "INFO", "warning": "WARN", "error": "ERROR", "debug": "DEBUG"}
+SLACK_COLOR = (230, 60, 60)
+SATURATED_COLOR = (220, 30, 30)
+THRUST_SCALE_M_PER_N = 0.02
+# Tension colours run from TAUT_LOW (0 N) to TAUT_HIGH (at TENSION_FULL_SCALE_N and above).
+TAUT_LOW, TAUT_HIGH, TENSION_FULL_SCALE_N = np.array([150, 190, 230]), np.array([10, 40, 120]), 10.0
 # Streams whose latency and losses the link model makes (the wireless ones).
 WIRELESS_PREFIXES = ("measurement", "command/planner/")
 
@@ -88,8 +100,9 @@ def _style(rec, path: str, color, radius: float, *, points: bool = False) -> Non
         rec.log(path, rr.LineStrips3D.from_fields(colors=[color], radii=radius), static=True)
 
 
-def _log_world(rec, scenario: RecordedScenario, strategy: str, trace) -> None:
-    """The moving Fly-Crane as columns (one row per sample) and the static ghost of q^r."""
+def _log_world(rec, scenario: RecordedScenario, strategy: str, trace, *, dynamic: bool = False) -> None:
+    """The moving Fly-Crane as columns (one row per sample) and the static ghost of q^r; with
+    ``dynamic`` the cables and robots are left to :func:`_log_dynamic`."""
     import rerun as rr
 
     world = f"/{scenario.name}/{strategy}/world"
@@ -112,16 +125,56 @@ def _log_world(rec, scenario: RecordedScenario, strategy: str, trace) -> None:
     times = [rr.TimeColumn(TIMELINE, duration=np.asarray(trace.t_s, dtype=float))]
     rec.send_columns(f"{world}/platform", indexes=times, columns=rr.LineStrips3D.columns(
         strips=list(np.concatenate([vertices, vertices[:, :1]], axis=1))).partition([1] * samples))
-    rec.send_columns(f"{world}/cables", indexes=times, columns=rr.LineStrips3D.columns(
-        strips=list(cable_strips(vertices, robots).reshape(-1, 2, 3))).partition([6] * samples))
-    rec.send_columns(f"{world}/robots", indexes=times, columns=rr.Points3D.columns(
-        positions=robots.reshape(-1, 3)).partition([3] * samples))
+    if not dynamic:
+        rec.send_columns(f"{world}/cables", indexes=times, columns=rr.LineStrips3D.columns(
+            strips=list(cable_strips(vertices, robots).reshape(-1, 2, 3))).partition([6] * samples))
+        rec.send_columns(f"{world}/robots", indexes=times, columns=rr.Points3D.columns(
+            positions=robots.reshape(-1, 3)).partition([3] * samples))
     # The arrow of sample h is the step robot i was told to make until the next sample, u_i T.
     steps = np.full((samples, 3, 3), math.nan)
     steps[: len(trace.u)] = np.asarray(trace.u, dtype=float).reshape(-1, 3, 3) * trace.period_s
     known = np.all(np.isfinite(steps), axis=2)
     rec.send_columns(f"{world}/velocity", indexes=times, columns=rr.Arrows3D.columns(
         origins=robots[known], vectors=steps[known]).partition(known.sum(axis=1).tolist()))
+
+
+def _dynamic(scenario: RecordedScenario, strategy: str) -> dict | None:
+    return scenario.counters.get(strategy, {}).get("plant", {}).get("behaviour", {}).get("dynamic")
+
+
+def tension_colors(tensions_n: np.ndarray) -> np.ndarray:
+    """RGB (..., 3) of each cable by tension; slack (exactly 0 N) in ``SLACK_COLOR``."""
+    share = np.clip(np.asarray(tensions_n, dtype=float) / TENSION_FULL_SCALE_N, 0.0, 1.0)[..., None]
+    colors = (TAUT_LOW + share * (TAUT_HIGH - TAUT_LOW)).astype(np.uint8)
+    colors[np.asarray(tensions_n) <= 0] = SLACK_COLOR
+    return colors
+
+
+def _log_dynamic(rec, scenario: RecordedScenario, strategy: str, trace, dynamic: dict) -> None:
+    """The dynamic plant's cables (coloured by tension, slack thin and red), its real robot
+    positions, the thrust arrows and the tension plots."""
+    import rerun as rr
+
+    world = f"/{scenario.name}/{strategy}/world"
+    samples = min(len(trace.t_s), len(dynamic["tensions_n"]))
+    times = [rr.TimeColumn(TIMELINE, duration=np.asarray(trace.t_s[:samples], dtype=float))]
+    vertices, _ = geometry(scenario.model, np.asarray(trace.q[:samples]))
+    robots = np.asarray(dynamic["robots_m"][:samples], dtype=float).reshape(-1, 3, 3)
+    tensions = np.asarray(dynamic["tensions_n"][:samples], dtype=float)
+    radii = np.where(tensions > 0, 0.006, 0.002).ravel()
+    rec.send_columns(f"{world}/cables", indexes=times, columns=rr.LineStrips3D.columns(
+        strips=list(cable_strips(vertices, robots).reshape(-1, 2, 3)), colors=tension_colors(tensions).reshape(-1, 3),
+        radii=radii).partition([6] * samples))
+    rec.send_columns(f"{world}/robots", indexes=times, columns=rr.Points3D.columns(
+        positions=robots.reshape(-1, 3)).partition([3] * samples))
+    thrust = np.asarray(dynamic["thrust_n"][:samples], dtype=float).reshape(-1, 3) * THRUST_SCALE_M_PER_N
+    saturated = np.asarray(dynamic["saturated"][:samples], dtype=float).ravel() > 0
+    colors = np.where(saturated[:, None], SATURATED_COLOR, ARROW_COLOR).astype(np.uint8)
+    rec.send_columns(f"{world}/thrust", indexes=times, columns=rr.Arrows3D.columns(
+        origins=robots.reshape(-1, 3), vectors=thrust, colors=colors).partition([3] * samples))
+    for cable in range(6):
+        _series(rec, f"/{scenario.name}/tension_n/{strategy}/cable_{cable + 1}", trace.t_s[:samples],
+                tensions[:, cable], name=f"{strategy} cable {cable + 1} (N)", color=COLORS[strategy])
 
 
 def _series(rec, path: str, times_s, values, *, name: str, color, points: bool = False) -> None:
@@ -193,6 +246,8 @@ def blueprint(scenarios: list[RecordedScenario]):
             rrb.TimeSeriesView(origin=f"/{name}/gain_per_s", name="gain k_h (1/s)"),
             rrb.TimeSeriesView(origin=f"/{name}/latency_ms", name="link latency (ms)"),
             rrb.TimeSeriesView(origin=f"/{name}/lost", name="lost messages (cumulative)"),
+            *([rrb.TimeSeriesView(origin=f"/{name}/tension_n", name="cable tensions (N)")]
+              if any(_dynamic(scenario, strategy) for strategy in scenario.traces) else []),
         )
         tabs.append(rrb.Horizontal(
             rrb.Vertical(*views_3d),
@@ -212,10 +267,13 @@ def write_recording(path: Path, scenarios: list[RecordedScenario], *, recording_
     try:
         for scenario in scenarios:
             for strategy, trace in scenario.traces.items():
-                _log_world(rec, scenario, strategy, trace)
+                dynamic = _dynamic(scenario, strategy)
+                _log_world(rec, scenario, strategy, trace, dynamic=dynamic is not None)
                 _log_series(rec, scenario, strategy, trace)
                 _log_links(rec, scenario, strategy, trace)
                 _log_events(rec, scenario, strategy, trace)
+                if dynamic is not None:
+                    _log_dynamic(rec, scenario, strategy, trace, dynamic)
     finally:
         rec.flush()
         rec.disconnect()

@@ -185,7 +185,7 @@ class DynamicPhysics:
         self._saturated_s = np.zeros(N_ROBOTS)
         self.samples: dict[str, list] = {key: [] for key in (
             "t_s", "tensions_n", "thrust_n", "saturated", "kinematic_distance", "tracking_lag_m",
-            "velocity_lag_m_s", "circle_residual_m")}
+            "velocity_lag_m_s", "circle_residual_m", "robots_m")}
         self.infeasible_start = [j for j, t in enumerate(self.static_tensions_n) if t <= 0]
 
     # -- the interface ------------------------------------------------------------------
@@ -230,6 +230,7 @@ class DynamicPhysics:
         record["tracking_lag_m"].append(np.linalg.norm(p - ref, axis=1).tolist())
         record["velocity_lag_m_s"].append(np.linalg.norm(v - self.u.reshape(3, 3), axis=1).tolist())
         record["circle_residual_m"].append(residual)
+        record["robots_m"].append(self.y[dynamic.P].tolist())
 
     # -- events -------------------------------------------------------------------------
     def _cable_events(self, start: int) -> list[tuple[str, str]]:
@@ -306,6 +307,7 @@ class DynamicPhysics:
             "thrust_n": samples["thrust_n"],
             "saturated": samples["saturated"],
             "tracking_lag_m": samples["tracking_lag_m"],
+            "robots_m": samples["robots_m"],
             "min_tension_n": [None if not math.isfinite(t) else float(t) for t in min_tension],
             "largest_stretch_m": acc[22:28].tolist(),
             "slack_events": slack,

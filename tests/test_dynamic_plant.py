@@ -268,6 +268,17 @@ def test_run_as_processes_gives_the_in_process_bits(tmp_path):
     assert run["plant"]["model"] == "dynamic" and "slack_events" in run
     header = (tmp_path / "dynamic-bits" / "paper-far-online" / "trace-offline.csv").read_text().splitlines()[0]
     assert "tension_1_n" in header and "kinematic_distance" in header
+    # the recording: the tension plots equal the summary's, and the thrust arrows are there
+    from rerun.chunk import RrdReader
+
+    chunks: dict[str, list] = {}
+    for chunk in RrdReader(tmp_path / "dynamic-bits" / "recording.rrd").stream():
+        chunks.setdefault(chunk.entity_path, []).append(chunk)
+    assert "/paper-far-online/offline/world/thrust" in chunks
+    for cable in range(6):
+        values = [row[0] for chunk in chunks[f"/paper-far-online/tension_n/offline/cable_{cable + 1}"]
+                  for row in chunk.to_record_batch().to_pydict().get("Scalars:scalars", [])]
+        assert values == [row[cable] for row in run["tensions_n"]]
 
 
 # -- the cross-check model D1 (all cables taut, reduced coordinates) ---------------------------
