@@ -111,13 +111,36 @@ def map_rates(cables: dict) -> dict[float, tuple[tuple[float, float], tuple[floa
                        for k_t in (1.0, 0.25)) for w_n in BANDWIDTHS_RAD_S}
 
 
-def map_table(default: dict, stiff: dict) -> str:
-    lines = ["| w_n (rad/s) | kT = 1: table 2.5 | default cables (mode, rad/s) | stiff cables | kT = 0.25: table 2.5 "
-             "| default cables (mode, rad/s) | stiff cables |", "|" + "---|" * 7]
+def map_table(default: dict, ideal: dict, stiff: dict) -> str:
+    """Spectral radii: default cables with the 20 rad/s tension observer (and the dominant
+    mode's frequency, rad/s), default cables with the ideal feedforward, stiff cables."""
+    lines = ["| w_n (rad/s) | kT = 1: table 2.5 | default cables (mode rad/s) | ideal feedforward | stiff cables "
+             "| kT = 0.25: table 2.5 | default cables (mode rad/s) | ideal feedforward | stiff cables |",
+             "|" + "---|" * 9]
     for w_n in BANDWIDTHS_RAD_S:
-        (t1, t25), ((d1, a1), (d25, a25)), ((s1, _), (s25, _)) = LINEAR_TABLE[w_n], default[w_n], stiff[w_n]
-        lines.append(f"| {w_n:g} | {t1:.3f} | {d1:.3f} ({a1 / 0.01:.0f}) | {s1:.3f} | {t25:.3f} | {d25:.3f} ({a25 / 0.01:.0f}) "
-                     f"| {s25:.3f} |")
+        cells = [f"{w_n:g}"]
+        for column in (0, 1):
+            (d, angle), (i, _), (s, _) = default[w_n][column], ideal[w_n][column], stiff[w_n][column]
+            cells += [f"{LINEAR_TABLE[w_n][column]:.3f}", f"{d:.3f} ({angle / 0.01:.0f})", f"{i:.3f}", f"{s:.3f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def bandwidth_sweep(periods: int = 60) -> str:
+    """The paper's far scenario on the dynamic plant (default thrust) at each bandwidth."""
+    base = scenarios.with_overrides(scenarios.load(SCENARIO_DIR / "paper-far-online.toml"), {"control": {"periods": periods}})
+    gain = build.design_gain(base).gain_per_s
+    lines = ["| w_n (rad/s) | offline final \\|e\\| | thrust saturated | slack events | online final \\|e\\| "
+             "| thrust saturated | slack events |", "|" + "---|" * 7]
+    for w_n in BANDWIDTHS_RAD_S:
+        scenario = scenarios.with_overrides(base, {"plant": {"model": "dynamic", "inner_loop_rad_s": w_n}})
+        cells = [f"{w_n:g}"]
+        for strategy in ("offline", "online"):
+            trace, runners = simulate.simulate_sampled(scenario, strategy, gain)
+            stats = runners["plant"].behaviour.stats()["dynamic"]
+            cells += [f"{trace.error_norm[-1]:.3g}", f"{100 * max(stats['thrust_saturated_fraction']):.0f}%",
+                      str(len(stats["slack_events"]))]
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -190,7 +213,9 @@ def main(argv=None) -> int:
     print(f"\n(wall time per run, s: {walls})\n")
     print(rate_table(rate_runs({}), rate_runs(STIFF_CABLES)))
     print()
-    print(map_table(map_rates({}), map_rates(STIFF_CABLES)))
+    print(map_table(map_rates({}), map_rates({"tension_observer_rad_s": 0.0}), map_rates(STIFF_CABLES)))
+    print()
+    print(bandwidth_sweep())
     print(f"\nwrote {figure(out / 'dynamic-vs-kinematic.png', rows)} in {time.perf_counter() - start:.0f} s")
     return 0
 
