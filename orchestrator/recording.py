@@ -59,7 +59,7 @@ THRUST_SCALE_M_PER_N = 0.02
 # Tension colours run from TAUT_LOW (0 N) to TAUT_HIGH (at TENSION_FULL_SCALE_N and above).
 TAUT_LOW, TAUT_HIGH, TENSION_FULL_SCALE_N = np.array([150, 190, 230]), np.array([10, 40, 120]), 10.0
 # Streams whose latency and losses the link model makes (the wireless ones).
-WIRELESS_PREFIXES = ("measurement", "command/planner/")
+WIRELESS_PREFIXES = ("measurement", "command/planner")
 
 
 @dataclass
