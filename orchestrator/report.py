@@ -47,7 +47,7 @@ def plant_summary(plant_stats: dict, q: list, model=None) -> dict:
         brief = {key: dynamic[key] for key in (
             "min_tension_n", "longest_slack_s", "thrust_max_n", "thrust_saturated_fraction", "tracking_lag_rms_m",
             "tracking_lag_max_m", "velocity_lag_rms_m_s", "kinematic_distance_max", "circle_residual_max_m",
-            "feasible", "infeasible")}
+            "sigma_min_min", "feasible", "infeasible")}
         return {"model": "dynamic", "tensions_n": dynamic["tensions_n"], "slack_events": dynamic["slack_events"],
                 **brief, "dynamic": dynamic}
     tensions = [] if model is None else [model.cable_tensions(row).tolist() for row in q]

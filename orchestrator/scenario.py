@@ -275,6 +275,8 @@ def _check_plant(scenario: Scenario) -> None:
     if plant.load_inertia_kg_m2 is not None and not all(x > 0 for x in plant.load_inertia_kg_m2):
         raise ScenarioError(f"[plant] load_inertia_kg_m2: expected three positive numbers (kg m^2), "
                             f"got {list(plant.load_inertia_kg_m2)}")
+    if plant.model == "kinematic":
+        return  # the kinematic plant has no step, thrust or cables to check
     if plant.step_s > scenario.control.period_s:
         raise ScenarioError(f"[plant] step_s = {plant.step_s} s is longer than the period "
                             f"[control] period_s = {scenario.control.period_s} s: use a step of at most the period")
@@ -287,7 +289,7 @@ def _check_plant(scenario: Scenario) -> None:
                             f"{plant.cable_stiffness_n_per_m:g} and inner_loop_rad_s = {plant.inner_loop_rad_s:g} "
                             f"(stiffest mode {max(cable_rad_s, loop_rad_s):.0f} rad/s): use step_s <= {largest:.2g}")
     hover_n = 9.81 * (plant.robot_mass_kg + system.load_mass_kg / 3)
-    if plant.model == "dynamic" and plant.thrust_max_n <= hover_n:
+    if plant.thrust_max_n <= hover_n:
         raise ScenarioError(f"[plant] thrust_max_n = {plant.thrust_max_n} N cannot hover a {plant.robot_mass_kg} kg "
                             f"robot with a third of a {system.load_mass_kg} kg load ({hover_n:.2f} N): raise it")
 

@@ -1,7 +1,7 @@
 """The dynamic Fly-Crane (SCIENCE-NEXT 2.2, model D2): a rigid platform on six elastic cables
 that can go slack, three robots with mass, thrust limits and a velocity-tracking inner loop.
 
-State, ``y : ndarray, shape (40,)`` (``STATE_SIZE``), maximal coordinates in the world frame W:
+State, ``y : ndarray, shape (49,)`` (``STATE_SIZE``), maximal coordinates in the world frame W:
 
     y[0:3]   x_L    platform centroid (m)            y[3:6]   v_L      its velocity (m/s)
     y[6:10]  eta_L  unit quaternion (w, x, y, z)     y[10:13] omega_B  body rate (rad/s, in B)
@@ -276,12 +276,12 @@ def new_accumulators() -> np.ndarray:
 
 
 def integrate(y, u, par, verts, *, t0_s: float, dt_s: float, steps: int, acc, events, n_events: int, taut) -> int:
-    """RK4 on ``y`` (40,) in place; see :func:`_integrate`. Returns the event count."""
+    """RK4 on ``y`` (49,) in place; see :func:`_integrate`. Returns the event count."""
     return int(_integrate(y, u, par, verts, float(t0_s), float(dt_s), int(steps), acc, events, int(n_events), taut))
 
 
 def rhs(y, u, par, verts) -> tuple[np.ndarray, np.ndarray]:
-    """``(dy, diagnostics)`` at ``y`` (40,) under the commands ``u`` (9,): the kernel's RHS."""
+    """``(dy, diagnostics)`` at ``y`` (49,) under the commands ``u`` (9,): the kernel's RHS."""
     dy, diag = np.empty(STATE_SIZE), np.empty(N_DIAG)
     _rhs(np.asarray(y, dtype=float), np.asarray(u, dtype=float), par, verts, dy, diag)
     return dy, diag

@@ -86,7 +86,7 @@ def _wrench_tensions(anchors: np.ndarray, robots: np.ndarray, centre: np.ndarray
 
 
 def rest_state(model: FlyCrane, q0, params: DynamicParams) -> tuple[np.ndarray, np.ndarray]:
-    """The state (40,) at rest in ``q0``: the platform at ``q0``'s pose, each robot at ``q0``'s
+    """The state (49,) at rest in ``q0``: the platform at ``q0``'s pose, each robot at ``q0``'s
     cable angle but out along its cables by the static stretch ``t_j / k_c`` (so that the
     cables hold the platform), zero velocities, the references at the robots. Returns the
     state and the static tensions (6,) (N); a tension <= 0 (``q0`` cannot hang) is cut to 0."""
@@ -183,9 +183,10 @@ class DynamicPhysics:
         self.slack_intervals: list[dict] = []
         self._low = [False] * dynamic.N_CABLES
         self._saturated_s = np.zeros(N_ROBOTS)
+        self._min_tension = np.full(dynamic.N_CABLES, np.inf)
         self.samples: dict[str, list] = {key: [] for key in (
             "t_s", "tensions_n", "thrust_n", "saturated", "kinematic_distance", "tracking_lag_m",
-            "velocity_lag_m_s", "circle_residual_m", "robots_m")}
+            "velocity_lag_m_s", "circle_residual_m", "robots_m", "sigma_min")}
         self.infeasible_start = [j for j, t in enumerate(self.static_tensions_n) if t <= 0]
 
     # -- the interface ------------------------------------------------------------------
@@ -211,7 +212,7 @@ class DynamicPhysics:
         self.n_events = dynamic.integrate(self.y, self.u, self.par, self.verts, t0_s=self.t_s, dt_s=span / steps,
                                           steps=steps, acc=self.acc, events=self.events,
                                           n_events=self.n_events, taut=self.taut)
-        self._min_tension = np.minimum(getattr(self, "_min_tension", np.full(6, np.inf)), self.acc[:6])
+        self._min_tension = np.minimum(self._min_tension, self.acc[:6])
         out = self._tension_warnings() + self._cable_events(before_events) + self._thrust_events(before_saturated)
         self.t_s = t_s
         out += self._shadow(t_s, self.u)
@@ -231,6 +232,7 @@ class DynamicPhysics:
         record["velocity_lag_m_s"].append(np.linalg.norm(v - self.u.reshape(3, 3), axis=1).tolist())
         record["circle_residual_m"].append(residual)
         record["robots_m"].append(self.y[dynamic.P].tolist())
+        record["sigma_min"].append(self.model.sigma_min(q))
 
     # -- events -------------------------------------------------------------------------
     def _cable_events(self, start: int) -> list[tuple[str, str]]:
@@ -297,7 +299,7 @@ class DynamicPhysics:
         if np.any(acc[6:9] > 0):
             reasons.append(f"thrust saturated ({100 * max(saturated_fraction):.1f}% of the time, robot "
                            f"{int(np.argmax(acc[6:9])) + 1})")
-        min_tension = getattr(self, "_min_tension", np.full(6, np.inf))
+        min_tension = self._min_tension
         return {
             "model": "dynamic",
             "params": {k: v for k, v in self.params.__dict__.items() if k != "passive"},
@@ -324,6 +326,8 @@ class DynamicPhysics:
             "kinematic_distance_max": max(distances, default=None),
             "kinematic_comparison_stopped": self.shadow_error,
             "circle_residual_max_m": max(samples["circle_residual_m"], default=0.0),
+            "sigma_min": samples["sigma_min"],
+            "sigma_min_min": min(samples["sigma_min"], default=None),
             "feasible": not reasons,
             "infeasible": reasons,
         }

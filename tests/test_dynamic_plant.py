@@ -218,8 +218,8 @@ def test_thrust_never_exceeds_its_limit_and_saturation_is_counted():
     ({"model": "rigid"}, r"\[plant\] model: expected one of kinematic, dynamic, got 'rigid'"),
     ({"robot_mass_kg": -1.0}, r"\[plant\] robot_mass_kg: expected a positive number"),
     ({"stifness": 1.0}, r"unknown key 'stifness' in \[plant\]; known keys are model, robot_mass_kg"),
-    ({"step_s": 0.02}, r"\[plant\] step_s = 0.02 s is longer than the period"),
-    ({"step_s": 0.008}, r"\[plant\] step_s = 0.008 s is too long for RK4 .* use step_s <= "),
+    ({"model": "dynamic", "step_s": 0.02}, r"\[plant\] step_s = 0.02 s is longer than the period"),
+    ({"model": "dynamic", "step_s": 0.008}, r"\[plant\] step_s = 0.008 s is too long for RK4 .* use step_s <= "),
     ({"model": "dynamic", "thrust_max_n": 10.0}, r"\[plant\] thrust_max_n = 10.0 N cannot hover"),
     ({"load_inertia_kg_m2": [1.0, 0.0, 1.0]}, r"\[plant\] load_inertia_kg_m2: expected three positive numbers"),
     ({"cable_damping_n_s_per_m": float("nan")}, r"\[plant\] cable_damping_n_s_per_m: expected a finite number"),
@@ -227,6 +227,11 @@ def test_thrust_never_exceeds_its_limit_and_saturation_is_counted():
 def test_a_bad_plant_key_is_named(table, match):
     with pytest.raises(ScenarioError, match=match):
         scenarios.with_overrides(scenarios.load(FAR), {"plant": table})
+
+
+def test_the_kinematic_plant_ignores_the_dynamic_plant_s_step():
+    s = scenarios.with_overrides(scenarios.load(FAR), {"control": {"period_s": 5e-5}})
+    assert s.plant.model == "kinematic" and s.plant.step_s > s.control.period_s
 
 
 def test_the_kinematic_default_is_the_paper_s_plant_bit_for_bit():
