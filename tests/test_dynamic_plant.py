@@ -346,3 +346,18 @@ def test_d1_flags_a_cable_that_would_have_to_push():
     _, tensions, _ = _taut().accelerations(Q_REF, np.zeros(9), thrust)
     assert np.min(tensions[:2]) < 0
     assert _taut().step(Q_REF, np.zeros(9), thrust, 1e-3)[3]
+
+
+@pytest.mark.parametrize("command", [["sweep", FAR], ["run", FAR], ["simulate", FAR]])
+def test_every_command_takes_plant(command):
+    from orchestrator import runs, sweep
+    from orchestrator.cli import parser
+
+    args = parser().parse_args(command + ["--plant", "dynamic"])
+    assert args.plant == "dynamic"
+    if command[0] == "sweep":
+        assert sweep._base_scenario(args).plant.model == "dynamic"
+    if command[0] == "run":
+        assert runs._overrides(args)["plant"] == {"model": "dynamic"}
+    with pytest.raises(SystemExit):
+        parser().parse_args(command + ["--plant", "rigid"])
