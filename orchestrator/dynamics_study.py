@@ -21,7 +21,9 @@ PLANTS = (("kinematic", {"model": "kinematic"}),
           ("dynamic, w_n = 20 rad/s", {"model": "dynamic", "inner_loop_rad_s": 20.0}),
           ("dynamic, w_n = 200 rad/s", {"model": "dynamic", "inner_loop_rad_s": 200.0}),
           ("dynamic, w_n = 200 rad/s, unlimited thrust",
-           {"model": "dynamic", "inner_loop_rad_s": 200.0, "thrust_max_n": 1e6, "thrust_min_z_n": -1e6}))
+           {"model": "dynamic", "inner_loop_rad_s": 200.0, "thrust_max_n": 1e6, "thrust_min_z_n": -1e6}),
+          ("dynamic, w_n = 20 rad/s, speed cut to 1 m/s",
+           {"model": "dynamic", "inner_loop_rad_s": 20.0, "speed_max_m_s": 1.0}))
 BANDWIDTHS_RAD_S = (5.0, 20.0, 50.0, 100.0, 200.0, 1000.0)
 # SCIENCE-NEXT 2.5: the scalar linearised loop's decay per period at kT = 1 and kT = 0.25.
 LINEAR_TABLE = {5.0: (0.988, 0.976), 20.0: (0.950, 0.914), 50.0: (0.876, 0.833), 100.0: (0.758, 0.777),
@@ -184,7 +186,7 @@ def figure(path: Path, rows: list[dict]) -> Path:
     names = sorted({row["scenario"] for row in rows}, reverse=True)
     fig, axes = plt.subplots(1, len(names), figsize=(13, 4.8), sharey=True)
     styles = {"offline": "-", "online": "--"}
-    colours = dict(zip([label for label, _ in PLANTS], ["black", "tab:red", "tab:blue", "tab:green"]))
+    colours = dict(zip([label for label, _ in PLANTS], ["black", "tab:red", "tab:blue", "tab:green", "tab:purple"]))
     for ax, name in zip(np.atleast_1d(axes), names):
         for row in (r for r in rows if r["scenario"] == name):
             trace = row["trace"]

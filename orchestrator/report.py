@@ -45,7 +45,7 @@ def plant_summary(plant_stats: dict, q: list, model=None) -> dict:
     dynamic = plant_stats.get("dynamic")
     if dynamic is not None:
         brief = {key: dynamic[key] for key in (
-            "min_tension_n", "longest_slack_s", "thrust_max_n", "thrust_saturated_fraction", "tracking_lag_rms_m",
+            "min_tension_n", "longest_slack_s", "thrust_max_n", "speed_saturated_intervals", "thrust_saturated_fraction", "tracking_lag_rms_m",
             "tracking_lag_max_m", "velocity_lag_rms_m_s", "kinematic_distance_max", "circle_residual_max_m",
             "sigma_min_min", "feasible", "infeasible")}
         return {"model": "dynamic", "tensions_n": dynamic["tensions_n"], "slack_events": dynamic["slack_events"],

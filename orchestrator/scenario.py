@@ -21,7 +21,7 @@ is an error that names the key and says what was expected.
     [plant]      model (kinematic | dynamic), and the dynamic plant's robot_mass_kg,
                  thrust_max_n, cable_stiffness_n_per_m, cable_damping_n_s_per_m,
                  damping_ramp_m, inner_loop_rad_s, inner_loop_damping, tracking_cap_m,
-                 step_s, tension_warning_n, thrust_min_z_n, tension_observer_rad_s,
+                 step_s, tension_warning_n, thrust_min_z_n, speed_max_m_s, tension_observer_rad_s,
                  load_inertia_kg_m2
 """
 
@@ -144,6 +144,7 @@ class PlantConfig:
     step_s: float = 1.0e-4
     tension_warning_n: float = 0.5
     thrust_min_z_n: float | None = None
+    speed_max_m_s: float | None = None
     tension_observer_rad_s: float = 20.0
     load_inertia_kg_m2: tuple[float, ...] | None = None
 
@@ -201,7 +202,7 @@ _POSITIVE = {("system", "edge_m"), ("system", "cable_m"), ("system", "load_mass_
              ("network", "ge_burst_len"),
              ("plant", "robot_mass_kg"), ("plant", "thrust_max_n"), ("plant", "cable_stiffness_n_per_m"),
              ("plant", "damping_ramp_m"), ("plant", "inner_loop_rad_s"), ("plant", "inner_loop_damping"),
-             ("plant", "tracking_cap_m"), ("plant", "step_s")}
+             ("plant", "tracking_cap_m"), ("plant", "step_s"), ("plant", "speed_max_m_s")}
 _NON_NEGATIVE = {("control", "mu"), ("control", "delay_budget_ms"), ("control", "delay_uncertainty_ms"),
                  ("network", "latency_ms"), ("network", "jitter_ms"),
                  ("sensor", "noise_std"), ("sensor", "sampling_jitter_ms"),

@@ -26,7 +26,8 @@ class DynamicParams:
     """The dynamic plant's parameters (``[plant]`` in a scenario; SCIENCE-NEXT 2.6).
 
     ``load_inertia_kg_m2`` None: a thin triangular plate, ``diag(m l^2/24, m l^2/24, m l^2/12)``;
-    ``thrust_min_z_n`` None: ``0.1 m_L g`` (SCIENCE-NEXT 2.5).
+    ``thrust_min_z_n`` None: ``0.1 m_L g`` (SCIENCE-NEXT 2.5). ``speed_max_m_s`` None: no
+    limit on a robot's commanded speed (else a longer command is cut to it, and counted).
     """
 
     robot_mass_kg: float = 1.145
@@ -40,6 +41,7 @@ class DynamicParams:
     step_s: float = 1.0e-4
     tension_warning_n: float = 0.5
     thrust_min_z_n: float | None = None
+    speed_max_m_s: float | None = None
     tension_observer_rad_s: float = 20.0
     load_inertia_kg_m2: tuple[float, float, float] | None = None
     gravity_m_s2: float = GRAVITY_M_S2
@@ -184,6 +186,8 @@ class DynamicPhysics:
         self._low = [False] * dynamic.N_CABLES
         self._saturated_s = np.zeros(N_ROBOTS)
         self._min_tension = np.full(dynamic.N_CABLES, np.inf)
+        self.speed_saturated = [0] * N_ROBOTS
+        self._speed_cut = [False] * N_ROBOTS
         self.samples: dict[str, list] = {key: [] for key in (
             "t_s", "tensions_n", "thrust_n", "saturated", "kinematic_distance", "tracking_lag_m",
             "velocity_lag_m_s", "circle_residual_m", "robots_m", "sigma_min")}
@@ -205,7 +209,8 @@ class DynamicPhysics:
         span = t_s - self.t_s
         if span <= 0:
             return []
-        self.u = np.array(u, dtype=float)
+        commanded = np.array(u, dtype=float)
+        self.u, speed_events = self._speed_limited(commanded)
         steps = max(1, math.ceil(span / self.params.step_s - STEP_ROUNDING_S / self.params.step_s))
         before_events, before_saturated = self.n_events, self.acc[6:9].copy()
         self.acc[:6] = np.inf  # this interval's smallest tensions
@@ -213,10 +218,30 @@ class DynamicPhysics:
                                           steps=steps, acc=self.acc, events=self.events,
                                           n_events=self.n_events, taut=self.taut)
         self._min_tension = np.minimum(self._min_tension, self.acc[:6])
-        out = self._tension_warnings() + self._cable_events(before_events) + self._thrust_events(before_saturated)
+        out = speed_events + self._tension_warnings() + self._cable_events(before_events)
+        out += self._thrust_events(before_saturated)
         self.t_s = t_s
-        out += self._shadow(t_s, self.u)
+        out += self._shadow(t_s, commanded)
         return out
+
+    def _speed_limited(self, u: np.ndarray) -> tuple[np.ndarray, list[tuple[str, str]]]:
+        """``u`` with each robot's speed cut to ``speed_max_m_s``; each cut is counted, and
+        warned about when a robot starts being cut."""
+        limit, out = self.params.speed_max_m_s, []
+        if limit is None:
+            return u, out
+        limited = u.reshape(3, 3).copy()
+        for robot, speed in enumerate(np.linalg.norm(limited, axis=1)):
+            cut = bool(speed > limit)
+            if cut:
+                limited[robot] *= limit / speed
+                self.speed_saturated[robot] += 1
+            if cut != self._speed_cut[robot]:
+                self._speed_cut[robot] = cut
+                out.append(("warning" if cut else "info",
+                            f"robot {robot + 1} commanded {speed:.3g} m/s, cut to {limit:g} m/s" if cut
+                            else f"robot {robot + 1} back within {limit:g} m/s"))
+        return limited.ravel(), out
 
     def sample(self, h: int, t_s: float) -> None:
         dy, diag = dynamic.rhs(self.y, self.u, self.par, self.verts)
@@ -296,6 +321,9 @@ class DynamicPhysics:
             reasons.append(f"q0 cannot hang: static tension <= 0 in cable(s) {[j + 1 for j in self.infeasible_start]}")
         if longest > self.period_s:
             reasons.append(f"a cable slack for {longest * 1e3:.1f} ms, longer than a period")
+        if any(self.speed_saturated):
+            reasons.append(f"commands beyond {self.params.speed_max_m_s:g} m/s cut ({sum(self.speed_saturated)} "
+                           "interval(s))")
         if np.any(acc[6:9] > 0):
             reasons.append(f"thrust saturated ({100 * max(saturated_fraction):.1f}% of the time, robot "
                            f"{int(np.argmax(acc[6:9])) + 1})")
@@ -316,6 +344,7 @@ class DynamicPhysics:
             "slack_transitions": self.n_events,
             "longest_slack_s": longest,
             "thrust_max_n": float(acc[9]),
+            "speed_saturated_intervals": self.speed_saturated,
             "thrust_saturated_s": acc[6:9].tolist(),
             "thrust_saturated_fraction": saturated_fraction,
             "tracking_lag_rms_m": np.sqrt(acc[16:19] / duration).tolist(),

@@ -213,6 +213,17 @@ def test_thrust_never_exceeds_its_limit_and_saturation_is_counted():
     assert any("thrust saturated" in e["text"] for e in trace.events)
 
 
+def test_a_command_beyond_the_speed_limit_is_cut_and_counted():
+    plant = DynamicPhysics(MODEL, Q_REF, DynamicParams(speed_max_m_s=1.0), period_s=0.01)
+    fast = np.zeros(9)
+    fast[3:6] = [3.0, 0.0, 4.0]  # robot 2 at 5 m/s
+    events = plant.advance(0.01, fast) + plant.advance(0.02, fast) + plant.advance(0.03, np.zeros(9))
+    assert np.linalg.norm(plant.u[3:6]) == 0.0 and plant.speed_saturated == [0, 2, 0]
+    assert [text for _, text in events if "m/s" in text] == ["robot 2 commanded 5 m/s, cut to 1 m/s",
+                                                            "robot 2 back within 1 m/s"]
+    assert "commands beyond 1 m/s cut (2 interval(s))" in plant.stats()["infeasible"]
+
+
 # -- scenario, command line ---------------------------------------------------------------
 @pytest.mark.parametrize("table, match", [
     ({"model": "rigid"}, r"\[plant\] model: expected one of kinematic, dynamic, got 'rigid'"),
