@@ -194,6 +194,13 @@ class DynamicPhysics:
         self.infeasible_start = [j for j, t in enumerate(self.static_tensions_n) if t <= 0]
 
     # -- the interface ------------------------------------------------------------------
+    def warm_up(self) -> None:
+        """Load (or compile) the kernel on a copy of the state: nothing of this plant changes."""
+        scratch_acc, scratch_events, scratch_taut = dynamic.new_accumulators(), np.zeros((8, 3)), self.taut.copy()
+        dynamic.integrate(self.y.copy(), self.u, self.par, self.verts, t0_s=0.0, dt_s=self.params.step_s, steps=1,
+                          acc=scratch_acc, events=scratch_events, n_events=0, taut=scratch_taut)
+        dynamic.rhs(self.y, self.u, self.par, self.verts)
+
     @property
     def q(self) -> np.ndarray:
         return configuration(self.model, self.y)[0]

@@ -80,6 +80,14 @@ class PlantBehaviour:
     def p(self) -> np.ndarray:
         return self.physics.p
 
+    def warm_up(self) -> None:
+        """Load what the physics needs before the run starts (the node process calls this
+        before it says it is alive): the dynamic plant's compiled kernel takes about a second
+        to load, which in wall time would cost the first samples."""
+        warm_up = getattr(self.physics, "warm_up", None)
+        if warm_up is not None:
+            warm_up()
+
     def next_wakeup_s(self) -> float | None:
         candidates = [t for t in self.expires_s if np.isfinite(t) and t > self.t_s]
         if self.next_sample <= self.periods:

@@ -372,3 +372,15 @@ def test_every_command_takes_plant(command):
         assert runs._overrides(args)["plant"] == {"model": "dynamic"}
     with pytest.raises(SystemExit):
         parser().parse_args(command + ["--plant", "rigid"])
+
+
+def test_the_plant_warms_the_kernel_up_without_moving():
+    """A wall-clock plant loads its kernel before it says it is alive (else the load, about a
+    second, costs the first samples); the warm-up changes nothing."""
+    s = scenarios.with_overrides(scenarios.load(FAR), {"plant": {"model": "dynamic"}})
+    plant = build.behaviour("plant", s, "offline", 25.0)
+    before = plant.physics.y.copy()
+    plant.warm_up()
+    np.testing.assert_array_equal(plant.physics.y, before)
+    assert plant.physics.t_s == 0.0 and plant.physics.n_events == 0
+    build.behaviour("plant", scenarios.load(FAR), "offline", 25.0).warm_up()  # the kinematic plant: nothing to do
