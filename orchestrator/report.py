@@ -58,7 +58,21 @@ def plant_summary(plant_stats: dict, q: list, model=None) -> dict:
             "infeasible": [f"negative tension in the taut model ({smallest:.3g} N)"] if negative else []}
 
 
-def strategy_summary(result, *, period_s: float, periods: int, clock: str, model=None) -> dict:
+def compensation_summary(counters: dict, *, mode: str, delay_budget_s: float) -> dict:
+    """Delay compensation's figures: the budget, and what missed it. ``late`` counts inputs
+    dropped for arriving after their instant (at each agent, and the planner's late
+    measurements); ``filled_in`` the samples predicted from an earlier measurement instead."""
+    behaviours = {node: c.get("behaviour", {}) for node, c in counters.items()}
+    agents = [b for node, b in behaviours.items() if node.startswith("agent-")]
+    planner = behaviours.get("planner") or {}
+    return {"mode": mode, "delay_budget_ms": delay_budget_s * 1e3,
+            "late": sum(a.get("late", 0) for a in agents) + planner.get("late_measurements", 0),
+            "filled_in": sum(a.get("filled_in", 0) for a in agents) + planner.get("filled_in", 0),
+            "capped_gains": planner.get("capped_gains", 0)}
+
+
+def strategy_summary(result, *, period_s: float, periods: int, clock: str, compensation: str = "none",
+                     delay_budget_s: float = 0.0, model=None) -> dict:
     """One strategy's figures: the true ``|e(hT)|``, what crossed the network, and the plant
     (:func:`plant_summary`; ``model`` the :class:`plant.model.FlyCrane` for the static tensions)."""
     trace, counters = result.trace, result.counters
@@ -82,6 +96,7 @@ def strategy_summary(result, *, period_s: float, periods: int, clock: str, model
         "planner": counters.get("planner", {}).get("behaviour"),
         "wall_s": result.wall_s,
         "events": trace.events,
+        "compensation": compensation_summary(counters, mode=compensation, delay_budget_s=delay_budget_s),
     }
     summary["plant"] = plant_summary(plant, trace.q, model)
     summary["tensions_n"] = summary["plant"]["tensions_n"]
@@ -95,6 +110,12 @@ def strategy_summary(result, *, period_s: float, periods: int, clock: str, model
             "sample_lateness_ms": _percentiles_ms(plant.get("sample_lateness_s", [])),
             "missed_periods": missed_periods(delays, period_s=period_s, periods=periods),
         }
+        if compensation != "none":
+            applied_delays = [delay for robot in delays for _, delay in robot]
+            summary["wall"]["delay_budget_ms"] = delay_budget_s * 1e3
+            summary["wall"]["late"] = summary["compensation"]["late"]
+            # Applied after its instant (the robot's own clock was late): should never happen.
+            summary["wall"]["applied_after_budget"] = sum(1 for d in applied_delays if d > delay_budget_s + period_s / 2)
     return summary
 
 
@@ -149,6 +170,20 @@ def plant_lines(rows: list[tuple[str, dict]]) -> list[str]:
     return out
 
 
+def compensation_lines(rows: list[tuple[str, dict]]) -> list[str]:
+    """One line per strategy run with delay compensation: its budget and what missed it."""
+    out = []
+    for name, summary in rows:
+        comp = summary.get("compensation") or {}
+        if comp.get("mode", "none") == "none":
+            continue
+        capped = f", k_h T capped {comp['capped_gains']} times" if comp.get("capped_gains") else ""
+        out.append(f"{name} {summary['strategy']}: compensation {comp['mode']}, delay budget "
+                   f"{comp['delay_budget_ms']:.4g} ms: {comp['late']} after their instant (dropped), {comp['filled_in']} filled in"
+                   f"{capped}")
+    return out
+
+
 def wall_lines(rows: list[tuple[str, dict]]) -> list[str]:
     out = []
     for name, summary in rows:
@@ -161,5 +196,6 @@ def wall_lines(rows: list[tuple[str, dict]]) -> list[str]:
             f"{_fmt(latency and latency['p50'], '.3f', '-')}/{_fmt(latency and latency['p99'], '.3f', '-')} ms, "
             f"loop delay p50/p99 {_fmt(delay and delay['p50'], '.3f', '-')}/{_fmt(delay and delay['p99'], '.3f', '-')} ms, "
             f"missed periods {wall['missed_periods']}"
+            + (f", budget {wall['delay_budget_ms']:.4g} ms, {wall['late']} late" if "delay_budget_ms" in wall else "")
         )
     return out
