@@ -44,7 +44,7 @@ def _overrides(args) -> dict:
     control = {"periods": args.periods, "period_s": args.period, "hold": args.hold,
                "compensation": args.compensation, "delay_budget_ms": args.delay_budget_ms}
     run = {"clock": args.clock}
-    tables = {"network": network, "control": control, "run": run}
+    tables = {"network": network, "control": control, "run": run, "plant": {"model": getattr(args, "plant", None)}}
     return {name: {k: v for k, v in table.items() if v is not None} for name, table in tables.items()}
 
 
@@ -114,7 +114,8 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
         if strategy in warnings:
             result.trace.events.insert(0, {"t_s": None, "node": "orchestrator", "level": "warning",
                                            "text": warnings[strategy]})
-        result.trace.write_csv(out / f"trace-{strategy}.csv")
+        result.trace.write_csv(out / f"trace-{strategy}.csv",
+                               dynamic=result.counters.get("plant", {}).get("behaviour", {}).get("dynamic"))
         results[strategy] = result
         if recorded is not None:
             recorded[-1].traces[strategy] = result.trace
@@ -132,7 +133,8 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
         "period_s": control.period_s,
         "strategies": {s: report.strategy_summary(r, period_s=control.period_s, periods=control.periods,
                                                   clock=resolved.run.clock, compensation=control.compensation,
-                                                  delay_budget_s=build.delay_budget_s(resolved, s))
+                                                  delay_budget_s=build.delay_budget_s(resolved, s),
+                                                  model=build.model_for(resolved))
                        | {"deaths": r.deaths, "rejoins": r.rejoins, "pids": r.pids} for s, r in results.items()},
         "plot": str(out / "comparison.png"),
     }
@@ -241,7 +243,7 @@ def _print_human(summary: dict) -> None:
     rows = [(part["scenario"], s) for part in summary["scenarios"] for s in part["strategies"].values()]
     if rows:
         print(report.comparison_table(rows))
-        for line in report.compensation_lines(rows) + report.wall_lines(rows):
+        for line in report.compensation_lines(rows) + report.wall_lines(rows) + report.plant_lines(rows):
             print(line)
     for part in summary["scenarios"]:
         gain = part["offline_gain"]
