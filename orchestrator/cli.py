@@ -6,6 +6,7 @@
     skytow run [SCENARIO.toml] [--strategy offline|online|both] [--clock sim|wall] ...
     skytow sweep [SCENARIO.toml] --latency-ms 0,5,10,20 --loss 0,0.1,0.3,0.5 [--loss-model ...] ...
     skytow bench [--quick] [--json] [--only GROUPS]
+    skytow stability [SCENARIO.toml] [--latency-ms L] [--delay-budget-ms X] [--delay-uncertainty-ms U] ...
     skytow node plant|sensor|agent|planner [--index i] --scenario FILE ...
     skytow access [DIR] [--new-passwords]
 
@@ -31,6 +32,9 @@ DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper
 # Where `skytow access` writes (from the folder of docker-compose.yml) and the override looks.
 DEFAULT_ACCESS_DIR = "deploy/secure"
 PAPER_SCENARIOS = ("paper-near", "paper-far")
+PLANT_CHOICES = ("kinematic", "dynamic")
+PLANT_HELP = ("the plant: kinematic (the paper's ideal velocity-controlled robots) or dynamic (masses, "
+              "elastic cables that can go slack, thrust limits, an inner loop; [plant] in the scenario)")
 
 
 class Progress:
@@ -109,7 +113,7 @@ def cmd_gain(args) -> int:
 
 # -- skytow simulate -----------------------------------------------------------------------
 def cmd_simulate(args) -> int:
-    from orchestrator import build, plots, simulate
+    from orchestrator import build, plots, report, simulate
     from orchestrator.trace import write_json
 
     control = {"strategy": args.strategy, "periods": args.periods, "period_s": args.period,
@@ -117,28 +121,38 @@ def cmd_simulate(args) -> int:
                "delay_budget_ms": args.delay_budget_ms}
     network = {"latency_ms": args.latency_ms, "loss": args.loss, "seed": args.seed}
     initial = {"q0": tuple(parse_q0(args.q0))} if args.q0 else {}
-    scenario = load_scenario(args.scenario, {"control": control, "initial": initial, "network": network})
+    scenario = load_scenario(args.scenario, {"control": control, "initial": initial, "network": network,
+                                             "plant": {"model": args.plant}})
     strategy = scenario.control.strategy
-    design = None
+    design, plant_stats = None, {}
     if strategy == "continuous":
+        if scenario.plant.model != "kinematic":
+            raise ScenarioError("--plant dynamic: the continuous strategy (8) is the kinematic plant's; "
+                                "use --strategy offline or online")
         trace = simulate.simulate_continuous(scenario)
     else:
         design = build.design_gain(scenario, progress=Progress("mu_hat (19)", quiet=args.json))
-        trace, _ = simulate.simulate_sampled(scenario, strategy, design.gain_per_s)
+        trace, runners = simulate.simulate_sampled(scenario, strategy, design.gain_per_s)
+        plant_stats = runners["plant"].behaviour.stats()
+    plant = report.plant_summary(plant_stats, trace.q, build.model_for(scenario))
     result = trace.to_dict() | {"scenario": scenario.scenario.name,
                                 "offline_gain": design.to_dict() if design else None,
-                                "time_to_1e-6_s": trace.time_to_error_s()}
+                                "time_to_1e-6_s": trace.time_to_error_s(),
+                                "plant": plant, "tensions_n": plant["tensions_n"],
+                                "slack_events": plant["slack_events"]}
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "scenario.json").write_text(scenario.to_json())
         write_json(out / "trace.json", result)
-        trace.write_csv(out / "trace.csv")
+        trace.write_csv(out / "trace.csv", dynamic=plant.get("dynamic"))
         plots.figure_5(out / "error.png", [(scenario.scenario.name, [trace])])
     if args.json:
         print(json.dumps(result))
         return 0
-    print(f"{scenario.scenario.name}: {strategy}, T = {scenario.control.period_s} s, {scenario.control.periods} periods")
+    plant_note = "" if scenario.plant.model == "kinematic" else f", dynamic plant (w_n = {scenario.plant.inner_loop_rad_s:g} rad/s)"
+    print(f"{scenario.scenario.name}: {strategy}, T = {scenario.control.period_s} s, "
+          f"{scenario.control.periods} periods{plant_note}")
     if strategy != "continuous" and scenario.control.compensation != "none":
         print(f"  compensation {scenario.control.compensation}: commands apply at t_h + "
               f"{1e3 * build.delay_budget_s(scenario, strategy):.4g} ms (the delay budget)")
@@ -147,6 +161,12 @@ def cmd_simulate(args) -> int:
     errors = trace.error_norm
     print(f"  |e(0)| = {errors[0]:.4g}   |e(NT)| = {errors[-1]:.4g}   "
           f"time to |e| < 1e-6: {_seconds(trace.time_to_error_s())}")
+    if plant["model"] == "dynamic":
+        smallest = min(t for t in plant["min_tension_n"] if t is not None)
+        print(f"  min tension {smallest:.3g} N, thrust saturated {100 * max(plant['thrust_saturated_fraction']):.0f}% "
+              f"of the time, tracking lag max {max(plant['tracking_lag_max_m']):.3g} m")
+    for line in report.plant_lines([(scenario.scenario.name, {"strategy": strategy, "plant": plant})]):
+        print("  " + line)
     if args.out:
         print(f"  wrote {args.out}/trace.csv, trace.json, error.png")
     return 0
@@ -182,6 +202,13 @@ def cmd_bench(args) -> int:
     from orchestrator.bench import bench_command
 
     return bench_command(args)
+
+
+# -- skytow stability ----------------------------------------------------------------------
+def cmd_stability(args) -> int:
+    from orchestrator.stability import stability_command
+
+    return stability_command(args, progress=lambda label: Progress(label, quiet=args.json))
 
 
 # -- skytow node ---------------------------------------------------------------------------
@@ -292,6 +319,7 @@ def parser() -> argparse.ArgumentParser:
     gain_source.add_argument("--radius", type=float, help="estimate mu_hat on the ball of this radius")
     sim.add_argument("--periods", type=int, help="number of sampling periods N")
     sim.add_argument("--period", type=float, help="sampling period T in s")
+    sim.add_argument("--plant", choices=PLANT_CHOICES, help=PLANT_HELP)
     sim.add_argument("--latency-ms", type=float, help="wireless latency per hop (ms)")
     sim.add_argument("--loss", type=float, help="wireless loss probability")
     sim.add_argument("--seed", type=int, help="network seed")
@@ -319,6 +347,7 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, help="network seed (every loss and delay draw derives from it)")
     run.add_argument("--periods", type=int, help="number of sampling periods N")
     run.add_argument("--period", type=float, help="sampling period T in s")
+    run.add_argument("--plant", choices=PLANT_CHOICES, help=PLANT_HELP)
     run.add_argument("--out", default="runs", help="runs folder (default runs/); the run goes in <out>/<run-id>")
     run.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     run.add_argument("--quiet", action="store_true", help="no live status on stderr")
@@ -353,6 +382,7 @@ def parser() -> argparse.ArgumentParser:
     sweep.add_argument("--jobs", type=int, help="cells run at once (default: the number of CPUs)")
     sweep.add_argument("--periods", type=int, help="number of sampling periods N")
     sweep.add_argument("--period", type=float, help="sampling period T in s")
+    sweep.add_argument("--plant", choices=PLANT_CHOICES, help=PLANT_HELP)
     sweep.add_argument("--out", default="runs", help="runs folder (default runs/); the sweep goes in <out>/<sweep-id>")
     sweep.add_argument("--json", action="store_true", help="print the rows as one JSON list")
     sweep.add_argument("--quiet", action="store_true", help="no progress on stderr")
@@ -369,9 +399,24 @@ def parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="the performance figures, each against its baseline (README, Performance)")
     bench.add_argument("--quick", action="store_true", help="fewer repeats and a shorter period sweep (about half a minute)")
     bench.add_argument("--json", action="store_true", help="print one JSON object keyed by figure name")
-    bench.add_argument("--only", metavar="GROUPS", help="comma-separated figure groups to run: online_gain, mu_hat, "
-                                                        "transport, loop_delay, smallest_period, sim_throughput")
+    bench.add_argument("--only", metavar="GROUPS", help="comma-separated figure groups to run: online_gain, prediction, "
+                                                        "mu_hat, transport, loop_delay, smallest_period, sim_throughput, plant")
     bench.set_defaults(func=cmd_bench)
+
+    stab = sub.add_parser("stability", help="the largest stable kT and the rate against the loop delay, with and "
+                                            "without prediction, and the scenario's operating point")
+    stab.add_argument("scenario", nargs="?", help=f"scenario TOML (default {DEFAULT_SCENARIO.name})")
+    stab.add_argument("--latency-ms", type=float, help="wireless latency per hop, ms (default: the scenario's)")
+    stab.add_argument("--delay-budget-ms", type=float,
+                      help="the delay budget d of the predicting loop, ms (default: the scenario's, else the "
+                           "network's bound)")
+    stab.add_argument("--delay-uncertainty-ms", type=float,
+                      help="how far the predicting loop's true delay may be from d, ms (default: the scenario's)")
+    stab.add_argument("--period", type=float, help="sampling period T in s (default: the scenario's)")
+    stab.add_argument("--out", default="runs/stability", help="writes stability.png and stability.json here "
+                                                              "(default runs/stability)")
+    stab.add_argument("--json", action="store_true", help="print one JSON object")
+    stab.set_defaults(func=cmd_stability)
 
     node = sub.add_parser("node", help="one node process (the orchestrator starts these; so can you)")
     node.add_argument("kind", choices=("plant", "sensor", "agent", "planner"))

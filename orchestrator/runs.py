@@ -44,7 +44,7 @@ def _overrides(args) -> dict:
     control = {"periods": args.periods, "period_s": args.period, "hold": args.hold,
                "compensation": args.compensation, "delay_budget_ms": args.delay_budget_ms}
     run = {"clock": args.clock}
-    tables = {"network": network, "control": control, "run": run}
+    tables = {"network": network, "control": control, "run": run, "plant": {"model": getattr(args, "plant", None)}}
     return {name: {k: v for k, v in table.items() if v is not None} for name, table in tables.items()}
 
 
@@ -91,6 +91,9 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
     scenario_path = out / "scenario.json"
     scenario_path.write_text(resolved.to_json())
     strategies = ("offline", "online") if args.strategy == "both" else (args.strategy,)
+    warnings = stability_warnings(resolved, design, strategies)
+    for text in warnings.values():
+        print(f"skytow run: warning: {name} {text}", file=sys.stderr, flush=True)
     results = {}
     if recorded is not None:
         recorded.append(recording.RecordedScenario(name, build.model_for(resolved), resolved.q_ref))
@@ -108,7 +111,11 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
                      log_dir=out / "logs" / strategy, status=lambda text, n=name: status(f"{n} {text}"),
                      extra_listen=getattr(args, "listen", None) or (), faults=_faults(args), access=access, **external)
         result = bus.execute()
-        result.trace.write_csv(out / f"trace-{strategy}.csv")
+        if strategy in warnings:
+            result.trace.events.insert(0, {"t_s": None, "node": "orchestrator", "level": "warning",
+                                           "text": warnings[strategy]})
+        result.trace.write_csv(out / f"trace-{strategy}.csv",
+                               dynamic=result.counters.get("plant", {}).get("behaviour", {}).get("dynamic"))
         results[strategy] = result
         if recorded is not None:
             recorded[-1].traces[strategy] = result.trace
@@ -125,10 +132,23 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
         "offline_gain": design.to_dict(),
         "period_s": control.period_s,
         "strategies": {s: report.strategy_summary(r, period_s=control.period_s, periods=control.periods,
-                                                  clock=resolved.run.clock)
+                                                  clock=resolved.run.clock, compensation=control.compensation,
+                                                  delay_budget_s=build.delay_budget_s(resolved, s),
+                                                  model=build.model_for(resolved))
                        | {"deaths": r.deaths, "rejoins": r.rejoins, "pids": r.pids} for s, r in results.items()},
         "plot": str(out / "comparison.png"),
     }
+
+
+def stability_warnings(scenario, design, strategies) -> dict[str, str]:
+    """Strategy -> what the linearised loop (``skytow stability``) says of its gain and delay,
+    for the strategies it calls unstable or marginal with the scenario's compensation."""
+    from orchestrator import stability
+
+    compensation = scenario.control.compensation
+    points = stability.operating_points(scenario, design.tau_o_bar, "k* T = tau_o_bar(mu) (22)")
+    return {point.strategy: f"{point.strategy}: {point.verdicts[compensation]['message']}"
+            for point in points if point.strategy in strategies and not point.verdicts[compensation]["stable"]}
 
 
 def _faults(args) -> list[Fault]:
@@ -223,7 +243,7 @@ def _print_human(summary: dict) -> None:
     rows = [(part["scenario"], s) for part in summary["scenarios"] for s in part["strategies"].values()]
     if rows:
         print(report.comparison_table(rows))
-        for line in report.wall_lines(rows):
+        for line in report.compensation_lines(rows) + report.wall_lines(rows) + report.plant_lines(rows):
             print(line)
     for part in summary["scenarios"]:
         gain = part["offline_gain"]

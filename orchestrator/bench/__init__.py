@@ -1,7 +1,7 @@
 """``skytow bench [--quick] [--json] [--only GROUPS]``: what users pay, each figure against its baseline.
 
-Six groups of figures (README, "Performance"; :data:`GROUPS` names them for ``--only``):
-the online gain per sample, the ``mu_hat`` design, the transport's one-way latency (with what
+Seven groups of figures (README, "Performance"; :data:`GROUPS` names them for ``--only``):
+the online gain per sample, delay compensation's cost per sample, the ``mu_hat`` design, the transport's one-way latency (with what
 a decode costs a node that slept), the control-loop delay in wall time, the smallest period
 that holds (with its floor: raw Zenoh's CPU for one period's messages), and the sim-time
 throughput (with its ceiling, the same messages with no work, and the CPU per simulated
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from orchestrator.bench import loop, numerics, skeleton, transport
+from orchestrator.bench import loop, numerics, prediction, skeleton, transport
 from orchestrator.bench.figures import Figure, table
 from orchestrator.run import RunFailure
 from plant.model import FlyCrane
@@ -34,7 +34,8 @@ def _say(quiet: bool, text: str) -> None:
 
 
 # The figure groups, in the issue's order, as ``skytow bench --only`` names them.
-GROUPS = ("online_gain", "mu_hat", "transport", "loop_delay", "smallest_period", "sim_throughput")
+GROUPS = ("online_gain", "prediction", "mu_hat", "transport", "loop_delay", "smallest_period", "sim_throughput",
+          "plant")
 
 
 def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUPS) -> list[Figure]:
@@ -50,10 +51,17 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
         _say(quiet, "bench: online gain")
         figures.append(numerics.online_gain(model, Q_REF, PERIOD_S, samples=50 if quick else 200,
                                             baseline_samples=5 if quick else 20, repeats=2 if quick else 5))
+    if "prediction" in only:
+        _say(quiet, "bench: delay compensation's cost per sample (planner and offline agent, with and without)")
+        figures.append(prediction.planner_prediction(runs=4 if quick else 12, periods=12))
+        figures.append(prediction.agent_prediction(runs=4 if quick else 12, periods=12))
     if "mu_hat" in only:
         _say(quiet, "bench: mu_hat")
         figures.append(numerics.mu_rate(model, Q_REF, batch=1024 if quick else 4096, loop=8 if quick else 32))
         figures.append(numerics.mu_goal(model, Q_REF, reference_samples=256 if quick else 2048))
+    if "plant" in only:
+        _say(quiet, "bench: the plant's period, dynamic vs kinematic")
+        figures.append(_plant_figure(model, quick=quick))
     if "transport" in only:
         _say(quiet, "bench: decode after idle")
         figures.append(transport.decode_after_idle(count=300 if quick else 1000))
@@ -97,6 +105,18 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
             throughput, cpu, memory = loop.sim_throughput(runs, error=errors[0] if errors else None)
             figures += [throughput, ceiling, cpu, memory]
     return figures
+
+
+def _plant_figure(model: FlyCrane, *, quick: bool):
+    from orchestrator import build, simulate
+    from orchestrator import scenario as scenarios
+    from orchestrator.bench import plant
+
+    far = Path(__file__).resolve().parents[2] / "scenarios" / "paper-far-online.toml"
+    scenario = scenarios.with_overrides(scenarios.load(far), {"control": {"periods": 60}})
+    trace, _ = simulate.simulate_sampled(scenario, "offline", build.design_gain(scenario).gain_per_s)
+    commands = np.nan_to_num(np.array(trace.u))
+    return plant.plant_period(model, scenario.q0, commands, scenario.control.period_s, repeats=1 if quick else 5)
 
 
 def bench_command(args) -> int:
