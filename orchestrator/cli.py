@@ -251,14 +251,53 @@ def cmd_sweep(args) -> int:
 
 
 # -- argument parsing ----------------------------------------------------------------------
+def version_text() -> str:
+    """``skytow 0.1.0 (wire schema 1, control plane 2)``: the build, and the two versions a
+    node and its orchestrator must share."""
+    from importlib import metadata
+
+    from transport.codec import SCHEMA_VERSION
+    from transport.control import CONTROL_VERSION
+
+    try:
+        version = metadata.version("skytow")
+    except metadata.PackageNotFoundError:
+        version = "(not installed)"
+    return f"skytow {version} (wire schema {SCHEMA_VERSION}, control plane {CONTROL_VERSION})"
+
+
+class _VersionAction(argparse.Action):
+    def __init__(self, option_strings, dest, **kwargs):
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(version_text())
+        parser.exit()
+
+
+def command_list(usage: str, commands: tuple[tuple[str, str], ...]) -> str:
+    """The usage line and every command with its one-line help (what a bare ``skytow`` prints)."""
+    width = max(len(name) for name, _ in commands)
+    lines = [usage.rstrip(), "", "commands:"] + [f"  {name:<{width}}  {text}" for name, text in commands]
+    lines += ["", "skytow COMMAND --help lists a command's options; skytow --version says the build."]
+    return "\n".join(lines)
+
+
 def parser() -> argparse.ArgumentParser:
     top = argparse.ArgumentParser(
         prog="skytow",
         description="Cooperative aerial load transport over sampled, imperfect networks (the Fly-Crane).",
     )
-    sub = top.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    top.add_argument("--version", action=_VersionAction, help="print the version and the wire and control-plane "
+                                                               "schema versions, and exit")
+    sub = top.add_subparsers(dest="command", metavar="COMMAND")
+    commands = []
 
-    gain = sub.add_parser("gain", help="design the offline gain k* (Sec. IV-A) for a ball of radius R")
+    def command(name: str, text: str) -> argparse.ArgumentParser:
+        commands.append((name, text))
+        return sub.add_parser(name, help=text, description=text)
+
+    gain = command("gain", "design the offline gain k* (Sec. IV-A) for a ball of radius R")
     gain.add_argument("--radius", type=float, required=True, help="radius r of the ball B_r(q^r) (rad and m)")
     gain.add_argument("--samples", type=int, default=2000, help="samples for mu_hat (19) (default 2000)")
     gain.add_argument("--seed", type=int, default=0, help="seed of the sample stream (default 0)")
@@ -266,7 +305,7 @@ def parser() -> argparse.ArgumentParser:
     gain.add_argument("--json", action="store_true", help="print one JSON object")
     gain.set_defaults(func=cmd_gain)
 
-    sim = sub.add_parser("simulate", help="the closed loop in one process")
+    sim = command("simulate", "the closed loop in one process")
     sim.add_argument("scenario", nargs="?", help=f"scenario TOML (default {DEFAULT_SCENARIO.name})")
     sim.add_argument("--strategy", choices=("continuous", "offline", "online"))
     sim.add_argument("--q0", help="initial configuration: nine comma-separated numbers, rad and m")
@@ -279,11 +318,11 @@ def parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", help="write trace.csv, trace.json, scenario.json and error.png here")
     sim.set_defaults(func=cmd_simulate)
 
-    figures = sub.add_parser("figures", help="reproduce the paper's Fig. 4 and Fig. 5 as PNG")
+    figures = command("figures", "reproduce the paper's Fig. 4 and Fig. 5 as PNG")
     figures.add_argument("--out", default="runs/figures", help="output folder (default runs/figures)")
     figures.set_defaults(func=cmd_figures)
 
-    run = sub.add_parser("run", help="a scenario as real processes over Zenoh (default: the paper's comparison)")
+    run = command("run", "a scenario as real processes over Zenoh (default: the paper's comparison)")
     run.add_argument("scenario", nargs="?", help="scenario TOML (default: the paper's two initial conditions)")
     run.add_argument("--strategy", choices=("offline", "online", "both"), default="both")
     run.add_argument("--clock", choices=("sim", "wall"), help="sim (deterministic, fast) or wall (real time)")
@@ -312,13 +351,13 @@ def parser() -> argparse.ArgumentParser:
                           "through the router in $SKYTOW_ZENOH_ROUTER (docker compose)")
     run.set_defaults(func=cmd_run)
 
-    view = sub.add_parser("view", help="open a run's Rerun recording in the viewer")
+    view = command("view", "open a run's Rerun recording in the viewer")
     view.add_argument("run_dir", help="a run folder (runs/<id>) or its recording.rrd")
     view.add_argument("--screenshot", help="render headless to this PNG instead of opening a window")
     view.add_argument("--window-size", default="1600x900", help="viewer size for --screenshot (default 1600x900)")
     view.set_defaults(func=cmd_view)
 
-    sweep = sub.add_parser("sweep", help="each strategy over a latency x loss grid, every cell a real sim-time run")
+    sweep = command("sweep", "each strategy over a latency x loss grid, every cell a real sim-time run")
     sweep.add_argument("scenario", nargs="?", help=f"scenario TOML (default {DEFAULT_SCENARIO.name})")
     sweep.add_argument("--latency-ms", default="0,5,10,20", help="one-way latencies, comma-separated ms (default 0,5,10,20)")
     sweep.add_argument("--loss", default="0,0.1,0.3,0.5", help="loss probabilities, comma-separated (default 0,0.1,0.3,0.5)")
@@ -335,22 +374,21 @@ def parser() -> argparse.ArgumentParser:
     sweep.add_argument("--quiet", action="store_true", help="no progress on stderr")
     sweep.set_defaults(func=cmd_sweep)
 
-    access = sub.add_parser("access", help="the secure compose deployment's router config, auth dictionary and "
-                                           "per-service credentials (docker-compose.secure.yml)")
+    access = command("access", "write the secure compose deployment's credentials and access rules")
     access.add_argument("directory", nargs="?", default=DEFAULT_ACCESS_DIR,
                         help=f"where to write them (default {DEFAULT_ACCESS_DIR}, what the override file mounts)")
     access.add_argument("--new-passwords", action="store_true",
                         help="draw fresh passwords (default: keep those already in DIR/auth.txt)")
     access.set_defaults(func=cmd_access)
 
-    bench = sub.add_parser("bench", help="the performance figures, each against its baseline (README, Performance)")
+    bench = command("bench", "the performance figures, each against its baseline (README, Performance)")
     bench.add_argument("--quick", action="store_true", help="fewer repeats and a shorter period sweep (about half a minute)")
     bench.add_argument("--json", action="store_true", help="print one JSON object keyed by figure name")
     bench.add_argument("--only", metavar="GROUPS", help="comma-separated figure groups to run: online_gain, mu_hat, "
                                                         "transport, loop_delay, smallest_period, sim_throughput")
     bench.set_defaults(func=cmd_bench)
 
-    node = sub.add_parser("node", help="one node process (the orchestrator starts these; so can you)")
+    node = command("node", "one node process (the orchestrator starts these; so can you)")
     node.add_argument("kind", choices=("plant", "sensor", "agent", "planner"))
     node.add_argument("--index", type=int, help="the robot of an agent: 1, 2 or 3")
     node.add_argument("--scenario", help="scenario TOML or a run's resolved scenario.json (not with --external)")
@@ -368,11 +406,16 @@ def parser() -> argparse.ArgumentParser:
     node.add_argument("--incarnation", type=int, default=0,
                       help="how many times this node was started before in this run (a restart: default 0)")
     node.set_defaults(func=cmd_node)
+    top.set_defaults(commands=tuple(commands))
     return top
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parser().parse_args(argv)
+    top = parser()
+    args = top.parse_args(argv)
+    if args.command is None:
+        print(command_list(top.format_usage(), args.commands), file=sys.stderr)
+        return EXIT_USAGE
     try:
         return args.func(args)
     except ScenarioError as error:

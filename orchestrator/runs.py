@@ -89,7 +89,7 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
     resolved = scenarios.with_overrides(scenario, {"control": {"mu": design.mu}})
     scenario_path = out / "scenario.json"
     scenario_path.write_text(resolved.to_json())
-    strategies = ("offline", "online") if args.strategy == "both" else (args.strategy,)
+    strategies = _strategies(args)
     results = {}
     if recorded is not None:
         recorded.append(recording.RecordedScenario(name, build.model_for(resolved), resolved.q_ref))
@@ -130,11 +130,30 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
     }
 
 
+def _strategies(args) -> tuple[str, ...]:
+    return ("offline", "online") if args.strategy == "both" else (args.strategy,)
+
+
 def _faults(args) -> list[Fault]:
-    try:
-        return [Fault.parse(text) for text in getattr(args, "fault", None) or ()]
-    except ValueError as error:
-        raise ScenarioError(str(error)) from None
+    """``--fault`` parsed, each naming a node that every strategy of the run has (a usage
+    error otherwise, before anything starts)."""
+    faults = []
+    for text in getattr(args, "fault", None) or ():
+        try:
+            fault = Fault.parse(text)
+        except ValueError as error:
+            raise ScenarioError(str(error)) from None
+        for strategy in _strategies(args):
+            nodes = build.node_names(strategy)
+            if fault.node in nodes:
+                continue
+            if fault.node in build.node_names("online"):
+                raise ScenarioError(f"--fault {text}: there is no {fault.node} in an {strategy} run; "
+                                    "add --strategy online")
+            raise ScenarioError(f"--fault {text}: no node {fault.node!r}; the nodes are "
+                                f"{', '.join(build.node_names('online'))} (planner: online only)")
+        faults.append(fault)
+    return faults
 
 
 def _secure(args) -> bool:
@@ -169,6 +188,7 @@ def run_command(args) -> int:
     paths = _scenario_paths(args)
     for path in paths:
         scenarios.load(path)  # a typo fails now, before anything starts
+    _faults(args)
     fixed_id = _external_run_id(args)
     run_id = fixed_id or new_run_id("paper" if not args.scenario else Path(args.scenario).stem)
     run_dir = Path(args.out) / run_id

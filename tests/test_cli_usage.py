@@ -1,0 +1,64 @@
+"""The command line as a new user meets it: a bare ``skytow`` lists the commands, ``--version``
+says the build, and a ``--fault`` naming no node of the run is a one-line usage error."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+
+from orchestrator import cli
+from transport.codec import SCHEMA_VERSION
+from transport.control import CONTROL_VERSION
+
+
+def test_a_bare_skytow_lists_every_command_with_one_line_each(run_cli):
+    result = run_cli()
+    assert result.returncode == cli.EXIT_USAGE
+    assert result.stdout == ""
+    lines = result.stderr.splitlines()
+    assert lines[0].startswith("usage: skytow")
+    rows = [match.groups() for line in lines if (match := re.fullmatch(r"  (\S+) +(\S.*)", line))]
+    assert [name for name, _ in rows] == ["gain", "simulate", "figures", "run", "view", "sweep", "access", "bench", "node"]
+    for name, text in rows:
+        assert len(text) > 20 and len(f"  {name}  {text}") < 100, text  # a real description, on one line
+
+
+def test_the_list_is_the_parser_s_own_commands():
+    top = cli.parser()
+    listed = [name for name, _ in top.parse_args([]).commands]
+    required = {"gain": ["--radius", "0.1"], "view": ["runs/x"], "node": ["plant", "--run-id", "x"]}
+    for name in listed:
+        assert top.parse_args([name] + required.get(name, [])).command == name
+    with pytest.raises(SystemExit):
+        top.parse_args(["no-such-command"])
+
+
+def test_version_names_the_build_and_the_two_schema_versions(run_cli):
+    result = run_cli("--version")
+    assert result.returncode == 0, result.stderr
+    assert re.fullmatch(rf"skytow \d+\.\d+\.\d+ \(wire schema {SCHEMA_VERSION}, control plane {CONTROL_VERSION}\)\n",
+                        result.stdout), result.stdout
+
+
+@pytest.mark.parametrize("fault, says", [
+    ("kill:agent-9@0.1", "no node 'agent-9'; the nodes are plant, sensor, agent-1, agent-2, agent-3, planner"),
+    ("kill:planner@0.1", "there is no planner in an offline run; add --strategy online"),
+    ("kill:agent-1", "expected ACTION:NODE@SECONDS like kill:agent-1@0.2"),
+    ("explode:agent-1@0.1", "fault action: expected one of ('kill', 'restart'), got 'explode'"),
+    ("kill:agent-1@-1", "fault time: expected a time >= 0 s"),
+])
+def test_a_fault_the_run_cannot_carry_out_is_a_one_line_usage_error(run_cli, tmp_path, fault, says):
+    result = run_cli("run", "--quiet", "--out", tmp_path, "--fault", fault)
+    assert result.returncode == cli.EXIT_USAGE, result.stderr
+    assert result.stderr.count("\n") == 1 and "Traceback" not in result.stderr, result.stderr
+    assert result.stderr.startswith(f"skytow run: ") and says in result.stderr, result.stderr
+    assert list(tmp_path.iterdir()) == []  # refused before anything started
+
+
+def test_a_planner_fault_is_accepted_when_the_run_is_online_only():
+    args = cli.parser().parse_args(["run", "--strategy", "online", "--fault", "kill:planner@0.1"])
+    from orchestrator.runs import _faults
+
+    (fault,) = _faults(args)
+    assert (fault.action, fault.node, fault.at_s) == ("kill", "planner", 0.1)
