@@ -9,14 +9,13 @@ samples are processed as one batch of 9x9 Newton solves per ``tau`` step.
 
 from __future__ import annotations
 
-import functools
 import time
 from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
-from plant.model import FlyCrane, N_COORDS
+from plant.model import FlyCrane, N_COORDS, star_kinematics
 
 # The grid on which e'(tau) is followed for (19). The ratio in (19) is smooth in tau, so a
 # step of 0.01 resolves its maximum to well below the sampling error of mu_hat itself.
@@ -110,78 +109,6 @@ def sample_ball(radius: float, count: int, seed: int) -> np.ndarray:
 NEWTON_JACOBIAN_REFRESH = 3
 
 
-@functools.lru_cache(maxsize=8)
-def _planar_columns(planar: tuple, radius_m: float) -> np.ndarray:
-    """Robot i's ``c_i`` (x, y) and ``d n_i`` (x, y) as four (3, 1) columns, for broadcasting
-    over the batch axis (built once per model rather than on every call)."""
-    columns = (np.array(planar) * [1.0, 1.0, radius_m, radius_m]).T[:, :, None]
-    columns.flags.writeable = False
-    return columns
-
-
-def _star_terms(model: FlyCrane, q: np.ndarray, *, with_jacobian: bool = True):
-    """``h(q)`` and the star blocks of ``A_q``, batch axis last (contiguous per entry).
-
-    ``q`` has shape (9, M); returns ``p`` (9, M) and, with the Jacobian, robot i's alpha
-    column ``d_alpha[i]`` (3, M) and its orientation columns ``d_orient[i]`` (3, 3, M), the
-    angle index second; the position columns are the identity (MODEL.md). The same formulas
-    as :meth:`FlyCrane.positions_and_jacobian_batch` with the three robots stacked, each entry
-    in the order of operations of one robot at a time, so ``p`` (and with it the point Newton
-    converges to) is the same to the bit. ``w_i = R s_i`` and ``R ds_i/dalpha_i`` are one
-    ``einsum`` each over the robots, a third of the cost of their multiply-adds written out
-    (0.06-0.13 against 0.35-0.43 ms for 4096 samples); the orientation columns are the cross
-    products of MODEL.md.
-    """
-    shape = q.shape[1:]
-    cos, sin = np.empty((2, 6) + shape)
-    for k, row in enumerate((0, 1, 2, 6, 7, 8)):
-        np.cos(q[row], out=cos[k])
-        np.sin(q[row], out=sin[k])
-    ca, sa = cos[:3], sin[:3]
-    cf, ct, cp = cos[3:]
-    sf, st, sp = sin[3:]
-    r = np.empty((3, 3) + shape)
-    np.multiply(cp, ct, out=r[0, 0])
-    np.multiply(sp, ct, out=r[1, 0])
-    np.negative(st, out=r[2, 0])
-    cpt, spt = cp * st, sp * st
-    r[0, 1] = cpt * sf - sp * cf
-    r[1, 1] = spt * sf + cp * cf
-    np.multiply(ct, sf, out=r[2, 1])
-    r[0, 2] = cpt * cf + sp * sf
-    r[1, 2] = spt * cf - cp * sf
-    np.multiply(ct, cf, out=r[2, 2])
-    d = model.radius_m
-    cx, cy, dnx, dny = _planar_columns(model._planar, d)
-    s = np.empty((3, 3) + shape)  # s_i(alpha_i) in B, robot first
-    np.multiply(dnx, ca, out=s[:, 0])
-    s[:, 0] += cx
-    np.multiply(dny, ca, out=s[:, 1])
-    s[:, 1] += cy
-    np.multiply(sa, d, out=s[:, 2])
-    w = np.einsum("kjm,ijm->ikm", r, s)
-    p = (w + q[None, 3:6]).reshape(q.shape)
-    if not with_jacobian:
-        return p, None
-    np.multiply(-dnx, sa, out=s[:, 0])  # now ds_i/dalpha_i
-    np.multiply(-dny, sa, out=s[:, 1])
-    np.multiply(ca, d, out=s[:, 2])
-    d_alpha = np.einsum("kjm,ijm->ikm", r, s)
-    # roll: (R e_x) x w; pitch: (-sin psi, cos psi, 0) x w; yaw: e_z x w
-    w0, w1, w2 = w[:, 0], w[:, 1], w[:, 2]
-    o = np.empty((3, 3, 3) + shape)
-    o[:, 0, 0] = r[1, 0] * w2 - r[2, 0] * w1
-    o[:, 1, 0] = r[2, 0] * w0 - r[0, 0] * w2
-    o[:, 2, 0] = r[0, 0] * w1 - r[1, 0] * w0
-    np.multiply(cp, w2, out=o[:, 0, 1])
-    np.multiply(sp, w2, out=o[:, 1, 1])
-    o[:, 2, 1] = -(sp * w1 + cp * w0)
-    np.negative(w1, out=o[:, 0, 2])
-    o[:, 1, 2] = w0
-    o[:, 2, 2] = 0.0
-    return p, (d_alpha, o)
-
-
 class _StarFactor:
     """``A_q x = b`` for a batch, solved through the star structure of ``A_q``.
 
@@ -246,12 +173,13 @@ def _newton_batch(model: FlyCrane, q: np.ndarray, target: np.ndarray):
     """Batched chord Newton for ``h(q) = target``, shapes (9, M) (batch axis last, the
     layout :func:`_mu_batch` keeps); returns ``(q, converged)``.
 
-    The fast path: star-structured solves (:class:`_StarFactor`), one Jacobian per
-    ``NEWTON_JACOBIAN_REFRESH`` iterations. Same stopping rule as the reference.
+    Star-structured solves (:class:`_StarFactor`) on the model's batched kernel
+    (:func:`plant.model.star_kinematics`), one Jacobian per ``NEWTON_JACOBIAN_REFRESH``
+    iterations; the tests hold it to dense Newton steps with ``np.linalg.solve``.
     """
     for iteration in range(NEWTON_MAX_ITERATIONS):
         refresh = iteration % NEWTON_JACOBIAN_REFRESH == 0
-        residual, blocks = _star_terms(model, q, with_jacobian=refresh)
+        residual, blocks = star_kinematics(model, q, with_jacobian=refresh)
         residual -= target
         converged = np.max(np.abs(residual), axis=0) <= NEWTON_TOLERANCE_M
         if converged.all():
@@ -259,21 +187,8 @@ def _newton_batch(model: FlyCrane, q: np.ndarray, target: np.ndarray):
         if refresh:
             factor = _StarFactor(*blocks)
         q = q - factor.solve(residual)
-    position = _star_terms(model, q, with_jacobian=False)[0]
+    position = star_kinematics(model, q, with_jacobian=False)[0]
     return q, np.max(np.abs(position - target), axis=0) <= NEWTON_TOLERANCE_M
-
-
-def _newton_batch_reference(model: FlyCrane, q: np.ndarray, target: np.ndarray):
-    """Batched Newton for ``h(q) = target``; returns ``(q, converged mask)``."""
-    for _ in range(NEWTON_MAX_ITERATIONS):
-        position, jac = model.positions_and_jacobian_batch(q)
-        residual = position - target
-        converged = np.max(np.abs(residual), axis=1) <= NEWTON_TOLERANCE_M
-        if converged.all():
-            return q, converged
-        q = q - np.linalg.solve(jac, residual[..., None])[..., 0]
-    position = model.positions_batch(q)
-    return q, np.max(np.abs(position - target), axis=1) <= NEWTON_TOLERANCE_M
 
 
 def _line_start(model: FlyCrane, q_ref: np.ndarray, e_h: np.ndarray):
@@ -283,22 +198,15 @@ def _line_start(model: FlyCrane, q_ref: np.ndarray, e_h: np.ndarray):
     return q, p_h, -np.einsum("mab,mb->ma", a_h, e_h), np.linalg.norm(e_h, axis=1)
 
 
-def _mu_batch(
-    model: FlyCrane, q_ref: np.ndarray, e_h: np.ndarray, *, reference: bool = False
-) -> tuple[np.ndarray, np.ndarray, int]:
+def _mu_batch(model: FlyCrane, q_ref: np.ndarray, e_h: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
     """Per sample, the largest (19) ratio on ``(0, tau_s)`` and where it was reached.
 
-    With ``reference=True`` each Newton step is the slow, obvious one (dense 9x9 Jacobians,
-    ``np.linalg.solve``, :func:`_mu_batch_reference`) that the tests hold the fast path to.
-
-    The fast path keeps its working set in the (9, M) layout of :func:`_newton_batch`,
+    It keeps its working set in the (9, M) layout of :func:`_newton_batch`,
     compacted to the samples still on their path, and compresses it (``np.compress``, 1.8x
     faster here than a boolean index) only on the steps where a sample leaves, about half
     of them. Gathering every array by an index and scattering the results back on every
     step, with a transpose per Newton call, cost a fifth of the run.
     """
-    if reference:
-        return _mu_batch_reference(model, q_ref, e_h)
     q, p_h, w, norm_h = _line_start(model, q_ref, e_h)
     best = np.zeros(len(e_h))
     best_tau = np.zeros(len(e_h))
@@ -338,36 +246,6 @@ def _mu_batch(
         index, norm_h, top, top_tau = index[keep], norm_h[keep], top[keep], top_tau[keep]
         q, delta, bend, p_h, w, e_h = (np.compress(keep, a, axis=1) for a in (q, delta, bend, p_h, w, e_h))
     best[index], best_tau[index] = top, top_tau
-    return best, best_tau, failed
-
-
-def _mu_batch_reference(model: FlyCrane, q_ref: np.ndarray, e_h: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-    """:func:`_mu_batch` with the reference Newton steps, predicting on the secant (O(step^2))."""
-    q, p_h, w, norm_h = _line_start(model, q_ref, e_h)
-    active = norm_h > 0
-    best = np.zeros(len(e_h))
-    best_tau = np.zeros(len(e_h))
-    delta = -MU_TAU_STEP * e_h
-    failed = 0
-    for step in range(1, int(round(MU_TAU_MAX / MU_TAU_STEP)) + 1):
-        if not active.any():
-            break
-        tau = step * MU_TAU_STEP
-        index = np.flatnonzero(active)
-        q_new, converged = _newton_batch_reference(model, q[index] + delta[index], p_h[index] + tau * w[index])
-        failed += int((~converged).sum())
-        active[index[~converged]] = False
-        index, q_new = index[converged], q_new[converged]
-        delta[index] = q_new - q[index]
-        q[index] = q_new
-        e_prime = q_new - q_ref
-        still_inside = np.linalg.norm(e_prime, axis=1) < norm_h[index]
-        ratio = np.linalg.norm(e_prime - (1.0 - tau) * e_h[index], axis=1) / (tau**2 * norm_h[index])
-        inside = index[still_inside]
-        improved = ratio[still_inside] > best[inside]
-        best[inside[improved]] = ratio[still_inside][improved]
-        best_tau[inside[improved]] = tau
-        active[index[~still_inside]] = False
     return best, best_tau, failed
 
 

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from plant.model import FlyCrane, rotation_and_derivatives
+from plant.model import FlyCrane, rotation_matrix
 
 RECORDING_NAME = "recording.rrd"
 APPLICATION_ID = "skytow"
@@ -66,7 +66,7 @@ def geometry(model: FlyCrane, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Platform vertices and robot positions in W for ``q`` of shape (M, 9): both (M, 3, 3)
     (sample, vertex or robot, xyz)."""
     q = np.atleast_2d(np.asarray(q, dtype=float))
-    rotation, _ = rotation_and_derivatives(q[:, 6], q[:, 7], q[:, 8])
+    rotation = rotation_matrix(q[:, 6], q[:, 7], q[:, 8])
     vertices = q[:, None, 3:6] + np.einsum("mij,kj->mki", rotation, model.vertices_b)
     robots = model.positions_batch(q).reshape(-1, 3, 3)
     return vertices, robots

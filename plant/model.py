@@ -9,7 +9,12 @@ Conventions (one place, used everywhere):
 - ``q : ndarray, shape (9,)`` is ``[alpha_1, alpha_2, alpha_3, x, y, z, phi, theta, psi]``
   (rad, m), roll-pitch-yaw with ``R = Rz(psi) Ry(theta) Rx(phi)``.
 - ``p : ndarray, shape (9,)`` is ``[p_1; p_2; p_3]``, each robot's position in the world (m).
-- Batched functions take ``q : ndarray, shape (M, 9)`` and return a leading ``M`` axis.
+- The kinematics is written twice, once per shape of input: the scalar kernel
+  :func:`flat_kinematics` (one ``q``, plain floats) and the batched kernel
+  :func:`star_kinematics` (``q`` of shape (9, M), batch axis last). The rotation is written
+  once, :func:`rotation_entries`, for both. The methods on :class:`FlyCrane` are built on
+  them; ``positions_batch`` and ``positions_and_jacobian_batch`` take ``q`` of shape (M, 9)
+  and return a leading ``M`` axis.
 
 Numerical failures that the world can cause (an inverse kinematics that does not converge
 near a singularity) raise :class:`KinematicsError`, whose message says where and why.
@@ -67,46 +72,27 @@ def _as_batch(name: str, value) -> np.ndarray:
     return array
 
 
-def rotation_and_derivatives(phi, theta, psi) -> tuple[np.ndarray, np.ndarray]:
-    """``R = Rz(psi) Ry(theta) Rx(phi)`` and ``[dR/dphi, dR/dtheta, dR/dpsi]``.
-
-    Angles are scalars or arrays of shape (M,); returns ``R`` of shape (..., 3, 3) and the
-    derivatives of shape (..., 3, 3, 3) with the angle index first after the batch axes.
-    """
-    cf, sf = np.cos(phi), np.sin(phi)
-    ct, st = np.cos(theta), np.sin(theta)
-    cp, sp = np.cos(psi), np.sin(psi)
-    zero, one = np.zeros_like(cf), np.ones_like(cf)
-
-    def mat(rows):
-        return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
-
-    rx = mat([[one, zero, zero], [zero, cf, -sf], [zero, sf, cf]])
-    ry = mat([[ct, zero, st], [zero, one, zero], [-st, zero, ct]])
-    rz = mat([[cp, -sp, zero], [sp, cp, zero], [zero, zero, one]])
-    drx = mat([[zero, zero, zero], [zero, -sf, -cf], [zero, cf, -sf]])
-    dry = mat([[-st, zero, ct], [zero, zero, zero], [-ct, zero, -st]])
-    drz = mat([[-sp, -cp, zero], [cp, -sp, zero], [zero, zero, zero]])
-    rzy = rz @ ry
-    rotation = rzy @ rx
-    derivatives = np.stack([rzy @ drx, rz @ dry @ rx, drz @ ry @ rx], axis=-3)
-    return rotation, derivatives
-
-
-def rotation_matrix(phi: float, theta: float, psi: float) -> np.ndarray:
-    """``R = Rz(psi) Ry(theta) Rx(phi)`` for one attitude, multiplied out by hand (a tenth of
-    :func:`rotation_and_derivatives`'s time, which it is tested against)."""
-    return np.array(_flat_rotation(phi, theta, psi)).reshape(3, 3)
-
-
-def _flat_rotation(phi: float, theta: float, psi: float) -> tuple[float, ...]:
-    """The nine entries of ``R = Rz(psi) Ry(theta) Rx(phi)``, row-major, in plain floats."""
-    cf, sf = math.cos(phi), math.sin(phi)
-    ct, st = math.cos(theta), math.sin(theta)
-    cp, sp = math.cos(psi), math.sin(psi)
-    return (cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf,
-            sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf,
+def rotation_entries(cf, sf, ct, st, cp, sp) -> tuple:
+    """The nine entries of ``R = Rz(psi) Ry(theta) Rx(phi)``, row-major, from the cosines and
+    sines of ``phi``, ``theta`` and ``psi``: the one place the rotation is written. Plain
+    floats give floats (the scalar kernel), arrays give arrays (the batched kernel)."""
+    cpt, spt = cp * st, sp * st
+    return (cp * ct, cpt * sf - sp * cf, cpt * cf + sp * sf,
+            sp * ct, spt * sf + cp * cf, spt * cf - cp * sf,
             -st, ct * sf, ct * cf)
+
+
+def rotation_matrix(phi, theta, psi) -> np.ndarray:
+    """``R = Rz(psi) Ry(theta) Rx(phi)``: shape (3, 3) for one attitude, (..., 3, 3) for
+    angles that are arrays of one shape."""
+    if all(np.ndim(angle) == 0 for angle in (phi, theta, psi)):
+        phi, theta, psi = float(phi), float(theta), float(psi)
+        entries = rotation_entries(math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta),
+                                   math.cos(psi), math.sin(psi))
+        return np.array(entries).reshape(3, 3)
+    angles = np.broadcast_arrays(*(np.asarray(angle, dtype=float) for angle in (phi, theta, psi)))
+    entries = rotation_entries(*(f(angle) for angle in angles for f in (np.cos, np.sin)))
+    return np.stack(np.broadcast_arrays(*entries), axis=-1).reshape(angles[0].shape + (3, 3))
 
 
 @dataclass(frozen=True)
@@ -131,6 +117,7 @@ class FlyCrane:
     normals_b: np.ndarray = field(init=False, repr=False)
     radius_m: float = field(init=False)
     _planar: tuple = field(init=False, repr=False)
+    _planar_columns: np.ndarray = field(init=False, repr=False)
     _vertices_xy: tuple = field(init=False, repr=False)
 
     def __post_init__(self):
@@ -155,17 +142,14 @@ class FlyCrane:
         object.__setattr__(self, "radius_m", float(np.sqrt(self.cable_m**2 - (self.edge_m / 2) ** 2)))
         planar = tuple((float(c[0]), float(c[1]), float(n[0]), float(n[1])) for c, n in zip(midpoints, normals))
         object.__setattr__(self, "_planar", planar)
+        # Robot i's c_i (x, y) and d n_i (x, y) as four (3, 1) columns, for broadcasting over
+        # the batch axis of the batched kernel.
+        columns = np.array(planar).T[:, :, None]
+        columns.flags.writeable = False
+        object.__setattr__(self, "_planar_columns", columns)
         object.__setattr__(self, "_vertices_xy", tuple((float(v[0]), float(v[1])) for v in vertices))
 
     # -- forward kinematics ------------------------------------------------------------
-    def _anchor_b(self, alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``s_i(alpha_i)`` and ``ds_i/dalpha_i`` in B, shapes (..., 3, 3) (robot, xyz)."""
-        ca, sa = np.cos(alpha)[..., None], np.sin(alpha)[..., None]
-        e_z = np.array([0.0, 0.0, 1.0])
-        s = self.midpoints_b + self.radius_m * (ca * self.normals_b + sa * e_z)
-        ds = self.radius_m * (-sa * self.normals_b + ca * e_z)
-        return s, ds
-
     def positions_batch(self, q: np.ndarray) -> np.ndarray:
         """``h(q)`` for ``q`` of shape (M, 9); returns ``p`` of shape (M, 9)."""
         return self.positions_and_jacobian_batch(q, with_jacobian=False)[0]
@@ -173,77 +157,32 @@ class FlyCrane:
     def positions_and_jacobian_batch(self, q: np.ndarray, *, with_jacobian: bool = True):
         """``h(q)`` and ``A_q`` for ``q`` of shape (M, 9): shapes (M, 9) and (M, 9, 9).
 
-        The fast path: every entry written out elementwise over the batch. With ``w_i = R s_i``
-        the arm from the centroid to robot i, the orientation columns are cross products,
-        ``dR/dphi s = R[:, 0] x w``, ``dR/dtheta s = (-sin psi, cos psi, 0) x w`` and
-        ``dR/dpsi s = e_z x w``; :meth:`positions_and_jacobian_reference` is the slow,
-        obvious version the tests hold it to.
+        The batched kernel (:func:`star_kinematics`, batch axis last) with the dense Jacobian
+        assembled from its star blocks, for callers that want one row per configuration.
         """
-        m = q.shape[0]
-        cf, sf = np.cos(q[:, 6]), np.sin(q[:, 6])
-        ct, st = np.cos(q[:, 7]), np.sin(q[:, 7])
-        cp, sp = np.cos(q[:, 8]), np.sin(q[:, 8])
-        r00, r10, r20 = cp * ct, sp * ct, -st
-        r01, r11, r21 = cp * st * sf - sp * cf, sp * st * sf + cp * cf, ct * sf
-        r02, r12, r22 = cp * st * cf + sp * sf, sp * st * cf - cp * sf, ct * cf
-        p = np.empty((m, N_COORDS))
-        jac = np.zeros((m, N_COORDS, N_COORDS)) if with_jacobian else None
-        d = self.radius_m
+        p, blocks = star_kinematics(self, np.ascontiguousarray(np.asarray(q, dtype=float).T),
+                                    with_jacobian=with_jacobian)
+        if blocks is None:
+            return p.T.copy(), None
+        d_alpha, d_orient = blocks
+        m = p.shape[1]
+        jac = np.zeros((m, N_ROBOTS, 3, N_COORDS))
         for i in range(N_ROBOTS):
-            ca, sa = np.cos(q[:, i]), np.sin(q[:, i])
-            (cx, cy, _), (nx, ny, _) = self.midpoints_b[i], self.normals_b[i]
-            sx, sy, sz = cx + d * ca * nx, cy + d * ca * ny, d * sa
-            wx = r00 * sx + r01 * sy + r02 * sz
-            wy = r10 * sx + r11 * sy + r12 * sz
-            wz = r20 * sx + r21 * sy + r22 * sz
-            row = 3 * i
-            p[:, row], p[:, row + 1], p[:, row + 2] = q[:, 3] + wx, q[:, 4] + wy, q[:, 5] + wz
-            if jac is None:
-                continue
-            dx, dy, dz = -d * sa * nx, -d * sa * ny, d * ca
-            jac[:, row, i] = r00 * dx + r01 * dy + r02 * dz
-            jac[:, row + 1, i] = r10 * dx + r11 * dy + r12 * dz
-            jac[:, row + 2, i] = r20 * dx + r21 * dy + r22 * dz
-            jac[:, row, 3] = jac[:, row + 1, 4] = jac[:, row + 2, 5] = 1.0
-            # roll: (R e_x) x w
-            jac[:, row, 6] = r10 * wz - r20 * wy
-            jac[:, row + 1, 6] = r20 * wx - r00 * wz
-            jac[:, row + 2, 6] = r00 * wy - r10 * wx
-            # pitch: (Rz e_y) x w, Rz e_y = (-sin psi, cos psi, 0)
-            jac[:, row, 7] = cp * wz
-            jac[:, row + 1, 7] = sp * wz
-            jac[:, row + 2, 7] = -sp * wy - cp * wx
-            # yaw: e_z x w
-            jac[:, row, 8] = -wy
-            jac[:, row + 1, 8] = wx
-        return p, jac
+            jac[:, i, :, i] = d_alpha[i].T
+            jac[:, i, :, 6:] = np.moveaxis(d_orient[i], -1, 0)
+        jac[:, :, :, 3:6] = np.eye(3)
+        return p.T.copy(), jac.reshape(m, N_COORDS, N_COORDS)
 
     def positions_and_jacobian_single(self, q, *, with_jacobian: bool = True):
         """``h(q)`` (9,) and ``A_q`` (9, 9) for one ``q`` (9,): the per-sample hot path.
 
-        The formulas of :meth:`positions_and_jacobian_batch`, written out in plain floats
-        into one flat row-major list: for a single configuration numpy's per-call overhead
-        would cost ten times the arithmetic.
+        The scalar kernel (:func:`flat_kinematics`): for a single configuration numpy's
+        per-call overhead would cost ten times the arithmetic.
         """
-        p, jac = _flat_kinematics(self, q, (0, 1, 2), with_jacobian)
+        p, jac = flat_kinematics(self, q, (0, 1, 2), with_jacobian)
         if jac is None:
             return np.array(p), None
         return np.array(p), np.array(jac).reshape(N_COORDS, N_COORDS)
-
-    def positions_and_jacobian_reference(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The slow, obvious ``h(q)`` and ``A_q`` (rotation matrices and their derivatives
-        multiplied out), kept as the reference for the fast path. Shapes (M, 9), (M, 9, 9)."""
-        m = q.shape[0]
-        rotation, d_rotation = rotation_and_derivatives(q[:, 6], q[:, 7], q[:, 8])
-        s, ds = self._anchor_b(q[:, :3])
-        p = q[:, None, 3:6] + np.einsum("mab,mib->mia", rotation, s)
-        jac = np.zeros((m, N_ROBOTS, 3, N_COORDS))
-        d_alpha = np.einsum("mab,mib->mia", rotation, ds)
-        for i in range(N_ROBOTS):
-            jac[:, i, :, i] = d_alpha[:, i]
-        jac[:, :, :, 3:6] = np.eye(3)
-        jac[:, :, :, 6:9] = np.einsum("mkab,mib->miak", d_rotation, s)
-        return p.reshape(m, N_COORDS), jac.reshape(m, N_COORDS, N_COORDS)
 
     def positions(self, q) -> np.ndarray:
         """``p = h(q)``, shape (9,), for ``q`` of shape (9,)."""
@@ -327,13 +266,14 @@ class FlyCrane:
         ``v_(i+1)``. Solves ``sum t_j u_j = [0, 0, m_L g]`` and the torque balance about
         the centroid. A negative entry means the configuration cannot hang as modelled.
         The plant calls this every sample: the wrench matrix is written out in plain floats
-        (for one 6x6 system numpy's per-call overhead costs more than the arithmetic);
-        :meth:`cable_tensions_reference` is the column-by-column version it is tested against.
+        (for one 6x6 system numpy's per-call overhead costs more than the arithmetic); the
+        tests hold it to the statics written column by column.
         """
         q = _as_vector("q", q)
-        p, _ = _flat_kinematics(self, q, (0, 1, 2), False)
+        p, _ = flat_kinematics(self, q, (0, 1, 2), False)
         _, _, _, x, y, z, phi, theta, psi = q.tolist()
-        r00, r01, _, r10, r11, _, r20, r21, _ = _flat_rotation(phi, theta, psi)
+        r00, r01, _, r10, r11, _, r20, r21, _ = rotation_entries(
+            math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta), math.cos(psi), math.sin(psi))
         # The vertices lie in the platform's plane (z = 0 in B): arm = R[:, :2] v_xy.
         arms = [(r00 * vx + r01 * vy, r10 * vx + r11 * vy, r20 * vx + r21 * vy) for vx, vy in self._vertices_xy]
         wrench = [0.0] * 36  # row-major: rows force x, y, z, torque x, y, z; a column per cable
@@ -348,22 +288,6 @@ class FlyCrane:
                 ay * dz - az * dy, az * dx - ax * dz, ax * dy - ay * dx
         return np.linalg.solve(np.array(wrench).reshape(6, 6), self._load_wrench)
 
-    def cable_tensions_reference(self, q) -> np.ndarray:
-        """:meth:`cable_tensions` one cable at a time, as the statics read (the tests' reference)."""
-        q = _as_vector("q", q)
-        rotation, _ = rotation_and_derivatives(q[6], q[7], q[8])
-        robots = self.positions(q).reshape(N_ROBOTS, 3)
-        arms = self.vertices_b @ rotation.T
-        wrench = np.zeros((6, 6))
-        for i in range(N_ROBOTS):
-            for j, vertex in enumerate((i, (i + 1) % N_ROBOTS)):
-                direction = robots[i] - (q[3:6] + arms[vertex])
-                direction /= np.linalg.norm(direction)
-                column = 2 * i + j
-                wrench[:3, column] = direction
-                wrench[3:, column] = np.cross(arms[vertex], direction)
-        return np.linalg.solve(wrench, self._load_wrench)
-
     @property
     def _load_wrench(self) -> np.ndarray:
         return np.array([0.0, 0.0, self.load_mass_kg * GRAVITY_M_S2, 0.0, 0.0, 0.0])
@@ -374,17 +298,19 @@ _CABLE_ROBOT = (0, 0, 1, 1, 2, 2)
 _CABLE_VERTEX = (0, 1, 1, 2, 2, 0)
 
 
-def _flat_kinematics(model: FlyCrane, q, robots: tuple[int, ...], with_jacobian: bool):
-    """The scalar kernel: ``h(q)`` and ``A_q`` as flat row-major lists of floats, filled in
-    for the (0-based) ``robots`` only; the other entries stay 0. Robot ``i`` reads only
-    ``alpha_i`` and ``q_L``."""
+def flat_kinematics(model: FlyCrane, q, robots: tuple[int, ...] = (0, 1, 2), with_jacobian: bool = True):
+    """The scalar kernel: ``h(q)`` and ``A_q`` for one ``q`` (9,) as flat row-major lists of
+    plain floats, filled in for the (0-based) ``robots`` only; the other entries stay 0.
+    Robot ``i`` reads only ``alpha_i`` and ``q_L``.
+
+    With ``w_i = R s_i`` the arm from the centroid to robot i, the orientation columns are
+    cross products: ``dR/dphi s = R[:, 0] x w``, ``dR/dtheta s = (-sin psi, cos psi, 0) x w``
+    and ``dR/dpsi s = e_z x w`` (MODEL.md); :func:`star_kinematics` is the same for a batch.
+    """
     a1, a2, a3, x, y, z, phi, theta, psi = q.tolist() if isinstance(q, np.ndarray) else map(float, q)
-    cf, sf = math.cos(phi), math.sin(phi)
-    ct, st = math.cos(theta), math.sin(theta)
     cp, sp = math.cos(psi), math.sin(psi)
-    r00, r10, r20 = cp * ct, sp * ct, -st
-    r01, r11, r21 = cp * st * sf - sp * cf, sp * st * sf + cp * cf, ct * sf
-    r02, r12, r22 = cp * st * cf + sp * sf, sp * st * cf - cp * sf, ct * cf
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = rotation_entries(
+        math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta), cp, sp)
     d = model.radius_m
     alphas = (a1, a2, a3)
     p = [0.0] * N_COORDS
@@ -413,6 +339,58 @@ def _flat_kinematics(model: FlyCrane, q, robots: tuple[int, ...], with_jacobian:
     return p, jac
 
 
+def star_kinematics(model: FlyCrane, q: np.ndarray, *, with_jacobian: bool = True):
+    """The batched kernel: ``h(q)`` and the star blocks of ``A_q`` for a batch, batch axis
+    last (contiguous per entry), the one layout of every batched computation here.
+
+    ``q`` has shape (9, M); returns ``p`` (9, M) and, with the Jacobian, robot i's alpha
+    column ``d_alpha[i]`` (3, M) and its orientation columns ``d_orient[i]`` (3, 3, M), the
+    angle index second; the position columns are the identity (MODEL.md). The formulas of
+    :func:`flat_kinematics` with the three robots stacked. ``w_i = R s_i`` and
+    ``R ds_i/dalpha_i`` are one ``einsum`` each over the robots, a third of the cost of their
+    multiply-adds written out (0.06-0.13 against 0.35-0.43 ms for 4096 samples).
+    """
+    shape = q.shape[1:]
+    cos, sin = np.empty((2, 6) + shape)
+    for k, row in enumerate((0, 1, 2, 6, 7, 8)):
+        np.cos(q[row], out=cos[k])
+        np.sin(q[row], out=sin[k])
+    ca, sa = cos[:3], sin[:3]
+    cf, ct, cp = cos[3:]
+    sf, st, sp = sin[3:]
+    r = np.stack(rotation_entries(cf, sf, ct, st, cp, sp)).reshape((3, 3) + shape)
+    d = model.radius_m
+    cx, cy, nx, ny = model._planar_columns
+    s = np.empty((3, 3) + shape)  # s_i(alpha_i) in B, robot first
+    dca, dsa = d * ca, d * sa
+    np.multiply(dca, nx, out=s[:, 0])
+    np.add(cx, s[:, 0], out=s[:, 0])
+    np.multiply(dca, ny, out=s[:, 1])
+    np.add(cy, s[:, 1], out=s[:, 1])
+    s[:, 2] = dsa
+    w = np.einsum("kjm,ijm->ikm", r, s)
+    p = (w + q[None, 3:6]).reshape(q.shape)
+    if not with_jacobian:
+        return p, None
+    np.multiply(-dsa, nx, out=s[:, 0])  # now ds_i/dalpha_i
+    np.multiply(-dsa, ny, out=s[:, 1])
+    s[:, 2] = dca
+    d_alpha = np.einsum("kjm,ijm->ikm", r, s)
+    # roll: (R e_x) x w; pitch: (-sin psi, cos psi, 0) x w; yaw: e_z x w
+    w0, w1, w2 = w[:, 0], w[:, 1], w[:, 2]
+    o = np.empty((3, 3, 3) + shape)
+    o[:, 0, 0] = r[1, 0] * w2 - r[2, 0] * w1
+    o[:, 1, 0] = r[2, 0] * w0 - r[0, 0] * w2
+    o[:, 2, 0] = r[0, 0] * w1 - r[1, 0] * w0
+    np.multiply(cp, w2, out=o[:, 0, 1])
+    np.multiply(sp, w2, out=o[:, 1, 1])
+    o[:, 2, 1] = -(sp * w1 + cp * w0)
+    np.negative(w1, out=o[:, 0, 2])
+    o[:, 1, 2] = w0
+    o[:, 2, 2] = 0.0
+    return p, (d_alpha, o)
+
+
 def robot_position_and_rows(model: FlyCrane, q: np.ndarray, robot: int) -> tuple[np.ndarray, np.ndarray]:
     """Robot ``robot``'s (1-based) position ``h_i(alpha_i, q_L)``, shape (3,), and its own
     three rows of ``A_q``, shape (3, 9), computed from ``alpha_i`` and ``q_L`` alone.
@@ -420,5 +398,5 @@ def robot_position_and_rows(model: FlyCrane, q: np.ndarray, robot: int) -> tuple
     This is what an onboard computer evaluates: it never touches another robot's angle.
     """
     i = robot - 1
-    p, jac = _flat_kinematics(model, q, (i,), True)
+    p, jac = flat_kinematics(model, q, (i,), True)
     return np.array(p[3 * i : 3 * i + 3]), np.array(jac[27 * i : 27 * i + 27]).reshape(3, N_COORDS)

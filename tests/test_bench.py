@@ -15,7 +15,8 @@ from agents import gain
 from orchestrator.bench import figures, numerics
 from orchestrator.bench.transport import SourceBehaviour
 from orchestrator.cli import parser
-from plant.model import FlyCrane
+from kinematics_reference import positions_and_jacobian as reference_kinematics
+from plant.model import FlyCrane, star_kinematics
 
 Q_REF = np.array([np.deg2rad(75.0)] * 3 + [0.5, 0.5, 0.0, 0.0, 0.0, 0.0])
 MODEL = FlyCrane()
@@ -24,8 +25,8 @@ REQUIRED = {"value", "unit", "baseline", "ratio", "goal", "met"}
 
 def test_star_terms_match_the_reference_kinematics():
     q = Q_REF + gain.sample_ball(0.5, 64, seed=3)
-    p_ref, jac_ref = MODEL.positions_and_jacobian_reference(q)
-    p, (d_alpha, d_orient) = gain._star_terms(MODEL, np.ascontiguousarray(q.T))
+    p_ref, jac_ref = reference_kinematics(MODEL, q)
+    p, (d_alpha, d_orient) = star_kinematics(MODEL, np.ascontiguousarray(q.T))
     assert np.max(np.abs(p.T - p_ref)) < 1e-14
     for i in range(3):
         assert np.max(np.abs(d_alpha[i].T - jac_ref[:, 3 * i : 3 * i + 3, i])) < 1e-14
@@ -34,9 +35,9 @@ def test_star_terms_match_the_reference_kinematics():
 
 def test_star_solve_matches_a_dense_solve():
     q = Q_REF + gain.sample_ball(0.5, 64, seed=4)
-    _, jac = MODEL.positions_and_jacobian_reference(q)
+    _, jac = reference_kinematics(MODEL, q)
     rhs = np.random.default_rng(0).normal(size=(64, 9))
-    _, blocks = gain._star_terms(MODEL, np.ascontiguousarray(q.T))
+    _, blocks = star_kinematics(MODEL, np.ascontiguousarray(q.T))
     x = gain._StarFactor(*blocks).solve(np.ascontiguousarray(rhs.T)).T
     # cond(A_q) <= ~50 in this ball; the normal equations square it: 1e-11 is ample.
     assert np.max(np.abs(x - np.linalg.solve(jac, rhs[..., None])[..., 0])) < 1e-11
@@ -45,7 +46,7 @@ def test_star_solve_matches_a_dense_solve():
 def test_fast_mu_batch_matches_the_reference_on_the_same_samples():
     points = gain.sample_ball(0.5, 96, seed=0)
     fast, fast_tau, fast_failed = gain._mu_batch(MODEL, Q_REF, points)
-    slow, slow_tau, slow_failed = gain._mu_batch(MODEL, Q_REF, points, reference=True)
+    slow, slow_tau, slow_failed = numerics.mu_batch_baseline(MODEL, Q_REF, points)
     # Both stop Newton at 1e-12 m: the ratios agree far below mu_hat's sampling error.
     assert np.max(np.abs(fast - slow) / np.maximum(slow, 1e-300)) < 1e-6
     assert np.array_equal(fast_tau, slow_tau)

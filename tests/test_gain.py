@@ -18,7 +18,6 @@ import pytest
 from agents.gain import (
     MU_BLOCK,
     _mu_batch,
-    _star_terms,
     _StarFactor,
     estimate_mu,
     g,
@@ -30,6 +29,9 @@ from agents.gain import (
 )
 from agents.laws import auxiliary_trajectory_ivp
 from conftest import PERIOD_S
+from kinematics_reference import positions_and_jacobian as reference_kinematics
+from orchestrator.bench.numerics import mu_batch_baseline
+from plant.model import star_kinematics
 
 # (0, 3] with both branches of (21) (mu < 1, mu >= 1) and of (25)-(26) (mu < 1/2, >= 1/2).
 MU_GRID = np.concatenate([np.linspace(0.05, 3.0, 30), [0.25, 0.5, 0.75, 1.0, 2.0, 3.0]])
@@ -203,10 +205,10 @@ def test_star_factor_solves_like_a_dense_solve(model, q_ref, alpha_deg, radius, 
     centre = q_ref.copy()
     centre[:3] = np.deg2rad(alpha_deg)
     q = centre + sample_ball(radius, count, seed=4)
-    _, jac = model.positions_and_jacobian_reference(q)
+    _, jac = reference_kinematics(model, q)
     rhs = np.random.default_rng(0).normal(size=(count, 9))
     exact = np.linalg.solve(jac, rhs[..., None])[..., 0]
-    _, blocks = _star_terms(model, np.ascontiguousarray(q.T))
+    _, blocks = star_kinematics(model, np.ascontiguousarray(q.T))
     x = _StarFactor(*blocks).solve(np.ascontiguousarray(rhs.T)).T
     assert np.max(np.abs(x - exact) / np.abs(exact).max(axis=1, keepdims=True)) < STAR_SOLVE_RTOL
 
@@ -216,7 +218,7 @@ def test_fast_mu_batch_follows_each_sample_like_the_reference(model, q_ref):
     # working set is compressed many times; a zero sample has no path at all (0 at tau 0).
     points = np.concatenate([sample_ball(0.5, 40, seed=2), np.zeros((1, 9)), sample_ball(0.08, 40, seed=3)])
     fast, fast_tau, fast_failed = _mu_batch(model, q_ref, points)
-    slow, slow_tau, slow_failed = _mu_batch(model, q_ref, points, reference=True)
+    slow, slow_tau, slow_failed = mu_batch_baseline(model, q_ref, points)
     assert fast[40] == slow[40] == 0.0 and fast_tau[40] == slow_tau[40] == 0.0
     np.testing.assert_allclose(fast, slow, rtol=MU_BATCH_RTOL, atol=0.0)
     assert np.array_equal(fast_tau, slow_tau)

@@ -20,10 +20,12 @@ from plant.model import (
     FlyCrane,
     KinematicsError,
     ModelShapeError,
+    flat_kinematics,
     robot_position_and_rows,
-    rotation_and_derivatives,
     rotation_matrix,
+    star_kinematics,
 )
+import kinematics_reference as reference
 
 FD_STEP = 1e-5
 FD_TOLERANCE = 1e-7
@@ -73,11 +75,7 @@ def test_every_cable_has_its_length_at_random_configurations(geometry, rng):
 
 
 def _rotation(phi, theta, psi):
-    cf, sf, ct, st, cp, sp = np.cos(phi), np.sin(phi), np.cos(theta), np.sin(theta), np.cos(psi), np.sin(psi)
-    rx = np.array([[1, 0, 0], [0, cf, -sf], [0, sf, cf]])
-    ry = np.array([[ct, 0, st], [0, 1, 0], [-st, 0, ct]])
-    rz = np.array([[cp, -sp, 0], [sp, cp, 0], [0, 0, 1]])
-    return rz @ ry @ rx
+    return reference.rotation_and_derivatives(phi, theta, psi)[0]  # Rz @ Ry @ Rx, as MODEL.md reads
 
 
 # -- known answers: the Jacobian -------------------------------------------------------------
@@ -121,12 +119,44 @@ def test_fast_path_equals_reference_path_on_random_batches(model, rng):
     for spread in (0.3, np.pi, 10.0):
         q = rng.uniform(-spread, spread, size=(200, 9))
         p_fast, jac_fast = model.positions_and_jacobian_batch(q)
-        p_slow, jac_slow = model.positions_and_jacobian_reference(q)
+        p_slow, jac_slow = reference.positions_and_jacobian(model, q)
         np.testing.assert_allclose(p_fast, p_slow, rtol=0, atol=PATH_TOLERANCE * max(1.0, spread))
         np.testing.assert_allclose(jac_fast, jac_slow, rtol=0, atol=PATH_TOLERANCE)
         p_only, nothing = model.positions_and_jacobian_batch(q, with_jacobian=False)
         assert nothing is None
         np.testing.assert_array_equal(p_only, p_fast)
+
+
+def test_the_batched_kernel_is_the_scalar_kernel_to_rounding_and_the_batch_methods_its_dense_form(model, rng):
+    """One layout, (9, M): the star blocks are the dense Jacobian's entries, and each column
+    is the scalar kernel's answer for that configuration (different rounding: 1e-12)."""
+    q = np.pi * rng.uniform(-1.0, 1.0, size=(9, 64))
+    p, (d_alpha, d_orient) = star_kinematics(model, q)
+    assert p.shape == (9, 64) and d_alpha.shape == (3, 3, 64) and d_orient.shape == (3, 3, 3, 64)
+    p_dense, jac_dense = model.positions_and_jacobian_batch(q.T)
+    np.testing.assert_array_equal(p_dense, p.T)
+    for i in range(3):
+        rows = slice(3 * i, 3 * i + 3)
+        np.testing.assert_array_equal(jac_dense[:, rows, i], d_alpha[i].T)
+        np.testing.assert_array_equal(jac_dense[:, rows, 6:], np.moveaxis(d_orient[i], -1, 0))
+        np.testing.assert_array_equal(jac_dense[:, rows, 3:6], np.broadcast_to(np.eye(3), (64, 3, 3)))
+        others = [j for j in range(3) if j != i]
+        assert not jac_dense[:, rows][:, :, others].any()  # the star structure
+    for column in range(64):
+        p_one, jac_one = flat_kinematics(model, q[:, column])
+        np.testing.assert_allclose(p_one, p[:, column], rtol=0, atol=PATH_TOLERANCE)
+        np.testing.assert_allclose(np.reshape(jac_one, (9, 9)), jac_dense[column], rtol=0, atol=PATH_TOLERANCE)
+    assert star_kinematics(model, q, with_jacobian=False)[1] is None
+    np.testing.assert_array_equal(star_kinematics(model, q, with_jacobian=False)[0], p)
+
+
+def test_rotation_matrix_takes_arrays_of_angles_too(rng):
+    angles = rng.uniform(-np.pi, np.pi, size=(3, 7))
+    batch = rotation_matrix(*angles)
+    assert batch.shape == (7, 3, 3)
+    for k in range(7):
+        np.testing.assert_allclose(batch[k], rotation_matrix(*angles[:, k]), rtol=0, atol=1e-16)
+    np.testing.assert_allclose(batch, reference.rotation_and_derivatives(*angles)[0], rtol=0, atol=1e-15)
 
 
 def test_robot_position_and_rows_stack_to_positions_and_jacobian(model, q_ref, rng):
@@ -191,15 +221,13 @@ def test_tensions_balance_the_load_at_random_configurations(q_ref, rng):
 
 def test_rotation_matrix_matches_the_product_of_the_three_rotations(rng):
     for phi, theta, psi in rng.uniform(-np.pi, np.pi, size=(50, 3)):
-        np.testing.assert_allclose(rotation_matrix(phi, theta, psi), rotation_and_derivatives(phi, theta, psi)[0],
-                                   rtol=0, atol=1e-15)
         np.testing.assert_allclose(rotation_matrix(phi, theta, psi), _rotation(phi, theta, psi), rtol=0, atol=1e-15)
 
 
 def test_tensions_all_columns_at_once_match_the_cable_by_cable_reference(q_ref, rng):
     model = FlyCrane(edge_m=0.9, cable_m=1.3, load_mass_kg=2.0)
     for q in [q_ref, *(q_ref + 0.3 * rng.uniform(-1.0, 1.0, size=(20, 9)))]:
-        np.testing.assert_allclose(model.cable_tensions(q), model.cable_tensions_reference(q), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(model.cable_tensions(q), reference.cable_tensions(model, q), rtol=1e-12, atol=1e-12)
 
 
 def test_tensions_are_negative_on_the_inverted_branch(model, q_ref):

@@ -24,8 +24,54 @@ TAU_AGREEMENT = 1e-8
 SAMPLE_RADIUS = 0.5
 MU_GOAL_SAMPLES = 10_000
 MU_GOAL_S = 5.0
-# mu_hat of the fast path against the reference on the same samples (relative).
+# mu_hat of the fast path against the baseline on the same samples (relative).
 MU_AGREEMENT = 1e-6
+
+
+def _newton_baseline(model: FlyCrane, q: np.ndarray, target: np.ndarray):
+    """Batched Newton for ``h(q) = target``, shapes (M, 9), each step a dense 9x9
+    ``np.linalg.solve``; returns ``(q, converged mask)``."""
+    for _ in range(gain.NEWTON_MAX_ITERATIONS):
+        position, jac = model.positions_and_jacobian_batch(q)
+        residual = position - target
+        converged = np.max(np.abs(residual), axis=1) <= gain.NEWTON_TOLERANCE_M
+        if converged.all():
+            return q, converged
+        q = q - np.linalg.solve(jac, residual[..., None])[..., 0]
+    position = model.positions_batch(q)
+    return q, np.max(np.abs(position - target), axis=1) <= gain.NEWTON_TOLERANCE_M
+
+
+def mu_batch_baseline(model: FlyCrane, q_ref: np.ndarray, e_h: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """:func:`agents.gain._mu_batch` written the slow, obvious way, the baseline of the
+    ``mu_10k`` figure and the tests' reference: dense Newton steps, the samples in the
+    (M, 9) layout gathered and scattered by index on every step, a secant predictor."""
+    q, p_h, w, norm_h = gain._line_start(model, q_ref, e_h)
+    active = norm_h > 0
+    best = np.zeros(len(e_h))
+    best_tau = np.zeros(len(e_h))
+    delta = -gain.MU_TAU_STEP * e_h
+    failed = 0
+    for step in range(1, int(round(gain.MU_TAU_MAX / gain.MU_TAU_STEP)) + 1):
+        if not active.any():
+            break
+        tau = step * gain.MU_TAU_STEP
+        index = np.flatnonzero(active)
+        q_new, converged = _newton_baseline(model, q[index] + delta[index], p_h[index] + tau * w[index])
+        failed += int((~converged).sum())
+        active[index[~converged]] = False
+        index, q_new = index[converged], q_new[converged]
+        delta[index] = q_new - q[index]
+        q[index] = q_new
+        e_prime = q_new - q_ref
+        still_inside = np.linalg.norm(e_prime, axis=1) < norm_h[index]
+        ratio = np.linalg.norm(e_prime - (1.0 - tau) * e_h[index], axis=1) / (tau**2 * norm_h[index])
+        inside = index[still_inside]
+        improved = ratio[still_inside] > best[inside]
+        best[inside[improved]] = ratio[still_inside][improved]
+        best_tau[inside[improved]] = tau
+        active[index[~still_inside]] = False
+    return best, best_tau, failed
 
 
 def online_gain(model: FlyCrane, q_ref: np.ndarray, period_s: float, *, samples: int, baseline_samples: int,
@@ -80,12 +126,13 @@ def mu_rate(model: FlyCrane, q_ref: np.ndarray, *, batch: int, loop: int) -> Fig
 
 
 def mu_goal(model: FlyCrane, q_ref: np.ndarray, *, reference_samples: int) -> Figure:
-    """10,000 samples at r = 0.5 with :func:`gain.estimate_mu`, against the reference
-    implementation timed on the first ``reference_samples`` of them and scaled to 10,000."""
+    """10,000 samples at r = 0.5 with :func:`gain.estimate_mu`, against
+    :func:`mu_batch_baseline` timed on the first ``reference_samples`` of them and scaled to
+    10,000."""
     estimate = gain.estimate_mu(model, q_ref, radius=SAMPLE_RADIUS, samples=MU_GOAL_SAMPLES, seed=0)
     points = gain.sample_ball(SAMPLE_RADIUS, reference_samples, seed=0)
     start = time.perf_counter()
-    reference = gain._mu_batch(model, q_ref, points, reference=True)[0]
+    reference = mu_batch_baseline(model, q_ref, points)[0]
     reference_s = (time.perf_counter() - start) * MU_GOAL_SAMPLES / reference_samples
     fast = gain._mu_batch(model, q_ref, points)[0]
     difference = float(abs(fast.max() - reference.max()) / reference.max())
