@@ -26,13 +26,11 @@ from plant.model import FlyCrane, KinematicsError, N_COORDS, robot_position_and_
 ZERO_ERROR = 1e-14
 LINE_SEARCH_TOLERANCE = 1e-9
 LINE_SEARCH_MAX_ITERATIONS = 60
-NEWTON_TOLERANCE_M = 1e-13
 # Below this |e_h| the line search returns tau_o = 1 (Prop. 7): |tau_o - 1| is then below
 # about 0.2 |e_h| = 2e-10, finer than rounding lets the iteration resolve.
 LINEAR_REGIME_ERROR = 1e-9
 # The line search's last iteration: the residual (m) before its Newton correction.
 LINE_GATE_M = 1e-7
-NEWTON_MAX_ITERATIONS = 20
 
 
 @dataclass(frozen=True)

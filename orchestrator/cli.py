@@ -19,40 +19,18 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
-from orchestrator.scenario import Scenario, ScenarioError
+from orchestrator.progress import Progress
+from orchestrator.scenario import SCENARIO_DIR, Scenario, ScenarioError
 
 EXIT_USAGE = 2
-DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper-far-online.toml"
+DEFAULT_SCENARIO = SCENARIO_DIR / "paper-far-online.toml"
 # Where `skytow access` writes (from the folder of docker-compose.yml) and the override looks.
 DEFAULT_ACCESS_DIR = "deploy/secure"
 PAPER_SCENARIOS = ("paper-near", "paper-far")
-
-
-class Progress:
-    """A progress line on stderr: rewritten in place on a terminal, a few lines otherwise."""
-
-    def __init__(self, label: str, *, quiet: bool = False):
-        self.label, self.quiet = label, quiet
-        self.tty = sys.stderr.isatty()
-        self.start = time.perf_counter()
-        self.last_print = -1.0
-
-    def __call__(self, done: int, total: int) -> None:
-        if self.quiet:
-            return
-        now = time.perf_counter() - self.start
-        final = done >= total
-        if not final and not self.tty and now - self.last_print < 2.0:
-            return
-        self.last_print = now
-        line = f"{self.label}: {done}/{total} ({100 * done / max(total, 1):.0f}%, {now:.1f} s)"
-        end = "\n" if final or not self.tty else ""
-        print(("\r" if self.tty else "") + line, end=end, file=sys.stderr, flush=True)
 
 
 def parse_q0(text: str) -> list[float]:

@@ -49,7 +49,7 @@ from orchestrator import scenario as scenarios
 from orchestrator.launch import node_command, terminate
 from transport.access import Access, credentials_from_env
 from transport.session import (ROUTER_ENV, LivelinessWatcher, declare_liveliness_token, init_quiet_logging,
-                               install_sigterm_exit, make_config)
+                               install_sigterm_exit, make_config, run_prefix)
 
 PLAN_KEY = "plan"
 ORCHESTRATOR = "orchestrator"
@@ -69,7 +69,7 @@ ROUTER_CONFIG_NAME = "zenoh-router.json5"
 DICTIONARY_NAME = "auth.txt"
 ROUTER_DICTIONARY_PATH = "/etc/zenoh/auth.txt"
 # Any scenario gives the same streams; this one is in the image and the repository.
-STREAMS_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper-near-online.toml"
+STREAMS_SCENARIO = scenarios.SCENARIO_DIR / "paper-near-online.toml"
 # The streams do not depend on the gain; the behaviours only need one to be built.
 PLACEHOLDER_GAIN_PER_S = 1.0
 
@@ -107,7 +107,7 @@ class PlanBoard:
     def __enter__(self) -> PlanBoard:
         init_quiet_logging()
         self.session = open_session(client_config)
-        prefix = f"skytow/{self.run_id}/"
+        prefix = run_prefix(self.run_id)
         self.queryable = self.session.declare_queryable(prefix + PLAN_KEY, self._on_query)
         self.token = declare_liveliness_token(self.session, prefix + f"alive/{ORCHESTRATOR}")
         return self
@@ -144,7 +144,7 @@ class NodeService:
 
     def __init__(self, name: str, *, run_id: str, router: str, workdir: Path):
         self.name, self.run_id, self.router, self.workdir = name, run_id, router, workdir
-        self.prefix = f"skytow/{run_id}/"
+        self.prefix = run_prefix(run_id)
         self.done: set[str] = set()
 
     def log(self, text: str) -> None:

@@ -72,8 +72,17 @@ def strategy_summary(result, *, period_s: float, periods: int, clock: str) -> di
     return summary
 
 
-def _fmt(value, spec: str = ".3g", none: str = "never") -> str:
+def fmt(value, spec: str = ".3g", none: str = "never") -> str:
+    """``value`` formatted by ``spec``, or ``none`` where there is no value."""
     return none if value is None else format(value, spec)
+
+
+def text_table(header, rows) -> str:
+    """The one table formatter: columns left-aligned two spaces apart, a dashed rule under
+    the header, no trailing spaces. ``header`` and each row are sequences of strings."""
+    widths = [max([len(title)] + [len(row[i]) for row in rows]) for i, title in enumerate(header)]
+    lines = [header, ["-" * width for width in widths], *rows]
+    return "\n".join("  ".join(cell.ljust(width) for cell, width in zip(line, widths)).rstrip() for line in lines)
 
 
 def comparison_table(rows: list[tuple[str, dict]]) -> str:
@@ -86,14 +95,10 @@ def comparison_table(rows: list[tuple[str, dict]]) -> str:
         timing = "-" if not planner else f"{planner['compute_ms_median']:.3f}/{planner['compute_ms_p99']:.3f}"
         samples = summary["samples"]
         lines.append([name, summary["strategy"], f"{summary['error_norm'][0]:.3g}", f"{summary['final_error']:.3g}",
-                      _fmt(summary["time_to_1e-6_s"], ".2f") + ("" if summary["time_to_1e-6_s"] is None else " s"),
+                      fmt(summary["time_to_1e-6_s"], ".2f") + ("" if summary["time_to_1e-6_s"] is None else " s"),
                       str(samples["sent"]), str(samples["lost"]), str(samples["late"]),
                       str(summary["commands_applied"]), timing])
-    widths = [max(len(h), *(len(row[i]) for row in lines)) for i, h in enumerate(header)]
-    out = ["  ".join(h.ljust(w) for h, w in zip(header, widths)),
-           "  ".join("-" * w for w in widths)]
-    out += ["  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip() for row in lines]
-    return "\n".join(out)
+    return text_table(header, lines)
 
 
 def wall_lines(rows: list[tuple[str, dict]]) -> list[str]:
@@ -105,8 +110,8 @@ def wall_lines(rows: list[tuple[str, dict]]) -> list[str]:
         latency, delay = wall["one_way_latency_ms"], wall["loop_delay_ms"]
         out.append(
             f"{name} {summary['strategy']}: one-way latency p50/p99 "
-            f"{_fmt(latency and latency['p50'], '.3f', '-')}/{_fmt(latency and latency['p99'], '.3f', '-')} ms, "
-            f"loop delay p50/p99 {_fmt(delay and delay['p50'], '.3f', '-')}/{_fmt(delay and delay['p99'], '.3f', '-')} ms, "
+            f"{fmt(latency and latency['p50'], '.3f', '-')}/{fmt(latency and latency['p99'], '.3f', '-')} ms, "
+            f"loop delay p50/p99 {fmt(delay and delay['p50'], '.3f', '-')}/{fmt(delay and delay['p99'], '.3f', '-')} ms, "
             f"missed periods {wall['missed_periods']}"
         )
     return out

@@ -57,7 +57,7 @@ from transport.codec import CodecError, decode
 from transport.process import grant_key
 from transport.runner import Scheduler
 from transport.session import (LivelinessWatcher, declare_reliable_publisher, free_tcp_port, init_quiet_logging,
-                               loopback_endpoint, make_config)
+                               loopback_endpoint, make_config, run_prefix)
 
 READY_TIMEOUT_S = 60.0
 STEP_TIMEOUT_S = 30.0
@@ -167,7 +167,7 @@ class BusRun:
             raise ValueError(f"fault: no node {unknown[0]!r} in a {strategy} run; nodes: {', '.join(build.node_names(strategy))}")
         self.faults = sorted(faults, key=lambda fault: fault.at_s)
         self.nodes = build.node_names(strategy)
-        self.prefix = f"skytow/{run_id}/"
+        self.prefix = run_prefix(run_id)
         # SimpleQueue: a C queue whose blocking get wakes faster than queue.Queue's Condition.
         self.inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
         # Sim time: what the nodes reported they sent, not yet decoded into the recorder.

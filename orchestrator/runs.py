@@ -18,13 +18,13 @@ from pathlib import Path
 from orchestrator import build, plots, recording, report
 from orchestrator import scenario as scenarios
 from orchestrator.run import BusRun, Fault, RunFailure, new_run_id, secure_access
-from orchestrator.scenario import ScenarioError
+from orchestrator.progress import Progress, StatusLine
+from orchestrator.scenario import SCENARIO_DIR, ScenarioError
 from orchestrator.trace import write_json
 from transport import access
 from transport.session import ROUTER_ENV, SessionConfigError, node_key
 
 PAPER_SCENARIOS = ("paper-near-online", "paper-far-online")
-SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 EXIT_FAILED = 1
 # The run went to its end, but a node died on the way (summary.json: "deaths").
 EXIT_NODE_DIED = 3
@@ -53,27 +53,6 @@ def _scenario_paths(args) -> list[Path]:
     return [SCENARIO_DIR / f"{name}.toml" for name in PAPER_SCENARIOS]
 
 
-def status_printer(quiet: bool):
-    tty = sys.stderr.isatty()
-    last = {"t": 0.0}
-
-    def status(text: str) -> None:
-        if quiet:
-            return
-        now = time.monotonic()
-        if tty:
-            print("\r\033[K" + text, end="", file=sys.stderr, flush=True)
-        elif now - last["t"] > 2.0:
-            print(text, file=sys.stderr, flush=True)
-        last["t"] = now
-
-    def done() -> None:
-        if tty and not quiet:
-            print("\r\033[K", end="", file=sys.stderr, flush=True)
-
-    return status, done
-
-
 def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None = None, board=None) -> dict:
     """Both (or one) strategies of one scenario; returns its part of the summary and appends
     what the recording needs to ``recorded``. With a ``board``
@@ -83,8 +62,6 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
     name = scenario.scenario.name
     out = run_dir / name
     out.mkdir(parents=True, exist_ok=True)
-    from orchestrator.cli import Progress
-
     design = build.design_gain(scenario, progress=Progress(f"{name}: mu_hat (19)", quiet=args.quiet))
     resolved = scenarios.with_overrides(scenario, {"control": {"mu": design.mu}})
     scenario_path = out / "scenario.json"
@@ -203,7 +180,8 @@ def run_command(args) -> int:
 
 
 def _run_parts(args, paths: list[Path], run_id: str, run_dir: Path, board) -> int:
-    status, clear = status_printer(args.quiet or args.json)
+    line = StatusLine(quiet=args.quiet or args.json)
+    status, clear = line.show, line.clear
     previous = signal.signal(signal.SIGTERM, _terminate)
     start = time.perf_counter()
     parts, recorded, failure = [], [], None

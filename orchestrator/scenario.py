@@ -31,11 +31,13 @@ from typing import Any
 
 import numpy as np
 
+from transport.link import JITTER_DISTRIBUTIONS, LOSS_MODELS
+
+# The shipped scenarios (the paper's four), found from here by every command.
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 STRATEGIES = ("continuous", "offline", "online")
 HOLD_POLICIES = ("period", "last")
 CLOCKS = ("sim", "wall")
-JITTER_DISTRIBUTIONS = ("uniform", "normal", "exponential")
-LOSS_MODELS = ("bernoulli", "gilbert-elliott")
 
 
 class ScenarioError(ValueError):
@@ -141,7 +143,6 @@ class Scenario:
         return json.dumps(self.to_dict(), indent=2)
 
 
-SECTIONS: dict[str, type] = {f.name: f.type for f in fields(Scenario)}
 _SECTION_TYPES = {
     "scenario": ScenarioInfo, "system": SystemConfig, "reference": ReferenceConfig,
     "initial": InitialConfig, "control": ControlConfig, "network": NetworkConfig,

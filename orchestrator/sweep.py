@@ -46,13 +46,15 @@ from pathlib import Path
 
 from orchestrator import build
 from orchestrator.launch import terminate
+from orchestrator.progress import Progress, StatusLine
+from orchestrator.report import fmt, text_table
 from orchestrator import scenario as scenarios
 from orchestrator.run import new_run_id
 from orchestrator.scenario import HOLD_POLICIES, LOSS_MODELS, Scenario, ScenarioError
 from orchestrator.trace import CONVERGED_ERROR, write_json
 from transport.link import LinkConfigError, LinkModel
 
-DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper-far-online.toml"
+DEFAULT_SCENARIO = scenarios.SCENARIO_DIR / "paper-far-online.toml"
 STRATEGY_CHOICES = ("offline", "online", "both")
 # One cell (all its strategies) never runs longer than this; its run bounds each step itself.
 CELL_TIMEOUT_S = 900.0
@@ -281,25 +283,21 @@ def _duration(seconds: float) -> str:
 
 
 class SweepProgress:
-    """``sweep: 5/32 runs (16%), 1 min 02 s, ETA 5 min 20 s; last ...`` on stderr."""
+    """``sweep: 5/32 runs (16%), 1 min 02 s, ETA 5 min 20 s; last ...`` on stderr, a line a
+    finished cell (:class:`orchestrator.progress.StatusLine`)."""
 
     def __init__(self, total: int, *, quiet: bool):
-        self.total, self.quiet, self.done = total, quiet, 0
-        self.start = time.perf_counter()
-        self.tty = sys.stderr.isatty()
+        self.total, self.done = total, 0
+        self.line = StatusLine(quiet=quiet, every_s=0.0)
 
     def __call__(self, cell: Cell, row: dict) -> None:
         self.done += 1
-        if self.quiet:
-            return
-        elapsed = time.perf_counter() - self.start
+        elapsed = self.line.elapsed_s()
         eta = elapsed / self.done * (self.total - self.done)
-        line = (f"sweep: {self.done}/{self.total} runs ({100 * self.done / self.total:.0f}%), "
-                f"{_duration(elapsed)}, ETA {_duration(eta)}; last: {row['strategy']} {cell.loss_model} "
-                f"hold={cell.hold} latency {cell.latency_ms:g} ms loss {cell.loss:g} seed {cell.seed}: {_brief(row)}")
-        final = self.done == self.total
-        print(("\r\033[K" if self.tty else "") + line, end="\n" if final or not self.tty else "",
-              file=sys.stderr, flush=True)
+        self.line.show(f"sweep: {self.done}/{self.total} runs ({100 * self.done / self.total:.0f}%), "
+                       f"{_duration(elapsed)}, ETA {_duration(eta)}; last: {row['strategy']} {cell.loss_model} "
+                       f"hold={cell.hold} latency {cell.latency_ms:g} ms loss {cell.loss:g} seed {cell.seed}: "
+                       f"{_brief(row)}", final=self.done == self.total)
 
 
 def _brief(row: dict) -> str:
@@ -349,14 +347,6 @@ def write_csv(path: Path, rows: list[dict]) -> None:
                              for k in ROW_KEYS})
 
 
-def _fmt(value, spec: str, none: str = "never") -> str:
-    return none if value is None else format(value, spec)
-
-
-def _table(header: list[str], lines: list[list[str]]) -> list[str]:
-    widths = [max(len(h), *(len(row[i]) for row in lines)) for i, h in enumerate(header)]
-    out = ["  ".join(h.ljust(w) for h, w in zip(header, widths)).rstrip(), "  ".join("-" * w for w in widths)]
-    return out + ["  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip() for row in lines]
 
 
 def cell_table(rows: list[dict]) -> str:
@@ -372,11 +362,11 @@ def cell_table(rows: list[dict]) -> str:
         diverged = row["status"] == "diverged"
         lines.append([row["strategy"], f"{row['latency_ms']:g} ms", f"{row['loss']:g}", str(row["seed"]),
                       f"DIVERGED {row['diverged_after_s']:.2f} s" if diverged else f"{row['final_error']:.3g}",
-                      _fmt(row["time_to_1e-6_s"], ".2f") + ("" if row["time_to_1e-6_s"] is None else " s"),
+                      fmt(row["time_to_1e-6_s"], ".2f") + ("" if row["time_to_1e-6_s"] is None else " s"),
                       f"{row['max_error']:.3g}",
                       "yes" if row["left_ball"] else "no", "yes" if row["converged"] else "no",
                       f"{row['lost']}/{row['sent']}", str(row["late"]), str(row["watchdog_stops"])])
-    return "\n".join(_table(header, lines))
+    return text_table(header, lines)
 
 
 def grid_table(rows: list[dict], strategy: str, axes: SweepAxes) -> str:
@@ -389,7 +379,7 @@ def grid_table(rows: list[dict], strategy: str, axes: SweepAxes) -> str:
             cell = [r for r in rows if r["strategy"] == strategy and r["latency_ms"] == latency and r["loss"] == loss]
             line.append(_grid_text(cell))
         lines.append(line)
-    return "\n".join(_table(header, lines))
+    return text_table(header, lines)
 
 
 def _grid_text(cell_rows: list[dict]) -> str:
@@ -435,9 +425,9 @@ def hold_table(rows: list[dict], axes: SweepAxes) -> str:
                         continue
                     p, q = pair["period"], pair["last"]
                     lines.append([model, strategy, f"{latency:g} ms", f"{loss:g}",
-                                  _fmt(p["time_to_1e-6_s"], ".2f"), _fmt(q["time_to_1e-6_s"], ".2f"),
+                                  fmt(p["time_to_1e-6_s"], ".2f"), fmt(q["time_to_1e-6_s"], ".2f"),
                                   _final_text(p), _final_text(q), _max_text(p), _max_text(q), _faster(p, q)])
-    return "\n".join(_table(header, lines)) if lines else ""
+    return text_table(header, lines) if lines else ""
 
 
 def _final_text(row: dict) -> str:
@@ -555,8 +545,6 @@ def _base_scenario(args) -> Scenario:
 
 
 def _with_gain(base: Scenario, *, quiet: bool) -> Scenario:
-    from orchestrator.cli import Progress
-
     design = build.design_gain(base, progress=Progress(f"{base.scenario.name}: mu_hat (19)", quiet=quiet))
     return scenarios.with_overrides(base, {"control": {"mu": design.mu}})
 

@@ -3,8 +3,11 @@ configuration q^r, the paper's sampling period, and a bounded ``skytow`` subproc
 
 from __future__ import annotations
 
+import inspect
 import subprocess
 import sys
+import types
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -56,3 +59,126 @@ def run_cli():
         )
 
     return run
+
+
+# -- the live layer ----------------------------------------------------------------------
+# A test that starts a process or opens a Zenoh session is marked ``live``: the fast layer is
+# ``pytest -m "not live"``. The mark is found, not written by hand: a test is live when its
+# code, its fixtures' code, or any project function or class they reach (followed by name
+# through globals and module attributes) uses one of these.
+LIVE_USES = {"subprocess": None, "multiprocessing": None, "zenoh": {"open"}}  # module -> attributes (None: any)
+_LIVE = object()
+
+
+def _project_object(obj) -> bool:
+    module = getattr(obj, "__module__", None) if not isinstance(obj, types.ModuleType) else obj.__name__
+    path = getattr(sys.modules.get(module), "__file__", None) if module else None
+    return bool(path) and Path(path).resolve().is_relative_to(REPO) and ".venv" not in Path(path).parts
+
+
+def _codes(code: types.CodeType):
+    yield code
+    for const in code.co_consts:
+        if isinstance(const, types.CodeType):
+            yield from _codes(const)
+
+
+class _LiveFinder:
+    def __init__(self) -> None:
+        self.known: dict[int, bool] = {}
+
+    def reaches(self, obj) -> bool:
+        if id(obj) in self.known:
+            return self.known[id(obj)]
+        self.known[id(obj)] = False  # a cycle adds nothing
+        self.known[id(obj)] = found = any(self._step(target) for target in self._targets(obj))
+        return found
+
+    def _targets(self, obj):
+        obj = inspect.unwrap(obj) if callable(obj) else obj
+        if isinstance(obj, type):
+            for member in vars(obj).values():
+                member = member.fget if isinstance(member, property) else getattr(member, "__func__", member)
+                if isinstance(member, types.FunctionType):
+                    yield member
+            return
+        if not isinstance(obj, types.FunctionType):
+            return
+        for cell in obj.__closure__ or ():
+            try:
+                yield cell.cell_contents
+            except ValueError:
+                pass
+        for code in _codes(obj.__code__):
+            names = set(code.co_names)
+            for name in names:
+                # A global, or a module imported inside the function (``import subprocess``,
+                # ``from orchestrator.bench import transport``: both names are in co_names).
+                target = obj.__globals__.get(name, sys.modules.get(name))
+                if isinstance(target, types.ModuleType):
+                    yield from self._module_targets(target, names)
+                elif target is not None:
+                    yield target
+
+    def _module_targets(self, module: types.ModuleType, names: set[str], depth: int = 0):
+        uses = LIVE_USES.get(module.__name__.partition(".")[0], ())
+        if uses is None or (uses and names & uses):
+            yield _LIVE
+        elif _project_object(module) and depth < 3:
+            for attr in names & set(vars(module)):
+                target = getattr(module, attr)
+                if isinstance(target, types.ModuleType):
+                    yield from self._module_targets(target, names, depth + 1)
+                else:
+                    yield target
+
+    def _step(self, target) -> bool:
+        if target is _LIVE:
+            return True
+        return (isinstance(target, (types.FunctionType, type)) and _project_object(target)
+                and self.reaches(target))
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "live: starts processes or opens Zenoh sessions (found in conftest.py; "
+                                       'the fast layer is pytest -m "not live")')
+
+
+def pytest_collection_modifyitems(config, items):
+    finder = _LiveFinder()
+    for item in items:
+        function = getattr(item, "function", None)
+        fixtures = [definition.func for name, definitions in getattr(item, "_fixtureinfo").name2fixturedefs.items()
+                    if name != "_fast_layer_guard" for definition in definitions] if hasattr(item, "_fixtureinfo") else []
+        if any(finder.reaches(obj) for obj in [function, *fixtures] if obj is not None):
+            item.add_marker(pytest.mark.live)
+
+
+@pytest.fixture(autouse=True)
+def _fast_layer_guard(request, monkeypatch):
+    """A test left in the fast layer that starts a process or opens a Zenoh session after all
+    gets a warning naming it (mark it ``@pytest.mark.live``); the test itself runs on."""
+    if request.node.get_closest_marker("live"):
+        yield
+        return
+    started: list[str] = []
+    popen_init = subprocess.Popen.__init__
+
+    def spy(self, args, *rest, **kwargs):
+        started.append(f"process {args if isinstance(args, str) else ' '.join(map(str, args))[:80]!r}")
+        popen_init(self, args, *rest, **kwargs)
+
+    monkeypatch.setattr(subprocess.Popen, "__init__", spy)
+    zenoh = sys.modules.get("zenoh")
+    if zenoh is not None:
+        zenoh_open = zenoh.open
+
+        def open_spy(*args, **kwargs):
+            started.append("a Zenoh session")
+            return zenoh_open(*args, **kwargs)
+
+        monkeypatch.setattr(zenoh, "open", open_spy)
+    yield
+    if started:
+        warnings.warn(pytest.PytestWarning(f"{request.node.nodeid} is in the fast layer but started {started[0]}: "
+                                           "mark it @pytest.mark.live"))

@@ -52,7 +52,7 @@ def test_a_fault_the_run_cannot_carry_out_is_a_one_line_usage_error(run_cli, tmp
     result = run_cli("run", "--quiet", "--out", tmp_path, "--fault", fault)
     assert result.returncode == cli.EXIT_USAGE, result.stderr
     assert result.stderr.count("\n") == 1 and "Traceback" not in result.stderr, result.stderr
-    assert result.stderr.startswith(f"skytow run: ") and says in result.stderr, result.stderr
+    assert result.stderr.startswith("skytow run: ") and says in result.stderr, result.stderr
     assert list(tmp_path.iterdir()) == []  # refused before anything started
 
 

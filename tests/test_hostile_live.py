@@ -19,7 +19,7 @@ from orchestrator import build
 from transport import control
 from transport.codec import decode, make_message
 from transport.process import grant_key
-from transport.session import declare_reliable_publisher, make_config, subscribe_to_queue
+from transport.session import declare_reliable_publisher, make_config, run_prefix, subscribe_to_queue
 
 Q_REF = [1.309, 1.309, 1.309, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0]
 NODES = build.node_names("offline")
@@ -67,7 +67,7 @@ class Injector:
     """A client of the run's listening peer that captures real traffic, then attacks with it."""
 
     def __init__(self, endpoint: str, run_id: str):
-        self.prefix = f"skytow/{run_id}/"
+        self.prefix = run_prefix(run_id)
         self.session = self._connect(endpoint)
         self.seen: queue.Queue = queue.Queue()
         self.subscribers = [subscribe_to_queue(self.session, self.prefix + key, self.seen)

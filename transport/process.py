@@ -39,7 +39,7 @@ import zenoh
 from transport import control
 from transport.codec import CodecError
 from transport.runner import NodeRunner, Sent
-from transport.session import declare_liveliness_token, declare_reliable_publisher, init_quiet_logging
+from transport.session import declare_liveliness_token, declare_reliable_publisher, init_quiet_logging, run_prefix
 
 # How long a granted node waits for the messages the grant lists before it gives up:
 # far above any loopback delivery, short enough that a lost message fails the run clearly.
@@ -90,7 +90,7 @@ class NodeProcess:
             raise ValueError(f"clock: expected 'sim' or 'wall', got {clock!r}")
         self.runner, self.run_id, self.config, self.clock = runner, run_id, config, clock
         self.name = runner.name
-        self.prefix = f"skytow/{run_id}/"
+        self.prefix = run_prefix(run_id)
         self.grant_item = grant_key(self.name)
         self.control_keys = {**_CONTROL_KEYS, self.grant_item: "grant"}
         # SimpleQueue: a C queue whose blocking get wakes faster than queue.Queue's Condition.

@@ -231,6 +231,13 @@ def node_key(run_id: str, *chunks: str) -> str:
     return "/".join((KEY_ROOT, run_id, *chunks))
 
 
+def run_prefix(run_id: str) -> str:
+    """``skytow/<run_id>/``, the run id checked as :func:`node_key` checks it: every key of a
+    run is this prefix and a stream or control name (which may hold slashes,
+    ``command/robot/1``)."""
+    return node_key(run_id) + "/"
+
+
 def init_quiet_logging(level: str = DEFAULT_LOG_LEVEL) -> None:
     """Route Zenoh's logs to stdout at ``$RUST_LOG`` or ``level``; once per process."""
     global _log_initialised

@@ -7,6 +7,8 @@ from typing import Iterable
 
 import numpy as np
 
+from orchestrator.report import text_table
+
 
 @dataclass
 class Figure:
@@ -56,13 +58,10 @@ def _number(value: float | None) -> str:
 def table(figures: list[Figure]) -> str:
     """The figures as an aligned text table, one row each."""
     header = ("figure", "value", "p99", "unit", "baseline", "ratio", "goal", "met")
-    rows = [header]
+    rows = []
     for f in figures:
         baseline = _number(f.baseline) + (f" (p99 {_number(f.baseline_p99)})" if f.baseline_p99 is not None else "")
         ratio = f"{_number(f.ratio)} {f.ratio_kind}".strip() if f.ratio is not None else "-"
         met = "-" if f.met is None else ("yes" if f.met else "NO")
         rows.append((f.title, _number(f.value), _number(f.p99), f.unit, baseline, ratio, f.goal or "-", met))
-    widths = [max(len(row[i]) for row in rows) for i in range(len(header))]
-    lines = ["  ".join(cell.ljust(width) for cell, width in zip(row, widths)).rstrip() for row in rows]
-    lines.insert(1, "  ".join("-" * width for width in widths))
-    return "\n".join(lines)
+    return text_table(header, rows)

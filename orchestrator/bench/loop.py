@@ -14,7 +14,7 @@ from orchestrator import scenario as scenarios
 from orchestrator.bench.figures import Figure, failed
 from orchestrator.run import BusRun, RunFailure
 
-SCENARIO_DIR = Path(__file__).resolve().parent.parent.parent / "scenarios"
+SCENARIO_DIR = scenarios.SCENARIO_DIR
 PAPER_SCENARIO = SCENARIO_DIR / "paper-far-online.toml"
 # The period sweep measures timing, not stability: it starts at the reference, where every
 # command is u = 0 whatever the loop delay (a dead-beat gain 1/T with a delay near T would

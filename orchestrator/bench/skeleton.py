@@ -37,7 +37,7 @@ from orchestrator.bench.transport import stop_all
 from transport import control
 from transport.process import grant_key
 from transport.session import (LivelinessWatcher, declare_liveliness_token, declare_reliable_publisher,
-                               free_tcp_port, init_quiet_logging, loopback_endpoint, make_config)
+                               free_tcp_port, init_quiet_logging, loopback_endpoint, make_config, run_prefix)
 
 READY_TIMEOUT_S = 60.0
 REPORT_TIMEOUT_S = 10.0
@@ -72,7 +72,7 @@ def pattern(scenario_path: Path, strategy: str = "online") -> tuple[list[Grant],
 def _node(args) -> int:
     spec = json.loads(Path(args.spec).read_text())
     payloads = {stream: bytes.fromhex(data) for stream, data in spec["payloads"].items()}
-    prefix = f"skytow/{args.run_id}/"
+    prefix = run_prefix(args.run_id)
     inbox: queue.SimpleQueue = queue.SimpleQueue()
 
     def on_sample(sample: zenoh.Sample) -> None:
@@ -148,7 +148,7 @@ def ceiling(scenario_path: Path, work: Path, *, repeats: int = 3, between: Calla
     except (OSError, ValueError) as error:
         return failed(name, title, "sim s / wall s", None, str(error))
     run_id = f"bench-skeleton-{uuid.uuid4().hex[:6]}"
-    prefix = f"skytow/{run_id}/"
+    prefix = run_prefix(run_id)
     endpoint = loopback_endpoint(free_tcp_port())
     publishes = {node: sorted({stream for grant in grants for name, streams in grant if name == node
                                for stream in streams}) for node in subscriptions}

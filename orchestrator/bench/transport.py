@@ -34,7 +34,7 @@ from transport import control
 from transport.codec import CodecError, decode, encode_outgoing
 from transport.behaviour import Outgoing
 from transport.session import (LivelinessWatcher, declare_reliable_publisher, free_tcp_port, init_quiet_logging,
-                               loopback_endpoint, make_config, wait_for_matching)
+                               loopback_endpoint, make_config, run_prefix, wait_for_matching)
 
 OVERHEAD_GOAL = 1.5
 START_DELAY_S = 0.5
@@ -219,7 +219,7 @@ def raw_message_cpu(rate_hz: float, *, count: int) -> dict:
 
 def _skytow_latencies(session: zenoh.Session, endpoint: str, rate_hz: float, count: int) -> list[float]:
     run_id = f"bench-{uuid.uuid4().hex[:6]}"
-    prefix = f"skytow/{run_id}/"
+    prefix = run_prefix(run_id)
     finals: dict[str, dict] = {}
 
     def on_final(sample: zenoh.Sample) -> None:
