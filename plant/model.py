@@ -361,19 +361,21 @@ def star_kinematics(model: FlyCrane, q: np.ndarray, *, with_jacobian: bool = Tru
     r = np.stack(rotation_entries(cf, sf, ct, st, cp, sp)).reshape((3, 3) + shape)
     d = model.radius_m
     cx, cy, nx, ny = model._planar_columns
-    s = np.empty((3, 3) + shape)  # s_i(alpha_i) in B, robot first
-    dca, dsa = d * ca, d * sa
+    # s_i(alpha_i) in B, robot first: c + (d cos alpha) n and d sin alpha, in the scalar
+    # kernel's order of operations (so the two agree to the bit where numpy's sin/cos do).
+    s = np.empty((3, 3) + shape)
+    dca = np.multiply(ca, d, out=ca)
     np.multiply(dca, nx, out=s[:, 0])
-    np.add(cx, s[:, 0], out=s[:, 0])
+    s[:, 0] += cx
     np.multiply(dca, ny, out=s[:, 1])
-    np.add(cy, s[:, 1], out=s[:, 1])
-    s[:, 2] = dsa
+    s[:, 1] += cy
+    dsa = np.multiply(sa, d, out=s[:, 2])
     w = np.einsum("kjm,ijm->ikm", r, s)
     p = (w + q[None, 3:6]).reshape(q.shape)
     if not with_jacobian:
         return p, None
-    np.multiply(-dsa, nx, out=s[:, 0])  # now ds_i/dalpha_i
-    np.multiply(-dsa, ny, out=s[:, 1])
+    np.multiply(dsa, -nx, out=s[:, 0])  # now ds_i/dalpha_i = (-(d sin alpha) n, d cos alpha)
+    np.multiply(dsa, -ny, out=s[:, 1])
     s[:, 2] = dca
     d_alpha = np.einsum("kjm,ijm->ikm", r, s)
     # roll: (R e_x) x w; pitch: (-sin psi, cos psi, 0) x w; yaw: e_z x w

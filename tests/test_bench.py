@@ -109,24 +109,6 @@ def test_bench_subcommand_parses(argv):
     assert args.func.__name__ == "cmd_bench" and args.quick == ("--quick" in argv)
 
 
-def test_vector_fast_path_matches_the_element_by_element_reference():
-    from transport.codec import Q_FIELD, CodecError
-
-    good = [1.3, 1.3, 1.3, 0.5, 0.5, 0.0, 0.0, 0.0, 0.1]
-    for value in (good, [1, 1, 1, 0, 0, 0, 0, 0, 0], tuple(good)):
-        assert np.array_equal(Q_FIELD.validate("q", value), Q_FIELD.validate_reference("q", value))
-    # theta = pi/2 exactly is refused (a strict bound); the float just below it passes.
-    edge = good[:7] + [np.nextafter(np.pi / 2, 0.0), 0.0]
-    assert Q_FIELD.validate("q", edge)[7] == edge[7]
-    for bad, reason in ((good[:7] + [np.pi / 2, 0.0], "range"), (good[:8] + [float("nan")], "non_finite"),
-                        (good[:8] + [True], "type"), (good[:8], "shape")):
-        with pytest.raises(CodecError, match=r"q") as fast:
-            Q_FIELD.validate("q", bad)
-        with pytest.raises(CodecError) as slow:
-            Q_FIELD.validate_reference("q", bad)
-        assert fast.value.reason == slow.value.reason == reason and str(fast.value) == str(slow.value)
-
-
 def test_the_sim_ceiling_replays_a_runs_messages_with_no_work(tmp_path):
     """The skeleton's pattern is the simulated run's grants, and its six processes replay it
     to the end and exit (a figure, not a failure)."""

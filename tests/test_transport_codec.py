@@ -15,8 +15,6 @@ from transport.codec import (
     REJECT_REASONS,
     SCHEMA_VERSION,
     CodecError,
-    FloatField,
-    IntField,
     Message,
     RejectCounter,
     SequenceFilter,
@@ -24,12 +22,10 @@ from transport.codec import (
     describe_kinds,
     encode,
     make_message,
-    register_kind,
     encode_outgoing,
     validate,
-    validate_reference,
+    validate_fields,
 )
-from transport import codec
 from transport.codec import _validate_fast
 
 Q_OK = [0.1, -0.2, 0.3, 1.0, 2.0, 3.0, 0.01, 0.02, 0.03]
@@ -274,7 +270,7 @@ def test_the_fast_path_takes_the_wire_s_own_case_and_agrees_with_the_full_path(b
     wire = build()
     wire = {key: [float(x) for x in value] if isinstance(value, list) else value for key, value in wire.items()}
     assert _validate_fast(wire) is not None
-    assert outcome(validate, wire) == outcome(validate_reference, wire)
+    assert outcome(validate, wire) == outcome(validate_fields, wire)
     decoded = msgpack.unpackb(msgpack.packb(wire, use_bin_type=True), raw=False)
     assert _validate_fast(decoded) is not None
 
@@ -300,7 +296,7 @@ def test_fast_and_full_paths_agree_on_near_misses(build, changes, dropped):
     wire = build() | changes
     for key in dropped:
         wire.pop(key, None)
-    assert outcome(validate, wire) == outcome(validate_reference, wire)
+    assert outcome(validate, wire) == outcome(validate_fields, wire)
 
 
 def sent(check, wire):
@@ -336,72 +332,6 @@ def test_the_send_path_agrees_with_make_message_then_encode_on_near_misses(build
     assert sent(encode_outgoing, wire) == sent(encode_made, wire)
 
 
-# --------------------------------------------------------------------------- registry
-
-
-def test_register_kind_adds_and_guards():
-    register_kind("clock_grant", {"until_s": FloatField(min_value=0.0)})
-    try:
-        wire = header("clock_grant", sender="orchestrator") | {"until_s": 2.0}
-        assert decode(encode(wire)).body["until_s"] == 2.0
-        with pytest.raises(ValueError, match="exists already; pass replace=True"):
-            register_kind("clock_grant", {"until_s": FloatField()})
-        with pytest.raises(ValueError, match=r"clash with the header fields"):
-            register_kind("bad", {"seq": FloatField()})
-        with pytest.raises(ValueError, match=r"needs a FieldSpec"):
-            register_kind("bad", {"a": 3})  # type: ignore[dict-item]
-    finally:
-        from transport import codec
-
-        codec._KINDS.pop("clock_grant", None)
-
-
-class _Rounded:
-    """A spec of a user's own with ``fast`` and no ``fast_source``: rounds floats to 0.1."""
-
-    def validate(self, path, value):
-        if type(value) is not float:
-            raise CodecError("type", f"{path}: expected a float, got {type(value).__name__}")
-        return round(value, 1)
-
-    def fast(self, value):
-        return round(value, 1) if type(value) is float else codec.SLOW
-
-    def describe(self):
-        return "float, rounded"
-
-
-class _NoFastPath:
-    def validate(self, path, value):
-        return FloatField().validate(path, value)
-
-    def describe(self):
-        return "float"
-
-
-@pytest.mark.parametrize("spec, fast", [(_Rounded(), True), (_NoFastPath(), False)])
-def test_the_generated_fast_paths_serve_a_user_s_own_specs_as_the_full_path_does(spec, fast):
-    register_kind("custom", {"x": spec, "n": IntField()})
-    try:
-        plan = codec._fast_plan("custom")
-        assert "def decode(msg):" in plan.source and "def encode(" in plan.source
-        for x in (0.25, 1.0, -3.14159):
-            wire = header("custom") | {"x": x, "n": 3}
-            assert (_validate_fast(wire) is not None) is fast
-            assert outcome(validate, wire) == outcome(validate_reference, wire)
-            assert validate(wire).body["x"] == (round(x, 1) if fast else x)
-            # The sender's own message packs as itself only where the spec leaves it unchanged.
-            made = encode(make_message("custom", sender="sensor", seq=7, t_s=1.5, deliver_s=1.55,
-                                       body={"x": x, "n": 3}))
-            assert encode_outgoing("custom", sender="sensor", seq=7, t_s=1.5, deliver_s=1.55,
-                                   body={"x": x, "n": 3}) == made
-        assert outcome(validate, header("custom") | {"x": 1, "n": 3}) == outcome(
-            validate_reference, header("custom") | {"x": 1, "n": 3})
-    finally:
-        codec._KINDS.pop("custom", None)
-        codec._FAST_PLANS.pop("custom", None)
-
-
 # --------------------------------------------------------------------------- sequence filter
 
 
@@ -435,10 +365,51 @@ def test_codec_error_rejects_unknown_reason():
         CodecError("nope", "x")
 
 
-def test_package_surface_keeps_zenoh_out_of_pure_imports():
+def test_the_pure_transport_modules_keep_zenoh_out():
     import subprocess
     import sys
     from pathlib import Path
 
-    code = "import sys, transport; assert 'zenoh' not in sys.modules; transport.make_config; assert 'zenoh' in sys.modules"
+    code = ("import sys, transport.codec, transport.link, transport.runner, transport.behaviour; "
+            "assert 'zenoh' not in sys.modules; import transport.session; assert 'zenoh' in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60, cwd=Path(__file__).resolve().parents[1])
+
+
+# --------------------------------------------------------------------------- the wire is plain msgpack
+
+
+def test_a_map_written_by_hand_with_plain_msgpack_decodes_in_any_key_order():
+    """The wire is a plain msgpack map: a peer that packs it with msgpack itself, keys in any
+    order, ints where floats belong, is understood."""
+    by_hand = {"q": [1, 0.5, 0.25, 0, 0, 0, 0, 0, 0], "kind": "measurement", "t_sample_s": 1, "h": 3,
+               "deliver_s": 1.5, "seq": 2, "sender": "a-peer", "t_s": 1.25, "v": SCHEMA_VERSION}
+    message = decode(msgpack.packb(by_hand, use_bin_type=True))
+    assert (message.kind, message.sender, message.seq, message.t_s, message.deliver_s) == (
+        "measurement", "a-peer", 2, 1.25, 1.5)
+    assert message.body["t_sample_s"] == 1.0 and type(message.body["t_sample_s"]) is float
+    assert message.body["q"].tolist() == [1.0, 0.5, 0.25, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    # The bytes of a hand-written event, spelled out: fixmap of 9, then key/value pairs.
+    raw = (b"\x89" + b"\xa1v" + bytes([SCHEMA_VERSION]) + b"\xa4kind\xa5event" + b"\xa6sender\xa1x"
+           + b"\xa3seq\x00" + b"\xa3t_s\x00" + b"\xa9deliver_s\x00" + b"\xa5level\xa4info" + b"\xa4text\xa0"
+           + b"\xa4node\xa1x")
+    event_message = decode(raw)
+    assert (event_message.kind, event_message.t_s, dict(event_message.body)) == (
+        "event", 0.0, {"level": "info", "text": "", "node": "x"})
+
+
+@pytest.mark.parametrize("build", [measurement, command, truth, event])
+def test_plain_msgpack_reads_what_we_write_and_packs_the_same_bytes(build):
+    wire = {key: [float(x) for x in value] if isinstance(value, list) else value for key, value in build().items()}
+    body = {key: value for key, value in wire.items() if key not in ("v", "kind", "sender", "seq", "t_s", "deliver_s")}
+    ours = encode_outgoing(wire["kind"], sender=wire["sender"], seq=wire["seq"], t_s=wire["t_s"],
+                           deliver_s=wire["deliver_s"], body=body)
+    assert msgpack.unpackb(ours, raw=False) == wire
+    assert ours == encode(wire) == msgpack.packb(wire, use_bin_type=True)  # the same bytes, key for key
+    assert list(msgpack.unpackb(ours, raw=False)) == ["v", "kind", "sender", "seq", "t_s", "deliver_s", *body]
+
+
+def test_a_plan_travels_as_plain_msgpack_too():
+    body = {"h": 4, "t_sample_s": 0.04, "apply_at_s": 0.06, "u": [0.5] * 9, "gain_per_s": 50.0, "hold_s": 0.01}
+    ours = encode_outgoing("plan", sender="planner", seq=4, t_s=0.04, deliver_s=0.05, body=body)
+    assert msgpack.unpackb(ours, raw=False) == header("plan", sender="planner", seq=4, t_s=0.04, deliver_s=0.05) | body
+    assert decode(msgpack.packb(msgpack.unpackb(ours, raw=False))).body["apply_at_s"] == 0.06
