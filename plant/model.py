@@ -165,13 +165,13 @@ class FlyCrane:
         if blocks is None:
             return p.T.copy(), None
         d_alpha, d_orient = blocks
-        m = p.shape[1]
-        jac = np.zeros((m, N_ROBOTS, 3, N_COORDS))
+        jac = np.zeros(p.shape[1:] + (N_COORDS, N_COORDS))
         for i in range(N_ROBOTS):
-            jac[:, i, :, i] = d_alpha[i].T
-            jac[:, i, :, 6:] = np.moveaxis(d_orient[i], -1, 0)
-        jac[:, :, :, 3:6] = np.eye(3)
-        return p.T.copy(), jac.reshape(m, N_COORDS, N_COORDS)
+            rows = slice(3 * i, 3 * i + 3)
+            jac[:, rows, i] = d_alpha[i].T
+            jac[:, rows, 6:] = d_orient[i].transpose(2, 0, 1)
+        jac[:, range(N_COORDS), [3, 4, 5] * N_ROBOTS] = 1.0  # the position columns: the identity per robot
+        return p.T.copy(), jac
 
     def positions_and_jacobian_single(self, q, *, with_jacobian: bool = True):
         """``h(q)`` (9,) and ``A_q`` (9, 9) for one ``q`` (9,): the per-sample hot path.
