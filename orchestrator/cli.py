@@ -278,6 +278,16 @@ def _compensation_arguments(command: argparse.ArgumentParser, *, axis: bool = Fa
                          help="the loop's delay budget d (default: the network's bound, see docs)")
 
 
+def _length_and_output_arguments(command: argparse.ArgumentParser, what: str, *, json_help: str,
+                                 quiet_help: str) -> None:
+    """``--periods``, ``--period``, ``--out``, ``--json`` and ``--quiet`` of a run or a sweep."""
+    command.add_argument("--periods", type=int, help="number of sampling periods N")
+    command.add_argument("--period", type=float, help="sampling period T in s")
+    command.add_argument("--out", default="runs", help=f"runs folder (default runs/); the {what} goes in <out>/<{what}-id>")
+    command.add_argument("--json", action="store_true", help=json_help)
+    command.add_argument("--quiet", action="store_true", help=quiet_help)
+
+
 def parser() -> argparse.ArgumentParser:
     top = argparse.ArgumentParser(
         prog="skytow",
@@ -334,11 +344,8 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--hold", choices=("period", "last"), help="command hold policy")
     _compensation_arguments(run)
     run.add_argument("--seed", type=int, help="network seed (every loss and delay draw derives from it)")
-    run.add_argument("--periods", type=int, help="number of sampling periods N")
-    run.add_argument("--period", type=float, help="sampling period T in s")
-    run.add_argument("--out", default="runs", help="runs folder (default runs/); the run goes in <out>/<run-id>")
-    run.add_argument("--json", action="store_true", help="print the summary as one JSON object")
-    run.add_argument("--quiet", action="store_true", help="no live status on stderr")
+    _length_and_output_arguments(run, "run", json_help="print the summary as one JSON object",
+                                 quiet_help="no live status on stderr")
     run.add_argument("--fault", action="append", metavar="ACTION:NODE@SECONDS",
                      help="inject a fault: kill:agent-1@0.2 (kill -9 at t = 0.2 s), restart:agent-1@0.3 (repeatable)")
     run.add_argument("--listen", action="append", metavar="ENDPOINT",
@@ -368,11 +375,8 @@ def parser() -> argparse.ArgumentParser:
     sweep.add_argument("--strategy", choices=("offline", "online", "both"), default="both")
     sweep.add_argument("--seeds", type=int, default=1, help="network seeds 0..N-1, a row each (default 1)")
     sweep.add_argument("--jobs", type=int, help="cells run at once (default: the number of CPUs)")
-    sweep.add_argument("--periods", type=int, help="number of sampling periods N")
-    sweep.add_argument("--period", type=float, help="sampling period T in s")
-    sweep.add_argument("--out", default="runs", help="runs folder (default runs/); the sweep goes in <out>/<sweep-id>")
-    sweep.add_argument("--json", action="store_true", help="print the rows as one JSON list")
-    sweep.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    _length_and_output_arguments(sweep, "sweep", json_help="print the rows as one JSON list",
+                                 quiet_help="no progress on stderr")
     sweep.set_defaults(func=cmd_sweep)
 
     access = command("access", "write the secure compose deployment's credentials and access rules")
