@@ -37,9 +37,11 @@ def run_json(tmp_path: Path, *args: str) -> dict:
 
 
 def _untimed(counters: dict) -> dict:
-    """A node's counters without its compute times (the only part that is not reproducible)."""
+    """A node's counters without its compute times and what is counted from them (the planner's
+    ``missed_period``: a plan that took longer than T on a busy machine), the only parts that
+    are not reproducible."""
     return counters | {"behaviour": {key: value for key, value in counters["behaviour"].items()
-                                     if not key.startswith("compute_ms")}}
+                                     if not key.startswith("compute_ms") and key != "missed_period"}}
 
 
 def strategies(summary: dict) -> dict:
