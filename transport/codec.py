@@ -26,7 +26,7 @@ Simulated time travels here, never in Zenoh's own timestamp.
 
 Decoded representation
 ----------------------
-:func:`decode` returns a :class:`Message`, a frozen dataclass whose ``body`` is a read-only
+:func:`decode` returns a :class:`Message`, a frozen msgspec Struct whose ``body`` is a read-only
 mapping. Vector fields are numpy ``float64`` arrays of shape ``(n,)`` with
 ``writeable=False`` (ready for numerics, immutable in place); scalars are Python ``int``,
 ``float`` or ``str``. Because numpy arrays have no single truth value, ``Message`` compares
@@ -45,7 +45,6 @@ import math
 import sys
 from collections import Counter
 from collections.abc import Mapping
-from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Annotated, Any, Literal, Union
 
@@ -266,9 +265,8 @@ def _float_bounds(kind) -> str:
 # --------------------------------------------------------------------------- messages
 
 
-@dataclass(frozen=True, eq=False)
-class Message:
-    """A validated message.
+class Message(msgspec.Struct, frozen=True, eq=False):
+    """A validated message (immutable; built in C, a twentieth of a frozen dataclass's cost).
 
     Attributes
     ----------
