@@ -117,7 +117,7 @@ class _LiveFinder:
                 target = obj.__globals__.get(name, sys.modules.get(name))
                 if isinstance(target, types.ModuleType):
                     yield from self._module_targets(target, names)
-                elif target is not None:
+                elif target is not None and target is not _LIVE:  # the finder's own sentinel is no use
                     yield target
 
     def _module_targets(self, module: types.ModuleType, names: set[str], depth: int = 0):
