@@ -60,8 +60,12 @@ def test_what_starts_a_process_or_opens_a_session_is_live_and_nothing_else():
 
 
 def test_this_suite_s_process_tests_are_marked(request):
-    marked = {item.nodeid for item in request.session.items if item.get_closest_marker("live")}
-    assert request.node.get_closest_marker("live") is None
-    if marked:  # empty when the live layer is deselected (-m "not live")
-        assert any("test_multiprocess_run_equals_in_process_simulation" in nodeid for nodeid in marked)
-        assert not any(nodeid.startswith("tests/test_model.py") for nodeid in marked)
+    """Among the tests collected with this one: the multi-process run is live, the model's
+    tests are not (a layer deselected with -m leaves nothing to look at)."""
+    items = {item.nodeid: item.get_closest_marker("live") is not None for item in request.session.items}
+    assert items[request.node.nodeid] is False
+    for nodeid, live in items.items():
+        if "test_multiprocess_run_equals_in_process_simulation" in nodeid:
+            assert live, nodeid
+        if nodeid.startswith("tests/test_model.py"):
+            assert not live, nodeid
