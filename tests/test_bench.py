@@ -100,7 +100,7 @@ def test_bench_only_refuses_an_unknown_group_by_name_and_runs_nothing(capsys):
 
     args = parser().parse_args(["bench", "--only", "mu_hat,transprot"])
     assert bench_command(args) == 2
-    assert "no figure group 'transprot'; the groups are online_gain, mu_hat, transport" in capsys.readouterr().err
+    assert "no figure group 'transprot'; the groups are online_gain, prediction, mu_hat, transport" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("argv", [["bench"], ["bench", "--quick", "--json"], ["bench", "--only", "mu_hat"]])
