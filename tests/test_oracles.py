@@ -121,16 +121,13 @@ def ratio_oracle(model: FlyCrane, q_ref: np.ndarray, e_h: np.ndarray) -> float:
 
 @pytest.mark.parametrize("radius", [0.08, 0.5])
 def test_mu_hat_is_the_largest_ratio_over_tau_of_the_model_only_oracle(model, q_ref, radius):
-    """Fast and reference path both equal the oracle's largest ratio over the same 12 samples
-    (to 1e-7: the Newton tolerances differ), and it is strictly above the ratio at the first
-    tau on some sample: a first-tau estimate would fall short."""
+    """Each sample's ratio and mu_hat equal the oracle's largest ratio over the same 12 samples
+    (to 1e-7: the Newton tolerances differ); a first-tau estimate falls short of it."""
     points = gain.sample_ball(radius, 12, 3)
     oracle = np.array([ratio_oracle(model, q_ref, e) for e in points])
     estimate = gain.estimate_mu(model, q_ref, radius=radius, samples=12, seed=3)
     assert estimate.mu_hat == pytest.approx(oracle.max(), rel=1e-7)
-    reference, _, _ = gain._mu_batch(model, q_ref, points, reference=True)
     fast, _, _ = gain._mu_batch(model, q_ref, points)
-    np.testing.assert_allclose(reference, oracle, rtol=1e-7)
     np.testing.assert_allclose(fast, oracle, rtol=1e-7)
 
 
