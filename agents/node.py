@@ -215,8 +215,11 @@ class AgentBehaviour:
     def _fill_in_due_s(self) -> float | None:
         """The instant by which the next sample's command must exist, when this agent computes
         commands (offline, or falling back) and would fill a missing one in: None otherwise."""
+        # With no budget a command is due the instant its sample is taken, when a measurement
+        # still on its way (sent at that instant) cannot be told from a lost one: no fill-in.
         if (self.predictor is None or self.sample_time_s is None or self.last_measurement is None
-                or self.filled_in_a_row >= FILL_IN_LIMIT or (self.mode == "online" and not self.falling_back)):
+                or self.delay_budget_s <= 0.0 or self.filled_in_a_row >= FILL_IN_LIMIT
+                or (self.mode == "online" and not self.falling_back)):
             return None
         due = self.sample_time_s(self.last_h + 1) + self.delay_budget_s
         # Open loop from a measurement no older than the budget and the fill-ins allow.

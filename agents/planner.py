@@ -79,7 +79,7 @@ class PlannerBehaviour:
 
     def _fill_in_due_s(self) -> float | None:
         if (self.predictor is None or self.sample_time_s is None or self.last_measurement is None
-                or self.filled_in_a_row >= FILL_IN_LIMIT):
+                or self.delay_budget_s <= 0.0 or self.filled_in_a_row >= FILL_IN_LIMIT):
             return None
         return self.sample_time_s(self.last_h + 1) + self.delay_budget_s / 2
 

@@ -341,3 +341,16 @@ def test_in_wall_time_on_a_loaded_machine_prediction_holds_the_online_strategy(t
     assert wall["delay_budget_ms"] == compensation["delay_budget_ms"] == pytest.approx(50.0)
     assert wall["late"] == compensation["late"] >= 0
     assert wall["loop_delay_ms"]["p50"] >= wall["delay_budget_ms"] - 1e-6  # applied at its instant, not before
+
+
+@pytest.mark.parametrize("strategy", ["offline", "online"])
+def test_a_measurement_on_time_is_never_preempted_by_a_fill_in(strategy):
+    """Fill-ins are for measurements that did not come: on a clean link none is filled in,
+    whatever the delay (at d = 0 a measurement sent at the instant its command is due used to
+    lose to a fill-in computed from the sample before, open loop, at every sample)."""
+    for latency_ms in (0.0, 5.0, 10.0):
+        scenario = far(control={"periods": 20}, network={"latency_ms": latency_ms})
+        _, runners = simulate.simulate_sampled(scenario, strategy, build.design_gain(scenario).gain_per_s)
+        stats = [r.behaviour.stats() for name, r in runners.items() if name.startswith("agent-") or name == "planner"]
+        assert [s.get("filled_in", 0) for s in stats] == [0] * len(stats), latency_ms
+        assert all(s.get("stale", 0) == 0 for s in stats), latency_ms
