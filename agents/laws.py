@@ -73,12 +73,13 @@ class OfflineAgentLaw:
     gain_per_s: float
     robot: int
 
-    def command(self, q_h: np.ndarray) -> np.ndarray:
-        """Velocity of this robot (m/s), shape (3,), for the measurement ``q_h``, shape (9,)."""
+    def command(self, q_h: np.ndarray, t_s: float = 0.0) -> np.ndarray:
+        """Velocity of this robot (m/s), shape (3,), for the measurement ``q_h``, shape (9,)
+        (``t_s``, the instant, is the tracking law's; regulation ignores it)."""
         rows = robot_position_and_rows(self.model, q_h, self.robot)[1]
         return -self.gain_per_s * (rows @ (q_h - self.q_ref))
 
-    def command_all(self, q: np.ndarray) -> np.ndarray:
+    def command_all(self, q: np.ndarray, t_s: float = 0.0) -> np.ndarray:
         """Every robot's velocity (m/s), shape (9,), by the same law: what an agent's predictor
         needs to know how the other robots move (the common law on the common broadcast)."""
         jacobian = self.model.positions_and_jacobian_single(q)[1]
@@ -205,7 +206,8 @@ class OnlinePlannerLaw:
     q_ref: np.ndarray
     period_s: float
 
-    def plan(self, q_h: np.ndarray) -> OnlinePlan:
+    def plan(self, q_h: np.ndarray, t_s: float = 0.0) -> OnlinePlan:
+        """The plan for ``q_h`` (``t_s``, the instant, is the tracking comparator's)."""
         p_h, a_h = self.model.positions_and_jacobian_single(q_h)
         w = -(a_h @ (q_h - self.q_ref))  # the robots' direction: u_h = k_h w = -k_h A e_h
         search = _line_search(self.model, q_h, self.q_ref, p_h, w)
@@ -255,3 +257,115 @@ def tau_o_ivp(
         if s_left < 0.0 <= s_right:
             return float(brentq(slope, left, right, xtol=1e-15, rtol=4 * np.finfo(float).eps))
     return float(grid[int(np.argmin(np.linalg.norm(solution.sol(grid), axis=0)))])
+
+
+# -- tracking a reference q^d(t) (SCIENCE-NEXT 3) ----------------------------------------------
+
+@dataclass(frozen=True)
+class TrackingAgentLaw:
+    """Robot ``robot``'s share of the tracking law (SCIENCE-NEXT 3.2), one command per period:
+    over ``[t, t + T)`` it applies ``u_i = ff_i(t) - k [A_(q)]_i (q - q^d(t))`` with the
+    feedforward the *secant* of the reference in robot space,
+    ``ff_i(t) = (h_i(q^d(t + T)) - h_i(q^d(t))) / T``, computed onboard from the shared
+    reference (its own robot's position only: no communication). For the kinematic plant
+    ``z = p - h(q^d)`` then follows ``z_(h+1) = z_h - k T A_(q_h) e_h`` exactly at the samples.
+    ``feedforward=False`` drops it (the steady lag ``|dp^d| / k`` of 3.3)."""
+
+    model: FlyCrane
+    reference: object  # agents.reference.Reference
+    gain_per_s: float
+    robot: int
+    period_s: float
+    feedforward: bool = True
+
+    @property
+    def q_ref(self) -> np.ndarray:
+        return self.reference.q(0.0)
+
+    def feedforward_all(self, t_s: float) -> np.ndarray:
+        """``ff(t)`` for all robots (m/s), shape (9,)."""
+        if not self.feedforward:
+            return np.zeros(N_COORDS)
+        later = self.model.positions_and_jacobian_single(self.reference.q(t_s + self.period_s), with_jacobian=False)[0]
+        now = self.model.positions_and_jacobian_single(self.reference.q(t_s), with_jacobian=False)[0]
+        return (later - now) / self.period_s
+
+    def command(self, q_h: np.ndarray, t_s: float = 0.0) -> np.ndarray:
+        """This robot's velocity (m/s), shape (3,), over ``[t_s, t_s + T)`` from ``q_h`` (the
+        configuration at ``t_s``: measured, or predicted for the instant of application)."""
+        rows = robot_position_and_rows(self.model, q_h, self.robot)[1]
+        u = -self.gain_per_s * (rows @ (q_h - self.reference.q(t_s)))
+        if self.feedforward:
+            later = robot_position_and_rows(self.model, self.reference.q(t_s + self.period_s), self.robot)[0]
+            now = robot_position_and_rows(self.model, self.reference.q(t_s), self.robot)[0]
+            u = u + (later - now) / self.period_s
+        return u
+
+    def command_all(self, q: np.ndarray, t_s: float = 0.0) -> np.ndarray:
+        """Every robot's velocity (m/s), shape (9,), by the same law (for the predictor)."""
+        jacobian = self.model.positions_and_jacobian_single(q)[1]
+        return self.feedforward_all(t_s) - self.gain_per_s * (jacobian @ (q - self.reference.q(t_s)))
+
+
+@dataclass(frozen=True)
+class TrackingPlannerLaw:
+    """The centralized comparator (SCIENCE-NEXT 3.4): ``k_h`` minimising the predicted
+    ``|e_(h+1)(k)| = |IK(h(q_h) + T ff(t_h) - k T A_(q_h) e_h) - q^d(t_h + T)|`` over
+    ``k in [0, 2/T]`` (a bounded 1-D search, one inverse kinematics per trial), and
+    ``u = ff(t_h) - k_h A_(q_h) e_h`` for all robots (the same secant feedforward as the agents)."""
+
+    model: FlyCrane
+    reference: object  # agents.reference.Reference
+    period_s: float
+    feedforward: bool = True
+
+    @property
+    def q_ref(self) -> np.ndarray:
+        return self.reference.q(0.0)
+
+    def predicted_error(self, q_h: np.ndarray, t_s: float, gain_per_s: float) -> tuple[float, np.ndarray]:
+        """``|e_(h+1)(k)|`` and the configuration reached, for ``k = gain_per_s``."""
+        p_h, a_h = self.model.positions_and_jacobian_single(q_h)
+        ff = self._feedforward(t_s)
+        target = p_h + self.period_s * (ff - gain_per_s * (a_h @ (q_h - self.reference.q(t_s))))
+        q_next = self.model.inverse(target, q_h)
+        return float(np.linalg.norm(q_next - self.reference.q(t_s + self.period_s))), q_next
+
+    def _feedforward(self, t_s: float) -> np.ndarray:
+        if not self.feedforward:
+            return np.zeros(N_COORDS)
+        later = self.model.positions_and_jacobian_single(self.reference.q(t_s + self.period_s), with_jacobian=False)[0]
+        now = self.model.positions_and_jacobian_single(self.reference.q(t_s), with_jacobian=False)[0]
+        return (later - now) / self.period_s
+
+    def plan(self, q_h: np.ndarray, t_s: float = 0.0) -> OnlinePlan:
+        from scipy.optimize import minimize_scalar
+
+        period = self.period_s
+        e_h = q_h - self.reference.q(t_s)
+        a_h = self.model.positions_and_jacobian_single(q_h)[1]
+        ff = self._feedforward(t_s)
+        norm_h = float(np.linalg.norm(e_h))
+        if norm_h < ZERO_ERROR:
+            gain = 1.0 / period
+            search = LineSearchResult(1.0, norm_h, q_h.copy(), "zero", 0)
+            return OnlinePlan(gain, search, ff.copy())
+        trials = [0]
+
+        def cost(gain: float) -> float:
+            trials[0] += 1
+            try:
+                return self.predicted_error(q_h, t_s, gain)[0]
+            except (KinematicsError, np.linalg.LinAlgError):
+                return math.inf
+
+        result = minimize_scalar(cost, bounds=(0.0, 2.0 / period), method="bounded",
+                                 options={"xatol": 1e-6 / period})
+        gain = float(result.x)
+        try:
+            e_next, q_next = self.predicted_error(q_h, t_s, gain)
+            search = LineSearchResult(gain * period, e_next, q_next, "ok", trials[0])
+        except (KinematicsError, np.linalg.LinAlgError) as error:
+            gain = 1.0 / period
+            search = LineSearchResult(1.0, norm_h, q_h.copy(), "failed", trials[0], str(error))
+        return OnlinePlan(gain, search, ff - gain * (a_h @ e_h))

@@ -190,7 +190,7 @@ class AgentBehaviour:
                 return out
             if self.falling_back:
                 self.counts["fallback_commands"] += 1
-            out.append(self._release(now_s, h, self.law.command(q), self.law.gain_per_s))
+            out.append(self._release(now_s, h, self.law.command(q, float(body["t_sample_s"])), self.law.gain_per_s))
             return out
         t_sample = float(body["t_sample_s"])
         apply_at = t_sample + self.delay_budget_s
@@ -205,7 +205,7 @@ class AgentBehaviour:
         except KinematicsError as error:
             out.append(event(self.name, "error", f"sample {h}: no prediction ({error}); no command"))
             return out
-        u = self.law.command_all(q_hat)
+        u = self.law.command_all(q_hat, apply_at)  # a tracking law: feedforward and q^d at the instant
         self.predictor.record(apply_at, self.hold_s, u)
         if self.falling_back:
             self.counts["fallback_commands"] += 1
@@ -237,7 +237,7 @@ class AgentBehaviour:
             q_hat = self.predictor.predict(q, t_sample, apply_at_s)
         except KinematicsError as error:
             return [event(self.name, "error", f"sample {h}: no prediction ({error}); no command")]
-        u = self.law.command_all(q_hat)
+        u = self.law.command_all(q_hat, apply_at_s)
         self.predictor.record(apply_at_s, self.hold_s, u)
         if self.falling_back:
             self.counts["fallback_commands"] += 1

@@ -131,7 +131,8 @@ class PlannerBehaviour:
             except KinematicsError as error:
                 out.append(event(self.name, "error", f"sample {h}: no prediction ({error}); no plan"))
                 return out
-        plan = self.law.plan(q)
+        # A tracking comparator plans for the instant its command applies (t_h, or t_h + d).
+        plan = self.law.plan(q, t_sample if self.predictor is None else apply_at)
         gain, u = plan.gain_per_s, plan.u
         if self.cap_per_s is not None and gain > self.cap_per_s:
             u, gain = u * (self.cap_per_s / gain), self.cap_per_s

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 from agents.gain import estimate_mu, offline_gain_per_s, rho, tau_o_bar, tau_s_bar
-from agents.laws import OfflineAgentLaw, OnlinePlannerLaw
+from agents.laws import OfflineAgentLaw, OnlinePlannerLaw, TrackingAgentLaw, TrackingPlannerLaw
 from agents.node import AgentBehaviour
 from agents.planner import PlannerBehaviour
 from orchestrator.scenario import Scenario, ScenarioError
@@ -151,6 +151,28 @@ def physics_for(scenario: Scenario, model: FlyCrane | None = None):
     return DynamicPhysics(model or model_for(scenario), scenario.q0, params, period_s=scenario.control.period_s)
 
 
+def tracks(scenario: Scenario) -> bool:
+    """Whether the scenario follows a reference ``q^d(t)`` (``[path] mode = "track"``)."""
+    return scenario.has_path and scenario.path.mode == "track"
+
+
+def agent_law(scenario: Scenario, model: FlyCrane, gain_per_s: float, robot: int):
+    """Robot ``robot``'s law: the regulation law (11) to ``[reference]``, or with a path to
+    track the tracking law of SCIENCE-NEXT 3.2 (secant feedforward plus sampled feedback)."""
+    if tracks(scenario):
+        return TrackingAgentLaw(model, scenario.trajectory(), gain_per_s, robot, scenario.control.period_s,
+                                feedforward=scenario.path.feedforward)
+    return OfflineAgentLaw(model, scenario.q_ref, gain_per_s, robot)
+
+
+def planner_law(scenario: Scenario, model: FlyCrane):
+    """The online planner's law: (23), or with a path the centralized comparator of 3.4."""
+    if tracks(scenario):
+        return TrackingPlannerLaw(model, scenario.trajectory(), scenario.control.period_s,
+                                  feedforward=scenario.path.feedforward)
+    return OnlinePlannerLaw(model, scenario.q_ref, scenario.control.period_s)
+
+
 def behaviour(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -> Behaviour:
     """The behaviour of node ``name`` (``plant``, ``sensor``, ``agent-<i>``, ``planner``)."""
     model, control = model_for(scenario), scenario.control
@@ -160,13 +182,13 @@ def behaviour(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -
     if name == "sensor":
         return SensorBehaviour(noise_std=scenario.sensor.noise_std, seed=scenario.sensor.seed)
     if name == "planner":
-        law = OnlinePlannerLaw(model, scenario.q_ref, control.period_s)
+        law = planner_law(scenario, model)
         return PlannerBehaviour(law, hold_s=hold_s(scenario), compensation=control.compensation,
                                 delay_budget_s=delay_budget_s(scenario, "online"),
                                 delay_uncertainty_s=control.delay_uncertainty_ms * 1e-3,
                                 sample_time_s=sample_schedule(scenario))
     if name.startswith("agent-") and name[6:] in {str(i) for i in ROBOTS}:
-        law = OfflineAgentLaw(model, scenario.q_ref, gain_per_s, int(name[6:]))
+        law = agent_law(scenario, model, gain_per_s, int(name[6:]))
         fallback = control.fallback_periods * control.period_s if control.fallback else None
         return AgentBehaviour(
             law, mode=strategy, hold_s=hold_s(scenario),

@@ -1,6 +1,6 @@
 """Scenarios: typed, validated, loaded from TOML, with overrides on top.
 
-A scenario file has up to nine tables; every key has the default shown in the dataclasses
+A scenario file has up to ten tables; every key has the default shown in the dataclasses
 below (and in the README's scenario reference), except the initial condition: ``[initial]``
 needs ``q0`` or ``e0``. An unknown table or key is
 an error that names it and lists the known ones; a value of the wrong type or out of range
@@ -18,6 +18,9 @@ is an error that names the key and says what was expected.
                  duplicate, seed
     [sensor]     noise_std, sampling_jitter_ms, seed
     [run]        clock
+    [path]       waypoints, times_s, interpolation, mode, feedforward, switch_radius,
+                 circle_radius_m, circle_hz, circle_alpha_deg, circle_roll_deg, min_sigma,
+                 max_speed_m_s, max_accel_m_s2 (agents.reference, SCIENCE-NEXT 3)
     [plant]      model (kinematic | dynamic), and the dynamic plant's robot_mass_kg,
                  thrust_max_n, cable_stiffness_n_per_m, cable_damping_n_s_per_m,
                  damping_ramp_m, inner_loop_rad_s, inner_loop_damping, tracking_cap_m,
@@ -38,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from agents.predict import COMPENSATIONS
+from agents.reference import INTERPOLATIONS
 
 STRATEGIES = ("continuous", "offline", "online")
 HOLD_POLICIES = ("period", "last")
@@ -45,6 +49,7 @@ CLOCKS = ("sim", "wall")
 JITTER_DISTRIBUTIONS = ("uniform", "normal", "exponential")
 LOSS_MODELS = ("bernoulli", "gilbert-elliott")
 PLANT_MODELS = ("kinematic", "dynamic")
+PATH_MODES = ("track", "waypoints")
 # RK4 is stable for h * omega < 2.78 on an oscillator; past this the step is refused.
 RK4_STEP_LIMIT = 2.0
 
@@ -150,6 +155,27 @@ class PlantConfig:
 
 
 @dataclass(frozen=True)
+class PathConfig:
+    """A reference path (SCIENCE-NEXT 3; :mod:`agents.reference`). No waypoints: no path (the
+    scenario regulates to ``[reference]``). ``mode = "track"`` follows ``q^d(t)`` with the
+    tracking laws; the limits are ``skytow path check``'s (None: not checked)."""
+
+    waypoints: tuple[tuple[float, ...], ...] | None = None
+    times_s: tuple[float, ...] | None = None
+    interpolation: str = "spline"
+    mode: str = "track"
+    feedforward: bool = True
+    switch_radius: float = 0.05
+    circle_radius_m: float = 0.5
+    circle_hz: float = 0.2
+    circle_alpha_deg: float = 0.0
+    circle_roll_deg: float = 0.0
+    min_sigma: float = 0.01
+    max_speed_m_s: float | None = None
+    max_accel_m_s2: float | None = None
+
+
+@dataclass(frozen=True)
 class Scenario:
     scenario: ScenarioInfo = field(default_factory=ScenarioInfo)
     system: SystemConfig = field(default_factory=SystemConfig)
@@ -160,6 +186,7 @@ class Scenario:
     sensor: SensorConfig = field(default_factory=SensorConfig)
     run: RunConfig = field(default_factory=RunConfig)
     plant: PlantConfig = field(default_factory=PlantConfig)
+    path: PathConfig = field(default_factory=PathConfig)
 
     # -- derived quantities ------------------------------------------------------------
     @property
@@ -174,7 +201,21 @@ class Scenario:
             return np.asarray(self.initial.q0, dtype=float)
         if self.initial.e0 is not None:
             return self.q_ref + np.asarray(self.initial.e0, dtype=float)
+        if self.has_path:
+            return self.trajectory().q(0.0)  # on the path: e(0) = 0
         raise ScenarioError("[initial]: give q0 (9 numbers) or e0 (9 numbers)")
+
+    @property
+    def has_path(self) -> bool:
+        return self.path.waypoints is not None
+
+    def trajectory(self):
+        """The reference ``q^d(t)`` of ``[path]`` (:class:`agents.reference.Reference`), or None."""
+        if not self.has_path:
+            return None
+        from agents.reference import Reference
+
+        return Reference.from_config(self.path)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -187,14 +228,15 @@ SECTIONS: dict[str, type] = {f.name: f.type for f in fields(Scenario)}
 _SECTION_TYPES = {
     "scenario": ScenarioInfo, "system": SystemConfig, "reference": ReferenceConfig,
     "initial": InitialConfig, "control": ControlConfig, "network": NetworkConfig,
-    "sensor": SensorConfig, "run": RunConfig, "plant": PlantConfig,
+    "sensor": SensorConfig, "run": RunConfig, "plant": PlantConfig, "path": PathConfig,
 }
 _VECTOR_LENGTHS = {("reference", "alpha_deg"): 3, ("reference", "load"): 6,
                    ("initial", "q0"): 9, ("initial", "e0"): 9, ("plant", "load_inertia_kg_m2"): 3}
 _CHOICES = {("control", "strategy"): STRATEGIES, ("control", "hold"): HOLD_POLICIES,
             ("control", "compensation"): COMPENSATIONS,
             ("run", "clock"): CLOCKS, ("network", "jitter_dist"): JITTER_DISTRIBUTIONS,
-            ("network", "loss_model"): LOSS_MODELS, ("plant", "model"): PLANT_MODELS}
+            ("network", "loss_model"): LOSS_MODELS, ("plant", "model"): PLANT_MODELS,
+            ("path", "interpolation"): INTERPOLATIONS, ("path", "mode"): PATH_MODES}
 _POSITIVE = {("system", "edge_m"), ("system", "cable_m"), ("system", "load_mass_kg"),
              ("control", "period_s"), ("control", "periods"), ("control", "radius"),
              ("control", "samples"), ("control", "watchdog_periods"),
@@ -202,18 +244,30 @@ _POSITIVE = {("system", "edge_m"), ("system", "cable_m"), ("system", "load_mass_
              ("network", "ge_burst_len"),
              ("plant", "robot_mass_kg"), ("plant", "thrust_max_n"), ("plant", "cable_stiffness_n_per_m"),
              ("plant", "damping_ramp_m"), ("plant", "inner_loop_rad_s"), ("plant", "inner_loop_damping"),
-             ("plant", "tracking_cap_m"), ("plant", "step_s"), ("plant", "speed_max_m_s")}
+             ("plant", "tracking_cap_m"), ("plant", "step_s"), ("plant", "speed_max_m_s"),
+             ("path", "switch_radius"), ("path", "circle_hz"), ("path", "max_speed_m_s"),
+             ("path", "max_accel_m_s2")}
 _NON_NEGATIVE = {("control", "mu"), ("control", "delay_budget_ms"), ("control", "delay_uncertainty_ms"),
                  ("network", "latency_ms"), ("network", "jitter_ms"),
                  ("sensor", "noise_std"), ("sensor", "sampling_jitter_ms"),
                  ("control", "seed"), ("network", "seed"), ("sensor", "seed"),
                  ("plant", "cable_damping_n_s_per_m"), ("plant", "tension_warning_n"),
-                 ("plant", "tension_observer_rad_s")}
+                 ("plant", "tension_observer_rad_s"), ("path", "circle_radius_m"), ("path", "min_sigma")}
 _PROBABILITIES = {("network", "loss"), ("network", "duplicate")}
 
 
 def _coerce(section: str, key: str, value: Any, default: Any) -> Any:
     where = f"[{section}] {key}"
+    if (section, key) == ("path", "waypoints"):
+        if not isinstance(value, (list, tuple)) or not value or not all(
+                isinstance(row, (list, tuple)) and len(row) == 9 for row in value):
+            raise ScenarioError(f"{where}: expected a list of configurations of 9 numbers each "
+                                f"(alpha_1..3 rad, x, y, z m, phi, theta, psi rad), got {value!r}")
+        return tuple(tuple(_number(f"{where}[{i}]", x) for x in row) for i, row in enumerate(value))
+    if (section, key) == ("path", "times_s"):
+        if not isinstance(value, (list, tuple)) or not value:
+            raise ScenarioError(f"{where}: expected a list of times (s), got {value!r}")
+        return tuple(_number(where, x) for x in value)
     if (section, key) in _VECTOR_LENGTHS:
         length = _VECTOR_LENGTHS[(section, key)]
         if value is None and default is None:
@@ -262,11 +316,32 @@ def _check_ranges(scenario: Scenario) -> None:
     if scenario.initial.q0 is not None and scenario.initial.e0 is not None:
         raise ScenarioError("[initial]: give q0 or e0, not both")
     _check_plant(scenario)
+    _check_path(scenario)
     if scenario.system.cable_m <= scenario.system.edge_m / 2:
         raise ScenarioError(
             f"[system] cable_m = {scenario.system.cable_m} cannot reach both ends of a "
             f"{scenario.system.edge_m} m edge: use cable_m > edge_m / 2"
         )
+
+
+def _check_path(scenario: Scenario) -> None:
+    """A ``[path]`` table needs waypoints and their times that make a reference."""
+    path = scenario.path
+    if path.waypoints is None:
+        if path.times_s is not None:
+            raise ScenarioError("[path] times_s without waypoints: give waypoints = [[9 numbers], ...]")
+        return
+    if path.times_s is None:
+        raise ScenarioError("[path] waypoints need times_s (s, one per waypoint; the first waypoint is the start)")
+    if path.times_s[0] != 0.0:
+        raise ScenarioError(f"[path] times_s: the first waypoint is the start, at 0 s; got {path.times_s[0]}")
+    if path.mode == "waypoints" and scenario.control.compensation != "none":
+        raise ScenarioError("[path] mode = \"waypoints\" with [control] compensation = "
+                            f"{scenario.control.compensation!r} is not supported: use compensation = \"none\"")
+    try:
+        scenario.trajectory()
+    except ValueError as error:
+        raise ScenarioError(f"[path] {error}") from None
 
 
 def _check_plant(scenario: Scenario) -> None:
