@@ -81,13 +81,12 @@ class Reference:
         t = float(t_s)
         if len(self.waypoints) == 1 and self.interpolation != "circle":
             return self.waypoints[0].copy() if order == 0 else np.zeros(9)
-        if t <= self.start_s or t >= self.end_s:
-            # At rest outside [start, end] (the ends of every interpolation have zero velocity
-            # except linear's and the circle's, which stop there).
-            clamped = min(max(t, self.start_s), self.end_s)
+        if t < self.start_s or t > self.end_s:
+            # At rest outside [start, end] (the ends of spline and quintic have zero velocity;
+            # linear and the circle start and stop there with a step in velocity).
             if order:
                 return np.zeros(9)
-            t = clamped
+            t = min(max(t, self.start_s), self.end_s)
         if self.interpolation == "spline":
             return np.asarray(self._spline(t, order), dtype=float)
         if self.interpolation == "linear":

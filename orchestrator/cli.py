@@ -124,7 +124,13 @@ def cmd_simulate(args) -> int:
     scenario = load_scenario(args.scenario, {"control": control, "initial": initial, "network": network,
                                              "plant": {"model": args.plant}})
     strategy = scenario.control.strategy
+    from orchestrator.pathcheck import require_feasible
+
+    require_feasible(scenario, source=args.scenario or "scenario")
     design, plant_stats = None, {}
+    if strategy == "continuous" and scenario.has_path:
+        raise ScenarioError("--strategy continuous: the continuous law (8) regulates to [reference] and has no path "
+                            "tracking; use --strategy offline or online with [path]")
     if strategy == "continuous":
         if scenario.plant.model != "kinematic":
             raise ScenarioError("--plant dynamic: the continuous strategy (8) is the kinematic plant's; "
@@ -147,6 +153,10 @@ def cmd_simulate(args) -> int:
         write_json(out / "trace.json", result)
         trace.write_csv(out / "trace.csv", dynamic=plant.get("dynamic"))
         plots.figure_5(out / "error.png", [(scenario.scenario.name, [trace])])
+    if trace.reference is not None:
+        result["tracking"] = report.tracking_summary(trace.tracking_error)
+        if args.out:
+            plots.tracking_error(out / "tracking.png", [(scenario.scenario.name, [trace])])
     if args.json:
         print(json.dumps(result))
         return 0
@@ -161,6 +171,9 @@ def cmd_simulate(args) -> int:
     errors = trace.error_norm
     print(f"  |e(0)| = {errors[0]:.4g}   |e(NT)| = {errors[-1]:.4g}   "
           f"time to |e| < 1e-6: {_seconds(trace.time_to_error_s())}")
+    if trace.reference is not None:
+        figures = result["tracking"]
+        print(f"  tracking |q - q^d|: rms {figures['rms']:.3g}, max {figures['max']:.3g}, steady {figures['steady']:.3g}")
     if plant["model"] == "dynamic":
         smallest = min(t for t in plant["min_tension_n"] if t is not None)
         print(f"  min tension {smallest:.3g} N, thrust saturated {100 * max(plant['thrust_saturated_fraction']):.0f}% "
@@ -168,8 +181,21 @@ def cmd_simulate(args) -> int:
     for line in report.plant_lines([(scenario.scenario.name, {"strategy": strategy, "plant": plant})]):
         print("  " + line)
     if args.out:
-        print(f"  wrote {args.out}/trace.csv, trace.json, error.png")
+        print(f"  wrote {args.out}/trace.csv, trace.json, error.png" + (", tracking.png" if trace.reference is not None else ""))
     return 0
+
+
+# -- skytow path check --------------------------------------------------------------------
+def cmd_path(args) -> int:
+    from orchestrator import pathcheck
+
+    scenario = load_scenario(args.scenario, {})
+    report = pathcheck.check_path(scenario)
+    if args.json:
+        print(json.dumps(report.to_dict()))
+    else:
+        print("\n".join(report.lines(scenario.scenario.name)))
+    return 0 if report.ok else 1
 
 
 def _seconds(value: float | None) -> str:
@@ -417,6 +443,13 @@ def parser() -> argparse.ArgumentParser:
                                                               "(default runs/stability)")
     stab.add_argument("--json", action="store_true", help="print one JSON object")
     stab.set_defaults(func=cmd_stability)
+
+    path = sub.add_parser("path", help="a scenario's [path]: check walks the reference before flight (sigma_min, "
+                                       "tensions, robot speed and acceleration)")
+    path.add_argument("action", choices=("check",))
+    path.add_argument("scenario", help="scenario TOML with a [path] table")
+    path.add_argument("--json", action="store_true", help="print one JSON object")
+    path.set_defaults(func=cmd_path)
 
     node = sub.add_parser("node", help="one node process (the orchestrator starts these; so can you)")
     node.add_argument("kind", choices=("plant", "sensor", "agent", "planner"))

@@ -65,3 +65,33 @@ def figure_5(path: Path, panels: Sequence[tuple[str, Sequence]]) -> Path:
     fig.savefig(path, dpi=130)
     plt.close(fig)
     return path
+
+
+TRACKING_LABELS = {"offline": "offline: secant feedforward + k* feedback (SCIENCE-NEXT 3.2)",
+                   "online": "online: comparator k_h = argmin |e_h+1(k)| (3.4)"}
+
+
+def tracking_error(path: Path, panels: Sequence[tuple[str, Sequence]]) -> Path:
+    """Tracking along a path: ``|q(t_h) - q^d(t_h)|`` against time (log scale) and the load's
+    (x, y) against the reference's, one row per ``(title, traces)``."""
+    fig, axes = plt.subplots(len(panels), 2, figsize=(12, 4.2 * len(panels)), layout="constrained", squeeze=False)
+    for (ax_error, ax_path), (title, traces) in zip(axes, panels):
+        for trace in traces:
+            style = STRATEGY_STYLE[trace.strategy]
+            error = np.maximum(np.asarray(trace.tracking_error), ERROR_FLOOR)
+            ax_error.semilogy(trace.t_s, error, color=style["color"], linewidth=1.2,
+                              label=TRACKING_LABELS.get(trace.strategy, trace.strategy))
+            q = np.asarray(trace.q)
+            ax_path.plot(q[:, 3], q[:, 4], color=style["color"], linewidth=1.2, label=f"load, {trace.strategy}")
+        reference = np.asarray(traces[0].reference)
+        ax_path.plot(reference[:, 3], reference[:, 4], color="k", linestyle="--", linewidth=1, label="reference q^d")
+        ax_error.set(xlabel="t (s)", ylabel="|q(hT) - q^d(hT)| (rad and m)", title=f"{title}: tracking error",
+                     ylim=(ERROR_FLOOR / 2, None))
+        ax_error.grid(alpha=0.3, which="both")
+        ax_error.legend(fontsize=8)
+        ax_path.set(xlabel="load x (m)", ylabel="load y (m)", title=f"{title}: the load's path", aspect="equal")
+        ax_path.grid(alpha=0.3)
+        ax_path.legend(fontsize=8)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

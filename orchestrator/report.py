@@ -99,6 +99,10 @@ def strategy_summary(result, *, period_s: float, periods: int, clock: str, compe
         "events": trace.events,
         "compensation": compensation_summary(counters, mode=compensation, delay_budget_s=delay_budget_s),
     }
+    if trace.reference is not None:
+        summary["reference"] = trace.reference
+        summary["tracking_error"] = trace.tracking_error
+        summary["tracking"] = tracking_summary(trace.tracking_error)
     summary["plant"] = plant_summary(plant, trace.q, model)
     summary["tensions_n"] = summary["plant"]["tensions_n"]
     summary["slack_events"] = summary["plant"]["slack_events"]
@@ -121,6 +125,18 @@ def strategy_summary(result, *, period_s: float, periods: int, clock: str, compe
     return summary
 
 
+# The steady tracking error: the largest |q - q^d| over this last fraction of the samples.
+STEADY_FRACTION = 0.2
+
+
+def tracking_summary(errors: list[float]) -> dict:
+    """RMS and max of ``|q(t_h) - q^d(t_h)|`` over the samples, and the steady error (the max
+    over the last :data:`STEADY_FRACTION` of them)."""
+    values = np.asarray(errors, dtype=float)
+    tail = values[-max(1, int(round(STEADY_FRACTION * len(values)))):]
+    return {"rms": float(np.sqrt(np.mean(values**2))), "max": float(values.max()), "steady": float(tail.max())}
+
+
 def _fmt(value, spec: str = ".3g", none: str = "never") -> str:
     return none if value is None else format(value, spec)
 
@@ -133,6 +149,9 @@ def comparison_table(rows: list[tuple[str, dict]]) -> str:
     dynamic = any(summary.get("plant", {}).get("model") == "dynamic" for _, summary in rows)
     if dynamic:
         header += ["min t N", "thrust sat"]
+    tracking = any("tracking" in summary for _, summary in rows)
+    if tracking:
+        header += ["rms |q-q^d|", "max |q-q^d|", "steady"]
     lines = []
     for name, summary in rows:
         planner = summary.get("planner")
@@ -141,12 +160,20 @@ def comparison_table(rows: list[tuple[str, dict]]) -> str:
         lines.append([name, summary["strategy"], f"{summary['error_norm'][0]:.3g}", f"{summary['final_error']:.3g}",
                       _fmt(summary["time_to_1e-6_s"], ".2f") + ("" if summary["time_to_1e-6_s"] is None else " s"),
                       str(samples["sent"]), str(samples["lost"]), str(samples["late"]),
-                      str(summary["commands_applied"]), timing] + (_plant_cells(summary) if dynamic else []))
+                      str(summary["commands_applied"]), timing] + (_plant_cells(summary) if dynamic else [])
+                     + (_tracking_cells(summary) if tracking else []))
     widths = [max(len(h), *(len(row[i]) for row in lines)) for i, h in enumerate(header)]
     out = ["  ".join(h.ljust(w) for h, w in zip(header, widths)),
            "  ".join("-" * w for w in widths)]
     out += ["  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip() for row in lines]
     return "\n".join(out)
+
+
+def _tracking_cells(summary: dict) -> list[str]:
+    figures = summary.get("tracking")
+    if figures is None:
+        return ["-", "-", "-"]
+    return [f"{figures['rms']:.3g}", f"{figures['max']:.3g}", f"{figures['steady']:.3g}"]
 
 
 def _plant_cells(summary: dict) -> list[str]:

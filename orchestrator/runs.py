@@ -123,6 +123,9 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
     first = results[strategies[0]].trace
     title = f"{name}: |e(0)| = {first.error_norm[0]:.3g}, {resolved.run.clock} time"
     plots.figure_5(out / "comparison.png", [(title, [r.trace for r in results.values()])])
+    tracking_plot = None
+    if first.reference is not None:
+        tracking_plot = str(plots.tracking_error(out / "tracking.png", [(name, [r.trace for r in results.values()])]))
     control = resolved.control
     return {
         "scenario": name,
@@ -137,7 +140,7 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
                                                   model=build.model_for(resolved))
                        | {"deaths": r.deaths, "rejoins": r.rejoins, "pids": r.pids} for s, r in results.items()},
         "plot": str(out / "comparison.png"),
-    }
+    } | ({"tracking_plot": tracking_plot} if tracking_plot else {})
 
 
 def stability_warnings(scenario, design, strategies) -> dict[str, str]:
@@ -188,8 +191,11 @@ def _external_run_id(args) -> str | None:
 
 def run_command(args) -> int:
     paths = _scenario_paths(args)
+    from orchestrator.pathcheck import require_feasible
+
     for path in paths:
-        scenarios.load(path)  # a typo fails now, before anything starts
+        # A typo, or a path through a singularity or a negative tension, fails now, before anything starts.
+        require_feasible(scenarios.with_overrides(scenarios.load(path), _overrides(args)), source=str(path))
     fixed_id = _external_run_id(args)
     run_id = fixed_id or new_run_id("paper" if not args.scenario else Path(args.scenario).stem)
     run_dir = Path(args.out) / run_id

@@ -39,6 +39,10 @@ class Trace:
     # Every data message the recorder saw, in arrival order: (stream, sender, seq, t_s,
     # deliver_s); the link latency of a copy is deliver_s - t_s (sim time).
     deliveries: list[tuple[str, str, int, float, float]] = field(default_factory=list)
+    # With a path (SCIENCE-NEXT 3): q^d(t_h) per sample (N+1, 9) and |q(t_h) - q^d(t_h)| (N+1,),
+    # which is then also ``error_norm`` (the law's error is q - q^d).
+    reference: list[list[float]] | None = None
+    tracking_error: list[float] | None = None
 
     def time_to_error_s(self, threshold: float = CONVERGED_ERROR) -> float | None:
         """The first sampling instant with ``|e| < threshold``, or None if never."""
@@ -52,7 +56,7 @@ class Trace:
             "strategy": self.strategy, "period_s": self.period_s, "t_s": self.t_s,
             "error_norm": self.error_norm, "gain": self.gain_per_s, "q": self.q,
             "u": [[None if math.isnan(x) else x for x in row] for row in self.u],
-        }
+        } | ({} if self.reference is None else {"reference": self.reference, "tracking_error": self.tracking_error})
 
     def write_csv(self, path: Path, *, dynamic: dict | None = None) -> None:
         """One row per sample. With the dynamic plant's report (``dynamic``, the plant's
@@ -62,15 +66,20 @@ class Trace:
         extra = [] if dynamic is None else [
             *[f"tension_{j}_n" for j in range(1, 7)], *[f"thrust_{i}_{a}_n" for i in (1, 2, 3) for a in "xyz"],
             *[f"saturated_{i}" for i in (1, 2, 3)], "kinematic_distance"]
+        if self.reference is not None:
+            extra = [*extra, *[f"qd_{n}" for n in names]]
+        with_reference = self.reference is not None
+        writer_header = ["h", "t_s", "error_norm", "gain_per_s", *[f"q_{n}" for n in names],
+                         *[f"u_{i}_{a}" for i in (1, 2, 3) for a in "xyz"], *extra]
         with open(path, "w", newline="") as handle:
             writer = csv.writer(handle)
-            writer.writerow(["h", "t_s", "error_norm", "gain_per_s", *[f"q_{n}" for n in names],
-                             *[f"u_{i}_{a}" for i in (1, 2, 3) for a in "xyz"], *extra])
+            writer.writerow(writer_header)
             for h, (t, q, error) in enumerate(zip(self.t_s, self.q, self.error_norm)):
                 gain = self.gain_per_s[h] if h < len(self.gain_per_s) else None
                 u = self.u[h] if h < len(self.u) else [math.nan] * 9
                 writer.writerow([h, repr(t), repr(error), "" if gain is None else repr(gain),
-                                 *map(repr, q), *map(repr, u), *_dynamic_cells(dynamic, h)])
+                                 *map(repr, q), *map(repr, u), *_dynamic_cells(dynamic, h),
+                                 *(map(repr, self.reference[h]) if with_reference else ())])
 
 
 def _dynamic_cells(dynamic: dict | None, h: int) -> list[str]:
@@ -86,8 +95,11 @@ def _dynamic_cells(dynamic: dict | None, h: int) -> list[str]:
 class TraceRecorder:
     """Collects ``truth``, ``command/robot/<i>`` and ``event`` messages into a :class:`Trace`."""
 
-    def __init__(self, *, strategy: str, period_s: float, periods: int, q_ref: np.ndarray):
+    def __init__(self, *, strategy: str, period_s: float, periods: int, q_ref: np.ndarray, reference=None):
+        """``reference`` (an :class:`agents.reference.Reference`, optional): the path tracked;
+        the error is then ``q(t_h) - q^d(t_h)`` at the true sampling instants."""
         self.strategy, self.period_s, self.periods = strategy, period_s, periods
+        self.reference = reference
         self.q_ref = np.asarray(q_ref, dtype=float)
         self.truth: dict[int, tuple[float, np.ndarray]] = {}
         self.gain: dict[int, float] = {}
@@ -122,10 +134,15 @@ class TraceRecorder:
             raise RuntimeError(f"the trace lacks the plant's truth for samples {missing[:5]}...")
         rows = [self.truth[h] for h in range(self.periods + 1)]
         q = [row[1] for row in rows]
+        reference = None if self.reference is None else [self.reference.q(row[0]) for row in rows]
+        targets = [self.q_ref] * len(q) if reference is None else reference
+        errors = [float(np.linalg.norm(x - target)) for x, target in zip(q, targets)]
         return Trace(
             strategy=self.strategy, period_s=self.period_s,
             t_s=[row[0] for row in rows], q=[x.tolist() for x in q],
-            error_norm=[float(np.linalg.norm(x - self.q_ref)) for x in q],
+            error_norm=errors,
+            reference=None if reference is None else [x.tolist() for x in reference],
+            tracking_error=None if reference is None else errors,
             gain_per_s=[self.gain.get(h) for h in range(self.periods)],
             u=self.u.tolist(), events=self.events,
             deliveries=sorted(self.deliveries, key=lambda d: (d[3], d[0], d[1], d[2], d[4])),
