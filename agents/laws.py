@@ -357,7 +357,7 @@ class TrackingPlannerLaw:
             try:
                 return self.predicted_error(q_h, t_s, gain)[0]
             except (KinematicsError, np.linalg.LinAlgError):
-                return math.inf
+                return 1e6 + abs(gain)  # unreachable: worse than any reachable trial, and finite for the search
 
         result = minimize_scalar(cost, bounds=(0.0, 2.0 / period), method="bounded",
                                  options={"xatol": 1e-6 / period})
@@ -369,3 +369,58 @@ class TrackingPlannerLaw:
             gain = 1.0 / period
             search = LineSearchResult(1.0, norm_h, q_h.copy(), "failed", trials[0], str(error))
         return OnlinePlan(gain, search, ff - gain * (a_h @ e_h))
+
+
+class WaypointSequence:
+    """Waypoint mode (the paper's Sec. III: a global planner hands the local planner waypoints):
+    the regulation target is waypoint ``index``, and it moves to the next one at the first
+    sample whose measurement is within ``switch_radius`` of it (``|q_h - w_index|``, rad and m
+    mixed as in the paper's norm). Every node sees the same broadcast, so all switch at the
+    same sample. ``observe(q, t_s)`` switches only on a sample newer than the last one seen."""
+
+    def __init__(self, waypoints, switch_radius: float):
+        self.waypoints = np.asarray(waypoints, dtype=float)
+        self.switch_radius = float(switch_radius)
+        self.index = 0
+        self.last_t_s = -math.inf
+        self.switches: list[tuple[float, int]] = []  # (t_s, new index)
+
+    def observe(self, q: np.ndarray, t_s: float | None) -> np.ndarray:
+        """The target for a measurement ``q`` at ``t_s`` (None: evaluate without switching)."""
+        if t_s is not None and t_s > self.last_t_s:
+            self.last_t_s = t_s
+            while (self.index + 1 < len(self.waypoints)
+                   and np.linalg.norm(q - self.waypoints[self.index]) < self.switch_radius):
+                self.index += 1
+                self.switches.append((float(t_s), self.index))
+        return self.waypoints[self.index]
+
+
+class WaypointAgentLaw:
+    """Robot ``robot``'s regulation law (11) with the static gain, to the current waypoint."""
+
+    def __init__(self, model: FlyCrane, waypoints, gain_per_s: float, robot: int, switch_radius: float):
+        self.model, self.gain_per_s, self.robot = model, gain_per_s, robot
+        self.sequence = WaypointSequence(waypoints, switch_radius)
+        self.q_ref = self.sequence.waypoints[-1]
+
+    def command(self, q_h: np.ndarray, t_s: float | None = None) -> np.ndarray:
+        target = self.sequence.observe(q_h, t_s)
+        return OfflineAgentLaw(self.model, target, self.gain_per_s, self.robot).command(q_h)
+
+    def command_all(self, q: np.ndarray, t_s: float | None = None) -> np.ndarray:
+        target = self.sequence.observe(q, t_s)
+        return OfflineAgentLaw(self.model, target, self.gain_per_s, self.robot).command_all(q)
+
+
+class WaypointPlannerLaw:
+    """The online gain (23) to the current waypoint."""
+
+    def __init__(self, model: FlyCrane, waypoints, period_s: float, switch_radius: float):
+        self.model, self.period_s = model, period_s
+        self.sequence = WaypointSequence(waypoints, switch_radius)
+        self.q_ref = self.sequence.waypoints[-1]
+
+    def plan(self, q_h: np.ndarray, t_s: float | None = None) -> OnlinePlan:
+        target = self.sequence.observe(q_h, t_s)
+        return OnlinePlannerLaw(self.model, target, self.period_s).plan(q_h)

@@ -13,7 +13,8 @@ from dataclasses import dataclass
 from typing import Callable
 
 from agents.gain import estimate_mu, offline_gain_per_s, rho, tau_o_bar, tau_s_bar
-from agents.laws import OfflineAgentLaw, OnlinePlannerLaw, TrackingAgentLaw, TrackingPlannerLaw
+from agents.laws import (OfflineAgentLaw, OnlinePlannerLaw, TrackingAgentLaw, TrackingPlannerLaw, WaypointAgentLaw,
+                         WaypointPlannerLaw)
 from agents.node import AgentBehaviour
 from agents.planner import PlannerBehaviour
 from orchestrator.scenario import Scenario, ScenarioError
@@ -162,6 +163,8 @@ def agent_law(scenario: Scenario, model: FlyCrane, gain_per_s: float, robot: int
     if tracks(scenario):
         return TrackingAgentLaw(model, scenario.trajectory(), gain_per_s, robot, scenario.control.period_s,
                                 feedforward=scenario.path.feedforward)
+    if scenario.has_path:  # waypoint mode
+        return WaypointAgentLaw(model, scenario.path.waypoints, gain_per_s, robot, scenario.path.switch_radius)
     return OfflineAgentLaw(model, scenario.q_ref, gain_per_s, robot)
 
 
@@ -170,7 +173,19 @@ def planner_law(scenario: Scenario, model: FlyCrane):
     if tracks(scenario):
         return TrackingPlannerLaw(model, scenario.trajectory(), scenario.control.period_s,
                                   feedforward=scenario.path.feedforward)
+    if scenario.has_path:  # waypoint mode
+        return WaypointPlannerLaw(model, scenario.path.waypoints, scenario.control.period_s, scenario.path.switch_radius)
     return OnlinePlannerLaw(model, scenario.q_ref, scenario.control.period_s)
+
+
+def trace_target(scenario: Scenario):
+    """What a trace measures the error against: ``(q_ref, reference)``: ``q^r``, or with a
+    tracked path the reference ``q^d(t)``, or in waypoint mode the last waypoint."""
+    if tracks(scenario):
+        return scenario.q_ref, scenario.trajectory()
+    if scenario.has_path:
+        return scenario.trajectory().waypoints[-1], None
+    return scenario.q_ref, None
 
 
 def behaviour(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -> Behaviour:

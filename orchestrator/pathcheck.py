@@ -25,6 +25,8 @@ import numpy as np
 from orchestrator.scenario import Scenario, ScenarioError
 
 POINTS_PER_PERIOD = 10
+# Waypoint mode: points per straight segment between two waypoints.
+SEGMENT_POINTS = 50
 
 
 @dataclass
@@ -43,6 +45,7 @@ class PathReport:
     max_accel_at_s: float
     max_accel_robot: int
     intersample_max: float | None
+    waypoint_mode: bool = False
     problems: list[str] = field(default_factory=list)
 
     @property
@@ -53,6 +56,12 @@ class PathReport:
         return dict(self.__dict__) | {"ok": self.ok}
 
     def lines(self, name: str) -> list[str]:
+        if self.waypoint_mode:
+            out = [f"{name}: waypoint mode, {self.points} points on the straight segments between the waypoints",
+                   f"  smallest sigma_min(A)   {self.sigma_min:.4g}  at segment position {self.sigma_min_at_s:.3f}",
+                   f"  smallest tension        {self.min_tension_n:.4g} N  at segment position "
+                   f"{self.min_tension_at_s:.3f} (cable {self.min_tension_cable})"]
+            return out + ([f"  REJECTED: {text}" for text in self.problems] or ["  feasible"])
         out = [
             f"{name}: path over {self.duration_s:g} s, {self.points} points ({POINTS_PER_PERIOD} per period)",
             f"  smallest sigma_min(A)   {self.sigma_min:.4g}  at t = {self.sigma_min_at_s:.3f} s",
@@ -78,11 +87,25 @@ def check_path(scenario: Scenario, *, intersample: bool = True) -> PathReport:
     model = model_for(scenario)
     reference = scenario.trajectory()
     period = scenario.control.period_s
-    duration = max(scenario.control.periods * period, reference.end_s)
-    count = int(round(duration / period)) * POINTS_PER_PERIOD + 1
-    times = np.linspace(0.0, duration, count)
-    qd = np.array([reference.q(t) for t in times])
-    dqd = np.array([reference.dq(t) for t in times])
+    if scenario.path.mode == "waypoints":
+        # The regulation law moves the load roughly straight from waypoint to waypoint, at a
+        # speed set by the gain: walk the segments (the "time" is the waypoint index), no speeds.
+        waypoints = np.asarray(scenario.path.waypoints)
+        count = SEGMENT_POINTS * (len(waypoints) - 1) + 1
+        times = np.linspace(0.0, len(waypoints) - 1, count)
+        qd = np.array([waypoints[min(int(t), len(waypoints) - 2)] + (t - min(int(t), len(waypoints) - 2))
+                       * (waypoints[min(int(t), len(waypoints) - 2) + 1] - waypoints[min(int(t), len(waypoints) - 2)])
+                       for t in times]) if len(waypoints) > 1 else waypoints
+        times = times if len(waypoints) > 1 else np.zeros(1)
+        count = len(qd)
+        dqd = np.zeros_like(qd)
+        duration = float(times[-1])
+    else:
+        duration = max(scenario.control.periods * period, reference.end_s)
+        count = int(round(duration / period)) * POINTS_PER_PERIOD + 1
+        times = np.linspace(0.0, duration, count)
+        qd = np.array([reference.q(t) for t in times])
+        dqd = np.array([reference.dq(t) for t in times])
     problems: list[str] = []
     sigmas = np.empty(count)
     speeds = np.empty((count, 3))
@@ -94,7 +117,8 @@ def check_path(scenario: Scenario, *, intersample: bool = True) -> PathReport:
         velocity[index] = jacobian @ dq
         tensions[index] = model.cable_tensions(q)
     speeds = np.linalg.norm(velocity.reshape(count, 3, 3), axis=2)
-    accel = np.linalg.norm(np.gradient(velocity, times, axis=0).reshape(count, 3, 3), axis=2)
+    accel = (np.zeros((count, 3)) if count < 2 or scenario.path.mode == "waypoints"
+             else np.linalg.norm(np.gradient(velocity, times, axis=0).reshape(count, 3, 3), axis=2))
     i_sigma = int(np.argmin(sigmas))
     i_tension, cable = np.unravel_index(int(np.argmin(tensions)), tensions.shape)
     i_speed, robot_speed = np.unravel_index(int(np.argmax(speeds)), speeds.shape)
@@ -102,12 +126,15 @@ def check_path(scenario: Scenario, *, intersample: bool = True) -> PathReport:
     path = scenario.path
     if sigmas[i_sigma] < path.min_sigma:
         problems.append(f"singular: sigma_min(A) = {sigmas[i_sigma]:.3g} < [path] min_sigma = {path.min_sigma:g} "
-                        f"at t = {times[i_sigma]:.3f} s")
+                        f"at {'segment position' if path.mode == 'waypoints' else 't ='} {times[i_sigma]:.3f}"
+                        f"{'' if path.mode == 'waypoints' else ' s'}")
+    where = "segment position" if path.mode == "waypoints" else "t ="
+    unit = "" if path.mode == "waypoints" else " s"
     if tensions[i_tension, cable] < 0:
         first = int(np.argmax(tensions.min(axis=1) < 0))
         problems.append(f"negative tension: cable {int(np.argmin(tensions[first])) + 1} needs "
-                        f"{tensions[first].min():.3g} N at t = {times[first]:.3f} s "
-                        f"(smallest {tensions[i_tension, cable]:.3g} N at t = {times[i_tension]:.3f} s)")
+                        f"{tensions[first].min():.3g} N at {where} {times[first]:.3f}{unit} "
+                        f"(smallest {tensions[i_tension, cable]:.3g} N at {where} {times[i_tension]:.3f}{unit})")
     if path.max_speed_m_s is not None and speeds[i_speed, robot_speed] > path.max_speed_m_s:
         problems.append(f"too fast: robot {robot_speed + 1} at {speeds[i_speed, robot_speed]:.3g} m/s > [path] "
                         f"max_speed_m_s = {path.max_speed_m_s:g} at t = {times[i_speed]:.3f} s")
@@ -132,7 +159,7 @@ def check_path(scenario: Scenario, *, intersample: bool = True) -> PathReport:
         max_speed_robot=int(robot_speed) + 1,
         max_accel_m_s2=float(accel[i_accel, robot_accel]), max_accel_at_s=float(times[i_accel]),
         max_accel_robot=int(robot_accel) + 1,
-        intersample_max=between, problems=problems,
+        intersample_max=between, problems=problems, waypoint_mode=path.mode == "waypoints",
     )
 
 

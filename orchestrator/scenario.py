@@ -215,6 +215,8 @@ class Scenario:
             return None
         from agents.reference import Reference
 
+        if self.path.times_s is None:  # waypoint mode: the order matters, not the times
+            return Reference(self.path.waypoints, list(range(len(self.path.waypoints))), interpolation="spline")
         return Reference.from_config(self.path)
 
     def to_dict(self) -> dict[str, Any]:
@@ -331,9 +333,10 @@ def _check_path(scenario: Scenario) -> None:
         if path.times_s is not None:
             raise ScenarioError("[path] times_s without waypoints: give waypoints = [[9 numbers], ...]")
         return
-    if path.times_s is None:
-        raise ScenarioError("[path] waypoints need times_s (s, one per waypoint; the first waypoint is the start)")
-    if path.times_s[0] != 0.0:
+    if path.times_s is None and path.mode == "track":
+        raise ScenarioError("[path] waypoints need times_s (s, one per waypoint; the first waypoint is the start) "
+                            "to be tracked (mode = \"track\"); mode = \"waypoints\" needs none")
+    if path.times_s is not None and path.times_s[0] != 0.0:
         raise ScenarioError(f"[path] times_s: the first waypoint is the start, at 0 s; got {path.times_s[0]}")
     if path.mode == "waypoints" and scenario.control.compensation != "none":
         raise ScenarioError("[path] mode = \"waypoints\" with [control] compensation = "

@@ -38,8 +38,8 @@ def simulate_sampled(scenario: Scenario, strategy: str, gain_per_s: float, *, lo
     ``observe`` is called after each grant with what each granted node sent."""
     runners = {name: build.runner(name, scenario, strategy, gain_per_s) for name in build.node_names(strategy)}
     control = scenario.control
-    recorder = TraceRecorder(strategy=strategy, period_s=control.period_s, periods=control.periods, q_ref=scenario.q_ref,
-                             reference=scenario.trajectory() if build.tracks(scenario) else None)
+    recorder = TraceRecorder(strategy=strategy, period_s=control.period_s, periods=control.periods, q_ref=build.trace_target(scenario)[0],
+                             reference=build.trace_target(scenario)[1])
     behaviours = {name: r.behaviour for name, r in runners.items()}
     end_s = build.end_time_s(scenario)
     scheduler = (Scheduler.for_behaviours(behaviours, end_s=end_s) if same_instant_graph
