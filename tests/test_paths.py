@@ -1,0 +1,329 @@
+"""Transport along a path (SCIENCE-NEXT 3): the reference, the tracking laws' oracles (3.6),
+the path check's rejections, waypoint mode, and one path run as processes."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agents.laws import TrackingAgentLaw, TrackingPlannerLaw
+from agents.reference import Reference
+from orchestrator import build, pathcheck, scenario as scenarios, simulate
+from orchestrator.scenario import ScenarioError
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIOS = ROOT / "scenarios"
+R1 = SCENARIOS / "path-r1-constant-velocity.toml"
+R2 = SCENARIOS / "path-r2-point-to-point.toml"
+R3 = SCENARIOS / "path-r3-circle.toml"
+LONG = SCENARIOS / "path-long-transport.toml"
+ALPHA = float(np.deg2rad(75.0))
+START = [ALPHA] * 3 + [0.5, 0.5, 0.0, 0.0, 0.0, 0.0]
+RUN_TIMEOUT_S = 240
+
+
+def load(file: Path, **overrides) -> scenarios.Scenario:
+    return scenarios.with_overrides(scenarios.load(file), overrides)
+
+
+def stacked_command(laws, q, t):
+    return np.concatenate([law.command(q, t) for law in laws])
+
+
+def kinematic_step(model, q, u, period):
+    """The kinematic plant over one period: p moves by u T on straight lines, q follows."""
+    return model.inverse(model.positions(q) + period * u, q)
+
+
+def z_of(model, reference, q, t):
+    return model.positions(q) - model.positions(reference.q(t))
+
+
+# -- the reference ------------------------------------------------------------------------
+
+@pytest.mark.parametrize("path", [R1, R2, R3, LONG])
+def test_reference_passes_its_waypoints_and_its_derivative_is_the_finite_difference(path):
+    scenario = load(path)
+    reference = scenario.trajectory()
+    for waypoint, t in zip(scenario.path.waypoints, scenario.path.times_s):
+        np.testing.assert_allclose(reference.q(t), waypoint, atol=1e-12)
+    step = 1e-6
+    for t in np.linspace(0.05, reference.end_s - 0.05, 17):
+        central = (reference.q(t + step) - reference.q(t - step)) / (2 * step)
+        np.testing.assert_allclose(reference.dq(t), central, atol=1e-7)
+        second = (reference.dq(t + step) - reference.dq(t - step)) / (2 * step)
+        np.testing.assert_allclose(reference.ddq(t), second, atol=1e-5)
+
+
+def test_spline_and_quintic_are_at_rest_at_their_ends_and_c2_at_interior_waypoints():
+    reference = load(LONG).trajectory()
+    for t in (0.0, reference.end_s):
+        np.testing.assert_allclose(reference.dq(t), 0.0, atol=1e-12)
+    for t in (8.0, 12.0):  # interior waypoints: velocity and acceleration continuous
+        np.testing.assert_allclose(reference.ddq(t - 1e-9), reference.ddq(t + 1e-9), atol=1e-6)
+    quintic = load(R2).trajectory()
+    for t in (0.0, 5.0):
+        np.testing.assert_allclose(quintic.dq(t), 0.0, atol=1e-12)
+        np.testing.assert_allclose(quintic.ddq(t), 0.0, atol=1e-12)
+
+
+def test_r3_is_a_circle_of_radius_half_a_metre():
+    reference = load(R3).trajectory()
+    xy = np.array([reference.q(t)[3:5] for t in np.linspace(0, 5, 101)])
+    np.testing.assert_allclose(np.linalg.norm(xy - [0.0, 0.5], axis=1), 0.5, atol=1e-12)
+    np.testing.assert_allclose(np.rad2deg(reference.q(1.25)[0]), 80.0, atol=1e-9)
+
+
+# -- oracle 1: e(0) = 0 stays 0 at the samples, both laws, through the runtime -------------
+
+@pytest.mark.parametrize("path", [R1, R2, R3])
+@pytest.mark.parametrize("strategy", ["offline", "online"])
+def test_oracle_1_zero_initial_error_stays_zero_on_the_kinematic_plant(path, strategy):
+    scenario = load(path)
+    gain = build.design_gain(scenario).gain_per_s
+    trace, _ = simulate.simulate_sampled(scenario, strategy, gain)
+    assert trace.tracking_error[0] == 0.0
+    assert max(trace.tracking_error) < 1e-9
+    reference = scenario.trajectory()
+    np.testing.assert_allclose(trace.reference, [reference.q(t) for t in trace.t_s], atol=0)
+    # The load did move along the path (not a test of a load at rest).
+    assert max(np.linalg.norm(np.asarray(trace.q) - trace.q[0], axis=1)) > 0.3
+
+
+# -- oracles 2 and 3: the rate |1 - kT| of z, from |e_0| = 1e-4 ------------------------------
+
+def _z_ratios(k_t: float, steps: int, *, e0_norm=1e-4, path=R3):
+    scenario = load(path)
+    model, reference, period = build.model_for(scenario), scenario.trajectory(), scenario.control.period_s
+    laws = [TrackingAgentLaw(model, reference, k_t / period, robot, period) for robot in (1, 2, 3)]
+    direction = np.array([1.0, -0.5, 0.3, 0.8, -0.6, 0.4, 0.2, -0.3, 0.5])
+    t0 = 1.0  # on the curved part of the circle
+    q = reference.q(t0) + e0_norm * direction / np.linalg.norm(direction)
+    zs, es = [], []
+    for h in range(steps + 1):
+        t = t0 + h * period
+        zs.append(z_of(model, reference, q, t))
+        es.append(np.linalg.norm(q - reference.q(t)))
+        q = kinematic_step(model, q, stacked_command(laws, q, t), period)
+    return zs, np.asarray(es)
+
+
+@pytest.mark.parametrize("k_t", [0.25, 0.5, 1.5])
+def test_oracle_2_z_contracts_at_the_rate_one_minus_kt(k_t):
+    zs, _ = _z_ratios(k_t, 6)
+    ratios = [np.linalg.norm(b) / np.linalg.norm(a) for a, b in zip(zs, zs[1:])]
+    np.testing.assert_allclose(ratios, abs(1 - k_t), atol=1e-3)
+
+
+def test_oracle_2_dead_beat_at_kt_one_is_quadratic():
+    _, errors = _z_ratios(1.0, 2)
+    assert errors[1] / errors[0] ** 2 < 10
+    assert errors[1] < 1e-6
+
+
+def test_oracle_3_kt_2_2_grows_by_1_2_and_kt_1_9_converges_alternating():
+    zs, _ = _z_ratios(2.2, 8)
+    ratios = [np.linalg.norm(b) / np.linalg.norm(a) for a, b in zip(zs, zs[1:])]
+    np.testing.assert_allclose(ratios, 1.2, atol=1e-2)
+    zs, _ = _z_ratios(1.9, 8)
+    norms = [np.linalg.norm(z) for z in zs]
+    assert all(b < a for a, b in zip(norms, norms[1:]))
+    signs = [np.sign(z[3]) for z in zs]
+    assert all(a == -b for a, b in zip(signs, signs[1:]))
+
+
+# -- oracle 4: the steady lag without the feedforward -----------------------------------------
+
+def test_oracle_4_r1_without_feedforward_lags_by_dp_over_k_and_with_it_not_at_all():
+    scenario = load(R1, path={"feedforward": False})
+    model, reference = build.model_for(scenario), scenario.trajectory()
+    gain = build.design_gain(scenario).gain_per_s
+    trace, _ = simulate.simulate_sampled(scenario, "offline", gain)
+    t_end = trace.t_s[-1]
+    z = z_of(model, reference, np.asarray(trace.q[-1]), t_end)
+    robot_speed = np.linalg.norm(model.jacobian(reference.q(t_end)) @ reference.dq(t_end))
+    assert robot_speed == pytest.approx(0.2 * np.sqrt(3), rel=1e-12)
+    assert np.linalg.norm(z) == pytest.approx(robot_speed / gain, rel=0.01)
+    with_ff, _ = simulate.simulate_sampled(load(R1), "offline", gain)
+    assert max(with_ff.tracking_error) < 1e-9
+
+
+# -- oracle 5: the robots' own rows stack to the centralized law --------------------------------
+
+def test_oracle_5_stacked_local_commands_equal_the_centralized_ones():
+    scenario = load(R3)
+    model, reference, period = build.model_for(scenario), scenario.trajectory(), scenario.control.period_s
+    gain = 25.0
+    laws = [TrackingAgentLaw(model, reference, gain, robot, period) for robot in (1, 2, 3)]
+    rng = np.random.default_rng(4)
+    for t in rng.uniform(0, 5, 10):
+        q = reference.q(t) + 0.02 * rng.standard_normal(9)
+        centralized = ((model.positions(reference.q(t + period)) - model.positions(reference.q(t))) / period
+                       - gain * model.jacobian(q) @ (q - reference.q(t)))
+        np.testing.assert_allclose(stacked_command(laws, q, t), centralized, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(laws[0].command_all(q, t), centralized, rtol=0, atol=1e-12)
+
+
+# -- the centralized comparator (3.4) ----------------------------------------------------------
+
+def test_comparator_predicts_the_kinematic_plant_exactly_and_beats_the_static_gain():
+    scenario = load(R3)
+    model, reference, period = build.model_for(scenario), scenario.trajectory(), scenario.control.period_s
+    planner = TrackingPlannerLaw(model, reference, period)
+    static = [TrackingAgentLaw(model, reference, 25.2, robot, period) for robot in (1, 2, 3)]
+    rng = np.random.default_rng(7)
+    for t in (0.5, 2.0, 3.7):
+        q = reference.q(t) + 0.02 * rng.standard_normal(9)
+        plan = planner.plan(q, t)
+        assert 0.0 <= plan.gain_per_s <= 2.0 / period
+        q_next = kinematic_step(model, q, plan.u, period)
+        achieved = np.linalg.norm(q_next - reference.q(t + period))
+        assert achieved == pytest.approx(plan.search.e_norm, abs=1e-9)
+        offline_next = kinematic_step(model, q, stacked_command(static, q, t), period)
+        assert achieved <= np.linalg.norm(offline_next - reference.q(t + period)) + 1e-12
+        assert achieved < 0.1 * np.linalg.norm(q - reference.q(t))
+
+
+# -- delay compensation with a path -------------------------------------------------------------
+
+@pytest.mark.parametrize("strategy", ["offline", "online"])
+def test_with_prediction_a_20_ms_loop_tracks_exactly_after_the_first_budget(strategy):
+    """Commands apply at t_h + d with the feedforward of that instant and the feedback on the
+    configuration predicted for it: after the start (the robots wait d before the first
+    command) z vanishes at the instants of application, and between them only the chord of the
+    reference is left (sampling at t_h, half-way for d = 2T is at an application instant)."""
+    scenario = load(R3, network={"latency_ms": 10.0}, control={"compensation": "predict", "periods": 300})
+    gain = build.design_gain(scenario).gain_per_s
+    trace, _ = simulate.simulate_sampled(scenario, strategy, gain)
+    errors = np.asarray(trace.tracking_error)
+    assert errors[1] > 1e-4  # the start: nothing applied before t = d
+    assert errors[-100:].max() < 1e-9
+
+
+# -- the path check ----------------------------------------------------------------------------
+
+def test_path_check_reports_the_walk_of_r3():
+    report = pathcheck.check_path(load(R3))
+    assert report.ok
+    assert report.points == 5001
+    assert 0.3 < report.sigma_min < 0.46 and report.min_tension_n > 0
+    # The circle's robot speed: 2 pi 0.2 x 0.5 m = 0.63 m/s for the load, more for a robot.
+    assert 0.6 < report.max_speed_m_s < 0.7
+    assert 0 < report.intersample_max < 1e-4
+
+
+def _path(waypoints, times, **extra):
+    return {"path": {"waypoints": waypoints, "times_s": times, "interpolation": "quintic", **extra},
+            "control": {"periods": 100}}
+
+
+def test_a_path_needing_a_negative_tension_is_rejected_naming_time_and_cable():
+    rolled = START[:6] + [0.4, 0.0, 0.0]
+    scenario = scenarios.from_dict(_path([START, rolled], [0.0, 1.0]))
+    report = pathcheck.check_path(scenario)
+    assert not report.ok
+    (problem,) = report.problems
+    assert "negative tension" in problem and "cable" in problem and "at t = " in problem
+    with pytest.raises(ScenarioError, match="rejected before any process starts: negative tension"):
+        pathcheck.require_feasible(scenario)
+
+
+def test_a_path_through_a_singularity_is_rejected_naming_the_time():
+    bent = [1.9] * 3 + START[3:]
+    scenario = scenarios.from_dict(_path([START, bent], [0.0, 1.0]))
+    problems = pathcheck.check_path(scenario).problems
+    assert any(p.startswith("singular: sigma_min(A)") and "at t = " in p for p in problems), problems
+
+
+def test_a_path_over_the_speed_limit_is_rejected_naming_the_robot():
+    far = START[:3] + [2.5, 0.5, 0.0, 0.0, 0.0, 0.0]
+    scenario = scenarios.from_dict(_path([START, far], [0.0, 1.0], max_speed_m_s=1.0))
+    (problem,) = pathcheck.check_path(scenario).problems
+    assert problem.startswith("too fast: robot") and "max_speed_m_s = 1" in problem
+
+
+def test_simulate_and_run_refuse_an_infeasible_path_before_anything_starts(tmp_path):
+    rolled = START[:6] + [0.4, 0.0, 0.0]
+    path = tmp_path / "rolled.toml"
+    path.write_text(f"[path]\nwaypoints = [{START}, {rolled}]\ntimes_s = [0.0, 1.0]\ninterpolation = \"quintic\"\n"
+                    "[control]\nperiods = 100\nmu = 1.98\n")
+    for command in ("simulate", "run"):
+        result = subprocess.run([sys.executable, "-m", "orchestrator.cli", command, str(path), "--out",
+                                 str(tmp_path / command)], capture_output=True, text=True, timeout=120, cwd=ROOT)
+        assert result.returncode == 2, result.stderr
+        assert "rejected before any process starts: negative tension" in result.stderr
+    assert not (tmp_path / "run").exists() or not any((tmp_path / "run").rglob("trace-*.csv"))
+
+
+# -- scenario validation -------------------------------------------------------------------------
+
+@pytest.mark.parametrize("table, message", [
+    ({"waypoints": [START], "times_s": [0.0], "speed": 1}, "unknown key 'speed' in \\[path\\]"),
+    ({"waypoints": [[1, 2, 3]], "times_s": [0.0]}, "\\[path\\] waypoints: expected a list of configurations of 9"),
+    ({"waypoints": [START, START]}, "\\[path\\] waypoints need times_s"),
+    ({"waypoints": [START, START], "times_s": [0.0]}, "times_s: expected one time per waypoint"),
+    ({"waypoints": [START, START], "times_s": [0.0, 0.0]}, "strictly increasing"),
+    ({"waypoints": [START, START], "times_s": [1.0, 2.0]}, "the first waypoint is the start"),
+    ({"waypoints": [START, START, START], "times_s": [0, 1, 2], "interpolation": "linear"}, "exactly 2 waypoints"),
+    ({"waypoints": [START], "times_s": [0.0], "mode": "follow"}, "\\[path\\] mode: expected one of track, waypoints"),
+    ({"waypoints": [START], "times_s": [0.0, float("nan")]}, "\\[path\\] times_s: expected a finite number"),
+])
+def test_bad_path_tables_are_named(table, message):
+    with pytest.raises(ScenarioError, match=message):
+        scenarios.from_dict({"path": table})
+
+
+def test_a_path_starts_on_the_path_unless_an_initial_condition_is_given():
+    scenario = load(R2)
+    np.testing.assert_array_equal(scenario.q0, scenario.trajectory().q(0.0))
+    offset = load(R2, initial={"e0": [0.01] * 9})
+    np.testing.assert_allclose(offset.q0, scenario.q_ref + 0.01)
+
+
+# -- waypoint mode ------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("strategy", ["offline", "online"])
+def test_waypoint_mode_visits_every_waypoint_and_ends_at_the_last(strategy):
+    scenario = load(SCENARIOS / "path-waypoints.toml", control={"periods": 80})
+    gain = build.design_gain(scenario).gain_per_s
+    trace, runners = simulate.simulate_sampled(scenario, strategy, gain)
+    law = runners["agent-1" if strategy == "offline" else "planner"].behaviour.law
+    assert [index for _, index in law.sequence.switches] == [1, 2, 3]
+    assert trace.error_norm[-1] < 1e-6  # the error is to the last waypoint
+    waypoints = np.asarray(scenario.path.waypoints)
+    for index in (1, 2):  # each intermediate waypoint was passed within the switch radius
+        closest = min(np.linalg.norm(np.asarray(q) - waypoints[index]) for q in trace.q)
+        assert closest < scenario.path.switch_radius
+
+
+def test_waypoints_farther_apart_than_the_design_radius_are_rejected():
+    far = START[:3] + [1.5, 0.5, 0.0, 0.0, 0.0, 0.0]
+    scenario = scenarios.from_dict({"path": {"waypoints": [START, far], "mode": "waypoints"},
+                                    "control": {"radius": 0.5}})
+    (problem,) = pathcheck.check_path(scenario).problems
+    assert problem.startswith("waypoint 1 is 1 from waypoint 0, beyond the offline gain's design radius")
+
+
+# -- as processes ---------------------------------------------------------------------------------
+
+def test_r1_as_processes_equals_the_in_process_run(tmp_path):
+    result = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", str(R1), "--periods", "40",
+                             "--out", str(tmp_path), "--json"], capture_output=True, text=True,
+                            timeout=RUN_TIMEOUT_S, cwd=ROOT)
+    assert result.returncode == 0, result.stderr[-3000:]
+    summary = json.loads(result.stdout)
+    (part,) = summary["scenarios"]
+    scenario = load(R1, control={"periods": 40})
+    gain = part["offline_gain"]["gain_per_s"]
+    for strategy, block in part["strategies"].items():
+        trace, _ = simulate.simulate_sampled(scenario, strategy, gain)
+        assert len(block["reference"]) == 41 and len(block["reference"][0]) == 9
+        np.testing.assert_allclose(block["tracking_error"], trace.tracking_error, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(block["reference"], trace.reference, rtol=0, atol=0)
+        assert block["tracking"]["max"] < 1e-9
+    assert Path(part["tracking_plot"]).is_file()
