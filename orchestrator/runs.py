@@ -254,7 +254,8 @@ def _print_human(summary: dict) -> None:
     for part in summary["scenarios"]:
         gain = part["offline_gain"]
         print(f"{part['scenario']}: offline k* = {gain['gain_per_s']:.4g} 1/s from mu = {gain['mu']:.4g} "
-              f"({gain['source']}); plot {part['plot']}")
+              f"({gain['source']}); plot {part['plot']}"
+              + (f", tracking plot {part['tracking_plot']}" if part.get("tracking_plot") else ""))
     if summary.get("recording"):
         print(f"recording {summary['recording']} (open it with: skytow view {summary['run_dir']})")
     print(f"run {summary['run_id']}: {summary['wall_s']:.1f} s, results in {summary['run_dir']}/ (summary.json)")

@@ -327,3 +327,17 @@ def test_r1_as_processes_equals_the_in_process_run(tmp_path):
         np.testing.assert_allclose(block["reference"], trace.reference, rtol=0, atol=0)
         assert block["tracking"]["max"] < 1e-9
     assert Path(part["tracking_plot"]).is_file()
+
+
+@pytest.mark.parametrize("path", sorted(SCENARIOS.glob("path-*.toml")), ids=lambda p: p.stem)
+def test_every_shipped_path_scenario_loads_and_passes_its_check(path):
+    scenario = scenarios.load(path)
+    assert scenario.scenario.name == path.stem and scenario.has_path
+    assert pathcheck.check_path(scenario, intersample=False).ok
+
+
+@pytest.mark.parametrize("path", [R3, SCENARIOS / "path-waypoints.toml"], ids=lambda p: p.stem)
+def test_a_path_scenario_round_trips_through_its_resolved_json(path, tmp_path):
+    scenario = scenarios.load(path)
+    (tmp_path / "scenario.json").write_text(scenario.to_json())
+    assert scenarios.load(tmp_path / "scenario.json") == scenario
