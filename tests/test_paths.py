@@ -64,7 +64,7 @@ def test_spline_and_quintic_are_at_rest_at_their_ends_and_c2_at_interior_waypoin
     reference = load(LONG).trajectory()
     for t in (0.0, reference.end_s):
         np.testing.assert_allclose(reference.dq(t), 0.0, atol=1e-12)
-    for t in (8.0, 12.0):  # interior waypoints: velocity and acceleration continuous
+    for t in (4.0, 8.0, 10.5, 12.5, 16.0):  # interior waypoints: velocity and acceleration continuous
         np.testing.assert_allclose(reference.ddq(t - 1e-9), reference.ddq(t + 1e-9), atol=1e-6)
     quintic = load(R2).trajectory()
     for t in (0.0, 5.0):
