@@ -18,13 +18,13 @@ from pathlib import Path
 from orchestrator import build, plots, recording, report
 from orchestrator import scenario as scenarios
 from orchestrator.run import BusRun, Fault, RunFailure, new_run_id, secure_access
-from orchestrator.scenario import ScenarioError
+from orchestrator.progress import Progress, StatusLine
+from orchestrator.scenario import SCENARIO_DIR, ScenarioError
 from orchestrator.trace import write_json
 from transport import access
 from transport.session import ROUTER_ENV, SessionConfigError, node_key
 
 PAPER_SCENARIOS = ("paper-near-online", "paper-far-online")
-SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 EXIT_FAILED = 1
 # The run went to its end, but a node died on the way (summary.json: "deaths").
 EXIT_NODE_DIED = 3
@@ -54,27 +54,6 @@ def _scenario_paths(args) -> list[Path]:
     return [SCENARIO_DIR / f"{name}.toml" for name in PAPER_SCENARIOS]
 
 
-def status_printer(quiet: bool):
-    tty = sys.stderr.isatty()
-    last = {"t": 0.0}
-
-    def status(text: str) -> None:
-        if quiet:
-            return
-        now = time.monotonic()
-        if tty:
-            print("\r\033[K" + text, end="", file=sys.stderr, flush=True)
-        elif now - last["t"] > 2.0:
-            print(text, file=sys.stderr, flush=True)
-        last["t"] = now
-
-    def done() -> None:
-        if tty and not quiet:
-            print("\r\033[K", end="", file=sys.stderr, flush=True)
-
-    return status, done
-
-
 def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None = None, board=None) -> dict:
     """Both (or one) strategies of one scenario; returns its part of the summary and appends
     what the recording needs to ``recorded``. With a ``board``
@@ -84,13 +63,11 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
     name = scenario.scenario.name
     out = run_dir / name
     out.mkdir(parents=True, exist_ok=True)
-    from orchestrator.cli import Progress
-
     design = build.design_gain(scenario, progress=Progress(f"{name}: mu_hat (19)", quiet=args.quiet))
     resolved = scenarios.with_overrides(scenario, {"control": {"mu": design.mu}})
     scenario_path = out / "scenario.json"
     scenario_path.write_text(resolved.to_json())
-    strategies = ("offline", "online") if args.strategy == "both" else (args.strategy,)
+    strategies = _strategies(args)
     warnings = stability_warnings(resolved, design, strategies)
     for text in warnings.values():
         print(f"skytow run: warning: {name} {text}", file=sys.stderr, flush=True)
@@ -143,6 +120,10 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
     } | ({"tracking_plot": tracking_plot} if tracking_plot else {})
 
 
+def _strategies(args) -> tuple[str, ...]:
+    return ("offline", "online") if args.strategy == "both" else (args.strategy,)
+
+
 def stability_warnings(scenario, design, strategies) -> dict[str, str]:
     """Strategy -> what the linearised loop (``skytow stability``) says of its gain and delay,
     for the strategies it calls unstable or marginal with the scenario's compensation."""
@@ -155,10 +136,25 @@ def stability_warnings(scenario, design, strategies) -> dict[str, str]:
 
 
 def _faults(args) -> list[Fault]:
-    try:
-        return [Fault.parse(text) for text in getattr(args, "fault", None) or ()]
-    except ValueError as error:
-        raise ScenarioError(str(error)) from None
+    """``--fault`` parsed, each naming a node that every strategy of the run has (a usage
+    error otherwise, before anything starts)."""
+    faults = []
+    for text in getattr(args, "fault", None) or ():
+        try:
+            fault = Fault.parse(text)
+        except ValueError as error:
+            raise ScenarioError(str(error)) from None
+        for strategy in _strategies(args):
+            nodes = build.node_names(strategy)
+            if fault.node in nodes:
+                continue
+            if fault.node in build.node_names("online"):
+                raise ScenarioError(f"--fault {text}: there is no {fault.node} in an {strategy} run; "
+                                    "add --strategy online")
+            raise ScenarioError(f"--fault {text}: no node {fault.node!r}; the nodes are "
+                                f"{', '.join(build.node_names('online'))} (planner: online only)")
+        faults.append(fault)
+    return faults
 
 
 def _secure(args) -> bool:
@@ -196,6 +192,7 @@ def run_command(args) -> int:
     for path in paths:
         # A typo, or a path through a singularity or a negative tension, fails now, before anything starts.
         require_feasible(scenarios.with_overrides(scenarios.load(path), _overrides(args)), source=str(path))
+    _faults(args)
     fixed_id = _external_run_id(args)
     run_id = fixed_id or new_run_id("paper" if not args.scenario else Path(args.scenario).stem)
     run_dir = Path(args.out) / run_id
@@ -210,7 +207,8 @@ def run_command(args) -> int:
 
 
 def _run_parts(args, paths: list[Path], run_id: str, run_dir: Path, board) -> int:
-    status, clear = status_printer(args.quiet or args.json)
+    line = StatusLine(quiet=args.quiet or args.json)
+    status, clear = line.show, line.clear
     previous = signal.signal(signal.SIGTERM, _terminate)
     start = time.perf_counter()
     parts, recorded, failure = [], [], None

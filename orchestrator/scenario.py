@@ -42,12 +42,13 @@ import numpy as np
 
 from agents.predict import COMPENSATIONS
 from agents.reference import INTERPOLATIONS
+from transport.link import JITTER_DISTRIBUTIONS, LOSS_MODELS
 
+# The shipped scenarios (the paper's four), found from here by every command.
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 STRATEGIES = ("continuous", "offline", "online")
 HOLD_POLICIES = ("period", "last")
 CLOCKS = ("sim", "wall")
-JITTER_DISTRIBUTIONS = ("uniform", "normal", "exponential")
-LOSS_MODELS = ("bernoulli", "gilbert-elliott")
 PLANT_MODELS = ("kinematic", "dynamic")
 PATH_MODES = ("track", "waypoints")
 # RK4 is stable for h * omega < 2.78 on an oscillator; past this the step is refused.
@@ -226,7 +227,6 @@ class Scenario:
         return json.dumps(self.to_dict(), indent=2)
 
 
-SECTIONS: dict[str, type] = {f.name: f.type for f in fields(Scenario)}
 _SECTION_TYPES = {
     "scenario": ScenarioInfo, "system": SystemConfig, "reference": ReferenceConfig,
     "initial": InitialConfig, "control": ControlConfig, "network": NetworkConfig,
