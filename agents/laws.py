@@ -305,6 +305,11 @@ class TrackingAgentLaw:
         return self.feedforward_all(t_s) - self.gain_per_s * (jacobian @ (q - self.reference.q(t_s)))
 
 
+# The comparator's Gauss-Newton in k: at most this many steps, settled when a step in k T is below the tolerance.
+COMPARATOR_MAX_ITERATIONS = 12
+COMPARATOR_TOLERANCE = 1e-10
+
+
 @dataclass(frozen=True)
 class TrackingPlannerLaw:
     """The centralized comparator (SCIENCE-NEXT 3.4): ``k_h`` minimising the predicted
@@ -337,36 +342,61 @@ class TrackingPlannerLaw:
         return (later - now) / self.period_s
 
     def plan(self, q_h: np.ndarray, t_s: float = 0.0) -> OnlinePlan:
-        from scipy.optimize import minimize_scalar
-
+        """Gauss-Newton in ``k`` from ``k = 1/T`` (``de_(h+1)/dk = -T A_(q_(h+1))^-1 A_(q_h) e_h``,
+        each iteration one inverse kinematics warm-started at the last), clipped to ``[0, 2/T]``;
+        a bounded scalar search (scipy) where it does not settle in
+        :data:`COMPARATOR_MAX_ITERATIONS`."""
         period = self.period_s
-        e_h = q_h - self.reference.q(t_s)
-        a_h = self.model.positions_and_jacobian_single(q_h)[1]
+        q_d = self.reference.q(t_s)
+        e_h = q_h - q_d
+        p_h, a_h = self.model.positions_and_jacobian_single(q_h)
         ff = self._feedforward(t_s)
         norm_h = float(np.linalg.norm(e_h))
         if norm_h < ZERO_ERROR:
+            return OnlinePlan(1.0 / period, LineSearchResult(1.0, norm_h, q_h.copy(), "zero", 0), ff.copy())
+        w = a_h @ e_h  # u = ff - k w
+        base = p_h + period * ff
+        q_next_d = self.reference.q(t_s + period)
+        gain, guess, iterations = 1.0 / period, q_h, 0
+        try:
+            for iterations in range(1, COMPARATOR_MAX_ITERATIONS + 1):
+                q_next = self.model.inverse(base - gain * period * w, guess)
+                jacobian = self.model.positions_and_jacobian_single(q_next)[1]
+                v = _solve(jacobian, (-period * w)[:, None])[:, 0]
+                error = q_next - q_next_d
+                step = -float(error @ v) / float(v @ v)
+                new_gain = min(max(gain + step, 0.0), 2.0 / period)
+                guess = q_next
+                settled = abs(new_gain - gain) <= COMPARATOR_TOLERANCE / period
+                gain = new_gain
+                if settled:
+                    break
+            else:
+                gain = self._bounded_search(q_h, t_s)
+        except (KinematicsError, np.linalg.LinAlgError):
+            gain = self._bounded_search(q_h, t_s)
+        try:
+            e_next, q_next = self.predicted_error(q_h, t_s, gain)
+            search = LineSearchResult(gain * period, e_next, q_next, "ok", iterations)
+        except (KinematicsError, np.linalg.LinAlgError) as error:
             gain = 1.0 / period
-            search = LineSearchResult(1.0, norm_h, q_h.copy(), "zero", 0)
-            return OnlinePlan(gain, search, ff.copy())
-        trials = [0]
+            search = LineSearchResult(1.0, norm_h, q_h.copy(), "failed", iterations, str(error))
+        return OnlinePlan(gain, search, ff - gain * w)
+
+    def _bounded_search(self, q_h: np.ndarray, t_s: float) -> float:
+        """The slow, obvious comparator: scipy's bounded scalar minimisation of the predicted
+        ``|e_(h+1)(k)|`` over ``[0, 2/T]`` (one inverse kinematics per trial)."""
+        from scipy.optimize import minimize_scalar
 
         def cost(gain: float) -> float:
-            trials[0] += 1
             try:
                 return self.predicted_error(q_h, t_s, gain)[0]
             except (KinematicsError, np.linalg.LinAlgError):
                 return 1e6 + abs(gain)  # unreachable: worse than any reachable trial, and finite for the search
 
-        result = minimize_scalar(cost, bounds=(0.0, 2.0 / period), method="bounded",
-                                 options={"xatol": 1e-6 / period})
-        gain = float(result.x)
-        try:
-            e_next, q_next = self.predicted_error(q_h, t_s, gain)
-            search = LineSearchResult(gain * period, e_next, q_next, "ok", trials[0])
-        except (KinematicsError, np.linalg.LinAlgError) as error:
-            gain = 1.0 / period
-            search = LineSearchResult(1.0, norm_h, q_h.copy(), "failed", trials[0], str(error))
-        return OnlinePlan(gain, search, ff - gain * (a_h @ e_h))
+        result = minimize_scalar(cost, bounds=(0.0, 2.0 / self.period_s), method="bounded",
+                                 options={"xatol": 1e-6 / self.period_s})
+        return float(result.x)
 
 
 class WaypointSequence:

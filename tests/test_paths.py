@@ -341,3 +341,19 @@ def test_a_path_scenario_round_trips_through_its_resolved_json(path, tmp_path):
     scenario = scenarios.load(path)
     (tmp_path / "scenario.json").write_text(scenario.to_json())
     assert scenarios.load(tmp_path / "scenario.json") == scenario
+
+
+def test_comparator_gauss_newton_finds_the_bounded_search_s_minimum():
+    """The fast comparator (Gauss-Newton in k) against the slow, obvious one (scipy's bounded
+    scalar search over [0, 2/T]) on the same configurations: the same predicted |e_(h+1)|."""
+    scenario = load(R3)
+    model, reference, period = build.model_for(scenario), scenario.trajectory(), scenario.control.period_s
+    planner = TrackingPlannerLaw(model, reference, period)
+    rng = np.random.default_rng(11)
+    for t in rng.uniform(0, 5, 6):
+        q = reference.q(t) + 0.03 * rng.standard_normal(9)
+        plan = planner.plan(q, t)
+        slow_gain = planner._bounded_search(q, t)
+        slow_error = planner.predicted_error(q, t, slow_gain)[0]
+        assert plan.search.e_norm <= slow_error + 1e-9
+        assert plan.gain_per_s == pytest.approx(slow_gain, rel=1e-3)

@@ -1,6 +1,6 @@
 """``skytow bench [--quick] [--json] [--only GROUPS]``: what users pay, each figure against its baseline.
 
-Seven groups of figures (README, "Performance"; :data:`GROUPS` names them for ``--only``):
+Nine groups of figures (README, "Performance"; :data:`GROUPS` names them for ``--only``; ``paths``: the path-tracking agent and comparator per sample, :mod:`orchestrator.bench.paths`):
 the online gain per sample, delay compensation's cost per sample, the ``mu_hat`` design, the transport's one-way latency (with what
 a decode costs a node that slept), the control-loop delay in wall time, the smallest period
 that holds (with its floor: raw Zenoh's CPU for one period's messages), and the sim-time
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from orchestrator.bench import loop, numerics, prediction, skeleton, transport
+from orchestrator.bench import loop, numerics, paths, prediction, skeleton, transport
 from orchestrator.bench.figures import Figure, table
 from orchestrator.run import RunFailure
 from plant.model import FlyCrane
@@ -35,7 +35,7 @@ def _say(quiet: bool, text: str) -> None:
 
 # The figure groups, in the issue's order, as ``skytow bench --only`` names them.
 GROUPS = ("online_gain", "prediction", "mu_hat", "transport", "loop_delay", "smallest_period", "sim_throughput",
-          "plant")
+          "plant", "paths")
 
 
 def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUPS) -> list[Figure]:
@@ -55,6 +55,10 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
         _say(quiet, "bench: delay compensation's cost per sample (planner and offline agent, with and without)")
         figures.append(prediction.planner_prediction(runs=4 if quick else 12, periods=12))
         figures.append(prediction.agent_prediction(runs=4 if quick else 12, periods=12))
+    if "paths" in only:
+        _say(quiet, "bench: tracking a path (the agent's feedforward, the centralized comparator)")
+        figures.append(paths.agent_feedforward(samples=200 if quick else 1000))
+        figures.append(paths.comparator(samples=50 if quick else 200))
     if "mu_hat" in only:
         _say(quiet, "bench: mu_hat")
         figures.append(numerics.mu_rate(model, Q_REF, batch=1024 if quick else 4096, loop=8 if quick else 32))
