@@ -71,12 +71,13 @@ class OfflineAgentLaw:
     gain_per_s: float
     robot: int
 
-    def command(self, q_h: np.ndarray) -> np.ndarray:
-        """Velocity of this robot (m/s), shape (3,), for the measurement ``q_h``, shape (9,)."""
+    def command(self, q_h: np.ndarray, t_s: float = 0.0) -> np.ndarray:
+        """Velocity of this robot (m/s), shape (3,), for the measurement ``q_h``, shape (9,)
+        (``t_s``, the instant, is the tracking law's; regulation ignores it)."""
         rows = robot_position_and_rows(self.model, q_h, self.robot)[1]
         return -self.gain_per_s * (rows @ (q_h - self.q_ref))
 
-    def command_all(self, q: np.ndarray) -> np.ndarray:
+    def command_all(self, q: np.ndarray, t_s: float = 0.0) -> np.ndarray:
         """Every robot's velocity (m/s), shape (9,), by the same law: what an agent's predictor
         needs to know how the other robots move (the common law on the common broadcast)."""
         jacobian = self.model.positions_and_jacobian_single(q)[1]
@@ -203,7 +204,8 @@ class OnlinePlannerLaw:
     q_ref: np.ndarray
     period_s: float
 
-    def plan(self, q_h: np.ndarray) -> OnlinePlan:
+    def plan(self, q_h: np.ndarray, t_s: float = 0.0) -> OnlinePlan:
+        """The plan for ``q_h`` (``t_s``, the instant, is the tracking comparator's)."""
         p_h, a_h = self.model.positions_and_jacobian_single(q_h)
         w = -(a_h @ (q_h - self.q_ref))  # the robots' direction: u_h = k_h w = -k_h A e_h
         search = _line_search(self.model, q_h, self.q_ref, p_h, w)
@@ -253,3 +255,200 @@ def tau_o_ivp(
         if s_left < 0.0 <= s_right:
             return float(brentq(slope, left, right, xtol=1e-15, rtol=4 * np.finfo(float).eps))
     return float(grid[int(np.argmin(np.linalg.norm(solution.sol(grid), axis=0)))])
+
+
+# -- tracking a reference q^d(t) (SCIENCE-NEXT 3) ----------------------------------------------
+
+@dataclass(frozen=True)
+class TrackingAgentLaw:
+    """Robot ``robot``'s share of the tracking law (SCIENCE-NEXT 3.2), one command per period:
+    over ``[t, t + T)`` it applies ``u_i = ff_i(t) - k [A_(q)]_i (q - q^d(t))`` with the
+    feedforward the *secant* of the reference in robot space,
+    ``ff_i(t) = (h_i(q^d(t + T)) - h_i(q^d(t))) / T``, computed onboard from the shared
+    reference (its own robot's position only: no communication). For the kinematic plant
+    ``z = p - h(q^d)`` then follows ``z_(h+1) = z_h - k T A_(q_h) e_h`` exactly at the samples.
+    ``feedforward=False`` drops it (the steady lag ``|dp^d| / k`` of 3.3)."""
+
+    model: FlyCrane
+    reference: object  # agents.reference.Reference
+    gain_per_s: float
+    robot: int
+    period_s: float
+    feedforward: bool = True
+
+    @property
+    def q_ref(self) -> np.ndarray:
+        return self.reference.q(0.0)
+
+    def feedforward_all(self, t_s: float) -> np.ndarray:
+        """``ff(t)`` for all robots (m/s), shape (9,)."""
+        if not self.feedforward:
+            return np.zeros(N_COORDS)
+        later = self.model.positions_and_jacobian_single(self.reference.q(t_s + self.period_s), with_jacobian=False)[0]
+        now = self.model.positions_and_jacobian_single(self.reference.q(t_s), with_jacobian=False)[0]
+        return (later - now) / self.period_s
+
+    def command(self, q_h: np.ndarray, t_s: float = 0.0) -> np.ndarray:
+        """This robot's velocity (m/s), shape (3,), over ``[t_s, t_s + T)`` from ``q_h`` (the
+        configuration at ``t_s``: measured, or predicted for the instant of application)."""
+        rows = robot_position_and_rows(self.model, q_h, self.robot)[1]
+        u = -self.gain_per_s * (rows @ (q_h - self.reference.q(t_s)))
+        if self.feedforward:
+            later = robot_position_and_rows(self.model, self.reference.q(t_s + self.period_s), self.robot)[0]
+            now = robot_position_and_rows(self.model, self.reference.q(t_s), self.robot)[0]
+            u = u + (later - now) / self.period_s
+        return u
+
+    def command_all(self, q: np.ndarray, t_s: float = 0.0) -> np.ndarray:
+        """Every robot's velocity (m/s), shape (9,), by the same law (for the predictor)."""
+        jacobian = self.model.positions_and_jacobian_single(q)[1]
+        return self.feedforward_all(t_s) - self.gain_per_s * (jacobian @ (q - self.reference.q(t_s)))
+
+
+# The comparator's Gauss-Newton in k: at most this many steps, settled when a step in k T is below the tolerance.
+COMPARATOR_MAX_ITERATIONS = 12
+COMPARATOR_TOLERANCE = 1e-10
+
+
+@dataclass(frozen=True)
+class TrackingPlannerLaw:
+    """The centralized comparator (SCIENCE-NEXT 3.4): ``k_h`` minimising the predicted
+    ``|e_(h+1)(k)| = |IK(h(q_h) + T ff(t_h) - k T A_(q_h) e_h) - q^d(t_h + T)|`` over
+    ``k in [0, 2/T]`` (a bounded 1-D search, one inverse kinematics per trial), and
+    ``u = ff(t_h) - k_h A_(q_h) e_h`` for all robots (the same secant feedforward as the agents)."""
+
+    model: FlyCrane
+    reference: object  # agents.reference.Reference
+    period_s: float
+    feedforward: bool = True
+
+    @property
+    def q_ref(self) -> np.ndarray:
+        return self.reference.q(0.0)
+
+    def predicted_error(self, q_h: np.ndarray, t_s: float, gain_per_s: float) -> tuple[float, np.ndarray]:
+        """``|e_(h+1)(k)|`` and the configuration reached, for ``k = gain_per_s``."""
+        p_h, a_h = self.model.positions_and_jacobian_single(q_h)
+        ff = self._feedforward(t_s)
+        target = p_h + self.period_s * (ff - gain_per_s * (a_h @ (q_h - self.reference.q(t_s))))
+        q_next = self.model.inverse(target, q_h)
+        return float(np.linalg.norm(q_next - self.reference.q(t_s + self.period_s))), q_next
+
+    def _feedforward(self, t_s: float) -> np.ndarray:
+        if not self.feedforward:
+            return np.zeros(N_COORDS)
+        later = self.model.positions_and_jacobian_single(self.reference.q(t_s + self.period_s), with_jacobian=False)[0]
+        now = self.model.positions_and_jacobian_single(self.reference.q(t_s), with_jacobian=False)[0]
+        return (later - now) / self.period_s
+
+    def plan(self, q_h: np.ndarray, t_s: float = 0.0) -> OnlinePlan:
+        """Gauss-Newton in ``k`` from ``k = 1/T`` (``de_(h+1)/dk = -T A_(q_(h+1))^-1 A_(q_h) e_h``,
+        each iteration one inverse kinematics warm-started at the last), clipped to ``[0, 2/T]``;
+        a bounded scalar search (scipy) where it does not settle in
+        :data:`COMPARATOR_MAX_ITERATIONS`."""
+        period = self.period_s
+        q_d = self.reference.q(t_s)
+        e_h = q_h - q_d
+        p_h, a_h = self.model.positions_and_jacobian_single(q_h)
+        ff = self._feedforward(t_s)
+        norm_h = float(np.linalg.norm(e_h))
+        if norm_h < ZERO_ERROR:
+            return OnlinePlan(1.0 / period, LineSearchResult(1.0, norm_h, q_h.copy(), "zero", 0), ff.copy())
+        w = a_h @ e_h  # u = ff - k w
+        base = p_h + period * ff
+        q_next_d = self.reference.q(t_s + period)
+        gain, guess, iterations = 1.0 / period, q_h, 0
+        try:
+            for iterations in range(1, COMPARATOR_MAX_ITERATIONS + 1):
+                q_next = self.model.inverse(base - gain * period * w, guess)
+                jacobian = self.model.positions_and_jacobian_single(q_next)[1]
+                v = _solve(jacobian, (-period * w)[:, None])[:, 0]
+                error = q_next - q_next_d
+                step = -float(error @ v) / float(v @ v)
+                new_gain = min(max(gain + step, 0.0), 2.0 / period)
+                guess = q_next
+                settled = abs(new_gain - gain) <= COMPARATOR_TOLERANCE / period
+                gain = new_gain
+                if settled:
+                    break
+            else:
+                gain = self._bounded_search(q_h, t_s)
+        except (KinematicsError, np.linalg.LinAlgError):
+            gain = self._bounded_search(q_h, t_s)
+        try:
+            e_next, q_next = self.predicted_error(q_h, t_s, gain)
+            search = LineSearchResult(gain * period, e_next, q_next, "ok", iterations)
+        except (KinematicsError, np.linalg.LinAlgError) as error:
+            gain = 1.0 / period
+            search = LineSearchResult(1.0, norm_h, q_h.copy(), "failed", iterations, str(error))
+        return OnlinePlan(gain, search, ff - gain * w)
+
+    def _bounded_search(self, q_h: np.ndarray, t_s: float) -> float:
+        """The slow, obvious comparator: scipy's bounded scalar minimisation of the predicted
+        ``|e_(h+1)(k)|`` over ``[0, 2/T]`` (one inverse kinematics per trial)."""
+        from scipy.optimize import minimize_scalar
+
+        def cost(gain: float) -> float:
+            try:
+                return self.predicted_error(q_h, t_s, gain)[0]
+            except (KinematicsError, np.linalg.LinAlgError):
+                return 1e6 + abs(gain)  # unreachable: worse than any reachable trial, and finite for the search
+
+        result = minimize_scalar(cost, bounds=(0.0, 2.0 / self.period_s), method="bounded",
+                                 options={"xatol": 1e-6 / self.period_s})
+        return float(result.x)
+
+
+class WaypointSequence:
+    """Waypoint mode (the paper's Sec. III: a global planner hands the local planner waypoints):
+    the regulation target is waypoint ``index``, and it moves to the next one at the first
+    sample whose measurement is within ``switch_radius`` of it (``|q_h - w_index|``, rad and m
+    mixed as in the paper's norm). Every node sees the same broadcast, so all switch at the
+    same sample. ``observe(q, t_s)`` switches only on a sample newer than the last one seen."""
+
+    def __init__(self, waypoints, switch_radius: float):
+        self.waypoints = np.asarray(waypoints, dtype=float)
+        self.switch_radius = float(switch_radius)
+        self.index = 0
+        self.last_t_s = -math.inf
+        self.switches: list[tuple[float, int]] = []  # (t_s, new index)
+
+    def observe(self, q: np.ndarray, t_s: float | None) -> np.ndarray:
+        """The target for a measurement ``q`` at ``t_s`` (None: evaluate without switching)."""
+        if t_s is not None and t_s > self.last_t_s:
+            self.last_t_s = t_s
+            while (self.index + 1 < len(self.waypoints)
+                   and np.linalg.norm(q - self.waypoints[self.index]) < self.switch_radius):
+                self.index += 1
+                self.switches.append((float(t_s), self.index))
+        return self.waypoints[self.index]
+
+
+class WaypointAgentLaw:
+    """Robot ``robot``'s regulation law (11) with the static gain, to the current waypoint."""
+
+    def __init__(self, model: FlyCrane, waypoints, gain_per_s: float, robot: int, switch_radius: float):
+        self.model, self.gain_per_s, self.robot = model, gain_per_s, robot
+        self.sequence = WaypointSequence(waypoints, switch_radius)
+        self.q_ref = self.sequence.waypoints[-1]
+
+    def command(self, q_h: np.ndarray, t_s: float | None = None) -> np.ndarray:
+        target = self.sequence.observe(q_h, t_s)
+        return OfflineAgentLaw(self.model, target, self.gain_per_s, self.robot).command(q_h)
+
+    def command_all(self, q: np.ndarray, t_s: float | None = None) -> np.ndarray:
+        target = self.sequence.observe(q, t_s)
+        return OfflineAgentLaw(self.model, target, self.gain_per_s, self.robot).command_all(q)
+
+
+class WaypointPlannerLaw:
+    """The online gain (23) to the current waypoint."""
+
+    def __init__(self, model: FlyCrane, waypoints, period_s: float, switch_radius: float):
+        self.model, self.period_s = model, period_s
+        self.sequence = WaypointSequence(waypoints, switch_radius)
+        self.q_ref = self.sequence.waypoints[-1]
+
+    def plan(self, q_h: np.ndarray, t_s: float | None = None) -> OnlinePlan:
+        target = self.sequence.observe(q_h, t_s)
+        return OnlinePlannerLaw(self.model, target, self.period_s).plan(q_h)

@@ -100,6 +100,9 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
     first = results[strategies[0]].trace
     title = f"{name}: |e(0)| = {first.error_norm[0]:.3g}, {resolved.run.clock} time"
     plots.figure_5(out / "comparison.png", [(title, [r.trace for r in results.values()])])
+    tracking_plot = None
+    if first.reference is not None:
+        tracking_plot = str(plots.tracking_error(out / "tracking.png", [(name, [r.trace for r in results.values()])]))
     control = resolved.control
     return {
         "scenario": name,
@@ -114,7 +117,7 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
                                                   model=build.model_for(resolved))
                        | {"deaths": r.deaths, "rejoins": r.rejoins, "pids": r.pids} for s, r in results.items()},
         "plot": str(out / "comparison.png"),
-    }
+    } | ({"tracking_plot": tracking_plot} if tracking_plot else {})
 
 
 def _strategies(args) -> tuple[str, ...]:
@@ -184,8 +187,11 @@ def _external_run_id(args) -> str | None:
 
 def run_command(args) -> int:
     paths = _scenario_paths(args)
+    from orchestrator.pathcheck import require_feasible
+
     for path in paths:
-        scenarios.load(path)  # a typo fails now, before anything starts
+        # A typo, or a path through a singularity or a negative tension, fails now, before anything starts.
+        require_feasible(scenarios.with_overrides(scenarios.load(path), _overrides(args)), source=str(path))
     _faults(args)
     fixed_id = _external_run_id(args)
     run_id = fixed_id or new_run_id("paper" if not args.scenario else Path(args.scenario).stem)
@@ -246,7 +252,8 @@ def _print_human(summary: dict) -> None:
     for part in summary["scenarios"]:
         gain = part["offline_gain"]
         print(f"{part['scenario']}: offline k* = {gain['gain_per_s']:.4g} 1/s from mu = {gain['mu']:.4g} "
-              f"({gain['source']}); plot {part['plot']}")
+              f"({gain['source']}); plot {part['plot']}"
+              + (f", tracking plot {part['tracking_plot']}" if part.get("tracking_plot") else ""))
     if summary.get("recording"):
         print(f"recording {summary['recording']} (open it with: skytow view {summary['run_dir']})")
     print(f"run {summary['run_id']}: {summary['wall_s']:.1f} s, results in {summary['run_dir']}/ (summary.json)")
