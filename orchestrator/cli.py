@@ -304,8 +304,14 @@ def parser() -> argparse.ArgumentParser:
                      help="inject a fault: kill:agent-1@0.2 (kill -9 at t = 0.2 s), restart:agent-1@0.3 (repeatable)")
     run.add_argument("--listen", action="append", metavar="ENDPOINT",
                      help="also listen on this Zenoh endpoint (repeatable), e.g. tcp/10.0.0.1:7447")
-    run.add_argument("--secure", action="store_true", default=None,
-                     help="Zenoh user/password authentication and access-control rules (also: SKYTOW_SECURE=1)")
+    security = run.add_mutually_exclusive_group()
+    security.add_argument("--secure", action="store_true", default=None,
+                          help="Zenoh user/password authentication and access-control rules (the default)")
+    security.add_argument("--insecure", action="store_true",
+                          help="no authentication, no access rules: anyone reaching the listener may put any "
+                               "message (also: SKYTOW_SECURE=0)")
+    run.add_argument("--exit-file", metavar="PATH",
+                     help="also write the exit status to PATH, however the run ends (docker compose)")
     run.add_argument("--run-id", help="use this run id (results in <out>/<run-id>, replaced if present)")
     run.add_argument("--external-nodes", action="store_true",
                      help="start no nodes: wait for 'skytow node KIND --external --run-id ID' services, "
@@ -333,6 +339,7 @@ def parser() -> argparse.ArgumentParser:
     sweep.add_argument("--out", default="runs", help="runs folder (default runs/); the sweep goes in <out>/<sweep-id>")
     sweep.add_argument("--json", action="store_true", help="print the rows as one JSON list")
     sweep.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    sweep.add_argument("--insecure", action="store_true", help="run every cell without authentication and access rules")
     sweep.set_defaults(func=cmd_sweep)
 
     access = sub.add_parser("access", help="the secure compose deployment's router config, auth dictionary and "

@@ -13,12 +13,17 @@ or ``{"part": null}`` before the first part. Each part then runs exactly as a lo
 ``skytow run`` would, under ``skytow/<part>/...``.
 
 ``skytow node KIND --external --run-id ID`` (one per compose service) is the other side: it
-waits for the orchestrator's token, polls the plan, and for every part that needs it starts
+holds the token ``skytow/ID/alive/<node>`` for its whole life (so the orchestrator knows a
+service that has gone, a stopped or killed container, and does not wait for it in the next
+part), waits for the orchestrator's token, polls the plan, and for every part that needs it starts
 the ordinary node process (``skytow node KIND --scenario ... --run-id <part>``, the very
 command a local run launches) and waits for it to finish. It exits 0 once the orchestrator
 has gone (a short grace later, so the orchestrator's exit is the first one compose sees);
 it exits 1 if the orchestrator never comes or vanishes in the middle of a part, after
-stopping its node process. So one set of services runs the whole comparison, both strategies
+stopping its node process. Under compose the orchestrator also writes its exit status to a
+shared file (``$SKYTOW_ORCHESTRATOR_EXIT_FILE``): a service that sees it written after its own
+start stops waiting at once (an orchestrator that failed before it ever came up, a usage
+error, no longer keeps the services waiting :data:`ORCHESTRATOR_WAIT_S`). So one set of services runs the whole comparison, both strategies
 and every scenario, in sequence; the planner's service simply sits out the offline parts.
 
 Access control under compose
@@ -64,6 +69,10 @@ CHILD_STOP_GRACE_S = 5.0
 # After the orchestrator left: let it exit first (compose's --abort-on-container-exit).
 EXIT_GRACE_S = 2.0
 PLAN_FIELDS = ("part", "strategy", "clock", "nodes", "gain_per_s", "scenario")
+# Where the orchestrator's exit status is written under compose (docker-compose.yml).
+EXIT_FILE_ENV = "SKYTOW_ORCHESTRATOR_EXIT_FILE"
+# A file that old was left by an earlier run: written up to this long before our start counts.
+EXIT_FILE_SLACK_S = 1.0
 # What write_compose_access writes, and where the router container finds the dictionary.
 ROUTER_CONFIG_NAME = "zenoh-router.json5"
 DICTIONARY_NAME = "auth.txt"
@@ -97,20 +106,29 @@ def open_session(config_factory, *, retry_s: float = OPEN_RETRY_S) -> zenoh.Sess
 
 
 class PlanBoard:
-    """The orchestrator's side (module docstring): its token and the ``plan`` queryable."""
+    """The orchestrator's side (module docstring): its token, the ``plan`` queryable, and
+    which node services are up, or were and have gone."""
 
     def __init__(self, run_id: str):
         self.run_id = run_id
         self.plan: dict = {"part": None}
         self.session = None
+        self.seen: set[str] = set()
 
     def __enter__(self) -> PlanBoard:
         init_quiet_logging()
         self.session = open_session(client_config)
-        prefix = f"skytow/{self.run_id}/"
+        prefix = self.prefix = f"skytow/{self.run_id}/"
         self.queryable = self.session.declare_queryable(prefix + PLAN_KEY, self._on_query)
+        self.services = LivelinessWatcher(self.session, prefix + "alive/*")
         self.token = declare_liveliness_token(self.session, prefix + f"alive/{ORCHESTRATOR}")
         return self
+
+    def gone(self) -> set[str]:
+        """Node services that were up during this run and are no longer (their container stopped)."""
+        up = {key.rsplit("/", 1)[-1] for key in self.services.alive()} - {ORCHESTRATOR}
+        self.seen |= up
+        return self.seen - up
 
     def _on_query(self, query: zenoh.Query) -> None:
         query.reply(query.key_expr, json.dumps(self.plan).encode())
@@ -121,6 +139,7 @@ class PlanBoard:
 
     def __exit__(self, *exc) -> bool:
         self.token.undeclare()
+        self.services.close()
         self.queryable.undeclare()
         self.session.close()
         return False
@@ -142,10 +161,26 @@ def _query_plan(session: zenoh.Session, key: str) -> dict | None:
 class NodeService:
     """One node's external service (module docstring)."""
 
-    def __init__(self, name: str, *, run_id: str, router: str, workdir: Path):
+    def __init__(self, name: str, *, run_id: str, router: str, workdir: Path, exit_file: str | None = None,
+                 wait_s: float = ORCHESTRATOR_WAIT_S):
         self.name, self.run_id, self.router, self.workdir = name, run_id, router, workdir
         self.prefix = f"skytow/{run_id}/"
         self.done: set[str] = set()
+        self.exit_file = Path(exit_file) if exit_file else None
+        self.wait_s = wait_s
+        self.started = time.time()
+
+    def orchestrator_exited(self) -> int | None:
+        """The status the orchestrator wrote to the exit file after this service started, or None."""
+        if self.exit_file is None:
+            return None
+        try:
+            if self.exit_file.stat().st_mtime < self.started - EXIT_FILE_SLACK_S:
+                return None  # an earlier run's
+            text = self.exit_file.read_text().strip()
+        except OSError:
+            return None
+        return int(text) if text.lstrip("-").isdigit() else None
 
     def log(self, text: str) -> None:
         print(f"{self.name} [{self.run_id}]: {text}", file=sys.stderr, flush=True)
@@ -154,10 +189,9 @@ class NodeService:
         init_quiet_logging()
         with open_session(lambda: client_config((self.router,))) as session:
             watcher = LivelinessWatcher(session, self.prefix + f"alive/{ORCHESTRATOR}")
+            token = declare_liveliness_token(session, self.prefix + f"alive/{self.name}")
             try:
-                if not watcher.wait_for(self.prefix + f"alive/{ORCHESTRATOR}", alive=True, timeout_s=ORCHESTRATOR_WAIT_S):
-                    raise ExternalError(f"no orchestrator for run {self.run_id} within {ORCHESTRATOR_WAIT_S:.0f} s; "
-                                        f"start 'skytow run --external-nodes --run-id {self.run_id}'")
+                self._wait_for_orchestrator(watcher)
                 self.log("orchestrator is up")
                 while self._orchestrator_up(watcher):
                     plan = _query_plan(session, self.prefix + PLAN_KEY)
@@ -167,10 +201,23 @@ class NodeService:
                             self._run_part(plan, watcher)
                     time.sleep(PLAN_POLL_S)
             finally:
+                token.undeclare()
                 watcher.close()
         self.log(f"orchestrator has gone; {len(self.done)} part(s) seen, exiting")
         time.sleep(EXIT_GRACE_S)
         return 0
+
+    def _wait_for_orchestrator(self, watcher: LivelinessWatcher) -> None:
+        key = self.prefix + f"alive/{ORCHESTRATOR}"
+        deadline = time.monotonic() + self.wait_s
+        while not watcher.wait_for(key, alive=True, timeout_s=min(PLAN_POLL_S * 5, self.wait_s)):
+            status = self.orchestrator_exited()
+            if status is not None:
+                raise ExternalError(f"the orchestrator of run {self.run_id} exited with status {status} "
+                                    "before it came up; its output says why (docker compose logs orchestrator)")
+            if time.monotonic() > deadline:
+                raise ExternalError(f"no orchestrator for run {self.run_id} within {self.wait_s:.0f} s; "
+                                    f"start 'skytow run --external-nodes --run-id {self.run_id}'")
 
     def _orchestrator_up(self, watcher: LivelinessWatcher) -> bool:
         return self.prefix + f"alive/{ORCHESTRATOR}" in watcher.alive()
@@ -199,7 +246,8 @@ def serve_node(name: str, *, run_id: str, router: str | None) -> int:
         raise ExternalError(f"--external: no router to connect to; set ${ROUTER_ENV}=tcp/HOST:7447 or give --connect")
     install_sigterm_exit()  # docker stop: unwind, stopping the node process we started
     with tempfile.TemporaryDirectory(prefix=f"skytow-{name}-") as workdir:
-        return NodeService(name, run_id=run_id, router=router, workdir=Path(workdir)).serve()
+        return NodeService(name, run_id=run_id, router=router, workdir=Path(workdir),
+                           exit_file=os.environ.get(EXIT_FILE_ENV) or None).serve()
 
 
 # -- access control under compose ------------------------------------------------------------

@@ -8,6 +8,36 @@ import numpy as np
 
 from orchestrator.trace import CONVERGED_ERROR
 
+# A strategy's outcome (``status`` in summary.json and the table):
+#   ok        it ended no farther from q^r than it started (within DIVERGENCE_SLACK);
+#   diverged  it ended farther from q^r than it started, |e| grew past DIVERGENCE_BOUND at
+#             some sample, or the plant stopped the robots because the load left the
+#             Fly-Crane's workspace (its inverse kinematics failed).
+STATUS_OK = "ok"
+STATUS_DIVERGED = "diverged"
+# |e| that far above |e(0)| at the end is "farther than it started" (the convergence threshold,
+# so a run started at q^r that stays at rounding level is ok).
+DIVERGENCE_SLACK = CONVERGED_ERROR
+# |e| (rad and m, mixed) past which a run has diverged whatever it does after: twice the
+# paper's outer ball r2 = 0.5 (MODEL.md).
+DIVERGENCE_BOUND = 1.0
+
+
+def strategy_status(errors, events) -> tuple[str, str | None]:
+    """``(status, why)`` of one strategy's run (see :data:`STATUS_DIVERGED`); ``why`` is None if ok."""
+    errors = [float(e) for e in errors]
+    left = next((e for e in events if e.get("node") == "plant" and e.get("level") == "error"), None)
+    if left is not None:
+        return STATUS_DIVERGED, f"the load left the workspace: {left['text']}"
+    if not errors:
+        return STATUS_OK, None
+    peak = max(errors)
+    if peak > DIVERGENCE_BOUND:
+        return STATUS_DIVERGED, f"|e| reached {peak:.3g} > {DIVERGENCE_BOUND:g}"
+    if errors[-1] > errors[0] + DIVERGENCE_SLACK:
+        return STATUS_DIVERGED, f"it ended farther from q^r than it started (|e| {errors[0]:.3g} -> {errors[-1]:.3g})"
+    return STATUS_OK, None
+
 
 def _percentiles_ms(values: Iterable[float]) -> dict | None:
     values = np.asarray(list(values), dtype=float)
@@ -42,8 +72,11 @@ def strategy_summary(result, *, period_s: float, periods: int, clock: str) -> di
     errors = trace.error_norm
     plant = counters.get("plant", {}).get("behaviour", {})
     applied = plant.get("commands_applied", [])
+    status, why = strategy_status(errors, trace.events)
     summary = {
         "strategy": result.strategy,
+        "status": status,
+        "status_reason": why,
         "error_norm": errors,
         "gain": trace.gain_per_s,
         "final_error": errors[-1],
@@ -78,14 +111,14 @@ def _fmt(value, spec: str = ".3g", none: str = "never") -> str:
 
 def comparison_table(rows: list[tuple[str, dict]]) -> str:
     """The table ``skytow run`` prints: one row per (scenario, strategy)."""
-    header = ["scenario", "strategy", "|e(0)|", "final |e|", "t(|e|<1e-6)", "samples", "lost", "late",
+    header = ["scenario", "strategy", "status", "|e(0)|", "final |e|", "t(|e|<1e-6)", "samples", "lost", "late",
               "applied", "planner ms p50/p99"]
     lines = []
     for name, summary in rows:
         planner = summary.get("planner")
         timing = "-" if not planner else f"{planner['compute_ms_median']:.3f}/{planner['compute_ms_p99']:.3f}"
         samples = summary["samples"]
-        lines.append([name, summary["strategy"], f"{summary['error_norm'][0]:.3g}", f"{summary['final_error']:.3g}",
+        lines.append([name, summary["strategy"], summary.get("status", STATUS_OK), f"{summary['error_norm'][0]:.3g}", f"{summary['final_error']:.3g}",
                       _fmt(summary["time_to_1e-6_s"], ".2f") + ("" if summary["time_to_1e-6_s"] is None else " s"),
                       str(samples["sent"]), str(samples["lost"]), str(samples["late"]),
                       str(summary["commands_applied"]), timing])

@@ -149,7 +149,8 @@ class BusRun:
                  scenario_path: Path, log_dir: Path, status: Callable[[str], None] | None = None,
                  launch: bool = True, listen: str | None = None, extra_listen: Sequence[str] = (),
                  faults: Sequence[Fault] = (), wrappers: Mapping[str, Sequence[str]] | None = None,
-                 connect_of: Mapping[str, str] | None = None, access=None):
+                 connect_of: Mapping[str, str] | None = None, access=None,
+                 gone: Callable[[], set[str]] | None = None):
         self.scenario, self.strategy, self.gain_per_s, self.clock = scenario, strategy, gain_per_s, clock
         self.run_id, self.scenario_path, self.log_dir = run_id, scenario_path, log_dir
         self.status = status or (lambda text: None)
@@ -162,6 +163,8 @@ class BusRun:
         self.connect_of = dict(connect_of or {})
         # User/password and access-control rules (secure_access), or None.
         self.access = access
+        # External nodes (launch=False): the node services that have gone (orchestrator.external).
+        self.gone = gone or (lambda: set())
         unknown = sorted({fault.node for fault in faults} - set(build.node_names(strategy)))
         if unknown:
             raise ValueError(f"fault: no node {unknown[0]!r} in a {strategy} run; nodes: {', '.join(build.node_names(strategy))}")
@@ -225,7 +228,9 @@ class BusRun:
         try:
             trace = self.recorder.trace()
         except RuntimeError as error:
-            raise RunFailure(f"{self.strategy}: {error}; the nodes' logs are in {self.log_dir}") from None
+            where = (f"the nodes' logs are in {self.log_dir}" if self.launch else
+                     "see the node services' output (docker compose logs)")
+            raise RunFailure(f"{self.strategy}: {error}; {where}") from None
         trace.events = self.events + self.recorder.events
         pids: dict[str, list[int]] = {}
         for name, pid in group.started:
@@ -265,19 +270,28 @@ class BusRun:
 
     def _wait_ready(self, watcher: LivelinessWatcher, group: ProcessGroup) -> None:
         deadline = time.monotonic() + READY_TIMEOUT_S
-        self.status(f"{self.strategy}: starting {len(self.nodes)} node processes")
+        if self.launch:
+            self.status(f"{self.strategy}: starting {len(self.nodes)} node processes")
+        else:
+            self.status(f"{self.strategy}: waiting for {len(self.nodes)} external nodes: {', '.join(self.nodes)}")
         while True:
             missing = [name for name in self.nodes if self._alive_key(name) not in watcher.alive()]
             if not missing:
                 return
+            gone = sorted(set(missing) & self.gone())
+            if gone:
+                raise RunFailure(f"the service of node(s) {', '.join(gone)} has gone (its container stopped), "
+                                 f"so the {self.strategy} part cannot run; see its output "
+                                 f"(docker compose logs {' '.join(gone)})")
             exited = group.exited()
             for name in missing:
                 if name in exited:
                     raise RunFailure(f"node {name} exited with status {exited[name]} before it came up; "
                                      f"its log ({self.log_dir / (name + '.log')}) ends with:\n{group.log_tail(name)}")
             if time.monotonic() > deadline:
-                raise RunFailure(f"nodes {', '.join(missing)} did not come up within {READY_TIMEOUT_S:.0f} s; "
-                                 f"see their logs in {self.log_dir}")
+                where = (f"see their logs in {self.log_dir}" if self.launch else
+                         f"see their services' output (docker compose logs {' '.join(missing)})")
+                raise RunFailure(f"nodes {', '.join(missing)} did not come up within {READY_TIMEOUT_S:.0f} s; {where}")
             watcher.next_event(0.1)
 
     def _watch(self, watcher: LivelinessWatcher, group: ProcessGroup, now_s: float) -> tuple[list[str], list[str]]:

@@ -9,7 +9,9 @@ recording of every scenario and strategy, ``recording.rrd`` (:mod:`orchestrator.
 from __future__ import annotations
 
 import json
+import math
 import os
+import shutil
 import signal
 import sys
 import time
@@ -25,9 +27,18 @@ from transport.session import ROUTER_ENV, SessionConfigError, node_key
 
 PAPER_SCENARIOS = ("paper-near-online", "paper-far-online")
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+# Exit statuses (README, "Exit status"): 0 every strategy ok, 1 failed, 2 a usage error (cli),
+# 3 a node died (summary.json: "deaths"), 4 the run completed but a strategy diverged
+# (report.strategy_status: farther from q^r at the end than at the start, |e| past the bound,
+# or the load out of the workspace).
 EXIT_FAILED = 1
-# The run went to its end, but a node died on the way (summary.json: "deaths").
 EXIT_NODE_DIED = 3
+EXIT_DIVERGED = 4
+# A run folder skytow made (so a later run with the same --run-id may replace it).
+RUN_MARKER = ".skytow-run"
+# Under compose the results folder is a bind mount: the paths printed and stored are the
+# host's when this names the mount's host side (e.g. ./runs for --out /runs).
+OUT_AS_ENV = "SKYTOW_OUT_AS"
 
 
 class _Terminated(Exception):
@@ -53,19 +64,26 @@ def _scenario_paths(args) -> list[Path]:
     return [SCENARIO_DIR / f"{name}.toml" for name in PAPER_SCENARIOS]
 
 
-def status_printer(quiet: bool):
-    tty = sys.stderr.isatty()
-    last = {"t": 0.0}
+# Without a terminal, a status line at most this often; a line about a death always.
+STATUS_EVERY_S = 2.0
+
+
+def status_printer(quiet: bool, *, tty: bool | None = None, clock=time.monotonic):
+    """``(status, done)``: on a terminal, one line rewritten in place; otherwise a line every
+    :data:`STATUS_EVERY_S` (the time of the last line *printed*, so a steady stream of
+    updates still prints), and at once any line that says a node died."""
+    tty = sys.stderr.isatty() if tty is None else tty
+    last = {"t": -math.inf}
 
     def status(text: str) -> None:
         if quiet:
             return
-        now = time.monotonic()
+        now = clock()
         if tty:
             print("\r\033[K" + text, end="", file=sys.stderr, flush=True)
-        elif now - last["t"] > 2.0:
+        elif now - last["t"] >= STATUS_EVERY_S or " died at " in text:
             print(text, file=sys.stderr, flush=True)
-        last["t"] = now
+            last["t"] = now
 
     def done() -> None:
         if tty and not quiet:
@@ -95,24 +113,37 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
         recorded.append(recording.RecordedScenario(name, build.model_for(resolved), resolved.q_ref))
     for strategy in strategies:
         part = f"{run_dir.name}-{name}-{strategy}"
-        external = {}
+        external, access = {}, None
         if board is not None:
             board.announce(part=part, strategy=strategy, clock=resolved.run.clock, nodes=build.node_names(strategy),
                            gain_per_s=design.gain_per_s, scenario_json=resolved.to_json())
-            # Not launching: BusRun connects to this endpoint (the router) as a client.
-            external = {"launch": False, "listen": os.environ[ROUTER_ENV]}
-        access = secure_access(resolved, strategy, gain_per_s=design.gain_per_s, run_id=part) if _secure(args) else None
+            # Not launching: BusRun connects to this endpoint (the router) as a client; the
+            # router's configuration decides authentication and access there.
+            external = {"launch": False, "listen": os.environ[ROUTER_ENV], "gone": board.gone}
+        elif _secure(args):
+            access = secure_access(resolved, strategy, gain_per_s=design.gain_per_s, run_id=part)
         bus = BusRun(resolved, strategy, gain_per_s=design.gain_per_s, clock=resolved.run.clock,
                      run_id=part, scenario_path=scenario_path,
                      log_dir=out / "logs" / strategy, status=lambda text, n=name: status(f"{n} {text}"),
                      extra_listen=getattr(args, "listen", None) or (), faults=_faults(args), access=access, **external)
-        result = bus.execute()
+        try:
+            result = bus.execute()
+        except (RunFailure, _Terminated, KeyboardInterrupt) as error:
+            # What finished (an earlier strategy, its deaths) stays in the summary.
+            error.part = _part_summary(path, resolved, design, results, out, run_dir) if results else None
+            raise
         result.trace.write_csv(out / f"trace-{strategy}.csv")
         results[strategy] = result
         if recorded is not None:
             recorded[-1].traces[strategy] = result.trace
             recorded[-1].counters[strategy] = result.counters
-    first = results[strategies[0]].trace
+    return _part_summary(path, resolved, design, results, out, run_dir)
+
+
+def _part_summary(path: Path, resolved, design, results: dict, out: Path, run_dir: Path) -> dict:
+    """One scenario's part of the summary, from the strategies that finished (and its plot)."""
+    name = resolved.scenario.name
+    first = next(iter(results.values())).trace
     title = f"{name}: |e(0)| = {first.error_norm[0]:.3g}, {resolved.run.clock} time"
     plots.figure_5(out / "comparison.png", [(title, [r.trace for r in results.values()])])
     control = resolved.control
@@ -126,20 +157,63 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
         "strategies": {s: report.strategy_summary(r, period_s=control.period_s, periods=control.periods,
                                                   clock=resolved.run.clock)
                        | {"deaths": r.deaths, "rejoins": r.rejoins, "pids": r.pids} for s, r in results.items()},
-        "plot": str(out / "comparison.png"),
+        "plot": shown(out / "comparison.png", run_dir.parent),
     }
 
 
-def _faults(args) -> list[Fault]:
+def shown(path: Path, out: Path) -> str:
+    """``path`` as the user sees it: under compose (``$SKYTOW_OUT_AS``, the host side of the
+    results mount ``out``) the host's path, not the container's."""
+    host = os.environ.get(OUT_AS_ENV, "").strip()
+    if not host:
+        return str(path)
     try:
-        return [Fault.parse(text) for text in getattr(args, "fault", None) or ()]
+        return str(Path(host) / Path(path).relative_to(out))
+    except ValueError:
+        return str(path)
+
+
+def prepare_run_dir(run_dir: Path) -> None:
+    """A fresh, empty ``run_dir``: one skytow made before (a fixed ``--run-id``) is replaced,
+    so nothing of the previous run stays beside the new one; any other folder is refused."""
+    if run_dir.exists():
+        if not run_dir.is_dir():
+            raise ScenarioError(f"--run-id: {run_dir} exists and is not a folder; remove it or pick another id")
+        entries = list(run_dir.iterdir())
+        if entries and not (run_dir / RUN_MARKER).exists() and not (run_dir / "summary.json").exists():
+            raise ScenarioError(f"--run-id: {run_dir} exists and is not a skytow run folder; "
+                                "remove it or pick another id")
+        # The folder itself stays (under compose it may be a mount point); its contents go.
+        for entry in entries:
+            if entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / RUN_MARKER).write_text("A skytow run folder: replaced by the next run with the same --run-id.\n")
+
+
+def _faults(args) -> list[Fault]:
+    texts = getattr(args, "fault", None) or ()
+    if texts and getattr(args, "external_nodes", False):
+        raise ScenarioError("--fault: with --external-nodes this orchestrator starts no node, so it cannot kill "
+                            "one; stop or kill its container instead (docker compose kill agent-2)")
+    try:
+        return [Fault.parse(text) for text in texts]
     except ValueError as error:
         raise ScenarioError(str(error)) from None
 
 
 def _secure(args) -> bool:
-    flag = getattr(args, "secure", None)
-    return access.secure_from_env() if flag is None else flag
+    """Authentication and access rules unless ``--insecure`` (or ``$SKYTOW_SECURE=0``)."""
+    if getattr(args, "insecure", False):
+        return False
+    if getattr(args, "secure", None):
+        return True
+    try:
+        return access.secure_from_env()
+    except access.AccessConfigError as error:
+        raise ScenarioError(str(error)) from None
 
 
 def _deaths_failure(parts: list[dict]) -> str | None:
@@ -166,13 +240,34 @@ def _external_run_id(args) -> str | None:
 
 
 def run_command(args) -> int:
+    """``skytow run``; with ``--exit-file PATH`` its exit status is also written there, on every
+    way out (a usage error, a crash, a signal), for whoever waits on it (the compose router)."""
+    exit_file = getattr(args, "exit_file", None)
+    if not exit_file:
+        return _run_command(args)
+    status = EXIT_FAILED
+    try:
+        status = _run_command(args)
+    except ScenarioError:
+        status = 2  # cli.EXIT_USAGE: main() prints the error
+        raise
+    except KeyboardInterrupt:
+        status = 130
+        raise
+    finally:
+        Path(exit_file).write_text(f"{status}\n")
+    return status
+
+
+def _run_command(args) -> int:
     paths = _scenario_paths(args)
     for path in paths:
         scenarios.load(path)  # a typo fails now, before anything starts
     fixed_id = _external_run_id(args)
+    _faults(args)  # refused now, not at the first part
     run_id = fixed_id or new_run_id("paper" if not args.scenario else Path(args.scenario).stem)
     run_dir = Path(args.out) / run_id
-    run_dir.mkdir(parents=True, exist_ok=True)
+    prepare_run_dir(run_dir)
     if getattr(args, "external_nodes", False):
         from orchestrator.external import PlanBoard
 
@@ -192,30 +287,38 @@ def _run_parts(args, paths: list[Path], run_id: str, run_dir: Path, board) -> in
             parts.append(run_scenario(path, args, run_dir, status, recorded, board))
     except RunFailure as error:
         failure = str(error)
-    except (_Terminated, KeyboardInterrupt):
+        parts += [error.part] if getattr(error, "part", None) else []
+    except (_Terminated, KeyboardInterrupt) as error:
         failure = "stopped by a signal; every node was stopped"
+        parts += [error.part] if getattr(error, "part", None) else []
     finally:
         signal.signal(signal.SIGTERM, previous)
         clear()
     died = _deaths_failure(parts)
-    failure = failure or died
+    if died:
+        failure = died if failure is None else f"{died}; then: {failure}"
+    diverged = [f"{part['scenario']} {strategy} ({summary['status_reason']})" for part in parts
+                for strategy, summary in part["strategies"].items() if summary["status"] == report.STATUS_DIVERGED]
+    status_word = "failed" if failure else report.STATUS_DIVERGED if diverged else report.STATUS_OK
     # What completed is recorded even when a later part failed.
     recorded = [part for part in recorded if part.traces]
     rrd = recording.write_recording(run_dir / recording.RECORDING_NAME, recorded, recording_id=run_id) if recorded else None
-    summary = {"run_id": run_id, "run_dir": str(run_dir), "wall_s": time.perf_counter() - start,
-               "status": "failed" if failure else "ok", "error": failure, "scenarios": parts,
+    out = run_dir.parent
+    summary = {"run_id": run_id, "run_dir": shown(run_dir, out), "wall_s": time.perf_counter() - start,
+               "status": status_word, "exit_status": EXIT_NODE_DIED if died else EXIT_FAILED if failure
+               else EXIT_DIVERGED if diverged else 0,
+               "error": failure or (f"diverged: {'; '.join(diverged)}" if diverged else None), "scenarios": parts,
                "deaths": [death | {"scenario": part["scenario"], "strategy": strategy} for part in parts
                           for strategy, summary in part["strategies"].items() for death in summary["deaths"]],
-               "recording": None if rrd is None else str(rrd)}
+               "recording": None if rrd is None else shown(rrd, out)}
     write_json(run_dir / "summary.json", summary)
     if args.json:
         print(json.dumps(summary))
     else:
         _print_human(summary)
-    if failure:
-        print(f"skytow run: {failure}", file=sys.stderr)
-        return EXIT_NODE_DIED if failure == died else EXIT_FAILED
-    return 0
+    if summary["error"]:
+        print(f"skytow run: {summary['error']}", file=sys.stderr)
+    return summary["exit_status"]
 
 
 def _print_human(summary: dict) -> None:

@@ -204,8 +204,10 @@ def _row(cell: Cell, strategy: str, summary: dict | None, *, radius: float, run_
 class CellRunner:
     """Runs (cell, strategy) pairs as ``skytow run`` subprocesses; :meth:`stop` ends every live one."""
 
-    def __init__(self, *, radius: float, cells_dir: Path):
+    def __init__(self, *, radius: float, cells_dir: Path, insecure: bool = False):
         self.radius, self.cells_dir = radius, cells_dir
+        # Every cell's run authenticates and enforces access rules, as skytow run does, unless this.
+        self.insecure = insecure
         self.lock = threading.Lock()
         self.live: set[subprocess.Popen] = set()
         self.stopped = False
@@ -233,7 +235,7 @@ class CellRunner:
 
     def _attempt(self, scenario_path: Path, strategy: str, out: Path) -> tuple[dict | None, str]:
         command = [sys.executable, "-m", "orchestrator.cli", "run", str(scenario_path), "--strategy", strategy,
-                   "--clock", "sim", "--out", str(out), "--json", "--quiet"]
+                   "--clock", "sim", "--out", str(out), "--json", "--quiet", *(["--insecure"] if self.insecure else [])]
         with self.lock:
             if self.stopped:
                 return None, STOPPED_ERROR
@@ -254,7 +256,7 @@ class CellRunner:
         except (IndexError, json.JSONDecodeError):
             tail = " | ".join(stderr.strip().splitlines()[-3:])
             return None, f"skytow run exited with status {process.returncode}: {tail or 'no output'}"
-        if summary["status"] != "ok":
+        if summary["status"] not in ("ok", "diverged"):  # a diverged run is a result (its row says so)
             return None, summary["error"]
         return summary, ""
 
@@ -584,7 +586,8 @@ def sweep_command(args) -> int:
     sweep_dir = Path(args.out) / new_run_id(f"sweep-{name}")
     tasks = [(cell, strategy, path) for cell, path in _prepare_cells(base, axes, sweep_dir / "cells")
              for strategy in axes.strategies]
-    runner = CellRunner(radius=base.control.radius, cells_dir=sweep_dir / "cells")
+    runner = CellRunner(radius=base.control.radius, cells_dir=sweep_dir / "cells",
+                        insecure=getattr(args, "insecure", False))
     start = time.perf_counter()
     rows, stopped = run_cells(runner, tasks, jobs=min(jobs, len(tasks)),
                               progress=SweepProgress(len(tasks), quiet=args.json or args.quiet))

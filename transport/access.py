@@ -59,6 +59,7 @@ USER_ENV = "SKYTOW_ZENOH_USER"
 PASSWORD_ENV = "SKYTOW_ZENOH_PASSWORD"
 AUTH_FILE_ENV = "SKYTOW_ZENOH_AUTH_FILE"
 SECURE_ENV = "SKYTOW_SECURE"
+CREDENTIALS_FILE_ENV = "SKYTOW_ZENOH_CREDENTIALS_FILE"
 ORCHESTRATOR = "orchestrator"
 PASSWORD_BYTES = 18
 # The keys every node uses to talk to the clock owner, with {node} for its own name.
@@ -77,13 +78,32 @@ class AccessConfigError(ValueError):
 
 
 def secure_from_env() -> bool:
-    """``$SKYTOW_SECURE`` set to 1/true/yes/on."""
-    return os.environ.get(SECURE_ENV, "").strip().lower() in ("1", "true", "yes", "on")
+    """Secure unless ``$SKYTOW_SECURE`` is 0/false/no/off (local runs authenticate by default)."""
+    value = os.environ.get(SECURE_ENV, "").strip().lower()
+    if value in ("", "1", "true", "yes", "on"):
+        return True
+    if value in ("0", "false", "no", "off"):
+        return False
+    raise AccessConfigError(f"${SECURE_ENV}: expected 1/true/yes/on or 0/false/no/off, got {value!r}")
 
 
 def credentials_from_env() -> tuple[str | None, str | None]:
-    """This node's ``(user, password)`` from the environment, or ``(None, None)``."""
+    """This node's ``(user, password)`` from the environment, or ``(None, None)``.
+
+    ``$SKYTOW_ZENOH_USER`` / ``$SKYTOW_ZENOH_PASSWORD``, or else the ``KEY=value`` file named
+    by ``$SKYTOW_ZENOH_CREDENTIALS_FILE`` (what :meth:`Access.write_env_file` writes: under
+    compose, the one secret file of this service)."""
     user, password = os.environ.get(USER_ENV) or None, os.environ.get(PASSWORD_ENV) or None
+    path = os.environ.get(CREDENTIALS_FILE_ENV, "").strip()
+    if user is None and password is None and path:
+        try:
+            lines = Path(path).read_text().splitlines()
+        except OSError as error:
+            raise AccessConfigError(f"${CREDENTIALS_FILE_ENV}: cannot read {path}: {error.strerror}") from None
+        values = dict(line.split("=", 1) for line in lines if "=" in line and not line.startswith("#"))
+        user, password = values.get(USER_ENV) or None, values.get(PASSWORD_ENV) or None
+        if user is None or password is None:
+            raise AccessConfigError(f"${CREDENTIALS_FILE_ENV}: {path} must hold {USER_ENV}=... and {PASSWORD_ENV}=... lines")
     if (user is None) != (password is None):
         raise AccessConfigError(f"set both ${USER_ENV} and ${PASSWORD_ENV}, or neither")
     return user, password
