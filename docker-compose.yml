@@ -1,98 +1,181 @@
 # skytow under docker compose: a Zenoh router and one container per node, all clients of the
 # router (no multicast), and an orchestrator that runs the scenario and writes ./runs/<run-id>/.
 #
-#   docker compose up --build --abort-on-container-exit --exit-code-from orchestrator
+#   docker compose run --build --rm orchestrator
 #
 # runs the paper's comparison (both initial conditions, offline then online) and returns the
-# orchestrator's exit status; plain `docker compose up` also ends by itself when it is done.
+# orchestrator's exit status (README, "Exit status": 3 when a node died, 4 when a strategy
+# diverged). Plain `docker compose up --build` runs the same and ends by itself when it is done.
+# Secure with no prior step: the first start generates one password per service into the
+# `secrets` volume (the one-shot `secrets` service), the router checks every client's password
+# and lets each node put only on its own streams, and each node service runs as a user of its
+# own that can read only its own secret file. `docker compose down -v` drops them (new ones on
+# the next start); docker-compose.secure.yml takes them from a host folder instead.
 # Variables (shell or .env):
 #   SKYTOW_STRATEGY   both (default) | offline | online
 #   SKYTOW_SCENARIO   a scenario file inside the image, e.g. scenarios/paper-far-offline.toml
 #                     (default: the paper's two scenarios)
 #   SKYTOW_RUN_ARGS   more `skytow run` options, e.g. an impaired network:
 #                     "--latency-ms 20 --jitter-ms 10 --loss 0.2"
-#   SKYTOW_RUN_ID     the run id and results folder name (default compose)
+#   SKYTOW_RUN_ID     the run id and results folder name (default compose; replaced by the next run)
 # Offline agents alone, no planner service:
 #   SKYTOW_STRATEGY=offline docker compose up --scale planner=0 --abort-on-container-exit --exit-code-from orchestrator
 #
-# With Zenoh authentication and access control (the router checks every client's password
-# and lets each node put only on its own streams): `skytow access`, then add
-# `-f docker-compose.yml -f docker-compose.secure.yml` to the commands above (that file says more).
-#
 # The node services take everything (scenario, strategy, gain, clock) from the orchestrator
 # over Zenoh (orchestrator/external.py) and serve each part of the run in turn, so their
-# commands never change.
+# commands never change. The results belong to the owner of ./docker-compose.yml (the user
+# who cloned the project): the orchestrator runs as that user.
 
 x-node: &node
   image: skytow:local
   build: .
   environment: &node-env
     SKYTOW_ZENOH_ROUTER: tcp/router:7447
+    SKYTOW_ORCHESTRATOR_EXIT_FILE: /control/orchestrator-exit
     PYTHONUNBUFFERED: "1"
-  depends_on:
-    - router
+  depends_on: &node-deps
+    secrets:
+      condition: service_completed_successfully
+    router:
+      condition: service_started
+  volumes: &node-volumes
+    - secrets:/secrets:ro
+    - control:/control:ro
   init: true
   restart: "no"
 
 services:
+  # One-shot, as root: one password per service into the secrets volume (kept if there), each
+  # file readable by its service's user only; the results folder and the control volume
+  # handed to the owner of the checkout; the previous run's exit status cleared.
+  secrets:
+    image: skytow:local
+    build: .
+    user: root
+    command:
+      - sh
+      - -c
+      - >-
+        owner="$$(stat -c %u:%g /project/docker-compose.yml)";
+        rm -f /control/orchestrator-exit; chown "$$owner" /control;
+        if [ "$$(stat -c %u /runs)" = 0 ]; then chown "$$owner" /runs; fi;
+        exec skytow access /secrets --compose-volume --owner "$$(stat -c %u:%g /runs)"
+    volumes:
+      - secrets:/secrets
+      - control:/control
+      - ./runs:/runs
+      - ./docker-compose.yml:/project/docker-compose.yml:ro
+    restart: "no"
+
   router:
     image: eclipse/zenoh:1.10.2
-    # zenohd with our config; the shell loop ends the router once the orchestrator has
+    # zenohd with the generated config; the loop ends the router once the orchestrator has
     # written its exit status (so a plain `docker compose up` ends), after the nodes left.
     entrypoint:
       - /bin/sh
       - -c
       - >-
-        rm -f /control/orchestrator-exit;
-        /zenohd -c /etc/zenoh/router.json5 &
-        while [ ! -e /control/orchestrator-exit ]; do sleep 1; done;
-        sleep 5; kill $$!; exit 0
+        /zenohd -c "$${SKYTOW_ROUTER_CONFIG}" & pid=$$!;
+        trap 'kill $$pid; wait $$pid; exit 0' TERM INT;
+        while [ ! -e /control/orchestrator-exit ]; do sleep 1 & wait $$!; done;
+        sleep 5; kill $$pid; wait $$pid; exit 0
+    environment:
+      SKYTOW_ROUTER_CONFIG: /secrets/router/zenoh-router.json5
+    depends_on:
+      secrets:
+        condition: service_completed_successfully
     volumes:
-      - ./deploy/zenoh-router.json5:/etc/zenoh/router.json5:ro
-      - control:/control
+      - secrets:/secrets:ro
+      - control:/control:ro
     init: true
     restart: "no"
 
   plant:
     <<: *node
+    user: "10001:10001"
+    environment:
+      <<: *node-env
+      SKYTOW_ZENOH_CREDENTIALS_FILE: /secrets/plant.env
     command: skytow node plant --external --run-id ${SKYTOW_RUN_ID:-compose}
 
   sensor:
     <<: *node
+    user: "10002:10002"
+    environment:
+      <<: *node-env
+      SKYTOW_ZENOH_CREDENTIALS_FILE: /secrets/sensor.env
     command: skytow node sensor --external --run-id ${SKYTOW_RUN_ID:-compose}
 
   agent-1:
     <<: *node
+    user: "10004:10004"
+    environment:
+      <<: *node-env
+      SKYTOW_ZENOH_CREDENTIALS_FILE: /secrets/agent-1.env
     command: skytow node agent --index 1 --external --run-id ${SKYTOW_RUN_ID:-compose}
 
   agent-2:
     <<: *node
+    user: "10005:10005"
+    environment:
+      <<: *node-env
+      SKYTOW_ZENOH_CREDENTIALS_FILE: /secrets/agent-2.env
     command: skytow node agent --index 2 --external --run-id ${SKYTOW_RUN_ID:-compose}
 
   agent-3:
     <<: *node
+    user: "10006:10006"
+    environment:
+      <<: *node-env
+      SKYTOW_ZENOH_CREDENTIALS_FILE: /secrets/agent-3.env
     command: skytow node agent --index 3 --external --run-id ${SKYTOW_RUN_ID:-compose}
 
   planner:
     <<: *node
+    user: "10003:10003"
+    environment:
+      <<: *node-env
+      SKYTOW_ZENOH_CREDENTIALS_FILE: /secrets/planner.env
     command: skytow node planner --external --run-id ${SKYTOW_RUN_ID:-compose}
 
   orchestrator:
     <<: *node
+    # Started as root only to become the owner of ./runs (setpriv), so its results are yours.
+    user: root
     environment:
       <<: *node-env
+      SKYTOW_ZENOH_CREDENTIALS_FILE: /secrets/orchestrator.env
+      SKYTOW_OUT_AS: ./runs
       MPLCONFIGDIR: /tmp/matplotlib
-    # Its exit status goes to /control for the router's loop, then becomes the container's.
+    depends_on:
+      <<: *node-deps
+      plant:
+        condition: service_started
+      sensor:
+        condition: service_started
+      agent-1:
+        condition: service_started
+      agent-2:
+        condition: service_started
+      agent-3:
+        condition: service_started
+      planner:
+        condition: service_started
+    # exec: skytow itself is tini's child, so SIGTERM and Ctrl-C reach it and it writes its
+    # summary; it writes its exit status to /control for the router's loop and the nodes.
     command:
       - sh
       - -c
       - >-
+        exec setpriv --reuid="$$(stat -c %u /runs)" --regid="$$(stat -c %g /runs)" --clear-groups
         skytow run --external-nodes --run-id ${SKYTOW_RUN_ID:-compose} --out /runs
-        --strategy ${SKYTOW_STRATEGY:-both} ${SKYTOW_RUN_ARGS:-} ${SKYTOW_SCENARIO:-};
-        status=$$?; echo $$status > /control/orchestrator-exit; exit $$status
+        --exit-file /control/orchestrator-exit
+        --strategy ${SKYTOW_STRATEGY:-both} ${SKYTOW_RUN_ARGS:-} ${SKYTOW_SCENARIO:-}
     volumes:
-      - ./runs:/runs
+      - secrets:/secrets:ro
       - control:/control
+      - ./runs:/runs
 
 volumes:
   control:
+  secrets:

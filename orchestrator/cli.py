@@ -228,7 +228,17 @@ def cmd_view(args) -> int:
 def cmd_access(args) -> int:
     from orchestrator.external import write_compose_access
 
-    for path in write_compose_access(args.directory, new_passwords=args.new_passwords):
+    owner = None
+    if args.owner is not None:
+        uid, _, gid = args.owner.partition(":")
+        if not (uid.isdigit() and gid.isdigit()):
+            raise ScenarioError(f"--owner: expected UID:GID in digits, like 1000:1000, got {args.owner!r}")
+        owner = (int(uid), int(gid))
+    written = write_compose_access(args.directory, new_passwords=args.new_passwords, volume=args.compose_volume,
+                                   owner=owner)
+    if args.compose_volume:
+        return 0
+    for path in written:
         print(f"wrote {path}")
     hint = "" if Path(args.directory) == Path(DEFAULT_ACCESS_DIR) else f"SKYTOW_ACCESS_DIR={args.directory} "
     print(f"then: {hint}docker compose -f docker-compose.yml -f docker-compose.secure.yml up --build "
@@ -348,6 +358,10 @@ def parser() -> argparse.ArgumentParser:
                         help=f"where to write them (default {DEFAULT_ACCESS_DIR}, what the override file mounts)")
     access.add_argument("--new-passwords", action="store_true",
                         help="draw fresh passwords (default: keep those already in DIR/auth.txt)")
+    access.add_argument("--compose-volume", action="store_true",
+                        help="write DIR as docker-compose.yml's secrets volume (its 'secrets' service, as root): "
+                             "each service's file readable by that service's user only")
+    access.add_argument("--owner", metavar="UID:GID", help="with --compose-volume: the orchestrator's user")
     access.set_defaults(func=cmd_access)
 
     bench = sub.add_parser("bench", help="the performance figures, each against its baseline (README, Performance)")

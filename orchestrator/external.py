@@ -77,6 +77,14 @@ EXIT_FILE_SLACK_S = 1.0
 ROUTER_CONFIG_NAME = "zenoh-router.json5"
 DICTIONARY_NAME = "auth.txt"
 ROUTER_DICTIONARY_PATH = "/etc/zenoh/auth.txt"
+# The compose deployment's secrets volume (write_compose_access(volume=True)): the router's
+# files in a folder only root reads, and each service's credentials readable only by the user
+# its container runs as (docker-compose.yml gives each node service this uid; the
+# orchestrator's file goes to the owner of the results, who the orchestrator runs as).
+VOLUME_ROUTER_DIR = "router"
+VOLUME_DICTIONARY_PATH = "/secrets/router/auth.txt"
+SERVICE_UIDS = {"plant": 10001, "sensor": 10002, "planner": 10003, "agent-1": 10004, "agent-2": 10005,
+                "agent-3": 10006}
 # Any scenario gives the same streams; this one is in the image and the repository.
 STREAMS_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper-near-online.toml"
 # The streams do not depend on the gain; the behaviours only need one to be built.
@@ -266,12 +274,18 @@ def compose_streams() -> tuple[dict[str, tuple[str, ...]], dict[str, tuple[str, 
 
 
 def write_compose_access(directory: str | Path, *, new_passwords: bool = False,
-                         dictionary_path: str = ROUTER_DICTIONARY_PATH) -> list[Path]:
+                         dictionary_path: str = ROUTER_DICTIONARY_PATH, volume: bool = False,
+                         owner: tuple[int, int] | None = None) -> list[Path]:
     """The secure compose deployment's files in ``directory`` (module docstring); the paths.
 
     Passwords already in ``directory``'s dictionary are kept unless ``new_passwords``; the
-    router config names the dictionary by its path inside the router container.
+    router config names the dictionary by its path inside the router container. With
+    ``volume`` (the ``secrets`` service, as root) the router's files go in ``router/`` (mode
+    0700) and each ``<service>.env`` is made read-only for that service's user
+    (:data:`SERVICE_UIDS`; the orchestrator's for ``owner``, uid and gid).
     """
+    if volume:
+        return _write_volume(Path(directory), new_passwords=new_passwords, owner=owner)
     directory = Path(directory)
     publications, subscriptions = compose_streams()
     dictionary = directory / DICTIONARY_NAME
@@ -287,4 +301,23 @@ def write_compose_access(directory: str | Path, *, new_passwords: bool = False,
                       + json.dumps(access.router_json(dictionary_path), indent=2) + "\n")
     written.append(router)
     written.extend(access.write_env_file(user, directory / f"{user}.env") for user in access.passwords)
+    return written
+
+
+def _write_volume(directory: Path, *, new_passwords: bool, owner: tuple[int, int] | None) -> list[Path]:
+    router = directory / VOLUME_ROUTER_DIR
+    kept = (router / DICTIONARY_NAME).exists() and not new_passwords
+    written = write_compose_access(router, new_passwords=new_passwords, dictionary_path=VOLUME_DICTIONARY_PATH)
+    os.chmod(router, 0o700)
+    directory.chmod(0o755)
+    for path in list(written):
+        if path.suffix == ".env":  # the services' files live beside the router's folder, not in it
+            target = directory / path.name
+            path.replace(target)
+            written[written.index(path)] = target
+            uid, gid = owner if path.stem == ORCHESTRATOR and owner else (SERVICE_UIDS.get(path.stem, 0),) * 2
+            os.chown(target, uid, gid)
+            os.chmod(target, 0o400)
+    print(f"secrets: {'kept the' if kept else 'generated new'} passwords of {len(written) - 2} services "
+          f"in {directory} (each readable by its own service only)")
     return written

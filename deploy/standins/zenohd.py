@@ -11,6 +11,7 @@ import sys
 import threading
 
 import zenoh
+from importlib.metadata import version
 
 
 def main(argv: list[str]) -> int:
@@ -23,7 +24,7 @@ def main(argv: list[str]) -> int:
     zenoh.init_log_from_env_or("error")
     config = zenoh.Config.from_file(argv[1])
     with zenoh.open(config) as session:
-        print(f"zenohd (skytow stand-in, zenoh {zenoh.__version__ if hasattr(zenoh, '__version__') else '?'}): "
+        print(f"zenohd (skytow stand-in, zenoh {version('eclipse-zenoh')}): "
               f"zid {session.zid()}, config {argv[1]}", flush=True)
         while not stop.wait(1.0):
             pass
