@@ -84,34 +84,78 @@ def test_compose_file_matches_the_compose_specification():
     jsonschema.validate(load_compose(), schema)
 
 
-def test_docker_compose_config_accepts_it():
+def compose_client() -> list[str] | None:
+    """``docker compose`` (v2, what users type) if its plugin is installed, else Debian's
+    ``docker-compose`` (v1), else None. Neither needs an engine for ``config``."""
+    docker = shutil.which("docker")
+    if docker is not None:
+        probe = subprocess.run([docker, "compose", "version"], capture_output=True, text=True, timeout=CONFIG_TIMEOUT_S)
+        if probe.returncode == 0:
+            return [docker, "compose"]
     binary = shutil.which("docker-compose") or ("/usr/bin/docker-compose" if Path("/usr/bin/docker-compose").exists() else None)
-    if binary is None:
-        pytest.skip("docker-compose (Debian's package) is not installed here")
-    done = subprocess.run([binary, "-f", str(COMPOSE_FILE), "config", "-q"], cwd=REPO, capture_output=True, text=True,
+    return [binary] if binary else None
+
+
+def test_docker_compose_config_accepts_it():
+    client = compose_client()
+    if client is None:
+        pytest.skip("neither docker compose (v2) nor docker-compose (v1) is installed here")
+    done = subprocess.run([*client, "-f", str(COMPOSE_FILE), "config", "-q"], cwd=REPO, capture_output=True, text=True,
                           timeout=CONFIG_TIMEOUT_S)
     assert done.returncode == 0, done.stderr
 
 
 def test_services_are_the_documented_ones():
+    from orchestrator.external import SERVICE_UIDS
+
     services = load_compose()["services"]
-    assert set(services) == {"router", "orchestrator", *NODE_SERVICES}
+    assert set(services) == {"secrets", "router", "orchestrator", *NODE_SERVICES}
     assert services["router"]["image"] == "eclipse/zenoh:1.10.2"
     for name in (*NODE_SERVICES, "orchestrator"):
         assert services[name]["environment"]["SKYTOW_ZENOH_ROUTER"] == "tcp/router:7447", name
         assert "--external" in str(services[name]["command"]), name
+        assert services[name]["environment"]["SKYTOW_ZENOH_CREDENTIALS_FILE"] == f"/secrets/{name}.env", name
+        assert services[name]["depends_on"]["secrets"] == {"condition": "service_completed_successfully"}, name
+    # Each node service runs as the user its secret file belongs to, and no two share one.
+    for name in NODE_SERVICES:
+        assert services[name]["user"] == f"{SERVICE_UIDS[name]}:{SERVICE_UIDS[name]}", name
+    assert len(set(SERVICE_UIDS.values())) == len(NODE_SERVICES)
+    # `docker compose run orchestrator` starts every node service with it.
+    assert set(services["orchestrator"]["depends_on"]) == {"secrets", "router", *NODE_SERVICES}
+
+
+def test_the_orchestrator_is_exec_d_so_signals_reach_it():
+    """Defect 2: with ``sh -c '...; status=$?; ...'`` tini's SIGTERM killed the shell and
+    skytow never wrote its summary. The shell must exec it, and skytow writes its own exit file."""
+    command = load_compose()["services"]["orchestrator"]["command"]
+    script = command[-1]
+    assert command[:2] == ["sh", "-c"] and script.startswith("exec "), command
+    assert ";" not in script and "&&" not in script, script
+    assert "--exit-file /control/orchestrator-exit" in script
 
 
 def service_command(service: dict, env: dict, mounts: dict[str, Path]) -> list[str]:
     command = service["command"]
     words = [interpolate(word, env) for word in command] if isinstance(command, list) \
         else shlex.split(interpolate(command, env))
-    rewritten = []
-    for word in words:
-        for inside, outside in mounts.items():
-            word = re.sub(rf"(?<![\w/]){re.escape(inside)}(?=/|\b|$)", str(outside), word)
-        rewritten.append(word)
-    return rewritten
+    return [rewrite(word, mounts) for word in words]
+
+
+def rewrite(word: str, mounts: dict[str, Path]) -> str:
+    """A container path in ``word`` as the local folder that stands for its mount."""
+    for inside, outside in mounts.items():
+        word = re.sub(rf"(?<![\w/]){re.escape(inside)}(?=/|\b|$)", str(outside), word)
+    return word
+
+
+def run_secrets_service(service: dict, root: Path) -> Path:
+    """The one-shot ``secrets`` service's command, here: the volume's folder it filled."""
+    mounts = mounts_of(service, root)
+    done = subprocess.run(service_command(service, {}, mounts), cwd=REPO, capture_output=True, text=True,
+                          timeout=CONFIG_TIMEOUT_S,
+                          env=os.environ | {"PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"})
+    assert done.returncode == 0, done.stderr
+    return mounts["/secrets"]
 
 
 def mounts_of(service: dict, root: Path) -> dict[str, Path]:
@@ -153,9 +197,10 @@ def start_router(port: int, log: Path, *, config: Path = ROUTER_CONFIG,
 def start_service(name: str, service: dict, variables: dict, *, root: Path, port: int,
                   env_file: dict[str, str] | None = None) -> subprocess.Popen:
     """One compose service's command as a process, logging to ``root/logs/<name>.log``."""
-    env = {key: str(value) for key, value in service["environment"].items()} | (env_file or {})
+    mounts = mounts_of(service, root)
+    env = {key: rewrite(str(value), mounts) for key, value in service.get("environment", {}).items()} | (env_file or {})
     env["SKYTOW_ZENOH_ROUTER"] = f"tcp/127.0.0.1:{port}"
-    command = service_command(service, variables, mounts_of(service, root))
+    command = service_command(service, variables, mounts)
     path = f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"
     return subprocess.Popen(command, cwd=REPO, env=os.environ | env | {"PATH": path},
                             stdout=open(root / "logs" / f"{name}.log", "wb"), stderr=subprocess.STDOUT,
@@ -187,8 +232,10 @@ def test_compose_services_complete_a_run_as_local_processes(tmp_path):
     processes: dict[str, subprocess.Popen] = {}
     logs = tmp_path / "logs"
     logs.mkdir()
+    secrets = run_secrets_service(services["secrets"], tmp_path)
     try:
-        processes["router"] = start_router(port, logs / "router.log")
+        processes["router"] = start_router(port, logs / "router.log", config=secrets / "router" / "zenoh-router.json5",
+                                           dictionary=secrets / "router" / "auth.txt")
         for name in ("orchestrator", *NODE_SERVICES):
             processes[name] = start_service(name, services[name], variables, root=tmp_path, port=port)
         # The node services leave by themselves once the orchestrator has gone.

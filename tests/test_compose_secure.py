@@ -20,7 +20,7 @@ import pytest
 import zenoh
 
 from test_compose import (COMPOSE_FILE, CONFIG_TIMEOUT_S, NODE_SERVICES, REPO, ROUTER_CONFIG, SCENARIO,
-                          await_orchestrator_then_services, interpolate, load_compose, start_router,
+                          await_orchestrator_then_services, compose_client, interpolate, load_compose, start_router,
                           start_service, stop_all)
 from transport.access import PASSWORD_ENV, USER_ENV
 from transport import control
@@ -63,7 +63,8 @@ def test_override_matches_the_compose_specification():
 
 def test_every_service_gets_its_own_env_file_and_only_the_router_the_dictionary():
     override, services = load_override()["services"], load_compose()["services"]
-    assert set(override) == set(services)
+    assert set(override) == set(services) - {"secrets"}
+    assert override["router"]["environment"] == {"SKYTOW_ROUTER_CONFIG": "/etc/zenoh/router.json5"}
     for name in (*NODE_SERVICES, "orchestrator"):
         assert override[name] == {"env_file": f"${{SKYTOW_ACCESS_DIR:-./deploy/secure}}/{name}.env"}, name
     mounts = [interpolate(volume, {}) for volume in override["router"]["volumes"]]
@@ -72,11 +73,11 @@ def test_every_service_gets_its_own_env_file_and_only_the_router_the_dictionary(
 
 
 def test_docker_compose_config_accepts_the_override_with_generated_secrets(tmp_path):
-    binary = shutil.which("docker-compose") or ("/usr/bin/docker-compose" if Path("/usr/bin/docker-compose").exists() else None)
-    if binary is None:
-        pytest.skip("docker-compose (Debian's package) is not installed here")
+    client = compose_client()
+    if client is None:
+        pytest.skip("neither docker compose (v2) nor docker-compose (v1) is installed here")
     write_access(tmp_path)
-    done = subprocess.run([binary, "-f", str(COMPOSE_FILE), "-f", str(SECURE_FILE), "config"], cwd=REPO,
+    done = subprocess.run([*client, "-f", str(COMPOSE_FILE), "-f", str(SECURE_FILE), "config"], cwd=REPO,
                           capture_output=True, text=True, timeout=CONFIG_TIMEOUT_S,
                           env=os.environ | {"SKYTOW_ACCESS_DIR": str(tmp_path)})
     assert done.returncode == 0, done.stderr
@@ -88,7 +89,10 @@ def test_docker_compose_config_accepts_the_override_with_generated_secrets(tmp_p
         password = read_env_file(tmp_path / f"{name}.env")[PASSWORD_ENV]
         assert merged[name]["environment"][PASSWORD_ENV] == password
         assert password not in str(merged[name]["command"]), name
-    assert f"{tmp_path}/zenoh-router.json5:/etc/zenoh/router.json5:ro" in merged["router"]["volumes"]
+    # v1 prints short syntax ("SRC:DST:ro"), v2 the long one ({"source": ..., "target": ...}).
+    volumes = [volume if isinstance(volume, str) else f"{volume['source']}:{volume['target']}"
+               + (":ro" if volume.get("read_only") else "") for volume in merged["router"]["volumes"]]
+    assert f"{tmp_path}/zenoh-router.json5:/etc/zenoh/router.json5:ro" in volumes
 
 
 def test_skytow_access_writes_private_files_and_keeps_passwords(tmp_path):
