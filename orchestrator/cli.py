@@ -368,7 +368,7 @@ def parser() -> argparse.ArgumentParser:
     bench.add_argument("--quick", action="store_true", help="fewer repeats and a shorter period sweep (about half a minute)")
     bench.add_argument("--json", action="store_true", help="print one JSON object keyed by figure name")
     bench.add_argument("--only", metavar="GROUPS", help="comma-separated figure groups to run: online_gain, mu_hat, "
-                                                        "transport, loop_delay, smallest_period, sim_throughput")
+                                                        "transport, loop_delay, smallest_period, sim_throughput, secure")
     bench.set_defaults(func=cmd_bench)
 
     node = sub.add_parser("node", help="one node process (the orchestrator starts these; so can you)")

@@ -1,11 +1,12 @@
 """``skytow bench [--quick] [--json] [--only GROUPS]``: what users pay, each figure against its baseline.
 
-Six groups of figures (README, "Performance"; :data:`GROUPS` names them for ``--only``):
+Seven groups of figures (README, "Performance"; :data:`GROUPS` names them for ``--only``):
 the online gain per sample, the ``mu_hat`` design, the transport's one-way latency (with what
 a decode costs a node that slept), the control-loop delay in wall time, the smallest period
 that holds (with its floor: raw Zenoh's CPU for one period's messages), and the sim-time
 throughput (with its ceiling, the same messages with no work, and the CPU per simulated
-period and each node's memory from the same runs).
+period and each node's memory from the same runs), and what security costs (a sim-time run
+with authentication and access rules, ``skytow run``'s default, against ``--insecure``).
 Every figure is a median (and p99 where it is a distribution) and its baseline is measured
 in the same invocation: the machine is shared and noisy, so ratios mean more than absolute
 times. ``--quick`` uses fewer repeats and a shorter period sweep. Nothing here asserts a time.
@@ -34,7 +35,7 @@ def _say(quiet: bool, text: str) -> None:
 
 
 # The figure groups, in the issue's order, as ``skytow bench --only`` names them.
-GROUPS = ("online_gain", "mu_hat", "transport", "loop_delay", "smallest_period", "sim_throughput")
+GROUPS = ("online_gain", "mu_hat", "transport", "loop_delay", "smallest_period", "sim_throughput", "secure")
 
 
 def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUPS) -> list[Figure]:
@@ -96,6 +97,9 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
                 sim_run()
             throughput, cpu, memory = loop.sim_throughput(runs, error=errors[0] if errors else None)
             figures += [throughput, ceiling, cpu, memory]
+        if "secure" in only:
+            _say(quiet, "bench: the cost of security, secure against --insecure in alternating pairs")
+            figures.append(loop.secure_cost(work, pairs=1 if quick else 2))
     return figures
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 from orchestrator import build, report
 from orchestrator import scenario as scenarios
 from orchestrator.bench.figures import Figure, failed
-from orchestrator.run import BusRun, RunFailure
+from orchestrator.run import BusRun, RunFailure, secure_access
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent.parent / "scenarios"
 PAPER_SCENARIO = SCENARIO_DIR / "paper-far-online.toml"
@@ -78,7 +78,7 @@ def _peak_rss_mb(pid: int) -> float | None:
     return None
 
 
-def _run(path: Path, strategy: str, clock: str, work: Path, *, initial: dict | None = None,
+def _run(path: Path, strategy: str, clock: str, work: Path, *, initial: dict | None = None, secure: bool = False,
          **control) -> tuple[_MeasuredRun, dict]:
     overrides = {"control": control, "run": {"clock": clock}} | ({"initial": initial} if initial else {})
     scenario = scenarios.with_overrides(scenarios.load(path), overrides)
@@ -87,8 +87,10 @@ def _run(path: Path, strategy: str, clock: str, work: Path, *, initial: dict | N
     tag = f"{strategy}-{clock}-{len(list(work.iterdir()))}"
     scenario_path = work / f"{tag}.json"
     scenario_path.write_text(resolved.to_json())
+    run_id = f"bench-{tag}-{int(time.time())}"
+    access = secure_access(resolved, strategy, gain_per_s=design.gain_per_s, run_id=run_id) if secure else None
     bus = _MeasuredRun(resolved, strategy, gain_per_s=design.gain_per_s, clock=clock,
-                       run_id=f"bench-{tag}-{int(time.time())}", scenario_path=scenario_path, log_dir=work / tag)
+                       run_id=run_id, scenario_path=scenario_path, log_dir=work / tag, access=access)
     result = bus.execute()
     summary = report.strategy_summary(result, period_s=resolved.control.period_s, periods=resolved.control.periods,
                                       clock=clock)
@@ -230,6 +232,28 @@ def sim_throughput(runs: list[tuple[_MeasuredRun, dict]], *,
     memory = Figure("rss", "peak RSS per node (largest)", max(rss.values()) if rss else None, "MB",
                     detail={"per_node_mb": rss})
     return throughput, _cpu_per_period("cpu_per_period", cpu_title, [run for run, _ in runs]), memory
+
+
+SECURE_PERIODS = 300
+
+
+def secure_cost(work: Path, *, pairs: int, periods: int = SECURE_PERIODS) -> Figure:
+    """The clock-driven time of a sim-time run (the paper's far scenario, online, ``periods``
+    periods) with authentication and access rules (``skytow run``'s default) against the same
+    run without (``--insecure``), in alternating pairs (insecure, secure, secure, insecure, ...)
+    so that a slow spell of the machine weighs on both; the medians side by side."""
+    name, title = "secure_cost", f"sim-time run, secure vs --insecure ({periods} periods, online)"
+    times: dict[bool, list[float]] = {False: [], True: []}
+    try:
+        for pair in range(pairs):
+            for secure in ((False, True) if pair % 2 == 0 else (True, False)):
+                bus, _ = _run(PAPER_SCENARIO, "online", "sim", work, secure=secure, periods=periods)
+                times[secure].append(bus.drive_s)
+    except (RunFailure, RuntimeError) as error:
+        return failed(name, title, "s", None, str(error))
+    secure_s, insecure_s = (sorted(times[flag])[len(times[flag]) // 2] for flag in (True, False))
+    return Figure(name, title, secure_s, "s", baseline=insecure_s, ratio=secure_s / insecure_s, ratio_kind="x insecure",
+                  detail={"secure_s": times[True], "insecure_s": times[False], "periods": periods, "pairs": pairs})
 
 
 def work_dir() -> tempfile.TemporaryDirectory:
