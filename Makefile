@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: run test figures clean
+.PHONY: run test test-compose figures clean
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -18,6 +18,11 @@ run: $(STAMP)
 # The test suite (starts every process it needs itself).
 test: $(STAMP)
 	@$(BIN)/python -m pytest
+
+# docker compose for real (README, "Docker compose"): starts dockerd if none runs, pulls the
+# base images or builds stand-ins, runs the README's compose commands and checks them.
+test-compose: $(STAMP)
+	@SKYTOW_COMPOSE_ENGINE=1 $(BIN)/python -m pytest -p no:cacheprovider -rs tests/test_compose_engine.py
 
 # The paper's Fig. 4 and Fig. 5 as PNG in runs/figures/.
 figures: $(STAMP)
