@@ -18,6 +18,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -103,7 +104,11 @@ def compose(engine, tmp_path_factory):
     for line in standins.stdout.splitlines():
         say(line)
     assert standins.returncode == 0, standins.stdout + standins.stderr
-    project = tmp_path_factory.mktemp("project") / "skytow"
+    # Not under pytest's own temporary folder: that one is root's alone (0700), and the
+    # project's owner must reach the results to remove them.
+    top = Path(tempfile.mkdtemp(prefix="skytow-compose-test-"))
+    top.chmod(0o755)
+    project = top / "skytow"
     files = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=REPO,
                            capture_output=True, check=True).stdout.decode().split("\0")
     for name in filter(None, files):
@@ -112,7 +117,6 @@ def compose(engine, tmp_path_factory):
             (project / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(source, project / name)
     subprocess.run(["chown", "-R", f"{OWNER_UID}:{OWNER_UID}", str(project)], check=True)
-    project.parent.chmod(0o755)
     env = {k: v for k, v in os.environ.items() if not k.startswith("SKYTOW_")} | {"COMPOSE_PROJECT_NAME": PROJECT}
 
     def run(*args: str, extra: dict | None = None, files: tuple[str, ...] = (), timeout: float = COMPOSE_TIMEOUT_S,
@@ -129,6 +133,7 @@ def compose(engine, tmp_path_factory):
     yield run
     down = run("down", "-v", "--remove-orphans", "-t", "5", timeout=120)
     say(f"docker compose down: exit status {down.returncode}")
+    shutil.rmtree(top, ignore_errors=True)
 
 
 def summary_of(compose, run_id: str = "compose") -> dict:
@@ -141,7 +146,7 @@ def table_rows(output: str) -> list[list[str]]:
     rows = []
     for line in lines[start + 2:]:
         words = line.split()
-        if len(words) < 9 or words[1] not in ("offline", "online"):
+        if len(words) < 10 or words[1] not in ("offline", "online") or words[2] not in ("ok", "diverged"):
             break
         rows.append(words)
     return rows
