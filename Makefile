@@ -22,7 +22,7 @@ test: $(STAMP)
 # docker compose for real (README, "Docker compose"): starts dockerd if none runs, pulls the
 # base images or builds stand-ins, runs the README's compose commands and checks them.
 test-compose: $(STAMP)
-	@SKYTOW_COMPOSE_ENGINE=1 $(BIN)/python -m pytest -p no:cacheprovider -rs tests/test_compose_engine.py
+	@SKYTOW_COMPOSE_ENGINE=1 $(BIN)/python -m pytest -p no:cacheprovider -rs -s tests/test_compose_engine.py
 
 # The paper's Fig. 4 and Fig. 5 as PNG in runs/figures/.
 figures: $(STAMP)

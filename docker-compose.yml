@@ -70,8 +70,9 @@ services:
   router:
     image: eclipse/zenoh:1.10.2
     # zenohd with the generated config; the loop ends the router once the orchestrator has
-    # written its exit status (so a plain `docker compose up` ends), after the nodes left. An
-    # exit status older than the router (an earlier run's) does not count.
+    # written its exit status (so a plain `docker compose up` ends; the orchestrator writes it
+    # once the node services have left, and exits once the router has). An exit status older
+    # than the router (an earlier run's) does not count.
     entrypoint:
       - /bin/sh
       - -c
@@ -79,7 +80,7 @@ services:
         touch /tmp/started; /zenohd -c "$${SKYTOW_ROUTER_CONFIG}" & pid=$$!;
         trap 'kill $$pid; wait $$pid; exit 0' TERM INT;
         while [ ! /control/orchestrator-exit -nt /tmp/started ]; do sleep 1 & wait $$!; done;
-        sleep 5; kill $$pid; wait $$pid; exit 0
+        kill $$pid; wait $$pid; exit 0
     environment:
       SKYTOW_ROUTER_CONFIG: /secrets/router/zenoh-router.json5
     depends_on:

@@ -18,7 +18,7 @@ service that has gone, a stopped or killed container, and does not wait for it i
 part), waits for the orchestrator's token, polls the plan, and for every part that needs it starts
 the ordinary node process (``skytow node KIND --scenario ... --run-id <part>``, the very
 command a local run launches) and waits for it to finish. It exits 0 once the orchestrator
-has gone (a short grace later, so the orchestrator's exit is the first one compose sees);
+has gone (the orchestrator waits for the services to leave before it exits: PlanBoard.finish);
 it exits 1 if the orchestrator never comes or vanishes in the middle of a part, after
 stopping its node process. Under compose the orchestrator also writes its exit status to a
 shared file (``$SKYTOW_ORCHESTRATOR_EXIT_FILE``): a service that sees it written after its own
@@ -66,13 +66,15 @@ OPEN_RETRY_PAUSE_S = 1.0
 PLAN_QUERY_TIMEOUT_S = 2.0
 PLAN_POLL_S = 0.2
 CHILD_STOP_GRACE_S = 5.0
-# After the orchestrator left: let it exit first (compose's --abort-on-container-exit).
-EXIT_GRACE_S = 2.0
 PLAN_FIELDS = ("part", "strategy", "clock", "nodes", "gain_per_s", "scenario")
 # Where the orchestrator's exit status is written under compose (docker-compose.yml).
 EXIT_FILE_ENV = "SKYTOW_ORCHESTRATOR_EXIT_FILE"
 # A file that old was left by an earlier run: written up to this long before our start counts.
 EXIT_FILE_SLACK_S = 1.0
+# At the end of a compose run the orchestrator waits this long at most for the node services
+# to leave, and then for the router (PlanBoard.finish).
+SERVICES_LEAVE_S = 15.0
+ROUTER_LEAVE_S = 10.0
 # What write_compose_access writes, and where the router container finds the dictionary.
 ROUTER_CONFIG_NAME = "zenoh-router.json5"
 DICTIONARY_NAME = "auth.txt"
@@ -145,8 +147,42 @@ class PlanBoard:
         self.plan = {"part": part, "strategy": strategy, "clock": clock, "nodes": list(nodes),
                      "gain_per_s": gain_per_s, "scenario": scenario_json}
 
+    def finish(self, status: int, exit_file: str | None) -> None:
+        """The end of a compose run, in order, so that nothing of it outlives the orchestrator
+        (a `docker compose run` right after finds no service still on its way out): the token
+        goes, the node services leave (their tokens go, bounded by :data:`SERVICES_LEAVE_S`),
+        the exit status is written (the router ends on it), and the router's link drops
+        (bounded by :data:`ROUTER_LEAVE_S`). A SIGTERM meanwhile (compose stopping the rest
+        once a node service exited) ends the waiting; the status stays."""
+        import signal
+
+        class _Stop(Exception):
+            pass
+
+        def stop(_signum, _frame):
+            raise _Stop()
+
+        previous = signal.signal(signal.SIGTERM, stop)
+        try:
+            self.token.undeclare()
+            self.token = None
+            deadline = time.monotonic() + SERVICES_LEAVE_S
+            while {key for key in self.services.alive() if not key.endswith(f"/{ORCHESTRATOR}")} \
+                    and time.monotonic() < deadline:
+                time.sleep(PLAN_POLL_S)
+            if exit_file:
+                Path(exit_file).write_text(f"{status}\n")
+                deadline = time.monotonic() + ROUTER_LEAVE_S
+                while self.session.info.routers_zid() and time.monotonic() < deadline:
+                    time.sleep(PLAN_POLL_S)
+        except _Stop:
+            pass
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+
     def __exit__(self, *exc) -> bool:
-        self.token.undeclare()
+        if self.token is not None:
+            self.token.undeclare()
         self.services.close()
         self.queryable.undeclare()
         self.session.close()
@@ -212,7 +248,6 @@ class NodeService:
                 token.undeclare()
                 watcher.close()
         self.log(f"orchestrator has gone; {len(self.done)} part(s) seen, exiting")
-        time.sleep(EXIT_GRACE_S)
         return 0
 
     def _wait_for_orchestrator(self, watcher: LivelinessWatcher) -> None:

@@ -271,9 +271,12 @@ def _run_command(args) -> int:
     if getattr(args, "external_nodes", False):
         from orchestrator.external import PlanBoard
 
-        # The board's token goes last: the node services exit once the results are written.
+        # The board's token goes last: the node services exit once the results are written,
+        # and the orchestrator once they (and the router) are gone.
         with PlanBoard(run_id) as board:
-            return _run_parts(args, paths, run_id, run_dir, board)
+            status = _run_parts(args, paths, run_id, run_dir, board)
+            board.finish(status, getattr(args, "exit_file", None))
+            return status
     return _run_parts(args, paths, run_id, run_dir, None)
 
 
