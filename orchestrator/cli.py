@@ -6,6 +6,7 @@
     skytow run [SCENARIO.toml] [--strategy offline|online|both] [--clock sim|wall] ...
     skytow sweep [SCENARIO.toml] --latency-ms 0,5,10,20 --loss 0,0.1,0.3,0.5 [--loss-model ...] ...
     skytow bench [--quick] [--json] [--only GROUPS]
+    skytow stability [SCENARIO.toml] [--latency-ms L] [--delay-budget-ms X] [--delay-uncertainty-ms U] ...
     skytow node plant|sensor|agent|planner [--index i] --scenario FILE ...
     skytow access [DIR] [--new-passwords]
 
@@ -113,9 +114,11 @@ def cmd_simulate(args) -> int:
     from orchestrator.trace import write_json
 
     control = {"strategy": args.strategy, "periods": args.periods, "period_s": args.period,
-               "mu": args.mu, "radius": args.radius}
+               "mu": args.mu, "radius": args.radius, "compensation": args.compensation,
+               "delay_budget_ms": args.delay_budget_ms}
+    network = {"latency_ms": args.latency_ms, "loss": args.loss, "seed": args.seed}
     initial = {"q0": tuple(parse_q0(args.q0))} if args.q0 else {}
-    scenario = load_scenario(args.scenario, {"control": control, "initial": initial})
+    scenario = load_scenario(args.scenario, {"control": control, "initial": initial, "network": network})
     strategy = scenario.control.strategy
     design = None
     if strategy == "continuous":
@@ -137,6 +140,9 @@ def cmd_simulate(args) -> int:
         print(json.dumps(result))
         return 0
     print(f"{scenario.scenario.name}: {strategy}, T = {scenario.control.period_s} s, {scenario.control.periods} periods")
+    if strategy != "continuous" and scenario.control.compensation != "none":
+        print(f"  compensation {scenario.control.compensation}: commands apply at t_h + "
+              f"{1e3 * build.delay_budget_s(scenario, strategy):.4g} ms (the delay budget)")
     if design is not None and strategy == "offline":
         print(f"  offline gain k* = {design.gain_per_s:.4f} 1/s (mu = {design.mu:.4f}, {design.source})")
     errors = trace.error_norm
@@ -177,6 +183,13 @@ def cmd_bench(args) -> int:
     from orchestrator.bench import bench_command
 
     return bench_command(args)
+
+
+# -- skytow stability ----------------------------------------------------------------------
+def cmd_stability(args) -> int:
+    from orchestrator.stability import stability_command
+
+    return stability_command(args, progress=lambda label: Progress(label, quiet=args.json))
 
 
 # -- skytow node ---------------------------------------------------------------------------
@@ -261,6 +274,18 @@ def cmd_sweep(args) -> int:
 
 
 # -- argument parsing ----------------------------------------------------------------------
+def _compensation_arguments(command: argparse.ArgumentParser, *, axis: bool = False) -> None:
+    if axis:
+        command.add_argument("--compensation", default="none",
+                             help="delay compensation: none, predict or none,predict (default none)")
+    else:
+        command.add_argument("--compensation", choices=("none", "predict"),
+                             help="delay compensation: none (apply on arrival) or predict (apply at t_h + the "
+                                  "delay budget, on the configuration predicted for then)")
+    command.add_argument("--delay-budget-ms", type=float, metavar="MS",
+                         help="the loop's delay budget d (default: the network's bound, see docs)")
+
+
 def parser() -> argparse.ArgumentParser:
     top = argparse.ArgumentParser(
         prog="skytow",
@@ -285,6 +310,10 @@ def parser() -> argparse.ArgumentParser:
     gain_source.add_argument("--radius", type=float, help="estimate mu_hat on the ball of this radius")
     sim.add_argument("--periods", type=int, help="number of sampling periods N")
     sim.add_argument("--period", type=float, help="sampling period T in s")
+    sim.add_argument("--latency-ms", type=float, help="wireless latency per hop (ms)")
+    sim.add_argument("--loss", type=float, help="wireless loss probability")
+    sim.add_argument("--seed", type=int, help="network seed")
+    _compensation_arguments(sim)
     sim.add_argument("--json", action="store_true", help="print one JSON object (the trace)")
     sim.add_argument("--out", help="write trace.csv, trace.json, scenario.json and error.png here")
     sim.set_defaults(func=cmd_simulate)
@@ -304,6 +333,7 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--loss-model", choices=("bernoulli", "gilbert-elliott"))
     run.add_argument("--duplicate", type=float, help="probability that a delivered message arrives twice")
     run.add_argument("--hold", choices=("period", "last"), help="command hold policy")
+    _compensation_arguments(run)
     run.add_argument("--seed", type=int, help="network seed (every loss and delay draw derives from it)")
     run.add_argument("--periods", type=int, help="number of sampling periods N")
     run.add_argument("--period", type=float, help="sampling period T in s")
@@ -341,6 +371,7 @@ def parser() -> argparse.ArgumentParser:
     sweep.add_argument("--loss-model", default="bernoulli",
                        help="bernoulli, gilbert-elliott or both comma-separated (default bernoulli)")
     sweep.add_argument("--hold", default="period", help="command hold: period, last or period,last (default period)")
+    _compensation_arguments(sweep, axis=True)
     sweep.add_argument("--strategy", choices=("offline", "online", "both"), default="both")
     sweep.add_argument("--seeds", type=int, default=1, help="network seeds 0..N-1, a row each (default 1)")
     sweep.add_argument("--jobs", type=int, help="cells run at once (default: the number of CPUs)")
@@ -370,6 +401,21 @@ def parser() -> argparse.ArgumentParser:
     bench.add_argument("--only", metavar="GROUPS", help="comma-separated figure groups to run: online_gain, mu_hat, "
                                                         "transport, loop_delay, smallest_period, sim_throughput, secure")
     bench.set_defaults(func=cmd_bench)
+
+    stab = sub.add_parser("stability", help="the largest stable kT and the rate against the loop delay, with and "
+                                            "without prediction, and the scenario's operating point")
+    stab.add_argument("scenario", nargs="?", help=f"scenario TOML (default {DEFAULT_SCENARIO.name})")
+    stab.add_argument("--latency-ms", type=float, help="wireless latency per hop, ms (default: the scenario's)")
+    stab.add_argument("--delay-budget-ms", type=float,
+                      help="the delay budget d of the predicting loop, ms (default: the scenario's, else the "
+                           "network's bound)")
+    stab.add_argument("--delay-uncertainty-ms", type=float,
+                      help="how far the predicting loop's true delay may be from d, ms (default: the scenario's)")
+    stab.add_argument("--period", type=float, help="sampling period T in s (default: the scenario's)")
+    stab.add_argument("--out", default="runs/stability", help="writes stability.png and stability.json here "
+                                                              "(default runs/stability)")
+    stab.add_argument("--json", action="store_true", help="print one JSON object")
+    stab.set_defaults(func=cmd_stability)
 
     node = sub.add_parser("node", help="one node process (the orchestrator starts these; so can you)")
     node.add_argument("kind", choices=("plant", "sensor", "agent", "planner"))

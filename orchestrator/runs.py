@@ -52,7 +52,8 @@ def _terminate(_signum, _frame):
 def _overrides(args) -> dict:
     network = {"latency_ms": args.latency_ms, "jitter_ms": args.jitter_ms, "jitter_dist": args.jitter_dist,
                "loss": args.loss, "loss_model": args.loss_model, "duplicate": args.duplicate, "seed": args.seed}
-    control = {"periods": args.periods, "period_s": args.period, "hold": args.hold}
+    control = {"periods": args.periods, "period_s": args.period, "hold": args.hold,
+               "compensation": args.compensation, "delay_budget_ms": args.delay_budget_ms}
     run = {"clock": args.clock}
     tables = {"network": network, "control": control, "run": run}
     return {name: {k: v for k, v in table.items() if v is not None} for name, table in tables.items()}
@@ -155,7 +156,8 @@ def _part_summary(path: Path, resolved, design, results: dict, out: Path, run_di
         "offline_gain": design.to_dict(),
         "period_s": control.period_s,
         "strategies": {s: report.strategy_summary(r, period_s=control.period_s, periods=control.periods,
-                                                  clock=resolved.run.clock)
+                                                  clock=resolved.run.clock, compensation=control.compensation,
+                                                  delay_budget_s=build.delay_budget_s(resolved, s))
                        | {"deaths": r.deaths, "rejoins": r.rejoins, "pids": r.pids} for s, r in results.items()},
         "plot": shown(out / "comparison.png", run_dir.parent),
     }
@@ -328,7 +330,7 @@ def _print_human(summary: dict) -> None:
     rows = [(part["scenario"], s) for part in summary["scenarios"] for s in part["strategies"].values()]
     if rows:
         print(report.comparison_table(rows))
-        for line in report.wall_lines(rows):
+        for line in report.compensation_lines(rows) + report.wall_lines(rows):
             print(line)
     for part in summary["scenarios"]:
         gain = part["offline_gain"]
