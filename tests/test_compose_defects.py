@@ -134,12 +134,10 @@ def test_a_failed_part_keeps_what_finished_and_the_deaths(monkeypatch, tmp_path)
     assert "agent-2 at t = 0.0500 s" in summary["error"] and "has gone" in summary["error"]
 
 
-def runs_args(tmp_path: Path, **options) -> SimpleNamespace:
-    defaults = dict(scenario=None, strategy="both", clock=None, latency_ms=None, jitter_ms=None, jitter_dist=None,
-                    loss=None, loss_model=None, duplicate=None, hold=None, seed=None, periods=None, period=None,
-                    out=str(tmp_path / "out"), json=False, quiet=True, fault=None, listen=None, secure=None,
-                    insecure=False, run_id="r1", external_nodes=False, exit_file=None)
-    return SimpleNamespace(**(defaults | options))
+def runs_args(tmp_path: Path, *, scenario: str) -> SimpleNamespace:
+    from orchestrator.cli import parser
+
+    return parser().parse_args(["run", scenario, "--out", str(tmp_path / "out"), "--run-id", "r1", "--quiet"])
 
 
 # -- 4: --fault with external nodes --------------------------------------------------------
