@@ -7,7 +7,7 @@
 # orchestrator's exit status (README, "Exit status": 3 when a node died, 4 when a strategy
 # diverged). Plain `docker compose up --build` runs the same and ends by itself when it is done.
 # Secure with no prior step: the first start generates one password per service into the
-# `secrets` volume (the one-shot `secrets` service), the router checks every client's password
+# `secrets` volume (the `secrets` service), the router checks every client's password
 # and lets each node put only on its own streams, and each node service runs as a user of its
 # own that can read only its own secret file. `docker compose down -v` drops them (new ones on
 # the next start); docker-compose.secure.yml takes them from a host folder instead.
@@ -35,7 +35,7 @@ x-node: &node
     PYTHONUNBUFFERED: "1"
   depends_on: &node-deps
     secrets:
-      condition: service_completed_successfully
+      condition: service_healthy
     router:
       condition: service_started
   volumes: &node-volumes
@@ -45,9 +45,11 @@ x-node: &node
   restart: "no"
 
 services:
-  # One-shot, as root: one password per service into the secrets volume (kept if there), each
-  # file readable by its service's user only; the results folder and the control volume
-  # handed to the owner of the checkout; the previous run's exit status cleared.
+  # As root: one password per service into the secrets volume (kept if there), each file
+  # readable by its service's user only; the results folder and the control volume handed to
+  # the owner of the checkout. Then it waits for the run's end, like the router: a one-shot
+  # container's exit would stop everything under --abort-on-container-exit (Compose 2.40 did
+  # so with --scale planner=0). The others start once it is healthy (its work done).
   secrets:
     image: skytow:local
     build: .
@@ -56,15 +58,23 @@ services:
       - sh
       - -c
       - >-
-        owner="$$(stat -c %u:%g /project/docker-compose.yml)";
-        rm -f /control/orchestrator-exit; chown "$$owner" /control;
+        rm -f /control/secrets-ready;
+        owner="$$(stat -c %u:%g /project/docker-compose.yml)"; chown "$$owner" /control;
         if [ "$$(stat -c %u /runs)" = 0 ]; then chown "$$owner" /runs; fi;
-        exec skytow access /secrets --compose-volume --owner "$$(stat -c %u:%g /runs)"
+        skytow access /secrets --compose-volume --owner "$$(stat -c %u:%g /runs)" && touch /control/secrets-ready
+        && until [ /control/orchestrator-exit -nt /control/secrets-ready ]; do sleep 0.2; done;
+        touch /control/secrets-gone
+    healthcheck:
+      test: ["CMD", "test", "-e", "/control/secrets-ready"]
+      interval: 1s
+      timeout: 5s
+      retries: 120
     volumes:
       - secrets:/secrets
       - control:/control
       - ./runs:/runs
       - ./docker-compose.yml:/project/docker-compose.yml:ro
+    init: true
     restart: "no"
 
   router:
@@ -77,15 +87,15 @@ services:
       - /bin/sh
       - -c
       - >-
+        until [ -e "$${SKYTOW_ROUTER_CONFIG}" ]; do sleep 1; done;
         touch /tmp/started; /zenohd -c "$${SKYTOW_ROUTER_CONFIG}" & pid=$$!;
         trap 'kill $$pid; wait $$pid; exit 0' TERM INT;
         while [ ! /control/orchestrator-exit -nt /tmp/started ]; do sleep 1 & wait $$!; done;
         kill $$pid; wait $$pid; exit 0
     environment:
       SKYTOW_ROUTER_CONFIG: /secrets/router/zenoh-router.json5
-    depends_on:
-      secrets:
-        condition: service_completed_successfully
+    # Not `depends_on: secrets`: it waits for its configuration itself (the secrets service
+    # replaces each file atomically).
     volumes:
       - secrets:/secrets:ro
       - control:/control:ro

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -75,6 +76,8 @@ EXIT_FILE_SLACK_S = 1.0
 # to leave, and then for the router (PlanBoard.finish).
 SERVICES_LEAVE_S = 15.0
 ROUTER_LEAVE_S = 10.0
+SECRETS_GONE_NAME = "secrets-gone"
+SECRETS_LEAVE_S = 5.0
 # What write_compose_access writes, and where the router container finds the dictionary.
 ROUTER_CONFIG_NAME = "zenoh-router.json5"
 DICTIONARY_NAME = "auth.txt"
@@ -153,7 +156,7 @@ class PlanBoard:
         goes, the node services leave (their tokens go, bounded by :data:`SERVICES_LEAVE_S`),
         the exit status is written (the router ends on it), and the router's link drops
         (bounded by :data:`ROUTER_LEAVE_S`). A SIGTERM meanwhile (compose stopping the rest
-        once a node service exited) ends the waiting; the status stays."""
+        once a node service exited) ends the waiting; the status stays, and later ones are ignored."""
         import signal
 
         class _Stop(Exception):
@@ -162,7 +165,7 @@ class PlanBoard:
         def stop(_signum, _frame):
             raise _Stop()
 
-        previous = signal.signal(signal.SIGTERM, stop)
+        signal.signal(signal.SIGTERM, stop)
         try:
             self.token.undeclare()
             self.token = None
@@ -175,10 +178,17 @@ class PlanBoard:
                 deadline = time.monotonic() + ROUTER_LEAVE_S
                 while self.session.info.routers_zid() and time.monotonic() < deadline:
                     time.sleep(PLAN_POLL_S)
+                # docker-compose.yml's secrets service says when it is leaving too.
+                gone, written = Path(exit_file).parent / SECRETS_GONE_NAME, Path(exit_file).stat().st_mtime
+                deadline = time.monotonic() + SECRETS_LEAVE_S
+                while time.monotonic() < deadline and not (gone.exists() and gone.stat().st_mtime >= written):
+                    time.sleep(PLAN_POLL_S)
         except _Stop:
             pass
         finally:
-            signal.signal(signal.SIGTERM, previous)
+            # The run is over and its status decided: a SIGTERM from here on (compose stopping
+            # everything once a service left) must not turn it into 143.
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
     def __exit__(self, *exc) -> bool:
         if self.token is not None:
@@ -340,19 +350,30 @@ def write_compose_access(directory: str | Path, *, new_passwords: bool = False,
 
 
 def _write_volume(directory: Path, *, new_passwords: bool, owner: tuple[int, int] | None) -> list[Path]:
+    """The secrets volume, each file replaced atomically (the router may be reading its
+    configuration from an earlier start while this runs)."""
     router = directory / VOLUME_ROUTER_DIR
+    staging = directory / ".staging"
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(mode=0o700, parents=True)
     kept = (router / DICTIONARY_NAME).exists() and not new_passwords
-    written = write_compose_access(router, new_passwords=new_passwords, dictionary_path=VOLUME_DICTIONARY_PATH)
+    if kept:
+        shutil.copy2(router / DICTIONARY_NAME, staging / DICTIONARY_NAME)
+    router.mkdir(mode=0o700, exist_ok=True)
     os.chmod(router, 0o700)
     directory.chmod(0o755)
-    for path in list(written):
+    written = []
+    for path in write_compose_access(staging, new_passwords=new_passwords, dictionary_path=VOLUME_DICTIONARY_PATH):
         if path.suffix == ".env":  # the services' files live beside the router's folder, not in it
-            target = directory / path.name
-            path.replace(target)
-            written[written.index(path)] = target
             uid, gid = owner if path.stem == ORCHESTRATOR and owner else (SERVICE_UIDS.get(path.stem, 0),) * 2
-            os.chown(target, uid, gid)
-            os.chmod(target, 0o400)
+            os.chown(path, uid, gid)
+            os.chmod(path, 0o400)
+            target = directory / path.name
+        else:
+            target = router / path.name
+        os.replace(path, target)
+        written.append(target)
+    shutil.rmtree(staging, ignore_errors=True)
     print(f"secrets: {'kept the' if kept else 'generated new'} passwords of {len(written) - 2} services "
           f"in {directory} (each readable by its own service only)")
     return written

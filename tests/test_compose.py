@@ -115,7 +115,7 @@ def test_services_are_the_documented_ones():
         assert services[name]["environment"]["SKYTOW_ZENOH_ROUTER"] == "tcp/router:7447", name
         assert "--external" in str(services[name]["command"]), name
         assert services[name]["environment"]["SKYTOW_ZENOH_CREDENTIALS_FILE"] == f"/secrets/{name}.env", name
-        assert services[name]["depends_on"]["secrets"] == {"condition": "service_completed_successfully"}, name
+        assert services[name]["depends_on"]["secrets"] == {"condition": "service_healthy"}, name
     # Each node service runs as the user its secret file belongs to, and no two share one.
     for name in NODE_SERVICES:
         assert services[name]["user"] == f"{SERVICE_UIDS[name]}:{SERVICE_UIDS[name]}", name
@@ -148,14 +148,20 @@ def rewrite(word: str, mounts: dict[str, Path]) -> str:
     return word
 
 
-def run_secrets_service(service: dict, root: Path) -> Path:
-    """The one-shot ``secrets`` service's command, here: the volume's folder it filled."""
+def run_secrets_service(service: dict, root: Path) -> tuple[Path, subprocess.Popen]:
+    """The ``secrets`` service's command, here, until it is ready (its healthcheck's file):
+    the volume's folder it filled, and the process (it waits for the run's end)."""
     mounts = mounts_of(service, root)
-    done = subprocess.run(service_command(service, {}, mounts), cwd=REPO, capture_output=True, text=True,
-                          timeout=CONFIG_TIMEOUT_S,
-                          env=os.environ | {"PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"})
-    assert done.returncode == 0, done.stderr
-    return mounts["/secrets"]
+    log = root / "secrets.log"
+    process = subprocess.Popen(service_command(service, {}, mounts), cwd=REPO, stdout=open(log, "wb"),
+                               stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                               env=os.environ | {"PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"})
+    ready = mounts["/control"] / "secrets-ready"
+    deadline = time.monotonic() + CONFIG_TIMEOUT_S
+    while not ready.exists():
+        assert process.poll() is None and time.monotonic() < deadline, log.read_text()
+        time.sleep(0.1)
+    return mounts["/secrets"], process
 
 
 def mounts_of(service: dict, root: Path) -> dict[str, Path]:
@@ -232,7 +238,7 @@ def test_compose_services_complete_a_run_as_local_processes(tmp_path):
     processes: dict[str, subprocess.Popen] = {}
     logs = tmp_path / "logs"
     logs.mkdir()
-    secrets = run_secrets_service(services["secrets"], tmp_path)
+    secrets, processes["secrets"] = run_secrets_service(services["secrets"], tmp_path)
     try:
         processes["router"] = start_router(port, logs / "router.log", config=secrets / "router" / "zenoh-router.json5",
                                            dictionary=secrets / "router" / "auth.txt")
