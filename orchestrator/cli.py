@@ -20,40 +20,21 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
-from orchestrator.scenario import Scenario, ScenarioError
+from orchestrator.progress import Progress
+from orchestrator.scenario import SCENARIO_DIR, Scenario, ScenarioError
 
 EXIT_USAGE = 2
-DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper-far-online.toml"
+DEFAULT_SCENARIO = SCENARIO_DIR / "paper-far-online.toml"
 # Where `skytow access` writes (from the folder of docker-compose.yml) and the override looks.
 DEFAULT_ACCESS_DIR = "deploy/secure"
 PAPER_SCENARIOS = ("paper-near", "paper-far")
-
-
-class Progress:
-    """A progress line on stderr: rewritten in place on a terminal, a few lines otherwise."""
-
-    def __init__(self, label: str, *, quiet: bool = False):
-        self.label, self.quiet = label, quiet
-        self.tty = sys.stderr.isatty()
-        self.start = time.perf_counter()
-        self.last_print = -1.0
-
-    def __call__(self, done: int, total: int) -> None:
-        if self.quiet:
-            return
-        now = time.perf_counter() - self.start
-        final = done >= total
-        if not final and not self.tty and now - self.last_print < 2.0:
-            return
-        self.last_print = now
-        line = f"{self.label}: {done}/{total} ({100 * done / max(total, 1):.0f}%, {now:.1f} s)"
-        end = "\n" if final or not self.tty else ""
-        print(("\r" if self.tty else "") + line, end=end, file=sys.stderr, flush=True)
+PLANT_CHOICES = ("kinematic", "dynamic")
+PLANT_HELP = ("the plant: kinematic (the paper's ideal velocity-controlled robots) or dynamic (masses, "
+              "elastic cables that can go slack, thrust limits, an inner loop; [plant] in the scenario)")
 
 
 def parse_q0(text: str) -> list[float]:
@@ -110,7 +91,7 @@ def cmd_gain(args) -> int:
 
 # -- skytow simulate -----------------------------------------------------------------------
 def cmd_simulate(args) -> int:
-    from orchestrator import build, plots, simulate
+    from orchestrator import build, plots, report, simulate
     from orchestrator.trace import write_json
 
     control = {"strategy": args.strategy, "periods": args.periods, "period_s": args.period,
@@ -118,28 +99,38 @@ def cmd_simulate(args) -> int:
                "delay_budget_ms": args.delay_budget_ms}
     network = {"latency_ms": args.latency_ms, "loss": args.loss, "seed": args.seed}
     initial = {"q0": tuple(parse_q0(args.q0))} if args.q0 else {}
-    scenario = load_scenario(args.scenario, {"control": control, "initial": initial, "network": network})
+    scenario = load_scenario(args.scenario, {"control": control, "initial": initial, "network": network,
+                                             "plant": {"model": args.plant}})
     strategy = scenario.control.strategy
-    design = None
+    design, plant_stats = None, {}
     if strategy == "continuous":
+        if scenario.plant.model != "kinematic":
+            raise ScenarioError("--plant dynamic: the continuous strategy (8) is the kinematic plant's; "
+                                "use --strategy offline or online")
         trace = simulate.simulate_continuous(scenario)
     else:
         design = build.design_gain(scenario, progress=Progress("mu_hat (19)", quiet=args.json))
-        trace, _ = simulate.simulate_sampled(scenario, strategy, design.gain_per_s)
+        trace, runners = simulate.simulate_sampled(scenario, strategy, design.gain_per_s)
+        plant_stats = runners["plant"].behaviour.stats()
+    plant = report.plant_summary(plant_stats, trace.q, build.model_for(scenario))
     result = trace.to_dict() | {"scenario": scenario.scenario.name,
                                 "offline_gain": design.to_dict() if design else None,
-                                "time_to_1e-6_s": trace.time_to_error_s()}
+                                "time_to_1e-6_s": trace.time_to_error_s(),
+                                "plant": plant, "tensions_n": plant["tensions_n"],
+                                "slack_events": plant["slack_events"]}
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "scenario.json").write_text(scenario.to_json())
         write_json(out / "trace.json", result)
-        trace.write_csv(out / "trace.csv")
+        trace.write_csv(out / "trace.csv", dynamic=plant.get("dynamic"))
         plots.figure_5(out / "error.png", [(scenario.scenario.name, [trace])])
     if args.json:
         print(json.dumps(result))
         return 0
-    print(f"{scenario.scenario.name}: {strategy}, T = {scenario.control.period_s} s, {scenario.control.periods} periods")
+    plant_note = "" if scenario.plant.model == "kinematic" else f", dynamic plant (w_n = {scenario.plant.inner_loop_rad_s:g} rad/s)"
+    print(f"{scenario.scenario.name}: {strategy}, T = {scenario.control.period_s} s, "
+          f"{scenario.control.periods} periods{plant_note}")
     if strategy != "continuous" and scenario.control.compensation != "none":
         print(f"  compensation {scenario.control.compensation}: commands apply at t_h + "
               f"{1e3 * build.delay_budget_s(scenario, strategy):.4g} ms (the delay budget)")
@@ -148,6 +139,12 @@ def cmd_simulate(args) -> int:
     errors = trace.error_norm
     print(f"  |e(0)| = {errors[0]:.4g}   |e(NT)| = {errors[-1]:.4g}   "
           f"time to |e| < 1e-6: {_seconds(trace.time_to_error_s())}")
+    if plant["model"] == "dynamic":
+        smallest = min(t for t in plant["min_tension_n"] if t is not None)
+        print(f"  min tension {smallest:.3g} N, thrust saturated {100 * max(plant['thrust_saturated_fraction']):.0f}% "
+              f"of the time, tracking lag max {max(plant['tracking_lag_max_m']):.3g} m")
+    for line in report.plant_lines([(scenario.scenario.name, {"strategy": strategy, "plant": plant})]):
+        print("  " + line)
     if args.out:
         print(f"  wrote {args.out}/trace.csv, trace.json, error.png")
     return 0
@@ -274,6 +271,38 @@ def cmd_sweep(args) -> int:
 
 
 # -- argument parsing ----------------------------------------------------------------------
+def version_text() -> str:
+    """``skytow 0.1.0 (wire schema 2, control plane 2)``: the build, and the two versions a
+    node and its orchestrator must share."""
+    from importlib import metadata
+
+    from transport.codec import SCHEMA_VERSION
+    from transport.control import CONTROL_VERSION
+
+    try:
+        version = metadata.version("skytow")
+    except metadata.PackageNotFoundError:
+        version = "(not installed)"
+    return f"skytow {version} (wire schema {SCHEMA_VERSION}, control plane {CONTROL_VERSION})"
+
+
+class _VersionAction(argparse.Action):
+    def __init__(self, option_strings, dest, **kwargs):
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(version_text())
+        parser.exit()
+
+
+def command_list(usage: str, commands: tuple[tuple[str, str], ...]) -> str:
+    """The usage line and every command with its one-line help (what a bare ``skytow`` prints)."""
+    width = max(len(name) for name, _ in commands)
+    lines = [usage.rstrip(), "", "commands:"] + [f"  {name:<{width}}  {text}" for name, text in commands]
+    lines += ["", "skytow COMMAND --help lists a command's options; skytow --version says the build."]
+    return "\n".join(lines)
+
+
 def _compensation_arguments(command: argparse.ArgumentParser, *, axis: bool = False) -> None:
     if axis:
         command.add_argument("--compensation", default="none",
@@ -286,14 +315,32 @@ def _compensation_arguments(command: argparse.ArgumentParser, *, axis: bool = Fa
                          help="the loop's delay budget d (default: the network's bound, see docs)")
 
 
+def _length_and_output_arguments(command: argparse.ArgumentParser, what: str, *, json_help: str,
+                                 quiet_help: str) -> None:
+    """``--periods``, ``--period``, ``--plant``, ``--out``, ``--json`` and ``--quiet`` of a run or a sweep."""
+    command.add_argument("--periods", type=int, help="number of sampling periods N")
+    command.add_argument("--period", type=float, help="sampling period T in s")
+    command.add_argument("--plant", choices=PLANT_CHOICES, help=PLANT_HELP)
+    command.add_argument("--out", default="runs", help=f"runs folder (default runs/); the {what} goes in <out>/<{what}-id>")
+    command.add_argument("--json", action="store_true", help=json_help)
+    command.add_argument("--quiet", action="store_true", help=quiet_help)
+
+
 def parser() -> argparse.ArgumentParser:
     top = argparse.ArgumentParser(
         prog="skytow",
         description="Cooperative aerial load transport over sampled, imperfect networks (the Fly-Crane).",
     )
-    sub = top.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    top.add_argument("--version", action=_VersionAction, help="print the version and the wire and control-plane "
+                                                               "schema versions, and exit")
+    sub = top.add_subparsers(dest="command", metavar="COMMAND")
+    commands = []
 
-    gain = sub.add_parser("gain", help="design the offline gain k* (Sec. IV-A) for a ball of radius R")
+    def command(name: str, text: str) -> argparse.ArgumentParser:
+        commands.append((name, text))
+        return sub.add_parser(name, help=text, description=text)
+
+    gain = command("gain", "design the offline gain k* (Sec. IV-A) for a ball of radius R")
     gain.add_argument("--radius", type=float, required=True, help="radius r of the ball B_r(q^r) (rad and m)")
     gain.add_argument("--samples", type=int, default=2000, help="samples for mu_hat (19) (default 2000)")
     gain.add_argument("--seed", type=int, default=0, help="seed of the sample stream (default 0)")
@@ -301,7 +348,7 @@ def parser() -> argparse.ArgumentParser:
     gain.add_argument("--json", action="store_true", help="print one JSON object")
     gain.set_defaults(func=cmd_gain)
 
-    sim = sub.add_parser("simulate", help="the closed loop in one process")
+    sim = command("simulate", "the closed loop in one process")
     sim.add_argument("scenario", nargs="?", help=f"scenario TOML (default {DEFAULT_SCENARIO.name})")
     sim.add_argument("--strategy", choices=("continuous", "offline", "online"))
     sim.add_argument("--q0", help="initial configuration: nine comma-separated numbers, rad and m")
@@ -310,6 +357,7 @@ def parser() -> argparse.ArgumentParser:
     gain_source.add_argument("--radius", type=float, help="estimate mu_hat on the ball of this radius")
     sim.add_argument("--periods", type=int, help="number of sampling periods N")
     sim.add_argument("--period", type=float, help="sampling period T in s")
+    sim.add_argument("--plant", choices=PLANT_CHOICES, help=PLANT_HELP)
     sim.add_argument("--latency-ms", type=float, help="wireless latency per hop (ms)")
     sim.add_argument("--loss", type=float, help="wireless loss probability")
     sim.add_argument("--seed", type=int, help="network seed")
@@ -318,11 +366,11 @@ def parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", help="write trace.csv, trace.json, scenario.json and error.png here")
     sim.set_defaults(func=cmd_simulate)
 
-    figures = sub.add_parser("figures", help="reproduce the paper's Fig. 4 and Fig. 5 as PNG")
+    figures = command("figures", "reproduce the paper's Fig. 4 and Fig. 5 as PNG")
     figures.add_argument("--out", default="runs/figures", help="output folder (default runs/figures)")
     figures.set_defaults(func=cmd_figures)
 
-    run = sub.add_parser("run", help="a scenario as real processes over Zenoh (default: the paper's comparison)")
+    run = command("run", "a scenario as real processes over Zenoh (default: the paper's comparison)")
     run.add_argument("scenario", nargs="?", help="scenario TOML (default: the paper's two initial conditions)")
     run.add_argument("--strategy", choices=("offline", "online", "both"), default="both")
     run.add_argument("--clock", choices=("sim", "wall"), help="sim (deterministic, fast) or wall (real time)")
@@ -335,11 +383,8 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--hold", choices=("period", "last"), help="command hold policy")
     _compensation_arguments(run)
     run.add_argument("--seed", type=int, help="network seed (every loss and delay draw derives from it)")
-    run.add_argument("--periods", type=int, help="number of sampling periods N")
-    run.add_argument("--period", type=float, help="sampling period T in s")
-    run.add_argument("--out", default="runs", help="runs folder (default runs/); the run goes in <out>/<run-id>")
-    run.add_argument("--json", action="store_true", help="print the summary as one JSON object")
-    run.add_argument("--quiet", action="store_true", help="no live status on stderr")
+    _length_and_output_arguments(run, "run", json_help="print the summary as one JSON object",
+                                 quiet_help="no live status on stderr")
     run.add_argument("--fault", action="append", metavar="ACTION:NODE@SECONDS",
                      help="inject a fault: kill:agent-1@0.2 (kill -9 at t = 0.2 s), restart:agent-1@0.3 (repeatable)")
     run.add_argument("--listen", action="append", metavar="ENDPOINT",
@@ -358,13 +403,13 @@ def parser() -> argparse.ArgumentParser:
                           "through the router in $SKYTOW_ZENOH_ROUTER (docker compose)")
     run.set_defaults(func=cmd_run)
 
-    view = sub.add_parser("view", help="open a run's Rerun recording in the viewer")
+    view = command("view", "open a run's Rerun recording in the viewer")
     view.add_argument("run_dir", help="a run folder (runs/<id>) or its recording.rrd")
     view.add_argument("--screenshot", help="render headless to this PNG instead of opening a window")
     view.add_argument("--window-size", default="1600x900", help="viewer size for --screenshot (default 1600x900)")
     view.set_defaults(func=cmd_view)
 
-    sweep = sub.add_parser("sweep", help="each strategy over a latency x loss grid, every cell a real sim-time run")
+    sweep = command("sweep", "each strategy over a latency x loss grid, every cell a real sim-time run")
     sweep.add_argument("scenario", nargs="?", help=f"scenario TOML (default {DEFAULT_SCENARIO.name})")
     sweep.add_argument("--latency-ms", default="0,5,10,20", help="one-way latencies, comma-separated ms (default 0,5,10,20)")
     sweep.add_argument("--loss", default="0,0.1,0.3,0.5", help="loss probabilities, comma-separated (default 0,0.1,0.3,0.5)")
@@ -375,16 +420,12 @@ def parser() -> argparse.ArgumentParser:
     sweep.add_argument("--strategy", choices=("offline", "online", "both"), default="both")
     sweep.add_argument("--seeds", type=int, default=1, help="network seeds 0..N-1, a row each (default 1)")
     sweep.add_argument("--jobs", type=int, help="cells run at once (default: the number of CPUs)")
-    sweep.add_argument("--periods", type=int, help="number of sampling periods N")
-    sweep.add_argument("--period", type=float, help="sampling period T in s")
-    sweep.add_argument("--out", default="runs", help="runs folder (default runs/); the sweep goes in <out>/<sweep-id>")
-    sweep.add_argument("--json", action="store_true", help="print the rows as one JSON list")
-    sweep.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    _length_and_output_arguments(sweep, "sweep", json_help="print the rows as one JSON list",
+                                 quiet_help="no progress on stderr")
     sweep.add_argument("--insecure", action="store_true", help="run every cell without authentication and access rules")
     sweep.set_defaults(func=cmd_sweep)
 
-    access = sub.add_parser("access", help="the secure compose deployment's router config, auth dictionary and "
-                                           "per-service credentials (docker-compose.secure.yml)")
+    access = command("access", "write the secure compose deployment's credentials and access rules")
     access.add_argument("directory", nargs="?", default=DEFAULT_ACCESS_DIR,
                         help=f"where to write them (default {DEFAULT_ACCESS_DIR}, what the override file mounts)")
     access.add_argument("--new-passwords", action="store_true",
@@ -395,15 +436,15 @@ def parser() -> argparse.ArgumentParser:
     access.add_argument("--owner", metavar="UID:GID", help="with --compose-volume: the orchestrator's user")
     access.set_defaults(func=cmd_access)
 
-    bench = sub.add_parser("bench", help="the performance figures, each against its baseline (README, Performance)")
+    bench = command("bench", "the performance figures, each against its baseline (README, Performance)")
     bench.add_argument("--quick", action="store_true", help="fewer repeats and a shorter period sweep (about half a minute)")
     bench.add_argument("--json", action="store_true", help="print one JSON object keyed by figure name")
-    bench.add_argument("--only", metavar="GROUPS", help="comma-separated figure groups to run: online_gain, mu_hat, "
-                                                        "transport, loop_delay, smallest_period, sim_throughput, secure")
+    bench.add_argument("--only", metavar="GROUPS", help="comma-separated figure groups to run: online_gain, prediction, "
+                                                        "mu_hat, transport, loop_delay, smallest_period, sim_throughput, plant, secure")
     bench.set_defaults(func=cmd_bench)
 
-    stab = sub.add_parser("stability", help="the largest stable kT and the rate against the loop delay, with and "
-                                            "without prediction, and the scenario's operating point")
+    stab = command("stability", "the largest stable kT and the rate against the loop delay, with and without "
+                                "prediction, and the scenario's operating point")
     stab.add_argument("scenario", nargs="?", help=f"scenario TOML (default {DEFAULT_SCENARIO.name})")
     stab.add_argument("--latency-ms", type=float, help="wireless latency per hop, ms (default: the scenario's)")
     stab.add_argument("--delay-budget-ms", type=float,
@@ -417,7 +458,7 @@ def parser() -> argparse.ArgumentParser:
     stab.add_argument("--json", action="store_true", help="print one JSON object")
     stab.set_defaults(func=cmd_stability)
 
-    node = sub.add_parser("node", help="one node process (the orchestrator starts these; so can you)")
+    node = command("node", "one node process (the orchestrator starts these; so can you)")
     node.add_argument("kind", choices=("plant", "sensor", "agent", "planner"))
     node.add_argument("--index", type=int, help="the robot of an agent: 1, 2 or 3")
     node.add_argument("--scenario", help="scenario TOML or a run's resolved scenario.json (not with --external)")
@@ -435,11 +476,16 @@ def parser() -> argparse.ArgumentParser:
     node.add_argument("--incarnation", type=int, default=0,
                       help="how many times this node was started before in this run (a restart: default 0)")
     node.set_defaults(func=cmd_node)
+    top.set_defaults(commands=tuple(commands))
     return top
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parser().parse_args(argv)
+    top = parser()
+    args = top.parse_args(argv)
+    if args.command is None:
+        print(command_list(top.format_usage(), args.commands), file=sys.stderr)
+        return EXIT_USAGE
     try:
         return args.func(args)
     except ScenarioError as error:

@@ -55,7 +55,7 @@ from orchestrator import scenario as scenarios
 from orchestrator.launch import node_command, terminate
 from transport.access import Access, credentials_from_env
 from transport.session import (ROUTER_ENV, LivelinessWatcher, declare_liveliness_token, init_quiet_logging,
-                               install_sigterm_exit, make_config)
+                               install_sigterm_exit, make_config, run_prefix)
 
 PLAN_KEY = "plan"
 ORCHESTRATOR = "orchestrator"
@@ -91,7 +91,7 @@ VOLUME_DICTIONARY_PATH = "/secrets/router/auth.txt"
 SERVICE_UIDS = {"plant": 10001, "sensor": 10002, "planner": 10003, "agent-1": 10004, "agent-2": 10005,
                 "agent-3": 10006}
 # Any scenario gives the same streams; this one is in the image and the repository.
-STREAMS_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper-near-online.toml"
+STREAMS_SCENARIO = scenarios.SCENARIO_DIR / "paper-near-online.toml"
 # The streams do not depend on the gain; the behaviours only need one to be built.
 PLACEHOLDER_GAIN_PER_S = 1.0
 
@@ -131,7 +131,7 @@ class PlanBoard:
     def __enter__(self) -> PlanBoard:
         init_quiet_logging()
         self.session = open_session(client_config)
-        prefix = self.prefix = f"skytow/{self.run_id}/"
+        prefix = self.prefix = run_prefix(self.run_id)
         self.queryable = self.session.declare_queryable(prefix + PLAN_KEY, self._on_query)
         self.services = LivelinessWatcher(self.session, prefix + "alive/*")
         self.token = declare_liveliness_token(self.session, prefix + f"alive/{ORCHESTRATOR}")
@@ -218,7 +218,7 @@ class NodeService:
     def __init__(self, name: str, *, run_id: str, router: str, workdir: Path, exit_file: str | None = None,
                  wait_s: float = ORCHESTRATOR_WAIT_S):
         self.name, self.run_id, self.router, self.workdir = name, run_id, router, workdir
-        self.prefix = f"skytow/{run_id}/"
+        self.prefix = run_prefix(run_id)
         self.done: set[str] = set()
         self.exit_file = Path(exit_file) if exit_file else None
         self.wait_s = wait_s

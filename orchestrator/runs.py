@@ -20,13 +20,13 @@ from pathlib import Path
 from orchestrator import build, plots, recording, report
 from orchestrator import scenario as scenarios
 from orchestrator.run import BusRun, Fault, RunFailure, new_run_id, secure_access
-from orchestrator.scenario import ScenarioError
+from orchestrator.progress import Progress, StatusLine
+from orchestrator.scenario import SCENARIO_DIR, ScenarioError
 from orchestrator.trace import write_json
 from transport import access
 from transport.session import ROUTER_ENV, SessionConfigError, node_key
 
 PAPER_SCENARIOS = ("paper-near-online", "paper-far-online")
-SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 # Exit statuses (README, "Exit status"): 0 every strategy ok, 1 failed, 2 a usage error (cli),
 # 3 a node died (summary.json: "deaths"), 4 the run completed but a strategy diverged
 # (report.strategy_status: farther from q^r at the end than at the start, |e| past the bound,
@@ -55,7 +55,7 @@ def _overrides(args) -> dict:
     control = {"periods": args.periods, "period_s": args.period, "hold": args.hold,
                "compensation": args.compensation, "delay_budget_ms": args.delay_budget_ms}
     run = {"clock": args.clock}
-    tables = {"network": network, "control": control, "run": run}
+    tables = {"network": network, "control": control, "run": run, "plant": {"model": getattr(args, "plant", None)}}
     return {name: {k: v for k, v in table.items() if v is not None} for name, table in tables.items()}
 
 
@@ -65,32 +65,9 @@ def _scenario_paths(args) -> list[Path]:
     return [SCENARIO_DIR / f"{name}.toml" for name in PAPER_SCENARIOS]
 
 
-# Without a terminal, a status line at most this often; a line about a death always.
-STATUS_EVERY_S = 2.0
-
-
-def status_printer(quiet: bool, *, tty: bool | None = None, clock=time.monotonic):
-    """``(status, done)``: on a terminal, one line rewritten in place; otherwise a line every
-    :data:`STATUS_EVERY_S` (the time of the last line *printed*, so a steady stream of
-    updates still prints), and at once any line that says a node died."""
-    tty = sys.stderr.isatty() if tty is None else tty
-    last = {"t": -math.inf}
-
-    def status(text: str) -> None:
-        if quiet:
-            return
-        now = clock()
-        if tty:
-            print("\r\033[K" + text, end="", file=sys.stderr, flush=True)
-        elif now - last["t"] >= STATUS_EVERY_S or " died at " in text:
-            print(text, file=sys.stderr, flush=True)
-            last["t"] = now
-
-    def done() -> None:
-        if tty and not quiet:
-            print("\r\033[K", end="", file=sys.stderr, flush=True)
-
-    return status, done
+def _status(line):
+    """The live status: a line about a death is shown at once (and kept on a terminal)."""
+    return lambda text: line.show(text, final=" died at " in text)
 
 
 def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None = None, board=None) -> dict:
@@ -102,13 +79,14 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
     name = scenario.scenario.name
     out = run_dir / name
     out.mkdir(parents=True, exist_ok=True)
-    from orchestrator.cli import Progress
-
     design = build.design_gain(scenario, progress=Progress(f"{name}: mu_hat (19)", quiet=args.quiet))
     resolved = scenarios.with_overrides(scenario, {"control": {"mu": design.mu}})
     scenario_path = out / "scenario.json"
     scenario_path.write_text(resolved.to_json())
-    strategies = ("offline", "online") if args.strategy == "both" else (args.strategy,)
+    strategies = _strategies(args)
+    warnings = stability_warnings(resolved, design, strategies)
+    for text in warnings.values():
+        print(f"skytow run: warning: {name} {text}", file=sys.stderr, flush=True)
     results = {}
     if recorded is not None:
         recorded.append(recording.RecordedScenario(name, build.model_for(resolved), resolved.q_ref))
@@ -133,7 +111,11 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
             # What finished (an earlier strategy, its deaths) stays in the summary.
             error.part = _part_summary(path, resolved, design, results, out, run_dir) if results else None
             raise
-        result.trace.write_csv(out / f"trace-{strategy}.csv")
+        if strategy in warnings:
+            result.trace.events.insert(0, {"t_s": None, "node": "orchestrator", "level": "warning",
+                                           "text": warnings[strategy]})
+        result.trace.write_csv(out / f"trace-{strategy}.csv",
+                               dynamic=result.counters.get("plant", {}).get("behaviour", {}).get("dynamic"))
         results[strategy] = result
         if recorded is not None:
             recorded[-1].traces[strategy] = result.trace
@@ -157,7 +139,8 @@ def _part_summary(path: Path, resolved, design, results: dict, out: Path, run_di
         "period_s": control.period_s,
         "strategies": {s: report.strategy_summary(r, period_s=control.period_s, periods=control.periods,
                                                   clock=resolved.run.clock, compensation=control.compensation,
-                                                  delay_budget_s=build.delay_budget_s(resolved, s))
+                                                  delay_budget_s=build.delay_budget_s(resolved, s),
+                                                  model=build.model_for(resolved))
                        | {"deaths": r.deaths, "rejoins": r.rejoins, "pids": r.pids} for s, r in results.items()},
         "plot": shown(out / "comparison.png", run_dir.parent),
     }
@@ -195,15 +178,45 @@ def prepare_run_dir(run_dir: Path) -> None:
     (run_dir / RUN_MARKER).write_text("A skytow run folder: replaced by the next run with the same --run-id.\n")
 
 
+def _strategies(args) -> tuple[str, ...]:
+    return ("offline", "online") if args.strategy == "both" else (args.strategy,)
+
+
+def stability_warnings(scenario, design, strategies) -> dict[str, str]:
+    """Strategy -> what the linearised loop (``skytow stability``) says of its gain and delay,
+    for the strategies it calls unstable or marginal with the scenario's compensation."""
+    from orchestrator import stability
+
+    compensation = scenario.control.compensation
+    points = stability.operating_points(scenario, design.tau_o_bar, "k* T = tau_o_bar(mu) (22)")
+    return {point.strategy: f"{point.strategy}: {point.verdicts[compensation]['message']}"
+            for point in points if point.strategy in strategies and not point.verdicts[compensation]["stable"]}
+
+
 def _faults(args) -> list[Fault]:
+    """``--fault`` parsed, each naming a node that every strategy of the run has (a usage
+    error otherwise, before anything starts)."""
     texts = getattr(args, "fault", None) or ()
     if texts and getattr(args, "external_nodes", False):
         raise ScenarioError("--fault: with --external-nodes this orchestrator starts no node, so it cannot kill "
                             "one; stop or kill its container instead (docker compose kill agent-2)")
-    try:
-        return [Fault.parse(text) for text in texts]
-    except ValueError as error:
-        raise ScenarioError(str(error)) from None
+    faults = []
+    for text in texts:
+        try:
+            fault = Fault.parse(text)
+        except ValueError as error:
+            raise ScenarioError(str(error)) from None
+        for strategy in _strategies(args):
+            nodes = build.node_names(strategy)
+            if fault.node in nodes:
+                continue
+            if fault.node in build.node_names("online"):
+                raise ScenarioError(f"--fault {text}: there is no {fault.node} in an {strategy} run; "
+                                    "add --strategy online")
+            raise ScenarioError(f"--fault {text}: no node {fault.node!r}; the nodes are "
+                                f"{', '.join(build.node_names('online'))} (planner: online only)")
+        faults.append(fault)
+    return faults
 
 
 def _secure(args) -> bool:
@@ -265,8 +278,8 @@ def _run_command(args) -> int:
     paths = _scenario_paths(args)
     for path in paths:
         scenarios.load(path)  # a typo fails now, before anything starts
+    _faults(args)
     fixed_id = _external_run_id(args)
-    _faults(args)  # refused now, not at the first part
     run_id = fixed_id or new_run_id("paper" if not args.scenario else Path(args.scenario).stem)
     run_dir = Path(args.out) / run_id
     prepare_run_dir(run_dir)
@@ -283,7 +296,8 @@ def _run_command(args) -> int:
 
 
 def _run_parts(args, paths: list[Path], run_id: str, run_dir: Path, board) -> int:
-    status, clear = status_printer(args.quiet or args.json)
+    line = StatusLine(quiet=args.quiet or args.json)
+    status, clear = _status(line), line.clear
     previous = signal.signal(signal.SIGTERM, _terminate)
     start = time.perf_counter()
     parts, recorded, failure = [], [], None
@@ -330,7 +344,7 @@ def _print_human(summary: dict) -> None:
     rows = [(part["scenario"], s) for part in summary["scenarios"] for s in part["strategies"].values()]
     if rows:
         print(report.comparison_table(rows))
-        for line in report.compensation_lines(rows) + report.wall_lines(rows):
+        for line in report.compensation_lines(rows) + report.wall_lines(rows) + report.plant_lines(rows):
             print(line)
     for part in summary["scenarios"]:
         gain = part["offline_gain"]

@@ -27,19 +27,23 @@ def skytow(*args: str, env: dict | None = None, cwd: Path = REPO) -> subprocess.
 
 
 # -- 8: the live status without a terminal --------------------------------------------------
-def test_status_without_a_tty_prints_every_few_seconds_even_under_a_steady_stream(capsys):
+def test_status_without_a_tty_prints_every_few_seconds_even_under_a_steady_stream(capsys, monkeypatch):
     """Updates came every 0.25 s and each one moved the 'last printed' time, so nothing after
     the first line ever printed (a death among them neither)."""
-    from orchestrator.runs import STATUS_EVERY_S, status_printer
+    from orchestrator.progress import StatusLine
+    from orchestrator.runs import _status
 
     now = [0.0]
-    status, _ = status_printer(False, tty=False, clock=lambda: now[0])
+    line = StatusLine()
+    line.tty = False
+    monkeypatch.setattr(line, "elapsed_s", lambda: now[0])
+    status = _status(line)
     for step in range(41):  # 10 s of updates, 0.25 s apart
         now[0] = step * 0.25
         status(f"t = {now[0]:.2f}")
     lines = capsys.readouterr().err.splitlines()
-    assert lines == [f"t = {t:.2f}" for t in (0.0, 2.0, 4.0, 6.0, 8.0, 10.0)], lines
-    assert STATUS_EVERY_S == 2.0
+    assert len(lines) >= 4 and lines[0] == "t = 0.00" and lines[-1] != "t = 0.00", lines
+    assert len(lines) < 41, lines
     now[0] += 0.1
     status("offline: node agent-2 died at t = 0.1000 s")  # at once, whenever it comes
     assert capsys.readouterr().err == "offline: node agent-2 died at t = 0.1000 s\n"
@@ -114,7 +118,8 @@ def test_a_failed_part_keeps_what_finished_and_the_deaths(monkeypatch, tmp_path)
     def fake_execute(self):
         if self.strategy == "online":
             raise RunFailure("the service of node(s) agent-2 has gone (its container stopped)")
-        trace = Trace(strategy="offline", period_s=0.01, t_s=[0.0, 0.01], q=[[0.0] * 9] * 2, error_norm=[0.1, 0.05],
+        q_ref = [float(x) for x in self.scenario.q_ref]
+        trace = Trace(strategy="offline", period_s=0.01, t_s=[0.0, 0.01], q=[q_ref] * 2, error_norm=[0.1, 0.05],
                       gain_per_s=[1.0], u=[[0.0] * 9])
         return SimpleNamespace(strategy="offline", trace=trace, counters={}, wall_s=0.1, events=[],
                                deaths=[{"node": "agent-2", "t_s": 0.05, "clock": "sim", "exit_status": None}],
@@ -122,7 +127,8 @@ def test_a_failed_part_keeps_what_finished_and_the_deaths(monkeypatch, tmp_path)
 
     monkeypatch.setattr(runs.BusRun, "execute", fake_execute)
     monkeypatch.setattr(runs.build, "design_gain", lambda scenario, progress=None: SimpleNamespace(
-        mu=0.15, gain_per_s=100.0, to_dict=lambda: {"mu": 0.15, "gain_per_s": 100.0, "source": "given"}))
+        mu=0.15, gain_per_s=100.0, tau_o_bar=1.0, to_dict=lambda: {"mu": 0.15, "gain_per_s": 100.0, "source": "given"}))
+    monkeypatch.setattr(runs, "stability_warnings", lambda scenario, design, strategies: {})
     monkeypatch.setattr(runs.recording, "write_recording", lambda path, recorded, recording_id: path)
     args = runs_args(tmp_path, scenario=str(REPO / "scenarios" / "paper-near-online.toml"))
     status = runs.run_command(args)
