@@ -38,8 +38,11 @@ HEADER = ("scenario", "strategy", "status")
 # The offline gain's run against the in-process simulation of the same resolved scenario.
 REPRODUCE_TOLERANCE = 1e-12
 
-pytestmark = pytest.mark.skipif(os.environ.get(ENABLE_ENV) != "1",
-                                reason=f"the real-engine compose test runs with `make test-compose` ({ENABLE_ENV}=1)")
+# Cold, the first test carries the module's setup: the stand-in images (about 2.5 min here)
+# and the image build (about 2 min), past pytest-timeout's 300 s default.
+pytestmark = [pytest.mark.skipif(os.environ.get(ENABLE_ENV) != "1",
+                                 reason=f"the real-engine compose test runs with `make test-compose` ({ENABLE_ENV}=1)"),
+              pytest.mark.timeout(1800)]
 
 
 def say(text: str) -> None:
