@@ -264,7 +264,17 @@ def cmd_view(args) -> int:
 def cmd_access(args) -> int:
     from orchestrator.external import write_compose_access
 
-    for path in write_compose_access(args.directory, new_passwords=args.new_passwords):
+    owner = None
+    if args.owner is not None:
+        uid, _, gid = args.owner.partition(":")
+        if not (uid.isdigit() and gid.isdigit()):
+            raise ScenarioError(f"--owner: expected UID:GID in digits, like 1000:1000, got {args.owner!r}")
+        owner = (int(uid), int(gid))
+    written = write_compose_access(args.directory, new_passwords=args.new_passwords, volume=args.compose_volume,
+                                   owner=owner)
+    if args.compose_volume:
+        return 0
+    for path in written:
         print(f"wrote {path}")
     hint = "" if Path(args.directory) == Path(DEFAULT_ACCESS_DIR) else f"SKYTOW_ACCESS_DIR={args.directory} "
     print(f"then: {hint}docker compose -f docker-compose.yml -f docker-compose.secure.yml up --build "
@@ -405,8 +415,14 @@ def parser() -> argparse.ArgumentParser:
                      help="inject a fault: kill:agent-1@0.2 (kill -9 at t = 0.2 s), restart:agent-1@0.3 (repeatable)")
     run.add_argument("--listen", action="append", metavar="ENDPOINT",
                      help="also listen on this Zenoh endpoint (repeatable), e.g. tcp/10.0.0.1:7447")
-    run.add_argument("--secure", action="store_true", default=None,
-                     help="Zenoh user/password authentication and access-control rules (also: SKYTOW_SECURE=1)")
+    security = run.add_mutually_exclusive_group()
+    security.add_argument("--secure", action="store_true", default=None,
+                          help="Zenoh user/password authentication and access-control rules (the default)")
+    security.add_argument("--insecure", action="store_true",
+                          help="no authentication, no access rules: anyone reaching the listener may put any "
+                               "message (also: SKYTOW_SECURE=0)")
+    run.add_argument("--exit-file", metavar="PATH",
+                     help="also write the exit status to PATH, however the run ends (docker compose)")
     run.add_argument("--run-id", help="use this run id (results in <out>/<run-id>, replaced if present)")
     run.add_argument("--external-nodes", action="store_true",
                      help="start no nodes: wait for 'skytow node KIND --external --run-id ID' services, "
@@ -432,6 +448,7 @@ def parser() -> argparse.ArgumentParser:
     sweep.add_argument("--jobs", type=int, help="cells run at once (default: the number of CPUs)")
     _length_and_output_arguments(sweep, "sweep", json_help="print the rows as one JSON list",
                                  quiet_help="no progress on stderr")
+    sweep.add_argument("--insecure", action="store_true", help="run every cell without authentication and access rules")
     sweep.set_defaults(func=cmd_sweep)
 
     access = command("access", "write the secure compose deployment's credentials and access rules")
@@ -439,13 +456,18 @@ def parser() -> argparse.ArgumentParser:
                         help=f"where to write them (default {DEFAULT_ACCESS_DIR}, what the override file mounts)")
     access.add_argument("--new-passwords", action="store_true",
                         help="draw fresh passwords (default: keep those already in DIR/auth.txt)")
+    access.add_argument("--compose-volume", action="store_true",
+                        help="write DIR as docker-compose.yml's secrets volume (its 'secrets' service, as root): "
+                             "each service's file readable by that service's user only")
+    access.add_argument("--owner", metavar="UID:GID", help="with --compose-volume: the orchestrator's user")
     access.set_defaults(func=cmd_access)
 
     bench = command("bench", "the performance figures, each against its baseline (README, Performance)")
     bench.add_argument("--quick", action="store_true", help="fewer repeats and a shorter period sweep (about half a minute)")
     bench.add_argument("--json", action="store_true", help="print one JSON object keyed by figure name")
     bench.add_argument("--only", metavar="GROUPS", help="comma-separated figure groups to run: online_gain, prediction, "
-                                                        "mu_hat, transport, loop_delay, smallest_period, sim_throughput, plant, paths")
+                                                        "mu_hat, transport, loop_delay, smallest_period, sim_throughput, plant, paths, "
+                                                        "secure")
     bench.set_defaults(func=cmd_bench)
 
     stab = command("stability", "the largest stable kT and the rate against the loop delay, with and without "

@@ -13,12 +13,17 @@ or ``{"part": null}`` before the first part. Each part then runs exactly as a lo
 ``skytow run`` would, under ``skytow/<part>/...``.
 
 ``skytow node KIND --external --run-id ID`` (one per compose service) is the other side: it
-waits for the orchestrator's token, polls the plan, and for every part that needs it starts
+holds the token ``skytow/ID/alive/<node>`` for its whole life (so the orchestrator knows a
+service that has gone, a stopped or killed container, and does not wait for it in the next
+part), waits for the orchestrator's token, polls the plan, and for every part that needs it starts
 the ordinary node process (``skytow node KIND --scenario ... --run-id <part>``, the very
 command a local run launches) and waits for it to finish. It exits 0 once the orchestrator
-has gone (a short grace later, so the orchestrator's exit is the first one compose sees);
+has gone (the orchestrator waits for the services to leave before it exits: PlanBoard.finish);
 it exits 1 if the orchestrator never comes or vanishes in the middle of a part, after
-stopping its node process. So one set of services runs the whole comparison, both strategies
+stopping its node process. Under compose the orchestrator also writes its exit status to a
+shared file (``$SKYTOW_ORCHESTRATOR_EXIT_FILE``): a service that sees it written after its own
+start stops waiting at once (an orchestrator that failed before it ever came up, a usage
+error, no longer keeps the services waiting :data:`ORCHESTRATOR_WAIT_S`). So one set of services runs the whole comparison, both strategies
 and every scenario, in sequence; the planner's service simply sits out the offline parts.
 
 Access control under compose
@@ -36,6 +41,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -61,13 +67,29 @@ OPEN_RETRY_PAUSE_S = 1.0
 PLAN_QUERY_TIMEOUT_S = 2.0
 PLAN_POLL_S = 0.2
 CHILD_STOP_GRACE_S = 5.0
-# After the orchestrator left: let it exit first (compose's --abort-on-container-exit).
-EXIT_GRACE_S = 2.0
 PLAN_FIELDS = ("part", "strategy", "clock", "nodes", "gain_per_s", "scenario")
+# Where the orchestrator's exit status is written under compose (docker-compose.yml).
+EXIT_FILE_ENV = "SKYTOW_ORCHESTRATOR_EXIT_FILE"
+# A file that old was left by an earlier run: written up to this long before our start counts.
+EXIT_FILE_SLACK_S = 1.0
+# At the end of a compose run the orchestrator waits this long at most for the node services
+# to leave, and then for the router (PlanBoard.finish).
+SERVICES_LEAVE_S = 15.0
+ROUTER_LEAVE_S = 10.0
+SECRETS_GONE_NAME = "secrets-gone"
+SECRETS_LEAVE_S = 5.0
 # What write_compose_access writes, and where the router container finds the dictionary.
 ROUTER_CONFIG_NAME = "zenoh-router.json5"
 DICTIONARY_NAME = "auth.txt"
 ROUTER_DICTIONARY_PATH = "/etc/zenoh/auth.txt"
+# The compose deployment's secrets volume (write_compose_access(volume=True)): the router's
+# files in a folder only root reads, and each service's credentials readable only by the user
+# its container runs as (docker-compose.yml gives each node service this uid; the
+# orchestrator's file goes to the owner of the results, who the orchestrator runs as).
+VOLUME_ROUTER_DIR = "router"
+VOLUME_DICTIONARY_PATH = "/secrets/router/auth.txt"
+SERVICE_UIDS = {"plant": 10001, "sensor": 10002, "planner": 10003, "agent-1": 10004, "agent-2": 10005,
+                "agent-3": 10006}
 # Any scenario gives the same streams; this one is in the image and the repository.
 STREAMS_SCENARIO = scenarios.SCENARIO_DIR / "paper-near-online.toml"
 # The streams do not depend on the gain; the behaviours only need one to be built.
@@ -97,20 +119,29 @@ def open_session(config_factory, *, retry_s: float = OPEN_RETRY_S) -> zenoh.Sess
 
 
 class PlanBoard:
-    """The orchestrator's side (module docstring): its token and the ``plan`` queryable."""
+    """The orchestrator's side (module docstring): its token, the ``plan`` queryable, and
+    which node services are up, or were and have gone."""
 
     def __init__(self, run_id: str):
         self.run_id = run_id
         self.plan: dict = {"part": None}
         self.session = None
+        self.seen: set[str] = set()
 
     def __enter__(self) -> PlanBoard:
         init_quiet_logging()
         self.session = open_session(client_config)
-        prefix = run_prefix(self.run_id)
+        prefix = self.prefix = run_prefix(self.run_id)
         self.queryable = self.session.declare_queryable(prefix + PLAN_KEY, self._on_query)
+        self.services = LivelinessWatcher(self.session, prefix + "alive/*")
         self.token = declare_liveliness_token(self.session, prefix + f"alive/{ORCHESTRATOR}")
         return self
+
+    def gone(self) -> set[str]:
+        """Node services that were up during this run and are no longer (their container stopped)."""
+        up = {key.rsplit("/", 1)[-1] for key in self.services.alive()} - {ORCHESTRATOR}
+        self.seen |= up
+        return self.seen - up
 
     def _on_query(self, query: zenoh.Query) -> None:
         query.reply(query.key_expr, json.dumps(self.plan).encode())
@@ -119,8 +150,50 @@ class PlanBoard:
         self.plan = {"part": part, "strategy": strategy, "clock": clock, "nodes": list(nodes),
                      "gain_per_s": gain_per_s, "scenario": scenario_json}
 
+    def finish(self, status: int, exit_file: str | None) -> None:
+        """The end of a compose run, in order, so that nothing of it outlives the orchestrator
+        (a `docker compose run` right after finds no service still on its way out): the token
+        goes, the node services leave (their tokens go, bounded by :data:`SERVICES_LEAVE_S`),
+        the exit status is written (the router ends on it), and the router's link drops
+        (bounded by :data:`ROUTER_LEAVE_S`). A SIGTERM meanwhile (compose stopping the rest
+        once a node service exited) ends the waiting; the status stays, and later ones are ignored."""
+        import signal
+
+        class _Stop(Exception):
+            pass
+
+        def stop(_signum, _frame):
+            raise _Stop()
+
+        signal.signal(signal.SIGTERM, stop)
+        try:
+            self.token.undeclare()
+            self.token = None
+            deadline = time.monotonic() + SERVICES_LEAVE_S
+            while {key for key in self.services.alive() if not key.endswith(f"/{ORCHESTRATOR}")} \
+                    and time.monotonic() < deadline:
+                time.sleep(PLAN_POLL_S)
+            if exit_file:
+                Path(exit_file).write_text(f"{status}\n")
+                deadline = time.monotonic() + ROUTER_LEAVE_S
+                while self.session.info.routers_zid() and time.monotonic() < deadline:
+                    time.sleep(PLAN_POLL_S)
+                # docker-compose.yml's secrets service says when it is leaving too.
+                gone, written = Path(exit_file).parent / SECRETS_GONE_NAME, Path(exit_file).stat().st_mtime
+                deadline = time.monotonic() + SECRETS_LEAVE_S
+                while time.monotonic() < deadline and not (gone.exists() and gone.stat().st_mtime >= written):
+                    time.sleep(PLAN_POLL_S)
+        except _Stop:
+            pass
+        finally:
+            # The run is over and its status decided: a SIGTERM from here on (compose stopping
+            # everything once a service left) must not turn it into 143.
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
     def __exit__(self, *exc) -> bool:
-        self.token.undeclare()
+        if self.token is not None:
+            self.token.undeclare()
+        self.services.close()
         self.queryable.undeclare()
         self.session.close()
         return False
@@ -142,10 +215,26 @@ def _query_plan(session: zenoh.Session, key: str) -> dict | None:
 class NodeService:
     """One node's external service (module docstring)."""
 
-    def __init__(self, name: str, *, run_id: str, router: str, workdir: Path):
+    def __init__(self, name: str, *, run_id: str, router: str, workdir: Path, exit_file: str | None = None,
+                 wait_s: float = ORCHESTRATOR_WAIT_S):
         self.name, self.run_id, self.router, self.workdir = name, run_id, router, workdir
         self.prefix = run_prefix(run_id)
         self.done: set[str] = set()
+        self.exit_file = Path(exit_file) if exit_file else None
+        self.wait_s = wait_s
+        self.started = time.time()
+
+    def orchestrator_exited(self) -> int | None:
+        """The status the orchestrator wrote to the exit file after this service started, or None."""
+        if self.exit_file is None:
+            return None
+        try:
+            if self.exit_file.stat().st_mtime < self.started - EXIT_FILE_SLACK_S:
+                return None  # an earlier run's
+            text = self.exit_file.read_text().strip()
+        except OSError:
+            return None
+        return int(text) if text.lstrip("-").isdigit() else None
 
     def log(self, text: str) -> None:
         print(f"{self.name} [{self.run_id}]: {text}", file=sys.stderr, flush=True)
@@ -154,10 +243,9 @@ class NodeService:
         init_quiet_logging()
         with open_session(lambda: client_config((self.router,))) as session:
             watcher = LivelinessWatcher(session, self.prefix + f"alive/{ORCHESTRATOR}")
+            token = declare_liveliness_token(session, self.prefix + f"alive/{self.name}")
             try:
-                if not watcher.wait_for(self.prefix + f"alive/{ORCHESTRATOR}", alive=True, timeout_s=ORCHESTRATOR_WAIT_S):
-                    raise ExternalError(f"no orchestrator for run {self.run_id} within {ORCHESTRATOR_WAIT_S:.0f} s; "
-                                        f"start 'skytow run --external-nodes --run-id {self.run_id}'")
+                self._wait_for_orchestrator(watcher)
                 self.log("orchestrator is up")
                 while self._orchestrator_up(watcher):
                     plan = _query_plan(session, self.prefix + PLAN_KEY)
@@ -167,10 +255,22 @@ class NodeService:
                             self._run_part(plan, watcher)
                     time.sleep(PLAN_POLL_S)
             finally:
+                token.undeclare()
                 watcher.close()
         self.log(f"orchestrator has gone; {len(self.done)} part(s) seen, exiting")
-        time.sleep(EXIT_GRACE_S)
         return 0
+
+    def _wait_for_orchestrator(self, watcher: LivelinessWatcher) -> None:
+        key = self.prefix + f"alive/{ORCHESTRATOR}"
+        deadline = time.monotonic() + self.wait_s
+        while not watcher.wait_for(key, alive=True, timeout_s=min(PLAN_POLL_S * 5, self.wait_s)):
+            status = self.orchestrator_exited()
+            if status is not None:
+                raise ExternalError(f"the orchestrator of run {self.run_id} exited with status {status} "
+                                    "before it came up; its output says why (docker compose logs orchestrator)")
+            if time.monotonic() > deadline:
+                raise ExternalError(f"no orchestrator for run {self.run_id} within {self.wait_s:.0f} s; "
+                                    f"start 'skytow run --external-nodes --run-id {self.run_id}'")
 
     def _orchestrator_up(self, watcher: LivelinessWatcher) -> bool:
         return self.prefix + f"alive/{ORCHESTRATOR}" in watcher.alive()
@@ -199,7 +299,8 @@ def serve_node(name: str, *, run_id: str, router: str | None) -> int:
         raise ExternalError(f"--external: no router to connect to; set ${ROUTER_ENV}=tcp/HOST:7447 or give --connect")
     install_sigterm_exit()  # docker stop: unwind, stopping the node process we started
     with tempfile.TemporaryDirectory(prefix=f"skytow-{name}-") as workdir:
-        return NodeService(name, run_id=run_id, router=router, workdir=Path(workdir)).serve()
+        return NodeService(name, run_id=run_id, router=router, workdir=Path(workdir),
+                           exit_file=os.environ.get(EXIT_FILE_ENV) or None).serve()
 
 
 # -- access control under compose ------------------------------------------------------------
@@ -218,12 +319,18 @@ def compose_streams() -> tuple[dict[str, tuple[str, ...]], dict[str, tuple[str, 
 
 
 def write_compose_access(directory: str | Path, *, new_passwords: bool = False,
-                         dictionary_path: str = ROUTER_DICTIONARY_PATH) -> list[Path]:
+                         dictionary_path: str = ROUTER_DICTIONARY_PATH, volume: bool = False,
+                         owner: tuple[int, int] | None = None) -> list[Path]:
     """The secure compose deployment's files in ``directory`` (module docstring); the paths.
 
     Passwords already in ``directory``'s dictionary are kept unless ``new_passwords``; the
-    router config names the dictionary by its path inside the router container.
+    router config names the dictionary by its path inside the router container. With
+    ``volume`` (the ``secrets`` service, as root) the router's files go in ``router/`` (mode
+    0700) and each ``<service>.env`` is made read-only for that service's user
+    (:data:`SERVICE_UIDS`; the orchestrator's for ``owner``, uid and gid).
     """
+    if volume:
+        return _write_volume(Path(directory), new_passwords=new_passwords, owner=owner)
     directory = Path(directory)
     publications, subscriptions = compose_streams()
     dictionary = directory / DICTIONARY_NAME
@@ -239,4 +346,34 @@ def write_compose_access(directory: str | Path, *, new_passwords: bool = False,
                       + json.dumps(access.router_json(dictionary_path), indent=2) + "\n")
     written.append(router)
     written.extend(access.write_env_file(user, directory / f"{user}.env") for user in access.passwords)
+    return written
+
+
+def _write_volume(directory: Path, *, new_passwords: bool, owner: tuple[int, int] | None) -> list[Path]:
+    """The secrets volume, each file replaced atomically (the router may be reading its
+    configuration from an earlier start while this runs)."""
+    router = directory / VOLUME_ROUTER_DIR
+    staging = directory / ".staging"
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(mode=0o700, parents=True)
+    kept = (router / DICTIONARY_NAME).exists() and not new_passwords
+    if kept:
+        shutil.copy2(router / DICTIONARY_NAME, staging / DICTIONARY_NAME)
+    router.mkdir(mode=0o700, exist_ok=True)
+    os.chmod(router, 0o700)
+    directory.chmod(0o755)
+    written = []
+    for path in write_compose_access(staging, new_passwords=new_passwords, dictionary_path=VOLUME_DICTIONARY_PATH):
+        if path.suffix == ".env":  # the services' files live beside the router's folder, not in it
+            uid, gid = owner if path.stem == ORCHESTRATOR and owner else (SERVICE_UIDS.get(path.stem, 0),) * 2
+            os.chown(path, uid, gid)
+            os.chmod(path, 0o400)
+            target = directory / path.name
+        else:
+            target = router / path.name
+        os.replace(path, target)
+        written.append(target)
+    shutil.rmtree(staging, ignore_errors=True)
+    print(f"secrets: {'kept the' if kept else 'generated new'} passwords of {len(written) - 2} services "
+          f"in {directory} (each readable by its own service only)")
     return written
