@@ -125,7 +125,7 @@ def cmd_simulate(args) -> int:
                                 "plant": plant, "tensions_n": plant["tensions_n"],
                                 "slack_events": plant["slack_events"]}
     if trace.reference is not None:
-        result["tracking"] = report.tracking_summary(trace.tracking_error)
+        result["tracking"] = report.tracking_summary(trace.tracking_error, cover_s=trace.time_to_cover_s())
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
@@ -135,6 +135,7 @@ def cmd_simulate(args) -> int:
         plots.figure_5(out / "error.png", [(scenario.scenario.name, [trace])])
     if args.out and trace.reference is not None:
         plots.tracking_error(out / "tracking.png", [(scenario.scenario.name, [trace])])
+        plots.path_3d(out / "path3d.png", scenario.scenario.name, [trace])
     if args.json:
         print(json.dumps(result))
         return 0
@@ -151,7 +152,8 @@ def cmd_simulate(args) -> int:
           f"time to |e| < 1e-6: {_seconds(trace.time_to_error_s())}")
     if trace.reference is not None:
         figures = result["tracking"]
-        print(f"  tracking |q - q^d|: rms {figures['rms']:.3g}, max {figures['max']:.3g}, steady {figures['steady']:.3g}")
+        print(f"  tracking |q - q^d|: rms {figures['rms']:.3g}, max {figures['max']:.3g}, steady {figures['steady']:.3g}, "
+              f"time to cover the path: {_seconds(figures['cover_s'])}")
     if plant["model"] == "dynamic":
         smallest = min(t for t in plant["min_tension_n"] if t is not None)
         print(f"  min tension {smallest:.3g} N, thrust saturated {100 * max(plant['thrust_saturated_fraction']):.0f}% "
@@ -159,7 +161,7 @@ def cmd_simulate(args) -> int:
     for line in report.plant_lines([(scenario.scenario.name, {"strategy": strategy, "plant": plant})]):
         print("  " + line)
     if args.out:
-        print(f"  wrote {args.out}/trace.csv, trace.json, error.png" + (", tracking.png" if trace.reference is not None else ""))
+        print(f"  wrote {args.out}/trace.csv, trace.json, error.png" + (", tracking.png, path3d.png" if trace.reference is not None else ""))
     return 0
 
 

@@ -95,3 +95,33 @@ def tracking_error(path: Path, panels: Sequence[tuple[str, Sequence]]) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+# The 3D path plot draws z at least this fraction of the horizontal extent (a lift of 0.3 m
+# over a few metres would be a flat line at equal scale); the z label says so.
+PATH_Z_MIN_SHARE = 0.35
+
+
+def path_3d(path: Path, title: str, traces: Sequence) -> Path:
+    """The path in 3D, one panel per strategy: the reference centroid ``q^d(t_h)[3:6]``
+    (dashed, black) and the load's real centroid ``q(t_h)[3:6]``, start and end marked."""
+    fig = plt.figure(figsize=(6.5 * len(traces), 6.0), layout="constrained")
+    reference = np.asarray(traces[0].reference)[:, 3:6]
+    everything = np.vstack([reference] + [np.asarray(t.q)[:, 3:6] for t in traces])
+    extent = np.maximum(np.ptp(everything, axis=0), 0.05)
+    extent[2] = max(extent[2], PATH_Z_MIN_SHARE * extent[:2].max())
+    for index, trace in enumerate(traces):
+        ax = fig.add_subplot(1, len(traces), index + 1, projection="3d")
+        style = STRATEGY_STYLE[trace.strategy]
+        centroid = np.asarray(trace.q)[:, 3:6]
+        ax.plot(*centroid.T, color=style["color"], linewidth=2.4, alpha=0.8, label=f"load centroid q, {trace.strategy}")
+        ax.plot(*reference.T, color="k", linestyle="--", linewidth=1.0, label="reference centroid q^d")
+        ax.scatter(*reference[0], color="tab:green", s=30, label="start q^d(0)")
+        ax.scatter(*reference[-1], color="tab:purple", s=30, label="end q^d(NT)")
+        ax.set(xlabel="x (m)", ylabel="y (m)", zlabel="z (m)", title=f"{title}: {trace.strategy}")
+        ax.set_box_aspect(extent)
+        ax.legend(fontsize=8, loc="upper left")
+    fig.suptitle(f"{title}: the load's path in 3D, reference against real, per strategy (z stretched)")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -11,6 +11,12 @@ name and ``<st>`` the strategy (``offline`` / ``online``):
 ``/<sc>/<st>/world/velocity``               each robot's commanded step ``u_i T`` (Arrows3D)
 ``/<sc>/<st>/world/reference/...``          ``q^r`` as a grey ghost (static): platform,
                                             cables, robots
+``/<sc>/<st>/world/path/centroid``          with a ``[path]``: the reference centroid ``q^d(t_h)``
+                                            over the run, one line strip (static)
+``/<sc>/<st>/world/path/robots``            the robots' reference positions ``h_i(q^d(t_h))``,
+                                            three line strips (static)
+``/<sc>/<st>/world/ghost/platform``         the platform at ``q^d(t_h)``, greyed, per sample
+``/<sc>/<st>/world/ghost/robots``           the robots at ``h(q^d(t_h))``, greyed, per sample
 ``/<sc>/error_norm/<st>``                   ``|e(hT)|`` (Scalars), equal to the trace
 ``/<sc>/log10_error_norm/<st>``             ``log10 |e(hT)|`` (the viewer has no log axis)
 ``/<sc>/gain_per_s/<st>``                   the gain of robot 1's command for sample h (1/s)
@@ -51,6 +57,7 @@ COLORS = {"offline": (31, 119, 180), "online": (214, 39, 40)}
 GHOST_COLOR = (160, 160, 160, 110)
 CABLE_COLOR = (90, 90, 90)
 ARROW_COLOR = (40, 160, 40)
+PATH_COLOR = (60, 60, 60)
 ROBOT_RADIUS_M = 0.06
 LEVELS = {"info": "INFO", "warning": "WARN", "error": "ERROR", "debug": "DEBUG"}
 SLACK_COLOR = (230, 60, 60)
@@ -123,6 +130,8 @@ def _log_world(rec, scenario: RecordedScenario, strategy: str, trace, *, dynamic
     vertices, robots = geometry(scenario.model, np.asarray(trace.q))
     samples = len(trace.t_s)
     times = [rr.TimeColumn(TIMELINE, duration=np.asarray(trace.t_s, dtype=float))]
+    if trace.reference is not None:
+        _log_path(rec, scenario, world, trace, times)
     rec.send_columns(f"{world}/platform", indexes=times, columns=rr.LineStrips3D.columns(
         strips=list(np.concatenate([vertices, vertices[:, :1]], axis=1))).partition([1] * samples))
     if not dynamic:
@@ -136,6 +145,27 @@ def _log_world(rec, scenario: RecordedScenario, strategy: str, trace, *, dynamic
     known = np.all(np.isfinite(steps), axis=2)
     rec.send_columns(f"{world}/velocity", indexes=times, columns=rr.Arrows3D.columns(
         origins=robots[known], vectors=steps[known]).partition(known.sum(axis=1).tolist()))
+
+
+def _log_path(rec, scenario: RecordedScenario, world: str, trace, times) -> None:
+    """A tracked path: the reference centroid's and robots' paths ``h(q^d(t_h))`` over the
+    samples as static line strips, and a grey ghost of the platform and robots at ``q^d(t_h)``
+    moving along them, one row per sample."""
+    import rerun as rr
+
+    reference = np.asarray(trace.reference, dtype=float)
+    samples = len(reference)
+    vertices, robots = geometry(scenario.model, reference)
+    rec.log(f"{world}/path/centroid", rr.LineStrips3D([reference[:, 3:6]], colors=[PATH_COLOR], radii=0.004),
+            static=True)
+    rec.log(f"{world}/path/robots", rr.LineStrips3D([robots[:, i] for i in range(3)], colors=[GHOST_COLOR],
+                                                    radii=0.003), static=True)
+    _style(rec, f"{world}/ghost/platform", GHOST_COLOR, 0.012)
+    rec.log(f"{world}/ghost/robots", rr.Points3D.from_fields(colors=[GHOST_COLOR], radii=ROBOT_RADIUS_M), static=True)
+    rec.send_columns(f"{world}/ghost/platform", indexes=times, columns=rr.LineStrips3D.columns(
+        strips=list(np.concatenate([vertices, vertices[:, :1]], axis=1))).partition([1] * samples))
+    rec.send_columns(f"{world}/ghost/robots", indexes=times, columns=rr.Points3D.columns(
+        positions=robots.reshape(-1, 3)).partition([3] * samples))
 
 
 def _dynamic(scenario: RecordedScenario, strategy: str) -> dict | None:

@@ -135,7 +135,7 @@ def strategy_summary(result, *, period_s: float, periods: int, clock: str, compe
     if trace.reference is not None:
         summary["reference"] = trace.reference
         summary["tracking_error"] = trace.tracking_error
-        summary["tracking"] = tracking_summary(trace.tracking_error)
+        summary["tracking"] = tracking_summary(trace.tracking_error, cover_s=trace.time_to_cover_s())
     summary["plant"] = plant_summary(plant, trace.q, model)
     summary["tensions_n"] = summary["plant"]["tensions_n"]
     summary["slack_events"] = summary["plant"]["slack_events"]
@@ -162,12 +162,14 @@ def strategy_summary(result, *, period_s: float, periods: int, clock: str, compe
 STEADY_FRACTION = 0.2
 
 
-def tracking_summary(errors: list[float]) -> dict:
-    """RMS and max of ``|q(t_h) - q^d(t_h)|`` over the samples, and the steady error (the max
-    over the last :data:`STEADY_FRACTION` of them)."""
+def tracking_summary(errors: list[float], *, cover_s: float | None = None) -> dict:
+    """RMS and max of ``|q(t_h) - q^d(t_h)|`` over the samples, the steady error (the max
+    over the last :data:`STEADY_FRACTION` of them) and ``cover_s``, the time to cover the path
+    (``Trace.time_to_cover_s``: None is never)."""
     values = np.asarray(errors, dtype=float)
     tail = values[-max(1, int(round(STEADY_FRACTION * len(values)))):]
-    return {"rms": float(np.sqrt(np.mean(values**2))), "max": float(values.max()), "steady": float(tail.max())}
+    return {"rms": float(np.sqrt(np.mean(values**2))), "max": float(values.max()), "steady": float(tail.max()),
+            "cover_s": cover_s}
 
 
 def fmt(value, spec: str = ".3g", none: str = "never") -> str:
@@ -193,7 +195,7 @@ def comparison_table(rows: list[tuple[str, dict]]) -> str:
         header += ["min t N", "thrust sat"]
     tracking = any("tracking" in summary for _, summary in rows)
     if tracking:
-        header += ["rms |q-q^d|", "max |q-q^d|", "steady"]
+        header += ["rms |q-q^d|", "max |q-q^d|", "steady", "t(cover)"]
     lines = []
     for name, summary in rows:
         planner = summary.get("planner")
@@ -210,8 +212,10 @@ def comparison_table(rows: list[tuple[str, dict]]) -> str:
 def _tracking_cells(summary: dict) -> list[str]:
     figures = summary.get("tracking")
     if figures is None:
-        return ["-", "-", "-"]
-    return [f"{figures['rms']:.3g}", f"{figures['max']:.3g}", f"{figures['steady']:.3g}"]
+        return ["-", "-", "-", "-"]
+    cover = figures.get("cover_s")
+    return [f"{figures['rms']:.3g}", f"{figures['max']:.3g}", f"{figures['steady']:.3g}",
+            fmt(cover, ".2f") + ("" if cover is None else " s")]
 
 
 def _plant_cells(summary: dict) -> list[str]:

@@ -132,6 +132,7 @@ def _part_summary(path: Path, resolved, design, results: dict, out: Path, run_di
     tracking_plot = None
     if first.reference is not None:
         tracking_plot = str(plots.tracking_error(out / "tracking.png", [(name, [r.trace for r in results.values()])]))
+        path_plot = str(plots.path_3d(out / "path3d.png", name, [r.trace for r in results.values()]))
     control = resolved.control
     return {
         "scenario": name,
@@ -146,7 +147,8 @@ def _part_summary(path: Path, resolved, design, results: dict, out: Path, run_di
                                                   model=build.model_for(resolved))
                        | {"deaths": r.deaths, "rejoins": r.rejoins, "pids": r.pids} for s, r in results.items()},
         "plot": shown(out / "comparison.png", run_dir.parent),
-    } | ({"tracking_plot": shown(Path(tracking_plot), run_dir.parent)} if tracking_plot else {})
+    } | ({"tracking_plot": shown(Path(tracking_plot), run_dir.parent),
+          "path_plot": shown(Path(path_plot), run_dir.parent)} if tracking_plot else {})
 
 
 def shown(path: Path, out: Path) -> str:
@@ -356,7 +358,8 @@ def _print_human(summary: dict) -> None:
         gain = part["offline_gain"]
         print(f"{part['scenario']}: offline k* = {gain['gain_per_s']:.4g} 1/s from mu = {gain['mu']:.4g} "
               f"({gain['source']}); plot {part['plot']}"
-              + (f", tracking plot {part['tracking_plot']}" if part.get("tracking_plot") else ""))
+              + (f", tracking plot {part['tracking_plot']}" if part.get("tracking_plot") else "")
+              + (f", path plot {part['path_plot']}" if part.get("path_plot") else ""))
     if summary.get("recording"):
         print(f"recording {summary['recording']} (open it with: skytow view {summary['run_dir']})")
     print(f"run {summary['run_id']}: {summary['wall_s']:.1f} s, results in {summary['run_dir']}/ (summary.json)")

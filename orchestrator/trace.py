@@ -43,11 +43,24 @@ class Trace:
     # which is then also ``error_norm`` (the law's error is q - q^d).
     reference: list[list[float]] | None = None
     tracking_error: list[float] | None = None
+    # With a path: the reference's last waypoint time (s), where q^d comes to rest.
+    reference_end_s: float | None = None
 
     def time_to_error_s(self, threshold: float = CONVERGED_ERROR) -> float | None:
         """The first sampling instant with ``|e| < threshold``, or None if never."""
         for t, error in zip(self.t_s, self.error_norm):
             if error < threshold:
+                return t
+        return None
+
+    def time_to_cover_s(self, threshold: float = CONVERGED_ERROR) -> float | None:
+        """With a path: the first sampling instant at or after the reference's last waypoint
+        time with ``|q - q^d| < threshold`` (the load has arrived), or None if never (or no path)."""
+        if self.reference_end_s is None or self.tracking_error is None:
+            return None
+        # A sample within 1 ns of the end time is at it (the instants are h T in float64).
+        for t, error in zip(self.t_s, self.tracking_error):
+            if t >= self.reference_end_s - 1e-9 and error < threshold:
                 return t
         return None
 
@@ -143,6 +156,7 @@ class TraceRecorder:
             error_norm=errors,
             reference=None if reference is None else [x.tolist() for x in reference],
             tracking_error=None if reference is None else errors,
+            reference_end_s=None if self.reference is None else float(self.reference.end_s),
             gain_per_s=[self.gain.get(h) for h in range(self.periods)],
             u=self.u.tolist(), events=self.events,
             deliveries=sorted(self.deliveries, key=lambda d: (d[3], d[0], d[1], d[2], d[4])),
