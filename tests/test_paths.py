@@ -327,6 +327,14 @@ def test_r1_as_processes_equals_the_in_process_run(tmp_path):
         np.testing.assert_allclose(block["reference"], trace.reference, rtol=0, atol=0)
         assert block["tracking"]["max"] < 1e-9
     assert Path(part["tracking_plot"]).is_file()
+    assert Path(part["path_plot"]).name == "path3d.png" and Path(part["path_plot"]).is_file()
+    # 40 periods end at 0.4 s, long before R1's last waypoint (5 s): the path is never covered.
+    assert all(block["tracking"]["cover_s"] is None for block in part["strategies"].values())
+    from rerun.chunk import RrdReader
+
+    ghost = [c for c in RrdReader(summary["recording"]).stream() if not c.is_static
+             and c.entity_path == f"/{part['scenario']}/offline/world/ghost/platform"]
+    assert sum(c.num_rows for c in ghost) == 41
 
 
 @pytest.mark.parametrize("path", sorted(SCENARIOS.glob("path-*.toml")), ids=lambda p: p.stem)
@@ -357,3 +365,76 @@ def test_comparator_gauss_newton_finds_the_bounded_search_s_minimum():
         slow_error = planner.predicted_error(q, t, slow_gain)[0]
         assert plan.search.e_norm <= slow_error + 1e-9
         assert plan.gain_per_s == pytest.approx(slow_gain, rel=1e-3)
+
+
+# -- time to cover the path, the 3D plot -------------------------------------------------
+
+def _trace(t_s, errors, end_s):
+    from orchestrator.trace import Trace
+
+    return Trace(strategy="offline", period_s=0.1, t_s=t_s, q=[[0.0] * 9] * len(t_s), error_norm=errors,
+                 gain_per_s=[None] * (len(t_s) - 1), u=[[0.0] * 9] * (len(t_s) - 1),
+                 reference=[[0.0] * 9] * len(t_s), tracking_error=errors, reference_end_s=end_s)
+
+
+def test_time_to_cover_is_the_first_sample_at_or_after_the_last_waypoint_time_below_1e_6():
+    t_s = [0.0, 0.1, 0.2, 0.3, 0.4, 0.5]
+    # Below 1e-6 at 0.1 s (before the end, does not count), above at the end time 0.3, below at 0.4.
+    errors = [1e-3, 1e-7, 1e-7, 2e-6, 5e-7, 1e-8]
+    assert _trace(t_s, errors, 0.3).time_to_cover_s() == 0.4
+    # 0.1 + 0.1 + 0.1 is 0.30000000000000004 > 0.3: the sample at the end time still counts.
+    assert _trace(t_s, [1e-3, 1e-3, 1e-3, 1e-7, 1e-7, 1e-7], 0.1 + 0.1 + 0.1).time_to_cover_s() == 0.3
+    assert _trace(t_s, errors, 0.6).time_to_cover_s() is None  # the run ends before the path does
+    assert _trace(t_s, [1e-3] * 6, 0.0).time_to_cover_s() is None  # never below 1e-6
+
+
+@pytest.mark.parametrize("strategy", ["offline", "online"])
+def test_time_to_cover_r1_is_its_last_waypoint_time_or_never(strategy):
+    """R1: times_s = [0, 5], T = 10 ms, from on the path |q - q^d| stays at round-off, so the
+    path is covered at the first sample at t >= 5 s, h = 500: 5.00 s; with its own 200 periods
+    (2 s) never. From off the path (|e(0)| = 0.0735) the offline error is below 1e-6 from
+    0.39 s on, long before 5 s: again 5.00 s."""
+    from orchestrator import report
+
+    scenario = load(R1, control={"periods": 520})
+    gain = 25.2164
+    trace, _ = simulate.simulate_sampled(scenario, strategy, gain)
+    assert trace.reference_end_s == 5.0
+    assert trace.time_to_cover_s() == pytest.approx(5.0, abs=1e-12)
+    assert trace.t_s.index(trace.time_to_cover_s()) == 500
+    short, _ = simulate.simulate_sampled(load(R1), strategy, gain)
+    assert short.time_to_cover_s() is None
+    rows = [("r1", {"strategy": strategy, "error_norm": t.error_norm, "final_error": t.error_norm[-1],
+                    "time_to_1e-6_s": t.time_to_error_s(), "samples": {"sent": 1, "lost": 0, "late": 0},
+                    "commands_applied": 1,
+                    "tracking": report.tracking_summary(t.tracking_error, cover_s=t.time_to_cover_s())})
+            for t in (trace, short)]
+    table = report.comparison_table(rows).splitlines()
+    assert table[0].split()[-1] == "t(cover)"
+    assert table[2].endswith("5.00 s") and table[3].endswith("never")
+
+
+def test_simulate_out_writes_the_3d_path_plot_and_prints_the_time_to_cover(tmp_path):
+    import matplotlib.colors
+    import matplotlib.image
+
+    from orchestrator import plots
+
+    result = subprocess.run([sys.executable, "-m", "orchestrator.cli", "simulate", str(R1), "--periods", "520",
+                             "--q0", "1.3289969389957472,1.2989969389957472,1.3189969389957472,0.55,0.47,0.02,"
+                             "0.01,0.0,0.03", "--out", str(tmp_path)],
+                            capture_output=True, text=True, timeout=RUN_TIMEOUT_S, cwd=ROOT)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "time to |e| < 1e-6: 0.39 s" in result.stdout
+    assert "time to cover the path: 5.00 s" in result.stdout
+    assert "path3d.png" in result.stdout
+    image = matplotlib.image.imread(tmp_path / "path3d.png")
+    # One panel per strategy, 6.5 x 6.0 in at 110 dpi.
+    assert image.shape[:2] == (660, 715)
+    rgb = image[..., :3]
+    assert rgb.std() > 0.05 and len(np.unique(rgb.reshape(-1, 3), axis=0)) > 100
+    # The load's line (the strategy colour) is drawn, not only axes.
+    offline = np.asarray(matplotlib.colors.to_rgb(plots.STRATEGY_STYLE["offline"]["color"]))
+    assert (np.abs(rgb - offline).max(axis=2) < 0.15).sum() > 200
+    summary = json.loads((tmp_path / "trace.json").read_text())
+    assert summary["tracking"]["cover_s"] == pytest.approx(5.0, abs=1e-12)

@@ -152,3 +152,66 @@ def test_view_screenshot_renders_headless(run_dir, tmp_path):
                           timeout=SCREENSHOT_TIMEOUT_S)
     assert done.returncode == 0, done.stderr[-2000:]
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def _strips(chunks: list, column: str) -> list:
+    """The rows of a LineStrips3D / Points3D column, static chunks first, then in time order."""
+    rows = []
+    for chunk in sorted(chunks, key=lambda c: not c.is_static):
+        batch = chunk.to_record_batch().to_pydict()
+        if column in batch:
+            times = batch.get("sim_time", [None] * len(batch[column]))
+            rows += [row for _, row in sorted(zip(times, batch[column]), key=lambda pair: (pair[0] is not None,
+                                                                                            pair[0]))]
+    return rows
+
+
+def test_a_path_records_the_reference_path_and_a_ghost_platform_moving_along_it(tmp_path):
+    from orchestrator import build, recording, scenario as scenarios, simulate
+    from orchestrator.recording import geometry
+
+    periods = 30
+    scenario = scenarios.with_overrides(scenarios.load(REPO / "scenarios" / "path-r1-constant-velocity.toml"),
+                                        {"control": {"periods": periods},
+                                         "initial": {"e0": [0.01, -0.01, 0.0, 0.02, 0.0, 0.01, 0.0, 0.0, 0.01]}})
+    model = build.model_for(scenario)
+    recorded = recording.RecordedScenario(scenario.scenario.name, model, scenario.q_ref)
+    for strategy in STRATEGIES:
+        recorded.traces[strategy], _ = simulate.simulate_sampled(scenario, strategy, 25.0)
+    path = recording.write_recording(tmp_path / RECORDING_NAME, [recorded], recording_id="path-test")
+    chunks = read_chunks(path)
+    name = scenario.scenario.name
+    for strategy in STRATEGIES:
+        world = f"/{name}/{strategy}/world"
+        reference = np.asarray(recorded.traces[strategy].reference)
+        vertices, robots = geometry(model, reference)
+        # The reference paths: one strip of N+1 centroids, three of N+1 robot positions (static).
+        (centroid,) = _strips(chunks[f"{world}/path/centroid"], "LineStrips3D:strips")
+        (strip,) = centroid
+        assert len(strip) == periods + 1
+        np.testing.assert_allclose(strip, reference[:, 3:6], rtol=0, atol=1e-6)  # stored as float32
+        (robot_strips,) = _strips(chunks[f"{world}/path/robots"], "LineStrips3D:strips")
+        assert len(robot_strips) == 3
+        for i, strip in enumerate(robot_strips):
+            np.testing.assert_allclose(strip, robots[:, i], rtol=0, atol=1e-6)
+        # The ghost: one closed triangle (4 points) and three robots per sample, at q^d(t_h).
+        ghost = _strips(chunks[f"{world}/ghost/platform"], "LineStrips3D:strips")
+        assert len(ghost) == periods + 1
+        for h, row in enumerate(ghost):
+            (triangle,) = row
+            np.testing.assert_allclose(triangle, np.vstack([vertices[h], vertices[h, :1]]), rtol=0, atol=1e-6)
+        ghost_robots = _strips(chunks[f"{world}/ghost/robots"], "Points3D:positions")
+        assert len(ghost_robots) == periods + 1
+        np.testing.assert_allclose(np.asarray(ghost_robots), robots, rtol=0, atol=1e-6)
+        # Beside the real platform, which starts off the path (e0) and so is elsewhere at t = 0.
+        real = _strips(chunks[f"{world}/platform"], "LineStrips3D:strips")
+        assert len(real) == periods + 1
+        assert np.abs(np.asarray(real[0][0]) - np.asarray(ghost[0][0])).max() > 0.005
+    done = subprocess.run([str(rerun_cli()), "rrd", "verify", str(path)], capture_output=True, text=True,
+                          timeout=VERIFY_TIMEOUT_S)
+    assert done.returncode == 0, done.stderr[-2000:]
+
+
+def test_a_run_without_a_path_records_no_path_entities(run_dir):
+    chunks = read_chunks(run_dir / RECORDING_NAME)
+    assert not [entity for entity in chunks if "/world/path/" in entity or "/world/ghost/" in entity]
