@@ -518,22 +518,28 @@ class BusRun:
         return periods in self.recorder.truth or any(d["node"] == "plant" for d in self.deaths)
 
     def _status_line(self, t_s: float, end_s: float) -> str:
-        q = self._latest_q()
-        error = "" if q is None else f"  |e| = {np.linalg.norm(q - self.recorder.q_ref):.3g}"
+        latest = self._latest_q()
+        error = ""
+        if latest is not None:
+            sampled_s, q = latest
+            # With a path the error is to the reference at that sample, as in the trace.
+            target = self.recorder.q_ref if self.recorder.reference is None else self.recorder.reference.q(sampled_s)
+            error = f"  |e| = {np.linalg.norm(q - target):.3g}"
         return f"{self.strategy}: t = {t_s:.3f} / {end_s:.3f} s ({self.clock} time){error}"
 
-    def _latest_q(self) -> np.ndarray | None:
-        """The latest sampled configuration (the plant sends its samples in order). In sim time
-        only that one report is decoded here: the rest waits for the end of the run, off the
-        clock's critical path."""
+    def _latest_q(self) -> tuple[float, np.ndarray] | None:
+        """The latest sampled configuration and its instant (the plant sends its samples in
+        order). In sim time only that one report is decoded here: the rest waits for the end of
+        the run, off the clock's critical path."""
         for item, data in reversed(self.undecoded):
             if item == "truth":
                 try:
-                    return np.asarray(decode(data).body["q"], dtype=float)
+                    message = decode(data)
+                    return message.t_s, np.asarray(message.body["q"], dtype=float)
                 except CodecError:
                     break
         truths = self.recorder.truth
-        return truths[next(reversed(truths))][1] if truths else None
+        return truths[next(reversed(truths))] if truths else None
 
     def _stop_nodes(self, session: zenoh.Session, group: ProcessGroup) -> None:
         session.put(self.prefix + "ctl/stop", control.pack("stop"))
