@@ -128,6 +128,19 @@ def delay_budget_s(scenario: Scenario, strategy: str) -> float:
     return budget + (WALL_ALLOWANCE_PERIODS * control.period_s if scenario.run.clock == "wall" else 0.0)
 
 
+def delay_uncertainty_s(scenario: Scenario) -> float:
+    """How far the real loop delay may be from the budget (s): ``[control]
+    delay_uncertainty_ms``, and at least one period in wall time with prediction, where the
+    operating system's scheduling moves every instant (on the loaded machine a dead-beat
+    online gain on a prediction a few milliseconds off drove the load away: |e| = 2.21; the
+    planner's cap of k_h T at 0.5 is what SCIENCE-NEXT 1.5 gives for a period of mismatch)."""
+    control = scenario.control
+    uncertainty = control.delay_uncertainty_ms * 1e-3
+    if scenario.run.clock == "wall" and control.compensation == "predict":
+        uncertainty = max(uncertainty, control.period_s)
+    return uncertainty
+
+
 def sample_schedule(scenario: Scenario) -> Callable[[int], float]:
     return functools.partial(
         sample_time_s, period_s=scenario.control.period_s,
@@ -200,7 +213,7 @@ def behaviour(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -
         law = planner_law(scenario, model)
         return PlannerBehaviour(law, hold_s=hold_s(scenario), compensation=control.compensation,
                                 delay_budget_s=delay_budget_s(scenario, "online"),
-                                delay_uncertainty_s=control.delay_uncertainty_ms * 1e-3,
+                                delay_uncertainty_s=delay_uncertainty_s(scenario),
                                 sample_time_s=sample_schedule(scenario))
     if name.startswith("agent-") and name[6:] in {str(i) for i in ROBOTS}:
         law = agent_law(scenario, model, gain_per_s, int(name[6:]))

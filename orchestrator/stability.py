@@ -72,7 +72,7 @@ def loop_delays_s(scenario: Scenario, strategy: str) -> dict[str, tuple[float, f
 
     hops, network = build.LOOP_HOPS[strategy], scenario.network
     return {"none": (1e-3 * hops * network.latency_ms, 1e-3 * hops * network.jitter_ms),
-            "predict": (build.delay_budget_s(scenario, strategy), 1e-3 * scenario.control.delay_uncertainty_ms)}
+            "predict": (build.delay_budget_s(scenario, strategy), build.delay_uncertainty_s(scenario))}
 
 
 def delay_source(scenario: Scenario) -> list[str]:
@@ -93,7 +93,9 @@ def operating_points(scenario: Scenario, offline_kt: float, offline_source: str)
 
     period_s = scenario.control.period_s
     online_kt, online_source = ONLINE_KT, "k_h T = tau_o(e_h) (23), 1 near q^r"
-    if 1e-3 * scenario.control.delay_uncertainty_ms >= period_s:
+    from orchestrator import build
+
+    if build.delay_uncertainty_s(scenario) >= period_s:
         online_kt = UNCERTAIN_DELAY_MAX_KT
         online_source += f", capped at {UNCERTAIN_DELAY_MAX_KT} by the planner (delay uncertain by T or more)"
     points = []
