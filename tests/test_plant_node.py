@@ -90,11 +90,11 @@ def test_loop_delays_are_recorded_for_commands_of_the_run_with_a_positive_gain_o
     plant.step(0.004, [command(1, [0, 0, 0], h=0, deliver_s=0.004),
                        command(2, [0, 0, 0], h=0, deliver_s=0.004, gain_per_s=0.0),  # a stop, not a plan
                        command(3, [0, 0, 0], h=0, deliver_s=0.004, gain_per_s=1e-9)])
-    plant.step(0.0335, [command(1, [0, 0, 0], h=3, deliver_s=0.0335),
-                        command(3, [0, 0, 0], h=4, deliver_s=0.0335)])  # beyond the run's periods
+    plant.step(0.0435, [command(1, [0, 0, 0], h=3, deliver_s=0.0435),
+                        command(3, [0, 0, 0], h=4, deliver_s=0.0435)])  # beyond the run's periods
     delays = plant.stats()["loop_delay_s"]
     assert [[h for h, _ in robot] for robot in delays] == [[0, 3], [], [0]]
-    assert delays[0][0][1] == pytest.approx(0.004, abs=1e-15) and delays[0][1][1] == pytest.approx(0.0035, abs=1e-15)
+    assert delays[0][0][1] == pytest.approx(0.004, abs=1e-15) and delays[0][1][1] == pytest.approx(0.0135, abs=1e-15)
     assert delays[2][0][1] == pytest.approx(0.004, abs=1e-15)
     assert plant.stats()["commands_applied"] == [2, 1, 2]
 
