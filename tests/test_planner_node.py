@@ -250,3 +250,11 @@ def test_warm_up_issues_nothing_and_counts_nothing(far):
     planner = predicting(law)
     planner.warm_up()
     assert planner.stats()["plans"] == 0 and planner.predictor.pieces == [] and planner.next_wakeup_s() is None
+
+
+def test_by_default_a_predicted_plan_applies_at_its_own_instant_and_nothing_is_filled_in(far):
+    scenario, _, law = far
+    planner = PlannerBehaviour(law, hold_s=HOLD, compensation="predict", sample_time_s=lambda h: h * T)
+    (plan,) = plans(planner.step(0.0, [measurement(0, 0.0, scenario.q0)]))
+    assert plan["apply_at_s"] == 0.0 and planner.next_wakeup_s() is None
+    assert planner.stats()["capped_gains"] == 0  # no uncertainty by default
