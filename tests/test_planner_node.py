@@ -72,9 +72,11 @@ def test_each_new_sample_gets_one_plan_with_the_documented_fields_and_old_ones_n
     assert planner.step(0.004, [measurement(0, 0.0, np.ones(9))]) == []
     out = planner.step(0.013, [measurement(2, 0.02, np.ones(9)), measurement(1, 0.01, np.ones(9))])
     assert [p["h"] for p in plans(out)] == [2]
+    out = planner.step(0.033, [measurement(1, 0.01, np.ones(9)), measurement(3, 0.03, np.ones(9))])
+    assert [p["h"] for p in plans(out)] == [3]  # an old one first does not hide a new one after it
     stats = planner.stats()
     assert (stats["plans"], stats["failed_line_searches"], stats["late_measurements"], stats["filled_in"],
-            stats["capped_gains"]) == (2, 0, 0, 0, 0)
+            stats["capped_gains"]) == (3, 0, 0, 0, 0)
 
 
 @pytest.mark.parametrize("uncertainty_s, capped", [(T, True), (0.02, True), (T - 1e-6, False), (0.0, False)])
@@ -258,3 +260,15 @@ def test_by_default_a_predicted_plan_applies_at_its_own_instant_and_nothing_is_f
     (plan,) = plans(planner.step(0.0, [measurement(0, 0.0, scenario.q0)]))
     assert plan["apply_at_s"] == 0.0 and planner.next_wakeup_s() is None
     assert planner.stats()["capped_gains"] == 0  # no uncertainty by default
+
+
+def test_a_prediction_the_cables_cannot_follow_is_an_error_event_and_no_plan(far):
+    scenario, model, _ = far
+    law = FixedLaw(gain_per_s=1000.0, model=model, q_ref=scenario.q_ref)  # 1000 m/s: 4 m in 4 ms
+    planner = predicting(law, 0.004)
+    assert len(plans(planner.step(0.001, [measurement(0, 0.0, scenario.q0)]))) == 1
+    out = planner.step(T + 0.001, [measurement(1, T, scenario.q0)])
+    assert plans(out) == []
+    (error,) = events(out)
+    assert error["level"] == "error" and error["node"] == "planner"
+    assert error["text"].startswith("sample 1: no prediction (") and error["text"].endswith("); no plan")
