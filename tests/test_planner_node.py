@@ -39,11 +39,12 @@ class FixedLaw:
     q_ref: np.ndarray = field(default_factory=lambda: np.zeros(9))
     model: object = None
     calls: list = field(default_factory=list)
+    direction: np.ndarray = field(default_factory=lambda: np.ones(9))
 
     def plan(self, q, t_s=0.0):
         self.calls.append((np.array(q, dtype=float), t_s))
         search = LineSearchResult(self.gain_per_s * self.period_s, 0.0, np.full(9, 7.0), self.status, 1, self.message)
-        return OnlinePlan(self.gain_per_s, search, np.full(9, self.gain_per_s))
+        return OnlinePlan(self.gain_per_s, search, self.gain_per_s * self.direction)
 
 
 def measurement(h: int, t_sample_s: float, q, deliver_s: float | None = None):
@@ -264,7 +265,8 @@ def test_by_default_a_predicted_plan_applies_at_its_own_instant_and_nothing_is_f
 
 def test_a_prediction_the_cables_cannot_follow_is_an_error_event_and_no_plan(far):
     scenario, model, _ = far
-    law = FixedLaw(gain_per_s=1000.0, model=model, q_ref=scenario.q_ref)  # 1000 m/s: 4 m in 4 ms
+    # Robot 1 alone at 1000 m/s: 4 m away from the others in 4 ms, out of the cables' reach.
+    law = FixedLaw(gain_per_s=1000.0, model=model, q_ref=scenario.q_ref, direction=np.eye(9)[0])
     planner = predicting(law, 0.004)
     assert len(plans(planner.step(0.001, [measurement(0, 0.0, scenario.q0)]))) == 1
     out = planner.step(T + 0.001, [measurement(1, T, scenario.q0)])
