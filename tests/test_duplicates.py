@@ -174,8 +174,13 @@ def test_skytow_run_with_duplication_and_no_jitter_converges_with_no_node_dead(t
     # The offline gain's guaranteed contraction on r = 0.5 is rho = 0.874 per period (26).
     assert offline["final_error"] < 0.874 ** 20 * offline["error_norm"][0]
     assert offline["samples"]["duplicated"] > 0
-    refused = [offline["rejected"][f"agent-{i}"]["duplicate"] for i in (1, 2, 3)]
-    assert refused == [offline["samples"]["duplicated"]] * 3
+    refused = [offline["rejected"].get(f"agent-{i}", {}).get("duplicate", 0) for i in (1, 2, 3)]
+    # Every extra copy is refused as a duplicate, except perhaps those of the last sample: sent
+    # at the end and due 4 ms after it, they are never granted, and whether their second copy
+    # reaches an agent before it sends its final counters is a race (seen once in CI: 3 of 4).
+    sent = offline["samples"]["duplicated"]
+    last_copies = 1
+    assert all(sent - last_copies <= count <= sent for count in refused), (refused, sent)
 
 
 def offline_gain(part: dict) -> float:
