@@ -10,7 +10,10 @@ For each strategy the orchestrator:
    publishes the time origin and waits; meanwhile it records what the nodes sent, by the
    same :class:`TraceRecorder` as ``skytow simulate`` (sim time: from the bytes each report
    carries, so it never takes the data streams whose routing it serves; wall time: from
-   the bus);
+   the bus), by way of a :class:`TraceJournal` on disk: the messages are appended to
+   ``trace.journal`` in the log folder as they come (flushed at least every
+   :data:`orchestrator.trace.JOURNAL_FLUSH_S`), and read back into the trace at the end, so
+   the orchestrator's memory does not grow with the run's length;
 4. watches liveliness (tokens, and the exit of the processes it started): see "Faults";
 5. stops every node (``ctl/stop``, then SIGTERM, then SIGKILL) and collects their counters.
 
@@ -50,7 +53,7 @@ import zenoh
 from orchestrator import build
 from orchestrator.launch import NodeSpec, ProcessGroup, node_command
 from orchestrator.scenario import Scenario
-from orchestrator.trace import Trace, TraceRecorder
+from orchestrator.trace import Trace, TraceJournal, TraceRecorder
 from transport import control
 from transport.access import AUTH_FILE_ENV, Access, credentials_from_env
 from transport.codec import CodecError, decode
@@ -66,6 +69,8 @@ FINAL_TIMEOUT_S = 10.0
 DEATH_NOTICE_TIMEOUT_S = 10.0
 FAULT_ACTIONS = ("kill", "restart")
 AUTH_DICTIONARY_NAME = "zenoh-auth.txt"
+# The trace's messages as they came, in the part's log folder (TraceJournal).
+JOURNAL_NAME = "trace.journal"
 # Sim clock: between grants, who is alive is looked at on every liveliness event and at
 # least this often (a process's exit is polled, and polling six of them each grant costs).
 MEMBERSHIP_POLL_S = 0.05
@@ -175,8 +180,12 @@ class BusRun:
         self.prefix = run_prefix(run_id)
         # SimpleQueue: a C queue whose blocking get wakes faster than queue.Queue's Condition.
         self.inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
-        # Sim time: what the nodes reported they sent, not yet decoded into the recorder.
-        self.undecoded: list[tuple[str, bytes]] = []
+        # What the trace is made of goes to disk as it comes (read back at the end); the
+        # plant's latest truth, undecoded, is all that stays (for the status line).
+        self.journal_path = log_dir / JOURNAL_NAME
+        self.journal: TraceJournal | None = None
+        self.latest_truth: bytes | None = None
+        self._truth_decoded: tuple[bytes | None, tuple | None] = (None, None)
         self.membership_seen: tuple[int, float] = (-1, 0.0)
         control_ = scenario.control
         self.recorder = TraceRecorder(strategy=strategy, period_s=control_.period_s, periods=control_.periods,
@@ -201,7 +210,9 @@ class BusRun:
         init_quiet_logging()
         endpoint = self.endpoint = self.listen or loopback_endpoint(free_tcp_port())
         start = time.perf_counter()
-        with zenoh.open(self._config(endpoint)) as session, ProcessGroup(self.log_dir) as group:
+        with TraceJournal(self.journal_path) as journal, zenoh.open(self._config(endpoint)) as session, \
+                ProcessGroup(self.log_dir) as group:
+            self.journal = journal
             self.group = group  # the node processes, by name (tests kill one by its pid)
             # Sim time: the reports carry what each node sent, so the orchestrator takes only the
             # control plane. Were it to take every data stream too, its callbacks would hold up the
@@ -360,12 +371,14 @@ class BusRun:
         try:
             key, data = self.inbox.get(timeout=timeout_s)
         except queue.Empty:
+            self.journal.flush_due()
             return
         while True:
             self._dispatch(key[len(self.prefix):], data)
             try:
                 key, data = self.inbox.get_nowait()
             except queue.Empty:
+                self.journal.flush_due()
                 return
 
     def _dispatch(self, item: str, data: bytes) -> None:
@@ -380,7 +393,7 @@ class BusRun:
             if message["kind"] in ("done", "final") and isinstance(message.get("node"), str):
                 table[message["node"]] = message
         elif not (item.startswith("clock/") or item.startswith("ctl/") or item.startswith("alive/")):
-            self.recorder.receive(item, data)  # wall time: data comes straight off the bus
+            self._record(item, data)  # wall time: data comes straight off the bus
 
     def _foreign_note(self, nodes) -> str:
         """What the reports refused for their control version said, for ``nodes``."""
@@ -394,11 +407,15 @@ class BusRun:
         return "".join(f"\n  {name}'s log ends with:\n    " + tail.replace("\n", "\n    ")
                        for name, tail in tails if tail)
 
+    def _record(self, stream: str, data: bytes) -> None:
+        """One data message of the trace: to the journal, undecoded."""
+        self.journal.write(stream, data)
+        if stream == "truth":
+            self.latest_truth = data
+
     def _flush_recorder(self) -> None:
-        """Decode into the trace recorder what the sim-time reports carried so far."""
-        undecoded, self.undecoded = self.undecoded, []
-        for item, data in undecoded:
-            self.recorder.receive(item, data)
+        """Read the run's journal back into the trace recorder (the journal is closed)."""
+        self.recorder.replay(self.journal_path)
 
     def _drive_sim(self, session: zenoh.Session, watcher: LivelinessWatcher, group: ProcessGroup) -> None:
         behaviours = {name: build.behaviour(name, self.scenario, self.strategy, self.gain_per_s) for name in self.nodes}
@@ -445,7 +462,8 @@ class BusRun:
                     scheduler.done(name, report["sent"], report["next_wakeup_s"])
                     reports.append(report)
                     # Decoded at the end of the run, off the clock's critical path.
-                    self.undecoded.extend((key[0], data) for key, data in zip(report["sent"], report["data"]))
+                    for key, data in zip(report["sent"], report["data"]):
+                        self._record(key[0], data)
                     waiting.discard(name)
             if self._membership_due(watcher):
                 self._sim_membership(scheduler, subscriptions, watcher, group, grant.t_s)
@@ -513,9 +531,12 @@ class BusRun:
             self.status(self._status_line(now, end_s))
 
     def _has_last_truth(self) -> bool:
-        """Whether the plant's truth of the last sample has been heard (wall time)."""
-        periods = self.scenario.control.periods
-        return periods in self.recorder.truth or any(d["node"] == "plant" for d in self.deaths)
+        """Whether the plant's truth of the last sample has been heard (wall time: the plant
+        sends its samples in order, the last one last)."""
+        if any(d["node"] == "plant" for d in self.deaths):
+            return True
+        latest = self._latest_truth()
+        return latest is not None and latest[0] >= self.scenario.control.periods
 
     def _status_line(self, t_s: float, end_s: float) -> str:
         latest = self._latest_q()
@@ -529,17 +550,25 @@ class BusRun:
 
     def _latest_q(self) -> tuple[float, np.ndarray] | None:
         """The latest sampled configuration and its instant (the plant sends its samples in
-        order). In sim time only that one report is decoded here: the rest waits for the end of
-        the run, off the clock's critical path."""
-        for item, data in reversed(self.undecoded):
-            if item == "truth":
-                try:
-                    message = decode(data)
-                    return message.t_s, np.asarray(message.body["q"], dtype=float)
-                except CodecError:
-                    break
-        truths = self.recorder.truth
-        return truths[next(reversed(truths))] if truths else None
+        order)."""
+        latest = self._latest_truth()
+        return None if latest is None else latest[1:]
+
+    def _latest_truth(self) -> tuple[int, float, np.ndarray] | None:
+        """``(h, t_s, q)`` of the plant's latest truth, or None. Only that one message is
+        decoded here (once): the rest waits for the end of the run, off the clock's path."""
+        data = self.latest_truth
+        if data is None:
+            return None
+        if self._truth_decoded[0] is data:
+            return self._truth_decoded[1]
+        try:
+            message = decode(data)
+            latest = (int(message.body["h"]), message.t_s, np.asarray(message.body["q"], dtype=float))
+        except (CodecError, KeyError, TypeError, ValueError):
+            latest = None
+        self._truth_decoded = (data, latest)
+        return latest
 
     def _stop_nodes(self, session: zenoh.Session, group: ProcessGroup) -> None:
         session.put(self.prefix + "ctl/stop", control.pack("stop"))

@@ -10,8 +10,11 @@ from __future__ import annotations
 import csv
 import json
 import math
+import struct
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
@@ -19,6 +22,14 @@ from transport.codec import CodecError, decode
 
 # |e| below which a run counts as converged (the issue's "time to |e| < 1e-6").
 CONVERGED_ERROR = 1e-6
+# The trace journal (:class:`TraceJournal`): its first line, and each record's head (the
+# orchestrator's wall clock when the message came, Unix s; the stream name's and the
+# message's lengths in bytes).
+JOURNAL_MAGIC = b"skytow trace journal 1\n"
+_RECORD = struct.Struct("<dHI")
+# A journal's buffer reaches the file at least this often while messages come (and on every
+# look of the orchestrator's loop): a ``kill -9`` loses at most about this much of the trace.
+JOURNAL_FLUSH_S = 0.5
 
 
 @dataclass
@@ -141,6 +152,11 @@ class TraceRecorder:
         elif stream == "event":
             self.events.append({"t_s": message.t_s, "node": body["node"], "level": body["level"], "text": body["text"]})
 
+    def replay(self, path: Path) -> None:
+        """Receive every message of the journal at ``path``, in the order it was written."""
+        for _, stream, data in read_journal(path):
+            self.receive(stream, data)
+
     def trace(self) -> Trace:
         missing = [h for h in range(self.periods + 1) if h not in self.truth]
         if missing:
@@ -161,6 +177,82 @@ class TraceRecorder:
             u=self.u.tolist(), events=self.events,
             deliveries=sorted(self.deliveries, key=lambda d: (d[3], d[0], d[1], d[2], d[4])),
         )
+
+
+class TraceJournal:
+    """What a run's trace is made of, appended to a file as it comes: every data message the
+    orchestrator records (the stream and the wire bytes, undecoded), so that nothing of the
+    trace grows in memory however long the run, and a ``kill -9`` of the orchestrator loses
+    at most the last :data:`JOURNAL_FLUSH_S` of it. :meth:`TraceRecorder.replay` reads it
+    back into the same trace the messages would have made in memory (the same order, the
+    same bits).
+
+    The file: :data:`JOURNAL_MAGIC`, then records of ``<dHI`` (arrival, Unix s; the stream's
+    length; the message's length), the stream (UTF-8) and the message. :func:`read_journal`
+    stops at a record cut short (the last one of a killed run)."""
+
+    def __init__(self, path: Path, *, clock=time.time):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._clock = clock
+        self._file = open(self.path, "wb")
+        self._file.write(JOURNAL_MAGIC)
+        self._file.flush()
+        self.records = 0
+        self.bytes = len(JOURNAL_MAGIC)
+        self._flushed_at = clock()
+        self._dirty = False
+
+    def write(self, stream: str, data: bytes) -> None:
+        name = stream.encode()
+        now = self._clock()
+        record = _RECORD.pack(now, len(name), len(data)) + name + data
+        self._file.write(record)
+        self.records += 1
+        self.bytes += len(record)
+        self._dirty = True
+        if now - self._flushed_at >= JOURNAL_FLUSH_S:
+            self.flush()
+
+    def flush_due(self) -> None:
+        """Flush if anything waits and :data:`JOURNAL_FLUSH_S` has passed since the last flush."""
+        if self._dirty and self._clock() - self._flushed_at >= JOURNAL_FLUSH_S:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self._file.closed:
+            self._file.flush()
+        self._flushed_at = self._clock()
+        self._dirty = False
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._file.close()
+
+    def __enter__(self) -> "TraceJournal":
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        self.close()
+
+
+def read_journal(path: Path) -> Iterator[tuple[float, str, bytes]]:
+    """``(arrival Unix s, stream, message bytes)`` of each whole record of the journal at
+    ``path`` (:class:`TraceJournal`), in order; a last record cut short is left out."""
+    with open(path, "rb") as handle:
+        head = handle.read(len(JOURNAL_MAGIC))
+        if head != JOURNAL_MAGIC:
+            raise ValueError(f"{path}: not a skytow trace journal (it starts {head[:24]!r}, "
+                             f"expected {JOURNAL_MAGIC!r})")
+        while True:
+            fixed = handle.read(_RECORD.size)
+            if len(fixed) < _RECORD.size:
+                return
+            arrival, name_length, data_length = _RECORD.unpack(fixed)
+            body = handle.read(name_length + data_length)
+            if len(body) < name_length + data_length:
+                return
+            yield arrival, body[:name_length].decode(), body[name_length:]
 
 
 def write_json(path: Path, data) -> None:

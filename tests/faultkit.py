@@ -63,7 +63,8 @@ class Tap:
 
 def bus_run(tmp_path: Path, strategy: str = "offline", *, faults=(), gain_per_s: float | None = None,
             scenario=None, scenario_path=None, **kwargs) -> tuple[BusRun, Tap]:
-    """A :class:`BusRun` listening on a free loopback port, with a :class:`Tap` on its recorder."""
+    """A :class:`BusRun` listening on a free loopback port, with a :class:`Tap` on what it
+    records as the run goes (the messages it journals: the recorder reads them back at the end)."""
     if scenario is None:
         scenario, scenario_path = scenario_file(tmp_path)
     gain = build.design_gain(scenario).gain_per_s if gain_per_s is None else gain_per_s
@@ -73,13 +74,13 @@ def bus_run(tmp_path: Path, strategy: str = "offline", *, faults=(), gain_per_s:
                  listen=kwargs.pop("listen", None) or loopback_endpoint(free_tcp_port()),
                  faults=[Fault.parse(f) if isinstance(f, str) else f for f in faults], **kwargs)
     tap = Tap()
-    original = bus.recorder.receive
+    original = bus._record
 
-    def receive(stream: str, data: bytes) -> None:
+    def record(stream: str, data: bytes) -> None:
         tap.receive(stream, data)
         original(stream, data)
 
-    bus.recorder.receive = receive
+    bus._record = record
     return bus, tap
 
 
