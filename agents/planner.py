@@ -29,6 +29,7 @@ capped at :data:`UNCERTAIN_DELAY_MAX_KT`.
 from __future__ import annotations
 
 import time
+from array import array
 from typing import Callable, Sequence
 
 import numpy as np
@@ -68,7 +69,7 @@ class PlannerBehaviour:
         # Where the last plan's line search ended: the configuration at the end of its hold if
         # the robots follow it, within rounding of the next prediction (its warm start).
         self.plan_end: np.ndarray | None = None
-        self.compute_s: list[float] = []
+        self.compute_s = array("d")  # per plan, 8 bytes each (a long run stays small)
         self.last_h = -1
         self.failed = 0
         self.late = 0

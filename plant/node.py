@@ -21,6 +21,7 @@ and its events (slack cables, saturated thrust) go out as ``event`` messages.
 
 from __future__ import annotations
 
+from array import array
 from typing import Callable, Sequence
 
 import numpy as np
@@ -60,9 +61,11 @@ class PlantBehaviour:
         self.sample_time_s = sample_time_s
         self.next_sample = 0
         self.applied = [0] * N_ROBOTS
-        # Control-loop delay of each applied command, per robot: [h, from t_h to now (s)].
-        self.loop_delay_s: list[list[list[float]]] = [[] for _ in range(N_ROBOTS)]
-        self.sample_lateness_s: list[float] = []
+        # Control-loop delay of each applied command, per robot: h and the time from t_h to
+        # now (s), in flat arrays (16 bytes a command: a long run's memory stays small).
+        self._delay_h = [array("q") for _ in range(N_ROBOTS)]
+        self._delay_s = [array("d") for _ in range(N_ROBOTS)]
+        self._lateness_s = array("d")
         self.kinematics_failures = 0
         self._warned = {"singular": False, "slack": False}
         # sigma_min(A_q) and the smallest tension, and the q (its bytes) they are of (_health).
@@ -107,9 +110,10 @@ class PlantBehaviour:
             self.applied[robot] += 1
             h = int(message.body["h"])
             if 0 <= h <= self.periods and message.body["gain_per_s"] > 0:
-                self.loop_delay_s[robot].append([h, now_s - self.sample_time_s(h)])
+                self._delay_h[robot].append(h)
+                self._delay_s[robot].append(now_s - self.sample_time_s(h))
         if self.next_sample <= self.periods and self.sample_time_s(self.next_sample) <= now_s:
-            self.sample_lateness_s.append(now_s - self.sample_time_s(self.next_sample))
+            self._lateness_s.append(now_s - self.sample_time_s(self.next_sample))
             self.physics.sample(self.next_sample, now_s)
             out.append(Outgoing("truth", "truth", {
                 "h": self.next_sample, "q": self.q.tolist(), "p": self.p.tolist(),
@@ -160,6 +164,16 @@ class PlantBehaviour:
                 out.append(event(self.name, "warning" if bad else "info",
                                  text if bad else f"cleared: {text}"))
         return out
+
+    @property
+    def loop_delay_s(self) -> list[list[list[float]]]:
+        """Per robot, ``[h, delay_s]`` of each command applied: from ``t_h`` to its application."""
+        return [[[h, delay] for h, delay in zip(hs, delays)] for hs, delays in zip(self._delay_h, self._delay_s)]
+
+    @property
+    def sample_lateness_s(self) -> list[float]:
+        """Per sample taken, how late after its instant (s)."""
+        return self._lateness_s.tolist()
 
     def stats(self) -> dict:
         physics = self.physics.stats()

@@ -31,6 +31,7 @@ import queue
 import signal
 import sys
 import time
+from array import array
 from collections import Counter
 from typing import Any
 
@@ -101,7 +102,7 @@ class NodeProcess:
         # Grants are numbered by the clock owner; one not newer than the last seen is a
         # replay (or garbage) and is never served.
         self.last_grant_step = 0
-        self.latencies_s: list[float] = []
+        self.latencies_s = array("d")  # 8 bytes a sample
         self.t0_unix_s: float | None = None
         self.delayed: list[tuple[float, int, Sent]] = []
         self.sequence = 0
@@ -272,5 +273,5 @@ class NodeProcess:
         counters["control_rejected"] = sum(self.control_rejects.values())
         counters["control_rejected_by_reason"] = dict(sorted(self.control_rejects.items()))
         if self.latencies_s:
-            counters["latencies_s"] = self.latencies_s
+            counters["latencies_s"] = self.latencies_s.tolist()
         return counters

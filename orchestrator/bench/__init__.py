@@ -36,7 +36,7 @@ def _say(quiet: bool, text: str) -> None:
 
 # The figure groups, in the order, as ``skytow bench --only`` names them.
 GROUPS = ("online_gain", "prediction", "mu_hat", "transport", "loop_delay", "smallest_period", "sim_throughput",
-          "plant", "paths", "secure")
+          "plant", "paths", "secure", "soak")
 
 
 def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUPS) -> list[Figure]:
@@ -112,6 +112,11 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
         if "secure" in only:
             _say(quiet, "bench: the cost of security, secure against --insecure in alternating pairs")
             figures.append(loop.secure_cost(work, pairs=1 if quick else 2))
+        if "soak" in only:
+            periods = 500 if quick else loop.SOAK_PERIODS
+            _say(quiet, f"bench: soak, every process's RSS over a {periods}-period wall-time run "
+                        f"at T = {loop.SOAK_PERIOD_MS:g} ms")
+            figures.append(loop.soak(work, periods=periods))
     return figures
 
 

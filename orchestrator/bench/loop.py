@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import resource
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -26,6 +27,13 @@ MISSED_GOAL = 0.01
 MIN_SWEEP_PERIODS = 300
 PERIOD_GOAL_MS = 2.0
 SIM_SPEED_GOAL = 5.0
+# The soak: a long wall-time run, each process's RSS looked at once a second; its start is
+# the look SOAK_SETTLE_S into the clock-driven part (the first periods fill caches and pools).
+SOAK_PERIODS = 3000
+SOAK_PERIOD_MS = 10.0
+SOAK_SETTLE_S = 2.0
+SOAK_LOOK_S = 1.0
+SOAK_GOAL_MB_PER_10K = 1.0
 
 
 class _MeasuredRun(BusRun):
@@ -68,6 +76,79 @@ def _cpu_time_s(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _rss_mb(pid: int) -> float | None:
+    """The resident set of process ``pid`` now (VmRSS), MB; None if it has gone."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
+class _SoakRun(_MeasuredRun):
+    """A wall-time :class:`BusRun` whose every process's RSS is looked at once a second
+    during the clock-driven part: ``rss_series`` is a list of ``(s since the drive began,
+    {process: MB})``, the orchestrator (this process) included."""
+
+    rss_series: list = []
+
+    def _drive_wall(self, session, watcher, group) -> None:
+        self.rss_series = []
+        stop = threading.Event()
+        began = time.monotonic()
+        pids = {"orchestrator": os.getpid(), **{name: p.pid for name, p in group.processes.items()}}
+
+        def look() -> None:
+            while True:
+                self.rss_series.append((time.monotonic() - began, {name: _rss_mb(pid) for name, pid in pids.items()}))
+                if stop.wait(SOAK_LOOK_S):
+                    return
+
+        looker = threading.Thread(target=look, name="soak-rss", daemon=True)
+        looker.start()
+        try:
+            super()._drive_wall(session, watcher, group)
+        finally:
+            stop.set()
+            looker.join()
+        self.rss_series.append((time.monotonic() - began, {name: _rss_mb(pid) for name, pid in pids.items()}))
+
+
+def soak(work: Path, *, periods: int = SOAK_PERIODS, period_ms: float = SOAK_PERIOD_MS) -> Figure:
+    """Memory in a long wall-time run (the paper's far scenario, online, ``periods`` periods at
+    ``period_ms``): each process's RSS at the start (:data:`SOAK_SETTLE_S` into the run) and at
+    the end of the clock-driven part, its growth scaled to 10,000 periods; the value is the
+    largest growth of any process, against the goal of under 1 MB per 10,000 periods."""
+    name = "soak"
+    title = f"soak: RSS growth per 10k periods, largest process ({periods} periods, T = {period_ms:g} ms, wall)"
+    goal = f"< {SOAK_GOAL_MB_PER_10K:g} MB / 10k periods, every process"
+    try:
+        bus, summary = _run(PAPER_SCENARIO, "online", "wall", work, run_class=_SoakRun, periods=periods,
+                            period_s=period_ms * 1e-3)
+    except (RunFailure, RuntimeError) as error:
+        return failed(name, title, "MB", goal, str(error))
+    series = bus.rss_series
+    settled = [entry for entry in series if entry[0] >= SOAK_SETTLE_S]
+    if len(settled) < 2:
+        return failed(name, title, "MB", goal, f"the run was too short for a soak: {len(series)} looks")
+    (start_s, start), (end_s, end) = settled[0], settled[-1]
+    periods_between = (end_s - start_s) / (period_ms * 1e-3)
+    growth = {process: {"start_mb": start[process], "end_mb": end[process],
+                        "growth_mb_per_10k": (end[process] - start[process]) * 1e4 / periods_between}
+              for process in start if start[process] is not None and end.get(process) is not None}
+    if not growth:
+        return failed(name, title, "MB", goal, "no process's RSS could be read")
+    largest = max(growth.values(), key=lambda g: g["growth_mb_per_10k"])["growth_mb_per_10k"]
+    return Figure(name, title, largest, "MB / 10k periods", baseline=SOAK_GOAL_MB_PER_10K,
+                  ratio=largest / SOAK_GOAL_MB_PER_10K, ratio_kind="x goal", goal=goal,
+                  met=largest < SOAK_GOAL_MB_PER_10K,
+                  detail={"per_process": growth, "from_s": start_s, "to_s": end_s, "periods": periods,
+                          "periods_between": periods_between, "missed_periods": summary["wall"]["missed_periods"],
+                          "journal_bytes": bus.journal_path.stat().st_size if bus.journal_path.exists() else None})
+
+
 def _peak_rss_mb(pid: int) -> float | None:
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
@@ -79,7 +160,7 @@ def _peak_rss_mb(pid: int) -> float | None:
 
 
 def _run(path: Path, strategy: str, clock: str, work: Path, *, initial: dict | None = None, secure: bool = False,
-         **control) -> tuple[_MeasuredRun, dict]:
+         run_class: type = _MeasuredRun, **control) -> tuple[_MeasuredRun, dict]:
     overrides = {"control": control, "run": {"clock": clock}} | ({"initial": initial} if initial else {})
     scenario = scenarios.with_overrides(scenarios.load(path), overrides)
     design = build.design_gain(scenario)
@@ -89,7 +170,7 @@ def _run(path: Path, strategy: str, clock: str, work: Path, *, initial: dict | N
     scenario_path.write_text(resolved.to_json())
     run_id = f"bench-{tag}-{int(time.time())}"
     access = secure_access(resolved, strategy, gain_per_s=design.gain_per_s, run_id=run_id) if secure else None
-    bus = _MeasuredRun(resolved, strategy, gain_per_s=design.gain_per_s, clock=clock,
+    bus = run_class(resolved, strategy, gain_per_s=design.gain_per_s, clock=clock,
                        run_id=run_id, scenario_path=scenario_path, log_dir=work / tag, access=access)
     result = bus.execute()
     summary = report.strategy_summary(result, period_s=resolved.control.period_s, periods=resolved.control.periods,
