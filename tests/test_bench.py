@@ -199,4 +199,54 @@ def test_sim_throughput_without_runs_says_why_in_all_three_figures():
                             (loop.sim_throughput([], error="node plant exited with status 1"), "status 1")):
         assert [f.name for f in figures] == ["sim_throughput", "cpu_per_period", "rss"]
         assert all(f.value is None and reason in f.detail["error"] for f in figures)
-        assert figures[0].met is False
+        assert figures[0].met is None  # its goal is against the ceiling (sim_vs_ceiling)
+
+
+def test_goals_against_the_limits_are_ratios_of_the_same_runs_figures():
+    from orchestrator.bench import loop
+    from orchestrator.bench.figures import Figure
+
+    cores = os.cpu_count() or 1
+    floor = Figure("period_floor", "floor", 4.0, "ms")  # CPU for one period's messages
+    against = loop.period_against_floor(Figure("smallest_period", "s", 7.0, "ms"), floor)
+    assert against.baseline == pytest.approx(4.0 / cores) and against.ratio == pytest.approx(7.0 * cores / 4.0)
+    assert against.met is (7.0 * cores / 4.0 <= 2.0) and against.goal == "<= 2x floor period"
+    assert loop.period_against_floor(Figure("smallest_period", "s", 4.0 / cores, "ms"), floor).met is True
+    assert loop.period_against_floor(Figure("smallest_period", "s", None, "ms"), floor).met is False
+    ceiling = Figure("sim_ceiling", "c", 5.0, "sim s / wall s", detail={"speeds": [4.0, 5.0, 6.0]})
+    for speed, met in ((4.0, True), (3.9, False)):
+        ratio = loop.throughput_against_ceiling(Figure("sim_throughput", "t", speed, "sim s / wall s"), ceiling)
+        assert ratio.baseline == 5.0 and ratio.ratio == pytest.approx(speed / 5.0) and ratio.met is met
+    missing = loop.throughput_against_ceiling(Figure("sim_throughput", "t", 2.0, "x"), Figure("sim_ceiling", "c", None, "x"))
+    assert missing.met is False and "not measured" in missing.detail["error"]
+
+
+def test_soak_figure_scales_each_processs_growth_to_10k_periods():
+    from orchestrator.bench import loop
+
+    series = [(0.0, {"orchestrator": 90.0, "plant": 50.0}),  # before the settle: not the start
+              (2.5, {"orchestrator": 100.0, "plant": 50.0}),
+              (3.5, {"orchestrator": 100.2, "plant": 50.1}),
+              (12.5, {"orchestrator": 100.5, "plant": None})]  # the plant gone at the end: left out
+    figure = loop.soak_figure(series, name="soak", title="soak", goal="< 1", periods=1300, period_ms=10.0)
+    # 10 s between the looks at T = 10 ms: 1000 periods; 0.5 MB over them is 5 MB per 10k.
+    assert figure.detail["periods_between"] == pytest.approx(1000.0)
+    assert figure.detail["per_process"] == {"orchestrator": {"start_mb": 100.0, "end_mb": 100.5,
+                                                             "growth_mb_per_10k": pytest.approx(5.0)}}
+    assert figure.value == pytest.approx(5.0) and figure.ratio == pytest.approx(5.0) and figure.met is False
+    flat = [(2.0, {"a": 10.0}), (12.0, {"a": 10.05})]
+    assert loop.soak_figure(flat, name="s", title="s", goal="g", periods=1000, period_ms=10.0).met is True
+    short = loop.soak_figure(series[:2], name="s", title="s", goal="g", periods=10, period_ms=10.0)
+    assert short.value is None and short.met is False and "too short" in short.detail["error"]
+
+
+def test_soak_run_looks_at_every_process(tmp_path):
+    """A short soak for real: the orchestrator and the six nodes, each with its RSS at both ends."""
+    from orchestrator.bench import loop
+
+    figure = loop.soak(tmp_path, periods=400)
+    assert "error" not in figure.detail, figure.detail
+    assert set(figure.detail["per_process"]) == {"orchestrator", "plant", "sensor", "planner",
+                                                 "agent-1", "agent-2", "agent-3"}
+    assert all(entry["start_mb"] > 10 for entry in figure.detail["per_process"].values())
+    assert figure.detail["journal_bytes"] > 400 * 100  # the trace went to disk as it came

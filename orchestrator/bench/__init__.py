@@ -91,7 +91,8 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
             _say(quiet, "bench: raw Zenoh's CPU per message (the smallest period's floor)")
             # At the goal's period each node sees a message about every period.
             raw = transport.raw_message_cpu(1e3 / loop.PERIOD_GOAL_MS, count=300 if quick else 1000)
-            figures += [smallest, loop.period_floor(raw, messages)]
+            floor = loop.period_floor(raw, messages)
+            figures += [smallest, floor, loop.period_against_floor(smallest, floor)]
         if "sim_throughput" in only:
             _say(quiet, "bench: sim-time throughput, in rounds with its ceiling (the same messages, no work)")
             runs, errors = [], []
@@ -108,7 +109,7 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
             while len(runs) + len(errors) < rounds:  # the ceiling failed before its rounds were done
                 sim_run()
             throughput, cpu, memory = loop.sim_throughput(runs, error=errors[0] if errors else None)
-            figures += [throughput, ceiling, cpu, memory]
+            figures += [throughput, ceiling, loop.throughput_against_ceiling(throughput, ceiling), cpu, memory]
         if "secure" in only:
             _say(quiet, "bench: the cost of security, secure against --insecure in alternating pairs")
             figures.append(loop.secure_cost(work, pairs=1 if quick else 2))

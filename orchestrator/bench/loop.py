@@ -26,7 +26,11 @@ MISSED_GOAL = 0.01
 # Enough periods that "fewer than 1% missed" is not decided by a single period (300: < 3).
 MIN_SWEEP_PERIODS = 300
 PERIOD_GOAL_MS = 2.0
-SIM_SPEED_GOAL = 5.0
+# The goals against the machine's limits (issue 18), each a ratio measured in the same run:
+# the smallest period within this many floor periods (the floor's CPU for one period's
+# messages over the cores), and sim time at least this fraction of its ceiling.
+PERIOD_FLOOR_GOAL = 2.0
+SIM_CEILING_GOAL = 0.8
 # The soak: a long wall-time run, each process's RSS looked at once a second; its start is
 # the look SOAK_SETTLE_S into the clock-driven part (the first periods fill caches and pools).
 SOAK_PERIODS = 3000
@@ -129,7 +133,16 @@ def soak(work: Path, *, periods: int = SOAK_PERIODS, period_ms: float = SOAK_PER
                             period_s=period_ms * 1e-3)
     except (RunFailure, RuntimeError) as error:
         return failed(name, title, "MB", goal, str(error))
-    series = bus.rss_series
+    return soak_figure(bus.rss_series, name=name, title=title, goal=goal, periods=periods, period_ms=period_ms,
+                       missed_periods=summary["wall"]["missed_periods"],
+                       journal_bytes=bus.journal_path.stat().st_size if bus.journal_path.exists() else None)
+
+
+def soak_figure(series: list, *, name: str, title: str, goal: str, periods: int, period_ms: float,
+                missed_periods: int | None = None, journal_bytes: int | None = None) -> Figure:
+    """The soak figure from ``series`` (``(s since the drive began, {process: RSS MB})``, a look
+    a second): from the first look at or after :data:`SOAK_SETTLE_S` to the last, each
+    process's growth scaled to 10,000 periods of ``period_ms``; the largest is the value."""
     settled = [entry for entry in series if entry[0] >= SOAK_SETTLE_S]
     if len(settled) < 2:
         return failed(name, title, "MB", goal, f"the run was too short for a soak: {len(series)} looks")
@@ -145,8 +158,8 @@ def soak(work: Path, *, periods: int = SOAK_PERIODS, period_ms: float = SOAK_PER
                   ratio=largest / SOAK_GOAL_MB_PER_10K, ratio_kind="x goal", goal=goal,
                   met=largest < SOAK_GOAL_MB_PER_10K,
                   detail={"per_process": growth, "from_s": start_s, "to_s": end_s, "periods": periods,
-                          "periods_between": periods_between, "missed_periods": summary["wall"]["missed_periods"],
-                          "journal_bytes": bus.journal_path.stat().st_size if bus.journal_path.exists() else None})
+                          "periods_between": periods_between, "missed_periods": missed_periods,
+                          "journal_bytes": journal_bytes})
 
 
 def _peak_rss_mb(pid: int) -> float | None:
@@ -160,7 +173,7 @@ def _peak_rss_mb(pid: int) -> float | None:
 
 
 def _run(path: Path, strategy: str, clock: str, work: Path, *, initial: dict | None = None, secure: bool = False,
-         run_class: type = _MeasuredRun, **control) -> tuple[_MeasuredRun, dict]:
+         run_class: type | None = None, **control) -> tuple[_MeasuredRun, dict]:
     overrides = {"control": control, "run": {"clock": clock}} | ({"initial": initial} if initial else {})
     scenario = scenarios.with_overrides(scenarios.load(path), overrides)
     design = build.design_gain(scenario)
@@ -170,7 +183,7 @@ def _run(path: Path, strategy: str, clock: str, work: Path, *, initial: dict | N
     scenario_path.write_text(resolved.to_json())
     run_id = f"bench-{tag}-{int(time.time())}"
     access = secure_access(resolved, strategy, gain_per_s=design.gain_per_s, run_id=run_id) if secure else None
-    bus = run_class(resolved, strategy, gain_per_s=design.gain_per_s, clock=clock,
+    bus = (run_class or _MeasuredRun)(resolved, strategy, gain_per_s=design.gain_per_s, clock=clock,
                        run_id=run_id, scenario_path=scenario_path, log_dir=work / tag, access=access)
     result = bus.execute()
     summary = report.strategy_summary(result, period_s=resolved.control.period_s, periods=resolved.control.periods,
@@ -240,7 +253,7 @@ def smallest_period(periods_ms: list[float], work: Path, *, duration_s: float) -
     """The smallest period (online, all processes, wall time) with < 1% of periods missed,
     and the messages per period of the first run (:func:`messages_per_period`; None if none ran)."""
     name, title = "smallest_period", "smallest period with < 1% missed (online, at q^r, wall)"
-    goal = f"<= {PERIOD_GOAL_MS:g} ms"
+    goal = None  # stated against the floor period: period_against_floor
     tried, holding, messages = {}, [], None
     for period_ms in sorted(periods_ms, reverse=True):
         periods = max(MIN_SWEEP_PERIODS, int(round(duration_s / (period_ms * 1e-3))))
@@ -259,7 +272,7 @@ def smallest_period(periods_ms: list[float], work: Path, *, duration_s: float) -
     if not holding:
         return failed(name, title, "ms", goal, f"no period held: {tried}"), messages
     best = min(holding)
-    return Figure(name, title, best, "ms", goal=goal, met=best <= PERIOD_GOAL_MS, detail={"tried": tried}), messages
+    return Figure(name, title, best, "ms", detail={"tried": tried}), messages
 
 
 def period_floor(raw: dict, messages: dict | None) -> Figure:
@@ -281,6 +294,38 @@ def period_floor(raw: dict, messages: dict | None) -> Figure:
                           "cores": os.cpu_count()})
 
 
+def period_against_floor(smallest: Figure, floor: Figure) -> Figure:
+    """The smallest period that held (``smallest``) against the floor period: the floor's CPU
+    for one period's messages (``floor``, :func:`period_floor`) divided by the cores, the
+    shortest period those messages alone would allow. Goal: within :data:`PERIOD_FLOOR_GOAL`
+    of it. The smallest period's own figure keeps its absolute goal; this one is the ratio."""
+    name, title = "period_vs_floor", "smallest period against the floor period (floor CPU / cores)"
+    goal = f"<= {PERIOD_FLOOR_GOAL:g}x floor period"
+    cores = os.cpu_count() or 1
+    if smallest.value is None or floor.value is None:
+        return failed(name, title, "ms", goal, f"not measured: smallest period {smallest.value}, floor {floor.value}")
+    floor_period_ms = floor.value / cores
+    ratio = smallest.value / floor_period_ms
+    return Figure(name, title, smallest.value, "ms", baseline=floor_period_ms, ratio=ratio, ratio_kind="x floor period",
+                  goal=goal, met=ratio <= PERIOD_FLOOR_GOAL,
+                  detail={"floor_cpu_ms": floor.value, "cores": cores, "floor_measured_at_ms": PERIOD_GOAL_MS})
+
+
+def throughput_against_ceiling(throughput: Figure, ceiling: Figure) -> Figure:
+    """Sim-time throughput (``throughput``, :func:`sim_throughput`) against its ceiling
+    (:func:`orchestrator.bench.skeleton.ceiling`, the same messages over raw Zenoh with no
+    work, replayed in rounds with the real runs). Goal: at least :data:`SIM_CEILING_GOAL` of it."""
+    name, title = "sim_vs_ceiling", "sim-time throughput against its ceiling (same run)"
+    goal = f">= {SIM_CEILING_GOAL:g}x ceiling"
+    if throughput.value is None or ceiling.value is None:
+        return failed(name, title, "sim s / wall s", goal,
+                      f"not measured: throughput {throughput.value}, ceiling {ceiling.value}")
+    ratio = throughput.value / ceiling.value
+    return Figure(name, title, throughput.value, "sim s / wall s", baseline=ceiling.value, ratio=ratio,
+                  ratio_kind="x ceiling", goal=goal, met=ratio >= SIM_CEILING_GOAL,
+                  detail={"speeds": throughput.detail.get("speeds"), "ceiling_speeds": ceiling.detail.get("speeds")})
+
+
 def sim_run(work: Path) -> tuple[_MeasuredRun, dict]:
     """One sim-time run of the paper's far scenario, online, all six processes."""
     return _run(PAPER_SCENARIO, "online", "sim", work)
@@ -296,7 +341,7 @@ def sim_throughput(runs: list[tuple[_MeasuredRun, dict]], *,
     cpu_title = "CPU per simulated period, all 7 processes (vs wall)"
     problem = error if error is not None else (None if runs else "no sim-time run was made")
     if problem is not None:
-        return (failed("sim_throughput", title, "sim s / wall s", f">= {SIM_SPEED_GOAL:g}", problem),
+        return (failed("sim_throughput", title, "sim s / wall s", None, problem),
                 failed("cpu_per_period", cpu_title, "ms", None, problem),
                 failed("rss", "peak RSS per node", "MB", None, problem))
     runs = sorted(runs, key=lambda run: run[0].drive_s)
@@ -304,8 +349,7 @@ def sim_throughput(runs: list[tuple[_MeasuredRun, dict]], *,
     simulated_s = build.end_time_s(bus.scenario)
     speed = simulated_s / bus.drive_s
     throughput = Figure("sim_throughput", title, speed, "sim s / wall s", baseline=1.0, ratio=speed,
-                        ratio_kind="x real time", goal=f">= {SIM_SPEED_GOAL:g}x real time",
-                        met=speed >= SIM_SPEED_GOAL,
+                        ratio_kind="x real time",  # its goal is against the ceiling: throughput_against_ceiling
                         detail={"simulated_s": simulated_s, "clock_driven_wall_s": bus.drive_s,
                                 "whole_run_wall_s_with_startup": summary["wall_s"], "runs": len(runs),
                                 "speeds": [simulated_s / run[0].drive_s for run in runs]})

@@ -36,7 +36,7 @@ from transport.behaviour import Outgoing
 from transport.session import (LivelinessWatcher, declare_reliable_publisher, free_tcp_port, init_quiet_logging,
                                loopback_endpoint, make_config, run_prefix, wait_for_matching)
 
-OVERHEAD_GOAL = 1.5
+OVERHEAD_GOAL = 1.2
 START_DELAY_S = 0.5
 READY_TIMEOUT_S = 60.0
 CHILD_TIMEOUT_S = 60.0
