@@ -240,6 +240,7 @@ def test_soak_figure_scales_each_processs_growth_to_10k_periods():
     assert short.value is None and short.met is False and "too short" in short.detail["error"]
 
 
+@pytest.mark.live
 def test_soak_run_looks_at_every_process(tmp_path):
     """A short soak for real: the orchestrator and the six nodes, each with its RSS at both ends."""
     from orchestrator.bench import loop
