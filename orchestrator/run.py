@@ -436,9 +436,10 @@ class BusRun:
             now_s = grant.t_s
             self.dones.clear()
             # Packed first, then put back to back: the nodes woken by the first grants would
-            # otherwise hold up the packing of the last on two cores.
+            # otherwise hold up the packing of the last on two cores. The keys go as they are
+            # (msgpack packs a tuple as an array: the same bytes as lists, without the copies).
             packed = [(grant_publishers[name], control.pack("grant", step=grant.step, t_s=grant.t_s,
-                                                            until_s=grant.until_s, work={name: [list(k) for k in keys]}))
+                                                            until_s=grant.until_s, work={name: keys}))
                       for name, keys in grant.work.items()]
             for publisher, data in packed:
                 publisher.put(data)

@@ -61,3 +61,17 @@ def test_nodes_of_another_build_say_so_and_the_run_fails_with_their_words(tmp_pa
     assert "version 1, this build speaks 2" in text
     logs = [path.read_text() for path in (tmp_path / "logs").rglob("*.log")]
     assert logs and all(log.count("refused a control message") <= 1 for log in logs)
+
+
+def test_keys_as_tuples_pack_to_the_same_bytes_as_lists():
+    """The clock packs a grant's and a report's message keys as the tuples they are (no list
+    copies on the grant path): msgpack writes a tuple as an array, the bytes the lists made."""
+    keys = (("measurement", "sensor", 12, 0.12), ("command/planner", "planner@1", 3, 0.125))
+    for kind, fields in (("grant", {"step": 5, "t_s": 0.12, "until_s": None}),
+                         ("done", {"node": "agent-1", "step": 5, "data": [b"a", b"b"], "t_s": 0.12,
+                                   "next_wakeup_s": 0.13})):
+        listed = {"work": {"agent-1": [list(k) for k in keys]}} if kind == "grant" else {"sent": [list(k) for k in keys]}
+        tupled = {"work": {"agent-1": keys}} if kind == "grant" else {"sent": list(keys)}
+        assert control.pack(kind, **fields, **tupled) == control.pack(kind, **fields, **listed)
+        decoded = control.unpack(control.pack(kind, **fields, **tupled))
+        assert (decoded["work"]["agent-1"] if kind == "grant" else decoded["sent"]) == [tuple(k) for k in keys]

@@ -235,7 +235,7 @@ class NodeProcess:
         for copy in sent:
             self._publish(session, copy.stream, copy.data)
         self._publish(session, control.DONE_KEY.format(node=self.name), control.pack(
-            "done", node=self.name, step=message["step"], sent=[list(copy.key) for copy in sent],
+            "done", node=self.name, step=message["step"], sent=[copy.key for copy in sent],
             data=[copy.data for copy in sent], t_s=t_s, next_wakeup_s=self.runner.behaviour.next_wakeup_s()))
         return None
 
