@@ -60,7 +60,7 @@ class Reference:
 
     @classmethod
     def from_config(cls, path) -> "Reference":
-        """From a scenario's :class:`orchestrator.scenario.PathConfig`."""
+        """From a scenario's :class:`system.scenario.PathConfig`."""
         return cls(path.waypoints, path.times_s, interpolation=path.interpolation,
                    circle_radius_m=path.circle_radius_m, circle_hz=path.circle_hz,
                    circle_alpha_deg=path.circle_alpha_deg, circle_roll_deg=path.circle_roll_deg)

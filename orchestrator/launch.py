@@ -1,6 +1,6 @@
 """Starting and stopping node processes: no orphans, whatever happens.
 
-Each node is ``python -m orchestrator.cli node ...`` started with :class:`subprocess.Popen`
+Each node is ``python -m nodes.main KIND ...`` (:func:`nodes.commands.node_command`), started with :class:`subprocess.Popen`
 (fork-and-exec before anything else runs in the child: never a Python-level fork after a
 Zenoh session is open). Its stdout and stderr go to ``<run>/logs/<node>.log``. Stopping is
 SIGTERM, a grace period, then SIGKILL, always by the pid we started. The nodes also exit on
@@ -16,12 +16,11 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-STOP_GRACE_S = 5.0
+from nodes.commands import STOP_GRACE_S
 
 
 @dataclass
@@ -37,34 +36,6 @@ class NodeSpec:
     args: list[str]
     env: dict[str, str] = field(default_factory=dict)
     wrapper: tuple[str, ...] = ()
-
-
-def node_command(name: str, *, scenario_path: Path, strategy: str, run_id: str, clock: str,
-                 connect: str, gain_per_s: float, incarnation: int = 0) -> list[str]:
-    kind, _, index = name.partition("-")
-    command = [sys.executable, "-m", "orchestrator.cli", "node", kind]
-    if incarnation:
-        command += ["--incarnation", str(incarnation)]
-    if index:
-        command += ["--index", index]
-    return command + [
-        "--scenario", str(scenario_path), "--strategy", strategy, "--run-id", run_id,
-        "--clock", clock, "--mode", "client", "--connect", connect, "--gain-per-s", repr(gain_per_s),
-    ]
-
-
-def terminate(process: subprocess.Popen, grace_s: float = STOP_GRACE_S) -> None:
-    """Stop one process we started: SIGTERM, up to ``grace_s`` to exit, then SIGKILL.
-
-    ``communicate`` rather than ``wait``, so a child writing into our pipes cannot block
-    its own exit."""
-    if process.poll() is None:
-        process.send_signal(signal.SIGTERM)
-    try:
-        process.communicate(timeout=grace_s)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        process.communicate()
 
 
 class ProcessGroup:

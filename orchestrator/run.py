@@ -47,10 +47,11 @@ from typing import Callable
 import numpy as np
 import zenoh
 
-from orchestrator import build
-from orchestrator.launch import NodeSpec, ProcessGroup, node_command
-from orchestrator.scenario import Scenario
-from orchestrator.trace import Trace, TraceRecorder
+from system import build
+from nodes.commands import node_command
+from orchestrator.launch import NodeSpec, ProcessGroup
+from system.scenario import Scenario
+from system.trace import Trace, TraceRecorder
 from transport import control
 from transport.access import AUTH_FILE_ENV, Access, credentials_from_env
 from transport.codec import CodecError, decode

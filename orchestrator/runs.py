@@ -3,26 +3,28 @@
 ``runs/<id>/`` holds ``summary.json`` (everything below, one object), and per scenario a
 folder with the resolved ``scenario.json`` (the offline ``mu`` filled in), one
 ``trace-<strategy>.csv`` per strategy, ``comparison.png`` and the nodes' logs; and one Rerun
-recording of every scenario and strategy, ``recording.rrd`` (:mod:`orchestrator.recording`).
+recording of every scenario and strategy, ``recording.rrd`` (:mod:`results.recording`).
 """
 
 from __future__ import annotations
 
 import json
-import math
 import os
 import shutil
 import signal
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
-from orchestrator import build, plots, recording, report
-from orchestrator import scenario as scenarios
+from system import build
+
+from results import plots, recording, report
+from system import scenario as scenarios
 from orchestrator.run import BusRun, Fault, RunFailure, new_run_id, secure_access
-from orchestrator.progress import Progress, StatusLine
-from orchestrator.scenario import SCENARIO_DIR, ScenarioError
-from orchestrator.trace import write_json
+from results.progress import Progress, StatusLine
+from system.scenario import SCENARIO_DIR, ScenarioError
+from system.trace import write_json
 from transport import access
 from transport.session import ROUTER_ENV, SessionConfigError, node_key
 
@@ -45,21 +47,54 @@ class _Terminated(Exception):
     pass
 
 
+@dataclass(frozen=True)
+class RunOptions:
+    """What ``skytow run`` was asked: the scenario (None: the paper's comparison), the overrides
+    of its tables (None: the scenario's own), and how to run and report it."""
+
+    scenario: str | None = None
+    strategy: str = "both"
+    clock: str | None = None
+    latency_ms: float | None = None
+    jitter_ms: float | None = None
+    jitter_dist: str | None = None
+    loss: float | None = None
+    loss_model: str | None = None
+    duplicate: float | None = None
+    hold: str | None = None
+    compensation: str | None = None
+    delay_budget_ms: float | None = None
+    plant: str | None = None
+    seed: int | None = None
+    periods: int | None = None
+    period: float | None = None
+    out: str = "runs"
+    json: bool = False
+    quiet: bool = False
+    fault: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    secure: bool | None = None
+    insecure: bool = False
+    exit_file: str | None = None
+    run_id: str | None = None
+    external_nodes: bool = False
+
+
 def _terminate(_signum, _frame):
     raise _Terminated()
 
 
-def _overrides(args) -> dict:
+def _overrides(args: RunOptions) -> dict:
     network = {"latency_ms": args.latency_ms, "jitter_ms": args.jitter_ms, "jitter_dist": args.jitter_dist,
                "loss": args.loss, "loss_model": args.loss_model, "duplicate": args.duplicate, "seed": args.seed}
     control = {"periods": args.periods, "period_s": args.period, "hold": args.hold,
                "compensation": args.compensation, "delay_budget_ms": args.delay_budget_ms}
     run = {"clock": args.clock}
-    tables = {"network": network, "control": control, "run": run, "plant": {"model": getattr(args, "plant", None)}}
+    tables = {"network": network, "control": control, "run": run, "plant": {"model": args.plant}}
     return {name: {k: v for k, v in table.items() if v is not None} for name, table in tables.items()}
 
 
-def _scenario_paths(args) -> list[Path]:
+def _scenario_paths(args: RunOptions) -> list[Path]:
     if args.scenario:
         return [Path(args.scenario)]
     return [SCENARIO_DIR / f"{name}.toml" for name in PAPER_SCENARIOS]
@@ -70,7 +105,7 @@ def _status(line):
     return lambda text: line.show(text, final=" died at " in text)
 
 
-def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None = None, board=None) -> dict:
+def run_scenario(path: Path, args: RunOptions, run_dir: Path, status, recorded: list | None = None, board=None) -> dict:
     """Both (or one) strategies of one scenario; returns its part of the summary and appends
     what the recording needs to ``recorded``. With a ``board``
     (:class:`orchestrator.external.PlanBoard`) the nodes are external: each part is announced
@@ -104,7 +139,7 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
         bus = BusRun(resolved, strategy, gain_per_s=design.gain_per_s, clock=resolved.run.clock,
                      run_id=part, scenario_path=scenario_path,
                      log_dir=out / "logs" / strategy, status=lambda text, n=name: status(f"{n} {text}"),
-                     extra_listen=getattr(args, "listen", None) or (), faults=_faults(args), access=access, **external)
+                     extra_listen=args.listen, faults=_faults(args), access=access, **external)
         try:
             result = bus.execute()
         except (RunFailure, _Terminated, KeyboardInterrupt) as error:
@@ -183,14 +218,14 @@ def prepare_run_dir(run_dir: Path) -> None:
     (run_dir / RUN_MARKER).write_text("A skytow run folder: replaced by the next run with the same --run-id.\n")
 
 
-def _strategies(args) -> tuple[str, ...]:
+def _strategies(args: RunOptions) -> tuple[str, ...]:
     return ("offline", "online") if args.strategy == "both" else (args.strategy,)
 
 
 def stability_warnings(scenario, design, strategies) -> dict[str, str]:
     """Strategy -> what the linearised loop (``skytow stability``) says of its gain and delay,
     for the strategies it calls unstable or marginal with the scenario's compensation."""
-    from orchestrator import stability
+    from results import stability
 
     compensation = scenario.control.compensation
     points = stability.operating_points(scenario, design.tau_o_bar, "k* T = tau_o_bar(mu) (22)")
@@ -198,11 +233,11 @@ def stability_warnings(scenario, design, strategies) -> dict[str, str]:
             for point in points if point.strategy in strategies and not point.verdicts[compensation]["stable"]}
 
 
-def _faults(args) -> list[Fault]:
+def _faults(args: RunOptions) -> list[Fault]:
     """``--fault`` parsed, each naming a node that every strategy of the run has (a usage
     error otherwise, before anything starts)."""
-    texts = getattr(args, "fault", None) or ()
-    if texts and getattr(args, "external_nodes", False):
+    texts = args.fault
+    if texts and args.external_nodes:
         raise ScenarioError("--fault: with --external-nodes this orchestrator starts no node, so it cannot kill "
                             "one; stop or kill its container instead (docker compose kill agent-2)")
     faults = []
@@ -224,11 +259,11 @@ def _faults(args) -> list[Fault]:
     return faults
 
 
-def _secure(args) -> bool:
+def _secure(args: RunOptions) -> bool:
     """Authentication and access rules unless ``--insecure`` (or ``$SKYTOW_SECURE=0``)."""
-    if getattr(args, "insecure", False):
+    if args.insecure:
         return False
-    if getattr(args, "secure", None):
+    if args.secure:
         return True
     try:
         return access.secure_from_env()
@@ -244,9 +279,9 @@ def _deaths_failure(parts: list[dict]) -> str | None:
     return f"node(s) died: {'; '.join(deaths)}" if deaths else None
 
 
-def _external_run_id(args) -> str | None:
+def _external_run_id(args: RunOptions) -> str | None:
     """``--run-id`` checked; with ``--external-nodes`` it is required, and so is the router."""
-    run_id, external = getattr(args, "run_id", None), getattr(args, "external_nodes", False)
+    run_id, external = args.run_id, args.external_nodes
     if run_id is not None:
         try:
             node_key(run_id)
@@ -259,10 +294,10 @@ def _external_run_id(args) -> str | None:
     return run_id
 
 
-def run_command(args) -> int:
+def run_command(args: RunOptions) -> int:
     """``skytow run``; with ``--exit-file PATH`` its exit status is also written there, on every
     way out (a usage error, a crash, a signal), for whoever waits on it (the compose router)."""
-    exit_file = getattr(args, "exit_file", None)
+    exit_file = args.exit_file
     if not exit_file:
         return _run_command(args)
     status = EXIT_FAILED
@@ -279,9 +314,9 @@ def run_command(args) -> int:
     return status
 
 
-def _run_command(args) -> int:
+def _run_command(args: RunOptions) -> int:
     paths = _scenario_paths(args)
-    from orchestrator.pathcheck import require_feasible
+    from results.pathcheck import require_feasible
 
     for path in paths:
         # A typo, or a path through a singularity or a negative tension, fails now, before anything starts.
@@ -291,19 +326,19 @@ def _run_command(args) -> int:
     run_id = fixed_id or new_run_id("paper" if not args.scenario else Path(args.scenario).stem)
     run_dir = Path(args.out) / run_id
     prepare_run_dir(run_dir)
-    if getattr(args, "external_nodes", False):
+    if args.external_nodes:
         from orchestrator.external import PlanBoard
 
         # The board's token goes last: the node services exit once the results are written,
         # and the orchestrator once they (and the router) are gone.
         with PlanBoard(run_id) as board:
             status = _run_parts(args, paths, run_id, run_dir, board)
-            board.finish(status, getattr(args, "exit_file", None))
+            board.finish(status, args.exit_file)
             return status
     return _run_parts(args, paths, run_id, run_dir, None)
 
 
-def _run_parts(args, paths: list[Path], run_id: str, run_dir: Path, board) -> int:
+def _run_parts(args: RunOptions, paths: list[Path], run_id: str, run_dir: Path, board) -> int:
     line = StatusLine(quiet=args.quiet or args.json)
     status, clear = _status(line), line.clear
     previous = signal.signal(signal.SIGTERM, _terminate)
@@ -365,4 +400,4 @@ def _print_human(summary: dict) -> None:
     print(f"run {summary['run_id']}: {summary['wall_s']:.1f} s, results in {summary['run_dir']}/ (summary.json)")
 
 
-__all__ = ["run_command", "ScenarioError"]
+__all__ = ["RunOptions", "run_command", "ScenarioError"]

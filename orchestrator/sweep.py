@@ -44,17 +44,17 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
-from orchestrator import build
-from orchestrator.launch import terminate
-from orchestrator.progress import Progress, StatusLine
-from orchestrator.report import fmt, text_table
-from orchestrator import scenario as scenarios
+from system import build
+from nodes.commands import terminate
+from results.progress import Progress, StatusLine
+from results.report import fmt, text_table
+from system import scenario as scenarios
 from orchestrator.run import new_run_id
-from orchestrator.scenario import COMPENSATIONS, HOLD_POLICIES, LOSS_MODELS, Scenario, ScenarioError
-from orchestrator.trace import CONVERGED_ERROR, write_json
+from system.scenario import COMPENSATIONS, HOLD_POLICIES, LOSS_MODELS, Scenario, ScenarioError
+from system.trace import CONVERGED_ERROR, write_json
 from transport.link import LinkConfigError, LinkModel
 
-DEFAULT_SCENARIO = scenarios.SCENARIO_DIR / "paper-far-online.toml"
+DEFAULT_SCENARIO = scenarios.DEFAULT_SCENARIO
 STRATEGY_CHOICES = ("offline", "online", "both")
 # One cell (all its strategies) never runs longer than this; its run bounds each step itself.
 CELL_TIMEOUT_S = 900.0
@@ -106,6 +106,30 @@ def _choices(option: str, text: str, known: tuple[str, ...]) -> tuple[str, ...]:
 
 
 @dataclass(frozen=True)
+class SweepOptions:
+    """What ``skytow sweep`` was asked; the axes are comma-separated texts, checked by
+    :meth:`SweepAxes.from_args`."""
+
+    scenario: str | None = None
+    latency_ms: str = "0,5,10,20"
+    loss: str = "0,0.1,0.3,0.5"
+    loss_model: str = "bernoulli"
+    hold: str = "period"
+    compensation: str = "none"
+    delay_budget_ms: float | None = None
+    strategy: str = "both"
+    seeds: int = 1
+    jobs: int | None = None
+    periods: int | None = None
+    period: float | None = None
+    plant: str | None = None
+    out: str = "runs"
+    json: bool = False
+    quiet: bool = False
+    insecure: bool = False
+
+
+@dataclass(frozen=True)
 class SweepAxes:
     """What a sweep varies. Every cell is one element of the product; rows are per strategy."""
 
@@ -119,7 +143,7 @@ class SweepAxes:
     delay_budget_ms: float | None = None
 
     @classmethod
-    def from_args(cls, args) -> "SweepAxes":
+    def from_args(cls, args: SweepOptions) -> "SweepAxes":
         """The axes from the command line; a bad value raises :class:`ScenarioError`."""
         if args.seeds < 1:
             raise ScenarioError(f"--seeds: expected a number of seeds >= 1, got {args.seeds}")
@@ -131,8 +155,8 @@ class SweepAxes:
             loss_models=_choices("--loss-model", args.loss_model, LOSS_MODELS),
             holds=_choices("--hold", args.hold, HOLD_POLICIES),
             seeds=tuple(range(args.seeds)), strategies=strategies,
-            compensations=_choices("--compensation", getattr(args, "compensation", None) or "none", COMPENSATIONS),
-            delay_budget_ms=_budget(getattr(args, "delay_budget_ms", None)),
+            compensations=_choices("--compensation", args.compensation or "none", COMPENSATIONS),
+            delay_budget_ms=_budget(args.delay_budget_ms),
         )
 
     def cells(self) -> list["Cell"]:
@@ -201,7 +225,7 @@ def cell_scenario(base: Scenario, cell: Cell) -> Scenario:
 # -- one run --------------------------------------------------------------------------------
 def _row(cell: Cell, strategy: str, summary: dict | None, *, radius: float, run_dir: str | None,
          error: str | None) -> dict:
-    """One row from a strategy's run summary (:func:`orchestrator.report.strategy_summary`)."""
+    """One row from a strategy's run summary (:func:`results.report.strategy_summary`)."""
     row = dict.fromkeys(ROW_KEYS)
     row.update(strategy=strategy, latency_ms=cell.latency_ms, loss=cell.loss, loss_model=cell.loss_model,
                hold=cell.hold, compensation=cell.compensation, seed=cell.seed, run_dir=run_dir,
@@ -268,7 +292,7 @@ class CellRunner:
         return _row(cell, strategy, None, radius=self.radius, run_dir=None, error=error)
 
     def _attempt(self, scenario_path: Path, strategy: str, out: Path) -> tuple[dict | None, str]:
-        command = [sys.executable, "-m", "orchestrator.cli", "run", str(scenario_path), "--strategy", strategy,
+        command = [sys.executable, "-m", "cli.main", "run", str(scenario_path), "--strategy", strategy,
                    "--clock", "sim", "--out", str(out), "--json", "--quiet", *(["--insecure"] if self.insecure else [])]
         with self.lock:
             if self.stopped:
@@ -318,7 +342,7 @@ def _duration(seconds: float) -> str:
 
 class SweepProgress:
     """``sweep: 5/32 runs (16%), 1 min 02 s, ETA 5 min 20 s; last ...`` on stderr, a line a
-    finished cell (:class:`orchestrator.progress.StatusLine`)."""
+    finished cell (:class:`results.progress.StatusLine`)."""
 
     def __init__(self, total: int, *, quiet: bool):
         self.total, self.done = total, 0
@@ -581,11 +605,11 @@ def _heatmap(path: Path, block: list[dict], axes: SweepAxes, *, error_range, tim
 
 
 # -- the command --------------------------------------------------------------------------------
-def _base_scenario(args) -> Scenario:
+def _base_scenario(args: SweepOptions) -> Scenario:
     """The scenario every cell starts from; its offline ``mu`` is designed by :func:`_with_gain`."""
     base = scenarios.load(args.scenario or DEFAULT_SCENARIO)
     control = {k: v for k, v in {"periods": args.periods, "period_s": args.period}.items() if v is not None}
-    plant = {"model": args.plant} if getattr(args, "plant", None) else {}
+    plant = {"model": args.plant} if args.plant else {}
     return scenarios.with_overrides(base, {"control": control, "run": {"clock": "sim"}, "plant": plant})
 
 
@@ -604,7 +628,7 @@ def _prepare_cells(base: Scenario, axes: SweepAxes, cells_dir: Path) -> list[tup
     return prepared
 
 
-def sweep_command(args) -> int:
+def sweep_command(args: SweepOptions) -> int:
     axes = SweepAxes.from_args(args)
     jobs = args.jobs if args.jobs is not None else default_jobs()
     if jobs < 1:
@@ -618,7 +642,7 @@ def sweep_command(args) -> int:
     tasks = [(cell, strategy, path) for cell, path in _prepare_cells(base, axes, sweep_dir / "cells")
              for strategy in axes.strategies]
     runner = CellRunner(radius=base.control.radius, cells_dir=sweep_dir / "cells",
-                        insecure=getattr(args, "insecure", False))
+                        insecure=args.insecure)
     start = time.perf_counter()
     rows, stopped = run_cells(runner, tasks, jobs=min(jobs, len(tasks)),
                               progress=SweepProgress(len(tasks), quiet=args.json or args.quiet))
@@ -672,4 +696,4 @@ def _print_human(rows: list[dict], axes: SweepAxes, *, title: str, sweep_dir: Pa
     print(f"sweep: {len(rows)} rows in {_duration(wall_s)}, results in {sweep_dir}/ (sweep.json, sweep.csv)")
 
 
-__all__ = ["SweepAxes", "Cell", "sweep_command", "ROW_KEYS"]
+__all__ = ["SweepOptions", "SweepAxes", "Cell", "sweep_command", "ROW_KEYS"]

@@ -49,13 +49,13 @@ def rng() -> np.random.Generator:
 
 @pytest.fixture(scope="session")
 def run_cli():
-    """``run_cli(*args)`` runs ``python -m orchestrator.cli *args`` in the repository root
+    """``run_cli(*args)`` runs ``python -m cli.main *args`` in the repository root
     and returns the ``CompletedProcess`` (text stdout/stderr), never waiting longer than
     ``CLI_TIMEOUT_S``."""
 
     def run(*args: str, timeout_s: float = CLI_TIMEOUT_S) -> subprocess.CompletedProcess:
         return subprocess.run(
-            [sys.executable, "-m", "orchestrator.cli", *map(str, args)],
+            [sys.executable, "-m", "cli.main", *map(str, args)],
             cwd=REPO, capture_output=True, text=True, timeout=timeout_s,
         )
 
@@ -139,7 +139,7 @@ class _LiveFinder:
             names = set(code.co_names)
             for name in names:
                 # A global, or a module imported inside the function (``import subprocess``,
-                # ``from orchestrator.bench import transport``: both names are in co_names).
+                # ``from bench import transport``: both names are in co_names).
                 target = obj.__globals__.get(name, sys.modules.get(name))
                 if isinstance(target, types.ModuleType):
                     yield from self._module_targets(target, names)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from orchestrator import build, scenario as scenarios
+from system import build, scenario as scenarios
 from orchestrator.run import BusRun, Fault, StrategyResult
 from transport.codec import CodecError, decode
 from transport.session import free_tcp_port, loopback_endpoint
@@ -88,7 +88,7 @@ def assert_no_process_left(result: StrategyResult) -> None:
     pids = [pid for pids in result.pids.values() for pid in pids]
     assert pids, "the run started no process"
     alive = [pid for pid in pids if Path(f"/proc/{pid}").exists()
-             and "orchestrator.cli" in Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")]
+             and "nodes.main" in Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")]
     assert not alive, f"node processes left behind: {alive}"
 
 

@@ -15,7 +15,7 @@ import pytest
 import zenoh
 
 from faultkit import bus_run, scenario_file
-from orchestrator import build
+from system import build
 from orchestrator.run import secure_access
 from transport.access import AUTH_FILE_ENV, ORCHESTRATOR, Access
 from transport import control

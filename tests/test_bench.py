@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from agents import gain
-from orchestrator.bench import figures, numerics
-from orchestrator.bench.transport import SourceBehaviour
-from orchestrator.cli import parser
+from bench import figures, numerics
+from bench.transport import SourceBehaviour
+from cli.main import parser
 from kinematics_reference import positions_and_jacobian as reference_kinematics
 from plant.model import FlyCrane, star_kinematics
 
@@ -70,7 +70,7 @@ def test_figure_json_has_the_required_keys_and_the_table_a_row_each():
 
 
 def test_cpu_time_of_a_process_comes_from_proc_and_a_gone_one_is_none():
-    from orchestrator.bench import loop
+    from bench import loop
 
     spent = loop._cpu_time_s(os.getpid())
     busy = sum(i * i for i in range(2_000_000))  # some CPU of our own, so the count moves on
@@ -79,7 +79,7 @@ def test_cpu_time_of_a_process_comes_from_proc_and_a_gone_one_is_none():
 
 
 def test_decode_after_idle_times_the_same_decode_both_ways():
-    from orchestrator.bench import transport
+    from bench import transport
 
     figure = transport.decode_after_idle(count=5, idle_s=0.0005)
     assert figure.value > 0 and figure.baseline > 0 and figure.ratio == figure.value / figure.baseline
@@ -96,10 +96,9 @@ def test_source_behaviour_sends_on_its_schedule_and_stops():
 
 
 def test_bench_only_refuses_an_unknown_group_by_name_and_runs_nothing(capsys):
-    from orchestrator.bench import bench_command
+    from bench import BenchOptions, bench_command
 
-    args = parser().parse_args(["bench", "--only", "mu_hat,transprot"])
-    assert bench_command(args) == 2
+    assert bench_command(BenchOptions(only="mu_hat,transprot")) == 2
     assert "no figure group 'transprot'; the groups are online_gain, prediction, mu_hat, transport" in capsys.readouterr().err
 
 
@@ -112,8 +111,8 @@ def test_bench_subcommand_parses(argv):
 def test_the_sim_ceiling_replays_a_runs_messages_with_no_work(tmp_path):
     """The skeleton's pattern is the simulated run's grants, and its six processes replay it
     to the end and exit (a figure, not a failure)."""
-    from orchestrator import scenario as scenarios
-    from orchestrator.bench import loop, skeleton
+    from system import scenario as scenarios
+    from bench import loop, skeleton
 
     path = tmp_path / "short.json"
     path.write_text(scenarios.with_overrides(scenarios.load(loop.PAPER_SCENARIO), {"control": {"periods": 4}}).to_json())
@@ -135,7 +134,7 @@ def test_the_sim_ceiling_replays_a_runs_messages_with_no_work(tmp_path):
 def test_cpu_per_period_sums_every_process_over_every_run():
     from types import SimpleNamespace
 
-    from orchestrator.bench import loop
+    from bench import loop
 
     run = lambda periods, drive_s, **cpu: SimpleNamespace(  # noqa: E731
         scenario=SimpleNamespace(control=SimpleNamespace(periods=periods)), drive_s=drive_s, cpu_s=cpu)
@@ -151,9 +150,9 @@ def test_cpu_per_period_sums_every_process_over_every_run():
 def test_messages_per_period_count_each_copy_at_every_subscriber_and_the_orchestrator():
     from types import SimpleNamespace
 
-    from orchestrator import build
-    from orchestrator import scenario as scenarios
-    from orchestrator.bench import loop
+    from system import build
+    from system import scenario as scenarios
+    from bench import loop
 
     scenario = scenarios.with_overrides(scenarios.load(loop.PAPER_SCENARIO), {"control": {"periods": 10}})
     link = lambda sent, lost=0, duplicated=0: {"sent": sent, "lost": lost, "duplicated": duplicated}  # noqa: E731
@@ -171,7 +170,7 @@ def test_messages_per_period_count_each_copy_at_every_subscriber_and_the_orchest
 
 
 def test_period_floor_is_puts_at_both_ends_and_deliveries_at_the_subscriber():
-    from orchestrator.bench import loop
+    from bench import loop
 
     raw = {"pub_s": 100e-6, "peer_s": 50e-6, "sub_s": 80e-6, "messages": 900, "rate_hz": 500.0}
     floor = loop.period_floor(raw, {"puts": 8.0, "deliveries": 19.0})
@@ -184,7 +183,7 @@ def test_period_floor_is_puts_at_both_ends_and_deliveries_at_the_subscriber():
 
 
 def test_raw_message_cpu_is_measured_at_each_end():
-    from orchestrator.bench import transport
+    from bench import transport
 
     raw = transport.raw_message_cpu(500.0, count=60)
     assert "error" not in raw, raw
@@ -193,7 +192,7 @@ def test_raw_message_cpu_is_measured_at_each_end():
 
 
 def test_sim_throughput_without_runs_says_why_in_all_three_figures():
-    from orchestrator.bench import loop
+    from bench import loop
 
     for figures, reason in ((loop.sim_throughput([]), "no sim-time run was made"),
                             (loop.sim_throughput([], error="node plant exited with status 1"), "status 1")):

@@ -7,7 +7,7 @@ import re
 
 import pytest
 
-from orchestrator import cli
+from cli import main as cli
 from transport.codec import SCHEMA_VERSION
 from transport.control import CONTROL_VERSION
 
@@ -59,8 +59,28 @@ def test_a_fault_the_run_cannot_carry_out_is_a_one_line_usage_error(run_cli, tmp
 
 
 def test_a_planner_fault_is_accepted_when_the_run_is_online_only():
-    args = cli.parser().parse_args(["run", "--strategy", "online", "--fault", "kill:planner@0.1"])
-    from orchestrator.runs import _faults
+    from orchestrator.runs import RunOptions, _faults
+
+    args = cli.options_of(RunOptions, cli.parser().parse_args(["run", "--strategy", "online", "--fault", "kill:planner@0.1"]))
 
     (fault,) = _faults(args)
     assert (fault.action, fault.node, fault.at_s) == ("kill", "planner", 0.1)
+
+
+@pytest.mark.parametrize("command, kind", [("run", "orchestrator.runs:RunOptions"),
+                                           ("sweep", "orchestrator.sweep:SweepOptions"),
+                                           ("stability", "results.stability:StabilityOptions"),
+                                           ("bench", "bench:BenchOptions"), ("node plant --run-id r", "nodes.main:NodeOptions")])
+def test_every_option_of_a_command_reaches_its_options_object(command, kind):
+    """The CLI hands the layer below a frozen options object, not argparse: each option the
+    command parses is a field of it, and each field an option (none dropped, none invented)."""
+    import dataclasses
+    import importlib
+
+    module, _, name = kind.partition(":")
+    options_type = getattr(importlib.import_module(module), name)
+    args = cli.parser().parse_args(command.split())
+    given = set(vars(args)) - {"func", "command", "commands"}
+    assert given == {field.name for field in dataclasses.fields(options_type)}
+    options = cli.options_of(options_type, args)
+    assert dataclasses.is_dataclass(options) and options_type.__dataclass_params__.frozen

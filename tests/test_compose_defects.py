@@ -13,11 +13,11 @@ from types import SimpleNamespace
 
 import pytest
 
-from orchestrator import report
+from results import report
 from orchestrator.run import BusRun, RunFailure
 
 REPO = Path(__file__).resolve().parents[1]
-SKYTOW = [sys.executable, "-m", "orchestrator.cli"]
+SKYTOW = [sys.executable, "-m", "cli.main"]
 RUN_TIMEOUT_S = 300.0
 
 
@@ -30,7 +30,7 @@ def skytow(*args: str, env: dict | None = None, cwd: Path = REPO) -> subprocess.
 def test_status_without_a_tty_prints_every_few_seconds_even_under_a_steady_stream(capsys, monkeypatch):
     """Updates came every 0.25 s and each one moved the 'last printed' time, so nothing after
     the first line ever printed (a death among them neither)."""
-    from orchestrator.progress import StatusLine
+    from results.progress import StatusLine
     from orchestrator.runs import _status
 
     now = [0.0]
@@ -69,7 +69,7 @@ class _NoProcesses:
 
 
 def _bus(tmp_path: Path, **options) -> BusRun:
-    from orchestrator import scenario as scenarios
+    from system import scenario as scenarios
 
     scenario = scenarios.load(REPO / "scenarios" / "paper-near-online.toml")
     return BusRun(scenario, "offline", gain_per_s=100.0, clock="sim", run_id="defects", scenario_path=tmp_path / "s.json",
@@ -113,7 +113,7 @@ def test_the_plan_board_knows_a_service_that_came_and_went():
 def test_a_failed_part_keeps_what_finished_and_the_deaths(monkeypatch, tmp_path):
     """The finished offline part and its death were lost ("scenarios": [], "deaths": [])."""
     from orchestrator import runs
-    from orchestrator.trace import Trace
+    from system.trace import Trace
 
     def fake_execute(self):
         if self.strategy == "online":
@@ -140,10 +140,10 @@ def test_a_failed_part_keeps_what_finished_and_the_deaths(monkeypatch, tmp_path)
     assert "agent-2 at t = 0.0500 s" in summary["error"] and "has gone" in summary["error"]
 
 
-def runs_args(tmp_path: Path, *, scenario: str) -> SimpleNamespace:
-    from orchestrator.cli import parser
+def runs_args(tmp_path: Path, *, scenario: str):
+    from orchestrator.runs import RunOptions
 
-    return parser().parse_args(["run", scenario, "--out", str(tmp_path / "out"), "--run-id", "r1", "--quiet"])
+    return RunOptions(scenario=scenario, out=str(tmp_path / "out"), run_id="r1", quiet=True)
 
 
 # -- 4: --fault with external nodes --------------------------------------------------------
@@ -170,7 +170,7 @@ def test_a_fixed_run_id_replaces_the_previous_runs_folder(tmp_path):
 
 def test_a_folder_skytow_did_not_make_is_never_emptied(tmp_path):
     from orchestrator.runs import prepare_run_dir
-    from orchestrator.scenario import ScenarioError
+    from system.scenario import ScenarioError
 
     mine = tmp_path / "thesis"
     mine.mkdir()
@@ -194,7 +194,7 @@ def test_paths_under_the_results_mount_are_shown_as_the_hosts(monkeypatch):
 # -- 9: a failed start does not keep the node services waiting -----------------------------
 def test_a_node_service_stops_waiting_once_the_orchestrator_wrote_its_exit_status(tmp_path):
     """The nodes waited 300 s for an orchestrator that had exited at once (a usage error)."""
-    from orchestrator.external import ExternalError, NodeService
+    from nodes.service import ExternalError, NodeService
 
     exit_file = tmp_path / "orchestrator-exit"
     service = NodeService("plant", run_id="r", router="tcp/127.0.0.1:9", workdir=tmp_path, exit_file=str(exit_file),
@@ -253,19 +253,19 @@ def test_a_diverging_run_reports_diverged_in_the_table_the_summary_and_exit_stat
 
 # -- 12: secure by default -----------------------------------------------------------------
 def test_run_and_sweep_are_secure_unless_told_otherwise(monkeypatch):
-    from orchestrator.cli import parser
-    from orchestrator.runs import _secure
-    from orchestrator.scenario import ScenarioError
+    from cli.main import options_of, parser
+    from orchestrator.runs import RunOptions, _secure
+    from system.scenario import ScenarioError
 
     monkeypatch.delenv("SKYTOW_SECURE", raising=False)
-    assert _secure(parser().parse_args(["run"])) is True
-    assert _secure(parser().parse_args(["run", "--insecure"])) is False
+    assert _secure(options_of(RunOptions, parser().parse_args(["run"]))) is True
+    assert _secure(options_of(RunOptions, parser().parse_args(["run", "--insecure"]))) is False
     monkeypatch.setenv("SKYTOW_SECURE", "0")
-    assert _secure(parser().parse_args(["run"])) is False
-    assert _secure(parser().parse_args(["run", "--secure"])) is True
+    assert _secure(options_of(RunOptions, parser().parse_args(["run"]))) is False
+    assert _secure(options_of(RunOptions, parser().parse_args(["run", "--secure"]))) is True
     monkeypatch.setenv("SKYTOW_SECURE", "maybe")
     with pytest.raises(ScenarioError, match="SKYTOW_SECURE"):
-        _secure(parser().parse_args(["run"]))
+        _secure(options_of(RunOptions, parser().parse_args(["run"])))
     assert parser().parse_args(["sweep", "--insecure"]).insecure is True
 
 

@@ -181,8 +181,8 @@ def finish(process: subprocess.Popen) -> int:
 
 def reference_errors(compose, summary: dict, scenario: str) -> dict[str, list[float]]:
     """``|e|`` of the in-process simulation of the run's resolved scenario, per strategy."""
-    from orchestrator import scenario as scenarios
-    from orchestrator.simulate import simulate_sampled
+    from system import scenario as scenarios
+    from system.simulate import simulate_sampled
 
     part = next(part for part in summary["scenarios"] if part["scenario"] == scenario)
     resolved = scenarios.load(compose.project / "runs" / "compose" / scenario / "scenario.json")

@@ -184,8 +184,8 @@ class Intruders:
 
 def reference_errors(run_dir: Path, summary: dict) -> dict[str, list[float]]:
     """``|e|`` of the in-process simulation of the run's resolved scenario, per strategy."""
-    from orchestrator import scenario as scenarios
-    from orchestrator.simulate import simulate_sampled
+    from system import scenario as scenarios
+    from system.simulate import simulate_sampled
 
     part = summary["scenarios"][0]
     resolved = scenarios.load(run_dir / part["scenario"] / "scenario.json")

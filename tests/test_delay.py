@@ -18,8 +18,8 @@ import pytest
 
 from agents.node import AgentBehaviour
 from agents.predict import CommandPredictor
-from orchestrator import build, simulate
-from orchestrator import scenario as scenarios
+from system import build, simulate
+from system import scenario as scenarios
 from transport.link import LinkModel
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -96,7 +96,7 @@ def test_as_processes_in_sim_time_the_shift_holds_and_equals_the_in_process_run(
     scenario = far(control={"periods": periods}, network={"latency_ms": 10.0})
     path = tmp_path / "scenario.json"
     path.write_text(scenario.to_json())
-    result = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", str(path), "--json", "--quiet",
+    result = subprocess.run([sys.executable, "-m", "cli.main", "run", str(path), "--json", "--quiet",
                              "--out", str(tmp_path / "runs")], capture_output=True, text=True, cwd=ROOT, timeout=240)
     assert result.returncode == 0, result.stderr[-3000:]
     (part,) = json.loads(result.stdout)["scenarios"]
@@ -319,7 +319,7 @@ def test_in_wall_time_on_a_loaded_machine_prediction_holds_the_online_strategy(t
     spin = "import time\nend = time.monotonic() + 240\nwhile time.monotonic() < end:\n    pass\n"
     busy = [subprocess.Popen([sys.executable, "-c", spin]) for _ in range(2)]
     try:
-        result = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", str(FAR), "--clock", "wall",
+        result = subprocess.run([sys.executable, "-m", "cli.main", "run", str(FAR), "--clock", "wall",
                                  "--strategy", "online", "--compensation", "predict", "--delay-budget-ms", "50",
                                  "--json", "--quiet",
                                  "--out", str(tmp_path)], capture_output=True, text=True, cwd=ROOT, timeout=240)

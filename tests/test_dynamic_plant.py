@@ -7,10 +7,12 @@ import json
 import numpy as np
 import pytest
 
-from orchestrator import build, dynamics_study, simulate
-from orchestrator import scenario as scenarios
-from orchestrator.cli import main
-from orchestrator.scenario import ScenarioError
+from system import build, simulate
+
+from results import dynamics_study
+from system import scenario as scenarios
+from cli.main import main
+from system.scenario import ScenarioError
 from plant import dynamic
 from plant.dynamic_plant import DynamicParams, DynamicPhysics, configuration, energy_j, rest_state
 from plant.model import FlyCrane
@@ -362,7 +364,7 @@ def test_d1_flags_a_cable_that_would_have_to_push():
 @pytest.mark.parametrize("command", [["sweep", FAR], ["run", FAR], ["simulate", FAR]])
 def test_every_command_takes_plant(command):
     from orchestrator import runs, sweep
-    from orchestrator.cli import parser
+    from cli.main import parser
 
     args = parser().parse_args(command + ["--plant", "dynamic"])
     assert args.plant == "dynamic"

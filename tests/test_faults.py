@@ -116,7 +116,7 @@ def test_restarted_agent_rejoins_and_the_run_converges_but_ends_failed(tmp_path)
     """Through the command line: exit status 3, the death and the rejoin in summary.json."""
     _, path = scenario_file(tmp_path, periods=60)
     completed = subprocess.run(
-        [sys.executable, "-m", "orchestrator.cli", "run", str(path), "--strategy", "offline", "--out", str(tmp_path),
+        [sys.executable, "-m", "cli.main", "run", str(path), "--strategy", "offline", "--out", str(tmp_path),
          "--json", "--quiet", "--fault", "kill:agent-2@0.05", "--fault", "restart:agent-2@0.08"],
         capture_output=True, text=True, timeout=CLI_TIMEOUT_S, cwd=ROOT)
     assert completed.returncode == 3, completed.stderr[-2000:]
@@ -132,10 +132,10 @@ def test_restarted_agent_rejoins_and_the_run_converges_but_ends_failed(tmp_path)
     assert offline["final_error"] < CONVERGED
     for pids in offline["pids"].values():
         for pid in pids:
-            assert not os.path.exists(f"/proc/{pid}") or b"orchestrator.cli" not in open(f"/proc/{pid}/cmdline", "rb").read()
+            assert not os.path.exists(f"/proc/{pid}") or b"nodes.main" not in open(f"/proc/{pid}/cmdline", "rb").read()
 
 
 def build_gain(scenario) -> float:
-    from orchestrator import build
+    from system import build
 
     return build.design_gain(scenario).gain_per_s

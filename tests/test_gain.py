@@ -30,7 +30,7 @@ from agents.gain import (
 from agents.laws import auxiliary_trajectory_ivp
 from conftest import PERIOD_S
 from kinematics_reference import positions_and_jacobian as reference_kinematics
-from orchestrator.bench.numerics import mu_batch_baseline
+from bench.numerics import mu_batch_baseline
 from plant.model import star_kinematics
 
 # (0, 3] with both branches of (21) (mu < 1, mu >= 1) and of (25)-(26) (mu < 1/2, >= 1/2).

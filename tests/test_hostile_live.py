@@ -15,7 +15,7 @@ import numpy as np
 import zenoh
 
 from faultkit import bus_run, scenario_file
-from orchestrator import build
+from system import build
 from transport import control
 from transport.codec import decode, make_message
 from transport.process import grant_key

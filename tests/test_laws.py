@@ -28,8 +28,8 @@ from agents.laws import (
     tau_o_line_search,
 )
 from conftest import PERIOD_S, SCENARIOS
-from orchestrator import scenario as scenarios
-from orchestrator import simulate
+from system import scenario as scenarios
+from system import simulate
 
 IVP_RTOL = 1e-10
 IVP_ATOL = 1e-12

@@ -33,8 +33,10 @@ import pytest
 from agents import gain
 from agents.laws import OfflineAgentLaw
 from agents.node import AgentBehaviour
-from orchestrator import build, report, scenario as scenarios, simulate, sweep
-from orchestrator.trace import Trace
+from system import build, scenario as scenarios, simulate
+from results import report
+from orchestrator import sweep
+from system.trace import Trace
 from plant.model import FlyCrane, KinematicsError
 from transport.codec import SCHEMA_VERSION, CodecError, decode, encode, make_message
 from transport.runner import ClockStuck, Scheduler

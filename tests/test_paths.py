@@ -13,8 +13,9 @@ import pytest
 
 from agents.laws import TrackingAgentLaw, TrackingPlannerLaw
 from agents.reference import Reference
-from orchestrator import build, pathcheck, scenario as scenarios, simulate
-from orchestrator.scenario import ScenarioError
+from system import build, scenario as scenarios, simulate
+from results import pathcheck
+from system.scenario import ScenarioError
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
@@ -253,7 +254,7 @@ def test_simulate_and_run_refuse_an_infeasible_path_before_anything_starts(tmp_p
     path.write_text(f"[path]\nwaypoints = [{START}, {rolled}]\ntimes_s = [0.0, 1.0]\ninterpolation = \"quintic\"\n"
                     "[control]\nperiods = 100\nmu = 1.98\n")
     for command in ("simulate", "run"):
-        result = subprocess.run([sys.executable, "-m", "orchestrator.cli", command, str(path), "--out",
+        result = subprocess.run([sys.executable, "-m", "cli.main", command, str(path), "--out",
                                  str(tmp_path / command)], capture_output=True, text=True, timeout=120, cwd=ROOT)
         assert result.returncode == 2, result.stderr
         assert "rejected before any process starts: negative tension" in result.stderr
@@ -312,7 +313,7 @@ def test_waypoints_farther_apart_than_the_design_radius_are_rejected():
 # -- as processes ---------------------------------------------------------------------------------
 
 def test_r1_as_processes_equals_the_in_process_run(tmp_path):
-    result = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", str(R1), "--periods", "40",
+    result = subprocess.run([sys.executable, "-m", "cli.main", "run", str(R1), "--periods", "40",
                              "--out", str(tmp_path), "--json"], capture_output=True, text=True,
                             timeout=RUN_TIMEOUT_S, cwd=ROOT)
     assert result.returncode == 0, result.stderr[-3000:]
@@ -370,7 +371,7 @@ def test_comparator_gauss_newton_finds_the_bounded_search_s_minimum():
 # -- time to cover the path, the 3D plot -------------------------------------------------
 
 def _trace(t_s, errors, end_s):
-    from orchestrator.trace import Trace
+    from system.trace import Trace
 
     return Trace(strategy="offline", period_s=0.1, t_s=t_s, q=[[0.0] * 9] * len(t_s), error_norm=errors,
                  gain_per_s=[None] * (len(t_s) - 1), u=[[0.0] * 9] * (len(t_s) - 1),
@@ -394,7 +395,7 @@ def test_time_to_cover_r1_is_its_last_waypoint_time_or_never(strategy):
     path is covered at the first sample at t >= 5 s, h = 500: 5.00 s; with its own 200 periods
     (2 s) never. From off the path (|e(0)| = 0.0735) the offline error is below 1e-6 from
     0.39 s on, long before 5 s: again 5.00 s."""
-    from orchestrator import report
+    from results import report
 
     scenario = load(R1, control={"periods": 520})
     gain = 25.2164
@@ -418,9 +419,9 @@ def test_simulate_out_writes_the_3d_path_plot_and_prints_the_time_to_cover(tmp_p
     import matplotlib.colors
     import matplotlib.image
 
-    from orchestrator import plots
+    from results import plots
 
-    result = subprocess.run([sys.executable, "-m", "orchestrator.cli", "simulate", str(R1), "--periods", "520",
+    result = subprocess.run([sys.executable, "-m", "cli.main", "simulate", str(R1), "--periods", "520",
                              "--q0", "1.3289969389957472,1.2989969389957472,1.3189969389957472,0.55,0.47,0.02,"
                              "0.01,0.0,0.03", "--out", str(tmp_path)],
                             capture_output=True, text=True, timeout=RUN_TIMEOUT_S, cwd=ROOT)

@@ -18,8 +18,8 @@ from agents import planner as planner_module
 from agents.laws import LineSearchResult, OnlinePlan
 from agents.node import FILL_IN_LIMIT
 from agents.planner import UNCERTAIN_DELAY_MAX_KT, PlannerBehaviour
-from orchestrator import build
-from orchestrator import scenario as scenarios
+from system import build
+from system import scenario as scenarios
 
 ROOT = Path(__file__).resolve().parent.parent
 FAR = ROOT / "scenarios" / "paper-far-online.toml"

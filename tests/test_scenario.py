@@ -1,4 +1,4 @@
-"""orchestrator.scenario: the shipped scenarios load, and every mistake in a scenario file is
+"""system.scenario: the shipped scenarios load, and every mistake in a scenario file is
 a ScenarioError whose message names the table or key and says what was expected."""
 
 from __future__ import annotations
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from conftest import SCENARIOS, reference_q
-from orchestrator import scenario as scenarios
-from orchestrator.scenario import ScenarioError
+from system import scenario as scenarios
+from system.scenario import ScenarioError
 
 # The paper's four; the path scenarios (path-*.toml) are tests/test_paths.py's.
 SHIPPED = sorted(SCENARIOS.glob("paper-*.toml"))

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from conftest import SCENARIOS
-from orchestrator import scenario as scenarios
-from orchestrator.cli import main
+from system import scenario as scenarios
+from cli.main import main
 from orchestrator.sweep import ROW_KEYS, Cell, _row
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

@@ -1,8 +1,8 @@
 """The kinematic plant against the dynamic one (SCIENCE-NEXT 2.7): the paper's two scenarios,
 offline and online, on each plant, and the small-error decay per period against the inner
-loop's bandwidth. ``python -m orchestrator.dynamics_study --out DIR`` prints both tables
+loop's bandwidth. ``python -m results.dynamics_study --out DIR`` prints both tables
 (markdown) and writes ``dynamic-vs-kinematic.png``; every number comes from
-:func:`orchestrator.simulate.simulate_sampled` runs, the same node objects as ``skytow run``.
+:func:`system.simulate.simulate_sampled` runs, the same node objects as ``skytow run``.
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from orchestrator import build, simulate
-from orchestrator import scenario as scenarios
+from system import build, simulate
+from system import scenario as scenarios
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 PLANTS = (("kinematic", {"model": "kinematic"}),
@@ -203,7 +203,7 @@ def figure(path: Path, rows: list[dict]) -> Path:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m orchestrator.dynamics_study")
+    parser = argparse.ArgumentParser(prog="python -m results.dynamics_study")
     parser.add_argument("--out", default="runs/dynamics", help="where the figure goes")
     args = parser.parse_args(argv)
     out = Path(args.out)

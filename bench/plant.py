@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from orchestrator.bench.figures import Figure, percentiles
+from bench.figures import Figure, percentiles
 from plant.model import FlyCrane
 from plant.physics import KinematicPhysics
 

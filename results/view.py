@@ -16,8 +16,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from orchestrator.recording import RECORDING_NAME
-from orchestrator.scenario import ScenarioError
+from results.recording import RECORDING_NAME
+from system.scenario import ScenarioError
 from transport.session import free_tcp_port
 
 # Software rendering of the first frames takes a while on a small machine.

@@ -17,7 +17,7 @@ from agents.laws import (OfflineAgentLaw, OnlinePlannerLaw, TrackingAgentLaw, Tr
                          WaypointPlannerLaw)
 from agents.node import AgentBehaviour
 from agents.planner import PlannerBehaviour
-from orchestrator.scenario import Scenario, ScenarioError
+from system.scenario import Scenario, ScenarioError
 from plant.model import FlyCrane
 from plant.node import PlantBehaviour
 from sensor.node import SensorBehaviour, sample_time_s

@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from agents.laws import OfflineAgentLaw, OnlinePlannerLaw, TrackingAgentLaw, TrackingPlannerLaw
-from orchestrator import build
-from orchestrator import scenario as scenarios
-from orchestrator.bench.figures import Figure, percentiles
+from system import build
+from system import scenario as scenarios
+from bench.figures import Figure, percentiles
 
 AGENT_MEDIAN_GOAL_MS = 0.2
 COMPARATOR_MEDIAN_GOAL_MS = 1.0

@@ -7,7 +7,7 @@ from typing import Iterable
 
 import numpy as np
 
-from orchestrator.report import text_table
+from results.report import text_table
 
 
 @dataclass

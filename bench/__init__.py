@@ -1,6 +1,6 @@
 """``skytow bench [--quick] [--json] [--only GROUPS]``: what users pay, each figure against its baseline.
 
-Nine groups of figures (README, "Performance"; :data:`GROUPS` names them for ``--only``; ``paths``: the path-tracking agent and comparator per sample, :mod:`orchestrator.bench.paths`):
+Nine groups of figures (README, "Performance"; :data:`GROUPS` names them for ``--only``; ``paths``: the path-tracking agent and comparator per sample, :mod:`bench.paths`):
 the online gain per sample, delay compensation's cost per sample, the ``mu_hat`` design, the transport's one-way latency (with what
 a decode costs a node that slept), the control-loop delay in wall time, the smallest period
 that holds (with its floor: raw Zenoh's CPU for one period's messages), and the sim-time
@@ -16,12 +16,13 @@ from __future__ import annotations
 
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from orchestrator.bench import loop, numerics, paths, prediction, skeleton, transport
-from orchestrator.bench.figures import Figure, table
+from bench import loop, numerics, paths, prediction, skeleton, transport
+from bench.figures import Figure, table
 from orchestrator.run import RunFailure
 from plant.model import FlyCrane
 
@@ -116,9 +117,9 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
 
 
 def _plant_figure(model: FlyCrane, *, quick: bool):
-    from orchestrator import build, simulate
-    from orchestrator import scenario as scenarios
-    from orchestrator.bench import plant
+    from system import build, simulate
+    from system import scenario as scenarios
+    from bench import plant
 
     far = Path(__file__).resolve().parents[2] / "scenarios" / "paper-far-online.toml"
     scenario = scenarios.with_overrides(scenarios.load(far), {"control": {"periods": 60}})
@@ -127,7 +128,16 @@ def _plant_figure(model: FlyCrane, *, quick: bool):
     return plant.plant_period(model, scenario.q0, commands, scenario.control.period_s, repeats=1 if quick else 5)
 
 
-def bench_command(args) -> int:
+@dataclass(frozen=True)
+class BenchOptions:
+    """What ``skytow bench`` was asked: ``only`` is a comma-separated list of groups (None: all)."""
+
+    quick: bool = False
+    json: bool = False
+    only: str | None = None
+
+
+def bench_command(args: BenchOptions) -> int:
     only = tuple(name.strip() for name in args.only.split(",") if name.strip()) if args.only else GROUPS
     try:
         figures = run_bench(quick=args.quick, quiet=args.json, only=only)

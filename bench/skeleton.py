@@ -10,7 +10,7 @@ reported. The nodes' Zenoh callbacks queue what arrives for the main thread, as 
 nodes' do. Nothing is decoded, checked, computed or recorded: what is left is what the
 design's messages cost on this machine, so the real run can be no faster than this.
 
-Run as ``python -m orchestrator.bench.skeleton node ...``: that is a child process;
+Run as ``python -m bench.skeleton node ...``: that is a child process;
 :func:`ceiling` is the parent.
 """
 
@@ -30,10 +30,10 @@ from typing import Callable
 import msgpack
 import zenoh
 
-from orchestrator import build, simulate
-from orchestrator import scenario as scenarios
-from orchestrator.bench.figures import Figure, failed
-from orchestrator.bench.transport import stop_all
+from system import build, simulate
+from system import scenario as scenarios
+from bench.figures import Figure, failed
+from bench.transport import stop_all
 from transport import control
 from transport.process import grant_key
 from transport.session import (LivelinessWatcher, declare_liveliness_token, declare_reliable_publisher,
@@ -111,7 +111,7 @@ def _node(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m orchestrator.bench.skeleton")
+    parser = argparse.ArgumentParser(prog="python -m bench.skeleton")
     parser.add_argument("role", choices=("node",))
     parser.add_argument("--name", required=True)
     parser.add_argument("--connect", required=True)
@@ -165,7 +165,7 @@ def ceiling(scenario_path: Path, work: Path, *, repeats: int = 3, between: Calla
                 spec.write_text(json.dumps({"subscriptions": list(streams), "publishes": publishes[node],
                                             "payloads": {s: payloads[s].hex() for s in publishes[node]}}))
                 children.append(subprocess.Popen(
-                    [sys.executable, "-m", "orchestrator.bench.skeleton", "node", "--name", node, "--connect", endpoint,
+                    [sys.executable, "-m", "bench.skeleton", "node", "--name", node, "--connect", endpoint,
                      "--run-id", run_id, "--spec", str(spec)],
                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
             for node in subscriptions:

@@ -46,6 +46,8 @@ from transport.link import JITTER_DISTRIBUTIONS, LOSS_MODELS
 
 # The shipped scenarios (the paper's four), found from here by every command.
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+# What a command given no scenario runs: the paper's far initial condition.
+DEFAULT_SCENARIO = SCENARIO_DIR / "paper-far-online.toml"
 STRATEGIES = ("continuous", "offline", "online")
 HOLD_POLICIES = ("period", "last")
 CLOCKS = ("sim", "wall")
@@ -102,7 +104,7 @@ class ControlConfig:
     # Delay compensation (SCIENCE-NEXT 1): "none" applies commands on arrival (the paper);
     # "predict" applies each at t_h + delay budget, computed on the configuration predicted
     # for that instant. The budget (ms) defaults to the network's bound for the loop
-    # (orchestrator.build.delay_budget_s); the uncertainty (ms) caps the online k_h T at 0.5
+    # (system.build.delay_budget_s); the uncertainty (ms) caps the online k_h T at 0.5
     # from one period on.
     compensation: str = "none"
     delay_budget_ms: float | None = None
@@ -442,3 +444,12 @@ def with_overrides(scenario: Scenario, overrides: dict[str, dict[str, Any]]) -> 
                 if key not in table:
                     data["initial"].pop(key, None)
     return from_dict(data, source="overrides")
+
+
+def load_with_overrides(path: str | Path | None, overrides: dict) -> Scenario:
+    """``load(path)`` (default :data:`DEFAULT_SCENARIO`) with ``overrides`` applied: a mapping
+    of table -> key -> value in which None means "the scenario's own" (a command-line option
+    not given)."""
+    base = load(path if path else DEFAULT_SCENARIO)
+    clean = {section: {k: v for k, v in table.items() if v is not None} for section, table in overrides.items()}
+    return with_overrides(base, {s: t for s, t in clean.items() if t})

@@ -24,7 +24,8 @@ from typing import Callable
 import numpy as np
 
 from agents import stability
-from orchestrator.scenario import Scenario, ScenarioError
+from system import scenario as scenarios
+from system.scenario import Scenario, ScenarioError
 
 HOP_NAMES = {"offline": "measurement", "online": "measurement + command"}
 # Near q^r the online gain k_h T = tau_o(e_h) is 1 (mu(e) < 1/2 there, (25)).
@@ -65,10 +66,10 @@ def loop_delays_s(scenario: Scenario, strategy: str) -> dict[str, tuple[float, f
 
     Without prediction a command applies on arrival: ``d`` is the latency per hop times the
     loop's wireless hops, uncertain by the jitter per hop times the hops. With prediction it
-    applies at ``t_h`` plus the delay budget (``orchestrator.build.delay_budget_s``, what
+    applies at ``t_h`` plus the delay budget (``system.build.delay_budget_s``, what
     ``skytow run`` uses), uncertain by ``[control] delay_uncertainty_ms``.
     """
-    from orchestrator import build
+    from system import build
 
     hops, network = build.LOOP_HOPS[strategy], scenario.network
     return {"none": (1e-3 * hops * network.latency_ms, 1e-3 * hops * network.jitter_ms),
@@ -93,7 +94,7 @@ def operating_points(scenario: Scenario, offline_kt: float, offline_source: str)
 
     period_s = scenario.control.period_s
     online_kt, online_source = ONLINE_KT, "k_h T = tau_o(e_h) (23), 1 near q^r"
-    from orchestrator import build
+    from system import build
 
     if build.delay_uncertainty_s(scenario) >= period_s:
         online_kt = UNCERTAIN_DELAY_MAX_KT
@@ -147,7 +148,7 @@ def plot(path: Path, lines: dict, rows: list[dict], points: list[OperatingPoint]
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from orchestrator.plots import STRATEGY_STYLE
+    from results.plots import STRATEGY_STYLE
 
     delays = np.asarray(lines["delay_periods"])
     fig, (left, right) = plt.subplots(1, 2, figsize=(13, 4.8), layout="constrained")
@@ -198,10 +199,22 @@ def _delay_periods(verdict: dict) -> float:
     return verdict["delay_s"] / verdict["period_s"]
 
 
-def stability_command(args, *, progress: Callable[[str], Callable[[int, int], None]]) -> int:
+@dataclass(frozen=True)
+class StabilityOptions:
+    """What ``skytow stability`` was asked (None: the scenario's own value)."""
+
+    scenario: str | None = None
+    latency_ms: float | None = None
+    delay_budget_ms: float | None = None
+    delay_uncertainty_ms: float | None = None
+    period: float | None = None
+    out: str = "runs/stability"
+    json: bool = False
+
+
+def stability_command(args: StabilityOptions, *, progress: Callable[[str], Callable[[int, int], None]]) -> int:
     """``skytow stability``; ``progress(label)`` gives a ``(done, total)`` callback."""
-    from orchestrator import build
-    from orchestrator.cli import load_scenario
+    from system import build
 
     for name, value, positive in (("--delay-budget-ms", args.delay_budget_ms, False),
                                   ("--delay-uncertainty-ms", args.delay_uncertainty_ms, False),
@@ -209,7 +222,7 @@ def stability_command(args, *, progress: Callable[[str], Callable[[int, int], No
         _check_option(name, value, positive=positive)
     control = {"period_s": args.period, "delay_budget_ms": args.delay_budget_ms,
                "delay_uncertainty_ms": args.delay_uncertainty_ms}
-    scenario = load_scenario(args.scenario, {"control": control, "network": {"latency_ms": args.latency_ms}})
+    scenario = scenarios.load_with_overrides(args.scenario, {"control": control, "network": {"latency_ms": args.latency_ms}})
     design = build.design_gain(scenario, progress=progress("mu_hat (19)"))
     offline_source = f"k* T = tau_o_bar(mu) (22), mu = {design.mu:.4g} ({design.source})"
     points = operating_points(scenario, design.tau_o_bar, offline_source)

@@ -12,7 +12,7 @@ import numpy as np
 
 from agents import gain
 from agents.laws import OnlinePlannerLaw, tau_o_ivp
-from orchestrator.bench.figures import Figure, percentiles
+from bench.figures import Figure, percentiles
 from plant.model import FlyCrane
 
 # The online gain's goals (issue: "median <= 0.3 ms, p99 <= 1 ms, >= 20x, tau_o to 1e-8").

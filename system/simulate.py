@@ -1,7 +1,7 @@
 """``skytow simulate``: the closed loop in one process.
 
 The sampled strategies drive the very node objects a multi-process run drives (built by
-:mod:`orchestrator.build`, wrapped in :class:`transport.runner.NodeRunner`), on an in-memory
+:mod:`system.build`, wrapped in :class:`transport.runner.NodeRunner`), on an in-memory
 bus, under the same sim-time :class:`transport.runner.Scheduler`: the bytes on the bus are the
 bytes Zenoh would carry. The continuous strategy (8) integrates ``q_dot = A_q^-1 u(q)`` with
 ``solve_ivp`` and samples it at ``hT``.
@@ -15,9 +15,9 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from agents.laws import ContinuousLaw
-from orchestrator import build
-from orchestrator.scenario import Scenario
-from orchestrator.trace import Trace, TraceRecorder
+from system import build
+from system.scenario import Scenario
+from system.trace import Trace, TraceRecorder
 from transport.runner import Grant, NodeRunner, Scheduler, Sent
 
 CONTINUOUS_RTOL = 1e-10

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from orchestrator.scenario import Scenario, ScenarioError
+from system.scenario import Scenario, ScenarioError
 
 POINTS_PER_PERIOD = 10
 # Waypoint mode: points per straight segment between two waypoints.
@@ -82,7 +82,7 @@ def check_path(scenario: Scenario, *, intersample: bool = True) -> PathReport:
     """The report for ``scenario``'s path (which it must have)."""
     if not scenario.has_path:
         raise ScenarioError("[path]: this scenario has no path (give [path] waypoints and times_s)")
-    from orchestrator.build import model_for
+    from system.build import model_for
 
     model = model_for(scenario)
     reference = scenario.trajectory()

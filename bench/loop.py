@@ -9,9 +9,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from orchestrator import build, report
-from orchestrator import scenario as scenarios
-from orchestrator.bench.figures import Figure, failed
+from system import build
+
+from results import report
+from system import scenario as scenarios
+from bench.figures import Figure, failed
 from orchestrator.run import BusRun, RunFailure, secure_access
 
 SCENARIO_DIR = scenarios.SCENARIO_DIR
@@ -184,7 +186,7 @@ def smallest_period(periods_ms: list[float], work: Path, *, duration_s: float) -
 def period_floor(raw: dict, messages: dict | None) -> Figure:
     """The CPU raw Zenoh alone needs for one period's messages of the online loop: every put
     pays the publisher's and the routing peer's cost per message, every delivery the
-    subscriber's (``raw``: :func:`orchestrator.bench.transport.raw_message_cpu`, at the rate a
+    subscriber's (``raw``: :func:`bench.transport.raw_message_cpu`, at the rate a
     node sees messages at the goal's period). A floor: the peer's fan-out to more than one
     subscriber and all of our own work come on top. Against the goal's period, the ratio is
     the cores the messages alone keep busy."""

@@ -17,9 +17,9 @@ from types import SimpleNamespace
 import numpy as np
 
 from agents import gain
-from orchestrator import build, simulate
-from orchestrator import scenario as scenarios
-from orchestrator.bench.figures import Figure, percentiles
+from system import build, simulate
+from system import scenario as scenarios
+from bench.figures import Figure, percentiles
 
 PLANNER_RATIO_GOAL = 1.3
 AGENT_MEDIAN_GOAL_MS = 0.2

@@ -18,23 +18,37 @@ status 2.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from orchestrator.progress import Progress
-from orchestrator.scenario import SCENARIO_DIR, Scenario, ScenarioError
+from nodes.main import add_arguments as node_arguments
+from results.progress import Progress
+from system.scenario import DEFAULT_SCENARIO, ScenarioError
 
 EXIT_USAGE = 2
-DEFAULT_SCENARIO = SCENARIO_DIR / "paper-far-online.toml"
 # Where `skytow access` writes (from the folder of docker-compose.yml) and the override looks.
 DEFAULT_ACCESS_DIR = "deploy/secure"
 PAPER_SCENARIOS = ("paper-near", "paper-far")
 PLANT_CHOICES = ("kinematic", "dynamic")
 PLANT_HELP = ("the plant: kinematic (the paper's ideal velocity-controlled robots) or dynamic (masses, "
               "elastic cables that can go slack, thrust limits, an inner loop; [plant] in the scenario)")
+
+
+def options_of(kind, args: argparse.Namespace):
+    """The frozen options object ``kind`` of a command from its parsed arguments: an option not
+    given (None) takes the object's default, and lists (repeatable options) become tuples, so
+    nothing below the CLI sees argparse."""
+    values = {}
+    for field in dataclasses.fields(kind):
+        value = getattr(args, field.name)
+        if value is None and field.default is not dataclasses.MISSING:
+            value = field.default
+        values[field.name] = tuple(value) if isinstance(value, list) else value
+    return kind(**values)
 
 
 def parse_q0(text: str) -> list[float]:
@@ -51,12 +65,10 @@ def parse_q0(text: str) -> list[float]:
     return values
 
 
-def load_scenario(path: str | None, overrides: dict) -> Scenario:
-    from orchestrator import scenario as scenarios
+def load_scenario(path: str | None, overrides: dict):
+    from system.scenario import load_with_overrides
 
-    base = scenarios.load(path if path else DEFAULT_SCENARIO)
-    clean = {section: {k: v for k, v in table.items() if v is not None} for section, table in overrides.items()}
-    return scenarios.with_overrides(base, {s: t for s, t in clean.items() if t})
+    return load_with_overrides(path, overrides)
 
 
 # -- skytow gain --------------------------------------------------------------------------
@@ -91,8 +103,9 @@ def cmd_gain(args) -> int:
 
 # -- skytow simulate -----------------------------------------------------------------------
 def cmd_simulate(args) -> int:
-    from orchestrator import build, plots, report, simulate
-    from orchestrator.trace import write_json
+    from system import build, simulate
+    from results import plots, report
+    from system.trace import write_json
 
     control = {"strategy": args.strategy, "periods": args.periods, "period_s": args.period,
                "mu": args.mu, "radius": args.radius, "compensation": args.compensation,
@@ -102,7 +115,7 @@ def cmd_simulate(args) -> int:
     scenario = load_scenario(args.scenario, {"control": control, "initial": initial, "network": network,
                                              "plant": {"model": args.plant}})
     strategy = scenario.control.strategy
-    from orchestrator.pathcheck import require_feasible
+    from results.pathcheck import require_feasible
 
     require_feasible(scenario, source=args.scenario or "scenario")
     design, plant_stats = None, {}
@@ -167,7 +180,7 @@ def cmd_simulate(args) -> int:
 
 # -- skytow path check --------------------------------------------------------------------
 def cmd_path(args) -> int:
-    from orchestrator import pathcheck
+    from results import pathcheck
 
     scenario = load_scenario(args.scenario, {})
     report = pathcheck.check_path(scenario)
@@ -184,8 +197,9 @@ def _seconds(value: float | None) -> str:
 
 # -- skytow figures ------------------------------------------------------------------------
 def cmd_figures(args) -> int:
-    from orchestrator import build, plots, simulate
-    from orchestrator import scenario as scenarios
+    from system import build, simulate
+    from results import plots
+    from system import scenario as scenarios
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -205,59 +219,28 @@ def cmd_figures(args) -> int:
 
 # -- skytow bench --------------------------------------------------------------------------
 def cmd_bench(args) -> int:
-    from orchestrator.bench import bench_command
+    from bench import BenchOptions, bench_command
 
-    return bench_command(args)
+    return bench_command(options_of(BenchOptions, args))
 
 
 # -- skytow stability ----------------------------------------------------------------------
 def cmd_stability(args) -> int:
-    from orchestrator.stability import stability_command
+    from results.stability import StabilityOptions, stability_command
 
-    return stability_command(args, progress=lambda label: Progress(label, quiet=args.json))
+    return stability_command(options_of(StabilityOptions, args), progress=lambda label: Progress(label, quiet=args.json))
 
 
 # -- skytow node ---------------------------------------------------------------------------
 def cmd_node(args) -> int:
-    from orchestrator import build, scenario as scenarios
-    from transport import access
-    from transport.process import NodeProcess
-    from transport.session import make_config
+    from nodes.main import NodeOptions, run_node
 
-    name = args.kind if args.kind in ("plant", "sensor", "planner") else f"agent-{args.index}"
-    if args.kind == "agent" and args.index not in (1, 2, 3):
-        raise ScenarioError("skytow node agent: give --index 1, 2 or 3 (which robot this agent flies)")
-    if args.external:
-        return _serve_external(name, args)
-    if args.scenario is None:
-        raise ScenarioError("skytow node: give --scenario FILE (or --external to take it from the orchestrator)")
-    scenario = scenarios.load(args.scenario)
-    strategy = args.strategy or scenario.control.strategy
-    gain = args.gain_per_s
-    if gain is None and not name.startswith("agent-"):
-        gain = 0.0  # only the agents apply the offline gain
-    if gain is None:
-        gain = build.design_gain(scenario, progress=Progress(f"{name}: mu_hat (19)")).gain_per_s
-    runner = build.runner(name, scenario, strategy, gain)
-    runner.set_incarnation(args.incarnation)
-    user, password = access.credentials_from_env()
-    config = make_config(args.mode, listen=args.listen or (), connect=args.connect or (), user=user, password=password)
-    return NodeProcess(runner, run_id=args.run_id, config=config, clock=args.clock).run()
-
-
-def _serve_external(name: str, args) -> int:
-    from orchestrator.external import ExternalError, serve_node
-
-    try:
-        return serve_node(name, run_id=args.run_id, router=(args.connect or [None])[0])
-    except ExternalError as error:
-        print(f"skytow node {name}: {error}", file=sys.stderr)
-        return 1
+    return run_node(NodeOptions.from_arguments(args))
 
 
 # -- skytow view ---------------------------------------------------------------------------
 def cmd_view(args) -> int:
-    from orchestrator.view import view_command
+    from results.view import view_command
 
     return view_command(args.run_dir, screenshot=args.screenshot, window_size=args.window_size)
 
@@ -286,16 +269,16 @@ def cmd_access(args) -> int:
 
 # -- skytow run ----------------------------------------------------------------------------
 def cmd_run(args) -> int:
-    from orchestrator.runs import run_command
+    from orchestrator.runs import RunOptions, run_command
 
-    return run_command(args)
+    return run_command(options_of(RunOptions, args))
 
 
 # -- skytow sweep --------------------------------------------------------------------------
 def cmd_sweep(args) -> int:
-    from orchestrator.sweep import sweep_command
+    from orchestrator.sweep import SweepOptions, sweep_command
 
-    return sweep_command(args)
+    return sweep_command(options_of(SweepOptions, args))
 
 
 # -- argument parsing ----------------------------------------------------------------------
@@ -495,22 +478,7 @@ def parser() -> argparse.ArgumentParser:
     path.set_defaults(func=cmd_path)
 
     node = command("node", "one node process (the orchestrator starts these; so can you)")
-    node.add_argument("kind", choices=("plant", "sensor", "agent", "planner"))
-    node.add_argument("--index", type=int, help="the robot of an agent: 1, 2 or 3")
-    node.add_argument("--scenario", help="scenario TOML or a run's resolved scenario.json (not with --external)")
-    node.add_argument("--external", action="store_true",
-                      help="take scenario, strategy and gain from the orchestrator of --run-id "
-                           "(skytow run --external-nodes) and serve every part of that run")
-    node.add_argument("--strategy", choices=("offline", "online"), help="default: the scenario's")
-    node.add_argument("--run-id", required=True, help="the run's id: keys live under skytow/<run-id>/")
-    node.add_argument("--clock", choices=("sim", "wall"), default="sim")
-    node.add_argument("--mode", choices=("peer", "client"),
-                      help="Zenoh mode (default: client of $SKYTOW_ZENOH_ROUTER if set, else peer)")
-    node.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (repeatable)")
-    node.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (repeatable, peer mode)")
-    node.add_argument("--gain-per-s", type=float, help="offline gain k* (default: designed from the scenario)")
-    node.add_argument("--incarnation", type=int, default=0,
-                      help="how many times this node was started before in this run (a restart: default 0)")
+    node_arguments(node)
     node.set_defaults(func=cmd_node)
     top.set_defaults(commands=tuple(commands))
     return top

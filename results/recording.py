@@ -72,7 +72,7 @@ WIRELESS_PREFIXES = ("measurement", "command/planner")
 @dataclass
 class RecordedScenario:
     """One scenario of a run, ready to record: its name, the model, ``q^r``, and per strategy
-    the trace (``orchestrator.trace.Trace``) and the nodes' final counters."""
+    the trace (``system.trace.Trace``) and the nodes' final counters."""
 
     name: str
     model: FlyCrane

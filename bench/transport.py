@@ -11,7 +11,7 @@ rounds (:func:`latency`):
   numbered, passed through the link model (clean: no injected delay), validated and encoded,
   queued from the callback, decoded and validated, and its latency taken on arrival.
 
-Run as ``python -m orchestrator.bench.transport ROLE ...``: the roles are the child
+Run as ``python -m bench.transport ROLE ...``: the roles are the child
 processes; :func:`latency` is the parent.
 """
 
@@ -29,7 +29,7 @@ import msgpack
 import numpy as np
 import zenoh
 
-from orchestrator.bench.figures import Figure, failed, percentiles
+from bench.figures import Figure, failed, percentiles
 from transport import control
 from transport.codec import CodecError, decode, encode_outgoing
 from transport.behaviour import Outgoing
@@ -137,7 +137,7 @@ def _raw_pub(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m orchestrator.bench.transport")
+    parser = argparse.ArgumentParser(prog="python -m bench.transport")
     parser.add_argument("role", choices=("source", "sink", "raw-pub", "raw-sub"))
     parser.add_argument("--connect", required=True)
     parser.add_argument("--run-id", default="bench")
@@ -152,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
 
 # -- the parent -----------------------------------------------------------------------------
 def _child(role: str, endpoint: str, **options) -> subprocess.Popen:
-    command = [sys.executable, "-m", "orchestrator.bench.transport", role, "--connect", endpoint]
+    command = [sys.executable, "-m", "bench.transport", role, "--connect", endpoint]
     for name, value in options.items():
         command += [f"--{name.replace('_', '-')}", str(value)]
     return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,

@@ -1,0 +1,124 @@
+"""``skytow node KIND``: one node process (the orchestrator starts these; so can you).
+
+Run as ``python -m nodes.main KIND ...`` (what the orchestrator's launcher starts) or as
+``skytow node KIND ...``: the same arguments either way. A node builds its behaviour from the
+scenario (:mod:`system.build`) and runs it in a :class:`transport.process.NodeProcess`; with
+``--external`` it is a node service that takes each part from the orchestrator's plan board
+(:mod:`nodes.service`). Nothing here imports orchestrator code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import dataclass, fields
+
+from results.progress import Progress
+from system.scenario import ScenarioError
+
+EXIT_USAGE = 2
+KINDS = ("plant", "sensor", "agent", "planner")
+
+
+@dataclass(frozen=True)
+class NodeOptions:
+    """What ``skytow node`` was asked (the names of its command-line options)."""
+
+    kind: str
+    index: int | None = None
+    scenario: str | None = None
+    external: bool = False
+    strategy: str | None = None
+    run_id: str = ""
+    clock: str = "sim"
+    mode: str | None = None
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    gain_per_s: float | None = None
+    incarnation: int = 0
+
+    @classmethod
+    def from_arguments(cls, args: argparse.Namespace) -> NodeOptions:
+        values = {field.name: getattr(args, field.name) for field in fields(cls)}
+        values["connect"] = tuple(values["connect"] or ())
+        values["listen"] = tuple(values["listen"] or ())
+        return cls(**values)
+
+    @property
+    def name(self) -> str:
+        return self.kind if self.kind != "agent" else f"agent-{self.index}"
+
+
+def add_arguments(node: argparse.ArgumentParser) -> None:
+    """The node's options, on ``skytow node`` and on ``python -m nodes.main`` alike."""
+    node.add_argument("kind", choices=KINDS)
+    node.add_argument("--index", type=int, help="the robot of an agent: 1, 2 or 3")
+    node.add_argument("--scenario", help="scenario TOML or a run's resolved scenario.json (not with --external)")
+    node.add_argument("--external", action="store_true",
+                      help="take scenario, strategy and gain from the orchestrator of --run-id "
+                           "(skytow run --external-nodes) and serve every part of that run")
+    node.add_argument("--strategy", choices=("offline", "online"), help="default: the scenario's")
+    node.add_argument("--run-id", required=True, help="the run's id: keys live under skytow/<run-id>/")
+    node.add_argument("--clock", choices=("sim", "wall"), default="sim")
+    node.add_argument("--mode", choices=("peer", "client"),
+                      help="Zenoh mode (default: client of $SKYTOW_ZENOH_ROUTER if set, else peer)")
+    node.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (repeatable)")
+    node.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (repeatable, peer mode)")
+    node.add_argument("--gain-per-s", type=float, help="offline gain k* (default: designed from the scenario)")
+    node.add_argument("--incarnation", type=int, default=0,
+                      help="how many times this node was started before in this run (a restart: default 0)")
+
+
+def run_node(options: NodeOptions) -> int:
+    """Run one node until its run ends; its exit status."""
+    from system import build, scenario as scenarios
+    from transport import access
+    from transport.process import NodeProcess
+    from transport.session import make_config
+
+    if options.kind == "agent" and options.index not in (1, 2, 3):
+        raise ScenarioError("skytow node agent: give --index 1, 2 or 3 (which robot this agent flies)")
+    name = options.name
+    if options.external:
+        return _serve_external(name, options)
+    if options.scenario is None:
+        raise ScenarioError("skytow node: give --scenario FILE (or --external to take it from the orchestrator)")
+    scenario = scenarios.load(options.scenario)
+    strategy = options.strategy or scenario.control.strategy
+    gain = options.gain_per_s
+    if gain is None and not name.startswith("agent-"):
+        gain = 0.0  # only the agents apply the offline gain
+    if gain is None:
+        gain = build.design_gain(scenario, progress=Progress(f"{name}: mu_hat (19)")).gain_per_s
+    runner = build.runner(name, scenario, strategy, gain)
+    runner.set_incarnation(options.incarnation)
+    user, password = access.credentials_from_env()
+    config = make_config(options.mode, listen=options.listen, connect=options.connect, user=user, password=password)
+    return NodeProcess(runner, run_id=options.run_id, config=config, clock=options.clock).run()
+
+
+def _serve_external(name: str, options: NodeOptions) -> int:
+    from nodes.service import ExternalError, serve_node
+
+    try:
+        return serve_node(name, run_id=options.run_id, router=(options.connect or (None,))[0])
+    except ExternalError as error:
+        print(f"skytow node {name}: {error}", file=sys.stderr)
+        return 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="skytow node", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run_node(NodeOptions.from_arguments(args))
+    except ScenarioError as error:
+        print(f"skytow node: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
