@@ -12,7 +12,7 @@ For each strategy the orchestrator:
    carries, so it never takes the data streams whose routing it serves; wall time: from
    the bus), by way of a :class:`TraceJournal` on disk: the messages are appended to
    ``trace.journal`` in the log folder as they come (flushed at least every
-   :data:`orchestrator.trace.JOURNAL_FLUSH_S`), and read back into the trace at the end, so
+   :data:`system.trace.JOURNAL_FLUSH_S`), and read back into the trace at the end, so
    the orchestrator's memory does not grow with the run's length;
 4. watches liveliness (tokens, and the exit of the processes it started): see "Faults";
 5. stops every node (``ctl/stop``, then SIGTERM, then SIGKILL) and collects their counters.
@@ -50,10 +50,11 @@ from typing import Callable
 import numpy as np
 import zenoh
 
-from orchestrator import build
-from orchestrator.launch import NodeSpec, ProcessGroup, node_command
-from orchestrator.scenario import Scenario
-from orchestrator.trace import Trace, TraceJournal, TraceRecorder
+from system import build
+from nodes.commands import node_command
+from orchestrator.launch import NodeSpec, ProcessGroup
+from system.scenario import Scenario
+from system.trace import Trace, TraceJournal, TraceRecorder
 from transport import control
 from transport.access import AUTH_FILE_ENV, Access, credentials_from_env
 from transport.codec import CodecError, decode
