@@ -27,7 +27,7 @@ ERROR = 0.01
 
 
 def _states(count: int, seed: int = 3):
-    scenario = scenarios.load(Path(__file__).resolve().parents[2] / "scenarios" / "path-r3-circle.toml")
+    scenario = scenarios.load(Path(__file__).resolve().parents[1] / "scenarios" / "path-r3-circle.toml")
     reference = scenario.trajectory()
     rng = np.random.default_rng(seed)
     times = rng.uniform(0.0, reference.end_s, count)
