@@ -344,9 +344,13 @@ def _run_parts(args: RunOptions, paths: list[Path], run_id: str, run_dir: Path, 
     previous = signal.signal(signal.SIGTERM, _terminate)
     start = time.perf_counter()
     parts, recorded, failure = [], [], None
+    # The recording is written scenario by scenario as each ends; its traces are then dropped.
+    writer = recording.RecordingWriter(run_dir / recording.RECORDING_NAME, recording_id=run_id)
     try:
         for path in paths:
             parts.append(run_scenario(path, args, run_dir, status, recorded, board))
+            while recorded:
+                writer.add(recorded.pop(0))
     except RunFailure as error:
         failure = str(error)
         parts += [error.part] if getattr(error, "part", None) else []
@@ -363,8 +367,9 @@ def _run_parts(args: RunOptions, paths: list[Path], run_id: str, run_dir: Path, 
                 for strategy, summary in part["strategies"].items() if summary["status"] == report.STATUS_DIVERGED]
     status_word = "failed" if failure else report.STATUS_DIVERGED if diverged else report.STATUS_OK
     # What completed is recorded even when a later part failed.
-    recorded = [part for part in recorded if part.traces]
-    rrd = recording.write_recording(run_dir / recording.RECORDING_NAME, recorded, recording_id=run_id) if recorded else None
+    for part in recorded:
+        writer.add(part)
+    rrd = writer.close()
     out = run_dir.parent
     summary = {"run_id": run_id, "run_dir": shown(run_dir, out), "wall_s": time.perf_counter() - start,
                "status": status_word, "exit_status": EXIT_NODE_DIED if died else EXIT_FAILED if failure

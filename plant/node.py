@@ -62,8 +62,8 @@ class PlantBehaviour:
         self.next_sample = 0
         self.applied = [0] * N_ROBOTS
         # Control-loop delay of each applied command, per robot: h and the time from t_h to
-        # now (s), in flat arrays (16 bytes a command: a long run's memory stays small).
-        self._delay_h = [array("q") for _ in range(N_ROBOTS)]
+        # now (s), in flat arrays (12 bytes a command: a long run's memory stays small).
+        self._delay_h = [array("i") for _ in range(N_ROBOTS)]
         self._delay_s = [array("d") for _ in range(N_ROBOTS)]
         self._lateness_s = array("d")
         self.kinematics_failures = 0

@@ -287,24 +287,62 @@ def blueprint(scenarios: list[RecordedScenario]):
     return rrb.Blueprint(rrb.Tabs(*tabs), collapse_panels=False)
 
 
+def _log_scenario(rec, scenario: RecordedScenario) -> None:
+    for strategy, trace in scenario.traces.items():
+        dynamic = _dynamic(scenario, strategy)
+        _log_world(rec, scenario, strategy, trace, dynamic=dynamic is not None)
+        _log_series(rec, scenario, strategy, trace)
+        _log_links(rec, scenario, strategy, trace)
+        _log_events(rec, scenario, strategy, trace)
+        if dynamic is not None:
+            _log_dynamic(rec, scenario, strategy, trace, dynamic)
+
+
+class RecordingWriter:
+    """A run's ``.rrd`` written scenario by scenario as the run goes: :meth:`add` logs a
+    scenario's traces into the file at once (the caller may then drop them: nothing of a
+    finished scenario stays in memory), :meth:`close` adds the default blueprint, which
+    only needs each scenario's name, strategies and whether its plant was dynamic."""
+
+    def __init__(self, path: Path, *, recording_id: str):
+        self.path, self.recording_id = Path(path), recording_id
+        self._rec = None
+        self._shapes: list[RecordedScenario] = []
+
+    def add(self, scenario: RecordedScenario) -> None:
+        if not scenario.traces:
+            return
+        if self._rec is None:
+            import rerun as rr
+
+            self._rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
+            self._rec.save(self.path)
+        _log_scenario(self._rec, scenario)
+        self._rec.flush()
+        dynamic = {strategy: {"plant": {"behaviour": {"dynamic": True}}} for strategy in scenario.traces
+                   if _dynamic(scenario, strategy) is not None}
+        self._shapes.append(RecordedScenario(scenario.name, scenario.model, scenario.q_ref,
+                                             traces=dict.fromkeys(scenario.traces), counters=dynamic))
+
+    def close(self) -> Path | None:
+        """The blueprint in, the file closed: its path, or None if no scenario was added."""
+        if self._rec is None:
+            return None
+        try:
+            self._rec.send_blueprint(blueprint(self._shapes), make_active=False, make_default=True)
+        finally:
+            self._rec.flush()
+            self._rec.disconnect()
+            self._rec = None
+        return self.path
+
+
 def write_recording(path: Path, scenarios: list[RecordedScenario], *, recording_id: str) -> Path:
     """Write ``scenarios`` into the ``.rrd`` at ``path`` (with the default blueprint)."""
-    import rerun as rr
-
-    path = Path(path)
-    rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
-    rec.save(path, default_blueprint=blueprint(scenarios))
+    writer = RecordingWriter(path, recording_id=recording_id)
     try:
         for scenario in scenarios:
-            for strategy, trace in scenario.traces.items():
-                dynamic = _dynamic(scenario, strategy)
-                _log_world(rec, scenario, strategy, trace, dynamic=dynamic is not None)
-                _log_series(rec, scenario, strategy, trace)
-                _log_links(rec, scenario, strategy, trace)
-                _log_events(rec, scenario, strategy, trace)
-                if dynamic is not None:
-                    _log_dynamic(rec, scenario, strategy, trace, dynamic)
+            writer.add(scenario)
     finally:
-        rec.flush()
-        rec.disconnect()
-    return path
+        written = writer.close()
+    return written or Path(path)

@@ -157,6 +157,19 @@ class TraceRecorder:
         for _, stream, data in read_journal(path):
             self.receive(stream, data)
 
+    def trace_so_far(self) -> Trace:
+        """The trace up to the last sample ``h`` with every sample ``0..h`` received (a journal
+        of a run cut short: a killed orchestrator's). Raises if not even sample 0 came."""
+        last = -1
+        while last + 1 in self.truth and last + 1 <= self.periods:
+            last += 1
+        if last < 0:
+            raise RuntimeError("the trace has no sample at all (no truth for h = 0)")
+        self.periods = last
+        self.u = self.u[:last]
+        self.truth = {h: truth for h, truth in self.truth.items() if h <= last}
+        return self.trace()
+
     def trace(self) -> Trace:
         missing = [h for h in range(self.periods + 1) if h not in self.truth]
         if missing:

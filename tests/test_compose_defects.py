@@ -129,7 +129,7 @@ def test_a_failed_part_keeps_what_finished_and_the_deaths(monkeypatch, tmp_path)
     monkeypatch.setattr(runs.build, "design_gain", lambda scenario, progress=None: SimpleNamespace(
         mu=0.15, gain_per_s=100.0, tau_o_bar=1.0, to_dict=lambda: {"mu": 0.15, "gain_per_s": 100.0, "source": "given"}))
     monkeypatch.setattr(runs, "stability_warnings", lambda scenario, design, strategies: {})
-    monkeypatch.setattr(runs.recording, "write_recording", lambda path, recorded, recording_id: path)
+    monkeypatch.setattr(runs.recording.RecordingWriter, "add", lambda self, scenario: None)  # no recording
     args = runs_args(tmp_path, scenario=str(REPO / "scenarios" / "paper-near-online.toml"))
     status = runs.run_command(args)
     summary = json.loads((tmp_path / "out" / "r1" / "summary.json").read_text())

@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from system import build, scenario as scenarios, simulate
+from results.recover import recover
 from system.trace import JOURNAL_FLUSH_S, JOURNAL_MAGIC, TraceJournal, TraceRecorder, read_journal
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -102,6 +103,27 @@ def test_journal_reaches_the_file_within_the_flush_interval(tmp_path):
         journal.close()
 
 
+def test_trace_so_far_stops_before_the_first_missing_sample():
+    sent, _, scenario = _messages("offline")
+    recorder = _recorder(scenario, "offline")
+    truths = 0
+    for stream, data in sent:
+        if stream == "truth":
+            truths += 1
+            if truths == 12:  # sample 11 lost: 0..10 is the trace so far, whatever came after
+                continue
+        recorder.receive(stream, data)
+    trace = recorder.trace_so_far()
+    full = _recorder(scenario, "offline")
+    for stream, data in sent:
+        full.receive(stream, data)
+    whole = full.trace()
+    assert trace.t_s == whole.t_s[:11] and trace.q == whole.q[:11] and trace.u == whole.u[:10]
+    assert trace.gain_per_s == whole.gain_per_s[:10]
+    with pytest.raises(RuntimeError, match="no sample at all"):
+        _recorder(scenario, "offline").trace_so_far()
+
+
 def test_a_record_cut_short_is_left_out_and_a_foreign_file_refused(tmp_path):
     path = tmp_path / "trace.journal"
     with TraceJournal(path) as journal:
@@ -164,11 +186,13 @@ def test_kill_9_of_the_orchestrator_loses_at_most_the_last_second(tmp_path):
     assert len(truths) >= 50
     assert killed_at - records[-1][0] < 1.0, f"the last record came {killed_at - records[-1][0]:.3f} s before the kill"
     assert killed_at - truths[-1] < 1.0
-    scenario = scenarios.load(FAR)
-    scenario = scenarios.with_overrides(scenario, {"control": {"periods": 2000}})
-    recorder = _recorder(scenario, "offline")
-    recorder.replay(journal)
-    assert sorted(recorder.truth) == list(range(len(recorder.truth)))  # samples 0..h, none missing
+    # The trace CSV the part never wrote, from the journal: samples 0..h, every one of them.
+    (out, last, periods), = recover(tmp_path / "killed")
+    assert out == journal.parents[2] / "trace-offline.csv" and periods == 2000
+    rows = out.read_text().splitlines()
+    assert len(rows) == last + 2 and last + 1 == len(truths)  # the header, samples 0..last: all received
+    assert [int(row.split(",")[0]) for row in rows[1:]] == list(range(last + 1))
+    assert recover(tmp_path / "killed") == []  # done once: the CSV is left alone
     assert len(nodes) >= 5
     deadline = time.monotonic() + 15.0
     while time.monotonic() < deadline and any(_alive(pid) for pid in nodes):

@@ -216,3 +216,34 @@ def test_a_path_records_the_reference_path_and_a_ghost_platform_moving_along_it(
 def test_a_run_without_a_path_records_no_path_entities(run_dir):
     chunks = read_chunks(run_dir / RECORDING_NAME)
     assert not [entity for entity in chunks if "/world/path/" in entity or "/world/ghost/" in entity]
+
+
+def test_the_recording_is_written_scenario_by_scenario_with_one_blueprint_at_the_end(tmp_path):
+    """RecordingWriter (skytow run's): each scenario goes into the file when added, so its
+    traces need not stay in memory; the blueprint comes at close; nothing added, no file."""
+    from rerun.chunk import RrdReader
+
+    from system import build, scenario as scenarios, simulate
+    from results import recording
+
+    path = tmp_path / RECORDING_NAME
+    writer = recording.RecordingWriter(path, recording_id="by-parts")
+    sizes, errors = [], {}
+    for name in ("paper-near-online", "paper-far-online"):
+        scenario = scenarios.with_overrides(scenarios.load(REPO / "scenarios" / f"{name}.toml"),
+                                            {"control": {"periods": 12}})
+        part = recording.RecordedScenario(name, build.model_for(scenario), scenario.q_ref)
+        part.traces["offline"], _ = simulate.simulate_sampled(scenario, "offline", 25.0)
+        errors[name] = part.traces["offline"].error_norm
+        writer.add(part)
+        sizes.append(path.stat().st_size)  # on disk already, before the run is over
+    assert 0 < sizes[0] < sizes[1]
+    assert writer.close() == path
+    chunks = read_chunks(path)
+    for name in errors:
+        assert f"/{name}/offline/world/platform" in chunks
+        times, values = series(chunks[f"/{name}/error_norm/offline"])
+        np.testing.assert_allclose(values, errors[name], rtol=1e-15, atol=0)
+    assert len(RrdReader(path).blueprints()) == 1
+    empty = recording.RecordingWriter(tmp_path / "none.rrd", recording_id="none")
+    assert empty.close() is None and not (tmp_path / "none.rrd").exists()
