@@ -257,12 +257,19 @@ def install_sigterm_exit() -> None:
 
 
 def declare_reliable_publisher(session: zenoh.Session, key_expr: str) -> zenoh.Publisher:
-    """A publisher that never lets Zenoh drop a sample (reliable, blocking when congested)."""
+    """A publisher that never lets Zenoh drop a sample (reliable, blocking when congested).
+
+    Not ``express``: Zenoh may then put messages sent back to back into one batch (a node's
+    report and its data, a clock's grants), one write and one wake-up at the peer instead of
+    one each. In four alternating pairs of 300-period sim-time runs on the shared 2-core
+    machine, every process together spent 6.1-7.3 ms of CPU per period against 7.2-8.4 ms
+    express (1.78x against 1.51x real time at the median); the one-way latency at 100 Hz
+    and 1 kHz and the wall-time loop delay did not change beyond the machine's noise."""
     return session.declare_publisher(
         key_expr,
         congestion_control=zenoh.CongestionControl.BLOCK,
         reliability=zenoh.Reliability.RELIABLE,
-        express=True,
+        express=False,
     )
 
 
