@@ -45,7 +45,8 @@ import numpy as np
 from agents.laws import OfflineAgentLaw
 from agents.predict import COMPENSATIONS, CommandPredictor, is_late
 from plant.model import KinematicsError
-from transport.behaviour import Outgoing, Received, event
+from transport.behaviour import Behaviour, Outgoing, Received, event
+from transport.graph import GRAPH, agent_name
 
 
 # Samples in a row an agent (or the planner) fills in from its last measurement before it
@@ -54,7 +55,7 @@ from transport.behaviour import Outgoing, Received, event
 FILL_IN_LIMIT = 3
 
 
-class AgentBehaviour:
+class AgentBehaviour(Behaviour):
     def __init__(
         self,
         law: OfflineAgentLaw,
@@ -76,10 +77,10 @@ class AgentBehaviour:
             raise ValueError(f"delay_budget_s: expected a number >= 0, got {delay_budget_s!r}")
         self.law = law
         self.robot = law.robot
-        self.name = f"agent-{self.robot}"
+        self.name = agent_name(self.robot)
         self.rows = slice(3 * self.robot - 3, 3 * self.robot)
-        self.subscriptions = ("measurement", "command/planner")
-        self.publications = (f"command/robot/{self.robot}", "event")
+        spec = GRAPH.node(agent_name(self.robot))
+        self.subscriptions, self.publications = spec.subscribes, spec.publishes
         self.mode = mode
         self.hold_s = hold_s
         self.watchdog_s = watchdog_s

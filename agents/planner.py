@@ -37,16 +37,16 @@ from agents.laws import OnlinePlannerLaw
 from agents.node import FILL_IN_LIMIT
 from agents.predict import COMPENSATIONS, CommandPredictor, is_late
 from plant.model import KinematicsError
-from transport.behaviour import Outgoing, Received, event
+from transport.behaviour import Behaviour, Outgoing, Received, event
+from transport.graph import GRAPH
 
 
 UNCERTAIN_DELAY_MAX_KT = 0.5
 
 
-class PlannerBehaviour:
+class PlannerBehaviour(Behaviour):
     name = "planner"
-    subscriptions = ("measurement",)
-    publications = ("command/planner", "event")
+    subscriptions, publications = GRAPH.node("planner").subscribes, GRAPH.node("planner").publishes
 
     def __init__(self, law: OnlinePlannerLaw, *, hold_s: float, compensation: str = "none",
                  delay_budget_s: float = 0.0, delay_uncertainty_s: float = 0.0,

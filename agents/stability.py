@@ -48,7 +48,7 @@ found on the polynomial: a scan of ``kT`` for the first unstable value, then bis
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -217,9 +217,6 @@ class StabilityVerdict:
     delay_uncertainty_s: float
     worst_delay_s: float
     message: str
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def true_delays_periods(delay_periods: float, uncertainty_periods: float) -> np.ndarray:

@@ -121,7 +121,7 @@ def _plant_figure(model: FlyCrane, *, quick: bool):
     from system import scenario as scenarios
     from bench import plant
 
-    far = Path(__file__).resolve().parents[2] / "scenarios" / "paper-far-online.toml"
+    far = scenarios.SCENARIO_DIR / "paper-far-online.toml"
     scenario = scenarios.with_overrides(scenarios.load(far), {"control": {"periods": 60}})
     trace, _ = simulate.simulate_sampled(scenario, "offline", build.design_gain(scenario).gain_per_s)
     commands = np.nan_to_num(np.array(trace.u))

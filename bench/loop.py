@@ -15,6 +15,7 @@ from results import report
 from system import scenario as scenarios
 from bench.figures import Figure, failed
 from orchestrator.run import BusRun, RunFailure, secure_access
+from transport.graph import GRAPH
 
 SCENARIO_DIR = scenarios.SCENARIO_DIR
 PAPER_SCENARIO = SCENARIO_DIR / "paper-far-online.toml"
@@ -144,8 +145,8 @@ def messages_per_period(bus: BusRun) -> dict[str, float]:
     (copies sent) and ``deliveries`` (each copy reaches every subscriber of its stream, and
     the orchestrator, which takes the whole bus in wall time)."""
     subscribers: dict[str, int] = {}
-    for name in bus.nodes:
-        for stream in build.behaviour(name, bus.scenario, bus.strategy, bus.gain_per_s).subscriptions:
+    for streams in GRAPH.subscriptions(bus.strategy).values():
+        for stream in streams:
             subscribers[stream] = subscribers.get(stream, 0) + 1
     puts = deliveries = 0
     for counters in bus.finals.values():

@@ -11,7 +11,6 @@ alternately on the same inputs, with ``time.perf_counter``.
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -27,7 +26,7 @@ ERROR = 0.01
 
 
 def _states(count: int, seed: int = 3):
-    scenario = scenarios.load(Path(__file__).resolve().parents[2] / "scenarios" / "path-r3-circle.toml")
+    scenario = scenarios.load(scenarios.SCENARIO_DIR / "path-r3-circle.toml")
     reference = scenario.trajectory()
     rng = np.random.default_rng(seed)
     times = rng.uniform(0.0, reference.end_s, count)
@@ -53,14 +52,9 @@ def agent_feedforward(*, samples: int) -> Figure:
     tracking = TrackingAgentLaw(model, reference, GAIN_PER_S, 1, period)
     plain = OfflineAgentLaw(model, reference.q(0.0), GAIN_PER_S, 1)
     tracking.command(*states[0][::-1]), plain.command(states[0][1])  # first-call costs out of the figure
-    with_s, without_s = _alternate(tracking.command, plain.command, states)
-    fast, slow = percentiles(with_s), percentiles(without_s)
-    return Figure(
-        "agent_feedforward", "offline agent's command with the path's feedforward (vs regulation)", fast["p50"], "ms",
-        p99=fast["p99"], baseline=slow["p50"], baseline_p99=slow["p99"], ratio=fast["p50"] / slow["p50"],
-        ratio_kind="x the regulation agent", goal=f"median <= {AGENT_MEDIAN_GOAL_MS} ms",
-        met=fast["p50"] <= AGENT_MEDIAN_GOAL_MS, detail={"samples": samples},
-    )
+    return _against_regulation("agent_feedforward", "offline agent's command with the path's feedforward "
+                               "(vs regulation)", tracking.command, plain.command, states,
+                               ratio_kind="x the regulation agent", goal_ms=AGENT_MEDIAN_GOAL_MS)
 
 
 def comparator(*, samples: int) -> Figure:
@@ -71,11 +65,15 @@ def comparator(*, samples: int) -> Figure:
     tracking = TrackingPlannerLaw(model, reference, period)
     plain = OnlinePlannerLaw(model, reference.q(0.0), period)
     tracking.plan(states[0][1], states[0][0]), plain.plan(states[0][1])
-    with_s, without_s = _alternate(tracking.plan, plain.plan, states)
+    return _against_regulation("comparator", "online comparator per sample on a path (vs the online gain (23))",
+                               tracking.plan, plain.plan, states, ratio_kind="x the online gain",
+                               goal_ms=COMPARATOR_MEDIAN_GOAL_MS)
+
+
+def _against_regulation(name: str, title: str, tracking, plain, states, *, ratio_kind: str, goal_ms: float) -> Figure:
+    """A path's law against the regulation law it extends, timed alternately on the same states."""
+    with_s, without_s = _alternate(tracking, plain, states)
     fast, slow = percentiles(with_s), percentiles(without_s)
-    return Figure(
-        "comparator", "online comparator per sample on a path (vs the online gain (23))", fast["p50"], "ms",
-        p99=fast["p99"], baseline=slow["p50"], baseline_p99=slow["p99"], ratio=fast["p50"] / slow["p50"],
-        ratio_kind="x the online gain", goal=f"median <= {COMPARATOR_MEDIAN_GOAL_MS} ms",
-        met=fast["p50"] <= COMPARATOR_MEDIAN_GOAL_MS, detail={"samples": samples},
-    )
+    return Figure(name, title, fast["p50"], "ms", p99=fast["p99"], baseline=slow["p50"], baseline_p99=slow["p99"],
+                  ratio=fast["p50"] / slow["p50"], ratio_kind=ratio_kind, goal=f"median <= {goal_ms} ms",
+                  met=fast["p50"] <= goal_ms, detail={"samples": len(states)})

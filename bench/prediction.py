@@ -29,7 +29,7 @@ RADIUS = 0.5
 
 
 def _scenario_path() -> Path:
-    return Path(__file__).resolve().parents[2] / "scenarios" / "paper-far-online.toml"
+    return scenarios.SCENARIO_DIR / "paper-far-online.toml"
 
 
 def _runs(strategy: str, count: int, periods: int) -> list[tuple[scenarios.Scenario, list]]:

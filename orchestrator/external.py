@@ -49,8 +49,7 @@ import zenoh
 
 from nodes.service import (ORCHESTRATOR, PLAN_KEY, PLAN_POLL_S, client_config,
                            open_session)
-from system import build
-from system import scenario as scenarios
+from transport.graph import GRAPH
 from transport.access import Access
 from transport.session import LivelinessWatcher, declare_liveliness_token, init_quiet_logging, run_prefix
 
@@ -72,10 +71,6 @@ VOLUME_ROUTER_DIR = "router"
 VOLUME_DICTIONARY_PATH = "/secrets/router/auth.txt"
 SERVICE_UIDS = {"plant": 10001, "sensor": 10002, "planner": 10003, "agent-1": 10004, "agent-2": 10005,
                 "agent-3": 10006}
-# Any scenario gives the same streams; this one is in the image and the repository.
-STREAMS_SCENARIO = scenarios.SCENARIO_DIR / "paper-near-online.toml"
-# The streams do not depend on the gain; the behaviours only need one to be built.
-PLACEHOLDER_GAIN_PER_S = 1.0
 
 
 class PlanBoard:
@@ -162,16 +157,8 @@ class PlanBoard:
 # -- access control under compose ------------------------------------------------------------
 def compose_streams() -> tuple[dict[str, tuple[str, ...]], dict[str, tuple[str, ...]]]:
     """Node -> the streams it puts on, and subscribes to, in either strategy."""
-    scenario = scenarios.load(STREAMS_SCENARIO)
-    publications: dict[str, dict[str, None]] = {}
-    subscriptions: dict[str, dict[str, None]] = {}
-    for strategy in ("offline", "online"):
-        for name in build.node_names(strategy):
-            node = build.behaviour(name, scenario, strategy, PLACEHOLDER_GAIN_PER_S)
-            publications.setdefault(name, {}).update(dict.fromkeys(node.publications))
-            subscriptions.setdefault(name, {}).update(dict.fromkeys(node.subscriptions))
-    return ({name: tuple(streams) for name, streams in publications.items()},
-            {name: tuple(streams) for name, streams in subscriptions.items()})
+    names = GRAPH.all_node_names()
+    return ({name: GRAPH.node(name).publishes for name in names}, {name: GRAPH.node(name).subscribes for name in names})
 
 
 def write_compose_access(directory: str | Path, *, new_passwords: bool = False,

@@ -52,6 +52,7 @@ from nodes.commands import node_command
 from orchestrator.launch import NodeSpec, ProcessGroup
 from system.scenario import Scenario
 from system.trace import Trace, TraceRecorder
+from transport.graph import GRAPH
 from transport import control
 from transport.access import AUTH_FILE_ENV, Access, credentials_from_env
 from transport.codec import CodecError, decode
@@ -130,9 +131,7 @@ def secure_access(scenario: Scenario, strategy: str, *, gain_per_s: float, run_i
     Passwords come from ``$SKYTOW_ZENOH_AUTH_FILE`` (``user:password`` lines) when set, else
     they are drawn afresh; the rules cover this run's keys only.
     """
-    behaviours = {name: build.behaviour(name, scenario, strategy, gain_per_s) for name in build.node_names(strategy)}
-    publications = {name: node.publications for name, node in behaviours.items()}
-    subscriptions = {name: node.subscriptions for name, node in behaviours.items()}
+    publications, subscriptions = GRAPH.publications(strategy), GRAPH.subscriptions(strategy)
     path = os.environ.get(AUTH_FILE_ENV)
     if path:
         return Access.from_dictionary(path, publications, subscriptions, run_pattern=run_id)
@@ -402,10 +401,9 @@ class BusRun:
             self.recorder.receive(item, data)
 
     def _drive_sim(self, session: zenoh.Session, watcher: LivelinessWatcher, group: ProcessGroup) -> None:
-        behaviours = {name: build.behaviour(name, self.scenario, self.strategy, self.gain_per_s) for name in self.nodes}
-        subscriptions = {name: behaviour.subscriptions for name, behaviour in behaviours.items()}
+        subscriptions = GRAPH.subscriptions(self.strategy)
         end_s = build.end_time_s(self.scenario)
-        scheduler = Scheduler.for_behaviours(behaviours, end_s=end_s)
+        scheduler = Scheduler.for_graph(GRAPH, self.strategy, end_s=end_s)
         grant_publishers = {name: declare_reliable_publisher(session, self.prefix + grant_key(name))
                             for name in self.nodes}
         last_status, now_s = 0.0, 0.0

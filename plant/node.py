@@ -27,20 +27,19 @@ import numpy as np
 
 from plant.model import FlyCrane, KinematicsError, N_ROBOTS
 from plant.physics import KinematicPhysics
-from transport.behaviour import Outgoing, Received, event
+from transport.behaviour import Behaviour, Outgoing, Received, event
+from transport.graph import GRAPH
 
 # Warn (once per crossing) when A_q gets this close to singular, or a cable goes slack.
 SIGMA_MIN_WARNING = 0.05
 TENSION_WARNING_N = 0.0
 
 
-class PlantBehaviour:
+class PlantBehaviour(Behaviour):
     name = "plant"
-    subscriptions = tuple(f"command/robot/{i}" for i in (1, 2, 3))
-    publications = ("truth", "event")
     # A command is applied, never answered at the same instant: the truth goes out at the
-    # sample instants, which are wake-ups (transport.runner: the same-instant graph).
-    same_instant_reactions = {stream: ("event",) for stream in subscriptions}
+    # sample instants, which are wake-ups (the graph's reactions).
+    subscriptions, publications = GRAPH.node(name).subscribes, GRAPH.node(name).publishes
 
     def __init__(
         self,
@@ -84,9 +83,7 @@ class PlantBehaviour:
         """Load what the physics needs before the run starts (the node process calls this
         before it says it is alive): the dynamic plant's compiled kernel takes about a second
         to load, which in wall time would cost the first samples."""
-        warm_up = getattr(self.physics, "warm_up", None)
-        if warm_up is not None:
-            warm_up()
+        self.physics.warm_up()
 
     def next_wakeup_s(self) -> float | None:
         candidates = [t for t in self.expires_s if np.isfinite(t) and t > self.t_s]

@@ -50,5 +50,8 @@ class KinematicPhysics:
     def sample(self, h: int, t_s: float) -> None:
         pass
 
+    def warm_up(self) -> None:
+        """Nothing to load (the dynamic plant's compiled kernel is; :meth:`PlantBehaviour.warm_up`)."""
+
     def stats(self) -> dict:
         return {}

@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from plant.model import FlyCrane, rotation_matrix
+from transport.graph import GRAPH
 
 RECORDING_NAME = "recording.rrd"
 APPLICATION_ID = "skytow"
@@ -66,7 +67,7 @@ THRUST_SCALE_M_PER_N = 0.02
 # Tension colours run from TAUT_LOW (0 N) to TAUT_HIGH (at TENSION_FULL_SCALE_N and above).
 TAUT_LOW, TAUT_HIGH, TENSION_FULL_SCALE_N = np.array([150, 190, 230]), np.array([10, 40, 120]), 10.0
 # Streams whose latency and losses the link model makes (the wireless ones).
-WIRELESS_PREFIXES = ("measurement", "command/planner")
+WIRELESS_STREAMS = frozenset(GRAPH.wireless())
 
 
 @dataclass
@@ -221,7 +222,7 @@ def _series(rec, path: str, times_s, values, *, name: str, color, points: bool =
 def _log_links(rec, scenario: RecordedScenario, strategy: str, trace) -> None:
     latencies: dict[str, tuple[list, list]] = {}
     for stream, _sender, _seq, t_s, deliver_s in trace.deliveries:
-        if stream.startswith(WIRELESS_PREFIXES):
+        if stream in WIRELESS_STREAMS:
             times, values = latencies.setdefault(stream, ([], []))
             times.append(t_s)
             values.append((deliver_s - t_s) * 1e3)
@@ -231,7 +232,7 @@ def _log_links(rec, scenario: RecordedScenario, strategy: str, trace) -> None:
                 name=f"{strategy} {stream}", color=color, points=True)
     for node, counters in sorted(scenario.counters.get(strategy, {}).items()):
         for stream, link in sorted(counters.get("links", {}).items()):
-            if not stream.startswith(WIRELESS_PREFIXES):
+            if stream not in WIRELESS_STREAMS:
                 continue
             events = sorted(link.get("lost_events", []), key=lambda event: event[1])
             times = [trace.t_s[0]] + [event[1] for event in events]

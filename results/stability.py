@@ -42,16 +42,13 @@ TABLE_HEADERS = {"none": "no prediction", "predict": "prediction, exact model",
 @dataclass(frozen=True)
 class OperatingPoint:
     """One strategy of a scenario as the stability analysis sees it: its ``kT`` and, per
-    compensation, the verdict (``agents.stability.StabilityVerdict.to_dict``: the delay, its
+    compensation, the verdict (``agents.stability.StabilityVerdict`` as a dict: the delay, its
     uncertainty, the rate, the largest stable ``kT``, the message)."""
 
     strategy: str
     kt: float
     kt_source: str
     verdicts: dict
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def _check_option(name: str, value: float | None, *, positive: bool = False) -> None:
@@ -101,8 +98,8 @@ def operating_points(scenario: Scenario, offline_kt: float, offline_source: str)
         online_source += f", capped at {UNCERTAIN_DELAY_MAX_KT} by the planner (delay uncertain by T or more)"
     points = []
     for strategy, kt, source in (("offline", offline_kt, offline_source), ("online", online_kt, online_source)):
-        verdicts = {compensation: stability.verdict(kt, delay_s, period_s, compensation=compensation,
-                                                    delay_uncertainty_s=uncertainty_s).to_dict()
+        verdicts = {compensation: asdict(stability.verdict(kt, delay_s, period_s, compensation=compensation,
+                                                           delay_uncertainty_s=uncertainty_s))
                     for compensation, (delay_s, uncertainty_s) in loop_delays_s(scenario, strategy).items()}
         points.append(OperatingPoint(strategy=strategy, kt=kt, kt_source=source, verdicts=verdicts))
     return points
@@ -239,7 +236,7 @@ def stability_command(args: StabilityOptions, *, progress: Callable[[str], Calla
              "under a loop delay d, scalar linearisation near q^r")
     png = plot(out / "stability.png", lines, rows, points, title=title)
     result = {"scenario": scenario.scenario.name, "period_s": scenario.control.period_s, "delay_source": source,
-              "table": rows, "operating_points": [point.to_dict() for point in points],
+              "table": rows, "operating_points": [asdict(point) for point in points],
               "plot": str(png)}
     (out / "stability.json").write_text(json.dumps(result, indent=2))
     if args.json:

@@ -16,7 +16,8 @@ from typing import Sequence
 
 import numpy as np
 
-from transport.behaviour import Outgoing, Received
+from transport.behaviour import Behaviour, Outgoing, Received
+from transport.graph import GRAPH
 
 # The sampling jitter is kept below half a period so the instants stay in order.
 MAX_JITTER_FRACTION = 0.5
@@ -34,10 +35,9 @@ def sample_time_s(h: int, *, period_s: float, jitter_s: float = 0.0, seed: int =
     return h * period_s + jitter * float(_rng(seed, 1, h).random())
 
 
-class SensorBehaviour:
+class SensorBehaviour(Behaviour):
     name = "sensor"
-    subscriptions = ("truth",)
-    publications = ("measurement",)
+    subscriptions, publications = GRAPH.node("sensor").subscribes, GRAPH.node("sensor").publishes
 
     def __init__(self, *, noise_std: float = 0.0, seed: int = 0):
         self.noise_std = noise_std

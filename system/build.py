@@ -22,27 +22,16 @@ from plant.model import FlyCrane
 from plant.node import PlantBehaviour
 from sensor.node import SensorBehaviour, sample_time_s
 from transport.behaviour import Behaviour
+from transport.graph import GRAPH, ROBOTS, agent_name
 from transport.link import LinkModel, LinkSpec
 from transport.runner import NodeRunner
 
-ROBOTS = (1, 2, 3)
-SAMPLED_STRATEGIES = ("offline", "online")
-# The streams that cross the wireless link; everything else is onboard or physical (clean).
-WIRELESS_STREAMS = ("measurement", "command/planner")
-PUBLISHERS = {
-    "truth": ("plant",),
-    "measurement": ("sensor",),
-    "command/planner": ("planner",),
-    **{f"command/robot/{i}": (f"agent-{i}",) for i in ROBOTS},
-}
-
-
 def node_names(strategy: str) -> tuple[str, ...]:
-    """The processes a sampled run needs: the planner only for ``online``."""
-    if strategy not in SAMPLED_STRATEGIES:
-        raise ScenarioError(f"strategy: a run needs one of {', '.join(SAMPLED_STRATEGIES)}, got {strategy!r}")
-    agents = tuple(f"agent-{i}" for i in ROBOTS)
-    return ("plant", "sensor") + agents + (("planner",) if strategy == "online" else ())
+    """The processes a sampled run needs (the stream graph's): the planner only for ``online``."""
+    try:
+        return GRAPH.node_names(strategy)
+    except ValueError as error:
+        raise ScenarioError(str(error)) from None
 
 
 def model_for(scenario: Scenario) -> FlyCrane:
@@ -160,8 +149,9 @@ def physics_for(scenario: Scenario, model: FlyCrane | None = None):
     if plant.model == "kinematic":
         return None
     from plant.dynamic_plant import DynamicParams, DynamicPhysics
+    from plant.params import PlantParams
 
-    params = DynamicParams(**{f.name: getattr(plant, f.name) for f in dataclasses.fields(plant) if f.name != "model"})
+    params = DynamicParams(**{f.name: getattr(plant, f.name) for f in dataclasses.fields(PlantParams)})
     return DynamicPhysics(model or model_for(scenario), scenario.q0, params, period_s=scenario.control.period_s)
 
 
@@ -215,7 +205,7 @@ def behaviour(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -
                                 delay_budget_s=delay_budget_s(scenario, "online"),
                                 delay_uncertainty_s=delay_uncertainty_s(scenario),
                                 sample_time_s=sample_schedule(scenario))
-    if name.startswith("agent-") and name[6:] in {str(i) for i in ROBOTS}:
+    if name in {agent_name(i) for i in ROBOTS}:
         law = agent_law(scenario, model, gain_per_s, int(name[6:]))
         fallback = control.fallback_periods * control.period_s if control.fallback else None
         return AgentBehaviour(
@@ -241,6 +231,6 @@ def runner(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -> N
     """A :class:`NodeRunner` for node ``name`` with its links and allowed senders."""
     node = behaviour(name, scenario, strategy, gain_per_s)
     spec = wireless_link(scenario)
-    links = {stream: LinkModel(spec, scenario.network.seed, stream) for stream in WIRELESS_STREAMS}
-    senders = {stream: PUBLISHERS[stream] for stream in node.subscriptions}
+    links = {stream: LinkModel(spec, scenario.network.seed, stream) for stream in GRAPH.wireless()}
+    senders = {stream: (GRAPH.publisher(stream),) for stream in node.subscriptions}
     return NodeRunner(node, links=links, senders=senders, late_after_s=scenario.control.period_s)

@@ -42,6 +42,7 @@ import numpy as np
 
 from agents.predict import COMPENSATIONS
 from agents.reference import INTERPOLATIONS
+from plant.params import PlantParams
 from transport.link import JITTER_DISTRIBUTIONS, LOSS_MODELS
 
 # The shipped scenarios (the paper's four), found from here by every command.
@@ -136,25 +137,12 @@ class RunConfig:
 
 
 @dataclass(frozen=True)
-class PlantConfig:
-    """The plant: the paper's kinematic one, or the dynamic one of SCIENCE-NEXT 2 (whose
-    parameters the kinematic plant ignores). Defaults: SCIENCE-NEXT 2.6."""
+class PlantConfig(PlantParams):
+    """The plant: the paper's kinematic one, or the dynamic one of SCIENCE-NEXT 2, whose
+    parameters (:class:`plant.params.PlantParams`, defaults SCIENCE-NEXT 2.6) the kinematic
+    plant ignores."""
 
     model: str = "kinematic"
-    robot_mass_kg: float = 1.145
-    thrust_max_n: float = 20.06
-    cable_stiffness_n_per_m: float = 1.0e4
-    cable_damping_n_s_per_m: float = 20.0
-    damping_ramp_m: float = 1.0e-4
-    inner_loop_rad_s: float = 20.0
-    inner_loop_damping: float = 1.0
-    tracking_cap_m: float = 0.3
-    step_s: float = 1.0e-4
-    tension_warning_n: float = 0.5
-    thrust_min_z_n: float | None = None
-    speed_max_m_s: float | None = None
-    tension_observer_rad_s: float = 20.0
-    load_inertia_kg_m2: tuple[float, ...] | None = None
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,7 @@ from agents.laws import ContinuousLaw
 from system import build
 from system.scenario import Scenario
 from system.trace import Trace, TraceRecorder
+from transport.graph import GRAPH
 from transport.runner import Grant, NodeRunner, Scheduler, Sent
 
 CONTINUOUS_RTOL = 1e-10
@@ -40,10 +41,9 @@ def simulate_sampled(scenario: Scenario, strategy: str, gain_per_s: float, *, lo
     control = scenario.control
     recorder = TraceRecorder(strategy=strategy, period_s=control.period_s, periods=control.periods, q_ref=build.trace_target(scenario)[0],
                              reference=build.trace_target(scenario)[1])
-    behaviours = {name: r.behaviour for name, r in runners.items()}
     end_s = build.end_time_s(scenario)
-    scheduler = (Scheduler.for_behaviours(behaviours, end_s=end_s) if same_instant_graph
-                 else Scheduler({name: b.subscriptions for name, b in behaviours.items()}, end_s=end_s))
+    scheduler = (Scheduler.for_graph(GRAPH, strategy, end_s=end_s) if same_instant_graph
+                 else Scheduler(GRAPH.subscriptions(strategy), end_s=end_s))
     receivers: dict[str, list[NodeRunner]] = {}
     for node in runners.values():
         for stream in node.behaviour.subscriptions:

@@ -16,8 +16,11 @@ from pathlib import Path
 import numpy as np
 
 from transport.codec import CodecError, decode
+from transport.graph import GRAPH
 
 # |e| below which a run counts as converged (the "time to |e| < 1e-6").
+# The streams the trace is built from: the plant's truth and the commands it applies.
+TRUTH, ROBOT_COMMANDS = "truth", frozenset(GRAPH.robot_commands())
 CONVERGED_ERROR = 1e-6
 
 
@@ -129,9 +132,9 @@ class TraceRecorder:
             return
         body = message.body
         self.deliveries.append((stream, message.sender, message.seq, message.t_s, message.deliver_s))
-        if stream == "truth":
+        if stream == TRUTH:
             self.truth.setdefault(int(body["h"]), (message.t_s, np.asarray(body["q"], dtype=float)))
-        elif stream.startswith("command/robot/"):
+        elif stream in ROBOT_COMMANDS:
             h, robot = int(body["h"]), int(body["robot"])
             # A watchdog stop carries gain 0: it is not the command of sample h.
             if 0 <= h < self.periods and body["gain_per_s"] > 0:

@@ -3,6 +3,7 @@ prints, the operating point it derives from a scenario, its plot and its usage e
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
@@ -53,7 +54,7 @@ def test_json_derives_the_operating_point_from_the_network(run_cli, lossy_scenar
     assert (delays(offline, "none"), delays(online, "none")) == ((0.005, 0.001), (0.01, 0.002))
     assert (delays(offline, "predict"), delays(online, "predict")) == ((0.006, 0.0), (0.012, 0.0))
     expected = stability.verdict(tau_o_bar(MU), 0.005, 0.01, delay_uncertainty_s=0.001)
-    assert offline["verdicts"]["none"] == pytest.approx(expected.to_dict())
+    assert offline["verdicts"]["none"] == pytest.approx(dataclasses.asdict(expected))
     # d = T +- 0.2 T at kT = 1: past the marginal d = T without prediction; scheduled, exact
     assert online["verdicts"]["none"]["status"] == "unstable"
     assert online["verdicts"]["none"]["worst_delay_s"] == pytest.approx(0.012)

@@ -24,6 +24,8 @@ from pathlib import Path
 
 import pytest
 
+from nodes.commands import terminate
+
 REPO = Path(__file__).resolve().parents[1]
 ENABLE_ENV = "SKYTOW_COMPOSE_ENGINE"
 # The owner of the project copy: results must end up theirs, and removable by them.
@@ -81,12 +83,7 @@ def engine(tmp_path_factory):
         say(f"using the running Docker engine: {info.stdout.strip()}")
     yield docker
     if daemon is not None:
-        daemon.send_signal(signal.SIGTERM)
-        try:
-            daemon.wait(timeout=ENGINE_STOP_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            daemon.kill()
-            daemon.wait()
+        terminate(daemon, ENGINE_STOP_TIMEOUT_S)  # SIGTERM, then SIGKILL after the grace
         say(f"stopped dockerd (pid {daemon.pid}, exit status {daemon.returncode})")
 
 

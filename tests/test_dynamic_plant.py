@@ -230,7 +230,7 @@ def test_a_command_beyond_the_speed_limit_is_cut_and_counted():
 @pytest.mark.parametrize("table, match", [
     ({"model": "rigid"}, r"\[plant\] model: expected one of kinematic, dynamic, got 'rigid'"),
     ({"robot_mass_kg": -1.0}, r"\[plant\] robot_mass_kg: expected a positive number"),
-    ({"stifness": 1.0}, r"unknown key 'stifness' in \[plant\]; known keys are model, robot_mass_kg"),
+    ({"stifness": 1.0}, r"unknown key 'stifness' in \[plant\]; known keys are robot_mass_kg, .*, model"),
     ({"model": "dynamic", "step_s": 0.02}, r"\[plant\] step_s = 0.02 s is longer than the period"),
     ({"model": "dynamic", "step_s": 0.008}, r"\[plant\] step_s = 0.008 s is too long for RK4 .* use step_s <= "),
     ({"model": "dynamic", "thrust_max_n": 10.0}, r"\[plant\] thrust_max_n = 10.0 N cannot hover"),

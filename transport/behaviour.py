@@ -12,6 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Mapping, Protocol, Sequence
 
+from transport.codec import Message
+
 
 @dataclass(frozen=True)
 class Outgoing:
@@ -23,18 +25,15 @@ class Outgoing:
     body: Mapping[str, Any]
 
 
-class Received(Protocol):
-    """What a behaviour reads from a delivered message (``transport.codec.Message``)."""
-
-    kind: str
-    sender: str
-    seq: int
-    t_s: float
-    deliver_s: float
-    body: Mapping[str, Any]
+# What a behaviour reads from a delivered message: kind, sender, seq, t_s, deliver_s, body.
+Received = Message
 
 
 class Behaviour(Protocol):
+    """A node's behaviour. Its ``subscriptions`` and ``publications`` are its entry in the
+    stream graph (:data:`transport.graph.GRAPH`), which also holds its same-instant reactions.
+    The node kinds subclass it, so they inherit :meth:`warm_up`."""
+
     name: str
     subscriptions: tuple[str, ...]
     publications: tuple[str, ...]
@@ -44,6 +43,10 @@ class Behaviour(Protocol):
     def next_wakeup_s(self) -> float | None: ...
 
     def stats(self) -> dict[str, Any]: ...
+
+    def warm_up(self) -> None:
+        """Pay one-off costs (compilation, first-call caches) before the clock starts; a node
+        process calls it once its session is up. Default: nothing to warm."""
 
 
 def event(node: str, level: str, text: str) -> Outgoing:

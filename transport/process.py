@@ -140,9 +140,7 @@ class NodeProcess:
                 for stream in self.runner.behaviour.publications:
                     self._publisher(session, stream)
                 self._publisher(session, control.DONE_KEY.format(node=self.name))
-                warm_up = getattr(self.runner.behaviour, "warm_up", None)
-                if warm_up is not None:
-                    warm_up()
+                self.runner.behaviour.warm_up()
                 settle_heap()
                 token = declare_liveliness_token(session, self.prefix + f"alive/{self.name}")
                 try:

@@ -22,8 +22,8 @@ something for the same instant: if the planner and the agents are both due at ``
 measurement), the planner goes first and each agent then applies the measurement and the
 planner's command in one step, instead of one grant for each. What may cause what at the
 same instant is the graph of the streams: a message on a stream a node subscribes to may make
-it send on any of its publications, unless its behaviour narrows that with
-``same_instant_reactions`` (the plant never answers a command at the same instant: its truth
+it send on any of its publications, unless the stream graph narrows that
+(:mod:`transport.graph`: the plant never answers a command at the same instant: its truth
 goes out at its sample instants, which are wake-ups). Where the nodes due at ``t`` could all
 feed each other, all of them are granted together, as without the graph.
 
@@ -47,6 +47,7 @@ from transport.behaviour import Behaviour
 from transport.codec import (
     CodecError, Message, RejectCounter, SequenceFilter, decode, encode_outgoing, sender_id, split_sender,
 )
+from transport.graph import StreamGraph
 from transport.link import LinkModel
 
 MessageKey = tuple[str, str, int, float]
@@ -274,17 +275,6 @@ class NodeRunner:
         }
 
 
-def same_instant_reactions(behaviour: Behaviour) -> dict[str, tuple[str, ...]]:
-    """Subscribed stream -> the publications a message on it may make ``behaviour`` send at the
-    same instant: every publication, unless the behaviour says less (``same_instant_reactions``)."""
-    narrowed = getattr(behaviour, "same_instant_reactions", {})
-    unknown = set(narrowed) - set(behaviour.subscriptions)
-    if unknown:
-        raise ValueError(f"{behaviour.name}: same_instant_reactions names streams it does not subscribe to: "
-                         f"{sorted(unknown)}")
-    return {stream: tuple(narrowed.get(stream, behaviour.publications)) for stream in behaviour.subscriptions}
-
-
 @dataclass(frozen=True)
 class Grant:
     """Sim time ``t_s`` granted to ``work``: node -> the keys it must apply now; with one node,
@@ -306,9 +296,10 @@ class Scheduler:
     end_s : float
         Nothing after this sim time is granted.
     publications, reactions : Mapping or None
-        Node name -> the streams it publishes, and -> :func:`same_instant_reactions`: what
-        may cause what at one instant (module docstring). Without them every node due at an
-        instant is granted at once. :meth:`for_behaviours` gives all three.
+        Node name -> the streams it publishes, and -> subscribed stream -> the publications it
+        may cause at one instant (module docstring; :meth:`transport.graph.NodeSpec.reacts`).
+        Without them every node due at an instant is granted at once. :meth:`for_graph` gives
+        all three.
     """
 
     def __init__(self, subscriptions: Mapping[str, Sequence[str]], *, end_s: float,
@@ -336,11 +327,10 @@ class Scheduler:
         self._reach: dict[frozenset[str], frozenset[str]] = {}  # :meth:`_reached`
 
     @classmethod
-    def for_behaviours(cls, behaviours: Mapping[str, Behaviour], *, end_s: float) -> "Scheduler":
-        """The scheduler of these nodes (name -> behaviour), with their same-instant graph."""
-        return cls({name: b.subscriptions for name, b in behaviours.items()}, end_s=end_s,
-                   publications={name: b.publications for name, b in behaviours.items()},
-                   reactions={name: same_instant_reactions(b) for name, b in behaviours.items()})
+    def for_graph(cls, graph: StreamGraph, strategy: str, *, end_s: float) -> "Scheduler":
+        """The scheduler of a run of ``strategy``, with the same-instant reactions of ``graph``."""
+        return cls(graph.subscriptions(strategy), end_s=end_s, publications=graph.publications(strategy),
+                   reactions=graph.reactions(strategy))
 
     def _reached(self, streams: frozenset[str]) -> frozenset[str]:
         """The nodes that sending on ``streams`` may lead to a message for at this instant.

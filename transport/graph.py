@@ -1,0 +1,143 @@
+"""The stream graph, declared once: which streams exist, who publishes and who subscribes to
+each, which cross the wireless link, and which same-instant reactions each node has.
+
+Everything that needs the topology reads it from here: the behaviours (their subscriptions and
+publications), the wiring (:mod:`system.build`: the links of the wireless streams, the allowed
+sender of each stream), the sim-time clock (:meth:`transport.runner.Scheduler.for_graph`), the
+trace and the recording (which streams are truth, robot commands, wireless), the access rules
+of a secure run and of compose, the launcher and the CLI (the node names). It is plain data:
+no behaviour is built to learn a stream's name.
+
+Adding a node kind is its behaviour plus one :class:`NodeSpec` here (and its construction in
+:func:`system.build.behaviour`).
+
+Same-instant reactions: a message delivered to a node at ``t`` may make it send, at that same
+``t``, on some of its publications. By default it may send on all of them; a node that answers
+later says so (the plant answers a robot command only at its next sample instant, so a command
+can make it send only an ``event`` at once). The sim clock holds a node back while something
+due at the same instant can still reach it through these reactions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Mapping
+
+ROBOTS = (1, 2, 3)
+STRATEGIES = ("offline", "online")
+
+
+@dataclass(frozen=True)
+class Stream:
+    """One stream: its key below ``skytow/<run>/``, the codec kind it carries, its one
+    publisher, and whether the link model impairs it (wireless) or it is onboard or physical."""
+
+    key: str
+    kind: str
+    publisher: str
+    wireless: bool = False
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    """One node: the strategies it runs in, what it subscribes to and publishes, and its
+    same-instant reactions (subscribed stream -> the publications it may cause at once; a
+    stream not named may cause every publication)."""
+
+    name: str
+    subscribes: tuple[str, ...]
+    publishes: tuple[str, ...]
+    strategies: tuple[str, ...] = STRATEGIES
+    reactions: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+
+    def reacts(self) -> dict[str, tuple[str, ...]]:
+        """Every subscribed stream -> the publications a message on it may cause at once."""
+        return {stream: tuple(self.reactions.get(stream, self.publishes)) for stream in self.subscribes}
+
+
+class StreamGraph:
+    """The nodes and streams of a run (module docstring); checked whole when built."""
+
+    def __init__(self, nodes: tuple[NodeSpec, ...], streams: tuple[Stream, ...]):
+        self.nodes = MappingProxyType({node.name: node for node in nodes})
+        self.streams = MappingProxyType({stream.key: stream for stream in streams})
+        self._check()
+
+    def _check(self) -> None:
+        for node in self.nodes.values():
+            for key in node.subscribes:
+                if key not in self.streams:
+                    raise ValueError(f"stream graph: {node.name} subscribes to {key!r}, which no stream declares")
+            for key in node.publishes:
+                if key not in self.streams and key != "event":
+                    raise ValueError(f"stream graph: {node.name} publishes {key!r}, which no stream declares")
+                if key in self.streams and self.streams[key].publisher != node.name:
+                    raise ValueError(f"stream graph: {node.name} publishes {key!r}, declared as "
+                                     f"{self.streams[key].publisher}'s")
+            unknown = set(node.reactions) - set(node.subscribes)
+            if unknown:
+                raise ValueError(f"stream graph: {node.name}'s reactions name streams it does not subscribe to: "
+                                 f"{sorted(unknown)}")
+        for stream in self.streams.values():
+            if stream.key not in self.nodes.get(stream.publisher, NodeSpec("", (), ())).publishes:
+                raise ValueError(f"stream graph: {stream.key!r} names {stream.publisher!r} as its publisher, "
+                                 "which does not publish it")
+
+    def node(self, name: str) -> NodeSpec:
+        try:
+            return self.nodes[name]
+        except KeyError:
+            raise ValueError(f"node: expected one of {', '.join(self.nodes)}, got {name!r}") from None
+
+    def node_names(self, strategy: str) -> tuple[str, ...]:
+        """The nodes a run of ``strategy`` needs, in launch order."""
+        if strategy not in STRATEGIES:
+            raise ValueError(f"strategy: a run needs one of {', '.join(STRATEGIES)}, got {strategy!r}")
+        return tuple(name for name, node in self.nodes.items() if strategy in node.strategies)
+
+    def all_node_names(self) -> tuple[str, ...]:
+        return tuple(self.nodes)
+
+    def subscriptions(self, strategy: str) -> dict[str, tuple[str, ...]]:
+        return {name: self.nodes[name].subscribes for name in self.node_names(strategy)}
+
+    def publications(self, strategy: str) -> dict[str, tuple[str, ...]]:
+        return {name: self.nodes[name].publishes for name in self.node_names(strategy)}
+
+    def reactions(self, strategy: str) -> dict[str, dict[str, tuple[str, ...]]]:
+        return {name: self.nodes[name].reacts() for name in self.node_names(strategy)}
+
+    def publisher(self, key: str) -> str:
+        return self.streams[key].publisher
+
+    def wireless(self) -> tuple[str, ...]:
+        """The streams the link model impairs; every other one is onboard or physical (clean)."""
+        return tuple(key for key, stream in self.streams.items() if stream.wireless)
+
+    def robot_commands(self) -> tuple[str, ...]:
+        """The streams the plant applies, robot 1, 2, 3."""
+        return tuple(f"command/robot/{i}" for i in ROBOTS)
+
+
+def agent_name(robot: int) -> str:
+    return f"agent-{robot}"
+
+
+GRAPH = StreamGraph(
+    nodes=(
+        NodeSpec("plant", subscribes=tuple(f"command/robot/{i}" for i in ROBOTS), publishes=("truth", "event"),
+                 # a command takes effect at once but is answered at the next sample instant
+                 reactions={f"command/robot/{i}": ("event",) for i in ROBOTS}),
+        NodeSpec("sensor", subscribes=("truth",), publishes=("measurement",)),
+        *(NodeSpec(agent_name(i), subscribes=("measurement", "command/planner"),
+                   publishes=(f"command/robot/{i}", "event")) for i in ROBOTS),
+        NodeSpec("planner", subscribes=("measurement",), publishes=("command/planner", "event"), strategies=("online",)),
+    ),
+    streams=(
+        Stream("truth", "truth", "plant"),
+        Stream("measurement", "measurement", "sensor", wireless=True),
+        Stream("command/planner", "plan", "planner", wireless=True),
+        *(Stream(f"command/robot/{i}", "command", agent_name(i)) for i in ROBOTS),
+    ),
+)
