@@ -259,6 +259,14 @@ def tau_o_ivp(
 
 # -- tracking a reference q^d(t) (SCIENCE-NEXT 3) ----------------------------------------------
 
+def secant_feedforward(model: FlyCrane, reference, t_s: float, period_s: float) -> np.ndarray:
+    """The reference's secant in robot space, ``ff(t) = (h(q^d(t + T)) - h(q^d(t))) / T`` (m/s),
+    shape (9,): what every tracking law adds to its feedback (SCIENCE-NEXT 3.2)."""
+    later = model.positions_and_jacobian_single(reference.q(t_s + period_s), with_jacobian=False)[0]
+    now = model.positions_and_jacobian_single(reference.q(t_s), with_jacobian=False)[0]
+    return (later - now) / period_s
+
+
 @dataclass(frozen=True)
 class TrackingAgentLaw:
     """Robot ``robot``'s share of the tracking law (SCIENCE-NEXT 3.2), one command per period:
@@ -282,11 +290,7 @@ class TrackingAgentLaw:
 
     def feedforward_all(self, t_s: float) -> np.ndarray:
         """``ff(t)`` for all robots (m/s), shape (9,)."""
-        if not self.feedforward:
-            return np.zeros(N_COORDS)
-        later = self.model.positions_and_jacobian_single(self.reference.q(t_s + self.period_s), with_jacobian=False)[0]
-        now = self.model.positions_and_jacobian_single(self.reference.q(t_s), with_jacobian=False)[0]
-        return (later - now) / self.period_s
+        return secant_feedforward(self.model, self.reference, t_s, self.period_s) if self.feedforward else np.zeros(N_COORDS)
 
     def command(self, q_h: np.ndarray, t_s: float = 0.0) -> np.ndarray:
         """This robot's velocity (m/s), shape (3,), over ``[t_s, t_s + T)`` from ``q_h`` (the
@@ -335,11 +339,7 @@ class TrackingPlannerLaw:
         return float(np.linalg.norm(q_next - self.reference.q(t_s + self.period_s))), q_next
 
     def _feedforward(self, t_s: float) -> np.ndarray:
-        if not self.feedforward:
-            return np.zeros(N_COORDS)
-        later = self.model.positions_and_jacobian_single(self.reference.q(t_s + self.period_s), with_jacobian=False)[0]
-        now = self.model.positions_and_jacobian_single(self.reference.q(t_s), with_jacobian=False)[0]
-        return (later - now) / self.period_s
+        return secant_feedforward(self.model, self.reference, t_s, self.period_s) if self.feedforward else np.zeros(N_COORDS)
 
     def plan(self, q_h: np.ndarray, t_s: float = 0.0) -> OnlinePlan:
         """Gauss-Newton in ``k`` from ``k = 1/T`` (``de_(h+1)/dk = -T A_(q_(h+1))^-1 A_(q_h) e_h``,

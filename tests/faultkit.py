@@ -33,6 +33,15 @@ def scenario_file(tmp_path: Path, **control) -> tuple[scenarios.Scenario, Path]:
     return scenario, path
 
 
+def short_far_toml(name: str, periods: int, mu: float = MU, **tables: dict) -> str:
+    """A short far-start scenario as TOML (``mu`` given: no estimate), with extra tables."""
+    text = (f'[scenario]\nname = "{name}"\n[initial]\ne0 = [0.1, -0.08, 0.06, 0.05, -0.04, 0.03, 0.04, -0.03, 0.05]\n'
+            f"[control]\nmu = {mu}\nperiods = {periods}\n")
+    for table, values in tables.items():
+        text += f"[{table}]\n" + "".join(f"{key} = {value!r}\n" for key, value in values.items())
+    return text
+
+
 class Tap:
     """What the orchestrator recorded from the bus, message by message."""
 
@@ -81,6 +90,21 @@ def bus_run(tmp_path: Path, strategy: str = "offline", *, faults=(), gain_per_s:
 
     bus.recorder.receive = receive
     return bus, tap
+
+
+def execute_beside(bus: BusRun, work, *, enabled: bool, join_timeout_s: float) -> StrategyResult:
+    """``bus.execute()`` with ``work(finished)`` in a thread beside it when ``enabled``;
+    ``finished`` is set once the run is over, and the thread joined (bounded) before this returns."""
+    finished = threading.Event()
+    thread = threading.Thread(target=work, args=(finished,), daemon=True)
+    if enabled:
+        thread.start()
+    try:
+        return bus.execute()
+    finally:
+        finished.set()
+        if enabled:
+            thread.join(timeout=join_timeout_s)
 
 
 def assert_no_process_left(result: StrategyResult) -> None:

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from faultkit import bus_run, scenario_file
+from faultkit import bus_run, execute_beside, scenario_file
 from system import build
 from orchestrator.run import secure_access
 from transport.access import AUTH_FILE_ENV, ORCHESTRATOR, Access
@@ -64,9 +64,8 @@ def secure_run(tmp_path, monkeypatch, *, intruders: bool, secure: bool = True):
     bus, _ = bus_run(tmp_path, scenario=scenario, scenario_path=path, gain_per_s=gain)
     bus.access = secure_access(scenario, "offline", gain_per_s=gain, run_id=bus.run_id) if secure else None
     report: dict = {}
-    finished = threading.Event()
 
-    def intrude() -> None:
+    def intrude(finished: threading.Event) -> None:
         try:
             # A valid user on keys it may not use (agent-1 may put command/robot/1 only).
             valid = connect(bus.listen, "client", "agent-1", PASSWORDS["agent-1"])
@@ -93,15 +92,7 @@ def secure_run(tmp_path, monkeypatch, *, intruders: bool, secure: bool = True):
     report["orchestrator_took"] = taken = []
     dispatch = bus._dispatch
     bus._dispatch = lambda item, data: (taken.append((item, bytes(data))), dispatch(item, data))
-    thread = threading.Thread(target=intrude, daemon=True)
-    if intruders:
-        thread.start()
-    try:
-        result = bus.execute()
-    finally:
-        finished.set()
-    if intruders:
-        thread.join(timeout=CONNECT_TIMEOUT_S)
+    result = execute_beside(bus, intrude, enabled=intruders, join_timeout_s=CONNECT_TIMEOUT_S)
     return result, bus, report
 
 

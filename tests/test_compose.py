@@ -18,6 +18,8 @@ from pathlib import Path
 
 import pytest
 
+from faultkit import short_far_toml
+
 REPO = Path(__file__).resolve().parents[1]
 COMPOSE_FILE = REPO / "docker-compose.yml"
 ROUTER_CONFIG = REPO / "deploy" / "zenoh-router.json5"
@@ -28,15 +30,7 @@ ORCHESTRATOR_TIMEOUT_S = 300.0
 NODE_EXIT_TIMEOUT_S = 30.0
 STOP_GRACE_S = 5.0
 # A short scenario (mu given: no estimate), so both strategies finish in seconds of sim work.
-SCENARIO = """
-[scenario]
-name = "compose-check"
-[initial]
-e0 = [0.1, -0.08, 0.06, 0.05, -0.04, 0.03, 0.04, -0.03, 0.05]
-[control]
-mu = 1.98
-periods = 10
-"""
+SCENARIO = short_far_toml("compose-check", periods=10, mu=1.98)
 # A stand-in for the eclipse/zenoh container: a Python session in router mode, loaded from
 # the same config file, listening on a loopback port instead of tcp/[::]:7447.
 # With a third argument: the auth dictionary's path here (the container has it mounted).

@@ -7,14 +7,13 @@ the clean run."""
 from __future__ import annotations
 
 import queue
-import threading
 import time
 
 import msgpack
 import numpy as np
 import zenoh
 
-from faultkit import bus_run, scenario_file
+from faultkit import bus_run, execute_beside, scenario_file
 from system import build
 from transport import control
 from transport.codec import decode, make_message
@@ -126,21 +125,16 @@ def run(tmp_path, *, hostile: bool):
     bus, _ = bus_run(tmp_path, scenario=scenario, scenario_path=path)
     injectors, errors = [], []
 
-    def attack() -> None:
+    def attack(_finished) -> None:
         try:
             injectors.append(Injector(bus.listen, bus.run_id))
             injectors[0].attack(injectors[0].capture())
         except Exception as error:  # reported by the test, never lost in a thread
             errors.append(error)
 
-    thread = threading.Thread(target=attack, daemon=True)
-    if hostile:
-        thread.start()
     try:
-        result = bus.execute()
+        result = execute_beside(bus, attack, enabled=hostile, join_timeout_s=CAPTURE_TIMEOUT_S)
     finally:
-        if hostile:
-            thread.join(timeout=CAPTURE_TIMEOUT_S)
         for injector in injectors:
             injector.close()
     assert not errors, errors

@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from faultkit import short_far_toml
+
 from results.recording import RECORDING_NAME
 
 REPO = Path(__file__).resolve().parents[1]
@@ -22,20 +24,7 @@ VERIFY_TIMEOUT_S = 60.0
 # Software rendering (llvmpipe) of the viewer's first frames, plus a bound for its start.
 SCREENSHOT_TIMEOUT_S = 240.0
 # A short, lossy far-start run: watchdog stops and lost messages show up in a few periods.
-SCENARIO = """
-[scenario]
-name = "rec-lossy"
-[initial]
-e0 = [0.1, -0.08, 0.06, 0.05, -0.04, 0.03, 0.04, -0.03, 0.05]
-[control]
-mu = 1.98
-periods = 12
-[network]
-latency_ms = 2.0
-jitter_ms = 1.0
-loss = 0.3
-seed = 3
-"""
+SCENARIO = short_far_toml("rec-lossy", periods=12, mu=1.98, network={"latency_ms": 2.0, "jitter_ms": 1.0, "loss": 0.3, "seed": 3})
 STRATEGIES = ("offline", "online")
 
 

@@ -95,9 +95,8 @@ def test_unknown_key_is_named_and_known_ones_listed(tmp_path):
     assert str(caught.value).startswith(str(path))
 
 
-@pytest.mark.parametrize(
-    ("text", "match"),
-    [
+# Values of the wrong type: each named with its table, key and what was expected.
+WRONG_TYPES = [
         ("[control]\nperiods = 2.5\n", r"\.toml: \[control\] periods: expected an integer, got 2.5$"),
         ("[control]\nsamples = true\n", r"\.toml: \[control\] samples: expected an integer, got True$"),
         ("[control]\nperiod_s = \"fast\"\n", r"\.toml: \[control\] period_s: expected a finite number, got 'fast'$"),
@@ -107,11 +106,7 @@ def test_unknown_key_is_named_and_known_ones_listed(tmp_path):
         ("[reference]\nalpha_deg = [75, 75]\n", r"\.toml: \[reference\] alpha_deg: expected a list of 3 numbers, got \[75, 75\]$"),
         ("[reference]\nload = 0.5\n", r"\.toml: \[reference\] load: expected a list of 6 numbers, got 0.5$"),
         ("[network]\nlatency_ms = true\n", r"\.toml: \[network\] latency_ms: expected a finite number, got True$"),
-    ],
-)
-def test_wrong_types_are_named(tmp_path, text, match):
-    with pytest.raises(ScenarioError, match=match):
-        scenarios.load(write(tmp_path, E0 + text))
+]
 
 
 def test_a_table_that_is_not_a_table(tmp_path):
@@ -134,9 +129,9 @@ def test_a_table_that_is_not_a_table(tmp_path):
         ("[control]\nstrategy = \"pid\"\n", r"\.toml: \[control\] strategy: expected one of continuous, offline, online, got 'pid'$"),
         ("[run]\nclock = \"gps\"\n", r"\.toml: \[run\] clock: expected one of sim, wall, got 'gps'$"),
         ("[system]\ncable_m = 0.4\n", r"\.toml: \[system\] cable_m = 0.4 cannot reach both ends of a 1.0 m edge: use cable_m > edge_m / 2$"),
-    ],
+    ] + WRONG_TYPES,
 )
-def test_out_of_range_values_are_named(tmp_path, text, match):
+def test_wrong_types_and_out_of_range_values_are_named(tmp_path, text, match):
     with pytest.raises(ScenarioError, match=match):
         scenarios.load(write(tmp_path, E0 + text))
 
