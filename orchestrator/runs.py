@@ -21,6 +21,7 @@ from system import build
 
 from results import plots, recording, report
 from system import scenario as scenarios
+from orchestrator.options import LengthAndOutput
 from orchestrator.run import BusRun, Fault, RunFailure, new_run_id, secure_access
 from results.progress import Progress, StatusLine
 from system.scenario import SCENARIO_DIR, ScenarioError
@@ -48,7 +49,7 @@ class _Terminated(Exception):
 
 
 @dataclass(frozen=True)
-class RunOptions:
+class RunOptions(LengthAndOutput):
     """What ``skytow run`` was asked: the scenario (None: the paper's comparison), the overrides
     of its tables (None: the scenario's own), and how to run and report it."""
 
@@ -64,13 +65,7 @@ class RunOptions:
     hold: str | None = None
     compensation: str | None = None
     delay_budget_ms: float | None = None
-    plant: str | None = None
     seed: int | None = None
-    periods: int | None = None
-    period: float | None = None
-    out: str = "runs"
-    json: bool = False
-    quiet: bool = False
     fault: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
     secure: bool | None = None

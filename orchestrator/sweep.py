@@ -49,6 +49,7 @@ from nodes.commands import terminate
 from results.progress import Progress, StatusLine
 from results.report import fmt, text_table
 from system import scenario as scenarios
+from orchestrator.options import LengthAndOutput
 from orchestrator.run import new_run_id
 from system.scenario import COMPENSATIONS, HOLD_POLICIES, LOSS_MODELS, Scenario, ScenarioError
 from system.trace import CONVERGED_ERROR, write_json
@@ -106,7 +107,7 @@ def _choices(option: str, text: str, known: tuple[str, ...]) -> tuple[str, ...]:
 
 
 @dataclass(frozen=True)
-class SweepOptions:
+class SweepOptions(LengthAndOutput):
     """What ``skytow sweep`` was asked; the axes are comma-separated texts, checked by
     :meth:`SweepAxes.from_args`."""
 
@@ -120,12 +121,6 @@ class SweepOptions:
     strategy: str = "both"
     seeds: int = 1
     jobs: int | None = None
-    periods: int | None = None
-    period: float | None = None
-    plant: str | None = None
-    out: str = "runs"
-    json: bool = False
-    quiet: bool = False
     insecure: bool = False
 
 
