@@ -56,7 +56,6 @@ from system.trace import CONVERGED_ERROR, write_json
 from transport.link import LinkConfigError, LinkModel
 
 DEFAULT_SCENARIO = scenarios.DEFAULT_SCENARIO
-STRATEGY_CHOICES = ("offline", "online", "both")
 # One cell (all its strategies) never runs longer than this; its run bounds each step itself.
 CELL_TIMEOUT_S = 900.0
 CELL_ATTEMPTS = 2
@@ -456,11 +455,6 @@ def _badness(row: dict) -> tuple:
     never = diverged or row["time_to_1e-6_s"] is None
     return (diverged, never, 0.0 if never else row["time_to_1e-6_s"],
             -row["diverged_after_s"] if diverged else row["final_error"])
-
-
-def hold_table(rows: list[dict], axes: SweepAxes) -> str:
-    """Both hold policies side by side, cell by cell (worst seed), per loss model and strategy."""
-    return pair_table(rows, axes, "hold", HOLD_POLICIES)
 
 
 def pair_table(rows: list[dict], axes: SweepAxes, axis: str, values: tuple[str, str]) -> str:

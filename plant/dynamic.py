@@ -39,9 +39,7 @@ import numpy as np
 
 try:  # numba compiles the kernel; without it the same code runs (slowly) as Python
     from numba import njit
-    HAVE_NUMBA = True
 except ImportError:  # pragma: no cover - the project depends on numba
-    HAVE_NUMBA = False
 
     def njit(*_args, **_kwargs):
         return lambda function: function

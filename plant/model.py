@@ -63,15 +63,6 @@ def _as_vector(name: str, value, length: int = N_COORDS) -> np.ndarray:
     return array
 
 
-def _as_batch(name: str, value) -> np.ndarray:
-    array = np.asarray(value, dtype=float)
-    if array.ndim != 2 or array.shape[1] != N_COORDS:
-        raise ModelShapeError(f"{name}: expected shape (M, {N_COORDS}), got {array.shape}")
-    if not np.all(np.isfinite(array)):
-        raise ModelShapeError(f"{name}: expected finite numbers")
-    return array
-
-
 def rotation_entries(cf, sf, ct, st, cp, sp) -> tuple:
     """The nine entries of ``R = Rz(psi) Ry(theta) Rx(phi)``, row-major, from the cosines and
     sines of ``phi``, ``theta`` and ``psi``: the one place the rotation is written. Plain
