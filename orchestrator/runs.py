@@ -2,8 +2,9 @@
 
 ``runs/<id>/`` holds ``summary.json`` (everything below, one object), and per scenario a
 folder with the resolved ``scenario.json`` (the offline ``mu`` filled in), one
-``trace-<strategy>.csv`` per strategy, ``comparison.png`` and the nodes' logs; and one Rerun
-recording of every scenario and strategy, ``recording.rrd`` (:mod:`results.recording`).
+``trace-<strategy>.csv`` per strategy, ``comparison.png`` and the nodes' logs (with each
+part's ``trace.journal``, :class:`system.trace.TraceJournal`); and one Rerun recording of every
+scenario and strategy, ``recording.rrd``, written scenario by scenario (:mod:`results.recording`).
 """
 
 from __future__ import annotations
