@@ -41,6 +41,7 @@ SOAK_PERIOD_MS = 10.0
 SOAK_SETTLE_S = 2.0
 SOAK_LOOK_S = 1.0
 SOAK_GOAL_MB_PER_10K = 1.0
+SOAK_UNIT = "MB / 10k periods"
 
 
 class _MeasuredRun(BusRun):
@@ -135,7 +136,7 @@ def soak(work: Path, *, periods: int = SOAK_PERIODS, period_ms: float = SOAK_PER
         bus, summary = _run(PAPER_SCENARIO, "online", "wall", work, run_class=_SoakRun, periods=periods,
                             period_s=period_ms * 1e-3)
     except (RunFailure, RuntimeError) as error:
-        return failed(name, title, "MB", goal, str(error))
+        return failed(name, title, SOAK_UNIT, goal, str(error))
     return soak_figure(bus.rss_series, name=name, title=title, goal=goal, periods=periods, period_ms=period_ms,
                        missed_periods=summary["wall"]["missed_periods"],
                        journal_bytes=bus.journal_path.stat().st_size if bus.journal_path.exists() else None)
@@ -148,16 +149,16 @@ def soak_figure(series: list, *, name: str, title: str, goal: str, periods: int,
     process's growth scaled to 10,000 periods of ``period_ms``; the largest is the value."""
     settled = [entry for entry in series if entry[0] >= SOAK_SETTLE_S]
     if len(settled) < 2:
-        return failed(name, title, "MB", goal, f"the run was too short for a soak: {len(series)} looks")
+        return failed(name, title, SOAK_UNIT, goal, f"the run was too short for a soak: {len(series)} looks")
     (start_s, start), (end_s, end) = settled[0], settled[-1]
     periods_between = (end_s - start_s) / (period_ms * 1e-3)
     growth = {process: {"start_mb": start[process], "end_mb": end[process],
                         "growth_mb_per_10k": (end[process] - start[process]) * 1e4 / periods_between}
               for process in start if start[process] is not None and end.get(process) is not None}
     if not growth:
-        return failed(name, title, "MB", goal, "no process's RSS could be read")
+        return failed(name, title, SOAK_UNIT, goal, "no process's RSS could be read")
     largest = max(growth.values(), key=lambda g: g["growth_mb_per_10k"])["growth_mb_per_10k"]
-    return Figure(name, title, largest, "MB / 10k periods", baseline=SOAK_GOAL_MB_PER_10K,
+    return Figure(name, title, largest, SOAK_UNIT, baseline=SOAK_GOAL_MB_PER_10K,
                   ratio=largest / SOAK_GOAL_MB_PER_10K, ratio_kind="x goal", goal=goal,
                   met=largest < SOAK_GOAL_MB_PER_10K,
                   detail={"per_process": growth, "from_s": start_s, "to_s": end_s, "periods": periods,
