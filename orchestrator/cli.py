@@ -227,6 +227,10 @@ def cmd_node(args) -> int:
     name = args.kind if args.kind in ("plant", "sensor", "planner") else f"agent-{args.index}"
     if args.kind == "agent" and args.index not in (1, 2, 3):
         raise ScenarioError("skytow node agent: give --index 1, 2 or 3 (which robot this agent flies)")
+    if args.pool:
+        return _serve_pool(name)
+    if args.run_id is None:
+        raise ScenarioError("skytow node: give --run-id ID (the run's id; keys live under skytow/<ID>/)")
     if args.external:
         return _serve_external(name, args)
     if args.scenario is None:
@@ -243,6 +247,26 @@ def cmd_node(args) -> int:
     user, password = access.credentials_from_env()
     config = make_config(args.mode, listen=args.listen or (), connect=args.connect or (), user=user, password=password)
     return NodeProcess(runner, run_id=args.run_id, config=config, clock=args.clock).run()
+
+
+def _serve_pool(name: str) -> int:
+    """``skytow node KIND --pool``: part after part from stdin (transport.pool)."""
+    from orchestrator import build, scenario as scenarios
+    from transport.access import PASSWORD_ENV, USER_ENV
+    from transport.pool import serve_parts
+    from transport.process import NodeProcess
+    from transport.session import make_config
+
+    def make_process(part: dict) -> NodeProcess:
+        scenario = scenarios.load(part["scenario"])
+        runner = build.runner(name, scenario, part["strategy"], float(part["gain_per_s"]))
+        runner.set_incarnation(int(part["incarnation"]))
+        env = part["env"]
+        config = make_config("client", connect=(part["connect"],), user=env.get(USER_ENV),
+                             password=env.get(PASSWORD_ENV))
+        return NodeProcess(runner, run_id=part["part"], config=config, clock=part["clock"])
+
+    return serve_parts(name, make_process)
 
 
 def _serve_external(name: str, args) -> int:
@@ -502,13 +526,15 @@ def parser() -> argparse.ArgumentParser:
                       help="take scenario, strategy and gain from the orchestrator of --run-id "
                            "(skytow run --external-nodes) and serve every part of that run")
     node.add_argument("--strategy", choices=("offline", "online"), help="default: the scenario's")
-    node.add_argument("--run-id", required=True, help="the run's id: keys live under skytow/<run-id>/")
+    node.add_argument("--run-id", help="the run's id: keys live under skytow/<run-id>/ (required but with --pool)")
     node.add_argument("--clock", choices=("sim", "wall"), default="sim")
     node.add_argument("--mode", choices=("peer", "client"),
                       help="Zenoh mode (default: client of $SKYTOW_ZENOH_ROUTER if set, else peer)")
     node.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (repeatable)")
     node.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (repeatable, peer mode)")
     node.add_argument("--gain-per-s", type=float, help="offline gain k* (default: designed from the scenario)")
+    node.add_argument("--pool", action="store_true",
+                      help="serve part after part, each given as a JSON line on stdin (how skytow run starts nodes)")
     node.add_argument("--incarnation", type=int, default=0,
                       help="how many times this node was started before in this run (a restart: default 0)")
     node.set_defaults(func=cmd_node)

@@ -13,6 +13,7 @@ so a caller can check that none is left behind.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -39,14 +40,21 @@ class NodeSpec:
     wrapper: tuple[str, ...] = ()
 
 
+def _node_argv(name: str) -> list[str]:
+    kind, _, index = name.partition("-")
+    return [sys.executable, "-m", "orchestrator.cli", "node", kind, *(["--index", index] if index else [])]
+
+
+def pool_command(name: str) -> list[str]:
+    """``skytow node KIND [--index i] --pool``: a node that serves part after part (:class:`NodePool`)."""
+    return [*_node_argv(name), "--pool"]
+
+
 def node_command(name: str, *, scenario_path: Path, strategy: str, run_id: str, clock: str,
                  connect: str, gain_per_s: float, incarnation: int = 0) -> list[str]:
-    kind, _, index = name.partition("-")
-    command = [sys.executable, "-m", "orchestrator.cli", "node", kind]
+    command = _node_argv(name)
     if incarnation:
         command += ["--incarnation", str(incarnation)]
-    if index:
-        command += ["--index", index]
     return command + [
         "--scenario", str(scenario_path), "--strategy", strategy, "--run-id", run_id,
         "--clock", clock, "--mode", "client", "--connect", connect, "--gain-per-s", repr(gain_per_s),
@@ -141,5 +149,237 @@ class ProcessGroup:
         return self
 
     def __exit__(self, *exc):
+        self.stop()
+        return False
+
+
+# -- node processes that serve many parts ----------------------------------------------------
+# How often a waiting orchestrator looks at its pooled nodes' answers.
+POOL_POLL_S = 0.01
+
+
+@dataclass
+class PartSpec:
+    """One node's share of one part (a strategy of a scenario, a sweep cell), for a pooled
+    node: the command :mod:`transport.pool` reads, and the launch wrapper of its process."""
+
+    name: str
+    part: str
+    scenario_path: Path
+    strategy: str
+    clock: str
+    connect: str
+    gain_per_s: float
+    incarnation: int = 0
+    env: dict[str, str] = field(default_factory=dict)
+    wrapper: tuple[str, ...] = ()
+
+    def command(self, log: Path) -> dict:
+        return {"part": self.part, "scenario": str(self.scenario_path), "strategy": self.strategy,
+                "clock": self.clock, "connect": self.connect, "gain_per_s": self.gain_per_s,
+                "incarnation": self.incarnation, "env": dict(self.env), "log": str(log)}
+
+
+class _Pooled:
+    """One pooled node process and the parts it has said it finished."""
+
+    def __init__(self, process: subprocess.Popen, wrapper: tuple[str, ...], log):
+        self.process, self.wrapper, self.log = process, wrapper, log
+        self.part: str | None = None  # the part it was last given
+        self.finished: set[str] = set()
+        self.buffer = b""
+        os.set_blocking(process.stdout.fileno(), False)
+
+    def read(self) -> None:
+        """Take what the process said (a JSON line per finished part), without blocking."""
+        while True:
+            try:
+                chunk = os.read(self.process.stdout.fileno(), 65536)
+            except BlockingIOError:
+                break
+            if not chunk:
+                break
+            self.buffer += chunk
+        *lines, self.buffer = self.buffer.split(b"\n")
+        for line in lines:
+            try:
+                reply = json.loads(line)
+            except ValueError:
+                continue  # not ours: a line the node printed before its first part
+            if isinstance(reply, dict) and isinstance(reply.get("part"), str):
+                self.finished.add(reply["part"])
+
+    def idle(self) -> bool:
+        """Alive and done with every part it was given."""
+        self.read()
+        return self.process.poll() is None and (self.part is None or self.part in self.finished)
+
+    def give(self, command: dict) -> None:
+        self.process.stdin.write((json.dumps(command) + "\n").encode())
+        self.process.stdin.flush()
+        self.part = command["part"]
+
+
+class NodePool:
+    """Node processes that outlive a part: one per node name, started when a part first needs
+    it, handed part after part (:mod:`transport.pool`), replaced when it died or did not
+    finish its last part. A context manager that always stops them all; every pid it ever
+    started is in :attr:`started`."""
+
+    def __init__(self, grace_s: float = STOP_GRACE_S):
+        self.grace_s = grace_s
+        self.nodes: dict[str, _Pooled] = {}
+        self.started: list[tuple[str, int]] = []
+
+    def part(self, log_dir: Path) -> "PartGroup":
+        """The processes of one part, as the part sees them (a :class:`ProcessGroup` in kind)."""
+        return PartGroup(self, log_dir)
+
+    def acquire(self, spec: PartSpec, log: Path) -> subprocess.Popen:
+        """A process of ``spec.name`` idle and given ``spec``'s part: the one that served the
+        last part if it is, else a fresh one."""
+        node = self.nodes.get(spec.name)
+        if node is not None and not (node.idle() and node.wrapper == tuple(spec.wrapper)):
+            self.retire(spec.name)
+            node = None
+        if node is not None:
+            try:
+                node.give(spec.command(log))
+                return node.process
+            except BrokenPipeError:  # it died since it was looked at
+                self.retire(spec.name)
+        node = self._start(spec, log)
+        node.give(spec.command(log))
+        return node.process
+
+    def _start(self, spec: PartSpec, log_path: Path) -> _Pooled:
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        log = open(log_path, "ab")  # what it says before its first part, an import error say
+        process = subprocess.Popen([*spec.wrapper, *pool_command(spec.name)], stdin=subprocess.PIPE,
+                                   stdout=subprocess.PIPE, stderr=log, env=os.environ | {"PYTHONUNBUFFERED": "1"})
+        node = self.nodes[spec.name] = _Pooled(process, tuple(spec.wrapper), log)
+        self.started.append((spec.name, process.pid))
+        return node
+
+    def finished(self, name: str, part: str) -> bool:
+        node = self.nodes.get(name)
+        if node is None:
+            return False
+        node.read()
+        return part in node.finished
+
+    def retire(self, name: str, grace_s: float | None = None) -> None:
+        """Stop node ``name``'s process (end of stdin, SIGTERM, then SIGKILL), by its pid."""
+        node = self.nodes.pop(name, None)
+        if node is None:
+            return
+        self._close_stdin(node)
+        if node.process.poll() is None:
+            node.process.send_signal(signal.SIGTERM)
+        try:
+            node.process.wait(timeout=self.grace_s if grace_s is None else grace_s)
+        except subprocess.TimeoutExpired:
+            node.process.kill()
+            node.process.wait()
+        node.process.stdout.close()
+        node.log.close()
+
+    @staticmethod
+    def _close_stdin(node: _Pooled) -> None:
+        try:
+            node.process.stdin.close()
+        except BrokenPipeError:
+            pass
+
+    def close(self) -> None:
+        """Every process stopped: told (end of stdin, SIGTERM) at once, SIGKILL after the grace."""
+        nodes, self.nodes = list(self.nodes.values()), {}
+        for node in nodes:
+            self._close_stdin(node)
+            if node.process.poll() is None:
+                node.process.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + self.grace_s
+        for node in nodes:
+            try:
+                node.process.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                node.process.kill()
+                node.process.wait()
+            node.process.stdout.close()
+            node.log.close()
+
+    def __enter__(self) -> "NodePool":
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        self.close()
+        return False
+
+
+class PartGroup:
+    """One part's view of a :class:`NodePool`, with :class:`ProcessGroup`'s interface: the
+    process serving each node in this part (:attr:`processes`), the pids it used
+    (:attr:`started`), the part's logs. Leaving it retires every node that has not finished
+    the part, so nothing of an unfinished part reaches the next."""
+
+    def __init__(self, pool: NodePool, log_dir: Path):
+        self.pool, self.log_dir = pool, log_dir
+        self.processes: dict[str, subprocess.Popen] = {}
+        self.parts: dict[str, str] = {}
+        self.started: list[tuple[str, int]] = []
+
+    def start(self, spec: PartSpec) -> subprocess.Popen:
+        """Give ``spec`` to a pooled process (again, after a fault, if the last one has exited)."""
+        previous = self.processes.get(spec.name)
+        if previous is not None and previous.poll() is None:
+            raise RuntimeError(f"node {spec.name} is still running (pid {previous.pid}); kill it before a restart")
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        process = self.pool.acquire(spec, self.log_dir / f"{spec.name}.log")
+        self.processes[spec.name], self.parts[spec.name] = process, spec.part
+        self.started.append((spec.name, process.pid))
+        return process
+
+    def kill(self, name: str) -> int:
+        """``kill -9`` node ``name`` by the pid we started, reap it; its pid."""
+        process = self.processes[name]
+        if process.poll() is None:
+            process.send_signal(signal.SIGKILL)
+        process.wait()
+        return process.pid
+
+    def exited(self) -> dict[str, int]:
+        """Nodes of this part whose process has exited, with their exit status."""
+        return {name: p.returncode for name, p in self.processes.items() if p.poll() is not None}
+
+    def log_tail(self, name: str, lines: int = 8) -> str:
+        path = self.log_dir / f"{name}.log"
+        if not path.exists():
+            return ""
+        return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
+
+    def _settled(self, name: str) -> bool:
+        return self.processes[name].poll() is not None or self.pool.finished(name, self.parts[name])
+
+    def wait(self, timeout_s: float) -> bool:
+        """Wait for every node to finish the part (or exit); True if they all did in time."""
+        deadline = time.monotonic() + timeout_s
+        while not all(self._settled(name) for name in self.processes):
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(POOL_POLL_S)
+        return True
+
+    def stop(self, grace_s: float = STOP_GRACE_S) -> dict[str, int]:
+        """Retire the nodes still in the part; the exit status of those that exited (None: serving on)."""
+        for name, process in self.processes.items():
+            if not self._settled(name) and self.pool.nodes.get(name) is not None \
+                    and self.pool.nodes[name].process is process:
+                self.pool.retire(name, grace_s)
+        return {name: p.poll() for name, p in self.processes.items()}
+
+    def __enter__(self) -> "PartGroup":
+        return self
+
+    def __exit__(self, *exc) -> bool:
         self.stop()
         return False

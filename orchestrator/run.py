@@ -34,6 +34,7 @@ faulty run is as reproducible as a clean one.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import queue
@@ -48,7 +49,7 @@ import numpy as np
 import zenoh
 
 from orchestrator import build
-from orchestrator.launch import NodeSpec, ProcessGroup, node_command
+from orchestrator.launch import NodePool, PartSpec, ProcessGroup
 from orchestrator.scenario import Scenario
 from orchestrator.trace import Trace, TraceRecorder
 from transport import control
@@ -152,7 +153,7 @@ class BusRun:
                  launch: bool = True, listen: str | None = None, extra_listen: Sequence[str] = (),
                  faults: Sequence[Fault] = (), wrappers: Mapping[str, Sequence[str]] | None = None,
                  connect_of: Mapping[str, str] | None = None, access=None,
-                 gone: Callable[[], set[str]] | None = None):
+                 gone: Callable[[], set[str]] | None = None, pool: NodePool | None = None):
         self.scenario, self.strategy, self.gain_per_s, self.clock = scenario, strategy, gain_per_s, clock
         self.run_id, self.scenario_path, self.log_dir = run_id, scenario_path, log_dir
         self.status = status or (lambda text: None)
@@ -167,6 +168,9 @@ class BusRun:
         self.access = access
         # External nodes (launch=False): the node services that have gone (orchestrator.external).
         self.gone = gone or (lambda: set())
+        # The node processes of the job this part belongs to (they serve its parts in turn);
+        # None: processes of this part's own, stopped at its end.
+        self.pool = pool
         unknown = sorted({fault.node for fault in faults} - set(build.node_names(strategy)))
         if unknown:
             raise ValueError(f"fault: no node {unknown[0]!r} in a {strategy} run; nodes: {', '.join(build.node_names(strategy))}")
@@ -201,7 +205,12 @@ class BusRun:
         init_quiet_logging()
         endpoint = self.endpoint = self.listen or loopback_endpoint(free_tcp_port())
         start = time.perf_counter()
-        with zenoh.open(self._config(endpoint)) as session, ProcessGroup(self.log_dir) as group:
+        with contextlib.ExitStack() as stack:
+            pool = self.pool
+            if self.launch and pool is None:
+                pool = stack.enter_context(NodePool())  # this part alone: its processes end with it
+            session = stack.enter_context(zenoh.open(self._config(endpoint)))
+            group = stack.enter_context(pool.part(self.log_dir) if self.launch else ProcessGroup(self.log_dir))
             self.group = group  # the node processes, by name (tests kill one by its pid)
             # Sim time: the reports carry what each node sent, so the orchestrator takes only the
             # control plane. Were it to take every data stream too, its callbacks would hold up the
@@ -258,13 +267,12 @@ class BusRun:
         dictionary = self.access.write_dictionary(self.log_dir / AUTH_DICTIONARY_NAME)
         return self.access.listener_config(listen, dictionary)
 
-    def _start_node(self, group: ProcessGroup, name: str) -> None:
-        command = node_command(
-            name, scenario_path=self.scenario_path, strategy=self.strategy, run_id=self.run_id, clock=self.clock,
-            connect=self.connect_of.get(name, self.endpoint), gain_per_s=self.gain_per_s,
-            incarnation=self.incarnations[name])
+    def _start_node(self, group, name: str) -> None:
         env = self.access.node_env(name) if self.access is not None else {}
-        group.start(NodeSpec(name, command, env=env, wrapper=self.wrappers.get(name, ())))
+        group.start(PartSpec(name, part=self.run_id, scenario_path=self.scenario_path, strategy=self.strategy,
+                             clock=self.clock, connect=self.connect_of.get(name, self.endpoint),
+                             gain_per_s=self.gain_per_s, incarnation=self.incarnations[name], env=env,
+                             wrapper=tuple(self.wrappers.get(name, ()))))
 
     # -- readiness and liveliness --------------------------------------------------------
     def _alive_key(self, name: str) -> str:

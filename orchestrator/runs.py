@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 from orchestrator import build, plots, recording, report
+from orchestrator.launch import NodePool
 from orchestrator import scenario as scenarios
 from orchestrator.run import BusRun, Fault, RunFailure, new_run_id, secure_access
 from orchestrator.progress import Progress, StatusLine
@@ -70,11 +71,13 @@ def _status(line):
     return lambda text: line.show(text, final=" died at " in text)
 
 
-def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None = None, board=None) -> dict:
+def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None = None, board=None,
+                 pool: NodePool | None = None) -> dict:
     """Both (or one) strategies of one scenario; returns its part of the summary and appends
     what the recording needs to ``recorded``. With a ``board``
     (:class:`orchestrator.external.PlanBoard`) the nodes are external: each part is announced
-    on it and the orchestrator joins them through the router instead of launching them."""
+    on it and the orchestrator joins them through the router instead of launching them.
+    Otherwise the node processes of ``pool`` (the job's) serve each part in turn."""
     scenario = scenarios.with_overrides(scenarios.load(path), _overrides(args))
     name = scenario.scenario.name
     out = run_dir / name
@@ -104,7 +107,8 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
         bus = BusRun(resolved, strategy, gain_per_s=design.gain_per_s, clock=resolved.run.clock,
                      run_id=part, scenario_path=scenario_path,
                      log_dir=out / "logs" / strategy, status=lambda text, n=name: status(f"{n} {text}"),
-                     extra_listen=getattr(args, "listen", None) or (), faults=_faults(args), access=access, **external)
+                     extra_listen=getattr(args, "listen", None) or (), faults=_faults(args), access=access,
+                     pool=pool, **external)
         try:
             result = bus.execute()
         except (RunFailure, _Terminated, KeyboardInterrupt) as error:
@@ -300,10 +304,12 @@ def _run_command(args) -> int:
             status = _run_parts(args, paths, run_id, run_dir, board)
             board.finish(status, getattr(args, "exit_file", None))
             return status
-    return _run_parts(args, paths, run_id, run_dir, None)
+    # One process per node kind for the whole job: each serves every part that needs it.
+    with NodePool() as pool:
+        return _run_parts(args, paths, run_id, run_dir, None, pool)
 
 
-def _run_parts(args, paths: list[Path], run_id: str, run_dir: Path, board) -> int:
+def _run_parts(args, paths: list[Path], run_id: str, run_dir: Path, board, pool: NodePool | None = None) -> int:
     line = StatusLine(quiet=args.quiet or args.json)
     status, clear = _status(line), line.clear
     previous = signal.signal(signal.SIGTERM, _terminate)
@@ -311,7 +317,7 @@ def _run_parts(args, paths: list[Path], run_id: str, run_dir: Path, board) -> in
     parts, recorded, failure = [], [], None
     try:
         for path in paths:
-            parts.append(run_scenario(path, args, run_dir, status, recorded, board))
+            parts.append(run_scenario(path, args, run_dir, status, recorded, board, pool))
     except RunFailure as error:
         failure = str(error)
         parts += [error.part] if getattr(error, "part", None) else []

@@ -105,6 +105,9 @@ class NodeProcess:
         self.t0_unix_s: float | None = None
         self.delayed: list[tuple[float, int, Sent]] = []
         self.sequence = 0
+        # Why run() returned 0: False after ctl/stop (the part is over; a pooled process
+        # goes on to the next, transport.pool), True on a signal or the parent's exit.
+        self.interrupted = False
 
     # -- plumbing -----------------------------------------------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -152,6 +155,7 @@ class NodeProcess:
                     for subscriber in subscribers:
                         subscriber.undeclare()
         except _Stop:
+            self.interrupted = True
             return 0
         except NodeFailure as error:
             print(f"{self.name}: {error}", file=sys.stderr, flush=True)
