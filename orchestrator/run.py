@@ -38,6 +38,7 @@ import contextlib
 import math
 import os
 import queue
+import threading
 import time
 import uuid
 from collections.abc import Mapping, Sequence
@@ -153,7 +154,8 @@ class BusRun:
                  launch: bool = True, listen: str | None = None, extra_listen: Sequence[str] = (),
                  faults: Sequence[Fault] = (), wrappers: Mapping[str, Sequence[str]] | None = None,
                  connect_of: Mapping[str, str] | None = None, access=None,
-                 gone: Callable[[], set[str]] | None = None, pool: NodePool | None = None):
+                 gone: Callable[[], set[str]] | None = None, pool: NodePool | None = None,
+                 cancel: threading.Event | None = None):
         self.scenario, self.strategy, self.gain_per_s, self.clock = scenario, strategy, gain_per_s, clock
         self.run_id, self.scenario_path, self.log_dir = run_id, scenario_path, log_dir
         self.status = status or (lambda text: None)
@@ -171,6 +173,8 @@ class BusRun:
         # The node processes of the job this part belongs to (they serve its parts in turn);
         # None: processes of this part's own, stopped at its end.
         self.pool = pool
+        # Set by whoever runs this part in a thread (a sweep being stopped): the part ends failed.
+        self.cancel = cancel
         unknown = sorted({fault.node for fault in faults} - set(build.node_names(strategy)))
         if unknown:
             raise ValueError(f"fault: no node {unknown[0]!r} in a {strategy} run; nodes: {', '.join(build.node_names(strategy))}")
@@ -302,6 +306,8 @@ class BusRun:
                 where = (f"see their logs in {self.log_dir}" if self.launch else
                          f"see their services' output (docker compose logs {' '.join(missing)})")
                 raise RunFailure(f"nodes {', '.join(missing)} did not come up within {READY_TIMEOUT_S:.0f} s; {where}")
+            if self.cancel is not None and self.cancel.is_set():
+                raise RunFailure(f"{self.strategy}: stopped while the nodes came up")
             watcher.next_event(0.1)
 
     def _watch(self, watcher: LivelinessWatcher, group: ProcessGroup, now_s: float) -> tuple[list[str], list[str]]:
@@ -365,6 +371,8 @@ class BusRun:
     # -- the bus ---------------------------------------------------------------------------
     def _drain(self, timeout_s: float) -> None:
         """Take what arrived: data to the recorder, reports to their tables."""
+        if self.cancel is not None and self.cancel.is_set():
+            raise RunFailure(f"{self.strategy}: stopped")
         try:
             key, data = self.inbox.get(timeout=timeout_s)
         except queue.Empty:

@@ -14,6 +14,7 @@ import os
 import shutil
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -40,6 +41,8 @@ RUN_MARKER = ".skytow-run"
 # Under compose the results folder is a bind mount: the paths printed and stored are the
 # host's when this names the mount's host side (e.g. ./runs for --out /runs).
 OUT_AS_ENV = "SKYTOW_OUT_AS"
+# The plots and the recording of runs in threads of one process (a sweep's cells): one at a time.
+OUTPUT_LOCK = threading.Lock()
 
 
 class _Terminated(Exception):
@@ -88,7 +91,7 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
     scenario_path.write_text(resolved.to_json())
     strategies = _strategies(args)
     warnings = stability_warnings(resolved, design, strategies)
-    for text in warnings.values():
+    for text in warnings.values() if not getattr(args, "in_process", False) else ():  # a sweep's cell: in its trace
         print(f"skytow run: warning: {name} {text}", file=sys.stderr, flush=True)
     results = {}
     if recorded is not None:
@@ -108,7 +111,7 @@ def run_scenario(path: Path, args, run_dir: Path, status, recorded: list | None 
                      run_id=part, scenario_path=scenario_path,
                      log_dir=out / "logs" / strategy, status=lambda text, n=name: status(f"{n} {text}"),
                      extra_listen=getattr(args, "listen", None) or (), faults=_faults(args), access=access,
-                     pool=pool, **external)
+                     pool=pool, cancel=getattr(args, "cancel", None), **external)
         try:
             result = bus.execute()
         except (RunFailure, _Terminated, KeyboardInterrupt) as error:
@@ -132,11 +135,12 @@ def _part_summary(path: Path, resolved, design, results: dict, out: Path, run_di
     name = resolved.scenario.name
     first = next(iter(results.values())).trace
     title = f"{name}: |e(0)| = {first.error_norm[0]:.3g}, {resolved.run.clock} time"
-    plots.figure_5(out / "comparison.png", [(title, [r.trace for r in results.values()])])
     tracking_plot = None
-    if first.reference is not None:
-        tracking_plot = str(plots.tracking_error(out / "tracking.png", [(name, [r.trace for r in results.values()])]))
-        path_plot = str(plots.path_3d(out / "path3d.png", name, [r.trace for r in results.values()]))
+    with OUTPUT_LOCK:  # pyplot keeps its figures in one table: one thread at a time
+        plots.figure_5(out / "comparison.png", [(title, [r.trace for r in results.values()])])
+        if first.reference is not None:
+            tracking_plot = str(plots.tracking_error(out / "tracking.png", [(name, [r.trace for r in results.values()])]))
+            path_plot = str(plots.path_3d(out / "path3d.png", name, [r.trace for r in results.values()]))
     control = resolved.control
     return {
         "scenario": name,
@@ -309,10 +313,43 @@ def _run_command(args) -> int:
         return _run_parts(args, paths, run_id, run_dir, None, pool)
 
 
+def run_in_process(argv: list[str], pool: NodePool, cancel: threading.Event | None = None) -> dict:
+    """``skytow run ARGV --json``'s summary, run inside this process (a thread of a sweep) on
+    the node processes of ``pool``, printing nothing; ``cancel`` set ends it (failed, "stopped").
+    The run folder is the one the command would write."""
+    from orchestrator.cli import parser
+    from orchestrator.pathcheck import require_feasible
+
+    args = parser().parse_args(["run", *argv])
+    args.in_process, args.cancel = True, cancel
+    paths = _scenario_paths(args)
+    for path in paths:
+        require_feasible(scenarios.with_overrides(scenarios.load(path), _overrides(args)), source=str(path))
+    _faults(args)
+    run_id = _external_run_id(args) or new_run_id("paper" if not args.scenario else Path(args.scenario).stem)
+    run_dir = Path(args.out) / run_id
+    prepare_run_dir(run_dir)
+    return _execute_parts(args, paths, run_id, run_dir, None, pool)
+
+
 def _run_parts(args, paths: list[Path], run_id: str, run_dir: Path, board, pool: NodePool | None = None) -> int:
+    summary = _execute_parts(args, paths, run_id, run_dir, board, pool)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        _print_human(summary)
+    if summary["error"]:
+        print(f"skytow run: {summary['error']}", file=sys.stderr)
+    return summary["exit_status"]
+
+
+def _execute_parts(args, paths: list[Path], run_id: str, run_dir: Path, board, pool: NodePool | None) -> dict:
+    """The parts of the run in turn; the summary (also written to ``summary.json``)."""
     line = StatusLine(quiet=args.quiet or args.json)
     status, clear = _status(line), line.clear
-    previous = signal.signal(signal.SIGTERM, _terminate)
+    # A signal stops the run in the main thread; a sweep's thread is stopped by its cancel event.
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
     start = time.perf_counter()
     parts, recorded, failure = [], [], None
     try:
@@ -325,7 +362,8 @@ def _run_parts(args, paths: list[Path], run_id: str, run_dir: Path, board, pool:
         failure = "stopped by a signal; every node was stopped"
         parts += [error.part] if getattr(error, "part", None) else []
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
         clear()
     died = _deaths_failure(parts)
     if died:
@@ -335,7 +373,8 @@ def _run_parts(args, paths: list[Path], run_id: str, run_dir: Path, board, pool:
     status_word = "failed" if failure else report.STATUS_DIVERGED if diverged else report.STATUS_OK
     # What completed is recorded even when a later part failed.
     recorded = [part for part in recorded if part.traces]
-    rrd = recording.write_recording(run_dir / recording.RECORDING_NAME, recorded, recording_id=run_id) if recorded else None
+    with OUTPUT_LOCK:
+        rrd = recording.write_recording(run_dir / recording.RECORDING_NAME, recorded, recording_id=run_id) if recorded else None
     out = run_dir.parent
     summary = {"run_id": run_id, "run_dir": shown(run_dir, out), "wall_s": time.perf_counter() - start,
                "status": status_word, "exit_status": EXIT_NODE_DIED if died else EXIT_FAILED if failure
@@ -345,13 +384,7 @@ def _run_parts(args, paths: list[Path], run_id: str, run_dir: Path, board, pool:
                           for strategy, summary in part["strategies"].items() for death in summary["deaths"]],
                "recording": None if rrd is None else shown(rrd, out)}
     write_json(run_dir / "summary.json", summary)
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        _print_human(summary)
-    if summary["error"]:
-        print(f"skytow run: {summary['error']}", file=sys.stderr)
-    return summary["exit_status"]
+    return summary
 
 
 def _print_human(summary: dict) -> None:

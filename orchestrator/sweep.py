@@ -1,17 +1,20 @@
 """``skytow sweep``: the strategies across a grid of network impairments, every cell a real run.
 
 A *cell* is one ``(latency_ms, loss, loss_model, hold, compensation, seed)``; each strategy of a cell is one
-``skytow run --strategy S --json`` subprocess in sim time on the cell's resolved scenario (the
+``skytow run --strategy S --json`` in sim time on the cell's resolved scenario (the
 offline ``mu`` is designed once for the whole sweep and written into every cell's scenario, so
 no run re-estimates it). The strategies of a cell share its network seed, and every loss and
 delay draw is a pure function of ``(seed, link, seq)`` (:mod:`transport.link`), so both meet
 the same network realisation: the same measurements lost, each delayed by the same amount.
 
-Runs go ``jobs`` at a time (default: the CPUs this process may use), each its own group of
-node processes. A run is a subprocess rather than a thread because that isolates it (its own
-Zenoh session, plotting state and signal handling), lets a stuck run be stopped by its pid
-(its nodes follow their parent), and leaves the same ``runs/<id>/`` folder as ``skytow run``
-(traces, logs, comparison plot) for a closer look at any cell.
+Runs go ``jobs`` at a time (default: the CPUs this process may use), each job a thread of
+this process with its own pool of node processes (:class:`orchestrator.launch.NodePool`):
+one process per node kind serves the job's cells in turn (:mod:`transport.pool`), so a cell
+costs no process start, and a node that died in a cell is replaced for the next. Each run has
+its own Zenoh session and free port and every node builds its part afresh, so a cell's
+numbers do not depend on what ran before it in the same processes; a stopped sweep cancels
+the live runs (:meth:`CellRunner.stop`). Every run leaves the same ``runs/<id>/`` folder as
+``skytow run`` (traces, logs, comparison plot) for a closer look at any cell.
 
 Outcomes (``status`` of a row):
     ``ok``        the run finished: final ``|e|``, time to ``|e| < 1e-6`` (None if never), ...
@@ -36,7 +39,6 @@ import json
 import math
 import os
 import signal
-import subprocess
 import sys
 import threading
 import time
@@ -45,21 +47,19 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from orchestrator import build
-from orchestrator.launch import terminate
+from orchestrator.launch import NodePool
 from orchestrator.progress import Progress, StatusLine
 from orchestrator.report import fmt, text_table
 from orchestrator import scenario as scenarios
 from orchestrator.run import new_run_id
+from orchestrator.runs import run_in_process
 from orchestrator.scenario import COMPENSATIONS, HOLD_POLICIES, LOSS_MODELS, Scenario, ScenarioError
 from orchestrator.trace import CONVERGED_ERROR, write_json
 from transport.link import LinkConfigError, LinkModel
 
 DEFAULT_SCENARIO = scenarios.SCENARIO_DIR / "paper-far-online.toml"
 STRATEGY_CHOICES = ("offline", "online", "both")
-# One cell (all its strategies) never runs longer than this; its run bounds each step itself.
-CELL_TIMEOUT_S = 900.0
 CELL_ATTEMPTS = 2
-STOP_GRACE_S = 15.0
 EXIT_FAILED = 1
 EXIT_STOPPED = 130
 STOPPED_ERROR = "the sweep was stopped"
@@ -236,15 +236,36 @@ def _row(cell: Cell, strategy: str, summary: dict | None, *, radius: float, run_
 
 
 class CellRunner:
-    """Runs (cell, strategy) pairs as ``skytow run`` subprocesses; :meth:`stop` ends every live one."""
+    """Runs (cell, strategy) pairs, each as ``skytow run --strategy S --json`` would, inside this
+    process on the node processes of the calling thread's :class:`NodePool` (a pool per job:
+    each serves cell after cell, and one that died is replaced); :meth:`stop` ends every live
+    one, :meth:`close` stops the pools' processes."""
 
     def __init__(self, *, radius: float, cells_dir: Path, insecure: bool = False):
         self.radius, self.cells_dir = radius, cells_dir
         # Every cell's run authenticates and enforces access rules, as skytow run does, unless this.
         self.insecure = insecure
         self.lock = threading.Lock()
-        self.live: set[subprocess.Popen] = set()
+        self.cancel = threading.Event()
+        self.local = threading.local()
+        self.pools: list[NodePool] = []
         self.stopped = False
+
+    def _pool(self) -> NodePool:
+        """The calling thread's (job's) node processes."""
+        pool = getattr(self.local, "pool", None)
+        if pool is None:
+            pool = self.local.pool = NodePool()
+            with self.lock:
+                self.pools.append(pool)
+        return pool
+
+    def close(self) -> None:
+        """Stop every pool's node processes (the jobs are done)."""
+        with self.lock:
+            pools, self.pools = self.pools, []
+        for pool in pools:
+            pool.close()
 
     def run(self, cell: Cell, strategy: str, scenario_path: Path) -> dict:
         """The row of one strategy in one cell; whatever goes wrong, a row with the reason."""
@@ -268,28 +289,14 @@ class CellRunner:
         return _row(cell, strategy, None, radius=self.radius, run_dir=None, error=error)
 
     def _attempt(self, scenario_path: Path, strategy: str, out: Path) -> tuple[dict | None, str]:
-        command = [sys.executable, "-m", "orchestrator.cli", "run", str(scenario_path), "--strategy", strategy,
-                   "--clock", "sim", "--out", str(out), "--json", "--quiet", *(["--insecure"] if self.insecure else [])]
-        with self.lock:
-            if self.stopped:
-                return None, STOPPED_ERROR
-            process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                       stdin=subprocess.DEVNULL)
-            self.live.add(process)
-        try:
-            stdout, stderr = process.communicate(timeout=CELL_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            # SIGTERM (the run stops its nodes), then SIGKILL (its nodes follow their parent).
-            terminate(process, STOP_GRACE_S)
-            return None, f"the run did not finish within {CELL_TIMEOUT_S:.0f} s and was stopped"
-        finally:
-            with self.lock:
-                self.live.discard(process)
-        try:
-            summary = json.loads(stdout.strip().splitlines()[-1])
-        except (IndexError, json.JSONDecodeError):
-            tail = " | ".join(stderr.strip().splitlines()[-3:])
-            return None, f"skytow run exited with status {process.returncode}: {tail or 'no output'}"
+        argv = [str(scenario_path), "--strategy", strategy, "--clock", "sim", "--out", str(out), "--json", "--quiet",
+                *(["--insecure"] if self.insecure else [])]
+        if self.stopped:
+            return None, STOPPED_ERROR
+        # Every step of the run is bounded (a node that stops answering fails it): no cell hangs.
+        summary = run_in_process(argv, self._pool(), self.cancel)
+        if self.stopped:
+            return None, STOPPED_ERROR
         if summary["status"] not in ("ok", "diverged"):  # a diverged run is a result (its row says so)
             return None, summary["error"]
         return summary, ""
@@ -297,10 +304,7 @@ class CellRunner:
     def stop(self) -> None:
         with self.lock:
             self.stopped = True
-            live = list(self.live)
-        for process in live:
-            if process.poll() is None:
-                process.send_signal(signal.SIGTERM)
+        self.cancel.set()
 
 
 # -- the grid -----------------------------------------------------------------------------------
@@ -620,8 +624,11 @@ def sweep_command(args) -> int:
     runner = CellRunner(radius=base.control.radius, cells_dir=sweep_dir / "cells",
                         insecure=getattr(args, "insecure", False))
     start = time.perf_counter()
-    rows, stopped = run_cells(runner, tasks, jobs=min(jobs, len(tasks)),
-                              progress=SweepProgress(len(tasks), quiet=args.json or args.quiet))
+    try:
+        rows, stopped = run_cells(runner, tasks, jobs=min(jobs, len(tasks)),
+                                  progress=SweepProgress(len(tasks), quiet=args.json or args.quiet))
+    finally:
+        runner.close()
     failed = sum(r["status"] == "failed" for r in rows)
     status = "stopped" if stopped else "failed" if failed else "ok"
     title = f"{name}, N = {base.control.periods} x T = {base.control.period_s * 1e3:g} ms"
