@@ -123,6 +123,8 @@ class StrategyResult:
     rejoins: list[dict] = field(default_factory=list)
     # Every node pid the orchestrator started, restarts included.
     pids: dict[str, list[int]] = field(default_factory=dict)
+    # Of wall_s, the time the clock was driven (the rest: the nodes coming up, and stopping).
+    clock_s: float | None = None
 
 
 def secure_access(scenario: Scenario, strategy: str, *, gain_per_s: float, run_id: str) -> Access:
@@ -201,6 +203,8 @@ class BusRun:
         self.incarnations = {name: 0 for name in self.nodes}
         self.endpoint = ""
         self.group: ProcessGroup | None = None
+        # Wall time the clock was driven (first grant or the start message, to the end).
+        self.clock_s: float | None = None
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         self.inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
@@ -228,10 +232,12 @@ class BusRun:
                         self._start_node(group, name)
                 self._wait_ready(watcher, group)
                 self._event("orchestrator", "info", f"all {len(self.nodes)} nodes up: {', '.join(self.nodes)}")
+                driven = time.perf_counter()
                 if self.clock == "sim":
                     self._drive_sim(session, watcher, group)
                 else:
                     self._drive_wall(session, watcher, group)
+                self.clock_s = time.perf_counter() - driven
                 self._stop_nodes(session, group)
             finally:
                 watcher.close()
@@ -251,7 +257,7 @@ class BusRun:
         for name, pid in group.started:
             pids.setdefault(name, []).append(pid)
         return StrategyResult(self.strategy, trace, self.finals, time.perf_counter() - start, trace.events,
-                              deaths=self.deaths, rejoins=self.rejoins, pids=pids)
+                              deaths=self.deaths, rejoins=self.rejoins, pids=pids, clock_s=self.clock_s)
 
     def _end_trace_with_the_plant(self) -> None:
         """No truth after the plant died: the trace stops at its last sample."""

@@ -153,7 +153,8 @@ def _part_summary(path: Path, resolved, design, results: dict, out: Path, run_di
                                                   clock=resolved.run.clock, compensation=control.compensation,
                                                   delay_budget_s=build.delay_budget_s(resolved, s),
                                                   model=build.model_for(resolved))
-                       | {"deaths": r.deaths, "rejoins": r.rejoins, "pids": r.pids} for s, r in results.items()},
+                       | {"deaths": r.deaths, "rejoins": r.rejoins, "pids": r.pids, "clock_s": r.clock_s}
+                       for s, r in results.items()},
         "plot": shown(out / "comparison.png", run_dir.parent),
     } | ({"tracking_plot": shown(Path(tracking_plot), run_dir.parent),
           "path_plot": shown(Path(path_plot), run_dir.parent)} if tracking_plot else {})

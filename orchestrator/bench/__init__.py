@@ -1,12 +1,15 @@
 """``skytow bench [--quick] [--json] [--only GROUPS]``: what users pay, each figure against its baseline.
 
-Nine groups of figures (README, "Performance"; :data:`GROUPS` names them for ``--only``; ``paths``: the path-tracking agent and comparator per sample, :mod:`orchestrator.bench.paths`):
+Eleven groups of figures (README, "Performance"; :data:`GROUPS` names them for ``--only``; ``paths``: the path-tracking agent and comparator per sample, :mod:`orchestrator.bench.paths`):
 the online gain per sample, delay compensation's cost per sample, the ``mu_hat`` design, the transport's one-way latency (with what
 a decode costs a node that slept), the control-loop delay in wall time, the smallest period
 that holds (with its floor: raw Zenoh's CPU for one period's messages), and the sim-time
 throughput (with its ceiling, the same messages with no work, and the CPU per simulated
 period and each node's memory from the same runs), and what security costs (a sim-time run
-with authentication and access rules, ``skytow run``'s default, against ``--insecure``).
+with authentication and access rules, ``skytow run``'s default, against ``--insecure``), and what
+node processes that serve many parts buy (``node_pool``: the main job's wall time against its
+parts' clock-driven time, sweep cells per minute against a process start per node per cell,
+:mod:`orchestrator.bench.pool`).
 Every figure is a median (and p99 where it is a distribution) and its baseline is measured
 in the same invocation: the machine is shared and noisy, so ratios mean more than absolute
 times. ``--quick`` uses fewer repeats and a shorter period sweep. Nothing here asserts a time.
@@ -20,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from orchestrator.bench import loop, numerics, paths, prediction, skeleton, transport
+from orchestrator.bench import loop, numerics, paths, pool, prediction, skeleton, transport
 from orchestrator.bench.figures import Figure, table
 from orchestrator.run import RunFailure
 from plant.model import FlyCrane
@@ -36,7 +39,7 @@ def _say(quiet: bool, text: str) -> None:
 
 # The figure groups, in the issue's order, as ``skytow bench --only`` names them.
 GROUPS = ("online_gain", "prediction", "mu_hat", "transport", "loop_delay", "smallest_period", "sim_throughput",
-          "plant", "paths", "secure")
+          "plant", "paths", "secure", "node_pool")
 
 
 def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUPS) -> list[Figure]:
@@ -112,6 +115,11 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
         if "secure" in only:
             _say(quiet, "bench: the cost of security, secure against --insecure in alternating pairs")
             figures.append(loop.secure_cost(work, pairs=1 if quick else 2))
+        if "node_pool" in only:
+            _say(quiet, "bench: the main job (skytow run, no arguments) against its parts' clock-driven time")
+            figures.append(pool.main_job(work, runs=1 if quick else 3))
+            _say(quiet, "bench: sweep cells per minute, one pool per job against a process start per node per cell")
+            figures.append(pool.sweep_cells(work, cells=3 if quick else 6, rounds=1 if quick else 2))
     return figures
 
 

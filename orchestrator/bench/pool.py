@@ -1,0 +1,119 @@
+"""What node processes that outlive a part buy (``skytow bench --only node_pool``).
+
+- ``main_job``: the wall time of ``skytow run`` with no arguments (the paper's comparison,
+  four parts: a subprocess, timed from its start to its exit, as a user waits for it) against
+  the sum of its parts' clock-driven time (``clock_s`` in its ``summary.json``: what the
+  simulation itself takes). Goal: at most 1.5x, so that start-up no longer dominates.
+- ``sweep_cells``: sweep cells per minute run as a sweep's job runs them (one
+  :class:`orchestrator.launch.NodePool` serving every cell; its start-up counted) against the
+  same cells with one process start per node per cell (a fresh pool per cell), alternating
+  the two in rounds so that both see the same machine. Goal: at least 2x.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from orchestrator import scenario as scenarios
+from orchestrator.bench.figures import Figure, failed
+from orchestrator.launch import NodePool
+from orchestrator.runs import run_in_process
+
+ROOT = Path(__file__).resolve().parents[2]
+MAIN_JOB_GOAL = 1.5
+SWEEP_GOAL = 2.0
+MAIN_JOB_TIMEOUT_S = 600
+# The sweep's cells: the far scenario, mu fixed (as a sweep writes it into every cell), offline.
+SWEEP_SCENARIO = ROOT / "scenarios" / "paper-far-online.toml"
+SWEEP_MU = 1.983
+SWEEP_PERIODS = 20
+SWEEP_CELLS = ((0.0, 0.0), (0.0, 0.3), (20.0, 0.0), (20.0, 0.3), (5.0, 0.1), (10.0, 0.2))
+
+
+def main_job(work: Path, *, runs: int = 1) -> Figure:
+    """``skytow run`` with no arguments, ``runs`` times (the median)."""
+    name, title = "main_job", "skytow run (no arguments): wall vs its parts' clock-driven time"
+    goal = f"<= {MAIN_JOB_GOAL:g}x"
+    walls, clocks, details = [], [], []
+    for _ in range(runs):
+        start = time.perf_counter()
+        completed = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", "--out", str(work / "main-job"),
+                                    "--json", "--quiet"], capture_output=True, text=True, cwd=ROOT,
+                                   timeout=MAIN_JOB_TIMEOUT_S)
+        wall_s = time.perf_counter() - start
+        try:
+            summary = json.loads(completed.stdout.strip().splitlines()[-1])
+        except (IndexError, ValueError):
+            tail = " | ".join(completed.stderr.strip().splitlines()[-3:])
+            return failed(name, title, "s", goal, f"skytow run exited with status {completed.returncode}: {tail}")
+        if summary["status"] != "ok":
+            return failed(name, title, "s", goal, f"skytow run ended {summary['status']}: {summary['error']}")
+        parts = [strategy for part in summary["scenarios"] for strategy in part["strategies"].values()]
+        clock_s = sum(part["clock_s"] for part in parts)
+        pids = {pid for part in parts for found in part["pids"].values() for pid in found}
+        walls.append(wall_s)
+        clocks.append(clock_s)
+        details.append({"wall_s": wall_s, "clock_driven_s": clock_s, "parts": len(parts),
+                        "parts_wall_s": [part["wall_s"] for part in parts],
+                        "parts_clock_s": [part["clock_s"] for part in parts], "node_processes": len(pids),
+                        "orchestrator_wall_s": summary["wall_s"]})
+    middle = sorted(range(runs), key=lambda i: walls[i])[runs // 2]
+    wall_s, clock_s = walls[middle], clocks[middle]
+    ratio = wall_s / clock_s
+    return Figure(name, title, wall_s, "s", baseline=clock_s, ratio=ratio, ratio_kind="x clock-driven", goal=goal,
+                  met=ratio <= MAIN_JOB_GOAL, detail=details[middle] | {"runs": details})
+
+
+def _cell_scenarios(work: Path, count: int) -> list[Path]:
+    base = scenarios.with_overrides(scenarios.load(SWEEP_SCENARIO),
+                                    {"control": {"mu": SWEEP_MU, "periods": SWEEP_PERIODS}})
+    paths = []
+    for latency_ms, loss in SWEEP_CELLS[:count]:
+        path = work / f"cell-{latency_ms:g}ms-{loss:g}.json"
+        path.write_text(scenarios.with_overrides(base, {"network": {"latency_ms": latency_ms, "loss": loss}}).to_json())
+        paths.append(path)
+    return paths
+
+
+def _cells(paths: list[Path], out: Path, *, pooled: bool) -> float:
+    """Wall time of the cells in turn, on one pool (its start counted) or a fresh pool each."""
+    def one(path: Path, pool: NodePool) -> None:
+        summary = run_in_process([str(path), "--strategy", "offline", "--clock", "sim", "--out", str(out), "--json",
+                                  "--quiet"], pool)
+        if summary["status"] != "ok":
+            raise RuntimeError(f"cell {path.stem}: {summary['status']}: {summary['error']}")
+
+    start = time.perf_counter()
+    if pooled:
+        with NodePool() as pool:
+            for path in paths:
+                one(path, pool)
+    else:
+        for path in paths:
+            with NodePool() as pool:
+                one(path, pool)
+    return time.perf_counter() - start
+
+
+def sweep_cells(work: Path, *, cells: int, rounds: int) -> Figure:
+    """Cells per minute with the job's pool against a process start per node per cell."""
+    name, title = "sweep_cells", f"sweep cells per minute ({cells} cells, offline, {SWEEP_PERIODS} periods)"
+    goal = f">= {SWEEP_GOAL:g}x"
+    paths = _cell_scenarios(work, cells)
+    times: dict[bool, list[float]] = {True: [], False: []}
+    try:
+        for round_ in range(rounds):
+            for pooled in ((True, False) if round_ % 2 == 0 else (False, True)):
+                times[pooled].append(_cells(paths, work / "sweep-cells", pooled=pooled))
+    except RuntimeError as error:  # a RunFailure too
+        return failed(name, title, "cells/min", goal, str(error))
+    pooled_s, fresh_s = (sorted(times[flag])[len(times[flag]) // 2] for flag in (True, False))
+    rate, baseline = 60.0 * cells / pooled_s, 60.0 * cells / fresh_s
+    ratio = rate / baseline
+    return Figure(name, title, rate, "cells/min", baseline=baseline, ratio=ratio, ratio_kind="x a start per cell",
+                  goal=goal, met=ratio >= SWEEP_GOAL,
+                  detail={"pooled_s": times[True], "fresh_per_cell_s": times[False], "cells": cells, "rounds": rounds})
