@@ -231,6 +231,14 @@ class NodePool:
         self.nodes: dict[str, _Pooled] = {}
         self.started: list[tuple[str, int]] = []
 
+    def prestart(self, names, log_dir: Path) -> None:
+        """Start a process for each of ``names`` now, ahead of the first part that needs it
+        (its imports then overlap with the orchestrator's own work); what each says before
+        its first part goes to ``log_dir/<name>.log``."""
+        for name in names:
+            if name not in self.nodes:
+                self._start(name, (), log_dir / f"{name}.log")
+
     def part(self, log_dir: Path) -> "PartGroup":
         """The processes of one part, as the part sees them (a :class:`ProcessGroup` in kind)."""
         return PartGroup(self, log_dir)
@@ -248,17 +256,17 @@ class NodePool:
                 return node.process
             except BrokenPipeError:  # it died since it was looked at
                 self.retire(spec.name)
-        node = self._start(spec, log)
+        node = self._start(spec.name, tuple(spec.wrapper), log)
         node.give(spec.command(log))
         return node.process
 
-    def _start(self, spec: PartSpec, log_path: Path) -> _Pooled:
+    def _start(self, name: str, wrapper: tuple[str, ...], log_path: Path) -> _Pooled:
         log_path.parent.mkdir(parents=True, exist_ok=True)
         log = open(log_path, "ab")  # what it says before its first part, an import error say
-        process = subprocess.Popen([*spec.wrapper, *pool_command(spec.name)], stdin=subprocess.PIPE,
+        process = subprocess.Popen([*wrapper, *pool_command(name)], stdin=subprocess.PIPE,
                                    stdout=subprocess.PIPE, stderr=log, env=os.environ | {"PYTHONUNBUFFERED": "1"})
-        node = self.nodes[spec.name] = _Pooled(process, tuple(spec.wrapper), log)
-        self.started.append((spec.name, process.pid))
+        node = self.nodes[name] = _Pooled(process, wrapper, log)
+        self.started.append((name, process.pid))
         return node
 
     def finished(self, name: str, part: str) -> bool:

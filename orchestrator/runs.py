@@ -309,8 +309,11 @@ def _run_command(args) -> int:
             status = _run_parts(args, paths, run_id, run_dir, board)
             board.finish(status, getattr(args, "exit_file", None))
             return status
-    # One process per node kind for the whole job: each serves every part that needs it.
+    # One process per node kind for the whole job, started now (their imports overlap with
+    # the gain design): each serves every part that needs it.
     with NodePool() as pool:
+        pool.prestart(dict.fromkeys(name for strategy in _strategies(args) for name in build.node_names(strategy)),
+                      run_dir / "logs")
         return _run_parts(args, paths, run_id, run_dir, None, pool)
 
 

@@ -60,7 +60,8 @@ def main_job(work: Path, *, runs: int = 1) -> Figure:
         details.append({"wall_s": wall_s, "clock_driven_s": clock_s, "parts": len(parts),
                         "parts_wall_s": [part["wall_s"] for part in parts],
                         "parts_clock_s": [part["clock_s"] for part in parts], "node_processes": len(pids),
-                        "orchestrator_wall_s": summary["wall_s"]})
+                        "orchestrator_wall_s": summary["wall_s"],
+                        "gain_design_s": sum(part["offline_gain"]["estimate_s"] for part in summary["scenarios"])})
     middle = sorted(range(runs), key=lambda i: walls[i])[runs // 2]
     wall_s, clock_s = walls[middle], clocks[middle]
     ratio = wall_s / clock_s
