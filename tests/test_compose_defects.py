@@ -123,9 +123,10 @@ def test_a_failed_part_keeps_what_finished_and_the_deaths(monkeypatch, tmp_path)
                       gain_per_s=[1.0], u=[[0.0] * 9])
         return SimpleNamespace(strategy="offline", trace=trace, counters={}, wall_s=0.1, events=[],
                                deaths=[{"node": "agent-2", "t_s": 0.05, "clock": "sim", "exit_status": None}],
-                               rejoins=[], pids={})
+                               rejoins=[], pids={}, clock_s=0.05)
 
     monkeypatch.setattr(runs.BusRun, "execute", fake_execute)
+    monkeypatch.setattr(runs.NodePool, "prestart", lambda self, names, log_dir: None)  # the fake parts need none
     monkeypatch.setattr(runs.build, "design_gain", lambda scenario, progress=None: SimpleNamespace(
         mu=0.15, gain_per_s=100.0, tau_o_bar=1.0, to_dict=lambda: {"mu": 0.15, "gain_per_s": 100.0, "source": "given"}))
     monkeypatch.setattr(runs, "stability_warnings", lambda scenario, design, strategies: {})
