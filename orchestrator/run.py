@@ -49,10 +49,10 @@ from typing import Callable
 import numpy as np
 import zenoh
 
-from orchestrator import build
+from system import build
 from orchestrator.launch import NodePool, PartSpec, ProcessGroup
-from orchestrator.scenario import Scenario
-from orchestrator.trace import Trace, TraceRecorder
+from system.scenario import Scenario
+from system.trace import Trace, TraceRecorder
 from transport import control
 from transport.access import AUTH_FILE_ENV, Access, credentials_from_env
 from transport.codec import CodecError, decode

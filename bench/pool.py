@@ -18,10 +18,10 @@ import sys
 import time
 from pathlib import Path
 
-from orchestrator import scenario as scenarios
-from orchestrator.bench.figures import Figure, failed
+from bench.figures import Figure, failed
 from orchestrator.launch import NodePool
-from orchestrator.runs import run_in_process
+from orchestrator.runs import RunOptions, run_in_process
+from system import scenario as scenarios
 
 ROOT = Path(__file__).resolve().parents[2]
 MAIN_JOB_GOAL = 1.5
@@ -41,7 +41,7 @@ def main_job(work: Path, *, runs: int = 1) -> Figure:
     walls, clocks, details = [], [], []
     for _ in range(runs):
         start = time.perf_counter()
-        completed = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", "--out", str(work / "main-job"),
+        completed = subprocess.run([sys.executable, "-m", "cli.main", "run", "--out", str(work / "main-job"),
                                     "--json", "--quiet"], capture_output=True, text=True, cwd=ROOT,
                                    timeout=MAIN_JOB_TIMEOUT_S)
         wall_s = time.perf_counter() - start
@@ -83,8 +83,8 @@ def _cell_scenarios(work: Path, count: int) -> list[Path]:
 def _cells(paths: list[Path], out: Path, *, pooled: bool) -> float:
     """Wall time of the cells in turn, on one pool (its start counted) or a fresh pool each."""
     def one(path: Path, pool: NodePool) -> None:
-        summary = run_in_process([str(path), "--strategy", "offline", "--clock", "sim", "--out", str(out), "--json",
-                                  "--quiet"], pool)
+        summary = run_in_process(RunOptions(scenario=str(path), strategy="offline", clock="sim", out=str(out),
+                                            json=True, quiet=True), pool)
         if summary["status"] != "ok":
             raise RuntimeError(f"cell {path.stem}: {summary['status']}: {summary['error']}")
 
