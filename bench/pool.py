@@ -23,12 +23,12 @@ from orchestrator.launch import NodePool
 from orchestrator.runs import RunOptions, run_in_process
 from system import scenario as scenarios
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[1]
 MAIN_JOB_GOAL = 1.5
 SWEEP_GOAL = 2.0
 MAIN_JOB_TIMEOUT_S = 600
 # The sweep's cells: the far scenario, mu fixed (as a sweep writes it into every cell), offline.
-SWEEP_SCENARIO = ROOT / "scenarios" / "paper-far-online.toml"
+SWEEP_SCENARIO = scenarios.SCENARIO_DIR / "paper-far-online.toml"
 SWEEP_MU = 1.983
 SWEEP_PERIODS = 20
 SWEEP_CELLS = ((0.0, 0.0), (0.0, 0.3), (20.0, 0.0), (20.0, 0.3), (5.0, 0.1), (10.0, 0.2))

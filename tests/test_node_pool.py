@@ -18,9 +18,10 @@ import pytest
 
 from conftest import SCENARIOS
 from faultkit import ROOT, bus_run
-from orchestrator import build
-from orchestrator import scenario as scenarios
-from orchestrator.launch import NodePool, pool_command
+from system import build
+from system import scenario as scenarios
+from nodes.commands import pool_command
+from orchestrator.launch import NodePool
 from transport.pool import PartError, parse_part
 
 CLI_TIMEOUT_S = 240
@@ -96,7 +97,7 @@ def test_a_node_killed_in_a_part_is_reported_there_and_replaced_for_the_next(tmp
 
 
 def test_skytow_run_with_no_arguments_starts_six_node_processes(tmp_path):
-    completed = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", "--out", str(tmp_path), "--json",
+    completed = subprocess.run([sys.executable, "-m", "cli.main", "run", "--out", str(tmp_path), "--json",
                                 "--quiet"], capture_output=True, text=True, timeout=CLI_TIMEOUT_S, cwd=ROOT)
     assert completed.returncode == 0, completed.stderr[-3000:]
     summary = json.loads(completed.stdout)
@@ -140,3 +141,16 @@ def test_a_pooled_node_refuses_a_bad_command_serves_on_and_ends_with_its_stdin(t
         if node.poll() is None:
             node.kill()
             node.wait()
+
+
+def test_the_bench_sweep_figure_states_its_goal_as_a_ratio(tmp_path):
+    """The figure is measured, not asserted: its ratio is its value over its baseline, and
+    ``met`` is that ratio against the goal (no time is asserted)."""
+    from bench.pool import SWEEP_GOAL, sweep_cells
+
+    figure = sweep_cells(tmp_path, cells=1, rounds=1)
+    assert "error" not in figure.detail, figure.detail
+    assert figure.value > 0 and figure.baseline > 0
+    assert figure.ratio == pytest.approx(figure.value / figure.baseline)
+    assert figure.goal == f">= {SWEEP_GOAL:g}x" and figure.met == (figure.ratio >= SWEEP_GOAL)
+    assert len(figure.detail["pooled_s"]) == len(figure.detail["fresh_per_cell_s"]) == 1
