@@ -143,6 +143,7 @@ def test_a_pooled_node_refuses_a_bad_command_serves_on_and_ends_with_its_stdin(t
             node.wait()
 
 
+@pytest.mark.live  # its processes start inside bench.pool, out of the marker's sight
 def test_the_bench_sweep_figure_states_its_goal_as_a_ratio(tmp_path):
     """The figure is measured, not asserted: its ratio is its value over its baseline, and
     ``met`` is that ratio against the goal (no time is asserted)."""
