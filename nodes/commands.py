@@ -14,14 +14,22 @@ from pathlib import Path
 STOP_GRACE_S = 5.0
 
 
+def _node_argv(name: str) -> list[str]:
+    kind, _, index = name.partition("-")
+    return [sys.executable, "-m", "nodes.main", kind, *(["--index", index] if index else [])]
+
+
+def pool_command(name: str) -> list[str]:
+    """``python -m nodes.main KIND [--index i] --pool``: a node that serves part after part
+    given on its stdin (:mod:`transport.pool`, :class:`orchestrator.launch.NodePool`)."""
+    return [*_node_argv(name), "--pool"]
+
+
 def node_command(name: str, *, scenario_path: Path, strategy: str, run_id: str, clock: str,
                  connect: str, gain_per_s: float, incarnation: int = 0) -> list[str]:
-    kind, _, index = name.partition("-")
-    command = [sys.executable, "-m", "nodes.main", kind]
+    command = _node_argv(name)
     if incarnation:
         command += ["--incarnation", str(incarnation)]
-    if index:
-        command += ["--index", index]
     return command + [
         "--scenario", str(scenario_path), "--strategy", strategy, "--run-id", run_id,
         "--clock", clock, "--mode", "client", "--connect", connect, "--gain-per-s", repr(gain_per_s),

@@ -4,7 +4,9 @@ Run as ``python -m nodes.main KIND ...`` (what the orchestrator's launcher start
 ``skytow node KIND ...``: the same arguments either way. A node builds its behaviour from the
 scenario (:mod:`system.build`) and runs it in a :class:`transport.process.NodeProcess`; with
 ``--external`` it is a node service that takes each part from the orchestrator's plan board
-(:mod:`nodes.service`). Nothing here imports orchestrator code.
+(:mod:`nodes.service`); with ``--pool`` it serves part after part given on its stdin
+(:mod:`transport.pool`: how ``skytow run`` and a sweep start their nodes). Nothing here
+imports orchestrator code.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ class NodeOptions:
     index: int | None = None
     scenario: str | None = None
     external: bool = False
+    pool: bool = False
     strategy: str | None = None
     run_id: str = ""
     clock: str = "sim"
@@ -57,8 +60,10 @@ def add_arguments(node: argparse.ArgumentParser) -> None:
     node.add_argument("--external", action="store_true",
                       help="take scenario, strategy and gain from the orchestrator of --run-id "
                            "(skytow run --external-nodes) and serve every part of that run")
+    node.add_argument("--pool", action="store_true",
+                      help="serve part after part, each a JSON line on stdin (how skytow run starts its nodes)")
     node.add_argument("--strategy", choices=("offline", "online"), help="default: the scenario's")
-    node.add_argument("--run-id", required=True, help="the run's id: keys live under skytow/<run-id>/")
+    node.add_argument("--run-id", default="", help="the run's id: keys live under skytow/<run-id>/ (not with --pool)")
     node.add_argument("--clock", choices=("sim", "wall"), default="sim")
     node.add_argument("--mode", choices=("peer", "client"),
                       help="Zenoh mode (default: client of $SKYTOW_ZENOH_ROUTER if set, else peer)")
@@ -79,6 +84,10 @@ def run_node(options: NodeOptions) -> int:
     if options.kind == "agent" and options.index not in (1, 2, 3):
         raise ScenarioError("skytow node agent: give --index 1, 2 or 3 (which robot this agent flies)")
     name = options.name
+    if options.pool:
+        return _serve_pool(name)
+    if not options.run_id:
+        raise ScenarioError("skytow node: give --run-id ID (the run's id: keys live under skytow/<ID>/)")
     if options.external:
         return _serve_external(name, options)
     if options.scenario is None:
@@ -95,6 +104,26 @@ def run_node(options: NodeOptions) -> int:
     user, password = access.credentials_from_env()
     config = make_config(options.mode, listen=options.listen, connect=options.connect, user=user, password=password)
     return NodeProcess(runner, run_id=options.run_id, config=config, clock=options.clock).run()
+
+
+def _serve_pool(name: str) -> int:
+    """``skytow node KIND --pool``: part after part from stdin (:mod:`transport.pool`)."""
+    from system import build, scenario as scenarios
+    from transport.access import PASSWORD_ENV, USER_ENV
+    from transport.pool import serve_parts
+    from transport.process import NodeProcess
+    from transport.session import make_config
+
+    def make_process(part: dict) -> NodeProcess:
+        scenario = scenarios.load(part["scenario"])
+        runner = build.runner(name, scenario, part["strategy"], float(part["gain_per_s"]))
+        runner.set_incarnation(int(part["incarnation"]))
+        env = part["env"]
+        config = make_config("client", connect=(part["connect"],), user=env.get(USER_ENV),
+                             password=env.get(PASSWORD_ENV))
+        return NodeProcess(runner, run_id=part["part"], config=config, clock=part["clock"])
+
+    return serve_parts(name, make_process)
 
 
 def _serve_external(name: str, options: NodeOptions) -> int:

@@ -37,9 +37,11 @@ faulty run is as reproducible as a clean one.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import queue
+import threading
 import time
 import uuid
 from collections.abc import Mapping, Sequence
@@ -51,8 +53,7 @@ import numpy as np
 import zenoh
 
 from system import build
-from nodes.commands import node_command
-from orchestrator.launch import NodeSpec, ProcessGroup
+from orchestrator.launch import NodePool, PartSpec, ProcessGroup
 from system.scenario import Scenario
 from system.trace import Trace, TraceJournal, TraceRecorder
 from transport.graph import GRAPH
@@ -128,6 +129,8 @@ class StrategyResult:
     rejoins: list[dict] = field(default_factory=list)
     # Every node pid the orchestrator started, restarts included.
     pids: dict[str, list[int]] = field(default_factory=dict)
+    # Of wall_s, the time the clock was driven (the rest: the nodes coming up, and stopping).
+    clock_s: float | None = None
 
 
 def secure_access(scenario: Scenario, strategy: str, *, gain_per_s: float, run_id: str) -> Access:
@@ -157,7 +160,8 @@ class BusRun:
                  launch: bool = True, listen: str | None = None, extra_listen: Sequence[str] = (),
                  faults: Sequence[Fault] = (), wrappers: Mapping[str, Sequence[str]] | None = None,
                  connect_of: Mapping[str, str] | None = None, access=None,
-                 gone: Callable[[], set[str]] | None = None):
+                 gone: Callable[[], set[str]] | None = None, pool: NodePool | None = None,
+                 cancel: threading.Event | None = None):
         self.scenario, self.strategy, self.gain_per_s, self.clock = scenario, strategy, gain_per_s, clock
         self.run_id, self.scenario_path, self.log_dir = run_id, scenario_path, log_dir
         self.status = status or (lambda text: None)
@@ -172,6 +176,11 @@ class BusRun:
         self.access = access
         # External nodes (launch=False): the node services that have gone (orchestrator.external).
         self.gone = gone or (lambda: set())
+        # The node processes of the job this part belongs to (they serve its parts in turn);
+        # None: processes of this part's own, stopped at its end.
+        self.pool = pool
+        # Set by whoever runs this part in a thread (a sweep being stopped): the part ends failed.
+        self.cancel = cancel
         unknown = sorted({fault.node for fault in faults} - set(build.node_names(strategy)))
         if unknown:
             raise ValueError(f"fault: no node {unknown[0]!r} in a {strategy} run; nodes: {', '.join(build.node_names(strategy))}")
@@ -202,6 +211,8 @@ class BusRun:
         self.incarnations = {name: 0 for name in self.nodes}
         self.endpoint = ""
         self.group: ProcessGroup | None = None
+        # Wall time the clock was driven (first grant or the start message, to the end).
+        self.clock_s: float | None = None
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         self.inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
@@ -210,9 +221,13 @@ class BusRun:
         init_quiet_logging()
         endpoint = self.endpoint = self.listen or loopback_endpoint(free_tcp_port())
         start = time.perf_counter()
-        with TraceJournal(self.journal_path) as journal, zenoh.open(self._config(endpoint)) as session, \
-                ProcessGroup(self.log_dir) as group:
-            self.journal = journal
+        with contextlib.ExitStack() as stack:
+            self.journal = stack.enter_context(TraceJournal(self.journal_path))
+            pool = self.pool
+            if self.launch and pool is None:
+                pool = stack.enter_context(NodePool())  # this part alone: its processes end with it
+            session = stack.enter_context(zenoh.open(self._config(endpoint)))
+            group = stack.enter_context(pool.part(self.log_dir) if self.launch else ProcessGroup(self.log_dir))
             self.group = group  # the node processes, by name (tests kill one by its pid)
             # Sim time: the reports carry what each node sent, so the orchestrator takes only the
             # control plane. Were it to take every data stream too, its callbacks would hold up the
@@ -226,10 +241,12 @@ class BusRun:
                         self._start_node(group, name)
                 self._wait_ready(watcher, group)
                 self._event("orchestrator", "info", f"all {len(self.nodes)} nodes up: {', '.join(self.nodes)}")
+                driven = time.perf_counter()
                 if self.clock == "sim":
                     self._drive_sim(session, watcher, group)
                 else:
                     self._drive_wall(session, watcher, group)
+                self.clock_s = time.perf_counter() - driven
                 self._stop_nodes(session, group)
             finally:
                 watcher.close()
@@ -249,7 +266,7 @@ class BusRun:
         for name, pid in group.started:
             pids.setdefault(name, []).append(pid)
         return StrategyResult(self.strategy, trace, self.finals, time.perf_counter() - start, trace.events,
-                              deaths=self.deaths, rejoins=self.rejoins, pids=pids)
+                              deaths=self.deaths, rejoins=self.rejoins, pids=pids, clock_s=self.clock_s)
 
     def _end_trace_with_the_plant(self) -> None:
         """No truth after the plant died: the trace stops at its last sample."""
@@ -269,13 +286,12 @@ class BusRun:
         dictionary = self.access.write_dictionary(self.log_dir / AUTH_DICTIONARY_NAME)
         return self.access.listener_config(listen, dictionary)
 
-    def _start_node(self, group: ProcessGroup, name: str) -> None:
-        command = node_command(
-            name, scenario_path=self.scenario_path, strategy=self.strategy, run_id=self.run_id, clock=self.clock,
-            connect=self.connect_of.get(name, self.endpoint), gain_per_s=self.gain_per_s,
-            incarnation=self.incarnations[name])
+    def _start_node(self, group, name: str) -> None:
         env = self.access.node_env(name) if self.access is not None else {}
-        group.start(NodeSpec(name, command, env=env, wrapper=self.wrappers.get(name, ())))
+        group.start(PartSpec(name, part=self.run_id, scenario_path=self.scenario_path, strategy=self.strategy,
+                             clock=self.clock, connect=self.connect_of.get(name, self.endpoint),
+                             gain_per_s=self.gain_per_s, incarnation=self.incarnations[name], env=env,
+                             wrapper=tuple(self.wrappers.get(name, ()))))
 
     # -- readiness and liveliness --------------------------------------------------------
     def _alive_key(self, name: str) -> str:
@@ -305,6 +321,8 @@ class BusRun:
                 where = (f"see their logs in {self.log_dir}" if self.launch else
                          f"see their services' output (docker compose logs {' '.join(missing)})")
                 raise RunFailure(f"nodes {', '.join(missing)} did not come up within {READY_TIMEOUT_S:.0f} s; {where}")
+            if self.cancel is not None and self.cancel.is_set():
+                raise RunFailure(f"{self.strategy}: stopped while the nodes came up")
             watcher.next_event(0.1)
 
     def _watch(self, watcher: LivelinessWatcher, group: ProcessGroup, now_s: float) -> tuple[list[str], list[str]]:
@@ -368,6 +386,8 @@ class BusRun:
     # -- the bus ---------------------------------------------------------------------------
     def _drain(self, timeout_s: float) -> None:
         """Take what arrived: data to the recorder, reports to their tables."""
+        if self.cancel is not None and self.cancel.is_set():
+            raise RunFailure(f"{self.strategy}: stopped")
         try:
             key, data = self.inbox.get(timeout=timeout_s)
         except queue.Empty:

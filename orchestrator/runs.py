@@ -14,12 +14,14 @@ import os
 import shutil
 import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 from system import build
 
+from orchestrator.launch import NodePool
 from results import plots, recording, report
 from system import scenario as scenarios
 from orchestrator.options import LengthAndOutput
@@ -43,6 +45,8 @@ RUN_MARKER = ".skytow-run"
 # Under compose the results folder is a bind mount: the paths printed and stored are the
 # host's when this names the mount's host side (e.g. ./runs for --out /runs).
 OUT_AS_ENV = "SKYTOW_OUT_AS"
+# The plots and the recording of runs in threads of one process (a sweep's cells): one at a time.
+OUTPUT_LOCK = threading.Lock()
 
 
 class _Terminated(Exception):
@@ -76,6 +80,17 @@ class RunOptions(LengthAndOutput):
     external_nodes: bool = False
 
 
+@dataclass(frozen=True)
+class Job:
+    """How a run's parts are carried out: on the node processes of ``pool`` (the job's; None:
+    each part starts its own), ended when ``cancel`` is set (a sweep's thread), stability
+    warnings printed or (``warn=False``) kept to the trace's events."""
+
+    pool: NodePool | None = None
+    cancel: threading.Event | None = None
+    warn: bool = True
+
+
 def _terminate(_signum, _frame):
     raise _Terminated()
 
@@ -101,11 +116,14 @@ def _status(line):
     return lambda text: line.show(text, final=" died at " in text)
 
 
-def run_scenario(path: Path, args: RunOptions, run_dir: Path, status, recorded: list | None = None, board=None) -> dict:
+def run_scenario(path: Path, args: RunOptions, run_dir: Path, status, recorded: list | None = None, board=None,
+                 job: Job | None = None) -> dict:
     """Both (or one) strategies of one scenario; returns its part of the summary and appends
     what the recording needs to ``recorded``. With a ``board``
     (:class:`orchestrator.external.PlanBoard`) the nodes are external: each part is announced
-    on it and the orchestrator joins them through the router instead of launching them."""
+    on it and the orchestrator joins them through the router instead of launching them.
+    Otherwise the node processes of ``job.pool`` (the job's) serve each part in turn."""
+    job = job or Job()
     scenario = scenarios.with_overrides(scenarios.load(path), _overrides(args))
     name = scenario.scenario.name
     out = run_dir / name
@@ -116,7 +134,7 @@ def run_scenario(path: Path, args: RunOptions, run_dir: Path, status, recorded: 
     scenario_path.write_text(resolved.to_json())
     strategies = _strategies(args)
     warnings = stability_warnings(resolved, design, strategies)
-    for text in warnings.values():
+    for text in warnings.values() if job.warn else ():  # else in the trace's events only
         print(f"skytow run: warning: {name} {text}", file=sys.stderr, flush=True)
     results = {}
     if recorded is not None:
@@ -135,7 +153,8 @@ def run_scenario(path: Path, args: RunOptions, run_dir: Path, status, recorded: 
         bus = BusRun(resolved, strategy, gain_per_s=design.gain_per_s, clock=resolved.run.clock,
                      run_id=part, scenario_path=scenario_path,
                      log_dir=out / "logs" / strategy, status=lambda text, n=name: status(f"{n} {text}"),
-                     extra_listen=args.listen, faults=_faults(args), access=access, **external)
+                     extra_listen=args.listen, faults=_faults(args), access=access, pool=job.pool,
+                     cancel=job.cancel, **external)
         try:
             result = bus.execute()
         except (RunFailure, _Terminated, KeyboardInterrupt) as error:
@@ -159,11 +178,12 @@ def _part_summary(path: Path, resolved, design, results: dict, out: Path, run_di
     name = resolved.scenario.name
     first = next(iter(results.values())).trace
     title = f"{name}: |e(0)| = {first.error_norm[0]:.3g}, {resolved.run.clock} time"
-    plots.figure_5(out / "comparison.png", [(title, [r.trace for r in results.values()])])
     tracking_plot = None
-    if first.reference is not None:
-        tracking_plot = str(plots.tracking_error(out / "tracking.png", [(name, [r.trace for r in results.values()])]))
-        path_plot = str(plots.path_3d(out / "path3d.png", name, [r.trace for r in results.values()]))
+    with OUTPUT_LOCK:  # pyplot keeps its figures in one table: one thread at a time
+        plots.figure_5(out / "comparison.png", [(title, [r.trace for r in results.values()])])
+        if first.reference is not None:
+            tracking_plot = str(plots.tracking_error(out / "tracking.png", [(name, [r.trace for r in results.values()])]))
+            path_plot = str(plots.path_3d(out / "path3d.png", name, [r.trace for r in results.values()]))
     control = resolved.control
     return {
         "scenario": name,
@@ -176,7 +196,8 @@ def _part_summary(path: Path, resolved, design, results: dict, out: Path, run_di
                                                   clock=resolved.run.clock, compensation=control.compensation,
                                                   delay_budget_s=build.delay_budget_s(resolved, s),
                                                   model=build.model_for(resolved))
-                       | {"deaths": r.deaths, "rejoins": r.rejoins, "pids": r.pids} for s, r in results.items()},
+                       | {"deaths": r.deaths, "rejoins": r.rejoins, "pids": r.pids, "clock_s": r.clock_s}
+                       for s, r in results.items()},
         "plot": shown(out / "comparison.png", run_dir.parent),
     } | ({"tracking_plot": shown(Path(tracking_plot), run_dir.parent),
           "path_plot": shown(Path(path_plot), run_dir.parent)} if tracking_plot else {})
@@ -331,22 +352,59 @@ def _run_command(args: RunOptions) -> int:
             status = _run_parts(args, paths, run_id, run_dir, board)
             board.finish(status, args.exit_file)
             return status
-    return _run_parts(args, paths, run_id, run_dir, None)
+    # One process per node kind for the whole job, started now (their imports overlap with
+    # the gain design): each serves every part that needs it.
+    with NodePool() as pool:
+        pool.prestart(dict.fromkeys(name for strategy in _strategies(args) for name in build.node_names(strategy)),
+                      run_dir / "logs")
+        return _run_parts(args, paths, run_id, run_dir, None, Job(pool))
 
 
-def _run_parts(args: RunOptions, paths: list[Path], run_id: str, run_dir: Path, board) -> int:
+def run_in_process(args: RunOptions, pool: NodePool, cancel: threading.Event | None = None) -> dict:
+    """``skytow run``'s summary (what ``--json`` prints) for ``args``, run inside this process
+    (a thread of a sweep) on the node processes of ``pool``, printing nothing (a stability
+    warning goes to the trace's events only); ``cancel`` set ends it (failed, "stopped").
+    The run folder is the one the command would write."""
+    from results.pathcheck import require_feasible
+
+    paths = _scenario_paths(args)
+    for path in paths:
+        require_feasible(scenarios.with_overrides(scenarios.load(path), _overrides(args)), source=str(path))
+    _faults(args)
+    run_id = _external_run_id(args) or new_run_id("paper" if not args.scenario else Path(args.scenario).stem)
+    run_dir = Path(args.out) / run_id
+    prepare_run_dir(run_dir)
+    return _execute_parts(args, paths, run_id, run_dir, None, Job(pool, cancel, warn=False))
+
+
+def _run_parts(args: RunOptions, paths: list[Path], run_id: str, run_dir: Path, board, job: Job | None = None) -> int:
+    summary = _execute_parts(args, paths, run_id, run_dir, board, job or Job())
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        _print_human(summary)
+    if summary["error"]:
+        print(f"skytow run: {summary['error']}", file=sys.stderr)
+    return summary["exit_status"]
+
+
+def _execute_parts(args: RunOptions, paths: list[Path], run_id: str, run_dir: Path, board, job: Job) -> dict:
+    """The parts of the run in turn; the summary (also written to ``summary.json``)."""
     line = StatusLine(quiet=args.quiet or args.json)
     status, clear = _status(line), line.clear
-    previous = signal.signal(signal.SIGTERM, _terminate)
+    # A signal stops the run in the main thread; a sweep's thread is stopped by its cancel event.
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
     start = time.perf_counter()
     parts, recorded, failure = [], [], None
     # The recording is written scenario by scenario as each ends; its traces are then dropped.
     writer = recording.RecordingWriter(run_dir / recording.RECORDING_NAME, recording_id=run_id)
     try:
         for path in paths:
-            parts.append(run_scenario(path, args, run_dir, status, recorded, board))
+            parts.append(run_scenario(path, args, run_dir, status, recorded, board, job))
             while recorded:
-                writer.add(recorded.pop(0))
+                with OUTPUT_LOCK:  # one thread of a sweep at a time through rerun and pyplot
+                    writer.add(recorded.pop(0))
     except RunFailure as error:
         failure = str(error)
         parts += [error.part] if getattr(error, "part", None) else []
@@ -354,7 +412,8 @@ def _run_parts(args: RunOptions, paths: list[Path], run_id: str, run_dir: Path, 
         failure = "stopped by a signal; every node was stopped"
         parts += [error.part] if getattr(error, "part", None) else []
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
         clear()
     died = _deaths_failure(parts)
     if died:
@@ -363,9 +422,10 @@ def _run_parts(args: RunOptions, paths: list[Path], run_id: str, run_dir: Path, 
                 for strategy, summary in part["strategies"].items() if summary["status"] == report.STATUS_DIVERGED]
     status_word = "failed" if failure else report.STATUS_DIVERGED if diverged else report.STATUS_OK
     # What completed is recorded even when a later part failed.
-    for part in recorded:
-        writer.add(part)
-    rrd = writer.close()
+    with OUTPUT_LOCK:
+        for part in recorded:
+            writer.add(part)
+        rrd = writer.close()
     out = run_dir.parent
     summary = {"run_id": run_id, "run_dir": shown(run_dir, out), "wall_s": time.perf_counter() - start,
                "status": status_word, "exit_status": EXIT_NODE_DIED if died else EXIT_FAILED if failure
@@ -375,13 +435,7 @@ def _run_parts(args: RunOptions, paths: list[Path], run_id: str, run_dir: Path, 
                           for strategy, summary in part["strategies"].items() for death in summary["deaths"]],
                "recording": None if rrd is None else shown(rrd, out)}
     write_json(run_dir / "summary.json", summary)
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        _print_human(summary)
-    if summary["error"]:
-        print(f"skytow run: {summary['error']}", file=sys.stderr)
-    return summary["exit_status"]
+    return summary
 
 
 def _print_human(summary: dict) -> None:
