@@ -333,7 +333,7 @@ def command_list(usage: str, commands: tuple[tuple[str, str], ...]) -> str:
 
 def _compensation_arguments(command: argparse.ArgumentParser, *, axis: bool = False) -> None:
     if axis:
-        command.add_argument("--compensation", default="none",
+        command.add_argument("--compensation",
                              help="delay compensation: none, predict or none,predict (default none)")
     else:
         command.add_argument("--compensation", choices=("none", "predict"),
@@ -439,15 +439,23 @@ def parser() -> argparse.ArgumentParser:
 
     sweep = command("sweep", "each strategy over a latency x loss grid, every cell a real sim-time run")
     sweep.add_argument("scenario", nargs="?", help=f"scenario TOML (default {DEFAULT_SCENARIO.name})")
-    sweep.add_argument("--latency-ms", default="0,5,10,20", help="one-way latencies, comma-separated ms (default 0,5,10,20)")
-    sweep.add_argument("--loss", default="0,0.1,0.3,0.5", help="loss probabilities, comma-separated (default 0,0.1,0.3,0.5)")
-    sweep.add_argument("--loss-model", default="bernoulli",
+    # The grid's defaults are in orchestrator.sweep.GRID_DEFAULTS (None here: --resume refuses them).
+    sweep.add_argument("--latency-ms", help="one-way latencies, comma-separated ms (default 0,5,10,20)")
+    sweep.add_argument("--loss", help="loss probabilities, comma-separated (default 0,0.1,0.3,0.5)")
+    sweep.add_argument("--loss-model",
                        help="bernoulli, gilbert-elliott or both comma-separated (default bernoulli)")
-    sweep.add_argument("--hold", default="period", help="command hold: period, last or period,last (default period)")
+    sweep.add_argument("--hold", help="command hold: period, last or period,last (default period)")
     _compensation_arguments(sweep, axis=True)
-    sweep.add_argument("--strategy", choices=("offline", "online", "both"), default="both")
-    sweep.add_argument("--seeds", type=int, default=1, help="network seeds 0..N-1, a row each (default 1)")
-    sweep.add_argument("--jobs", type=int, help="cells run at once (default: the number of CPUs)")
+    sweep.add_argument("--strategy", choices=("offline", "online", "both"), help="(default both)")
+    sweep.add_argument("--seeds", type=int, help="network seeds 0..N-1, a row each; with more than one the tables "
+                                                 "and heatmaps show each cell's median and spread (default 1)")
+    sweep.add_argument("--jobs", type=int, help="runs at once on this machine (default: the number of CPUs)")
+    sweep.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                       help="run every run on this Dask distributed cluster instead (see docs: dask scheduler, "
+                            "dask worker)")
+    sweep.add_argument("--resume", metavar="SWEEP_DIR",
+                       help="finish an interrupted sweep in its folder: the runs already done are kept, "
+                            "the others are run (the grid and scenario are the folder's)")
     _length_and_output_arguments(sweep, "sweep", json_help="print the rows as one JSON list",
                                  quiet_help="no progress on stderr")
     sweep.add_argument("--insecure", action="store_true", help="run every cell without authentication and access rules")

@@ -73,6 +73,17 @@ ROW_KEYS = (
 )
 
 
+# What the grid options of the command line default to. They are None on the command line
+# itself, so that --resume (which takes its grid from the sweep folder) can refuse them.
+GRID_DEFAULTS = {"latency_ms": "0,5,10,20", "loss": "0,0.1,0.3,0.5", "loss_model": "bernoulli", "hold": "period",
+                 "compensation": "none", "strategy": "both", "seeds": 1}
+# Options that shape the runs' scenario: also refused with --resume.
+SCENARIO_OPTIONS = {"scenario": "SCENARIO", "periods": "--periods", "period": "--period", "plant": "--plant",
+                    "delay_budget_ms": "--delay-budget-ms"}
+# A sweep folder: the plan (what to run), the base scenario, and the journal (a line per run done).
+PLAN_FILE, BASE_FILE, JOURNAL_FILE = "plan.json", "base-scenario.json", "rows.jsonl"
+
+
 class SweepStopped(Exception):
     """SIGTERM or Ctrl-C: the live cells were stopped."""
 
@@ -120,20 +131,32 @@ class SweepAxes:
 
     @classmethod
     def from_args(cls, args) -> "SweepAxes":
-        """The axes from the command line; a bad value raises :class:`ScenarioError`."""
-        if args.seeds < 1:
-            raise ScenarioError(f"--seeds: expected a number of seeds >= 1, got {args.seeds}")
-        strategies = ("offline", "online") if args.strategy == "both" else (args.strategy,)
+        """The axes from the command line (:data:`GRID_DEFAULTS` for those not given); a bad
+        value raises :class:`ScenarioError`."""
+        given = {key: getattr(args, key, None) for key in GRID_DEFAULTS}
+        grid = {key: default if given[key] is None else given[key] for key, default in GRID_DEFAULTS.items()}
+        if grid["seeds"] < 1:
+            raise ScenarioError(f"--seeds: expected a number of seeds >= 1, got {grid['seeds']}")
+        strategies = ("offline", "online") if grid["strategy"] == "both" else (grid["strategy"],)
         return cls(
-            latencies_ms=_numbers("--latency-ms", args.latency_ms, low=0.0, high=math.inf,
+            latencies_ms=_numbers("--latency-ms", grid["latency_ms"], low=0.0, high=math.inf,
                                   what="latencies in ms (numbers >= 0)"),
-            losses=_numbers("--loss", args.loss, low=0.0, high=1.0, what="loss probabilities in [0, 1]"),
-            loss_models=_choices("--loss-model", args.loss_model, LOSS_MODELS),
-            holds=_choices("--hold", args.hold, HOLD_POLICIES),
-            seeds=tuple(range(args.seeds)), strategies=strategies,
-            compensations=_choices("--compensation", getattr(args, "compensation", None) or "none", COMPENSATIONS),
+            losses=_numbers("--loss", grid["loss"], low=0.0, high=1.0, what="loss probabilities in [0, 1]"),
+            loss_models=_choices("--loss-model", grid["loss_model"], LOSS_MODELS),
+            holds=_choices("--hold", grid["hold"], HOLD_POLICIES),
+            seeds=tuple(range(grid["seeds"])), strategies=strategies,
+            compensations=_choices("--compensation", grid["compensation"], COMPENSATIONS),
             delay_budget_ms=_budget(getattr(args, "delay_budget_ms", None)),
         )
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "SweepAxes":
+        """The axes as :meth:`to_dict` wrote them (a sweep's ``plan.json`` or ``sweep.json``)."""
+        return cls(latencies_ms=tuple(float(x) for x in data["latency_ms"]),
+                   losses=tuple(float(x) for x in data["loss"]), loss_models=tuple(data["loss_model"]),
+                   holds=tuple(data["hold"]), seeds=tuple(int(x) for x in data["seed"]),
+                   strategies=tuple(data["strategy"]), compensations=tuple(data.get("compensation", ["none"])),
+                   delay_budget_ms=data.get("delay_budget_ms"))
 
     def cells(self) -> list["Cell"]:
         return [Cell(latency, loss, model, hold, seed, compensation, self.delay_budget_ms)
@@ -317,21 +340,31 @@ def _duration(seconds: float) -> str:
 
 
 class SweepProgress:
-    """``sweep: 5/32 runs (16%), 1 min 02 s, ETA 5 min 20 s; last ...`` on stderr, a line a
-    finished cell (:class:`orchestrator.progress.StatusLine`)."""
+    """``sweep: 5/32 runs (16%), 1 min 02 s, 4.8 runs/min, ETA 5 min 20 s; last ...`` on stderr,
+    a line a finished run (:class:`orchestrator.progress.StatusLine`). ``already`` runs were done
+    before (a resumed sweep): they count as done, the rate and the time left are this
+    invocation's own."""
 
-    def __init__(self, total: int, *, quiet: bool):
-        self.total, self.done = total, 0
+    def __init__(self, total: int, *, quiet: bool, already: int = 0):
+        self.total, self.already, self.done = total, already, 0
         self.line = StatusLine(quiet=quiet, every_s=0.0)
 
     def __call__(self, cell: Cell, row: dict) -> None:
         self.done += 1
         elapsed = self.line.elapsed_s()
-        eta = elapsed / self.done * (self.total - self.done)
-        self.line.show(f"sweep: {self.done}/{self.total} runs ({100 * self.done / self.total:.0f}%), "
-                       f"{_duration(elapsed)}, ETA {_duration(eta)}; last: {row['strategy']} {cell.loss_model} "
+        left = self.total - self.already - self.done
+        eta = elapsed / self.done * left
+        done = self.already + self.done
+        self.line.show(f"sweep: {done}/{self.total} runs ({100 * done / self.total:.0f}%), "
+                       f"{_duration(elapsed)}, {throughput(self.done, elapsed):.1f} runs/min, ETA {_duration(eta)}; "
+                       f"last: {row['strategy']} {cell.loss_model} "
                        f"hold={cell.hold} {cell.compensation} latency {cell.latency_ms:g} ms loss {cell.loss:g} "
-                       f"seed {cell.seed}: {_brief(row)}", final=self.done == self.total)
+                       f"seed {cell.seed}: {_brief(row)}", final=left == 0)
+
+
+def throughput(runs: int, wall_s: float) -> float:
+    """Runs per minute."""
+    return 60.0 * runs / wall_s if wall_s > 0 else 0.0
 
 
 def _brief(row: dict) -> str:
@@ -344,31 +377,57 @@ def _brief(row: dict) -> str:
 
 
 def run_cells(runner: CellRunner, tasks: list[tuple[Cell, str, Path]], *, jobs: int,
-              progress) -> tuple[list[dict], bool]:
-    """Every (cell, strategy), ``jobs`` at a time: the rows in the tasks' order whatever order
-    they finish in, and whether a signal stopped the sweep (then the rows are those done)."""
-    results: dict[int, dict] = {}
-
-    def stop_signal(_signum, _frame):
-        raise SweepStopped()
-
-    previous = signal.signal(signal.SIGTERM, stop_signal)
+              on_row) -> None:
+    """Every (cell, strategy) on this machine, ``jobs`` at a time, each row handed to
+    ``on_row(index, row)`` as it finishes. SIGTERM or Ctrl-C stops every live run and raises
+    :class:`SweepStopped` (the rows of the stopped runs are not handed on)."""
     pool = ThreadPoolExecutor(max_workers=jobs, thread_name_prefix="sweep-run")
-    stopped = False
     try:
         futures = {pool.submit(runner.run, *task): i for i, task in enumerate(tasks)}
         for future in as_completed(futures):
-            index = futures[future]
-            results[index] = future.result()
-            progress(tasks[index][0], results[index])
+            on_row(futures[future], future.result())
     except (SweepStopped, KeyboardInterrupt):
-        stopped = True
         runner.stop()
+        raise SweepStopped() from None
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
-        signal.signal(signal.SIGTERM, previous)
-    rows = [results[i] for i in sorted(results)]
-    return ([r for r in rows if r["error"] != STOPPED_ERROR] if stopped else rows), stopped
+
+
+class Journal:
+    """``rows.jsonl`` in the sweep folder: one line per finished run, ``{"task": key, "row": row}``,
+    written and flushed to disk the moment the run's row comes back, whichever backend ran
+    it. ``--resume`` keeps the runs it finds here (a line torn by a crash is ignored)."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.handle = open(path, "a", encoding="utf-8")
+
+    def add(self, key: str, row: dict) -> None:
+        self.handle.write(json.dumps({"task": key, "row": row}, allow_nan=False) + "\n")
+        self.handle.flush()
+        os.fsync(self.handle.fileno())
+
+    def close(self) -> None:
+        self.handle.close()
+
+    @staticmethod
+    def read(path: Path) -> dict[str, dict]:
+        """The last row of each task in the journal (none if there is no journal)."""
+        rows: dict[str, dict] = {}
+        if not path.is_file():
+            return rows
+        for line in path.read_text(encoding="utf-8").splitlines():
+            try:
+                entry = json.loads(line)
+                rows[entry["task"]] = entry["row"]
+            except (json.JSONDecodeError, KeyError, TypeError):
+                continue  # the line a crash cut short
+        return rows
+
+
+def task_key(cell: Cell, strategy: str) -> str:
+    """A run's name in the sweep folder (its run folder is ``cells/<key>/``)."""
+    return f"{cell.label}-{strategy}"
 
 
 # -- outputs ------------------------------------------------------------------------------------
@@ -404,14 +463,16 @@ def cell_table(rows: list[dict]) -> str:
 
 
 def grid_table(rows: list[dict], strategy: str, axes: SweepAxes) -> str:
-    """Latency down, loss across: the time to ``|e| < 1e-6`` (worst seed), else ``never (|e|)``."""
-    header = [f"{strategy}: t(|e|<1e-6)"] + [f"loss {p:g}" for p in axes.losses]
+    """Latency down, loss across: the time to ``|e| < 1e-6``, else ``never (|e|)``; of the one
+    seed, or with several the median [q25, q75] and how many converged (:func:`stats_text`)."""
+    what = "t(|e|<1e-6)" if len(axes.seeds) == 1 else "median t(|e|<1e-6) [IQR] converged"
+    header = [f"{strategy}: {what}"] + [f"loss {p:g}" for p in axes.losses]
     lines = []
     for latency in axes.latencies_ms:
         line = [f"latency {latency:g} ms"]
         for loss in axes.losses:
             cell = [r for r in rows if r["strategy"] == strategy and r["latency_ms"] == latency and r["loss"] == loss]
-            line.append(_grid_text(cell))
+            line.append(stats_text(cell_stats(cell)) if len(cell) > 1 else _grid_text(cell))
         lines.append(line)
     return text_table(header, lines)
 
@@ -496,6 +557,132 @@ def _faster(first: dict, second: dict, names: tuple[str, str] = HOLD_POLICIES) -
     return names[0] if a < b else names[1]
 
 
+# -- seeds as statistics -------------------------------------------------------------------------
+# The spread of a cell over its seeds: the interquartile range, q25 and q75 (numpy's default,
+# linear, definition of a quantile). A run that never reached 1e-6 counts as an infinite time,
+# and a diverged one as an infinite time and an infinite final |e|, so the median says "never"
+# or "diverged" exactly when more than half the seeds did.
+SPREAD_QUANTILES = (0.25, 0.5, 0.75)
+
+
+def quantile(values: list[float], q: float) -> float:
+    """The ``q`` quantile of ``values`` (``numpy.quantile``'s linear rule), where ``inf`` may
+    appear: interpolating towards an ``inf`` neighbour is ``inf``, landing on a finite one is not."""
+    ordered = sorted(values)
+    if not ordered:
+        raise ValueError("quantile of no values")
+    position = q * (len(ordered) - 1)
+    low = math.floor(position)
+    fraction = position - low
+    if fraction == 0.0 or low + 1 >= len(ordered):
+        return ordered[low]
+    a, b = ordered[low], ordered[low + 1]
+    if math.isinf(b):
+        return b
+    return a + (b - a) * fraction
+
+
+def _time_value(row: dict) -> float:
+    if row["status"] == "diverged" or row["time_to_1e-6_s"] is None:
+        return math.inf
+    return row["time_to_1e-6_s"]
+
+
+def _final_value(row: dict) -> float:
+    return math.inf if row["status"] == "diverged" else row["final_error"]
+
+
+def _finite(value: float) -> float | None:
+    return None if math.isinf(value) else value
+
+
+def cell_stats(cell_rows: list[dict]) -> dict:
+    """One cell's seeds as statistics: the median and quartiles of the time to ``|e| < 1e-6``
+    and of the final ``|e|`` (``None``: never, or diverged), the fractions that converged
+    (final ``|e| < 1e-6``) and diverged, how many failed, and the worst seed's row."""
+    runs = [r for r in cell_rows if r["status"] != "failed"]
+    first = cell_rows[0]
+    stats = {key: first[key] for key in ("strategy", "latency_ms", "loss", "loss_model", "hold", "compensation")}
+    stats.update(seeds=len(cell_rows), failed=len(cell_rows) - len(runs))
+    if not runs:
+        return stats | {"runs": 0}
+    times, finals = [_time_value(r) for r in runs], [_final_value(r) for r in runs]
+    t25, t50, t75 = (_finite(quantile(times, q)) for q in SPREAD_QUANTILES)
+    f25, f50, f75 = (_finite(quantile(finals, q)) for q in SPREAD_QUANTILES)
+    worst = _worst(runs)
+    return stats | {
+        "runs": len(runs), "time_median_s": t50, "time_q25_s": t25, "time_q75_s": t75,
+        "final_median": f50, "final_q25": f25, "final_q75": f75,
+        "converged_fraction": sum(bool(r["converged"]) and r["status"] != "diverged" for r in runs) / len(runs),
+        "diverged_fraction": sum(r["status"] == "diverged" for r in runs) / len(runs),
+        "reached_fraction": sum(not math.isinf(t) for t in times) / len(runs),
+        "worst_seed": worst["seed"], "worst": _grid_text([worst]),
+    }
+
+
+def all_cell_stats(rows: list[dict], axes: "SweepAxes") -> list[dict]:
+    """:func:`cell_stats` of every (strategy, cell) of the grid that has rows, in the grid's order."""
+    out = []
+    for model, hold, compensation in axes.blocks():
+        for strategy in axes.strategies:
+            for latency in axes.latencies_ms:
+                for loss in axes.losses:
+                    cell = [r for r in rows if r["strategy"] == strategy and r["latency_ms"] == latency
+                            and r["loss"] == loss and in_block(r, (model, hold, compensation))]
+                    if cell:
+                        out.append(cell_stats(cell))
+    return out
+
+
+def _seconds(value: float | None) -> str:
+    return "never" if value is None else f"{value:.2f}"
+
+
+def _error(value: float | None) -> str:
+    return "diverged" if value is None else f"{value:.1e}"
+
+
+def _fraction(value: float, runs: int) -> str:
+    return f"{round(value * runs)}/{runs}"
+
+
+def stats_text(stats: dict) -> str:
+    """What a grid cell says with several seeds: the median time to ``1e-6`` and its IQR, or
+    ``never`` / ``DIVERGED`` with the median final ``|e|``; then how many converged."""
+    if not stats["runs"] or stats["failed"]:
+        return "FAILED" if not stats["runs"] else f"{stats['failed']} FAILED"
+    runs = stats["runs"]
+    if stats["time_median_s"] is not None:
+        text = (f"{stats['time_median_s']:.2f} s [{stats['time_q25_s']:.2f}, {_seconds(stats['time_q75_s'])}]")
+    elif stats["final_median"] is None:
+        text = f"DIVERGED ({_fraction(stats['diverged_fraction'], runs)})"
+    else:
+        text = f"never ({stats['final_median']:.1e})"
+    return f"{text} {_fraction(stats['converged_fraction'], runs)}"
+
+
+def stats_table(rows: list[dict], axes: "SweepAxes") -> str:
+    """One line per (strategy, cell) of a block, over its seeds: the median and IQR of the time
+    to ``|e| < 1e-6`` and of the final ``|e|``, the converged and diverged fractions, the worst seed."""
+    header = ["strategy", "latency", "loss", "seeds", "t(|e|<1e-6) median", "t IQR", "final |e| median",
+              "final IQR", "converged", "diverged", "worst seed"]
+    lines = []
+    for stats in all_cell_stats(rows, axes):
+        head = [stats["strategy"], f"{stats['latency_ms']:g} ms", f"{stats['loss']:g}", str(stats["seeds"])]
+        if not stats["runs"]:
+            lines.append(head + ["FAILED"] + ["-"] * 6)
+            continue
+        runs = stats["runs"]
+        lines.append(head + [
+            _seconds(stats["time_median_s"]) + ("" if stats["time_median_s"] is None else " s"),
+            f"{_seconds(stats['time_q25_s'])}-{_seconds(stats['time_q75_s'])}",
+            _error(stats["final_median"]), f"{_error(stats['final_q25'])}-{_error(stats['final_q75'])}",
+            _fraction(stats["converged_fraction"], runs), _fraction(stats["diverged_fraction"], runs),
+            f"{stats['worst_seed']}: {stats['worst']}" + (f" ({stats['failed']} failed)" if stats["failed"] else ""),
+        ])
+    return text_table(header, lines)
+
+
 # -- the heatmaps -------------------------------------------------------------------------------
 def heatmaps(sweep_dir: Path, rows: list[dict], axes: SweepAxes, *, title: str) -> list[Path]:
     """One PNG per (strategy, loss model, hold, compensation), colour scales shared so they compare."""
@@ -530,6 +717,9 @@ def _grid_values(block: list[dict], axes: SweepAxes):
             cell = [r for r in block if r["latency_ms"] == latency and r["loss"] == loss]
             if not cell or any(r["status"] == "failed" for r in cell):
                 continue
+            if len(cell) > 1:
+                _median_values(cell_stats(cell), (i, j), final, reach, words, times)
+                continue
             worst = _worst(cell)
             if worst["status"] == "diverged":
                 words[i, j] = times[i, j] = f"diverged\nafter {worst['diverged_after_s']:.2f} s"
@@ -544,6 +734,28 @@ def _grid_values(block: list[dict], axes: SweepAxes):
     return final, reach, words, times
 
 
+# Inches of heatmap per latency row: one seed's one line, or a median with its IQR.
+HEATMAP_ROW_IN, HEATMAP_SEEDS_ROW_IN = 0.9, 1.3
+
+
+def _median_values(stats: dict, at: tuple[int, int], final, reach, words, times) -> None:
+    """One cell of the heatmaps over several seeds: the medians, coloured; the IQR and how many
+    seeds converged (final ``|e| < 1e-6``) written under them."""
+    runs = stats["runs"]
+    converged = f"{_fraction(stats['converged_fraction'], runs)} converged"
+    if stats["final_median"] is None:
+        words[at] = times[at] = f"diverged\n({_fraction(stats['diverged_fraction'], runs)})"
+        return
+    final[at] = max(stats["final_median"], 1e-16)
+    words[at] = f"{final[at]:.1e}\n[{_error(stats['final_q25'])},\n{_error(stats['final_q75'])}]"
+    if stats["time_median_s"] is None:
+        times[at] = f"never\n{converged}"
+    else:
+        reach[at] = stats["time_median_s"]
+        times[at] = (f"{reach[at]:.2f} s [{stats['time_q25_s']:.2f},\n{_seconds(stats['time_q75_s'])}]"
+                     f"\n{converged}")
+
+
 def _heatmap(path: Path, block: list[dict], axes: SweepAxes, *, error_range, time_range, title: str) -> None:
     import matplotlib
 
@@ -553,11 +765,12 @@ def _heatmap(path: Path, block: list[dict], axes: SweepAxes, *, error_range, tim
 
     final, reach, words, times = _grid_values(block, axes)
     seeds = len(axes.seeds)
-    fig, panels = plt.subplots(1, 2, figsize=(11.5, 0.9 * len(axes.latencies_ms) + 2.6), layout="constrained")
+    row_in = HEATMAP_ROW_IN if seeds == 1 else HEATMAP_SEEDS_ROW_IN  # room for the IQR under the median
+    fig, panels = plt.subplots(1, 2, figsize=(11.5, row_in * len(axes.latencies_ms) + 2.6), layout="constrained")
     error_norm = LogNorm(*error_range)
     time_norm = Normalize(*time_range) if time_range[1] > time_range[0] else Normalize(time_range[0] - 0.01,
                                                                                          time_range[1] + 0.01)
-    worst = f", worst of {seeds} seeds" if seeds > 1 else ""
+    worst = f", median of {seeds} seeds [IQR]" if seeds > 1 else ""
     specs = [
         (panels[0], final, error_norm, r"final $|e(NT)|$ (rad and m)", r"final $|e(NT)|$" + worst, words),
         (panels[1], reach, time_norm, r"time to $|e| < 10^{-6}$ (s)",
@@ -570,7 +783,7 @@ def _heatmap(path: Path, block: list[dict], axes: SweepAxes, *, error_range, tim
         for i in range(values.shape[0]):
             for j in range(values.shape[1]):
                 colour = "black" if math.isnan(values[i, j]) or norm(values[i, j]) > 0.6 else "white"
-                ax.text(j, i, text[i, j], ha="center", va="center", fontsize=9, color=colour)
+                ax.text(j, i, text[i, j], ha="center", va="center", fontsize=9 if seeds == 1 else 8, color=colour)
         ax.set_xticks(range(len(axes.losses)), [f"{p:g}" for p in axes.losses])
         ax.set_yticks(range(len(axes.latencies_ms)), [f"{x:g}" for x in axes.latencies_ms])
         ax.set(xlabel="loss probability (per message, stationary rate)", ylabel="latency per wireless hop (ms)",
@@ -604,58 +817,203 @@ def _prepare_cells(base: Scenario, axes: SweepAxes, cells_dir: Path) -> list[tup
     return prepared
 
 
-def sweep_command(args) -> int:
+@dataclass
+class SweepPlan:
+    """What a sweep runs, where, and the rows an earlier invocation already has (``--resume``)."""
+
+    sweep_dir: Path
+    base: Scenario
+    axes: SweepAxes
+    insecure: bool
+    done: dict[str, dict]
+
+
+def _grid(args) -> tuple[SweepAxes, Scenario]:
+    """The axes and the base scenario, every cell checked: a bad one fails before anything runs."""
     axes = SweepAxes.from_args(args)
+    base = _base_scenario(args)
+    for cell in axes.cells():
+        cell_scenario(base, cell)
+    return axes, base
+
+
+def _new_plan(args, axes: SweepAxes, base: Scenario) -> SweepPlan:
+    base = _with_gain(base, quiet=args.json or args.quiet)
+    sweep_dir = Path(args.out) / new_run_id(f"sweep-{base.scenario.name}")
+    sweep_dir.mkdir(parents=True)
+    insecure = bool(getattr(args, "insecure", False))
+    (sweep_dir / BASE_FILE).write_text(base.to_json())
+    write_json(sweep_dir / PLAN_FILE, {"axes": axes.to_dict(), "insecure": insecure, "base_scenario": BASE_FILE})
+    return SweepPlan(sweep_dir, base, axes, insecure, {})
+
+
+def _resume_plan(args) -> SweepPlan:
+    """The plan of the sweep in ``--resume DIR`` and the runs it already has: those of its
+    journal, or of its ``sweep.json`` for a sweep written before there was a journal."""
+    for key in GRID_DEFAULTS:
+        if getattr(args, key, None) is not None:
+            raise ScenarioError(f"--resume takes the grid from {args.resume}/{PLAN_FILE}; "
+                                f"drop --{key.replace('_', '-')}")
+    for key, option in SCENARIO_OPTIONS.items():
+        if getattr(args, key, None) is not None:
+            raise ScenarioError(f"--resume takes the scenario from {args.resume}/{BASE_FILE}; drop {option}")
+    sweep_dir = Path(args.resume)
+    plan_path, summary_path = sweep_dir / PLAN_FILE, sweep_dir / "sweep.json"
+    done: dict[str, dict] = {}
+    try:
+        if plan_path.is_file():
+            plan = json.loads(plan_path.read_text())
+            axes, insecure = SweepAxes.from_dict(plan["axes"]), bool(plan["insecure"])
+        elif summary_path.is_file():
+            summary = json.loads(summary_path.read_text())
+            axes, insecure = SweepAxes.from_dict(summary["axes"]), bool(getattr(args, "insecure", False))
+            (sweep_dir / BASE_FILE).write_text(json.dumps(summary["scenario"], indent=2))
+            for row in summary["rows"]:
+                cell = Cell(row["latency_ms"], row["loss"], row["loss_model"], row["hold"], row["seed"],
+                            row.get("compensation", "none"), axes.delay_budget_ms)
+                done[task_key(cell, row["strategy"])] = row
+        else:
+            raise ScenarioError(f"--resume {sweep_dir}: not a sweep folder (no {PLAN_FILE}); give the folder "
+                                "skytow sweep printed, runs/sweep-<name>-<time>-<id>")
+        base = scenarios.load(sweep_dir / BASE_FILE)
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as error:
+        raise ScenarioError(f"--resume {sweep_dir}: its {PLAN_FILE} is unreadable ({type(error).__name__}: "
+                            f"{error}); start the sweep anew") from None
+    if getattr(args, "insecure", False) and not insecure:
+        raise ScenarioError(f"--resume {sweep_dir}: the sweep ran with authentication; drop --insecure")
+    done.update(Journal.read(sweep_dir / JOURNAL_FILE))
+    # Only results are kept: a failed run (or one a stop cut short) is run again.
+    done = {key: row for key, row in done.items() if row["status"] in ("ok", "diverged")}
+    return SweepPlan(sweep_dir, base, axes, insecure, done)
+
+
+def _jobs(args) -> int:
     jobs = args.jobs if args.jobs is not None else default_jobs()
     if jobs < 1:
         raise ScenarioError(f"--jobs: expected a number of parallel cells >= 1, got {jobs}")
-    base = _base_scenario(args)
-    for cell in axes.cells():
-        cell_scenario(base, cell)  # a bad cell fails now, before the gain design and any run
-    base = _with_gain(base, quiet=args.json or args.quiet)
-    name = base.scenario.name
-    sweep_dir = Path(args.out) / new_run_id(f"sweep-{name}")
+    if args.jobs is not None and getattr(args, "scheduler", None):
+        raise ScenarioError("--jobs: with --scheduler the cluster's workers decide how many runs go at once "
+                            "(dask worker --nthreads); drop --jobs")
+    return jobs
+
+
+def sweep_command(args) -> int:
+    jobs = _jobs(args)
+    resume = getattr(args, "resume", None)
+    plan = _resume_plan(args) if resume else None
+    if plan is None:
+        axes, base = _grid(args)
+    client = None
+    if getattr(args, "scheduler", None):
+        from orchestrator import dask_backend
+
+        client = dask_backend.connect(args.scheduler)  # no scheduler: an error before anything is written
+    try:
+        if plan is None:
+            plan = _new_plan(args, axes, base)
+        return _run_plan(plan, args, jobs=jobs, client=client)
+    finally:
+        if client is not None:
+            client.close()
+
+
+def _run_plan(plan: SweepPlan, args, *, jobs: int, client) -> int:
+    sweep_dir, base, axes = plan.sweep_dir, plan.base, plan.axes
+    quiet = args.json or args.quiet
     tasks = [(cell, strategy, path) for cell, path in _prepare_cells(base, axes, sweep_dir / "cells")
              for strategy in axes.strategies]
-    runner = CellRunner(radius=base.control.radius, cells_dir=sweep_dir / "cells",
-                        insecure=getattr(args, "insecure", False))
+    keys = [task_key(cell, strategy) for cell, strategy, _ in tasks]
+    results = {i: plan.done[key] for i, key in enumerate(keys) if key in plan.done}
+    kept = len(results)
+    todo = [i for i in range(len(tasks)) if i not in results]
+    backend = f"Dask {args.scheduler}" if client is not None else f"{min(jobs, max(len(todo), 1))} local jobs"
+    if getattr(args, "resume", None) and not quiet:
+        print(f"sweep: resuming {sweep_dir}: {kept} of {len(tasks)} runs already done, {len(todo)} to run "
+              f"({backend})", file=sys.stderr)
+    runner = CellRunner(radius=base.control.radius, cells_dir=sweep_dir / "cells", insecure=plan.insecure)
+    progress = SweepProgress(len(tasks), quiet=quiet, already=kept)
+    journal = Journal(sweep_dir / JOURNAL_FILE)
+
+    def on_row(j: int, row: dict) -> None:
+        index = todo[j]
+        results[index] = row
+        journal.add(keys[index], row)
+        progress(tasks[index][0], row)
+
+    def stop_signal(_signum, _frame):
+        raise SweepStopped()
+
     start = time.perf_counter()
-    rows, stopped = run_cells(runner, tasks, jobs=min(jobs, len(tasks)),
-                              progress=SweepProgress(len(tasks), quiet=args.json or args.quiet))
+    stopped = False
+    previous = signal.signal(signal.SIGTERM, stop_signal)
+    try:
+        if todo and client is not None:
+            from orchestrator import dask_backend
+
+            payloads = [dask_backend.task_payload(tasks[i][0], tasks[i][1], tasks[i][2], tasks[i][2].read_text(),
+                                                  radius=base.control.radius, cells_dir=sweep_dir / "cells",
+                                                  insecure=plan.insecure) for i in todo]
+
+            def failed_row(j: int, reason: str) -> dict:
+                cell, strategy, _ = tasks[todo[j]]
+                return _row(cell, strategy, None, radius=base.control.radius, run_dir=None, error=reason)
+
+            dask_backend.run_dask(client, [keys[i] for i in todo], payloads, on_row=on_row, failed_row=failed_row,
+                                  sweep_id=sweep_dir.name)
+        elif todo:
+            run_cells(runner, [tasks[i] for i in todo], jobs=min(jobs, len(todo)), on_row=on_row)
+    except (SweepStopped, KeyboardInterrupt):
+        stopped = True
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        journal.close()
+    wall_s = time.perf_counter() - start
+    ran = len(results) - kept
+    rows = [results[i] for i in sorted(results) if results[i]["error"] != STOPPED_ERROR]
     failed = sum(r["status"] == "failed" for r in rows)
     status = "stopped" if stopped else "failed" if failed else "ok"
-    title = f"{name}, N = {base.control.periods} x T = {base.control.period_s * 1e3:g} ms"
+    title = f"{base.scenario.name}, N = {base.control.periods} x T = {base.control.period_s * 1e3:g} ms"
     pngs = [str(p) for p in heatmaps(sweep_dir, rows, axes, title=title)]
+    rate = throughput(ran, wall_s)
     write_json(sweep_dir / "sweep.json", {
-        "sweep_dir": str(sweep_dir), "status": status, "wall_s": time.perf_counter() - start, "jobs": jobs,
+        "sweep_dir": str(sweep_dir), "status": status, "wall_s": wall_s, "jobs": jobs,
+        "backend": "dask" if client is not None else "local", "scheduler": getattr(args, "scheduler", None),
+        "runs_total": len(tasks), "runs_kept": kept, "runs_run": ran, "runs_per_min": rate,
         "scenario": base.to_dict(), "axes": axes.to_dict(), "converged_error": CONVERGED_ERROR,
-        "heatmaps": pngs, "rows": rows,
+        "heatmaps": pngs, "cells": all_cell_stats(rows, axes), "rows": rows,
     })
     write_csv(sweep_dir / "sweep.csv", rows)
     if args.json:
         print(json.dumps(rows, allow_nan=False))
     else:
-        _print_human(rows, axes, title=title, sweep_dir=sweep_dir, pngs=pngs, wall_s=time.perf_counter() - start)
+        cost = f"{ran} runs in {_duration(wall_s)}, {rate:.1f} runs/min on {backend}" if ran else "nothing to run"
+        kept_text = f"; {kept} runs kept from before" if kept else ""
+        _print_human(rows, axes, title=title, sweep_dir=sweep_dir, pngs=pngs, cost=cost + kept_text)
     if stopped:
-        print(f"skytow sweep: stopped by a signal; every live cell was stopped; the {len(rows)} rows done "
-              f"are in {sweep_dir}/sweep.json", file=sys.stderr)
+        print(f"skytow sweep: stopped by a signal; every live run was stopped; the {len(rows)} rows done "
+              f"are in {sweep_dir}/sweep.json; finish it with: skytow sweep --resume {sweep_dir}", file=sys.stderr)
         return EXIT_STOPPED
     if failed:
-        print(f"skytow sweep: {failed} of {len(rows)} rows failed; see their 'error' in {sweep_dir}/sweep.json",
-              file=sys.stderr)
+        print(f"skytow sweep: {failed} of {len(rows)} rows failed; see their 'error' in {sweep_dir}/sweep.json "
+              f"(skytow sweep --resume {sweep_dir} runs them again)", file=sys.stderr)
         return EXIT_FAILED
     return 0
 
 
 def _print_human(rows: list[dict], axes: SweepAxes, *, title: str, sweep_dir: Path, pngs: list[str],
-                 wall_s: float) -> None:
+                 cost: str) -> None:
+    seeds = len(axes.seeds)
     for model, hold, compensation in axes.blocks():
         block = [r for r in rows if in_block(r, (model, hold, compensation))]
         if not block:
             continue
         label = "" if len(axes.compensations) == 1 and compensation == "none" else f", compensation {compensation}"
         print(f"\n{title}, {model} loss, hold = {hold}{label}")
-        print(cell_table(block))
+        if seeds == 1:
+            print(cell_table(block))
+        else:
+            print(f"{seeds} seeds per cell: the median and interquartile range; converged: final |e| < 1e-6")
+            print(stats_table(block, axes))
         for strategy in axes.strategies:
             print()
             print(grid_table(block, strategy, axes))
@@ -669,7 +1027,7 @@ def _print_human(rows: list[dict], axes: SweepAxes, *, title: str, sweep_dir: Pa
     print()
     for png in pngs:
         print(f"heatmap {png}")
-    print(f"sweep: {len(rows)} rows in {_duration(wall_s)}, results in {sweep_dir}/ (sweep.json, sweep.csv)")
+    print(f"sweep: {len(rows)} rows ({cost}), results in {sweep_dir}/ (sweep.json, sweep.csv)")
 
 
-__all__ = ["SweepAxes", "Cell", "sweep_command", "ROW_KEYS"]
+__all__ = ["SweepAxes", "Cell", "CellRunner", "sweep_command", "ROW_KEYS", "cell_stats", "quantile"]
