@@ -104,7 +104,7 @@ def run_dask(client, keys: list[str], payloads: list[dict], *, on_row: Callable[
         future = client.submit(run_on_worker, payload, key=f"skytow-{sweep_id}-{key}", pure=False)
         futures[future] = index
     try:
-        for future in as_completed(list(futures)):
+        for future in as_completed(list(futures), loop=client.loop):
             index = futures[future]
             try:
                 row = future.result()

@@ -164,10 +164,10 @@ def test_bad_input_exits_2_with_one_line(args, message, far_scenario, tmp_path, 
     assert not any(tmp_path.iterdir())  # nothing started, nothing written
 
 
-def test_three_seeds_the_grid_and_heatmap_show_the_worst_one(run_cli, far_scenario, tmp_path):
-    """One cell, three network seeds: the printed grid shows the seed with the largest final
-    |e| (none reaches 1e-6 in 8 periods), read by hand from the three rows; the heatmap is a
-    real picture of the figure's size (not only a PNG header)."""
+def test_three_seeds_the_grid_and_heatmap_show_the_median_and_the_table_the_worst(run_cli, far_scenario, tmp_path):
+    """One cell, three network seeds: the printed grid shows the median final |e| (none reaches
+    1e-6 in 8 periods) and how many converged, the table the worst seed, read by hand from the
+    three rows; the heatmap is a real picture of the figure's size (not only a PNG header)."""
     from matplotlib.image import imread
 
     result = run_cli("sweep", far_scenario, "--latency-ms", "0", "--loss", "0.3", "--seeds", "3", "--strategy",
@@ -180,7 +180,10 @@ def test_three_seeds_the_grid_and_heatmap_show_the_worst_one(run_cli, far_scenar
     assert len(set(finals)) == 3  # three realisations of the losses
     assert all(r["time_to_1e-6_s"] is None for r in rows)
     grid = [line for line in result.stdout.splitlines() if line.startswith("latency 0 ms")]
-    assert grid[-1].split("  ")[-1].strip() == f"never ({max(finals):.1e})"
+    assert grid[-1].split("  ")[-1].strip() == f"never ({sorted(finals)[1]:.1e}) 0/3"
+    worst = max(rows, key=lambda r: r["final_error"])
+    (line,) = [line for line in result.stdout.splitlines() if line.startswith("offline   0 ms")]
+    assert line.endswith(f"{worst['seed']}: never ({worst['final_error']:.1e})")
     image = imread(sweep_dir / "heatmap-offline-bernoulli-hold-period.png")
-    assert image.shape[:2] == (round((0.9 * 1 + 2.6) * 120), round(11.5 * 120))  # figsize x dpi
+    assert image.shape[:2] == (round((1.3 * 1 + 2.6) * 120), round(11.5 * 120))  # figsize x dpi
     assert len(np.unique(image.reshape(-1, image.shape[-1]), axis=0)) > 50  # not blank
