@@ -188,6 +188,66 @@ services:
       - control:/control
       - ./runs:/runs
 
+  # Optional, profile "dask" (not started otherwise): a Dask scheduler, workers and a sweep
+  # on them (README, "Sweeps on a Dask cluster"). Each run of the sweep is a `skytow run` with
+  # its own local Zenoh session inside the worker container that takes it; the workers write
+  # the runs' folders into ./runs, where the sweep service reads nothing back (the rows come
+  # over Dask) but the folders stay for a closer look.
+  #   docker compose --profile dask up --build --scale dask-worker=2 --exit-code-from sweep
+  #   SKYTOW_SWEEP_ARGS="--latency-ms 0,10,20 --loss 0,0.3 --seeds 5" docker compose --profile dask up ...
+  dask-scheduler:
+    image: skytow:local
+    build: .
+    profiles: ["dask"]
+    command: ["dask", "scheduler", "--host", "0.0.0.0", "--port", "8786", "--no-dashboard"]
+    init: true
+    restart: "no"
+
+  dask-worker:
+    image: skytow:local
+    profiles: ["dask"]
+    depends_on:
+      dask-scheduler:
+        condition: service_started
+    # One run at a time per worker; no nanny: the run's node processes are children of the
+    # worker process itself. It leaves when the scheduler has been gone for a minute.
+    # As the owner of ./runs (setpriv, as the orchestrator service does), so the runs are yours.
+    command:
+      - sh
+      - -c
+      - >-
+        exec setpriv --reuid="$$(stat -c %u /runs)" --regid="$$(stat -c %g /runs)" --clear-groups
+        dask worker tcp://dask-scheduler:8786 --nthreads 1 --no-nanny --no-dashboard --death-timeout 60
+    user: root
+    environment:
+      MPLCONFIGDIR: /tmp/matplotlib
+    volumes:
+      - ./runs:/runs
+    init: true
+    restart: "no"
+
+  sweep:
+    image: skytow:local
+    profiles: ["dask"]
+    user: root
+    depends_on:
+      dask-worker:
+        condition: service_started
+    environment:
+      MPLCONFIGDIR: /tmp/matplotlib
+    command:
+      - sh
+      - -c
+      - >-
+        exec setpriv --reuid="$$(stat -c %u /runs)" --regid="$$(stat -c %g /runs)" --clear-groups
+        skytow sweep ${SKYTOW_SWEEP_SCENARIO:-scenarios/paper-far-online.toml}
+        ${SKYTOW_SWEEP_ARGS:---latency-ms 0,10 --loss 0,0.3 --seeds 2}
+        --scheduler tcp://dask-scheduler:8786 --out /runs
+    volumes:
+      - ./runs:/runs
+    init: true
+    restart: "no"
+
 volumes:
   control:
   secrets:

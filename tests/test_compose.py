@@ -109,7 +109,15 @@ def test_services_are_the_documented_ones():
     from orchestrator.external import SERVICE_UIDS
 
     services = load_compose()["services"]
-    assert set(services) == {"secrets", "router", "orchestrator", *NODE_SERVICES}
+    assert {name for name, service in services.items() if "profiles" not in service} == {
+        "secrets", "router", "orchestrator", *NODE_SERVICES}
+    # The optional Dask profile: a scheduler, workers without a nanny, and a sweep on them.
+    dask = {name: service for name, service in services.items() if "profiles" in service}
+    assert set(dask) == {"dask-scheduler", "dask-worker", "sweep"}
+    assert all(service["profiles"] == ["dask"] for service in dask.values())
+    assert "dask worker tcp://dask-scheduler:8786 --nthreads 1 --no-nanny" in dask["dask-worker"]["command"][-1]
+    assert "--scheduler tcp://dask-scheduler:8786 --out /runs" in dask["sweep"]["command"][-1]
+    assert dask["sweep"]["volumes"] == dask["dask-worker"]["volumes"] == ["./runs:/runs"]
     assert services["router"]["image"] == "eclipse/zenoh:1.10.2"
     for name in (*NODE_SERVICES, "orchestrator"):
         assert services[name]["environment"]["SKYTOW_ZENOH_ROUTER"] == "tcp/router:7447", name

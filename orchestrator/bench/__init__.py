@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from orchestrator.bench import loop, numerics, paths, prediction, skeleton, transport
+from orchestrator.bench import loop, numerics, paths, prediction, skeleton, sweeps, transport
 from orchestrator.bench.figures import Figure, table
 from orchestrator.run import RunFailure
 from plant.model import FlyCrane
@@ -36,7 +36,7 @@ def _say(quiet: bool, text: str) -> None:
 
 # The figure groups, in the order, as ``skytow bench --only`` names them.
 GROUPS = ("online_gain", "prediction", "mu_hat", "transport", "loop_delay", "smallest_period", "sim_throughput",
-          "plant", "paths", "secure")
+          "plant", "paths", "secure", "sweep")
 
 
 def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUPS) -> list[Figure]:
@@ -112,6 +112,9 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
         if "secure" in only:
             _say(quiet, "bench: the cost of security, secure against --insecure in alternating pairs")
             figures.append(loop.secure_cost(work, pairs=1 if quick else 2))
+        if "sweep" in only:
+            _say(quiet, "bench: the sweep's throughput, --jobs 1 against --jobs 2 and a local Dask cluster")
+            figures += sweeps.sweep_backends(work, seeds=2 if quick else 4)
     return figures
 
 
