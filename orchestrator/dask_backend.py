@@ -1,7 +1,7 @@
 """``skytow sweep --scheduler tcp://HOST:PORT``: a sweep's runs on a Dask distributed cluster.
 
 Each run of a sweep (one strategy of one cell) is one Dask task. The task is
-:func:`run_on_worker`: on the worker that takes it, it calls the same
+:func:`orchestrator.sweep.run_on_worker`: on the worker that takes it, it calls the same
 :meth:`orchestrator.sweep.CellRunner.run` as the local pool, so a run is the same real
 multi-process ``skytow run`` over Zenoh (its own free ports, its own node processes, started by
 the worker), and its row is the same bits whichever backend ran it. Only the scheduling and the
@@ -25,17 +25,14 @@ and the bench use it) and stops them, by pid, whatever happens.
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
-import threading
 import time
-from dataclasses import asdict
 from pathlib import Path
 from typing import Callable
 
-from orchestrator.scenario import ScenarioError
+from system.scenario import ScenarioError
 
 # How long the client waits for the scheduler to answer before it gives up.
 CONNECT_TIMEOUT_S = 10.0
@@ -43,39 +40,6 @@ CONNECT_TIMEOUT_S = 10.0
 ALLOWED_FAILURES = 3
 CLUSTER_READY_TIMEOUT_S = 90.0
 CLUSTER_STOP_GRACE_S = 10.0
-
-# One CellRunner per worker process and sweep, so that whatever a runner keeps between runs
-# (a pool of node processes, say) is kept across the tasks a worker takes.
-_RUNNERS: dict[tuple, object] = {}
-_RUNNERS_LOCK = threading.Lock()
-
-
-def task_payload(cell, strategy: str, scenario_path: Path, scenario_json: str, *, radius: float,
-                 cells_dir: Path, insecure: bool) -> dict:
-    """Everything a worker needs for one run, as plain data (absolute paths)."""
-    return {"cell": asdict(cell), "strategy": strategy, "scenario_path": str(Path(scenario_path).resolve()),
-            "scenario_json": scenario_json, "radius": radius, "cells_dir": str(Path(cells_dir).resolve()),
-            "insecure": insecure}
-
-
-def run_on_worker(payload: dict) -> dict:
-    """The Dask task: one run on this worker, its row back (never raises for a failed run)."""
-    from orchestrator.sweep import Cell, CellRunner
-
-    path = Path(payload["scenario_path"])
-    if not path.is_file():  # another host: write the cell's scenario where the run expects it
-        path.parent.mkdir(parents=True, exist_ok=True)
-        partial = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}")
-        partial.write_text(payload["scenario_json"])
-        os.replace(partial, path)
-    key = (payload["radius"], payload["cells_dir"], payload["insecure"])
-    with _RUNNERS_LOCK:
-        runner = _RUNNERS.get(key)
-        if runner is None:
-            runner = _RUNNERS[key] = CellRunner(radius=payload["radius"], cells_dir=Path(payload["cells_dir"]),
-                                                insecure=payload["insecure"])
-    return runner.run(Cell(**payload["cell"]), payload["strategy"], path)
-
 
 def connect(address: str):
     """A Dask client of the scheduler at ``address``; a clear :class:`ScenarioError` if none answers."""
@@ -91,9 +55,10 @@ def connect(address: str):
                             f"with: dask worker {address} --nthreads 1") from None
 
 
-def run_dask(client, keys: list[str], payloads: list[dict], *, on_row: Callable[[int, dict], None],
-             failed_row: Callable[[int, str], dict], sweep_id: str) -> None:
-    """Submit every run, hand each row to ``on_row(index, row)`` as it comes back. A run the
+def run_dask(client, task: Callable[[dict], dict], keys: list[str], payloads: list[dict], *,
+             on_row: Callable[[int, dict], None], failed_row: Callable[[int, str], dict], sweep_id: str) -> None:
+    """Submit ``task(payload)`` for every run (:func:`orchestrator.sweep.run_on_worker`: a
+    function the workers import by name), hand each row to ``on_row(index, row)`` as it comes back. A run the
     cluster gave up on (its worker died :data:`ALLOWED_FAILURES` times) comes back as
     ``failed_row(index, reason)``. Raises what stopped it (SweepStopped, KeyboardInterrupt)
     after cancelling the runs not yet collected."""
@@ -101,7 +66,7 @@ def run_dask(client, keys: list[str], payloads: list[dict], *, on_row: Callable[
 
     futures = {}
     for index, (key, payload) in enumerate(zip(keys, payloads)):
-        future = client.submit(run_on_worker, payload, key=f"skytow-{sweep_id}-{key}", pure=False)
+        future = client.submit(task, payload, key=f"skytow-{sweep_id}-{key}", pure=False)
         futures[future] = index
     try:
         for future in as_completed(list(futures), loop=client.loop):

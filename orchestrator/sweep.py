@@ -41,20 +41,20 @@ import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from orchestrator import build
-from orchestrator.launch import terminate
-from orchestrator.progress import Progress, StatusLine
-from orchestrator.report import fmt, text_table
-from orchestrator import scenario as scenarios
+from system import build
+from nodes.commands import terminate
+from results.progress import Progress, StatusLine
+from results.report import fmt, text_table
+from system import scenario as scenarios
 from orchestrator.run import new_run_id
-from orchestrator.scenario import COMPENSATIONS, HOLD_POLICIES, LOSS_MODELS, Scenario, ScenarioError
-from orchestrator.trace import CONVERGED_ERROR, write_json
+from system.scenario import COMPENSATIONS, HOLD_POLICIES, LOSS_MODELS, Scenario, ScenarioError
+from system.trace import CONVERGED_ERROR, write_json
 from transport.link import LinkConfigError, LinkModel
 
-DEFAULT_SCENARIO = scenarios.SCENARIO_DIR / "paper-far-online.toml"
+DEFAULT_SCENARIO = scenarios.DEFAULT_SCENARIO
 STRATEGY_CHOICES = ("offline", "online", "both")
 # One cell (all its strategies) never runs longer than this; its run bounds each step itself.
 CELL_TIMEOUT_S = 900.0
@@ -117,6 +117,33 @@ def _choices(option: str, text: str, known: tuple[str, ...]) -> tuple[str, ...]:
 
 
 @dataclass(frozen=True)
+class SweepOptions:
+    """What ``skytow sweep`` was asked; the axes are comma-separated texts, checked by
+    :meth:`SweepAxes.from_args`."""
+
+    scenario: str | None = None
+    # The grid: None takes GRID_DEFAULTS (so that --resume can tell what was given).
+    latency_ms: str | None = None
+    loss: str | None = None
+    loss_model: str | None = None
+    hold: str | None = None
+    compensation: str | None = None
+    delay_budget_ms: float | None = None
+    strategy: str | None = None
+    seeds: int | None = None
+    jobs: int | None = None
+    scheduler: str | None = None
+    resume: str | None = None
+    periods: int | None = None
+    period: float | None = None
+    plant: str | None = None
+    out: str = "runs"
+    json: bool = False
+    quiet: bool = False
+    insecure: bool = False
+
+
+@dataclass(frozen=True)
 class SweepAxes:
     """What a sweep varies. Every cell is one element of the product; rows are per strategy."""
 
@@ -130,7 +157,7 @@ class SweepAxes:
     delay_budget_ms: float | None = None
 
     @classmethod
-    def from_args(cls, args) -> "SweepAxes":
+    def from_args(cls, args: SweepOptions) -> "SweepAxes":
         """The axes from the command line (:data:`GRID_DEFAULTS` for those not given); a bad
         value raises :class:`ScenarioError`."""
         given = {key: getattr(args, key, None) for key in GRID_DEFAULTS}
@@ -224,7 +251,7 @@ def cell_scenario(base: Scenario, cell: Cell) -> Scenario:
 # -- one run --------------------------------------------------------------------------------
 def _row(cell: Cell, strategy: str, summary: dict | None, *, radius: float, run_dir: str | None,
          error: str | None) -> dict:
-    """One row from a strategy's run summary (:func:`orchestrator.report.strategy_summary`)."""
+    """One row from a strategy's run summary (:func:`results.report.strategy_summary`)."""
     row = dict.fromkeys(ROW_KEYS)
     row.update(strategy=strategy, latency_ms=cell.latency_ms, loss=cell.loss, loss_model=cell.loss_model,
                hold=cell.hold, compensation=cell.compensation, seed=cell.seed, run_dir=run_dir,
@@ -291,7 +318,7 @@ class CellRunner:
         return _row(cell, strategy, None, radius=self.radius, run_dir=None, error=error)
 
     def _attempt(self, scenario_path: Path, strategy: str, out: Path) -> tuple[dict | None, str]:
-        command = [sys.executable, "-m", "orchestrator.cli", "run", str(scenario_path), "--strategy", strategy,
+        command = [sys.executable, "-m", "cli.main", "run", str(scenario_path), "--strategy", strategy,
                    "--clock", "sim", "--out", str(out), "--json", "--quiet", *(["--insecure"] if self.insecure else [])]
         with self.lock:
             if self.stopped:
@@ -326,6 +353,39 @@ class CellRunner:
                 process.send_signal(signal.SIGTERM)
 
 
+# -- one run on a Dask worker ---------------------------------------------------------------------
+# One CellRunner per worker process and sweep, so that whatever a runner keeps between runs
+# (a pool of node processes, say) is kept across the tasks a worker takes.
+_WORKER_RUNNERS: dict[tuple, CellRunner] = {}
+_WORKER_RUNNERS_LOCK = threading.Lock()
+
+
+def task_payload(cell: Cell, strategy: str, scenario_path: Path, *, radius: float, cells_dir: Path,
+                 insecure: bool) -> dict:
+    """Everything a Dask worker needs for one run, as plain data (absolute paths)."""
+    return {"cell": asdict(cell), "strategy": strategy, "scenario_path": str(Path(scenario_path).resolve()),
+            "scenario_json": Path(scenario_path).read_text(), "radius": radius,
+            "cells_dir": str(Path(cells_dir).resolve()), "insecure": insecure}
+
+
+def run_on_worker(payload: dict) -> dict:
+    """The Dask task: one run on this worker through :meth:`CellRunner.run` (the same seam as
+    the local pool), its row back; it never raises for a failed run."""
+    path = Path(payload["scenario_path"])
+    if not path.is_file():  # another host: write the cell's scenario where the run expects it
+        path.parent.mkdir(parents=True, exist_ok=True)
+        partial = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}")
+        partial.write_text(payload["scenario_json"])
+        os.replace(partial, path)
+    key = (payload["radius"], payload["cells_dir"], payload["insecure"])
+    with _WORKER_RUNNERS_LOCK:
+        runner = _WORKER_RUNNERS.get(key)
+        if runner is None:
+            runner = _WORKER_RUNNERS[key] = CellRunner(radius=payload["radius"], cells_dir=Path(payload["cells_dir"]),
+                                                       insecure=payload["insecure"])
+    return runner.run(Cell(**payload["cell"]), payload["strategy"], path)
+
+
 # -- the grid -----------------------------------------------------------------------------------
 def default_jobs() -> int:
     try:
@@ -341,7 +401,7 @@ def _duration(seconds: float) -> str:
 
 class SweepProgress:
     """``sweep: 5/32 runs (16%), 1 min 02 s, 4.8 runs/min, ETA 5 min 20 s; last ...`` on stderr,
-    a line a finished run (:class:`orchestrator.progress.StatusLine`). ``already`` runs were done
+    a line a finished run (:class:`results.progress.StatusLine`). ``already`` runs were done
     before (a resumed sweep): they count as done, the rate and the time left are this
     invocation's own."""
 
@@ -794,11 +854,11 @@ def _heatmap(path: Path, block: list[dict], axes: SweepAxes, *, error_range, tim
 
 
 # -- the command --------------------------------------------------------------------------------
-def _base_scenario(args) -> Scenario:
+def _base_scenario(args: SweepOptions) -> Scenario:
     """The scenario every cell starts from; its offline ``mu`` is designed by :func:`_with_gain`."""
     base = scenarios.load(args.scenario or DEFAULT_SCENARIO)
     control = {k: v for k, v in {"periods": args.periods, "period_s": args.period}.items() if v is not None}
-    plant = {"model": args.plant} if getattr(args, "plant", None) else {}
+    plant = {"model": args.plant} if args.plant else {}
     return scenarios.with_overrides(base, {"control": control, "run": {"clock": "sim"}, "plant": plant})
 
 
@@ -950,16 +1010,15 @@ def _run_plan(plan: SweepPlan, args, *, jobs: int, client) -> int:
         if todo and client is not None:
             from orchestrator import dask_backend
 
-            payloads = [dask_backend.task_payload(tasks[i][0], tasks[i][1], tasks[i][2], tasks[i][2].read_text(),
-                                                  radius=base.control.radius, cells_dir=sweep_dir / "cells",
-                                                  insecure=plan.insecure) for i in todo]
+            payloads = [task_payload(*tasks[i], radius=base.control.radius, cells_dir=sweep_dir / "cells",
+                                     insecure=plan.insecure) for i in todo]
 
             def failed_row(j: int, reason: str) -> dict:
                 cell, strategy, _ = tasks[todo[j]]
                 return _row(cell, strategy, None, radius=base.control.radius, run_dir=None, error=reason)
 
-            dask_backend.run_dask(client, [keys[i] for i in todo], payloads, on_row=on_row, failed_row=failed_row,
-                                  sweep_id=sweep_dir.name)
+            dask_backend.run_dask(client, run_on_worker, [keys[i] for i in todo], payloads, on_row=on_row,
+                                  failed_row=failed_row, sweep_id=sweep_dir.name)
         elif todo:
             run_cells(runner, [tasks[i] for i in todo], jobs=min(jobs, len(todo)), on_row=on_row)
     except (SweepStopped, KeyboardInterrupt):
@@ -1030,4 +1089,5 @@ def _print_human(rows: list[dict], axes: SweepAxes, *, title: str, sweep_dir: Pa
     print(f"sweep: {len(rows)} rows ({cost}), results in {sweep_dir}/ (sweep.json, sweep.csv)")
 
 
-__all__ = ["SweepAxes", "Cell", "CellRunner", "sweep_command", "ROW_KEYS", "cell_stats", "quantile"]
+__all__ = ["SweepOptions", "SweepAxes", "Cell", "CellRunner", "sweep_command", "ROW_KEYS", "cell_stats",
+           "quantile"]

@@ -24,6 +24,8 @@ from pathlib import Path
 
 import pytest
 
+from nodes.commands import terminate
+
 REPO = Path(__file__).resolve().parents[1]
 ENABLE_ENV = "SKYTOW_COMPOSE_ENGINE"
 # The owner of the project copy: results must end up theirs, and removable by them.
@@ -81,12 +83,7 @@ def engine(tmp_path_factory):
         say(f"using the running Docker engine: {info.stdout.strip()}")
     yield docker
     if daemon is not None:
-        daemon.send_signal(signal.SIGTERM)
-        try:
-            daemon.wait(timeout=ENGINE_STOP_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            daemon.kill()
-            daemon.wait()
+        terminate(daemon, ENGINE_STOP_TIMEOUT_S)  # SIGTERM, then SIGKILL after the grace
         say(f"stopped dockerd (pid {daemon.pid}, exit status {daemon.returncode})")
 
 
@@ -181,8 +178,8 @@ def finish(process: subprocess.Popen) -> int:
 
 def reference_errors(compose, summary: dict, scenario: str) -> dict[str, list[float]]:
     """``|e|`` of the in-process simulation of the run's resolved scenario, per strategy."""
-    from orchestrator import scenario as scenarios
-    from orchestrator.simulate import simulate_sampled
+    from system import scenario as scenarios
+    from system.simulate import simulate_sampled
 
     part = next(part for part in summary["scenarios"] if part["scenario"] == scenario)
     resolved = scenarios.load(compose.project / "runs" / "compose" / scenario / "scenario.json")

@@ -7,10 +7,12 @@ import json
 import numpy as np
 import pytest
 
-from orchestrator import build, dynamics_study, simulate
-from orchestrator import scenario as scenarios
-from orchestrator.cli import main
-from orchestrator.scenario import ScenarioError
+from system import build, simulate
+
+from results import dynamics_study
+from system import scenario as scenarios
+from cli.main import main
+from system.scenario import ScenarioError
 from plant import dynamic
 from plant.dynamic_plant import DynamicParams, DynamicPhysics, configuration, energy_j, rest_state
 from plant.model import FlyCrane
@@ -228,7 +230,7 @@ def test_a_command_beyond_the_speed_limit_is_cut_and_counted():
 @pytest.mark.parametrize("table, match", [
     ({"model": "rigid"}, r"\[plant\] model: expected one of kinematic, dynamic, got 'rigid'"),
     ({"robot_mass_kg": -1.0}, r"\[plant\] robot_mass_kg: expected a positive number"),
-    ({"stifness": 1.0}, r"unknown key 'stifness' in \[plant\]; known keys are model, robot_mass_kg"),
+    ({"stifness": 1.0}, r"unknown key 'stifness' in \[plant\]; known keys are robot_mass_kg, .*, model"),
     ({"model": "dynamic", "step_s": 0.02}, r"\[plant\] step_s = 0.02 s is longer than the period"),
     ({"model": "dynamic", "step_s": 0.008}, r"\[plant\] step_s = 0.008 s is too long for RK4 .* use step_s <= "),
     ({"model": "dynamic", "thrust_max_n": 10.0}, r"\[plant\] thrust_max_n = 10.0 N cannot hover"),
@@ -362,7 +364,7 @@ def test_d1_flags_a_cable_that_would_have_to_push():
 @pytest.mark.parametrize("command", [["sweep", FAR], ["run", FAR], ["simulate", FAR]])
 def test_every_command_takes_plant(command):
     from orchestrator import runs, sweep
-    from orchestrator.cli import parser
+    from cli.main import parser
 
     args = parser().parse_args(command + ["--plant", "dynamic"])
     assert args.plant == "dynamic"

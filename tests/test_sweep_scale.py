@@ -20,8 +20,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from conftest import REPO, SCENARIOS
-from orchestrator import scenario as scenarios
-from orchestrator.cli import main
+from system import scenario as scenarios
+from cli.main import main
 from orchestrator.dask_backend import LocalDaskCluster
 from orchestrator.sweep import JOURNAL_FILE, Journal, cell_stats, quantile, stats_text
 
@@ -141,7 +141,7 @@ def test_no_scheduler_at_the_address_is_a_clear_error_before_anything_is_written
 
 # -- the live layer: real sweeps -------------------------------------------------------------------
 def sweep(*args, timeout_s: float = SWEEP_TIMEOUT_S) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "orchestrator.cli", "sweep", *map(str, args)], cwd=REPO,
+    return subprocess.run([sys.executable, "-m", "cli.main", "sweep", *map(str, args)], cwd=REPO,
                           capture_output=True, text=True, timeout=timeout_s)
 
 
@@ -260,7 +260,7 @@ def test_a_stopped_sweep_resumes_and_redoes_nothing_that_finished(far_scenario, 
     runs only the others (the finished runs keep their one run folder) and the rows equal the
     uninterrupted sweep's."""
     _, local_dir = local_sweep
-    process = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "sweep", str(far_scenario), *GRID,
+    process = subprocess.Popen([sys.executable, "-m", "cli.main", "sweep", str(far_scenario), *GRID,
                                 "--jobs", "1", "--out", str(tmp_path)], cwd=REPO, stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True)
     try:
@@ -306,14 +306,14 @@ def test_a_worker_killed_mid_sweep_loses_no_result(far_scenario, local_sweep, cl
     every row is there, equal to the local backend's. The killed worker's run (an orphan now)
     ends by itself."""
     _, local_dir = local_sweep
-    process = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "sweep", str(far_scenario), *GRID,
+    process = subprocess.Popen([sys.executable, "-m", "cli.main", "sweep", str(far_scenario), *GRID,
                                 "--out", str(tmp_path), "--scheduler", cluster.address], cwd=REPO,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     orphans: list[int] = []
     try:
         def busy_worker():
             for worker in cluster.worker_processes:
-                runs = [c for c in _children(worker.pid) if " orchestrator.cli run " in _cmdline(c)]
+                runs = [c for c in _children(worker.pid) if " cli.main run " in _cmdline(c)]
                 if worker.poll() is None and runs:
                     return worker, runs
             return None

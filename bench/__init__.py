@@ -1,0 +1,154 @@
+"""``skytow bench [--quick] [--json] [--only GROUPS]``: what users pay, each figure against its baseline.
+
+Nine groups of figures (README, "Performance"; :data:`GROUPS` names them for ``--only``; ``paths``: the path-tracking agent and comparator per sample, :mod:`bench.paths`):
+the online gain per sample, delay compensation's cost per sample, the ``mu_hat`` design, the transport's one-way latency (with what
+a decode costs a node that slept), the control-loop delay in wall time, the smallest period
+that holds (with its floor: raw Zenoh's CPU for one period's messages), and the sim-time
+throughput (with its ceiling, the same messages with no work, and the CPU per simulated
+period and each node's memory from the same runs), and what security costs (a sim-time run
+with authentication and access rules, ``skytow run``'s default, against ``--insecure``).
+Every figure is a median (and p99 where it is a distribution) and its baseline is measured
+in the same invocation: the machine is shared and noisy, so ratios mean more than absolute
+times. ``--quick`` uses fewer repeats and a shorter period sweep. Nothing here asserts a time.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from bench import loop, numerics, paths, prediction, skeleton, sweeps, transport
+from bench.figures import Figure, table
+from orchestrator.run import RunFailure
+from plant.model import FlyCrane
+
+Q_REF = np.array([np.deg2rad(75.0)] * 3 + [0.5, 0.5, 0.0, 0.0, 0.0, 0.0])
+PERIOD_S = 0.01
+
+
+def _say(quiet: bool, text: str) -> None:
+    if not quiet:
+        print(text, file=sys.stderr, flush=True)
+
+
+# The figure groups, in the issue's order, as ``skytow bench --only`` names them.
+GROUPS = ("online_gain", "prediction", "mu_hat", "transport", "loop_delay", "smallest_period", "sim_throughput",
+          "plant", "paths", "secure", "sweep")
+
+
+def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUPS) -> list[Figure]:
+    """Every figure of the groups in ``only`` (default: all), in the issue's order.
+
+    ``sim_throughput`` also gives the CPU per simulated period and each node's memory."""
+    unknown = sorted(set(only) - set(GROUPS))
+    if unknown:
+        raise ValueError(f"--only: no figure group {unknown[0]!r}; the groups are {', '.join(GROUPS)}")
+    model = FlyCrane()
+    figures = []
+    if "online_gain" in only:
+        _say(quiet, "bench: online gain")
+        figures.append(numerics.online_gain(model, Q_REF, PERIOD_S, samples=50 if quick else 200,
+                                            baseline_samples=5 if quick else 20, repeats=2 if quick else 5))
+    if "prediction" in only:
+        _say(quiet, "bench: delay compensation's cost per sample (planner and offline agent, with and without)")
+        figures.append(prediction.planner_prediction(runs=4 if quick else 12, periods=12))
+        figures.append(prediction.agent_prediction(runs=4 if quick else 12, periods=12))
+    if "paths" in only:
+        _say(quiet, "bench: tracking a path (the agent's feedforward, the centralized comparator)")
+        figures.append(paths.agent_feedforward(samples=200 if quick else 1000))
+        figures.append(paths.comparator(samples=50 if quick else 200))
+    if "mu_hat" in only:
+        _say(quiet, "bench: mu_hat")
+        figures.append(numerics.mu_rate(model, Q_REF, batch=1024 if quick else 4096, loop=8 if quick else 32))
+        figures.append(numerics.mu_goal(model, Q_REF, reference_samples=256 if quick else 2048))
+    if "plant" in only:
+        _say(quiet, "bench: the plant's period, dynamic vs kinematic")
+        figures.append(_plant_figure(model, quick=quick))
+    if "transport" in only:
+        _say(quiet, "bench: decode after idle")
+        figures.append(transport.decode_after_idle(count=300 if quick else 1000))
+        for rate_hz in (100.0, 1000.0):
+            _say(quiet, f"bench: transport at {rate_hz:g} Hz")
+            figures.append(transport.latency(rate_hz, count=int(rate_hz * (1.0 if quick else 4.0)),
+                                             rounds=1 if quick else 2))
+    with loop.work_dir() as work:
+        work = Path(work)
+        if "loop_delay" in only:
+            cpu = []
+            for strategy in ("offline", "online"):
+                _say(quiet, f"bench: loop delay {strategy}")
+                delay, spent = loop.loop_delay(strategy, work)
+                figures.append(delay)
+                cpu.append(spent)
+            figures += cpu
+        if "smallest_period" in only:
+            _say(quiet, "bench: period sweep")
+            sweep = [2.0] if quick else [20.0, 10.0, 7.0, 5.0, 3.5, 2.0, 1.0]
+            smallest, messages = loop.smallest_period(sweep, work, duration_s=0.5 if quick else 1.0)
+            _say(quiet, "bench: raw Zenoh's CPU per message (the smallest period's floor)")
+            # At the goal's period each node sees a message about every period.
+            raw = transport.raw_message_cpu(1e3 / loop.PERIOD_GOAL_MS, count=300 if quick else 1000)
+            figures += [smallest, loop.period_floor(raw, messages)]
+        if "sim_throughput" in only:
+            _say(quiet, "bench: sim-time throughput, in rounds with its ceiling (the same messages, no work)")
+            runs, errors = [], []
+
+            def sim_run() -> None:
+                try:
+                    runs.append(loop.sim_run(work))
+                except (RunFailure, RuntimeError) as error:
+                    errors.append(str(error))
+
+            # Three replays of the ceiling, then a real run, and again: both see the same machine.
+            rounds = 1 if quick else 3
+            ceiling = skeleton.ceiling(loop.PAPER_SCENARIO, work, repeats=3 * rounds, between=sim_run, every=3)
+            while len(runs) + len(errors) < rounds:  # the ceiling failed before its rounds were done
+                sim_run()
+            throughput, cpu, memory = loop.sim_throughput(runs, error=errors[0] if errors else None)
+            figures += [throughput, ceiling, cpu, memory]
+        if "secure" in only:
+            _say(quiet, "bench: the cost of security, secure against --insecure in alternating pairs")
+            figures.append(loop.secure_cost(work, pairs=1 if quick else 2))
+        if "sweep" in only:
+            _say(quiet, "bench: the sweep's throughput, --jobs 1 against --jobs 2 and a local Dask cluster")
+            figures += sweeps.sweep_backends(work, seeds=2 if quick else 4)
+    return figures
+
+
+def _plant_figure(model: FlyCrane, *, quick: bool):
+    from system import build, simulate
+    from system import scenario as scenarios
+    from bench import plant
+
+    far = scenarios.SCENARIO_DIR / "paper-far-online.toml"
+    scenario = scenarios.with_overrides(scenarios.load(far), {"control": {"periods": 60}})
+    trace, _ = simulate.simulate_sampled(scenario, "offline", build.design_gain(scenario).gain_per_s)
+    commands = np.nan_to_num(np.array(trace.u))
+    return plant.plant_period(model, scenario.q0, commands, scenario.control.period_s, repeats=1 if quick else 5)
+
+
+@dataclass(frozen=True)
+class BenchOptions:
+    """What ``skytow bench`` was asked: ``only`` is a comma-separated list of groups (None: all)."""
+
+    quick: bool = False
+    json: bool = False
+    only: str | None = None
+
+
+def bench_command(args: BenchOptions) -> int:
+    only = tuple(name.strip() for name in args.only.split(",") if name.strip()) if args.only else GROUPS
+    try:
+        figures = run_bench(quick=args.quick, quiet=args.json, only=only)
+    except ValueError as error:
+        print(f"skytow bench: {error}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps({figure.name: figure.as_json() for figure in figures}))
+    else:
+        print(table(figures))
+    return 0

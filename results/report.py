@@ -1,0 +1,272 @@
+"""The summary of a run (``summary.json``) and the comparison table ``skytow run`` prints."""
+
+from __future__ import annotations
+
+from typing import Iterable
+
+import numpy as np
+
+from system.trace import CONVERGED_ERROR
+
+# A strategy's outcome (``status`` in summary.json and the table):
+#   ok        it ended no farther from q^r than it started (within DIVERGENCE_SLACK);
+#   diverged  it ended farther from q^r than it started, |e| grew past DIVERGENCE_BOUND at
+#             some sample, or the plant stopped the robots because the load left the
+#             Fly-Crane's workspace (its inverse kinematics failed).
+STATUS_OK = "ok"
+STATUS_DIVERGED = "diverged"
+# |e| that far above |e(0)| at the end is "farther than it started" (the convergence threshold,
+# so a run started at q^r that stays at rounding level is ok).
+DIVERGENCE_SLACK = CONVERGED_ERROR
+# |e| (rad and m, mixed) past which a run has diverged whatever it does after: twice the
+# paper's outer ball r2 = 0.5 (MODEL.md).
+DIVERGENCE_BOUND = 1.0
+
+
+def strategy_status(errors, events) -> tuple[str, str | None]:
+    """``(status, why)`` of one strategy's run (see :data:`STATUS_DIVERGED`); ``why`` is None if ok."""
+    errors = [float(e) for e in errors]
+    left = next((e for e in events if e.get("node") == "plant" and e.get("level") == "error"), None)
+    if left is not None:
+        return STATUS_DIVERGED, f"the load left the workspace: {left['text']}"
+    if not errors:
+        return STATUS_OK, None
+    peak = max(errors)
+    if peak > DIVERGENCE_BOUND:
+        return STATUS_DIVERGED, f"|e| reached {peak:.3g} > {DIVERGENCE_BOUND:g}"
+    if errors[-1] > errors[0] + DIVERGENCE_SLACK:
+        return STATUS_DIVERGED, f"it ended farther from q^r than it started (|e| {errors[0]:.3g} -> {errors[-1]:.3g})"
+    return STATUS_OK, None
+
+
+def _percentiles_ms(values: Iterable[float]) -> dict | None:
+    values = np.asarray(list(values), dtype=float)
+    if values.size == 0:
+        return None
+    return {"p50": float(np.percentile(values, 50) * 1e3), "p99": float(np.percentile(values, 99) * 1e3),
+            "max": float(values.max() * 1e3), "count": int(values.size)}
+
+
+def _link(counters: dict, node: str, prefix: str) -> dict:
+    totals = {"sent": 0, "lost": 0, "late": 0, "duplicated": 0}
+    for stream, link in counters.get(node, {}).get("links", {}).items():
+        if stream.startswith(prefix):
+            for key in totals:
+                totals[key] += link[key]
+    return totals
+
+
+def missed_periods(loop_delays: list, *, period_s: float, periods: int, delay_budget_s: float = 0.0) -> int:
+    """Periods ``h < N`` in which the loop did not close: some robot had no command for
+    sample ``h`` applied within one period of its instant (``t_h``, or with delay
+    compensation ``t_h`` plus the delay budget, when it is meant to apply)."""
+    closed = None
+    for robot in loop_delays:
+        on_time = {int(h) for h, delay in robot if delay < delay_budget_s + period_s and 0 <= h < periods}
+        closed = on_time if closed is None else closed & on_time
+    return periods - len(closed or ())
+
+
+def plant_summary(plant_stats: dict, q: list, model=None) -> dict:
+    """The plant's block of a strategy's summary: ``model``, ``tensions_n`` (one list of six
+    tensions in N per sample, MODEL.md's cable order) and ``slack_events`` (cable, start_s,
+    end_s), and for the dynamic plant everything it measured (``dynamic``). The kinematic
+    plant's tensions are the static ones of the taut model at each sampled ``q`` (a negative
+    one: that configuration cannot hang), its cables never slack."""
+    dynamic = plant_stats.get("dynamic")
+    if dynamic is not None:
+        brief = {key: dynamic[key] for key in (
+            "min_tension_n", "longest_slack_s", "thrust_max_n", "speed_saturated_intervals", "thrust_saturated_fraction", "tracking_lag_rms_m",
+            "tracking_lag_max_m", "velocity_lag_rms_m_s", "kinematic_distance_max", "circle_residual_max_m",
+            "sigma_min_min", "feasible", "infeasible")}
+        return {"model": "dynamic", "tensions_n": dynamic["tensions_n"], "slack_events": dynamic["slack_events"],
+                **brief, "dynamic": dynamic}
+    tensions = [] if model is None else [model.cable_tensions(row).tolist() for row in q]
+    smallest = min((min(row) for row in tensions), default=None)
+    negative = smallest is not None and smallest < 0
+    return {"model": "kinematic", "tensions_n": tensions, "slack_events": [],
+            "min_tension_n": smallest, "feasible": not negative,
+            "infeasible": [f"negative tension in the taut model ({smallest:.3g} N)"] if negative else []}
+
+
+def compensation_summary(counters: dict, *, mode: str, delay_budget_s: float) -> dict:
+    """Delay compensation's figures: the budget, and what missed it. ``late`` counts inputs
+    dropped for arriving after their instant (at each agent, and the planner's late
+    measurements); ``filled_in`` the samples predicted from an earlier measurement instead."""
+    behaviours = {node: c.get("behaviour", {}) for node, c in counters.items()}
+    agents = [b for node, b in behaviours.items() if node.startswith("agent-")]
+    planner = behaviours.get("planner") or {}
+    return {"mode": mode, "delay_budget_ms": delay_budget_s * 1e3,
+            "late": sum(a.get("late", 0) for a in agents) + planner.get("late_measurements", 0),
+            "filled_in": sum(a.get("filled_in", 0) for a in agents) + planner.get("filled_in", 0),
+            "capped_gains": planner.get("capped_gains", 0)}
+
+
+def strategy_summary(result, *, period_s: float, periods: int, clock: str, compensation: str = "none",
+                     delay_budget_s: float = 0.0, model=None) -> dict:
+    """One strategy's figures: the true ``|e(hT)|``, what crossed the network, and the plant
+    (:func:`plant_summary`; ``model`` the :class:`plant.model.FlyCrane` for the static tensions)."""
+    trace, counters = result.trace, result.counters
+    errors = trace.error_norm
+    plant = counters.get("plant", {}).get("behaviour", {})
+    applied = plant.get("commands_applied", [])
+    status, why = strategy_status(errors, trace.events)
+    summary = {
+        "strategy": result.strategy,
+        "status": status,
+        "status_reason": why,
+        "error_norm": errors,
+        "gain": trace.gain_per_s,
+        "final_error": errors[-1],
+        "max_error": max(errors),
+        "left_ball": max(errors) > errors[0],
+        "time_to_1e-6_s": trace.time_to_error_s(CONVERGED_ERROR),
+        "converged": errors[-1] < CONVERGED_ERROR,
+        "samples": _link(counters, "sensor", "measurement"),
+        "planner_commands": _link(counters, "planner", "command/planner") if "planner" in counters else None,
+        "commands_applied": int(sum(applied)),
+        "rejected": {node: c.get("rejected", {}) for node, c in counters.items() if c.get("rejected")},
+        "agents": {node: c.get("behaviour", {}) for node, c in counters.items() if node.startswith("agent-")},
+        "planner": counters.get("planner", {}).get("behaviour"),
+        "wall_s": result.wall_s,
+        "events": trace.events,
+        "compensation": compensation_summary(counters, mode=compensation, delay_budget_s=delay_budget_s),
+    }
+    if trace.reference is not None:
+        summary["reference"] = trace.reference
+        summary["tracking_error"] = trace.tracking_error
+        summary["tracking"] = tracking_summary(trace.tracking_error, cover_s=trace.time_to_cover_s())
+    summary["plant"] = plant_summary(plant, trace.q, model)
+    summary["tensions_n"] = summary["plant"]["tensions_n"]
+    summary["slack_events"] = summary["plant"]["slack_events"]
+    if clock == "wall":
+        latencies = [x for node, c in counters.items() for x in c.get("latencies_s", [])]
+        delays = plant.get("loop_delay_s", [])
+        summary["wall"] = {
+            "one_way_latency_ms": _percentiles_ms(latencies),
+            "loop_delay_ms": _percentiles_ms(delay for robot in delays for _, delay in robot),
+            "sample_lateness_ms": _percentiles_ms(plant.get("sample_lateness_s", [])),
+            "missed_periods": missed_periods(delays, period_s=period_s, periods=periods,
+                                             delay_budget_s=delay_budget_s if compensation != "none" else 0.0),
+        }
+        if compensation != "none":
+            applied_delays = [delay for robot in delays for _, delay in robot]
+            summary["wall"]["delay_budget_ms"] = delay_budget_s * 1e3
+            summary["wall"]["late"] = summary["compensation"]["late"]
+            # Applied after its instant (the robot's own clock was late): should never happen.
+            summary["wall"]["applied_after_budget"] = sum(1 for d in applied_delays if d > delay_budget_s + period_s / 2)
+    return summary
+
+
+# The steady tracking error: the largest |q - q^d| over this last fraction of the samples.
+STEADY_FRACTION = 0.2
+
+
+def tracking_summary(errors: list[float], *, cover_s: float | None = None) -> dict:
+    """RMS and max of ``|q(t_h) - q^d(t_h)|`` over the samples, the steady error (the max
+    over the last :data:`STEADY_FRACTION` of them) and ``cover_s``, the time to cover the path
+    (``Trace.time_to_cover_s``: None is never)."""
+    values = np.asarray(errors, dtype=float)
+    tail = values[-max(1, int(round(STEADY_FRACTION * len(values)))):]
+    return {"rms": float(np.sqrt(np.mean(values**2))), "max": float(values.max()), "steady": float(tail.max()),
+            "cover_s": cover_s}
+
+
+def fmt(value, spec: str = ".3g", none: str = "never") -> str:
+    """``value`` formatted by ``spec``, or ``none`` where there is no value."""
+    return none if value is None else format(value, spec)
+
+
+def text_table(header, rows) -> str:
+    """The one table formatter: columns left-aligned two spaces apart, a dashed rule under
+    the header, no trailing spaces. ``header`` and each row are sequences of strings."""
+    widths = [max([len(title)] + [len(row[i]) for row in rows]) for i, title in enumerate(header)]
+    lines = [header, ["-" * width for width in widths], *rows]
+    return "\n".join("  ".join(cell.ljust(width) for cell, width in zip(line, widths)).rstrip() for line in lines)
+
+
+def comparison_table(rows: list[tuple[str, dict]]) -> str:
+    """The table ``skytow run`` prints: one row per (scenario, strategy)."""
+    header = ["scenario", "strategy", "status", "|e(0)|", "final |e|", "t(|e|<1e-6)", "samples", "lost", "late",
+              "applied", "planner ms p50/p99"]
+    # The dynamic plant's two columns, only where a row has it (a kinematic table is unchanged).
+    dynamic = any(summary.get("plant", {}).get("model") == "dynamic" for _, summary in rows)
+    if dynamic:
+        header += ["min t N", "thrust sat"]
+    tracking = any("tracking" in summary for _, summary in rows)
+    if tracking:
+        header += ["rms |q-q^d|", "max |q-q^d|", "steady", "t(cover)"]
+    lines = []
+    for name, summary in rows:
+        planner = summary.get("planner")
+        timing = "-" if not planner else f"{planner['compute_ms_median']:.3f}/{planner['compute_ms_p99']:.3f}"
+        samples = summary["samples"]
+        lines.append([name, summary["strategy"], summary.get("status", STATUS_OK), f"{summary['error_norm'][0]:.3g}", f"{summary['final_error']:.3g}",
+                      fmt(summary["time_to_1e-6_s"], ".2f") + ("" if summary["time_to_1e-6_s"] is None else " s"),
+                      str(samples["sent"]), str(samples["lost"]), str(samples["late"]),
+                      str(summary["commands_applied"]), timing] + (_plant_cells(summary) if dynamic else [])
+                     + (_tracking_cells(summary) if tracking else []))
+    return text_table(header, lines)
+
+
+def _tracking_cells(summary: dict) -> list[str]:
+    figures = summary.get("tracking")
+    if figures is None:
+        return ["-", "-", "-", "-"]
+    cover = figures.get("cover_s")
+    return [f"{figures['rms']:.3g}", f"{figures['max']:.3g}", f"{figures['steady']:.3g}",
+            fmt(cover, ".2f") + ("" if cover is None else " s")]
+
+
+def _plant_cells(summary: dict) -> list[str]:
+    plant = summary.get("plant", {})
+    if plant.get("model") != "dynamic":
+        return ["-", "-"]
+    smallest = min((t for t in plant["min_tension_n"] if t is not None), default=None)
+    return [fmt(smallest, ".3g", "-"), f"{100 * max(plant['thrust_saturated_fraction']):.0f}%"]
+
+
+def plant_lines(rows: list[tuple[str, dict]]) -> list[str]:
+    """One line per dynamic-plant row: the feasibility verdict and the figures behind it."""
+    out = []
+    for name, summary in rows:
+        plant = summary.get("plant", {})
+        if plant.get("model") == "dynamic":
+            verdict = "feasible" if plant["feasible"] else "LEFT THE FEASIBLE SET: " + "; ".join(plant["infeasible"])
+            distance = plant["kinematic_distance_max"]
+            out.append(f"{name} {summary['strategy']} (dynamic plant): {len(plant['slack_events'])} slack event(s), "
+                       f"max |f| {plant['thrust_max_n']:.3g} N, max |q - q_kin| {fmt(distance, '.3g', '-')}; {verdict}")
+        elif plant.get("infeasible"):
+            out.append(f"{name} {summary['strategy']}: LEFT THE FEASIBLE SET: " + "; ".join(plant["infeasible"]))
+    return out
+
+
+def compensation_lines(rows: list[tuple[str, dict]]) -> list[str]:
+    """One line per strategy run with delay compensation: its budget and what missed it."""
+    out = []
+    for name, summary in rows:
+        comp = summary.get("compensation") or {}
+        if comp.get("mode", "none") == "none":
+            continue
+        capped = f", k_h T capped {comp['capped_gains']} times" if comp.get("capped_gains") else ""
+        out.append(f"{name} {summary['strategy']}: compensation {comp['mode']}, delay budget "
+                   f"{comp['delay_budget_ms']:.4g} ms: {comp['late']} after their instant (dropped), {comp['filled_in']} filled in"
+                   f"{capped}")
+    return out
+
+
+def wall_lines(rows: list[tuple[str, dict]]) -> list[str]:
+    out = []
+    for name, summary in rows:
+        wall = summary.get("wall")
+        if not wall:
+            continue
+        latency, delay = wall["one_way_latency_ms"], wall["loop_delay_ms"]
+        out.append(
+            f"{name} {summary['strategy']}: one-way latency p50/p99 "
+            f"{fmt(latency and latency['p50'], '.3f', '-')}/{fmt(latency and latency['p99'], '.3f', '-')} ms, "
+            f"loop delay p50/p99 {fmt(delay and delay['p50'], '.3f', '-')}/{fmt(delay and delay['p99'], '.3f', '-')} ms, "
+            f"missed periods {wall['missed_periods']}"
+            + (f", budget {wall['delay_budget_ms']:.4g} ms, {wall['late']} late" if "delay_budget_ms" in wall else "")
+        )
+    return out

@@ -1,0 +1,236 @@
+"""From a scenario to the objects that run it: the model, the offline gain, each node's
+behaviour and runner, and the wiring (who publishes on which stream, which links are wireless).
+
+The in-process simulation and the node processes both build their nodes here, so the two
+runners drive identical objects.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from dataclasses import dataclass
+from typing import Callable
+
+from agents.gain import estimate_mu, offline_gain_per_s, rho, tau_o_bar, tau_s_bar
+from agents.laws import (OfflineAgentLaw, OnlinePlannerLaw, TrackingAgentLaw, TrackingPlannerLaw, WaypointAgentLaw,
+                         WaypointPlannerLaw)
+from agents.node import AgentBehaviour
+from agents.planner import PlannerBehaviour
+from system.scenario import Scenario, ScenarioError
+from plant.model import FlyCrane
+from plant.node import PlantBehaviour
+from sensor.node import SensorBehaviour, sample_time_s
+from transport.behaviour import Behaviour
+from transport.graph import GRAPH, ROBOTS, agent_name
+from transport.link import LinkModel, LinkSpec
+from transport.runner import NodeRunner
+
+def node_names(strategy: str) -> tuple[str, ...]:
+    """The processes a sampled run needs (the stream graph's): the planner only for ``online``."""
+    try:
+        return GRAPH.node_names(strategy)
+    except ValueError as error:
+        raise ScenarioError(str(error)) from None
+
+
+def model_for(scenario: Scenario) -> FlyCrane:
+    system = scenario.system
+    return FlyCrane(edge_m=system.edge_m, cable_m=system.cable_m, load_mass_kg=system.load_mass_kg)
+
+
+@dataclass(frozen=True)
+class GainDesign:
+    """The offline gain of Sec. IV-A and where ``mu`` came from (``"scenario"`` or ``"estimate"``)."""
+
+    mu: float
+    source: str
+    samples: int | None
+    seed: int | None
+    radius: float | None
+    tau_s_bar: float
+    tau_o_bar: float
+    rho: float
+    gain_per_s: float
+    estimate_s: float
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@functools.lru_cache(maxsize=16)
+def _estimate(edge_m, cable_m, load_mass_kg, q_ref, radius, samples, seed):
+    model = FlyCrane(edge_m=edge_m, cable_m=cable_m, load_mass_kg=load_mass_kg)
+    return estimate_mu(model, list(q_ref), radius=radius, samples=samples, seed=seed)
+
+
+def design_gain(scenario: Scenario, *, progress: Callable[[int, int], None] | None = None) -> GainDesign:
+    """``k* = tau_o_bar(mu) / T`` with ``mu`` from ``[control] mu`` or estimated by (19)."""
+    control = scenario.control
+    if control.mu is not None:
+        mu, source, samples, seed, radius, elapsed = control.mu, "scenario", None, None, None, 0.0
+    else:
+        system = scenario.system
+        key = (system.edge_m, system.cable_m, system.load_mass_kg, tuple(scenario.q_ref.tolist()),
+               control.radius, control.samples, control.seed)
+        if progress is not None and _estimate.cache_info().currsize == 0:
+            progress(0, control.samples)
+        estimate = _estimate(*key)
+        mu, source, elapsed = estimate.mu_hat, "estimate", estimate.elapsed_s
+        samples, seed, radius = control.samples, control.seed, control.radius
+        if progress is not None:
+            progress(control.samples, control.samples)
+    return GainDesign(
+        mu=mu, source=source, samples=samples, seed=seed, radius=radius,
+        tau_s_bar=tau_s_bar(mu), tau_o_bar=tau_o_bar(mu), rho=rho(mu),
+        gain_per_s=offline_gain_per_s(mu, control.period_s), estimate_s=elapsed,
+    )
+
+
+def hold_s(scenario: Scenario) -> float:
+    """How long a command lives: one period, or (``hold = "last"``) until the watchdog."""
+    control = scenario.control
+    periods = 1.0 if control.hold == "period" else control.watchdog_periods
+    return periods * control.period_s
+
+
+# Wireless hops between a sample and its command: the measurement, then (online) the plan.
+LOOP_HOPS = {"offline": 1, "online": 2}
+# A per-hop delay bound for the unbounded jitters: the quantile 0.99865 (normal: 3 standard
+# deviations; exponential: ln(1/0.00135) = 6.6 means). Copies beyond it are late and dropped.
+WALL_ALLOWANCE_PERIODS = 2
+_JITTER_BOUND = {"uniform": 1.0, "normal": 3.0, "exponential": 6.6}
+
+
+def delay_budget_s(scenario: Scenario, strategy: str) -> float:
+    """The loop's delay budget ``d`` (s): ``[control] delay_budget_ms`` if given, else the
+    network's bound for the loop: ``hops x (latency + jitter bound)`` (1 hop offline, 2
+    online; the jitter bound is ``jitter_ms`` for uniform jitter, 3 standard deviations for
+    normal, 6.6 means for exponential), plus two periods in wall time for the processing and
+    the operating system's scheduling (a loaded 2-core machine here: the online loop's own
+    processing was 14 ms at p50 with T = 10 ms)."""
+    control, network = scenario.control, scenario.network
+    if control.delay_budget_ms is not None:
+        return control.delay_budget_ms * 1e-3
+    hop_ms = network.latency_ms + _JITTER_BOUND[network.jitter_dist] * network.jitter_ms
+    budget = LOOP_HOPS[strategy] * hop_ms * 1e-3
+    return budget + (WALL_ALLOWANCE_PERIODS * control.period_s if scenario.run.clock == "wall" else 0.0)
+
+
+def delay_uncertainty_s(scenario: Scenario) -> float:
+    """How far the real loop delay may be from the budget (s): ``[control]
+    delay_uncertainty_ms``, and at least one period in wall time with prediction, where the
+    operating system's scheduling moves every instant (on the loaded machine a dead-beat
+    online gain on a prediction a few milliseconds off drove the load away: |e| = 2.21; the
+    planner's cap of k_h T at 0.5 is what SCIENCE-NEXT 1.5 gives for a period of mismatch)."""
+    control = scenario.control
+    uncertainty = control.delay_uncertainty_ms * 1e-3
+    if scenario.run.clock == "wall" and control.compensation == "predict":
+        uncertainty = max(uncertainty, control.period_s)
+    return uncertainty
+
+
+def sample_schedule(scenario: Scenario) -> Callable[[int], float]:
+    return functools.partial(
+        sample_time_s, period_s=scenario.control.period_s,
+        jitter_s=scenario.sensor.sampling_jitter_ms * 1e-3, seed=scenario.sensor.seed,
+    )
+
+
+def end_time_s(scenario: Scenario) -> float:
+    return sample_schedule(scenario)(scenario.control.periods)
+
+
+def physics_for(scenario: Scenario, model: FlyCrane | None = None):
+    """The plant's physics (:mod:`plant.physics`): None for the kinematic plant (the node's
+    default), the dynamic plant of ``[plant]`` otherwise (imported only then: its kernel
+    loads a compiler)."""
+    plant = scenario.plant
+    if plant.model == "kinematic":
+        return None
+    from plant.dynamic_plant import DynamicParams, DynamicPhysics
+    from plant.params import PlantParams
+
+    params = DynamicParams(**{f.name: getattr(plant, f.name) for f in dataclasses.fields(PlantParams)})
+    return DynamicPhysics(model or model_for(scenario), scenario.q0, params, period_s=scenario.control.period_s)
+
+
+def tracks(scenario: Scenario) -> bool:
+    """Whether the scenario follows a reference ``q^d(t)`` (``[path] mode = "track"``)."""
+    return scenario.has_path and scenario.path.mode == "track"
+
+
+def agent_law(scenario: Scenario, model: FlyCrane, gain_per_s: float, robot: int):
+    """Robot ``robot``'s law: the regulation law (11) to ``[reference]``, or with a path to
+    track the tracking law of SCIENCE-NEXT 3.2 (secant feedforward plus sampled feedback)."""
+    if tracks(scenario):
+        return TrackingAgentLaw(model, scenario.trajectory(), gain_per_s, robot, scenario.control.period_s,
+                                feedforward=scenario.path.feedforward)
+    if scenario.has_path:  # waypoint mode
+        return WaypointAgentLaw(model, scenario.path.waypoints, gain_per_s, robot, scenario.path.switch_radius)
+    return OfflineAgentLaw(model, scenario.q_ref, gain_per_s, robot)
+
+
+def planner_law(scenario: Scenario, model: FlyCrane):
+    """The online planner's law: (23), or with a path the centralized comparator of 3.4."""
+    if tracks(scenario):
+        return TrackingPlannerLaw(model, scenario.trajectory(), scenario.control.period_s,
+                                  feedforward=scenario.path.feedforward)
+    if scenario.has_path:  # waypoint mode
+        return WaypointPlannerLaw(model, scenario.path.waypoints, scenario.control.period_s, scenario.path.switch_radius)
+    return OnlinePlannerLaw(model, scenario.q_ref, scenario.control.period_s)
+
+
+def trace_target(scenario: Scenario):
+    """What a trace measures the error against: ``(q_ref, reference)``: ``q^r``, or with a
+    tracked path the reference ``q^d(t)``, or in waypoint mode the last waypoint."""
+    if tracks(scenario):
+        return scenario.q_ref, scenario.trajectory()
+    if scenario.has_path:
+        return scenario.trajectory().waypoints[-1], None
+    return scenario.q_ref, None
+
+
+def behaviour(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -> Behaviour:
+    """The behaviour of node ``name`` (``plant``, ``sensor``, ``agent-<i>``, ``planner``)."""
+    model, control = model_for(scenario), scenario.control
+    if name == "plant":
+        return PlantBehaviour(model, scenario.q0, periods=control.periods, sample_time_s=sample_schedule(scenario),
+                              physics=physics_for(scenario, model))
+    if name == "sensor":
+        return SensorBehaviour(noise_std=scenario.sensor.noise_std, seed=scenario.sensor.seed)
+    if name == "planner":
+        law = planner_law(scenario, model)
+        return PlannerBehaviour(law, hold_s=hold_s(scenario), compensation=control.compensation,
+                                delay_budget_s=delay_budget_s(scenario, "online"),
+                                delay_uncertainty_s=delay_uncertainty_s(scenario),
+                                sample_time_s=sample_schedule(scenario))
+    if name in {agent_name(i) for i in ROBOTS}:
+        law = agent_law(scenario, model, gain_per_s, int(name[6:]))
+        fallback = control.fallback_periods * control.period_s if control.fallback else None
+        return AgentBehaviour(
+            law, mode=strategy, hold_s=hold_s(scenario),
+            watchdog_s=control.watchdog_periods * control.period_s, fallback_after_s=fallback,
+            max_age_s=control.max_age_periods * control.period_s,
+            compensation=control.compensation, delay_budget_s=delay_budget_s(scenario, strategy),
+            sample_time_s=sample_schedule(scenario),
+        )
+    raise ScenarioError(f"node: expected plant, sensor, agent-1, agent-2, agent-3 or planner, got {name!r}")
+
+
+def wireless_link(scenario: Scenario) -> LinkSpec:
+    network = scenario.network
+    return LinkSpec(
+        latency_s=network.latency_ms * 1e-3, jitter_s=network.jitter_ms * 1e-3,
+        jitter_dist=network.jitter_dist, loss=network.loss, loss_model=network.loss_model,
+        ge_burst_len=network.ge_burst_len, duplicate=network.duplicate,
+    )
+
+
+def runner(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -> NodeRunner:
+    """A :class:`NodeRunner` for node ``name`` with its links and allowed senders."""
+    node = behaviour(name, scenario, strategy, gain_per_s)
+    spec = wireless_link(scenario)
+    links = {stream: LinkModel(spec, scenario.network.seed, stream) for stream in GRAPH.wireless()}
+    senders = {stream: (GRAPH.publisher(stream),) for stream in node.subscriptions}
+    return NodeRunner(node, links=links, senders=senders, late_after_s=scenario.control.period_s)

@@ -1,0 +1,170 @@
+"""The trace of a run: what the plant really did at each sampling instant, and the commands.
+
+Rows are samples ``h = 0..N``. A :class:`TraceRecorder` listens to the bus (the in-process
+bus or Zenoh: the same bytes) and builds the :class:`Trace` from ``truth`` and
+``command/robot/<i>`` messages, so both runners produce their traces the same way.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from transport.codec import CodecError, decode
+from transport.graph import GRAPH
+
+# |e| below which a run counts as converged (the issue's "time to |e| < 1e-6").
+# The streams the trace is built from: the plant's truth and the commands it applies.
+TRUTH, ROBOT_COMMANDS = "truth", frozenset(GRAPH.robot_commands())
+CONVERGED_ERROR = 1e-6
+
+
+@dataclass
+class Trace:
+    """Per sample ``h = 0..N``: ``t_s`` (N+1,), ``q`` (N+1, 9), ``error_norm`` (N+1,);
+    per period ``h = 0..N-1``: ``gain_per_s`` (N,) the gain of robot 1's command for sample h
+    (None where no command for h reached the robot) and ``u`` (N, 9) the commanded velocities
+    (NaN where missing)."""
+
+    strategy: str
+    period_s: float
+    t_s: list[float]
+    q: list[list[float]]
+    error_norm: list[float]
+    gain_per_s: list[float | None]
+    u: list[list[float]]
+    events: list[dict] = field(default_factory=list)
+    # Every data message the recorder saw, in arrival order: (stream, sender, seq, t_s,
+    # deliver_s); the link latency of a copy is deliver_s - t_s (sim time).
+    deliveries: list[tuple[str, str, int, float, float]] = field(default_factory=list)
+    # With a path (SCIENCE-NEXT 3): q^d(t_h) per sample (N+1, 9) and |q(t_h) - q^d(t_h)| (N+1,),
+    # which is then also ``error_norm`` (the law's error is q - q^d).
+    reference: list[list[float]] | None = None
+    tracking_error: list[float] | None = None
+    # With a path: the reference's last waypoint time (s), where q^d comes to rest.
+    reference_end_s: float | None = None
+
+    def time_to_error_s(self, threshold: float = CONVERGED_ERROR) -> float | None:
+        """The first sampling instant with ``|e| < threshold``, or None if never."""
+        for t, error in zip(self.t_s, self.error_norm):
+            if error < threshold:
+                return t
+        return None
+
+    def time_to_cover_s(self, threshold: float = CONVERGED_ERROR) -> float | None:
+        """With a path: the first sampling instant at or after the reference's last waypoint
+        time with ``|q - q^d| < threshold`` (the load has arrived), or None if never (or no path)."""
+        if self.reference_end_s is None or self.tracking_error is None:
+            return None
+        # A sample within 1 ns of the end time is at it (the instants are h T in float64).
+        for t, error in zip(self.t_s, self.tracking_error):
+            if t >= self.reference_end_s - 1e-9 and error < threshold:
+                return t
+        return None
+
+    def to_dict(self) -> dict:
+        return {
+            "strategy": self.strategy, "period_s": self.period_s, "t_s": self.t_s,
+            "error_norm": self.error_norm, "gain": self.gain_per_s, "q": self.q,
+            "u": [[None if math.isnan(x) else x for x in row] for row in self.u],
+        } | ({} if self.reference is None else {"reference": self.reference, "tracking_error": self.tracking_error})
+
+    def write_csv(self, path: Path, *, dynamic: dict | None = None) -> None:
+        """One row per sample. With the dynamic plant's report (``dynamic``, the plant's
+        ``stats()["dynamic"]``) the row also has the six tensions (N), the thrusts (N), which
+        robots were saturated at the sample and ``|q - q_kin|``."""
+        names = ["alpha_1", "alpha_2", "alpha_3", "x", "y", "z", "phi", "theta", "psi"]
+        extra = [] if dynamic is None else [
+            *[f"tension_{j}_n" for j in range(1, 7)], *[f"thrust_{i}_{a}_n" for i in (1, 2, 3) for a in "xyz"],
+            *[f"saturated_{i}" for i in (1, 2, 3)], "kinematic_distance"]
+        if self.reference is not None:
+            extra = [*extra, *[f"qd_{n}" for n in names]]
+        with_reference = self.reference is not None
+        writer_header = ["h", "t_s", "error_norm", "gain_per_s", *[f"q_{n}" for n in names],
+                         *[f"u_{i}_{a}" for i in (1, 2, 3) for a in "xyz"], *extra]
+        with open(path, "w", newline="") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(writer_header)
+            for h, (t, q, error) in enumerate(zip(self.t_s, self.q, self.error_norm)):
+                gain = self.gain_per_s[h] if h < len(self.gain_per_s) else None
+                u = self.u[h] if h < len(self.u) else [math.nan] * 9
+                writer.writerow([h, repr(t), repr(error), "" if gain is None else repr(gain),
+                                 *map(repr, q), *map(repr, u), *_dynamic_cells(dynamic, h),
+                                 *(map(repr, self.reference[h]) if with_reference else ())])
+
+
+def _dynamic_cells(dynamic: dict | None, h: int) -> list[str]:
+    if dynamic is None:
+        return []
+    if h >= len(dynamic["tensions_n"]):
+        return [""] * 19
+    distance = dynamic["kinematic_distance"][h]
+    return [*map(repr, dynamic["tensions_n"][h]), *map(repr, dynamic["thrust_n"][h]),
+            *(str(int(x)) for x in dynamic["saturated"][h]), "" if distance is None else repr(distance)]
+
+
+class TraceRecorder:
+    """Collects ``truth``, ``command/robot/<i>`` and ``event`` messages into a :class:`Trace`."""
+
+    def __init__(self, *, strategy: str, period_s: float, periods: int, q_ref: np.ndarray, reference=None):
+        """``reference`` (an :class:`agents.reference.Reference`, optional): the path tracked;
+        the error is then ``q(t_h) - q^d(t_h)`` at the true sampling instants."""
+        self.strategy, self.period_s, self.periods = strategy, period_s, periods
+        self.reference = reference
+        self.q_ref = np.asarray(q_ref, dtype=float)
+        self.truth: dict[int, tuple[float, np.ndarray]] = {}
+        self.gain: dict[int, float] = {}
+        self.u = np.full((periods, 9), np.nan)
+        self.events: list[dict] = []
+        self.deliveries: list[tuple[str, str, int, float, float]] = []
+        self.undecodable = 0
+
+    def receive(self, stream: str, data: bytes) -> None:
+        try:
+            message = decode(data)
+        except CodecError:
+            self.undecodable += 1
+            return
+        body = message.body
+        self.deliveries.append((stream, message.sender, message.seq, message.t_s, message.deliver_s))
+        if stream == TRUTH:
+            self.truth.setdefault(int(body["h"]), (message.t_s, np.asarray(body["q"], dtype=float)))
+        elif stream in ROBOT_COMMANDS:
+            h, robot = int(body["h"]), int(body["robot"])
+            # A watchdog stop carries gain 0: it is not the command of sample h.
+            if 0 <= h < self.periods and body["gain_per_s"] > 0:
+                self.u[h, 3 * robot - 3 : 3 * robot] = body["u"]
+                if robot == 1:
+                    self.gain.setdefault(h, float(body["gain_per_s"]))
+        elif stream == "event":
+            self.events.append({"t_s": message.t_s, "node": body["node"], "level": body["level"], "text": body["text"]})
+
+    def trace(self) -> Trace:
+        missing = [h for h in range(self.periods + 1) if h not in self.truth]
+        if missing:
+            raise RuntimeError(f"the trace lacks the plant's truth for samples {missing[:5]}...")
+        rows = [self.truth[h] for h in range(self.periods + 1)]
+        q = [row[1] for row in rows]
+        reference = None if self.reference is None else [self.reference.q(row[0]) for row in rows]
+        targets = [self.q_ref] * len(q) if reference is None else reference
+        errors = [float(np.linalg.norm(x - target)) for x, target in zip(q, targets)]
+        return Trace(
+            strategy=self.strategy, period_s=self.period_s,
+            t_s=[row[0] for row in rows], q=[x.tolist() for x in q],
+            error_norm=errors,
+            reference=None if reference is None else [x.tolist() for x in reference],
+            tracking_error=None if reference is None else errors,
+            reference_end_s=None if self.reference is None else float(self.reference.end_s),
+            gain_per_s=[self.gain.get(h) for h in range(self.periods)],
+            u=self.u.tolist(), events=self.events,
+            deliveries=sorted(self.deliveries, key=lambda d: (d[3], d[0], d[1], d[2], d[4])),
+        )
+
+
+def write_json(path: Path, data) -> None:
+    path.write_text(json.dumps(data, indent=2, allow_nan=False))
