@@ -986,7 +986,8 @@ def _run_plan(plan: SweepPlan, args, *, jobs: int, client) -> int:
     results = {i: plan.done[key] for i, key in enumerate(keys) if key in plan.done}
     kept = len(results)
     todo = [i for i in range(len(tasks)) if i not in results]
-    backend = f"Dask {args.scheduler}" if client is not None else f"{min(jobs, max(len(todo), 1))} local jobs"
+    backend = (f"Dask {args.scheduler}" if client is not None else f"{min(jobs, len(todo))} local jobs" if todo
+               else "nothing to run")
     if getattr(args, "resume", None) and not quiet:
         print(f"sweep: resuming {sweep_dir}: {kept} of {len(tasks)} runs already done, {len(todo)} to run "
               f"({backend})", file=sys.stderr)
