@@ -115,7 +115,7 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
             figures.append(loop.secure_cost(work, pairs=1 if quick else 2))
         if "sweep" in only:
             _say(quiet, "bench: the sweep's throughput, --jobs 1 against --jobs 2 and a local Dask cluster")
-            figures += sweeps.sweep_backends(work, seeds=2 if quick else 4)
+            figures += sweeps.sweep_backends(work, seeds=2 if quick else 4, rounds=1 if quick else 2)
     return figures
 
 

@@ -333,3 +333,45 @@ def test_a_worker_killed_mid_sweep_loses_no_result(far_scenario, local_sweep, cl
     assert error_norms(rows) == error_norms(rows_of(local_dir))
     # The orphaned skytow run finishes its run and exits (its nodes follow it).
     _wait(lambda: not any(_running(pid) for pid in orphans), 300, f"the killed worker's run {orphans} to end")
+
+
+def test_the_bench_figures_compare_median_rates_side_by_side(monkeypatch, tmp_path):
+    """The sweep figures from made-up sweeps: the best backend's median runs/min over --jobs 1's,
+    and Dask's overhead per run as the one-worker cluster's median wall per run minus --jobs 1's."""
+    from bench import sweeps
+
+    class FakeCluster:
+        count = 0
+
+        def __init__(self, workers, **_):
+            FakeCluster.count += 1
+            self.address = f"tcp://fake-{workers}"
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return None
+
+    wall_per_run = {("--jobs", "1"): [6.0, 6.4], ("--jobs", "2"): [3.5, 3.9],
+                    ("--scheduler", "tcp://fake-2"): [3.2, 4.6], ("--scheduler", "tcp://fake-1"): [6.3, 6.5]}
+    calls = []
+
+    def fake_sweep(out, seeds, *extra):
+        calls.append(extra)
+        wall = wall_per_run[extra][sum(c == extra for c in calls) - 1] * 2 * seeds
+        return {"runs_run": 2 * seeds, "wall_s": wall, "runs_per_min": 60 * 2 * seeds / wall}
+
+    monkeypatch.setattr(sweeps, "LocalDaskCluster", FakeCluster)
+    monkeypatch.setattr(sweeps, "_sweep", fake_sweep)
+    throughput, overhead = sweeps.sweep_backends(tmp_path, seeds=3, rounds=2)
+    assert FakeCluster.count == 2 and len(calls) == 8
+    assert calls[:4] == calls[4:][::-1]  # alternating rounds
+    median_rate = lambda walls: (60 / walls[0] + 60 / walls[1]) / 2  # noqa: E731
+    assert throughput.detail["best"] == "jobs 2"  # 16.0 runs/min against Dask's 15.9
+    assert throughput.value == pytest.approx(median_rate([3.5, 3.9]))
+    assert throughput.baseline == pytest.approx(median_rate([6.0, 6.4]))
+    assert throughput.ratio == pytest.approx(throughput.value / throughput.baseline)
+    assert throughput.met is (throughput.ratio >= 1.5)
+    assert overhead.value == pytest.approx(6.4 - 6.2) and overhead.baseline == pytest.approx(6.2)
+    assert overhead.ratio == pytest.approx(0.2 / 6.2) and overhead.met is True
