@@ -1036,7 +1036,7 @@ def _run_plan(plan: SweepPlan, args, *, jobs: int, client) -> int:
     pngs = [str(p) for p in heatmaps(sweep_dir, rows, axes, title=title)]
     rate = throughput(ran, wall_s)
     write_json(sweep_dir / "sweep.json", {
-        "sweep_dir": str(sweep_dir), "status": status, "wall_s": wall_s, "jobs": jobs,
+        "sweep_dir": str(sweep_dir), "status": status, "wall_s": wall_s, "jobs": None if client is not None else jobs,
         "backend": "dask" if client is not None else "local", "scheduler": getattr(args, "scheduler", None),
         "runs_total": len(tasks), "runs_kept": kept, "runs_run": ran, "runs_per_min": rate,
         "scenario": base.to_dict(), "axes": axes.to_dict(), "converged_error": CONVERGED_ERROR,
