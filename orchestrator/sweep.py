@@ -49,13 +49,13 @@ from nodes.commands import terminate
 from results.progress import Progress, StatusLine
 from results.report import fmt, text_table
 from system import scenario as scenarios
+from orchestrator.options import LengthAndOutput
 from orchestrator.run import new_run_id
 from system.scenario import COMPENSATIONS, HOLD_POLICIES, LOSS_MODELS, Scenario, ScenarioError
 from system.trace import CONVERGED_ERROR, write_json
 from transport.link import LinkConfigError, LinkModel
 
 DEFAULT_SCENARIO = scenarios.DEFAULT_SCENARIO
-STRATEGY_CHOICES = ("offline", "online", "both")
 # One cell (all its strategies) never runs longer than this; its run bounds each step itself.
 CELL_TIMEOUT_S = 900.0
 CELL_ATTEMPTS = 2
@@ -117,7 +117,7 @@ def _choices(option: str, text: str, known: tuple[str, ...]) -> tuple[str, ...]:
 
 
 @dataclass(frozen=True)
-class SweepOptions:
+class SweepOptions(LengthAndOutput):
     """What ``skytow sweep`` was asked; the axes are comma-separated texts, checked by
     :meth:`SweepAxes.from_args`."""
 
@@ -134,12 +134,6 @@ class SweepOptions:
     jobs: int | None = None
     scheduler: str | None = None
     resume: str | None = None
-    periods: int | None = None
-    period: float | None = None
-    plant: str | None = None
-    out: str = "runs"
-    json: bool = False
-    quiet: bool = False
     insecure: bool = False
 
 
@@ -558,11 +552,6 @@ def _badness(row: dict) -> tuple:
     never = diverged or row["time_to_1e-6_s"] is None
     return (diverged, never, 0.0 if never else row["time_to_1e-6_s"],
             -row["diverged_after_s"] if diverged else row["final_error"])
-
-
-def hold_table(rows: list[dict], axes: SweepAxes) -> str:
-    """Both hold policies side by side, cell by cell (worst seed), per loss model and strategy."""
-    return pair_table(rows, axes, "hold", HOLD_POLICIES)
 
 
 def pair_table(rows: list[dict], axes: SweepAxes, axis: str, values: tuple[str, str]) -> str:
