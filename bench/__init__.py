@@ -1,6 +1,6 @@
 """``skytow bench [--quick] [--json] [--only GROUPS]``: what users pay, each figure against its baseline.
 
-Twelve groups of figures (README, "Performance"; :data:`GROUPS` names them for ``--only``; ``paths``: the path-tracking agent and comparator per sample, :mod:`bench.paths`):
+Thirteen groups of figures (README, "Performance"; :data:`GROUPS` names them for ``--only``; ``paths``: the path-tracking agent and comparator per sample, :mod:`bench.paths`):
 the online gain per sample, delay compensation's cost per sample, the ``mu_hat`` design, the transport's one-way latency (with what
 a decode costs a node that slept), the control-loop delay in wall time, the smallest period
 that holds (with its floor: raw Zenoh's CPU for one period's messages), and the sim-time
@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench import loop, numerics, paths, pool, prediction, skeleton, transport
+from bench import loop, numerics, paths, pool, prediction, skeleton, sweeps, transport
 from bench.figures import Figure, table
 from orchestrator.run import RunFailure
 from plant.model import FlyCrane
@@ -40,7 +40,7 @@ def _say(quiet: bool, text: str) -> None:
 
 # The figure groups, in the issue's order, as ``skytow bench --only`` names them.
 GROUPS = ("online_gain", "prediction", "mu_hat", "transport", "loop_delay", "smallest_period", "sim_throughput",
-          "plant", "paths", "secure", "soak", "node_pool")
+          "plant", "paths", "secure", "soak", "node_pool", "sweep")
 
 
 def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUPS) -> list[Figure]:
@@ -127,6 +127,9 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
             figures.append(pool.main_job(work, runs=1 if quick else 3))
             _say(quiet, "bench: sweep cells per minute, one pool per job against a process start per node per cell")
             figures.append(pool.sweep_cells(work, cells=3 if quick else 6, rounds=1 if quick else 2))
+        if "sweep" in only:
+            _say(quiet, "bench: the sweep's throughput, --jobs 1 against --jobs 2 and a local Dask cluster")
+            figures += sweeps.sweep_backends(work, seeds=2 if quick else 4, rounds=1 if quick else 2)
     return figures
 
 
