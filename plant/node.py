@@ -96,10 +96,6 @@ class PlantBehaviour:
 
     def step(self, now_s: float, inbox: Sequence[Received]) -> list[Outgoing]:
         out = self._advance(now_s)
-        for robot in range(N_ROBOTS):
-            if self.expires_s[robot] <= now_s:
-                self.u[3 * robot : 3 * robot + 3] = 0.0
-                self.expires_s[robot] = np.inf
         for message in inbox:
             robot = int(message.body["robot"]) - 1
             self.u[3 * robot : 3 * robot + 3] = np.asarray(message.body["u"], dtype=float)
@@ -108,6 +104,12 @@ class PlantBehaviour:
             h = int(message.body["h"])
             if 0 <= h <= self.periods and message.body["gain_per_s"] > 0:
                 self.loop_delay_s[robot].append([h, now_s - self.sample_time_s(h)])
+        # After the inbox: a command stepped after its hold ran out (wall time, a late step:
+        # delivered at deliver_s, handed over later) moves nothing, like one that expired now.
+        for robot in range(N_ROBOTS):
+            if self.expires_s[robot] <= now_s:
+                self.u[3 * robot : 3 * robot + 3] = 0.0
+                self.expires_s[robot] = np.inf
         if self.next_sample <= self.periods and self.sample_time_s(self.next_sample) <= now_s:
             self.sample_lateness_s.append(now_s - self.sample_time_s(self.next_sample))
             self.physics.sample(self.next_sample, now_s)

@@ -208,3 +208,21 @@ def _fast_layer_guard(request, monkeypatch):
     if started:
         warnings.warn(pytest.PytestWarning(f"{request.node.nodeid} is in the fast layer but started {started[0]}: "
                                            "mark it @pytest.mark.live"))
+
+
+# -- mutation testing: one module's tests ------------------------------------------------
+# mutmut takes its test selection from pyproject.toml ([tool.mutmut], every core module's
+# fast tests). SKYTOW_MUTATION_TESTS narrows it to the tests of the module being mutated
+# (space-separated node-id prefixes: files or single tests), so each mutant runs only those:
+#   SKYTOW_MUTATION_TESTS="tests/test_plant_node.py tests/test_plant.py" mutmut run "plant.node*"
+@pytest.hookimpl(specname="pytest_collection_modifyitems", trylast=True)
+def pytest_collection_modifyitems_for_mutation_testing(config, items):
+    prefixes = os.environ.get("SKYTOW_MUTATION_TESTS", "").split()
+    if not prefixes:
+        return
+    kept = [item for item in items if item.nodeid.startswith(tuple(prefixes))]
+    if not kept:
+        raise pytest.UsageError(f"SKYTOW_MUTATION_TESTS={' '.join(prefixes)!r} selects none of the {len(items)} "
+                                "collected tests: give test files or node ids, e.g. tests/test_plant_node.py")
+    config.hook.pytest_deselected(items=[item for item in items if item not in kept])
+    items[:] = kept

@@ -45,8 +45,10 @@ def test_near_a_singularity_it_warns_once_and_says_when_it_cleared(model, q_ref)
     near = np.array([np.deg2rad(101.0)] * 3 + [0.0] * 6)  # equal angles near 101.8 deg: singular
     assert model.sigma_min(near) < SIGMA_MIN_WARNING < model.sigma_min(q_ref)
     plant = plant_at(model, near)
-    first = events(plant.step(0.0, []))
-    assert len(first) == 1 and first[0][0] == "warning" and "near a singularity" in first[0][1]
+    out = plant.step(0.0, [])
+    first = events(out)
+    assert len(first) == 1 and first[0][0] == "warning" and first[0][1].startswith("near a singularity: ")
+    assert [o.body["node"] for o in out if o.kind == "event"] == ["plant"]
     assert f"{model.sigma_min(near):.3g}" in first[0][1]
     assert events(plant.step(PERIOD_S, [])) == []  # still there: not said again
     plant.q = q_ref.copy()
@@ -58,7 +60,7 @@ def test_a_cable_that_would_push_is_a_slack_warning(model, q_ref):
     plant = plant_at(model, inverted(model, q_ref))
     said = events(plant.step(0.0, []))
     assert [level for level, _ in said] == ["warning"]
-    assert "a cable would go slack" in said[0][1]
+    assert said[0][1].startswith("a cable would go slack: min tension ")
     assert f"{float(np.min(model.cable_tensions(inverted(model, q_ref)))):.3g}" in said[0][1]
 
 
@@ -89,3 +91,27 @@ def test_the_health_check_runs_once_per_configuration(model, q_ref):
     assert counting.calls == 2
     assert plant._health() == pytest.approx((model.sigma_min(plant.q), float(np.min(model.cable_tensions(plant.q)))),
                                             rel=0, abs=0)
+
+
+class FixedHealth:
+    """The model with sigma_min(A_q) and the smallest tension set by the test."""
+
+    def __init__(self, model, sigma: float, tension: float):
+        self.model, self.sigma, self.tension = model, sigma, tension
+
+    def __getattr__(self, name):
+        return getattr(self.model, name)
+
+    def sigma_min(self, q):
+        return self.sigma
+
+    def cable_tensions(self, q):
+        return np.full(6, self.tension)
+
+
+def test_the_warnings_start_strictly_below_their_thresholds(model, q_ref):
+    """sigma_min exactly at SIGMA_MIN_WARNING and a tension of exactly 0 N (a cable just taut)
+    are no warnings; just below each, the warning is said."""
+    assert events(plant_at(FixedHealth(model, SIGMA_MIN_WARNING, 0.0), q_ref).step(0.0, [])) == []
+    below = events(plant_at(FixedHealth(model, np.nextafter(SIGMA_MIN_WARNING, 0.0), -1e-300), q_ref).step(0.0, []))
+    assert [text.split(":")[0] for _, text in below] == ["near a singularity", "a cable would go slack"]

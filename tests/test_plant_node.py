@@ -119,3 +119,95 @@ def test_where_the_cables_cannot_follow_the_robots_stop_and_the_plant_carries_on
     (b2,) = truths(plant.step(2 * T, []))
     assert b2["q"] == b["q"]  # stopped: it stays where the model last held
     assert set(plant.stats()) == {"commands_applied", "kinematics_failures", "loop_delay_s", "sample_lateness_s"}
+    # A second command out of reach: a second failure, counted.
+    plant.step(2 * T, [command(1, [1000.0, 0.0, 0.0], h=2, deliver_s=2 * T, hold_s=1.0)])
+    plant.step(3 * T, [])
+    assert plant.stats()["kinematics_failures"] == 2
+
+
+def test_once_every_period_is_sampled_and_no_hold_runs_nothing_is_due(model, q_ref):
+    plant = plant_at(model, q_ref, periods=1)
+    plant.step(0.0, [command(1, [0.01, 0.0, 0.0], h=0, deliver_s=0.0, hold_s=0.005)])
+    assert plant.next_wakeup_s() == 0.005  # the hold's expiry comes before the last sample
+    plant.step(0.005, [])
+    plant.step(T, [])
+    assert plant.next_wakeup_s() is None  # the expired holds are inf, not wake-ups
+
+
+def test_a_command_stepped_after_its_hold_ran_out_moves_nothing(model, q_ref):
+    """Wall time, a late step: a command delivered at 2 ms with a hold of 8 ms is handed to the
+    plant only at 10 ms, when its hold is over. By hand: it is never in force, the robot stays
+    where it was at the next sample, and the expiry asks for no wake-up."""
+    plant = plant_at(model, q_ref, periods=3)
+    plant.step(0.0, [])
+    (b1,) = truths(plant.step(T, [command(1, [0.01, 0.0, 0.0], h=0, deliver_s=0.002, hold_s=0.008)]))
+    assert b1["u"] == [0.0] * 9 and plant.next_wakeup_s() == 2 * T
+    (b2,) = truths(plant.step(2 * T, []))
+    assert np.max(np.abs(np.array(b2["p"]) - model.positions(q_ref))) < ROUNDING
+    assert plant.stats()["commands_applied"] == [1, 0, 0]
+
+
+class CountingPhysics:
+    """A stand-in physics that records what the plant hands it: the plant's contract with
+    its physics (plant.physics) is advance, sample, truth_velocities, stats and warm_up."""
+
+    def __init__(self, model, q0, *, stats: dict):
+        self.q, self.p = np.array(q0, dtype=float), model.positions(q0)
+        self._stats, self.calls = stats, []
+
+    def warm_up(self):
+        self.calls.append("warm_up")
+
+    def advance(self, t_s, u):
+        self.calls.append(("advance", t_s))
+        return [("warning", f"advanced to {t_s:g}")]
+
+    def sample(self, h, t_s):
+        self.calls.append(("sample", h, t_s))
+
+    def truth_velocities(self, u):
+        return 2.0 * u
+
+    def stats(self):
+        return dict(self._stats)
+
+
+def test_a_given_physics_is_the_one_used_and_its_stats_and_events_go_out(model, q_ref):
+    physics = CountingPhysics(model, q_ref, stats={"slack_cable_samples": 4})
+    plant = PlantBehaviour(model, q_ref, periods=2, sample_time_s=lambda h: h * T, physics=physics)
+    assert plant.physics is physics
+    plant.warm_up()
+    plant.step(0.0, [command(1, [0.01, 0.0, 0.0], h=0, deliver_s=0.0, hold_s=1.0)])
+    out = plant.step(T, [])
+    assert [o.body for o in out if o.kind == "event"] == [{"level": "warning", "text": "advanced to 0.01",
+                                                           "node": "plant"}]
+    assert [(o.stream, o.kind) for o in out if o.kind != "event"] == [("truth", "truth")]
+    (truth,) = truths(out)
+    assert truth["u"] == pytest.approx(list(robot_u(1, [0.02, 0.0, 0.0])), abs=0.0)
+    assert physics.calls == ["warm_up", ("sample", 0, 0.0), ("advance", T), ("sample", 1, T)]
+    assert plant.stats()["dynamic"] == {"slack_cable_samples": 4}
+
+
+def test_the_kinematic_plant_has_no_physics_stats_and_warm_up_needs_none(model, q_ref):
+    plant = plant_at(model, q_ref)
+    plant.warm_up()  # the kinematic physics has nothing to load
+    assert "dynamic" not in plant.stats()
+    physics = CountingPhysics(model, q_ref, stats={})
+    plant = PlantBehaviour(model, q_ref, periods=2, sample_time_s=lambda h: h * T, physics=physics)
+    assert "dynamic" not in plant.stats()
+
+
+def test_one_robots_hold_expiring_leaves_the_others_commands_whole(model, q_ref):
+    """Robots 1 and 3 expire at 4 ms while robot 2's command runs on: by hand, at the next
+    sample only robot 2's velocity is in force, all three of its components."""
+    plant = plant_at(model, q_ref, periods=3)
+    u1, u2, u3 = [0.01, 0.02, 0.03], [0.04, 0.05, 0.06], [0.07, 0.08, 0.09]
+    plant.step(0.0, [command(1, u1, h=0, deliver_s=0.0, hold_s=0.004), command(2, u2, h=0, deliver_s=0.0),
+                     command(3, u3, h=0, deliver_s=0.0, hold_s=0.004)])
+    assert plant.next_wakeup_s() == 0.004
+    plant.step(0.004, [])
+    assert plant.u.tolist() == [0.0] * 3 + u2 + [0.0] * 3
+    (b,) = truths(plant.step(T, []))
+    assert b["u"] == [0.0] * 9  # robot 2's hold (one period from 0) ends at the sample
+    p = model.positions(q_ref) + robot_u(1, u1) * 0.004 + robot_u(2, u2) * T + robot_u(3, u3) * 0.004
+    assert np.max(np.abs(np.array(b["p"]) - p)) < ROUNDING
