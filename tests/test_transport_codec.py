@@ -203,11 +203,21 @@ def test_decode_rejects_garbage_with_its_reason(data, reason):
     assert caught.value.reason == reason
 
 
-def test_huge_ints_are_well_formed_and_decode_exactly():
-    """``h`` and ``seq`` have no upper bound on the wire: 2**64 - 1 is a well-formed sample
-    index and comes out as exactly that (the receivers' policies deal with its meaning)."""
-    message = decode(msgpack.packb(measurement(h=2**64 - 1, seq=2**63)))
-    assert (message.body["h"], message.seq) == (2**64 - 1, 2**63)
+def test_ints_on_the_wire_are_int64_the_largest_decodes_exactly_and_beyond_is_out_of_range():
+    """``h`` and ``seq`` are at most 2**63 - 1 (int64's range, which every receiver holds):
+    that value decodes exactly; 2**63 and msgpack's largest, 2**64 - 1, are refused as out of
+    range, with the range in the message, by decode and by encode."""
+    message = decode(msgpack.packb(measurement(h=2**63 - 1, seq=2**63 - 1)))
+    assert (message.body["h"], message.seq) == (2**63 - 1, 2**63 - 1)
+    for field in ("h", "seq"):
+        for value in (2**63, 2**64 - 1):
+            with pytest.raises(CodecError, match=rf"measurement\.{field}: expected an int in "
+                                                 rf"\[0, 9223372036854775807\], got {value}") as error:
+                decode(msgpack.packb(measurement(**{field: value})))
+            assert error.value.reason == "range"
+            with pytest.raises(CodecError) as error:
+                encode(measurement(**{field: value}))
+            assert error.value.reason == "range"
 
 
 def test_decode_refuses_ext_types_as_vectors():

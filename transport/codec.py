@@ -67,8 +67,11 @@ MAX_MESSAGE_BYTES = 64 * 1024
 MAX_SENDER_CHARS = 64
 MAX_EVENT_TEXT_CHARS = 2000
 MAX_NODE_CHARS = 64
-# Largest integer msgpack can carry (uint64).
-MAX_WIRE_INT = 2**64 - 1
+# Largest int on the wire (sample indices, sequence numbers): int64's, msgpack's signed
+# range, which every receiver (numpy, a JSON trace reader, C) holds without overflow. msgpack
+# itself carries uint64 up to 2**64 - 1: those above this are refused as out of range. No run
+# comes near it (at 1 kHz, 2**63 samples take 292 million years).
+MAX_WIRE_INT = 2**63 - 1
 
 # The paper's kinematic planner asks for k |A e| with k up to 1/T = 100/s: tens of m/s far
 # from the reference. The bound only refuses garbage.
@@ -166,7 +169,7 @@ class _Header(msgspec.Struct, tag_field="kind", forbid_unknown_fields=True, froz
 
     def __post_init__(self) -> None:
         # What one annotation cannot say: the order of the two times, and the ints' upper
-        # bound (msgspec bounds an int to int64; the wire carries uint64).
+        # bound, MAX_WIRE_INT (msgpack carries up to uint64).
         if self.deliver_s < self.t_s or any(getattr(self, name) > MAX_WIRE_INT for name in _INT_FIELDS[type(self)]):
             raise ValueError("see validate_fields")
 
