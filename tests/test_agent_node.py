@@ -1,0 +1,291 @@
+"""The agent node's policies, driven by hand (issue 19, mutation testing of agents/node.py).
+
+The oracles do not come from the agent: the offline command is ``u_i = -k A^(i)(q) (q - q_ref)``
+with ``A^(i)`` robot i's three rows of the model's own Jacobian (not the fast per-robot rows the
+law uses); a prediction is the model's inverse kinematics of the robots moved on straight
+lines by the commands already issued; counts, instants and event texts are hand counts.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from agents.laws import OfflineAgentLaw
+from agents.node import FILL_IN_LIMIT, AgentBehaviour
+from transport.codec import make_message
+
+T = 0.01
+K = 25.0  # 1/s
+OFFSET = np.array([0.01, -0.02, 0.005, 0.01, 0.0, -0.01, 0.02, 0.01, -0.005])  # rad, m: q - q_ref
+
+
+def agent(model, q_ref, robot: int = 2, *, mode: str = "offline", hold_s: float = T, watchdog_s: float = 3 * T,
+          fallback_after_s: float | None = None, max_age_s: float = math.inf, compensation: str = "none",
+          delay_budget_s: float = 0.0, sample_time_s=None) -> AgentBehaviour:
+    return AgentBehaviour(OfflineAgentLaw(model, q_ref, K, robot), mode=mode, hold_s=hold_s, watchdog_s=watchdog_s,
+                          fallback_after_s=fallback_after_s, max_age_s=max_age_s, compensation=compensation,
+                          delay_budget_s=delay_budget_s, sample_time_s=sample_time_s)
+
+
+def measured(q, h: int, t_sample_s: float, deliver_s: float):
+    return make_message("measurement", sender="sensor", seq=h + 1, t_s=t_sample_s, deliver_s=deliver_s,
+                        body={"h": h, "t_sample_s": t_sample_s, "q": np.asarray(q, dtype=float).tolist()})
+
+
+def plan(u9, h: int, t_sample_s: float, deliver_s: float, *, apply_at_s: float | None = None,
+         gain_per_s: float = 7.0, hold_s: float = T):
+    return make_message("plan", sender="planner", seq=h + 1, t_s=t_sample_s, deliver_s=deliver_s,
+                        body={"h": h, "t_sample_s": t_sample_s, "u": list(u9), "gain_per_s": gain_per_s,
+                              "hold_s": hold_s, "apply_at_s": t_sample_s if apply_at_s is None else apply_at_s})
+
+
+def law_oracle(model, q_ref, q) -> np.ndarray:
+    """Every robot's offline velocity, (9,), from the model's full Jacobian."""
+    return -K * (model.jacobian(q) @ (q - q_ref))
+
+
+def rows(robot: int) -> slice:
+    return slice(3 * robot - 3, 3 * robot)
+
+
+def commands(out):
+    return [o for o in out if o.kind == "command"]
+
+
+def events(out):
+    return [(o.body["level"], o.body["text"]) for o in out if o.kind == "event"]
+
+
+# -- construction -------------------------------------------------------------------------------
+@pytest.mark.parametrize("kwargs, match", [
+    ({"mode": "centralised"}, r"mode: expected 'offline' or 'online', got 'centralised'"),
+    ({"compensation": "smith"}, r"compensation: expected one of none, predict, got 'smith'"),
+    ({"delay_budget_s": -0.001}, r"delay_budget_s: expected a number >= 0, got -0.001"),
+    ({"delay_budget_s": float("nan")}, r"delay_budget_s: expected a number >= 0, got nan"),
+])
+def test_bad_settings_are_named(model, q_ref, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        agent(model, q_ref, **kwargs)
+
+
+def test_a_zero_budget_is_allowed_and_the_names_are_robot_is(model, q_ref):
+    node = agent(model, q_ref, robot=3, delay_budget_s=0.0)
+    assert node.name == "agent-3" and node.robot == 3
+    assert node.subscriptions == ("measurement", "command/planner")
+    assert node.publications == ("command/robot/3", "event")
+    assert node.next_wakeup_s() is None
+    assert node.stats() == {"commands": 0, "watchdog_stops": 0, "fallback_commands": 0, "stale": 0, "too_old": 0,
+                            "late": 0, "filled_in": 0}
+
+
+# -- offline, commands on arrival --------------------------------------------------------------
+@pytest.mark.parametrize("robot", [1, 2, 3])
+def test_the_offline_command_is_the_robots_rows_of_the_law(model, q_ref, robot):
+    node = agent(model, q_ref, robot=robot, hold_s=0.02)
+    q = q_ref + OFFSET
+    (command,) = node.step(0.004, [measured(q, 0, 0.0, 0.004)])
+    assert command.stream == f"command/robot/{robot}" and command.kind == "command"
+    assert set(command.body) == {"robot", "h", "u", "gain_per_s", "hold_s"}
+    assert (command.body["robot"], command.body["h"], command.body["gain_per_s"], command.body["hold_s"]) == \
+        (robot, 0, K, 0.02)
+    assert np.max(np.abs(np.array(command.body["u"]) - law_oracle(model, q_ref, q)[rows(robot)])) < 1e-12
+    assert node.stats()["commands"] == 1
+
+
+def test_a_sample_older_than_the_last_one_acted_on_is_stale(model, q_ref):
+    node = agent(model, q_ref)
+    q = q_ref + OFFSET
+    assert len(node.step(0.03, [measured(q, 3, 0.03, 0.03)])) == 1
+    assert node.step(0.031, [measured(q, 2, 0.02, 0.031)]) == []  # older
+    assert node.step(0.032, [measured(q, 3, 0.03, 0.032)]) == []  # the same sample again
+    assert node.stats()["stale"] == 2 and node.stats()["commands"] == 1
+    assert len(node.step(0.04, [measured(q, 4, 0.04, 0.04)])) == 1 and node.stats()["stale"] == 2
+
+
+def test_the_first_sample_may_be_sample_zero(model, q_ref):
+    node = agent(model, q_ref)
+    (command,) = node.step(0.0, [measured(q_ref + OFFSET, 0, 0.0, 0.0)])
+    assert command.body["h"] == 0 and node.stats()["stale"] == 0
+
+
+def test_a_measurement_exactly_max_age_old_is_still_used(model, q_ref):
+    node = agent(model, q_ref, max_age_s=0.25, watchdog_s=10.0)  # 0.25 and 0.75 - 0.5 are exact in binary
+    assert len(node.step(0.75, [measured(q_ref + OFFSET, 0, 0.5, 0.75)])) == 1
+    assert node.step(1.0, [measured(q_ref + OFFSET, 1, 0.7, 1.0)]) == []  # 0.3 s old
+    assert node.stats()["too_old"] == 1
+
+
+# -- the watchdog -------------------------------------------------------------------------------
+def test_the_watchdog_stops_a_moving_robot_exactly_watchdog_after_its_last_input(model, q_ref):
+    node = agent(model, q_ref, hold_s=10.0, watchdog_s=0.25)
+    node.step(0.5, [measured(q_ref + OFFSET, 4, 0.5, 0.5)])
+    assert node.next_wakeup_s() == 0.75
+    assert node.step(0.7, []) == []
+    stop, warning = node.step(0.75, [])
+    assert stop.stream == "command/robot/2"
+    assert stop.body == {"robot": 2, "h": 4, "u": [0.0, 0.0, 0.0], "gain_per_s": 0.0, "hold_s": 10.0}
+    assert warning.stream == "event" and warning.body["level"] == "warning" and warning.body["node"] == "agent-2"
+    assert warning.body["text"] == "watchdog: no input for 0.25 s, robot stopped"
+    assert node.stats()["watchdog_stops"] == 1 and node.stats()["commands"] == 2
+    assert node.next_wakeup_s() is None and node.step(2.0, []) == []  # stopped: nothing more to stop
+
+
+def test_a_robot_commanded_to_stand_still_needs_no_watchdog(model, q_ref):
+    node = agent(model, q_ref, watchdog_s=0.02)
+    (command,) = node.step(0.0, [measured(q_ref, 0, 0.0, 0.0)])  # no error: u = 0
+    assert command.body["u"] == [0.0, 0.0, 0.0]
+    assert node.next_wakeup_s() is None and node.step(1.0, []) == []
+    assert node.stats()["watchdog_stops"] == 0
+
+
+def test_every_command_restarts_the_watchdog(model, q_ref):
+    node = agent(model, q_ref, watchdog_s=0.25)
+    node.step(0.0, [measured(q_ref + OFFSET, 0, 0.0, 0.0)])
+    node.step(0.125, [measured(q_ref + OFFSET, 1, 0.125, 0.125)])
+    assert node.next_wakeup_s() == 0.375
+    assert node.step(0.25, []) == []
+
+
+# -- online: relaying the planner, falling back ---------------------------------------------------
+def test_online_the_agent_relays_its_rows_of_the_plan_and_ignores_measurements(model, q_ref):
+    node = agent(model, q_ref, robot=3, mode="online", fallback_after_s=0.05)
+    u9 = np.arange(1.0, 10.0) / 100
+    (command,) = node.step(0.004, [plan(u9, 0, 0.0, 0.004, gain_per_s=7.5)])
+    assert command.body == {"robot": 3, "h": 0, "u": [0.07, 0.08, 0.09], "gain_per_s": 7.5, "hold_s": T}
+    assert node.step(0.01, [measured(q_ref + OFFSET, 1, 0.01, 0.01)]) == []  # the planner will answer it
+    assert node.step(0.011, [plan(u9, 0, 0.0, 0.011)]) == []  # a repeated plan is stale
+    assert node.stats()["stale"] == 1 and node.stats()["fallback_commands"] == 0
+
+
+def test_offline_the_agent_ignores_the_planner(model, q_ref):
+    node = agent(model, q_ref)
+    assert node.step(0.0, [plan(np.ones(9), 0, 0.0, 0.0)]) == []
+    assert node.stats()["commands"] == 0
+
+
+def test_a_silent_planner_makes_the_agent_fall_back_after_exactly_its_patience_and_back(model, q_ref):
+    node = agent(model, q_ref, robot=1, mode="online", fallback_after_s=0.25, watchdog_s=10.0)
+    q = q_ref + OFFSET
+    assert node.step(0.125, [measured(q, 0, 0.125, 0.125)]) == []  # silent since t = 0 for 0.125 s
+    warning, command = node.step(0.25, [measured(q, 1, 0.25, 0.25)])  # silent 0.25 s: falls back
+    assert warning.kind == "event" and warning.body["level"] == "warning"
+    assert warning.body["text"] == "planner silent for 0.25 s: falling back to the offline gain"
+    assert command.body["h"] == 1 and command.body["gain_per_s"] == K
+    assert np.max(np.abs(np.array(command.body["u"]) - law_oracle(model, q_ref, q)[rows(1)])) < 1e-12
+    (second,) = node.step(0.375, [measured(q, 2, 0.375, 0.375)])  # still falling back: no second warning
+    assert second.kind == "command" and node.stats()["fallback_commands"] == 2
+    info, relayed = node.step(0.5, [plan(np.ones(9), 3, 0.5, 0.5)])
+    assert (info.body["level"], info.body["text"]) == ("info", "planner heard again: relaying its commands")
+    assert relayed.body["u"] == [1.0, 1.0, 1.0]
+    assert node.step(0.625, [measured(q, 4, 0.625, 0.625)]) == []  # heard 0.125 s ago
+    assert node.stats()["fallback_commands"] == 2
+
+
+def test_without_fallback_a_silent_planner_leaves_the_robot_to_the_hold(model, q_ref):
+    node = agent(model, q_ref, mode="online", fallback_after_s=None)
+    assert node.step(100.0, [measured(q_ref + OFFSET, 0, 100.0, 100.0)]) == []
+    assert node.stats()["commands"] == 0
+
+
+def test_the_measurement_is_seen_before_the_plan_delivered_with_it(model, q_ref):
+    """One inbox, the plan listed first, both delivered at 0.5 s: the measurement (silence 0.5 s
+    > 0.25 s) makes the agent fall back for sample 5, then the plan is heard (info) and its
+    sample 5 is stale. In the other order the plan would be relayed and nothing said."""
+    node = agent(model, q_ref, mode="online", fallback_after_s=0.25)
+    out = node.step(0.5, [plan(np.ones(9), 5, 0.5, 0.5), measured(q_ref + OFFSET, 5, 0.5, 0.5)])
+    assert [o.kind for o in out] == ["event", "command", "event"]
+    assert [level for level, _ in events(out)] == ["warning", "info"]
+    assert commands(out)[0].body["gain_per_s"] == K and node.stats()["stale"] == 1
+
+
+def test_an_inbox_is_taken_in_delivery_order(model, q_ref):
+    node = agent(model, q_ref)
+    q = q_ref + OFFSET
+    out = node.step(0.5, [measured(q, 2, 0.2, 0.3), measured(q, 1, 0.1, 0.2)])  # delivered 0.2 then 0.3
+    assert [c.body["h"] for c in commands(out)] == [1, 2] and node.stats()["stale"] == 0
+
+
+# -- scheduled application (predict) -----------------------------------------------------------
+def predicting(model, q_ref, robot: int = 2, **kwargs) -> AgentBehaviour:
+    return agent(model, q_ref, robot=robot, compensation="predict", delay_budget_s=0.004,
+                 sample_time_s=lambda h: h * T, **kwargs)
+
+
+def test_with_prediction_a_command_waits_for_its_instant(model, q_ref):
+    node = predicting(model, q_ref)
+    q = q_ref + OFFSET
+    assert node.step(0.001, [measured(q, 0, 0.0, 0.001)]) == []
+    assert node.next_wakeup_s() == 0.004
+    (command,) = node.step(0.004, [])
+    # Nothing issued before it: the prediction is the measured q itself.
+    assert np.max(np.abs(np.array(command.body["u"]) - law_oracle(model, q_ref, q)[rows(2)])) < 1e-12
+    assert node.stats()["predictions"] >= 1 and node.stats()["commands"] == 1
+
+
+def test_a_measurement_after_its_instant_is_late_dropped_and_warned_once(model, q_ref):
+    node = agent(model, q_ref, compensation="predict", delay_budget_s=0.004)  # no schedule: no fill-ins
+    q = q_ref + OFFSET
+    out = node.step(0.005, [measured(q, 0, 0.0, 0.005)])  # instant 0.004: 1 ms late
+    assert commands(out) == [] and node.stats()["late"] == 1
+    assert events(out) == [("warning", "sample 0: a measurement arrived 1 ms after its instant "
+                                       "(delay budget 4 ms): dropped; later ones are counted")]
+    assert node.step(0.016, [measured(q, 1, 0.01, 0.016)]) == [] and node.stats()["late"] == 2
+    at = 0.02 + 0.004  # exactly at its instant
+    (on_time,) = node.step(at, [measured(q, 2, 0.02, at)])  # scheduled and released in the same step
+    assert on_time.kind == "command" and on_time.body["h"] == 2
+
+
+def test_a_planners_command_is_held_to_its_apply_at(model, q_ref):
+    node = predicting(model, q_ref, robot=1, mode="online", fallback_after_s=0.05)
+    u9 = np.arange(1.0, 10.0) / 100
+    assert node.step(0.002, [plan(u9, 0, 0.0, 0.002, apply_at_s=0.004)]) == []
+    assert node.next_wakeup_s() == 0.004
+    (command,) = node.step(0.004, [])
+    assert command.body["u"] == [0.01, 0.02, 0.03] and command.body["h"] == 0
+    out = node.step(0.02, [plan(u9, 1, 0.01, 0.02, apply_at_s=0.014)])
+    assert commands(out) == [] and node.stats()["late"] == 1
+    assert events(out) == [("warning", "sample 1: the planner's command arrived 6 ms after its instant "
+                                       "(delay budget 4 ms): dropped; later ones are counted")]
+
+
+def test_a_lost_sample_is_filled_in_from_the_model_up_to_the_limit(model, q_ref):
+    """Sample 0 measured, then nothing. The fill-in for sample h is due at t_h + d and its
+    command is the law at the model's inverse kinematics of the robots moved by the commands
+    issued so far (each held one period from its instant), continued from q_0."""
+    node = predicting(model, q_ref)
+    q0 = q_ref + OFFSET
+    node.step(0.0, [measured(q0, 0, 0.0, 0.0)])
+    node.step(0.004, [])
+    u_all = [law_oracle(model, q_ref, q0)]
+    for h in range(1, FILL_IN_LIMIT + 1):
+        assert node.next_wakeup_s() == pytest.approx(h * T + 0.004, abs=1e-15)
+        assert node.step(h * T + 0.003, []) == []  # not yet due
+        (command,) = node.step(h * T + 0.004, [])
+        moved = sum(u * T for u in u_all)  # every command issued so far has run its full hold
+        q_hat = model.inverse(model.positions(q0) + moved, q0)
+        u_all.append(law_oracle(model, q_ref, q_hat))
+        assert command.body["h"] == h
+        assert np.max(np.abs(np.array(command.body["u"]) - u_all[-1][rows(2)])) < 1e-9
+    assert node.stats()["filled_in"] == FILL_IN_LIMIT
+    # The limit reached: only the watchdog is left to wake the agent.
+    assert node.next_wakeup_s() == pytest.approx(FILL_IN_LIMIT * T + 0.004 + node.watchdog_s, abs=1e-15)
+    assert commands(node.step(FILL_IN_LIMIT * T + 0.004 + 0.01, [])) == []
+    # A measurement again: the count of fill-ins in a row starts over.
+    node.step(0.05, [measured(q0, 5, 0.05, 0.05)])
+    assert node.filled_in_a_row == 0
+
+
+def test_no_fill_in_without_a_budget_or_in_online_mode(model, q_ref):
+    q0 = q_ref + OFFSET
+    no_budget = agent(model, q_ref, compensation="predict", delay_budget_s=0.0, sample_time_s=lambda h: h * T,
+                      watchdog_s=1.0)
+    no_budget.step(0.0, [measured(q0, 0, 0.0, 0.0)])
+    assert no_budget.next_wakeup_s() == 1.0  # the watchdog only
+    online = predicting(model, q_ref, mode="online", fallback_after_s=0.5, watchdog_s=1.0)
+    online.step(0.0, [plan(np.ones(9), 0, 0.0, 0.0, apply_at_s=0.004)])
+    online.step(0.004, [])
+    online.step(0.005, [measured(q0, 1, 0.005, 0.005)])
+    assert online.next_wakeup_s() == 1.004  # the planner answers: no fill-in, the watchdog only
