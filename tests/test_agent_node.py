@@ -289,3 +289,54 @@ def test_no_fill_in_without_a_budget_or_in_online_mode(model, q_ref):
     online.step(0.004, [])
     online.step(0.005, [measured(q0, 1, 0.005, 0.005)])
     assert online.next_wakeup_s() == 1.004  # the planner answers: no fill-in, the watchdog only
+
+
+def test_with_prediction_the_budget_not_max_age_says_how_old_a_sample_may_be(model, q_ref):
+    """max_age 2 ms, budget 4 ms: a sample 3 ms old is within the budget and used; one 5 ms old
+    is beyond both: too old (dropped before it could be late). Without prediction the 3 ms old
+    one is too old."""
+    node = agent(model, q_ref, compensation="predict", delay_budget_s=0.004, max_age_s=0.002, watchdog_s=10.0)
+    q = q_ref + OFFSET
+    node.step(0.003, [measured(q, 0, 0.0, 0.003)])
+    assert node.stats()["too_old"] == 0 and node.next_wakeup_s() == 0.004
+    assert len(commands(node.step(0.004, []))) == 1
+    assert node.step(0.015, [measured(q, 1, 0.01, 0.015)]) == []
+    assert node.stats()["too_old"] == 1 and node.stats()["late"] == 0
+    plain = agent(model, q_ref, max_age_s=0.002)
+    assert plain.step(0.003, [measured(q, 0, 0.0, 0.003)]) == [] and plain.stats()["too_old"] == 1
+
+
+def test_online_with_prediction_the_planner_has_its_budget_on_top_of_the_patience(model, q_ref):
+    """fallback 0.25 s, budget 0.125 s: the planner's answer is due 0.125 s after the sample,
+    so silence counts from then; the agent falls back at 0.375 s of silence, not before."""
+    node = agent(model, q_ref, mode="online", fallback_after_s=0.25, compensation="predict",
+                 delay_budget_s=0.125, watchdog_s=10.0)
+    q = q_ref + OFFSET
+    assert node.step(0.3125, [measured(q, 0, 0.3125, 0.3125)]) == []
+    out = node.step(0.375, [measured(q, 1, 0.375, 0.375)])
+    assert events(out) == [("warning", "planner silent for 0.375 s: falling back to the offline gain")]
+    assert commands(out) == [] and node.next_wakeup_s() == 0.5  # scheduled for its instant
+    (command,) = node.step(0.5, [])
+    assert np.max(np.abs(np.array(command.body["u"]) - law_oracle(model, q_ref, q)[rows(2)])) < 1e-12
+    assert node.stats()["fallback_commands"] == 1
+
+
+def test_a_prediction_the_cables_cannot_follow_is_an_error_event_and_no_command(model, q_ref, monkeypatch):
+    from agents.predict import CommandPredictor
+    from plant.model import KinematicsError
+
+    def out_of_reach(self, q, t_s, to_s, **kwargs):
+        raise KinematicsError("out of reach")
+
+    node = predicting(model, q_ref, watchdog_s=10.0)
+    node.step(0.0, [measured(q_ref + OFFSET, 0, 0.0, 0.0)])
+    node.step(0.004, [])
+    monkeypatch.setattr(CommandPredictor, "predict", out_of_reach)
+    out = node.step(0.011, [measured(q_ref + OFFSET, 1, 0.01, 0.011)])
+    assert [o.body for o in out] == [{"level": "error", "text": "sample 1: no prediction (out of reach); no command",
+                                      "node": "agent-2"}]
+    # The fill-in of sample 2 (its measurement never comes) fails the same way.
+    out = node.step(0.024, [])
+    assert [o.body for o in out] == [{"level": "error", "text": "sample 2: no prediction (out of reach); no command",
+                                      "node": "agent-2"}]
+    assert node.stats()["filled_in"] == 1 and node.stats()["commands"] == 1
