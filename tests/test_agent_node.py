@@ -56,7 +56,9 @@ def commands(out):
 
 
 def events(out):
-    return [(o.body["level"], o.body["text"]) for o in out if o.kind == "event"]
+    said = [o for o in out if o.kind == "event"]
+    assert all(o.stream == "event" and o.body["node"].startswith("agent-") for o in said)
+    return [(o.body["level"], o.body["text"]) for o in said]
 
 
 # -- construction -------------------------------------------------------------------------------
@@ -116,6 +118,10 @@ def test_a_measurement_exactly_max_age_old_is_still_used(model, q_ref):
     assert len(node.step(0.75, [measured(q_ref + OFFSET, 0, 0.5, 0.75)])) == 1
     assert node.step(1.0, [measured(q_ref + OFFSET, 1, 0.7, 1.0)]) == []  # 0.3 s old
     assert node.stats()["too_old"] == 1
+    # Two too old and a fresh one in one inbox: both counted, the fresh one still used.
+    out = node.step(2.0, [measured(q_ref + OFFSET, 2, 1.5, 1.9), measured(q_ref + OFFSET, 3, 1.6, 1.95),
+                          measured(q_ref + OFFSET, 4, 1.875, 2.0)])
+    assert [c.body["h"] for c in commands(out)] == [4] and node.stats()["too_old"] == 3
 
 
 # -- the watchdog -------------------------------------------------------------------------------
@@ -131,6 +137,8 @@ def test_the_watchdog_stops_a_moving_robot_exactly_watchdog_after_its_last_input
     assert warning.body["text"] == "watchdog: no input for 0.25 s, robot stopped"
     assert node.stats()["watchdog_stops"] == 1 and node.stats()["commands"] == 2
     assert node.next_wakeup_s() is None and node.step(2.0, []) == []  # stopped: nothing more to stop
+    node.step(3.0, [measured(q_ref + OFFSET, 5, 3.0, 3.0)])
+    assert len(node.step(3.25, [])) == 2 and node.stats()["watchdog_stops"] == 2
 
 
 def test_a_robot_commanded_to_stand_still_needs_no_watchdog(model, q_ref):
@@ -155,6 +163,7 @@ def test_online_the_agent_relays_its_rows_of_the_plan_and_ignores_measurements(m
     u9 = np.arange(1.0, 10.0) / 100
     (command,) = node.step(0.004, [plan(u9, 0, 0.0, 0.004, gain_per_s=7.5)])
     assert command.body == {"robot": 3, "h": 0, "u": [0.07, 0.08, 0.09], "gain_per_s": 7.5, "hold_s": T}
+    assert node.next_wakeup_s() == 0.004 + 3 * T  # a relayed command starts the watchdog too
     assert node.step(0.01, [measured(q_ref + OFFSET, 1, 0.01, 0.01)]) == []  # the planner will answer it
     assert node.step(0.011, [plan(u9, 0, 0.0, 0.011)]) == []  # a repeated plan is stale
     assert node.stats()["stale"] == 1 and node.stats()["fallback_commands"] == 0
@@ -178,10 +187,15 @@ def test_a_silent_planner_makes_the_agent_fall_back_after_exactly_its_patience_a
     (second,) = node.step(0.375, [measured(q, 2, 0.375, 0.375)])  # still falling back: no second warning
     assert second.kind == "command" and node.stats()["fallback_commands"] == 2
     info, relayed = node.step(0.5, [plan(np.ones(9), 3, 0.5, 0.5)])
-    assert (info.body["level"], info.body["text"]) == ("info", "planner heard again: relaying its commands")
+    assert events([info]) == [("info", "planner heard again: relaying its commands")]
     assert relayed.body["u"] == [1.0, 1.0, 1.0]
-    assert node.step(0.625, [measured(q, 4, 0.625, 0.625)]) == []  # heard 0.125 s ago
+    (again,) = node.step(0.5625, [plan(np.ones(9), 4, 0.5625, 0.5625)])  # heard: said once, not again
+    assert again.kind == "command" and again.body["h"] == 4
+    assert node.step(0.625, [measured(q, 4, 0.625, 0.625)]) == []  # heard 0.0625 s ago
     assert node.stats()["fallback_commands"] == 2
+    # Silent again since 0.5625 s: at 0.8125 s that is 0.25 s.
+    warning, _ = node.step(0.8125, [measured(q, 5, 0.8125, 0.8125)])
+    assert warning.body["text"] == "planner silent for 0.25 s: falling back to the offline gain"
 
 
 def test_without_fallback_a_silent_planner_leaves_the_robot_to_the_hold(model, q_ref):
@@ -220,6 +234,7 @@ def test_with_prediction_a_command_waits_for_its_instant(model, q_ref):
     assert node.step(0.001, [measured(q, 0, 0.0, 0.001)]) == []
     assert node.next_wakeup_s() == 0.004
     (command,) = node.step(0.004, [])
+    assert command.body["gain_per_s"] == K and command.body["h"] == 0
     # Nothing issued before it: the prediction is the measured q itself.
     assert np.max(np.abs(np.array(command.body["u"]) - law_oracle(model, q_ref, q)[rows(2)])) < 1e-12
     assert node.stats()["predictions"] >= 1 and node.stats()["commands"] == 1
@@ -244,7 +259,7 @@ def test_a_planners_command_is_held_to_its_apply_at(model, q_ref):
     assert node.step(0.002, [plan(u9, 0, 0.0, 0.002, apply_at_s=0.004)]) == []
     assert node.next_wakeup_s() == 0.004
     (command,) = node.step(0.004, [])
-    assert command.body["u"] == [0.01, 0.02, 0.03] and command.body["h"] == 0
+    assert command.body["u"] == [0.01, 0.02, 0.03] and command.body["h"] == 0 and command.body["gain_per_s"] == 7.0
     out = node.step(0.02, [plan(u9, 1, 0.01, 0.02, apply_at_s=0.014)])
     assert commands(out) == [] and node.stats()["late"] == 1
     assert events(out) == [("warning", "sample 1: the planner's command arrived 6 ms after its instant "
@@ -267,7 +282,7 @@ def test_a_lost_sample_is_filled_in_from_the_model_up_to_the_limit(model, q_ref)
         moved = sum(u * T for u in u_all)  # every command issued so far has run its full hold
         q_hat = model.inverse(model.positions(q0) + moved, q0)
         u_all.append(law_oracle(model, q_ref, q_hat))
-        assert command.body["h"] == h
+        assert command.body["h"] == h and command.body["gain_per_s"] == K
         assert np.max(np.abs(np.array(command.body["u"]) - u_all[-1][rows(2)])) < 1e-9
     assert node.stats()["filled_in"] == FILL_IN_LIMIT
     # The limit reached: only the watchdog is left to wake the agent.
@@ -318,7 +333,72 @@ def test_online_with_prediction_the_planner_has_its_budget_on_top_of_the_patienc
     assert commands(out) == [] and node.next_wakeup_s() == 0.5  # scheduled for its instant
     (command,) = node.step(0.5, [])
     assert np.max(np.abs(np.array(command.body["u"]) - law_oracle(model, q_ref, q)[rows(2)])) < 1e-12
-    assert node.stats()["fallback_commands"] == 1
+    assert command.body["gain_per_s"] == K and node.stats()["fallback_commands"] == 1
+    node.step(0.625, [measured(q, 2, 0.625, 0.625)])
+    assert node.stats()["fallback_commands"] == 2
+
+
+def test_without_prediction_the_budget_adds_nothing_to_the_patience(model, q_ref):
+    node = agent(model, q_ref, mode="online", fallback_after_s=0.25, delay_budget_s=0.125, watchdog_s=10.0)
+    warning, command = node.step(0.25, [measured(q_ref + OFFSET, 0, 0.25, 0.25)])
+    assert warning.body["level"] == "warning" and command.kind == "command"
+
+
+def test_an_agent_that_hears_the_planner_again_fills_nothing_in(model, q_ref):
+    node = agent(model, q_ref, mode="online", fallback_after_s=0.25, compensation="predict", hold_s=0.125,
+                 delay_budget_s=0.0625, sample_time_s=lambda h: h * 0.125, watchdog_s=10.0)
+    q = q_ref + OFFSET
+    node.step(0.375, [measured(q, 3, 0.375, 0.375)])  # falls back
+    node.step(0.4375, [])
+    assert node.next_wakeup_s() == 0.5625  # a fill-in is due
+    node.step(0.5, [plan(np.ones(9), 4, 0.5, 0.5, apply_at_s=0.5625)])  # heard again
+    assert node.falling_back is False and node.next_wakeup_s() == 0.5625  # the plan's own instant
+    node.step(0.5625, [])
+    assert node.next_wakeup_s() == 0.5625 + 10.0  # the watchdog only: no fill-in of sample 5
+    assert node.stats()["filled_in"] == 0
+
+
+@pytest.mark.parametrize("hold_s, first_h, filled", [
+    (0.0625, 0, [1, 2]),  # d + 4 holds = 0.3125 s: sample 2's fill-in is exactly at that horizon, allowed
+    (0.05625, 2, [3]),  # 0.45 T: sample 4's fill-in would be 0.3125 s open loop, beyond 0.2875 s
+])
+def test_fill_ins_stop_where_the_open_loop_would_outlast_the_budget_and_four_holds(model, q_ref, hold_s, first_h,
+                                                                                      filled):
+    """T = 0.125 s, d = 0.0625 s. Fill-ins go on (up to the limit) while the command being
+    filled in lies at most d + (limit + 1) holds after the last measurement: hand counts."""
+    node = agent(model, q_ref, compensation="predict", hold_s=hold_s, delay_budget_s=0.0625,
+                 sample_time_s=lambda h: h * 0.125, watchdog_s=10.0)
+    t0 = first_h * 0.125
+    node.step(t0, [measured(q_ref + OFFSET, first_h, t0, t0)])
+    node.step(t0 + 0.0625, [])
+    seen = []
+    while (t := node.next_wakeup_s()) is not None and t < 5.0:
+        seen += [c.body["h"] for c in commands(node.step(t, []))]
+    assert seen == filled and node.stats()["filled_in"] == len(filled)
+
+
+def test_a_measurement_is_predicted_to_its_instant_by_the_model(model, q_ref):
+    """Sample 0's command (own rows of u0 for every robot, by the common law) runs from 4 ms for
+    one period; sample 1, taken at 10 ms, applies at 14 ms: the prediction is the model's
+    inverse kinematics of the robots moved by u0 for 4 ms, continued from q_1."""
+    node = predicting(model, q_ref, watchdog_s=10.0)
+    q0, q1 = q_ref + OFFSET, q_ref + 0.5 * OFFSET
+    node.step(0.0, [measured(q0, 0, 0.0, 0.0)])
+    node.step(0.004, [])
+    u0 = law_oracle(model, q_ref, q0)
+    node.step(0.011, [measured(q1, 1, 0.01, 0.011)])
+    (command,) = node.step(0.014, [])
+    q_hat = model.inverse(model.positions(q1) + u0 * (0.014 - 0.01), q1)
+    assert np.max(np.abs(np.array(command.body["u"]) - law_oracle(model, q_ref, q_hat)[rows(2)])) < 1e-9
+    assert np.max(np.abs(np.array(command.body["u"]) - law_oracle(model, q_ref, q1)[rows(2)])) > 1e-6
+
+
+def test_the_defaults_are_no_compensation_no_budget_and_no_age_limit(model, q_ref):
+    node = AgentBehaviour(OfflineAgentLaw(model, q_ref, K, 1), mode="offline", hold_s=T, watchdog_s=1.0,
+                          fallback_after_s=None)
+    assert node.delay_budget_s == 0.0 and node.predictor is None
+    (command,) = node.step(1e6, [measured(q_ref + OFFSET, 0, 0.0, 1e6)])  # a million seconds old: used
+    assert command.body["h"] == 0 and "predictions" not in node.stats()
 
 
 def test_a_prediction_the_cables_cannot_follow_is_an_error_event_and_no_command(model, q_ref, monkeypatch):
@@ -340,3 +420,47 @@ def test_a_prediction_the_cables_cannot_follow_is_an_error_event_and_no_command(
     assert [o.body for o in out] == [{"level": "error", "text": "sample 2: no prediction (out of reach); no command",
                                       "node": "agent-2"}]
     assert node.stats()["filled_in"] == 1 and node.stats()["commands"] == 1
+
+
+def test_fill_ins_while_falling_back_are_fallback_commands(model, q_ref):
+    """Online, predicting, the planner silent: sample 3's measurement makes the agent fall back
+    (silence 0.375 s >= patience 0.25 + budget 0.0625 s); sample 4's never comes and is filled
+    in at t_4 + d = 0.5625 s. Hand count: two fallback commands, one of them a fill-in."""
+    node = agent(model, q_ref, mode="online", fallback_after_s=0.25, compensation="predict", hold_s=0.125,
+                 delay_budget_s=0.0625, sample_time_s=lambda h: h * 0.125, watchdog_s=10.0)
+    q = q_ref + OFFSET
+    out = node.step(0.375, [measured(q, 3, 0.375, 0.375)])
+    assert [level for level, _ in events(out)] == ["warning"]
+    assert len(commands(node.step(0.4375, []))) == 1
+    assert node.next_wakeup_s() == 0.5625
+    (fill_in,) = node.step(0.5625, [])
+    assert fill_in.body["h"] == 4
+    assert node.stats()["fallback_commands"] == 2 and node.stats()["filled_in"] == 1
+
+
+def test_the_budget_in_the_late_warning_is_in_milliseconds(model, q_ref):
+    node = agent(model, q_ref, compensation="predict", delay_budget_s=0.0095)
+    out = node.step(0.011, [measured(q_ref + OFFSET, 0, 0.0, 0.011)])
+    assert events(out) == [("warning", "sample 0: a measurement arrived 1.5 ms after its instant "
+                                       "(delay budget 9.5 ms): dropped; later ones are counted")]
+
+
+def test_held_commands_go_out_in_the_order_of_their_instants_not_of_their_arrival(model, q_ref):
+    """Two plans in one inbox, sample 1 for 0.5 s and sample 2 for 0.45 s: sample 2's goes out
+    first, at 0.45 s, and sample 1's at 0.5 s."""
+    node = predicting(model, q_ref, mode="online", fallback_after_s=10.0, watchdog_s=10.0)
+    u9 = np.arange(1.0, 10.0) / 100
+    node.step(0.25, [plan(u9, 1, 0.2, 0.25, apply_at_s=0.5), plan(2 * u9, 2, 0.21, 0.25, apply_at_s=0.45)])
+    assert node.next_wakeup_s() == 0.45
+    (first,) = node.step(0.45, [])
+    (second,) = node.step(0.5, [])
+    assert (first.body["h"], second.body["h"]) == (2, 1)
+
+
+@pytest.mark.parametrize("compensation", ["none", "predict"])
+def test_warm_up_computes_and_keeps_nothing(model, q_ref, compensation):
+    node = agent(model, q_ref, compensation=compensation, delay_budget_s=0.004)
+    before = (dict(node.stats()), node.last_h, node.last_measurement, list(node.pending), node.moving)
+    node.warm_up()
+    assert (dict(node.stats()), node.last_h, node.last_measurement, list(node.pending), node.moving) == before
+    assert node.next_wakeup_s() is None
