@@ -96,10 +96,6 @@ class PlantBehaviour(Behaviour):
 
     def step(self, now_s: float, inbox: Sequence[Received]) -> list[Outgoing]:
         out = self._advance(now_s)
-        for robot in range(N_ROBOTS):
-            if self.expires_s[robot] <= now_s:
-                self.u[3 * robot : 3 * robot + 3] = 0.0
-                self.expires_s[robot] = np.inf
         for message in inbox:
             robot = int(message.body["robot"]) - 1
             self.u[3 * robot : 3 * robot + 3] = np.asarray(message.body["u"], dtype=float)
@@ -109,6 +105,12 @@ class PlantBehaviour(Behaviour):
             if 0 <= h <= self.periods and message.body["gain_per_s"] > 0:
                 self._delay_h[robot].append(h)
                 self._delay_s[robot].append(now_s - self.sample_time_s(h))
+        # After the inbox: a command stepped after its hold ran out (wall time, a late step:
+        # delivered at deliver_s, handed over later) moves nothing, like one that expired now.
+        for robot in range(N_ROBOTS):
+            if self.expires_s[robot] <= now_s:
+                self.u[3 * robot : 3 * robot + 3] = 0.0
+                self.expires_s[robot] = np.inf
         if self.next_sample <= self.periods and self.sample_time_s(self.next_sample) <= now_s:
             self._lateness_s.append(now_s - self.sample_time_s(self.next_sample))
             self.physics.sample(self.next_sample, now_s)
