@@ -14,9 +14,10 @@ import pytest
 
 from transport.behaviour import Outgoing
 from transport.codec import decode, encode, make_message, sender_id
+from transport.graph import NodeSpec, Stream, StreamGraph
 from transport.link import LinkModel, LinkSpec
 from transport.runner import (
-    MAX_LOST_EVENTS, NodeRunner, Scheduler, same_instant_reactions,
+    MAX_LOST_EVENTS, NodeRunner, Scheduler,
 )
 
 Q = [1.3, 1.3, 1.3, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0]
@@ -208,14 +209,14 @@ def test_step_until_goes_on_to_its_own_wake_ups_strictly_before_the_horizon():
 
 # -- the same-instant graph -----------------------------------------------------------------------
 def test_same_instant_reactions_default_to_every_publication_and_refuse_unknown_streams():
-    behaviour = Recorder()
-    assert same_instant_reactions(behaviour) == {"measurement": ("command/robot/1", "event")}
-    behaviour.same_instant_reactions = {"measurement": ("event",)}
-    assert same_instant_reactions(behaviour) == {"measurement": ("event",)}
-    behaviour.same_instant_reactions = {"truth": ("event",)}
-    with pytest.raises(ValueError, match=r"agent-1: same_instant_reactions names streams it does not "
-                                         r"subscribe to: \['truth'\]"):
-        same_instant_reactions(behaviour)
+    node = NodeSpec("agent-1", ("measurement",), ("command/robot/1", "event"))
+    assert node.reacts() == {"measurement": ("command/robot/1", "event")}
+    narrowed = NodeSpec("agent-1", ("measurement",), ("command/robot/1", "event"), reactions={"measurement": ("event",)})
+    assert narrowed.reacts() == {"measurement": ("event",)}
+    wrong = NodeSpec("agent-1", ("measurement",), ("command/robot/1", "event"), reactions={"truth": ("event",)})
+    with pytest.raises(ValueError, match=r"agent-1's reactions name streams it does not subscribe to: \['truth'\]"):
+        StreamGraph((wrong, NodeSpec("sensor", (), ("measurement",))),
+                    (Stream("measurement", "measurement", "sensor"), Stream("command/robot/1", "command", "agent-1")))
 
 
 # -- the clock --------------------------------------------------------------------------------------
