@@ -3,8 +3,9 @@
 Each run of a sweep (one strategy of one cell) is one Dask task. The task is
 :func:`orchestrator.sweep.run_on_worker`: on the worker that takes it, it calls the same
 :meth:`orchestrator.sweep.CellRunner.run` as the local pool, so a run is the same real
-multi-process ``skytow run`` over Zenoh (its own free ports, its own node processes, started by
-the worker), and its row is the same bits whichever backend ran it. Only the scheduling and the
+multi-process ``skytow run`` over Zenoh (its own free ports, on node processes the worker
+started and keeps for the sweep's later runs, as a local job does: stopped when the sweep
+ends, through :func:`on_every_worker`), and its row is the same bits whichever backend ran it. Only the scheduling and the
 collection differ: the client submits every run, takes the rows back in the order they finish
 and hands each to the sweep (which writes it to its journal at once, see
 :mod:`orchestrator.sweep`).
@@ -79,6 +80,15 @@ def run_dask(client, task: Callable[[dict], dict], keys: list[str], payloads: li
     except BaseException:
         client.cancel(list(futures))
         raise
+
+
+def on_every_worker(client, function: Callable, *args) -> None:
+    """``function(*args)`` on every worker still connected (a sweep's clean-up): a worker
+    that is gone or fails it is skipped, with nothing raised."""
+    try:
+        client.run(function, *args, on_error="return")
+    except Exception:  # noqa: BLE001 - the scheduler gone: nothing is left to clean on its workers
+        pass
 
 
 # -- a cluster on this machine: the tests and the bench -----------------------------------------

@@ -384,6 +384,16 @@ def run_on_worker(payload: dict) -> dict:
     return runner.run(Cell(**payload["cell"]), payload["strategy"], path)
 
 
+def release_on_worker(cells_dir: str) -> int:
+    """Run on every worker when a sweep ends: stop the node processes its runs kept on this
+    worker (the runners of the sweep whose cells are in ``cells_dir``); how many runners."""
+    with _WORKER_RUNNERS_LOCK:
+        runners = [_WORKER_RUNNERS.pop(key) for key in [key for key in _WORKER_RUNNERS if key[1] == cells_dir]]
+    for runner in runners:
+        runner.close()
+    return len(runners)
+
+
 # -- the grid -----------------------------------------------------------------------------------
 def default_jobs() -> int:
     try:
@@ -1011,8 +1021,11 @@ def _run_plan(plan: SweepPlan, args, *, jobs: int, client) -> int:
                 cell, strategy, _ = tasks[todo[j]]
                 return _row(cell, strategy, None, radius=base.control.radius, run_dir=None, error=reason)
 
-            dask_backend.run_dask(client, run_on_worker, [keys[i] for i in todo], payloads, on_row=on_row,
-                                  failed_row=failed_row, sweep_id=sweep_dir.name)
+            try:
+                dask_backend.run_dask(client, run_on_worker, [keys[i] for i in todo], payloads, on_row=on_row,
+                                      failed_row=failed_row, sweep_id=sweep_dir.name)
+            finally:
+                dask_backend.on_every_worker(client, release_on_worker, str((sweep_dir / "cells").resolve()))
         elif todo:
             run_cells(runner, [tasks[i] for i in todo], jobs=min(jobs, len(todo)), on_row=on_row)
     except (SweepStopped, KeyboardInterrupt):

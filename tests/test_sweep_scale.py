@@ -311,11 +311,14 @@ def test_a_worker_killed_mid_sweep_loses_no_result(far_scenario, local_sweep, cl
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     orphans: list[int] = []
     try:
+        # A worker runs its cells in itself, on a pool of node processes it starts with its
+        # first cell (their start takes a second or more): a worker with node children has
+        # taken a run and not handed its row back yet.
         def busy_worker():
             for worker in cluster.worker_processes:
-                runs = [c for c in _children(worker.pid) if " cli.main run " in _cmdline(c)]
-                if worker.poll() is None and runs:
-                    return worker, runs
+                nodes = [c for c in _children(worker.pid) if " nodes.main " in _cmdline(c)]
+                if worker.poll() is None and nodes:
+                    return worker, nodes
             return None
 
         _wait(lambda: busy_worker() is not None, SWEEP_TIMEOUT_S, "a worker running a cell")
@@ -331,8 +334,8 @@ def test_a_worker_killed_mid_sweep_loses_no_result(far_scenario, local_sweep, cl
     rows = rows_of(sweep_dir_of(tmp_path))
     assert len(rows) == RUNS and numbers(rows) == numbers(rows_of(local_dir))
     assert error_norms(rows) == error_norms(rows_of(local_dir))
-    # The orphaned skytow run finishes its run and exits (its nodes follow it).
-    _wait(lambda: not any(_running(pid) for pid in orphans), 300, f"the killed worker's run {orphans} to end")
+    # The killed worker's node processes (orphans now) see their parent gone and exit.
+    _wait(lambda: not any(_running(pid) for pid in orphans), 300, f"the killed worker's nodes {orphans} to end")
 
 
 def test_the_bench_figures_compare_median_rates_side_by_side(monkeypatch, tmp_path):
