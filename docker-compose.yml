@@ -189,8 +189,9 @@ services:
       - ./runs:/runs
 
   # Optional, profile "dask" (not started otherwise): a Dask scheduler, workers and a sweep
-  # on them (README, "Sweeps on a Dask cluster"). Each run of the sweep is a `skytow run` with
-  # its own local Zenoh session inside the worker container that takes it; the workers write
+  # on them (docs/robustness.md, "Sweeps at scale"). Each run of the sweep is a `skytow run`
+  # (authenticated, with its own local Zenoh session) inside the worker container that takes
+  # it, on node processes the worker keeps for the sweep's later runs; the workers write
   # the runs' folders into ./runs, where the sweep service reads nothing back (the rows come
   # over Dask) but the folders stay for a closer look.
   #   docker compose --profile dask up --build --scale dask-worker=2 --exit-code-from sweep
@@ -209,7 +210,7 @@ services:
     depends_on:
       dask-scheduler:
         condition: service_started
-    # One run at a time per worker; no nanny: the run's node processes are children of the
+    # One run at a time per worker; no nanny: the runs' node processes are children of the
     # worker process itself. It leaves when the scheduler has been gone for a minute.
     # As the owner of ./runs (setpriv, as the orchestrator service does), so the runs are yours.
     command:

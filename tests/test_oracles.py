@@ -325,8 +325,9 @@ def test_a_constant_delay_against_the_model_only_oracle(model):
 
 # -- 10: the sweep's worst seed and the heatmap's axes ---------------------------------------------
 def row(latency, loss, seed, *, final, reach=None, status="ok", diverged_after=None):
-    return {"strategy": "offline", "latency_ms": latency, "loss": loss, "seed": seed, "status": status,
-            "final_error": final, "time_to_1e-6_s": reach, "diverged_after_s": diverged_after}
+    return {"strategy": "offline", "latency_ms": latency, "loss": loss, "loss_model": "bernoulli", "hold": "period",
+            "compensation": "none", "seed": seed, "status": status, "final_error": final, "time_to_1e-6_s": reach,
+            "converged": status == "ok" and final < 1e-6, "diverged_after_s": diverged_after}
 
 
 def test_the_sweep_reports_the_worst_seed():
@@ -340,8 +341,13 @@ def test_the_sweep_reports_the_worst_seed():
         [row(0.0, 0.3, 0, final=1e-9, reach=0.2),
          row(0.0, 0.3, 1, final=5.0, status="diverged", diverged_after=0.07)],
     ]
-    texts = [sweep.grid_table(cell, "offline", axes).splitlines()[-1].split("  ")[-1].strip() for cell in cells]
-    assert texts == ["0.30 s", "never (2.0e-03)", "never (3.0e-03)", "DIVERGED (0.07 s)"]
+    # The worst seed of each cell, by hand: the slowest; the one that never converged; the
+    # larger final |e|; the one that diverged.
+    worst = [(stats["worst_seed"], stats["worst"]) for stats in map(sweep.cell_stats, cells)]
+    assert worst == [(1, "0.30 s"), (1, "never (2.0e-03)"), (0, "never (3.0e-03)"), (1, "DIVERGED (0.07 s)")]
+    # The stats table says the same in its last column.
+    table = sweep.stats_table(cells[0], axes).splitlines()[-1]
+    assert table.rstrip().endswith("1: 0.30 s")
 
 
 def test_the_heatmap_grid_is_latency_by_loss():
