@@ -39,31 +39,21 @@ class NodeSpec:
     wrapper: tuple[str, ...] = ()
 
 
-class ProcessGroup:
-    """The node processes of one run; a context manager that always stops them all."""
+class _NodeProcesses:
+    """What every group of node processes offers the run: the process of each node by name
+    (:attr:`processes`), every (name, pid) it used (:attr:`started`), a kill, the exits, the logs."""
 
     def __init__(self, log_dir: Path):
         self.log_dir = log_dir
         self.processes: dict[str, subprocess.Popen] = {}
-        self.logs = {}
         self.started: list[tuple[str, int]] = []  # (name, pid) of every process ever started
 
-    def start(self, spec: NodeSpec) -> subprocess.Popen:
-        """Start ``spec`` (again, if a process of that name ran before and has exited)."""
-        previous = self.processes.get(spec.name)
+    def _may_start(self, name: str) -> None:
+        """Refuse to start ``name`` while its last process runs; make the log folder."""
+        previous = self.processes.get(name)
         if previous is not None and previous.poll() is None:
-            raise RuntimeError(f"node {spec.name} is still running (pid {previous.pid}); kill it before a restart")
+            raise RuntimeError(f"node {name} is still running (pid {previous.pid}); kill it before a restart")
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        if spec.name in self.logs:
-            self.logs[spec.name].close()
-        log = open(self.log_dir / f"{spec.name}.log", "ab")
-        self.logs[spec.name] = log
-        env = os.environ | {"PYTHONUNBUFFERED": "1"} | spec.env
-        process = subprocess.Popen([*spec.wrapper, *spec.args], stdout=log, stderr=subprocess.STDOUT,
-                                   stdin=subprocess.DEVNULL, env=env)
-        self.processes[spec.name] = process
-        self.started.append((spec.name, process.pid))
-        return process
 
     def kill(self, name: str) -> int:
         """``kill -9`` node ``name`` by the pid we started, reap it; its pid."""
@@ -74,7 +64,7 @@ class ProcessGroup:
         return process.pid
 
     def exited(self) -> dict[str, int]:
-        """Nodes that have exited, with their exit status."""
+        """Nodes whose process has exited, with their exit status."""
         return {name: p.returncode for name, p in self.processes.items() if p.poll() is not None}
 
     def log_tail(self, name: str, lines: int = 8) -> str:
@@ -82,6 +72,28 @@ class ProcessGroup:
         if not path.exists():
             return ""
         return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
+
+
+class ProcessGroup(_NodeProcesses):
+    """The node processes of one run; a context manager that always stops them all."""
+
+    def __init__(self, log_dir: Path):
+        super().__init__(log_dir)
+        self.logs = {}
+
+    def start(self, spec: NodeSpec) -> subprocess.Popen:
+        """Start ``spec`` (again, if a process of that name ran before and has exited)."""
+        self._may_start(spec.name)
+        if spec.name in self.logs:
+            self.logs[spec.name].close()
+        log = open(self.log_dir / f"{spec.name}.log", "ab")
+        self.logs[spec.name] = log
+        env = os.environ | {"PYTHONUNBUFFERED": "1"} | spec.env
+        process = subprocess.Popen([*spec.wrapper, *spec.args], stdout=log, stderr=subprocess.STDOUT,
+                                   stdin=subprocess.DEVNULL, env=env)
+        self.processes[spec.name] = process
+        self.started.append((spec.name, process.pid))
+        return process
 
     def stop(self, grace_s: float = STOP_GRACE_S) -> dict[str, int]:
         """SIGTERM every live node, wait up to ``grace_s``, SIGKILL the rest; exit statuses."""
@@ -288,46 +300,24 @@ class NodePool:
         return False
 
 
-class PartGroup:
+class PartGroup(_NodeProcesses):
     """One part's view of a :class:`NodePool`, with :class:`ProcessGroup`'s interface: the
     process serving each node in this part (:attr:`processes`), the pids it used
     (:attr:`started`), the part's logs. Leaving it retires every node that has not finished
     the part, so nothing of an unfinished part reaches the next."""
 
     def __init__(self, pool: NodePool, log_dir: Path):
-        self.pool, self.log_dir = pool, log_dir
-        self.processes: dict[str, subprocess.Popen] = {}
+        super().__init__(log_dir)
+        self.pool = pool
         self.parts: dict[str, str] = {}
-        self.started: list[tuple[str, int]] = []
 
     def start(self, spec: PartSpec) -> subprocess.Popen:
         """Give ``spec`` to a pooled process (again, after a fault, if the last one has exited)."""
-        previous = self.processes.get(spec.name)
-        if previous is not None and previous.poll() is None:
-            raise RuntimeError(f"node {spec.name} is still running (pid {previous.pid}); kill it before a restart")
-        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self._may_start(spec.name)
         process = self.pool.acquire(spec, self.log_dir / f"{spec.name}.log")
         self.processes[spec.name], self.parts[spec.name] = process, spec.part
         self.started.append((spec.name, process.pid))
         return process
-
-    def kill(self, name: str) -> int:
-        """``kill -9`` node ``name`` by the pid we started, reap it; its pid."""
-        process = self.processes[name]
-        if process.poll() is None:
-            process.send_signal(signal.SIGKILL)
-        process.wait()
-        return process.pid
-
-    def exited(self) -> dict[str, int]:
-        """Nodes of this part whose process has exited, with their exit status."""
-        return {name: p.returncode for name, p in self.processes.items() if p.poll() is not None}
-
-    def log_tail(self, name: str, lines: int = 8) -> str:
-        path = self.log_dir / f"{name}.log"
-        if not path.exists():
-            return ""
-        return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
 
     def _settled(self, name: str) -> bool:
         return self.processes[name].poll() is not None or self.pool.finished(name, self.parts[name])

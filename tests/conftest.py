@@ -62,6 +62,21 @@ def run_cli():
     return run
 
 
+# mu_hat of the paper's far ball, rounded: the sweeps' tests give it, so no cell designs a gain.
+FAR_MU = 1.983
+
+
+@pytest.fixture(scope="session")
+def far_scenario(tmp_path_factory):
+    """The paper's far initial condition with ``mu`` given (a resolved scenario JSON)."""
+    from system import scenario as scenarios
+
+    path = tmp_path_factory.mktemp("scenario") / "far.json"
+    far = scenarios.with_overrides(scenarios.load(SCENARIOS / "paper-far-online.toml"), {"control": {"mu": FAR_MU}})
+    path.write_text(far.to_json())
+    return path
+
+
 # -- hypothesis: derandomised in CI -------------------------------------------------------
 # Locally the examples are random (new ones every run, failures kept in .hypothesis/); in CI
 # (CI set) they are derived from each test alone, so whether a change is caught never

@@ -13,15 +13,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import SCENARIOS
-from system import scenario as scenarios
 from cli.main import main
 from orchestrator.sweep import ROW_KEYS, Cell, _row
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 USAGE = 2
 # mu_hat (19) of the paper-far ball (r = 0.5, 2000 samples, seed 0), rounded: any mu will do here.
-MU = 1.983
 PERIODS = 8
 PERIOD_S = 0.01
 REQUIRED_KEYS = {"strategy", "latency_ms", "loss", "loss_model", "hold", "seed", "final_error", "time_to_1e-6_s",
@@ -30,15 +27,6 @@ REQUIRED_KEYS = {"strategy", "latency_ms", "loss", "loss_model", "hold", "seed",
 NUMBERS = ("error_0", "final_error", "time_to_1e-6_s", "max_error", "left_ball", "converged", "sent", "lost",
            "late", "duplicated", "commands_applied", "watchdog_stops")
 SWEEP_TIMEOUT_S = 240.0
-
-
-@pytest.fixture(scope="module")
-def far_scenario(tmp_path_factory):
-    """The paper's far initial condition with ``mu`` given (a resolved scenario JSON)."""
-    path = tmp_path_factory.mktemp("scenario") / "far.json"
-    far = scenarios.with_overrides(scenarios.load(SCENARIOS / "paper-far-online.toml"), {"control": {"mu": MU}})
-    path.write_text(far.to_json())
-    return path
 
 
 def sweep_json(run_cli, *args) -> list[dict]:

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
 import signal
 import subprocess
@@ -19,14 +18,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from conftest import REPO, SCENARIOS
-from system import scenario as scenarios
+from conftest import REPO
 from cli.main import main
 from orchestrator.dask_backend import LocalDaskCluster
 from orchestrator.sweep import JOURNAL_FILE, Journal, cell_stats, quantile, stats_text
 
 USAGE = 2
-MU = 1.983  # mu_hat of the paper-far ball, rounded (as in test_sweep.py): any mu will do
 PERIODS = 8
 # The grid every live test here runs: 2 cells x 2 seeds of the offline strategy, 4 runs.
 GRID = ("--latency-ms", "0,20", "--loss", "0.3", "--strategy", "offline", "--seeds", "2", "--periods", str(PERIODS))
@@ -101,14 +98,6 @@ def test_the_journal_keeps_each_tasks_last_row_and_skips_a_torn_line(tmp_path):
 
 
 # -- bad input: one line, exit 2, nothing written ------------------------------------------------
-@pytest.fixture(scope="module")
-def far_scenario(tmp_path_factory):
-    path = tmp_path_factory.mktemp("scenario") / "far.json"
-    far = scenarios.with_overrides(scenarios.load(SCENARIOS / "paper-far-online.toml"), {"control": {"mu": MU}})
-    path.write_text(far.to_json())
-    return path
-
-
 @pytest.mark.parametrize("args, message", [
     (["--resume", "{tmp}", "--seeds", "3"], r"^skytow sweep: --resume takes the grid from .*plan.json; drop --seeds$"),
     (["--resume", "{tmp}", "--periods", "5"], r"^skytow sweep: --resume takes the scenario from .*; drop --periods$"),
