@@ -254,8 +254,10 @@ msgpack_values = st.recursive(
 
 
 @settings(max_examples=400, deadline=None)
-@given(st.dictionaries(st.sampled_from(sorted(measurement()) + ["x"]), msgpack_values))
+@given(st.dictionaries(st.sampled_from(sorted(measurement()) + ["x"]), msgpack_values, max_size=4))
 def test_decode_fuzz_near_miss_maps(fields):
+    """A valid measurement with up to four fields replaced by arbitrary msgpack values (a near
+    miss: the arbitrary maps and bytes are test_hostile_decoder's): refused or sound."""
     wire = measurement() | fields
     try:
         message = decode(msgpack.packb(wire, use_bin_type=True))
