@@ -77,6 +77,8 @@ JOURNAL_NAME = "trace.journal"
 # Sim clock: between grants, who is alive is looked at on every liveliness event and at
 # least this often (a process's exit is polled, and polling six of them each grant costs).
 MEMBERSHIP_POLL_S = 0.05
+# How long a death seen by its token waits for its process to be reaped, for its exit status.
+UNREAPED_WAIT_S = 1.0
 # Wall clock: the nodes get this long between the start message and t = 0.
 WALL_START_DELAY_S = 0.5
 WALL_END_MARGIN_S = 0.2
@@ -206,6 +208,10 @@ class BusRun:
         self.events: list[dict] = []
         self.dead: dict[str, bool] = {}  # dead node -> its token has been seen gone since
         self.buried: set[int] = set()  # pids whose death was recorded
+        # Deaths seen by their liveliness token before their process was reaped (a killed
+        # process's sockets close before it becomes a zombie): (death, pid, until), the exit
+        # status filled in if the process exits by ``until`` (monotonic; later, it was alive).
+        self._unreaped: list[tuple[dict, int, float]] = []
         self.deaths: list[dict] = []
         self.rejoins: list[dict] = []
         self.incarnations = {name: 0 for name in self.nodes}
@@ -338,6 +344,9 @@ class BusRun:
                 if not token or process_died:
                     died.append(name)
                     self._record_death(name, now_s, exited.get(name))
+                    if name not in exited and name in group.processes:
+                        self._unreaped.append((self.deaths[-1], group.processes[name].pid,
+                                               time.monotonic() + UNREAPED_WAIT_S))
                     self.dead[name] = not token
                     if name in group.processes:
                         self.buried.add(group.processes[name].pid)
@@ -349,6 +358,16 @@ class BusRun:
                 self.rejoins.append({"node": name, "t_s": now_s, "incarnation": self.incarnations[name]})
                 self._event("orchestrator", "info", f"node {name} rejoined at t = {now_s:.4f} s ({self.clock} time), "
                                                     f"incarnation {self.incarnations[name]}", t_s=now_s)
+        pending = []
+        for death, pid, until in self._unreaped:
+            process = group.processes.get(death["node"])
+            if process is None or process.pid != pid or time.monotonic() > until:
+                continue  # replaced, or alive past the wait (cut off, not killed): unknown
+            if process.poll() is None:
+                pending.append((death, pid, until))
+            else:
+                death["exit_status"] = process.returncode
+        self._unreaped = pending
         return died, rejoined
 
     def _record_death(self, name: str, now_s: float, exit_status: int | None) -> None:

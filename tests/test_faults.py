@@ -139,3 +139,55 @@ def build_gain(scenario) -> float:
     from system import build
 
     return build.design_gain(scenario).gain_per_s
+
+
+class _Process:
+    def __init__(self, pid: int):
+        self.pid, self.returncode = pid, None
+
+    def poll(self):
+        return self.returncode
+
+
+class _Group:
+    def __init__(self, names):
+        self.processes = {name: _Process(1000 + i) for i, name in enumerate(names)}
+
+    def exited(self):
+        return {name: p.returncode for name, p in self.processes.items() if p.returncode is not None}
+
+
+class _Watcher:
+    def __init__(self, keys):
+        self.keys = set(keys)
+
+    def alive(self):
+        return set(self.keys)
+
+
+def test_a_death_seen_by_its_token_before_its_process_is_reaped_gets_its_exit_status(tmp_path, monkeypatch):
+    """A SIGKILLed process's sockets close before it is a zombie, so the orchestrator may see
+    its liveliness token go before its exit: the death is recorded then, and its exit status
+    filled in when the process is reaped within the wait; a process still alive past the
+    wait (a node cut off, not killed) leaves it unknown."""
+    from orchestrator import run as run_module
+
+    bus, _ = bus_run(tmp_path)
+    group = _Group(bus.nodes)
+    watcher = _Watcher(bus._alive_key(name) for name in bus.nodes)
+    assert bus._watch(watcher, group, 0.10) == ([], [])
+    watcher.keys.discard(bus._alive_key("sensor"))
+    assert bus._watch(watcher, group, 0.11) == (["sensor"], [])
+    assert bus.deaths == [{"node": "sensor", "t_s": 0.11, "clock": "sim", "exit_status": None}]
+    bus._watch(watcher, group, 0.12)
+    assert bus.deaths[0]["exit_status"] is None  # not reaped yet
+    group.processes["sensor"].returncode = -signal.SIGKILL
+    bus._watch(watcher, group, 0.13)
+    assert bus.deaths == [{"node": "sensor", "t_s": 0.11, "clock": "sim", "exit_status": -signal.SIGKILL}]
+    # Past the wait: the process that exits later is not this death's.
+    monkeypatch.setattr(run_module, "UNREAPED_WAIT_S", -1.0)
+    watcher.keys.discard(bus._alive_key("agent-1"))
+    assert bus._watch(watcher, group, 0.14) == (["agent-1"], [])
+    group.processes["agent-1"].returncode = 0
+    bus._watch(watcher, group, 0.15)
+    assert bus.deaths[1] == {"node": "agent-1", "t_s": 0.14, "clock": "sim", "exit_status": None}

@@ -103,8 +103,9 @@ def test_partition_stops_the_robots_and_the_run_resumes(namespaces, tmp_path):
     cut_s, restore_s = report["marks"]["cut_s"], report["marks"]["restore_s"]
     assert report["deaths"] == [], "a 1 s partition is no death (the Zenoh lease is longer)"
     # While the link is down the robots stop: within two periods of the cut, until the restore.
-    down = [u for t, u in report["samples"] if cut_s + 2 * PERIOD_S + 0.05 <= t <= restore_s]
-    assert len(down) > 50 and all(not any(u) for u in down)
+    down = [(t, u) for t, u in report["samples"] if cut_s + 2 * PERIOD_S + 0.05 <= t <= restore_s]
+    moving = [round(t - cut_s, 4) for t, u in down if any(u)]
+    assert len(down) > 50 and not moving, f"robots moving at these times after the cut (s): {moving[:20]}"
     moving_after = [t for t, u in report["samples"] if t > restore_s and any(u)]
     assert moving_after, "the robots never moved again after the link came back"
     errors = report["error_norm"]
