@@ -194,8 +194,9 @@ services:
   # it, on node processes the worker keeps for the sweep's later runs; the workers write
   # the runs' folders into ./runs, where the sweep service reads nothing back (the rows come
   # over Dask) but the folders stay for a closer look.
-  #   docker compose --profile dask up --build --scale dask-worker=2 --exit-code-from sweep
-  #   SKYTOW_SWEEP_ARGS="--latency-ms 0,10,20 --loss 0,0.3 --seeds 5" docker compose --profile dask up ...
+  # Name the sweep service: a bare `up` would start the deployment's services beside it.
+  #   docker compose --profile dask up --build --scale dask-worker=2 --exit-code-from sweep sweep
+  #   SKYTOW_SWEEP_ARGS="--latency-ms 0,10,20 --loss 0,0.3 --seeds 5" docker compose --profile dask up ... sweep
   dask-scheduler:
     image: skytow:local
     build: .

@@ -357,6 +357,33 @@ def test_a_failed_start_ends_at_once(compose):
     say("failed start: orchestrator exit 2, the node services left at once")
 
 
+def test_the_dask_profile_runs_a_sweep_on_two_workers(compose):
+    """docs/robustness.md's command: a scheduler, two workers and a sweep on them; every run
+    done on the cluster, its row in the sweep's folder under ./runs (the next test checks who
+    owns them), and the deployment's own services not started beside it."""
+    args = "--latency-ms 0,10 --loss 0.3 --strategy offline --seeds 2 --periods 20"
+    done = compose("--profile", "dask", "up", "--build", "--scale", "dask-worker=2", "--exit-code-from", "sweep",
+                   "sweep", extra={"SKYTOW_SWEEP_ARGS": args})
+    output = done.stdout + done.stderr
+    try:
+        assert done.returncode == 0, output[-4000:]
+        assert containers(compose, "orchestrator", all_=True) == [] and containers(compose, "plant", all_=True) == []
+        assert len(containers(compose, "dask-worker", all_=True)) == 2
+        (sweep_dir,) = (compose.project / "runs").glob("sweep-*")
+        summary = json.loads((sweep_dir / "sweep.json").read_text())
+        assert (summary["status"], summary["backend"], summary["runs_total"], summary["runs_run"]) == \
+            ("ok", "dask", 4, 4), summary["status"]
+        assert sorted((row["latency_ms"], row["seed"]) for row in summary["rows"]) == [
+            (0.0, 0), (0.0, 1), (10.0, 0), (10.0, 1)]
+        assert all(row["status"] in ("ok", "diverged") and row["error"] is None for row in summary["rows"])
+        assert all((compose.project / "runs" / Path(row["run_dir"]).relative_to("/runs")).is_dir()
+                   for row in summary["rows"])
+    finally:
+        down = compose("--profile", "dask", "down", "-t", "5", timeout=120)
+        say(f"dask profile: exit {done.returncode}; down: exit status {down.returncode}")
+    say(f"dask profile: a sweep of 4 runs on 2 workers, status ok, in {sweep_dir.name}")
+
+
 def test_the_results_belong_to_the_checkouts_owner(compose):
     runs = compose.project / "runs"
     owners = {(path.stat().st_uid, path.stat().st_gid) for path in [runs, *runs.rglob("*")]}
