@@ -213,11 +213,15 @@ services:
         condition: service_started
     # One run at a time per worker; no nanny: the runs' node processes are children of the
     # worker process itself. It leaves when the scheduler has been gone for a minute.
-    # As the owner of ./runs (setpriv, as the orchestrator service does), so the runs are yours.
+    # As the owner of ./runs (setpriv, as the orchestrator service does), so the runs are
+    # yours; a ./runs that Docker made (root's) is first given to the checkout's owner, as the
+    # secrets service does for the deployment.
     command:
       - sh
       - -c
       - >-
+        owner="$$(stat -c %u:%g /project/docker-compose.yml)";
+        if [ "$$(stat -c %u /runs)" = 0 ]; then chown "$$owner" /runs; fi;
         exec setpriv --reuid="$$(stat -c %u /runs)" --regid="$$(stat -c %g /runs)" --clear-groups
         dask worker tcp://dask-scheduler:8786 --nthreads 1 --no-nanny --no-dashboard --death-timeout 60
     user: root
@@ -225,6 +229,7 @@ services:
       MPLCONFIGDIR: /tmp/matplotlib
     volumes:
       - ./runs:/runs
+      - ./docker-compose.yml:/project/docker-compose.yml:ro
     init: true
     restart: "no"
 
@@ -241,12 +246,15 @@ services:
       - sh
       - -c
       - >-
+        owner="$$(stat -c %u:%g /project/docker-compose.yml)";
+        if [ "$$(stat -c %u /runs)" = 0 ]; then chown "$$owner" /runs; fi;
         exec setpriv --reuid="$$(stat -c %u /runs)" --regid="$$(stat -c %g /runs)" --clear-groups
         skytow sweep ${SKYTOW_SWEEP_SCENARIO:-scenarios/paper-far-online.toml}
         ${SKYTOW_SWEEP_ARGS:---latency-ms 0,10 --loss 0,0.3 --seeds 2}
         --scheduler tcp://dask-scheduler:8786 --out /runs
     volumes:
       - ./runs:/runs
+      - ./docker-compose.yml:/project/docker-compose.yml:ro
     init: true
     restart: "no"
 

@@ -378,6 +378,9 @@ def test_the_dask_profile_runs_a_sweep_on_two_workers(compose):
         assert all(row["status"] in ("ok", "diverged") and row["error"] is None for row in summary["rows"])
         assert all((compose.project / "runs" / Path(row["run_dir"]).relative_to("/runs")).is_dir()
                    for row in summary["rows"])
+        # The results are the checkout's owner's, even where ./runs did not exist before.
+        owners = {(path.stat().st_uid, path.stat().st_gid) for path in [sweep_dir, *sweep_dir.rglob("*")]}
+        assert owners == {(OWNER_UID, OWNER_UID)}, owners
     finally:
         down = compose("--profile", "dask", "down", "-t", "5", timeout=120)
         say(f"dask profile: exit {done.returncode}; down: exit status {down.returncode}")
