@@ -111,7 +111,8 @@ def test_services_are_the_documented_ones():
     assert all(service["profiles"] == ["dask"] for service in dask.values())
     assert "dask worker tcp://dask-scheduler:8786 --nthreads 1 --no-nanny" in dask["dask-worker"]["command"][-1]
     assert "--scheduler tcp://dask-scheduler:8786 --out /runs" in dask["sweep"]["command"][-1]
-    assert dask["sweep"]["volumes"] == dask["dask-worker"]["volumes"] == ["./runs:/runs"]
+    assert dask["sweep"]["volumes"] == dask["dask-worker"]["volumes"] == [
+        "./runs:/runs", "./docker-compose.yml:/project/docker-compose.yml:ro"]  # the results, and who owns them
     assert services["router"]["image"] == "eclipse/zenoh:1.10.2"
     for name in (*NODE_SERVICES, "orchestrator"):
         assert services[name]["environment"]["SKYTOW_ZENOH_ROUTER"] == "tcp/router:7447", name
