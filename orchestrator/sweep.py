@@ -167,7 +167,7 @@ class SweepAxes:
             holds=_choices("--hold", grid["hold"], HOLD_POLICIES),
             seeds=tuple(range(grid["seeds"])), strategies=strategies,
             compensations=_choices("--compensation", grid["compensation"], COMPENSATIONS),
-            delay_budget_ms=_budget(getattr(args, "delay_budget_ms", None)),
+            delay_budget_ms=_budget(args.delay_budget_ms),
         )
 
     @classmethod
@@ -891,7 +891,7 @@ class SweepPlan:
     done: dict[str, dict]
 
 
-def _grid(args) -> tuple[SweepAxes, Scenario]:
+def _grid(args: SweepOptions) -> tuple[SweepAxes, Scenario]:
     """The axes and the base scenario, every cell checked: a bad one fails before anything runs."""
     axes = SweepAxes.from_args(args)
     base = _base_scenario(args)
@@ -900,17 +900,17 @@ def _grid(args) -> tuple[SweepAxes, Scenario]:
     return axes, base
 
 
-def _new_plan(args, axes: SweepAxes, base: Scenario) -> SweepPlan:
+def _new_plan(args: SweepOptions, axes: SweepAxes, base: Scenario) -> SweepPlan:
     base = _with_gain(base, quiet=args.json or args.quiet)
     sweep_dir = Path(args.out) / new_run_id(f"sweep-{base.scenario.name}")
     sweep_dir.mkdir(parents=True)
-    insecure = bool(getattr(args, "insecure", False))
+    insecure = args.insecure
     (sweep_dir / BASE_FILE).write_text(base.to_json())
     write_json(sweep_dir / PLAN_FILE, {"axes": axes.to_dict(), "insecure": insecure, "base_scenario": BASE_FILE})
     return SweepPlan(sweep_dir, base, axes, insecure, {})
 
 
-def _resume_plan(args) -> SweepPlan:
+def _resume_plan(args: SweepOptions) -> SweepPlan:
     """The plan of the sweep in ``--resume DIR`` and the runs it already has: those of its
     journal, or of its ``sweep.json`` for a sweep written before there was a journal."""
     for key in GRID_DEFAULTS:
@@ -929,7 +929,7 @@ def _resume_plan(args) -> SweepPlan:
             axes, insecure = SweepAxes.from_dict(plan["axes"]), bool(plan["insecure"])
         elif summary_path.is_file():
             summary = json.loads(summary_path.read_text())
-            axes, insecure = SweepAxes.from_dict(summary["axes"]), bool(getattr(args, "insecure", False))
+            axes, insecure = SweepAxes.from_dict(summary["axes"]), args.insecure
             (sweep_dir / BASE_FILE).write_text(json.dumps(summary["scenario"], indent=2))
             for row in summary["rows"]:
                 cell = Cell(row["latency_ms"], row["loss"], row["loss_model"], row["hold"], row["seed"],
@@ -942,7 +942,7 @@ def _resume_plan(args) -> SweepPlan:
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as error:
         raise ScenarioError(f"--resume {sweep_dir}: its {PLAN_FILE} is unreadable ({type(error).__name__}: "
                             f"{error}); start the sweep anew") from None
-    if getattr(args, "insecure", False) and not insecure:
+    if args.insecure and not insecure:
         raise ScenarioError(f"--resume {sweep_dir}: the sweep ran with authentication; drop --insecure")
     done.update(Journal.read(sweep_dir / JOURNAL_FILE))
     # Only results are kept: a failed run (or one a stop cut short) is run again.
@@ -950,24 +950,24 @@ def _resume_plan(args) -> SweepPlan:
     return SweepPlan(sweep_dir, base, axes, insecure, done)
 
 
-def _jobs(args) -> int:
+def _jobs(args: SweepOptions) -> int:
     jobs = args.jobs if args.jobs is not None else default_jobs()
     if jobs < 1:
         raise ScenarioError(f"--jobs: expected a number of parallel cells >= 1, got {jobs}")
-    if args.jobs is not None and getattr(args, "scheduler", None):
+    if args.jobs is not None and args.scheduler:
         raise ScenarioError("--jobs: with --scheduler the cluster's workers decide how many runs go at once "
                             "(dask worker --nthreads); drop --jobs")
     return jobs
 
 
-def sweep_command(args) -> int:
+def sweep_command(args: SweepOptions) -> int:
     jobs = _jobs(args)
-    resume = getattr(args, "resume", None)
+    resume = args.resume
     plan = _resume_plan(args) if resume else None
     if plan is None:
         axes, base = _grid(args)
     client = None
-    if getattr(args, "scheduler", None):
+    if args.scheduler:
         from orchestrator import dask_backend
 
         client = dask_backend.connect(args.scheduler)  # no scheduler: an error before anything is written
@@ -980,7 +980,7 @@ def sweep_command(args) -> int:
             client.close()
 
 
-def _run_plan(plan: SweepPlan, args, *, jobs: int, client) -> int:
+def _run_plan(plan: SweepPlan, args: SweepOptions, *, jobs: int, client) -> int:
     sweep_dir, base, axes = plan.sweep_dir, plan.base, plan.axes
     quiet = args.json or args.quiet
     tasks = [(cell, strategy, path) for cell, path in _prepare_cells(base, axes, sweep_dir / "cells")
@@ -991,7 +991,7 @@ def _run_plan(plan: SweepPlan, args, *, jobs: int, client) -> int:
     todo = [i for i in range(len(tasks)) if i not in results]
     backend = (f"Dask {args.scheduler}" if client is not None else f"{min(jobs, len(todo))} local jobs" if todo
                else "nothing to run")
-    if getattr(args, "resume", None) and not quiet:
+    if args.resume and not quiet:
         print(f"sweep: resuming {sweep_dir}: {kept} of {len(tasks)} runs already done, {len(todo)} to run "
               f"({backend})", file=sys.stderr)
     runner = CellRunner(radius=base.control.radius, cells_dir=sweep_dir / "cells", insecure=plan.insecure)
@@ -1044,7 +1044,7 @@ def _run_plan(plan: SweepPlan, args, *, jobs: int, client) -> int:
     rate = throughput(ran, wall_s)
     write_json(sweep_dir / "sweep.json", {
         "sweep_dir": str(sweep_dir), "status": status, "wall_s": wall_s, "jobs": None if client is not None else jobs,
-        "backend": "dask" if client is not None else "local", "scheduler": getattr(args, "scheduler", None),
+        "backend": "dask" if client is not None else "local", "scheduler": args.scheduler,
         "runs_total": len(tasks), "runs_kept": kept, "runs_run": ran, "runs_per_min": rate,
         "scenario": base.to_dict(), "axes": axes.to_dict(), "converged_error": CONVERGED_ERROR,
         "heatmaps": pngs, "cells": all_cell_stats(rows, axes), "rows": rows,
