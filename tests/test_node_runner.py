@@ -16,7 +16,7 @@ from transport.behaviour import Outgoing
 from transport.codec import decode, encode, make_message, sender_id
 from transport.link import LinkModel, LinkSpec
 from transport.runner import (
-    MAX_LOST_EVENTS, NodeRunner, Scheduler, same_instant_reactions,
+    MAX_LOST_EVENTS, NodeRunner, Scheduler,
 )
 
 Q = [1.3, 1.3, 1.3, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0]
@@ -204,18 +204,6 @@ def test_step_until_goes_on_to_its_own_wake_ups_strictly_before_the_horizon():
     # No horizon (None): one step only.
     behaviour3 = Recorder([[]], wakeup=0.5)
     assert runner_of(behaviour3).step_until(0.0, [], None) == ([], 0.0) and len(behaviour3.steps) == 1
-
-
-# -- the same-instant graph -----------------------------------------------------------------------
-def test_same_instant_reactions_default_to_every_publication_and_refuse_unknown_streams():
-    behaviour = Recorder()
-    assert same_instant_reactions(behaviour) == {"measurement": ("command/robot/1", "event")}
-    behaviour.same_instant_reactions = {"measurement": ("event",)}
-    assert same_instant_reactions(behaviour) == {"measurement": ("event",)}
-    behaviour.same_instant_reactions = {"truth": ("event",)}
-    with pytest.raises(ValueError, match=r"agent-1: same_instant_reactions names streams it does not "
-                                         r"subscribe to: \['truth'\]"):
-        same_instant_reactions(behaviour)
 
 
 # -- the clock --------------------------------------------------------------------------------------
