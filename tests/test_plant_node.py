@@ -211,3 +211,17 @@ def test_one_robots_hold_expiring_leaves_the_others_commands_whole(model, q_ref)
     assert b["u"] == [0.0] * 9  # robot 2's hold (one period from 0) ends at the sample
     p = model.positions(q_ref) + robot_u(1, u1) * 0.004 + robot_u(2, u2) * T + robot_u(3, u3) * 0.004
     assert np.max(np.abs(np.array(b["p"]) - p)) < ROUNDING
+
+
+def test_the_middle_robots_hold_expiring_leaves_its_neighbours_commands_whole(model, q_ref):
+    """Robot 2 expires at 4 ms while robots 1 and 3 run on: by hand, only u[3:6] is zeroed,
+    robot 3's first component u[6] (the slot next to robot 2's) stays in force."""
+    plant = plant_at(model, q_ref, periods=3)
+    u1, u2, u3 = [0.01, 0.02, 0.03], [0.04, 0.05, 0.06], [0.07, 0.08, 0.09]
+    plant.step(0.0, [command(1, u1, h=0, deliver_s=0.0), command(2, u2, h=0, deliver_s=0.0, hold_s=0.004),
+                     command(3, u3, h=0, deliver_s=0.0)])
+    plant.step(0.004, [])
+    assert plant.u.tolist() == u1 + [0.0] * 3 + u3
+    (b,) = truths(plant.step(T, []))
+    p = model.positions(q_ref) + robot_u(1, u1) * T + robot_u(2, u2) * 0.004 + robot_u(3, u3) * T
+    assert np.max(np.abs(np.array(b["p"]) - p)) < ROUNDING
