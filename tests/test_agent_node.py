@@ -9,6 +9,7 @@ lines by the commands already issued; counts, instants and event texts are hand 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
@@ -464,3 +465,59 @@ def test_warm_up_computes_and_keeps_nothing(model, q_ref, compensation):
     node.warm_up()
     assert (dict(node.stats()), node.last_h, node.last_measurement, list(node.pending), node.moving) == before
     assert node.next_wakeup_s() is None
+
+
+# -- the law's instant (a tracking law reads it) ------------------------------------------------------
+@dataclass(frozen=True)
+class InstantsLaw(OfflineAgentLaw):
+    """The offline law, remembering the instant ``t_s`` each command was asked for: a tracking
+    law's feedforward and ``q^d`` are read at that instant, so it must be the right one."""
+
+    asked: list = field(default_factory=list)
+
+    def command(self, q_h, t_s=0.0):
+        self.asked.append(t_s)
+        return super().command(q_h, t_s)
+
+    def command_all(self, q, t_s=0.0):
+        self.asked.append(t_s)
+        return super().command_all(q, t_s)
+
+
+def instants_agent(model, q_ref, **kwargs) -> AgentBehaviour:
+    return AgentBehaviour(InstantsLaw(model, q_ref, K, 2), mode="offline", hold_s=T, watchdog_s=3 * T,
+                          fallback_after_s=None, **kwargs)
+
+
+def test_without_prediction_the_law_is_asked_at_the_sample_instant(model, q_ref):
+    node = instants_agent(model, q_ref)
+    (command,) = node.step(0.032, [measured(q_ref + OFFSET, 3, 0.03, 0.032)])
+    assert node.law.asked == [0.03] and command.body["h"] == 3
+
+
+def test_with_prediction_the_law_is_asked_at_each_commands_instant_fill_ins_too(model, q_ref):
+    """Sample 0 (t = 0) with a 4 ms budget applies at 4 ms; its fill-in, sample 1, at 14 ms."""
+    node = instants_agent(model, q_ref, compensation="predict", delay_budget_s=0.004, sample_time_s=lambda h: h * T)
+    node.step(0.002, [measured(q_ref + OFFSET, 0, 0.0, 0.002)])
+    assert node.law.asked == [0.004]
+    node.step(0.004, [])
+    (fill_in,) = node.step(0.014, [])
+    assert fill_in.body["h"] == 1 and node.law.asked == [0.004, 0.014]
+
+
+def test_a_repeated_measurement_does_not_start_the_fill_ins_over(model, q_ref):
+    """Sample 0, then two fill-ins (samples 1, 2), then sample 0's measurement once more (long
+    after its instant: late): it is no newer knowledge of q, so the fill-ins in a row go on
+    counting from 2 and only sample 3 is filled in, then none."""
+    node = predicting(model, q_ref, watchdog_s=1.0)
+    q0 = q_ref + OFFSET
+    node.step(0.0, [measured(q0, 0, 0.0, 0.0)])
+    node.step(0.004, [])
+    for h in (1, 2):
+        (command,) = node.step(h * T + 0.004, [])
+        assert command.body["h"] == h
+    assert commands(node.step(0.025, [measured(q0, 0, 0.0, 0.025)])) == [] and node.stats()["late"] == 1
+    (command,) = node.step(0.034, [])
+    assert command.body["h"] == 3 and node.filled_in_a_row == FILL_IN_LIMIT
+    assert node.next_wakeup_s() == pytest.approx(0.034 + 1.0)
+    assert commands(node.step(0.044, [])) == [] and node.stats()["filled_in"] == 3
