@@ -521,3 +521,16 @@ def test_a_repeated_measurement_does_not_start_the_fill_ins_over(model, q_ref):
     assert command.body["h"] == 3 and node.filled_in_a_row == FILL_IN_LIMIT
     assert node.next_wakeup_s() == pytest.approx(0.034 + 1.0)
     assert commands(node.step(0.044, [])) == [] and node.stats()["filled_in"] == 3
+
+
+@pytest.mark.xfail(strict=True, reason="known defect (issue 19, found reading the last_h = -2 survivor): a fill-in whose "
+                                       "instant passed before the agent had a measurement is released late")
+def test_a_late_first_measurement_is_not_filled_in_after_its_instant(model, q_ref):
+    """Sample 0's measurement arrives 3 ms after its instant (budget 5 ms): it is dropped as late.
+    Its sample's instant (5 ms) is past, so a fill-in for it now would be the shifted step that
+    dropping a late input avoids; the next command is sample 1's fill-in, at t_1 + d = 15 ms."""
+    node = agent(model, q_ref, compensation="predict", delay_budget_s=0.005, sample_time_s=lambda h: h * T)
+    out = node.step(0.008, [measured(q_ref + OFFSET, 0, 0.0, 0.008)])
+    assert node.stats()["late"] == 1
+    assert commands(out) == []
+    assert node.next_wakeup_s() == pytest.approx(0.015)
