@@ -23,6 +23,8 @@ from agents.laws import (
     ContinuousLaw,
     OfflineAgentLaw,
     OnlinePlannerLaw,
+    WaypointAgentLaw,
+    WaypointPlannerLaw,
     auxiliary_trajectory_ivp,
     tau_o_ivp,
     tau_o_line_search,
@@ -271,3 +273,38 @@ def test_offline_error_contracts_at_least_at_rate_rho(far_offline_run):
     errors = np.asarray(trace.error_norm)
     active = errors[:-1] > 1e-12
     assert np.all(errors[1:][active] <= rate * errors[:-1][active])
+
+
+# -- issue 19: survivors of the mutation run on agents/laws.py ----------------------------------------
+def test_continuous_law_takes_positive_gains_below_one(model, q_ref):
+    """Any positive gain is a gain: 0.5/s is accepted and the law is -A_q K e with it."""
+    law = ContinuousLaw(model, q_ref, np.full(9, 0.5))
+    q = q_ref + 0.01
+    np.testing.assert_allclose(law.velocity(q), -0.5 * model.jacobian(q) @ (q - q_ref), rtol=0, atol=STACK_TOLERANCE)
+
+
+def test_offline_command_all_is_the_full_sampled_law_and_holds_each_robots_command(model, q_ref, rng):
+    gain_per_s = 73.0
+    for q_h in q_ref + 0.3 * rng.uniform(-1, 1, size=(3, 9)):
+        expected = -gain_per_s * model.jacobian(q_h) @ (q_h - q_ref)
+        for robot in (1, 2, 3):
+            law = OfflineAgentLaw(model, q_ref, gain_per_s, robot)
+            np.testing.assert_allclose(law.command_all(q_h), expected, rtol=0, atol=STACK_TOLERANCE)
+
+
+def test_tau_o_ivp_with_its_default_tolerances_agrees_with_the_line_search(model, q_ref, errors_in_ball):
+    q_h = q_ref + errors_in_ball[0]
+    assert tau_o_ivp(model, q_h, q_ref) == pytest.approx(tau_o_line_search(model, q_h, q_ref).tau_o, abs=1e-7)
+
+
+def test_tau_o_ivp_ends_at_its_horizon_when_the_error_still_falls_there(model, q_ref):
+    """|e'| falls until tau_o ~ 1 (a small e_h: the linear regime); integrated only to 0.5 it
+    still falls at the end, so the smallest |e'| on the grid is at its last point, 0.5."""
+    q_h = q_ref + 1e-3 * np.ones(9)
+    assert tau_o_ivp(model, q_h, q_ref, tau_end=0.5) == 0.5
+
+
+def test_the_waypoint_laws_q_ref_is_the_last_waypoint(model, q_ref):
+    waypoints = [q_ref + 0.02, q_ref + 0.01, q_ref]
+    assert WaypointPlannerLaw(model, waypoints, PERIOD_S, 0.05).q_ref.tolist() == q_ref.tolist()
+    assert WaypointAgentLaw(model, waypoints, 10.0, 1, 0.05).q_ref.tolist() == q_ref.tolist()

@@ -282,3 +282,38 @@ def test_raw_msgpack_garbage_in_a_map_is_a_rejection_not_a_crash():
     runner = runner_of(Recorder())
     assert runner.receive("measurement", msgpack.packb({"kind": "measurement"})) is None
     assert runner.rejects.total == 1
+
+
+# -- issue 19: survivors of the mutation run on transport/runner.py -------------------------------
+def test_the_refused_keys_are_remembered_up_to_the_bound_then_the_oldest_is_forgotten(monkeypatch):
+    monkeypatch.setattr("transport.runner.MAX_REFUSED_KEPT", 3)
+    runner = runner_of(Recorder())
+    keys = [("measurement", "sensor", seq, 0.5) for seq in range(4)]
+    for key in keys[:3]:
+        runner._refuse(key)
+    assert list(runner.refused) == keys[:3] and runner.has_all(keys[:3])
+    runner._refuse(keys[3])
+    assert list(runner.refused) == keys[1:] and not runner.has_all(keys[:1])
+
+
+def test_has_all_counts_received_and_refused_keys_only():
+    runner = runner_of(Recorder())
+    received = runner.receive("measurement", measurement(5, 0.5))
+    assert runner.receive("measurement", measurement(4, 0.5)) is not None
+    runner.step(0.5, [received, ("measurement", "sensor", 4, 0.5)])
+    refused_key = ("measurement", "sensor", 3, 0.75)
+    assert runner.receive("measurement", measurement(3, 0.75)) is None  # stale on receipt: refused
+    assert runner.has_all([refused_key])
+    assert not runner.has_all([("measurement", "sensor", 9, 0.75)])  # never received
+    assert runner.has_all([])
+
+
+def test_in_wall_time_the_delivery_instant_orders_before_the_seq():
+    """seq 0 delivered at 0.75 and seq 1 at 0.5: by delivery time seq 1 goes first and seq 0 is
+    then stale (a key's own order, by seq, would hand the behaviour both)."""
+    behaviour = Recorder()
+    runner = runner_of(behaviour)
+    runner.receive("measurement", measurement(0, 0.75))
+    runner.receive("measurement", measurement(1, 0.5))
+    runner.step_arrivals(2.0)
+    assert behaviour.steps == [(2.0, [(1, 0.5)])] and runner.rejects.as_dict() == {"stale": 1}
