@@ -308,3 +308,9 @@ def test_the_waypoint_laws_q_ref_is_the_last_waypoint(model, q_ref):
     waypoints = [q_ref + 0.02, q_ref + 0.01, q_ref]
     assert WaypointPlannerLaw(model, waypoints, PERIOD_S, 0.05).q_ref.tolist() == q_ref.tolist()
     assert WaypointAgentLaw(model, waypoints, 10.0, 1, 0.05).q_ref.tolist() == q_ref.tolist()
+
+
+def test_the_ivp_with_its_default_tolerances_follows_the_line(model, q_ref, errors_in_ball):
+    q_h = q_ref + errors_in_ball[1]
+    solution, _ = auxiliary_trajectory_ivp(model, q_h, q_ref, 1.0)  # rtol 1e-9, atol 1e-12: observed 2e-12
+    np.testing.assert_allclose(solution.sol(1.0), line_point(model, q_h, q_ref, 1.0), rtol=0, atol=1e-10)

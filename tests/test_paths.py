@@ -439,3 +439,44 @@ def test_simulate_out_writes_the_3d_path_plot_and_prints_the_time_to_cover(tmp_p
     assert (np.abs(rgb - offline).max(axis=2) < 0.15).sum() > 200
     summary = json.loads((tmp_path / "trace.json").read_text())
     assert summary["tracking"]["cover_s"] == pytest.approx(5.0, abs=1e-12)
+
+
+# -- issue 19: survivors of the mutation run on agents/laws.py ----------------------------------------
+def test_without_feedforward_the_agents_feedforward_is_zero_and_command_all_defaults_to_t_zero():
+    scenario = load(R3)
+    model, reference, period = build.model_for(scenario), scenario.trajectory(), scenario.control.period_s
+    bare = TrackingAgentLaw(model, reference, 25.0, 1, period, feedforward=False)
+    assert bare.feedforward_all(1.0).tolist() == [0.0] * 9
+    law = TrackingAgentLaw(model, reference, 25.0, 1, period)
+    q = reference.q(1.0) + 1e-3
+    assert law.command_all(q).tolist() == law.command_all(q, 0.0).tolist()
+    assert law.command_all(q).tolist() != law.command_all(q, 1.0).tolist()  # the circle moves: t matters
+
+
+def _waypoints():
+    scenario = load(R1)
+    return build.model_for(scenario), np.array([START, START, START]) + np.array([[0.0] * 9, [0.0, 0.0, 0.0, 0.25] + [0.0] * 5,
+                                                                                [0.0, 0.0, 0.0, 0.5] + [0.0] * 5])
+
+
+def test_the_waypoint_sequence_switches_strictly_within_the_radius_and_on_newer_samples_only():
+    from agents.laws import WaypointSequence
+    _, w = _waypoints()
+    sequence = WaypointSequence(w, 0.25)
+    assert sequence.observe(w[0], None).tolist() == w[0].tolist() and sequence.index == 0  # no instant: no switch
+    far = w[0] + np.array([0.0] * 5 + [0.25, 0.0, 0.0, 0.0])  # exactly the radius away: not within it
+    assert sequence.observe(far, 1.0).tolist() == w[0].tolist()
+    assert sequence.observe(w[0], 1.0).tolist() == w[0].tolist()  # the same sample again: no switch
+    assert sequence.observe(w[0], 2.0).tolist() == w[1].tolist() and sequence.switches == [(2.0, 1)]
+    assert sequence.observe(w[1], 3.0).tolist() == w[2].tolist() and sequence.switches == [(2.0, 1), (3.0, 2)]
+
+
+def test_the_waypoint_agents_command_all_is_the_offline_law_to_the_current_waypoint():
+    from agents.laws import WaypointAgentLaw
+    model, w = _waypoints()
+    law = WaypointAgentLaw(model, w, 20.0, 2, 0.02)
+    q = w[0] + 0.01  # 0.03 from w[0]: not within 0.02
+    np.testing.assert_allclose(law.command_all(q, 0.0), -20.0 * model.jacobian(q) @ (q - w[0]), rtol=0, atol=1e-12)
+    q = w[0] + 0.001  # 0.003 from w[0], within 0.02: at a newer sample the target is w[1]
+    np.testing.assert_allclose(law.command_all(q, 0.1), -20.0 * model.jacobian(q) @ (q - w[1]), rtol=0, atol=1e-12)
+    assert law.sequence.index == 1
