@@ -317,3 +317,64 @@ def test_in_wall_time_the_delivery_instant_orders_before_the_seq():
     runner.receive("measurement", measurement(1, 0.5))
     runner.step_arrivals(2.0)
     assert behaviour.steps == [(2.0, [(1, 0.5)])] and runner.rejects.as_dict() == {"stale": 1}
+
+
+class TwoStreams(Recorder):
+    """Subscribes to two streams; records (stream order is not kept by Recorder: the sender is)."""
+
+    subscriptions = ("a-stream", "b-stream")
+
+    def step(self, now_s, inbox):
+        self.steps.append((now_s, [(m.sender, m.seq) for m in inbox]))
+        return []
+
+
+def from_sender(sender: str, seq: int, deliver_s: float) -> bytes:
+    return encode(make_message("measurement", sender=sender, seq=seq, t_s=0.0, deliver_s=deliver_s,
+                               body={"h": seq, "t_sample_s": 0.0, "q": Q}))
+
+
+def test_at_one_delivery_instant_the_stream_orders_before_the_sender_and_the_sender_before_the_seq():
+    """By hand: (deliver_s, stream, sender, seq). 'a-stream' from zeta goes before 'b-stream' from
+    alpha (sender order would swap them); on b-stream alpha's seq 5 goes before omega's seq 1."""
+    behaviour = TwoStreams()
+    runner = NodeRunner(behaviour, links={}, senders={"a-stream": ["zeta"], "b-stream": ["alpha", "omega"]},
+                        late_after_s=0.01)
+    keys = [runner.receive("b-stream", from_sender("omega", 1, 0.5)), runner.receive("b-stream", from_sender("alpha", 5, 0.5)),
+            runner.receive("a-stream", from_sender("zeta", 0, 0.5))]
+    runner.step(0.5, keys)
+    assert behaviour.steps == [(0.5, [("zeta", 0), ("alpha", 5), ("omega", 1)])]
+
+
+def test_a_step_orders_by_delivery_instant_before_seq_and_a_stale_one_skips_only_itself():
+    """Received before anything is applied: seq 5 at 0.5, seq 4 at 0.6, seq 6 at 0.7, and seq 0 at
+    0.9. In delivery order 5 is applied, 4 is stale, 6 is applied, 0 is stale."""
+    behaviour = Recorder()
+    runner = runner_of(behaviour)
+    keys = [runner.receive("measurement", measurement(seq, t)) for seq, t in ((0, 0.9), (6, 0.7), (4, 0.6), (5, 0.5))]
+    runner.step(1.0, keys)
+    assert behaviour.steps == [(1.0, [(5, 0.5), (6, 0.7)])] and runner.rejects.as_dict() == {"stale": 2}
+    runner.step(1.5, [runner.receive("measurement", measurement(7, 1.5))])
+    assert runner.counters()["applied"] == 3  # 2 then 1: a count over the run
+
+
+def test_step_until_never_steps_twice_at_one_instant():
+    behaviour = Recorder([[], [], []])
+    wakeups = iter([0.0, 0.5, 0.75])  # the first asks for the instant just stepped
+    behaviour.next_wakeup_s = lambda: next(wakeups)
+    assert runner_of(behaviour).step_until(0.0, [], 1.0) == ([], 0.0) and len(behaviour.steps) == 1
+
+
+def test_the_clock_refuses_a_report_before_any_grant_and_keeps_messages_for_nobody_nowhere():
+    clock = two_nodes()
+    with pytest.raises(RuntimeError, match=r"^'sensor' reported for grant 0 but was not granted$"):
+        clock.done("sensor", [], None)
+    grant = clock.next_grant()
+    clock.done("sensor", [("nobody-listens", "sensor", 0, 0.5)], None)
+    clock.done("agent", [], None)
+    assert grant.t_s == 0.0 and clock.pending == [] and clock.next_grant() is None
+
+
+def test_the_clock_names_what_it_wants_together_exactly():
+    with pytest.raises(ValueError, match=r"^Scheduler: give publications and reactions together, or neither$"):
+        Scheduler({"a": []}, end_s=1.0, publications={"a": ()})
