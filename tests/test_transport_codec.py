@@ -429,3 +429,40 @@ def test_a_plan_travels_as_plain_msgpack_too():
     ours = encode_outgoing("plan", sender="planner", seq=4, t_s=0.04, deliver_s=0.05, body=body)
     assert msgpack.unpackb(ours, raw=False) == header("plan", sender="planner", seq=4, t_s=0.04, deliver_s=0.05) | body
     assert decode(msgpack.packb(msgpack.unpackb(ours, raw=False))).body["apply_at_s"] == 0.06
+
+
+# --------------------------------------------------------------------------- issue 19: mutation survivors
+def test_a_sequence_filter_says_nothing_before_its_first_message_and_knows_no_seq():
+    first = validate(measurement())
+    sequence = SequenceFilter()
+    assert sequence.verdict(first) is None and sequence.last_accepted("sensor", "measurement") is None
+    sequence.check(first)
+    again = sequence.verdict(first)  # the default stream of verdict is check's
+    assert again.reason == "duplicate" and sequence.last_accepted("sensor", "measurement") == 7
+
+
+def test_an_earlier_incarnation_is_stale_named_with_both_incarnations():
+    sequence = SequenceFilter()
+    sequence.check(validate(measurement(sender="sensor@2", seq=0)))
+    error = sequence.verdict(validate(measurement(sender="sensor@1", seq=9)))
+    assert error.reason == "stale"
+    assert str(error) == "measurement from 'sensor@1': incarnation 1 of 'sensor' was replaced by incarnation 2"
+
+
+def test_a_number_too_large_for_a_float_is_out_of_range_named():
+    with pytest.raises(CodecError) as caught:
+        validate(measurement(t_s=10**400))
+    assert caught.value.reason == "range"
+    assert str(caught.value) == f"measurement.t_s: expected a float-sized number, got {10**400}"
+
+
+def test_the_field_by_field_path_takes_the_bounds_themselves():
+    """Closed bounds hold at the bound on the full path too: t_s = 0, a gain of exactly
+    MAX_GAIN_PER_S, alpha = pi."""
+    from transport.codec import MAX_GAIN_PER_S
+    at_bounds = command(t_s=0.0, deliver_s=0.0, gain_per_s=MAX_GAIN_PER_S)
+    message = validate_fields(at_bounds)
+    assert (message.t_s, message.body["gain_per_s"]) == (0.0, MAX_GAIN_PER_S)
+    q = list(Q_OK)
+    q[0] = math.pi
+    assert validate_fields(measurement(q=q)).body["q"][0] == math.pi
