@@ -466,3 +466,64 @@ def test_the_field_by_field_path_takes_the_bounds_themselves():
     q = list(Q_OK)
     q[0] = math.pi
     assert validate_fields(measurement(q=q)).body["q"][0] == math.pi
+
+
+def test_describe_kinds_gives_one_line_per_payload_field_with_its_spec():
+    lines = describe_kinds().split("\n")
+    assert len(lines) == 4 + 3 + 5 + 6 + 3  # truth, measurement, command, plan, event: counted in the table
+    for line in ("truth.q: 9 floats (bounded)", "truth.p: 9 floats", "command.robot: int in {1, 2, 3}",
+                 "command.u: 3 floats (bounded)", "event.text: str of 0..2000 chars", "event.node: str of 0..64 chars",
+                 "command.hold_s: float > 0.0", "command.gain_per_s: float >= 0.0 and <= 1000000.0"):
+        assert line in lines
+    (level,) = [line for line in lines if line.startswith("event.level: ")]
+    assert level.startswith("event.level: str in {") and all(f"'{name}'" in level for name in ("info", "warning", "error"))
+
+
+def test_the_full_path_refuses_what_is_not_a_map_or_has_other_keys_naming_it():
+    for wire, text in (([1], "message: expected a map, got list"), ({1: 2}, "message: expected str keys, got 1")):
+        with pytest.raises(CodecError) as caught:
+            validate_fields(wire)
+        assert (caught.value.reason, str(caught.value)) == ("malformed", text)
+
+
+def test_decode_names_size_garbage_int_keys_and_anything_unexpected(monkeypatch):
+    from transport import codec
+    def refusal(data):
+        with pytest.raises(CodecError) as caught:
+            decode(data)
+        return caught.value.reason, str(caught.value)
+    assert refusal(b"\x00" * (codec.MAX_MESSAGE_BYTES + 1)) == (
+        "malformed", f"decode: expected at most {codec.MAX_MESSAGE_BYTES} bytes, got {codec.MAX_MESSAGE_BYTES + 1}")
+    at_limit = refusal(b"\x00" * codec.MAX_MESSAGE_BYTES)  # not too large: garbage
+    assert at_limit[1].startswith("decode: expected one msgpack map, got bytes that fail: ")
+    assert refusal(msgpack.packb({1: 2})) == ("malformed", "message: expected str keys, got 1")
+    def broken(_):
+        raise RuntimeError("boom")
+    monkeypatch.setattr(codec, "validate_fields", broken)
+    assert refusal(msgpack.packb({"v": 1})) == ("malformed", "decode: unexpected content (RuntimeError: boom)")
+
+
+def test_long_names_are_shown_cut_at_80_characters():
+    for wire, shown in ((measurement(kind="k" * 100), "k" * 80), (event(level="l" * 100), "l" * 80)):
+        with pytest.raises(CodecError) as caught:
+            validate_fields(wire)
+        assert f"got {shown!r}" in str(caught.value)
+
+
+def test_two_unexpected_fields_are_listed_comma_separated():
+    with pytest.raises(CodecError, match=r"measurement: unexpected fields \['a', 'b'\]; a measurement has"):
+        validate_fields(measurement(a=1, b=2))
+
+
+def test_the_full_path_takes_the_string_and_int_bounds_themselves():
+    assert validate_fields(event(text="")).body["text"] == ""
+    assert validate_fields(event(text="t" * 2000)).body["text"] == "t" * 2000
+    assert validate_fields(measurement(sender="s" * 64)).sender == "s" * 64
+    assert validate_fields(measurement(seq=2**63 - 1)).seq == 2**63 - 1
+
+
+def test_a_reject_counter_counts_every_rejection():
+    counter = RejectCounter()
+    for _ in range(2):
+        counter.record(CodecError("stale", "x"))
+    assert counter.count("stale") == 2 and counter.total == 2 and counter.as_dict() == {"stale": 2}
