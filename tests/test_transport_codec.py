@@ -527,3 +527,17 @@ def test_a_reject_counter_counts_every_rejection():
     for _ in range(2):
         counter.record(CodecError("stale", "x"))
     assert counter.count("stale") == 2 and counter.total == 2 and counter.as_dict() == {"stale": 2}
+
+
+def test_what_the_send_path_refuses_or_cannot_take_fast_goes_through_make_message():
+    """A refused command raises make_message's own error; a body that is not a dict (a
+    read-only mapping) is packed to make_message-then-encode's bytes."""
+    from types import MappingProxyType
+    wire = command(u=[2000.0, 0.0, 0.0])  # beyond MAX_ROBOT_SPEED_M_PER_S
+    refused = sent(encode_outgoing, wire)
+    assert refused[:3] == ("error", "CodecError", "range") and refused == sent(encode_made, wire)
+    header = {key: command()[key] for key in ("sender", "seq", "t_s", "deliver_s")}
+    body = {key: value for key, value in command().items() if key not in ("v", "kind", *header)}
+    packed = encode_outgoing("command", body=MappingProxyType(body), **header)
+    assert packed == encode(make_message("command", body=body, **header))
+    assert decode(packed).body["robot"] == 2
