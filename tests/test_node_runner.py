@@ -378,3 +378,49 @@ def test_the_clock_refuses_a_report_before_any_grant_and_keeps_messages_for_nobo
 def test_the_clock_names_what_it_wants_together_exactly():
     with pytest.raises(ValueError, match=r"^Scheduler: give publications and reactions together, or neither$"):
         Scheduler({"a": []}, end_s=1.0, publications={"a": ()})
+
+
+# -- the same-instant graph, by hand ------------------------------------------------------------------
+def planner_and_agent() -> Scheduler:
+    """sensor -> measurement -> planner and agent; planner -> command/planner -> agent; the
+    agent's commands reach nobody here."""
+    return Scheduler({"sensor": [], "planner": ["measurement"], "agent": ["measurement", "command/planner"]},
+                     end_s=1.0,
+                     publications={"sensor": ("measurement",), "planner": ("command/planner",),
+                                   "agent": ("command/robot/1",)},
+                     reactions={"sensor": {}, "planner": {"measurement": ("command/planner",)},
+                                "agent": {"measurement": ("command/robot/1",), "command/planner": ("command/robot/1",)}})
+
+
+def test_a_node_that_may_still_be_fed_at_its_instant_waits_for_who_feeds_it():
+    clock = planner_and_agent()
+    first = clock.next_grant()  # all woken at 0: the sensor may feed both others, the planner the agent
+    assert first.work == {"sensor": ()}
+    measured_key = ("measurement", "sensor", 0, 0.0)
+    clock.done("sensor", [measured_key], 0.01)
+    second = clock.next_grant()  # both have the measurement; the planner may still feed the agent
+    assert (second.t_s, second.work) == (0.0, {"planner": (measured_key,)})
+    planned_key = ("command/planner", "planner", 0, 0.0)
+    clock.done("planner", [planned_key], None)
+    third = clock.next_grant()  # the agent at last, with both, in one step
+    assert third.t_s == 0.0 and set(third.work) == {"agent"} and set(third.work["agent"]) == {measured_key, planned_key}
+    clock.done("agent", [], None)
+    assert clock.next_grant().work == {"sensor": ()} and clock.last_t_s == 0.01
+    # Not woken this time, only fed: what the planner may send is what the measurement may cause.
+    again = ("measurement", "sensor", 1, 0.01)
+    clock.done("sensor", [again], None)
+    assert clock.next_grant().work == {"planner": (again,)}
+
+
+def test_nodes_that_may_all_feed_each_other_are_granted_together_and_without_a_graph_everyone_is():
+    ring = Scheduler({"a": ["b-out"], "b": ["a-out"]}, end_s=1.0, publications={"a": ("a-out",), "b": ("b-out",)},
+                     reactions={"a": {}, "b": {}})
+    assert ring.next_grant().work == {"a": (), "b": ()}
+    plain = Scheduler({"sensor": [], "planner": ["measurement"], "agent": ["measurement", "command/planner"]},
+                      end_s=1.0)
+    assert plain.next_grant().work == {"agent": (), "planner": (), "sensor": ()}
+
+
+def test_a_node_the_graph_does_not_know_may_feed_anyone():
+    clock = Scheduler({"x": [], "y": ["x-out"]}, end_s=1.0, publications={"y": ()}, reactions={"y": {}})
+    assert clock.next_grant().work == {"x": ()}  # x is not in the graph: y waits for it
