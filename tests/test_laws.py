@@ -106,11 +106,9 @@ def test_zero_error_gives_tau_o_one_and_no_motion(model, q_ref, size):
     np.testing.assert_array_equal(search.q, q_h)
     plan = OnlinePlannerLaw(model, q_ref, PERIOD_S).plan(q_h)
     assert plan.gain_per_s == 1.0 / PERIOD_S
-    if size == 0.0:
-        assert np.all(plan.u == 0.0)
-    else:
-        # u = -k A e_h is computed even here: zero to float64 precision, |u| ~ 1e-13 m/s.
-        assert np.max(np.abs(plan.u)) < 1e-11
+    # Below ZERO_ERROR the configuration is the reference: u = 0 exactly (not -k A e_h, which
+    # would be ~1e-13 m/s of rounding).
+    assert plan.u.tolist() == [0.0] * 9
 
 
 def test_online_plan_is_the_sampled_law_with_k_h_equal_tau_o_over_T(model, q_ref, errors_in_ball):
