@@ -312,3 +312,35 @@ def test_the_ivp_with_its_default_tolerances_follows_the_line(model, q_ref, erro
     q_h = q_ref + errors_in_ball[1]
     solution, _ = auxiliary_trajectory_ivp(model, q_h, q_ref, 1.0)  # rtol 1e-9, atol 1e-12: observed 2e-12
     np.testing.assert_allclose(solution.sol(1.0), line_point(model, q_h, q_ref, 1.0), rtol=0, atol=1e-10)
+
+
+def test_in_the_linear_regime_the_line_search_takes_one_newton_step_onto_the_line(model, q_ref):
+    """1e-14 <= |e_h| < 1e-9: tau_o = 1 and q is one Newton step from q^r onto the line at
+    tau = 1, which reaches the reference to first order (Prop. 7): |e'| << |e_h|. At |e_h| =
+    ZERO_ERROR exactly this branch answers, not the zero one."""
+    for e_h in (1e-11 * np.ones(9) / 3.0, np.r_[np.zeros(8), ZERO_ERROR]):
+        q_h = q_ref + e_h
+        search = tau_o_line_search(model, q_h, q_ref)
+        assert (search.status, search.tau_o, search.iterations) == ("ok", 1.0, 1)
+        assert isinstance(search.q, np.ndarray) and search.e_norm == float(np.linalg.norm(search.q - q_ref))
+        assert search.e_norm < 1e-2 * np.linalg.norm(e_h) or search.e_norm < 1e-15
+    zero = tau_o_line_search(model, q_ref + np.r_[np.zeros(8), 0.5 * ZERO_ERROR], q_ref)
+    assert (zero.status, zero.e_norm) == ("zero", 0.5 * ZERO_ERROR)
+
+
+def test_the_line_search_counts_one_iteration_per_jacobian_on_the_line(model, q_ref, errors_in_ball):
+    """Each iteration factorises the Jacobian once (one positions_and_jacobian_single call);
+    the search itself makes one more, at q_h."""
+    calls = []
+    real = model.positions_and_jacobian_single
+
+    class Counting:
+        def __getattr__(self, name):
+            return getattr(model, name)
+
+        def positions_and_jacobian_single(self, *args, **kwargs):
+            calls.append(1)
+            return real(*args, **kwargs)
+
+    search = tau_o_line_search(Counting(), q_ref + errors_in_ball[2], q_ref)
+    assert search.status == "ok" and search.iterations >= 2 and search.iterations == len(calls) - 1
