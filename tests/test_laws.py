@@ -344,3 +344,25 @@ def test_the_line_search_counts_one_iteration_per_jacobian_on_the_line(model, q_
 
     search = tau_o_line_search(Counting(), q_ref + errors_in_ball[2], q_ref)
     assert search.status == "ok" and search.iterations >= 2 and search.iterations == len(calls) - 1
+
+
+def test_a_line_search_that_cannot_follow_the_line_fails_with_the_first_order_answer(model, q_ref, errors_in_ball):
+    """The Jacobian on the line turns out singular: status 'failed' with the reason, tau_o the
+    first-order value 1, |e'| and q those of the measurement, no iterations counted."""
+    real = model.positions_and_jacobian_single
+    calls = []
+
+    class SingularOnTheLine:
+        def __getattr__(self, name):
+            return getattr(model, name)
+
+        def positions_and_jacobian_single(self, *args, **kwargs):
+            calls.append(1)
+            if len(calls) > 1:
+                raise np.linalg.LinAlgError("singular on the line")
+            return real(*args, **kwargs)
+
+    q_h = q_ref + errors_in_ball[3]
+    search = tau_o_line_search(SingularOnTheLine(), q_h, q_ref)
+    assert (search.tau_o, search.status, search.iterations, search.message) == (1.0, "failed", 0, "singular on the line")
+    assert search.e_norm == float(np.linalg.norm(q_h - q_ref)) and search.q.tolist() == q_h.tolist()
