@@ -480,3 +480,19 @@ def test_the_waypoint_agents_command_all_is_the_offline_law_to_the_current_waypo
     q = w[0] + 0.001  # 0.003 from w[0], within 0.02: at a newer sample the target is w[1]
     np.testing.assert_allclose(law.command_all(q, 0.1), -20.0 * model.jacobian(q) @ (q - w[1]), rtol=0, atol=1e-12)
     assert law.sequence.index == 1
+
+
+def test_the_comparator_on_its_reference_plans_the_feedforward_alone_with_k_one_over_t():
+    """q_h = q^d(t) exactly: |e_h| = 0, the 'zero' plan: k = 1/T, the search's fields those
+    of the measurement, and u the secant feedforward (robot space, by hand from h(q^d))."""
+    scenario = load(R3)
+    model, reference, period = build.model_for(scenario), scenario.trajectory(), scenario.control.period_s
+    t = 1.0
+    q_h = reference.q(t)
+    plan = TrackingPlannerLaw(model, reference, period).plan(q_h, t)
+    assert plan.gain_per_s == 1.0 / period
+    s = plan.search
+    assert (s.tau_o, s.e_norm, s.status, s.iterations) == (1.0, 0.0, "zero", 0) and s.q.tolist() == q_h.tolist()
+    ff = (model.positions(reference.q(t + period)) - model.positions(reference.q(t))) / period
+    np.testing.assert_allclose(plan.u, ff, rtol=0, atol=1e-12)
+    assert np.max(np.abs(ff)) > 0.01  # the circle moves: the feedforward is not zero
