@@ -496,3 +496,11 @@ def test_the_comparator_on_its_reference_plans_the_feedforward_alone_with_k_one_
     ff = (model.positions(reference.q(t + period)) - model.positions(reference.q(t))) / period
     np.testing.assert_allclose(plan.u, ff, rtol=0, atol=1e-12)
     assert np.max(np.abs(ff)) > 0.01  # the circle moves: the feedforward is not zero
+
+
+def test_the_comparators_default_instant_is_t_zero():
+    scenario = load(R3)
+    model, reference, period = build.model_for(scenario), scenario.trajectory(), scenario.control.period_s
+    law = TrackingPlannerLaw(model, reference, period)
+    q = reference.q(0.0) + 1e-3
+    assert law.plan(q).u.tolist() == law.plan(q, 0.0).u.tolist() != law.plan(q, 1.0).u.tolist()
