@@ -504,3 +504,31 @@ def test_the_comparators_default_instant_is_t_zero():
     law = TrackingPlannerLaw(model, reference, period)
     q = reference.q(0.0) + 1e-3
     assert law.plan(q).u.tolist() == law.plan(q, 0.0).u.tolist() != law.plan(q, 1.0).u.tolist()
+
+
+def test_the_comparators_search_reports_its_gain_and_prediction_and_a_failure_the_first_order_plan():
+    from plant.model import KinematicsError
+    scenario = load(R3)
+    model, reference, period = build.model_for(scenario), scenario.trajectory(), scenario.control.period_s
+    t = 1.0
+    q_h = reference.q(t) + 1e-3
+    plan = TrackingPlannerLaw(model, reference, period).plan(q_h, t)
+    s = plan.search
+    assert s.status == "ok" and s.tau_o == plan.gain_per_s * period and 1 <= s.iterations
+    # The search's point is the prediction: the kinematic plant moved one period by u, by hand.
+    q_next = model.inverse(model.positions(q_h) + period * plan.u, q_h)
+    np.testing.assert_allclose(s.q, q_next, rtol=0, atol=1e-9)
+    assert s.e_norm == pytest.approx(float(np.linalg.norm(s.q - reference.q(t + period))), abs=1e-12)
+
+    class OutOfReach:
+        def __getattr__(self, name):
+            return getattr(model, name)
+
+        def inverse(self, *args, **kwargs):
+            raise KinematicsError("out of reach")
+
+    failed = TrackingPlannerLaw(OutOfReach(), reference, period).plan(q_h, t)
+    f = failed.search
+    assert failed.gain_per_s == 1.0 / period
+    assert (f.tau_o, f.status, f.message) == (1.0, "failed", "out of reach") and f.q.tolist() == q_h.tolist()
+    assert f.e_norm == float(np.linalg.norm(q_h - reference.q(t))) and f.iterations == 1
