@@ -23,6 +23,8 @@ from agents.laws import (
     ContinuousLaw,
     OfflineAgentLaw,
     OnlinePlannerLaw,
+    WaypointAgentLaw,
+    WaypointPlannerLaw,
     auxiliary_trajectory_ivp,
     tau_o_ivp,
     tau_o_line_search,
@@ -104,11 +106,9 @@ def test_zero_error_gives_tau_o_one_and_no_motion(model, q_ref, size):
     np.testing.assert_array_equal(search.q, q_h)
     plan = OnlinePlannerLaw(model, q_ref, PERIOD_S).plan(q_h)
     assert plan.gain_per_s == 1.0 / PERIOD_S
-    if size == 0.0:
-        assert np.all(plan.u == 0.0)
-    else:
-        # u = -k A e_h is computed even here: zero to float64 precision, |u| ~ 1e-13 m/s.
-        assert np.max(np.abs(plan.u)) < 1e-11
+    # Below ZERO_ERROR the configuration is the reference: u = 0 exactly (not -k A e_h, which
+    # would be ~1e-13 m/s of rounding).
+    assert plan.u.tolist() == [0.0] * 9
 
 
 def test_online_plan_is_the_sampled_law_with_k_h_equal_tau_o_over_T(model, q_ref, errors_in_ball):
@@ -271,3 +271,98 @@ def test_offline_error_contracts_at_least_at_rate_rho(far_offline_run):
     errors = np.asarray(trace.error_norm)
     active = errors[:-1] > 1e-12
     assert np.all(errors[1:][active] <= rate * errors[:-1][active])
+
+
+# -- issue 19: survivors of the mutation run on agents/laws.py ----------------------------------------
+def test_continuous_law_takes_positive_gains_below_one(model, q_ref):
+    """Any positive gain is a gain: 0.5/s is accepted and the law is -A_q K e with it."""
+    law = ContinuousLaw(model, q_ref, np.full(9, 0.5))
+    q = q_ref + 0.01
+    np.testing.assert_allclose(law.velocity(q), -0.5 * model.jacobian(q) @ (q - q_ref), rtol=0, atol=STACK_TOLERANCE)
+
+
+def test_offline_command_all_is_the_full_sampled_law_and_holds_each_robots_command(model, q_ref, rng):
+    gain_per_s = 73.0
+    for q_h in q_ref + 0.3 * rng.uniform(-1, 1, size=(3, 9)):
+        expected = -gain_per_s * model.jacobian(q_h) @ (q_h - q_ref)
+        for robot in (1, 2, 3):
+            law = OfflineAgentLaw(model, q_ref, gain_per_s, robot)
+            np.testing.assert_allclose(law.command_all(q_h), expected, rtol=0, atol=STACK_TOLERANCE)
+
+
+def test_tau_o_ivp_with_its_default_tolerances_agrees_with_the_line_search(model, q_ref, errors_in_ball):
+    q_h = q_ref + errors_in_ball[0]
+    assert tau_o_ivp(model, q_h, q_ref) == pytest.approx(tau_o_line_search(model, q_h, q_ref).tau_o, abs=1e-7)
+
+
+def test_tau_o_ivp_ends_at_its_horizon_when_the_error_still_falls_there(model, q_ref):
+    """|e'| falls until tau_o ~ 1 (a small e_h: the linear regime); integrated only to 0.5 it
+    still falls at the end, so the smallest |e'| on the grid is at its last point, 0.5."""
+    q_h = q_ref + 1e-3 * np.ones(9)
+    assert tau_o_ivp(model, q_h, q_ref, tau_end=0.5) == 0.5
+
+
+def test_the_waypoint_laws_q_ref_is_the_last_waypoint(model, q_ref):
+    waypoints = [q_ref + 0.02, q_ref + 0.01, q_ref]
+    assert WaypointPlannerLaw(model, waypoints, PERIOD_S, 0.05).q_ref.tolist() == q_ref.tolist()
+    assert WaypointAgentLaw(model, waypoints, 10.0, 1, 0.05).q_ref.tolist() == q_ref.tolist()
+
+
+def test_the_ivp_with_its_default_tolerances_follows_the_line(model, q_ref, errors_in_ball):
+    q_h = q_ref + errors_in_ball[1]
+    solution, _ = auxiliary_trajectory_ivp(model, q_h, q_ref, 1.0)  # rtol 1e-9, atol 1e-12: observed 2e-12
+    np.testing.assert_allclose(solution.sol(1.0), line_point(model, q_h, q_ref, 1.0), rtol=0, atol=1e-10)
+
+
+def test_in_the_linear_regime_the_line_search_takes_one_newton_step_onto_the_line(model, q_ref):
+    """1e-14 <= |e_h| < 1e-9: tau_o = 1 and q is one Newton step from q^r onto the line at
+    tau = 1, which reaches the reference to first order (Prop. 7): |e'| << |e_h|. At |e_h| =
+    ZERO_ERROR exactly this branch answers, not the zero one."""
+    for e_h in (1e-11 * np.ones(9) / 3.0, np.r_[np.zeros(8), ZERO_ERROR]):
+        q_h = q_ref + e_h
+        search = tau_o_line_search(model, q_h, q_ref)
+        assert (search.status, search.tau_o, search.iterations) == ("ok", 1.0, 1)
+        assert isinstance(search.q, np.ndarray) and search.e_norm == float(np.linalg.norm(search.q - q_ref))
+        assert search.e_norm < 1e-2 * np.linalg.norm(e_h) or search.e_norm < 1e-15
+    zero = tau_o_line_search(model, q_ref + np.r_[np.zeros(8), 0.5 * ZERO_ERROR], q_ref)
+    assert (zero.status, zero.e_norm) == ("zero", 0.5 * ZERO_ERROR)
+
+
+def test_the_line_search_counts_one_iteration_per_jacobian_on_the_line(model, q_ref, errors_in_ball):
+    """Each iteration factorises the Jacobian once (one positions_and_jacobian_single call);
+    the search itself makes one more, at q_h."""
+    calls = []
+    real = model.positions_and_jacobian_single
+
+    class Counting:
+        def __getattr__(self, name):
+            return getattr(model, name)
+
+        def positions_and_jacobian_single(self, *args, **kwargs):
+            calls.append(1)
+            return real(*args, **kwargs)
+
+    search = tau_o_line_search(Counting(), q_ref + errors_in_ball[2], q_ref)
+    assert search.status == "ok" and search.iterations >= 2 and search.iterations == len(calls) - 1
+
+
+def test_a_line_search_that_cannot_follow_the_line_fails_with_the_first_order_answer(model, q_ref, errors_in_ball):
+    """The Jacobian on the line turns out singular: status 'failed' with the reason, tau_o the
+    first-order value 1, |e'| and q those of the measurement, no iterations counted."""
+    real = model.positions_and_jacobian_single
+    calls = []
+
+    class SingularOnTheLine:
+        def __getattr__(self, name):
+            return getattr(model, name)
+
+        def positions_and_jacobian_single(self, *args, **kwargs):
+            calls.append(1)
+            if len(calls) > 1:
+                raise np.linalg.LinAlgError("singular on the line")
+            return real(*args, **kwargs)
+
+    q_h = q_ref + errors_in_ball[3]
+    search = tau_o_line_search(SingularOnTheLine(), q_h, q_ref)
+    assert (search.tau_o, search.status, search.iterations, search.message) == (1.0, "failed", 0, "singular on the line")
+    assert search.e_norm == float(np.linalg.norm(q_h - q_ref)) and search.q.tolist() == q_h.tolist()

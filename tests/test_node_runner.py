@@ -295,3 +295,145 @@ def test_raw_msgpack_garbage_in_a_map_is_a_rejection_not_a_crash():
     runner = runner_of(Recorder())
     assert runner.receive("measurement", msgpack.packb({"kind": "measurement"})) is None
     assert runner.rejects.total == 1
+
+
+# -- issue 19: survivors of the mutation run on transport/runner.py -------------------------------
+def test_the_refused_keys_are_remembered_up_to_the_bound_then_the_oldest_is_forgotten(monkeypatch):
+    monkeypatch.setattr("transport.runner.MAX_REFUSED_KEPT", 3)
+    runner = runner_of(Recorder())
+    keys = [("measurement", "sensor", seq, 0.5) for seq in range(4)]
+    for key in keys[:3]:
+        runner._refuse(key)
+    assert list(runner.refused) == keys[:3] and runner.has_all(keys[:3])
+    runner._refuse(keys[3])
+    assert list(runner.refused) == keys[1:] and not runner.has_all(keys[:1])
+
+
+def test_has_all_counts_received_and_refused_keys_only():
+    runner = runner_of(Recorder())
+    received = runner.receive("measurement", measurement(5, 0.5))
+    assert runner.receive("measurement", measurement(4, 0.5)) is not None
+    runner.step(0.5, [received, ("measurement", "sensor", 4, 0.5)])
+    refused_key = ("measurement", "sensor", 3, 0.75)
+    assert runner.receive("measurement", measurement(3, 0.75)) is None  # stale on receipt: refused
+    assert runner.has_all([refused_key])
+    assert not runner.has_all([("measurement", "sensor", 9, 0.75)])  # never received
+    assert runner.has_all([])
+
+
+def test_in_wall_time_the_delivery_instant_orders_before_the_seq():
+    """seq 0 delivered at 0.75 and seq 1 at 0.5: by delivery time seq 1 goes first and seq 0 is
+    then stale (a key's own order, by seq, would hand the behaviour both)."""
+    behaviour = Recorder()
+    runner = runner_of(behaviour)
+    runner.receive("measurement", measurement(0, 0.75))
+    runner.receive("measurement", measurement(1, 0.5))
+    runner.step_arrivals(2.0)
+    assert behaviour.steps == [(2.0, [(1, 0.5)])] and runner.rejects.as_dict() == {"stale": 1}
+
+
+class TwoStreams(Recorder):
+    """Subscribes to two streams; records (stream order is not kept by Recorder: the sender is)."""
+
+    subscriptions = ("a-stream", "b-stream")
+
+    def step(self, now_s, inbox):
+        self.steps.append((now_s, [(m.sender, m.seq) for m in inbox]))
+        return []
+
+
+def from_sender(sender: str, seq: int, deliver_s: float) -> bytes:
+    return encode(make_message("measurement", sender=sender, seq=seq, t_s=0.0, deliver_s=deliver_s,
+                               body={"h": seq, "t_sample_s": 0.0, "q": Q}))
+
+
+def test_at_one_delivery_instant_the_stream_orders_before_the_sender_and_the_sender_before_the_seq():
+    """By hand: (deliver_s, stream, sender, seq). 'a-stream' from zeta goes before 'b-stream' from
+    alpha (sender order would swap them); on b-stream alpha's seq 5 goes before omega's seq 1."""
+    behaviour = TwoStreams()
+    runner = NodeRunner(behaviour, links={}, senders={"a-stream": ["zeta"], "b-stream": ["alpha", "omega"]},
+                        late_after_s=0.01)
+    keys = [runner.receive("b-stream", from_sender("omega", 1, 0.5)), runner.receive("b-stream", from_sender("alpha", 5, 0.5)),
+            runner.receive("a-stream", from_sender("zeta", 0, 0.5))]
+    runner.step(0.5, keys)
+    assert behaviour.steps == [(0.5, [("zeta", 0), ("alpha", 5), ("omega", 1)])]
+
+
+def test_a_step_orders_by_delivery_instant_before_seq_and_a_stale_one_skips_only_itself():
+    """Received before anything is applied: seq 5 at 0.5, seq 4 at 0.6, seq 6 at 0.7, and seq 0 at
+    0.9. In delivery order 5 is applied, 4 is stale, 6 is applied, 0 is stale."""
+    behaviour = Recorder()
+    runner = runner_of(behaviour)
+    keys = [runner.receive("measurement", measurement(seq, t)) for seq, t in ((0, 0.9), (6, 0.7), (4, 0.6), (5, 0.5))]
+    runner.step(1.0, keys)
+    assert behaviour.steps == [(1.0, [(5, 0.5), (6, 0.7)])] and runner.rejects.as_dict() == {"stale": 2}
+    runner.step(1.5, [runner.receive("measurement", measurement(7, 1.5))])
+    assert runner.counters()["applied"] == 3  # 2 then 1: a count over the run
+
+
+def test_step_until_never_steps_twice_at_one_instant():
+    behaviour = Recorder([[], [], []])
+    wakeups = iter([0.0, 0.5, 0.75])  # the first asks for the instant just stepped
+    behaviour.next_wakeup_s = lambda: next(wakeups)
+    assert runner_of(behaviour).step_until(0.0, [], 1.0) == ([], 0.0) and len(behaviour.steps) == 1
+
+
+def test_the_clock_refuses_a_report_before_any_grant_and_keeps_messages_for_nobody_nowhere():
+    clock = two_nodes()
+    with pytest.raises(RuntimeError, match=r"^'sensor' reported for grant 0 but was not granted$"):
+        clock.done("sensor", [], None)
+    grant = clock.next_grant()
+    clock.done("sensor", [("nobody-listens", "sensor", 0, 0.5)], None)
+    clock.done("agent", [], None)
+    assert grant.t_s == 0.0 and clock.pending == [] and clock.next_grant() is None
+
+
+def test_the_clock_names_what_it_wants_together_exactly():
+    with pytest.raises(ValueError, match=r"^Scheduler: give publications and reactions together, or neither$"):
+        Scheduler({"a": []}, end_s=1.0, publications={"a": ()})
+
+
+# -- the same-instant graph, by hand ------------------------------------------------------------------
+def planner_and_agent() -> Scheduler:
+    """sensor -> measurement -> planner and agent; planner -> command/planner -> agent; the
+    agent's commands reach nobody here."""
+    return Scheduler({"sensor": [], "planner": ["measurement"], "agent": ["measurement", "command/planner"]},
+                     end_s=1.0,
+                     publications={"sensor": ("measurement",), "planner": ("command/planner",),
+                                   "agent": ("command/robot/1",)},
+                     reactions={"sensor": {}, "planner": {"measurement": ("command/planner",)},
+                                "agent": {"measurement": ("command/robot/1",), "command/planner": ("command/robot/1",)}})
+
+
+def test_a_node_that_may_still_be_fed_at_its_instant_waits_for_who_feeds_it():
+    clock = planner_and_agent()
+    first = clock.next_grant()  # all woken at 0: the sensor may feed both others, the planner the agent
+    assert first.work == {"sensor": ()}
+    measured_key = ("measurement", "sensor", 0, 0.0)
+    clock.done("sensor", [measured_key], 0.01)
+    second = clock.next_grant()  # both have the measurement; the planner may still feed the agent
+    assert (second.t_s, second.work) == (0.0, {"planner": (measured_key,)})
+    planned_key = ("command/planner", "planner", 0, 0.0)
+    clock.done("planner", [planned_key], None)
+    third = clock.next_grant()  # the agent at last, with both, in one step
+    assert third.t_s == 0.0 and set(third.work) == {"agent"} and set(third.work["agent"]) == {measured_key, planned_key}
+    clock.done("agent", [], None)
+    assert clock.next_grant().work == {"sensor": ()} and clock.last_t_s == 0.01
+    # Not woken this time, only fed: what the planner may send is what the measurement may cause.
+    again = ("measurement", "sensor", 1, 0.01)
+    clock.done("sensor", [again], None)
+    assert clock.next_grant().work == {"planner": (again,)}
+
+
+def test_nodes_that_may_all_feed_each_other_are_granted_together_and_without_a_graph_everyone_is():
+    ring = Scheduler({"a": ["b-out"], "b": ["a-out"]}, end_s=1.0, publications={"a": ("a-out",), "b": ("b-out",)},
+                     reactions={"a": {}, "b": {}})
+    assert ring.next_grant().work == {"a": (), "b": ()}
+    plain = Scheduler({"sensor": [], "planner": ["measurement"], "agent": ["measurement", "command/planner"]},
+                      end_s=1.0)
+    assert plain.next_grant().work == {"agent": (), "planner": (), "sensor": ()}
+
+
+def test_a_node_the_graph_does_not_know_may_feed_anyone():
+    clock = Scheduler({"x": [], "y": ["x-out"]}, end_s=1.0, publications={"y": ()}, reactions={"y": {}})
+    assert clock.next_grant().work == {"x": ()}  # x is not in the graph: y waits for it

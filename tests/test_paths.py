@@ -439,3 +439,96 @@ def test_simulate_out_writes_the_3d_path_plot_and_prints_the_time_to_cover(tmp_p
     assert (np.abs(rgb - offline).max(axis=2) < 0.15).sum() > 200
     summary = json.loads((tmp_path / "trace.json").read_text())
     assert summary["tracking"]["cover_s"] == pytest.approx(5.0, abs=1e-12)
+
+
+# -- issue 19: survivors of the mutation run on agents/laws.py ----------------------------------------
+def test_without_feedforward_the_agents_feedforward_is_zero_and_command_all_defaults_to_t_zero():
+    scenario = load(R3)
+    model, reference, period = build.model_for(scenario), scenario.trajectory(), scenario.control.period_s
+    bare = TrackingAgentLaw(model, reference, 25.0, 1, period, feedforward=False)
+    assert bare.feedforward_all(1.0).tolist() == [0.0] * 9
+    law = TrackingAgentLaw(model, reference, 25.0, 1, period)
+    q = reference.q(1.0) + 1e-3
+    assert law.command_all(q).tolist() == law.command_all(q, 0.0).tolist()
+    assert law.command_all(q).tolist() != law.command_all(q, 1.0).tolist()  # the circle moves: t matters
+
+
+def _waypoints():
+    scenario = load(R1)
+    return build.model_for(scenario), np.array([START, START, START]) + np.array([[0.0] * 9, [0.0, 0.0, 0.0, 0.25] + [0.0] * 5,
+                                                                                [0.0, 0.0, 0.0, 0.5] + [0.0] * 5])
+
+
+def test_the_waypoint_sequence_switches_strictly_within_the_radius_and_on_newer_samples_only():
+    from agents.laws import WaypointSequence
+    _, w = _waypoints()
+    sequence = WaypointSequence(w, 0.25)
+    assert sequence.observe(w[0], None).tolist() == w[0].tolist() and sequence.index == 0  # no instant: no switch
+    far = w[0] + np.array([0.0] * 5 + [0.25, 0.0, 0.0, 0.0])  # exactly the radius away: not within it
+    assert sequence.observe(far, 1.0).tolist() == w[0].tolist()
+    assert sequence.observe(w[0], 1.0).tolist() == w[0].tolist()  # the same sample again: no switch
+    assert sequence.observe(w[0], 2.0).tolist() == w[1].tolist() and sequence.switches == [(2.0, 1)]
+    assert sequence.observe(w[1], 3.0).tolist() == w[2].tolist() and sequence.switches == [(2.0, 1), (3.0, 2)]
+
+
+def test_the_waypoint_agents_command_all_is_the_offline_law_to_the_current_waypoint():
+    from agents.laws import WaypointAgentLaw
+    model, w = _waypoints()
+    law = WaypointAgentLaw(model, w, 20.0, 2, 0.02)
+    q = w[0] + 0.01  # 0.03 from w[0]: not within 0.02
+    np.testing.assert_allclose(law.command_all(q, 0.0), -20.0 * model.jacobian(q) @ (q - w[0]), rtol=0, atol=1e-12)
+    q = w[0] + 0.001  # 0.003 from w[0], within 0.02: at a newer sample the target is w[1]
+    np.testing.assert_allclose(law.command_all(q, 0.1), -20.0 * model.jacobian(q) @ (q - w[1]), rtol=0, atol=1e-12)
+    assert law.sequence.index == 1
+
+
+def test_the_comparator_on_its_reference_plans_the_feedforward_alone_with_k_one_over_t():
+    """q_h = q^d(t) exactly: |e_h| = 0, the 'zero' plan: k = 1/T, the search's fields those
+    of the measurement, and u the secant feedforward (robot space, by hand from h(q^d))."""
+    scenario = load(R3)
+    model, reference, period = build.model_for(scenario), scenario.trajectory(), scenario.control.period_s
+    t = 1.0
+    q_h = reference.q(t)
+    plan = TrackingPlannerLaw(model, reference, period).plan(q_h, t)
+    assert plan.gain_per_s == 1.0 / period
+    s = plan.search
+    assert (s.tau_o, s.e_norm, s.status, s.iterations) == (1.0, 0.0, "zero", 0) and s.q.tolist() == q_h.tolist()
+    ff = (model.positions(reference.q(t + period)) - model.positions(reference.q(t))) / period
+    np.testing.assert_allclose(plan.u, ff, rtol=0, atol=1e-12)
+    assert np.max(np.abs(ff)) > 0.01  # the circle moves: the feedforward is not zero
+
+
+def test_the_comparators_default_instant_is_t_zero():
+    scenario = load(R3)
+    model, reference, period = build.model_for(scenario), scenario.trajectory(), scenario.control.period_s
+    law = TrackingPlannerLaw(model, reference, period)
+    q = reference.q(0.0) + 1e-3
+    assert law.plan(q).u.tolist() == law.plan(q, 0.0).u.tolist() != law.plan(q, 1.0).u.tolist()
+
+
+def test_the_comparators_search_reports_its_gain_and_prediction_and_a_failure_the_first_order_plan():
+    from plant.model import KinematicsError
+    scenario = load(R3)
+    model, reference, period = build.model_for(scenario), scenario.trajectory(), scenario.control.period_s
+    t = 1.0
+    q_h = reference.q(t) + 1e-3
+    plan = TrackingPlannerLaw(model, reference, period).plan(q_h, t)
+    s = plan.search
+    assert s.status == "ok" and s.tau_o == plan.gain_per_s * period and 1 <= s.iterations
+    # The search's point is the prediction: the kinematic plant moved one period by u, by hand.
+    q_next = model.inverse(model.positions(q_h) + period * plan.u, q_h)
+    np.testing.assert_allclose(s.q, q_next, rtol=0, atol=1e-9)
+    assert s.e_norm == pytest.approx(float(np.linalg.norm(s.q - reference.q(t + period))), abs=1e-12)
+
+    class OutOfReach:
+        def __getattr__(self, name):
+            return getattr(model, name)
+
+        def inverse(self, *args, **kwargs):
+            raise KinematicsError("out of reach")
+
+    failed = TrackingPlannerLaw(OutOfReach(), reference, period).plan(q_h, t)
+    f = failed.search
+    assert failed.gain_per_s == 1.0 / period
+    assert (f.tau_o, f.status, f.message) == (1.0, "failed", "out of reach") and f.q.tolist() == q_h.tolist()
+    assert f.e_norm == float(np.linalg.norm(q_h - reference.q(t))) and f.iterations == 1

@@ -431,3 +431,115 @@ def test_a_plan_travels_as_plain_msgpack_too():
     ours = encode_outgoing("plan", sender="planner", seq=4, t_s=0.04, deliver_s=0.05, body=body)
     assert msgpack.unpackb(ours, raw=False) == header("plan", sender="planner", seq=4, t_s=0.04, deliver_s=0.05) | body
     assert decode(msgpack.packb(msgpack.unpackb(ours, raw=False))).body["apply_at_s"] == 0.06
+
+
+# --------------------------------------------------------------------------- issue 19: mutation survivors
+def test_a_sequence_filter_says_nothing_before_its_first_message_and_knows_no_seq():
+    first = validate(measurement())
+    sequence = SequenceFilter()
+    assert sequence.verdict(first) is None and sequence.last_accepted("sensor", "measurement") is None
+    sequence.check(first)
+    again = sequence.verdict(first)  # the default stream of verdict is check's
+    assert again.reason == "duplicate" and sequence.last_accepted("sensor", "measurement") == 7
+
+
+def test_an_earlier_incarnation_is_stale_named_with_both_incarnations():
+    sequence = SequenceFilter()
+    sequence.check(validate(measurement(sender="sensor@2", seq=0)))
+    error = sequence.verdict(validate(measurement(sender="sensor@1", seq=9)))
+    assert error.reason == "stale"
+    assert str(error) == "measurement from 'sensor@1': incarnation 1 of 'sensor' was replaced by incarnation 2"
+
+
+def test_a_number_too_large_for_a_float_is_out_of_range_named():
+    with pytest.raises(CodecError) as caught:
+        validate(measurement(t_s=10**400))
+    assert caught.value.reason == "range"
+    assert str(caught.value) == f"measurement.t_s: expected a float-sized number, got {10**400}"
+
+
+def test_the_field_by_field_path_takes_the_bounds_themselves():
+    """Closed bounds hold at the bound on the full path too: t_s = 0, a gain of exactly
+    MAX_GAIN_PER_S, alpha = pi."""
+    from transport.codec import MAX_GAIN_PER_S
+    at_bounds = command(t_s=0.0, deliver_s=0.0, gain_per_s=MAX_GAIN_PER_S)
+    message = validate_fields(at_bounds)
+    assert (message.t_s, message.body["gain_per_s"]) == (0.0, MAX_GAIN_PER_S)
+    q = list(Q_OK)
+    q[0] = math.pi
+    assert validate_fields(measurement(q=q)).body["q"][0] == math.pi
+
+
+def test_describe_kinds_gives_one_line_per_payload_field_with_its_spec():
+    lines = describe_kinds().split("\n")
+    assert len(lines) == 4 + 3 + 5 + 6 + 3  # truth, measurement, command, plan, event: counted in the table
+    for line in ("truth.q: 9 floats (bounded)", "truth.p: 9 floats", "command.robot: int in {1, 2, 3}",
+                 "command.u: 3 floats (bounded)", "event.text: str of 0..2000 chars", "event.node: str of 0..64 chars",
+                 "command.hold_s: float > 0.0", "command.gain_per_s: float >= 0.0 and <= 1000000.0"):
+        assert line in lines
+    (level,) = [line for line in lines if line.startswith("event.level: ")]
+    assert level.startswith("event.level: str in {") and all(f"'{name}'" in level for name in ("info", "warning", "error"))
+
+
+def test_the_full_path_refuses_what_is_not_a_map_or_has_other_keys_naming_it():
+    for wire, text in (([1], "message: expected a map, got list"), ({1: 2}, "message: expected str keys, got 1")):
+        with pytest.raises(CodecError) as caught:
+            validate_fields(wire)
+        assert (caught.value.reason, str(caught.value)) == ("malformed", text)
+
+
+def test_decode_names_size_garbage_int_keys_and_anything_unexpected(monkeypatch):
+    from transport import codec
+    def refusal(data):
+        with pytest.raises(CodecError) as caught:
+            decode(data)
+        return caught.value.reason, str(caught.value)
+    assert refusal(b"\x00" * (codec.MAX_MESSAGE_BYTES + 1)) == (
+        "malformed", f"decode: expected at most {codec.MAX_MESSAGE_BYTES} bytes, got {codec.MAX_MESSAGE_BYTES + 1}")
+    at_limit = refusal(b"\x00" * codec.MAX_MESSAGE_BYTES)  # not too large: garbage
+    assert at_limit[1].startswith("decode: expected one msgpack map, got bytes that fail: ")
+    assert refusal(msgpack.packb({1: 2})) == ("malformed", "message: expected str keys, got 1")
+    def broken(_):
+        raise RuntimeError("boom")
+    monkeypatch.setattr(codec, "validate_fields", broken)
+    assert refusal(msgpack.packb({"v": 1})) == ("malformed", "decode: unexpected content (RuntimeError: boom)")
+
+
+def test_long_names_are_shown_cut_at_80_characters():
+    for wire, shown in ((measurement(kind="k" * 100), "k" * 80), (event(level="l" * 100), "l" * 80)):
+        with pytest.raises(CodecError) as caught:
+            validate_fields(wire)
+        assert f"got {shown!r}" in str(caught.value)
+
+
+def test_two_unexpected_fields_are_listed_comma_separated():
+    with pytest.raises(CodecError, match=r"measurement: unexpected fields \['a', 'b'\]; a measurement has"):
+        validate_fields(measurement(a=1, b=2))
+
+
+def test_the_full_path_takes_the_string_and_int_bounds_themselves():
+    assert validate_fields(event(text="")).body["text"] == ""
+    assert validate_fields(event(text="t" * 2000)).body["text"] == "t" * 2000
+    assert validate_fields(measurement(sender="s" * 64)).sender == "s" * 64
+    assert validate_fields(measurement(seq=2**63 - 1)).seq == 2**63 - 1
+
+
+def test_a_reject_counter_counts_every_rejection():
+    counter = RejectCounter()
+    for _ in range(2):
+        counter.record(CodecError("stale", "x"))
+    assert counter.count("stale") == 2 and counter.total == 2 and counter.as_dict() == {"stale": 2}
+
+
+def test_what_the_send_path_refuses_or_cannot_take_fast_goes_through_make_message():
+    """A refused command raises make_message's own error; a body that is not a dict (a
+    read-only mapping) is packed to make_message-then-encode's bytes."""
+    from types import MappingProxyType
+    wire = command(u=[2000.0, 0.0, 0.0])  # beyond MAX_ROBOT_SPEED_M_PER_S
+    refused = sent(encode_outgoing, wire)
+    assert refused[:3] == ("error", "CodecError", "range") and refused == sent(encode_made, wire)
+    header = {key: command()[key] for key in ("sender", "seq", "t_s", "deliver_s")}
+    body = {key: value for key, value in command().items() if key not in ("v", "kind", *header)}
+    packed = encode_outgoing("command", body=MappingProxyType(body), **header)
+    assert packed == encode(make_message("command", body=body, **header))
+    assert decode(packed).body["robot"] == 2
