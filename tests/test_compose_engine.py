@@ -159,6 +159,16 @@ def containers(compose, service: str, *, all_: bool = False) -> list[str]:
     return done.stdout.split()
 
 
+def started_at(compose, service: str) -> dict[str, str]:
+    """Every container of ``service`` (running or not) -> when it last started."""
+    ids = containers(compose, service, all_=True)
+    if not ids:
+        return {}
+    done = subprocess.run([compose.engine, "inspect", "-f", "{{.Id}} {{.State.StartedAt}}", *ids], capture_output=True,
+                          text=True, timeout=30)
+    return dict(line.split(" ", 1) for line in done.stdout.splitlines() if line.strip())
+
+
 def wait_for_text(path: Path, text: str, process: subprocess.Popen) -> None:
     deadline = time.monotonic() + WAIT_FOR_OUTPUT_S
     while text not in path.read_text(errors="replace"):
@@ -362,12 +372,14 @@ def test_the_dask_profile_runs_a_sweep_on_two_workers(compose):
     done on the cluster, its row in the sweep's folder under ./runs (the next test checks who
     owns them), and the deployment's own services not started beside it."""
     args = "--latency-ms 0,10 --loss 0.3 --strategy offline --seeds 2 --periods 20"
+    deployment = ("orchestrator", "plant", "router")
+    before = {service: started_at(compose, service) for service in deployment}  # earlier tests' containers
     done = compose("--profile", "dask", "up", "--build", "--scale", "dask-worker=2", "--exit-code-from", "sweep",
                    "sweep", extra={"SKYTOW_SWEEP_ARGS": args})
     output = done.stdout + done.stderr
     try:
         assert done.returncode == 0, output[-4000:]
-        assert containers(compose, "orchestrator", all_=True) == [] and containers(compose, "plant", all_=True) == []
+        assert {service: started_at(compose, service) for service in deployment} == before, "deployment started"
         assert len(containers(compose, "dask-worker", all_=True)) == 2
         (sweep_dir,) = (compose.project / "runs").glob("sweep-*")
         summary = json.loads((sweep_dir / "sweep.json").read_text())
