@@ -223,3 +223,23 @@ def test_fast_mu_batch_follows_each_sample_like_the_reference(model, q_ref):
     np.testing.assert_allclose(fast, slow, rtol=MU_BATCH_RTOL, atol=0.0)
     assert np.array_equal(fast_tau, slow_tau)
     assert fast_failed == slow_failed == 0
+
+
+def test_newton_batch_says_per_sample_whether_it_reached_its_target(model, q_ref):
+    """One batch, two targets: ``h`` of a nearby configuration (reached: the reference
+    kinematics of the tests put its answer on the target to the tolerance) and one with robot 1
+    10 m from where the cables and the platform let it be (not reached in ``NEWTON_MAX_ITERATIONS``: False, the batch still
+    returns, and the other sample's answer is kept)."""
+    from agents.gain import NEWTON_TOLERANCE_M, _newton_batch
+
+    def h(q):
+        return reference_kinematics(model, q[None, :])[0][0]
+
+    near = q_ref + 0.02 * np.linspace(-1.0, 1.0, 9)
+    reachable = h(near)
+    unreachable = h(q_ref) + np.r_[10.0, 0, 0, 0, 0, 0, 0, 0, 0]  # robot 1 alone 10 m off: no rigid shape has it
+    start = np.ascontiguousarray(np.stack([q_ref, q_ref], axis=1))
+    q, converged = _newton_batch(model, start, np.ascontiguousarray(np.stack([reachable, unreachable], axis=1)))
+    assert converged.tolist() == [True, False]
+    assert np.max(np.abs(h(q[:, 0]) - reachable)) <= NEWTON_TOLERANCE_M
+    assert np.allclose(q[:, 0], near, atol=1e-9)
