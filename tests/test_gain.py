@@ -243,3 +243,15 @@ def test_newton_batch_says_per_sample_whether_it_reached_its_target(model, q_ref
     assert converged.tolist() == [True, False]
     assert np.max(np.abs(h(q[:, 0]) - reachable)) <= NEWTON_TOLERANCE_M
     assert np.allclose(q[:, 0], near, atol=1e-9)
+
+
+def test_estimate_mu_defaults_to_seed_0_and_takes_a_single_sample(model, q_ref):
+    """The README prints ``mu_hat`` "2000 samples, seed 0": the default seed is 0 (the same
+    points as seed 0, not as seed 1); one sample is a valid (if weak) estimate: the ratio of
+    that one point, the same as the first of seed 0's points on its own."""
+    default = estimate_mu(model, q_ref, radius=0.08, samples=20)
+    assert default.mu_hat == estimate_mu(model, q_ref, radius=0.08, samples=20, seed=0).mu_hat
+    assert default.mu_hat != estimate_mu(model, q_ref, radius=0.08, samples=20, seed=1).mu_hat
+    one = estimate_mu(model, q_ref, radius=0.08, samples=1, seed=0)
+    ratio, _, _ = _mu_batch(model, q_ref, sample_ball(0.08, 1, 0))
+    assert one.mu_hat == float(ratio[0]) > 0
