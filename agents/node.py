@@ -199,7 +199,12 @@ class AgentBehaviour(Behaviour):
             # Even a late measurement is the newest knowledge of q: later fill-ins start from it.
             self.last_measurement = (t_sample, q)
             self.filled_in_a_row = 0
-        if self._late(now_s, apply_at, h, "a measurement", out) or not self._accept(h):
+        if self._late(now_s, apply_at, h, "a measurement", out):
+            # Its sample's instant is past: no command for it, and no fill-in for it or any
+            # sample before it either (each would be the shifted step dropping it avoids).
+            self.last_h = max(self.last_h, h)
+            return out
+        if not self._accept(h):
             return out
         try:
             q_hat = self.predictor.predict(q, t_sample, apply_at)

@@ -523,8 +523,6 @@ def test_a_repeated_measurement_does_not_start_the_fill_ins_over(model, q_ref):
     assert commands(node.step(0.044, [])) == [] and node.stats()["filled_in"] == 3
 
 
-@pytest.mark.xfail(strict=True, reason="known defect (issue 19, found reading the last_h = -2 survivor): a fill-in whose "
-                                       "instant passed before the agent had a measurement is released late")
 def test_a_late_first_measurement_is_not_filled_in_after_its_instant(model, q_ref):
     """Sample 0's measurement arrives 3 ms after its instant (budget 5 ms): it is dropped as late.
     Its sample's instant (5 ms) is past, so a fill-in for it now would be the shifted step that
@@ -534,3 +532,22 @@ def test_a_late_first_measurement_is_not_filled_in_after_its_instant(model, q_re
     assert node.stats()["late"] == 1
     assert commands(out) == []
     assert node.next_wakeup_s() == pytest.approx(0.015)
+
+
+def test_a_late_measurement_after_the_fill_in_limit_fills_in_no_past_samples(model, q_ref):
+    """Sample 0 measured, samples 1-3 filled in (the limit), samples 4-6 lost; sample 7's
+    measurement arrives 2 ms after its instant (t_7 + d = 74 ms): dropped as late. It is the
+    newest knowledge of q, but samples 4 to 7 are past their instants: filling them in now
+    would be a burst of shifted steps. The next command is sample 8's fill-in, at 84 ms."""
+    node = predicting(model, q_ref, watchdog_s=1.0)
+    q0 = q_ref + OFFSET
+    node.step(0.0, [measured(q0, 0, 0.0, 0.0)])
+    node.step(0.004, [])
+    for h in (1, 2, 3):
+        (command,) = node.step(h * T + 0.004, [])
+        assert command.body["h"] == h
+    out = node.step(0.076, [measured(q0, 7, 0.07, 0.076)])
+    assert commands(out) == [] and node.stats()["late"] == 1 and node.stats()["filled_in"] == 3
+    assert node.next_wakeup_s() == pytest.approx(0.084)
+    (command,) = node.step(0.084, [])
+    assert command.body["h"] == 8
