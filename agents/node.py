@@ -28,7 +28,7 @@ Compensation (``[control] compensation``, SCIENCE-NEXT 1.3-1.4):
   broadcasts feed the same predictor, so a fallback predicts too. A sample whose measurement
   has not come by its instant (lost, or late) is filled in: predicted from the last
   measurement over the longer horizon (exact for the kinematic plant), at most
-  :data:`FILL_IN_LIMIT` in a row.
+  :data:`agents.predict.FILL_IN_LIMIT` in a row (:class:`agents.predict.FillIns`, shared with the planner).
 
 Either way the agent owns safety. A measurement older than ``max_age_s`` when it arrives
 (a backlog after a partition) is dropped, not acted on. A command lives for ``hold_s`` (one period by default: a
@@ -43,16 +43,10 @@ from typing import Callable, Sequence
 import numpy as np
 
 from agents.laws import OfflineAgentLaw
-from agents.predict import COMPENSATIONS, CommandPredictor, is_late
+from agents.predict import COMPENSATIONS, FILL_IN_LIMIT, CommandPredictor, FillIns, is_late
 from plant.model import KinematicsError
 from transport.behaviour import Behaviour, Outgoing, Received, event
 from transport.graph import GRAPH, agent_name
-
-
-# Samples in a row an agent (or the planner) fills in from its last measurement before it
-# stops and lets the hold and the watchdog act: the prediction is exact for the kinematic
-# plant, but open loop.
-FILL_IN_LIMIT = 3
 
 
 class AgentBehaviour(Behaviour):
@@ -90,10 +84,11 @@ class AgentBehaviour(Behaviour):
         self.delay_budget_s = float(delay_budget_s)
         self.predictor = CommandPredictor(law.model) if compensation == "predict" else None
         # The sampling instants t_h (the sensor's schedule, known to all): with prediction, a
-        # sample whose measurement has not come by its instant t_h + d is filled in.
+        # sample whose measurement has not come by its instant t_h + d is filled in, open loop
+        # from a measurement no older than the budget and the fill-ins allow.
         self.sample_time_s = sample_time_s
-        self.last_measurement: tuple[float, np.ndarray] | None = None  # (t_sample_s, q)
-        self.filled_in_a_row = 0
+        self.fill_ins = FillIns(sample_time_s if self.predictor is not None else None, self.delay_budget_s,
+                                horizon_s=self.delay_budget_s + (FILL_IN_LIMIT + 1) * hold_s)
         # Commands waiting for their instant: (apply_at_s, h, u (3,), gain_per_s), by instant.
         self.pending: list[tuple[float, int, np.ndarray, float]] = []
         self.last_input_s: float | None = None
@@ -102,7 +97,7 @@ class AgentBehaviour(Behaviour):
         self.moving = False
         self.falling_back = False
         self.counts = {"commands": 0, "watchdog_stops": 0, "fallback_commands": 0, "stale": 0, "too_old": 0,
-                       "late": 0, "filled_in": 0}
+                       "late": 0}
 
     def warm_up(self) -> None:
         """One command computed before the run, so the first sample pays no first-call costs."""
@@ -195,10 +190,8 @@ class AgentBehaviour(Behaviour):
             return out
         t_sample = float(body["t_sample_s"])
         apply_at = t_sample + self.delay_budget_s
-        if self.last_measurement is None or t_sample > self.last_measurement[0]:
-            # Even a late measurement is the newest knowledge of q: later fill-ins start from it.
-            self.last_measurement = (t_sample, q)
-            self.filled_in_a_row = 0
+        # Even a late measurement is the newest knowledge of q: later fill-ins start from it.
+        self.fill_ins.measured(t_sample, q)
         if self._late(now_s, apply_at, h, "a measurement", out):
             # Its sample's instant is past: no command for it, and no fill-in for it or any
             # sample before it either (each would be the shifted step dropping it avoids).
@@ -221,17 +214,9 @@ class AgentBehaviour(Behaviour):
     def _fill_in_due_s(self) -> float | None:
         """The instant by which the next sample's command must exist, when this agent computes
         commands (offline, or falling back) and would fill a missing one in: None otherwise."""
-        # With no budget a command is due the instant its sample is taken, when a measurement
-        # still on its way (sent at that instant) cannot be told from a lost one: no fill-in.
-        if (self.predictor is None or self.sample_time_s is None or self.last_measurement is None
-                or self.delay_budget_s <= 0.0 or self.filled_in_a_row >= FILL_IN_LIMIT
-                or (self.mode == "online" and not self.falling_back)):
+        if self.mode == "online" and not self.falling_back:
             return None
-        due = self.sample_time_s(self.last_h + 1) + self.delay_budget_s
-        # Open loop from a measurement no older than the budget and the fill-ins allow.
-        if due - self.last_measurement[0] > self.delay_budget_s + (FILL_IN_LIMIT + 1) * self.hold_s:
-            return None
-        return due
+        return self.fill_ins.due_s(self.last_h + 1)
 
     def _fill_in(self, now_s: float, apply_at_s: float) -> list[Outgoing]:
         """The command of a sample whose measurement did not come in time (lost, or late):
@@ -239,9 +224,7 @@ class AgentBehaviour(Behaviour):
         plant, so the robots go on as if it had come and the agents stay in agreement."""
         h = self.last_h + 1
         self.last_h = h
-        self.filled_in_a_row += 1
-        self.counts["filled_in"] += 1
-        t_sample, q = self.last_measurement
+        t_sample, q = self.fill_ins.take()
         try:
             q_hat = self.predictor.predict(q, t_sample, apply_at_s)
         except KinematicsError as error:
@@ -292,7 +275,7 @@ class AgentBehaviour(Behaviour):
         })
 
     def stats(self) -> dict:
-        stats = dict(self.counts)
+        stats = dict(self.counts, filled_in=self.fill_ins.count)
         if self.predictor is not None:
             stats["predictions"] = self.predictor.predictions
         return stats

@@ -20,7 +20,7 @@ for that instant from ``q_h`` and the plans already issued; without, it applies 
 ``apply_at_s`` is the instant it was computed. A measurement that arrives after its instant
 is late: no plan for it. A sample whose measurement has not come by ``t_h + d / 2`` (the
 measurement's share of the budget) is filled in: planned on the configuration predicted from
-the last measurement, at most :data:`agents.node.FILL_IN_LIMIT` in a row. When the loop delay is uncertain by a period or more
+the last measurement, at most :data:`agents.predict.FILL_IN_LIMIT` in a row (:class:`agents.predict.FillIns`, shared with the agents). When the loop delay is uncertain by a period or more
 (``delay_uncertainty_s >= T``), the dead-beat gain loses its margin (SCIENCE-NEXT 1.5: one
 period of delay mismatch makes ``k T = 1`` unstable, ``k T = 0.5`` stays stable): ``k_h T`` is
 capped at :data:`UNCERTAIN_DELAY_MAX_KT`.
@@ -35,8 +35,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from agents.laws import OnlinePlannerLaw
-from agents.node import FILL_IN_LIMIT
-from agents.predict import COMPENSATIONS, CommandPredictor, is_late
+from agents.predict import COMPENSATIONS, CommandPredictor, FillIns, is_late
 from plant.model import KinematicsError
 from transport.behaviour import Behaviour, Outgoing, Received, event
 from transport.graph import GRAPH
@@ -63,9 +62,8 @@ class PlannerBehaviour(Behaviour):
                           if delay_uncertainty_s >= law.period_s else None)
         self.delay_uncertainty_s = delay_uncertainty_s
         self.sample_time_s = sample_time_s
-        self.last_measurement: tuple[float, np.ndarray] | None = None  # (t_sample_s, q)
-        self.filled_in_a_row = 0
-        self.filled_in = 0
+        # A sample whose measurement has not come by t_h + d / 2 (its share of the budget).
+        self.fill_ins = FillIns(sample_time_s if self.predictor is not None else None, self.delay_budget_s / 2)
         # Where the last plan's line search ended: the configuration at the end of its hold if
         # the robots follow it, within rounding of the next prediction (its warm start).
         self.plan_end: np.ndarray | None = None
@@ -76,13 +74,7 @@ class PlannerBehaviour(Behaviour):
         self.capped = 0
 
     def next_wakeup_s(self) -> float | None:
-        return self._fill_in_due_s()
-
-    def _fill_in_due_s(self) -> float | None:
-        if (self.predictor is None or self.sample_time_s is None or self.last_measurement is None
-                or self.delay_budget_s <= 0.0 or self.filled_in_a_row >= FILL_IN_LIMIT):
-            return None
-        return self.sample_time_s(self.last_h + 1) + self.delay_budget_s / 2
+        return self.fill_ins.due_s(self.last_h + 1)
 
     def warm_up(self) -> None:
         """One plan away from the reference, so the first real sample pays no first-call costs."""
@@ -99,15 +91,11 @@ class PlannerBehaviour(Behaviour):
             self.last_h = h
             t_sample = float(message.body["t_sample_s"])
             q = np.asarray(message.body["q"], dtype=float)
-            if self.predictor is not None:
-                self.last_measurement = (t_sample, q)
-                self.filled_in_a_row = 0
+            self.fill_ins.measured(t_sample, q)
             out.extend(self._plan(now_s, h, t_sample, q, t_sample))
-        while (due := self._fill_in_due_s()) is not None and not is_late(due, now_s):
+        while (due := self.fill_ins.due_s(self.last_h + 1)) is not None and not is_late(due, now_s):
             self.last_h += 1
-            self.filled_in_a_row += 1
-            self.filled_in += 1
-            t_last, q_last = self.last_measurement
+            t_last, q_last = self.fill_ins.take()
             out.extend(self._plan(now_s, self.last_h, self.sample_time_s(self.last_h), q_last, t_last))
         return out
 
@@ -161,7 +149,7 @@ class PlannerBehaviour(Behaviour):
             "plans": len(self.compute_s),
             "failed_line_searches": self.failed,
             "late_measurements": self.late,
-            "filled_in": self.filled_in,
+            "filled_in": self.fill_ins.count,
             "capped_gains": self.capped,
             "compute_ms_median": float(np.median(times) * 1e3),
             "compute_ms_p99": float(np.percentile(times, 99) * 1e3),

@@ -27,6 +27,7 @@ there too.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -37,7 +38,12 @@ from plant.model import IK_CONTINUATION_STEP_M, IK_MAX_ITERATIONS, IK_MAX_JUMP, 
 # target: farther, it may not be on the branch of q, and the plain solve starts from q.
 GUESS_RESIDUAL_M = 1e-3
 
+# The one list of compensations: the scenario's check, the nodes', the stability analysis'.
 COMPENSATIONS = ("none", "predict")
+# Samples in a row a node (an agent or the planner) fills in from its last measurement before
+# it stops and lets the hold and the watchdog act: the prediction is exact for the kinematic
+# plant, but open loop.
+FILL_IN_LIMIT = 3
 # A command that arrives this little after its instant is on time: the instants are sums of
 # floats (t_h + latency + latency against t_h + budget) that differ in the last bits. 1 ns is
 # far below any network's resolution and far above the rounding of instants of a long run.
@@ -155,3 +161,55 @@ class CommandPredictor:
             keep = index + 1
         if keep:
             del self.pieces[:keep]
+
+
+class FillIns:
+    """A node's fill-ins: the samples whose measurement has not come by their due instant,
+    planned from the last measurement instead (predicted over the longer horizon: exact for the
+    kinematic plant), at most :data:`FILL_IN_LIMIT` in a row. The agents and the planner share it.
+
+    Parameters
+    ----------
+    sample_time_s : callable or None
+        The sampling instants ``t_h`` (the sensor's schedule, known to all); None: no fill-in.
+    due_after_s : float
+        How long after ``t_h`` a missing measurement is given up and the sample filled in (the
+        agent: the whole delay budget; the planner: the measurement's share of it). At 0 a
+        measurement still on its way cannot be told from a lost one: no fill-in.
+    horizon_s : float or None
+        The longest open loop: a fill-in due more than this after the last measurement is not
+        made (None: no bound but the limit).
+    """
+
+    def __init__(self, sample_time_s: Callable[[int], float] | None, due_after_s: float,
+                 horizon_s: float | None = None):
+        self.sample_time_s = sample_time_s
+        self.due_after_s = float(due_after_s)
+        self.horizon_s = horizon_s
+        self.last_measurement: tuple[float, np.ndarray] | None = None  # (t_sample_s, q)
+        self.in_a_row = 0
+        self.count = 0
+
+    def measured(self, t_sample_s: float, q: np.ndarray) -> None:
+        """A measurement came (on time or late): the newest knowledge of q starts the fill-ins
+        over; an older or repeated one changes nothing."""
+        if self.last_measurement is None or t_sample_s > self.last_measurement[0]:
+            self.last_measurement = (float(t_sample_s), q)
+            self.in_a_row = 0
+
+    def due_s(self, h: int) -> float | None:
+        """The instant by which sample ``h`` (the one after the last handled) must be filled in,
+        or None when it would not be."""
+        if (self.sample_time_s is None or self.last_measurement is None or self.due_after_s <= 0.0
+                or self.in_a_row >= FILL_IN_LIMIT):
+            return None
+        due = self.sample_time_s(h) + self.due_after_s
+        if self.horizon_s is not None and due - self.last_measurement[0] > self.horizon_s:
+            return None
+        return due
+
+    def take(self) -> tuple[float, np.ndarray]:
+        """Count one fill-in; the measurement ``(t_sample_s, q)`` it is predicted from."""
+        self.in_a_row += 1
+        self.count += 1
+        return self.last_measurement

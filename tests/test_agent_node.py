@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from agents.laws import OfflineAgentLaw
-from agents.node import FILL_IN_LIMIT, AgentBehaviour
+from agents.node import AgentBehaviour
+from agents.predict import FILL_IN_LIMIT
 from transport.codec import make_message
 
 T = 0.01
@@ -291,7 +292,7 @@ def test_a_lost_sample_is_filled_in_from_the_model_up_to_the_limit(model, q_ref)
     assert commands(node.step(FILL_IN_LIMIT * T + 0.004 + 0.01, [])) == []
     # A measurement again: the count of fill-ins in a row starts over.
     node.step(0.05, [measured(q0, 5, 0.05, 0.05)])
-    assert node.filled_in_a_row == 0
+    assert node.fill_ins.in_a_row == 0
 
 
 def test_no_fill_in_without_a_budget_or_in_online_mode(model, q_ref):
@@ -461,9 +462,9 @@ def test_held_commands_go_out_in_the_order_of_their_instants_not_of_their_arriva
 @pytest.mark.parametrize("compensation", ["none", "predict"])
 def test_warm_up_computes_and_keeps_nothing(model, q_ref, compensation):
     node = agent(model, q_ref, compensation=compensation, delay_budget_s=0.004)
-    before = (dict(node.stats()), node.last_h, node.last_measurement, list(node.pending), node.moving)
+    before = (dict(node.stats()), node.last_h, node.fill_ins.last_measurement, list(node.pending), node.moving)
     node.warm_up()
-    assert (dict(node.stats()), node.last_h, node.last_measurement, list(node.pending), node.moving) == before
+    assert (dict(node.stats()), node.last_h, node.fill_ins.last_measurement, list(node.pending), node.moving) == before
     assert node.next_wakeup_s() is None
 
 
@@ -518,7 +519,7 @@ def test_a_repeated_measurement_does_not_start_the_fill_ins_over(model, q_ref):
         assert command.body["h"] == h
     assert commands(node.step(0.025, [measured(q0, 0, 0.0, 0.025)])) == [] and node.stats()["late"] == 1
     (command,) = node.step(0.034, [])
-    assert command.body["h"] == 3 and node.filled_in_a_row == FILL_IN_LIMIT
+    assert command.body["h"] == 3 and node.fill_ins.in_a_row == FILL_IN_LIMIT
     assert node.next_wakeup_s() == pytest.approx(0.034 + 1.0)
     assert commands(node.step(0.044, [])) == [] and node.stats()["filled_in"] == 3
 

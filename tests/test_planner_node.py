@@ -16,7 +16,7 @@ import pytest
 
 from agents import planner as planner_module
 from agents.laws import LineSearchResult, OnlinePlan
-from agents.node import FILL_IN_LIMIT
+from agents.predict import FILL_IN_LIMIT
 from agents.planner import UNCERTAIN_DELAY_MAX_KT, PlannerBehaviour
 from system import build
 from system import scenario as scenarios

@@ -280,4 +280,4 @@ def test_bad_arguments_name_the_parameter(call, match):
 def test_compensations_are_the_runtimes():
     from agents.predict import COMPENSATIONS
 
-    assert stability.COMPENSATIONS == COMPENSATIONS
+    assert stability.COMPENSATIONS is COMPENSATIONS
