@@ -43,6 +43,7 @@ import numpy as np
 from agents.predict import COMPENSATIONS
 from agents.reference import INTERPOLATIONS
 from plant.params import PlantParams
+from transport.codec import MAX_SAMPLE_INDEX
 from transport.link import JITTER_DISTRIBUTIONS, LOSS_MODELS
 
 # The shipped scenarios (the paper's four), found from here by every command.
@@ -305,6 +306,9 @@ def _check_ranges(scenario: Scenario) -> None:
             raise ScenarioError(f"{where}: expected a number >= 0, got {value!r}")
         if (section, key) in _PROBABILITIES and not 0 <= value <= 1:
             raise ScenarioError(f"{where}: expected a probability in [0, 1], got {value!r}")
+    if scenario.control.periods > MAX_SAMPLE_INDEX:
+        raise ScenarioError(f"[control] periods: expected at most {MAX_SAMPLE_INDEX} (the largest sample index "
+                            f"the wire carries), got {scenario.control.periods}")
     if scenario.initial.q0 is not None and scenario.initial.e0 is not None:
         raise ScenarioError("[initial]: give q0 or e0, not both")
     _check_plant(scenario)

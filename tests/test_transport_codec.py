@@ -12,6 +12,8 @@ from hypothesis import strategies as st
 
 from transport.codec import (
     KINDS,
+    MAX_SAMPLE_INDEX,
+    MAX_SEQ,
     REJECT_REASONS,
     SCHEMA_VERSION,
     CodecError,
@@ -140,7 +142,7 @@ REJECTIONS = [
     (measurement(q=Q_OK[:7] + [math.pi / 2, 0.0]), "range", r"q\[7\] \(theta\): expected \|value\| < 1\.57\d* rad"),
     (measurement(q=Q_OK[:5] + [1e3 + 1] + Q_OK[6:]), "range", r"q\[5\] \(z\): expected \|value\| <= 1000\.0 m"),
     (measurement(q=Q_OK[:6] + [7.0] + Q_OK[7:]), "range", r"q\[6\] \(phi\)"),
-    (measurement(h=-1), "range", r"measurement\.h: expected an int in \[0, "),
+    (measurement(h=-1), "range", r"measurement\.h: expected a sample index a run can reach, an int in \[0, "),
     (measurement(h=1.0), "type", r"measurement\.h: expected an int, got float"),
     (measurement(sender=""), "range", r"measurement\.sender: expected 1\.\.64 characters, got 0"),
     (measurement(sender="s" * 65), "range", r"expected 1\.\.64 characters, got 65"),
@@ -203,21 +205,40 @@ def test_decode_rejects_garbage_with_its_reason(data, reason):
     assert caught.value.reason == reason
 
 
-def test_ints_on_the_wire_are_int64_the_largest_decodes_exactly_and_beyond_is_out_of_range():
-    """``h`` and ``seq`` are at most 2**63 - 1 (int64's range, which every receiver holds):
-    that value decodes exactly; 2**63 and msgpack's largest, 2**64 - 1, are refused as out of
-    range, with the range in the message, by decode and by encode."""
-    message = decode(msgpack.packb(measurement(h=2**63 - 1, seq=2**63 - 1)))
-    assert (message.body["h"], message.seq) == (2**63 - 1, 2**63 - 1)
-    for field in ("h", "seq"):
-        for value in (2**63, 2**64 - 1):
-            with pytest.raises(CodecError, match=rf"measurement\.{field}: expected an int in "
-                                                 rf"\[0, 9223372036854775807\], got {value}") as error:
+def test_ints_on_the_wire_are_bounded_by_what_a_run_can_reach_and_beyond_is_refused_with_why():
+    """A sample index ``h`` is at most MAX_SAMPLE_INDEX = 1e9 (the scenario refuses more
+    periods) and a sequence number at most MAX_SEQ = 1e12: those decode exactly. One more, an
+    int64's largest and msgpack's largest, 2**64 - 1 (which made every later sample look
+    stale), are refused as out of range, with the range and why in the message, by decode,
+    encode and encode_outgoing alike."""
+    assert (MAX_SAMPLE_INDEX, MAX_SEQ) == (10**9, 10**12)
+    message = decode(msgpack.packb(measurement(h=MAX_SAMPLE_INDEX, seq=MAX_SEQ)))
+    assert (message.body["h"], message.seq) == (MAX_SAMPLE_INDEX, MAX_SEQ)
+    for field, bound, why in (("h", MAX_SAMPLE_INDEX, "a sample index a run can reach"),
+                              ("seq", MAX_SEQ, "a sequence number a run can reach")):
+        for value in (bound + 1, 2**63 - 1, 2**64 - 1):
+            with pytest.raises(CodecError, match=rf"measurement\.{field}: expected {why}, an int in "
+                                                 rf"\[0, {bound}\], got {value}") as error:
                 decode(msgpack.packb(measurement(**{field: value})))
             assert error.value.reason == "range"
             with pytest.raises(CodecError) as error:
                 encode(measurement(**{field: value}))
             assert error.value.reason == "range"
+            wire = measurement(**{field: value})
+            header = {name: wire.pop(name) for name in ("sender", "seq", "t_s", "deliver_s")}
+            wire.pop("v"), wire.pop("kind")
+            with pytest.raises(CodecError) as error:
+                encode_outgoing("measurement", **header, body=wire)
+            assert error.value.reason == "range"
+
+
+def test_a_scenario_refuses_more_periods_than_the_wire_has_sample_indices():
+    from system import scenario as scenarios
+
+    with pytest.raises(scenarios.ScenarioError,
+                       match=r"\[control\] periods: expected at most 1000000000 \(the largest sample index the wire "
+                             r"carries\), got 1000000001"):
+        scenarios.from_dict({"control": {"periods": MAX_SAMPLE_INDEX + 1}})
 
 
 def test_decode_refuses_ext_types_as_vectors():
@@ -521,7 +542,8 @@ def test_the_full_path_takes_the_string_and_int_bounds_themselves():
     assert validate_fields(event(text="")).body["text"] == ""
     assert validate_fields(event(text="t" * 2000)).body["text"] == "t" * 2000
     assert validate_fields(measurement(sender="s" * 64)).sender == "s" * 64
-    assert validate_fields(measurement(seq=2**63 - 1)).seq == 2**63 - 1
+    assert validate_fields(measurement(seq=MAX_SEQ)).seq == MAX_SEQ
+    assert validate_fields(measurement(h=MAX_SAMPLE_INDEX)).body["h"] == MAX_SAMPLE_INDEX
 
 
 def test_a_reject_counter_counts_every_rejection():

@@ -13,7 +13,7 @@ key            type     meaning
                         ``command``, ``plan``, ``event``)
 ``sender``     str      node name, 1..64 characters; a restarted node adds its
                         incarnation: ``agent-2@1`` (see :func:`split_sender`)
-``seq``        int      >= 0, per sender, per stream; rises by one per message sent
+``seq``        int      0..MAX_SEQ, per sender, per stream; rises by one per message sent
 ``t_s``        float    simulated send time, s, finite, >= 0
 ``deliver_s``  float    simulated time at which the receiver may apply it, s, finite,
                         >= ``t_s``; set by the sender's link model (:mod:`transport.link`)
@@ -67,11 +67,16 @@ MAX_MESSAGE_BYTES = 64 * 1024
 MAX_SENDER_CHARS = 64
 MAX_EVENT_TEXT_CHARS = 2000
 MAX_NODE_CHARS = 64
-# Largest int on the wire (sample indices, sequence numbers): int64's, msgpack's signed
-# range, which every receiver (numpy, a JSON trace reader, C) holds without overflow. msgpack
-# itself carries uint64 up to 2**64 - 1: those above this are refused as out of range. No run
-# comes near it (at 1 kHz, 2**63 samples take 292 million years).
-MAX_WIRE_INT = 2**63 - 1
+# The ints on the wire are bounded by what a run can reach, not by what msgpack carries (up to
+# 2**64 - 1): a receiver that accepted a sample index or a sequence number no run reaches would
+# take every later, real one for stale. A run has at most MAX_SAMPLE_INDEX + 1 samples (the
+# scenario refuses more periods: at T = 1 ms that is 11.6 days); a stream carries at most
+# MESSAGES_PER_SAMPLE messages a sample (one measurement, one plan, a command or two and a few
+# events each sample are what the nodes send).
+MAX_SAMPLE_INDEX = 10**9
+MESSAGES_PER_SAMPLE = 1000
+MAX_SEQ = MESSAGES_PER_SAMPLE * MAX_SAMPLE_INDEX
+_INT_BOUNDS_WHY = {"h": "a sample index a run can reach", "seq": "a sequence number a run can reach"}
 
 # The paper's kinematic planner asks for k |A e| with k up to 1/T = 100/s: tens of m/s far
 # from the reference. The bound only refuses garbage.
@@ -146,7 +151,7 @@ def _one_of(choices: tuple):
     return Annotated[Literal[choices], Meta(extra={"choices": choices})]
 
 
-SAMPLE_INDEX = Annotated[int, Meta(ge=0)]
+SAMPLE_INDEX = Annotated[int, Meta(ge=0, le=MAX_SAMPLE_INDEX)]
 _TIME = _float(ge=0.0)
 _FINITE = _float()
 _ALPHA = _magnitude(math.pi, unit="rad")
@@ -163,14 +168,13 @@ _HOLD = _float(gt=0.0)
 class _Header(msgspec.Struct, tag_field="kind", forbid_unknown_fields=True, frozen=True):
     v: Literal[SCHEMA_VERSION]
     sender: Annotated[str, Meta(min_length=1, max_length=MAX_SENDER_CHARS)]
-    seq: Annotated[int, Meta(ge=0)]
+    seq: Annotated[int, Meta(ge=0, le=MAX_SEQ)]
     t_s: _TIME
     deliver_s: _TIME
 
     def __post_init__(self) -> None:
-        # What one annotation cannot say: the order of the two times, and the ints' upper
-        # bound, MAX_WIRE_INT (msgpack carries up to uint64).
-        if self.deliver_s < self.t_s or any(getattr(self, name) > MAX_WIRE_INT for name in _INT_FIELDS[type(self)]):
+        # What one annotation cannot say: the order of the two times.
+        if self.deliver_s < self.t_s:
             raise ValueError("see validate_fields")
 
 
@@ -223,8 +227,6 @@ def _bare(info):
 
 _STRUCTS: dict[str, type[_Header]] = {cls.__struct_config__.tag: cls for cls in (Truth, Measurement, Command, Plan, Event)}
 _INFO = {kind: {field.name: field.type for field in schema.type_info(cls).fields} for kind, cls in _STRUCTS.items()}
-_INT_FIELDS = {cls: tuple(name for name, info in _INFO[kind].items() if isinstance(_bare(info)[0], schema.IntType))
-               for kind, cls in _STRUCTS.items()}
 KINDS: Mapping[str, Mapping[str, Any]] = MappingProxyType({
     kind: MappingProxyType({name: info for name, info in fields.items() if name not in HEADER_FIELDS})
     for kind, fields in _INFO.items()})
@@ -250,7 +252,7 @@ def _describe(info) -> str:
     if isinstance(kind, schema.LiteralType):
         return f"{type(kind.values[0]).__name__} in {set(extra['choices'])}"
     if isinstance(kind, schema.IntType):
-        return f"int >= {kind.ge}"
+        return f"int in [{kind.ge}, {kind.le}]"
     if isinstance(kind, schema.FloatType):
         return f"float {_float_bounds(kind)}"
     if isinstance(kind, schema.StrType):
@@ -508,8 +510,9 @@ def _check(path: str, value: Any, info) -> Any:
     if isinstance(kind, schema.LiteralType):
         if number not in kind.values:
             raise CodecError("range", f"{path}: expected one of {extra['choices']}, got {number}")
-    elif not kind.ge <= number <= MAX_WIRE_INT:
-        raise CodecError("range", f"{path}: expected an int in [{kind.ge}, {MAX_WIRE_INT}], got {number}")
+    elif not kind.ge <= number <= kind.le:
+        why = _INT_BOUNDS_WHY.get(path.rpartition(".")[2], "an int")
+        raise CodecError("range", f"{path}: expected {why}, an int in [{kind.ge}, {kind.le}], got {number}")
     return number
 
 
