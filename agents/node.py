@@ -8,6 +8,10 @@ Subscribes:
 Publishes (onboard, clean):
     ``command/robot/<i>``, kind ``command``: the velocity robot i's inner loop tracks.
     ``event``: watchdog stops, fallback to the offline gain and back, late commands.
+Publishes (wireless):
+    ``fallback/<i>``, kind ``plan``: with prediction, each command this agent computes while it
+    falls back, for all three robots (``u`` (9,)), with its ``apply_at_s`` and ``hold_s``: the
+    planner records it, so that its predictions after a silence start from what was applied.
 
 Modes:
 - ``offline``: ``u_i = -k* A^(i)_(q_h) e_h`` from the measurement, with the static gain and
@@ -97,7 +101,7 @@ class AgentBehaviour(Behaviour):
         self.moving = False
         self.falling_back = False
         self.counts = {"commands": 0, "watchdog_stops": 0, "fallback_commands": 0, "stale": 0, "too_old": 0,
-                       "late": 0}
+                       "late": 0, "fallback_reports": 0}
 
     def warm_up(self) -> None:
         """One command computed before the run, so the first sample pays no first-call costs."""
@@ -208,6 +212,7 @@ class AgentBehaviour(Behaviour):
         self.predictor.record(apply_at, self.hold_s, u)
         if self.falling_back:
             self.counts["fallback_commands"] += 1
+            out.append(self._report(h, t_sample, apply_at, u))
         self._schedule(apply_at, h, u[self.rows].copy(), self.law.gain_per_s)
         return out
 
@@ -231,9 +236,20 @@ class AgentBehaviour(Behaviour):
             return [event(self.name, "error", f"sample {h}: no prediction ({error}); no command")]
         u = self.law.command_all(q_hat, apply_at_s)
         self.predictor.record(apply_at_s, self.hold_s, u)
+        out = [self._release(now_s, h, u[self.rows].copy(), self.law.gain_per_s)]
         if self.falling_back:
             self.counts["fallback_commands"] += 1
-        return [self._release(now_s, h, u[self.rows].copy(), self.law.gain_per_s)]
+            out.append(self._report(h, self.sample_time_s(h), apply_at_s, u))
+        return out
+
+    def _report(self, h: int, t_sample_s: float, apply_at_s: float, u: np.ndarray) -> Outgoing:
+        """A fallback command, all robots' (the agents agree on it), told to the planner: its
+        predictor then knows what the robots did while it was silent."""
+        self.counts["fallback_reports"] += 1
+        return Outgoing(f"fallback/{self.robot}", "plan", {
+            "h": h, "t_sample_s": t_sample_s, "apply_at_s": apply_at_s, "u": u.tolist(),
+            "gain_per_s": self.law.gain_per_s, "hold_s": self.hold_s,
+        })
 
     def _in_budget(self, now_s: float, message: Received) -> bool:
         """With scheduled application a measurement within the delay budget is never too old:

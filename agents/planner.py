@@ -2,6 +2,11 @@
 
 Subscribes (wireless):
     ``measurement``, kind ``measurement``: ``h``, ``t_sample_s`` (s), ``q`` (9,) rad and m.
+    ``fallback/<i>``, kind ``plan``: a command the agents computed while they fell back (the
+    planner silent), for all robots: with prediction it replaces in the predictor whatever the
+    planner had for that instant (its own plan, which the agents did not apply), so the first
+    predictions after a silence start from what the robots did. The agents agree on it, so the
+    three reports of one sample are the same piece.
 Publishes (wireless):
     ``command/planner``, kind ``plan``: one broadcast per sample for all three robots (each
     agent takes its own rows): ``h``, ``t_sample_s``, ``apply_at_s``, ``u`` (9,) m/s,
@@ -72,6 +77,7 @@ class PlannerBehaviour(Behaviour):
         self.failed = 0
         self.late = 0
         self.capped = 0
+        self.fallback_reports = 0
 
     def next_wakeup_s(self) -> float | None:
         return self.fill_ins.due_s(self.last_h + 1)
@@ -84,7 +90,13 @@ class PlannerBehaviour(Behaviour):
 
     def step(self, now_s: float, inbox: Sequence[Received]) -> list[Outgoing]:
         out: list[Outgoing] = []
+        # What the agents applied at an instant comes before a measurement that predicts over it.
+        reports = [message for message in inbox if message.kind == "plan"]
+        for message in reports:
+            self._fallback_report(message)
         for message in inbox:
+            if message.kind != "measurement":
+                continue
             h = int(message.body["h"])
             if h <= self.last_h:
                 continue
@@ -98,6 +110,13 @@ class PlannerBehaviour(Behaviour):
             t_last, q_last = self.fill_ins.take()
             out.extend(self._plan(now_s, self.last_h, self.sample_time_s(self.last_h), q_last, t_last))
         return out
+
+    def _fallback_report(self, message: Received) -> None:
+        if self.predictor is None:
+            return
+        body = message.body
+        self.predictor.record(float(body["apply_at_s"]), float(body["hold_s"]), body["u"], applied=True)
+        self.fallback_reports += 1
 
     def _plan(self, now_s: float, h: int, t_sample: float, q: np.ndarray, measured_s: float) -> list[Outgoing]:
         """The plan of sample ``h`` (sampled at ``t_sample``) from ``q`` measured at ``measured_s``
@@ -151,6 +170,7 @@ class PlannerBehaviour(Behaviour):
             "late_measurements": self.late,
             "filled_in": self.fill_ins.count,
             "capped_gains": self.capped,
+            "fallback_reports": self.fallback_reports,
             "compute_ms_median": float(np.median(times) * 1e3),
             "compute_ms_p99": float(np.percentile(times, 99) * 1e3),
             "compute_ms_max": float(np.max(times) * 1e3),

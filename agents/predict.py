@@ -62,6 +62,7 @@ class Piece:
     start_s: float
     hold_s: float
     u: np.ndarray
+    applied: bool = False  # reported as applied (see CommandPredictor.record)
 
 
 class CommandPredictor:
@@ -78,10 +79,20 @@ class CommandPredictor:
         self.pieces: list[Piece] = []  # by start, ascending
         self.predictions = 0
 
-    def record(self, start_s: float, hold_s: float, u: np.ndarray) -> None:
+    def record(self, start_s: float, hold_s: float, u: np.ndarray, *, applied: bool = False) -> None:
         """A command for all robots that applies from ``start_s`` for ``hold_s`` (or until the
-        next one starts)."""
-        piece = Piece(float(start_s), float(hold_s), np.array(u, dtype=float).reshape(N_COORDS))
+        next one starts). ``applied``: known to be what the robots applied from ``start_s`` (an
+        agent's fallback report): it takes the place of any other piece for that instant, and
+        one recorded later for that instant without ``applied`` is ignored, whatever order the
+        two came in."""
+        piece = Piece(float(start_s), float(hold_s), np.array(u, dtype=float).reshape(N_COORDS), applied)
+        same = ([p for p in self.pieces if p.start_s == piece.start_s]
+                if self.pieces and self.pieces[-1].start_s >= piece.start_s else None)
+        if same:
+            if any(p.applied for p in same) and not applied:
+                return
+            if applied:
+                self.pieces = [p for p in self.pieces if p.start_s != piece.start_s]
         if self.pieces and piece.start_s < self.pieces[-1].start_s:
             # Pieces arrive in the order of their samples, whose instants rise; kept sorted anyway.
             self.pieces.append(piece)

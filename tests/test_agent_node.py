@@ -79,10 +79,10 @@ def test_a_zero_budget_is_allowed_and_the_names_are_robot_is(model, q_ref):
     node = agent(model, q_ref, robot=3, delay_budget_s=0.0)
     assert node.name == "agent-3" and node.robot == 3
     assert node.subscriptions == ("measurement", "command/planner")
-    assert node.publications == ("command/robot/3", "event")
+    assert node.publications == ("command/robot/3", "fallback/3", "event")
     assert node.next_wakeup_s() is None
     assert node.stats() == {"commands": 0, "watchdog_stops": 0, "fallback_commands": 0, "stale": 0, "too_old": 0,
-                            "late": 0, "filled_in": 0}
+                            "late": 0, "fallback_reports": 0, "filled_in": 0}
 
 
 # -- offline, commands on arrival --------------------------------------------------------------
@@ -435,9 +435,15 @@ def test_fill_ins_while_falling_back_are_fallback_commands(model, q_ref):
     assert [level for level, _ in events(out)] == ["warning"]
     assert len(commands(node.step(0.4375, []))) == 1
     assert node.next_wakeup_s() == 0.5625
-    (fill_in,) = node.step(0.5625, [])
+    fill_in, report = node.step(0.5625, [])
     assert fill_in.body["h"] == 4
     assert node.stats()["fallback_commands"] == 2 and node.stats()["filled_in"] == 1
+    # Each fallback command is reported to the planner, all robots' rows, with its instant.
+    assert (report.stream, report.kind) == ("fallback/2", "plan")
+    assert report.body["h"] == 4 and report.body["apply_at_s"] == 0.5625 and report.body["t_sample_s"] == 0.5
+    assert report.body["u"][3:6] == fill_in.body["u"] and len(report.body["u"]) == 9
+    assert report.body["hold_s"] == 0.125 and report.body["gain_per_s"] == K
+    assert node.stats()["fallback_reports"] == 2
 
 
 def test_the_budget_in_the_late_warning_is_in_milliseconds(model, q_ref):

@@ -357,3 +357,60 @@ def test_a_measurement_on_time_is_never_preempted_by_a_fill_in(strategy):
         stats = [r.behaviour.stats() for name, r in runners.items() if name.startswith("agent-") or name == "planner"]
         assert [s.get("filled_in", 0) for s in stats] == [0] * len(stats), latency_ms
         assert all(s.get("stale", 0) == 0 for s in stats), latency_ms
+
+
+def test_after_a_silence_the_planner_predicts_from_what_the_agents_applied(monkeypatch):
+    """Issue 28, item 5: the planner gets no measurement for the first 80 ms (as when it is
+    starved: its measurements late or lost), so the agents fall back to the offline law and
+    move the robots. Their fallback commands, reported on ``fallback/<i>``, are in the
+    planner's predictor when it plans again: every prediction it makes equals the plant's true
+    configuration at the instant its plan applies (d = 20 ms = 2 T, so a sample instant of the
+    trace), and ``|e|`` never rises once it is back. Without the reports its first four
+    predictions were off by up to 0.099 and ``|e|`` rose from 0.090 to 0.144."""
+    silent_until = 0.08
+    scenario = far(control={"periods": 30}, network={"latency_ms": 10.0})
+    original = build.behaviour
+    predictions = []
+
+    def behaviour(name, scenario, strategy, gain_per_s):
+        node = original(name, scenario, strategy, gain_per_s)
+        if name == "planner":
+            step, predict = node.step, node.predictor.predict
+
+            def starved(now_s, inbox):
+                return step(now_s, [m for m in inbox if m.kind != "measurement" or now_s >= silent_until])
+
+            def recorded(q, t_s, to_s, **kwargs):
+                q_hat = predict(q, t_s, to_s, **kwargs)
+                predictions.append((to_s, q_hat))
+                return q_hat
+
+            node.step, node.predictor.predict = starved, recorded
+        return node
+
+    monkeypatch.setattr(build, "behaviour", behaviour)
+    trace, runners = simulate.simulate_sampled(scenario, "online", build.design_gain(scenario).gain_per_s)
+    q, e = np.asarray(trace.q), np.asarray(trace.error_norm)
+    back = [(to_s, q_hat) for to_s, q_hat in predictions if to_s > silent_until and to_s / T < len(q) - 0.5]
+    assert len(back) >= 10
+    for to_s, q_hat in back:
+        assert np.max(np.abs(q_hat - q[round(to_s / T)])) < 1e-12, to_s
+    first = round(silent_until / T)
+    assert all(later <= earlier * (1 + 1e-9) + 1e-15 for earlier, later in zip(e[first:], e[first + 1:]))
+    assert e[-1] < 1e-6
+    fallbacks = [runners[f"agent-{i}"].behaviour.stats()["fallback_commands"] for i in (1, 2, 3)]
+    assert fallbacks[0] > 0 and fallbacks == [fallbacks[0]] * 3
+    assert runners["planner"].behaviour.stats()["fallback_reports"] == 3 * fallbacks[0]
+
+
+@pytest.mark.parametrize("reported_first", [False, True])
+def test_a_reported_piece_is_what_the_predictor_holds_for_its_instant_whatever_the_order(reported_first):
+    """The planner's own plan for an instant and an agent's fallback report for the same one:
+    the robots applied the reported one, so the displacement over its hold is its ``u T``."""
+    predictor = CommandPredictor(build.model_for(scenarios.load(FAR)))
+    own, reported = np.full(9, 1.0), np.full(9, 2.0)
+    calls = [lambda: predictor.record(0.02, T, own), lambda: predictor.record(0.02, T, reported, applied=True)]
+    for call in (reversed(calls) if reported_first else calls):
+        call()
+    np.testing.assert_allclose(predictor.displacement(0.0, 0.05), reported * T, rtol=1e-12)
+    assert len(predictor.pieces) == 1

@@ -18,7 +18,7 @@ def test_the_graph_names_the_model_s_robots_and_the_paper_s_nodes():
     assert len(ROBOTS) == N_ROBOTS
     assert GRAPH.node_names("offline") == ("plant", "sensor", "agent-1", "agent-2", "agent-3")
     assert GRAPH.node_names("online") == GRAPH.node_names("offline") + ("planner",)
-    assert GRAPH.wireless() == ("measurement", "command/planner")
+    assert GRAPH.wireless() == ("measurement", "command/planner", "fallback/1", "fallback/2", "fallback/3")
     assert [GRAPH.publisher(key) for key in GRAPH.robot_commands()] == ["agent-1", "agent-2", "agent-3"]
 
 
@@ -34,7 +34,12 @@ def test_every_behaviour_s_streams_are_its_entry_in_the_graph(strategy):
 def test_the_plant_answers_a_command_only_with_an_event_at_the_same_instant():
     reactions = GRAPH.reactions("online")
     assert reactions["plant"] == {key: ("event",) for key in GRAPH.robot_commands()}
-    assert reactions["planner"] == {"measurement": ("command/planner", "event")}
+    assert reactions["planner"] == {"measurement": ("command/planner", "event"),
+                                    **{f"fallback/{i}": ("event",) for i in (1, 2, 3)}}
+    # An agent's fallback report holds no one back at its instant (not awaited).
+    assert reactions["agent-2"] == {"measurement": ("command/robot/2", "event"),
+                                    "command/planner": ("command/robot/2", "event")}
+    assert GRAPH.node("agent-2").reacts()["measurement"] == ("command/robot/2", "fallback/2", "event")
     assert reactions["sensor"] == {"truth": ("measurement",)}
 
 
@@ -52,7 +57,7 @@ def test_compose_access_covers_every_node_of_either_strategy():
 
     publications, subscriptions = compose_streams()
     assert set(publications) == set(subscriptions) == set(GRAPH.node_names("online"))
-    assert publications["agent-3"] == ("command/robot/3", "event") and subscriptions["plant"] == GRAPH.robot_commands()
+    assert publications["agent-3"] == ("command/robot/3", "fallback/3", "event") and subscriptions["plant"] == GRAPH.robot_commands()
 
 
 @pytest.mark.parametrize("nodes, streams, says", [

@@ -138,7 +138,7 @@ def test_plans_longer_than_the_period_are_counted_from_their_own_timings(monkeyp
 def test_stats_before_any_plan_are_zeros():
     stats = PlannerBehaviour(FixedLaw(), hold_s=HOLD).stats()
     assert stats == {"plans": 0, "failed_line_searches": 0, "late_measurements": 0, "filled_in": 0,
-                     "capped_gains": 0, "compute_ms_median": 0.0, "compute_ms_p99": 0.0,
+                     "capped_gains": 0, "fallback_reports": 0, "compute_ms_median": 0.0, "compute_ms_p99": 0.0,
                      "compute_ms_max": 0.0, "missed_period": 0}
 
 

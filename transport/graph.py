@@ -37,6 +37,10 @@ class Stream:
     kind: str
     publisher: str
     wireless: bool = False
+    # False: no receiver waits for it at the instant it is sent (what it carries is read by
+    # later steps only); one that comes at that instant after the receiver's step is applied
+    # in a further step at the same instant.
+    awaited: bool = True
 
 
 @dataclass(frozen=True)
@@ -106,7 +110,12 @@ class StreamGraph:
         return {name: self.nodes[name].publishes for name in self.node_names(strategy)}
 
     def reactions(self, strategy: str) -> dict[str, dict[str, tuple[str, ...]]]:
-        return {name: self.nodes[name].reacts() for name in self.node_names(strategy)}
+        """Node -> subscribed stream -> the publications the clock holds receivers back for (a
+        stream that is not awaited holds no one back)."""
+        awaited = {key for key, stream in self.streams.items() if stream.awaited} | {"event"}
+        return {name: {stream: tuple(out for out in outs if out in awaited)
+                       for stream, outs in self.nodes[name].reacts().items()}
+                for name in self.node_names(strategy)}
 
     def publisher(self, key: str) -> str:
         return self.streams[key].publisher
@@ -131,13 +140,22 @@ GRAPH = StreamGraph(
                  reactions={f"command/robot/{i}": ("event",) for i in ROBOTS}),
         NodeSpec("sensor", subscribes=("truth",), publishes=("measurement",)),
         *(NodeSpec(agent_name(i), subscribes=("measurement", "command/planner"),
-                   publishes=(f"command/robot/{i}", "event")) for i in ROBOTS),
-        NodeSpec("planner", subscribes=("measurement",), publishes=("command/planner", "event"), strategies=("online",)),
+                   publishes=(f"command/robot/{i}", f"fallback/{i}", "event")) for i in ROBOTS),
+        NodeSpec("planner", subscribes=("measurement", *(f"fallback/{i}" for i in ROBOTS)),
+                 publishes=("command/planner", "event"), strategies=("online",),
+                 # a fallback report is recorded for later predictions, never answered at once
+                 reactions={f"fallback/{i}": ("event",) for i in ROBOTS}),
     ),
     streams=(
         Stream("truth", "truth", "plant"),
         Stream("measurement", "measurement", "sensor", wireless=True),
         Stream("command/planner", "plan", "planner", wireless=True),
         *(Stream(f"command/robot/{i}", "command", agent_name(i)) for i in ROBOTS),
+        # With prediction, an agent that falls back reports the command it computed for all
+        # robots (the agents agree on it): the planner's predictor then knows what was applied
+        # while it was silent.
+        # A prediction reads only the reports sent before its sample's instant (a report's piece
+        # starts a delay budget after its own sample): not awaited.
+        *(Stream(f"fallback/{i}", "plan", agent_name(i), wireless=True, awaited=False) for i in ROBOTS),
     ),
 )
