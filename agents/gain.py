@@ -15,7 +15,7 @@ from typing import Callable
 
 import numpy as np
 
-from plant.model import FlyCrane, N_COORDS, star_kinematics
+from plant.model import BRANCH_QUANTITIES, FlyCrane, N_COORDS, leaving_robot, star_kinematics
 
 # The grid on which e'(tau) is followed for (19). The ratio in (19) is smooth in tau, so a
 # step of 0.01 resolves its maximum to well below the sampling error of mu_hat itself.
@@ -75,7 +75,11 @@ class MuEstimate:
     """The result of (19) with what it depends on.
 
     ``tau_at_max`` and ``e_h_at_max`` (shape (9,)) locate the sample that set ``mu_hat``;
-    ``unconverged`` counts samples abandoned because inverse kinematics failed on the line.
+    ``unconverged`` counts samples abandoned because inverse kinematics failed on the line;
+    ``left_branch`` those abandoned because the line would take the load to another branch of
+    ``h^-1`` (a sign change of ``det A_q`` or of ``cos(phi) cos(theta)``,
+    :data:`plant.model.BRANCH_QUANTITIES`: the point there is not the continuation), and
+    ``branch_note`` says where the first of them left (sample, tau, robot, quantity), or "".
     """
 
     mu_hat: float
@@ -86,6 +90,8 @@ class MuEstimate:
     e_h_at_max: np.ndarray
     unconverged: int
     elapsed_s: float
+    left_branch: int = 0
+    branch_note: str = ""
 
 
 def sample_ball(radius: float, count: int, seed: int) -> np.ndarray:
@@ -169,9 +175,10 @@ class _StarFactor:
         return x
 
 
-def _newton_batch(model: FlyCrane, q: np.ndarray, target: np.ndarray):
+def _newton_batch(model: FlyCrane, q: np.ndarray, target: np.ndarray, *, first_blocks: list | None = None):
     """Batched chord Newton for ``h(q) = target``, shapes (9, M) (batch axis last, the
-    layout :func:`_mu_batch` keeps); returns ``(q, converged)``.
+    layout :func:`_mu_batch` keeps); returns ``(q, converged)``. ``first_blocks``, a list: the
+    star blocks at the start ``q`` are appended to it.
 
     Star-structured solves (:class:`_StarFactor`) on the model's batched kernel
     (:func:`plant.model.star_kinematics`), one Jacobian per ``NEWTON_JACOBIAN_REFRESH``
@@ -180,6 +187,8 @@ def _newton_batch(model: FlyCrane, q: np.ndarray, target: np.ndarray):
     for iteration in range(NEWTON_MAX_ITERATIONS):
         refresh = iteration % NEWTON_JACOBIAN_REFRESH == 0
         residual, blocks = star_kinematics(model, q, with_jacobian=refresh)
+        if iteration == 0 and first_blocks is not None:
+            first_blocks.append(blocks)
         residual -= target
         converged = np.max(np.abs(residual), axis=0) <= NEWTON_TOLERANCE_M
         if converged.all():
@@ -198,8 +207,63 @@ def _line_start(model: FlyCrane, q_ref: np.ndarray, e_h: np.ndarray):
     return q, p_h, -np.einsum("mab,mb->ma", a_h, e_h), np.linalg.norm(e_h, axis=1)
 
 
+def _branch_signs(model: FlyCrane, q: np.ndarray, blocks=None) -> np.ndarray:
+    """The signs of :func:`plant.model.branch_signature` for ``q`` of shape (9, M): (2, M)
+    bools, the first flipped (compared with the start's only). Subtracting robot 1's rows from
+    the others' (which keeps the determinant) leaves ``A_q`` block-triangular, ``I_3`` beside
+    the six rows of :class:`_StarFactor`'s ``B`` (``[-a_1, a_2, 0, C_2 - C_1]``,
+    ``[-a_1, 0, a_3, C_3 - C_1]``): ``det A_q = -det B`` (the column order), whose sign
+    :func:`_star_determinant` finds. ``blocks``: the star blocks, if known (at ``q``, or at the
+    predictor Newton started from, within ``O(step^3)`` of it)."""
+    d_alpha, d_orient = star_kinematics(model, q)[1] if blocks is None else blocks
+    return np.stack([_star_determinant(d_alpha, d_orient) > 0.0, np.cos(q[6]) * np.cos(q[7]) > 0.0])
+
+
+def _star_determinant(d_alpha: np.ndarray, d_orient: np.ndarray) -> np.ndarray:
+    """A positive multiple of ``det B``, which is ``-det A_q`` in this column order, per sample,
+    batch axis last.
+
+    In robot j's three rows of ``B`` (j = 2, 3) alpha_j's column is ``a_j`` and nothing else:
+    with ``u = a_j x r`` (``r`` the axis least along ``a_j``) and ``v = a_j x u``, the rows
+    ``a_j, u, v`` make a matrix of determinant ``|a_j|^2 |u|^2 > 0``; multiplied into those
+    rows it leaves ``|a_j|^2`` alone in alpha_j's column, so expanding along the two columns
+    (the cofactor signs cancel) ``det B`` has the sign of the 4x4 of the ``u``, ``v`` rows of
+    both robots in the columns ``(alpha_1, phi, theta, psi)``, whose determinant is the sum of
+    products of 2x2 minors (Laplace on the two row pairs). The tests hold its sign to minus
+    that of ``np.linalg.det`` of the dense ``A_q``; a twentieth of its cost for a batch."""
+    rows = []
+    for robot in (1, 2):
+        a = d_alpha[robot]
+        r = np.zeros_like(a)
+        np.put_along_axis(r, np.argmin(np.abs(a), axis=0)[None], 1.0, axis=0)
+        u = np.cross(a, r, axis=0)
+        v = np.cross(a, u, axis=0)
+        block = np.concatenate([-d_alpha[0][:, None], d_orient[robot] - d_orient[0]], axis=1)  # (3, 4, M)
+        rows += [np.einsum("xm,xcm->cm", u, block), np.einsum("xm,xcm->cm", v, block)]
+    top, bottom = rows[:2], rows[2:]
+    total = np.zeros(d_alpha.shape[2:])
+    columns = range(4)
+    for c1 in columns:
+        for c2 in columns:
+            if c1 < c2:
+                rest = [c for c in columns if c not in (c1, c2)]
+                sign = (-1) ** (c1 + c2 + 1)  # (-1)^((0 + 1) + (c1 + c2)) for the rows 0, 1
+                total += sign * (top[0][c1] * top[1][c2] - top[0][c2] * top[1][c1]) * (
+                    bottom[0][rest[0]] * bottom[1][rest[1]] - bottom[0][rest[1]] * bottom[1][rest[0]])
+    return total
+
+
 def _mu_batch(model: FlyCrane, q_ref: np.ndarray, e_h: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-    """Per sample, the largest (19) ratio on ``(0, tau_s)`` and where it was reached.
+    """:func:`_mu_batch_with_branches` without the branch count and note."""
+    return _mu_batch_with_branches(model, q_ref, e_h)[:3]
+
+
+def _mu_batch_with_branches(model: FlyCrane, q_ref: np.ndarray,
+                            e_h: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, int, str]:
+    """Per sample, the largest (19) ratio on ``(0, tau_s)`` and where it was reached; the
+    samples abandoned because Newton failed, those abandoned because their line left the branch
+    of ``h^-1`` it started on (a sign change of :func:`_branch_signs` between two steps: that
+    point and what follows are not the continuation), and a note on the first of those.
 
     It keeps its working set in the (9, M) layout of :func:`_newton_batch`,
     compacted to the samples still on their path, and compresses it (``np.compress``, 1.8x
@@ -220,12 +284,15 @@ def _mu_batch(model: FlyCrane, q_ref: np.ndarray, e_h: np.ndarray) -> tuple[np.n
     delta = -MU_TAU_STEP * e_h
     bend = np.zeros_like(e_h)
     top, top_tau = np.zeros(len(index)), np.zeros(len(index))
-    failed = 0
+    failed = left = 0
+    note = ""
+    signs = _branch_signs(model, q)
     for step in range(1, int(round(MU_TAU_MAX / MU_TAU_STEP)) + 1):
         if not len(index):
             break
         tau = step * MU_TAU_STEP
-        q_new, converged = _newton_batch(model, q + delta + bend, p_h + tau * w)
+        at_predictor: list = []
+        q_new, converged = _newton_batch(model, q + delta + bend, p_h + tau * w, first_blocks=at_predictor)
         change = q_new - q
         bend = change - delta
         delta = change
@@ -234,19 +301,29 @@ def _mu_batch(model: FlyCrane, q_ref: np.ndarray, e_h: np.ndarray) -> tuple[np.n
         still_inside = np.sqrt(np.einsum("km,km->m", e_prime, e_prime)) < norm_h
         off = e_prime - (1.0 - tau) * e_h
         ratio = np.sqrt(np.einsum("km,km->m", off, off)) / (tau**2 * norm_h)
-        keep = converged & still_inside
+        same_branch = np.all(_branch_signs(model, q_new, at_predictor[0] if at_predictor else None) == signs, axis=0)
+        keep = converged & still_inside & same_branch
         improved = keep & (ratio > top)
         top = np.where(improved, ratio, top)
         top_tau = np.where(improved, tau, top_tau)
         if keep.all():
             continue
         failed += int(len(index) - np.count_nonzero(converged))
+        leaving = converged & ~same_branch
+        if leaving.any():
+            left += int(np.count_nonzero(leaving))
+            if not note:
+                j = int(np.flatnonzero(leaving)[0])
+                column = int(np.argmax(_branch_signs(model, q_new[:, j:j + 1])[:, 0] != signs[:, j]))
+                note = (f"sample {int(index[j])} left its branch at tau = {tau:.3g}, robot "
+                        f"{leaving_robot(np.zeros(N_COORDS), w[:, j])} moving most: "
+                        f"{BRANCH_QUANTITIES[column]} changed sign")
         gone = ~keep
         best[index[gone]], best_tau[index[gone]] = top[gone], top_tau[gone]
         index, norm_h, top, top_tau = index[keep], norm_h[keep], top[keep], top_tau[keep]
-        q, delta, bend, p_h, w, e_h = (np.compress(keep, a, axis=1) for a in (q, delta, bend, p_h, w, e_h))
+        q, delta, bend, p_h, w, e_h, signs = (np.compress(keep, a, axis=1) for a in (q, delta, bend, p_h, w, e_h, signs))
     best[index], best_tau[index] = top, top_tau
-    return best, best_tau, failed
+    return best, best_tau, failed, left, note
 
 
 def estimate_mu(
@@ -269,11 +346,15 @@ def estimate_mu(
     start = time.perf_counter()
     q_ref = np.asarray(q_ref, dtype=float)
     points = sample_ball(radius, int(samples), int(seed))
-    best, best_tau, failed = np.zeros(0), np.zeros(0), 0
+    best, best_tau, failed, left, note = np.zeros(0), np.zeros(0), 0, 0, ""
     chunk = MU_CHUNK
     for first in range(0, len(points), chunk):
-        ratio, tau, bad = _mu_batch(model, q_ref, points[first : first + chunk])
+        ratio, tau, bad, gone, chunk_note = _mu_batch_with_branches(model, q_ref, points[first : first + chunk])
         best, best_tau, failed = np.concatenate([best, ratio]), np.concatenate([best_tau, tau]), failed + bad
+        left += gone
+        if chunk_note and not note:
+            number, _, rest = chunk_note.removeprefix("sample ").partition(" ")
+            note = f"sample {first + int(number)} {rest}"
         if progress is not None:
             progress(min(first + chunk, len(points)), len(points))
     where = int(np.argmax(best))
@@ -286,4 +367,6 @@ def estimate_mu(
         e_h_at_max=points[where].copy(),
         unconverged=failed,
         elapsed_s=time.perf_counter() - start,
+        left_branch=left,
+        branch_note=note,
     )

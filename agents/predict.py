@@ -32,7 +32,8 @@ from typing import Callable
 import numpy as np
 
 from agents.laws import _solve  # the laws' LAPACK solve, without numpy's wrapper
-from plant.model import IK_CONTINUATION_STEP_M, IK_MAX_ITERATIONS, IK_MAX_JUMP, IK_TOLERANCE_M, FlyCrane, N_COORDS
+from plant.model import (IK_CONTINUATION_STEP_M, IK_MAX_ITERATIONS, IK_MAX_JUMP, IK_TOLERANCE_M, FlyCrane, N_COORDS,
+                         branch_signature)
 
 # A warm start (the configuration a plan's line search ended at) is used only this close to the
 # target: farther, it may not be on the branch of q, and the plain solve starts from q.
@@ -144,22 +145,32 @@ class CommandPredictor:
             position, jacobian = self.model.positions_and_jacobian_single(guess)
             if float(np.max(np.abs(position - target))) <= GUESS_RESIDUAL_M:
                 x = guess
+        start_jacobian = None
         if x is None:
             x = q
             position, jacobian = self.model.positions_and_jacobian_single(q)
+            start_jacobian = jacobian
         try:
             for _ in range(IK_MAX_ITERATIONS):
                 residual = position - target
                 converged = float(np.max(np.abs(residual))) <= IK_TOLERANCE_M
                 x = x - _solve(jacobian, residual[:, None])[:, 0]
                 if converged:  # one more step polishes to rounding, as FlyCrane.newton does
-                    if float(np.max(np.abs(x - q))) <= IK_MAX_JUMP:
+                    if float(np.max(np.abs(x - q))) <= IK_MAX_JUMP and self._same_branch(q, start_jacobian, x, jacobian):
                         return x
                     break
                 position, jacobian = self.model.positions_and_jacobian_single(x)
         except np.linalg.LinAlgError:
             pass
+        # The model's continuation: it refuses a branch change (plant.model.BranchError) naming it.
         return self.model.inverse(target, q)
+
+    def _same_branch(self, q: np.ndarray, jacobian_q: np.ndarray | None, x: np.ndarray, jacobian_x: np.ndarray) -> bool:
+        """Whether ``x`` (``A`` there ``jacobian_x``, to rounding) is on the branch of ``q``."""
+        if jacobian_q is None:
+            jacobian_q = self.model.positions_and_jacobian_single(q)[1]
+        start, end = branch_signature(q, jacobian_q), branch_signature(x, jacobian_x)
+        return all((a > 0.0) == (b > 0.0) for a, b in zip(start, end))
 
     def _forget_before(self, t_s: float) -> None:
         keep = 0

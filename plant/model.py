@@ -54,6 +54,54 @@ class KinematicsError(ArithmeticError):
     """Inverse kinematics failed: no convergence, or a singular Jacobian on the way."""
 
 
+# What tells the branches of h^-1 apart (docs/MODEL.md, "Inverse kinematics"): a continuation
+# stays on one branch only while neither changes sign. det A_q is zero on the singular
+# surfaces between branches (alpha ~ 101.8 deg for equal angles and a level platform);
+# cos(phi) cos(theta), the vertical component of the load's own up axis, is zero where the
+# load stands on its edge and negative once it has turned over (the straight robot path from
+# q^r to h(q^r + 1.2 in alpha_1) ends there, with phi = -2.72 rad, on no singularity).
+BRANCH_QUANTITIES = ("det A_q", "cos(phi) cos(theta)")
+
+
+class BranchError(KinematicsError):
+    """A continuation that would leave the branch of ``h^-1`` it started on.
+
+    Attributes: ``quantity`` (one of :data:`BRANCH_QUANTITIES`), ``before`` and ``after`` (its
+    values on the two sides of the step), ``robot`` (1..3, the robot whose motion drives the
+    continuation: the one that moves farthest), ``step`` and ``steps``.
+    """
+
+    def __init__(self, message: str, *, quantity: str, before: float, after: float, robot: int,
+                 step: int, steps: int):
+        super().__init__(message)
+        self.quantity, self.before, self.after = quantity, before, after
+        self.robot, self.step, self.steps = robot, step, steps
+
+
+def branch_signature(q: np.ndarray, jacobian: np.ndarray) -> tuple[float, float]:
+    """``(det A_q, cos(phi) cos(theta))`` at ``q`` given ``A_q``: their signs name the branch."""
+    return float(np.linalg.det(jacobian)), math.cos(float(q[6])) * math.cos(float(q[7]))
+
+
+def leaving_robot(p_from: np.ndarray, p_to: np.ndarray) -> int:
+    """The robot (1..3) that moves farthest from ``p_from`` to ``p_to`` (shape (9,))."""
+    moves = np.abs(np.asarray(p_to, dtype=float) - np.asarray(p_from, dtype=float)).reshape(N_ROBOTS, 3)
+    return int(np.argmax(np.max(moves, axis=1))) + 1
+
+
+def check_branch(start: tuple[float, float], now: tuple[float, float], *, robot: int, step: int, steps: int,
+                 context: str) -> None:
+    """Raise :class:`BranchError` if ``now``'s branch signature has a sign ``start``'s has not."""
+    for quantity, before, after in zip(BRANCH_QUANTITIES, start, now):
+        if (before > 0.0) != (after > 0.0):
+            where = ("across a singular surface" if quantity == "det A_q" else "the load turning over")
+            raise BranchError(
+                f"inverse kinematics ({context}): robot {robot}'s path leaves the branch it started on, "
+                f"{where}: {quantity} changes sign ({before:.3g} -> {after:.3g}); refused, the robots' "
+                "motion would put the load on another branch of h^-1",
+                quantity=quantity, before=before, after=after, robot=robot, step=step, steps=steps)
+
+
 def _as_vector(name: str, value, length: int = N_COORDS) -> np.ndarray:
     array = np.asarray(value, dtype=float)
     if array.shape != (length,):
@@ -208,13 +256,16 @@ class FlyCrane:
         """
         p = _as_vector("p", p)
         q = _as_vector("q_near", q_near).copy()
-        start = self.positions(q)
+        start, jacobian = self.positions_and_jacobian_single(q)
+        signature = branch_signature(q, jacobian)
         distance = float(np.max(np.abs(p - start)))
         steps = max(1, int(np.ceil(distance / max_step_m)))
+        robot = leaving_robot(start, p)
         for step in range(1, steps + 1):
             target = start + (step / steps) * (p - start)
             previous = q
-            q = self.newton(target, q, context=f"continuation step {step}/{steps}")
+            context = f"continuation step {step}/{steps}"
+            q = self.newton(target, q, context=context)
             jump = float(np.max(np.abs(q - previous)))
             if jump > IK_MAX_JUMP:
                 raise KinematicsError(
@@ -222,6 +273,8 @@ class FlyCrane:
                     f"robot step of at most {max_step_m} m: another branch, near a singularity "
                     f"(sigma_min(A_q) = {self.sigma_min(previous):.3g} where it left)"
                 )
+            check_branch(signature, branch_signature(q, self.positions_and_jacobian_single(q)[1]),
+                         robot=robot, step=step, steps=steps, context=context)
         return q
 
     def newton(self, p: np.ndarray, q0: np.ndarray, *, context: str = "") -> np.ndarray:

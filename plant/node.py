@@ -137,7 +137,9 @@ class PlantBehaviour(Behaviour):
                 self.u[:] = 0.0
                 self.expires_s[:] = np.inf
                 self.kinematics_failures += 1
-                out.append(event(self.name, "error", f"robots stopped: {error}"))
+                # The instant, and from the model which robot and what: a branch change names
+                # the quantity whose sign it would flip (plant.model.BranchError).
+                out.append(event(self.name, "error", f"robots stopped at t = {now_s:.6g} s: {error}"))
         self.t_s = max(self.t_s, now_s)
         return out
 

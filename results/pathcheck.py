@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from plant.model import BRANCH_QUANTITIES, KinematicsError, branch_signature, leaving_robot
 from system.scenario import Scenario, ScenarioError
 
 POINTS_PER_PERIOD = 10
@@ -111,8 +112,10 @@ def check_path(scenario: Scenario, *, intersample: bool = True) -> PathReport:
     speeds = np.empty((count, 3))
     tensions = np.empty((count, 6))
     velocity = np.empty((count, 9))
+    signatures = np.empty((count, len(BRANCH_QUANTITIES)))
     for index, (q, dq) in enumerate(zip(qd, dqd)):
         jacobian = model.jacobian(q)
+        signatures[index] = branch_signature(q, jacobian)
         sigmas[index] = np.linalg.svd(jacobian, compute_uv=False)[-1]
         velocity[index] = jacobian @ dq
         tensions[index] = model.cable_tensions(q)
@@ -130,6 +133,14 @@ def check_path(scenario: Scenario, *, intersample: bool = True) -> PathReport:
                         f"{'' if path.mode == 'waypoints' else ' s'}")
     where = "segment position" if path.mode == "waypoints" else "t ="
     unit = "" if path.mode == "waypoints" else " s"
+    left = np.flatnonzero(np.any((signatures > 0) != (signatures[0] > 0), axis=1))
+    if len(left):
+        first = int(left[0])
+        column = int(np.argmax((signatures[first] > 0) != (signatures[0] > 0)))
+        robot = leaving_robot(model.positions(qd[first - 1]), model.positions(qd[first]))
+        problems.append(f"another branch: at {where} {times[first]:.3f}{unit} q^d leaves the branch of h^-1 it "
+                        f"starts on, robot {robot} moving most: {BRANCH_QUANTITIES[column]} changes sign "
+                        f"({signatures[first - 1, column]:.3g} -> {signatures[first, column]:.3g})")
     if tensions[i_tension, cable] < 0:
         first = int(np.argmax(tensions.min(axis=1) < 0))
         problems.append(f"negative tension: cable {int(np.argmin(tensions[first])) + 1} needs "
@@ -149,7 +160,10 @@ def check_path(scenario: Scenario, *, intersample: bool = True) -> PathReport:
                                 f"design radius [control] radius = {scenario.control.radius:g}: add waypoints between")
     between = None
     if intersample and path.mode == "track" and not problems:
-        between = _intersample_max(model, reference, qd, times, period)
+        try:
+            between = _intersample_max(model, reference, qd, times, period)
+        except KinematicsError as error:
+            problems.append(f"between samples: {error}")
     return PathReport(
         duration_s=float(duration), points=count,
         sigma_min=float(sigmas[i_sigma]), sigma_min_at_s=float(times[i_sigma]),
@@ -177,7 +191,10 @@ def _intersample_max(model, reference, qd: np.ndarray, times: np.ndarray, period
             positions[h] = (model.positions(reference.q(t_h)), model.positions(reference.q(t_h + period)))
         start, end = positions[h]
         p = start + (t - t_h) / period * (end - start)
-        q = model.inverse(p, q_target)
+        try:
+            q = model.inverse(p, q_target)
+        except KinematicsError as error:
+            raise KinematicsError(f"at t = {t:.3f} s, {error}") from None
         largest = max(largest, float(np.linalg.norm(q - q_target)))
     return largest
 

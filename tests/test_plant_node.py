@@ -112,7 +112,7 @@ def test_where_the_cables_cannot_follow_the_robots_stop_and_the_plant_carries_on
     plant.step(0.0, [command(1, [1000.0, 0.0, 0.0], h=0, deliver_s=0.0, hold_s=1.0)])  # 10 m in a period: out of reach
     out = plant.step(T, [])
     errors = [o.body for o in out if o.kind == "event" and o.body["level"] == "error"]
-    assert len(errors) == 1 and errors[0]["text"].startswith("robots stopped: ") and errors[0]["node"] == "plant"
+    assert len(errors) == 1 and errors[0]["text"].startswith("robots stopped at t = 0.01 s: ") and errors[0]["node"] == "plant"
     (b,) = truths(out)
     assert b["u"] == [0.0] * 9 and plant.stats()["kinematics_failures"] == 1
     assert plant.next_wakeup_s() == pytest.approx(2 * T)  # the stopped command's expiry is gone
