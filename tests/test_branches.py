@@ -127,3 +127,14 @@ def test_the_gain_design_abandons_lines_that_leave_their_branch(model, q_ref):
         for step in range(1, 101):
             q = model.inverse(p_h + 0.01 * step * w, q)
     assert gain.estimate_mu(model, q_ref, radius=0.5, samples=400, seed=0).left_branch == 0
+
+
+def test_the_gain_designs_determinant_sign_is_minus_the_dense_one(model, q_ref):
+    """4000 configurations of a ball of radius 1.5 (both signs of det A_q occur)."""
+    from plant.model import star_kinematics
+
+    q = np.ascontiguousarray((q_ref + gain.sample_ball(1.5, 4000, 3)).T)
+    _, (d_alpha, d_orient) = star_kinematics(model, q)
+    dense = np.sign(np.linalg.det(model.positions_and_jacobian_batch(np.ascontiguousarray(q.T))[1]))
+    assert 0.05 < np.mean(dense > 0) < 0.95
+    np.testing.assert_array_equal(np.sign(gain._star_determinant(d_alpha, d_orient)), -dense)
