@@ -107,7 +107,7 @@ def _overrides(args: RunOptions) -> dict:
 
 def _scenario_paths(args: RunOptions) -> list[Path]:
     if args.scenario:
-        return [Path(args.scenario)]
+        return [scenarios.resolve(args.scenario)]
     return [SCENARIO_DIR / f"{name}.toml" for name in PAPER_SCENARIOS]
 
 

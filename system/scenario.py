@@ -403,14 +403,34 @@ def from_dict(data: dict[str, Any], *, source: str = "scenario") -> Scenario:
     return scenario
 
 
-def load(path: str | Path) -> Scenario:
-    """Load a scenario from a TOML file (or a resolved ``scenario.json`` from a run)."""
+def shipped() -> list[str]:
+    """The names of the shipped scenarios (installed with the package, in :data:`SCENARIO_DIR`)."""
+    return sorted(path.stem for path in SCENARIO_DIR.glob("*.toml")) if SCENARIO_DIR.is_dir() else []
+
+
+def resolve(path: str | Path) -> Path:
+    """The scenario file ``path`` names: a file there, or a shipped scenario named from any
+    folder by its name (``paper-far-online``, or ``paper-far-online.toml``). Raises
+    :class:`ScenarioError` listing the shipped ones, with their absolute folder, otherwise."""
     path = Path(path)
-    if not path.is_file():
-        raise ScenarioError(
-            f"scenario file {str(path)!r} not found; the shipped ones are in scenarios/ "
-            "(for example scenarios/paper-far-online.toml)"
-        )
+    if path.is_file():
+        return path
+    if len(path.parts) == 1:
+        candidate = SCENARIO_DIR / (path.name if path.suffix == ".toml" else f"{path.name}.toml")
+        if candidate.is_file():
+            return candidate
+    names = shipped()
+    listed = (f"the shipped ones, in {SCENARIO_DIR}, are {', '.join(names)}: name one from any folder "
+              f"(skytow run {DEFAULT_SCENARIO.stem if DEFAULT_SCENARIO.stem in names else names[0]}) or give a "
+              "file's path" if names else
+              f"no shipped scenario is installed in {SCENARIO_DIR}: give a file's path")
+    raise ScenarioError(f"scenario file {str(path)!r} not found (from {Path.cwd()}); {listed}")
+
+
+def load(path: str | Path) -> Scenario:
+    """Load a scenario from a TOML file (or a resolved ``scenario.json`` from a run), or a
+    shipped one by its name (:func:`resolve`)."""
+    path = resolve(path)
     text = path.read_text()
     try:
         data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)

@@ -7,6 +7,7 @@ import re
 
 import numpy as np
 import pytest
+from pathlib import Path
 
 from conftest import SCENARIOS, reference_q
 from system import scenario as scenarios
@@ -151,10 +152,47 @@ def test_initial_vector_of_the_wrong_length(tmp_path):
         scenarios.load(write(tmp_path, "[initial]\ne0 = [0, 0]\n"))
 
 
-def test_missing_file_says_where_the_shipped_ones_are(tmp_path):
-    missing = tmp_path / "nope.toml"
-    with pytest.raises(ScenarioError, match=r"^scenario file '.*nope.toml' not found; the shipped ones are in scenarios/"):
-        scenarios.load(missing)
+SHIPPED_NAMES = sorted(path.stem for path in (Path(__file__).resolve().parents[1] / "scenarios").glob("*.toml"))
+
+
+def test_missing_file_lists_the_shipped_ones_with_their_absolute_folder(tmp_path, monkeypatch):
+    """Issue 28, item 10: from a folder other than the checkout, the error names that folder,
+    the shipped scenarios' absolute folder and every one of them, and how to name one."""
+    monkeypatch.chdir(tmp_path)
+    folder = str(Path(__file__).resolve().parents[1] / "scenarios")
+    for missing in ("scenarios/paper-far-online.toml", "nope", str(tmp_path / "nope.toml")):
+        with pytest.raises(ScenarioError) as caught:
+            scenarios.load(missing)
+        text = str(caught.value)
+        assert text.startswith(f"scenario file {missing!r} not found (from {tmp_path}); the shipped ones, in {folder}, "
+                               f"are {', '.join(SHIPPED_NAMES)}: name one from any folder (skytow run paper-far-online)")
+    assert len(SHIPPED_NAMES) >= 4 and "paper-far-online" in SHIPPED_NAMES
+
+
+@pytest.mark.parametrize("name", ["paper-far-online", "paper-near-offline.toml", "path-r3-circle"])
+def test_a_shipped_scenario_is_named_from_any_folder(tmp_path, monkeypatch, name):
+    monkeypatch.chdir(tmp_path)
+    stem = name.removesuffix(".toml")
+    assert scenarios.resolve(name) == Path(__file__).resolve().parents[1] / "scenarios" / f"{stem}.toml"
+    assert scenarios.load(name) == scenarios.load(Path(__file__).resolve().parents[1] / "scenarios" / f"{stem}.toml")
+
+
+def test_a_file_of_that_name_in_the_folder_comes_before_the_shipped_one(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "paper-far-online.toml").write_text((Path(__file__).resolve().parents[1] / "scenarios" /
+                                                     "paper-far-online.toml").read_text().replace("periods = 60", "periods = 7"))
+    assert scenarios.load("paper-far-online.toml").control.periods == 7
+    assert scenarios.load("paper-far-online").control.periods == 60  # a bare name: the shipped one
+
+
+def test_the_shipped_scenarios_are_installed_with_the_package():
+    """What an installed (not editable) skytow finds them by: the wheel's scenarios/ beside
+    system/ (a wheel built from this pyproject holds every scenarios/*.toml)."""
+    import tomllib
+
+    config = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())["tool"]["setuptools"]
+    assert "scenarios" in config["packages"] and config["package-data"]["scenarios"] == ["*.toml"]
+    assert scenarios.SCENARIO_DIR == Path(scenarios.__file__).resolve().parent.parent / "scenarios"
 
 
 def test_invalid_toml_is_a_scenario_error(tmp_path):
@@ -172,3 +210,21 @@ def test_overrides_are_validated_too():
 
 def test_scenario_error_is_a_value_error():
     assert issubclass(ScenarioError, ValueError)
+
+
+def test_skytow_run_and_simulate_take_a_shipped_name_from_any_folder(tmp_path, monkeypatch):
+    """``skytow run paper-far-online``: the run's scenario is the shipped file (absolute); and
+    ``skytow simulate paper-far-online`` from a folder with no scenarios/ runs it."""
+    import subprocess
+    import sys
+
+    from orchestrator.runs import RunOptions, _scenario_paths
+
+    monkeypatch.chdir(tmp_path)
+    folder = Path(__file__).resolve().parents[1] / "scenarios"
+    assert _scenario_paths(RunOptions(scenario="paper-far-online")) == [folder / "paper-far-online.toml"]
+    result = subprocess.run([sys.executable, "-m", "cli.main", "simulate", "paper-far-online", "--strategy", "offline",
+                             "--mu", "1.983", "--periods", "3"], capture_output=True, text=True, cwd=tmp_path,
+                            timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.startswith("paper-far-online: offline, T = 0.01 s, 3 periods")
