@@ -257,11 +257,11 @@ def tau_o_ivp(
     return float(grid[int(np.argmin(np.linalg.norm(solution.sol(grid), axis=0)))])
 
 
-# -- tracking a reference q^d(t) (SCIENCE-NEXT 3) ----------------------------------------------
+# -- tracking a reference q^d(t) (docs/paths.md) ----------------------------------------------
 
 def secant_feedforward(model: FlyCrane, reference, t_s: float, period_s: float) -> np.ndarray:
     """The reference's secant in robot space, ``ff(t) = (h(q^d(t + T)) - h(q^d(t))) / T`` (m/s),
-    shape (9,): what every tracking law adds to its feedback (SCIENCE-NEXT 3.2)."""
+    shape (9,): what every tracking law adds to its feedback (docs/paths.md)."""
     later = model.positions_and_jacobian_single(reference.q(t_s + period_s), with_jacobian=False)[0]
     now = model.positions_and_jacobian_single(reference.q(t_s), with_jacobian=False)[0]
     return (later - now) / period_s
@@ -269,7 +269,7 @@ def secant_feedforward(model: FlyCrane, reference, t_s: float, period_s: float) 
 
 @dataclass(frozen=True)
 class TrackingAgentLaw:
-    """Robot ``robot``'s share of the tracking law (SCIENCE-NEXT 3.2), one command per period:
+    """Robot ``robot``'s share of the tracking law (docs/paths.md), one command per period:
     over ``[t, t + T)`` it applies ``u_i = ff_i(t) - k [A_(q)]_i (q - q^d(t))`` with the
     feedforward the *secant* of the reference in robot space,
     ``ff_i(t) = (h_i(q^d(t + T)) - h_i(q^d(t))) / T``, computed onboard from the shared
@@ -316,7 +316,7 @@ COMPARATOR_TOLERANCE = 1e-10
 
 @dataclass(frozen=True)
 class TrackingPlannerLaw:
-    """The centralized comparator (SCIENCE-NEXT 3.4): ``k_h`` minimising the predicted
+    """The centralized comparator (docs/paths.md): ``k_h`` minimising the predicted
     ``|e_(h+1)(k)| = |IK(h(q_h) + T ff(t_h) - k T A_(q_h) e_h) - q^d(t_h + T)|`` over
     ``k in [0, 2/T]`` (a bounded 1-D search, one inverse kinematics per trial), and
     ``u = ff(t_h) - k_h A_(q_h) e_h`` for all robots (the same secant feedforward as the agents)."""

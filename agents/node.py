@@ -20,7 +20,7 @@ Modes:
   ``fallback_after_s`` while measurements keep coming, and fallback is on, compute the offline
   command instead until the planner is heard again.
 
-Compensation (``[control] compensation``, SCIENCE-NEXT 1.3-1.4):
+Compensation (``[control] compensation``, docs/delay.md):
 - ``none`` (the paper's): a command applies on arrival.
 - ``predict``: every command applies at its instant ``apply_at = t_h + d`` (``d`` the loop's
   delay budget), held here until then and sent to the robot at that instant, for one hold.

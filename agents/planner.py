@@ -19,14 +19,14 @@ each plan (wall clock, ``time.perf_counter``, the prediction included) and count
 that did not fit in the period; those timings are reported in ``stats()``, never in the
 messages, so that a sim-time run stays bit-identical.
 
-With ``compensation = "predict"`` (SCIENCE-NEXT 1.4) the plan applies at
+With ``compensation = "predict"`` (docs/delay.md) the plan applies at
 ``apply_at = t_h + d`` (``d`` the delay budget) and is computed on the configuration predicted
 for that instant from ``q_h`` and the plans already issued; without, it applies on arrival and
 ``apply_at_s`` is the instant it was computed. A measurement that arrives after its instant
 is late: no plan for it. A sample whose measurement has not come by ``t_h + d / 2`` (the
 measurement's share of the budget) is filled in: planned on the configuration predicted from
 the last measurement, at most :data:`agents.predict.FILL_IN_LIMIT` in a row (:class:`agents.predict.FillIns`, shared with the agents). When the loop delay is uncertain by a period or more
-(``delay_uncertainty_s >= T``), the dead-beat gain loses its margin (SCIENCE-NEXT 1.5: one
+(``delay_uncertainty_s >= T``), the dead-beat gain loses its margin (docs/delay.md: one
 period of delay mismatch makes ``k T = 1`` unstable, ``k T = 0.5`` stays stable): ``k_h T`` is
 capped at :data:`UNCERTAIN_DELAY_MAX_KT`.
 """
@@ -148,7 +148,7 @@ class PlannerBehaviour(Behaviour):
             if self.capped == 1:
                 out.append(event(self.name, "info",
                                  f"k_h T capped at {UNCERTAIN_DELAY_MAX_KT}: the loop delay is uncertain by "
-                                 f"{1e3 * self.delay_uncertainty_s:.3g} ms >= T (SCIENCE-NEXT 1.5)"))
+                                 f"{1e3 * self.delay_uncertainty_s:.3g} ms >= T (docs/delay.md)"))
         if self.predictor is not None:
             self.predictor.record(apply_at, self.hold_s, u)
             self.plan_end = plan.search.q if plan.search.status == "ok" and u is plan.u else None

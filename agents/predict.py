@@ -1,4 +1,4 @@
-"""Prediction to the instant a command applies (SCIENCE-NEXT 1.4).
+"""Prediction to the instant a command applies (docs/delay.md).
 
 A command computed from the measurement ``q_h`` (sampled at ``t_h``) reaches the robots only
 after the loop's delay; applied at once, it acts on a configuration that has moved on, and

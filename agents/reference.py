@@ -1,11 +1,11 @@
-"""A reference trajectory ``q^d(t)`` (SCIENCE-NEXT 3): what every robot and the planner know.
+"""A reference trajectory ``q^d(t)`` (docs/paths.md): what every robot and the planner know.
 
 Built from the ``[path]`` table: waypoints (configurations in MODEL.md's order, rad and m)
 reached at ``times_s``, interpolated as
 
 - ``spline``: a C^2 cubic spline through every waypoint, clamped (zero velocity) at both ends;
 - ``quintic``: quintic segments from rest to rest (zero velocity and acceleration at every
-  waypoint): C^2, the point-to-point move R2 of SCIENCE-NEXT 3.5;
+  waypoint): C^2, the point-to-point move R2 (docs/paths.md);
 - ``linear``: two waypoints, constant velocity between them (R1);
 - ``circle``: from the first (only) waypoint, with ``times_s = [start, end]``, the load's (x, y) on a circle of ``circle_radius_m`` at
   ``circle_hz`` (centre at ``-radius`` in x), the cable angles ``+ circle_alpha_deg sin`` and

@@ -291,7 +291,7 @@ def _message(*, status, rate, kt, kt_max, delay_s, period_s, compensation, delay
     return (f"{status.upper()}: {head}; lower the gain below {kt_max:.3g} / T, shorten the delay or {fix}")
 
 
-# The rows and gains of the delay table (SCIENCE-NEXT 1.2): d / T, and kT = 0.25 (the far
+# The rows and gains of the delay table (docs/delay.md): d / T, and kT = 0.25 (the far
 # scenario's offline gain, tau_o_bar(1.98) = 0.252) and kT = 1 (the online gain near q^r).
 TABLE_DELAYS_PERIODS = (0.0, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0)
 TABLE_KTS = (0.25, 1.0)

@@ -1,4 +1,4 @@
-"""The dynamic Fly-Crane (SCIENCE-NEXT 2.2, model D2): a rigid platform on six elastic cables
+"""The dynamic Fly-Crane (docs/dynamic.md, model D2): a rigid platform on six elastic cables
 that can go slack, three robots with mass, thrust limits and a velocity-tracking inner loop.
 
 State, ``y : ndarray, shape (49,)`` (``STATE_SIZE``), maximal coordinates in the world frame W:
@@ -17,7 +17,7 @@ spring-damper: with stretch ``delta = |p - a| - L``,
 ``t = 0`` if ``delta <= 0``, else ``max(0, k_c delta + c_c min(delta / delta_s, 1) d delta/dt)``:
 continuous at ``delta = 0``, and it never pushes.
 
-Robot ``i``'s inner loop (the paper's "dynamical controller", SCIENCE-NEXT 2.5) tracks the
+Robot ``i``'s inner loop (the paper's "dynamical controller", docs/dynamic.md) tracks the
 velocity command ``u_i`` with the tension feedforward of the measured cable forces:
 ``f_cmd = m_R [K_v (u_i - v_i) + K_p sat(r_i - p_i)] + m_R g e3 + sum_j t_j u_j``,
 ``K_p = w_n^2``, ``K_v = 2 zeta w_n``, then saturated: ``|f_x|, |f_y| <= f_max / 3``,

@@ -1,4 +1,4 @@
-"""The dynamic plant's physics object (SCIENCE-NEXT 2): model D2 of :mod:`plant.dynamic`
+"""The dynamic plant's physics object (docs/dynamic.md): model D2 of :mod:`plant.dynamic`
 behind the interface of :mod:`plant.physics`, its parameters, its rest state, the read-out
 of ``q``, and what it reports (tensions, slack intervals, thrust and its saturation, the
 inner loops' tracking lag, the distance to the kinematic plant under the same commands).
@@ -117,7 +117,7 @@ def _stretched_robots(model: FlyCrane, q0, rotation, vertices_w, tensions, param
 
 
 def configuration(model: FlyCrane, y: np.ndarray) -> tuple[np.ndarray, float]:
-    """``q`` (9,) read out of the state (SCIENCE-NEXT 2.2) and the largest circle residual (m):
+    """``q`` (9,) read out of the state (docs/dynamic.md) and the largest circle residual (m):
     ``s_i = R^T (p_i - x_L) - c_i``, ``alpha_i = atan2(s_i . e_z, s_i . n_i)``, ZYX angles of R."""
     rotation = dynamic.rotation_from_quaternion(y[dynamic.QUAT])
     x_l = y[dynamic.X_L]
@@ -352,7 +352,7 @@ class DynamicPhysics:
 
 
 def energy_j(model: FlyCrane, y: np.ndarray, params: DynamicParams) -> float:
-    """SCIENCE-NEXT 2.8's energy for passive robots (their weight carried by a constant
+    """The energy of docs/dynamic.md for passive robots (their weight carried by a constant
     thrust): kinetic energy, the platform's potential energy and the cables' springs."""
     j = np.array(params.inertia(model))
     v, v_l, omega = y[dynamic.V], y[dynamic.V_L], y[dynamic.OMEGA]

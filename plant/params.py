@@ -1,4 +1,4 @@
-"""The dynamic plant's parameters a scenario may set (``[plant]``; SCIENCE-NEXT 2.6): a light
+"""The dynamic plant's parameters a scenario may set (``[plant]``; docs/dynamic.md): a light
 module, so that reading a scenario does not load the dynamic plant's compiled kernel."""
 
 from __future__ import annotations
@@ -8,10 +8,10 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class PlantParams:
-    """The dynamic plant's parameters (``[plant]`` in a scenario; SCIENCE-NEXT 2.6).
+    """The dynamic plant's parameters (``[plant]`` in a scenario; docs/dynamic.md).
 
     ``load_inertia_kg_m2`` None: a thin triangular plate, ``diag(m l^2/24, m l^2/24, m l^2/12)``;
-    ``thrust_min_z_n`` None: ``0.1 m_L g`` (SCIENCE-NEXT 2.5). ``speed_max_m_s`` None: no
+    ``thrust_min_z_n`` None: ``0.1 m_L g`` (docs/dynamic.md). ``speed_max_m_s`` None: no
     limit on a robot's commanded speed (else a longer command is cut to it, and counted).
     """
 

@@ -14,7 +14,7 @@ and hands the physics one interval at a time. A physics object has a small inter
 
 :class:`KinematicPhysics` (here) is the paper's plant (``p_dot = u``, exact: ``p`` moves on
 straight lines and ``q`` follows by inverse kinematics).
-:class:`plant.dynamic_plant.DynamicPhysics` is SCIENCE-NEXT 2's model D2; it lives apart so
+:class:`plant.dynamic_plant.DynamicPhysics` is the model D2 of docs/dynamic.md; it lives apart so
 that a kinematic run never imports the compiler its kernel uses.
 """
 

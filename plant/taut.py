@@ -1,4 +1,4 @@
-"""The cross-check model D1 (SCIENCE-NEXT 2.3): every cable rigid and taut, reduced coordinates.
+"""The cross-check model D1 (docs/dynamic.md): every cable rigid and taut, reduced coordinates.
 
 ``M(q) qdd + c(q, qd) + G(q) = A_q^T f``, with
 

@@ -1,4 +1,4 @@
-"""The kinematic plant against the dynamic one (SCIENCE-NEXT 2.7): the paper's two scenarios,
+"""The kinematic plant against the dynamic one (docs/dynamic.md): the paper's two scenarios,
 offline and online, on each plant, and the small-error decay per period against the inner
 loop's bandwidth. ``python -m results.dynamics_study --out DIR`` prints both tables
 (markdown) and writes ``dynamic-vs-kinematic.png``; every number comes from
@@ -25,7 +25,7 @@ PLANTS = (("kinematic", {"model": "kinematic"}),
           ("dynamic, w_n = 20 rad/s, speed cut to 1 m/s",
            {"model": "dynamic", "inner_loop_rad_s": 20.0, "speed_max_m_s": 1.0}))
 BANDWIDTHS_RAD_S = (5.0, 20.0, 50.0, 100.0, 200.0, 1000.0)
-# SCIENCE-NEXT 2.5: the scalar linearised loop's decay per period at kT = 1 and kT = 0.25.
+# docs/dynamic.md: the scalar linearised loop's decay per period at kT = 1 and kT = 0.25.
 LINEAR_TABLE = {5.0: (0.988, 0.976), 20.0: (0.950, 0.914), 50.0: (0.876, 0.833), 100.0: (0.758, 0.777),
                 200.0: (0.553, 0.755), 1000.0: (0.036, 0.750)}
 STIFF_CABLES = {"cable_stiffness_n_per_m": 1e6, "cable_damping_n_s_per_m": 200.0, "damping_ramp_m": 1e-7,

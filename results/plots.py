@@ -67,8 +67,8 @@ def figure_5(path: Path, panels: Sequence[tuple[str, Sequence]]) -> Path:
     return path
 
 
-TRACKING_LABELS = {"offline": "offline: secant feedforward + k* feedback (SCIENCE-NEXT 3.2)",
-                   "online": "online: comparator k_h = argmin |e_h+1(k)| (3.4)"}
+TRACKING_LABELS = {"offline": "offline: secant feedforward + k* feedback",
+                   "online": "online: comparator k_h = argmin |e_h+1(k)|"}
 
 
 def tracking_error(path: Path, panels: Sequence[tuple[str, Sequence]]) -> Path:

@@ -122,7 +122,7 @@ def delay_uncertainty_s(scenario: Scenario) -> float:
     delay_uncertainty_ms``, and at least one period in wall time with prediction, where the
     operating system's scheduling moves every instant (on the loaded machine a dead-beat
     online gain on a prediction a few milliseconds off drove the load away: |e| = 2.21; the
-    planner's cap of k_h T at 0.5 is what SCIENCE-NEXT 1.5 gives for a period of mismatch)."""
+    planner's cap of k_h T at 0.5 is what docs/delay.md gives for a period of mismatch)."""
     control = scenario.control
     uncertainty = control.delay_uncertainty_ms * 1e-3
     if scenario.run.clock == "wall" and control.compensation == "predict":
@@ -162,7 +162,7 @@ def tracks(scenario: Scenario) -> bool:
 
 def agent_law(scenario: Scenario, model: FlyCrane, gain_per_s: float, robot: int):
     """Robot ``robot``'s law: the regulation law (11) to ``[reference]``, or with a path to
-    track the tracking law of SCIENCE-NEXT 3.2 (secant feedforward plus sampled feedback)."""
+    track the tracking law of docs/paths.md (secant feedforward plus sampled feedback)."""
     if tracks(scenario):
         return TrackingAgentLaw(model, scenario.trajectory(), gain_per_s, robot, scenario.control.period_s,
                                 feedforward=scenario.path.feedforward)

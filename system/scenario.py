@@ -20,7 +20,7 @@ is an error that names the key and says what was expected.
     [run]        clock
     [path]       waypoints, times_s, interpolation, mode, feedforward, switch_radius,
                  circle_radius_m, circle_hz, circle_alpha_deg, circle_roll_deg, min_sigma,
-                 max_speed_m_s, max_accel_m_s2 (agents.reference, SCIENCE-NEXT 3)
+                 max_speed_m_s, max_accel_m_s2 (agents.reference, docs/paths.md)
     [plant]      model (kinematic | dynamic), and the dynamic plant's robot_mass_kg,
                  thrust_max_n, cable_stiffness_n_per_m, cable_damping_n_s_per_m,
                  damping_ramp_m, inner_loop_rad_s, inner_loop_damping, tracking_cap_m,
@@ -103,7 +103,7 @@ class ControlConfig:
     fallback_periods: float = 3.0
     max_age_periods: float = 5.0
     continuous_gain_per_s: float = 100.0
-    # Delay compensation (SCIENCE-NEXT 1): "none" applies commands on arrival (the paper);
+    # Delay compensation (docs/delay.md): "none" applies commands on arrival (the paper);
     # "predict" applies each at t_h + delay budget, computed on the configuration predicted
     # for that instant. The budget (ms) defaults to the network's bound for the loop
     # (system.build.delay_budget_s); the uncertainty (ms) caps the online k_h T at 0.5
@@ -139,8 +139,8 @@ class RunConfig:
 
 @dataclass(frozen=True)
 class PlantConfig(PlantParams):
-    """The plant: the paper's kinematic one, or the dynamic one of SCIENCE-NEXT 2, whose
-    parameters (:class:`plant.params.PlantParams`, defaults SCIENCE-NEXT 2.6) the kinematic
+    """The plant: the paper's kinematic one, or the dynamic one of docs/dynamic.md, whose
+    parameters (:class:`plant.params.PlantParams`, defaults docs/dynamic.md) the kinematic
     plant ignores."""
 
     model: str = "kinematic"
@@ -148,7 +148,7 @@ class PlantConfig(PlantParams):
 
 @dataclass(frozen=True)
 class PathConfig:
-    """A reference path (SCIENCE-NEXT 3; :mod:`agents.reference`). No waypoints: no path (the
+    """A reference path (docs/paths.md; :mod:`agents.reference`). No waypoints: no path (the
     scenario regulates to ``[reference]``). ``mode = "track"`` follows ``q^d(t)`` with the
     tracking laws; the limits are ``skytow path check``'s (None: not checked)."""
 

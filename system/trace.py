@@ -53,7 +53,7 @@ class Trace:
     # Every data message the recorder saw, in arrival order: (stream, sender, seq, t_s,
     # deliver_s); the link latency of a copy is deliver_s - t_s (sim time).
     deliveries: list[tuple[str, str, int, float, float]] = field(default_factory=list)
-    # With a path (SCIENCE-NEXT 3): q^d(t_h) per sample (N+1, 9) and |q(t_h) - q^d(t_h)| (N+1,),
+    # With a path (docs/paths.md): q^d(t_h) per sample (N+1, 9) and |q(t_h) - q^d(t_h)| (N+1,),
     # which is then also ``error_norm`` (the law's error is q - q^d).
     reference: list[list[float]] | None = None
     tracking_error: list[float] | None = None

@@ -95,3 +95,47 @@ def test_a_node_process_imports_no_orchestrator_code(command):
     assert "system.scenario" in imported, "the walk of what was imported missed the project"
     reached = sorted(name for name in imported if name.split(".")[0] in ("orchestrator", "bench"))
     assert not reached, f"{' '.join(command)} imported {reached}"
+
+
+# What transport/__init__.py and docs/architecture.md say of Zenoh and of scenarios.
+ZENOH_IMPORTERS = {"transport.session", "transport.process", "transport.access", "nodes.service", "orchestrator.run",
+                   "orchestrator.external", "bench.transport", "bench.skeleton"}
+
+
+def test_zenoh_is_imported_by_the_modules_that_talk_to_the_bus_and_no_other():
+    importers = set()
+    for name, path in _modules().items():
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([alias.name for alias in node.names] if isinstance(node, ast.Import)
+                     else [node.module] if isinstance(node, ast.ImportFrom) and node.module else [])
+            if any(target == "zenoh" or target.startswith("zenoh.") for target in names):
+                importers.add(name)
+    assert importers == ZENOH_IMPORTERS
+    text = (ROOT / "transport" / "__init__.py").read_text()
+    for name in sorted(importers):
+        if name.startswith("transport."):
+            assert f":mod:`{name}`" in text, name
+
+
+def test_the_pure_layers_never_pull_zenoh_in():
+    pure = "import transport.codec, transport.link, transport.runner, transport.graph, system.build, system.simulate"
+    done = subprocess.run([sys.executable, "-c", f"{pure}\nimport sys\nprint('zenoh' in sys.modules)"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip() == "False"
+
+
+def test_the_transport_knows_no_scenario_and_no_behaviour():
+    for name, targets in _imports().items():
+        if name.split(".")[0] == "transport":
+            assert not {t for t in targets if t.split(".")[0] in ("system", "agents", "plant", "sensor")}, name
+
+
+def test_the_project_cites_its_own_docs_not_a_document_it_does_not_hold():
+    """Issue 28, item 11: the design notes' section numbers were cited in 16 source files; the
+    docs pages (docs/delay.md, docs/dynamic.md, docs/paths.md) state the same things."""
+    absent = "SCIENCE" + "-NEXT"
+    files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
+    citing = [name for name in files if (ROOT / name).is_file() and name.endswith((".py", ".md", ".toml", ".yml", "Makefile"))
+              and absent in (ROOT / name).read_text(errors="replace")]
+    assert citing == []

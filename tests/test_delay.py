@@ -1,8 +1,8 @@
-"""Delay compensation (issue 14, SCIENCE-NEXT 1): scheduled application and prediction.
+"""Delay compensation (issue 14, docs/delay.md): scheduled application and prediction.
 
 The oracles are the model's own kinematics (the undelayed trajectory, shifted, rebuilt from
 its commands by the inverse kinematics alone), the rates of the scalar linearisation printed
-in SCIENCE-NEXT 1.2 and 1.5, and hand counts of the link model's draws.
+in docs/delay.md, and hand counts of the link model's draws.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ FAR = ROOT / "scenarios" / "paper-far-online.toml"
 NEAR = ROOT / "scenarios" / "paper-near-online.toml"
 T = 0.01
 MU_FAR = 1.983  # the far ball's mu_hat (skytow run estimates 1.983), fixed to skip (19)
-SHIFT_TOLERANCE = 1e-9  # SCIENCE-NEXT 1.6, oracle 1
+SHIFT_TOLERANCE = 1e-9  # docs/delay.md, oracle 1
 ROUNDING_FLOOR = 1e-12  # |e| below this is float rounding: rates are fitted above it
 
 
@@ -189,7 +189,7 @@ def mismatched_loop(model, q_ref, *, kT: float, delay: int, assumed_delay: int, 
     (1.0, 2, 1, 1.0, 1.32),  # ... which a dead-beat gain does not survive
 ])
 def test_gain_and_delay_mismatch_rates_are_those_of_the_linearisation(model, q_ref, kT, delay, assumed, gamma, rate):
-    """Oracle 4 (SCIENCE-NEXT 1.5), with the real predictor and kinematics."""
+    """Oracle 4 (docs/delay.md), with the real predictor and kinematics."""
     # A diverging loop starts at 1e-4 and stops at 22 samples, still in the linear regime (4e-3);
     # its |e| then grows as the Padovan numbers 1, 1, 1, 2, 2, 3, 4, 5, 7, ... (the real root of
     # z^3 = z + 1 is 1.3247, the rho of 1.5 for kT = 1, D = 2, D_hat = 1).

@@ -1,4 +1,4 @@
-"""The dynamic plant (SCIENCE-NEXT 2): the oracles of 2.8 and the plumbing around it."""
+"""The dynamic plant (docs/dynamic.md): its oracles and the plumbing around it."""
 
 from __future__ import annotations
 
@@ -67,7 +67,7 @@ def test_at_rest_at_q_ref_nothing_moves_and_the_tensions_are_model_md_s():
     np.testing.assert_allclose(plant.samples["tensions_n"][-1], 1.7954, atol=1e-3)
     np.testing.assert_allclose(plant.static_tensions_n, MODEL.cable_tensions(Q_REF), atol=1e-3)
     thrust = np.array(plant.samples["thrust_n"][-1]).reshape(3, 3)
-    np.testing.assert_allclose(np.linalg.norm(thrust, axis=1), 14.53, atol=0.01)  # SCIENCE-NEXT 2.6
+    np.testing.assert_allclose(np.linalg.norm(thrust, axis=1), 14.53, atol=0.01)  # docs/dynamic.md
     assert plant.stats()["slack_events"] == [] and plant.stats()["feasible"]
 
 
@@ -152,7 +152,7 @@ STIFF = {"cable_stiffness_n_per_m": 1e6, "cable_damping_n_s_per_m": 200.0, "damp
 @pytest.mark.parametrize("w_n, k_t", [(5.0, 1.0), (20.0, 1.0), (20.0, 0.25), (50.0, 1.0), (50.0, 0.25),
                                       (100.0, 1.0), (100.0, 0.25), (200.0, 0.25), (1000.0, 0.25)])
 def test_the_linearised_loop_on_stiff_cables_decays_at_the_rate_of_table_2_5(w_n, k_t):
-    """The one-period map's spectral radius (SCIENCE-NEXT 2.8, oracle 5, tolerance 0.02)."""
+    """The one-period map's spectral radius (docs/dynamic.md, oracle 5, tolerance 0.02)."""
     radius, _ = dynamics_study.period_map_radius(w_n, k_t, step_s=2e-5, **UNLIMITED, **dynamics_study.STIFF_CABLES)
     table = dynamics_study.LINEAR_TABLE[w_n][0 if k_t == 1.0 else 1]
     assert radius == pytest.approx(table, abs=0.02)

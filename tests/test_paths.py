@@ -1,4 +1,4 @@
-"""Transport along a path (SCIENCE-NEXT 3): the reference, the tracking laws' oracles (3.6),
+"""Transport along a path (docs/paths.md): the reference, the tracking laws' oracles,
 the path check's rejections, waypoint mode, and one path run as processes."""
 
 from __future__ import annotations

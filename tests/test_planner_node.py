@@ -96,7 +96,7 @@ def test_the_gain_is_capped_at_half_over_T_exactly_when_the_delay_is_uncertain_b
     if capped:
         assert events(first) == [{"level": "info", "node": "planner", "text":
                                   f"k_h T capped at 0.5: the loop delay is uncertain by "
-                                  f"{1e3 * uncertainty_s:.3g} ms >= T (SCIENCE-NEXT 1.5)"}]
+                                  f"{1e3 * uncertainty_s:.3g} ms >= T (docs/delay.md)"}]
     else:
         assert events(first) == []
     assert events(second) == []

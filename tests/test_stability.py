@@ -12,7 +12,7 @@ from agents import stability
 from agents.stability import (StabilityError, characteristic_polynomial, delay_table, largest_stable_kt, rate,
                               verdict)
 
-# The delay table of the design notes (SCIENCE-NEXT 1.2) as printed there: d/T, largest stable
+# The delay table of the design notes (docs/delay.md) as printed there: d/T, largest stable
 # kT, rho at kT = 0.25, rho at kT = 1. Each value must agree to half a unit of its last printed
 # digit; the whole numbers (2, 4, 0) are exact values of the closed forms and get 1e-9.
 PRINTED_TABLE = [
