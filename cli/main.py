@@ -274,6 +274,13 @@ def cmd_run(args) -> int:
     return run_command(options_of(RunOptions, args))
 
 
+# -- skytow replay ---------------------------------------------------------------------------
+def cmd_replay(args) -> int:
+    from orchestrator.replay import replay_command
+
+    return replay_command(args.run_dir, node=args.node, part=args.part, as_json=args.json)
+
+
 # -- skytow sweep --------------------------------------------------------------------------
 def cmd_sweep(args) -> int:
     from orchestrator.sweep import SweepOptions, sweep_command
@@ -409,6 +416,9 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--exit-file", metavar="PATH",
                      help="also write the exit status to PATH, however the run ends (docker compose)")
     run.add_argument("--run-id", help="use this run id (results in <out>/<run-id>, replaced if present)")
+    run.add_argument("--record-bus", action="store_true", default=None,
+                     help="write runs/<id>/bus.mcap: every message as sent and as delivered (sim time; "
+                          "also [record] bus = true); see 'skytow replay'")
     run.add_argument("--external-nodes", action="store_true",
                      help="start no nodes: wait for 'skytow node KIND --external --run-id ID' services, "
                           "through the router in $SKYTOW_ZENOH_ROUTER (docker compose)")
@@ -419,6 +429,14 @@ def parser() -> argparse.ArgumentParser:
     view.add_argument("--screenshot", help="render headless to this PNG instead of opening a window")
     view.add_argument("--window-size", default="1600x900", help="viewer size for --screenshot (default 1600x900)")
     view.set_defaults(func=cmd_view)
+
+    replay = command("replay", "feed a recorded run's nodes their recorded inputs (bus.mcap) and compare what "
+                               "they send, bit for bit")
+    replay.add_argument("run_dir", help="a run folder recorded with --record-bus (runs/<id>) or its bus.mcap")
+    replay.add_argument("--node", help="replay this node only (plant, sensor, agent-1..3, planner)")
+    replay.add_argument("--part", help="replay this part only: SCENARIO/STRATEGY, the strategy, or the part id")
+    replay.add_argument("--json", action="store_true", help="print one JSON list, a node each")
+    replay.set_defaults(func=cmd_replay)
 
     sweep = command("sweep", "each strategy over a latency x loss grid, every cell a real sim-time run")
     sweep.add_argument("scenario", nargs="?", help=f"scenario TOML (default {DEFAULT_SCENARIO.name})")

@@ -219,6 +219,8 @@ class BusRun:
         self.group: ProcessGroup | None = None
         # Wall time the clock was driven (first grant or the start message, to the end).
         self.clock_s: float | None = None
+        # Sim time with [record] bus: every grant and report to bus.journal (results.busrecord).
+        self.bus_journal = None
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         self.inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
@@ -229,6 +231,12 @@ class BusRun:
         start = time.perf_counter()
         with contextlib.ExitStack() as stack:
             self.journal = stack.enter_context(TraceJournal(self.journal_path))
+            if getattr(self.scenario, "record", None) is not None and self.scenario.record.bus and self.clock == "sim":
+                from results.busrecord import JOURNAL_NAME as BUS_JOURNAL, BusJournal
+                self.bus_journal = stack.enter_context(BusJournal(self.log_dir / BUS_JOURNAL, header={
+                    "part": self.run_id, "scenario": self.scenario.scenario.name, "strategy": self.strategy,
+                    "clock": self.clock, "gain_per_s": self.gain_per_s, "nodes": list(self.nodes),
+                    "scenario_file": str(self.scenario_path)}))
             pool = self.pool
             if self.launch and pool is None:
                 pool = stack.enter_context(NodePool())  # this part alone: its processes end with it
@@ -254,6 +262,8 @@ class BusRun:
                     self._drive_wall(session, watcher, group)
                 self.clock_s = time.perf_counter() - driven
                 self._stop_nodes(session, group)
+                if self.bus_journal is not None:
+                    self.bus_journal.final(self.finals)
             finally:
                 watcher.close()
                 for subscriber in subscribers:
@@ -479,6 +489,8 @@ class BusRun:
             packed = [(grant_publishers[name], control.pack("grant", step=grant.step, t_s=grant.t_s,
                                                             until_s=grant.until_s, work={name: keys}))
                       for name, keys in grant.work.items()]
+            if self.bus_journal is not None:
+                self.bus_journal.grant(grant)
             for publisher, data in packed:
                 publisher.put(data)
             # A lone node may have gone on past the grant's instant (its horizon).
@@ -500,6 +512,8 @@ class BusRun:
                 if report is not None and report["step"] == grant.step:
                     scheduler.done(name, report["sent"], report["next_wakeup_s"])
                     reports.append(report)
+                    if self.bus_journal is not None:
+                        self.bus_journal.done(name, report)
                     # Decoded at the end of the run, off the clock's critical path.
                     for key, data in zip(report["sent"], report["data"]):
                         self._record(key[0], data)

@@ -22,7 +22,7 @@ from pathlib import Path
 from system import build
 
 from orchestrator.launch import NodePool
-from results import plots, recording, report
+from results import busrecord, plots, recording, report
 from system import scenario as scenarios
 from orchestrator.options import LengthAndOutput
 from orchestrator.run import BusRun, Fault, RunFailure, new_run_id, secure_access
@@ -78,6 +78,7 @@ class RunOptions(LengthAndOutput):
     exit_file: str | None = None
     run_id: str | None = None
     external_nodes: bool = False
+    record_bus: bool = False
 
 
 @dataclass(frozen=True)
@@ -101,7 +102,8 @@ def _overrides(args: RunOptions) -> dict:
     control = {"periods": args.periods, "period_s": args.period, "hold": args.hold,
                "compensation": args.compensation, "delay_budget_ms": args.delay_budget_ms}
     run = {"clock": args.clock}
-    tables = {"network": network, "control": control, "run": run, "plant": {"model": args.plant}}
+    tables = {"network": network, "control": control, "run": run, "plant": {"model": args.plant},
+              "record": {"bus": True if getattr(args, "record_bus", False) else None}}
     return {name: {k: v for k, v in table.items() if v is not None} for name, table in tables.items()}
 
 
@@ -426,6 +428,7 @@ def _execute_parts(args: RunOptions, paths: list[Path], run_id: str, run_dir: Pa
         for part in recorded:
             writer.add(part)
         rrd = writer.close()
+    bus = busrecord.write_run_mcap(run_dir)  # the parts that recorded their bus, even when a later one failed
     out = run_dir.parent
     summary = {"run_id": run_id, "run_dir": shown(run_dir, out), "wall_s": time.perf_counter() - start,
                "status": status_word, "exit_status": EXIT_NODE_DIED if died else EXIT_FAILED if failure
@@ -434,6 +437,8 @@ def _execute_parts(args: RunOptions, paths: list[Path], run_id: str, run_dir: Pa
                "deaths": [death | {"scenario": part["scenario"], "strategy": strategy} for part in parts
                           for strategy, summary in part["strategies"].items() for death in summary["deaths"]],
                "recording": None if rrd is None else shown(rrd, out)}
+    if bus is not None:
+        summary["bus_recording"] = shown(bus, out)
     write_json(run_dir / "summary.json", summary)
     return summary
 
@@ -452,6 +457,8 @@ def _print_human(summary: dict) -> None:
               + (f", path plot {part['path_plot']}" if part.get("path_plot") else ""))
     if summary.get("recording"):
         print(f"recording {summary['recording']} (open it with: skytow view {summary['run_dir']})")
+    if summary.get("bus_recording"):
+        print(f"bus {summary['bus_recording']} (replay it with: skytow replay {summary['run_dir']})")
     print(f"run {summary['run_id']}: {summary['wall_s']:.1f} s, results in {summary['run_dir']}/ (summary.json)")
 
 

@@ -137,6 +137,14 @@ class RunConfig:
 
 
 @dataclass(frozen=True)
+class RecordConfig:
+    """What a run records besides its trace: ``bus`` writes ``runs/<id>/bus.mcap``, every
+    message as sent and as delivered (docs/recording.md#the-bus-as-mcap; sim time)."""
+
+    bus: bool = False
+
+
+@dataclass(frozen=True)
 class PlantConfig(PlantParams):
     """The plant: the paper's kinematic one, or the dynamic one of SCIENCE-NEXT 2, whose
     parameters (:class:`plant.params.PlantParams`, defaults SCIENCE-NEXT 2.6) the kinematic
@@ -178,6 +186,7 @@ class Scenario:
     run: RunConfig = field(default_factory=RunConfig)
     plant: PlantConfig = field(default_factory=PlantConfig)
     path: PathConfig = field(default_factory=PathConfig)
+    record: RecordConfig = field(default_factory=RecordConfig)
 
     # -- derived quantities ------------------------------------------------------------
     @property
@@ -221,6 +230,7 @@ _SECTION_TYPES = {
     "scenario": ScenarioInfo, "system": SystemConfig, "reference": ReferenceConfig,
     "initial": InitialConfig, "control": ControlConfig, "network": NetworkConfig,
     "sensor": SensorConfig, "run": RunConfig, "plant": PlantConfig, "path": PathConfig,
+    "record": RecordConfig,
 }
 _VECTOR_LENGTHS = {("reference", "alpha_deg"): 3, ("reference", "load"): 6,
                    ("initial", "q0"): 9, ("initial", "e0"): 9, ("plant", "load_inertia_kg_m2"): 3}
