@@ -237,12 +237,17 @@ def _event(event: str, prefix: str, stream: str, data: bytes, message, copy: int
 def write_run_mcap(run_dir: Path) -> Path | None:
     """``run_dir/bus.mcap`` from the parts' journals (``<scenario>/logs/<strategy>/bus.journal``);
     None when no part recorded its bus."""
-    from mcap.writer import CompressionType, Writer
 
     journals = sorted(Path(run_dir).glob(f"*/logs/*/{JOURNAL_NAME}"))
     if not journals:
         return None
-    path = Path(run_dir) / MCAP_NAME
+    return write_mcap(Path(run_dir) / MCAP_NAME, journals)
+
+
+def write_mcap(path: Path, journals) -> Path:
+    """One MCAP file at ``path`` of the parts whose journals are ``journals``."""
+    from mcap.writer import CompressionType, Writer
+
     encoder = msgspec.json.Encoder()
     with open(path, "wb") as file:
         writer = Writer(file, compression=CompressionType.ZSTD)
