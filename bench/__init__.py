@@ -1,6 +1,6 @@
 """``skytow bench [--quick] [--json] [--only GROUPS]``: what users pay, each figure against its baseline.
 
-Thirteen groups of figures (README, "Performance"; :data:`GROUPS` names them for ``--only``; ``paths``: the path-tracking agent and comparator per sample, :mod:`bench.paths`):
+Fourteen groups of figures (README, "Performance"; :data:`GROUPS` names them for ``--only``; ``paths``: the path-tracking agent and comparator per sample, :mod:`bench.paths`):
 the online gain per sample, delay compensation's cost per sample, the ``mu_hat`` design, the transport's one-way latency (with what
 a decode costs a node that slept), the control-loop delay in wall time, the smallest period
 that holds (with its floor: raw Zenoh's CPU for one period's messages), and the sim-time
@@ -9,7 +9,7 @@ period and each node's memory from the same runs), and what security costs (a si
 with authentication and access rules, ``skytow run``'s default, against ``--insecure``), and what
 node processes that serve many parts buy (``node_pool``: the main job's wall time against its
 parts' clock-driven time, sweep cells per minute against a process start per node per cell,
-:mod:`bench.pool`).
+:mod:`bench.pool`), and what recording the bus costs (``bus_record``, :mod:`bench.busrecord`).
 Every figure is a median (and p99 where it is a distribution) and its baseline is measured
 in the same invocation: the machine is shared and noisy, so ratios mean more than absolute
 times. ``--quick`` uses fewer repeats and a shorter period sweep. Nothing here asserts a time.
@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench import loop, numerics, paths, pool, prediction, skeleton, sweeps, transport
+from bench import busrecord, loop, numerics, paths, pool, prediction, skeleton, sweeps, transport
 from bench.figures import Figure, table
 from orchestrator.run import RunFailure
 from plant.model import FlyCrane
@@ -40,7 +40,7 @@ def _say(quiet: bool, text: str) -> None:
 
 # The figure groups, in the issue's order, as ``skytow bench --only`` names them.
 GROUPS = ("online_gain", "prediction", "mu_hat", "transport", "loop_delay", "smallest_period", "sim_throughput",
-          "plant", "paths", "secure", "soak", "node_pool", "sweep")
+          "plant", "paths", "secure", "soak", "node_pool", "sweep", "bus_record")
 
 
 def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUPS) -> list[Figure]:
@@ -117,6 +117,9 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
         if "secure" in only:
             _say(quiet, "bench: the cost of security, secure against --insecure in alternating pairs")
             figures.append(loop.secure_cost(work, pairs=1 if quick else 2))
+        if "bus_record" in only:
+            _say(quiet, "bench: recording the bus (bus.mcap) against not, in alternating pairs")
+            figures.append(busrecord.bus_record_cost(work, pairs=1 if quick else 3))
         if "soak" in only:
             periods = 500 if quick else loop.SOAK_PERIODS
             _say(quiet, f"bench: soak, every process's RSS over a {periods}-period wall-time run "
