@@ -422,6 +422,12 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--external-nodes", action="store_true",
                      help="start no nodes: wait for 'skytow node KIND --external --run-id ID' services, "
                           "through the router in $SKYTOW_ZENOH_ROUTER (docker compose)")
+    run.add_argument("--ros2", action="store_true", default=None,
+                     help="also start the ROS 2 bridge: the run's streams as ROS 2 topics over rmw_zenoh "
+                          "(docs/ros2.md)")
+    run.add_argument("--ros2-router", metavar="ENDPOINT",
+                     help="with --ros2: the ROS 2 Zenoh router (default tcp/127.0.0.1:7447, rmw_zenohd's)")
+    run.add_argument("--ros-domain-id", type=int, help="with --ros2: the ROS domain id (default $ROS_DOMAIN_ID or 0)")
     run.set_defaults(func=cmd_run)
 
     view = command("view", "open a run's Rerun recording in the viewer")

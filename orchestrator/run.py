@@ -135,17 +135,27 @@ class StrategyResult:
     clock_s: float | None = None
 
 
-def secure_access(scenario: Scenario, strategy: str, *, gain_per_s: float, run_id: str) -> Access:
+def secure_access(scenario: Scenario, strategy: str, *, gain_per_s: float, run_id: str,
+                  readers: Mapping[str, tuple[str, Sequence[str]]] | None = None) -> Access:
     """User/password and access rules for one run's nodes (``skytow run --secure``).
 
     Passwords come from ``$SKYTOW_ZENOH_AUTH_FILE`` (``user:password`` lines) when set, else
-    they are drawn afresh; the rules cover this run's keys only.
+    they are drawn afresh; the rules cover this run's keys only. ``readers``: user ->
+    (password, the streams it may receive) of users who put no stream (the ROS 2 bridge,
+    docs/ros2.md).
     """
     publications, subscriptions = GRAPH.publications(strategy), GRAPH.subscriptions(strategy)
     path = os.environ.get(AUTH_FILE_ENV)
     if path:
-        return Access.from_dictionary(path, publications, subscriptions, run_pattern=run_id)
-    return Access.generate(publications, subscriptions, run_pattern=run_id)
+        access = Access.from_dictionary(path, publications, subscriptions, run_pattern=run_id)
+    else:
+        access = Access.generate(publications, subscriptions, run_pattern=run_id)
+    if not readers:
+        return access
+    return Access({**access.passwords, **{user: password for user, (password, _) in readers.items()}},
+                  {**access.publications, **{user: () for user in readers}},
+                  {**access.subscriptions, **{user: tuple(streams) for user, (_, streams) in readers.items()}},
+                  access.run_pattern, access.plan_board)
 
 
 def new_run_id(name: str) -> str:

@@ -9,6 +9,8 @@ scenario and strategy, ``recording.rrd``, written scenario by scenario (:mod:`re
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import json
 import os
 import shutil
@@ -79,6 +81,9 @@ class RunOptions(LengthAndOutput):
     run_id: str | None = None
     external_nodes: bool = False
     record_bus: bool = False
+    ros2: bool = False
+    ros2_router: str | None = None
+    ros_domain_id: int | None = None
 
 
 @dataclass(frozen=True)
@@ -90,6 +95,8 @@ class Job:
     pool: NodePool | None = None
     cancel: threading.Event | None = None
     warn: bool = True
+    # Users who only read (the ROS 2 bridge, orchestrator.ros2): user -> (password, streams).
+    readers: dict | None = None
 
 
 def _terminate(_signum, _frame):
@@ -151,7 +158,8 @@ def run_scenario(path: Path, args: RunOptions, run_dir: Path, status, recorded: 
             # router's configuration decides authentication and access there.
             external = {"launch": False, "listen": os.environ[ROUTER_ENV], "gone": board.gone}
         elif _secure(args):
-            access = secure_access(resolved, strategy, gain_per_s=design.gain_per_s, run_id=part)
+            access = secure_access(resolved, strategy, gain_per_s=design.gain_per_s, run_id=part,
+                                   readers=job.readers)
         bus = BusRun(resolved, strategy, gain_per_s=design.gain_per_s, clock=resolved.run.clock,
                      run_id=part, scenario_path=scenario_path,
                      log_dir=out / "logs" / strategy, status=lambda text, n=name: status(f"{n} {text}"),
@@ -356,10 +364,17 @@ def _run_command(args: RunOptions) -> int:
             return status
     # One process per node kind for the whole job, started now (their imports overlap with
     # the gain design): each serves every part that needs it.
-    with NodePool() as pool:
+    with NodePool() as pool, contextlib.ExitStack() as stack:
+        readers = None
+        if args.ros2:  # the ROS 2 bridge beside the run (docs/ros2.md)
+            from orchestrator import ros2
+
+            endpoint, readers = stack.enter_context(ros2.bridge(router=args.ros2_router, domain=args.ros_domain_id,
+                                                                secure=_secure(args), log_dir=run_dir / "logs"))
+            args = dataclasses.replace(args, listen=(*args.listen, endpoint))
         pool.prestart(dict.fromkeys(name for strategy in _strategies(args) for name in build.node_names(strategy)),
                       run_dir / "logs")
-        return _run_parts(args, paths, run_id, run_dir, None, Job(pool))
+        return _run_parts(args, paths, run_id, run_dir, None, Job(pool, readers=readers))
 
 
 def run_in_process(args: RunOptions, pool: NodePool, cancel: threading.Event | None = None) -> dict:

@@ -1,0 +1,230 @@
+"""The ROS 2 bridge: a run's streams as ROS 2 topics over rmw_zenoh (docs/ros2.md).
+
+``python -m nodes.ros2_bridge --connect ENDPOINT [--ros2-router tcp/127.0.0.1:7447]
+[--ros-domain-id N] [--run-id PATTERN]`` (``skytow run --ros2`` starts it). Two Zenoh
+sessions, never one:
+
+- to the run's bus (a client of the orchestrator, ``--connect``): it only *subscribes*, to
+  ``measurement``, ``truth`` and ``command/robot/*`` of the runs matching ``--run-id`` (``*``:
+  every part). With ``$SKYTOW_ZENOH_USER``/``$SKYTOW_ZENOH_PASSWORD`` it joins a secure run as
+  its own user, whose access rules allow it to receive those streams and to put nothing.
+- to the ROS 2 router (``--ros2-router``, rmw_zenohd's default ``tcp/127.0.0.1:7447``): the
+  node ``skytow_bridge`` and one publisher per topic, each with its liveliness token, and the
+  subscription to ``/skytow/goal``, with rmw_zenoh's keys and attachment
+  (:mod:`nodes.ros2_wire`):
+
+  ======================================  ============================  ===================================
+  topic                                   type                          from
+  ======================================  ============================  ===================================
+  ``/skytow/load/pose``                   geometry_msgs/PoseStamped     each measurement (``q``'s load pose,
+                                                                        the quaternion of phi, theta, psi),
+                                                                        stamped at its sample instant
+  ``/skytow/robot_<i>/cmd_vel``           geometry_msgs/TwistStamped    each robot command (``u``)
+  ``/skytow/robot_<i>/pose``              geometry_msgs/PoseStamped     each truth (robot ``i``'s position)
+  ``/clock``                              rosgraph_msgs/Clock           each truth's instant (sim time)
+  ======================================  ============================  ===================================
+
+  A copy of a message seen twice (the link's duplicates) is published once.
+
+``/skytow/goal`` (PoseStamped): each goal is decoded, counted and logged with the load pose it
+asks for; the runtime has no stream that carries a new reference to the agents yet, so a goal
+does not move the load (docs/ros2.md says so). A goal that does not decode is counted as
+rejected and logged, and the bridge carries on.
+
+SIGTERM and SIGINT stop it cleanly (both sessions closed, its tokens gone); it prints its
+counts as one JSON line on exit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import queue
+import signal
+import sys
+import time
+from collections import Counter
+
+import zenoh
+
+from nodes import ros2_wire as wire
+from transport.access import credentials_from_env
+from transport.codec import CodecError, SequenceFilter, decode
+from transport.graph import ROBOTS
+from transport.session import KEY_ROOT, ZenohEndpoints, init_quiet_logging, make_config
+
+POLL_S = 0.1
+
+
+class _Stop(Exception):
+    pass
+
+
+def _stop(_signum, _frame):
+    raise _Stop()
+
+
+class Publisher:
+    """One rmw_zenoh publisher: its key, token, GID and sequence numbers."""
+
+    def __init__(self, session: zenoh.Session, domain: int, zid: str, nid: int, eid: int, topic: wire.Topic):
+        self.topic = topic
+        self.key = wire.data_key(domain, topic.name, topic.msgtype)
+        self.token_key = wire.endpoint_token(domain, zid, nid, eid, "MP", topic.name, topic.msgtype)
+        self.gid = wire.gid(self.token_key)
+        self.publisher = session.declare_publisher(self.key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                                   reliability=zenoh.Reliability.RELIABLE)
+        self.token = session.liveliness().declare_token(self.token_key)
+        self.sequence = 0
+
+    def put(self, message) -> None:
+        self.sequence += 1  # rmw_zenoh numbers from 1
+        self.publisher.put(wire.cdr(message, self.topic.msgtype),
+                           attachment=wire.attachment(self.sequence, time.time_ns(), self.gid))
+
+    def close(self) -> None:
+        self.token.undeclare()
+        self.publisher.undeclare()
+
+
+class Bridge:
+    """What the bridge does with each sample (module docstring); no thread of its own."""
+
+    def __init__(self, ros: zenoh.Session, *, domain: int):
+        self.domain = domain
+        zid = str(ros.zid())
+        self.node_key = wire.node_token(domain, zid, 0)
+        self.node_token = ros.liveliness().declare_token(self.node_key)
+        self.publishers = {topic.name: Publisher(ros, domain, zid, 0, eid, topic)
+                           for eid, topic in enumerate(wire.topics(ROBOTS), start=1)}
+        goal_eid = len(self.publishers) + 1
+        self.goal_token_key = wire.endpoint_token(domain, zid, 0, goal_eid, "MS", wire.GOAL.name, wire.GOAL.msgtype)
+        self.goal_token = ros.liveliness().declare_token(self.goal_token_key)
+        self.sequence = SequenceFilter()
+        self.counts: Counter[str] = Counter()
+        self.goals: list[list[float]] = []
+
+    @staticmethod
+    def goal_key(domain: int) -> str:
+        # Any type hash: a goal from a ROS of another type description still names its type.
+        return f"{domain}/{wire.GOAL.name.strip('/')}/{wire.dds_type_name(wire.GOAL.msgtype)}/*"
+
+    def on_run_sample(self, key: str, data: bytes) -> None:
+        parts = key.split("/", 2)
+        stream = parts[2] if len(parts) == 3 else ""
+        try:
+            message = decode(data)
+            self.sequence.check(message, key)  # per part: a new part numbers from 0 again
+        except CodecError as error:
+            self.counts[f"skipped_{error.reason}"] += 1
+            return
+        body = message.body
+        if stream == "measurement":
+            self.publishers["/skytow/load/pose"].put(wire.load_pose(body["t_sample_s"], body["q"]))
+            self.counts["load_pose"] += 1
+        elif stream == "truth":
+            positions = body["p"]
+            for i in ROBOTS:
+                self.publishers[f"/skytow/robot_{i}/pose"].put(
+                    wire.pose_stamped(message.t_s, positions[3 * (i - 1):3 * i]))
+            self.publishers["/clock"].put(wire.clock(message.t_s))
+            self.counts["robot_pose"] += len(ROBOTS)
+            self.counts["clock"] += 1
+        elif stream.startswith("command/robot/"):
+            robot = int(body["robot"])
+            self.publishers[f"/skytow/robot_{robot}/cmd_vel"].put(wire.twist_stamped(message.t_s, body["u"]))
+            self.counts["cmd_vel"] += 1
+
+    def on_goal(self, data: bytes) -> None:
+        try:
+            load = wire.goal_load(wire.from_cdr(data, wire.GOAL.msgtype))
+        except wire.Ros2WireError as error:
+            self.counts["goals_rejected"] += 1
+            print(f"ros2 bridge: refused a goal on {wire.GOAL.name}: {error}", file=sys.stderr, flush=True)
+            return
+        self.counts["goals"] += 1
+        self.goals.append(load.tolist())
+        print(f"ros2 bridge: goal {self.counts['goals']} on {wire.GOAL.name}: load pose "
+              f"x, y, z = {load[0]:.4f}, {load[1]:.4f}, {load[2]:.4f} m, phi, theta, psi = "
+              f"{load[3]:.4f}, {load[4]:.4f}, {load[5]:.4f} rad (not applied: docs/ros2.md)",
+              file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        for publisher in self.publishers.values():
+            publisher.close()
+        self.goal_token.undeclare()
+        self.node_token.undeclare()
+
+
+def domain_id(value: int | None) -> int:
+    text = str(value) if value is not None else os.environ.get(wire.DOMAIN_ENV, "0")
+    if not text.strip().isdigit() or not 0 <= int(text) <= 232:
+        raise SystemExit(f"ros2 bridge: --ros-domain-id / ${wire.DOMAIN_ENV}: expected an integer in 0..232, "
+                         f"got {text!r}")
+    return int(text)
+
+
+def _patient_client(endpoint: str, user: str | None, password: str | None) -> zenoh.Config:
+    """A client of the run's listener that opens before the listener exists (the first part's
+    orchestrator opens it a moment later) and reconnects when it comes back (the next part)."""
+    # A client refuses to open without its router; a peer keeps trying (and the orchestrator's
+    # peer routes its clients' data, the nodes', to it).
+    config = ZenohEndpoints(mode="peer", connect=(endpoint,), user=user, password=password).as_json()
+    config["connect"].update({"retry": {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}})
+    return zenoh.Config.from_json5(json.dumps(config))
+
+
+def run(connect: str, router: str, domain: int, run_pattern: str = "*") -> int:
+    init_quiet_logging()
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    user, password = credentials_from_env()
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    streams = ("measurement", "truth", "command/robot/*")
+    bridge = None
+    try:
+        with zenoh.open(make_config("client", connect=[router])) as ros, \
+                zenoh.open(_patient_client(connect, user, password)) as bus:
+            bridge = Bridge(ros, domain=domain)
+            subscribers = [bus.declare_subscriber(f"{KEY_ROOT}/{run_pattern}/{stream}",
+                                                  lambda s: inbox.put(("run", str(s.key_expr), s.payload.to_bytes())))
+                           for stream in streams]
+            subscribers.append(ros.declare_subscriber(Bridge.goal_key(domain),
+                                                      lambda s: inbox.put(("goal", "", s.payload.to_bytes()))))
+            print(f"ros2 bridge: node {wire.NODE_NAME} on {router} (domain {domain}), reading {connect}",
+                  file=sys.stderr, flush=True)
+            try:
+                while True:
+                    try:
+                        source, key, data = inbox.get(timeout=POLL_S)
+                    except queue.Empty:
+                        continue
+                    if source == "run":
+                        bridge.on_run_sample(key, data)
+                    else:
+                        bridge.on_goal(data)
+            finally:
+                for subscriber in subscribers:
+                    subscriber.undeclare()
+                bridge.close()
+    except _Stop:
+        pass
+    print(json.dumps({"ros2_bridge": dict(sorted(bridge.counts.items())) if bridge else {},
+                      "goals": bridge.goals if bridge else []}), flush=True)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m nodes.ros2_bridge", description=__doc__.split("\n")[0])
+    parser.add_argument("--connect", required=True, help="the run's Zenoh endpoint (the orchestrator's listener)")
+    parser.add_argument("--ros2-router", default=wire.DEFAULT_ROUTER,
+                        help=f"the ROS 2 Zenoh router (default {wire.DEFAULT_ROUTER}, rmw_zenohd's)")
+    parser.add_argument("--ros-domain-id", type=int, help=f"ROS domain id (default ${wire.DOMAIN_ENV} or 0)")
+    parser.add_argument("--run-id", default="*", help="the runs (parts) to bridge, a key chunk (default *: all)")
+    args = parser.parse_args(argv)
+    return run(args.connect, args.ros2_router, domain_id(args.ros_domain_id), args.run_id)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
