@@ -281,6 +281,13 @@ def cmd_replay(args) -> int:
     return replay_command(args.run_dir, node=args.node, part=args.part, as_json=args.json)
 
 
+# -- skytow bag ----------------------------------------------------------------------------
+def cmd_bag(args) -> int:
+    from results.rosbag import bag_command
+
+    return bag_command(args.run_dir, args.out)
+
+
 # -- skytow sweep --------------------------------------------------------------------------
 def cmd_sweep(args) -> int:
     from orchestrator.sweep import SweepOptions, sweep_command
@@ -443,6 +450,11 @@ def parser() -> argparse.ArgumentParser:
     replay.add_argument("--part", help="replay this part only: SCENARIO/STRATEGY, the strategy, or the part id")
     replay.add_argument("--json", action="store_true", help="print one JSON list, a node each")
     replay.set_defaults(func=cmd_replay)
+
+    bag = command("bag", "a run recorded with --record-bus as a rosbag2 (MCAP storage) of the ROS 2 bridge's topics")
+    bag.add_argument("run_dir", help="a run folder recorded with --record-bus (runs/<id>) or its bus.mcap")
+    bag.add_argument("--out", required=True, help="the rosbag2 folder to write (replaced if it is one)")
+    bag.set_defaults(func=cmd_bag)
 
     sweep = command("sweep", "each strategy over a latency x loss grid, every cell a real sim-time run")
     sweep.add_argument("scenario", nargs="?", help=f"scenario TOML (default {DEFAULT_SCENARIO.name})")

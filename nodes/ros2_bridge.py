@@ -55,6 +55,8 @@ from transport.graph import ROBOTS
 from transport.session import KEY_ROOT, ZenohEndpoints, init_quiet_logging, make_config
 
 POLL_S = 0.1
+# Goals listed one by one in the exit line (the count is always exact).
+MAX_GOALS_KEPT = 100
 
 
 class _Stop(Exception):
@@ -144,7 +146,8 @@ class Bridge:
             print(f"ros2 bridge: refused a goal on {wire.GOAL.name}: {error}", file=sys.stderr, flush=True)
             return
         self.counts["goals"] += 1
-        self.goals.append(load.tolist())
+        if len(self.goals) < MAX_GOALS_KEPT:
+            self.goals.append(load.tolist())
         print(f"ros2 bridge: goal {self.counts['goals']} on {wire.GOAL.name}: load pose "
               f"x, y, z = {load[0]:.4f}, {load[1]:.4f}, {load[2]:.4f} m, phi, theta, psi = "
               f"{load[3]:.4f}, {load[4]:.4f}, {load[5]:.4f} rad (not applied: docs/ros2.md)",
@@ -190,6 +193,8 @@ def run(connect: str, router: str, domain: int, run_pattern: str = "*") -> int:
             subscribers = [bus.declare_subscriber(f"{KEY_ROOT}/{run_pattern}/{stream}",
                                                   lambda s: inbox.put(("run", str(s.key_expr), s.payload.to_bytes())))
                            for stream in streams]
+            # Last: the orchestrator starts a part's clock once this one matches (orchestrator.ros2).
+            subscribers.append(bus.declare_subscriber(f"{KEY_ROOT}/{run_pattern}/ros2-bridge/ready", lambda s: None))
             subscribers.append(ros.declare_subscriber(Bridge.goal_key(domain),
                                                       lambda s: inbox.put(("goal", "", s.payload.to_bytes()))))
             print(f"ros2 bridge: node {wire.NODE_NAME} on {router} (domain {domain}), reading {connect}",

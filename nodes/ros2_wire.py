@@ -34,8 +34,17 @@ FRAME_ID = "world"
 POSE = "geometry_msgs/msg/PoseStamped"
 TWIST = "geometry_msgs/msg/TwistStamped"
 CLOCK = "rosgraph_msgs/msg/Clock"
+RMW_DEFAULT_DEPTH = 10
+
+
+def qos_key(depth: int = RMW_DEFAULT_DEPTH) -> str:
+    """The QoS chunk of a token for a reliable, volatile, keep-last ``depth`` endpoint with no
+    deadline, lifespan or liveliness lease: only what differs from rmw's default is written."""
+    return f"::,{'' if depth == RMW_DEFAULT_DEPTH else depth}:,:,:,,"
+
+
 # rmw's default profile (depth 10): every field at its default, so all empty.
-DEFAULT_QOS = "::,:,:,:,,"
+DEFAULT_QOS = qos_key()
 _ATTACHMENT = struct.Struct("<qqB16s")
 ATTACHMENT_BYTES = _ATTACHMENT.size  # 33
 CDR_HEADER = b"\x00\x01\x00\x00"

@@ -23,6 +23,9 @@ from transport.graph import GRAPH
 from transport.session import free_tcp_port, loopback_endpoint
 
 BRIDGE_USER = "ros2-bridge"
+# Below a part's prefix: the bridge subscribes here after its data subscriptions; the part's
+# clock starts once it matches (no sample goes out before the bridge can see it).
+READY_KEY = "ros2-bridge/ready"
 BRIDGE_STREAMS = ("measurement", "truth", *GRAPH.robot_commands())
 STOP_TIMEOUT_S = 10.0
 LOG_NAME = "ros2-bridge.log"

@@ -63,7 +63,7 @@ from transport.codec import CodecError, decode
 from transport.process import grant_key
 from transport.runner import ClockStuck, Scheduler
 from transport.session import (LivelinessWatcher, declare_reliable_publisher, free_tcp_port, init_quiet_logging,
-                               loopback_endpoint, make_config, run_prefix)
+                               loopback_endpoint, make_config, run_prefix, wait_for_matching)
 
 READY_TIMEOUT_S = 60.0
 STEP_TIMEOUT_S = 30.0
@@ -173,7 +173,7 @@ class BusRun:
                  faults: Sequence[Fault] = (), wrappers: Mapping[str, Sequence[str]] | None = None,
                  connect_of: Mapping[str, str] | None = None, access=None,
                  gone: Callable[[], set[str]] | None = None, pool: NodePool | None = None,
-                 cancel: threading.Event | None = None):
+                 cancel: threading.Event | None = None, readers_ready: Sequence[str] = ()):
         self.scenario, self.strategy, self.gain_per_s, self.clock = scenario, strategy, gain_per_s, clock
         self.run_id, self.scenario_path, self.log_dir = run_id, scenario_path, log_dir
         self.status = status or (lambda text: None)
@@ -231,6 +231,9 @@ class BusRun:
         self.clock_s: float | None = None
         # Sim time with [record] bus: every grant and report to bus.journal (results.busrecord).
         self.bus_journal = None
+        # Keys (below the prefix) a reader outside the run subscribes to once its data
+        # subscriptions are in place (the ROS 2 bridge): the clock waits for them to match.
+        self.readers_ready = tuple(readers_ready)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         self.inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
@@ -264,6 +267,7 @@ class BusRun:
                     for name in self.nodes:
                         self._start_node(group, name)
                 self._wait_ready(watcher, group)
+                self._wait_readers(session)
                 self._event("orchestrator", "info", f"all {len(self.nodes)} nodes up: {', '.join(self.nodes)}")
                 driven = time.perf_counter()
                 if self.clock == "sim":
@@ -350,6 +354,17 @@ class BusRun:
             if self.cancel is not None and self.cancel.is_set():
                 raise RunFailure(f"{self.strategy}: stopped while the nodes came up")
             watcher.next_event(0.1)
+
+    def _wait_readers(self, session: zenoh.Session) -> None:
+        for key in self.readers_ready:
+            publisher = session.declare_publisher(self.prefix + key)
+            try:
+                if not wait_for_matching(publisher, READY_TIMEOUT_S):
+                    raise RunFailure(f"{self.strategy}: no subscriber on {self.prefix + key} within "
+                                     f"{READY_TIMEOUT_S:.0f} s (the ROS 2 bridge did not join; see its log in "
+                                     f"{self.log_dir.parent})")
+            finally:
+                publisher.undeclare()
 
     def _watch(self, watcher: LivelinessWatcher, group: ProcessGroup, now_s: float) -> tuple[list[str], list[str]]:
         """Deaths and rejoins since the last look, recorded and reported: (died, rejoined).

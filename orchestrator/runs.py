@@ -97,6 +97,8 @@ class Job:
     warn: bool = True
     # Users who only read (the ROS 2 bridge, orchestrator.ros2): user -> (password, streams).
     readers: dict | None = None
+    # Keys those readers subscribe to when ready (BusRun.readers_ready).
+    readers_ready: tuple[str, ...] = ()
 
 
 def _terminate(_signum, _frame):
@@ -164,7 +166,7 @@ def run_scenario(path: Path, args: RunOptions, run_dir: Path, status, recorded: 
                      run_id=part, scenario_path=scenario_path,
                      log_dir=out / "logs" / strategy, status=lambda text, n=name: status(f"{n} {text}"),
                      extra_listen=args.listen, faults=_faults(args), access=access, pool=job.pool,
-                     cancel=job.cancel, **external)
+                     cancel=job.cancel, readers_ready=job.readers_ready, **external)
         try:
             result = bus.execute()
         except (RunFailure, _Terminated, KeyboardInterrupt) as error:
@@ -374,7 +376,8 @@ def _run_command(args: RunOptions) -> int:
             args = dataclasses.replace(args, listen=(*args.listen, endpoint))
         pool.prestart(dict.fromkeys(name for strategy in _strategies(args) for name in build.node_names(strategy)),
                       run_dir / "logs")
-        return _run_parts(args, paths, run_id, run_dir, None, Job(pool, readers=readers))
+        ready = (ros2.READY_KEY,) if args.ros2 else ()
+        return _run_parts(args, paths, run_id, run_dir, None, Job(pool, readers=readers, readers_ready=ready))
 
 
 def run_in_process(args: RunOptions, pool: NodePool, cancel: threading.Event | None = None) -> dict:
