@@ -42,6 +42,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from agents.goal import apply_references
 from agents.laws import OfflineAgentLaw
 from agents.predict import COMPENSATIONS, CommandPredictor, is_late
 from plant.model import KinematicsError
@@ -121,7 +122,7 @@ class AgentBehaviour(Behaviour):
         return min(times) if times else None
 
     def step(self, now_s: float, inbox: Sequence[Received]) -> list[Outgoing]:
-        out: list[Outgoing] = []
+        inbox, out = apply_references(self, inbox)  # a new q^r first (agents.goal)
         # At one delivery instant the measurement comes before the planner's command, which
         # answers it: a step that has both sees them in the order they were caused.
         for message in sorted(inbox, key=lambda message: (message.deliver_s, message.kind != "measurement")):

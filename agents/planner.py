@@ -34,6 +34,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from agents.goal import apply_references
 from agents.laws import OnlinePlannerLaw
 from agents.node import FILL_IN_LIMIT
 from agents.predict import COMPENSATIONS, CommandPredictor, is_late
@@ -91,7 +92,7 @@ class PlannerBehaviour(Behaviour):
             CommandPredictor(self.law.model).predict(self.law.q_ref + 0.01, 0.0, 0.0)
 
     def step(self, now_s: float, inbox: Sequence[Received]) -> list[Outgoing]:
-        out: list[Outgoing] = []
+        inbox, out = apply_references(self, inbox)  # a new q^r first (agents.goal)
         for message in inbox:
             h = int(message.body["h"])
             if h <= self.last_h:

@@ -4,14 +4,15 @@
 [--ros-domain-id N] [--run-id PATTERN]`` (``skytow run --ros2`` starts it). Two Zenoh
 sessions, never one:
 
-- to the run's bus (a client of the orchestrator, ``--connect``): it only *subscribes*, to
-  ``measurement``, ``truth`` and ``command/robot/*`` of the runs matching ``--run-id`` (``*``:
-  every part). With ``$SKYTOW_ZENOH_USER``/``$SKYTOW_ZENOH_PASSWORD`` it joins a secure run as
-  its own user, whose access rules allow it to receive those streams and to put nothing.
+- to the run's bus (a peer connecting to the orchestrator's listener, ``--connect``): it
+  subscribes to ``measurement``, ``truth`` and ``command/robot/*`` of the runs matching
+  ``--run-id`` (``*``: every part) and puts only ``reference``. With
+  ``$SKYTOW_ZENOH_USER``/``$SKYTOW_ZENOH_PASSWORD`` it joins a secure run as its own user,
+  whose access rules allow it to receive those streams and to put that one.
 - to the ROS 2 router (``--ros2-router``, rmw_zenohd's default ``tcp/127.0.0.1:7447``): the
   node ``skytow_bridge`` and one publisher per topic, each with its liveliness token, and the
   subscription to ``/skytow/goal``, with rmw_zenoh's keys and attachment
-  (:mod:`nodes.ros2_wire`):
+  (:mod:`transport.ros2_wire`):
 
   ======================================  ============================  ===================================
   topic                                   type                          from
@@ -26,10 +27,12 @@ sessions, never one:
 
   A copy of a message seen twice (the link's duplicates) is published once.
 
-``/skytow/goal`` (PoseStamped): each goal is decoded, counted and logged with the load pose it
-asks for; the runtime has no stream that carries a new reference to the agents yet, so a goal
-does not move the load (docs/ros2.md says so). A goal that does not decode is counted as
-rejected and logged, and the bridge carries on.
+``/skytow/goal`` (PoseStamped): each goal is decoded, counted and logged, and put on the run's
+``reference`` stream (the latest part the bridge has heard), the one stream it may put: the
+agents and the planner take its load pose as ``q^r``'s (the cable angles stay,
+:mod:`agents.goal`). Nodes apply it on arrival in wall time; in sim time nothing outside the
+schedule is granted, so a goal is logged and not applied. A goal that does not decode, or
+whose pose the wire refuses, is counted as rejected and logged, and the bridge carries on.
 
 SIGTERM and SIGINT stop it cleanly (both sessions closed, its tokens gone); it prints its
 counts as one JSON line on exit.
@@ -48,10 +51,10 @@ from collections import Counter
 
 import zenoh
 
-from nodes import ros2_wire as wire
+from transport import ros2_wire as wire
 from transport.access import credentials_from_env
-from transport.codec import CodecError, SequenceFilter, decode
-from transport.graph import ROBOTS
+from transport.codec import CodecError, SequenceFilter, decode, encode_outgoing
+from transport.graph import ROBOTS, ROS2_BRIDGE
 from transport.session import KEY_ROOT, ZenohEndpoints, init_quiet_logging, make_config
 
 POLL_S = 0.1
@@ -93,8 +96,12 @@ class Publisher:
 class Bridge:
     """What the bridge does with each sample (module docstring); no thread of its own."""
 
-    def __init__(self, ros: zenoh.Session, *, domain: int):
+    def __init__(self, ros: zenoh.Session, *, domain: int, bus: zenoh.Session | None = None):
         self.domain = domain
+        self.bus = bus
+        self.part: str | None = None  # the latest part heard, where a goal goes
+        self.now_s = 0.0  # the run's time of the latest message heard
+        self.reference_seq = 0
         zid = str(ros.zid())
         self.node_key = wire.node_token(domain, zid, 0)
         self.node_token = ros.liveliness().declare_token(self.node_key)
@@ -115,6 +122,8 @@ class Bridge:
     def on_run_sample(self, key: str, data: bytes) -> None:
         parts = key.split("/", 2)
         stream = parts[2] if len(parts) == 3 else ""
+        if len(parts) == 3 and parts[1] != self.part:
+            self.part, self.now_s = parts[1], 0.0
         try:
             message = decode(data)
             self.sequence.check(message, key)  # per part: a new part numbers from 0 again
@@ -122,6 +131,7 @@ class Bridge:
             self.counts[f"skipped_{error.reason}"] += 1
             return
         body = message.body
+        self.now_s = max(self.now_s, message.t_s)
         if stream == "measurement":
             self.publishers["/skytow/load/pose"].put(wire.load_pose(body["t_sample_s"], body["q"]))
             self.counts["load_pose"] += 1
@@ -145,13 +155,31 @@ class Bridge:
             self.counts["goals_rejected"] += 1
             print(f"ros2 bridge: refused a goal on {wire.GOAL.name}: {error}", file=sys.stderr, flush=True)
             return
+        where = self._put_reference(load)
+        if where is None:
+            return
         self.counts["goals"] += 1
         if len(self.goals) < MAX_GOALS_KEPT:
             self.goals.append(load.tolist())
         print(f"ros2 bridge: goal {self.counts['goals']} on {wire.GOAL.name}: load pose "
               f"x, y, z = {load[0]:.4f}, {load[1]:.4f}, {load[2]:.4f} m, phi, theta, psi = "
-              f"{load[3]:.4f}, {load[4]:.4f}, {load[5]:.4f} rad (not applied: docs/ros2.md)",
-              file=sys.stderr, flush=True)
+              f"{load[3]:.4f}, {load[4]:.4f}, {load[5]:.4f} rad, {where}", file=sys.stderr, flush=True)
+
+    def _put_reference(self, load) -> str | None:
+        """The goal on the run's ``reference`` stream; where it went, or None if refused."""
+        if self.bus is None or self.part is None:
+            return "not put: no run heard yet"
+        try:
+            data = encode_outgoing("reference", sender=ROS2_BRIDGE, seq=self.reference_seq, t_s=self.now_s,
+                                   deliver_s=self.now_s, body={"load": load.tolist()})
+        except CodecError as error:
+            self.counts["goals_rejected"] += 1
+            print(f"ros2 bridge: refused a goal on {wire.GOAL.name}: {error}", file=sys.stderr, flush=True)
+            return None
+        self.reference_seq += 1
+        key = f"{KEY_ROOT}/{self.part}/reference"
+        self.bus.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
+        return f"put on {key} at t = {self.now_s:.4f} s"
 
     def close(self) -> None:
         for publisher in self.publishers.values():
@@ -189,7 +217,7 @@ def run(connect: str, router: str, domain: int, run_pattern: str = "*") -> int:
     try:
         with zenoh.open(make_config("client", connect=[router])) as ros, \
                 zenoh.open(_patient_client(connect, user, password)) as bus:
-            bridge = Bridge(ros, domain=domain)
+            bridge = Bridge(ros, domain=domain, bus=bus)
             subscribers = [bus.declare_subscriber(f"{KEY_ROOT}/{run_pattern}/{stream}",
                                                   lambda s: inbox.put(("run", str(s.key_expr), s.payload.to_bytes())))
                            for stream in streams]

@@ -157,7 +157,7 @@ class PlanBoard:
 # -- access control under compose ------------------------------------------------------------
 def compose_streams() -> tuple[dict[str, tuple[str, ...]], dict[str, tuple[str, ...]]]:
     """Node -> the streams it puts on, and subscribes to, in either strategy."""
-    names = GRAPH.all_node_names()
+    names = [name for name in GRAPH.all_node_names() if GRAPH.node(name).strategies]  # not the ROS 2 bridge
     return ({name: GRAPH.node(name).publishes for name in names}, {name: GRAPH.node(name).subscribes for name in names})
 
 

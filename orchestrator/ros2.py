@@ -4,7 +4,8 @@ The bridge is its own process with two sessions: to the run's bus, a client of a
 loopback endpoint every part of the run listens on (so one bridge follows the run part by
 part; Zenoh reconnects it when the next part's listener opens), and to the ROS 2 router. In a
 secure run it is the user :data:`BRIDGE_USER`, with a password drawn for the run and rules
-that let it receive the streams it publishes to ROS and put none of them.
+that let it receive the streams it publishes to ROS and put one: ``reference``, a goal
+from ``/skytow/goal``.
 """
 
 from __future__ import annotations
@@ -19,30 +20,31 @@ from pathlib import Path
 from typing import Iterator
 
 from transport.access import PASSWORD_ENV, USER_ENV
-from transport.graph import GRAPH
+from transport.graph import GRAPH, ROS2_BRIDGE
 from transport.session import free_tcp_port, loopback_endpoint
 
-BRIDGE_USER = "ros2-bridge"
+BRIDGE_USER = ROS2_BRIDGE
 # Below a part's prefix: the bridge subscribes here after its data subscriptions; the part's
 # clock starts once it matches (no sample goes out before the bridge can see it).
 READY_KEY = "ros2-bridge/ready"
-BRIDGE_STREAMS = ("measurement", "truth", *GRAPH.robot_commands())
+BRIDGE_STREAMS = GRAPH.node(ROS2_BRIDGE).subscribes
+BRIDGE_PUTS = GRAPH.node(ROS2_BRIDGE).publishes  # the reference alone
 STOP_TIMEOUT_S = 10.0
 LOG_NAME = "ros2-bridge.log"
 
 
 @contextlib.contextmanager
 def bridge(*, router: str | None, domain: int | None, secure: bool, log_dir: Path
-           ) -> Iterator[tuple[str, dict[str, tuple[str, tuple[str, ...]]]]]:
+           ) -> Iterator[tuple[str, dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]]]]:
     """Start the bridge; yield the endpoint the parts must also listen on and the access
     ``readers`` of a secure run (:func:`orchestrator.run.secure_access`); stop it at the end
     (SIGTERM, then SIGKILL past :data:`STOP_TIMEOUT_S`)."""
     endpoint = loopback_endpoint(free_tcp_port())
     env = dict(os.environ)
-    readers: dict[str, tuple[str, tuple[str, ...]]] = {}
+    readers: dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]] = {}
     if secure:
         password = secrets.token_urlsafe(24)
-        readers[BRIDGE_USER] = (password, BRIDGE_STREAMS)
+        readers[BRIDGE_USER] = (password, BRIDGE_STREAMS, BRIDGE_PUTS)
         env.update({USER_ENV: BRIDGE_USER, PASSWORD_ENV: password})
     command = [sys.executable, "-m", "nodes.ros2_bridge", "--connect", endpoint]
     if router:

@@ -87,6 +87,9 @@ WALL_END_GRACE_S = 10.0
 # Wall clock: faults, deaths and the status line are looked at this often, not on every
 # message (at a thousand messages a second that work competes with the nodes for the cores).
 WALL_LOOK_S = 0.01
+# Streams whose publisher is outside every run's schedule (the ROS 2 bridge's reference): in
+# sim time the orchestrator takes them and schedules them for their receivers.
+EXTERNAL_STREAMS = tuple(key for key, stream in GRAPH.streams.items() if not GRAPH.node(stream.publisher).strategies)
 
 
 class RunFailure(RuntimeError):
@@ -136,13 +139,13 @@ class StrategyResult:
 
 
 def secure_access(scenario: Scenario, strategy: str, *, gain_per_s: float, run_id: str,
-                  readers: Mapping[str, tuple[str, Sequence[str]]] | None = None) -> Access:
+                  readers: Mapping[str, tuple[str, Sequence[str], Sequence[str]]] | None = None) -> Access:
     """User/password and access rules for one run's nodes (``skytow run --secure``).
 
     Passwords come from ``$SKYTOW_ZENOH_AUTH_FILE`` (``user:password`` lines) when set, else
     they are drawn afresh; the rules cover this run's keys only. ``readers``: user ->
-    (password, the streams it may receive) of users who put no stream (the ROS 2 bridge,
-    docs/ros2.md).
+    (password, the streams it may receive, the streams it may put) of users outside the
+    run's schedule (the ROS 2 bridge, docs/ros2.md).
     """
     publications, subscriptions = GRAPH.publications(strategy), GRAPH.subscriptions(strategy)
     path = os.environ.get(AUTH_FILE_ENV)
@@ -152,9 +155,9 @@ def secure_access(scenario: Scenario, strategy: str, *, gain_per_s: float, run_i
         access = Access.generate(publications, subscriptions, run_pattern=run_id)
     if not readers:
         return access
-    return Access({**access.passwords, **{user: password for user, (password, _) in readers.items()}},
-                  {**access.publications, **{user: () for user in readers}},
-                  {**access.subscriptions, **{user: tuple(streams) for user, (_, streams) in readers.items()}},
+    return Access({**access.passwords, **{user: password for user, (password, _, _) in readers.items()}},
+                  {**access.publications, **{user: tuple(puts) for user, (_, _, puts) in readers.items()}},
+                  {**access.subscriptions, **{user: tuple(streams) for user, (_, streams, _) in readers.items()}},
                   access.run_pattern, access.plan_board)
 
 
@@ -231,6 +234,8 @@ class BusRun:
         self.clock_s: float | None = None
         # Sim time with [record] bus: every grant and report to bus.journal (results.busrecord).
         self.bus_journal = None
+        # Sim time: messages on EXTERNAL_STREAMS heard since the last grant, to schedule.
+        self.external: list[tuple[str, bytes]] = []
         # Keys (below the prefix) a reader outside the run subscribes to once its data
         # subscriptions are in place (the ROS 2 bridge): the clock waits for them to match.
         self.readers_ready = tuple(readers_ready)
@@ -260,7 +265,8 @@ class BusRun:
             # control plane. Were it to take every data stream too, its callbacks would hold up the
             # very messages its peer routes between the nodes (measured: twice the time per grant).
             subscribers = [session.declare_subscriber(self.prefix + key, self._on_sample)
-                           for key in (("clock/done/*", "ctl/final/*") if self.clock == "sim" else ("**",))]
+                           for key in (("clock/done/*", "ctl/final/*", *EXTERNAL_STREAMS) if self.clock == "sim"
+                                       else ("**",))]
             watcher = LivelinessWatcher(session, self.prefix + "alive/*")
             try:
                 if self.launch:
@@ -466,6 +472,8 @@ class BusRun:
             table = self.dones if message["kind"] == "done" else self.finals
             if message["kind"] in ("done", "final") and isinstance(message.get("node"), str):
                 table[message["node"]] = message
+        elif self.clock == "sim" and item in EXTERNAL_STREAMS:
+            self.external.append((item, data))
         elif not (item.startswith("clock/") or item.startswith("ctl/") or item.startswith("alive/")):
             self._record(item, data)  # wall time: data comes straight off the bus
 
@@ -500,6 +508,7 @@ class BusRun:
         last_status, now_s = 0.0, 0.0
         while True:
             self._sim_faults(scheduler, subscriptions, watcher, group, now_s)
+            self._schedule_external(scheduler)
             try:
                 grant = scheduler.next_grant(limit_s=self.faults[0].at_s if self.faults else math.inf)
             except ClockStuck as error:
@@ -551,6 +560,25 @@ class BusRun:
                                  f"within {STEP_TIMEOUT_S:.0f} s{self._foreign_note(waiting)}"
                                  f"{self._tails(group, waiting)}")
         return reports
+
+    def _schedule_external(self, scheduler: Scheduler) -> None:
+        """The reference messages heard since the last grant, due to their receivers now
+        (their senders are outside the schedule; docs/ros2.md). One that does not decode, or
+        comes from anyone but the stream's publisher, is dropped here: the receivers refuse it."""
+        for stream, data in self.external:
+            try:
+                message = decode(data)
+            except CodecError:
+                continue
+            if message.sender != GRAPH.publisher(stream):
+                continue
+            key = (stream, message.sender, message.seq, message.deliver_s)
+            at_s = scheduler.inject(key)
+            self._event("orchestrator", "info", f"{stream} from {message.sender} (seq {message.seq}) due at "
+                                                f"t = {at_s:.4f} s", t_s=at_s)
+            if self.bus_journal is not None:
+                self.bus_journal.done(message.sender, {"step": scheduler.step, "t_s": at_s, "sent": [key], "data": [data]})
+        self.external.clear()
 
     def _sim_membership(self, scheduler: Scheduler, subscriptions, watcher: LivelinessWatcher,
                         group: ProcessGroup, now_s: float) -> None:

@@ -52,7 +52,7 @@ EVENT_STREAM = "event"
 # Bytes buffered before the journal writes them out (the run's reports are small).
 JOURNAL_BUFFER = 1 << 16
 STRUCTS = {cls.__struct_config__.tag: cls
-           for cls in (codec.Truth, codec.Measurement, codec.Command, codec.Plan, codec.Event)}
+           for cls in (codec.Truth, codec.Measurement, codec.Command, codec.Plan, codec.Event, codec.Reference)}
 VERDICTS = ("applied", "duplicate", "stale")
 
 

@@ -3,7 +3,7 @@ bridge's topics (docs/ros2.md#a-recorded-run-as-a-rosbag2).
 
 From ``bus.mcap`` (:mod:`results.busrecord`): each part's messages as sent, one copy each
 (a duplicate's second copy is the same message), converted as the bridge converts them
-(:mod:`nodes.ros2_wire`). The bag's topics are the bridge's, below ``/<scenario>/<strategy>``
+(:mod:`transport.ros2_wire`). The bag's topics are the bridge's, below ``/<scenario>/<strategy>``
 when the recording has more than one part (so the parts' sim times, which each start at 0, do
 not interleave on one topic). The receive timestamp of each message is its sim-time instant.
 rosbags writes it (version 8, ros2msg schemas, readable by its AnyReader, ``ros2 bag play``
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import msgspec
 
-from nodes import ros2_wire as wire
+from transport import ros2_wire as wire
 from results.busrecord import GRANT_TOPIC, MCAP_NAME, BusRecordError, ns, read_parts
 
 

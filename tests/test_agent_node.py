@@ -77,7 +77,7 @@ def test_bad_settings_are_named(model, q_ref, kwargs, match):
 def test_a_zero_budget_is_allowed_and_the_names_are_robot_is(model, q_ref):
     node = agent(model, q_ref, robot=3, delay_budget_s=0.0)
     assert node.name == "agent-3" and node.robot == 3
-    assert node.subscriptions == ("measurement", "command/planner")
+    assert node.subscriptions == ("measurement", "command/planner", "reference")
     assert node.publications == ("command/robot/3", "event")
     assert node.next_wakeup_s() is None
     assert node.stats() == {"commands": 0, "watchdog_stops": 0, "fallback_commands": 0, "stale": 0, "too_old": 0,

@@ -34,7 +34,7 @@ def test_every_behaviour_s_streams_are_its_entry_in_the_graph(strategy):
 def test_the_plant_answers_a_command_only_with_an_event_at_the_same_instant():
     reactions = GRAPH.reactions("online")
     assert reactions["plant"] == {key: ("event",) for key in GRAPH.robot_commands()}
-    assert reactions["planner"] == {"measurement": ("command/planner", "event")}
+    assert reactions["planner"] == {"measurement": ("command/planner", "event"), "reference": ("event",)}
     assert reactions["sensor"] == {"truth": ("measurement",)}
 
 
@@ -44,7 +44,7 @@ def test_the_sim_clock_and_the_wiring_read_the_graph():
     assert scheduler.receivers["measurement"] == ["agent-1", "agent-2", "agent-3"]
     runner = build.runner("agent-2", SCENARIO, "online", 25.0)
     assert set(runner.links) == set(GRAPH.wireless())
-    assert runner.senders == {"measurement": {"sensor"}, "command/planner": {"planner"}}
+    assert runner.senders == {"measurement": {"sensor"}, "command/planner": {"planner"}, "reference": {"ros2-bridge"}}
 
 
 def test_compose_access_covers_every_node_of_either_strategy():

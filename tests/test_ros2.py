@@ -1,5 +1,5 @@
 """The ROS 2 side (docs/ros2.md): rmw_zenoh's keys, tokens, attachment and CDR written by
-nodes/ros2_wire.py, the bridge of ``skytow run --ros2`` against a plain Zenoh router with an
+transport/ros2_wire.py, the bridge of ``skytow run --ros2`` against a plain Zenoh router with an
 independent client, and ``skytow bag`` read back with rosbags' AnyReader."""
 
 from __future__ import annotations
@@ -17,10 +17,13 @@ import msgspec
 import numpy as np
 import pytest
 
-from nodes import ros2_wire as wire
+from transport import ros2_wire as wire
 from plant.model import rotation_matrix
 
 REPO = Path(__file__).resolve().parents[1]
+# x, y, z m; phi, theta, psi rad: where /skytow/goal sends the load (q^r's load: 0.5, 0.5, 0, 0, 0, 0)
+GOAL = [0.55, 0.45, 0.05, 0.0, 0.0, 0.1]
+PERIODS = 300
 POSE_HASH = "RIHS01_10f3786d7d40fd2b54367835614bff85d4ad3b5dab62bf8bca0cc232d73b4cd8"
 TWIST_HASH = "RIHS01_5f0fcd4f81d5d06ad9b4c4c63e3ea51b82d6ae4d0558f1d475229b1121db6f64"
 
@@ -132,7 +135,7 @@ def bridged(tmp_path_factory):
     data = client.declare_subscriber(wire.data_key(0, "/skytow/load/pose", wire.POSE),
                                      lambda s: poses.append((s.payload.to_bytes(), s.attachment.to_bytes())))
     goal_key = wire.data_key(0, wire.GOAL.name, wire.GOAL.msgtype)
-    goal = wire.cdr(wire.load_pose(0.0, [0, 0, 0, 0.6, 0.4, 0.1, 0.0, 0.0, 0.25]), wire.POSE)
+    goal = wire.cdr(wire.load_pose(0.0, [0, 0, 0, *GOAL]), wire.POSE)
 
     def put_goals():
         sequence = 0
@@ -144,7 +147,7 @@ def bridged(tmp_path_factory):
     putter.start()
     try:
         run = subprocess.run([sys.executable, "-m", "cli.main", "run", "scenarios/paper-far-online.toml", "--periods",
-                              "30", "--strategy", "online", "--ros2", "--ros2-router", f"tcp/127.0.0.1:{port}",
+                              str(PERIODS), "--strategy", "online", "--ros2", "--ros2-router", f"tcp/127.0.0.1:{port}",
                               "--record-bus", "--out", out, "--run-id", "r", "--json", "--quiet"],
                              cwd=REPO, capture_output=True, text=True, timeout=180)
         time.sleep(0.3)
@@ -184,7 +187,7 @@ def test_the_load_pose_topic_carries_the_measurements(bridged):
             body = msgspec.msgpack.decode(base64.b64decode(event["raw"]))
             measurements[round(body["t_sample_s"] * 1e9)] = body["q"]
     # the clock starts once the bridge's subscriptions reached the part (orchestrator.ros2)
-    assert len(poses) == len(measurements) == 31
+    assert len(poses) == len(measurements) == PERIODS + 1
     sequences = []
     for payload, attachment in poses:
         message = wire.from_cdr(payload, wire.POSE)
@@ -204,9 +207,31 @@ def test_the_bridge_decodes_and_counts_the_goals(bridged):
     log = (run_dir / "logs" / "ros2-bridge.log").read_text()
     counts = json.loads(log.strip().splitlines()[-1])
     assert counts["ros2_bridge"]["goals"] >= 1 and "goals_rejected" not in counts["ros2_bridge"]
-    assert np.allclose(counts["goals"][0], [0.6, 0.4, 0.1, 0.0, 0.0, 0.25], atol=1e-12)
-    assert counts["ros2_bridge"]["load_pose"] == 31 and counts["ros2_bridge"]["cmd_vel"] == 3 * 31
-    assert "goal 1 on /skytow/goal: load pose x, y, z = 0.6000, 0.4000, 0.1000 m" in log
+    assert np.allclose(counts["goals"][0], GOAL, atol=1e-12)
+    assert counts["ros2_bridge"]["load_pose"] == PERIODS + 1 and counts["ros2_bridge"]["cmd_vel"] == 3 * (PERIODS + 1)
+    assert "goal 1 on /skytow/goal: load pose x, y, z = 0.5500, 0.4500, 0.0500 m" in log
+    assert "put on skytow/r-paper-far-online-online/reference at t = " in log
+
+
+def test_a_goal_on_skytow_goal_moves_the_load_there(bridged, run_cli):
+    """rmw_zenoh's key for /skytow/goal, a PoseStamped put by a plain Zenoh client (as a ROS 2
+    node would put it): the load ends at the goal's pose, not at the scenario's q^r; the
+    recorded run, reference included, replays equal."""
+    import csv
+
+    run_dir, _, _ = bridged
+    with open(run_dir / "paper-far-online" / "trace-online.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    final = [float(rows[-1][f"q_{name}"]) for name in ("x", "y", "z", "phi", "theta", "psi")]
+    assert np.allclose(final, GOAL, atol=1e-9)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    events = summary["scenarios"][0]["strategies"]["online"]["events"]
+    assert any(e["node"] == "planner" and "reference 1 from ros2-bridge: load pose 0.5500, 0.4500" in e["text"]
+               for e in events)
+    replay = run_cli("replay", run_dir, "--json")
+    assert replay.returncode == 0, replay.stdout[-2000:]
+    planner = [node for node in json.loads(replay.stdout) if node["node"] == "planner"][0]
+    assert planner["equal"] and planner["fed"] > PERIODS
 
 
 def test_skytow_bag_writes_a_rosbag2_that_anyreader_opens(bridged, run_cli, tmp_path):
@@ -215,12 +240,12 @@ def test_skytow_bag_writes_a_rosbag2_that_anyreader_opens(bridged, run_cli, tmp_
     run_dir, _, _ = bridged
     result = run_cli("bag", run_dir, "--out", tmp_path / "bag")
     assert result.returncode == 0, result.stderr
-    assert "/skytow/load/pose: 31" in result.stdout
+    assert f"/skytow/load/pose: {PERIODS + 1}" in result.stdout
     with AnyReader([tmp_path / "bag"]) as reader:
         topics = {c.topic: (c.msgtype, c.msgcount) for c in reader.connections}
-        assert topics["/skytow/load/pose"] == (wire.POSE, 31)
-        assert topics["/skytow/robot_2/cmd_vel"][0] == wire.TWIST and topics["/clock"] == (wire.CLOCK, 31)
+        assert topics["/skytow/load/pose"] == (wire.POSE, PERIODS + 1)
+        assert topics["/skytow/robot_2/cmd_vel"][0] == wire.TWIST and topics["/clock"] == (wire.CLOCK, PERIODS + 1)
         stamps = [t for c, t, _ in reader.messages() if c.topic == "/skytow/load/pose"]
-    assert stamps == [round(h * 0.01 * 1e9) for h in range(31)]
+    assert stamps == [round(h * 0.01 * 1e9) for h in range(PERIODS + 1)]
     again = run_cli("bag", run_dir, "--out", tmp_path)
     assert again.returncode == 2 and "not a rosbag2 folder" in again.stderr

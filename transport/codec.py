@@ -214,6 +214,13 @@ class Event(_Header, tag="event"):
     node: Annotated[str, Meta(max_length=MAX_NODE_CHARS)]
 
 
+class Reference(_Header, tag="reference"):
+    """A new regulation target for the load (stream ``reference``, from the ROS 2 bridge's
+    ``/skytow/goal``, docs/ros2.md): the load pose of ``q^r``; the cable angles stay."""
+
+    load: _vector(_POSITION, _POSITION, _POSITION, _ROLL_YAW, _PITCH, _ROLL_YAW, names=Q_NAMES[3:])
+
+
 def _bare(info):
     """A field's type info without its ``Meta(extra=...)`` wrapper, and the extra."""
     if isinstance(info, schema.Metadata):
@@ -221,7 +228,7 @@ def _bare(info):
     return info, {}
 
 
-_STRUCTS: dict[str, type[_Header]] = {cls.__struct_config__.tag: cls for cls in (Truth, Measurement, Command, Plan, Event)}
+_STRUCTS: dict[str, type[_Header]] = {cls.__struct_config__.tag: cls for cls in (Truth, Measurement, Command, Plan, Event, Reference)}
 _INFO = {kind: {field.name: field.type for field in schema.type_info(cls).fields} for kind, cls in _STRUCTS.items()}
 _INT_FIELDS = {cls: tuple(name for name, info in _INFO[kind].items() if isinstance(_bare(info)[0], schema.IntType))
                for kind, cls in _STRUCTS.items()}

@@ -25,6 +25,7 @@ from types import MappingProxyType
 from typing import Mapping
 
 ROBOTS = (1, 2, 3)
+ROS2_BRIDGE = "ros2-bridge"
 STRATEGIES = ("offline", "online")
 
 
@@ -130,14 +131,22 @@ GRAPH = StreamGraph(
                  # a command takes effect at once but is answered at the next sample instant
                  reactions={f"command/robot/{i}": ("event",) for i in ROBOTS}),
         NodeSpec("sensor", subscribes=("truth",), publishes=("measurement",)),
-        *(NodeSpec(agent_name(i), subscribes=("measurement", "command/planner"),
-                   publishes=(f"command/robot/{i}", "event")) for i in ROBOTS),
-        NodeSpec("planner", subscribes=("measurement",), publishes=("command/planner", "event"), strategies=("online",)),
+        *(NodeSpec(agent_name(i), subscribes=("measurement", "command/planner", "reference"),
+                   publishes=(f"command/robot/{i}", "event"),
+                   # a new reference changes the law; the next command answers the next sample
+                   reactions={"reference": ("event",)}) for i in ROBOTS),
+        NodeSpec("planner", subscribes=("measurement", "reference"), publishes=("command/planner", "event"),
+                 strategies=("online",), reactions={"reference": ("event",)}),
+        # Outside every run's schedule (no strategy): ``skytow run --ros2`` starts it beside the
+        # run (docs/ros2.md); it reads what it bridges and puts only a new reference.
+        NodeSpec(ROS2_BRIDGE, subscribes=("measurement", "truth", *(f"command/robot/{i}" for i in ROBOTS)),
+                 publishes=("reference",), strategies=()),
     ),
     streams=(
         Stream("truth", "truth", "plant"),
         Stream("measurement", "measurement", "sensor", wireless=True),
         Stream("command/planner", "plan", "planner", wireless=True),
         *(Stream(f"command/robot/{i}", "command", agent_name(i)) for i in ROBOTS),
+        Stream("reference", "reference", ROS2_BRIDGE),
     ),
 )

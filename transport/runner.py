@@ -446,6 +446,15 @@ class Scheduler:
         for stream in subscriptions:
             self.receivers[stream].append(node)
 
+    def inject(self, key: MessageKey) -> float:
+        """A message put by someone outside the schedule (the ROS 2 bridge's reference): due to
+        its receivers at its delivery time, or at the last instant granted if that has passed
+        (sim time does not go back); returns that instant."""
+        at_s = max(float(key[3]), self.last_t_s)
+        for receiver in self.receivers.get(key[0], ()):
+            heapq.heappush(self.pending, (at_s, receiver, tuple(key)))
+        return at_s
+
     def done(self, node: str, sent: Iterable[MessageKey], next_wakeup_s: float | None) -> None:
         """``node`` finished the current grant, having put ``sent`` on the bus."""
         if node not in self.outstanding:
