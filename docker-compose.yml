@@ -258,6 +258,49 @@ services:
     init: true
     restart: "no"
 
+  # Optional, profile "ros2" (docs/ros2.md): a plain Zenoh router on port 7447 of this host,
+  # where ROS 2 nodes on rmw_zenoh (RMW_IMPLEMENTATION=rmw_zenoh_cpp, their router, rmw_zenohd,
+  # replaced by this one or connected to it) find the run's streams as ROS 2 topics, and a
+  # run with the ROS 2 bridge on it. The run is one container (its node processes inside,
+  # authenticated on their own listener; the bridge its own user there), wall time by default
+  # so that a ROS user sees it live, the results in ./runs. Name the ros2 service:
+  #   docker compose --profile ros2 up --build ros2
+  #   SKYTOW_ROS2_ARGS="scenarios/paper-far-online.toml --strategy online --periods 6000" docker compose --profile ros2 up ros2
+  ros2-router:
+    image: eclipse/zenoh:1.10.2
+    profiles: ["ros2"]
+    entrypoint: ["/zenohd", "--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
+    ports:
+      - "7447:7447"
+    init: true
+    restart: "no"
+
+  ros2:
+    image: skytow:local
+    build: .
+    profiles: ["ros2"]
+    user: root
+    depends_on:
+      ros2-router:
+        condition: service_started
+    environment:
+      MPLCONFIGDIR: /tmp/matplotlib
+      ROS_DOMAIN_ID: ${ROS_DOMAIN_ID:-0}
+    command:
+      - sh
+      - -c
+      - >-
+        owner="$$(stat -c %u:%g /project/docker-compose.yml)";
+        if [ "$$(stat -c %u /runs)" = 0 ]; then chown "$$owner" /runs; fi;
+        exec setpriv --reuid="$$(stat -c %u /runs)" --regid="$$(stat -c %g /runs)" --clear-groups
+        skytow run --ros2 --ros2-router tcp/ros2-router:7447 --out /runs --record-bus
+        ${SKYTOW_ROS2_ARGS:-scenarios/paper-far-online.toml --strategy online --clock wall --periods 3000}
+    volumes:
+      - ./runs:/runs
+      - ./docker-compose.yml:/project/docker-compose.yml:ro
+    init: true
+    restart: "no"
+
 volumes:
   control:
   secrets:

@@ -19,8 +19,8 @@ def test_a_bare_skytow_lists_every_command_with_one_line_each(run_cli):
     lines = result.stderr.splitlines()
     assert lines[0].startswith("usage: skytow")
     rows = [match.groups() for line in lines if (match := re.fullmatch(r"  (\S+) +(\S.*)", line))]
-    assert [name for name, _ in rows] == ["gain", "simulate", "figures", "run", "view", "sweep", "access", "bench",
-                                          "stability", "path", "node"]
+    assert [name for name, _ in rows] == ["gain", "simulate", "figures", "run", "view", "replay", "bag", "sweep",
+                                          "access", "bench", "stability", "path", "node"]
     for name, text in rows:
         assert len(text) > 20, text  # a real description, on its one line
 
@@ -29,7 +29,8 @@ def test_the_list_is_the_parser_s_own_commands():
     top = cli.parser()
     listed = [name for name, _ in top.parse_args([]).commands]
     required = {"gain": ["--radius", "0.1"], "view": ["runs/x"], "node": ["plant", "--run-id", "x"],
-                "path": ["check", "scenarios/path-r3-circle.toml"]}
+                "path": ["check", "scenarios/path-r3-circle.toml"], "replay": ["runs/x"],
+                "bag": ["runs/x", "--out", "runs/x/bag"]}
     for name in listed:
         assert top.parse_args([name] + required.get(name, [])).command == name
     with pytest.raises(SystemExit):

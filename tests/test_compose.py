@@ -106,8 +106,13 @@ def test_services_are_the_documented_ones():
     assert {name for name, service in services.items() if "profiles" not in service} == {
         "secrets", "router", "orchestrator", *NODE_SERVICES}
     # The optional Dask profile: a scheduler, workers without a nanny, and a sweep on them.
-    dask = {name: service for name, service in services.items() if "profiles" in service}
+    dask = {name: service for name, service in services.items() if service.get("profiles") == ["dask"]}
     assert set(dask) == {"dask-scheduler", "dask-worker", "sweep"}
+    # The optional ROS 2 profile: a plain router on the host's 7447 and a run with the bridge on it.
+    ros2 = {name: service for name, service in services.items() if service.get("profiles") == ["ros2"]}
+    assert set(ros2) | set(dask) == {name for name, service in services.items() if "profiles" in service}
+    assert set(ros2) == {"ros2-router", "ros2"} and ros2["ros2-router"]["ports"] == ["7447:7447"]
+    assert "skytow run --ros2 --ros2-router tcp/ros2-router:7447 --out /runs" in ros2["ros2"]["command"][-1]
     assert all(service["profiles"] == ["dask"] for service in dask.values())
     assert "dask worker tcp://dask-scheduler:8786 --nthreads 1 --no-nanny" in dask["dask-worker"]["command"][-1]
     assert "--scheduler tcp://dask-scheduler:8786 --out /runs" in dask["sweep"]["command"][-1]

@@ -249,3 +249,56 @@ def test_skytow_bag_writes_a_rosbag2_that_anyreader_opens(bridged, run_cli, tmp_
     assert stamps == [round(h * 0.01 * 1e9) for h in range(PERIODS + 1)]
     again = run_cli("bag", run_dir, "--out", tmp_path)
     assert again.returncode == 2 and "not a rosbag2 folder" in again.stderr
+
+
+# --------------------------------------------------------------------------- the reference, no process
+
+
+def test_a_reference_retargets_the_regulation_laws_and_not_a_tracking_one(model, q_ref):
+    from agents import goal
+    from agents.laws import OfflineAgentLaw, OnlinePlannerLaw
+
+    target = np.array(GOAL)
+    for law in (OfflineAgentLaw(model, q_ref, 25.0, 2), OnlinePlannerLaw(model, q_ref, 0.01)):
+        moved = goal.retarget(law, target)
+        assert np.array_equal(moved.q_ref[:3], q_ref[:3]) and np.array_equal(moved.q_ref[3:], target)
+        assert np.array_equal(law.q_ref, q_ref)  # the old law is untouched
+    at_goal = np.concatenate([q_ref[:3], target])
+    assert np.array_equal(goal.retarget(OfflineAgentLaw(model, q_ref, 25.0, 2), target).command(at_goal), np.zeros(3))
+
+    class Tracking:  # a law whose target is a path: q_ref is derived, not a field
+        q_ref = property(lambda self: q_ref)
+
+    assert goal.retarget(Tracking(), target) is None
+
+
+def test_an_agent_applies_a_reference_before_the_measurement_of_the_same_step(model, q_ref):
+    from system import build
+    from system import scenario as scenarios
+    from transport.codec import decode, encode_outgoing
+
+    scenario = scenarios.load(scenarios.SCENARIO_DIR / "paper-far-online.toml")
+    node = build.behaviour("agent-1", scenario, "offline", 25.0)
+    reference = decode(encode_outgoing("reference", sender="ros2-bridge", seq=0, t_s=0.0, deliver_s=0.0,
+                                       body={"load": GOAL}))
+    q = np.concatenate([scenario.q_ref[:3], GOAL])  # at the goal
+    measurement = decode(encode_outgoing("measurement", sender="sensor", seq=0, t_s=0.0, deliver_s=0.0,
+                                         body={"h": 0, "t_sample_s": 0.0, "q": q.tolist()}))
+    out = node.step(0.0, [measurement, reference])
+    commands = [o for o in out if o.kind == "command"]
+    assert commands and np.allclose(commands[0].body["u"], 0.0, atol=1e-15)
+    assert any(o.kind == "event" and "reference 1 from ros2-bridge" in o.body["text"] for o in out)
+
+
+def test_an_injected_message_is_due_now_never_in_the_past():
+    from transport.graph import GRAPH
+    from transport.runner import Scheduler
+
+    scheduler = Scheduler.for_graph(GRAPH, "offline", end_s=1.0)
+    first = scheduler.next_grant()
+    for node in first.work:
+        scheduler.done(node, (), 0.5)
+    assert scheduler.next_grant().t_s == 0.5
+    key = ("reference", "ros2-bridge", 0, 0.2)  # put at the bridge's t = 0.2, heard at 0.5
+    assert scheduler.inject(key) == 0.5
+    assert sorted(receiver for t, receiver, k in scheduler.pending if k == key) == ["agent-1", "agent-2", "agent-3"]

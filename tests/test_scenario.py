@@ -15,7 +15,8 @@ from system.scenario import ScenarioError
 # The paper's four; the path scenarios (path-*.toml) are tests/test_paths.py's.
 SHIPPED = sorted(SCENARIOS.glob("paper-*.toml"))
 E0 = "[initial]\ne0 = [0, 0, 0, 0, 0, 0, 0, 0, 0]\n"
-KNOWN_TABLES = "[scenario], [system], [reference], [initial], [control], [network], [sensor], [run], [plant], [path]"
+KNOWN_TABLES = ("[scenario], [system], [reference], [initial], [control], [network], [sensor], [run], [plant], [path], "
+                "[record]")
 KNOWN_CONTROL_KEYS = (
     "strategy, period_s, periods, mu, radius, samples, seed, hold, watchdog_periods, "
     "fallback, fallback_periods, max_age_periods, continuous_gain_per_s, compensation, delay_budget_ms, "
