@@ -275,6 +275,9 @@ class BusRun:
                 self._wait_ready(watcher, group)
                 self._wait_readers(session)
                 self._event("orchestrator", "info", f"all {len(self.nodes)} nodes up: {', '.join(self.nodes)}")
+                if getattr(self.scenario, "record", None) is not None and self.scenario.record.bus and self.clock != "sim":
+                    self._event("orchestrator", "warning", "[record] bus: a wall-time part is not recorded "
+                                                           "(only sim-time parts have grants to replay)")
                 driven = time.perf_counter()
                 if self.clock == "sim":
                     self._drive_sim(session, watcher, group)

@@ -351,6 +351,9 @@ def _run_command(args: RunOptions) -> int:
         # A typo, or a path through a singularity or a negative tension, fails now, before anything starts.
         require_feasible(scenarios.with_overrides(scenarios.load(path), _overrides(args)), source=str(path))
     _faults(args)
+    if args.ros2 and args.external_nodes:
+        raise ScenarioError("--ros2 with --external-nodes: the bridge joins a run's own listener; under compose "
+                            "use the ros2 profile (docs/ros2.md)")
     fixed_id = _external_run_id(args)
     run_id = fixed_id or new_run_id("paper" if not args.scenario else Path(args.scenario).stem)
     run_dir = Path(args.out) / run_id

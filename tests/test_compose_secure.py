@@ -63,11 +63,11 @@ def test_override_matches_the_compose_specification():
 
 def test_every_service_gets_its_own_env_file_and_only_the_router_the_dictionary():
     override, services = load_override()["services"], load_compose()["services"]
-    # The optional profiles (dask) are outside the deployment: their runs authenticate on
-    # their own, each inside the worker that takes it.
+    # The optional profiles (dask, ros2) are outside the deployment: their runs authenticate on
+    # their own, each inside the worker that takes it (or the ros2 service's container).
     deployment = {name for name, service in services.items() if not service.get("profiles")}
     assert {name for name, service in services.items() if service.get("profiles")} == {
-        "dask-scheduler", "dask-worker", "sweep"}
+        "dask-scheduler", "dask-worker", "sweep", "ros2-router", "ros2"}
     assert set(override) == deployment - {"secrets"}
     assert override["router"]["environment"] == {"SKYTOW_ROUTER_CONFIG": "/etc/zenoh/router.json5"}
     for name in (*NODE_SERVICES, "orchestrator"):
