@@ -302,3 +302,8 @@ def test_an_injected_message_is_due_now_never_in_the_past():
     key = ("reference", "ros2-bridge", 0, 0.2)  # put at the bridge's t = 0.2, heard at 0.5
     assert scheduler.inject(key) == 0.5
     assert sorted(receiver for t, receiver, k in scheduler.pending if k == key) == ["agent-1", "agent-2", "agent-3"]
+
+
+def test_ros2_under_external_nodes_is_a_usage_error_naming_the_compose_profile(run_cli):
+    result = run_cli("run", "--ros2", "--external-nodes")
+    assert result.returncode == 2 and "use the ros2 profile" in result.stderr
