@@ -39,6 +39,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from agents.goal import apply_references
 from agents.laws import OnlinePlannerLaw
 from agents.predict import COMPENSATIONS, CommandPredictor, FillIns, is_late
 from plant.model import KinematicsError
@@ -89,7 +90,7 @@ class PlannerBehaviour(Behaviour):
             CommandPredictor(self.law.model).predict(self.law.q_ref + 0.01, 0.0, 0.0)
 
     def step(self, now_s: float, inbox: Sequence[Received]) -> list[Outgoing]:
-        out: list[Outgoing] = []
+        inbox, out = apply_references(self, inbox)  # a new q^r first (agents.goal)
         # What the agents applied at an instant comes before a measurement that predicts over it.
         reports = [message for message in inbox if message.kind == "plan"]
         for message in reports:

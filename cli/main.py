@@ -274,6 +274,20 @@ def cmd_run(args) -> int:
     return run_command(options_of(RunOptions, args))
 
 
+# -- skytow replay ---------------------------------------------------------------------------
+def cmd_replay(args) -> int:
+    from orchestrator.replay import replay_command
+
+    return replay_command(args.run_dir, node=args.node, part=args.part, as_json=args.json)
+
+
+# -- skytow bag ----------------------------------------------------------------------------
+def cmd_bag(args) -> int:
+    from results.rosbag import bag_command
+
+    return bag_command(args.run_dir, args.out)
+
+
 # -- skytow sweep --------------------------------------------------------------------------
 def cmd_sweep(args) -> int:
     from orchestrator.sweep import SweepOptions, sweep_command
@@ -409,9 +423,18 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--exit-file", metavar="PATH",
                      help="also write the exit status to PATH, however the run ends (docker compose)")
     run.add_argument("--run-id", help="use this run id (results in <out>/<run-id>, replaced if present)")
+    run.add_argument("--record-bus", action="store_true", default=None,
+                     help="write runs/<id>/bus.mcap: every message as sent and as delivered (sim time; "
+                          "also [record] bus = true); see 'skytow replay'")
     run.add_argument("--external-nodes", action="store_true",
                      help="start no nodes: wait for 'skytow node KIND --external --run-id ID' services, "
                           "through the router in $SKYTOW_ZENOH_ROUTER (docker compose)")
+    run.add_argument("--ros2", action="store_true", default=None,
+                     help="also start the ROS 2 bridge: the run's streams as ROS 2 topics over rmw_zenoh "
+                          "(docs/ros2.md)")
+    run.add_argument("--ros2-router", metavar="ENDPOINT",
+                     help="with --ros2: the ROS 2 Zenoh router (default tcp/127.0.0.1:7447, rmw_zenohd's)")
+    run.add_argument("--ros-domain-id", type=int, help="with --ros2: the ROS domain id (default $ROS_DOMAIN_ID or 0)")
     run.set_defaults(func=cmd_run)
 
     view = command("view", "open a run's Rerun recording in the viewer")
@@ -419,6 +442,19 @@ def parser() -> argparse.ArgumentParser:
     view.add_argument("--screenshot", help="render headless to this PNG instead of opening a window")
     view.add_argument("--window-size", default="1600x900", help="viewer size for --screenshot (default 1600x900)")
     view.set_defaults(func=cmd_view)
+
+    replay = command("replay", "feed a recorded run's nodes their recorded inputs (bus.mcap) and compare what "
+                               "they send, bit for bit")
+    replay.add_argument("run_dir", help="a run folder recorded with --record-bus (runs/<id>) or its bus.mcap")
+    replay.add_argument("--node", help="replay this node only (plant, sensor, agent-1..3, planner)")
+    replay.add_argument("--part", help="replay this part only: SCENARIO/STRATEGY, the strategy, or the part id")
+    replay.add_argument("--json", action="store_true", help="print one JSON list, a node each")
+    replay.set_defaults(func=cmd_replay)
+
+    bag = command("bag", "a run recorded with --record-bus as a rosbag2 (MCAP storage) of the ROS 2 bridge's topics")
+    bag.add_argument("run_dir", help="a run folder recorded with --record-bus (runs/<id>) or its bus.mcap")
+    bag.add_argument("--out", required=True, help="the rosbag2 folder to write (replaced if it is one)")
+    bag.set_defaults(func=cmd_bag)
 
     sweep = command("sweep", "each strategy over a latency x loss grid, every cell a real sim-time run")
     sweep.add_argument("scenario", nargs="?", help=f"scenario TOML (default {DEFAULT_SCENARIO.name})")
@@ -460,7 +496,7 @@ def parser() -> argparse.ArgumentParser:
     bench.add_argument("--json", action="store_true", help="print one JSON object keyed by figure name")
     bench.add_argument("--only", metavar="GROUPS", help="comma-separated figure groups to run: online_gain, prediction, "
                                                         "mu_hat, transport, loop_delay, smallest_period, sim_throughput, plant, paths, "
-                                                        "secure, sweep")
+                                                        "secure, sweep, bus_record")
     bench.set_defaults(func=cmd_bench)
 
     stab = command("stability", "the largest stable kT and the rate against the loop delay, with and without "

@@ -63,7 +63,7 @@ from transport.codec import CodecError, decode
 from transport.process import grant_key
 from transport.runner import ClockStuck, Scheduler
 from transport.session import (LivelinessWatcher, declare_reliable_publisher, free_tcp_port, init_quiet_logging,
-                               loopback_endpoint, make_config, run_prefix)
+                               loopback_endpoint, make_config, run_prefix, wait_for_matching)
 
 READY_TIMEOUT_S = 60.0
 STEP_TIMEOUT_S = 30.0
@@ -87,6 +87,9 @@ WALL_END_GRACE_S = 10.0
 # Wall clock: faults, deaths and the status line are looked at this often, not on every
 # message (at a thousand messages a second that work competes with the nodes for the cores).
 WALL_LOOK_S = 0.01
+# Streams whose publisher is outside every run's schedule (the ROS 2 bridge's reference): in
+# sim time the orchestrator takes them and schedules them for their receivers.
+EXTERNAL_STREAMS = tuple(key for key, stream in GRAPH.streams.items() if not GRAPH.node(stream.publisher).strategies)
 
 
 class RunFailure(RuntimeError):
@@ -135,17 +138,27 @@ class StrategyResult:
     clock_s: float | None = None
 
 
-def secure_access(scenario: Scenario, strategy: str, *, gain_per_s: float, run_id: str) -> Access:
+def secure_access(scenario: Scenario, strategy: str, *, gain_per_s: float, run_id: str,
+                  readers: Mapping[str, tuple[str, Sequence[str], Sequence[str]]] | None = None) -> Access:
     """User/password and access rules for one run's nodes (``skytow run --secure``).
 
     Passwords come from ``$SKYTOW_ZENOH_AUTH_FILE`` (``user:password`` lines) when set, else
-    they are drawn afresh; the rules cover this run's keys only.
+    they are drawn afresh; the rules cover this run's keys only. ``readers``: user ->
+    (password, the streams it may receive, the streams it may put) of users outside the
+    run's schedule (the ROS 2 bridge, docs/ros2.md).
     """
     publications, subscriptions = GRAPH.publications(strategy), GRAPH.subscriptions(strategy)
     path = os.environ.get(AUTH_FILE_ENV)
     if path:
-        return Access.from_dictionary(path, publications, subscriptions, run_pattern=run_id)
-    return Access.generate(publications, subscriptions, run_pattern=run_id)
+        access = Access.from_dictionary(path, publications, subscriptions, run_pattern=run_id)
+    else:
+        access = Access.generate(publications, subscriptions, run_pattern=run_id)
+    if not readers:
+        return access
+    return Access({**access.passwords, **{user: password for user, (password, _, _) in readers.items()}},
+                  {**access.publications, **{user: tuple(puts) for user, (_, _, puts) in readers.items()}},
+                  {**access.subscriptions, **{user: tuple(streams) for user, (_, streams, _) in readers.items()}},
+                  access.run_pattern, access.plan_board)
 
 
 def new_run_id(name: str) -> str:
@@ -163,7 +176,7 @@ class BusRun:
                  faults: Sequence[Fault] = (), wrappers: Mapping[str, Sequence[str]] | None = None,
                  connect_of: Mapping[str, str] | None = None, access=None,
                  gone: Callable[[], set[str]] | None = None, pool: NodePool | None = None,
-                 cancel: threading.Event | None = None):
+                 cancel: threading.Event | None = None, readers_ready: Sequence[str] = ()):
         self.scenario, self.strategy, self.gain_per_s, self.clock = scenario, strategy, gain_per_s, clock
         self.run_id, self.scenario_path, self.log_dir = run_id, scenario_path, log_dir
         self.status = status or (lambda text: None)
@@ -219,6 +232,13 @@ class BusRun:
         self.group: ProcessGroup | None = None
         # Wall time the clock was driven (first grant or the start message, to the end).
         self.clock_s: float | None = None
+        # Sim time with [record] bus: every grant and report to bus.journal (results.busrecord).
+        self.bus_journal = None
+        # Sim time: messages on EXTERNAL_STREAMS heard since the last grant, to schedule.
+        self.external: list[tuple[str, bytes]] = []
+        # Keys (below the prefix) a reader outside the run subscribes to once its data
+        # subscriptions are in place (the ROS 2 bridge): the clock waits for them to match.
+        self.readers_ready = tuple(readers_ready)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         self.inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
@@ -229,6 +249,12 @@ class BusRun:
         start = time.perf_counter()
         with contextlib.ExitStack() as stack:
             self.journal = stack.enter_context(TraceJournal(self.journal_path))
+            if getattr(self.scenario, "record", None) is not None and self.scenario.record.bus and self.clock == "sim":
+                from results.busrecord import JOURNAL_NAME as BUS_JOURNAL, BusJournal
+                self.bus_journal = stack.enter_context(BusJournal(self.log_dir / BUS_JOURNAL, header={
+                    "part": self.run_id, "scenario": self.scenario.scenario.name, "strategy": self.strategy,
+                    "clock": self.clock, "gain_per_s": self.gain_per_s, "nodes": list(self.nodes),
+                    "scenario_file": str(self.scenario_path)}))
             pool = self.pool
             if self.launch and pool is None:
                 pool = stack.enter_context(NodePool())  # this part alone: its processes end with it
@@ -239,14 +265,19 @@ class BusRun:
             # control plane. Were it to take every data stream too, its callbacks would hold up the
             # very messages its peer routes between the nodes (measured: twice the time per grant).
             subscribers = [session.declare_subscriber(self.prefix + key, self._on_sample)
-                           for key in (("clock/done/*", "ctl/final/*") if self.clock == "sim" else ("**",))]
+                           for key in (("clock/done/*", "ctl/final/*", *EXTERNAL_STREAMS) if self.clock == "sim"
+                                       else ("**",))]
             watcher = LivelinessWatcher(session, self.prefix + "alive/*")
             try:
                 if self.launch:
                     for name in self.nodes:
                         self._start_node(group, name)
                 self._wait_ready(watcher, group)
+                self._wait_readers(session)
                 self._event("orchestrator", "info", f"all {len(self.nodes)} nodes up: {', '.join(self.nodes)}")
+                if getattr(self.scenario, "record", None) is not None and self.scenario.record.bus and self.clock != "sim":
+                    self._event("orchestrator", "warning", "[record] bus: a wall-time part is not recorded "
+                                                           "(only sim-time parts have grants to replay)")
                 driven = time.perf_counter()
                 if self.clock == "sim":
                     self._drive_sim(session, watcher, group)
@@ -254,6 +285,8 @@ class BusRun:
                     self._drive_wall(session, watcher, group)
                 self.clock_s = time.perf_counter() - driven
                 self._stop_nodes(session, group)
+                if self.bus_journal is not None:
+                    self.bus_journal.final(self.finals)
             finally:
                 watcher.close()
                 for subscriber in subscribers:
@@ -330,6 +363,17 @@ class BusRun:
             if self.cancel is not None and self.cancel.is_set():
                 raise RunFailure(f"{self.strategy}: stopped while the nodes came up")
             watcher.next_event(0.1)
+
+    def _wait_readers(self, session: zenoh.Session) -> None:
+        for key in self.readers_ready:
+            publisher = session.declare_publisher(self.prefix + key)
+            try:
+                if not wait_for_matching(publisher, READY_TIMEOUT_S):
+                    raise RunFailure(f"{self.strategy}: no subscriber on {self.prefix + key} within "
+                                     f"{READY_TIMEOUT_S:.0f} s (the ROS 2 bridge did not join; see its log in "
+                                     f"{self.log_dir.parent})")
+            finally:
+                publisher.undeclare()
 
     def _watch(self, watcher: LivelinessWatcher, group: ProcessGroup, now_s: float) -> tuple[list[str], list[str]]:
         """Deaths and rejoins since the last look, recorded and reported: (died, rejoined).
@@ -431,6 +475,8 @@ class BusRun:
             table = self.dones if message["kind"] == "done" else self.finals
             if message["kind"] in ("done", "final") and isinstance(message.get("node"), str):
                 table[message["node"]] = message
+        elif self.clock == "sim" and item in EXTERNAL_STREAMS:
+            self.external.append((item, data))
         elif not (item.startswith("clock/") or item.startswith("ctl/") or item.startswith("alive/")):
             self._record(item, data)  # wall time: data comes straight off the bus
 
@@ -465,6 +511,7 @@ class BusRun:
         last_status, now_s = 0.0, 0.0
         while True:
             self._sim_faults(scheduler, subscriptions, watcher, group, now_s)
+            self._schedule_external(scheduler)
             try:
                 grant = scheduler.next_grant(limit_s=self.faults[0].at_s if self.faults else math.inf)
             except ClockStuck as error:
@@ -479,6 +526,8 @@ class BusRun:
             packed = [(grant_publishers[name], control.pack("grant", step=grant.step, t_s=grant.t_s,
                                                             until_s=grant.until_s, work={name: keys}))
                       for name, keys in grant.work.items()]
+            if self.bus_journal is not None:
+                self.bus_journal.grant(grant)
             for publisher, data in packed:
                 publisher.put(data)
             # A lone node may have gone on past the grant's instant (its horizon).
@@ -500,6 +549,8 @@ class BusRun:
                 if report is not None and report["step"] == grant.step:
                     scheduler.done(name, report["sent"], report["next_wakeup_s"])
                     reports.append(report)
+                    if self.bus_journal is not None:
+                        self.bus_journal.done(name, report)
                     # Decoded at the end of the run, off the clock's critical path.
                     for key, data in zip(report["sent"], report["data"]):
                         self._record(key[0], data)
@@ -512,6 +563,25 @@ class BusRun:
                                  f"within {STEP_TIMEOUT_S:.0f} s{self._foreign_note(waiting)}"
                                  f"{self._tails(group, waiting)}")
         return reports
+
+    def _schedule_external(self, scheduler: Scheduler) -> None:
+        """The reference messages heard since the last grant, due to their receivers now
+        (their senders are outside the schedule; docs/ros2.md). One that does not decode, or
+        comes from anyone but the stream's publisher, is dropped here: the receivers refuse it."""
+        for stream, data in self.external:
+            try:
+                message = decode(data)
+            except CodecError:
+                continue
+            if message.sender != GRAPH.publisher(stream):
+                continue
+            key = (stream, message.sender, message.seq, message.deliver_s)
+            at_s = scheduler.inject(key)
+            self._event("orchestrator", "info", f"{stream} from {message.sender} (seq {message.seq}) due at "
+                                                f"t = {at_s:.4f} s", t_s=at_s)
+            if self.bus_journal is not None:
+                self.bus_journal.done(message.sender, {"step": scheduler.step, "t_s": at_s, "sent": [key], "data": [data]})
+        self.external.clear()
 
     def _sim_membership(self, scheduler: Scheduler, subscriptions, watcher: LivelinessWatcher,
                         group: ProcessGroup, now_s: float) -> None:

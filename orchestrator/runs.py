@@ -9,6 +9,8 @@ scenario and strategy, ``recording.rrd``, written scenario by scenario (:mod:`re
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import json
 import os
 import shutil
@@ -22,7 +24,7 @@ from pathlib import Path
 from system import build
 
 from orchestrator.launch import NodePool
-from results import plots, recording, report
+from results import busrecord, plots, recording, report
 from system import scenario as scenarios
 from orchestrator.options import LengthAndOutput
 from orchestrator.run import BusRun, Fault, RunFailure, new_run_id, secure_access
@@ -78,6 +80,10 @@ class RunOptions(LengthAndOutput):
     exit_file: str | None = None
     run_id: str | None = None
     external_nodes: bool = False
+    record_bus: bool = False
+    ros2: bool = False
+    ros2_router: str | None = None
+    ros_domain_id: int | None = None
 
 
 @dataclass(frozen=True)
@@ -89,6 +95,10 @@ class Job:
     pool: NodePool | None = None
     cancel: threading.Event | None = None
     warn: bool = True
+    # Users who only read (the ROS 2 bridge, orchestrator.ros2): user -> (password, streams).
+    readers: dict | None = None
+    # Keys those readers subscribe to when ready (BusRun.readers_ready).
+    readers_ready: tuple[str, ...] = ()
 
 
 def _terminate(_signum, _frame):
@@ -101,7 +111,8 @@ def _overrides(args: RunOptions) -> dict:
     control = {"periods": args.periods, "period_s": args.period, "hold": args.hold,
                "compensation": args.compensation, "delay_budget_ms": args.delay_budget_ms}
     run = {"clock": args.clock}
-    tables = {"network": network, "control": control, "run": run, "plant": {"model": args.plant}}
+    tables = {"network": network, "control": control, "run": run, "plant": {"model": args.plant},
+              "record": {"bus": True if getattr(args, "record_bus", False) else None}}
     return {name: {k: v for k, v in table.items() if v is not None} for name, table in tables.items()}
 
 
@@ -149,12 +160,13 @@ def run_scenario(path: Path, args: RunOptions, run_dir: Path, status, recorded: 
             # router's configuration decides authentication and access there.
             external = {"launch": False, "listen": os.environ[ROUTER_ENV], "gone": board.gone}
         elif _secure(args):
-            access = secure_access(resolved, strategy, gain_per_s=design.gain_per_s, run_id=part)
+            access = secure_access(resolved, strategy, gain_per_s=design.gain_per_s, run_id=part,
+                                   readers=job.readers)
         bus = BusRun(resolved, strategy, gain_per_s=design.gain_per_s, clock=resolved.run.clock,
                      run_id=part, scenario_path=scenario_path,
                      log_dir=out / "logs" / strategy, status=lambda text, n=name: status(f"{n} {text}"),
                      extra_listen=args.listen, faults=_faults(args), access=access, pool=job.pool,
-                     cancel=job.cancel, **external)
+                     cancel=job.cancel, readers_ready=job.readers_ready, **external)
         try:
             result = bus.execute()
         except (RunFailure, _Terminated, KeyboardInterrupt) as error:
@@ -339,6 +351,9 @@ def _run_command(args: RunOptions) -> int:
         # A typo, or a path through a singularity or a negative tension, fails now, before anything starts.
         require_feasible(scenarios.with_overrides(scenarios.load(path), _overrides(args)), source=str(path))
     _faults(args)
+    if args.ros2 and args.external_nodes:
+        raise ScenarioError("--ros2 with --external-nodes: the bridge joins a run's own listener; under compose "
+                            "use the ros2 profile (docs/ros2.md)")
     fixed_id = _external_run_id(args)
     run_id = fixed_id or new_run_id("paper" if not args.scenario else Path(args.scenario).stem)
     run_dir = Path(args.out) / run_id
@@ -354,10 +369,18 @@ def _run_command(args: RunOptions) -> int:
             return status
     # One process per node kind for the whole job, started now (their imports overlap with
     # the gain design): each serves every part that needs it.
-    with NodePool() as pool:
+    with NodePool() as pool, contextlib.ExitStack() as stack:
+        readers = None
+        if args.ros2:  # the ROS 2 bridge beside the run (docs/ros2.md)
+            from orchestrator import ros2
+
+            endpoint, readers = stack.enter_context(ros2.bridge(router=args.ros2_router, domain=args.ros_domain_id,
+                                                                secure=_secure(args), log_dir=run_dir / "logs"))
+            args = dataclasses.replace(args, listen=(*args.listen, endpoint))
         pool.prestart(dict.fromkeys(name for strategy in _strategies(args) for name in build.node_names(strategy)),
                       run_dir / "logs")
-        return _run_parts(args, paths, run_id, run_dir, None, Job(pool))
+        ready = (ros2.READY_KEY,) if args.ros2 else ()
+        return _run_parts(args, paths, run_id, run_dir, None, Job(pool, readers=readers, readers_ready=ready))
 
 
 def run_in_process(args: RunOptions, pool: NodePool, cancel: threading.Event | None = None) -> dict:
@@ -426,6 +449,7 @@ def _execute_parts(args: RunOptions, paths: list[Path], run_id: str, run_dir: Pa
         for part in recorded:
             writer.add(part)
         rrd = writer.close()
+    bus = busrecord.write_run_mcap(run_dir)  # the parts that recorded their bus, even when a later one failed
     out = run_dir.parent
     summary = {"run_id": run_id, "run_dir": shown(run_dir, out), "wall_s": time.perf_counter() - start,
                "status": status_word, "exit_status": EXIT_NODE_DIED if died else EXIT_FAILED if failure
@@ -434,6 +458,8 @@ def _execute_parts(args: RunOptions, paths: list[Path], run_id: str, run_dir: Pa
                "deaths": [death | {"scenario": part["scenario"], "strategy": strategy} for part in parts
                           for strategy, summary in part["strategies"].items() for death in summary["deaths"]],
                "recording": None if rrd is None else shown(rrd, out)}
+    if bus is not None:
+        summary["bus_recording"] = shown(bus, out)
     write_json(run_dir / "summary.json", summary)
     return summary
 
@@ -452,6 +478,8 @@ def _print_human(summary: dict) -> None:
               + (f", path plot {part['path_plot']}" if part.get("path_plot") else ""))
     if summary.get("recording"):
         print(f"recording {summary['recording']} (open it with: skytow view {summary['run_dir']})")
+    if summary.get("bus_recording"):
+        print(f"bus {summary['bus_recording']} (replay it with: skytow replay {summary['run_dir']})")
     print(f"run {summary['run_id']}: {summary['wall_s']:.1f} s, results in {summary['run_dir']}/ (summary.json)")
 
 

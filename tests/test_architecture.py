@@ -98,7 +98,7 @@ def test_a_node_process_imports_no_orchestrator_code(command):
 
 
 # What transport/__init__.py and docs/architecture.md say of Zenoh and of scenarios.
-ZENOH_IMPORTERS = {"transport.session", "transport.process", "transport.access", "nodes.service", "orchestrator.run",
+ZENOH_IMPORTERS = {"transport.session", "transport.process", "transport.access", "nodes.service", "nodes.ros2_bridge", "orchestrator.run",
                    "orchestrator.external", "bench.transport", "bench.skeleton"}
 
 

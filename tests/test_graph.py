@@ -34,11 +34,11 @@ def test_every_behaviour_s_streams_are_its_entry_in_the_graph(strategy):
 def test_the_plant_answers_a_command_only_with_an_event_at_the_same_instant():
     reactions = GRAPH.reactions("online")
     assert reactions["plant"] == {key: ("event",) for key in GRAPH.robot_commands()}
-    assert reactions["planner"] == {"measurement": ("command/planner", "event"),
+    assert reactions["planner"] == {"measurement": ("command/planner", "event"), "reference": ("event",),
                                     **{f"fallback/{i}": ("event",) for i in (1, 2, 3)}}
     # An agent's fallback report holds no one back at its instant (not awaited).
     assert reactions["agent-2"] == {"measurement": ("command/robot/2", "event"),
-                                    "command/planner": ("command/robot/2", "event")}
+                                    "command/planner": ("command/robot/2", "event"), "reference": ("event",)}
     assert GRAPH.node("agent-2").reacts()["measurement"] == ("command/robot/2", "fallback/2", "event")
     assert reactions["sensor"] == {"truth": ("measurement",)}
 
@@ -49,7 +49,7 @@ def test_the_sim_clock_and_the_wiring_read_the_graph():
     assert scheduler.receivers["measurement"] == ["agent-1", "agent-2", "agent-3"]
     runner = build.runner("agent-2", SCENARIO, "online", 25.0)
     assert set(runner.links) == set(GRAPH.wireless())
-    assert runner.senders == {"measurement": {"sensor"}, "command/planner": {"planner"}}
+    assert runner.senders == {"measurement": {"sensor"}, "command/planner": {"planner"}, "reference": {"ros2-bridge"}}
 
 
 def test_compose_access_covers_every_node_of_either_strategy():

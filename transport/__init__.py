@@ -8,7 +8,7 @@
   imported by the modules that talk to the bus and by nothing else: here
   :mod:`transport.session`, :mod:`transport.process` (a node's bus loop) and
   :mod:`transport.access` (its configuration objects); above, :mod:`nodes.service`,
-  :mod:`orchestrator.run`, :mod:`orchestrator.external` and the bench's bus measurements. The
+  :mod:`nodes.ros2_bridge` (the ROS 2 bridge's two sessions), :mod:`orchestrator.run`, :mod:`orchestrator.external` and the bench's bus measurements. The
   codec, the link model, the runner, the stream graph, the behaviours and ``system/`` never pull
   it in (``tests/test_architecture.py`` holds both).
 

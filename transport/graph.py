@@ -25,6 +25,7 @@ from types import MappingProxyType
 from typing import Mapping
 
 ROBOTS = (1, 2, 3)
+ROS2_BRIDGE = "ros2-bridge"
 STRATEGIES = ("offline", "online")
 
 
@@ -139,12 +140,19 @@ GRAPH = StreamGraph(
                  # a command takes effect at once but is answered at the next sample instant
                  reactions={f"command/robot/{i}": ("event",) for i in ROBOTS}),
         NodeSpec("sensor", subscribes=("truth",), publishes=("measurement",)),
-        *(NodeSpec(agent_name(i), subscribes=("measurement", "command/planner"),
-                   publishes=(f"command/robot/{i}", f"fallback/{i}", "event")) for i in ROBOTS),
-        NodeSpec("planner", subscribes=("measurement", *(f"fallback/{i}" for i in ROBOTS)),
+        *(NodeSpec(agent_name(i), subscribes=("measurement", "command/planner", "reference"),
+                   publishes=(f"command/robot/{i}", f"fallback/{i}", "event"),
+                   # a new reference changes the law; the next command answers the next sample
+                   reactions={"reference": ("event",)}) for i in ROBOTS),
+        NodeSpec("planner", subscribes=("measurement", "reference", *(f"fallback/{i}" for i in ROBOTS)),
                  publishes=("command/planner", "event"), strategies=("online",),
-                 # a fallback report is recorded for later predictions, never answered at once
-                 reactions={f"fallback/{i}": ("event",) for i in ROBOTS}),
+                 # a fallback report is recorded for later predictions, never answered at once;
+                 # a new reference changes the law, the next command answers the next sample
+                 reactions={"reference": ("event",), **{f"fallback/{i}": ("event",) for i in ROBOTS}}),
+        # Outside every run's schedule (no strategy): ``skytow run --ros2`` starts it beside the
+        # run (docs/ros2.md); it reads what it bridges and puts only a new reference.
+        NodeSpec(ROS2_BRIDGE, subscribes=("measurement", "truth", *(f"command/robot/{i}" for i in ROBOTS)),
+                 publishes=("reference",), strategies=()),
     ),
     streams=(
         Stream("truth", "truth", "plant"),
@@ -157,5 +165,6 @@ GRAPH = StreamGraph(
         # A prediction reads only the reports sent before its sample's instant (a report's piece
         # starts a delay budget after its own sample): not awaited.
         *(Stream(f"fallback/{i}", "plan", agent_name(i), wireless=True, awaited=False) for i in ROBOTS),
+        Stream("reference", "reference", ROS2_BRIDGE),
     ),
 )
