@@ -160,6 +160,8 @@ def cmd_simulate(args) -> int:
               f"{1e3 * build.delay_budget_s(scenario, strategy):.4g} ms (the delay budget)")
     if design is not None and strategy == "offline":
         print(f"  offline gain k* = {design.gain_per_s:.4f} 1/s (mu = {design.mu:.4f}, {design.source})")
+    if design is not None and design.cap_text() is not None:
+        print(f"  {design.cap_text()}" + (" (the online planner's k_h too)" if strategy == "online" else ""))
     errors = trace.error_norm
     print(f"  |e(0)| = {errors[0]:.4g}   |e(NT)| = {errors[-1]:.4g}   "
           f"time to |e| < 1e-6: {_seconds(trace.time_to_error_s())}")

@@ -438,6 +438,13 @@ def _execute_parts(args: RunOptions, paths: list[Path], run_id: str, run_dir: Pa
     return summary
 
 
+def cap_text(gain: dict) -> str:
+    """The dynamic plant's gain cap as the status line says it (``system.build.GainDesign.cap_text``)."""
+    from system.build import GainDesign
+
+    return GainDesign(**gain).cap_text()
+
+
 def _print_human(summary: dict) -> None:
     rows = [(part["scenario"], s) for part in summary["scenarios"] for s in part["strategies"].values()]
     if rows:
@@ -450,6 +457,8 @@ def _print_human(summary: dict) -> None:
               f"({gain['source']}); plot {part['plot']}"
               + (f", tracking plot {part['tracking_plot']}" if part.get("tracking_plot") else "")
               + (f", path plot {part['path_plot']}" if part.get("path_plot") else ""))
+        if gain.get("dynamic_cap_per_s") is not None:
+            print(f"{part['scenario']}: {cap_text(gain)}")
     if summary.get("recording"):
         print(f"recording {summary['recording']} (open it with: skytow view {summary['run_dir']})")
     print(f"run {summary['run_id']}: {summary['wall_s']:.1f} s, results in {summary['run_dir']}/ (summary.json)")

@@ -7,57 +7,17 @@ inner loops' tracking lag, the distance to the kinematic plant under the same co
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-
 import numpy as np
 
 from plant import dynamic
-from plant.model import GRAVITY_M_S2, FlyCrane, KinematicsError, N_ROBOTS, rotation_matrix
-from plant.params import PlantParams
+from plant.model import FlyCrane, KinematicsError, N_ROBOTS, rotation_matrix
+from plant.params import DynamicParams, PlantParams  # noqa: F401 - DynamicParams re-exported
 from plant.physics import KinematicPhysics
 
 # The largest number of slack/taut transitions kept per run (the rest are counted).
 MAX_CABLE_EVENTS = 4096
 # A step never straddles a command change; a remainder this small of a step (s) is rounding.
 STEP_ROUNDING_S = 1e-12
-
-
-@dataclass(frozen=True)
-class DynamicParams(PlantParams):
-    """:class:`plant.params.PlantParams` and what no scenario sets: gravity, and the oracles'
-    passive robots (a constant thrust ``m_R g e3``, or 0)."""
-
-    gravity_m_s2: float = GRAVITY_M_S2
-    passive: bool = False
-
-    def inertia(self, model: FlyCrane) -> tuple[float, float, float]:
-        if self.load_inertia_kg_m2 is not None:
-            return tuple(float(x) for x in self.load_inertia_kg_m2)
-        plate = model.load_mass_kg * model.edge_m**2 / 24.0
-        return plate, plate, 2.0 * plate
-
-    def thrust_min_z(self, model: FlyCrane) -> float:
-        if self.thrust_min_z_n is not None:
-            return float(self.thrust_min_z_n)
-        return 0.1 * model.load_mass_kg * self.gravity_m_s2
-
-    def packed(self, model: FlyCrane) -> np.ndarray:
-        """The kernel's parameter array (:mod:`plant.dynamic`'s ``PAR_*`` indices)."""
-        par = np.zeros(dynamic.N_PARAMS)
-        j1, j2, j3 = self.inertia(model)
-        w_n = self.inner_loop_rad_s
-        par[[dynamic.PAR_ROBOT_MASS, dynamic.PAR_LOAD_MASS, dynamic.PAR_J1, dynamic.PAR_J2, dynamic.PAR_J3]] = \
-            self.robot_mass_kg, model.load_mass_kg, j1, j2, j3
-        par[[dynamic.PAR_STIFFNESS, dynamic.PAR_DAMPING, dynamic.PAR_RAMP]] = \
-            self.cable_stiffness_n_per_m, self.cable_damping_n_s_per_m, self.damping_ramp_m
-        par[[dynamic.PAR_KP, dynamic.PAR_KV, dynamic.PAR_CAP]] = w_n**2, 2 * self.inner_loop_damping * w_n, self.tracking_cap_m
-        par[[dynamic.PAR_FMAX, dynamic.PAR_FXY, dynamic.PAR_FZMIN]] = \
-            self.thrust_max_n, self.thrust_max_n / 3.0, self.thrust_min_z(model)
-        par[[dynamic.PAR_GRAVITY, dynamic.PAR_CABLE]] = self.gravity_m_s2, model.cable_m
-        par[dynamic.PAR_PASSIVE] = 1.0 if self.passive else 0.0
-        par[dynamic.PAR_PASSIVE_FZ] = self.robot_mass_kg * self.gravity_m_s2
-        par[dynamic.PAR_OBSERVER] = self.tension_observer_rad_s
-        return par
 
 
 def _wrench_tensions(anchors: np.ndarray, robots: np.ndarray, centre: np.ndarray, weight_n: float) -> np.ndarray:
@@ -333,6 +293,11 @@ class DynamicPhysics:
             "slack_transitions": self.n_events,
             "longest_slack_s": longest,
             "thrust_max_n": float(acc[9]),
+            "shaping": ({"accel_max_m_s2": self.params.accel_max_m_s2, "jerk_max_m_s3": self.params.jerk_max_m_s3,
+                         "tension_margin_n": self.params.tension_margin_n,
+                         "largest_accel_m_s2": float(acc[28]),
+                         "smallest_limit_m_s2": float(acc[29]) if math.isfinite(acc[29]) else None}
+                        if self.params.shaped else None),
             "speed_saturated_intervals": self.speed_saturated,
             "thrust_saturated_s": acc[6:9].tolist(),
             "thrust_saturated_fraction": saturated_fraction,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from dataclasses import dataclass
 from typing import Callable
 
@@ -53,9 +54,31 @@ class GainDesign:
     rho: float
     gain_per_s: float
     estimate_s: float
+    # On the dynamic plant: the gain (22) asked for before the cap, and the cap k_dyn
+    # (plant.dynamic_stability: both strategies' gains are never applied above it); None on
+    # the kinematic plant, whose runs are the paper's.
+    requested_gain_per_s: float | None = None
+    dynamic_cap_per_s: float | None = None
+    dynamic: dict | None = None
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
+
+    @property
+    def capped(self) -> bool:
+        return self.dynamic_cap_per_s is not None and self.requested_gain_per_s > self.dynamic_cap_per_s
+
+    def cap_text(self) -> str | None:
+        """The status line's note: ``gain capped by the dynamic plant: kT 0.55 -> 0.023``."""
+        if self.dynamic_cap_per_s is None:
+            return None
+        period_s = self.dynamic["period_s"]
+        if self.capped:
+            return (f"gain capped by the dynamic plant: kT {self.requested_gain_per_s * period_s:.3g} -> "
+                    f"{self.gain_per_s * period_s:.3g} (k_dyn = {self.dynamic_cap_per_s:.4g} 1/s: half the "
+                    f"largest stable kT on the way from q0 to q^r)")
+        return (f"gain within the dynamic plant's cap: kT {self.gain_per_s * period_s:.3g} <= "
+                f"{self.dynamic_cap_per_s * period_s:.3g}")
 
 
 @functools.lru_cache(maxsize=16)
@@ -80,11 +103,53 @@ def design_gain(scenario: Scenario, *, progress: Callable[[int, int], None] | No
         samples, seed, radius = control.samples, control.seed, control.radius
         if progress is not None:
             progress(control.samples, control.samples)
+    gain = offline_gain_per_s(mu, control.period_s)
+    requested, cap, summary = None, None, None
+    analysis = dynamic_gain(scenario)
+    if analysis is not None:
+        requested, cap = gain, analysis.kt_dyn / control.period_s
+        gain = min(gain, cap)
+        at_ref = analysis.at_ref
+        summary = {"period_s": control.period_s, "kt_dyn": analysis.kt_dyn, "segment_s": analysis.s,
+                   "segment_kt_max": analysis.kt_max, "segment_kt_cap": analysis.kt_cap,
+                   "kt_max_at_ref": at_ref.kt_max, "kt_best_at_ref": at_ref.kt_best, "rate_best_at_ref": at_ref.rate_best,
+                   "shortest_period_kt1_s": at_ref.shortest_period_kt1_s, "margin": at_ref.margin,
+                   "key": analysis.key, "cached": analysis.cached}
     return GainDesign(
         mu=mu, source=source, samples=samples, seed=seed, radius=radius,
         tau_s_bar=tau_s_bar(mu), tau_o_bar=tau_o_bar(mu), rho=rho(mu),
-        gain_per_s=offline_gain_per_s(mu, control.period_s), estimate_s=elapsed,
+        gain_per_s=gain, estimate_s=elapsed, requested_gain_per_s=requested, dynamic_cap_per_s=cap,
+        dynamic=summary,
     )
+
+
+def dynamic_params(scenario: Scenario):
+    """The dynamic plant's :class:`plant.params.DynamicParams` of ``[plant]`` (light: no kernel)."""
+    from plant.params import DynamicParams, PlantParams
+
+    plant = scenario.plant
+    return DynamicParams(**{f.name: getattr(plant, f.name) for f in dataclasses.fields(PlantParams)})
+
+
+def dynamic_gain(scenario: Scenario):
+    """The dynamic plant's own stability analysis (:mod:`plant.dynamic_stability`, cached per
+    plant), or None on the kinematic plant."""
+    if scenario.plant.model == "kinematic":
+        return None
+    from plant.dynamic_stability import dynamic_gain as analyse
+
+    system = scenario.system
+    return _dynamic_gain((system.edge_m, system.cable_m, system.load_mass_kg), tuple(scenario.q_ref.tolist()),
+                         tuple(scenario.q0.tolist()), dynamic_params(scenario), scenario.control.period_s)
+
+
+@functools.lru_cache(maxsize=8)
+def _dynamic_gain(system, q_ref, q0, params, period_s):
+    from plant.dynamic_stability import dynamic_gain as analyse
+
+    edge_m, cable_m, load_mass_kg = system
+    model = FlyCrane(edge_m=edge_m, cable_m=cable_m, load_mass_kg=load_mass_kg)
+    return analyse(model, q_ref, q0, params, period_s)
 
 
 def hold_s(scenario: Scenario) -> float:
@@ -148,11 +213,10 @@ def physics_for(scenario: Scenario, model: FlyCrane | None = None):
     plant = scenario.plant
     if plant.model == "kinematic":
         return None
-    from plant.dynamic_plant import DynamicParams, DynamicPhysics
-    from plant.params import PlantParams
+    from plant.dynamic_plant import DynamicPhysics
 
-    params = DynamicParams(**{f.name: getattr(plant, f.name) for f in dataclasses.fields(PlantParams)})
-    return DynamicPhysics(model or model_for(scenario), scenario.q0, params, period_s=scenario.control.period_s)
+    return DynamicPhysics(model or model_for(scenario), scenario.q0, dynamic_params(scenario),
+                          period_s=scenario.control.period_s)
 
 
 def tracks(scenario: Scenario) -> bool:
@@ -181,6 +245,30 @@ def planner_law(scenario: Scenario, model: FlyCrane):
     return OnlinePlannerLaw(model, scenario.q_ref, scenario.control.period_s)
 
 
+def command_accel_m_s2(scenario: Scenario) -> float | None:
+    """The acceleration the laws shape their commands to on the dynamic plant (a fraction of
+    ``[plant] accel_max_m_s2``; agents.dynamic_command), None without shaping."""
+    from agents.dynamic_command import COMMAND_ACCEL_FRACTION
+
+    plant = scenario.plant
+    if plant.model == "kinematic" or plant.accel_max_m_s2 is None:
+        return None
+    return COMMAND_ACCEL_FRACTION * plant.accel_max_m_s2
+
+
+def dynamic_law(scenario: Scenario, law, *, planner: bool = False):
+    """``law`` as it runs on the scenario's plant: unchanged on the kinematic plant; on the
+    dynamic one its commands shaped and (the planner's) its gain capped at ``k_dyn``."""
+    if scenario.plant.model == "kinematic":
+        return law
+    from agents.dynamic_command import DynamicPlannerLaw, ShapedAgentLaw
+
+    accel = command_accel_m_s2(scenario)
+    if planner:
+        return DynamicPlannerLaw(law, dynamic_gain(scenario), accel if accel is not None else math.inf)
+    return law if accel is None else ShapedAgentLaw(law, accel)
+
+
 def trace_target(scenario: Scenario):
     """What a trace measures the error against: ``(q_ref, reference)``: ``q^r``, or with a
     tracked path the reference ``q^d(t)``, or in waypoint mode the last waypoint."""
@@ -200,13 +288,13 @@ def behaviour(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -
     if name == "sensor":
         return SensorBehaviour(noise_std=scenario.sensor.noise_std, seed=scenario.sensor.seed)
     if name == "planner":
-        law = planner_law(scenario, model)
+        law = dynamic_law(scenario, planner_law(scenario, model), planner=True)
         return PlannerBehaviour(law, hold_s=hold_s(scenario), compensation=control.compensation,
                                 delay_budget_s=delay_budget_s(scenario, "online"),
                                 delay_uncertainty_s=delay_uncertainty_s(scenario),
                                 sample_time_s=sample_schedule(scenario))
     if name in {agent_name(i) for i in ROBOTS}:
-        law = agent_law(scenario, model, gain_per_s, int(name[6:]))
+        law = dynamic_law(scenario, agent_law(scenario, model, gain_per_s, int(name[6:])))
         fallback = control.fallback_periods * control.period_s if control.fallback else None
         return AgentBehaviour(
             law, mode=strategy, hold_s=hold_s(scenario),

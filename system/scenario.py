@@ -25,7 +25,8 @@ is an error that names the key and says what was expected.
                  thrust_max_n, cable_stiffness_n_per_m, cable_damping_n_s_per_m,
                  damping_ramp_m, inner_loop_rad_s, inner_loop_damping, tracking_cap_m,
                  step_s, tension_warning_n, thrust_min_z_n, speed_max_m_s, tension_observer_rad_s,
-                 load_inertia_kg_m2
+                 load_inertia_kg_m2, accel_max_m_s2, jerk_max_m_s3, tension_margin_n,
+                 tension_feedforward (static | observer), thrust_saturation (vertical-first | box)
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ import numpy as np
 
 from agents.predict import COMPENSATIONS
 from agents.reference import INTERPOLATIONS
-from plant.params import PlantParams
+from plant.params import SATURATIONS, TENSION_FEEDFORWARDS, PlantParams
 from transport.link import JITTER_DISTRIBUTIONS, LOSS_MODELS
 
 # The shipped scenarios (the paper's four), found from here by every command.
@@ -228,7 +229,8 @@ _CHOICES = {("control", "strategy"): STRATEGIES, ("control", "hold"): HOLD_POLIC
             ("control", "compensation"): COMPENSATIONS,
             ("run", "clock"): CLOCKS, ("network", "jitter_dist"): JITTER_DISTRIBUTIONS,
             ("network", "loss_model"): LOSS_MODELS, ("plant", "model"): PLANT_MODELS,
-            ("path", "interpolation"): INTERPOLATIONS, ("path", "mode"): PATH_MODES}
+            ("path", "interpolation"): INTERPOLATIONS, ("path", "mode"): PATH_MODES,
+            ("plant", "tension_feedforward"): TENSION_FEEDFORWARDS, ("plant", "thrust_saturation"): SATURATIONS}
 _POSITIVE = {("system", "edge_m"), ("system", "cable_m"), ("system", "load_mass_kg"),
              ("control", "period_s"), ("control", "periods"), ("control", "radius"),
              ("control", "samples"), ("control", "watchdog_periods"),
@@ -237,6 +239,7 @@ _POSITIVE = {("system", "edge_m"), ("system", "cable_m"), ("system", "load_mass_
              ("plant", "robot_mass_kg"), ("plant", "thrust_max_n"), ("plant", "cable_stiffness_n_per_m"),
              ("plant", "damping_ramp_m"), ("plant", "inner_loop_rad_s"), ("plant", "inner_loop_damping"),
              ("plant", "tracking_cap_m"), ("plant", "step_s"), ("plant", "speed_max_m_s"),
+             ("plant", "accel_max_m_s2"), ("plant", "jerk_max_m_s3"),
              ("path", "switch_radius"), ("path", "circle_hz"), ("path", "max_speed_m_s"),
              ("path", "max_accel_m_s2")}
 _NON_NEGATIVE = {("control", "mu"), ("control", "delay_budget_ms"), ("control", "delay_uncertainty_ms"),
@@ -244,7 +247,7 @@ _NON_NEGATIVE = {("control", "mu"), ("control", "delay_budget_ms"), ("control", 
                  ("sensor", "noise_std"), ("sensor", "sampling_jitter_ms"),
                  ("control", "seed"), ("network", "seed"), ("sensor", "seed"),
                  ("plant", "cable_damping_n_s_per_m"), ("plant", "tension_warning_n"),
-                 ("plant", "tension_observer_rad_s"), ("path", "circle_radius_m"), ("path", "min_sigma")}
+                 ("plant", "tension_observer_rad_s"), ("plant", "tension_margin_n"), ("path", "circle_radius_m"), ("path", "min_sigma")}
 _PROBABILITIES = {("network", "loss"), ("network", "duplicate")}
 
 

@@ -40,18 +40,28 @@ def _kicked(params, speed=0.01):
 
 
 # -- the kernel against the obvious numpy version ------------------------------------------
-@pytest.mark.parametrize("observer", [0.0, 20.0])
-def test_the_compiled_rhs_is_the_reference_rhs(observer):
-    params = DynamicParams(inner_loop_rad_s=50.0, tension_observer_rad_s=observer, thrust_max_n=25.0)
+@pytest.mark.parametrize("observer, feedforward, saturation, accel", [
+    (0.0, "observer", "box", None), (20.0, "observer", "box", None), (20.0, "static", "vertical-first", 1.0),
+    (20.0, "observer", "vertical-first", 1.0), (0.0, "static", "box", 0.5)])
+def test_the_compiled_rhs_is_the_reference_rhs(observer, feedforward, saturation, accel):
+    """The kernel and its numpy twin, with each tension feedforward, each thrust saturation,
+    with and without setpoint shaping (the shaped states away from rest, some cables slack)."""
+    params = DynamicParams(inner_loop_rad_s=50.0, tension_observer_rad_s=observer, thrust_max_n=25.0,
+                           tension_feedforward=feedforward, thrust_saturation=saturation, accel_max_m_s2=accel)
     y = _kicked(params, speed=0.3)
     y[dynamic.P] += np.random.default_rng(1).normal(0.0, 2e-4, 9)  # some cables slack, some taut
+    y[dynamic.SHAPED_U] = np.random.default_rng(3).normal(0.0, 0.5, 9)
+    y[dynamic.SHAPED_A] = np.random.default_rng(4).normal(0.0, 0.3, 9)
     u = np.random.default_rng(2).normal(0.0, 2.0, 9)
     dy, diag = dynamic.rhs(y, u, params.packed(MODEL), np.ascontiguousarray(MODEL.vertices_b))
     reference, tensions = dynamic.rhs_reference(
         y, u, robot_mass_kg=1.145, load_mass_kg=1.0, inertia_kg_m2=params.inertia(MODEL), stiffness_n_per_m=1e4,
-        damping_n_s_per_m=20.0, ramp_m=1e-4, kp=2500.0, kv=100.0, cap_m=0.3, thrust_max_n=25.0,
-        thrust_min_z_n=0.981, gravity_m_s2=9.81, cable_m=1.5, vertices_b=MODEL.vertices_b, observer_rad_s=observer)
+        damping_n_s_per_m=20.0, ramp_m=params.ramp_m(MODEL), kp=2500.0, kv=100.0, cap_m=0.3, thrust_max_n=25.0,
+        thrust_min_z_n=0.981, gravity_m_s2=9.81, cable_m=1.5, vertices_b=MODEL.vertices_b, observer_rad_s=observer,
+        accel_max_m_s2=accel, jerk_max_m_s3=params.jerk_max_m_s3, accel_floor_m_s2=0.05 * (accel or 0.0),
+        static_feedforward=feedforward == "static", vertical_first=saturation == "vertical-first")
     assert np.any(tensions == 0) and np.any(tensions > 0)
+    assert np.all(diag[dynamic.DIAG_SATURATED] == 1)  # u ~ 2 m/s against 25 N: every robot at its limit
     np.testing.assert_allclose(diag[:6], tensions, rtol=0, atol=1e-9)
     np.testing.assert_allclose(dy, reference, rtol=1e-10, atol=1e-9)
 
@@ -145,8 +155,8 @@ def _rate(errors, first=20):
 
 
 # Stiff, well damped cables and the ideal tension feedforward: the scalar model of 2.5.
-STIFF = {"cable_stiffness_n_per_m": 1e6, "cable_damping_n_s_per_m": 200.0, "damping_ramp_m": 1e-7, "step_s": 2e-5,
-         "tension_observer_rad_s": 0.0}
+STIFF = {**dynamics_study.STIFF_CABLES, "step_s": 2e-5}
+OLD = dynamics_study.OLD_INNER_LOOP
 
 
 @pytest.mark.parametrize("w_n, k_t", [(5.0, 1.0), (20.0, 1.0), (20.0, 0.25), (50.0, 1.0), (50.0, 0.25),
@@ -165,10 +175,11 @@ def test_a_run_from_a_small_error_decays_at_the_linearised_rate():
 
 
 @pytest.mark.parametrize("w_n, k_t", [(20.0, 1.0), (20.0, 0.25), (200.0, 0.25)])
-def test_on_the_default_cables_the_sampled_loop_excites_the_platform_s_sway(w_n, k_t):
-    """The measured finding of the README: k_c = 1e4 N/m gives the platform a sway mode at
-    65 rad/s (robots held), and the sampled loop is unstable near q^r, even at kT = 0.25."""
-    radius, angle = dynamics_study.period_map_radius(w_n, k_t, **UNLIMITED)
+def test_the_inner_loop_before_issue_23_is_unstable_near_q_ref(w_n, k_t):
+    """The inner loop before issue 23 (the observer's feedforward, no shaping) on the default
+    cables: the sampled loop is unstable near q^r, even at kT = 0.25 (docs/dynamic.md: the
+    20 rad/s observer at the inner loop's own frequency, not the platform's sway)."""
+    radius, angle = dynamics_study.period_map_radius(w_n, k_t, **UNLIMITED, **OLD)
     assert radius > 1.0 and 0.1 < angle < 1.0
 
 
@@ -180,7 +191,7 @@ def test_the_dynamic_plant_approaches_the_kinematic_one_as_the_inner_loop_gets_f
 
 # -- 6. slack -----------------------------------------------------------------------------
 def test_a_robot_commanded_down_slackens_its_cables_and_they_come_back():
-    params = DynamicParams(inner_loop_rad_s=20.0)
+    params = DynamicParams(inner_loop_rad_s=20.0, **OLD)  # no setpoint shaping
     plant = DynamicPhysics(MODEL, Q_REF, params, period_s=0.01)
     down = np.zeros(9)
     down[2] = -0.5
@@ -206,8 +217,8 @@ def test_a_robot_commanded_down_slackens_its_cables_and_they_come_back():
 # -- 7. thrust ------------------------------------------------------------------------------
 def test_thrust_never_exceeds_its_limit_and_saturation_is_counted():
     base = scenarios.load(FAR)
-    s = scenarios.with_overrides(base, {"control": {"periods": 20}, "plant": {"model": "dynamic"}})
-    trace, runners = simulate.simulate_sampled(s, "offline", build.design_gain(s).gain_per_s)
+    s = scenarios.with_overrides(base, {"control": {"periods": 20}, "plant": {"model": "dynamic", **OLD}})
+    trace, runners = simulate.simulate_sampled(s, "offline", 25.0)  # the paper's k*, unshaped: saturates
     stats = runners["plant"].behaviour.stats()["dynamic"]
     assert stats["thrust_max_n"] <= 20.06 + 1e-9
     assert max(np.linalg.norm(np.reshape(row, (3, 3)), axis=1).max() for row in stats["thrust_n"]) <= 20.06 + 1e-9
