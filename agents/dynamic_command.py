@@ -85,7 +85,7 @@ class DynamicPlannerLaw:
         return getattr(self.law, name)
 
     def cap_per_s(self, q_h: np.ndarray) -> float:
-        return self.schedule.cap_at(q_h) / self.law.period_s
+        return self.schedule.cap_at(q_h, online=True) / self.law.period_s
 
     def plan(self, q_h: np.ndarray, t_s: float = 0.0) -> OnlinePlan:
         plan = self.law.plan(q_h, t_s)

@@ -475,6 +475,9 @@ def parser() -> argparse.ArgumentParser:
     stab.add_argument("--delay-uncertainty-ms", type=float,
                       help="how far the predicting loop's true delay may be from d, ms (default: the scenario's)")
     stab.add_argument("--period", type=float, help="sampling period T in s (default: the scenario's)")
+    stab.add_argument("--plant", choices=("kinematic", "dynamic"),
+                      help="dynamic: the dynamic plant's own linearised one-period map (radius against kT and T, "
+                           "the largest stable kT, the best kT, the cap k_dyn; docs/dynamic.md)")
     stab.add_argument("--out", default="runs/stability", help="writes stability.png and stability.json here "
                                                               "(default runs/stability)")
     stab.add_argument("--json", action="store_true", help="print one JSON object")

@@ -37,13 +37,16 @@ from pathlib import Path
 import numpy as np
 
 # A bump of this invalidates every cached analysis (the kernel or the analysis changed).
-ANALYSIS_VERSION = 1
+ANALYSIS_VERSION = 2
 GAIN_MARGIN = 2.0
+# The online planner's margin: it chooses k_h per sample where it is, so it takes the fastest
+# decay the linearised loop predicts there, within this gain margin of the stability limit.
+ONLINE_GAIN_MARGIN = float(os.environ.get("SKYTOW_ONLINE_MARGIN", "1.2"))
 FINITE_DIFFERENCE = 1e-7
 # kT grid of the analysis (log-spaced; the largest stable kT is refined by bisection).
-KT_GRID = np.unique(np.concatenate([np.geomspace(1e-3, 2.0, 120), [0.005, 0.01, 0.02, 0.023, 0.05, 0.1, 0.25, 1.0]]))
+KT_GRID = np.unique(np.concatenate([np.geomspace(1e-3, 2.0, 60), [0.005, 0.01, 0.02, 0.023, 0.05, 0.1, 0.25, 1.0]]))
 # Periods (s) at which kT = 1 is examined; the shortest stable one is refined by bisection.
-PERIOD_GRID_S = np.geomspace(0.005, 1.0, 60)
+PERIOD_GRID_S = np.geomspace(0.005, 1.0, 30)
 # Eigenvalues within this of 1 are the linearisation's neutral directions (the quaternion's
 # norm, an unused observer): not modes of the loop.
 NEUTRAL = 1e-6
@@ -85,19 +88,41 @@ def linearise(model, q_ref, params) -> Linearisation:
     return Linearisation(a_c=a_c, b_c=b_c, c=c, jacobian=np.asarray(model.jacobian(q_ref), dtype=float))
 
 
-def period_map(lin: Linearisation, period_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(A_d, B_d)``: one period of the linear plant under a held command."""
+def _flow(lin: Linearisation, seconds: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(e^(A t), int_0^t e^(A s) ds B)`` of the linear plant over ``t`` seconds."""
     from scipy.linalg import expm
 
     n, m = lin.b_c.shape
     block = np.zeros((n + m, n + m))
     block[:n, :n], block[:n, n:] = lin.a_c, lin.b_c
-    phi = expm(block * period_s)
+    phi = expm(block * seconds)
     return phi[:n, :n], phi[:n, n:]
 
 
-def closed_loop(lin: Linearisation, a_d, b_d, kt: float, period_s: float) -> np.ndarray:
-    return a_d - (kt / period_s) * b_d @ lin.jacobian @ lin.c
+def period_map(lin: Linearisation, period_s: float, delay_s: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(A_d, B_1, B_2)``: one period of the linear plant when the command of sample h applies
+    ``delay_s`` after ``t_h`` (0 <= d < T): ``y_(h+1) = A_d y_h + B_1 u_(h-1) + B_2 u_h``."""
+    if not 0.0 <= delay_s < period_s:
+        raise ValueError(f"delay_s: expected 0 <= d < T = {period_s} s, got {delay_s}")
+    a_d, _ = _flow(lin, period_s)
+    a_late, b_2 = _flow(lin, period_s - delay_s)
+    if delay_s == 0.0:
+        return a_d, np.zeros_like(b_2), b_2
+    _, gamma = _flow(lin, delay_s)
+    return a_d, a_late @ gamma, b_2
+
+
+def closed_loop(lin: Linearisation, a_d, b_1, b_2, kt: float, period_s: float) -> np.ndarray:
+    """The closed loop's matrix under ``u_h = -(kT / T) A_q C y_h`` (with the last command as a
+    state when the command is delayed)."""
+    law = (kt / period_s) * lin.jacobian @ lin.c
+    if not np.any(b_1):
+        return a_d - b_2 @ law
+    n, m = b_1.shape
+    matrix = np.zeros((n + m, n + m))
+    matrix[:n, :n], matrix[:n, n:] = a_d - b_2 @ law, b_1
+    matrix[n:, :n] = -law
+    return matrix
 
 
 def spectral(matrix: np.ndarray) -> tuple[float, float]:
@@ -108,9 +133,9 @@ def spectral(matrix: np.ndarray) -> tuple[float, float]:
     return float(abs(dominant)), float(abs(np.angle(dominant)))
 
 
-def radius(lin: Linearisation, kt: float, period_s: float, maps=None) -> float:
-    a_d, b_d = maps if maps is not None else period_map(lin, period_s)
-    return spectral(closed_loop(lin, a_d, b_d, kt, period_s))[0]
+def radius(lin: Linearisation, kt: float, period_s: float, maps=None, delay_s: float = 0.0) -> float:
+    maps = maps if maps is not None else period_map(lin, period_s, delay_s)
+    return spectral(closed_loop(lin, *maps, kt, period_s))[0]
 
 
 def _bisect(stable, low: float, high: float, steps: int = 30) -> float:
@@ -135,6 +160,7 @@ class DynamicGain:
     rate_best: float
     kt_dyn: float
     rate_dyn: float
+    delay_s: float  # the command's delay after its sample in this analysis
     periods_s: list  # the period grid for kT = 1
     radii_kt1: list
     shortest_period_kt1_s: float | None  # the shortest period at which kT = 1 is stable
@@ -152,11 +178,12 @@ class DynamicGain:
         return dataclasses.asdict(self)
 
 
-def analyse(model, q_ref, params, period_s: float) -> DynamicGain:
-    """The radius against kT at ``period_s`` and against T at kT = 1 (see the module)."""
+def analyse(model, q_ref, params, period_s: float, *, delay_s: float = 0.0, periods: bool = True) -> DynamicGain:
+    """The radius against kT at ``period_s`` and (``periods``) against T at kT = 1, each with
+    the command applied ``delay_s`` after its sample (see the module)."""
     start = time.perf_counter()
     lin = linearise(model, q_ref, params)
-    maps = period_map(lin, period_s)
+    maps = period_map(lin, period_s, delay_s)
     radii, modes = [], []
     for kt in KT_GRID:
         r, angle = spectral(closed_loop(lin, *maps, kt, period_s))
@@ -182,30 +209,31 @@ def analyse(model, q_ref, params, period_s: float) -> DynamicGain:
     rate_best = radius(lin, kt_best, period_s, maps)
     kt_dyn = kt_best if kt_max is None else min(kt_best, kt_max / GAIN_MARGIN)
     rate_dyn = radius(lin, kt_dyn, period_s, maps)
-    radii_kt1 = [radius(lin, 1.0, t) for t in PERIOD_GRID_S]
+    grid_t = PERIOD_GRID_S[PERIOD_GRID_S > delay_s] if periods else PERIOD_GRID_S[:0]
+    radii_kt1 = [radius(lin, 1.0, t, delay_s=delay_s) for t in grid_t]
     # the shortest period from which on kT = 1 is stable at every longer period of the grid
     shortest, rate_short = None, None
     stable_t = np.array(radii_kt1) < 1.0
-    if stable_t[-1]:
+    if stable_t.size and stable_t[-1]:
         unstable_t = np.nonzero(~stable_t)[0]
         if not unstable_t.size:
-            shortest = float(PERIOD_GRID_S[0])
+            shortest = float(grid_t[0])
         else:
             last = int(unstable_t[-1])
-            shortest = 1.0 / _bisect(lambda inv: radius(lin, 1.0, 1.0 / inv) < 1.0,
-                                     1.0 / PERIOD_GRID_S[last + 1], 1.0 / PERIOD_GRID_S[last], steps=16)
-        rate_short = radius(lin, 1.0, shortest)
+            shortest = 1.0 / _bisect(lambda inv: radius(lin, 1.0, 1.0 / inv, delay_s=delay_s) < 1.0,
+                                     1.0 / grid_t[last + 1], 1.0 / grid_t[last], steps=16)
+        rate_short = radius(lin, 1.0, shortest, delay_s=delay_s)
     return DynamicGain(period_s=period_s, kt=KT_GRID.tolist(), radii=radii, mode_rad_s=modes, kt_max=kt_max,
                        kt_best=kt_best, rate_best=rate_best, kt_dyn=kt_dyn, rate_dyn=rate_dyn,
-                       periods_s=PERIOD_GRID_S.tolist(), radii_kt1=radii_kt1, shortest_period_kt1_s=shortest,
+                       periods_s=grid_t.tolist(), radii_kt1=radii_kt1, delay_s=delay_s, shortest_period_kt1_s=shortest,
                        rate_kt1_at_shortest=rate_short, margin=GAIN_MARGIN, seconds=time.perf_counter() - start)
 
 
-def largest_stable_kt(model, q, params, period_s: float) -> float:
+def largest_stable_kt(model, q, params, period_s: float, delay_s: float = 0.0) -> float:
     """The largest kT below which every kT is stable, the loop linearised at rest at ``q``
     (the gain-only part of :func:`analyse`, for the points along a run's way to q^r)."""
     lin = linearise(model, q, params)
-    maps = period_map(lin, period_s)
+    maps = period_map(lin, period_s, delay_s)
 
     def stable_at(kt):
         return radius(lin, kt, period_s, maps) < 1.0
@@ -233,13 +261,14 @@ class GainSchedule:
     s: list
     kt_max: list
     kt_cap: list
+    kt_online: list
     kt_dyn: float
     at_ref: DynamicGain
     seconds: float
     key: str = ""
     cached: bool = False
 
-    def cap_at(self, q) -> float:
+    def cap_at(self, q, *, online: bool = False) -> float:
         """The cap (kT) at ``q``: at ``q``'s projection ``s`` on the segment (clamped to it), the
         smaller of the caps at the two points around ``s`` (conservative between them)."""
         q_ref, q0 = np.asarray(self.q_ref), np.asarray(self.q0)
@@ -247,7 +276,8 @@ class GainSchedule:
         norm = float(span @ span)
         s = 0.0 if norm == 0 else float(np.clip((np.asarray(q) - q_ref) @ span / norm, 0.0, 1.0))
         upper = min(int(np.searchsorted(self.s, s)), len(self.s) - 1)
-        return float(min(self.kt_cap[upper], self.kt_cap[max(upper - 1, 0)]))
+        caps = self.kt_online if online else self.kt_cap
+        return float(min(caps[upper], caps[max(upper - 1, 0)]))
 
     def to_dict(self) -> dict:
         data = dataclasses.asdict(self)
@@ -258,16 +288,19 @@ class GainSchedule:
 SEGMENT_POINTS = (0.0, 0.25, 0.5, 0.75, 0.875, 0.95, 1.0)
 
 
-def schedule(model, q_ref, q0, params, period_s: float) -> GainSchedule:
+def schedule(model, q_ref, q0, params, period_s: float, delay_s: float = 0.0, *, periods: bool = False) -> GainSchedule:
     start = time.perf_counter()
     q_ref, q0 = np.asarray(q_ref, dtype=float), np.asarray(q0, dtype=float)
-    at_ref = analyse(model, q_ref, params, period_s)
-    kt_max, caps = [], []
+    at_ref = analyse(model, q_ref, params, period_s, delay_s=delay_s, periods=periods)
+    kt_max, caps, online = [], [], []
     for s in SEGMENT_POINTS:
-        largest = (at_ref.kt_max or 0.0) if s == 0.0 else largest_stable_kt(model, q_ref + s * (q0 - q_ref), params, period_s)
+        largest = (at_ref.kt_max or 0.0) if s == 0.0 else largest_stable_kt(model, q_ref + s * (q0 - q_ref), params, period_s,
+                                                                                   delay_s)
         kt_max.append(largest)
         caps.append(min(largest / GAIN_MARGIN, at_ref.kt_best))
+        online.append(min(largest / ONLINE_GAIN_MARGIN, at_ref.kt_best))
     return GainSchedule(q_ref=q_ref.tolist(), q0=q0.tolist(), s=list(SEGMENT_POINTS), kt_max=kt_max, kt_cap=caps,
+                        kt_online=online,
                         kt_dyn=min(caps), at_ref=at_ref, seconds=time.perf_counter() - start)
 
 
@@ -295,18 +328,19 @@ def cache_dir() -> Path:
     return (Path(root) if root else Path.home() / ".cache" / "skytow") / "dynamic-gain"
 
 
-def cache_key(model, q_ref, params, period_s: float) -> str:
-    content = {"version": ANALYSIS_VERSION, "period_s": float(period_s),
+def cache_key(model, q_ref, params, period_s: float, delay_s: float = 0.0, periods: bool = False) -> str:
+    content = {"version": ANALYSIS_VERSION, "period_s": float(period_s), "delay_s": float(delay_s), "periods": periods, "online_margin": ONLINE_GAIN_MARGIN,
                "q_ref": [float(x) for x in np.asarray(q_ref, dtype=float)],
                "model": [float(model.edge_m), float(model.cable_m), float(model.load_mass_kg)],
                "params": {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(params).items()}}
     return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()[:20]
 
 
-def dynamic_gain(model, q_ref, q0, params, period_s: float, *, use_cache: bool = True) -> GainSchedule:
+def dynamic_gain(model, q_ref, q0, params, period_s: float, delay_s: float = 0.0, *, periods: bool = False,
+                 use_cache: bool = True) -> GainSchedule:
     """:func:`schedule`, from the on-disk cache when this plant was analysed before (keyed by
     the plant's parameters, its geometry, q^r, q0 and T)."""
-    key = cache_key(model, list(q_ref) + list(q0), params, period_s)
+    key = cache_key(model, list(q_ref) + list(q0), params, period_s, delay_s, periods)
     path = cache_dir() / f"{key}.json"
     if use_cache and path.is_file():
         try:
@@ -316,7 +350,7 @@ def dynamic_gain(model, q_ref, q0, params, period_s: float, *, use_cache: bool =
             return GainSchedule(**data)
         except (ValueError, TypeError, KeyError):
             pass  # a damaged or older entry: computed again and rewritten
-    result = dataclasses.replace(schedule(model, q_ref, q0, params, period_s), key=key)
+    result = dataclasses.replace(schedule(model, q_ref, q0, params, period_s, delay_s, periods=periods), key=key)
     if use_cache:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)

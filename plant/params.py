@@ -47,8 +47,8 @@ class PlantParams:
     ``load_inertia_kg_m2`` None: a thin triangular plate, ``diag(m l^2/24, m l^2/24, m l^2/12)``;
     ``thrust_min_z_n`` None: ``0.1 m_L g``. ``speed_max_m_s`` None: no limit on a robot's
     commanded speed (else a longer command is cut to it, and counted). ``damping_ramp_m``
-    None: a quarter of the mean static stretch ``m_L g / (6 k_c)``. ``accel_max_m_s2`` None:
-    no setpoint shaping (the held command reaches the force loop as a step, as before issue 23).
+    None: a quarter of the mean static stretch ``m_L g / (6 k_c)``. ``accel_max_m_s2`` 0 (or
+    None): no setpoint shaping (the held command reaches the force loop as a step, as before issue 23).
     ``tension_feedforward``: ``"static"`` the static load share at the current configuration,
     ``"observer"`` the measured cable forces through ``tension_observer_rad_s``.
     ``thrust_saturation``: ``"vertical-first"`` (the vertical thrust kept, the horizontal part
@@ -104,7 +104,7 @@ class DynamicParams(PlantParams):
 
     @property
     def shaped(self) -> bool:
-        return self.accel_max_m_s2 is not None and not self.passive
+        return bool(self.accel_max_m_s2) and not self.passive
 
     def packed(self, model):
         """The kernel's parameter array (the ``PAR_*`` indices)."""

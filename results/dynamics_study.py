@@ -30,7 +30,7 @@ LINEAR_TABLE = {5.0: (0.988, 0.976), 20.0: (0.950, 0.914), 50.0: (0.876, 0.833),
                 200.0: (0.553, 0.755), 1000.0: (0.036, 0.750)}
 # The inner loop before issue 23: the measured cable forces through the observer as the
 # feedforward, no setpoint shaping, the 1e-4 m damper ramp, the thrust clipped per axis.
-OLD_INNER_LOOP = {"tension_feedforward": "observer", "accel_max_m_s2": None, "damping_ramp_m": 1e-4,
+OLD_INNER_LOOP = {"tension_feedforward": "observer", "accel_max_m_s2": 0.0, "damping_ramp_m": 1e-4,
                   "thrust_saturation": "box"}
 STIFF_CABLES = {**OLD_INNER_LOOP, "cable_stiffness_n_per_m": 1e6, "cable_damping_n_s_per_m": 200.0,
                 "damping_ramp_m": 1e-7, "tension_observer_rad_s": 0.0}

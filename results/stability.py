@@ -205,6 +205,7 @@ class StabilityOptions:
     delay_budget_ms: float | None = None
     delay_uncertainty_ms: float | None = None
     period: float | None = None
+    plant: str | None = None
     out: str = "runs/stability"
     json: bool = False
 
@@ -219,7 +220,12 @@ def stability_command(args: StabilityOptions, *, progress: Callable[[str], Calla
         _check_option(name, value, positive=positive)
     control = {"period_s": args.period, "delay_budget_ms": args.delay_budget_ms,
                "delay_uncertainty_ms": args.delay_uncertainty_ms}
-    scenario = scenarios.load_with_overrides(args.scenario, {"control": control, "network": {"latency_ms": args.latency_ms}})
+    scenario = scenarios.load_with_overrides(args.scenario, {"control": control, "network": {"latency_ms": args.latency_ms},
+                                                             "plant": {"model": args.plant}})
+    if scenario.plant.model == "dynamic":
+        from results.dynamic_stability import report
+
+        return report(scenario, Path(args.out), as_json=args.json)
     design = build.design_gain(scenario, progress=progress("mu_hat (19)"))
     offline_source = f"k* T = tau_o_bar(mu) (22), mu = {design.mu:.4g} ({design.source})"
     points = operating_points(scenario, design.tau_o_bar, offline_source)

@@ -10,6 +10,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+
+import numpy as np
 from dataclasses import dataclass
 from typing import Callable
 
@@ -62,7 +64,13 @@ class GainDesign:
     dynamic: dict | None = None
 
     def to_dict(self) -> dict:
-        return dict(self.__dict__)
+        """The fields; the dynamic plant's three only on the dynamic plant (a kinematic run's
+        summary is as it was)."""
+        data = dict(self.__dict__)
+        if self.dynamic_cap_per_s is None:
+            for key in ("requested_gain_per_s", "dynamic_cap_per_s", "dynamic"):
+                data.pop(key)
+        return data
 
     @property
     def capped(self) -> bool:
@@ -76,9 +84,13 @@ class GainDesign:
         if self.capped:
             return (f"gain capped by the dynamic plant: kT {self.requested_gain_per_s * period_s:.3g} -> "
                     f"{self.gain_per_s * period_s:.3g} (k_dyn = {self.dynamic_cap_per_s:.4g} 1/s: half the "
-                    f"largest stable kT on the way from q0 to q^r)")
+                    f"largest stable kT on the way from q0 to q^r)" + self._bound_text())
         return (f"gain within the dynamic plant's cap: kT {self.gain_per_s * period_s:.3g} <= "
-                f"{self.dynamic_cap_per_s * period_s:.3g}")
+                f"{self.dynamic_cap_per_s * period_s:.3g}" + self._bound_text())
+
+    def _bound_text(self) -> str:
+        bound = self.dynamic.get("time_optimal_s")
+        return "" if bound is None else f"; time-optimal bound under the acceleration limit {bound:.2f} s"
 
 
 @functools.lru_cache(maxsize=16)
@@ -105,16 +117,17 @@ def design_gain(scenario: Scenario, *, progress: Callable[[int, int], None] | No
             progress(control.samples, control.samples)
     gain = offline_gain_per_s(mu, control.period_s)
     requested, cap, summary = None, None, None
-    analysis = dynamic_gain(scenario)
+    analysis = dynamic_gain(scenario, "offline")
     if analysis is not None:
         requested, cap = gain, analysis.kt_dyn / control.period_s
         gain = min(gain, cap)
         at_ref = analysis.at_ref
-        summary = {"period_s": control.period_s, "kt_dyn": analysis.kt_dyn, "segment_s": analysis.s,
+        summary = {"period_s": control.period_s, "delay_s": at_ref.delay_s, "kt_dyn": analysis.kt_dyn, "segment_s": analysis.s,
                    "segment_kt_max": analysis.kt_max, "segment_kt_cap": analysis.kt_cap,
                    "kt_max_at_ref": at_ref.kt_max, "kt_best_at_ref": at_ref.kt_best, "rate_best_at_ref": at_ref.rate_best,
                    "shortest_period_kt1_s": at_ref.shortest_period_kt1_s, "margin": at_ref.margin,
-                   "key": analysis.key, "cached": analysis.cached}
+                   "key": analysis.key, "cached": analysis.cached,
+                   "time_optimal_s": time_optimal_bound_s(scenario)}
     return GainDesign(
         mu=mu, source=source, samples=samples, seed=seed, radius=radius,
         tau_s_bar=tau_s_bar(mu), tau_o_bar=tau_o_bar(mu), rho=rho(mu),
@@ -131,25 +144,48 @@ def dynamic_params(scenario: Scenario):
     return DynamicParams(**{f.name: getattr(plant, f.name) for f in dataclasses.fields(PlantParams)})
 
 
-def dynamic_gain(scenario: Scenario):
-    """The dynamic plant's own stability analysis (:mod:`plant.dynamic_stability`, cached per
-    plant), or None on the kinematic plant."""
+def time_optimal_bound_s(scenario: Scenario) -> float | None:
+    """The shortest time any strategy could take from q0 to q^r under the setpoint
+    acceleration limit: each robot from rest to rest over its straight distance, bang-bang at
+    ``[plant] accel_max_m_s2`` (``2 sqrt(D_i / a)``), the slowest robot's (None without a limit)."""
+    accel = scenario.plant.accel_max_m_s2
+    if not accel:
+        return None
+    model = model_for(scenario)
+    start = model.positions_and_jacobian_single(scenario.q0)[0].reshape(3, 3)
+    goal = model.positions_and_jacobian_single(scenario.q_ref)[0].reshape(3, 3)
+    return float(2.0 * math.sqrt(float(np.max(np.linalg.norm(start - goal, axis=1))) / accel))
+
+
+def command_delay_s(scenario: Scenario, strategy: str) -> float:
+    """When a command applies after its sample, as the dynamic plant's analysis models it:
+    with prediction the delay budget, without the latency of the loop's wireless hops (mean;
+    capped below a period, the one-period map's reach)."""
+    if scenario.control.compensation == "predict":
+        delay = delay_budget_s(scenario, strategy)
+    else:
+        delay = LOOP_HOPS[strategy] * scenario.network.latency_ms * 1e-3
+    return min(delay, 0.9 * scenario.control.period_s)
+
+
+def dynamic_gain(scenario: Scenario, strategy: str = "offline", *, periods: bool = False):
+    """The dynamic plant's own stability analysis for ``strategy``'s loop delay
+    (:mod:`plant.dynamic_stability`, cached per plant), or None on the kinematic plant."""
     if scenario.plant.model == "kinematic":
         return None
-    from plant.dynamic_stability import dynamic_gain as analyse
-
     system = scenario.system
     return _dynamic_gain((system.edge_m, system.cable_m, system.load_mass_kg), tuple(scenario.q_ref.tolist()),
-                         tuple(scenario.q0.tolist()), dynamic_params(scenario), scenario.control.period_s)
+                         tuple(scenario.q0.tolist()), dynamic_params(scenario), scenario.control.period_s,
+                         command_delay_s(scenario, strategy), periods)
 
 
 @functools.lru_cache(maxsize=8)
-def _dynamic_gain(system, q_ref, q0, params, period_s):
+def _dynamic_gain(system, q_ref, q0, params, period_s, delay_s, periods):
     from plant.dynamic_stability import dynamic_gain as analyse
 
     edge_m, cable_m, load_mass_kg = system
     model = FlyCrane(edge_m=edge_m, cable_m=cable_m, load_mass_kg=load_mass_kg)
-    return analyse(model, q_ref, q0, params, period_s)
+    return analyse(model, q_ref, q0, params, period_s, delay_s, periods=periods)
 
 
 def hold_s(scenario: Scenario) -> float:
@@ -251,7 +287,7 @@ def command_accel_m_s2(scenario: Scenario) -> float | None:
     from agents.dynamic_command import COMMAND_ACCEL_FRACTION
 
     plant = scenario.plant
-    if plant.model == "kinematic" or plant.accel_max_m_s2 is None:
+    if plant.model == "kinematic" or not plant.accel_max_m_s2:
         return None
     return COMMAND_ACCEL_FRACTION * plant.accel_max_m_s2
 
@@ -265,7 +301,7 @@ def dynamic_law(scenario: Scenario, law, *, planner: bool = False):
 
     accel = command_accel_m_s2(scenario)
     if planner:
-        return DynamicPlannerLaw(law, dynamic_gain(scenario), accel if accel is not None else math.inf)
+        return DynamicPlannerLaw(law, dynamic_gain(scenario, "online"), accel if accel is not None else math.inf)
     return law if accel is None else ShapedAgentLaw(law, accel)
 
 

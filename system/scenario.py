@@ -239,7 +239,7 @@ _POSITIVE = {("system", "edge_m"), ("system", "cable_m"), ("system", "load_mass_
              ("plant", "robot_mass_kg"), ("plant", "thrust_max_n"), ("plant", "cable_stiffness_n_per_m"),
              ("plant", "damping_ramp_m"), ("plant", "inner_loop_rad_s"), ("plant", "inner_loop_damping"),
              ("plant", "tracking_cap_m"), ("plant", "step_s"), ("plant", "speed_max_m_s"),
-             ("plant", "accel_max_m_s2"), ("plant", "jerk_max_m_s3"),
+             ("plant", "jerk_max_m_s3"),
              ("path", "switch_radius"), ("path", "circle_hz"), ("path", "max_speed_m_s"),
              ("path", "max_accel_m_s2")}
 _NON_NEGATIVE = {("control", "mu"), ("control", "delay_budget_ms"), ("control", "delay_uncertainty_ms"),
@@ -247,7 +247,8 @@ _NON_NEGATIVE = {("control", "mu"), ("control", "delay_budget_ms"), ("control", 
                  ("sensor", "noise_std"), ("sensor", "sampling_jitter_ms"),
                  ("control", "seed"), ("network", "seed"), ("sensor", "seed"),
                  ("plant", "cable_damping_n_s_per_m"), ("plant", "tension_warning_n"),
-                 ("plant", "tension_observer_rad_s"), ("plant", "tension_margin_n"), ("path", "circle_radius_m"), ("path", "min_sigma")}
+                 ("plant", "tension_observer_rad_s"), ("plant", "tension_margin_n"), ("plant", "accel_max_m_s2"),
+                 ("path", "circle_radius_m"), ("path", "min_sigma")}
 _PROBABILITIES = {("network", "loss"), ("network", "duplicate")}
 
 
