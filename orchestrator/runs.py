@@ -130,6 +130,7 @@ def run_scenario(path: Path, args: RunOptions, run_dir: Path, status, recorded: 
     out.mkdir(parents=True, exist_ok=True)
     design = build.design_gain(scenario, progress=Progress(f"{name}: mu_hat (19)", quiet=args.quiet))
     resolved = scenarios.with_overrides(scenario, {"control": {"mu": design.mu}})
+    build.dynamic_gain(resolved, "online")  # the planner's analysis into the cache before its process starts
     scenario_path = out / "scenario.json"
     scenario_path.write_text(resolved.to_json())
     strategies = _strategies(args)

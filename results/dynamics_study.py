@@ -17,13 +17,12 @@ from system import build, simulate
 from system import scenario as scenarios
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
-PLANTS = (("kinematic", {"model": "kinematic"}),
-          ("dynamic, w_n = 20 rad/s", {"model": "dynamic", "inner_loop_rad_s": 20.0}),
-          ("dynamic, w_n = 200 rad/s", {"model": "dynamic", "inner_loop_rad_s": 200.0}),
-          ("dynamic, w_n = 200 rad/s, unlimited thrust",
-           {"model": "dynamic", "inner_loop_rad_s": 200.0, "thrust_max_n": 1e6, "thrust_min_z_n": -1e6}),
-          ("dynamic, w_n = 20 rad/s, speed cut to 1 m/s",
-           {"model": "dynamic", "inner_loop_rad_s": 20.0, "speed_max_m_s": 1.0}))
+# (label, [plant] overrides, [control] overrides): the paper's plant, and the dynamic plant
+# with its defaults at the paper's T = 10 ms and at 12 ms (kT = 1 is stable from 10.6 ms on).
+PLANTS = (("kinematic", {"model": "kinematic"}, {}),
+          ("dynamic, T = 10 ms", {"model": "dynamic"}, {}),
+          ("dynamic, T = 12 ms", {"model": "dynamic"}, {"period_s": 0.012}))
+PAPER_PERIODS = 500
 BANDWIDTHS_RAD_S = (5.0, 20.0, 50.0, 100.0, 200.0, 1000.0)
 # SCIENCE-NEXT 2.5: the scalar linearised loop's decay per period at kT = 1 and kT = 0.25.
 LINEAR_TABLE = {5.0: (0.988, 0.976), 20.0: (0.950, 0.914), 50.0: (0.876, 0.833), 100.0: (0.758, 0.777),
@@ -36,20 +35,74 @@ STIFF_CABLES = {**OLD_INNER_LOOP, "cable_stiffness_n_per_m": 1e6, "cable_damping
                 "damping_ramp_m": 1e-7, "tension_observer_rad_s": 0.0}
 
 
-def paper_runs(periods: int = 60) -> list[dict]:
+def paper_runs(periods: int = PAPER_PERIODS, network: dict | None = None) -> list[dict]:
+    """The paper's two scenarios on each of :data:`PLANTS`, both strategies, each strategy's
+    gain as ``skytow run`` chooses it (on the dynamic plant: capped, docs/dynamic.md)."""
     rows = []
     for name in ("paper-near-online", "paper-far-online"):
-        base = scenarios.with_overrides(scenarios.load(SCENARIO_DIR / f"{name}.toml"), {"control": {"periods": periods}})
-        gain = build.design_gain(base).gain_per_s
-        for label, plant in PLANTS:
-            scenario = scenarios.with_overrides(base, {"plant": plant})
+        for label, plant, control in PLANTS:
+            scenario = scenarios.with_overrides(scenarios.load(SCENARIO_DIR / f"{name}.toml"), {
+                "control": {"periods": int(round(periods * 0.01 / control.get("period_s", 0.01))), **control},
+                "plant": plant, "network": network or {}})
+            design = build.design_gain(scenario)
             for strategy in ("offline", "online"):
                 start = time.perf_counter()
-                trace, runners = simulate.simulate_sampled(scenario, strategy, gain)
+                trace, runners = simulate.simulate_sampled(scenario, strategy, design.gain_per_s)
                 stats = runners["plant"].behaviour.stats().get("dynamic")
                 rows.append({"scenario": name, "plant": label, "strategy": strategy, "trace": trace, "stats": stats,
-                             "wall_s": time.perf_counter() - start})
+                             "wall_s": time.perf_counter() - start, "design": design,
+                             "bound_s": build.time_optimal_bound_s(scenario) if plant["model"] == "dynamic" else None})
     return rows
+
+
+# The inner loop's choices (docs/dynamic.md), each measured on the linearised map at q^r and
+# at the far start (thrust unlimited: the loop, not the actuators).
+DESIGNS = (("before issue 23: observer 20 rad/s, no shaping, ramp 1e-4 m", dict(OLD_INNER_LOOP)),
+           ("observer 2 rad/s, no shaping", {**OLD_INNER_LOOP, "tension_observer_rad_s": 2.0}),
+           ("observer 5 rad/s, no shaping", {**OLD_INNER_LOOP, "tension_observer_rad_s": 5.0}),
+           ("observer 100 rad/s, no shaping", {**OLD_INNER_LOOP, "tension_observer_rad_s": 100.0}),
+           ("static load share, no shaping", {**OLD_INNER_LOOP, "tension_feedforward": "static"}),
+           ("observer 20 rad/s, shaping", {"tension_feedforward": "observer"}),
+           ("observer 5 rad/s, shaping", {"tension_feedforward": "observer", "tension_observer_rad_s": 5.0}),
+           ("static load share, shaping (the default)", {}),
+           ("the default, k_c = 1e5 N/m, ramp 1e-4 m", {"cable_stiffness_n_per_m": 1e5, "damping_ramp_m": 1e-4,
+                                                        "step_s": 5e-5}),
+           ("the default, k_c = 1e5 N/m, ramp scaled", {"cable_stiffness_n_per_m": 1e5, "step_s": 5e-5}))
+
+
+def design_table() -> str:
+    from plant.dynamic_plant import DynamicParams
+    from plant import dynamic_stability as ds
+
+    far = scenarios.load(SCENARIO_DIR / "paper-far-online.toml")
+    model = build.model_for(far)
+    lines = ["| inner loop | kT max at q^r | best kT at q^r | its rate | rate at kT = 0.023 | kT max at the far start |",
+             "|" + "---|" * 6]
+    for label, plant in DESIGNS:
+        params = DynamicParams(thrust_max_n=1e6, thrust_min_z_n=-1e6, **plant)
+        at_ref = ds.analyse(model, far.q_ref, params, 0.01, periods=False)
+        lin = ds.linearise(model, far.q_ref, params)
+        start = ds.largest_stable_kt(model, far.q0, params, 0.01)
+        lines.append(f"| {label} | {at_ref.kt_max or 0:.3g} | {at_ref.kt_best:.3g} | {at_ref.rate_best:.4f} | "
+                     f"{ds.radius(lin, 0.023, 0.01):.4f} | {start:.3g} |")
+    return "\n".join(lines)
+
+
+def saturation_runs(periods: int = 60) -> str:
+    """The far scenario with the paper's gain (22), unshaped, with each thrust saturation."""
+    base = scenarios.with_overrides(scenarios.load(SCENARIO_DIR / "paper-far-online.toml"), {"control": {"periods": periods}})
+    gain = build.design_gain(base).gain_per_s
+    lines = ["| thrust saturation | final \\|e\\| | slack events | time saturated | smallest vertical thrust N |",
+             "|" + "---|" * 5]
+    for saturation in ("box", "vertical-first"):
+        scenario = scenarios.with_overrides(base, {"plant": {"model": "dynamic", **OLD_INNER_LOOP,
+                                                             "thrust_saturation": saturation}})
+        trace, runners = simulate.simulate_sampled(scenario, "offline", gain)
+        stats = runners["plant"].behaviour.stats()["dynamic"]
+        vertical = min(min(row[2::3]) for row in stats["thrust_n"])
+        lines.append(f"| {saturation} | {trace.error_norm[-1]:.3g} | {len(stats['slack_events'])} | "
+                     f"{100 * max(stats['thrust_saturated_fraction']):.0f}% | {vertical:.3g} |")
+    return "\n".join(lines)
 
 
 def fitted_rate(errors, first: int = 20) -> float:
@@ -155,8 +208,8 @@ def _cell(value, spec=".3g", none="never") -> str:
 
 
 def paper_table(rows: list[dict]) -> str:
-    lines = ["| scenario | plant | strategy | final \\|e\\| | max \\|e\\| | t(\\|e\\|<1e-6) | min tension N | slack events "
-             "| thrust saturated | max \\|q - q_kin\\| | feasible |", "|" + "---|" * 11]
+    lines = ["| scenario | plant | strategy | kT applied | final \\|e\\| | t(\\|e\\|<1e-6) | time-optimal bound | min tension N "
+             "| slack events | thrust saturated | max \\|q - q_kin\\| | feasible |", "|" + "---|" * 12]
     for row in rows:
         trace, stats = row["trace"], row["stats"]
         errors = trace.error_norm
@@ -167,8 +220,13 @@ def paper_table(rows: list[dict]) -> str:
             plant_cells = [f"{smallest:.3g}", str(len(stats["slack_events"])),
                            f"{100 * max(stats['thrust_saturated_fraction']):.0f}%",
                            _cell(stats["kinematic_distance_max"], ".3g", "-"), "yes" if stats["feasible"] else "no"]
-        lines.append(f"| {row['scenario']} | {row['plant']} | {row['strategy']} | {errors[-1]:.3g} | {max(errors):.3g} | "
-                     f"{_cell(trace.time_to_error_s(), '.2f')} | " + " | ".join(plant_cells) + " |")
+        gains = [g for g in trace.gain_per_s if g is not None]
+        period = trace.period_s
+        applied = (f"{gains[0] * period:.3g}" if len(set(gains)) <= 1 else
+                   f"{min(gains) * period:.3g}-{max(gains) * period:.3g}") if gains else "-"
+        lines.append(f"| {row['scenario']} | {row['plant']} | {row['strategy']} | {applied} | {errors[-1]:.3g} | "
+                     f"{_cell(trace.time_to_error_s(), '.2f')} | {_cell(row.get('bound_s'), '.2f', '-')} | "
+                     + " | ".join(plant_cells) + " |")
     return "\n".join(lines)
 
 
@@ -190,7 +248,7 @@ def figure(path: Path, rows: list[dict]) -> Path:
     names = sorted({row["scenario"] for row in rows}, reverse=True)
     fig, axes = plt.subplots(1, len(names), figsize=(13, 4.8), sharey=True)
     styles = {"offline": "-", "online": "--"}
-    colours = dict(zip([label for label, _ in PLANTS], ["black", "tab:red", "tab:blue", "tab:green", "tab:purple"]))
+    colours = dict(zip([label for label, _, _ in PLANTS], ["black", "tab:red", "tab:blue", "tab:green", "tab:purple"]))
     for ax, name in zip(np.atleast_1d(axes), names):
         for row in (r for r in rows if r["scenario"] == name):
             trace = row["trace"]
@@ -206,23 +264,59 @@ def figure(path: Path, rows: list[dict]) -> Path:
     return path
 
 
+NETWORKS = ((0.0, 0.0), (3.0, 0.0), (0.0, 0.05), (3.0, 0.05))
+SEEDS = (0, 1, 2)
+
+
+def network_table(periods: int = 500) -> str:
+    """The far scenario on the default dynamic plant under latency (+- 1 ms jitter when on)
+    and loss, both strategies: the median over :data:`SEEDS` of t(|e| < 1e-6), and the worst
+    slack and saturation."""
+    base = scenarios.with_overrides(scenarios.load(SCENARIO_DIR / "paper-far-online.toml"),
+                                    {"control": {"periods": periods}, "plant": {"model": "dynamic"}})
+    lines = ["| latency ms | loss | offline t(\\|e\\|<1e-6) s (median of 3 seeds) | online t s | slack events (all runs) "
+             "| thrust saturated (worst) | min tension N |", "|" + "---|" * 7]
+    for latency, loss in NETWORKS:
+        times, slack, saturated, tension = {"offline": [], "online": []}, 0, 0.0, float("inf")
+        for seed in SEEDS:
+            scenario = scenarios.with_overrides(base, {"network": {"latency_ms": latency, "jitter_ms": 1.0 if latency else 0.0,
+                                                                   "loss": loss, "seed": seed}})
+            gain = build.design_gain(scenario).gain_per_s
+            for strategy in ("offline", "online"):
+                trace, runners = simulate.simulate_sampled(scenario, strategy, gain)
+                stats = runners["plant"].behaviour.stats()["dynamic"]
+                times[strategy].append(trace.time_to_error_s() if trace.time_to_error_s() is not None else float("inf"))
+                slack += len(stats["slack_events"])
+                saturated = max(saturated, max(stats["thrust_saturated_fraction"]))
+                tension = min(tension, min(t for t in stats["min_tension_n"] if t is not None))
+            if latency == 0.0 and loss == 0.0:
+                break  # no randomness: one seed is every seed
+        lines.append(f"| {latency:g} | {loss:g} | {np.median(times['offline']):.2f} | {np.median(times['online']):.2f} | "
+                     f"{slack} | {100 * saturated:.0f}% | {tension:.3g} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m results.dynamics_study")
     parser.add_argument("--out", default="runs/dynamics", help="where the figure goes")
+    parser.add_argument("--only", choices=("paper", "design", "saturation", "network"), help="one table only")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    rows = paper_runs()
-    print(paper_table(rows))
-    walls = ", ".join(f"{row['wall_s']:.2f}" for row in rows)
-    print(f"\n(wall time per run, s: {walls})\n")
-    print(rate_table(rate_runs({}), rate_runs(STIFF_CABLES)))
-    print()
-    print(map_table(map_rates({}), map_rates({"tension_observer_rad_s": 0.0}), map_rates(STIFF_CABLES)))
-    print()
-    print(bandwidth_sweep())
-    print(f"\nwrote {figure(out / 'dynamic-vs-kinematic.png', rows)} in {time.perf_counter() - start:.0f} s")
+    if args.only in (None, "design"):
+        print(design_table(), "\n")
+    if args.only in (None, "saturation"):
+        print(saturation_runs(), "\n")
+    if args.only in (None, "network"):
+        print(network_table(), "\n")
+    if args.only in (None, "paper"):
+        rows = paper_runs()
+        print(paper_table(rows))
+        walls = ", ".join(f"{row['wall_s']:.2f}" for row in rows)
+        print(f"\n(wall time per run, s: {walls})\n")
+        print(f"wrote {figure(out / 'dynamic-vs-kinematic.png', rows)}")
+    print(f"in {time.perf_counter() - start:.0f} s")
     return 0
 
 

@@ -246,3 +246,32 @@ def test_both_strategies_reach_the_reference_from_the_far_start_within_the_plant
         assert trace.time_to_error_s() <= goal_s, strategy
         assert stats["slack_events"] == [] and max(stats["thrust_saturated_fraction"]) == 0.0
         assert min(stats["min_tension_n"]) > s.plant.tension_margin_n and stats["feasible"]
+
+
+@pytest.mark.parametrize("plant, node", [("kinematic", "agent-1"), ("kinematic", "planner"), ("dynamic", "agent-1"),
+                                         ("dynamic", "sensor")])
+def test_a_node_that_does_not_need_the_kernel_does_not_load_the_compiler(plant, node):
+    """Issue 28 item 7: reading a scenario and building a node other than the dynamic plant
+    (and the planner's first analysis) imports neither numba nor the kernel."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom system import build, scenario as scenarios\n"
+            f"s = scenarios.with_overrides(scenarios.load({FAR!r}), {{'plant': {{'model': {plant!r}}}}})\n"
+            f"build.behaviour({node!r}, s, 'online', 1.0)\n"
+            "assert 'numba' not in sys.modules and 'plant.dynamic' not in sys.modules, sorted(m for m in sys.modules "
+            "if 'numba' in m or m == 'plant.dynamic')[:5]\n")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+def test_the_dynamic_plant_s_parameters_are_light():
+    """PlantConfig and DynamicParams share plant/params.py, which packs the kernel's array
+    without importing the kernel."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom plant.params import DynamicParams\nfrom system.scenario import PlantConfig\n"
+            "from plant.model import FlyCrane\n"
+            "assert issubclass(PlantConfig, DynamicParams.__mro__[1]) and DynamicParams().packed(FlyCrane()).size == 26\n"
+            "assert 'numba' not in sys.modules and 'plant.dynamic' not in sys.modules\n")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
