@@ -1,15 +1,26 @@
 """The dynamic Fly-Crane (SCIENCE-NEXT 2.2, model D2): a rigid platform on six elastic cables
 that can go slack, three robots with mass, thrust limits and a velocity-tracking inner loop.
 
-State, ``y : ndarray, shape (49,)`` (``STATE_SIZE``), maximal coordinates in the world frame W:
+State, ``y : ndarray, shape (67,)`` (``STATE_SIZE``), maximal coordinates in the world frame W:
 
     y[0:3]   x_L    platform centroid (m)            y[3:6]   v_L      its velocity (m/s)
     y[6:10]  eta_L  unit quaternion (w, x, y, z)     y[10:13] omega_B  body rate (rad/s, in B)
     y[13:22] p      robot positions [p_1; p_2; p_3]  y[22:31] v        robot velocities
     y[31:40] r      the inner loops' position references (``dr_i = u_i``; while robot i's
                     thrust is saturated ``dr_i = v_i``, the error ``r_i - p_i`` frozen: anti-windup)
-    y[40:49] F_hat  the tension feedforward: each robot's cable force through a first-order
-                    observer, ``dF_hat = w_obs (F - F_hat)`` (``w_obs = 0``: the force itself)
+    y[40:49] F_hat  each robot's cable force through a first-order observer,
+                    ``dF_hat = w_obs (F - F_hat)`` (the feedforward with ``tension_feedforward =
+                    "observer"``; ``w_obs = 0``: the force itself)
+    y[49:58] s      the shaped velocity setpoints the force loop follows (docs/dynamic.md)
+    y[58:67] a_s    their accelerations: ``ds = a_s``, ``da_s = jerk``, with
+                    ``a_wanted = sqrt_controller(u - s)`` (ArduPilot's: linear ``(u - s) / tau``
+                    near 0, ``sqrt(2 j (|u - s| - ...))`` beyond) cut to the acceleration limit,
+                    ``jerk = 4 (a_wanted - a_s) / tau`` cut to ``jerk_max``; the limit is
+                    ``min(accel_max, the largest platform acceleration keeping every static
+                    tension above tension_margin)``, from the static load share at the cables'
+                    current geometry (``t = W^-1 (m_L g e3, 0)``, ``d t / d a = m_L W^-1[:, :3]``),
+                    never below ``0.05 accel_max``; after each RK4 step ``|a_s|`` is brought
+                    back inside it. ``accel_max = 0``: no shaping (``s = u``, ``a_s = 0``).
 
 Cable ``j`` joins robot ``CABLE_ROBOT[j]`` to vertex ``CABLE_VERTEX[j]`` (0-based), the cable
 order of ``MODEL.md`` and :meth:`plant.model.FlyCrane.cable_tensions`. A cable is a unilateral
@@ -17,12 +28,14 @@ spring-damper: with stretch ``delta = |p - a| - L``,
 ``t = 0`` if ``delta <= 0``, else ``max(0, k_c delta + c_c min(delta / delta_s, 1) d delta/dt)``:
 continuous at ``delta = 0``, and it never pushes.
 
-Robot ``i``'s inner loop (the paper's "dynamical controller", SCIENCE-NEXT 2.5) tracks the
-velocity command ``u_i`` with the tension feedforward of the measured cable forces:
-``f_cmd = m_R [K_v (u_i - v_i) + K_p sat(r_i - p_i)] + m_R g e3 + sum_j t_j u_j``,
-``K_p = w_n^2``, ``K_v = 2 zeta w_n``, then saturated: ``|f_x|, |f_y| <= f_max / 3``,
-``f_z >= f_z_min`` (default ``0.1 m_L g``: rotors push, never pull), ``|f| <= f_max`` (the
-vertical part gives way first).
+Robot ``i``'s inner loop (the paper's "dynamical controller", docs/dynamic.md) tracks the
+shaped setpoint with a tension feedforward:
+``f_cmd = m_R [K_v (s_i - v_i) + K_p sat(r_i - p_i) + a_s,i] + m_R g e3 + F_ff,i``,
+``K_p = w_n^2``, ``K_v = 2 zeta w_n``, ``F_ff`` the static load share at the current geometry
+(or the observer's ``F_hat``), then saturated: vertical first (``f_z_min <= f_z <= f_max``,
+``f_z_min`` default ``0.1 m_L g``: rotors push, never pull; the horizontal part scaled along
+its direction to ``min(f_max / 3, sqrt(f_max^2 - f_z^2))``), or (``box``, before issue 23)
+``|f_x|, |f_y| <= f_max / 3`` each and the vertical giving way first.
 
 Integration: fixed-step RK4 (:func:`integrate`), the quaternion renormalised after each step;
 the caller splits time at every instant a command changes, so the steps never straddle one.
@@ -434,12 +447,12 @@ def new_accumulators() -> np.ndarray:
 
 
 def integrate(y, u, par, verts, *, t0_s: float, dt_s: float, steps: int, acc, events, n_events: int, taut) -> int:
-    """RK4 on ``y`` (49,) in place; see :func:`_integrate`. Returns the event count."""
+    """RK4 on ``y`` (67,) in place; see :func:`_integrate`. Returns the event count."""
     return int(_integrate(y, u, par, verts, float(t0_s), float(dt_s), int(steps), acc, events, int(n_events), taut))
 
 
 def rhs(y, u, par, verts) -> tuple[np.ndarray, np.ndarray]:
-    """``(dy, diagnostics)`` at ``y`` (49,) under the commands ``u`` (9,): the kernel's RHS."""
+    """``(dy, diagnostics)`` at ``y`` (67,) under the commands ``u`` (9,): the kernel's RHS."""
     dy, diag = np.empty(STATE_SIZE), np.empty(N_DIAG)
     _rhs(np.asarray(y, dtype=float), np.asarray(u, dtype=float), par, verts, dy, diag)
     return dy, diag

@@ -30,7 +30,7 @@ def _wrench_tensions(anchors: np.ndarray, robots: np.ndarray, centre: np.ndarray
 
 
 def rest_state(model: FlyCrane, q0, params: DynamicParams) -> tuple[np.ndarray, np.ndarray]:
-    """The state (49,) at rest in ``q0``: the platform at ``q0``'s pose, each robot at ``q0``'s
+    """The state (67,) at rest in ``q0``: the platform at ``q0``'s pose, each robot at ``q0``'s
     cable angle but out along its cables by the static stretch ``t_j / k_c`` (so that the
     cables hold the platform), zero velocities, the references at the robots. Returns the
     state and the static tensions (6,) (N); a tension <= 0 (``q0`` cannot hang) is cut to 0."""
