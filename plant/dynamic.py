@@ -78,15 +78,16 @@ DIAG_TENSION, DIAG_THRUST, DIAG_SATURATED = slice(0, 6), slice(6, 15), slice(15,
 DIAG_ACCEL_LIMIT = 18
 DIAG_STATIC_TENSION = slice(19, 25)
 N_DIAG = 25
+N_WORK = 160  # _rhs's scratch space
 
 
 @njit(cache=True)
-def _static_share(y, par, verts, rot, anchors, dirs, out_t, out_x):  # pragma: no cover - compiled
+def _static_share(y, par, anchors, dirs, out_t, out_x, w):  # pragma: no cover - compiled
     """The static load share at the current geometry: the six tensions ``out_t`` that hold
     the platform still with the cables' directions ``dirs`` (6, 3) from ``anchors`` (6, 3),
     and ``out_x`` (6, 3) = W^-1[:, :3] (the tensions' change per newton of net force on the
-    platform). Returns False when the wrench matrix is singular."""
-    w = np.zeros((6, 10))
+    platform); ``w`` (6, 10) is its workspace. Returns False when the wrench matrix is singular."""
+    w[:, :] = 0.0
     for j in range(6):
         for a in range(3):
             w[a, j] = dirs[j, a]
@@ -150,10 +151,11 @@ def _sqrt_controller(error, gain, second_order_limit):  # pragma: no cover - com
 
 
 @njit(cache=True)
-def _rhs(y, u, par, verts, dy, diag):  # pragma: no cover - compiled; tested through rhs()
-    """``dy = f(y, u)`` and the diagnostics; ``verts`` (3, 3) the vertices in B."""
+def _rhs(y, u, par, verts, dy, diag, work):  # pragma: no cover - compiled; tested through rhs()
+    """``dy = f(y, u)`` and the diagnostics; ``verts`` (3, 3) the vertices in B; ``work``
+    (N_WORK,) scratch space (so that an evaluation allocates nothing)."""
     qw, qx, qy, qz = y[6], y[7], y[8], y[9]
-    rot = np.empty((3, 3))
+    rot = work[0:9].reshape((3, 3))
     rot[0, 0] = 1 - 2 * (qy * qy + qz * qz)
     rot[0, 1] = 2 * (qx * qy - qw * qz)
     rot[0, 2] = 2 * (qx * qz + qw * qy)
@@ -171,11 +173,14 @@ def _rhs(y, u, par, verts, dy, diag):  # pragma: no cover - compiled; tested thr
     wy = r10 * wbx + r11 * wby + r12 * wbz
     wz = r20 * wbx + r21 * wby + r22 * wbz
     k_c, c_c, ramp, length = par[PAR_STIFFNESS], par[PAR_DAMPING], par[PAR_RAMP], par[PAR_CABLE]
-    fl = np.zeros(3)
-    tau = np.zeros(3)
-    fc = np.zeros(9)
-    anchors = np.empty((6, 3))
-    dirs = np.empty((6, 3))
+    fl = work[9:12]
+    tau = work[12:15]
+    fc = work[15:24]
+    fl[:] = 0.0
+    tau[:] = 0.0
+    fc[:] = 0.0
+    anchors = work[24:42].reshape((6, 3))
+    dirs = work[42:60].reshape((6, 3))
     for j in range(6):
         i = (0, 0, 1, 1, 2, 2)[j]
         k = (0, 1, 1, 2, 2, 0)[j]
@@ -214,12 +219,15 @@ def _rhs(y, u, par, verts, dy, diag):  # pragma: no cover - compiled; tested thr
         fc[3 * i + 2] += fz
     m_r, m_l, g = par[PAR_ROBOT_MASS], par[PAR_LOAD_MASS], par[PAR_GRAVITY]
     shaped = par[PAR_ACCEL_MAX] > 0 and par[PAR_PASSIVE] == 0
-    static_t = np.zeros(6)
-    static_x = np.zeros((6, 3))
+    static_t = work[60:66]
+    static_x = work[66:84].reshape((6, 3))
+    static_t[:] = 0.0
+    static_x[:, :] = 0.0
     static_ok = False
     if shaped or par[PAR_STATIC_FF] > 0:
-        static_ok = _static_share(y, par, verts, rot, anchors, dirs, static_t, static_x)
-    share = np.zeros(9)  # the static load share on each robot (its cables' static forces)
+        static_ok = _static_share(y, par, anchors, dirs, static_t, static_x, work[93:153].reshape((6, 10)))
+    share = work[84:93]  # the static load share on each robot (its cables' static forces)
+    share[:] = 0.0
     for j in range(6):
         i = (0, 0, 1, 1, 2, 2)[j]
         diag[19 + j] = static_t[j]
@@ -348,9 +356,10 @@ def _integrate(y, u, par, verts, t0, dt, steps, acc, events, n_events, taut):  #
     k1, k2, k3, k4 = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     tmp = np.empty(n)
     diag = np.empty(25)
+    work = np.empty(160)
     for step in range(steps):
         t = t0 + step * dt
-        _rhs(y, u, par, verts, k1, diag)
+        _rhs(y, u, par, verts, k1, diag, work)
         for j in range(6):
             if diag[j] < acc[j]:
                 acc[j] = diag[j]
@@ -363,15 +372,15 @@ def _integrate(y, u, par, verts, t0, dt, steps, acc, events, n_events, taut):  #
         _track(y, u, diag, acc, dt, par, verts)
         for m in range(n):
             tmp[m] = y[m] + 0.5 * dt * k1[m]
-        _rhs(tmp, u, par, verts, k2, diag)
+        _rhs(tmp, u, par, verts, k2, diag, work)
         _largest_thrust(diag, acc)
         for m in range(n):
             tmp[m] = y[m] + 0.5 * dt * k2[m]
-        _rhs(tmp, u, par, verts, k3, diag)
+        _rhs(tmp, u, par, verts, k3, diag, work)
         _largest_thrust(diag, acc)
         for m in range(n):
             tmp[m] = y[m] + dt * k3[m]
-        _rhs(tmp, u, par, verts, k4, diag)
+        _rhs(tmp, u, par, verts, k4, diag, work)
         _largest_thrust(diag, acc)
         for m in range(n):
             y[m] += dt / 6.0 * (k1[m] + 2 * k2[m] + 2 * k3[m] + k4[m])
@@ -379,17 +388,48 @@ def _integrate(y, u, par, verts, t0, dt, steps, acc, events, n_events, taut):  #
         for m in range(6, 10):
             y[m] /= norm
         if par[PAR_ACCEL_MAX] > 0 and par[PAR_PASSIVE] == 0:
-            _project_shaping(y, par, verts, diag, acc)
+            _project_shaping(y, u, par, verts, diag, acc, tmp, work)
     return n_events
 
 
 @njit(cache=True)
-def _project_shaping(y, par, verts, diag, acc):  # pragma: no cover
+def _limit_at(y, par, verts, work):  # pragma: no cover - compiled
+    """The shaping's acceleration limit at ``y`` (what :func:`_rhs` writes to ``diag[18]``)."""
+    qw, qx, qy, qz = y[6], y[7], y[8], y[9]
+    rot = work[0:9].reshape((3, 3))
+    rot[0, 0] = 1 - 2 * (qy * qy + qz * qz)
+    rot[0, 1] = 2 * (qx * qy - qw * qz)
+    rot[0, 2] = 2 * (qx * qz + qw * qy)
+    rot[1, 0] = 2 * (qx * qy + qw * qz)
+    rot[1, 1] = 1 - 2 * (qx * qx + qz * qz)
+    rot[1, 2] = 2 * (qy * qz - qw * qx)
+    rot[2, 0] = 2 * (qx * qz - qw * qy)
+    rot[2, 1] = 2 * (qy * qz + qw * qx)
+    rot[2, 2] = 1 - 2 * (qx * qx + qy * qy)
+    anchors = work[24:42].reshape((6, 3))
+    dirs = work[42:60].reshape((6, 3))
+    for j in range(6):
+        i = (0, 0, 1, 1, 2, 2)[j]
+        k = (0, 1, 1, 2, 2, 0)[j]
+        norm = 0.0
+        for a in range(3):
+            anchors[j, a] = y[a] + rot[a, 0] * verts[k, 0] + rot[a, 1] * verts[k, 1] + rot[a, 2] * verts[k, 2]
+            dirs[j, a] = y[13 + 3 * i + a] - anchors[j, a]
+            norm += dirs[j, a] * dirs[j, a]
+        norm = math.sqrt(norm)
+        for a in range(3):
+            dirs[j, a] /= norm
+    static_t = work[60:66]
+    static_x = work[66:84].reshape((6, 3))
+    ok = _static_share(y, par, anchors, dirs, static_t, static_x, work[93:153].reshape((6, 10)))
+    return _accel_limit(par, ok, static_t, static_x)
+
+
+@njit(cache=True)
+def _project_shaping(y, u, par, verts, diag, acc, scratch, work):  # pragma: no cover
     """After a step: each shaped acceleration back inside the limit at the new state (RK4's
     stages may overshoot it by rounding), and the largest |a| and smallest limit kept."""
-    scratch = np.empty(y.shape[0])
-    _rhs(y, np.zeros(9), par, verts, scratch, diag)
-    limit = diag[18]
+    limit = _limit_at(y, par, verts, work)
     if limit < acc[29]:
         acc[29] = limit
     for i in range(3):
@@ -454,7 +494,7 @@ def integrate(y, u, par, verts, *, t0_s: float, dt_s: float, steps: int, acc, ev
 def rhs(y, u, par, verts) -> tuple[np.ndarray, np.ndarray]:
     """``(dy, diagnostics)`` at ``y`` (67,) under the commands ``u`` (9,): the kernel's RHS."""
     dy, diag = np.empty(STATE_SIZE), np.empty(N_DIAG)
-    _rhs(np.asarray(y, dtype=float), np.asarray(u, dtype=float), par, verts, dy, diag)
+    _rhs(np.asarray(y, dtype=float), np.asarray(u, dtype=float), par, verts, dy, diag, np.empty(N_WORK))
     return dy, diag
 
 
