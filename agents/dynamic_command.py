@@ -60,7 +60,9 @@ class ShapedAgentLaw:
     law: object
     accel_m_s2: float
 
-    def __getattr__(self, name):
+    def __getattr__(self, name):  # the wrapped law's fields (model, q_ref, robot, gain_per_s, ...)
+        if name.startswith("__") or name == "law":
+            raise AttributeError(name)  # copy and pickle look these up before the fields exist
         return getattr(self.law, name)
 
     def command(self, q_h: np.ndarray, t_s: float = 0.0) -> np.ndarray:
@@ -81,7 +83,9 @@ class DynamicPlannerLaw:
     schedule: object  # plant.dynamic_stability.GainSchedule
     accel_m_s2: float
 
-    def __getattr__(self, name):
+    def __getattr__(self, name):  # the wrapped law's fields (model, q_ref, robot, gain_per_s, ...)
+        if name.startswith("__") or name == "law":
+            raise AttributeError(name)  # copy and pickle look these up before the fields exist
         return getattr(self.law, name)
 
     def cap_per_s(self, q_h: np.ndarray) -> float:
