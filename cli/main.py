@@ -161,7 +161,11 @@ def cmd_simulate(args) -> int:
     if design is not None and strategy == "offline":
         print(f"  offline gain k* = {design.gain_per_s:.4f} 1/s (mu = {design.mu:.4f}, {design.source})")
     if design is not None and design.cap_text() is not None:
-        print(f"  {design.cap_text()}" + (" (the online planner's k_h too)" if strategy == "online" else ""))
+        print(f"  {design.cap_text()}")
+        if strategy == "online":
+            caps = build.online_cap(scenario)["kt_cap"]
+            print(f"  online k_h T capped where the load is by the dynamic plant: {caps[-1]:.3g} at q0 to {caps[0]:.3g} "
+                  "near q^r")
     errors = trace.error_norm
     print(f"  |e(0)| = {errors[0]:.4g}   |e(NT)| = {errors[-1]:.4g}   "
           f"time to |e| < 1e-6: {_seconds(trace.time_to_error_s())}")

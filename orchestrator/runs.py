@@ -192,6 +192,7 @@ def _part_summary(path: Path, resolved, design, results: dict, out: Path, run_di
         "clock": resolved.run.clock,
         "network": resolved.to_dict()["network"],
         "offline_gain": design.to_dict(),
+        **({"online_gain_cap": build.online_cap(resolved)} if resolved.plant.model == "dynamic" else {}),
         "period_s": control.period_s,
         "strategies": {s: report.strategy_summary(r, period_s=control.period_s, periods=control.periods,
                                                   clock=resolved.run.clock, compensation=control.compensation,
@@ -460,6 +461,10 @@ def _print_human(summary: dict) -> None:
               + (f", path plot {part['path_plot']}" if part.get("path_plot") else ""))
         if gain.get("dynamic_cap_per_s") is not None:
             print(f"{part['scenario']}: {cap_text(gain)}")
+        if part.get("online_gain_cap"):
+            caps = part["online_gain_cap"]["kt_cap"]
+            print(f"{part['scenario']}: online k_h T capped where the load is by the dynamic plant: {caps[-1]:.3g} at q0 "
+                  f"to {caps[0]:.3g} near q^r")
     if summary.get("recording"):
         print(f"recording {summary['recording']} (open it with: skytow view {summary['run_dir']})")
     print(f"run {summary['run_id']}: {summary['wall_s']:.1f} s, results in {summary['run_dir']}/ (summary.json)")

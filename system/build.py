@@ -157,6 +157,12 @@ def time_optimal_bound_s(scenario: Scenario) -> float | None:
     return float(2.0 * math.sqrt(float(np.max(np.linalg.norm(start - goal, axis=1))) / accel))
 
 
+def online_cap(scenario: Scenario) -> dict | None:
+    """The online planner's cap along q0 -> q^r (kT; plant.dynamic_stability), None on the kinematic plant."""
+    schedule = dynamic_gain(scenario, "online")
+    return None if schedule is None else {"s": schedule.s, "kt_cap": schedule.kt_online, "key": schedule.key}
+
+
 def command_delay_s(scenario: Scenario, strategy: str) -> float:
     """When a command applies after its sample, as the dynamic plant's analysis models it:
     with prediction the delay budget, without the latency of the loop's wireless hops (mean;

@@ -275,3 +275,10 @@ def test_the_dynamic_plant_s_parameters_are_light():
             "assert issubclass(PlantConfig, DynamicParams.__mro__[1]) and DynamicParams().packed(FlyCrane()).size == 26\n"
             "assert 'numba' not in sys.modules and 'plant.dynamic' not in sys.modules\n")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+def test_the_online_run_says_where_its_gain_is_capped(capsys):
+    assert main(["simulate", FAR, "--plant", "dynamic", "--strategy", "online", "--periods", "3"]) == 0
+    schedule = build.dynamic_gain(scenarios.with_overrides(scenarios.load(FAR), {"plant": {"model": "dynamic"}}), "online")
+    assert (f"online k_h T capped where the load is by the dynamic plant: {schedule.kt_online[-1]:.3g} at q0 to "
+            f"{schedule.kt_online[0]:.3g} near q^r") in capsys.readouterr().out
