@@ -41,7 +41,7 @@ ANALYSIS_VERSION = 2
 GAIN_MARGIN = 2.0
 # The online planner's margin: it chooses k_h per sample where it is, so it takes the fastest
 # decay the linearised loop predicts there, within this gain margin of the stability limit.
-ONLINE_GAIN_MARGIN = float(os.environ.get("SKYTOW_ONLINE_MARGIN", "1.2"))
+ONLINE_GAIN_MARGIN = 1.2
 FINITE_DIFFERENCE = 1e-7
 # kT grid of the analysis (log-spaced; the largest stable kT is refined by bisection).
 KT_GRID = np.unique(np.concatenate([np.geomspace(1e-3, 2.0, 60), [0.005, 0.01, 0.02, 0.023, 0.05, 0.1, 0.25, 1.0]]))
