@@ -19,7 +19,6 @@ def report(scenario, out: Path, *, as_json: bool = False) -> int:
     lines, result = [], {"scenario": scenario.scenario.name, "period_s": scenario.control.period_s, "strategies": {}}
     for strategy in ("offline", "online"):
         schedule = build.dynamic_gain(scenario, strategy, periods=True)
-        at_ref = schedule.at_ref
         result["strategies"][strategy] = schedule.to_dict()
         lines += _lines(scenario, strategy, schedule)
     bound = build.time_optimal_bound_s(scenario)
@@ -37,7 +36,6 @@ def report(scenario, out: Path, *, as_json: bool = False) -> int:
     for line in lines:
         print(line)
     print(f"wrote {png}, {out / 'stability-dynamic.json'}")
-    del at_ref
     return 0
 
 
