@@ -160,6 +160,12 @@ def cmd_simulate(args) -> int:
               f"{1e3 * build.delay_budget_s(scenario, strategy):.4g} ms (the delay budget)")
     if design is not None and strategy == "offline":
         print(f"  offline gain k* = {design.gain_per_s:.4f} 1/s (mu = {design.mu:.4f}, {design.source})")
+    if design is not None and design.cap_text() is not None:
+        print(f"  {design.cap_text()}")
+        if strategy == "online":
+            caps = build.online_cap(scenario)["kt_cap"]
+            print(f"  online k_h T capped where the load is by the dynamic plant: {caps[-1]:.3g} at q0 to {caps[0]:.3g} "
+                  "near q^r")
     errors = trace.error_norm
     print(f"  |e(0)| = {errors[0]:.4g}   |e(NT)| = {errors[-1]:.4g}   "
           f"time to |e| < 1e-6: {_seconds(trace.time_to_error_s())}")
@@ -509,6 +515,9 @@ def parser() -> argparse.ArgumentParser:
     stab.add_argument("--delay-uncertainty-ms", type=float,
                       help="how far the predicting loop's true delay may be from d, ms (default: the scenario's)")
     stab.add_argument("--period", type=float, help="sampling period T in s (default: the scenario's)")
+    stab.add_argument("--plant", choices=("kinematic", "dynamic"),
+                      help="dynamic: the dynamic plant's own linearised one-period map (radius against kT and T, "
+                           "the largest stable kT, the best kT, the cap k_dyn; docs/dynamic.md)")
     stab.add_argument("--out", default="runs/stability", help="writes stability.png and stability.json here "
                                                               "(default runs/stability)")
     stab.add_argument("--json", action="store_true", help="print one JSON object")

@@ -141,6 +141,7 @@ def run_scenario(path: Path, args: RunOptions, run_dir: Path, status, recorded: 
     out.mkdir(parents=True, exist_ok=True)
     design = build.design_gain(scenario, progress=Progress(f"{name}: mu_hat (19)", quiet=args.quiet))
     resolved = scenarios.with_overrides(scenario, {"control": {"mu": design.mu}})
+    build.dynamic_gain(resolved, "online")  # the planner's analysis into the cache before its process starts
     scenario_path = out / "scenario.json"
     scenario_path.write_text(resolved.to_json())
     strategies = _strategies(args)
@@ -203,6 +204,7 @@ def _part_summary(path: Path, resolved, design, results: dict, out: Path, run_di
         "clock": resolved.run.clock,
         "network": resolved.to_dict()["network"],
         "offline_gain": design.to_dict(),
+        **({"online_gain_cap": build.online_cap(resolved)} if resolved.plant.model == "dynamic" else {}),
         "period_s": control.period_s,
         "strategies": {s: report.strategy_summary(r, period_s=control.period_s, periods=control.periods,
                                                   clock=resolved.run.clock, compensation=control.compensation,
@@ -464,6 +466,13 @@ def _execute_parts(args: RunOptions, paths: list[Path], run_id: str, run_dir: Pa
     return summary
 
 
+def cap_text(gain: dict) -> str:
+    """The dynamic plant's gain cap as the status line says it (``system.build.GainDesign.cap_text``)."""
+    from system.build import GainDesign
+
+    return GainDesign(**gain).cap_text()
+
+
 def _print_human(summary: dict) -> None:
     rows = [(part["scenario"], s) for part in summary["scenarios"] for s in part["strategies"].values()]
     if rows:
@@ -476,6 +485,12 @@ def _print_human(summary: dict) -> None:
               f"({gain['source']}); plot {part['plot']}"
               + (f", tracking plot {part['tracking_plot']}" if part.get("tracking_plot") else "")
               + (f", path plot {part['path_plot']}" if part.get("path_plot") else ""))
+        if gain.get("dynamic_cap_per_s") is not None:
+            print(f"{part['scenario']}: {cap_text(gain)}")
+        if part.get("online_gain_cap"):
+            caps = part["online_gain_cap"]["kt_cap"]
+            print(f"{part['scenario']}: online k_h T capped where the load is by the dynamic plant: {caps[-1]:.3g} at q0 "
+                  f"to {caps[0]:.3g} near q^r")
     if summary.get("recording"):
         print(f"recording {summary['recording']} (open it with: skytow view {summary['run_dir']})")
     if summary.get("bus_recording"):
