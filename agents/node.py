@@ -6,7 +6,8 @@ Subscribes:
     sample: ``h``, ``t_sample_s``, ``apply_at_s`` (s), ``u`` (9,) every robot's velocity (m/s),
     ``gain_per_s`` 1/s, ``hold_s`` s. The agent takes its own three rows.
 Publishes (onboard, clean):
-    ``command/robot/<i>``, kind ``command``: the velocity robot i's inner loop tracks.
+    ``command/robot/<i>``, kind ``command``: the velocity robot i's inner loop tracks, and
+    ``apply_at_s`` the instant it applies at (with ``predict``; else the instant it is sent).
     ``event``: watchdog stops, fallback to the offline gain and back, late commands.
 
 Modes:
@@ -19,9 +20,10 @@ Modes:
 Compensation (``[control] compensation``, SCIENCE-NEXT 1.3-1.4):
 - ``none`` (the paper's): a command applies on arrival.
 - ``predict``: every command applies at its instant ``apply_at = t_h + d`` (``d`` the loop's
-  delay budget), held here until then and sent to the robot at that instant, for one hold.
-  One that arrives after its instant is late: dropped and counted (jitter becomes loss,
-  never a shifted step). The offline law (and the fallback) acts on the configuration
+  delay budget), for one hold: it goes to the robot as soon as it is computed, with its
+  ``apply_at_s``, and the plant applies it at that instant whatever its own wake-up (an agent
+  that holds it until then releases it late on a busy host). One that arrives after its
+  instant is late: dropped and counted (jitter becomes loss, never a shifted step). The offline law (and the fallback) acts on the configuration
   predicted at ``apply_at`` (:class:`agents.predict.CommandPredictor`): the agent computes the
   common law for all three robots, remembers it for its prediction, and applies its own rows,
   so the agents agree with no communication among them. In ``online`` mode the planner's
@@ -94,8 +96,8 @@ class AgentBehaviour(Behaviour):
         self.sample_time_s = sample_time_s
         self.last_measurement: tuple[float, np.ndarray] | None = None  # (t_sample_s, q)
         self.filled_in_a_row = 0
-        # Commands waiting for their instant: (apply_at_s, h, u (3,), gain_per_s), by instant.
-        self.pending: list[tuple[float, int, np.ndarray, float]] = []
+        # When the last command sent to the robot applies (with prediction, its apply_at_s):
+        # the watchdog counts from there.
         self.last_input_s: float | None = None
         self.last_planner_s: float | None = None
         self.last_h = -1
@@ -112,7 +114,7 @@ class AgentBehaviour(Behaviour):
             CommandPredictor(self.law.model).predict(self.law.q_ref + 0.01, 0.0, 0.0)
 
     def next_wakeup_s(self) -> float | None:
-        times = [self.pending[0][0]] if self.pending else []
+        times = []
         fill_in = self._fill_in_due_s()
         if fill_in is not None:
             times.append(fill_in)
@@ -137,13 +139,10 @@ class AgentBehaviour(Behaviour):
                 out.extend(self._from_measurement(now_s, message))
         while (due := self._fill_in_due_s()) is not None and not is_late(due, now_s):
             out.extend(self._fill_in(now_s, due))
-        while self.pending and not self.pending[0][0] > now_s:
-            _, h, u, gain = self.pending.pop(0)
-            out.append(self._release(now_s, h, u, gain))
         if self.moving and self.last_input_s is not None and now_s >= self.last_input_s + self.watchdog_s:
             self.moving = False
             self.counts["watchdog_stops"] += 1
-            out.append(self._command(self.last_h, np.zeros(3), 0.0))
+            out.append(self._command(self.last_h, np.zeros(3), 0.0, now_s))
             out.append(event(self.name, "warning",
                              f"watchdog: no input for {now_s - self.last_input_s:.3g} s, robot stopped"))
         return out
@@ -166,7 +165,8 @@ class AgentBehaviour(Behaviour):
         if self._late(now_s, apply_at, h, "the planner's command", out) or not self._accept(h):
             return out
         self.predictor.record(apply_at, float(body["hold_s"]), body["u"])
-        self._schedule(apply_at, h, np.asarray(body["u"][self.rows], dtype=float), float(body["gain_per_s"]))
+        out.append(self._release(now_s, h, np.asarray(body["u"][self.rows], dtype=float), float(body["gain_per_s"]),
+                                 apply_at))
         return out
 
     def _from_measurement(self, now_s: float, message: Received) -> list[Outgoing]:
@@ -210,7 +210,7 @@ class AgentBehaviour(Behaviour):
         self.predictor.record(apply_at, self.hold_s, u)
         if self.falling_back:
             self.counts["fallback_commands"] += 1
-        self._schedule(apply_at, h, u[self.rows].copy(), self.law.gain_per_s)
+        out.append(self._release(now_s, h, u[self.rows].copy(), self.law.gain_per_s, apply_at))
         return out
 
     def _fill_in_due_s(self) -> float | None:
@@ -245,7 +245,7 @@ class AgentBehaviour(Behaviour):
         self.predictor.record(apply_at_s, self.hold_s, u)
         if self.falling_back:
             self.counts["fallback_commands"] += 1
-        return [self._release(now_s, h, u[self.rows].copy(), self.law.gain_per_s)]
+        return [self._release(now_s, h, u[self.rows].copy(), self.law.gain_per_s, apply_at_s)]
 
     def _in_budget(self, now_s: float, message: Received) -> bool:
         """With scheduled application a measurement within the delay budget is never too old:
@@ -271,19 +271,20 @@ class AgentBehaviour(Behaviour):
         self.last_h = h
         return True
 
-    def _schedule(self, apply_at_s: float, h: int, u: np.ndarray, gain_per_s: float) -> None:
-        self.pending.append((apply_at_s, h, u, gain_per_s))
-        self.pending.sort(key=lambda entry: entry[0])
+    def _release(self, now_s: float, h: int, u: np.ndarray, gain_per_s: float,
+                 apply_at_s: float | None = None) -> Outgoing:
+        """The command to the robot, sent now; it applies at ``apply_at_s`` (None: on arrival)."""
+        instant = now_s if apply_at_s is None else max(now_s, apply_at_s)
+        # The watchdog counts from the last instant a command applies at, whatever the order sent.
+        self.last_input_s = instant if self.last_input_s is None else max(self.last_input_s, instant)
+        return self._command(h, u, gain_per_s, instant)
 
-    def _release(self, now_s: float, h: int, u: np.ndarray, gain_per_s: float) -> Outgoing:
-        self.last_input_s = now_s
-        return self._command(h, u, gain_per_s)
-
-    def _command(self, h: int, u: np.ndarray, gain_per_s: float) -> Outgoing:
+    def _command(self, h: int, u: np.ndarray, gain_per_s: float, apply_at_s: float) -> Outgoing:
         self.moving = bool(np.any(u))
         self.counts["commands"] += 1
         return Outgoing(f"command/robot/{self.robot}", "command", {
             "robot": self.robot, "h": h, "u": u.tolist(), "gain_per_s": gain_per_s, "hold_s": self.hold_s,
+            "apply_at_s": apply_at_s,
         })
 
     def stats(self) -> dict:

@@ -3,7 +3,8 @@
 Subscribes (onboard link, clean):
     ``command/robot/<i>`` (i = 1, 2, 3), kind ``command``: ``robot`` i, ``h`` sample index,
     ``u`` (3,) robot i's velocity in m/s, ``gain_per_s`` the gain that produced it,
-    ``hold_s`` how long the command lives from its delivery.
+    ``hold_s`` how long the command lives from its application, ``apply_at_s`` the instant it
+    applies at (``scheduled``: with ``compensation = "predict"``; else it applies on arrival).
 Publishes:
     ``truth``, kind ``truth``, at every sampling instant ``t_h``: ``h``, ``q`` (9,) the true
     configuration (rad, m), ``p`` (9,) the robots' positions (m), ``u`` (9,) the velocities
@@ -17,6 +18,15 @@ events, so ``p`` moves on straight lines and ``q`` follows by inverse kinematics
 from the previous ``q``: the motion is exact, there is no integration step. The dynamic plant
 (:mod:`plant.dynamic_plant`) integrates masses, elastic cables and the inner loops instead,
 and its events (slack cables, saturated thrust) go out as ``event`` messages.
+
+Scheduled commands (``scheduled=True``, ``compensation = "predict"``): an agent sends each
+command as soon as it is computed, and the plant applies it at its ``apply_at_s``, whatever
+its own wake-up: a step integrates from where the plant last was through every instant due
+by ``now_s`` in order (a command's application, a hold's end, a sample), so on a busy host
+whose wake-ups come late the motion and the truth at ``t_h`` are those of the exact
+instants. A command that comes after the plant has moved past its instant is late: dropped
+and counted (``late_commands``), never applied as a shifted step; a late stop (``u = 0``,
+the watchdog's) applies at once.
 """
 
 from __future__ import annotations
@@ -34,6 +44,9 @@ from transport.graph import GRAPH
 # Warn (once per crossing) when A_q gets this close to singular, or a cable goes slack.
 SIGMA_MIN_WARNING = 0.05
 TENSION_WARNING_N = 0.0
+# A scheduled command for an instant the plant has moved past by no more than this is on time:
+# the same 1 ns as the agents' and the planner's (agents.predict.ON_TIME_TOLERANCE_S).
+ON_TIME_TOLERANCE_S = 1e-9
 
 
 class PlantBehaviour(Behaviour):
@@ -50,6 +63,7 @@ class PlantBehaviour(Behaviour):
         periods: int,
         sample_time_s: Callable[[int], float],
         physics=None,
+        scheduled: bool = False,
     ):
         self.model = model
         self.physics = physics if physics is not None else KinematicPhysics(model, q0)
@@ -66,6 +80,12 @@ class PlantBehaviour(Behaviour):
         self._delay_s = [array("d") for _ in range(N_ROBOTS)]
         self._lateness_s = array("d")
         self.kinematics_failures = 0
+        # Scheduled commands not applied yet: (apply_at_s, arrival order, robot, message).
+        self.scheduled = scheduled
+        self._waiting: list[tuple[float, int, int, Received]] = []
+        self._arrivals = 0
+        self.late_commands = 0
+        self._wake_s = 0.0
         self._warned = {"singular": False, "slack": False}
         # sigma_min(A_q) and the smallest tension, and the q (its bytes) they are of (_health).
         self._health_of, self._health_values = b"", (0.0, 0.0)
@@ -95,32 +115,87 @@ class PlantBehaviour(Behaviour):
         return float(min(candidates)) if candidates else None
 
     def step(self, now_s: float, inbox: Sequence[Received]) -> list[Outgoing]:
-        out = self._advance(now_s)
+        out: list[Outgoing] = []
+        immediate = []
         for message in inbox:
-            robot = int(message.body["robot"]) - 1
-            self.u[3 * robot : 3 * robot + 3] = np.asarray(message.body["u"], dtype=float)
-            self.expires_s[robot] = message.deliver_s + float(message.body["hold_s"])
-            self.applied[robot] += 1
-            h = int(message.body["h"])
-            if 0 <= h <= self.periods and message.body["gain_per_s"] > 0:
-                self._delay_h[robot].append(h)
-                self._delay_s[robot].append(now_s - self.sample_time_s(h))
+            if self.scheduled:
+                self._wait(message, out)
+            else:
+                immediate.append(message)
+        self._wake_s = now_s
+        # The instants due by now, each at its own time (a late wake-up changes nothing). A
+        # scheduled plant stays at the last of them: a command may still come for any later
+        # instant. Commands applied on arrival apply now, so the plant moves to now first.
+        while (t := self._next_instant_s()) is not None and (t <= now_s if self.scheduled else t < now_s):
+            self._at(t, out)
+        if not self.scheduled:
+            out += self._advance(now_s)
+            for message in immediate:
+                self._apply(message, message.deliver_s, now_s)
+            self._at(now_s, out)
+        return out
+
+    def _wait(self, message: Received, out: list[Outgoing]) -> None:
+        """Keep a scheduled command for its instant, or count it late (the plant is past it)."""
+        robot = int(message.body["robot"]) - 1
+        apply_at = float(message.body["apply_at_s"])
+        if self.t_s > apply_at + ON_TIME_TOLERANCE_S:
+            if np.any(message.body["u"]):
+                self.late_commands += 1
+                if self.late_commands == 1:
+                    out.append(event(self.name, "warning",
+                                     f"robot {robot + 1}, sample {int(message.body['h'])}: the command came "
+                                     f"{1e3 * (self.t_s - apply_at):.3g} ms after its instant: dropped; "
+                                     f"later ones are counted"))
+                return
+            apply_at = self.t_s  # a stop applies at once
+        self._arrivals += 1
+        self._waiting.append((max(apply_at, self.t_s), self._arrivals, robot, message))
+        self._waiting.sort(key=lambda entry: entry[:2])
+
+    def _next_instant_s(self) -> float | None:
+        """The first instant the plant has to stop at: a waiting command's, a hold's end, a sample."""
+        times = [t for t in self.expires_s if np.isfinite(t)]
+        if self._waiting:
+            times.append(self._waiting[0][0])
+        if self.next_sample <= self.periods:
+            times.append(self.sample_time_s(self.next_sample))
+        return min(times) if times else None
+
+    def _at(self, t_s: float, out: list[Outgoing]) -> None:
+        """What happens at ``t_s``, the plant moved there: holds that end, waiting commands that
+        apply, and the sample, in that order (a sample reports the velocities in force after)."""
+        out += self._advance(t_s)
         # After the inbox: a command stepped after its hold ran out (wall time, a late step:
         # delivered at deliver_s, handed over later) moves nothing, like one that expired now.
         for robot in range(N_ROBOTS):
-            if self.expires_s[robot] <= now_s:
+            if self.expires_s[robot] <= t_s:
                 self.u[3 * robot : 3 * robot + 3] = 0.0
                 self.expires_s[robot] = np.inf
-        if self.next_sample <= self.periods and self.sample_time_s(self.next_sample) <= now_s:
-            self._lateness_s.append(now_s - self.sample_time_s(self.next_sample))
-            self.physics.sample(self.next_sample, now_s)
+        while self._waiting and self._waiting[0][0] <= t_s:
+            apply_at, _, _, message = self._waiting.pop(0)
+            self._apply(message, apply_at, apply_at)
+        if self.next_sample <= self.periods and self.sample_time_s(self.next_sample) <= t_s:
+            t_h = self.sample_time_s(self.next_sample)
+            self._lateness_s.append(self._wake_s - t_h)
+            self.physics.sample(self.next_sample, t_s)
             out.append(Outgoing("truth", "truth", {
                 "h": self.next_sample, "q": self.q.tolist(), "p": self.p.tolist(),
                 "u": self.physics.truth_velocities(self.u).tolist(),
             }))
             out.extend(self._warnings())
             self.next_sample += 1
-        return out
+
+    def _apply(self, message: Received, start_s: float, now_s: float) -> None:
+        """Put ``message``'s velocity in force from ``start_s`` (its hold counts from there)."""
+        robot = int(message.body["robot"]) - 1
+        self.u[3 * robot : 3 * robot + 3] = np.asarray(message.body["u"], dtype=float)
+        self.expires_s[robot] = start_s + float(message.body["hold_s"])
+        self.applied[robot] += 1
+        h = int(message.body["h"])
+        if 0 <= h <= self.periods and message.body["gain_per_s"] > 0:
+            self._delay_h[robot].append(h)
+            self._delay_s[robot].append(now_s - self.sample_time_s(h))
 
     def _advance(self, now_s: float) -> list[Outgoing]:
         """Let the physics move the plant from ``t_s`` to ``now_s`` under the commands in force.
@@ -178,6 +253,7 @@ class PlantBehaviour(Behaviour):
         physics = self.physics.stats()
         return {
             "commands_applied": list(self.applied),
+            "late_commands": self.late_commands,
             "kinematics_failures": self.kinematics_failures,
             "loop_delay_s": self.loop_delay_s,
             "sample_lateness_s": self.sample_lateness_s,

@@ -91,13 +91,16 @@ def plant_summary(plant_stats: dict, q: list, model=None) -> dict:
 
 def compensation_summary(counters: dict, *, mode: str, delay_budget_s: float) -> dict:
     """Delay compensation's figures: the budget, and what missed it. ``late`` counts inputs
-    dropped for arriving after their instant (at each agent, and the planner's late
-    measurements); ``filled_in`` the samples predicted from an earlier measurement instead."""
+    dropped for arriving after their instant (at each agent, the planner's late measurements,
+    and the commands that reached the plant after it had moved past their instant);
+    ``filled_in`` the samples predicted from an earlier measurement instead."""
     behaviours = {node: c.get("behaviour", {}) for node, c in counters.items()}
     agents = [b for node, b in behaviours.items() if node.startswith("agent-")]
     planner = behaviours.get("planner") or {}
+    plant = behaviours.get("plant") or {}
     return {"mode": mode, "delay_budget_ms": delay_budget_s * 1e3,
-            "late": sum(a.get("late", 0) for a in agents) + planner.get("late_measurements", 0),
+            "late": sum(a.get("late", 0) for a in agents) + planner.get("late_measurements", 0)
+            + plant.get("late_commands", 0),
             "filled_in": sum(a.get("filled_in", 0) for a in agents) + planner.get("filled_in", 0),
             "capped_gains": planner.get("capped_gains", 0)}
 

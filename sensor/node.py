@@ -12,7 +12,7 @@ the sensor's seed and ``h``; the plant exposes its truth at exactly those instan
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -39,9 +39,12 @@ class SensorBehaviour(Behaviour):
     name = "sensor"
     subscriptions, publications = GRAPH.node("sensor").subscribes, GRAPH.node("sensor").publishes
 
-    def __init__(self, *, noise_std: float = 0.0, seed: int = 0):
+    def __init__(self, *, noise_std: float = 0.0, seed: int = 0, sample_time_s: Callable[[int], float] | None = None):
         self.noise_std = noise_std
         self.seed = seed
+        # The schedule t_h: the truth of sample h is the plant's at t_h, whenever it is sent (a
+        # plant that woke late integrates to the instant). Without it, the truth's send time.
+        self.sample_time_s = sample_time_s
         self.samples = 0
 
     def next_wakeup_s(self) -> float | None:
@@ -56,7 +59,8 @@ class SensorBehaviour(Behaviour):
                 q = q + self.noise_std * _rng(self.seed, 2, h).normal(size=q.shape)
             # The sampling instant is the truth's, not our clock's: a sample that waited (a
             # partition, a busy host) must not pass for a fresh one.
-            out.append(Outgoing("measurement", "measurement", {"h": h, "t_sample_s": message.t_s, "q": q.tolist()}))
+            t_sample = message.t_s if self.sample_time_s is None else self.sample_time_s(h)
+            out.append(Outgoing("measurement", "measurement", {"h": h, "t_sample_s": t_sample, "q": q.tolist()}))
             self.samples += 1
         return out
 

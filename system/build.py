@@ -196,9 +196,10 @@ def behaviour(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -
     model, control = model_for(scenario), scenario.control
     if name == "plant":
         return PlantBehaviour(model, scenario.q0, periods=control.periods, sample_time_s=sample_schedule(scenario),
-                              physics=physics_for(scenario, model))
+                              physics=physics_for(scenario, model), scheduled=control.compensation == "predict")
     if name == "sensor":
-        return SensorBehaviour(noise_std=scenario.sensor.noise_std, seed=scenario.sensor.seed)
+        return SensorBehaviour(noise_std=scenario.sensor.noise_std, seed=scenario.sensor.seed,
+                               sample_time_s=sample_schedule(scenario))
     if name == "planner":
         law = planner_law(scenario, model)
         return PlannerBehaviour(law, hold_s=hold_s(scenario), compensation=control.compensation,

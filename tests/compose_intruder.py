@@ -28,7 +28,7 @@ OPEN_RETRY_S = 60.0
 
 
 def forged() -> dict[str, bytes]:
-    command = {"robot": 2, "h": 3, "u": [0.5, 0.5, 0.5], "gain_per_s": 25.0, "hold_s": 0.01}
+    command = {"robot": 2, "h": 3, "u": [0.5, 0.5, 0.5], "gain_per_s": 25.0, "hold_s": 0.01, "apply_at_s": 0.03}
     measurement = {"h": 3, "t_sample_s": 0.03, "q": [1.309, 1.309, 1.309, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0]}
 
     def wire(kind: str, sender: str, body: dict) -> bytes:

@@ -29,7 +29,7 @@ PASSWORDS = {name: f"pw-{name}-0123456789" for name in (*build.node_names("onlin
 
 def forged_puts() -> dict[str, bytes]:
     """Well-formed messages under legitimate sender names: only the rules can stop these."""
-    command = {"robot": 2, "h": 3, "u": [0.5, 0.5, 0.5], "gain_per_s": 25.0, "hold_s": 0.01}
+    command = {"robot": 2, "h": 3, "u": [0.5, 0.5, 0.5], "gain_per_s": 25.0, "hold_s": 0.01, "apply_at_s": 0.03}
     measurement = {"h": 3, "t_sample_s": 0.03, "q": [1.309, 1.309, 1.309, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0]}
     wire = lambda kind, sender, body: msgpack.packb(make_message(  # noqa: E731
         kind, sender=sender, seq=INTRUDER_SEQ, t_s=0.03, deliver_s=0.03, body=body).to_wire())

@@ -91,9 +91,9 @@ def test_the_offline_command_is_the_robots_rows_of_the_law(model, q_ref, robot):
     q = q_ref + OFFSET
     (command,) = node.step(0.004, [measured(q, 0, 0.0, 0.004)])
     assert command.stream == f"command/robot/{robot}" and command.kind == "command"
-    assert set(command.body) == {"robot", "h", "u", "gain_per_s", "hold_s"}
-    assert (command.body["robot"], command.body["h"], command.body["gain_per_s"], command.body["hold_s"]) == \
-        (robot, 0, K, 0.02)
+    assert set(command.body) == {"robot", "h", "u", "gain_per_s", "hold_s", "apply_at_s"}
+    assert (command.body["robot"], command.body["h"], command.body["gain_per_s"], command.body["hold_s"],
+            command.body["apply_at_s"]) == (robot, 0, K, 0.02, 0.004)  # applied on arrival: sent now
     assert np.max(np.abs(np.array(command.body["u"]) - law_oracle(model, q_ref, q)[rows(robot)])) < 1e-12
     assert node.stats()["commands"] == 1
 
@@ -133,7 +133,7 @@ def test_the_watchdog_stops_a_moving_robot_exactly_watchdog_after_its_last_input
     assert node.step(0.7, []) == []
     stop, warning = node.step(0.75, [])
     assert stop.stream == "command/robot/2"
-    assert stop.body == {"robot": 2, "h": 4, "u": [0.0, 0.0, 0.0], "gain_per_s": 0.0, "hold_s": 10.0}
+    assert stop.body == {"robot": 2, "h": 4, "u": [0.0, 0.0, 0.0], "gain_per_s": 0.0, "hold_s": 10.0, "apply_at_s": 0.75}
     assert warning.stream == "event" and warning.body["level"] == "warning" and warning.body["node"] == "agent-2"
     assert warning.body["text"] == "watchdog: no input for 0.25 s, robot stopped"
     assert node.stats()["watchdog_stops"] == 1 and node.stats()["commands"] == 2
@@ -163,7 +163,8 @@ def test_online_the_agent_relays_its_rows_of_the_plan_and_ignores_measurements(m
     node = agent(model, q_ref, robot=3, mode="online", fallback_after_s=0.05)
     u9 = np.arange(1.0, 10.0) / 100
     (command,) = node.step(0.004, [plan(u9, 0, 0.0, 0.004, gain_per_s=7.5)])
-    assert command.body == {"robot": 3, "h": 0, "u": [0.07, 0.08, 0.09], "gain_per_s": 7.5, "hold_s": T}
+    assert command.body == {"robot": 3, "h": 0, "u": [0.07, 0.08, 0.09], "gain_per_s": 7.5, "hold_s": T,
+                            "apply_at_s": 0.004}
     assert node.next_wakeup_s() == 0.004 + 3 * T  # a relayed command starts the watchdog too
     assert node.step(0.01, [measured(q_ref + OFFSET, 1, 0.01, 0.01)]) == []  # the planner will answer it
     assert node.step(0.011, [plan(u9, 0, 0.0, 0.011)]) == []  # a repeated plan is stale
@@ -229,12 +230,14 @@ def predicting(model, q_ref, robot: int = 2, **kwargs) -> AgentBehaviour:
                  sample_time_s=lambda h: h * T, **kwargs)
 
 
-def test_with_prediction_a_command_waits_for_its_instant(model, q_ref):
+def test_with_prediction_a_command_goes_out_at_once_with_its_instant(model, q_ref):
+    """Sent as soon as it is computed, with its apply_at_s: the plant applies it then (an agent
+    that held it to its instant released it late on a busy host, issue 28)."""
     node = predicting(model, q_ref)
     q = q_ref + OFFSET
-    assert node.step(0.001, [measured(q, 0, 0.0, 0.001)]) == []
-    assert node.next_wakeup_s() == 0.004
-    (command,) = node.step(0.004, [])
+    (command,) = node.step(0.001, [measured(q, 0, 0.0, 0.001)])
+    assert command.body["apply_at_s"] == 0.004 and command.body["hold_s"] == T
+    assert node.next_wakeup_s() == 0.014  # nothing more to release: sample 1's fill-in is next
     assert command.body["gain_per_s"] == K and command.body["h"] == 0
     # Nothing issued before it: the prediction is the measured q itself.
     assert np.max(np.abs(np.array(command.body["u"]) - law_oracle(model, q_ref, q)[rows(2)])) < 1e-12
@@ -254,12 +257,11 @@ def test_a_measurement_after_its_instant_is_late_dropped_and_warned_once(model, 
     assert on_time.kind == "command" and on_time.body["h"] == 2
 
 
-def test_a_planners_command_is_held_to_its_apply_at(model, q_ref):
+def test_a_planners_command_goes_to_the_robot_at_once_with_its_apply_at(model, q_ref):
     node = predicting(model, q_ref, robot=1, mode="online", fallback_after_s=0.05)
     u9 = np.arange(1.0, 10.0) / 100
-    assert node.step(0.002, [plan(u9, 0, 0.0, 0.002, apply_at_s=0.004)]) == []
-    assert node.next_wakeup_s() == 0.004
-    (command,) = node.step(0.004, [])
+    (command,) = node.step(0.002, [plan(u9, 0, 0.0, 0.002, apply_at_s=0.004)])
+    assert command.body["apply_at_s"] == 0.004 and node.next_wakeup_s() == 0.004 + 3 * T
     assert command.body["u"] == [0.01, 0.02, 0.03] and command.body["h"] == 0 and command.body["gain_per_s"] == 7.0
     out = node.step(0.02, [plan(u9, 1, 0.01, 0.02, apply_at_s=0.014)])
     assert commands(out) == [] and node.stats()["late"] == 1
@@ -313,9 +315,8 @@ def test_with_prediction_the_budget_not_max_age_says_how_old_a_sample_may_be(mod
     one is too old."""
     node = agent(model, q_ref, compensation="predict", delay_budget_s=0.004, max_age_s=0.002, watchdog_s=10.0)
     q = q_ref + OFFSET
-    node.step(0.003, [measured(q, 0, 0.0, 0.003)])
-    assert node.stats()["too_old"] == 0 and node.next_wakeup_s() == 0.004
-    assert len(commands(node.step(0.004, []))) == 1
+    assert len(commands(node.step(0.003, [measured(q, 0, 0.0, 0.003)]))) == 1
+    assert node.stats()["too_old"] == 0
     assert node.step(0.015, [measured(q, 1, 0.01, 0.015)]) == []
     assert node.stats()["too_old"] == 1 and node.stats()["late"] == 0
     plain = agent(model, q_ref, max_age_s=0.002)
@@ -331,8 +332,8 @@ def test_online_with_prediction_the_planner_has_its_budget_on_top_of_the_patienc
     assert node.step(0.3125, [measured(q, 0, 0.3125, 0.3125)]) == []
     out = node.step(0.375, [measured(q, 1, 0.375, 0.375)])
     assert events(out) == [("warning", "planner silent for 0.375 s: falling back to the offline gain")]
-    assert commands(out) == [] and node.next_wakeup_s() == 0.5  # scheduled for its instant
-    (command,) = node.step(0.5, [])
+    (command,) = commands(out)
+    assert command.body["apply_at_s"] == 0.5  # for its instant
     assert np.max(np.abs(np.array(command.body["u"]) - law_oracle(model, q_ref, q)[rows(2)])) < 1e-12
     assert command.body["gain_per_s"] == K and node.stats()["fallback_commands"] == 1
     node.step(0.625, [measured(q, 2, 0.625, 0.625)])
@@ -353,7 +354,7 @@ def test_an_agent_that_hears_the_planner_again_fills_nothing_in(model, q_ref):
     node.step(0.4375, [])
     assert node.next_wakeup_s() == 0.5625  # a fill-in is due
     node.step(0.5, [plan(np.ones(9), 4, 0.5, 0.5, apply_at_s=0.5625)])  # heard again
-    assert node.falling_back is False and node.next_wakeup_s() == 0.5625  # the plan's own instant
+    assert node.falling_back is False
     node.step(0.5625, [])
     assert node.next_wakeup_s() == 0.5625 + 10.0  # the watchdog only: no fill-in of sample 5
     assert node.stats()["filled_in"] == 0
@@ -387,8 +388,8 @@ def test_a_measurement_is_predicted_to_its_instant_by_the_model(model, q_ref):
     node.step(0.0, [measured(q0, 0, 0.0, 0.0)])
     node.step(0.004, [])
     u0 = law_oracle(model, q_ref, q0)
-    node.step(0.011, [measured(q1, 1, 0.01, 0.011)])
-    (command,) = node.step(0.014, [])
+    (command,) = node.step(0.011, [measured(q1, 1, 0.01, 0.011)])
+    assert command.body["apply_at_s"] == 0.014
     q_hat = model.inverse(model.positions(q1) + u0 * (0.014 - 0.01), q1)
     assert np.max(np.abs(np.array(command.body["u"]) - law_oracle(model, q_ref, q_hat)[rows(2)])) < 1e-9
     assert np.max(np.abs(np.array(command.body["u"]) - law_oracle(model, q_ref, q1)[rows(2)])) > 1e-6
@@ -431,8 +432,8 @@ def test_fill_ins_while_falling_back_are_fallback_commands(model, q_ref):
                  delay_budget_s=0.0625, sample_time_s=lambda h: h * 0.125, watchdog_s=10.0)
     q = q_ref + OFFSET
     out = node.step(0.375, [measured(q, 3, 0.375, 0.375)])
-    assert [level for level, _ in events(out)] == ["warning"]
-    assert len(commands(node.step(0.4375, []))) == 1
+    assert [level for level, _ in events(out)] == ["warning"] and len(commands(out)) == 1
+    assert commands(node.step(0.4375, [])) == []
     assert node.next_wakeup_s() == 0.5625
     (fill_in,) = node.step(0.5625, [])
     assert fill_in.body["h"] == 4
@@ -446,24 +447,23 @@ def test_the_budget_in_the_late_warning_is_in_milliseconds(model, q_ref):
                                        "(delay budget 9.5 ms): dropped; later ones are counted")]
 
 
-def test_held_commands_go_out_in_the_order_of_their_instants_not_of_their_arrival(model, q_ref):
-    """Two plans in one inbox, sample 1 for 0.5 s and sample 2 for 0.45 s: sample 2's goes out
-    first, at 0.45 s, and sample 1's at 0.5 s."""
+def test_plans_in_one_inbox_go_out_together_each_with_its_instant(model, q_ref):
+    """Two plans in one inbox, sample 1 for 0.5 s and sample 2 for 0.45 s: both go out at once,
+    each with its own instant (the plant applies them in the order of their instants,
+    tests/test_plant_node.py)."""
     node = predicting(model, q_ref, mode="online", fallback_after_s=10.0, watchdog_s=10.0)
     u9 = np.arange(1.0, 10.0) / 100
-    node.step(0.25, [plan(u9, 1, 0.2, 0.25, apply_at_s=0.5), plan(2 * u9, 2, 0.21, 0.25, apply_at_s=0.45)])
-    assert node.next_wakeup_s() == 0.45
-    (first,) = node.step(0.45, [])
-    (second,) = node.step(0.5, [])
-    assert (first.body["h"], second.body["h"]) == (2, 1)
+    out = node.step(0.25, [plan(u9, 1, 0.2, 0.25, apply_at_s=0.5), plan(2 * u9, 2, 0.21, 0.25, apply_at_s=0.45)])
+    assert [(c.body["h"], c.body["apply_at_s"]) for c in commands(out)] == [(1, 0.5), (2, 0.45)]
+    assert node.next_wakeup_s() == 0.5 + 10.0
 
 
 @pytest.mark.parametrize("compensation", ["none", "predict"])
 def test_warm_up_computes_and_keeps_nothing(model, q_ref, compensation):
     node = agent(model, q_ref, compensation=compensation, delay_budget_s=0.004)
-    before = (dict(node.stats()), node.last_h, node.last_measurement, list(node.pending), node.moving)
+    before = (dict(node.stats()), node.last_h, node.last_measurement, node.last_input_s, node.moving)
     node.warm_up()
-    assert (dict(node.stats()), node.last_h, node.last_measurement, list(node.pending), node.moving) == before
+    assert (dict(node.stats()), node.last_h, node.last_measurement, node.last_input_s, node.moving) == before
     assert node.next_wakeup_s() is None
 
 

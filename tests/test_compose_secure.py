@@ -120,7 +120,7 @@ def test_skytow_access_writes_private_files_and_keeps_passwords(tmp_path):
 
 def forged_puts() -> dict[str, bytes]:
     """Well-formed messages under legitimate sender names: only the rules can stop these."""
-    command = {"robot": 2, "h": 3, "u": [0.5, 0.5, 0.5], "gain_per_s": 25.0, "hold_s": 0.01}
+    command = {"robot": 2, "h": 3, "u": [0.5, 0.5, 0.5], "gain_per_s": 25.0, "hold_s": 0.01, "apply_at_s": 0.03}
     measurement = {"h": 3, "t_sample_s": 0.03, "q": [1.309, 1.309, 1.309, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0]}
 
     def wire(kind: str, sender: str, body: dict) -> bytes:

@@ -16,7 +16,7 @@ Q_REF = [1.309, 1.309, 1.309, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0]
 VALID_BODIES = {
     "truth": {"h": 3, "q": Q_REF, "p": [0.1] * 9, "u": [0.0] * 9},
     "measurement": {"h": 3, "t_sample_s": 0.03, "q": Q_REF},
-    "command": {"robot": 2, "h": 3, "u": [0.1, -0.2, 0.3], "gain_per_s": 25.0, "hold_s": 0.01},
+    "command": {"robot": 2, "h": 3, "u": [0.1, -0.2, 0.3], "gain_per_s": 25.0, "hold_s": 0.01, "apply_at_s": 0.03},
     "event": {"level": "warning", "text": "watchdog", "node": "agent-1"},
 }
 

@@ -46,7 +46,7 @@ def measurement_attacks(captured: list[bytes]) -> list[bytes]:
 
 
 def command_attacks(robot: int, sender: str, captured: list[bytes]) -> list[bytes]:
-    body = {"robot": robot, "h": 1, "u": [0.1, 0.1, 0.1], "gain_per_s": 25.0, "hold_s": 0.01}
+    body = {"robot": robot, "h": 1, "u": [0.1, 0.1, 0.1], "gain_per_s": 25.0, "hold_s": 0.01, "apply_at_s": 0.01}
     good = make_message("command", sender=sender, seq=10**6, t_s=0.0, deliver_s=0.0, body=body).to_wire()
     attacks = [b"\xff\xff", msgpack.packb(good | {"u": [0.1, 0.1]}), msgpack.packb(good | {"u": [float("inf")] * 3}),
                msgpack.packb(good | {"u": [5000.0, 0.0, 0.0]}), msgpack.packb(good | {"robot": 7}),

@@ -50,7 +50,7 @@ def say(text: str = "x") -> Outgoing:
 
 def move(u0: float) -> Outgoing:
     return Outgoing("command/robot/1", "command", {"robot": 1, "h": 0, "u": [u0, 0.0, 0.0], "gain_per_s": 1.0,
-                                                   "hold_s": 0.01})
+                                                   "hold_s": 0.01, "apply_at_s": 0.0})
 
 
 def runner_of(behaviour, links=None, late_after_s: float = 0.01) -> NodeRunner:

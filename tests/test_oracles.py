@@ -150,7 +150,8 @@ def wire(kind: str) -> dict:
     bodies = {
         "measurement": {"h": 3, "t_sample_s": 0.03, "q": q},
         "truth": {"h": 3, "q": q, "p": [0.1] * 9, "u": [0.01] * 9},
-        "command": {"robot": 2, "h": 3, "u": [0.01, -0.02, 0.0], "gain_per_s": 25.0, "hold_s": 0.01},
+        "command": {"robot": 2, "h": 3, "u": [0.01, -0.02, 0.0], "gain_per_s": 25.0, "hold_s": 0.01,
+                    "apply_at_s": 0.03},
     }
     return {"v": SCHEMA_VERSION, "kind": kind, "sender": "plant", "seq": 7, "t_s": 0.03, "deliver_s": 0.03,
             **bodies[kind]}

@@ -22,7 +22,8 @@ def events(out) -> list[tuple[str, str]]:
 
 def command(robot: int, u, *, h: int = 0, seq: int = 0):
     return make_message("command", sender=f"agent-{robot}", seq=seq, t_s=h * PERIOD_S, deliver_s=h * PERIOD_S,
-                        body={"robot": robot, "h": h, "u": list(u), "gain_per_s": 10.0, "hold_s": PERIOD_S})
+                        body={"robot": robot, "h": h, "u": list(u), "gain_per_s": 10.0, "hold_s": PERIOD_S,
+                              "apply_at_s": h * PERIOD_S})
 
 
 def inverted(model, q_ref) -> np.ndarray:

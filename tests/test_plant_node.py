@@ -24,7 +24,8 @@ def plant_at(model, q0, periods: int = 3) -> PlantBehaviour:
 
 def command(robot: int, u, *, h: int, deliver_s: float, hold_s: float = T, gain_per_s: float = 10.0):
     return make_message("command", sender=f"agent-{robot}", seq=h + 1, t_s=h * T, deliver_s=deliver_s,
-                        body={"robot": robot, "h": h, "u": list(u), "gain_per_s": gain_per_s, "hold_s": hold_s})
+                        body={"robot": robot, "h": h, "u": list(u), "gain_per_s": gain_per_s, "hold_s": hold_s,
+                              "apply_at_s": deliver_s})
 
 
 def truths(out):
@@ -118,7 +119,8 @@ def test_where_the_cables_cannot_follow_the_robots_stop_and_the_plant_carries_on
     assert plant.next_wakeup_s() == pytest.approx(2 * T)  # the stopped command's expiry is gone
     (b2,) = truths(plant.step(2 * T, []))
     assert b2["q"] == b["q"]  # stopped: it stays where the model last held
-    assert set(plant.stats()) == {"commands_applied", "kinematics_failures", "loop_delay_s", "sample_lateness_s"}
+    assert set(plant.stats()) == {"commands_applied", "kinematics_failures", "late_commands", "loop_delay_s",
+                                 "sample_lateness_s"}
     # A second command out of reach: a second failure, counted.
     plant.step(2 * T, [command(1, [1000.0, 0.0, 0.0], h=2, deliver_s=2 * T, hold_s=1.0)])
     plant.step(3 * T, [])
@@ -225,3 +227,94 @@ def test_the_middle_robots_hold_expiring_leaves_its_neighbours_commands_whole(mo
     (b,) = truths(plant.step(T, []))
     p = model.positions(q_ref) + robot_u(1, u1) * T + robot_u(2, u2) * 0.004 + robot_u(3, u3) * T
     assert np.max(np.abs(np.array(b["p"]) - p)) < ROUNDING
+
+
+# -- scheduled commands (compensation = "predict", issue 28 item 3) ------------------------------
+def scheduled(robot: int, u, *, h: int, sent_s: float, apply_at_s: float, hold_s: float = T, seq: int | None = None):
+    return make_message("command", sender=f"agent-{robot}", seq=h + 1 if seq is None else seq, t_s=sent_s,
+                        deliver_s=sent_s, body={"robot": robot, "h": h, "u": list(u), "gain_per_s": 10.0,
+                                                "hold_s": hold_s, "apply_at_s": apply_at_s})
+
+
+def scheduled_plant(model, q0, periods: int = 4) -> PlantBehaviour:
+    return PlantBehaviour(model, q0, periods=periods, sample_time_s=lambda h: h * T, scheduled=True)
+
+
+def test_a_scheduled_command_applies_at_its_instant_whatever_the_plants_wake_up(model, q_ref):
+    """Robot 1 at u1 from 4 ms for one period, robot 2 at u2 from 13 ms for 10 ms, both sent at
+    once. One plant is woken at every instant, another only at 37 ms (a busy host): both give
+    the exact truths p(t_h) = p0 + u (overlap of the hold with [0, t_h]), and the loop delays
+    are the instants' (apply_at - t_h), not the wake-up's."""
+    u1, u2 = np.array([0.02, -0.01, 0.015]), np.array([-0.01, 0.02, 0.005])
+    inbox = [scheduled(1, u1, h=0, sent_s=0.001, apply_at_s=0.004),
+             scheduled(2, u2, h=0, sent_s=0.001, apply_at_s=0.013)]
+    p0 = model.positions(q_ref)
+
+    def exact(t):
+        return p0 + robot_u(1, u1) * min(max(t - 0.004, 0.0), T) + robot_u(2, u2) * min(max(t - 0.013, 0.0), T)
+
+    on_time, late = scheduled_plant(model, q_ref), scheduled_plant(model, q_ref)
+    seen_on_time = truths(on_time.step(0.0, [])) + truths(on_time.step(0.001, inbox))
+    while (t := on_time.next_wakeup_s()) is not None and t < 0.035:
+        seen_on_time += truths(on_time.step(t, []))
+    seen_late = truths(late.step(0.0, [])) + truths(late.step(0.001, inbox)) + truths(late.step(0.037, []))
+    assert [b["h"] for b in seen_on_time] == [b["h"] for b in seen_late] == [0, 1, 2, 3]
+    for a, b in zip(seen_on_time, seen_late):
+        t_h = a["h"] * T
+        assert np.max(np.abs(np.array(a["p"]) - exact(t_h))) < ROUNDING
+        assert np.max(np.abs(np.array(b["p"]) - exact(t_h))) < ROUNDING
+        assert np.max(np.abs(np.array(b["q"]) - model.inverse(exact(t_h), q_ref))) < ROUNDING
+    # Truth u is what is in force right after t_h: at 10 ms robot 1 only, at 20 ms robot 2 only.
+    assert seen_late[1]["u"] == robot_u(1, u1).tolist() and seen_late[2]["u"] == robot_u(2, u2).tolist()
+    delays = late.stats()["loop_delay_s"]
+    assert delays[0] == [[0, pytest.approx(0.004, abs=1e-15)]] and delays[1] == [[0, pytest.approx(0.013, abs=1e-15)]]
+    assert late.stats()["sample_lateness_s"] == pytest.approx([0.0, 0.027, 0.017, 0.007], abs=1e-15)
+    assert late.stats()["late_commands"] == 0 and late.stats()["commands_applied"] == [1, 1, 0]
+
+
+def test_scheduled_commands_apply_in_the_order_of_their_instants_not_of_their_arrival(model, q_ref):
+    """Robot 1's command for 15 ms arrives before its command for 5 ms (sent later, overtaken):
+    the one for 5 ms runs until 15 ms, then the other for its hold."""
+    u_a, u_b = np.array([0.01, 0.0, 0.0]), np.array([0.0, 0.02, 0.0])
+    plant = scheduled_plant(model, q_ref)
+    plant.step(0.0, [])
+    plant.step(0.002, [scheduled(1, u_b, h=1, sent_s=0.002, apply_at_s=0.015, seq=2),
+                       scheduled(1, u_a, h=0, sent_s=0.002, apply_at_s=0.005, hold_s=0.05, seq=1)])
+    (b,) = truths(plant.step(0.02, []))[-1:]
+    p0 = model.positions(q_ref)
+    assert np.max(np.abs(np.array(b["p"]) - (p0 + robot_u(1, u_a) * 0.01 + robot_u(1, u_b) * 0.005))) < ROUNDING
+
+
+def test_a_scheduled_command_that_comes_after_the_plant_passed_its_instant_is_late(model, q_ref):
+    """The plant is at 20 ms (sample 2 sent): a command for 15 ms is late, dropped, counted and
+    warned once; a stop for 15 ms (the watchdog's) applies at once; one for 20 ms is on time."""
+    plant = scheduled_plant(model, q_ref)
+    plant.step(0.0, [])
+    u3 = np.array([0.01, 0.0, 0.0])
+    plant.step(0.001, [scheduled(1, u3, h=0, sent_s=0.001, apply_at_s=0.004, hold_s=1.0)])
+    plant.step(0.02, [])
+    out = plant.step(0.021, [scheduled(2, u3, h=1, sent_s=0.021, apply_at_s=0.015)])
+    assert [(o.body["level"], o.body["text"]) for o in out if o.kind == "event"] == [
+        ("warning", "robot 2, sample 1: the command came 5 ms after its instant: dropped; later ones are counted")]
+    assert plant.step(0.022, [scheduled(3, u3, h=1, sent_s=0.022, apply_at_s=0.015)]) == []
+    assert plant.stats()["late_commands"] == 2 and plant.stats()["commands_applied"] == [1, 0, 0]
+    plant.step(0.023, [scheduled(1, np.zeros(3), h=1, sent_s=0.023, apply_at_s=0.015, seq=5),
+                       scheduled(2, u3, h=2, sent_s=0.023, apply_at_s=0.02, seq=6)])
+    (b,) = truths(plant.step(0.03, []))
+    p0 = model.positions(q_ref)
+    # Robot 1 moved 4 -> 20 ms and stopped there (the stop at once), robot 2 from 20 ms.
+    expected = p0 + robot_u(1, u3) * 0.016 + robot_u(2, u3) * 0.01
+    assert np.max(np.abs(np.array(b["p"]) - expected)) < ROUNDING
+    assert plant.stats()["late_commands"] == 2 and plant.stats()["commands_applied"] == [2, 1, 0]
+
+
+def test_the_sensor_labels_a_truth_with_its_sampling_instant_not_its_send_time(model, q_ref):
+    """A plant that woke late sends sample 3's truth (exact at t_3) at 37 ms: the measurement's
+    t_sample_s is t_3 from the schedule; without a schedule, the truth's send time."""
+    from sensor.node import SensorBehaviour
+
+    truth = make_message("truth", sender="plant", seq=3, t_s=0.037, deliver_s=0.037,
+                         body={"h": 3, "q": q_ref.tolist(), "p": [0.0] * 9, "u": [0.0] * 9})
+    (measurement,) = SensorBehaviour(sample_time_s=lambda h: h * T).step(0.037, [truth])
+    assert measurement.body["t_sample_s"] == 3 * T and measurement.body["h"] == 3
+    assert SensorBehaviour().step(0.037, [truth])[0].body["t_sample_s"] == 0.037

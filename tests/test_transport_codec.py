@@ -50,6 +50,7 @@ def command(**overrides) -> dict:
         "u": [0.5, -1, 0.0],
         "gain_per_s": 2.0,
         "hold_s": 0.1,
+        "apply_at_s": 0.08,
     }
     msg.update(overrides)
     return msg
@@ -472,7 +473,7 @@ def test_the_field_by_field_path_takes_the_bounds_themselves():
 
 def test_describe_kinds_gives_one_line_per_payload_field_with_its_spec():
     lines = describe_kinds().split("\n")
-    assert len(lines) == 4 + 3 + 5 + 6 + 3  # truth, measurement, command, plan, event: counted in the table
+    assert len(lines) == 4 + 3 + 6 + 6 + 3  # truth, measurement, command, plan, event: counted in the table
     for line in ("truth.q: 9 floats (bounded)", "truth.p: 9 floats", "command.robot: int in {1, 2, 3}",
                  "command.u: 3 floats (bounded)", "event.text: str of 0..2000 chars", "event.node: str of 0..64 chars",
                  "command.hold_s: float > 0.0", "command.gain_per_s: float >= 0.0 and <= 1000000.0"):

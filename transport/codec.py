@@ -188,11 +188,16 @@ class Measurement(_Header, tag="measurement"):
 
 
 class Command(_Header, tag="command"):
+    """Robot i's velocity (command/robot/<i>) and the instant it applies at: with compensation
+    "predict" the plan's (t_sample_s plus the delay budget), which the plant keeps to; with
+    "none" the instant it was sent, applied on arrival."""
+
     robot: _one_of(ROBOT_IDS)
     h: SAMPLE_INDEX
     u: _vector(*(_SPEED,) * 3)
     gain_per_s: _GAIN
     hold_s: _HOLD
+    apply_at_s: _TIME
 
 
 class Plan(_Header, tag="plan"):
