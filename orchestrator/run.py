@@ -211,7 +211,7 @@ class BusRun:
         # Deaths seen by their liveliness token before their process was reaped (a killed
         # process's sockets close before it becomes a zombie): (death, pid, until), the exit
         # status filled in if the process exits by ``until`` (monotonic; later, it was alive).
-        self._unreaped: list[tuple[dict, int, float]] = []
+        self._unreaped: list[tuple[dict, int, float, dict]] = []  # death, pid, until, its event
         self.deaths: list[dict] = []
         self.rejoins: list[dict] = []
         self.incarnations = {name: 0 for name in self.nodes}
@@ -346,7 +346,7 @@ class BusRun:
                     self._record_death(name, now_s, exited.get(name))
                     if name not in exited and name in group.processes:
                         self._unreaped.append((self.deaths[-1], group.processes[name].pid,
-                                               time.monotonic() + UNREAPED_WAIT_S))
+                                               time.monotonic() + UNREAPED_WAIT_S, self.events[-1]))
                     self.dead[name] = not token
                     if name in group.processes:
                         self.buried.add(group.processes[name].pid)
@@ -359,22 +359,26 @@ class BusRun:
                 self._event("orchestrator", "info", f"node {name} rejoined at t = {now_s:.4f} s ({self.clock} time), "
                                                     f"incarnation {self.incarnations[name]}", t_s=now_s)
         pending = []
-        for death, pid, until in self._unreaped:
+        for death, pid, until, said in self._unreaped:
             process = group.processes.get(death["node"])
             if process is None or process.pid != pid or time.monotonic() > until:
                 continue  # replaced, or alive past the wait (cut off, not killed): unknown
             if process.poll() is None:
-                pending.append((death, pid, until))
+                pending.append((death, pid, until, said))
             else:
                 death["exit_status"] = process.returncode
+                said["text"] = self._death_text(death["node"], death["t_s"], process.returncode)
         self._unreaped = pending
         return died, rejoined
 
-    def _record_death(self, name: str, now_s: float, exit_status: int | None) -> None:
+    def _death_text(self, name: str, now_s: float, exit_status: int | None) -> str:
         how = "" if exit_status is None else f", exit status {exit_status}"
+        return (f"node {name} died at t = {now_s:.4f} s ({self.clock} time{how}); "
+                "the others go on, the run will end failed")
+
+    def _record_death(self, name: str, now_s: float, exit_status: int | None) -> None:
         self.deaths.append({"node": name, "t_s": now_s, "clock": self.clock, "exit_status": exit_status})
-        self._event("orchestrator", "error", f"node {name} died at t = {now_s:.4f} s ({self.clock} time{how}); "
-                                             "the others go on, the run will end failed", t_s=now_s)
+        self._event("orchestrator", "error", self._death_text(name, now_s, exit_status), t_s=now_s)
         self.status(f"{self.strategy}: node {name} died at t = {now_s:.4f} s")
 
     def _due_faults(self, now_s: float) -> list[Fault]:

@@ -184,6 +184,10 @@ def test_a_death_seen_by_its_token_before_its_process_is_reaped_gets_its_exit_st
     group.processes["sensor"].returncode = -signal.SIGKILL
     bus._watch(watcher, group, 0.13)
     assert bus.deaths == [{"node": "sensor", "t_s": 0.11, "clock": "sim", "exit_status": -signal.SIGKILL}]
+    # The death's event says the status too, as a death reaped at once does (issue 28).
+    (said,) = [e["text"] for e in bus.events if e["text"].startswith("node sensor died")]
+    assert said == (f"node sensor died at t = 0.1100 s (sim time, exit status {-signal.SIGKILL}); "
+                    "the others go on, the run will end failed")
     # Past the wait: the process that exits later is not this death's.
     monkeypatch.setattr(run_module, "UNREAPED_WAIT_S", -1.0)
     watcher.keys.discard(bus._alive_key("agent-1"))
