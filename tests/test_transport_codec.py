@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 
 import msgpack
 import numpy as np
@@ -480,6 +481,22 @@ def test_describe_kinds_gives_one_line_per_payload_field_with_its_spec():
         assert line in lines
     (level,) = [line for line in lines if line.startswith("event.level: ")]
     assert level.startswith("event.level: str in {") and all(f"'{name}'" in level for name in ("info", "warning", "error"))
+
+
+def test_describe_kinds_prints_the_event_levels_in_their_order_in_every_process():
+    """The levels in the codec's order, whatever the string hashing of the process (a set of
+    strings printed them in an order that changed from one process to the next)."""
+    import subprocess
+    import sys
+
+    from transport.codec import EVENT_LEVELS
+
+    code = "from transport.codec import describe_kinds; print(describe_kinds())"
+    outputs = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                              env={**os.environ, "PYTHONHASHSEED": str(seed)}).stdout for seed in range(6)}
+    assert len(outputs) == 1
+    (level,) = [line for line in outputs.pop().splitlines() if line.startswith("event.level: ")]
+    assert level == "event.level: str in {" + ", ".join(repr(name) for name in EVENT_LEVELS) + "}"
 
 
 def test_the_full_path_refuses_what_is_not_a_map_or_has_other_keys_naming_it():

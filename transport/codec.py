@@ -253,7 +253,8 @@ def describe_kinds() -> str:
 def _describe(info) -> str:
     kind, extra = _bare(info)
     if isinstance(kind, schema.LiteralType):
-        return f"{type(kind.values[0]).__name__} in {set(extra['choices'])}"
+        # In the schema's order (a set of strings would print in the order of the process's hashing).
+        return f"{type(kind.values[0]).__name__} in {{{', '.join(map(repr, extra['choices']))}}}"
     if isinstance(kind, schema.IntType):
         return f"int >= {kind.ge}"
     if isinstance(kind, schema.FloatType):
