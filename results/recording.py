@@ -10,7 +10,8 @@ name and ``<st>`` the strategy (``offline`` / ``online``):
 ``/<sc>/<st>/world/robots``                 the three robots (Points3D, labelled 1, 2, 3)
 ``/<sc>/<st>/world/velocity``               each robot's commanded step ``u_i T`` (Arrows3D)
 ``/<sc>/<st>/world/reference/...``          ``q^r`` as a grey ghost (static): platform,
-                                            cables, robots
+                                            cables, robots (without a tracked path; with
+                                            one the ghost is at ``q^d(t_h)``, below)
 ``/<sc>/<st>/world/path/centroid``          with a ``[path]``: the reference centroid ``q^d(t_h)``
                                             over the run, one line strip (static)
 ``/<sc>/<st>/world/path/robots``            the robots' reference positions ``h_i(q^d(t_h))``,
@@ -109,19 +110,21 @@ def _style(rec, path: str, color, radius: float, *, points: bool = False) -> Non
 
 
 def _log_world(rec, scenario: RecordedScenario, strategy: str, trace, *, dynamic: bool = False) -> None:
-    """The moving Fly-Crane as columns (one row per sample) and the static ghost of q^r; with
+    """The moving Fly-Crane as columns (one row per sample) and the static ghost of q^r (with a
+    tracked path, the ghost moving along q^d(t_h) instead); with
     ``dynamic`` the cables and robots are left to :func:`_log_dynamic`."""
     import rerun as rr
 
     world = f"/{scenario.name}/{strategy}/world"
     rec.log(world, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    ghost_vertices, ghost_robots = geometry(scenario.model, scenario.q_ref)
-    rec.log(f"{world}/reference/platform", rr.LineStrips3D([np.vstack([ghost_vertices[0], ghost_vertices[0, :1]])],
-                                                           colors=[GHOST_COLOR], radii=0.012), static=True)
-    rec.log(f"{world}/reference/cables", rr.LineStrips3D(cable_strips(ghost_vertices, ghost_robots)[0],
-                                                         colors=[GHOST_COLOR], radii=0.003), static=True)
-    rec.log(f"{world}/reference/robots", rr.Points3D(ghost_robots[0], colors=[GHOST_COLOR], radii=ROBOT_RADIUS_M),
-            static=True)
+    if trace.reference is None:  # a tracked path has its ghost at q^d(t_h) instead (_log_path)
+        ghost_vertices, ghost_robots = geometry(scenario.model, scenario.q_ref)
+        rec.log(f"{world}/reference/platform", rr.LineStrips3D([np.vstack([ghost_vertices[0], ghost_vertices[0, :1]])],
+                                                               colors=[GHOST_COLOR], radii=0.012), static=True)
+        rec.log(f"{world}/reference/cables", rr.LineStrips3D(cable_strips(ghost_vertices, ghost_robots)[0],
+                                                             colors=[GHOST_COLOR], radii=0.003), static=True)
+        rec.log(f"{world}/reference/robots", rr.Points3D(ghost_robots[0], colors=[GHOST_COLOR],
+                                                         radii=ROBOT_RADIUS_M), static=True)
     color = COLORS[strategy]
     _style(rec, f"{world}/platform", color, 0.015)
     _style(rec, f"{world}/cables", CABLE_COLOR, 0.004)

@@ -197,6 +197,8 @@ def test_a_path_records_the_reference_path_and_a_ghost_platform_moving_along_it(
         real = _strips(chunks[f"{world}/platform"], "LineStrips3D:strips")
         assert len(real) == periods + 1
         assert np.abs(np.asarray(real[0][0]) - np.asarray(ghost[0][0])).max() > 0.005
+        # The reference's ghost is the one at q^d(t_h): no second one fixed at q^r (issue 28).
+        assert not any(entity.startswith(f"{world}/reference/") for entity in chunks)
     done = subprocess.run([str(rerun_cli()), "rrd", "verify", str(path)], capture_output=True, text=True,
                           timeout=VERIFY_TIMEOUT_S)
     assert done.returncode == 0, done.stderr[-2000:]
