@@ -139,6 +139,16 @@ def cmd_simulate(args) -> int:
                                 "slack_events": plant["slack_events"]}
     if trace.reference is not None:
         result["tracking"] = report.tracking_summary(trace.tracking_error, cover_s=trace.time_to_cover_s())
+    # The verdict skytow run gives a strategy (results.report.strategy_status), and its exit status.
+    result["status"], result["status_reason"] = report.strategy_status(trace.error_norm, trace.events)
+    result["events"] = trace.events
+    exit_status = 0
+    if result["status"] == report.STATUS_DIVERGED:
+        from orchestrator.runs import EXIT_DIVERGED
+
+        exit_status = EXIT_DIVERGED
+        print(f"skytow simulate: diverged: {scenario.scenario.name} {strategy} ({result['status_reason']})",
+              file=sys.stderr)
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
@@ -151,7 +161,7 @@ def cmd_simulate(args) -> int:
         plots.path_3d(out / "path3d.png", scenario.scenario.name, [trace])
     if args.json:
         print(json.dumps(result))
-        return 0
+        return exit_status
     plant_note = "" if scenario.plant.model == "kinematic" else f", dynamic plant (w_n = {scenario.plant.inner_loop_rad_s:g} rad/s)"
     print(f"{scenario.scenario.name}: {strategy}, T = {scenario.control.period_s} s, "
           f"{scenario.control.periods} periods{plant_note}")
@@ -163,6 +173,8 @@ def cmd_simulate(args) -> int:
     errors = trace.error_norm
     print(f"  |e(0)| = {errors[0]:.4g}   |e(NT)| = {errors[-1]:.4g}   "
           f"time to |e| < 1e-6: {_seconds(trace.time_to_error_s())}")
+    why = result["status_reason"]
+    print(f"  status: {result['status']}" + (f": {why}" if why else ""))
     if trace.reference is not None:
         figures = result["tracking"]
         print(f"  tracking |q - q^d|: rms {figures['rms']:.3g}, max {figures['max']:.3g}, steady {figures['steady']:.3g}, "
@@ -175,7 +187,7 @@ def cmd_simulate(args) -> int:
         print("  " + line)
     if args.out:
         print(f"  wrote {args.out}/trace.csv, trace.json, error.png" + (", tracking.png, path3d.png" if trace.reference is not None else ""))
-    return 0
+    return exit_status
 
 
 # -- skytow path check --------------------------------------------------------------------

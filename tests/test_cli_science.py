@@ -179,3 +179,26 @@ def test_figures_writes_two_pngs(run_cli, tmp_path):
         assert png.read_bytes()[:8] == PNG_MAGIC
         assert png.stat().st_size > 10_000
     assert result.stdout.count("wrote ") == 2
+
+
+def test_simulate_gives_runs_verdict_diverged_with_runs_exit_status(run_cli):
+    """At 20 ms per hop without compensation the far online loop leaves the workspace (|e| from
+    0.386 to 6.3): `skytow run` calls it diverged (exit status 4); `skytow simulate` says the
+    same, in its text, on stderr and in its JSON, with the same reason (it used to print the
+    numbers and exit 0). The verdict is the report's own rule on the same trace."""
+    from orchestrator.runs import EXIT_DIVERGED
+    from results.report import strategy_status
+
+    far = SCENARIOS / "paper-far-online.toml"
+    args = ("simulate", far, "--strategy", "online", "--latency-ms", "20", "--mu", "1.983")
+    data = json.loads(run_cli(*args, "--json").stdout)
+    assert data["error_norm"][-1] > data["error_norm"][0] > 0.3
+    status, why = strategy_status(data["error_norm"], data["events"])
+    assert (data["status"], data["status_reason"]) == (status, why) and status == "diverged"
+    assert why.startswith("the load left the workspace: robots stopped: ")
+    text = run_cli(*args)
+    assert text.returncode == EXIT_DIVERGED, text.stderr[-2000:]
+    assert f"  status: diverged: {why}" in text.stdout.splitlines()
+    assert text.stderr.strip().splitlines()[-1] == f"skytow simulate: diverged: paper-far-online online ({why})"
+    ok = run_cli("simulate", far, "--strategy", "online", "--mu", "1.983")
+    assert ok.returncode == 0 and "  status: ok" in ok.stdout.splitlines()
