@@ -532,3 +532,28 @@ def test_the_comparators_search_reports_its_gain_and_prediction_and_a_failure_th
     assert failed.gain_per_s == 1.0 / period
     assert (f.tau_o, f.status, f.message) == (1.0, "failed", "out of reach") and f.q.tolist() == q_h.tolist()
     assert f.e_norm == float(np.linalg.norm(q_h - reference.q(t))) and f.iterations == 1
+
+
+def test_the_off_path_results_table_has_its_time_to_cover_as_simulate_prints_it():
+    """docs/paths.md's table from off the path has the run table's t(cover) column (issue 28),
+    and its R2 offline row is what the in-process run gives (time to cover, rms, steady)."""
+    from pathlib import Path
+
+    from system import build, scenario as scenarios, simulate
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "paths.md").read_text()
+    start = text.index("| path | law |")
+    import re
+
+    rows = [re.split(r"(?<!\\)\|", line)[1:-1] for line in text[start:].splitlines()[:10] if line.startswith("|")]
+    header = [cell.strip() for cell in rows[0]]
+    assert header[-1] == "t(cover)" and len(rows) == 10
+    body = {(row[0].strip(), row[1].strip()): [cell.strip() for cell in row] for row in rows[2:]}
+    q0 = [1.3289969389957472, 1.2989969389957472, 1.3189969389957472, 0.55, 0.47, 0.02, 0.01, 0.0, 0.03]
+    scenario = scenarios.with_overrides(scenarios.load(SCENARIOS / "path-r2-point-to-point.toml"),
+                                        {"initial": {"q0": tuple(q0)}, "control": {"mu": 1.9828}})
+    trace, _ = simulate.simulate_sampled(scenario, "offline", build.design_gain(scenario).gain_per_s)
+    row = body[("R2 point to point", "offline")]
+    assert row[-1] == f"{trace.time_to_cover_s():.2f} s" == "5.00 s"
+    assert float(row[2]) == pytest.approx(float(np.sqrt(np.mean(np.square(trace.tracking_error)))), rel=5e-3)
+    assert all(cells[-1] == "never" or cells[-1].endswith(" s") for cells in body.values())
