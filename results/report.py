@@ -89,6 +89,13 @@ def plant_summary(plant_stats: dict, q: list, model=None) -> dict:
             "infeasible": [f"negative tension in the taut model ({smallest:.3g} N)"] if negative else []}
 
 
+def loop_delay_spread_ms(delays) -> float | None:
+    """The spread (max - min, ms) of the loop delays ``[[h, delay_s], ...]`` per robot the
+    plant measured, None if none was applied."""
+    values = [delay for robot in delays for _, delay in robot]
+    return (max(values) - min(values)) * 1e3 if values else None
+
+
 def compensation_summary(counters: dict, *, mode: str, delay_budget_s: float) -> dict:
     """Delay compensation's figures: the budget, and what missed it. ``late`` counts inputs
     dropped for arriving after their instant (at each agent, the planner's late measurements,
@@ -148,6 +155,9 @@ def strategy_summary(result, *, period_s: float, periods: int, clock: str, compe
         summary["wall"] = {
             "one_way_latency_ms": _percentiles_ms(latencies),
             "loop_delay_ms": _percentiles_ms(delay for robot in delays for _, delay in robot),
+            # The loop delay's uncertainty measured during the run: how far apart the applied
+            # commands' delays were (0 when every one applied at its instant t_h + d).
+            "loop_delay_spread_ms": loop_delay_spread_ms(delays),
             "sample_lateness_ms": _percentiles_ms(plant.get("sample_lateness_s", [])),
             "missed_periods": missed_periods(delays, period_s=period_s, periods=periods,
                                              delay_budget_s=delay_budget_s if compensation != "none" else 0.0),
@@ -268,7 +278,8 @@ def wall_lines(rows: list[tuple[str, dict]]) -> list[str]:
         out.append(
             f"{name} {summary['strategy']}: one-way latency p50/p99 "
             f"{fmt(latency and latency['p50'], '.3f', '-')}/{fmt(latency and latency['p99'], '.3f', '-')} ms, "
-            f"loop delay p50/p99 {fmt(delay and delay['p50'], '.3f', '-')}/{fmt(delay and delay['p99'], '.3f', '-')} ms, "
+            f"loop delay p50/p99 {fmt(delay and delay['p50'], '.3f', '-')}/{fmt(delay and delay['p99'], '.3f', '-')} ms"
+            f" (spread {fmt(wall.get('loop_delay_spread_ms'), '.3g', '-')} ms), "
             f"missed periods {wall['missed_periods']}"
             + (f", budget {wall['delay_budget_ms']:.4g} ms, {wall['late']} late" if "delay_budget_ms" in wall else "")
         )

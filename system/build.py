@@ -119,15 +119,12 @@ def delay_budget_s(scenario: Scenario, strategy: str) -> float:
 
 def delay_uncertainty_s(scenario: Scenario) -> float:
     """How far the real loop delay may be from the budget (s): ``[control]
-    delay_uncertainty_ms``, and at least one period in wall time with prediction, where the
-    operating system's scheduling moves every instant (on the loaded machine a dead-beat
-    online gain on a prediction a few milliseconds off drove the load away: |e| = 2.21; the
-    planner's cap of k_h T at 0.5 is what SCIENCE-NEXT 1.5 gives for a period of mismatch)."""
-    control = scenario.control
-    uncertainty = control.delay_uncertainty_ms * 1e-3
-    if scenario.run.clock == "wall" and control.compensation == "predict":
-        uncertainty = max(uncertainty, control.period_s)
-    return uncertainty
+    delay_uncertainty_ms``. Wall time adds nothing since the robots apply every command at its
+    instant (issue 28): the loop delay the plant measures during a run is the budget exactly
+    (its spread, ``loop_delay_spread_ms`` in the summary's ``wall`` block, 0 on the loaded
+    machine), so the planner's cap rule (k_h T at 0.5 from an uncertainty of a period) has
+    nothing to act on; before, with commands released when an agent woke, it added a period."""
+    return scenario.control.delay_uncertainty_ms * 1e-3
 
 
 def sample_schedule(scenario: Scenario) -> Callable[[int], float]:

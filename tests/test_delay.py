@@ -300,6 +300,26 @@ def test_the_default_budget_is_the_networks_bound_for_the_loop():
     assert build.delay_budget_s(s, "online") == pytest.approx(0.030)
 
 
+def test_in_wall_time_the_delay_uncertainty_is_the_measured_one_not_a_period_more():
+    """Issue 28 item 4: the robots apply every command at its instant, so the loop delay the plant
+    measures is the budget exactly and its spread is what the cap rule gets: [control]
+    delay_uncertainty_ms alone (it used to add a period in wall time, capping k_h T at 0.5)."""
+    wall = far(network={"latency_ms": 5.0}, run={"clock": "wall"}, control={"compensation": "predict"})
+    assert build.delay_uncertainty_s(wall) == 0.0
+    assert build.behaviour("planner", wall, "online", 25.0).cap_per_s is None
+    said = far(network={"latency_ms": 5.0}, run={"clock": "wall"},
+               control={"compensation": "predict", "delay_uncertainty_ms": 10.0})
+    assert build.delay_uncertainty_s(said) == pytest.approx(T)
+    assert build.behaviour("planner", said, "online", 25.0).cap_per_s == pytest.approx(0.5 / T)
+
+
+def test_the_loop_delays_spread_is_max_minus_min_over_every_robot():
+    from results.report import loop_delay_spread_ms
+
+    assert loop_delay_spread_ms([[[0, 0.06], [1, 0.06]], [[0, 0.061]], []]) == pytest.approx(1.0)
+    assert loop_delay_spread_ms([[[3, 0.06]]]) == 0.0 and loop_delay_spread_ms([[], []]) is None
+
+
 @pytest.mark.parametrize(("control", "match"), [
     ({"compensation": "smith"}, r"\[control\] compensation: expected one of none, predict, got 'smith'"),
     ({"delay_budget_ms": -1.0}, r"\[control\] delay_budget_ms: expected a number >= 0, got -1.0"),
@@ -340,10 +360,12 @@ def test_in_wall_time_on_a_loaded_machine_prediction_holds_the_online_strategy(t
     assert not any(e["node"] == "plant" and e["level"] == "error" for e in online["events"])
     wall, compensation = online["wall"], online["compensation"]
     assert wall["delay_budget_ms"] == compensation["delay_budget_ms"] == pytest.approx(50.0)
-    # In wall time with prediction the delay counts as uncertain by a period: k_h T capped at 0.5.
-    assert compensation["capped_gains"] > 0 and max(g for g in online["gain"] if g is not None) <= 0.5 / T + 1e-9
+    # Every command applied at its instant (issue 28): the loop delay is the budget, its spread
+    # 0, so no cap (it was capped at 0.5 while a period of uncertainty was assumed).
+    assert wall["loop_delay_ms"]["p50"] == wall["loop_delay_ms"]["max"] == pytest.approx(50.0, abs=1e-9)
+    assert wall["loop_delay_spread_ms"] == pytest.approx(0.0, abs=1e-9)
+    assert compensation["capped_gains"] == 0
     assert wall["late"] == compensation["late"] >= 0
-    assert wall["loop_delay_ms"]["p50"] >= wall["delay_budget_ms"] - 1e-6  # applied at its instant, not before
 
 
 @pytest.mark.parametrize("strategy", ["offline", "online"])
