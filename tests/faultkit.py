@@ -43,10 +43,14 @@ def short_far_toml(name: str, periods: int, mu: float = MU, **tables: dict) -> s
 
 
 class Tap:
-    """What the orchestrator recorded from the bus, message by message."""
+    """What the orchestrator recorded from the bus, message by message. A truth is timed by its
+    own instant on the plant's clock, ``t_h = h T`` (the scenarios here have no sampling
+    jitter), not by when it was sent: in wall time a loaded plant sends the truth of ``t_h``
+    late, and a test timed from the sends measured the load (issue 28)."""
 
-    def __init__(self) -> None:
-        self.truth: dict[int, tuple[float, np.ndarray, np.ndarray]] = {}  # h -> (t_s, q, u)
+    def __init__(self, period_s: float = PERIOD_S) -> None:
+        self.period_s = period_s
+        self.truth: dict[int, tuple[float, np.ndarray, np.ndarray]] = {}  # h -> (t_h, q, u)
         self.measurements: list[float] = []  # t_sample_s of each measurement seen
         self.commands: dict[int, list[tuple[float, np.ndarray, float]]] = defaultdict(list)  # robot -> (t_s, u, gain)
         self.lock = threading.Lock()
@@ -59,7 +63,8 @@ class Tap:
         body = message.body
         with self.lock:
             if stream == "truth":
-                self.truth.setdefault(int(body["h"]), (message.t_s, np.array(body["q"]), np.array(body["u"])))
+                h = int(body["h"])
+                self.truth.setdefault(h, (h * self.period_s, np.array(body["q"]), np.array(body["u"])))
             elif stream == "measurement":
                 self.measurements.append(float(body["t_sample_s"]))
             elif stream.startswith("command/robot/"):
@@ -82,7 +87,8 @@ def bus_run(tmp_path: Path, strategy: str = "offline", *, faults=(), gain_per_s:
                  scenario_path=scenario_path, log_dir=tmp_path / "logs" / strategy,
                  listen=kwargs.pop("listen", None) or loopback_endpoint(free_tcp_port()),
                  faults=[Fault.parse(f) if isinstance(f, str) else f for f in faults], **kwargs)
-    tap = Tap()
+    assert scenario.sensor.sampling_jitter_ms == 0.0, "the tap times a truth by h T"
+    tap = Tap(scenario.control.period_s)
     original = bus._record
 
     def record(stream: str, data: bytes) -> None:
@@ -115,6 +121,14 @@ def assert_no_process_left(result: StrategyResult) -> None:
     alive = [pid for pid in pids if Path(f"/proc/{pid}").exists()
              and "nodes.main" in Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")]
     assert not alive, f"node processes left behind: {alive}"
+
+
+def applied_s(result: StrategyResult, robot: int) -> list[tuple[int, float]]:
+    """``(h, instant)`` of each command the plant applied to robot ``robot`` (1..3), on the
+    plant's own clock (``t_h`` plus the loop delay it recorded): load-proof, unlike the times
+    the orchestrator saw the messages at."""
+    delays = result.counters["plant"]["behaviour"]["loop_delay_s"][robot - 1]
+    return [(int(h), h * PERIOD_S + delay) for h, delay in delays]
 
 
 def last_moving_s(samples, robot: int) -> float | None:
