@@ -274,7 +274,7 @@ class AgentBehaviour(Behaviour):
     def _release(self, now_s: float, h: int, u: np.ndarray, gain_per_s: float,
                  apply_at_s: float | None = None) -> Outgoing:
         """The command to the robot, sent now; it applies at ``apply_at_s`` (None: on arrival)."""
-        instant = now_s if apply_at_s is None else max(now_s, apply_at_s)
+        instant = now_s if apply_at_s is None else apply_at_s  # past: the plant drops it as late
         # The watchdog counts from the last instant a command applies at, whatever the order sent.
         self.last_input_s = instant if self.last_input_s is None else max(self.last_input_s, instant)
         return self._command(h, u, gain_per_s, instant)

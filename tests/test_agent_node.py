@@ -534,3 +534,13 @@ def test_a_late_first_measurement_is_not_filled_in_after_its_instant(model, q_re
     assert node.stats()["late"] == 1
     assert commands(out) == []
     assert node.next_wakeup_s() == pytest.approx(0.015)
+
+
+def test_a_command_sent_after_its_instant_keeps_its_instant_for_the_plant_to_drop(model, q_ref):
+    """Woken 5 ms after sample 1's fill-in was due (t_1 + d = 14 ms), the agent still sends it
+    with apply_at_s 14 ms, the instant it was predicted for: the plant drops it as late rather
+    than apply it 5 ms shifted (it once went out stamped with the late wake-up)."""
+    node = predicting(model, q_ref, watchdog_s=10.0)
+    node.step(0.001, [measured(q_ref + OFFSET, 0, 0.0, 0.001)])
+    out = commands(node.step(0.019, []))
+    assert [c.body["apply_at_s"] for c in out] == [0.014]
