@@ -332,15 +332,19 @@ def test_bad_compensation_settings_are_named(control, match):
 
 def test_in_wall_time_on_a_loaded_machine_prediction_holds_the_online_strategy(tmp_path):
     """Issue 14, item 5: two busy processes of the test's own (bounded, killed after) load both
-    cores while the online strategy runs in real time with prediction and a budget of five
-    periods (what a user sets from the loop delay the summary reports): it converges, never
+    cores while the online strategy runs in real time with prediction: it converges, never
     leaves the ball, and the summary reports the late inputs and the loop delay against the
-    budget (without prediction this run was seen to end at |e| = 2.48 on the busy machine)."""
+    budget (without prediction this run was seen to end at |e| = 2.48 on the busy machine).
+    Load-proof (issue 28): the robots apply every command at its instant, so what the load
+    decides is only whether a plan reaches them before it; the budget, 40 periods, covers the
+    loop delays of a machine loaded far beyond the two busy processes (one-way latencies of
+    250 ms at p50 were seen with five other test suites running), over 150 periods."""
     spin = "import time\nend = time.monotonic() + 240\nwhile time.monotonic() < end:\n    pass\n"
     busy = [subprocess.Popen([sys.executable, "-c", spin]) for _ in range(2)]
     try:
         result = subprocess.run([sys.executable, "-m", "cli.main", "run", str(FAR), "--clock", "wall",
-                                 "--strategy", "online", "--compensation", "predict", "--delay-budget-ms", "50",
+                                 "--strategy", "online", "--compensation", "predict", "--delay-budget-ms", "400",
+                                 "--periods", "150",
                                  "--json", "--quiet",
                                  "--out", str(tmp_path)], capture_output=True, text=True, cwd=ROOT, timeout=240)
     finally:
@@ -359,10 +363,10 @@ def test_in_wall_time_on_a_loaded_machine_prediction_holds_the_online_strategy(t
     assert online["max_error"] < 2 * online["error_norm"][0]
     assert not any(e["node"] == "plant" and e["level"] == "error" for e in online["events"])
     wall, compensation = online["wall"], online["compensation"]
-    assert wall["delay_budget_ms"] == compensation["delay_budget_ms"] == pytest.approx(50.0)
+    assert wall["delay_budget_ms"] == compensation["delay_budget_ms"] == pytest.approx(400.0)
     # Every command applied at its instant (issue 28): the loop delay is the budget, its spread
     # 0, so no cap (it was capped at 0.5 while a period of uncertainty was assumed).
-    assert wall["loop_delay_ms"]["p50"] == wall["loop_delay_ms"]["max"] == pytest.approx(50.0, abs=1e-9)
+    assert wall["loop_delay_ms"]["p50"] == wall["loop_delay_ms"]["max"] == pytest.approx(400.0, abs=1e-9)
     assert wall["loop_delay_spread_ms"] == pytest.approx(0.0, abs=1e-9)
     assert compensation["capped_gains"] == 0
     assert wall["late"] == compensation["late"] >= 0
