@@ -549,6 +549,7 @@ class BusRun:
 
     def _drive_wall(self, session: zenoh.Session, watcher: LivelinessWatcher, group: ProcessGroup) -> None:
         t0 = time.time() + WALL_START_DELAY_S
+        self.wall_t0_unix_s = t0  # the nodes' clock is time.time() - t0 (a test marks its faults on it)
         session.put(self.prefix + "ctl/start", control.pack("start", t0_unix_s=t0))
         end_s = build.end_time_s(self.scenario)
         rejoins_told, next_look = 0, time.monotonic()

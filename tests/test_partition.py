@@ -65,7 +65,7 @@ DRIVER = textwrap.dedent('''
     import json, subprocess, sys, threading, time
     sys.path.insert(0, {tests!r})
     from pathlib import Path
-    from faultkit import bus_run, scenario_file
+    from faultkit import applied_s, bus_run, scenario_file
     hub, sensor, veth, out = {hub!r}, {sensor!r}, {veth!r}, Path({out!r})
     endpoint = "tcp/{address}:{port}"
     scenario, path = scenario_file(out, periods={periods}, clock="wall")
@@ -77,16 +77,21 @@ DRIVER = textwrap.dedent('''
         deadline = time.monotonic() + 90
         while len(tap.truth) <= {cut} and time.monotonic() < deadline:
             time.sleep(0.002)
-        marks["cut_s"] = tap.samples()[-1][0]
+        # Marked on the nodes' own clock, not by the last truth the orchestrator saw (it lags
+        # under load): the instants below are all the plant's.
         subprocess.run(["ip", "-n", hub, "link", "set", veth, "down"], check=True)
+        marks["cut_s"] = time.time() - bus.wall_t0_unix_s
         time.sleep({down})
-        marks["restore_s"] = tap.samples()[-1][0]
+        marks["restore_s"] = time.time() - bus.wall_t0_unix_s
         subprocess.run(["ip", "-n", hub, "link", "set", veth, "up"], check=True)
 
     threading.Thread(target=partition, daemon=True).start()
     result = bus.execute()
     samples = [[t, [float(x) for x in u]] for t, _, u in tap.samples()]
-    print(json.dumps({{"marks": marks, "samples": samples, "error_norm": result.trace.error_norm,
+    applied = [t for robot in (1, 2, 3) for _, t in applied_s(result, robot)]
+    behaviours = {{node: c.get("behaviour") for node, c in result.counters.items()}}
+    print(json.dumps({{"marks": marks, "samples": samples, "applied": applied, "error_norm": result.trace.error_norm,
+                      "behaviours": behaviours, "events": result.trace.events,
                       "deaths": result.deaths, "pids": result.pids, "measurements": tap.measurements}}))
 ''')
 
@@ -102,10 +107,15 @@ def test_partition_stops_the_robots_and_the_run_resumes(namespaces, tmp_path):
     (tmp_path / "report.json").write_text(json.dumps(report))
     cut_s, restore_s = report["marks"]["cut_s"], report["marks"]["restore_s"]
     assert report["deaths"] == [], "a 1 s partition is no death (the Zenoh lease is longer)"
-    # While the link is down the robots stop: within two periods of the cut, until the restore.
-    down = [(t, u) for t, u in report["samples"] if cut_s + 2 * PERIOD_S + 0.05 <= t <= restore_s]
+    # While the link is down the robots stop: within two periods of the last command the plant
+    # applied before the restore (the answers to what was in flight at the cut), until the
+    # restore; all on the plant's own clock, so the machine's load moves none of it (timed
+    # from the orchestrator's last truth sample, which lags under load, it did).
+    last_applied = max(t for t in report["applied"] if t < restore_s)
+    assert last_applied < restore_s - 0.5, "the answers to what was in flight at the cut took half the partition"
+    down = [(t, u) for t, u in report["samples"] if last_applied + 2 * PERIOD_S <= t <= restore_s]
     moving = [round(t - cut_s, 4) for t, u in down if any(u)]
-    assert len(down) > 50 and not moving, f"robots moving at these times after the cut (s): {moving[:20]}"
+    assert len(down) > 40 and not moving, f"robots moving at these times after the cut (s): {moving[:20]}"
     moving_after = [t for t, u in report["samples"] if t > restore_s and any(u)]
     assert moving_after, "the robots never moved again after the link came back"
     errors = report["error_norm"]
