@@ -80,7 +80,7 @@ class PlantBehaviour(Behaviour):
         self._delay_s = [array("d") for _ in range(N_ROBOTS)]
         self._lateness_s = array("d")
         self.kinematics_failures = 0
-        # Scheduled commands not applied yet: (apply_at_s, arrival order, robot, message).
+        # Scheduled commands not applied yet: (apply_at_s, arrival order, robot, message, on time).
         self.scheduled = scheduled
         self._waiting: list[tuple[float, int, int, Received]] = []
         self._arrivals = 0
@@ -148,9 +148,13 @@ class PlantBehaviour(Behaviour):
                                      f"{1e3 * (self.t_s - apply_at):.3g} ms after its instant: dropped; "
                                      f"later ones are counted"))
                 return
-            apply_at = self.t_s  # a stop applies at once
+            # A stop (the watchdog's, or a law's u = 0 at q^r) applies at once: it is no step of
+            # the loop, and its delay is not the loop's.
+            apply_at, on_time = self.t_s, False
+        else:
+            on_time = True
         self._arrivals += 1
-        self._waiting.append((max(apply_at, self.t_s), self._arrivals, robot, message))
+        self._waiting.append((max(apply_at, self.t_s), self._arrivals, robot, message, on_time))
         self._waiting.sort(key=lambda entry: entry[:2])
 
     def _next_instant_s(self) -> float | None:
@@ -173,8 +177,8 @@ class PlantBehaviour(Behaviour):
                 self.u[3 * robot : 3 * robot + 3] = 0.0
                 self.expires_s[robot] = np.inf
         while self._waiting and self._waiting[0][0] <= t_s:
-            apply_at, _, _, message = self._waiting.pop(0)
-            self._apply(message, apply_at, apply_at)
+            apply_at, _, _, message, on_time = self._waiting.pop(0)
+            self._apply(message, apply_at, apply_at, record=on_time)
         if self.next_sample <= self.periods and self.sample_time_s(self.next_sample) <= t_s:
             t_h = self.sample_time_s(self.next_sample)
             self._lateness_s.append(self._wake_s - t_h)
@@ -186,14 +190,15 @@ class PlantBehaviour(Behaviour):
             out.extend(self._warnings())
             self.next_sample += 1
 
-    def _apply(self, message: Received, start_s: float, now_s: float) -> None:
-        """Put ``message``'s velocity in force from ``start_s`` (its hold counts from there)."""
+    def _apply(self, message: Received, start_s: float, now_s: float, *, record: bool = True) -> None:
+        """Put ``message``'s velocity in force from ``start_s`` (its hold counts from there);
+        ``record``: its loop delay is one of the loop's (not a late stop's)."""
         robot = int(message.body["robot"]) - 1
         self.u[3 * robot : 3 * robot + 3] = np.asarray(message.body["u"], dtype=float)
         self.expires_s[robot] = start_s + float(message.body["hold_s"])
         self.applied[robot] += 1
         h = int(message.body["h"])
-        if 0 <= h <= self.periods and message.body["gain_per_s"] > 0:
+        if record and 0 <= h <= self.periods and message.body["gain_per_s"] > 0:
             self._delay_h[robot].append(h)
             self._delay_s[robot].append(now_s - self.sample_time_s(h))
 

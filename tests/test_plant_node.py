@@ -306,6 +306,10 @@ def test_a_scheduled_command_that_comes_after_the_plant_passed_its_instant_is_la
     expected = p0 + robot_u(1, u3) * 0.016 + robot_u(2, u3) * 0.01
     assert np.max(np.abs(np.array(b["p"]) - expected)) < ROUNDING
     assert plant.stats()["late_commands"] == 2 and plant.stats()["commands_applied"] == [2, 1, 0]
+    # The late stop (gain 10 here, like a law's u = 0 at q^r) is no step of the loop: its delay
+    # is not recorded; every recorded one is its instant's.
+    delays = plant.stats()["loop_delay_s"]
+    assert delays[0] == [[0, pytest.approx(0.004, abs=1e-15)]] and delays[1] == [[2, pytest.approx(0.0, abs=1e-15)]]
 
 
 def test_the_sensor_labels_a_truth_with_its_sampling_instant_not_its_send_time(model, q_ref):
