@@ -200,7 +200,8 @@ class BusRun:
         self.membership_seen: tuple[int, float] = (-1, 0.0)
         control_ = scenario.control
         self.recorder = TraceRecorder(strategy=strategy, period_s=control_.period_s, periods=control_.periods,
-                                      q_ref=build.trace_target(scenario)[0], reference=build.trace_target(scenario)[1])
+                                      q_ref=build.trace_target(scenario)[0], reference=build.trace_target(scenario)[1],
+                                      sample_time_s=build.sample_schedule(scenario))
         self.dones: dict[str, dict] = {}
         # Node -> the error of its last report refused for its control version.
         self.foreign_versions: dict[str, str] = {}

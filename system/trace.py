@@ -122,10 +122,14 @@ def _dynamic_cells(dynamic: dict | None, h: int) -> list[str]:
 class TraceRecorder:
     """Collects ``truth``, ``command/robot/<i>`` and ``event`` messages into a :class:`Trace`."""
 
-    def __init__(self, *, strategy: str, period_s: float, periods: int, q_ref: np.ndarray, reference=None):
+    def __init__(self, *, strategy: str, period_s: float, periods: int, q_ref: np.ndarray, reference=None,
+                 sample_time_s=None):
         """``reference`` (an :class:`agents.reference.Reference`, optional): the path tracked;
-        the error is then ``q(t_h) - q^d(t_h)`` at the true sampling instants."""
+        the error is then ``q(t_h) - q^d(t_h)`` at the true sampling instants. ``sample_time_s``
+        (the schedule ``h -> t_h``, optional): the instant of truth ``h``, which a plant that woke
+        late sends after it (without it, the truth's send time, the same in sim time)."""
         self.strategy, self.period_s, self.periods = strategy, period_s, periods
+        self.sample_time_s = sample_time_s
         self.reference = reference
         self.q_ref = np.asarray(q_ref, dtype=float)
         self.truth: dict[int, tuple[float, np.ndarray]] = {}
@@ -144,7 +148,9 @@ class TraceRecorder:
         body = message.body
         self.deliveries.append((stream, message.sender, message.seq, message.t_s, message.deliver_s))
         if stream == TRUTH:
-            self.truth.setdefault(int(body["h"]), (message.t_s, np.asarray(body["q"], dtype=float)))
+            h = int(body["h"])
+            t_h = message.t_s if self.sample_time_s is None else self.sample_time_s(h)
+            self.truth.setdefault(h, (t_h, np.asarray(body["q"], dtype=float)))
         elif stream in ROBOT_COMMANDS:
             h, robot = int(body["h"]), int(body["robot"])
             # A watchdog stop carries gain 0: it is not the command of sample h.

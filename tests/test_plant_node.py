@@ -322,3 +322,23 @@ def test_the_sensor_labels_a_truth_with_its_sampling_instant_not_its_send_time(m
     (measurement,) = SensorBehaviour(sample_time_s=lambda h: h * T).step(0.037, [truth])
     assert measurement.body["t_sample_s"] == 3 * T and measurement.body["h"] == 3
     assert SensorBehaviour().step(0.037, [truth])[0].body["t_sample_s"] == 0.037
+
+
+def test_the_trace_times_a_late_sent_truth_at_its_instant(model, q_ref):
+    """The orchestrator's trace, like the sensor, times truth h by the schedule: a plant that woke
+    late sends the truth of t_3 at 37 ms, and the trace's t of sample 3 is 30 ms (the instant q
+    is of), so a tracked path's q^d is taken there too."""
+    from system.trace import TraceRecorder
+    from transport.codec import encode
+
+    def truth(h, sent_s):
+        return encode(make_message("truth", sender="plant", seq=h, t_s=sent_s, deliver_s=sent_s,
+                                   body={"h": h, "q": q_ref.tolist(), "p": [0.0] * 9, "u": [0.0] * 9}))
+
+    timed = TraceRecorder(strategy="offline", period_s=T, periods=3, q_ref=q_ref, sample_time_s=lambda h: h * T)
+    untimed = TraceRecorder(strategy="offline", period_s=T, periods=3, q_ref=q_ref)
+    for recorder in (timed, untimed):
+        for h, sent in ((0, 0.0), (1, 0.012), (2, 0.02), (3, 0.037)):
+            recorder.receive("truth", truth(h, sent))
+    assert timed.trace().t_s == [0.0, T, 2 * T, 3 * T]
+    assert untimed.trace().t_s == [0.0, 0.012, 0.02, 0.037]
