@@ -192,11 +192,16 @@ class Measurement(_Header, tag="measurement"):
 
 
 class Command(_Header, tag="command"):
+    """Robot i's velocity (command/robot/<i>) and the instant it applies at: with compensation
+    "predict" the plan's (t_sample_s plus the delay budget), which the plant keeps to; with
+    "none" the instant it was sent, applied on arrival."""
+
     robot: _one_of(ROBOT_IDS)
     h: SAMPLE_INDEX
     u: _vector(*(_SPEED,) * 3)
     gain_per_s: _GAIN
     hold_s: _HOLD
+    apply_at_s: _TIME
 
 
 class Plan(_Header, tag="plan"):
@@ -257,7 +262,8 @@ def describe_kinds() -> str:
 def _describe(info) -> str:
     kind, extra = _bare(info)
     if isinstance(kind, schema.LiteralType):
-        return f"{type(kind.values[0]).__name__} in {set(extra['choices'])}"
+        # In the schema's order (a set of strings would print in the order of the process's hashing).
+        return f"{type(kind.values[0]).__name__} in {{{', '.join(map(repr, extra['choices']))}}}"
     if isinstance(kind, schema.IntType):
         return f"int in [{kind.ge}, {kind.le}]"
     if isinstance(kind, schema.FloatType):
