@@ -43,41 +43,50 @@ GROUPS = ("online_gain", "prediction", "mu_hat", "transport", "loop_delay", "sma
           "plant", "paths", "secure", "soak", "node_pool", "sweep")
 
 
-def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUPS) -> list[Figure]:
+def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUPS,
+              smallest: bool = False) -> list[Figure]:
     """Every figure of the groups in ``only`` (default: all), in the issue's order.
 
-    ``sim_throughput`` also gives the CPU per simulated period and each node's memory."""
+    ``sim_throughput`` also gives the CPU per simulated period and each node's memory.
+    ``smallest`` (with ``quick``) takes every group at its smallest size: the figures then mean
+    little, but every code path that makes them runs (the live test that no figure fails in
+    silence, tests/test_bench_live.py)."""
     unknown = sorted(set(only) - set(GROUPS))
     if unknown:
         raise ValueError(f"--only: no figure group {unknown[0]!r}; the groups are {', '.join(GROUPS)}")
+    quick = quick or smallest
+
+    def size(full, fast, tiny=None):
+        """The size of a figure's sample: the full suite's, ``--quick``'s, or the smallest."""
+        return (fast if tiny is None else tiny) if smallest else fast if quick else full
     model = FlyCrane()
     figures = []
     if "online_gain" in only:
         _say(quiet, "bench: online gain")
-        figures.append(numerics.online_gain(model, Q_REF, PERIOD_S, samples=50 if quick else 200,
-                                            baseline_samples=5 if quick else 20, repeats=2 if quick else 5))
+        figures.append(numerics.online_gain(model, Q_REF, PERIOD_S, samples=size(200, 50, 10),
+                                            baseline_samples=size(20, 5, 2), repeats=size(5, 2, 1)))
     if "prediction" in only:
         _say(quiet, "bench: delay compensation's cost per sample (planner and offline agent, with and without)")
-        figures.append(prediction.planner_prediction(runs=4 if quick else 12, periods=12))
-        figures.append(prediction.agent_prediction(runs=4 if quick else 12, periods=12))
+        figures.append(prediction.planner_prediction(runs=size(12, 4, 2), periods=12))
+        figures.append(prediction.agent_prediction(runs=size(12, 4, 2), periods=12))
     if "paths" in only:
         _say(quiet, "bench: tracking a path (the agent's feedforward, the centralized comparator)")
-        figures.append(paths.agent_feedforward(samples=200 if quick else 1000))
-        figures.append(paths.comparator(samples=50 if quick else 200))
+        figures.append(paths.agent_feedforward(samples=size(1000, 200, 20)))
+        figures.append(paths.comparator(samples=size(200, 50, 5)))
     if "mu_hat" in only:
         _say(quiet, "bench: mu_hat")
-        figures.append(numerics.mu_rate(model, Q_REF, batch=1024 if quick else 4096, loop=8 if quick else 32))
-        figures.append(numerics.mu_goal(model, Q_REF, reference_samples=256 if quick else 2048))
+        figures.append(numerics.mu_rate(model, Q_REF, batch=size(4096, 1024, 256), loop=size(32, 8, 2)))
+        figures.append(numerics.mu_goal(model, Q_REF, reference_samples=size(2048, 256, 64)))
     if "plant" in only:
         _say(quiet, "bench: the plant's period, dynamic vs kinematic")
-        figures.append(_plant_figure(model, quick=quick))
+        figures.append(_plant_figure(model, repeats=size(5, 1)))
     if "transport" in only:
         _say(quiet, "bench: decode after idle")
-        figures.append(transport.decode_after_idle(count=300 if quick else 1000))
+        figures.append(transport.decode_after_idle(count=size(1000, 300, 20)))
         for rate_hz in (100.0, 1000.0):
             _say(quiet, f"bench: transport at {rate_hz:g} Hz")
-            figures.append(transport.latency(rate_hz, count=int(rate_hz * (1.0 if quick else 4.0)),
-                                             rounds=1 if quick else 2))
+            figures.append(transport.latency(rate_hz, count=int(rate_hz * size(4.0, 1.0, 0.2)),
+                                             rounds=size(2, 1)))
     with loop.work_dir() as work:
         work = Path(work)
         if "loop_delay" in only:
@@ -90,11 +99,11 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
             figures += cpu
         if "smallest_period" in only:
             _say(quiet, "bench: period sweep")
-            sweep = [2.0] if quick else [20.0, 10.0, 7.0, 5.0, 3.5, 2.0, 1.0]
-            smallest, messages = loop.smallest_period(sweep, work, duration_s=0.5 if quick else 1.0)
+            sweep = [20.0] if smallest else [2.0] if quick else [20.0, 10.0, 7.0, 5.0, 3.5, 2.0, 1.0]
+            smallest, messages = loop.smallest_period(sweep, work, duration_s=size(1.0, 0.5, 0.3))
             _say(quiet, "bench: raw Zenoh's CPU per message (the smallest period's floor)")
             # At the goal's period each node sees a message about every period.
-            raw = transport.raw_message_cpu(1e3 / loop.PERIOD_GOAL_MS, count=300 if quick else 1000)
+            raw = transport.raw_message_cpu(1e3 / loop.PERIOD_GOAL_MS, count=size(1000, 300, 60))
             floor = loop.period_floor(raw, messages)
             figures += [smallest, floor, loop.period_against_floor(smallest, floor)]
         if "sim_throughput" in only:
@@ -108,7 +117,7 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
                     errors.append(str(error))
 
             # Three replays of the ceiling, then a real run, and again: both see the same machine.
-            rounds = 1 if quick else 3
+            rounds = size(3, 1)
             ceiling = skeleton.ceiling(loop.PAPER_SCENARIO, work, repeats=3 * rounds, between=sim_run, every=3)
             while len(runs) + len(errors) < rounds:  # the ceiling failed before its rounds were done
                 sim_run()
@@ -116,24 +125,24 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
             figures += [throughput, ceiling, loop.throughput_against_ceiling(throughput, ceiling), cpu, memory]
         if "secure" in only:
             _say(quiet, "bench: the cost of security, secure against --insecure in alternating pairs")
-            figures.append(loop.secure_cost(work, pairs=1 if quick else 2))
+            figures.append(loop.secure_cost(work, pairs=size(2, 1)))
         if "soak" in only:
-            periods = 500 if quick else loop.SOAK_PERIODS
+            periods = size(loop.SOAK_PERIODS, 500, 300)
             _say(quiet, f"bench: soak, every process's RSS over a {periods}-period wall-time run "
                         f"at T = {loop.SOAK_PERIOD_MS:g} ms")
             figures.append(loop.soak(work, periods=periods))
         if "node_pool" in only:
             _say(quiet, "bench: the main job (skytow run, no arguments) against its parts' clock-driven time")
-            figures.append(pool.main_job(work, runs=1 if quick else 3))
+            figures.append(pool.main_job(work, runs=size(3, 1, 1)))
             _say(quiet, "bench: sweep cells per minute, one pool per job against a process start per node per cell")
-            figures.append(pool.sweep_cells(work, cells=3 if quick else 6, rounds=1 if quick else 2))
+            figures.append(pool.sweep_cells(work, cells=size(6, 3, 2), rounds=size(2, 1)))
         if "sweep" in only:
             _say(quiet, "bench: the sweep's throughput, --jobs 1 against --jobs 2 and a local Dask cluster")
-            figures += sweeps.sweep_backends(work, seeds=2 if quick else 4, rounds=1 if quick else 2)
+            figures += sweeps.sweep_backends(work, seeds=size(4, 2, 1), rounds=size(2, 1))
     return figures
 
 
-def _plant_figure(model: FlyCrane, *, quick: bool):
+def _plant_figure(model: FlyCrane, *, repeats: int):
     from system import build, simulate
     from system import scenario as scenarios
     from bench import plant
@@ -142,7 +151,7 @@ def _plant_figure(model: FlyCrane, *, quick: bool):
     scenario = scenarios.with_overrides(scenarios.load(far), {"control": {"periods": 60}})
     trace, _ = simulate.simulate_sampled(scenario, "offline", build.design_gain(scenario).gain_per_s)
     commands = np.nan_to_num(np.array(trace.u))
-    return plant.plant_period(model, scenario.q0, commands, scenario.control.period_s, repeats=1 if quick else 5)
+    return plant.plant_period(model, scenario.q0, commands, scenario.control.period_s, repeats=repeats)
 
 
 @dataclass(frozen=True)
@@ -165,4 +174,7 @@ def bench_command(args: BenchOptions) -> int:
         print(json.dumps({figure.name: figure.as_json() for figure in figures}))
     else:
         print(table(figures))
+    for figure in figures:  # a figure that could not be measured says why (a child's stderr included)
+        if "error" in figure.detail:
+            print(f"skytow bench: {figure.title}: not measured: {figure.detail['error']}", file=sys.stderr)
     return 0

@@ -33,7 +33,7 @@ import zenoh
 from system import build, simulate
 from system import scenario as scenarios
 from bench.figures import Figure, failed
-from bench.transport import stop_all
+from bench.children import close_logs, spawn, stop_all, wait_until, why
 from transport import control
 from transport.process import grant_key
 from transport.session import (LivelinessWatcher, declare_liveliness_token, declare_reliable_publisher,
@@ -164,13 +164,12 @@ def ceiling(scenario_path: Path, work: Path, *, repeats: int = 3, between: Calla
                 spec = work / f"skeleton-{node}.json"
                 spec.write_text(json.dumps({"subscriptions": list(streams), "publishes": publishes[node],
                                             "payloads": {s: payloads[s].hex() for s in publishes[node]}}))
-                children.append(subprocess.Popen(
+                children.append(spawn(
                     [sys.executable, "-m", "bench.skeleton", "node", "--name", node, "--connect", endpoint,
-                     "--run-id", run_id, "--spec", str(spec)],
-                    stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+                     "--run-id", run_id, "--spec", str(spec)], name=f"skeleton node {node}", stdout=subprocess.DEVNULL))
             for node in subscriptions:
-                if not watcher.wait_for(prefix + f"alive/{node}", alive=True, timeout_s=READY_TIMEOUT_S):
-                    raise RuntimeError(f"skeleton node {node} did not come up in {READY_TIMEOUT_S:.0f} s")
+                wait_until(lambda timeout, key=prefix + f"alive/{node}": watcher.wait_for(key, alive=True, timeout_s=timeout),
+                           children, READY_TIMEOUT_S, f"skeleton node {node}")
             publishers = {node: declare_reliable_publisher(session, prefix + grant_key(node))
                           for node in subscriptions}
             time.sleep(SETTLE_S)  # the routes settle after the tokens are seen
@@ -182,11 +181,14 @@ def ceiling(scenario_path: Path, work: Path, *, repeats: int = 3, between: Calla
                 if between is not None and replay % every == 0:
                     between()
         except (RuntimeError, queue.Empty) as error:
-            return failed(name, title, "sim s / wall s", None, f"skeleton: {str(error) or 'a report never came'}")
+            said = "" if isinstance(error, RuntimeError) else why(children, all_of_them=True)
+            return failed(name, title, "sim s / wall s", None,
+                          f"skeleton: {str(error) or 'a report never came'}" + (f"\n{said}" if said else ""))
         finally:
             session.put(prefix + "ctl/stop", b"")
             time.sleep(SETTLE_S)  # time to leave by themselves, before the rest are stopped
             stop_all(children)
+            close_logs(children)
             watcher.close()
             subscriber.undeclare()
     speeds.sort()

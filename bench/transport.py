@@ -29,10 +29,11 @@ import msgpack
 import numpy as np
 import zenoh
 
+from bench.children import close_logs, spawn, stop_all, wait_until, why
 from bench.figures import Figure, failed, percentiles
 from transport import control
 from transport.codec import CodecError, decode, encode_outgoing
-from transport.behaviour import Outgoing
+from transport.behaviour import Behaviour, Outgoing
 from transport.session import (LivelinessWatcher, declare_reliable_publisher, free_tcp_port, init_quiet_logging,
                                loopback_endpoint, make_config, run_prefix, wait_for_matching)
 
@@ -43,7 +44,7 @@ CHILD_TIMEOUT_S = 60.0
 Q_REF = [1.309, 1.309, 1.309, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0]
 
 
-class SourceBehaviour:
+class SourceBehaviour(Behaviour):
     """Publishes one ``measurement`` every ``period_s`` until ``count`` were sent."""
 
     name = "source"
@@ -66,7 +67,7 @@ class SourceBehaviour:
         return {"sent": self.h}
 
 
-class SinkBehaviour:
+class SinkBehaviour(Behaviour):
     """Takes every ``measurement`` and does nothing with it."""
 
     name = "sink"
@@ -155,21 +156,7 @@ def _child(role: str, endpoint: str, **options) -> subprocess.Popen:
     command = [sys.executable, "-m", "bench.transport", role, "--connect", endpoint]
     for name, value in options.items():
         command += [f"--{name.replace('_', '-')}", str(value)]
-    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
-                            text=True)
-
-
-def stop_all(children: list[subprocess.Popen]) -> None:
-    """SIGTERM each child still running, then SIGKILL any that has not gone within 5 s."""
-    for child in children:
-        if child.poll() is None:
-            child.terminate()
-    for child in children:
-        try:
-            child.wait(timeout=5.0)
-        except subprocess.TimeoutExpired:
-            child.kill()
-            child.wait()
+    return spawn(command, name=role)
 
 
 def _raw_pair(endpoint: str, rate_hz: float, count: int) -> dict:
@@ -181,15 +168,20 @@ def _raw_pair(endpoint: str, rate_hz: float, count: int) -> dict:
     try:
         children[0].stdout.readline()
         children.append(_child("raw-pub", endpoint, key=key, count=count, rate_hz=rate_hz))
-        out, _ = children[0].communicate(timeout=CHILD_TIMEOUT_S + READY_TIMEOUT_S)
-        sub = json.loads(out.strip().splitlines()[-1])
-        pub_out, _ = children[1].communicate(timeout=CHILD_TIMEOUT_S)
-        pub_lines = pub_out.strip().splitlines()
-        pub = json.loads(pub_lines[-1]) if pub_lines else {}
-        return {"latencies": sub["latencies"], "sub_cpu_s": sub["cpu_per_message_s"],
-                "pub_cpu_s": pub.get("cpu_per_message_s")}
+        try:
+            out, _ = children[0].communicate(timeout=CHILD_TIMEOUT_S + READY_TIMEOUT_S)
+            sub = json.loads(out.strip().splitlines()[-1])
+            pub_out, _ = children[1].communicate(timeout=CHILD_TIMEOUT_S)
+            pub_lines = pub_out.strip().splitlines()
+            pub = json.loads(pub_lines[-1]) if pub_lines else {}
+            return {"latencies": sub["latencies"], "sub_cpu_s": sub["cpu_per_message_s"],
+                    "pub_cpu_s": pub.get("cpu_per_message_s")}
+        except (subprocess.TimeoutExpired, ValueError, IndexError, KeyError) as error:
+            said = why(children, all_of_them=True)
+            raise RuntimeError(f"raw Zenoh pair: {type(error).__name__}: {error}" + (f"\n{said}" if said else "")) from error
     finally:
         stop_all(children)
+        close_logs(children)
 
 
 def _raw_latencies(endpoint: str, rate_hz: float, count: int) -> list[float]:
@@ -208,9 +200,9 @@ def raw_message_cpu(rate_hz: float, *, count: int) -> dict:
         before = resource.getrusage(resource.RUSAGE_SELF)
         try:
             pair = _raw_pair(endpoint, rate_hz, count)
-        except (subprocess.TimeoutExpired, ValueError, IndexError, KeyError) as error:
+        except RuntimeError as error:
             return {"pub_s": None, "peer_s": None, "sub_s": None, "messages": 0, "rate_hz": rate_hz,
-                    "error": f"{type(error).__name__}: {error}"}
+                    "error": str(error)}
         after = resource.getrusage(resource.RUSAGE_SELF)
     peer_s = (after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime) / max(1, len(pair["latencies"]))
     return {"pub_s": pair["pub_cpu_s"], "peer_s": peer_s, "sub_s": pair["sub_cpu_s"],
@@ -235,17 +227,22 @@ def _skytow_latencies(session: zenoh.Session, endpoint: str, rate_hz: float, cou
     children = [_child(role, endpoint, run_id=run_id, rate_hz=rate_hz, count=count) for role in ("sink", "source")]
     try:
         for name in ("sink", "source"):
-            if not watcher.wait_for(prefix + f"alive/{name}", alive=True, timeout_s=READY_TIMEOUT_S):
-                raise RuntimeError(f"transport bench: node {name} did not come up in {READY_TIMEOUT_S:.0f} s")
+            wait_until(lambda timeout, key=prefix + f"alive/{name}": watcher.wait_for(key, alive=True, timeout_s=timeout),
+                       children, READY_TIMEOUT_S, f"transport bench: node {name}")
         session.put(prefix + "ctl/start", control.pack("start", t0_unix_s=time.time() + START_DELAY_S))
         time.sleep(START_DELAY_S + count / rate_hz + 0.3)
         session.put(prefix + "ctl/stop", control.pack("stop"))
         deadline = time.monotonic() + 10.0
         while "sink" not in finals and time.monotonic() < deadline:
             time.sleep(0.02)
-        return list(finals.get("sink", {}).get("latencies_s", []))
+        if "sink" not in finals:
+            said = why(children, all_of_them=True)
+            raise RuntimeError("transport bench: the sink sent no final counters within 10 s of ctl/stop"
+                               + (f"\n{said}" if said else ""))
+        return list(finals["sink"].get("latencies_s", []))
     finally:
         stop_all(children)
+        close_logs(children)
         watcher.close()
         subscriber.undeclare()
 
@@ -306,7 +303,7 @@ def latency(rate_hz: float, *, count: int, rounds: int = 1) -> Figure:
                 ours += taken["ours"]
                 if taken["raw"] and taken["ours"]:
                     round_ratios.append(float(np.median(taken["ours"]) / np.median(taken["raw"])))
-        except (RuntimeError, subprocess.TimeoutExpired, ValueError, IndexError) as error:
+        except RuntimeError as error:
             return failed(name, title, "ms", goal, str(error))
     if not raw or not ours:
         return failed(name, title, "ms", goal, f"no latencies (raw {len(raw)}, ours {len(ours)})")

@@ -13,7 +13,7 @@ import pytest
 
 from agents import gain
 from bench import figures, numerics
-from bench.transport import SourceBehaviour
+from bench.transport import SinkBehaviour, SourceBehaviour
 from cli.main import parser
 from kinematics_reference import positions_and_jacobian as reference_kinematics
 from plant.model import FlyCrane, star_kinematics
@@ -93,6 +93,14 @@ def test_source_behaviour_sends_on_its_schedule_and_stops():
     assert len(source.step(0.0, [])) == 1 and source.step(0.005, []) == []
     assert len(source.step(0.01, [])) == 1
     assert source.next_wakeup_s() is None and source.step(0.02, []) == []
+
+
+def test_the_transport_bench_behaviours_have_every_method_a_node_process_calls():
+    """A node process calls warm_up() on its behaviour before it reports up; the bench's own
+    behaviours once lacked it, and the transport figures were never measured."""
+    for behaviour in (SourceBehaviour(period_s=0.01, count=1), SinkBehaviour()):
+        assert behaviour.warm_up() is None
+        assert isinstance(behaviour.stats(), dict) and behaviour.next_wakeup_s() in (0.0, None)
 
 
 def test_bench_only_refuses_an_unknown_group_by_name_and_runs_nothing(capsys):
