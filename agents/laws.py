@@ -14,6 +14,7 @@ with ``d e'/d tau = A^-1 w``. :func:`auxiliary_trajectory_ivp` integrates (12) w
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -131,8 +132,15 @@ def tau_o_line_search(model: FlyCrane, q_h: np.ndarray, q_ref: np.ndarray) -> Li
     return _line_search(model, q_h, q_ref, p_h, -(a_h @ (q_h - q_ref)))
 
 
-def _line_search(model: FlyCrane, q_h, q_ref, p_h: np.ndarray, w: np.ndarray) -> LineSearchResult:
-    """:func:`tau_o_line_search` given ``p_h = h(q_h)`` and ``w = -A_(q_h) e_h``."""
+def _line_search(model: FlyCrane, q_h, q_ref, p_h: np.ndarray, w: np.ndarray, at_reference=None) -> LineSearchResult:
+    """:func:`tau_o_line_search` given ``p_h = h(q_h)`` and ``w = -A_(q_h) e_h``;
+    ``at_reference``, if given, is ``(h(q^r) as a list, A_(q^r))``, where the first iteration
+    starts (:class:`OnlinePlannerLaw` keeps it).
+
+    The iteration's elementwise arithmetic is on plain floats (a 9-vector through numpy costs
+    more in calls than in arithmetic), in the order numpy would take it, so every value is the
+    same bits; the dot products stay numpy's (their summation order is BLAS's) and the solve
+    LAPACK's: the answer is bit for bit the one the all-numpy iteration gave."""
     e_h = q_h - q_ref
     norm_h = float(np.linalg.norm(e_h))
     if norm_h < ZERO_ERROR:
@@ -143,20 +151,29 @@ def _line_search(model: FlyCrane, q_h, q_ref, p_h: np.ndarray, w: np.ndarray) ->
         position, jac = model.positions_and_jacobian_single(q_ref)
         q = q_ref - _solve(jac, (position - p_h - w)[:, None])[:, 0]
         return LineSearchResult(1.0, float(np.linalg.norm(q - q_ref)), q, "ok", 1)
-    tau, q = 1.0, q_ref.copy()
+    reference, target, direction = q_ref.tolist(), p_h.tolist(), w.tolist()
+    tau, q = 1.0, reference
     previous = None
-    rhs = np.empty((len(w), 2))  # column 0: the residual of the line, column 1: w
+    rhs = np.empty((len(direction), 2))  # column 0: the residual of the line, column 1: w
     rhs[:, 1] = w
     try:
         for iteration in range(1, LINE_SEARCH_MAX_ITERATIONS + 1):
-            position, jac = model.positions_and_jacobian_single(q)
-            residual = position - p_h - tau * w
+            if iteration == 1 and at_reference is not None:
+                position, jac = at_reference
+            else:
+                position, jac = model.positions_and_jacobian_single(q)
+                position = position.tolist()
+            # position - p_h - tau * w, as numpy evaluates it: (position - p_h) - (tau * w)
+            residual = [(p - t) - tau * d for p, t, d in zip(position, target, direction)]
             rhs[:, 0] = residual
-            both = _solve(jac, rhs)
-            q = q - both[:, 0]
+            both = _lapack_solve(jac, rhs)
             velocity = both[:, 1]
-            slope = float((q - q_ref) @ velocity)
+            q = [a - b for a, (b, _) in zip(q, both.tolist())]
+            slope = float(np.array([a - b for a, b in zip(q, reference)]) @ velocity)
             curvature = float(velocity @ velocity)
+            if not (math.isfinite(slope) and math.isfinite(curvature)):
+                # a NaN or an infinity anywhere in the solve reaches one of the two
+                raise np.linalg.LinAlgError("singular Jacobian on the line")
             if previous is not None and slope != previous[1] and tau != previous[0]:
                 # Secant on f'(tau) = 0: superlinear, and it picks up the e'.dv/dtau term
                 # that the Gauss-Newton curvature v.v leaves out.
@@ -164,16 +181,17 @@ def _line_search(model: FlyCrane, q_h, q_ref, p_h: np.ndarray, w: np.ndarray) ->
             step = -slope / curvature
             previous = (tau, slope)
             tau += step
-            q = q + step * velocity
+            q = [a + step * v for a, v in zip(q, velocity.tolist())]
             # Both updates converge superlinearly: a residual r measured before the Newton
             # correction leaves O(r^2) after it, a tau step s leaves O(s^1.6). Stopping here,
             # after applying them, puts q on the line and tau at tau_o to far below 1e-12.
-            if abs(residual).max() <= LINE_GATE_M and abs(step) <= LINE_SEARCH_TOLERANCE:
+            if max(map(abs, residual)) <= LINE_GATE_M and abs(step) <= LINE_SEARCH_TOLERANCE:
                 break
         else:
             raise KinematicsError(f"no convergence in {LINE_SEARCH_MAX_ITERATIONS} iterations (tau = {tau:.6g})")
     except (KinematicsError, np.linalg.LinAlgError) as error:
         return LineSearchResult(1.0, norm_h, q_h.copy(), "failed", 0, str(error))
+    q = np.array(q)
     e_norm = float(np.linalg.norm(q - q_ref))
     if not (0.0 < tau and e_norm < norm_h):
         return LineSearchResult(
@@ -204,11 +222,18 @@ class OnlinePlannerLaw:
     q_ref: np.ndarray
     period_s: float
 
+    @functools.cached_property
+    def _at_reference(self) -> tuple[list, np.ndarray]:
+        """``h(q^r)`` (a list) and ``A_(q^r)``: where every line search's first iteration is."""
+        position, jac = self.model.positions_and_jacobian_single(self.q_ref)
+        jac.flags.writeable = False
+        return position.tolist(), jac
+
     def plan(self, q_h: np.ndarray, t_s: float = 0.0) -> OnlinePlan:
         """The plan for ``q_h`` (``t_s``, the instant, is the tracking comparator's)."""
         p_h, a_h = self.model.positions_and_jacobian_single(q_h)
         w = -(a_h @ (q_h - self.q_ref))  # the robots' direction: u_h = k_h w = -k_h A e_h
-        search = _line_search(self.model, q_h, self.q_ref, p_h, w)
+        search = _line_search(self.model, q_h, self.q_ref, p_h, w, self._at_reference)
         gain = search.tau_o / self.period_s
         if search.status == "zero":
             return OnlinePlan(gain, search, np.zeros(len(q_h)))

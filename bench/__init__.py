@@ -177,4 +177,7 @@ def bench_command(args: BenchOptions) -> int:
     for figure in figures:  # a figure that could not be measured says why (a child's stderr included)
         if "error" in figure.detail:
             print(f"skytow bench: {figure.title}: not measured: {figure.detail['error']}", file=sys.stderr)
+        elif figure.detail.get("none_held"):
+            print(f"skytow bench: {figure.title}: measured, and no period held: every one tried missed 1% "
+                  f"or more ({figure.detail.get('tried', 'see smallest_period')})", file=sys.stderr)
     return 0

@@ -274,7 +274,10 @@ def smallest_period(periods_ms: list[float], work: Path, *, duration_s: float) -
         if fraction < MISSED_GOAL:
             holding.append(period_ms)
     if not holding:
-        return failed(name, title, "ms", goal, f"no period held: {tried}"), messages
+        if all("error" in outcome for outcome in tried.values()):
+            return failed(name, title, "ms", goal, f"no period could be run: {tried}"), messages
+        # Measured: every period that ran missed 1% or more (a machine too busy for any of them).
+        return Figure(name, title, None, "ms", goal=goal, detail={"tried": tried, "none_held": True}), messages
     best = min(holding)
     return Figure(name, title, best, "ms", detail={"tried": tried}), messages
 
@@ -306,6 +309,9 @@ def period_against_floor(smallest: Figure, floor: Figure) -> Figure:
     name, title = "period_vs_floor", "smallest period against the floor period (floor CPU / cores)"
     goal = f"<= {PERIOD_FLOOR_GOAL:g}x floor period"
     cores = os.cpu_count() or 1
+    if smallest.detail.get("none_held") and floor.value is not None:
+        return Figure(name, title, None, "ms", baseline=floor.value / cores, goal=goal, met=False,
+                      detail={"none_held": True, "floor_cpu_ms": floor.value, "cores": cores})
     if smallest.value is None or floor.value is None:
         return failed(name, title, "ms", goal, f"not measured: smallest period {smallest.value}, floor {floor.value}")
     floor_period_ms = floor.value / cores

@@ -9,6 +9,7 @@ scenario and strategy, ``recording.rrd``, written scenario by scenario (:mod:`re
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import shutil
@@ -19,10 +20,11 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from agents import design_cache
 from system import build
 
 from orchestrator.launch import NodePool
-from results import plots, recording, report
+from results import recording, report  # results.plots (matplotlib) only once a plot is drawn
 from system import scenario as scenarios
 from orchestrator.options import LengthAndOutput
 from orchestrator.run import BusRun, Fault, RunFailure, new_run_id, secure_access
@@ -47,6 +49,50 @@ RUN_MARKER = ".skytow-run"
 OUT_AS_ENV = "SKYTOW_OUT_AS"
 # The plots and the recording of runs in threads of one process (a sweep's cells): one at a time.
 OUTPUT_LOCK = threading.Lock()
+
+
+class OutputWorker:
+    """The plots and the recording of a run, written in order by one thread while the run goes
+    on to its next scenario (they need nothing of it); :meth:`finish` waits for them and
+    raises what one of them raised. Without a worker (``None`` where one is taken) they are
+    written at once, in the caller's thread."""
+
+    def __init__(self):
+        import queue
+
+        self._jobs: queue.SimpleQueue = queue.SimpleQueue()
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._work, name="skytow-output", daemon=True)
+        self._thread.start()
+
+    def _work(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            if self._error is not None:
+                continue  # the first failure is the one reported; the rest are not written
+            try:
+                job()
+            except BaseException as error:  # noqa: BLE001 - handed to finish() in the run's thread
+                self._error = error
+
+    def submit(self, job) -> None:
+        self._jobs.put(job)
+
+    def finish(self) -> None:
+        self._jobs.put(None)
+        self._thread.join()
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+
+
+def _output(outputs: OutputWorker | None, job) -> None:
+    if outputs is None:
+        job()
+    else:
+        outputs.submit(job)
 
 
 class _Terminated(Exception):
@@ -117,7 +163,7 @@ def _status(line):
 
 
 def run_scenario(path: Path, args: RunOptions, run_dir: Path, status, recorded: list | None = None, board=None,
-                 job: Job | None = None) -> dict:
+                 job: Job | None = None, outputs: OutputWorker | None = None) -> dict:
     """Both (or one) strategies of one scenario; returns its part of the summary and appends
     what the recording needs to ``recorded``. With a ``board``
     (:class:`orchestrator.external.PlanBoard`) the nodes are external: each part is announced
@@ -170,20 +216,31 @@ def run_scenario(path: Path, args: RunOptions, run_dir: Path, status, recorded: 
         if recorded is not None:
             recorded[-1].traces[strategy] = result.trace
             recorded[-1].counters[strategy] = result.counters
-    return _part_summary(path, resolved, design, results, out, run_dir)
+    return _part_summary(path, resolved, design, results, out, run_dir, outputs)
 
 
-def _part_summary(path: Path, resolved, design, results: dict, out: Path, run_dir: Path) -> dict:
-    """One scenario's part of the summary, from the strategies that finished (and its plot)."""
+def _write_plots(out: Path, name: str, title: str, traces: list, tracking: bool) -> None:
+    from results import plots  # matplotlib: a second of import, paid only here
+
+    with OUTPUT_LOCK:  # pyplot keeps its figures in one table: one thread at a time
+        plots.figure_5(out / "comparison.png", [(title, traces)])
+        if tracking:
+            plots.tracking_error(out / "tracking.png", [(name, traces)])
+            plots.path_3d(out / "path3d.png", name, traces)
+
+
+def _part_summary(path: Path, resolved, design, results: dict, out: Path, run_dir: Path,
+                  outputs: OutputWorker | None = None) -> dict:
+    """One scenario's part of the summary, from the strategies that finished; its plots are
+    written now or (``outputs``) by the output thread."""
     name = resolved.scenario.name
     first = next(iter(results.values())).trace
     title = f"{name}: |e(0)| = {first.error_norm[0]:.3g}, {resolved.run.clock} time"
-    tracking_plot = None
-    with OUTPUT_LOCK:  # pyplot keeps its figures in one table: one thread at a time
-        plots.figure_5(out / "comparison.png", [(title, [r.trace for r in results.values()])])
-        if first.reference is not None:
-            tracking_plot = str(plots.tracking_error(out / "tracking.png", [(name, [r.trace for r in results.values()])]))
-            path_plot = str(plots.path_3d(out / "path3d.png", name, [r.trace for r in results.values()]))
+    tracking_plot = path_plot = None
+    traces = [r.trace for r in results.values()]
+    if first.reference is not None:
+        tracking_plot, path_plot = str(out / "tracking.png"), str(out / "path3d.png")
+    _output(outputs, lambda: _write_plots(out, name, title, traces, tracking_plot is not None))
     control = resolved.control
     return {
         "scenario": name,
@@ -396,15 +453,21 @@ def _execute_parts(args: RunOptions, paths: list[Path], run_id: str, run_dir: Pa
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
     start = time.perf_counter()
+    design_cache.take_computed()  # what this run computes of the gain design, below
     parts, recorded, failure = [], [], None
     # The recording is written scenario by scenario as each ends; its traces are then dropped.
     writer = recording.RecordingWriter(run_dir / recording.RECORDING_NAME, recording_id=run_id)
+    outputs = OutputWorker()  # the plots and the recording, while the next scenario runs
+
+    def record(scenario) -> None:
+        with OUTPUT_LOCK:  # one thread of a sweep at a time through rerun and pyplot
+            writer.add(scenario)
+
     try:
         for path in paths:
-            parts.append(run_scenario(path, args, run_dir, status, recorded, board, job))
+            parts.append(run_scenario(path, args, run_dir, status, recorded, board, job, outputs))
             while recorded:
-                with OUTPUT_LOCK:  # one thread of a sweep at a time through rerun and pyplot
-                    writer.add(recorded.pop(0))
+                outputs.submit(functools.partial(record, recorded.pop(0)))
     except RunFailure as error:
         failure = str(error)
         parts += [error.part] if getattr(error, "part", None) else []
@@ -415,6 +478,7 @@ def _execute_parts(args: RunOptions, paths: list[Path], run_id: str, run_dir: Pa
         if main_thread:
             signal.signal(signal.SIGTERM, previous)
         clear()
+        outputs.finish()
     died = _deaths_failure(parts)
     if died:
         failure = died if failure is None else f"{died}; then: {failure}"
@@ -433,9 +497,31 @@ def _execute_parts(args: RunOptions, paths: list[Path], run_id: str, run_dir: Pa
                "error": failure or (f"diverged: {'; '.join(diverged)}" if diverged else None), "scenarios": parts,
                "deaths": [death | {"scenario": part["scenario"], "strategy": strategy} for part in parts
                           for strategy, summary in part["strategies"].items() for death in summary["deaths"]],
-               "recording": None if rrd is None else shown(rrd, out)}
+               "recording": None if rrd is None else shown(rrd, out),
+               "gain_design": _gain_design_note(design_cache.take_computed())}
     write_json(run_dir / "summary.json", summary)
     return summary
+
+
+def _gain_design_note(computed: list[dict]) -> dict:
+    """The gain design's cache as this run used it: the folder (None when disabled) and the
+    estimates it had to compute (each with its seconds: what a later run no longer pays)."""
+    return {"cache": str(design_cache.cache_dir() / design_cache.SUBFOLDER) if design_cache.enabled() else None,
+            "computed": computed, "computed_s": sum(item["elapsed_s"] for item in computed)}
+
+
+def _gain_design_line(note: dict | None, parts: list[dict]) -> str | None:
+    estimated = [part for part in parts if part["offline_gain"]["source"] == "estimate"]
+    if not note or not estimated:
+        return None
+    if note["cache"] is None:
+        return (f"gain design: mu_hat (19) computed in {note['computed_s']:.2f} s "
+                f"(the cache is off: {design_cache.NO_CACHE_ENV} is set)")
+    if note["computed"]:
+        return (f"gain design: mu_hat (19) computed in {note['computed_s']:.2f} s, the first run's extra cost "
+                f"({len(note['computed'])} estimate(s), now cached in {note['cache']}/: a later run reads them)")
+    return (f"gain design: mu_hat (19) read from the cache {note['cache']}/ "
+            f"(remove the folder to clear it; {design_cache.NO_CACHE_ENV}=1 to compute it every run)")
 
 
 def _print_human(summary: dict) -> None:
@@ -450,6 +536,9 @@ def _print_human(summary: dict) -> None:
               f"({gain['source']}); plot {part['plot']}"
               + (f", tracking plot {part['tracking_plot']}" if part.get("tracking_plot") else "")
               + (f", path plot {part['path_plot']}" if part.get("path_plot") else ""))
+    line = _gain_design_line(summary.get("gain_design"), summary["scenarios"])
+    if line:
+        print(line)
     if summary.get("recording"):
         print(f"recording {summary['recording']} (open it with: skytow view {summary['run_dir']})")
     print(f"run {summary['run_id']}: {summary['wall_s']:.1f} s, results in {summary['run_dir']}/ (summary.json)")

@@ -12,7 +12,8 @@ import functools
 from dataclasses import dataclass
 from typing import Callable
 
-from agents.gain import estimate_mu, offline_gain_per_s, rho, tau_o_bar, tau_s_bar
+from agents import design_cache
+from agents.gain import offline_gain_per_s, rho, tau_o_bar, tau_s_bar
 from agents.laws import (OfflineAgentLaw, OnlinePlannerLaw, TrackingAgentLaw, TrackingPlannerLaw, WaypointAgentLaw,
                          WaypointPlannerLaw)
 from agents.node import AgentBehaviour
@@ -61,7 +62,7 @@ class GainDesign:
 @functools.lru_cache(maxsize=16)
 def _estimate(edge_m, cable_m, load_mass_kg, q_ref, radius, samples, seed):
     model = FlyCrane(edge_m=edge_m, cable_m=cable_m, load_mass_kg=load_mass_kg)
-    return estimate_mu(model, list(q_ref), radius=radius, samples=samples, seed=seed)
+    return design_cache.estimate_mu(model, list(q_ref), radius=radius, samples=samples, seed=seed)  # on disk: agents/design_cache.py
 
 
 def design_gain(scenario: Scenario, *, progress: Callable[[int, int], None] | None = None) -> GainDesign:

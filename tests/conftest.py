@@ -25,6 +25,14 @@ PERIOD_S = 0.01
 # A bound on any single CLI run; `skytow figures` takes ~10 s on two cores.
 CLI_TIMEOUT_S = 120.0
 
+# The gain design's cache (agents/design_cache.py) of this test session: a fresh folder, so no
+# test reads what another session (or the user's own runs) left, and none writes to ~/.cache.
+# The processes the tests start inherit it.
+if not os.environ.get("SKYTOW_CACHE_DIR"):
+    import tempfile
+
+    os.environ["SKYTOW_CACHE_DIR"] = tempfile.mkdtemp(prefix="skytow-test-cache-")
+
 
 def reference_q() -> np.ndarray:
     """``q^r``, shape (9,), rad and m."""

@@ -20,7 +20,9 @@ def test_every_figure_of_every_group_has_a_value_at_the_smallest_size(group):
     assert figures, group
     for figure in figures:
         assert "error" not in figure.detail, (figure.name, figure.detail["error"])
-        assert figure.value is not None, figure.name
+        # The one measured outcome without a value: no period tried held (a machine too busy
+        # for the wall-clock loop at 20 ms); the runs themselves went, or "error" would say so.
+        assert figure.value is not None or figure.detail.get("none_held") is True, figure.name
 
 
 def test_a_child_that_dies_before_it_comes_up_is_reported_with_its_exit_status_and_stderr():

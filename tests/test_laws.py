@@ -366,3 +366,27 @@ def test_a_line_search_that_cannot_follow_the_line_fails_with_the_first_order_an
     search = tau_o_line_search(SingularOnTheLine(), q_h, q_ref)
     assert (search.tau_o, search.status, search.iterations, search.message) == (1.0, "failed", 0, "singular on the line")
     assert search.e_norm == float(np.linalg.norm(q_h - q_ref)) and search.q.tolist() == q_h.tolist()
+
+
+@pytest.mark.parametrize("radius", [1e-6, 0.08, 0.5, 0.9])
+def test_the_plain_float_line_search_is_the_numpy_iteration_bit_for_bit(model, q_ref, radius):
+    """The online gain's line search against the all-numpy iteration it replaced
+    (tests/line_search_reference.py), on 300 measurements in each ball (and far ones, where
+    searches also fail): the same tau_o, q, |e'| and iterations to the last bit (the issue
+    asks for 1e-12 on tau_o); the planner law's plan, which starts from its kept h(q^r) and
+    A_(q^r), gives the same."""
+    import line_search_reference
+    from agents import gain
+
+    law = OnlinePlannerLaw(model, q_ref, 0.01)
+    statuses = set()
+    for q_h in q_ref + gain.sample_ball(radius, 300, seed=7):
+        want = line_search_reference.tau_o(model, q_h, q_ref)
+        got = tau_o_line_search(model, q_h, q_ref)
+        planned = law.plan(q_h).search
+        for search in (got, planned):
+            assert search.status == want.status and search.iterations == want.iterations
+            assert search.tau_o.hex() == want.tau_o.hex() and search.e_norm.hex() == want.e_norm.hex()
+            assert search.q.tobytes() == want.q.tobytes()
+        statuses.add(want.status)
+    assert "ok" in statuses
