@@ -133,7 +133,7 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
             figures.append(loop.soak(work, periods=periods))
         if "node_pool" in only:
             _say(quiet, "bench: the main job (skytow run, no arguments) against its parts' clock-driven time")
-            figures.append(pool.main_job(work, runs=size(3, 1, 1)))
+            figures += pool.main_job(work, runs=size(3, 1, 1))
             _say(quiet, "bench: sweep cells per minute, one pool per job against a process start per node per cell")
             figures.append(pool.sweep_cells(work, cells=size(6, 3, 2), rounds=size(2, 1)))
         if "sweep" in only:

@@ -1,9 +1,11 @@
 """What node processes that outlive a part buy (``skytow bench --only node_pool``).
 
 - ``main_job``: the wall time of ``skytow run`` with no arguments (the paper's comparison,
-  four parts: a subprocess, timed from its start to its exit, as a user waits for it) against
-  the sum of its parts' clock-driven time (``clock_s`` in its ``summary.json``: what the
-  simulation itself takes). Goal: at most 1.5x, so that start-up no longer dominates.
+  four parts: a subprocess, timed from its start to its exit, as a user waits for it), warm
+  (the gain design read from its cache, agents/design_cache.py), against the sum of its parts'
+  clock-driven time (``clock_s`` in its ``summary.json``: what the simulation itself takes).
+  Goal: at most 1.5x, so that start-up no longer dominates. ``main_job_first``: the first run,
+  with an empty cache, against the warm one (what the first run pays more).
 - ``sweep_cells``: sweep cells per minute run as a sweep's job runs them (one
   :class:`orchestrator.launch.NodePool` serving every cell; its start-up counted) against the
   same cells with one process start per node per cell (a fresh pool per cell), alternating
@@ -13,11 +15,14 @@
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+from agents import design_cache
 from bench.figures import Figure, failed
 from orchestrator.launch import NodePool
 from orchestrator.runs import RunOptions, run_in_process
@@ -34,39 +39,62 @@ SWEEP_PERIODS = 20
 SWEEP_CELLS = ((0.0, 0.0), (0.0, 0.3), (20.0, 0.0), (20.0, 0.3), (5.0, 0.1), (10.0, 0.2))
 
 
-def main_job(work: Path, *, runs: int = 1) -> Figure:
-    """``skytow run`` with no arguments, ``runs`` times (the median)."""
-    name, title = "main_job", "skytow run (no arguments): wall vs its parts' clock-driven time"
+def _skytow_run(work: Path, cache: Path) -> tuple[float, dict]:
+    """One ``skytow run`` (no arguments) with the gain design's cache in ``cache``: its wall
+    time from start to exit, and its summary (a RuntimeError saying why if it did not finish ok)."""
+    start = time.perf_counter()
+    completed = subprocess.run([sys.executable, "-m", "cli.main", "run", "--out", str(work / "main-job"),
+                                "--json", "--quiet"], capture_output=True, text=True, cwd=ROOT,
+                               timeout=MAIN_JOB_TIMEOUT_S, env=os.environ | {design_cache.CACHE_DIR_ENV: str(cache)},
+                               stdin=subprocess.DEVNULL)
+    wall_s = time.perf_counter() - start
+    try:
+        summary = json.loads(completed.stdout.strip().splitlines()[-1])
+    except (IndexError, ValueError):
+        tail = "\n".join(completed.stderr.strip().splitlines()[-6:])
+        raise RuntimeError(f"skytow run exited with status {completed.returncode}, its stderr ends:\n{tail}") from None
+    if summary["status"] != "ok":
+        raise RuntimeError(f"skytow run ended {summary['status']}: {summary['error']}")
+    return wall_s, summary
+
+
+def main_job(work: Path, *, runs: int = 1) -> list[Figure]:
+    """``skytow run`` with no arguments: once with an empty gain-design cache (the first run),
+    then ``runs`` times with it warm (the median); the first run against the warm one."""
+    name, title = "main_job", "skytow run (no arguments), warm: wall vs its parts' clock-driven time"
+    cold_name, cold_title = "main_job_first", "skytow run, first run (empty gain-design cache) vs warm"
     goal = f"<= {MAIN_JOB_GOAL:g}x"
+    cache = work / "gain-design-cache"
+    shutil.rmtree(cache, ignore_errors=True)
     walls, clocks, details = [], [], []
-    for _ in range(runs):
-        start = time.perf_counter()
-        completed = subprocess.run([sys.executable, "-m", "cli.main", "run", "--out", str(work / "main-job"),
-                                    "--json", "--quiet"], capture_output=True, text=True, cwd=ROOT,
-                                   timeout=MAIN_JOB_TIMEOUT_S)
-        wall_s = time.perf_counter() - start
-        try:
-            summary = json.loads(completed.stdout.strip().splitlines()[-1])
-        except (IndexError, ValueError):
-            tail = " | ".join(completed.stderr.strip().splitlines()[-3:])
-            return failed(name, title, "s", goal, f"skytow run exited with status {completed.returncode}: {tail}")
-        if summary["status"] != "ok":
-            return failed(name, title, "s", goal, f"skytow run ended {summary['status']}: {summary['error']}")
-        parts = [strategy for part in summary["scenarios"] for strategy in part["strategies"].values()]
-        clock_s = sum(part["clock_s"] for part in parts)
-        pids = {pid for part in parts for found in part["pids"].values() for pid in found}
-        walls.append(wall_s)
-        clocks.append(clock_s)
-        details.append({"wall_s": wall_s, "clock_driven_s": clock_s, "parts": len(parts),
-                        "parts_wall_s": [part["wall_s"] for part in parts],
-                        "parts_clock_s": [part["clock_s"] for part in parts], "node_processes": len(pids),
-                        "orchestrator_wall_s": summary["wall_s"],
-                        "gain_design_s": sum(part["offline_gain"]["estimate_s"] for part in summary["scenarios"])})
+    try:
+        cold_wall_s, cold_summary = _skytow_run(work, cache)
+        for _ in range(runs):
+            wall_s, summary = _skytow_run(work, cache)
+            parts = [strategy for part in summary["scenarios"] for strategy in part["strategies"].values()]
+            clock_s = sum(part["clock_s"] for part in parts)
+            pids = {pid for part in parts for found in part["pids"].values() for pid in found}
+            walls.append(wall_s)
+            clocks.append(clock_s)
+            details.append({"wall_s": wall_s, "clock_driven_s": clock_s, "parts": len(parts),
+                            "parts_wall_s": [part["wall_s"] for part in parts],
+                            "parts_clock_s": [part["clock_s"] for part in parts], "node_processes": len(pids),
+                            "orchestrator_wall_s": summary["wall_s"],
+                            "gain_design_s": sum(part["offline_gain"]["estimate_s"] for part in summary["scenarios"]),
+                            "gain_design_computed": len(summary.get("gain_design", {}).get("computed", []))})
+    except (RuntimeError, subprocess.TimeoutExpired) as error:
+        return [failed(name, title, "s", goal, str(error)), failed(cold_name, cold_title, "s", None, str(error))]
     middle = sorted(range(runs), key=lambda i: walls[i])[runs // 2]
     wall_s, clock_s = walls[middle], clocks[middle]
     ratio = wall_s / clock_s
-    return Figure(name, title, wall_s, "s", baseline=clock_s, ratio=ratio, ratio_kind="x clock-driven", goal=goal,
+    warm = Figure(name, title, wall_s, "s", baseline=clock_s, ratio=ratio, ratio_kind="x clock-driven", goal=goal,
                   met=ratio <= MAIN_JOB_GOAL, detail=details[middle] | {"runs": details})
+    computed = cold_summary.get("gain_design", {})
+    first = Figure(cold_name, cold_title, cold_wall_s, "s", baseline=wall_s, ratio=cold_wall_s / wall_s,
+                   ratio_kind="x warm", detail={"extra_s": cold_wall_s - wall_s,
+                                                "gain_design_computed_s": computed.get("computed_s"),
+                                                "gain_design_computed": len(computed.get("computed", []))})
+    return [warm, first]
 
 
 def _cell_scenarios(work: Path, count: int) -> list[Path]:

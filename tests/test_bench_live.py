@@ -14,6 +14,7 @@ from bench import GROUPS, run_bench
 from bench.children import close_logs, spawn, stop_all, wait_until, why
 
 
+@pytest.mark.timeout(1800)  # the sweep group starts two Dask clusters: minutes on a busy machine
 @pytest.mark.parametrize("group", GROUPS)
 def test_every_figure_of_every_group_has_a_value_at_the_smallest_size(group):
     figures = run_bench(quick=True, smallest=True, quiet=True, only=(group,))
