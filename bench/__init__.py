@@ -100,12 +100,12 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
         if "smallest_period" in only:
             _say(quiet, "bench: period sweep")
             sweep = [20.0] if smallest else [2.0] if quick else [20.0, 10.0, 7.0, 5.0, 3.5, 2.0, 1.0]
-            smallest, messages = loop.smallest_period(sweep, work, duration_s=size(1.0, 0.5, 0.3))
+            held, messages = loop.smallest_period(sweep, work, duration_s=size(1.0, 0.5, 0.3))
             _say(quiet, "bench: raw Zenoh's CPU per message (the smallest period's floor)")
             # At the goal's period each node sees a message about every period.
             raw = transport.raw_message_cpu(1e3 / loop.PERIOD_GOAL_MS, count=size(1000, 300, 60))
             floor = loop.period_floor(raw, messages)
-            figures += [smallest, floor, loop.period_against_floor(smallest, floor)]
+            figures += [held, floor, loop.period_against_floor(held, floor)]
         if "sim_throughput" in only:
             _say(quiet, "bench: sim-time throughput, in rounds with its ceiling (the same messages, no work)")
             runs, errors = [], []
