@@ -11,6 +11,8 @@ Tolerances:
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from scipy.optimize import brentq
@@ -335,3 +337,55 @@ def test_geometry_errors_name_the_parameter():
         FlyCrane(load_mass_kg=0)
     with pytest.raises(ValueError, match=r"^robot: expected 1, 2 or 3, got 4"):
         FlyCrane().robot_rows(np.zeros(9), 4)
+
+
+# -- mutation survivors of plant/model.py worth a test (docs/development.md) -------------------------
+def test_the_flat_kernel_takes_a_list_as_it_takes_an_array(model, q_ref):
+    """A list of floats (as a message body holds) gives the same floats as the array, bit for
+    bit, for every robot subset and with or without the Jacobian."""
+    q = q_ref + np.array([0.1, -0.2, 0.05, 0.3, -0.1, 0.2, 0.1, -0.05, 0.2])
+    for robots in ((0, 1, 2), (1,), (0, 2)):
+        for with_jacobian in (True, False):
+            assert flat_kinematics(model, q.tolist(), robots, with_jacobian) == flat_kinematics(model, q, robots,
+                                                                                               with_jacobian)
+    p, jac = flat_kinematics(model, list(q))
+    np.testing.assert_array_equal(np.array(p), model.positions(q))
+    np.testing.assert_array_equal(np.array(jac).reshape(9, 9), model.jacobian(q))
+
+
+@pytest.mark.parametrize("pull", [[10.0, 0.0, 0.0], [-10.0, 0.0, 0.0], [0.0, 10.0, 0.0], [0.0, -10.0, 0.0]])
+def test_newtons_failure_says_the_residual_where_and_why(model, q_ref, pull):
+    """Out of reach: robot 1 10 m away from the others (the cables do not stretch). The text
+    names the context, the count of iterations, the residual's size (positive, in m), the q it
+    ended at and the hint."""
+    p = model.positions(q_ref) + np.array(pull + [0.0] * 6)
+    with pytest.raises(KinematicsError) as caught:
+        model.newton(p, q_ref.copy(), context="a test")
+    text = str(caught.value)
+    assert text.startswith("inverse kinematics (a test) did not converge in 30 Newton iterations: residual ")
+    residual = float(text.split("residual ")[1].split(" m at q=")[0])
+    q_end = np.array(json.loads(text.split(" m at q=")[1].split("; ")[0]))
+    # the largest distance it could not close, at the q it names
+    assert residual == float(f"{np.max(np.abs(model.positions(q_end) - p)):.3g}") and residual > 0.1
+    assert text.endswith("; the target is probably near a singularity or out of reach")
+    assert " m at q=[" in text
+
+
+def test_bad_input_to_the_tensions_names_q(model):
+    with pytest.raises(ModelShapeError, match=r"^q: expected shape \(9,\), got \(8,\)$"):
+        model.cable_tensions(np.zeros(8))
+    with pytest.raises(ModelShapeError, match=r"^q: expected finite numbers, got \[nan"):
+        model.cable_tensions([np.nan] + [0.0] * 8)
+
+
+def test_newton_from_the_answer_or_within_the_tolerance_returns_it(model, q_ref):
+    """From the answer itself the residual is 0 <= IK_TOLERANCE_M: converged at once, one
+    polishing step, the answer unchanged to rounding."""
+    from plant.model import IK_TOLERANCE_M
+
+    target = model.positions(q_ref)
+    np.testing.assert_allclose(model.newton(target, q_ref.copy()), q_ref, rtol=0, atol=1e-14)
+    # a target off by exactly less than the tolerance is accepted without a second solve
+    nudged = target + IK_TOLERANCE_M / 2
+    q = model.newton(nudged, q_ref.copy())
+    assert np.max(np.abs(model.positions(q) - nudged)) < IK_TOLERANCE_M / 100
