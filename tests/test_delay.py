@@ -333,8 +333,9 @@ def test_in_wall_time_on_a_loaded_machine_prediction_holds_the_online_strategy(t
     # Stable: the error falls and stays bounded. How far it falls depends on the load (on this
     # machine: 4.9e-4 and 0.061 of 0.386 in two runs at load averages of 11 and 4); the
     # transient once reached 0.506 (the agents' fallback moved the robots while the planner
-    # was starved, which its prediction does not know); with a dead-beat gain it once
-    # diverged (2.21), hence the cap checked below.
+    # was starved, which its prediction did not know: the agents now report their fallback
+    # commands, test_after_a_silence_the_planner_predicts_from_what_the_agents_applied); with
+    # a dead-beat gain it once diverged (2.21), hence the cap checked below.
     assert online["final_error"] < 0.5 * online["error_norm"][0]
     assert online["max_error"] < 2 * online["error_norm"][0]
     assert not any(e["node"] == "plant" and e["level"] == "error" for e in online["events"])
