@@ -194,6 +194,11 @@ class FlyCrane:
         rows = slice(3 * (robot - 1), 3 * robot)
         return self.jacobian(q)[rows]
 
+    def agent_position_and_rows(self, q, agent: int) -> tuple[np.ndarray, np.ndarray]:
+        """Robot ``agent``'s position and own three rows of ``A_q``: :func:`robot_position_and_rows`
+        (the name every system's kinematics has, :mod:`plant.system`)."""
+        return robot_position_and_rows(self, q, agent)
+
     def sigma_min(self, q) -> float:
         """Smallest singular value of ``A_q`` (distance to a singularity)."""
         return float(np.linalg.svd(self.jacobian(q), compute_uv=False)[-1])

@@ -1,0 +1,280 @@
+"""The system seam: what every layer above the plant needs to know about the robots and the
+load they move, and the registry that picks one by name (``[system] kind``).
+
+A :class:`System` is the paper's class of systems (Ass. 1 and its non-square extension): a
+configuration ``q`` of ``n_q`` coordinates, robot coordinates ``p = h(q)`` of ``n_p`` entries,
+the Jacobian ``A_q = dh/dq`` (``n_p x n_q``), and agents that each own some rows of ``A_q``
+(and the same entries of ``p`` and of the velocity ``u = dp/dt``). It says how the kinematic
+plant moves (:meth:`System.forward`: the configuration the robots' coordinates ``p`` put the
+load in), where the model holds (:meth:`System.check`, the static tensions), the reference
+configuration, the names and units of ``q``, and what to draw.
+
+The laws (:mod:`agents.laws`) use :attr:`System.model`, a kinematics object with
+``positions_and_jacobian_single(q)``, ``positions(q)``, ``jacobian(q)``, ``inverse(p, q_near)``
+and ``agent_position_and_rows(q, agent)``; for the Fly-Crane it is :class:`plant.model.FlyCrane`
+itself (its numbers unchanged), for a new system usually the system object.
+
+The systems: ``flycrane`` (:mod:`plant.flycrane_system`, the paper's), ``cdpr6`` (also
+``cdpr``; :mod:`plant.cdpr`, a six-cable parallel robot), ``camera4`` (:mod:`plant.camera`, a
+four-cable camera, the first non-square one). Adding one is a module with a class like these and
+a line in :data:`REGISTRY` (docs/systems.md).
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from plant.model import IK_CONTINUATION_STEP_M, IK_MAX_ITERATIONS, IK_MAX_JUMP, IK_TOLERANCE_M, KinematicsError
+
+
+@dataclass(frozen=True)
+class Coordinate:
+    """One coordinate of ``q``: its name, unit, and the bound the wire holds it to
+    (``|value| <= limit``, or ``< limit`` when ``strict``)."""
+
+    name: str
+    unit: str
+    limit: float
+    strict: bool = False
+
+
+class System:
+    """The interface every system implements (see the module docstring). Subclasses set the
+    class attributes and implement :meth:`positions_and_jacobian_single` and :meth:`forward`;
+    the rest has working defaults for a square system whose agents own one row each."""
+
+    kind: str = ""
+    coordinates: tuple[Coordinate, ...] = ()
+    agents: tuple[int, ...] = ()
+    # Rows of A_q (and entries of p, u) per agent: agent i owns rows rows_per_agent*(i-1) ..
+    rows_per_agent: int = 1
+    p_unit: str = "m"
+    p_name: str = "p"  # what an entry of p is ("robot position", "cable length")
+
+    # -- sizes and names ---------------------------------------------------------------
+    @property
+    def n_q(self) -> int:
+        return len(self.coordinates)
+
+    @property
+    def n_p(self) -> int:
+        return self.rows_per_agent * len(self.agents)
+
+    @property
+    def square(self) -> bool:
+        return self.n_q == self.n_p
+
+    @property
+    def q_names(self) -> tuple[str, ...]:
+        return tuple(c.name for c in self.coordinates)
+
+    @property
+    def q_units(self) -> tuple[str, ...]:
+        return tuple(c.unit for c in self.coordinates)
+
+    def agent_rows(self, agent: int) -> slice:
+        """The rows of ``A_q`` (entries of ``p`` and ``u``) agent ``agent`` (1-based) owns."""
+        if agent not in self.agents:
+            raise ValueError(f"agent: expected one of {self.agents}, got {agent!r}")
+        k = self.rows_per_agent
+        return slice(k * (agent - 1), k * agent)
+
+    def u_names(self) -> tuple[str, ...]:
+        """A name per entry of ``u`` (trace columns): ``u_<agent>_<axis>`` or ``u_<agent>``."""
+        if self.rows_per_agent == 1:
+            return tuple(f"u_{i}" for i in self.agents)
+        axes = "xyz"[: self.rows_per_agent] if self.rows_per_agent <= 3 else [str(j) for j in range(self.rows_per_agent)]
+        return tuple(f"u_{i}_{a}" for i in self.agents for a in axes)
+
+    # -- kinematics ---------------------------------------------------------------------
+    @property
+    def model(self):
+        """The kinematics object the laws and the plant use (module docstring)."""
+        return self
+
+    def positions_and_jacobian_single(self, q, *, with_jacobian: bool = True):
+        raise NotImplementedError
+
+    def positions(self, q) -> np.ndarray:
+        """``p = h(q)``, shape (n_p,)."""
+        return self.model.positions_and_jacobian_single(self.vector("q", q, self.n_q), with_jacobian=False)[0]
+
+    def jacobian(self, q) -> np.ndarray:
+        """``A_q``, shape (n_p, n_q)."""
+        return self.model.positions_and_jacobian_single(self.vector("q", q, self.n_q))[1]
+
+    def agent_position_and_rows(self, q, agent: int):
+        """Agent ``agent``'s entries of ``p`` and its own rows of ``A_q``."""
+        p, jac = self.positions_and_jacobian_single(q)
+        rows = self.agent_rows(agent)
+        return p[rows], jac[rows]
+
+    def sigma_min(self, q) -> float:
+        """Smallest singular value of ``A_q`` (distance to a singularity)."""
+        return float(np.linalg.svd(self.model.jacobian(q), compute_uv=False)[-1])
+
+    def forward(self, p, q_near) -> np.ndarray:
+        """The kinematic plant's forward map: where the robots' coordinates ``p`` put the load,
+        on the branch of ``q_near`` (a square system: ``h^-1`` continued from ``q_near``)."""
+        return self.model.inverse(p, q_near)
+
+    def positions_and_jacobian_batch(self, q, *, with_jacobian: bool = True):
+        """``h`` (M, n_p) and ``A_q`` (M, n_p, n_q) for ``q`` of shape (M, n_q) (a loop here;
+        a system with a vectorised kernel overrides it)."""
+        rows = [self.positions_and_jacobian_single(x, with_jacobian=with_jacobian) for x in np.asarray(q, dtype=float)]
+        p = np.array([row[0] for row in rows]).reshape(len(rows), self.n_p)
+        return p, (np.array([row[1] for row in rows]).reshape(len(rows), self.n_p, self.n_q) if with_jacobian else None)
+
+    def forward_batch(self, p, q_near):
+        """:meth:`forward` for a batch, ``p`` (M, n_p) from ``q_near`` (M, n_q): the
+        configurations (M, n_q) and whether each was found (a failed one keeps ``q_near``)."""
+        p, q_near = np.asarray(p, dtype=float), np.asarray(q_near, dtype=float)
+        q, found = q_near.copy(), np.zeros(len(p), dtype=bool)
+        for k in range(len(p)):
+            try:
+                q[k], found[k] = self.forward(p[k], q_near[k]), True
+            except KinematicsError:
+                pass
+        return q, found
+
+    def slack_m(self, q, p) -> np.ndarray:
+        """Per cable, how much longer its length in ``p`` is than the distance it spans at ``q``
+        (m, >= 0; zeros where ``p = h(q)``, every system whose plant keeps ``p = h(q)``)."""
+        return np.zeros(self.n_p)
+
+    # -- statics and workspace ---------------------------------------------------------
+    def cable_tensions(self, q, p=None) -> np.ndarray:
+        """The static tensions (N) at ``q`` (with the robots' coordinates ``p`` where they
+        differ from ``h(q)``); a negative entry: the configuration cannot hang as modelled."""
+        raise NotImplementedError
+
+    def feasible(self, q, p=None) -> bool:
+        """Whether the cables can hold the load at ``q``: every tension >= 0."""
+        return bool(np.min(self.cable_tensions(q, p)) >= 0.0)
+
+    def check(self, q) -> str | None:
+        """Why ``q`` is outside the system's workspace (the wire bounds, finite numbers), or None."""
+        q = np.asarray(q, dtype=float)
+        if q.shape != (self.n_q,):
+            return f"q: expected {self.n_q} numbers ({', '.join(self.q_names)}), got shape {q.shape}"
+        for value, c in zip(q.tolist(), self.coordinates):
+            if not math.isfinite(value) or (abs(value) >= c.limit if c.strict else abs(value) > c.limit):
+                return f"q {c.name} = {value!r} {c.unit}: expected |{c.name}| {'<' if c.strict else '<='} {c.limit:g}"
+        return None
+
+    def q_ref_default(self) -> np.ndarray:
+        raise NotImplementedError
+
+    # -- drawing -------------------------------------------------------------------------
+    def drawing(self, q, p) -> dict:
+        """What the recording draws at ``q``: ``points`` (k, 3) and ``segments`` (j, 2, 3), m."""
+        return {"points": np.zeros((0, 3)), "segments": np.zeros((0, 2, 3))}
+
+    # -- helpers -------------------------------------------------------------------------
+    @staticmethod
+    def vector(name: str, value, length: int) -> np.ndarray:
+        array = np.asarray(value, dtype=float)
+        if array.shape != (length,):
+            raise ValueError(f"{name}: expected shape ({length},), got {array.shape}")
+        if not np.all(np.isfinite(array)):
+            raise ValueError(f"{name}: expected finite numbers, got {array.tolist()}")
+        return array
+
+    def wire_layout(self):
+        """The codec's vector sizes and bounds for a run of this system
+        (:class:`transport.codec.WireLayout`)."""
+        from transport.codec import WireLayout
+
+        return WireLayout(n_q=self.n_q, n_p=self.n_p, agents=self.agents, rows_per_agent=self.rows_per_agent,
+                          q_names=self.q_names, q_bounds=tuple((c.limit, c.strict, c.unit) for c in self.coordinates))
+
+
+class SquareContinuation:
+    """``inverse(p, q_near)`` for a square system: Newton's method on ``h(q) = p`` with the
+    robots moved to ``p`` on a straight line in steps of at most ``IK_CONTINUATION_STEP_M``
+    (the algorithm of :meth:`plant.model.FlyCrane.inverse`, for any ``n``)."""
+
+    def inverse(self, p, q_near, *, max_step_m: float = IK_CONTINUATION_STEP_M) -> np.ndarray:
+        p = System.vector("p", p, self.n_p)
+        q = System.vector("q_near", q_near, self.n_q).copy()
+        start = self.positions_and_jacobian_single(q, with_jacobian=False)[0]
+        steps = max(1, int(np.ceil(float(np.max(np.abs(p - start))) / max_step_m)))
+        for step in range(1, steps + 1):
+            previous = q
+            q = self.newton(start + (step / steps) * (p - start), q, context=f"continuation step {step}/{steps}")
+            jump = float(np.max(np.abs(q - previous)))
+            if jump > IK_MAX_JUMP:
+                raise KinematicsError(
+                    f"{self.kind} inverse kinematics (continuation step {step}/{steps}) jumped by {jump:.3g} in q: "
+                    f"another branch, near a singularity (sigma_min(A_q) = {self.sigma_min(previous):.3g})")
+        return q
+
+    def forward_batch(self, p, q_near):
+        """Newton's method for a batch, ``h(q) = p`` (M, n_p) from ``q_near`` (M, n_q), one
+        dense solve per iteration for the whole batch (the gain design's steps are short: no
+        continuation); returns ``(q, converged)``."""
+        q = np.array(q_near, dtype=float)
+        p = np.asarray(p, dtype=float)
+        for _ in range(IK_MAX_ITERATIONS):
+            position, jac = self.positions_and_jacobian_batch(q)
+            residual = position - p
+            converged = np.max(np.abs(residual), axis=1) <= IK_TOLERANCE_M
+            if converged.all():
+                break
+            try:
+                q = q - np.linalg.solve(jac, residual[..., None])[..., 0]
+            except np.linalg.LinAlgError:
+                q = q - np.array([np.linalg.lstsq(j, r, rcond=None)[0] for j, r in zip(jac, residual)])
+        position = self.positions_and_jacobian_batch(q, with_jacobian=False)[0]
+        converged = np.all(np.isfinite(q), axis=1) & (np.max(np.abs(position - p), axis=1) <= IK_TOLERANCE_M)
+        return q, converged
+
+    def newton(self, p: np.ndarray, q0: np.ndarray, *, context: str = "") -> np.ndarray:
+        q = np.array(q0, dtype=float)
+        for _ in range(IK_MAX_ITERATIONS):
+            position, jac = self.positions_and_jacobian_single(q)
+            residual = position - p
+            converged = np.max(np.abs(residual)) <= IK_TOLERANCE_M
+            try:
+                q -= np.linalg.solve(jac, residual)
+            except np.linalg.LinAlgError as error:
+                raise KinematicsError(f"{self.kind} inverse kinematics ({context}): singular Jacobian at "
+                                      f"q={q.tolist()}") from error
+            if converged:
+                return q  # one more step polishes q to rounding level (as FlyCrane.newton)
+        position = self.positions_and_jacobian_single(q, with_jacobian=False)[0]
+        raise KinematicsError(
+            f"{self.kind} inverse kinematics ({context}) did not converge in {IK_MAX_ITERATIONS} Newton iterations: "
+            f"residual {np.max(np.abs(position - p)):.3g} m at q={q.tolist()}")
+
+
+# kind -> (module, class). "cdpr" is the issue's spelling of "cdpr6".
+REGISTRY = {
+    "flycrane": ("plant.flycrane_system", "FlyCraneSystem"),
+    "cdpr6": ("plant.cdpr", "Cdpr6"),
+    "camera4": ("plant.camera", "Camera4"),
+}
+ALIASES = {"cdpr": "cdpr6"}
+KINDS = tuple(REGISTRY)
+
+
+def canonical_kind(kind: str) -> str:
+    kind = ALIASES.get(kind, kind)
+    if kind not in REGISTRY:
+        raise ValueError(f"[system] kind: expected one of {', '.join(KINDS)} (or cdpr for cdpr6), got {kind!r}")
+    return kind
+
+
+def system_class(kind: str):
+    module, name = REGISTRY[canonical_kind(kind)]
+    return getattr(importlib.import_module(module), name)
+
+
+def make_system(kind: str = "flycrane", **parameters) -> System:
+    """The system ``kind`` with its scenario parameters (``[system]`` keys other than kind;
+    each class takes the ones it uses, see its ``from_config``)."""
+    return system_class(kind).from_config(**parameters)
