@@ -88,8 +88,9 @@ class MuEstimate:
     elapsed_s: float
 
 
-def sample_ball(radius: float, count: int, seed: int) -> np.ndarray:
-    """``count`` points uniform in the 9-ball of ``radius``, shape (count, 9).
+def sample_ball(radius: float, count: int, seed: int, dim: int = N_COORDS) -> np.ndarray:
+    """``count`` points uniform in the ``dim``-ball of ``radius`` (the Fly-Crane's 9 by
+    default), shape (count, dim).
 
     Block ``b`` of ``MU_BLOCK`` points comes from the stream ``(seed, b)``: the first N
     points do not depend on ``count``.
@@ -97,11 +98,11 @@ def sample_ball(radius: float, count: int, seed: int) -> np.ndarray:
     blocks = []
     for block in range(-(-count // MU_BLOCK)):
         rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, block])))
-        direction = rng.normal(size=(MU_BLOCK, N_COORDS))
+        direction = rng.normal(size=(MU_BLOCK, dim))
         direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-        scale = radius * rng.random(MU_BLOCK) ** (1.0 / N_COORDS)
+        scale = radius * rng.random(MU_BLOCK) ** (1.0 / dim)
         blocks.append(direction * scale[:, None])
-    return np.concatenate(blocks)[:count] if blocks else np.zeros((0, N_COORDS))
+    return np.concatenate(blocks)[:count] if blocks else np.zeros((0, dim))
 
 
 # Chord Newton on the line: the Jacobian is factorised at the predictor and reused; it is
@@ -287,3 +288,64 @@ def estimate_mu(
         unconverged=failed,
         elapsed_s=time.perf_counter() - start,
     )
+
+
+# -- any system (plant.system): the same (19) on the plant's forward map ---------------------
+
+def _mu_lines(system, q_ref: np.ndarray, e_h: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """:func:`_mu_batch` for any system: per sample the largest (19) ratio on ``(0, tau_s)``
+    and where it was reached, following ``e'(tau) = F(h(q_h) + tau w) - q^r`` with the plant's
+    forward map ``F`` (``system.forward_batch``: continued inverse kinematics for a square
+    system, the camera's lowest point for the non-square one) on the grid of ``MU_TAU_STEP``."""
+    q_h = q_ref + e_h
+    p_h, a_h = system.positions_and_jacobian_batch(q_h)
+    w = -np.einsum("mab,mb->ma", a_h, e_h)
+    norm_h = np.linalg.norm(e_h, axis=1)
+    top, top_tau = np.zeros(len(e_h)), np.zeros(len(e_h))
+    active = norm_h > 0
+    q = q_h.copy()
+    failed = 0
+    for step in range(1, int(round(MU_TAU_MAX / MU_TAU_STEP)) + 1):
+        index = np.flatnonzero(active)
+        if not len(index):
+            break
+        tau = step * MU_TAU_STEP
+        q_new, converged = system.forward_batch(p_h[index] + tau * w[index], q[index])
+        q[index[converged]] = q_new[converged]
+        e_prime = q_new - q_ref
+        inside = np.linalg.norm(e_prime, axis=1) < norm_h[index]
+        ratio = np.linalg.norm(e_prime - (1.0 - tau) * e_h[index], axis=1) / (tau**2 * norm_h[index])
+        keep = converged & inside
+        improved = keep & (ratio > top[index])
+        top[index[improved]], top_tau[index[improved]] = ratio[improved], tau
+        failed += int(np.count_nonzero(~converged))
+        active[index[~keep]] = False
+    return top, top_tau, failed
+
+
+def estimate_mu_system(system, q_ref, *, radius: float, samples: int, seed: int = 0,
+                       progress: Callable[[int, int], None] | None = None) -> MuEstimate:
+    """(19) for any system (:mod:`plant.system`): ``mu_hat`` from ``samples`` points uniform in
+    the ``n_q``-ball ``B_radius(q_ref)``, the Euclidean norm of ``q`` (docs/systems.md says why
+    for the non-square camera). The Fly-Crane's own :func:`estimate_mu` is the same definition
+    with its star-structured batch (its digits are the paper's)."""
+    if not (np.isfinite(radius) and radius > 0):
+        raise ValueError(f"radius: expected a positive number, got {radius!r}")
+    if int(samples) != samples or samples < 1:
+        raise ValueError(f"samples: expected a positive integer, got {samples!r}")
+    start = time.perf_counter()
+    q_ref = np.asarray(q_ref, dtype=float)
+    points = sample_ball(radius, int(samples), int(seed), dim=len(q_ref))
+    best, best_tau, failed = [], [], 0
+    for first in range(0, len(points), MU_CHUNK):
+        ratio, tau, bad = _mu_lines(system, q_ref, points[first : first + MU_CHUNK])
+        best.append(ratio)
+        best_tau.append(tau)
+        failed += bad
+        if progress is not None:
+            progress(min(first + MU_CHUNK, len(points)), len(points))
+    best, best_tau = np.concatenate(best), np.concatenate(best_tau)
+    where = int(np.argmax(best))
+    return MuEstimate(mu_hat=float(best[where]), radius=float(radius), samples=int(samples), seed=int(seed),
+                      tau_at_max=float(best_tau[where]), e_h_at_max=points[where].copy(), unconverged=failed,
+                      elapsed_s=time.perf_counter() - start)

@@ -47,14 +47,15 @@ class ContinuousLaw:
 
     def __post_init__(self):
         gains = np.asarray(self.gains_per_s, dtype=float)
-        if gains.shape != (N_COORDS,) or not np.all(gains > 0):
-            raise ValueError(f"gains_per_s: expected 9 positive numbers, got {gains.tolist()}")
+        n_q = len(np.asarray(self.q_ref))
+        if gains.shape != (n_q,) or not np.all(gains > 0):
+            raise ValueError(f"gains_per_s: expected {n_q} positive numbers, got {gains.tolist()}")
 
     def velocity(self, q: np.ndarray) -> np.ndarray:
-        """All robots' velocities (m/s), shape (9,), each from its own rows."""
+        """All robots' velocities (m/s), shape (n_p,), each from its own rows."""
         error = self.gains_per_s * (q - self.q_ref)
         return -np.concatenate(
-            [robot_position_and_rows(self.model, q, robot)[1] @ error for robot in (1, 2, 3)]
+            [self.model.agent_position_and_rows(q, robot)[1] @ error for robot in getattr(self.model, "agents", (1, 2, 3))]
         )
 
 
@@ -74,7 +75,7 @@ class OfflineAgentLaw:
     def command(self, q_h: np.ndarray, t_s: float = 0.0) -> np.ndarray:
         """Velocity of this robot (m/s), shape (3,), for the measurement ``q_h``, shape (9,)
         (``t_s``, the instant, is the tracking law's; regulation ignores it)."""
-        rows = robot_position_and_rows(self.model, q_h, self.robot)[1]
+        rows = self.model.agent_position_and_rows(q_h, self.robot)[1]
         return -self.gain_per_s * (rows @ (q_h - self.q_ref))
 
     def command_all(self, q: np.ndarray, t_s: float = 0.0) -> np.ndarray:
@@ -212,6 +213,63 @@ class OnlinePlannerLaw:
         gain = search.tau_o / self.period_s
         if search.status == "zero":
             return OnlinePlan(gain, search, np.zeros(len(q_h)))
+        return OnlinePlan(gain, search, gain * w)
+
+
+# The online gain of a non-square system: tau_o searched on [0, FORWARD_TAU_MAX] (tau_s_bar <= 2
+# for every mu the design admits, (21)), to this tolerance in tau (Brent's method, bounded).
+FORWARD_TAU_MAX = 2.0
+FORWARD_TAU_TOLERANCE = 1e-12
+
+
+def forward_line_search(model, q_h: np.ndarray, q_ref: np.ndarray, p_h: np.ndarray, w: np.ndarray) -> LineSearchResult:
+    """``tau_o(e_h) = argmin |e'(tau)|`` for a system whose ``A_q`` is not square: along (12) the
+    robots move on the line ``p(tau) = h(q_h) + tau w`` and the load goes where the plant's
+    forward map puts it, ``e'(tau) = F(p(tau)) - q^r`` (``model.forward``; the camera's lowest
+    point, a cable slack off the manifold ``p = h(q)``), searched by Brent's bounded method.
+    The slow, obvious reference is a grid of ``tau`` (the tests'); there is no ``A^-1`` here."""
+    from scipy.optimize import minimize_scalar
+
+    e_h = q_h - q_ref
+    norm_h = float(np.linalg.norm(e_h))
+    if norm_h < ZERO_ERROR:
+        return LineSearchResult(1.0, norm_h, q_h.copy(), "zero", 0)
+
+    def error(tau: float) -> float:
+        try:
+            return float(np.linalg.norm(model.forward(p_h + tau * w, q_h) - q_ref))
+        except KinematicsError:
+            return math.inf
+
+    if norm_h < LINEAR_REGIME_ERROR:
+        return LineSearchResult(1.0, error(1.0), model.forward(p_h + w, q_h), "ok", 1)
+    result = minimize_scalar(error, bounds=(0.0, FORWARD_TAU_MAX), method="bounded",
+                             options={"xatol": FORWARD_TAU_TOLERANCE, "maxiter": 200})
+    tau = float(result.x)
+    e_norm = float(result.fun)
+    if not (tau > 0.0 and e_norm < norm_h):
+        return LineSearchResult(1.0, norm_h, q_h.copy(), "failed", int(result.nfev),
+                                f"forward line search ended at tau={tau:.6g} with |e'|={e_norm:.3g} >= |e_h|={norm_h:.3g}")
+    return LineSearchResult(tau, e_norm, model.forward(p_h + tau * w, q_h), "ok", int(result.nfev))
+
+
+@dataclass(frozen=True)
+class ForwardLinePlannerLaw:
+    """(23) for a non-square system (the four-cable camera): ``k_h = tau_o(e_h) / T`` with
+    ``tau_o`` from :func:`forward_line_search`, and ``u_h = -k_h A_(q_h) e_h`` for all robots
+    (each winch's entry its own row of the 4 x 3 ``A_q``)."""
+
+    model: object
+    q_ref: np.ndarray
+    period_s: float
+
+    def plan(self, q_h: np.ndarray, t_s: float = 0.0) -> OnlinePlan:
+        p_h, a_h = self.model.positions_and_jacobian_single(q_h)
+        w = -(a_h @ (q_h - self.q_ref))
+        search = forward_line_search(self.model, q_h, self.q_ref, p_h, w)
+        gain = search.tau_o / self.period_s
+        if search.status == "zero":
+            return OnlinePlan(gain, search, np.zeros(len(w)))
         return OnlinePlan(gain, search, gain * w)
 
 

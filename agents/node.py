@@ -46,7 +46,7 @@ from agents.laws import OfflineAgentLaw
 from agents.predict import COMPENSATIONS, CommandPredictor, is_late
 from plant.model import KinematicsError
 from transport.behaviour import Behaviour, Outgoing, Received, event
-from transport.graph import GRAPH, agent_name
+from transport.graph import GRAPH, agent_name, graph_for
 
 
 # Samples in a row an agent (or the planner) fills in from its last measurement before it
@@ -68,6 +68,7 @@ class AgentBehaviour(Behaviour):
         compensation: str = "none",
         delay_budget_s: float = 0.0,
         sample_time_s: Callable[[int], float] | None = None,
+        system=None,
     ):
         if mode not in ("offline", "online"):
             raise ValueError(f"mode: expected 'offline' or 'online', got {mode!r}")
@@ -78,8 +79,11 @@ class AgentBehaviour(Behaviour):
         self.law = law
         self.robot = law.robot
         self.name = agent_name(self.robot)
-        self.rows = slice(3 * self.robot - 3, 3 * self.robot)
-        spec = GRAPH.node(agent_name(self.robot))
+        # The entries of u (rows of A_q) this agent owns: the system's (plant.system); None is
+        # the paper's, three per robot.
+        self.rows = slice(3 * self.robot - 3, 3 * self.robot) if system is None else system.agent_rows(self.robot)
+        graph = GRAPH if system is None else graph_for(system.agents)
+        spec = graph.node(agent_name(self.robot))
         self.subscriptions, self.publications = spec.subscribes, spec.publishes
         self.mode = mode
         self.hold_s = hold_s
@@ -143,7 +147,7 @@ class AgentBehaviour(Behaviour):
         if self.moving and self.last_input_s is not None and now_s >= self.last_input_s + self.watchdog_s:
             self.moving = False
             self.counts["watchdog_stops"] += 1
-            out.append(self._command(self.last_h, np.zeros(3), 0.0))
+            out.append(self._command(self.last_h, np.zeros(self.rows.stop - self.rows.start), 0.0))
             out.append(event(self.name, "warning",
                              f"watchdog: no input for {now_s - self.last_input_s:.3g} s, robot stopped"))
         return out

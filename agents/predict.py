@@ -69,13 +69,15 @@ class CommandPredictor:
 
     def __init__(self, model: FlyCrane):
         self.model = model
+        # Entries of u: the system's n_p (plant.system); the Fly-Crane model's is N_COORDS.
+        self.n_p = getattr(model, "n_p", N_COORDS)
         self.pieces: list[Piece] = []  # by start, ascending
         self.predictions = 0
 
     def record(self, start_s: float, hold_s: float, u: np.ndarray) -> None:
         """A command for all robots that applies from ``start_s`` for ``hold_s`` (or until the
         next one starts)."""
-        piece = Piece(float(start_s), float(hold_s), np.array(u, dtype=float).reshape(N_COORDS))
+        piece = Piece(float(start_s), float(hold_s), np.array(u, dtype=float).reshape(self.n_p))
         if self.pieces and piece.start_s < self.pieces[-1].start_s:
             # Pieces arrive in the order of their samples, whose instants rise; kept sorted anyway.
             self.pieces.append(piece)
@@ -85,7 +87,7 @@ class CommandPredictor:
 
     def displacement(self, from_s: float, to_s: float) -> np.ndarray:
         """``integral of u dt`` over ``[from_s, to_s)`` (m, shape (9,))."""
-        total = np.zeros(N_COORDS)
+        total = np.zeros(self.n_p)
         for index, piece in enumerate(self.pieces):
             end = piece.start_s + piece.hold_s
             if index + 1 < len(self.pieces):

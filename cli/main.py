@@ -51,18 +51,35 @@ def options_of(kind, args: argparse.Namespace):
     return kind(**values)
 
 
-def parse_q0(text: str) -> list[float]:
+_COUNTS = {3: "three", 6: "six", 9: "nine"}
+
+
+def parse_q0(text: str, system=None) -> list[float]:
+    """``--q0``: the configuration of the scenario's system (``system``; None: the Fly-Crane's
+    nine numbers), in the order and units of its coordinates."""
+    if system is None:
+        count, names, units = 9, "alpha_1,alpha_2,alpha_3,x,y,z,phi,theta,psi", "rad and m"
+    else:
+        count, names = system.n_q, ",".join(system.q_names)
+        units = " and ".join(dict.fromkeys(system.q_units))
+    spelled = _COUNTS.get(count, str(count))
     parts = [part.strip() for part in text.split(",")]
     try:
         values = [float(part) for part in parts]
     except ValueError:
         raise ScenarioError(
-            f"--q0: expected nine comma-separated numbers (alpha_1,alpha_2,alpha_3,x,y,z,phi,theta,psi "
-            f"in rad and m), got {text!r}"
+            f"--q0: expected {spelled} comma-separated numbers ({names} in {units}), got {text!r}"
         ) from None
-    if len(values) != 9 or not all(np.isfinite(values)):
-        raise ScenarioError(f"--q0: expected nine finite numbers (rad, m), got {len(values)}: {text!r}")
+    if len(values) != count or not all(np.isfinite(values)):
+        raise ScenarioError(f"--q0: expected {spelled} finite numbers ({'rad, m' if system is None else units}), "
+                            f"got {len(values)}: {text!r}")
     return values
+
+
+def _system_of(path: str | None):
+    """The system of the scenario at ``path`` (None for the Fly-Crane's), for ``--q0``."""
+    scenario = load_scenario(path, {})
+    return None if scenario.system.kind == "flycrane" else scenario.system_model
 
 
 def load_scenario(path: str | None, overrides: dict):
@@ -111,7 +128,7 @@ def cmd_simulate(args) -> int:
                "mu": args.mu, "radius": args.radius, "compensation": args.compensation,
                "delay_budget_ms": args.delay_budget_ms}
     network = {"latency_ms": args.latency_ms, "loss": args.loss, "seed": args.seed}
-    initial = {"q0": tuple(parse_q0(args.q0))} if args.q0 else {}
+    initial = {"q0": tuple(parse_q0(args.q0, _system_of(args.scenario)))} if args.q0 else {}
     scenario = load_scenario(args.scenario, {"control": control, "initial": initial, "network": network,
                                              "plant": {"model": args.plant}})
     strategy = scenario.control.strategy
@@ -362,7 +379,8 @@ def parser() -> argparse.ArgumentParser:
     sim = command("simulate", "the closed loop in one process")
     sim.add_argument("scenario", nargs="?", help=f"scenario TOML (default {DEFAULT_SCENARIO.name})")
     sim.add_argument("--strategy", choices=("continuous", "offline", "online"))
-    sim.add_argument("--q0", help="initial configuration: nine comma-separated numbers, rad and m")
+    sim.add_argument("--q0", help="initial configuration: comma-separated numbers in the order and units of the "
+                                  "scenario's system (the Fly-Crane's nine, rad and m)")
     gain_source = sim.add_mutually_exclusive_group()
     gain_source.add_argument("--mu", type=float, help="offline gain from this mu (skips the estimate)")
     gain_source.add_argument("--radius", type=float, help="estimate mu_hat on the ball of this radius")

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 from agents.gain import estimate_mu, offline_gain_per_s, rho, tau_o_bar, tau_s_bar
-from agents.laws import (OfflineAgentLaw, OnlinePlannerLaw, TrackingAgentLaw, TrackingPlannerLaw, WaypointAgentLaw,
+from agents.laws import (ForwardLinePlannerLaw, OfflineAgentLaw, OnlinePlannerLaw, TrackingAgentLaw, TrackingPlannerLaw, WaypointAgentLaw,
                          WaypointPlannerLaw)
 from agents.node import AgentBehaviour
 from agents.planner import PlannerBehaviour
@@ -22,21 +22,37 @@ from plant.model import FlyCrane
 from plant.node import PlantBehaviour
 from sensor.node import SensorBehaviour, sample_time_s
 from transport.behaviour import Behaviour
-from transport.graph import GRAPH, ROBOTS, agent_name
+from transport.graph import GRAPH, StreamGraph, agent_name, graph_for
 from transport.link import LinkModel, LinkSpec
 from transport.runner import NodeRunner
 
-def node_names(strategy: str) -> tuple[str, ...]:
-    """The processes a sampled run needs (the stream graph's): the planner only for ``online``."""
+def graph_of(scenario: Scenario | None) -> StreamGraph:
+    """The stream graph of the scenario's system (one agent per agent of it; the paper's three
+    without a scenario)."""
+    return GRAPH if scenario is None else graph_for(scenario.system_model.agents)
+
+
+def node_names(strategy: str, scenario: Scenario | None = None) -> tuple[str, ...]:
+    """The processes a sampled run needs (the stream graph's): the planner only for ``online``;
+    one agent per agent of the scenario's system (the paper's three without one)."""
     try:
-        return GRAPH.node_names(strategy)
+        return graph_of(scenario).node_names(strategy)
     except ValueError as error:
         raise ScenarioError(str(error)) from None
 
 
-def model_for(scenario: Scenario) -> FlyCrane:
-    system = scenario.system
-    return FlyCrane(edge_m=system.edge_m, cable_m=system.cable_m, load_mass_kg=system.load_mass_kg)
+def system_for(scenario: Scenario):
+    """The scenario's system (:mod:`plant.system`)."""
+    return scenario.system_model
+
+
+def model_for(scenario: Scenario):
+    """The kinematics the laws and the plant use: the Fly-Crane's :class:`FlyCrane`, or the
+    system object of another system."""
+    if scenario.system.kind == "flycrane":
+        system = scenario.system
+        return FlyCrane(edge_m=system.edge_m, cable_m=system.cable_m, load_mass_kg=system.load_mass_kg)
+    return scenario.system_model.model
 
 
 @dataclass(frozen=True)
@@ -64,6 +80,15 @@ def _estimate(edge_m, cable_m, load_mass_kg, q_ref, radius, samples, seed):
     return estimate_mu(model, list(q_ref), radius=radius, samples=samples, seed=seed)
 
 
+@functools.lru_cache(maxsize=16)
+def _estimate_system(kind, edge_m, cable_m, load_mass_kg, q_ref, radius, samples, seed):
+    from agents.gain import estimate_mu_system
+    from plant.system import make_system
+
+    system = make_system(kind, edge_m=edge_m, cable_m=cable_m, load_mass_kg=load_mass_kg)
+    return estimate_mu_system(system, list(q_ref), radius=radius, samples=samples, seed=seed)
+
+
 def design_gain(scenario: Scenario, *, progress: Callable[[int, int], None] | None = None) -> GainDesign:
     """``k* = tau_o_bar(mu) / T`` with ``mu`` from ``[control] mu`` or estimated by (19)."""
     control = scenario.control
@@ -75,7 +100,7 @@ def design_gain(scenario: Scenario, *, progress: Callable[[int, int], None] | No
                control.radius, control.samples, control.seed)
         if progress is not None and _estimate.cache_info().currsize == 0:
             progress(0, control.samples)
-        estimate = _estimate(*key)
+        estimate = _estimate(*key) if system.kind == "flycrane" else _estimate_system(system.kind, *key)
         mu, source, elapsed = estimate.mu_hat, "estimate", estimate.elapsed_s
         samples, seed, radius = control.samples, control.seed, control.radius
         if progress is not None:
@@ -178,6 +203,8 @@ def planner_law(scenario: Scenario, model: FlyCrane):
                                   feedforward=scenario.path.feedforward)
     if scenario.has_path:  # waypoint mode
         return WaypointPlannerLaw(model, scenario.path.waypoints, scenario.control.period_s, scenario.path.switch_radius)
+    if not system_for(scenario).square:  # the non-square camera: tau_o on the plant's forward map
+        return ForwardLinePlannerLaw(model, scenario.q_ref, scenario.control.period_s)
     return OnlinePlannerLaw(model, scenario.q_ref, scenario.control.period_s)
 
 
@@ -196,7 +223,7 @@ def behaviour(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -
     model, control = model_for(scenario), scenario.control
     if name == "plant":
         return PlantBehaviour(model, scenario.q0, periods=control.periods, sample_time_s=sample_schedule(scenario),
-                              physics=physics_for(scenario, model))
+                              physics=physics_for(scenario, model), system=system_for(scenario))
     if name == "sensor":
         return SensorBehaviour(noise_std=scenario.sensor.noise_std, seed=scenario.sensor.seed)
     if name == "planner":
@@ -205,7 +232,7 @@ def behaviour(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -
                                 delay_budget_s=delay_budget_s(scenario, "online"),
                                 delay_uncertainty_s=delay_uncertainty_s(scenario),
                                 sample_time_s=sample_schedule(scenario))
-    if name in {agent_name(i) for i in ROBOTS}:
+    if name in {agent_name(i) for i in system_for(scenario).agents}:
         law = agent_law(scenario, model, gain_per_s, int(name[6:]))
         fallback = control.fallback_periods * control.period_s if control.fallback else None
         return AgentBehaviour(
@@ -213,9 +240,10 @@ def behaviour(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -
             watchdog_s=control.watchdog_periods * control.period_s, fallback_after_s=fallback,
             max_age_s=control.max_age_periods * control.period_s,
             compensation=control.compensation, delay_budget_s=delay_budget_s(scenario, strategy),
-            sample_time_s=sample_schedule(scenario),
+            sample_time_s=sample_schedule(scenario), system=system_for(scenario),
         )
-    raise ScenarioError(f"node: expected plant, sensor, agent-1, agent-2, agent-3 or planner, got {name!r}")
+    agents = ", ".join(agent_name(i) for i in system_for(scenario).agents)
+    raise ScenarioError(f"node: expected plant, sensor, {agents} or planner, got {name!r}")
 
 
 def wireless_link(scenario: Scenario) -> LinkSpec:
@@ -231,6 +259,8 @@ def runner(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -> N
     """A :class:`NodeRunner` for node ``name`` with its links and allowed senders."""
     node = behaviour(name, scenario, strategy, gain_per_s)
     spec = wireless_link(scenario)
-    links = {stream: LinkModel(spec, scenario.network.seed, stream) for stream in GRAPH.wireless()}
-    senders = {stream: (GRAPH.publisher(stream),) for stream in node.subscriptions}
-    return NodeRunner(node, links=links, senders=senders, late_after_s=scenario.control.period_s)
+    graph = graph_of(scenario)
+    links = {stream: LinkModel(spec, scenario.network.seed, stream) for stream in graph.wireless()}
+    senders = {stream: (graph.publisher(stream),) for stream in node.subscriptions}
+    return NodeRunner(node, links=links, senders=senders, late_after_s=scenario.control.period_s,
+                      layout=system_for(scenario).wire_layout())

@@ -7,9 +7,10 @@ an error that names it and lists the known ones; a value of the wrong type or ou
 is an error that names the key and says what was expected.
 
     [scenario]   name, description
-    [system]     edge_m, cable_m, load_mass_kg
-    [reference]  alpha_deg (3 numbers), load (x, y, z m; phi, theta, psi rad)
-    [initial]    q0 (9 numbers, rad and m)  or  e0 (9 numbers: q0 = q_ref + e0)
+    [system]     kind (flycrane | cdpr6 | camera4; cdpr is cdpr6), edge_m, cable_m, load_mass_kg
+    [reference]  alpha_deg (3 numbers), load (x, y, z m; phi, theta, psi rad): the Fly-Crane's;
+                 or q (the system's n_q numbers, any system)
+    [initial]    q0 (n_q numbers: 9 for the Fly-Crane, rad and m)  or  e0 (q0 = q_ref + e0)
     [control]    strategy, period_s, periods, mu, radius, samples, seed, hold,
                  watchdog_periods, fallback, fallback_periods, max_age_periods,
                  continuous_gain_per_s, compensation, delay_budget_ms,
@@ -31,6 +32,7 @@ is an error that names the key and says what was expected.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import tomllib
@@ -70,6 +72,7 @@ class ScenarioInfo:
 
 @dataclass(frozen=True)
 class SystemConfig:
+    kind: str = "flycrane"
     edge_m: float = 1.0
     cable_m: float = 1.5
     load_mass_kg: float = 1.0
@@ -79,6 +82,7 @@ class SystemConfig:
 class ReferenceConfig:
     alpha_deg: tuple[float, ...] = (75.0, 75.0, 75.0)
     load: tuple[float, ...] = (0.5, 0.5, 0.0, 0.0, 0.0, 0.0)
+    q: tuple[float, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -180,9 +184,22 @@ class Scenario:
     path: PathConfig = field(default_factory=PathConfig)
 
     # -- derived quantities ------------------------------------------------------------
+    @functools.cached_property
+    def system_model(self):
+        """The run's system (:mod:`plant.system`), from ``[system]``."""
+        from plant.system import make_system
+
+        system = self.system
+        return make_system(system.kind, edge_m=system.edge_m, cable_m=system.cable_m,
+                           load_mass_kg=system.load_mass_kg)
+
     @property
     def q_ref(self) -> np.ndarray:
-        """``q^r``, shape (9,), rad and m."""
+        """``q^r``, shape (n_q,) (the Fly-Crane's (9,), rad and m)."""
+        if self.reference.q is not None:
+            return np.asarray(self.reference.q, dtype=float)
+        if self.system.kind != "flycrane":
+            return self.system_model.q_ref_default()
         return np.concatenate([np.deg2rad(self.reference.alpha_deg), self.reference.load])
 
     @property
@@ -248,7 +265,7 @@ _NON_NEGATIVE = {("control", "mu"), ("control", "delay_budget_ms"), ("control", 
 _PROBABILITIES = {("network", "loss"), ("network", "duplicate")}
 
 
-def _coerce(section: str, key: str, value: Any, default: Any) -> Any:
+def _coerce(section: str, key: str, value: Any, default: Any, lengths=None) -> Any:
     where = f"[{section}] {key}"
     if (section, key) == ("path", "waypoints"):
         if not isinstance(value, (list, tuple)) or not value or not all(
@@ -260,8 +277,9 @@ def _coerce(section: str, key: str, value: Any, default: Any) -> Any:
         if not isinstance(value, (list, tuple)) or not value:
             raise ScenarioError(f"{where}: expected a list of times (s), got {value!r}")
         return tuple(_number(where, x) for x in value)
-    if (section, key) in _VECTOR_LENGTHS:
-        length = _VECTOR_LENGTHS[(section, key)]
+    lengths = _VECTOR_LENGTHS if lengths is None else lengths
+    if (section, key) in lengths:
+        length = lengths[(section, key)]
         if value is None and default is None:
             return None
         if not isinstance(value, (list, tuple)) or len(value) != length:
@@ -307,6 +325,7 @@ def _check_ranges(scenario: Scenario) -> None:
             raise ScenarioError(f"{where}: expected a probability in [0, 1], got {value!r}")
     if scenario.initial.q0 is not None and scenario.initial.e0 is not None:
         raise ScenarioError("[initial]: give q0 or e0, not both")
+    _check_system(scenario)
     _check_plant(scenario)
     _check_path(scenario)
     if scenario.system.cable_m <= scenario.system.edge_m / 2:
@@ -314,6 +333,45 @@ def _check_ranges(scenario: Scenario) -> None:
             f"[system] cable_m = {scenario.system.cable_m} cannot reach both ends of a "
             f"{scenario.system.edge_m} m edge: use cable_m > edge_m / 2"
         )
+
+
+def _vector_lengths(data: dict, source: str) -> dict:
+    """The vector lengths of the scenario's system: ``q0``, ``e0`` and ``[reference] q`` have
+    its ``n_q`` numbers."""
+    from plant.system import canonical_kind, system_class
+
+    table = data.get("system", {})
+    kind = table.get("kind", "flycrane") if isinstance(table, dict) else "flycrane"
+    try:
+        kind = canonical_kind(kind) if isinstance(kind, str) else canonical_kind(repr(kind))
+    except ValueError as error:
+        raise ScenarioError(f"{source}: {error}") from None
+    if isinstance(table, dict) and "kind" in table:
+        table["kind"] = kind
+    n_q = len(system_class(kind).coordinates)
+    return _VECTOR_LENGTHS | {("initial", "q0"): n_q, ("initial", "e0"): n_q, ("reference", "q"): n_q}
+
+
+def _check_system(scenario: Scenario) -> None:
+    """What only the Fly-Crane has: its reference angles, a path, the dynamic plant."""
+    kind = scenario.system.kind
+    if kind == "flycrane":
+        return
+    defaults = ReferenceConfig()
+    if (scenario.reference.alpha_deg, scenario.reference.load) != (defaults.alpha_deg, defaults.load):
+        raise ScenarioError(f"[reference] alpha_deg and load are the Fly-Crane's; a {kind} takes "
+                            f"q = [{', '.join(scenario.system_model.q_names)}]")
+    if scenario.path.waypoints is not None:
+        raise ScenarioError(f"[path]: paths are the Fly-Crane's so far; a {kind} scenario regulates to [reference] q")
+    if scenario.plant.model != "kinematic":
+        raise ScenarioError(f"[plant] model = {scenario.plant.model!r}: the dynamic plant is the Fly-Crane's; "
+                            f"a {kind} runs the kinematic plant")
+    if scenario.control.compensation != "none" and not scenario.system_model.square:
+        raise ScenarioError(f"[control] compensation = {scenario.control.compensation!r}: prediction needs a "
+                            f"square system's inverse kinematics; the {kind} takes compensation = \"none\"")
+    reason = scenario.system_model.check(scenario.q0)
+    if reason is not None:
+        raise ScenarioError(f"[initial]: {reason}")
 
 
 def _check_path(scenario: Scenario) -> None:
@@ -373,6 +431,7 @@ def from_dict(data: dict[str, Any], *, source: str = "scenario") -> Scenario:
             f"{source}: unknown table [{unknown[0]}]; known tables are "
             + ", ".join(f"[{name}]" for name in _SECTION_TYPES)
         )
+    lengths = _vector_lengths(data, source)
     sections = {}
     for section, section_type in _SECTION_TYPES.items():
         table = data.get(section, {})
@@ -386,7 +445,7 @@ def from_dict(data: dict[str, Any], *, source: str = "scenario") -> Scenario:
                 + ", ".join(known)
             )
         try:
-            values = {key: _coerce(section, key, table[key], known[key]) for key in table}
+            values = {key: _coerce(section, key, table[key], known[key], lengths) for key in table}
         except ScenarioError as error:
             raise ScenarioError(f"{source}: {error}") from None
         sections[section] = section_type(**values)

@@ -18,7 +18,6 @@ from agents.laws import ContinuousLaw
 from system import build
 from system.scenario import Scenario
 from system.trace import Trace, TraceRecorder
-from transport.graph import GRAPH
 from transport.runner import Grant, NodeRunner, Scheduler, Sent
 
 CONTINUOUS_RTOL = 1e-10
@@ -37,13 +36,15 @@ def simulate_sampled(scenario: Scenario, strategy: str, gain_per_s: float, *, lo
     another node due at the same instant may still send it something, as the node processes'
     clock does; False grants every due node at once (a further grant per zero-delay hop).
     ``observe`` is called after each grant with what each granted node sent."""
-    runners = {name: build.runner(name, scenario, strategy, gain_per_s) for name in build.node_names(strategy)}
+    runners = {name: build.runner(name, scenario, strategy, gain_per_s) for name in build.node_names(strategy, scenario)}
     control = scenario.control
+    system = None if scenario.system.kind == "flycrane" else build.system_for(scenario)
     recorder = TraceRecorder(strategy=strategy, period_s=control.period_s, periods=control.periods, q_ref=build.trace_target(scenario)[0],
-                             reference=build.trace_target(scenario)[1])
+                             reference=build.trace_target(scenario)[1], system=system)
     end_s = build.end_time_s(scenario)
-    scheduler = (Scheduler.for_graph(GRAPH, strategy, end_s=end_s) if same_instant_graph
-                 else Scheduler(GRAPH.subscriptions(strategy), end_s=end_s))
+    graph = build.graph_of(scenario)
+    scheduler = (Scheduler.for_graph(graph, strategy, end_s=end_s) if same_instant_graph
+                 else Scheduler(graph.subscriptions(strategy), end_s=end_s))
     receivers: dict[str, list[NodeRunner]] = {}
     for node in runners.values():
         for stream in node.behaviour.subscriptions:
@@ -67,10 +68,13 @@ def simulate_continuous(scenario: Scenario) -> Trace:
     """(8) with ``K = k I`` (``[control] continuous_gain_per_s``), sampled at ``hT``."""
     model = build.model_for(scenario)
     control = scenario.control
-    law = ContinuousLaw(model, scenario.q_ref, np.full(9, control.continuous_gain_per_s))
+    law = ContinuousLaw(model, scenario.q_ref, np.full(len(scenario.q_ref), control.continuous_gain_per_s))
+    square = build.system_for(scenario).square
 
     def q_dot(_t, q):
-        return np.linalg.solve(model.jacobian(q), law.velocity(q))
+        # A non-square system (the camera) with every cable taut: q_dot = A^+ u.
+        jacobian = model.jacobian(q)
+        return np.linalg.solve(jacobian, law.velocity(q)) if square else np.linalg.lstsq(jacobian, law.velocity(q), rcond=None)[0]
 
     times = control.period_s * np.arange(control.periods + 1)
     solution = solve_ivp(q_dot, (0.0, times[-1]), scenario.q0, t_eval=times,

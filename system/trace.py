@@ -59,6 +59,11 @@ class Trace:
     tracking_error: list[float] | None = None
     # With a path: the reference's last waypoint time (s), where q^d comes to rest.
     reference_end_s: float | None = None
+    # The column names of q and u (the system's, plant.system; the Fly-Crane's by default) and,
+    # per sample, the robots' coordinates p the plant reported (N+1, n_p).
+    q_names: tuple[str, ...] = ("alpha_1", "alpha_2", "alpha_3", "x", "y", "z", "phi", "theta", "psi")
+    u_names: tuple[str, ...] = tuple(f"u_{i}_{a}" for i in (1, 2, 3) for a in "xyz")
+    p: list[list[float]] | None = None
 
     def time_to_error_s(self, threshold: float = CONVERGED_ERROR) -> float | None:
         """The first sampling instant with ``|e| < threshold``, or None if never."""
@@ -89,7 +94,7 @@ class Trace:
         """One row per sample. With the dynamic plant's report (``dynamic``, the plant's
         ``stats()["dynamic"]``) the row also has the six tensions (N), the thrusts (N), which
         robots were saturated at the sample and ``|q - q_kin|``."""
-        names = ["alpha_1", "alpha_2", "alpha_3", "x", "y", "z", "phi", "theta", "psi"]
+        names = list(self.q_names)
         extra = [] if dynamic is None else [
             *[f"tension_{j}_n" for j in range(1, 7)], *[f"thrust_{i}_{a}_n" for i in (1, 2, 3) for a in "xyz"],
             *[f"saturated_{i}" for i in (1, 2, 3)], "kinematic_distance"]
@@ -97,13 +102,13 @@ class Trace:
             extra = [*extra, *[f"qd_{n}" for n in names]]
         with_reference = self.reference is not None
         writer_header = ["h", "t_s", "error_norm", "gain_per_s", *[f"q_{n}" for n in names],
-                         *[f"u_{i}_{a}" for i in (1, 2, 3) for a in "xyz"], *extra]
+                         *self.u_names, *extra]
         with open(path, "w", newline="") as handle:
             writer = csv.writer(handle)
             writer.writerow(writer_header)
             for h, (t, q, error) in enumerate(zip(self.t_s, self.q, self.error_norm)):
                 gain = self.gain_per_s[h] if h < len(self.gain_per_s) else None
-                u = self.u[h] if h < len(self.u) else [math.nan] * 9
+                u = self.u[h] if h < len(self.u) else [math.nan] * len(self.u_names)
                 writer.writerow([h, repr(t), repr(error), "" if gain is None else repr(gain),
                                  *map(repr, q), *map(repr, u), *_dynamic_cells(dynamic, h),
                                  *(map(repr, self.reference[h]) if with_reference else ())])
@@ -122,22 +127,30 @@ def _dynamic_cells(dynamic: dict | None, h: int) -> list[str]:
 class TraceRecorder:
     """Collects ``truth``, ``command/robot/<i>`` and ``event`` messages into a :class:`Trace`."""
 
-    def __init__(self, *, strategy: str, period_s: float, periods: int, q_ref: np.ndarray, reference=None):
+    def __init__(self, *, strategy: str, period_s: float, periods: int, q_ref: np.ndarray, reference=None,
+                 system=None):
         """``reference`` (an :class:`agents.reference.Reference`, optional): the path tracked;
-        the error is then ``q(t_h) - q^d(t_h)`` at the true sampling instants."""
+        the error is then ``q(t_h) - q^d(t_h)`` at the true sampling instants. ``system`` (a
+        :class:`plant.system.System`; None: the paper's) gives the sizes, the agents and the
+        wire layout of the messages."""
         self.strategy, self.period_s, self.periods = strategy, period_s, periods
         self.reference = reference
+        self.system = system
+        self.layout = None if system is None else system.wire_layout()
+        self.rows = 3 if system is None else system.rows_per_agent
+        self.robot_commands = ROBOT_COMMANDS if system is None else frozenset(f"command/robot/{i}" for i in system.agents)
         self.q_ref = np.asarray(q_ref, dtype=float)
         self.truth: dict[int, tuple[float, np.ndarray]] = {}
+        self.p: dict[int, np.ndarray] = {}
         self.gain: dict[int, float] = {}
-        self.u = np.full((periods, 9), np.nan)
+        self.u = np.full((periods, 9 if system is None else system.n_p), np.nan)
         self.events: list[dict] = []
         self.deliveries: list[tuple[str, str, int, float, float]] = []
         self.undecodable = 0
 
     def receive(self, stream: str, data: bytes) -> None:
         try:
-            message = decode(data)
+            message = decode(data, self.layout)
         except CodecError:
             self.undecodable += 1
             return
@@ -145,11 +158,12 @@ class TraceRecorder:
         self.deliveries.append((stream, message.sender, message.seq, message.t_s, message.deliver_s))
         if stream == TRUTH:
             self.truth.setdefault(int(body["h"]), (message.t_s, np.asarray(body["q"], dtype=float)))
-        elif stream in ROBOT_COMMANDS:
+            self.p.setdefault(int(body["h"]), body["p"])
+        elif stream in self.robot_commands:
             h, robot = int(body["h"]), int(body["robot"])
             # A watchdog stop carries gain 0: it is not the command of sample h.
             if 0 <= h < self.periods and body["gain_per_s"] > 0:
-                self.u[h, 3 * robot - 3 : 3 * robot] = body["u"]
+                self.u[h, self.rows * (robot - 1) : self.rows * robot] = body["u"]
                 if robot == 1:
                     self.gain.setdefault(h, float(body["gain_per_s"]))
         elif stream == "event":
@@ -192,6 +206,9 @@ class TraceRecorder:
             gain_per_s=[self.gain.get(h) for h in range(self.periods)],
             u=self.u.tolist(), events=self.events,
             deliveries=sorted(self.deliveries, key=lambda d: (d[3], d[0], d[1], d[2], d[4])),
+            **({} if self.system is None else {
+                "q_names": self.system.q_names, "u_names": self.system.u_names(),
+                "p": [np.asarray(self.p[h]).tolist() for h in range(self.periods + 1)]}),
         )
 
 

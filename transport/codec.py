@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import functools
 import math
+from dataclasses import dataclass
 import sys
 from collections import Counter
 from collections.abc import Mapping
@@ -221,20 +222,93 @@ def _bare(info):
     return info, {}
 
 
-_STRUCTS: dict[str, type[_Header]] = {cls.__struct_config__.tag: cls for cls in (Truth, Measurement, Command, Plan, Event)}
-_INFO = {kind: {field.name: field.type for field in schema.type_info(cls).fields} for kind, cls in _STRUCTS.items()}
-_INT_FIELDS = {cls: tuple(name for name, info in _INFO[kind].items() if isinstance(_bare(info)[0], schema.IntType))
-               for kind, cls in _STRUCTS.items()}
-KINDS: Mapping[str, Mapping[str, Any]] = MappingProxyType({
-    kind: MappingProxyType({name: info for name, info in fields.items() if name not in HEADER_FIELDS})
-    for kind, fields in _INFO.items()})
-"""Read-only view of the kinds table: kind -> {payload field name -> its ``msgspec.inspect``
-type}, in wire order (printed by :func:`describe_kinds`)."""
-# Struct -> (kind, its payload fields in wire order, each with whether it is a vector).
-_PAYLOAD = {cls: (kind, tuple((name, isinstance(_bare(info)[0], schema.TupleType)) for name, info in KINDS[kind].items()))
-            for kind, cls in _STRUCTS.items()}
-_UNION = Union[tuple(_STRUCTS.values())]
-_DECODER = msgspec.msgpack.Decoder(_UNION)
+@dataclass(frozen=True)
+class WireLayout:
+    """The vector sizes of a run's system (:mod:`plant.system`): ``q`` of ``n_q`` coordinates
+    (``q_names``, each ``(limit, strict, unit)`` in ``q_bounds``), ``p`` and the truth's and the
+    plan's ``u`` of ``n_p``, the agents (the ``robot`` ids a command may carry) and the entries of
+    ``u`` each agent's command has (``rows_per_agent``). A node decodes with its run's layout
+    (the run's scenario says which system), so a message of another system's sizes is refused
+    (reason ``shape``). The default, :data:`DEFAULT_LAYOUT`, is the paper's system's."""
+
+    n_q: int
+    n_p: int
+    agents: tuple[int, ...]
+    rows_per_agent: int
+    q_names: tuple[str, ...]
+    q_bounds: tuple[tuple[float, bool, str], ...]
+
+
+DEFAULT_LAYOUT = WireLayout(
+    n_q=9, n_p=9, agents=ROBOT_IDS, rows_per_agent=3, q_names=Q_NAMES,
+    q_bounds=((math.pi, False, "rad"),) * 3 + ((MAX_POSITION_M, False, "m"),) * 3
+    + ((2.0 * math.pi, False, "rad"), (math.pi / 2.0, True, "rad"), (2.0 * math.pi, False, "rad")))
+
+_INT_FIELDS: dict[type, tuple[str, ...]] = {}
+# Struct -> (kind, its payload fields in wire order, each with whether it is a vector), every layout's.
+_PAYLOAD: dict[type, tuple[str, tuple[tuple[str, bool], ...]]] = {}
+
+
+class _Schema:
+    """The kinds table of one :class:`WireLayout`: its Structs, their type info, the decoder."""
+
+    def __init__(self, layout: WireLayout, structs: tuple[type, ...]):
+        self.layout = layout
+        self.structs: dict[str, type[_Header]] = {cls.__struct_config__.tag: cls for cls in structs}
+        self.info = {kind: {field.name: field.type for field in schema.type_info(cls).fields}
+                     for kind, cls in self.structs.items()}
+        for kind, cls in self.structs.items():
+            _INT_FIELDS[cls] = tuple(name for name, info in self.info[kind].items()
+                                     if isinstance(_bare(info)[0], schema.IntType))
+        self.kinds: Mapping[str, Mapping[str, Any]] = MappingProxyType({
+            kind: MappingProxyType({name: info for name, info in fields.items() if name not in HEADER_FIELDS})
+            for kind, fields in self.info.items()})
+        for kind, cls in self.structs.items():
+            _PAYLOAD[cls] = (kind, tuple((name, isinstance(_bare(info)[0], schema.TupleType))
+                                         for name, info in self.kinds[kind].items()))
+        self.union = Union[tuple(self.structs.values())]
+        self.decoder = msgspec.msgpack.Decoder(self.union)
+        self.wire_order = {kind: ("v", "kind") + HEADER_FIELDS[2:] + tuple(fields) for kind, fields in self.kinds.items()}
+
+
+def _layout_structs(layout: WireLayout) -> tuple[type, ...]:
+    """The five kinds' Structs for ``layout`` (the default layout's are the classes above)."""
+    q = _vector(*(_magnitude(limit, strict=strict, unit=unit) for limit, strict, unit in layout.q_bounds),
+                names=layout.q_names)
+    p = _vector(*(_FINITE,) * layout.n_p)
+    speeds = _vector(*(_SPEED,) * layout.n_p)
+    make = functools.partial(msgspec.defstruct, bases=(_Header,), module=__name__)
+    return (
+        make("Truth", [("h", SAMPLE_INDEX), ("q", q), ("p", p), ("u", p)], tag="truth"),
+        make("Measurement", [("h", SAMPLE_INDEX), ("t_sample_s", _TIME), ("q", q)], tag="measurement"),
+        make("Command", [("robot", _one_of(tuple(layout.agents))), ("h", SAMPLE_INDEX),
+                         ("u", _vector(*(_SPEED,) * layout.rows_per_agent)), ("gain_per_s", _GAIN),
+                         ("hold_s", _HOLD)], tag="command"),
+        make("Plan", [("h", SAMPLE_INDEX), ("t_sample_s", _TIME), ("apply_at_s", _TIME), ("u", speeds),
+                      ("gain_per_s", _GAIN), ("hold_s", _HOLD)], tag="plan"),
+        Event,
+    )
+
+
+_DEFAULT = _Schema(DEFAULT_LAYOUT, (Truth, Measurement, Command, Plan, Event))
+_SCHEMAS: dict[WireLayout, _Schema] = {DEFAULT_LAYOUT: _DEFAULT}
+
+
+def _schema_of(layout: WireLayout | None) -> _Schema:
+    if layout is None:
+        return _DEFAULT
+    found = _SCHEMAS.get(layout)
+    if found is None:
+        if len(layout.q_bounds) != layout.n_q or len(layout.q_names) != layout.n_q:
+            raise ValueError(f"WireLayout: {layout.n_q} coordinates need as many names and bounds")
+        found = _SCHEMAS[layout] = _Schema(layout, _layout_structs(layout))
+    return found
+
+
+_STRUCTS, _INFO, KINDS = _DEFAULT.structs, _DEFAULT.info, _DEFAULT.kinds
+"""``KINDS``: read-only view of the kinds table: kind -> {payload field name -> its ``msgspec.inspect``
+type}, in wire order (printed by :func:`describe_kinds`), the default layout's."""
+_UNION, _DECODER = _DEFAULT.union, _DEFAULT.decoder
 _ENCODER = msgspec.msgpack.Encoder()
 _MSGSPEC_ERRORS = (msgspec.ValidationError, msgspec.DecodeError)
 
@@ -307,12 +381,13 @@ class Message(msgspec.Struct, frozen=True, eq=False):
 
 
 def make_message(
-    kind: str, *, sender: str, seq: int, t_s: float, deliver_s: float, body: Mapping[str, Any]
+    kind: str, *, sender: str, seq: int, t_s: float, deliver_s: float, body: Mapping[str, Any],
+    layout: WireLayout | None = None,
 ) -> Message:
     """Build and validate a message (the version is filled in); raises CodecError."""
     wire = {"v": SCHEMA_VERSION, "kind": kind, "sender": sender, "seq": seq, "t_s": t_s, "deliver_s": deliver_s}
     wire.update(body)
-    return validate(wire)
+    return validate(wire, layout)
 
 
 def _frozen_array(items) -> np.ndarray:
@@ -329,7 +404,7 @@ def _message(struct: _Header) -> Message:
     return Message(kind, values[1], values[2], values[3], values[4], MappingProxyType(body))
 
 
-def validate(msg: Mapping[str, Any]) -> Message:
+def validate(msg: Mapping[str, Any], layout: WireLayout | None = None) -> Message:
     """Check a flat message map against the schema and return the immutable Message.
 
     The wire's common case (a ``dict`` of plain Python values that holds) is checked by
@@ -342,22 +417,22 @@ def validate(msg: Mapping[str, Any]) -> Message:
     CodecError
         With ``reason`` in :data:`REJECT_REASONS` and a message naming the field.
     """
-    message = _validate_fast(msg)
-    return validate_fields(msg) if message is None else message
+    message = _validate_fast(msg, layout)
+    return validate_fields(msg, layout) if message is None else message
 
 
-def _validate_fast(msg: Any) -> Message | None:
+def _validate_fast(msg: Any, layout: WireLayout | None = None) -> Message | None:
     """msgspec's verdict on a ``dict``: its Message, or None (take the field-by-field path)."""
     if type(msg) is not dict:
         return None
     try:
-        return _message(msgspec.convert(msg, _UNION))
+        return _message(msgspec.convert(msg, _schema_of(layout).union))
     except (msgspec.ValidationError, OverflowError, TypeError):
         return None
 
 
 def encode_outgoing(kind: str, *, sender: str, seq: int, t_s: float, deliver_s: float,
-                    body: Mapping[str, Any]) -> bytes:
+                    body: Mapping[str, Any], layout: WireLayout | None = None) -> bytes:
     """``encode(make_message(...))``, the same bytes, for a message a node builds itself.
 
     msgspec validates the message in C and the values it returns (ints converted where
@@ -365,7 +440,8 @@ def encode_outgoing(kind: str, *, sender: str, seq: int, t_s: float, deliver_s: 
     :class:`Message` and its arrays only to turn them back into lists; anything msgspec
     refuses takes ``encode(make_message(...))`` and raises what it raises.
     """
-    cls = _STRUCTS.get(kind) if type(kind) is str else None
+    table = _schema_of(layout)
+    cls = table.structs.get(kind) if type(kind) is str else None
     if cls is not None and type(body) is dict:
         wire = {"v": SCHEMA_VERSION, "kind": kind, "sender": sender, "seq": seq, "t_s": t_s, "deliver_s": deliver_s}
         wire.update(body)
@@ -374,27 +450,28 @@ def encode_outgoing(kind: str, *, sender: str, seq: int, t_s: float, deliver_s: 
         except (msgspec.ValidationError, OverflowError, TypeError):
             pass
         else:
-            return _ENCODER.encode(dict(zip(_WIRE_ORDER[kind], (SCHEMA_VERSION, kind) + values[1:])))
-    return encode(make_message(kind, sender=sender, seq=seq, t_s=t_s, deliver_s=deliver_s, body=body))
+            return _ENCODER.encode(dict(zip(table.wire_order[kind], (SCHEMA_VERSION, kind) + values[1:])))
+    return encode(make_message(kind, sender=sender, seq=seq, t_s=t_s, deliver_s=deliver_s, body=body, layout=layout))
 
 
-_WIRE_ORDER = {kind: ("v", "kind") + HEADER_FIELDS[2:] + tuple(fields) for kind, fields in KINDS.items()}
+_WIRE_ORDER = _DEFAULT.wire_order
 
 
-def encode(msg: Mapping[str, Any] | Message) -> bytes:
+def encode(msg: Mapping[str, Any] | Message, layout: WireLayout | None = None) -> bytes:
     """Validate a message (a flat map with ``v``, or a Message) and pack it to msgpack bytes."""
-    message = msg if isinstance(msg, Message) else validate(msg)
+    message = msg if isinstance(msg, Message) else validate(msg, layout)
     return _ENCODER.encode(message.to_wire())
 
 
-def decode(data: bytes) -> Message:
-    """Unpack and validate msgpack bytes; raises only CodecError, whatever the input."""
+def decode(data: bytes, layout: WireLayout | None = None) -> Message:
+    """Unpack and validate msgpack bytes (of ``layout``'s sizes, default the paper's system's);
+    raises only CodecError, whatever the input."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise CodecError("malformed", f"decode: expected bytes, got {type(data).__name__}")
     if len(data) > MAX_MESSAGE_BYTES:
         raise CodecError("malformed", f"decode: expected at most {MAX_MESSAGE_BYTES} bytes, got {len(data)}")
     try:
-        return _message(_DECODER.decode(data))
+        return _message(_schema_of(layout).decoder.decode(data))
     except _MSGSPEC_ERRORS:
         pass  # the field-by-field path below names what is wrong
     try:
@@ -402,7 +479,7 @@ def decode(data: bytes) -> Message:
     except Exception as error:  # msgpack raises many types for garbage; all mean "malformed"
         raise CodecError("malformed", f"decode: expected one msgpack map, got bytes that fail: {error}") from None
     try:
-        return validate_fields(unpacked)
+        return validate_fields(unpacked) if layout is None else validate_fields(unpacked, layout)
     except CodecError:
         raise
     except Exception as error:  # a defence in depth: decode's contract is CodecError only
@@ -436,7 +513,7 @@ def _to_float(path: str, value: Any) -> float:
     return number
 
 
-def validate_fields(msg: Mapping[str, Any]) -> Message:
+def validate_fields(msg: Mapping[str, Any], layout: WireLayout | None = None) -> Message:
     """:func:`validate` field by field, every case: the path every rejection takes, which
     names the field, what was expected and what came (the kinds' annotations read through
     ``msgspec.inspect``). It also takes what msgspec does not: numpy arrays and scalars,
@@ -448,14 +525,15 @@ def validate_fields(msg: Mapping[str, Any]) -> Message:
         raise CodecError("malformed", f"message: expected str keys, got {non_str_keys[0]!r}")
     kind = _check_version_and_kind(msg)
     _check_field_set(kind, msg)
-    fields = _INFO[kind]
+    table = _schema_of(layout)
+    fields = table.info[kind]
     sender = _check(f"{kind}.sender", msg["sender"], fields["sender"])
     seq = _check(f"{kind}.seq", msg["seq"], fields["seq"])
     t_s = _check(f"{kind}.t_s", msg["t_s"], fields["t_s"])
     deliver_s = _to_float(f"{kind}.deliver_s", msg["deliver_s"])
     if deliver_s < t_s:
         raise CodecError("range", f"{kind}.deliver_s: expected a float >= {t_s}, got {deliver_s!r}")
-    body = {name: _check(f"{kind}.{name}", msg[name], info) for name, info in KINDS[kind].items()}
+    body = {name: _check(f"{kind}.{name}", msg[name], info) for name, info in table.kinds[kind].items()}
     return Message(kind, sender, seq, t_s, deliver_s, MappingProxyType(body))
 
 

@@ -59,7 +59,8 @@ class NodeSpec:
 class StreamGraph:
     """The nodes and streams of a run (module docstring); checked whole when built."""
 
-    def __init__(self, nodes: tuple[NodeSpec, ...], streams: tuple[Stream, ...]):
+    def __init__(self, nodes: tuple[NodeSpec, ...], streams: tuple[Stream, ...], agents: tuple[int, ...] = ROBOTS):
+        self.agents = tuple(agents)
         self.nodes = MappingProxyType({node.name: node for node in nodes})
         self.streams = MappingProxyType({stream.key: stream for stream in streams})
         self._check()
@@ -116,28 +117,46 @@ class StreamGraph:
         return tuple(key for key, stream in self.streams.items() if stream.wireless)
 
     def robot_commands(self) -> tuple[str, ...]:
-        """The streams the plant applies, robot 1, 2, 3."""
-        return tuple(f"command/robot/{i}" for i in ROBOTS)
+        """The streams the plant applies, one per agent (robot 1, 2, 3 for the paper's system)."""
+        return tuple(f"command/robot/{i}" for i in self.agents)
 
 
 def agent_name(robot: int) -> str:
     return f"agent-{robot}"
 
 
-GRAPH = StreamGraph(
-    nodes=(
-        NodeSpec("plant", subscribes=tuple(f"command/robot/{i}" for i in ROBOTS), publishes=("truth", "event"),
-                 # a command takes effect at once but is answered at the next sample instant
-                 reactions={f"command/robot/{i}": ("event",) for i in ROBOTS}),
-        NodeSpec("sensor", subscribes=("truth",), publishes=("measurement",)),
-        *(NodeSpec(agent_name(i), subscribes=("measurement", "command/planner"),
-                   publishes=(f"command/robot/{i}", "event")) for i in ROBOTS),
-        NodeSpec("planner", subscribes=("measurement",), publishes=("command/planner", "event"), strategies=("online",)),
-    ),
-    streams=(
-        Stream("truth", "truth", "plant"),
-        Stream("measurement", "measurement", "sensor", wireless=True),
-        Stream("command/planner", "plan", "planner", wireless=True),
-        *(Stream(f"command/robot/{i}", "command", agent_name(i)) for i in ROBOTS),
-    ),
-)
+def graph_for(agents: tuple[int, ...] = ROBOTS) -> StreamGraph:
+    """The stream graph of a run whose agents are ``agents`` (the system's, :mod:`plant.system`):
+    one ``agent-<i>`` node and one ``command/robot/<i>`` stream per agent. Built once per agent set."""
+    agents = tuple(agents)
+    graph = _GRAPHS.get(agents)
+    if graph is None:
+        graph = _GRAPHS[agents] = _build_graph(agents)
+    return graph
+
+
+def _build_graph(agents: tuple[int, ...]) -> StreamGraph:
+    commands = tuple(f"command/robot/{i}" for i in agents)
+    return StreamGraph(
+        nodes=(
+            NodeSpec("plant", subscribes=commands, publishes=("truth", "event"),
+                     # a command takes effect at once but is answered at the next sample instant
+                     reactions={key: ("event",) for key in commands}),
+            NodeSpec("sensor", subscribes=("truth",), publishes=("measurement",)),
+            *(NodeSpec(agent_name(i), subscribes=("measurement", "command/planner"),
+                       publishes=(f"command/robot/{i}", "event")) for i in agents),
+            NodeSpec("planner", subscribes=("measurement",), publishes=("command/planner", "event"),
+                     strategies=("online",)),
+        ),
+        streams=(
+            Stream("truth", "truth", "plant"),
+            Stream("measurement", "measurement", "sensor", wireless=True),
+            Stream("command/planner", "plan", "planner", wireless=True),
+            *(Stream(key, "command", agent_name(i)) for i, key in zip(agents, commands)),
+        ),
+        agents=agents,
+    )
+
+
+_GRAPHS: dict[tuple[int, ...], StreamGraph] = {}
+GRAPH = graph_for(ROBOTS)

@@ -113,6 +113,9 @@ class NodeRunner:
         applied.
     late_after_s : float
         A copy delayed by more than this is counted as late (one sampling period).
+    layout : WireLayout, optional
+        The vector sizes of the run's system (:class:`transport.codec.WireLayout`; default the
+        paper's): a message of other sizes is refused (reason ``shape``).
     """
 
     def __init__(
@@ -122,8 +125,10 @@ class NodeRunner:
         links: Mapping[str, LinkModel],
         senders: Mapping[str, Iterable[str]],
         late_after_s: float,
+        layout=None,
     ):
         self.behaviour = behaviour
+        self.layout = layout
         self.name = behaviour.name
         self.links = dict(links)
         self.senders = {stream: frozenset(names) for stream, names in senders.items()}
@@ -152,7 +157,7 @@ class NodeRunner:
         rejected and counted now, so nothing unapplied lingers in the inbox.
         """
         try:
-            message = decode(data)
+            message = decode(data, self.layout)
             allowed = self.senders.get(stream)
             if allowed is None or split_sender(message.sender)[0] not in allowed:
                 raise CodecError("sender", f"{stream}: sender {message.sender!r} may not publish here")
@@ -248,7 +253,8 @@ class NodeRunner:
             stats.late += int(delay > self.late_after_s)
             deliver_s = float(now_s + delay)
             try:
-                data = encode_outgoing(kind, sender=self.sender, seq=seq, t_s=now_s, deliver_s=deliver_s, body=body)
+                data = encode_outgoing(kind, sender=self.sender, seq=seq, t_s=now_s, deliver_s=deliver_s, body=body,
+                                       layout=self.layout)
             except CodecError as error:
                 # Our own behaviour produced something the schema refuses (a velocity out of
                 # range, say): it is counted and not sent, and the node carries on.
