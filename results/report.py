@@ -67,7 +67,31 @@ def missed_periods(loop_delays: list, *, period_s: float, periods: int, delay_bu
     return periods - len(closed or ())
 
 
-def plant_summary(plant_stats: dict, q: list, model=None) -> dict:
+def slack_summary(model, q: list, p: list, t_s: list) -> dict:
+    """Where the robots' coordinates ``p`` (per sample) are inconsistent with ``h(q)``: per cable,
+    the slack ``p_i - h_i(q)`` of the system's plant (``model.slack_m``; the four-cable camera's
+    exact plant leaves a cable slack off the manifold ``p = h(q)``). ``slack_events`` are
+    ``[cable (1-based), start_s, end_s]``, one per interval of samples with that cable slack
+    (``end_s`` the first sample taut again, or the last sample); ``slack_max_m`` per cable and
+    ``inconsistency_max_m`` (the largest slack of any cable at any sample), m."""
+    slack = np.array([model.slack_m(x, y) for x, y in zip(q, p)])
+    events = []
+    for cable in range(slack.shape[1]):
+        start = None
+        for h, value in enumerate(slack[:, cable]):
+            if value > 0 and start is None:
+                start = h
+            elif value == 0 and start is not None:
+                events.append([cable + 1, t_s[start], t_s[h]])
+                start = None
+        if start is not None:
+            events.append([cable + 1, t_s[start], t_s[-1]])
+    return {"slack_events": sorted(events, key=lambda e: (e[1], e[0])),
+            "slack_max_m": slack.max(axis=0).tolist(), "inconsistency_max_m": float(slack.max()),
+            "inconsistency_final_m": float(slack[-1].max())}
+
+
+def plant_summary(plant_stats: dict, q: list, model=None, *, p: list | None = None, t_s: list | None = None) -> dict:
     """The plant's block of a strategy's summary: ``model``, ``tensions_n`` (one list of six
     tensions in N per sample, MODEL.md's cable order) and ``slack_events`` (cable, start_s,
     end_s), and for the dynamic plant everything it measured (``dynamic``). The kinematic
@@ -81,12 +105,17 @@ def plant_summary(plant_stats: dict, q: list, model=None) -> dict:
             "sigma_min_min", "feasible", "infeasible")}
         return {"model": "dynamic", "tensions_n": dynamic["tensions_n"], "slack_events": dynamic["slack_events"],
                 **brief, "dynamic": dynamic}
-    tensions = [] if model is None else [model.cable_tensions(row).tolist() for row in q]
+    slack = None
+    if p is not None and model is not None and hasattr(model, "slack_m"):  # a system's plant (plant.system)
+        slack = slack_summary(model, q, p, t_s)
+        tensions = [model.cable_tensions(row, lengths).tolist() for row, lengths in zip(q, p)]
+    else:
+        tensions = [] if model is None else [model.cable_tensions(row).tolist() for row in q]
     smallest = min((min(row) for row in tensions), default=None)
     negative = smallest is not None and smallest < 0
     return {"model": "kinematic", "tensions_n": tensions, "slack_events": [],
             "min_tension_n": smallest, "feasible": not negative,
-            "infeasible": [f"negative tension in the taut model ({smallest:.3g} N)"] if negative else []}
+            "infeasible": [f"negative tension in the taut model ({smallest:.3g} N)"] if negative else []} | (slack or {})
 
 
 def compensation_summary(counters: dict, *, mode: str, delay_budget_s: float) -> dict:
@@ -136,7 +165,7 @@ def strategy_summary(result, *, period_s: float, periods: int, clock: str, compe
         summary["reference"] = trace.reference
         summary["tracking_error"] = trace.tracking_error
         summary["tracking"] = tracking_summary(trace.tracking_error, cover_s=trace.time_to_cover_s())
-    summary["plant"] = plant_summary(plant, trace.q, model)
+    summary["plant"] = plant_summary(plant, trace.q, model, p=trace.p, t_s=trace.t_s)
     summary["tensions_n"] = summary["plant"]["tensions_n"]
     summary["slack_events"] = summary["plant"]["slack_events"]
     if clock == "wall":
@@ -238,6 +267,11 @@ def plant_lines(rows: list[tuple[str, dict]]) -> list[str]:
                        f"max |f| {plant['thrust_max_n']:.3g} N, max |q - q_kin| {fmt(distance, '.3g', '-')}; {verdict}")
         elif plant.get("infeasible"):
             out.append(f"{name} {summary['strategy']}: LEFT THE FEASIBLE SET: " + "; ".join(plant["infeasible"]))
+        if plant.get("inconsistency_max_m") or plant.get("slack_events") and "inconsistency_max_m" in plant:  # the camera
+            events = plant["slack_events"]
+            where = "; ".join(f"cable {c} {a:.2f}-{b:.2f} s" for c, a, b in events[:6]) + ("; ..." if len(events) > 6 else "")
+            out.append(f"{name} {summary['strategy']}: {len(events)} slack interval(s){': ' + where if events else ''}; "
+                       f"largest slack {plant['inconsistency_max_m']:.3g} m, at the end {plant['inconsistency_final_m']:.3g} m")
     return out
 
 
