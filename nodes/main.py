@@ -55,7 +55,7 @@ class NodeOptions:
 def add_arguments(node: argparse.ArgumentParser) -> None:
     """The node's options, on ``skytow node`` and on ``python -m nodes.main`` alike."""
     node.add_argument("kind", choices=KINDS)
-    node.add_argument("--index", type=int, help="the robot of an agent: 1, 2 or 3")
+    node.add_argument("--index", type=int, help="the robot of an agent: 1, 2 or 3 (the Fly-Crane's; 1..n for another system)")
     node.add_argument("--scenario", help="scenario TOML or a run's resolved scenario.json (not with --external)")
     node.add_argument("--external", action="store_true",
                       help="take scenario, strategy and gain from the orchestrator of --run-id "
@@ -81,8 +81,10 @@ def run_node(options: NodeOptions) -> int:
     from transport.process import NodeProcess
     from transport.session import make_config
 
-    if options.kind == "agent" and options.index not in (1, 2, 3):
-        raise ScenarioError("skytow node agent: give --index 1, 2 or 3 (which robot this agent flies)")
+    if options.kind == "agent" and (options.index is None or options.index < 1):
+        # The scenario's system says how many agents there are (build.behaviour refuses one beyond them).
+        raise ScenarioError("skytow node agent: give --index i, i >= 1 (which robot this agent flies: "
+                            "1, 2 or 3 for the Fly-Crane, 1..6 for cdpr6, 1..4 for camera4)")
     name = options.name
     if options.pool:
         return _serve_pool(name)

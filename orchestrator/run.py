@@ -56,7 +56,6 @@ from system import build
 from orchestrator.launch import NodePool, PartSpec, ProcessGroup
 from system.scenario import Scenario
 from system.trace import Trace, TraceJournal, TraceRecorder
-from transport.graph import GRAPH
 from transport import control
 from transport.access import AUTH_FILE_ENV, Access, credentials_from_env
 from transport.codec import CodecError, decode
@@ -141,7 +140,8 @@ def secure_access(scenario: Scenario, strategy: str, *, gain_per_s: float, run_i
     Passwords come from ``$SKYTOW_ZENOH_AUTH_FILE`` (``user:password`` lines) when set, else
     they are drawn afresh; the rules cover this run's keys only.
     """
-    publications, subscriptions = GRAPH.publications(strategy), GRAPH.subscriptions(strategy)
+    graph = build.graph_of(scenario)
+    publications, subscriptions = graph.publications(strategy), graph.subscriptions(strategy)
     path = os.environ.get(AUTH_FILE_ENV)
     if path:
         return Access.from_dictionary(path, publications, subscriptions, run_pattern=run_id)
@@ -183,11 +183,16 @@ class BusRun:
         self.pool = pool
         # Set by whoever runs this part in a thread (a sweep being stopped): the part ends failed.
         self.cancel = cancel
-        unknown = sorted({fault.node for fault in faults} - set(build.node_names(strategy)))
+        unknown = sorted({fault.node for fault in faults} - set(build.node_names(strategy, scenario)))
         if unknown:
-            raise ValueError(f"fault: no node {unknown[0]!r} in a {strategy} run; nodes: {', '.join(build.node_names(strategy))}")
+            raise ValueError(f"fault: no node {unknown[0]!r} in a {strategy} run; nodes: "
+                             f"{', '.join(build.node_names(strategy, scenario))}")
         self.faults = sorted(faults, key=lambda fault: fault.at_s)
-        self.nodes = build.node_names(strategy)
+        self.nodes = build.node_names(strategy, scenario)
+        # The run's system (plant.system): its graph, and the sizes its messages have.
+        self.graph = build.graph_of(scenario)
+        system = None if scenario.system.kind == "flycrane" else build.system_for(scenario)
+        self.layout = None if system is None else system.wire_layout()
         self.prefix = run_prefix(run_id)
         # SimpleQueue: a C queue whose blocking get wakes faster than queue.Queue's Condition.
         self.inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
@@ -200,7 +205,8 @@ class BusRun:
         self.membership_seen: tuple[int, float] = (-1, 0.0)
         control_ = scenario.control
         self.recorder = TraceRecorder(strategy=strategy, period_s=control_.period_s, periods=control_.periods,
-                                      q_ref=build.trace_target(scenario)[0], reference=build.trace_target(scenario)[1])
+                                      q_ref=build.trace_target(scenario)[0], reference=build.trace_target(scenario)[1],
+                                      system=system)
         self.dones: dict[str, dict] = {}
         # Node -> the error of its last report refused for its control version.
         self.foreign_versions: dict[str, str] = {}
@@ -457,9 +463,9 @@ class BusRun:
         self.recorder.replay(self.journal_path)
 
     def _drive_sim(self, session: zenoh.Session, watcher: LivelinessWatcher, group: ProcessGroup) -> None:
-        subscriptions = GRAPH.subscriptions(self.strategy)
+        subscriptions = self.graph.subscriptions(self.strategy)
         end_s = build.end_time_s(self.scenario)
-        scheduler = Scheduler.for_graph(GRAPH, self.strategy, end_s=end_s)
+        scheduler = Scheduler.for_graph(self.graph, self.strategy, end_s=end_s)
         grant_publishers = {name: declare_reliable_publisher(session, self.prefix + grant_key(name))
                             for name in self.nodes}
         last_status, now_s = 0.0, 0.0
@@ -602,7 +608,7 @@ class BusRun:
         if self._truth_decoded[0] is data:
             return self._truth_decoded[1]
         try:
-            message = decode(data)
+            message = decode(data, self.layout)
             latest = (int(message.body["h"]), message.t_s, np.asarray(message.body["q"], dtype=float))
         except (CodecError, KeyError, TypeError, ValueError):
             latest = None

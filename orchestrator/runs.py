@@ -137,13 +137,15 @@ def run_scenario(path: Path, args: RunOptions, run_dir: Path, status, recorded: 
     for text in warnings.values() if job.warn else ():  # else in the trace's events only
         print(f"skytow run: warning: {name} {text}", file=sys.stderr, flush=True)
     results = {}
+    if resolved.system.kind != "flycrane":  # the recording draws the Fly-Crane only, so far
+        recorded = None
     if recorded is not None:
         recorded.append(recording.RecordedScenario(name, build.model_for(resolved), resolved.q_ref))
     for strategy in strategies:
         part = f"{run_dir.name}-{name}-{strategy}"
         external, access = {}, None
         if board is not None:
-            board.announce(part=part, strategy=strategy, clock=resolved.run.clock, nodes=build.node_names(strategy),
+            board.announce(part=part, strategy=strategy, clock=resolved.run.clock, nodes=build.node_names(strategy, resolved),
                            gain_per_s=design.gain_per_s, scenario_json=resolved.to_json())
             # Not launching: BusRun connects to this endpoint (the router) as a client; the
             # router's configuration decides authentication and access there.
@@ -355,8 +357,9 @@ def _run_command(args: RunOptions) -> int:
     # One process per node kind for the whole job, started now (their imports overlap with
     # the gain design): each serves every part that needs it.
     with NodePool() as pool:
-        pool.prestart(dict.fromkeys(name for strategy in _strategies(args) for name in build.node_names(strategy)),
-                      run_dir / "logs")
+        systems = [scenarios.load(path) for path in paths]  # one agent per agent of each scenario's system
+        pool.prestart(dict.fromkeys(name for scenario in systems for strategy in _strategies(args)
+                                    for name in build.node_names(strategy, scenario)), run_dir / "logs")
         return _run_parts(args, paths, run_id, run_dir, None, Job(pool))
 
 
