@@ -45,6 +45,7 @@ class Camera4(System):
     agents = (1, 2, 3, 4)
     rows_per_agent = 1
     p_name = "cable length"
+    divergence_bound = 20.0  # m: twice the far scenario's ball, r2 = 10 m
 
     def __init__(self, *, mass_kg: float = MASS_KG):
         if not (math.isfinite(mass_kg) and mass_kg > 0):

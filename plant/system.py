@@ -52,6 +52,9 @@ class System:
     agents: tuple[int, ...] = ()
     # Rows of A_q (and entries of p, u) per agent: agent i owns rows rows_per_agent*(i-1) ..
     rows_per_agent: int = 1
+    # |e| past which a run has diverged whatever it does after (results.report): twice the
+    # outer ball of the system's far scenario (the Fly-Crane's r2 = 0.5, MODEL.md).
+    divergence_bound: float = 1.0
     p_unit: str = "m"
     p_name: str = "p"  # what an entry of p is ("robot position", "cable length")
 

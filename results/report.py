@@ -23,8 +23,9 @@ DIVERGENCE_SLACK = CONVERGED_ERROR
 DIVERGENCE_BOUND = 1.0
 
 
-def strategy_status(errors, events) -> tuple[str, str | None]:
-    """``(status, why)`` of one strategy's run (see :data:`STATUS_DIVERGED`); ``why`` is None if ok."""
+def strategy_status(errors, events, bound: float = DIVERGENCE_BOUND) -> tuple[str, str | None]:
+    """``(status, why)`` of one strategy's run (see :data:`STATUS_DIVERGED`); ``why`` is None if ok.
+    ``bound``: the system's (``plant.system.System.divergence_bound``; the Fly-Crane's by default)."""
     errors = [float(e) for e in errors]
     left = next((e for e in events if e.get("node") == "plant" and e.get("level") == "error"), None)
     if left is not None:
@@ -32,8 +33,8 @@ def strategy_status(errors, events) -> tuple[str, str | None]:
     if not errors:
         return STATUS_OK, None
     peak = max(errors)
-    if peak > DIVERGENCE_BOUND:
-        return STATUS_DIVERGED, f"|e| reached {peak:.3g} > {DIVERGENCE_BOUND:g}"
+    if peak > bound:
+        return STATUS_DIVERGED, f"|e| reached {peak:.3g} > {bound:g}"
     if errors[-1] > errors[0] + DIVERGENCE_SLACK:
         return STATUS_DIVERGED, f"it ended farther from q^r than it started (|e| {errors[0]:.3g} -> {errors[-1]:.3g})"
     return STATUS_OK, None
@@ -139,7 +140,7 @@ def strategy_summary(result, *, period_s: float, periods: int, clock: str, compe
     errors = trace.error_norm
     plant = counters.get("plant", {}).get("behaviour", {})
     applied = plant.get("commands_applied", [])
-    status, why = strategy_status(errors, trace.events)
+    status, why = strategy_status(errors, trace.events, getattr(model, "divergence_bound", DIVERGENCE_BOUND))
     summary = {
         "strategy": result.strategy,
         "status": status,

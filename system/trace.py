@@ -88,7 +88,8 @@ class Trace:
             "strategy": self.strategy, "period_s": self.period_s, "t_s": self.t_s,
             "error_norm": self.error_norm, "gain": self.gain_per_s, "q": self.q,
             "u": [[None if math.isnan(x) else x for x in row] for row in self.u],
-        } | ({} if self.reference is None else {"reference": self.reference, "tracking_error": self.tracking_error})
+        } | ({} if self.reference is None else {"reference": self.reference, "tracking_error": self.tracking_error}) \
+          | ({} if self.p is None else {"p": self.p, "q_names": list(self.q_names)})
 
     def write_csv(self, path: Path, *, dynamic: dict | None = None) -> None:
         """One row per sample. With the dynamic plant's report (``dynamic``, the plant's
