@@ -97,9 +97,16 @@ def cmd_gain(args) -> int:
                             ("--period", args.period, args.period > 0), ("--seed", args.seed, args.seed >= 0)):
         if not (ok and np.isfinite(value)):
             raise ScenarioError(f"{name}: expected a positive number{' or 0' if name == '--seed' else ''}, got {value}")
-    scenario = load_scenario(None, {})
-    estimate = estimate_mu(FlyCrane(), scenario.q_ref, radius=args.radius, samples=args.samples,
-                           seed=args.seed, progress=Progress("mu_hat (19)", quiet=args.json))
+    scenario = load_scenario(getattr(args, "scenario", None), {})
+    progress = Progress("mu_hat (19)", quiet=args.json)
+    if scenario.system.kind == "flycrane":
+        estimate = estimate_mu(FlyCrane(), scenario.q_ref, radius=args.radius, samples=args.samples,
+                               seed=args.seed, progress=progress)
+    else:
+        from agents.gain import estimate_mu_system
+
+        estimate = estimate_mu_system(scenario.system_model, scenario.q_ref, radius=args.radius,
+                                      samples=args.samples, seed=args.seed, progress=progress)
     mu = estimate.mu_hat
     result = {
         "mu_hat": mu, "tau_s_bar": tau_s_bar(mu), "tau_o_bar": tau_o_bar(mu), "rho": rho(mu),
@@ -109,7 +116,8 @@ def cmd_gain(args) -> int:
     if args.json:
         print(json.dumps(result))
         return 0
-    print(f"offline gain design (Sec. IV-A) for the ball of radius r = {args.radius} around q^r")
+    system = "" if scenario.system.kind == "flycrane" else f" ({scenario.system.kind}, q^r = {scenario.q_ref.tolist()})"
+    print(f"offline gain design (Sec. IV-A) for the ball of radius r = {args.radius} around q^r{system}")
     print(f"  mu_hat     = {mu:.6f}   (19), {args.samples} samples, seed {args.seed}, {estimate.elapsed_s:.1f} s")
     print(f"  tau_s_bar  = {result['tau_s_bar']:.6f}   (21)")
     print(f"  tau_o_bar  = {result['tau_o_bar']:.6f}   (25)")
@@ -148,7 +156,7 @@ def cmd_simulate(args) -> int:
         design = build.design_gain(scenario, progress=Progress("mu_hat (19)", quiet=args.json))
         trace, runners = simulate.simulate_sampled(scenario, strategy, design.gain_per_s)
         plant_stats = runners["plant"].behaviour.stats()
-    plant = report.plant_summary(plant_stats, trace.q, build.model_for(scenario))
+    plant = report.plant_summary(plant_stats, trace.q, build.model_for(scenario), p=trace.p, t_s=trace.t_s)
     result = trace.to_dict() | {"scenario": scenario.scenario.name,
                                 "offline_gain": design.to_dict() if design else None,
                                 "time_to_1e-6_s": trace.time_to_error_s(),
@@ -369,6 +377,8 @@ def parser() -> argparse.ArgumentParser:
         return sub.add_parser(name, help=text, description=text)
 
     gain = command("gain", "design the offline gain k* (Sec. IV-A) for a ball of radius R")
+    gain.add_argument("scenario", nargs="?", help="scenario TOML whose system and q^r to design for "
+                                                  "(default: the paper's Fly-Crane)")
     gain.add_argument("--radius", type=float, required=True, help="radius r of the ball B_r(q^r) (rad and m)")
     gain.add_argument("--samples", type=int, default=2000, help="samples for mu_hat (19) (default 2000)")
     gain.add_argument("--seed", type=int, default=0, help="seed of the sample stream (default 0)")
