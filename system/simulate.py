@@ -85,4 +85,6 @@ def simulate_continuous(scenario: Scenario) -> Trace:
         error_norm=np.linalg.norm(q - scenario.q_ref, axis=1).tolist(),
         gain_per_s=[control.continuous_gain_per_s] * control.periods,
         u=[law.velocity(row).tolist() for row in q[:-1]],
+        **({} if scenario.system.kind == "flycrane" else {
+            "q_names": build.system_for(scenario).q_names, "u_names": build.system_for(scenario).u_names()}),
     )

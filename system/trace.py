@@ -101,6 +101,8 @@ class Trace:
             *[f"saturated_{i}" for i in (1, 2, 3)], "kinematic_distance"]
         if self.reference is not None:
             extra = [*extra, *[f"qd_{n}" for n in names]]
+        if self.p is not None:  # a system other than the Fly-Crane: the robots' coordinates (cable lengths) too
+            extra = [*extra, *[f"p_{i}" for i in range(1, len(self.p[0]) + 1)]]
         with_reference = self.reference is not None
         writer_header = ["h", "t_s", "error_norm", "gain_per_s", *[f"q_{n}" for n in names],
                          *self.u_names, *extra]
@@ -112,7 +114,8 @@ class Trace:
                 u = self.u[h] if h < len(self.u) else [math.nan] * len(self.u_names)
                 writer.writerow([h, repr(t), repr(error), "" if gain is None else repr(gain),
                                  *map(repr, q), *map(repr, u), *_dynamic_cells(dynamic, h),
-                                 *(map(repr, self.reference[h]) if with_reference else ())])
+                                 *(map(repr, self.reference[h]) if with_reference else ()),
+                                 *(map(repr, self.p[h]) if self.p is not None else ())])
 
 
 def _dynamic_cells(dynamic: dict | None, h: int) -> list[str]:

@@ -14,6 +14,7 @@ from scipy.optimize import least_squares, minimize, minimize_scalar
 from scipy.spatial.transform import Rotation
 
 from cli.main import main as skytow
+from cli.main import parse_q0
 from plant.camera import Camera4
 from plant.cdpr import Cdpr6
 from plant.flycrane_system import FlyCraneSystem
@@ -188,8 +189,8 @@ def test_scenario_errors_name_the_system():
     with pytest.raises(ScenarioError, match="the dynamic plant is the Fly-Crane's"):
         with_overrides(scenario, {"plant": {"model": "dynamic"}})
     with pytest.raises(ScenarioError, match="expected six finite numbers"):
-        skytow_q0 = __import__("cli.main", fromlist=["parse_q0"]).parse_q0
-        skytow_q0("1,2,3", Cdpr6())
+        parse_q0("1,2,3", Cdpr6())
+    assert parse_q0("1,2,3", Camera4()) == [1.0, 2.0, 3.0]
 
 
 # -- the four-cable camera ---------------------------------------------------------------------
@@ -236,14 +237,25 @@ def test_simulate_the_camera_converges_and_reports_its_slack_cable(capsys, strat
                        "--q0=" + ",".join(repr(float(x)) for x in q0))
     assert result["error_norm"][-1] < 1e-9, seed
     camera = Camera4()
-    p = np.array(result["plant"]["tensions_n"])
-    assert p.shape == (61, 4)
-    lengths = np.array(result["p"]) if "p" in result else None
-    slack = np.array([camera.slack_m(q, l) for q, l in zip(result["q"], result["p"])]) if lengths is not None else None
-    assert slack is not None, "simulate --json carries the lengths p per sample"
+    assert np.array(result["plant"]["tensions_n"]).shape == (61, 4)
+    assert np.array(result["p"]).shape == (61, 4), "simulate --json carries the lengths p per sample"
+    slack = np.array([camera.slack_m(q, lengths) for q, lengths in zip(result["q"], result["p"])])
     # The planner's lines leave the manifold p = h(q) at second order: some cable goes slack,
     # and every interval of it is reported.
     assert slack.max() > 1e-6 and result["slack_events"], seed
     np.testing.assert_allclose(result["plant"]["slack_max_m"], slack.max(axis=0), rtol=1e-12)
     for cable, start, end in result["slack_events"]:
         assert slack[round(start / 0.01), cable - 1] > 0, seed
+
+
+def test_the_camera_plant_node_says_when_a_cable_goes_slack_and_the_trace_has_its_columns(tmp_path):
+    from system import simulate
+
+    scenario = with_overrides(load(SCENARIO_DIR / "camera4-far.toml"), {"control": {"mu": 0.8917, "periods": 10}})
+    trace, _ = simulate.simulate_sampled(scenario, "offline", build.design_gain(scenario).gain_per_s)
+    slack_events = [e["text"] for e in trace.events if e["node"] == "plant" and "slack by" in e["text"]]
+    assert slack_events and slack_events[0].startswith("cable 3 slack by "), trace.events
+    trace.write_csv(tmp_path / "trace.csv")
+    header = (tmp_path / "trace.csv").read_text().splitlines()[0].split(",")
+    assert header == ["h", "t_s", "error_norm", "gain_per_s", "q_x", "q_y", "q_z", "u_1", "u_2", "u_3", "u_4",
+                      "p_1", "p_2", "p_3", "p_4"]
