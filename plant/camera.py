@@ -52,6 +52,8 @@ class Camera4(System):
             raise ValueError(f"camera4 mass: expected a positive number of kg, got {mass_kg!r}")
         self.mass_kg = float(mass_kg)
         self.anchors = np.array(ANCHORS_M)
+        self._circles = tuple(self._circle_frame(i, j) for i, j in _PAIRS)
+        self._triples = tuple(self._triple_frame(*triple) for triple in _TRIPLES)
 
     @classmethod
     def from_config(cls, *, load_mass_kg: float = MASS_KG, **_unused):
@@ -90,9 +92,9 @@ class Camera4(System):
         """:meth:`forward` for lengths of shape (M, 4): the points (M, 3) and whether each exists."""
         lengths = np.asarray(lengths, dtype=float)
         candidates = [self._lowest_of_ball(lengths, i) for i in range(4)]
-        candidates += [self._lowest_of_circle(lengths, i, j) for i, j in _PAIRS]
-        for triple in _TRIPLES:
-            candidates += self._triple_points(lengths, *triple)
+        candidates += [self._lowest_of_circle(lengths, frame) for frame in self._circles]
+        for frame in self._triples:
+            candidates += self._triple_points(lengths, frame)
         points = np.stack(candidates, axis=1)  # (M, K, 3), NaN where a candidate does not exist
         distance = np.linalg.norm(points[:, :, None, :] - self.anchors, axis=3)  # (M, K, 4)
         inside = np.all(distance <= lengths[:, None, :] + FEASIBLE_TOLERANCE_M, axis=2) & np.isfinite(points[..., 2])
@@ -106,24 +108,28 @@ class Camera4(System):
         point[:, 2] -= lengths[:, i]
         return point
 
-    def _lowest_of_circle(self, lengths, i, j):
+    def _circle_frame(self, i, j):
+        """The geometry of pair (i, j), once: anchor i, the unit axis to anchor j, their distance,
+        and the unit direction of the lowest point of their intersection circle from its centre."""
         a, b = self.anchors[i], self.anchors[j]
         axis = b - a
         distance = float(np.linalg.norm(axis))
         axis = axis / distance
+        down = np.array([0.0, 0.0, -1.0]) - (-axis[2]) * axis  # -e_z projected on the circle's plane
+        if float(np.linalg.norm(down)) < 1e-12:  # a vertical pair: every point of the circle is equally low
+            down = np.cross(axis, [1.0, 0.0, 0.0])
+        return i, j, a, axis, distance, down / float(np.linalg.norm(down))
+
+    def _lowest_of_circle(self, lengths, frame):
+        i, j, a, axis, distance, down = frame
         along = (distance**2 + lengths[:, i] ** 2 - lengths[:, j] ** 2) / (2 * distance)
         radius2 = lengths[:, i] ** 2 - along**2
         radius = np.sqrt(np.where(radius2 >= 0, radius2, np.nan))
-        down = np.array([0.0, 0.0, -1.0]) - (-axis[2]) * axis  # -e_z projected on the circle's plane
-        norm = float(np.linalg.norm(down))
-        if norm < 1e-12:  # a vertical pair: every point of the circle is equally low
-            down = np.cross(axis, [1.0, 0.0, 0.0])
-            norm = float(np.linalg.norm(down))
-        return a + along[:, None] * axis + radius[:, None] * (down / norm)
+        return a + along[:, None] * axis + radius[:, None] * down
 
-    def _triple_points(self, lengths, i, j, k):
+    def _triple_frame(self, i, j, k):
+        """Trilateration's frame of anchors (i, j, k), once."""
         p1, p2, p3 = self.anchors[i], self.anchors[j], self.anchors[k]
-        r1, r2, r3 = lengths[:, i], lengths[:, j], lengths[:, k]
         d = float(np.linalg.norm(p2 - p1))
         ex = (p2 - p1) / d
         offset = p3 - p1
@@ -131,7 +137,11 @@ class Camera4(System):
         ey = offset - ii * ex
         jj = float(np.linalg.norm(ey))
         ey = ey / jj
-        ez = np.cross(ex, ey)
+        return i, j, k, p1, ex, ey, np.cross(ex, ey), d, ii, jj
+
+    def _triple_points(self, lengths, frame):
+        i, j, k, p1, ex, ey, ez, d, ii, jj = frame
+        r1, r2, r3 = lengths[:, i], lengths[:, j], lengths[:, k]
         x = (r1**2 - r2**2 + d**2) / (2 * d)
         y = (r1**2 - r3**2 + ii**2 + jj**2) / (2 * jj) - ii * x / jj
         z2 = r1**2 - x**2 - y**2
