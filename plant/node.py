@@ -26,10 +26,10 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from plant.model import FlyCrane, KinematicsError, N_ROBOTS
+from plant.model import FlyCrane, KinematicsError
 from plant.physics import KinematicPhysics
 from transport.behaviour import Behaviour, Outgoing, Received, event
-from transport.graph import GRAPH
+from transport.graph import GRAPH, graph_for
 
 # Warn (once per crossing) when A_q gets this close to singular, or a cable goes slack.
 SIGMA_MIN_WARNING = 0.05
@@ -50,23 +50,34 @@ class PlantBehaviour(Behaviour):
         periods: int,
         sample_time_s: Callable[[int], float],
         physics=None,
+        system=None,
     ):
         self.model = model
+        # The run's system (plant.system): its agents and the entries of u each commands;
+        # None is the paper's (three robots of three entries each).
+        self.system = system
+        agents = (1, 2, 3) if system is None else system.agents
+        self.rows = 3 if system is None else system.rows_per_agent
+        n_robots = len(agents)
+        if system is not None:
+            spec = graph_for(agents).node(self.name)
+            self.subscriptions, self.publications = spec.subscribes, spec.publishes
         self.physics = physics if physics is not None else KinematicPhysics(model, q0)
-        self.u = np.zeros(3 * N_ROBOTS)
-        self.expires_s = np.full(N_ROBOTS, np.inf)
+        self.u = np.zeros(self.rows * n_robots)
+        self.expires_s = np.full(n_robots, np.inf)
         self.t_s = 0.0
         self.periods = periods
         self.sample_time_s = sample_time_s
         self.next_sample = 0
-        self.applied = [0] * N_ROBOTS
+        self.applied = [0] * n_robots
         # Control-loop delay of each applied command, per robot: h and the time from t_h to
         # now (s), in flat arrays (12 bytes a command: a long run's memory stays small).
-        self._delay_h = [array("i") for _ in range(N_ROBOTS)]
-        self._delay_s = [array("d") for _ in range(N_ROBOTS)]
+        self._delay_h = [array("i") for _ in range(n_robots)]
+        self._delay_s = [array("d") for _ in range(n_robots)]
         self._lateness_s = array("d")
         self.kinematics_failures = 0
         self._warned = {"singular": False, "slack": False}
+        self._slack = np.zeros(self.rows * n_robots, dtype=bool)  # per cable, slack at the last sample
         # sigma_min(A_q) and the smallest tension, and the q (its bytes) they are of (_health).
         self._health_of, self._health_values = b"", (0.0, 0.0)
 
@@ -98,7 +109,8 @@ class PlantBehaviour(Behaviour):
         out = self._advance(now_s)
         for message in inbox:
             robot = int(message.body["robot"]) - 1
-            self.u[3 * robot : 3 * robot + 3] = np.asarray(message.body["u"], dtype=float)
+            k = self.rows
+            self.u[k * robot : k * robot + k] = np.asarray(message.body["u"], dtype=float)
             self.expires_s[robot] = message.deliver_s + float(message.body["hold_s"])
             self.applied[robot] += 1
             h = int(message.body["h"])
@@ -107,9 +119,9 @@ class PlantBehaviour(Behaviour):
                 self._delay_s[robot].append(now_s - self.sample_time_s(h))
         # After the inbox: a command stepped after its hold ran out (wall time, a late step:
         # delivered at deliver_s, handed over later) moves nothing, like one that expired now.
-        for robot in range(N_ROBOTS):
+        for robot in range(len(self.expires_s)):
             if self.expires_s[robot] <= now_s:
-                self.u[3 * robot : 3 * robot + 3] = 0.0
+                self.u[self.rows * robot : self.rows * robot + self.rows] = 0.0
                 self.expires_s[robot] = np.inf
         if self.next_sample <= self.periods and self.sample_time_s(self.next_sample) <= now_s:
             self._lateness_s.append(now_s - self.sample_time_s(self.next_sample))
@@ -148,7 +160,9 @@ class PlantBehaviour(Behaviour):
         key = self.q.tobytes()
         if key != self._health_of:
             self._health_of = key
-            self._health_values = self.model.sigma_min(self.q), float(np.min(self.model.cable_tensions(self.q)))
+            tensions = (self.model.cable_tensions(self.q) if self.system is None
+                        else self.system.cable_tensions(self.q, self.p))
+            self._health_values = self.model.sigma_min(self.q), float(np.min(tensions))
         return self._health_values
 
     def _warnings(self) -> list[Outgoing]:
@@ -162,6 +176,20 @@ class PlantBehaviour(Behaviour):
                 self._warned[flag] = bad
                 out.append(event(self.name, "warning" if bad else "info",
                                  text if bad else f"cleared: {text}"))
+        if self.system is not None and not self.system.square:
+            out.extend(self._slack_events())
+        return out
+
+    def _slack_events(self) -> list[Outgoing]:
+        """A cable whose length exceeds the distance it spans (``system.slack_m``: the
+        non-square camera's plant leaves one slack where the lengths are inconsistent), on change."""
+        slack = self.system.slack_m(self.q, self.p)
+        out = []
+        for cable in np.flatnonzero((slack > 0) != self._slack):
+            now = bool(slack[cable] > 0)
+            self._slack[cable] = now
+            out.append(event(self.name, "warning" if now else "info",
+                             f"cable {cable + 1} slack by {slack[cable]:.3g} m" if now else f"cable {cable + 1} taut again"))
         return out
 
     @property
