@@ -259,3 +259,12 @@ def test_the_camera_plant_node_says_when_a_cable_goes_slack_and_the_trace_has_it
     header = (tmp_path / "trace.csv").read_text().splitlines()[0].split(",")
     assert header == ["h", "t_s", "error_norm", "gain_per_s", "q_x", "q_y", "q_z", "u_1", "u_2", "u_3", "u_4",
                       "p_1", "p_2", "p_3", "p_4"]
+
+
+def test_a_node_beyond_the_systems_agents_is_refused_naming_them():
+    with pytest.raises(ScenarioError, match="agent-1, agent-2, agent-3 or planner, got 'agent-4'"):
+        build.behaviour("agent-4", load(SCENARIO_DIR / "paper-near-online.toml"), "offline", 100.0)
+    camera = load(SCENARIO_DIR / "camera4-near.toml")
+    assert build.behaviour("agent-4", camera, "offline", 100.0).rows == slice(3, 4)
+    with pytest.raises(ScenarioError, match="agent-4 or planner, got 'agent-5'"):
+        build.behaviour("agent-5", camera, "offline", 100.0)
