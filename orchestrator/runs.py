@@ -137,10 +137,9 @@ def run_scenario(path: Path, args: RunOptions, run_dir: Path, status, recorded: 
     for text in warnings.values() if job.warn else ():  # else in the trace's events only
         print(f"skytow run: warning: {name} {text}", file=sys.stderr, flush=True)
     results = {}
-    if resolved.system.kind != "flycrane":  # the recording draws the Fly-Crane only, so far
-        recorded = None
-    if recorded is not None:
-        recorded.append(recording.RecordedScenario(name, build.model_for(resolved), resolved.q_ref))
+    if recorded is not None:  # another system records its own drawing (plant.system.System.drawing)
+        model = build.model_for(resolved) if resolved.system.kind == "flycrane" else build.system_for(resolved)
+        recorded.append(recording.RecordedScenario(name, model, resolved.q_ref))
     for strategy in strategies:
         part = f"{run_dir.name}-{name}-{strategy}"
         external, access = {}, None

@@ -108,10 +108,42 @@ def _style(rec, path: str, color, radius: float, *, points: bool = False) -> Non
         rec.log(path, rr.LineStrips3D.from_fields(colors=[color], radii=radius), static=True)
 
 
+def _log_system_world(rec, scenario: RecordedScenario, strategy: str, trace) -> None:
+    """Another system than the Fly-Crane (``scenario.model`` a :class:`plant.system.System`):
+    its drawing (``System.drawing``: the cables as segments, anchors and load points) at every
+    sample as columns, and the static ghost of it at q^r."""
+    import rerun as rr
+
+    system = scenario.model
+    world = f"/{scenario.name}/{strategy}/world"
+    rec.log(world, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    ghost = system.drawing(scenario.q_ref, system.positions(scenario.q_ref))
+    scale = 0.004 * float(np.max(np.abs(ghost["points"])))  # line widths in proportion to the system's size
+    rec.log(f"{world}/reference/cables", rr.LineStrips3D(ghost["segments"], colors=[GHOST_COLOR], radii=scale),
+            static=True)
+    _style(rec, f"{world}/cables", CABLE_COLOR, scale)
+    rec.log(f"{world}/points", rr.Points3D.from_fields(colors=[COLORS[strategy]], radii=3 * scale), static=True)
+    lengths = trace.p if trace.p is not None else [system.positions(q) for q in trace.q]
+    drawings = [system.drawing(q, p) for q, p in zip(trace.q, lengths)]
+    samples = len(drawings)
+    times = [rr.TimeColumn(TIMELINE, duration=np.asarray(trace.t_s, dtype=float))]
+    segments = len(drawings[0]["segments"])
+    rec.send_columns(f"{world}/cables", indexes=times, columns=rr.LineStrips3D.columns(
+        strips=list(np.concatenate([d["segments"] for d in drawings]))).partition([segments] * samples))
+    points = len(drawings[0]["points"])
+    rec.send_columns(f"{world}/points", indexes=times, columns=rr.Points3D.columns(
+        positions=np.concatenate([d["points"] for d in drawings])).partition([points] * samples))
+
+
 def _log_world(rec, scenario: RecordedScenario, strategy: str, trace, *, dynamic: bool = False) -> None:
     """The moving Fly-Crane as columns (one row per sample) and the static ghost of q^r; with
-    ``dynamic`` the cables and robots are left to :func:`_log_dynamic`."""
+    ``dynamic`` the cables and robots are left to :func:`_log_dynamic`. Another system: its
+    drawing (:func:`_log_system_world`)."""
     import rerun as rr
+
+    if not isinstance(scenario.model, FlyCrane):
+        _log_system_world(rec, scenario, strategy, trace)
+        return
 
     world = f"/{scenario.name}/{strategy}/world"
     rec.log(world, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)

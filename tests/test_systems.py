@@ -268,3 +268,20 @@ def test_a_node_beyond_the_systems_agents_is_refused_naming_them():
     assert build.behaviour("agent-4", camera, "offline", 100.0).rows == slice(3, 4)
     with pytest.raises(ScenarioError, match="agent-4 or planner, got 'agent-5'"):
         build.behaviour("agent-5", camera, "offline", 100.0)
+
+
+def test_a_camera_run_is_recorded_with_its_drawing_and_the_recording_verifies(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from results import recording
+    from system import simulate
+
+    scenario = with_overrides(load(SCENARIO_DIR / "camera4-near.toml"), {"control": {"mu": 0.3929, "periods": 8}})
+    trace, _ = simulate.simulate_sampled(scenario, "offline", build.design_gain(scenario).gain_per_s)
+    path = recording.write_recording(tmp_path / "recording.rrd", [recording.RecordedScenario(
+        "camera4-near", build.system_for(scenario), scenario.q_ref, traces={"offline": trace})], recording_id="test")
+    done = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(path)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and "without error" in done.stdout + done.stderr, done.stderr[-2000:]
