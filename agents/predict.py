@@ -77,6 +77,8 @@ class CommandPredictor:
 
     def __init__(self, model: FlyCrane):
         self.model = model
+        # Entries of u: the system's n_p (plant.system); the Fly-Crane model's is N_COORDS.
+        self.n_p = getattr(model, "n_p", N_COORDS)
         self.pieces: list[Piece] = []  # by start, ascending
         self.predictions = 0
 
@@ -86,7 +88,7 @@ class CommandPredictor:
         agent's fallback report): it takes the place of any other piece for that instant, and
         one recorded later for that instant without ``applied`` is ignored, whatever order the
         two came in."""
-        piece = Piece(float(start_s), float(hold_s), np.array(u, dtype=float).reshape(N_COORDS), applied)
+        piece = Piece(float(start_s), float(hold_s), np.array(u, dtype=float).reshape(self.n_p), applied)
         same = ([p for p in self.pieces if p.start_s == piece.start_s]
                 if self.pieces and self.pieces[-1].start_s >= piece.start_s else None)
         if same:
@@ -103,7 +105,7 @@ class CommandPredictor:
 
     def displacement(self, from_s: float, to_s: float) -> np.ndarray:
         """``integral of u dt`` over ``[from_s, to_s)`` (m, shape (9,))."""
-        total = np.zeros(N_COORDS)
+        total = np.zeros(self.n_p)
         for index, piece in enumerate(self.pieces):
             end = piece.start_s + piece.hold_s
             if index + 1 < len(self.pieces):

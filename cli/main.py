@@ -51,18 +51,35 @@ def options_of(kind, args: argparse.Namespace):
     return kind(**values)
 
 
-def parse_q0(text: str) -> list[float]:
+_COUNTS = {3: "three", 6: "six", 9: "nine"}
+
+
+def parse_q0(text: str, system=None) -> list[float]:
+    """``--q0``: the configuration of the scenario's system (``system``; None: the Fly-Crane's
+    nine numbers), in the order and units of its coordinates."""
+    if system is None:
+        count, names, units = 9, "alpha_1,alpha_2,alpha_3,x,y,z,phi,theta,psi", "rad and m"
+    else:
+        count, names = system.n_q, ",".join(system.q_names)
+        units = " and ".join(dict.fromkeys(system.q_units))
+    spelled = _COUNTS.get(count, str(count))
     parts = [part.strip() for part in text.split(",")]
     try:
         values = [float(part) for part in parts]
     except ValueError:
         raise ScenarioError(
-            f"--q0: expected nine comma-separated numbers (alpha_1,alpha_2,alpha_3,x,y,z,phi,theta,psi "
-            f"in rad and m), got {text!r}"
+            f"--q0: expected {spelled} comma-separated numbers ({names} in {units}), got {text!r}"
         ) from None
-    if len(values) != 9 or not all(np.isfinite(values)):
-        raise ScenarioError(f"--q0: expected nine finite numbers (rad, m), got {len(values)}: {text!r}")
+    if len(values) != count or not all(np.isfinite(values)):
+        raise ScenarioError(f"--q0: expected {spelled} finite numbers ({'rad, m' if system is None else units}), "
+                            f"got {len(values)}: {text!r}")
     return values
+
+
+def _system_of(path: str | None):
+    """The system of the scenario at ``path`` (None for the Fly-Crane's), for ``--q0``."""
+    scenario = load_scenario(path, {})
+    return None if scenario.system.kind == "flycrane" else scenario.system_model
 
 
 def load_scenario(path: str | None, overrides: dict):
@@ -80,9 +97,16 @@ def cmd_gain(args) -> int:
                             ("--period", args.period, args.period > 0), ("--seed", args.seed, args.seed >= 0)):
         if not (ok and np.isfinite(value)):
             raise ScenarioError(f"{name}: expected a positive number{' or 0' if name == '--seed' else ''}, got {value}")
-    scenario = load_scenario(None, {})
-    estimate = estimate_mu(FlyCrane(), scenario.q_ref, radius=args.radius, samples=args.samples,
-                           seed=args.seed, progress=Progress("mu_hat (19)", quiet=args.json))
+    scenario = load_scenario(getattr(args, "scenario", None), {})
+    progress = Progress("mu_hat (19)", quiet=args.json)
+    if scenario.system.kind == "flycrane":
+        estimate = estimate_mu(FlyCrane(), scenario.q_ref, radius=args.radius, samples=args.samples,
+                               seed=args.seed, progress=progress)
+    else:
+        from agents.gain import estimate_mu_system
+
+        estimate = estimate_mu_system(scenario.system_model, scenario.q_ref, radius=args.radius,
+                                      samples=args.samples, seed=args.seed, progress=progress)
     mu = estimate.mu_hat
     result = {
         "mu_hat": mu, "tau_s_bar": tau_s_bar(mu), "tau_o_bar": tau_o_bar(mu), "rho": rho(mu),
@@ -92,7 +116,8 @@ def cmd_gain(args) -> int:
     if args.json:
         print(json.dumps(result))
         return 0
-    print(f"offline gain design (Sec. IV-A) for the ball of radius r = {args.radius} around q^r")
+    system = "" if scenario.system.kind == "flycrane" else f" ({scenario.system.kind}, q^r = {scenario.q_ref.tolist()})"
+    print(f"offline gain design (Sec. IV-A) for the ball of radius r = {args.radius} around q^r{system}")
     print(f"  mu_hat     = {mu:.6f}   (19), {args.samples} samples, seed {args.seed}, {estimate.elapsed_s:.1f} s")
     print(f"  tau_s_bar  = {result['tau_s_bar']:.6f}   (21)")
     print(f"  tau_o_bar  = {result['tau_o_bar']:.6f}   (25)")
@@ -111,7 +136,7 @@ def cmd_simulate(args) -> int:
                "mu": args.mu, "radius": args.radius, "compensation": args.compensation,
                "delay_budget_ms": args.delay_budget_ms}
     network = {"latency_ms": args.latency_ms, "loss": args.loss, "seed": args.seed}
-    initial = {"q0": tuple(parse_q0(args.q0))} if args.q0 else {}
+    initial = {"q0": tuple(parse_q0(args.q0, _system_of(args.scenario)))} if args.q0 else {}
     scenario = load_scenario(args.scenario, {"control": control, "initial": initial, "network": network,
                                              "plant": {"model": args.plant}})
     strategy = scenario.control.strategy
@@ -131,7 +156,7 @@ def cmd_simulate(args) -> int:
         design = build.design_gain(scenario, progress=Progress("mu_hat (19)", quiet=args.json))
         trace, runners = simulate.simulate_sampled(scenario, strategy, design.gain_per_s)
         plant_stats = runners["plant"].behaviour.stats()
-    plant = report.plant_summary(plant_stats, trace.q, build.model_for(scenario))
+    plant = report.plant_summary(plant_stats, trace.q, build.model_for(scenario), p=trace.p, t_s=trace.t_s)
     result = trace.to_dict() | {"scenario": scenario.scenario.name,
                                 "offline_gain": design.to_dict() if design else None,
                                 "time_to_1e-6_s": trace.time_to_error_s(),
@@ -384,6 +409,8 @@ def parser() -> argparse.ArgumentParser:
         return sub.add_parser(name, help=text, description=text)
 
     gain = command("gain", "design the offline gain k* (Sec. IV-A) for a ball of radius R")
+    gain.add_argument("scenario", nargs="?", help="scenario TOML whose system and q^r to design for "
+                                                  "(default: the paper's Fly-Crane)")
     gain.add_argument("--radius", type=float, required=True, help="radius r of the ball B_r(q^r) (rad and m)")
     gain.add_argument("--samples", type=int, default=2000, help="samples for mu_hat (19) (default 2000)")
     gain.add_argument("--seed", type=int, default=0, help="seed of the sample stream (default 0)")
@@ -394,7 +421,8 @@ def parser() -> argparse.ArgumentParser:
     sim = command("simulate", "the closed loop in one process")
     sim.add_argument("scenario", nargs="?", help=f"scenario TOML (default {DEFAULT_SCENARIO.name})")
     sim.add_argument("--strategy", choices=("continuous", "offline", "online"))
-    sim.add_argument("--q0", help="initial configuration: nine comma-separated numbers, rad and m")
+    sim.add_argument("--q0", help="initial configuration: comma-separated numbers in the order and units of the "
+                                  "scenario's system (the Fly-Crane's nine, rad and m)")
     gain_source = sim.add_mutually_exclusive_group()
     gain_source.add_argument("--mu", type=float, help="offline gain from this mu (skips the estimate)")
     gain_source.add_argument("--radius", type=float, help="estimate mu_hat on the ball of this radius")

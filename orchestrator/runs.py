@@ -195,13 +195,14 @@ def run_scenario(path: Path, args: RunOptions, run_dir: Path, status, recorded: 
     for text in warnings.values() if job.warn else ():  # else in the trace's events only
         print(f"skytow run: warning: {name} {text}", file=sys.stderr, flush=True)
     results = {}
-    if recorded is not None:
-        recorded.append(recording.RecordedScenario(name, build.model_for(resolved), resolved.q_ref))
+    if recorded is not None:  # another system records its own drawing (plant.system.System.drawing)
+        model = build.model_for(resolved) if resolved.system.kind == "flycrane" else build.system_for(resolved)
+        recorded.append(recording.RecordedScenario(name, model, resolved.q_ref))
     for strategy in strategies:
         part = f"{run_dir.name}-{name}-{strategy}"
         external, access = {}, None
         if board is not None:
-            board.announce(part=part, strategy=strategy, clock=resolved.run.clock, nodes=build.node_names(strategy),
+            board.announce(part=part, strategy=strategy, clock=resolved.run.clock, nodes=build.node_names(strategy, resolved),
                            gain_per_s=design.gain_per_s, scenario_json=resolved.to_json())
             # Not launching: BusRun connects to this endpoint (the router) as a client; the
             # router's configuration decides authentication and access there.
@@ -436,8 +437,9 @@ def _run_command(args: RunOptions) -> int:
             endpoint, readers = stack.enter_context(ros2.bridge(router=args.ros2_router, domain=args.ros_domain_id,
                                                                 secure=_secure(args), log_dir=run_dir / "logs"))
             args = dataclasses.replace(args, listen=(*args.listen, endpoint))
-        pool.prestart(dict.fromkeys(name for strategy in _strategies(args) for name in build.node_names(strategy)),
-                      run_dir / "logs")
+        systems = [scenarios.load(path) for path in paths]  # one agent per agent of each scenario's system
+        pool.prestart(dict.fromkeys(name for scenario in systems for strategy in _strategies(args)
+                                    for name in build.node_names(strategy, scenario)), run_dir / "logs")
         ready = (ros2.READY_KEY,) if args.ros2 else ()
         return _run_parts(args, paths, run_id, run_dir, None, Job(pool, readers=readers, readers_ready=ready))
 

@@ -64,7 +64,8 @@ class NodeSpec:
 class StreamGraph:
     """The nodes and streams of a run (module docstring); checked whole when built."""
 
-    def __init__(self, nodes: tuple[NodeSpec, ...], streams: tuple[Stream, ...]):
+    def __init__(self, nodes: tuple[NodeSpec, ...], streams: tuple[Stream, ...], agents: tuple[int, ...] = ROBOTS):
+        self.agents = tuple(agents)
         self.nodes = MappingProxyType({node.name: node for node in nodes})
         self.streams = MappingProxyType({stream.key: stream for stream in streams})
         self._check()
@@ -126,45 +127,62 @@ class StreamGraph:
         return tuple(key for key, stream in self.streams.items() if stream.wireless)
 
     def robot_commands(self) -> tuple[str, ...]:
-        """The streams the plant applies, robot 1, 2, 3."""
-        return tuple(f"command/robot/{i}" for i in ROBOTS)
+        """The streams the plant applies, one per agent (robot 1, 2, 3 for the paper's system)."""
+        return tuple(f"command/robot/{i}" for i in self.agents)
 
 
 def agent_name(robot: int) -> str:
     return f"agent-{robot}"
 
 
-GRAPH = StreamGraph(
-    nodes=(
-        NodeSpec("plant", subscribes=tuple(f"command/robot/{i}" for i in ROBOTS), publishes=("truth", "event"),
-                 # a command takes effect at once but is answered at the next sample instant
-                 reactions={f"command/robot/{i}": ("event",) for i in ROBOTS}),
-        NodeSpec("sensor", subscribes=("truth",), publishes=("measurement",)),
-        *(NodeSpec(agent_name(i), subscribes=("measurement", "command/planner", "reference"),
-                   publishes=(f"command/robot/{i}", f"fallback/{i}", "event"),
-                   # a new reference changes the law; the next command answers the next sample
-                   reactions={"reference": ("event",)}) for i in ROBOTS),
-        NodeSpec("planner", subscribes=("measurement", "reference", *(f"fallback/{i}" for i in ROBOTS)),
-                 publishes=("command/planner", "event"), strategies=("online",),
-                 # a fallback report is recorded for later predictions, never answered at once;
-                 # a new reference changes the law, the next command answers the next sample
-                 reactions={"reference": ("event",), **{f"fallback/{i}": ("event",) for i in ROBOTS}}),
-        # Outside every run's schedule (no strategy): ``skytow run --ros2`` starts it beside the
-        # run (docs/ros2.md); it reads what it bridges and puts only a new reference.
-        NodeSpec(ROS2_BRIDGE, subscribes=("measurement", "truth", *(f"command/robot/{i}" for i in ROBOTS)),
-                 publishes=("reference",), strategies=()),
-    ),
-    streams=(
-        Stream("truth", "truth", "plant"),
-        Stream("measurement", "measurement", "sensor", wireless=True),
-        Stream("command/planner", "plan", "planner", wireless=True),
-        *(Stream(f"command/robot/{i}", "command", agent_name(i)) for i in ROBOTS),
-        # With prediction, an agent that falls back reports the command it computed for all
-        # robots (the agents agree on it): the planner's predictor then knows what was applied
-        # while it was silent.
-        # A prediction reads only the reports sent before its sample's instant (a report's piece
-        # starts a delay budget after its own sample): not awaited.
-        *(Stream(f"fallback/{i}", "plan", agent_name(i), wireless=True, awaited=False) for i in ROBOTS),
-        Stream("reference", "reference", ROS2_BRIDGE),
-    ),
-)
+def graph_for(agents: tuple[int, ...] = ROBOTS) -> StreamGraph:
+    """The stream graph of a run whose agents are ``agents`` (the system's, :mod:`plant.system`):
+    one ``agent-<i>`` node and one ``command/robot/<i>`` stream per agent. Built once per agent set."""
+    agents = tuple(agents)
+    graph = _GRAPHS.get(agents)
+    if graph is None:
+        graph = _GRAPHS[agents] = _build_graph(agents)
+    return graph
+
+
+def _build_graph(agents: tuple[int, ...]) -> StreamGraph:
+    commands = tuple(f"command/robot/{i}" for i in agents)
+    return StreamGraph(
+        nodes=(
+            NodeSpec("plant", subscribes=commands, publishes=("truth", "event"),
+                     # a command takes effect at once but is answered at the next sample instant
+                     reactions={key: ("event",) for key in commands}),
+            NodeSpec("sensor", subscribes=("truth",), publishes=("measurement",)),
+            *(NodeSpec(agent_name(i), subscribes=("measurement", "command/planner", "reference"),
+                       publishes=(f"command/robot/{i}", f"fallback/{i}", "event"),
+                       # a new reference changes the law; the next command answers the next sample
+                       reactions={"reference": ("event",)}) for i in agents),
+            NodeSpec("planner", subscribes=("measurement", "reference", *(f"fallback/{i}" for i in agents)),
+                     publishes=("command/planner", "event"), strategies=("online",),
+                     # a fallback report is recorded for later predictions, never answered at once;
+                     # a new reference changes the law, the next command answers the next sample
+                     reactions={"reference": ("event",), **{f"fallback/{i}": ("event",) for i in agents}}),
+            # Outside every run's schedule (no strategy): ``skytow run --ros2`` starts it beside the
+            # run (docs/ros2.md); it reads what it bridges and puts only a new reference.
+            NodeSpec(ROS2_BRIDGE, subscribes=("measurement", "truth", *commands),
+                     publishes=("reference",), strategies=()),
+        ),
+        streams=(
+            Stream("truth", "truth", "plant"),
+            Stream("measurement", "measurement", "sensor", wireless=True),
+            Stream("command/planner", "plan", "planner", wireless=True),
+            *(Stream(key, "command", agent_name(i)) for i, key in zip(agents, commands)),
+            # With prediction, an agent that falls back reports the command it computed for all
+            # robots (the agents agree on it): the planner's predictor then knows what was applied
+            # while it was silent.
+            # A prediction reads only the reports sent before its sample's instant (a report's piece
+            # starts a delay budget after its own sample): not awaited.
+            *(Stream(f"fallback/{i}", "plan", agent_name(i), wireless=True, awaited=False) for i in agents),
+            Stream("reference", "reference", ROS2_BRIDGE),
+        ),
+        agents=agents,
+    )
+
+
+_GRAPHS: dict[tuple[int, ...], StreamGraph] = {}
+GRAPH = graph_for(ROBOTS)
