@@ -83,7 +83,7 @@ def test_a_run_that_would_turn_the_load_over_stops_the_robots_and_says_so(model,
     plant = PlantBehaviour(model, q_ref, periods=40, sample_time_s=lambda h: h * T)
     velocity = (model.positions(q_far(q_ref)) - model.positions(q_ref))[0:3] / (40 * T)
     out = plant.step(0.0, [make_message("command", sender="agent-1", seq=1, t_s=0.0, deliver_s=0.0, body={
-        "robot": 1, "h": 0, "u": velocity.tolist(), "gain_per_s": 1.0, "hold_s": 40 * T})])
+        "robot": 1, "h": 0, "u": velocity.tolist(), "gain_per_s": 1.0, "hold_s": 40 * T, "apply_at_s": 0.0})])
     errors, truths = [], []
     for h in range(1, 41):
         out = plant.step(h * T, [])
