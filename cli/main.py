@@ -340,7 +340,7 @@ def cmd_sweep(args) -> int:
 
 # -- argument parsing ----------------------------------------------------------------------
 def version_text() -> str:
-    """``skytow 0.1.0 (wire schema 2, control plane 2)``: the build, and the two versions a
+    """``skytow 0.1.0 (wire schema 3, control plane 2)``: the build, and the two versions a
     node and its orchestrator must share."""
     from importlib import metadata
 

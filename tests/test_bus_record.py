@@ -164,10 +164,10 @@ def test_replay_names_what_is_wrong(recorded, tmp_path, run_cli):
 
 
 def test_the_first_field_difference_is_named_with_its_index():
-    a = msgspec.msgpack.encode({"v": 2, "kind": "command", "seq": 3, "u": [1.0, 2.0, 3.0]})
-    b = msgspec.msgpack.encode({"v": 2, "kind": "command", "seq": 3, "u": [1.0, 2.5, 3.0]})
+    a = msgspec.msgpack.encode({"v": 3, "kind": "command", "seq": 3, "u": [1.0, 2.0, 3.0]})
+    b = msgspec.msgpack.encode({"v": 3, "kind": "command", "seq": 3, "u": [1.0, 2.5, 3.0]})
     assert replay.first_field_difference(a, b) == ("u[1]", 2.0, 2.5)
-    c = msgspec.msgpack.encode({"v": 2, "kind": "command", "seq": 4, "u": [1.0, 2.5, 3.0]})
+    c = msgspec.msgpack.encode({"v": 3, "kind": "command", "seq": 4, "u": [1.0, 2.5, 3.0]})
     assert replay.first_field_difference(a, c) == ("seq", 3, 4)
     assert replay.first_field_difference(a, a)[0] == "encoding"
 

@@ -126,9 +126,11 @@ def test_describe_kinds_lists_every_field():
 
 
 REJECTIONS = [
-    (measurement(v=1), "version", r"message\.v: expected schema version 2, got 1 \(version 1 \(skytow before "
+    (measurement(v=1), "version", r"message\.v: expected schema version 3, got 1 \(version 1 \(skytow before "
                                   r"delay compensation\).*run every node from the same skytow build"),
-    (measurement(v=3), "version", r"message\.v: expected schema version 2, got 3$"),
+    (measurement(v=2), "version", r"message\.v: expected schema version 3, got 2 \(version 2 \(skytow before issue 28\) "
+                                    r"sent a robot's command without the instant it applies at"),
+    (measurement(v=4), "version", r"message\.v: expected schema version 3, got 4$"),
     (measurement(v=True), "version", r"message\.v"),
     ({k: v for k, v in measurement().items() if k != "v"}, "version", r"got None"),
     (measurement(kind="telemetry"), "kind", r"message\.kind: expected one of .*got 'telemetry'"),

@@ -1,6 +1,6 @@
 """Versioned msgpack messages: the one place the wire format is defined.
 
-Wire format (schema version 2)
+Wire format (schema version 3)
 ------------------------------
 Every message is a single msgpack map with string keys. The header and the payload fields
 share the top level (a flat map, no nesting):
@@ -55,11 +55,13 @@ import numpy as np
 from msgspec import Meta
 from msgspec import inspect as schema
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 # What each earlier version lacked, for the reason a message of that version is refused.
 RETIRED_VERSIONS = {
     1: "version 1 (skytow before delay compensation) sent the planner's commands as three "
        "'command' messages on command/planner/<i>, without the instant they apply at",
+    2: "version 2 (skytow before issue 28) sent a robot's command without the instant it applies "
+       "at (apply_at_s), had no fallback reports and no reference, and did not bound sample indices",
 }
 
 # A message is at most a few kilobytes (an event text is <= 2000 characters); anything much
