@@ -1,6 +1,6 @@
 """``skytow bench [--quick] [--json] [--only GROUPS]``: what users pay, each figure against its baseline.
 
-Fourteen groups of figures (README, "Performance"; :data:`GROUPS` names them for ``--only``; ``paths``: the path-tracking agent and comparator per sample, :mod:`bench.paths`):
+Fifteen groups of figures (README, "Performance"; :data:`GROUPS` names them for ``--only``; ``paths``: the path-tracking agent and comparator per sample, :mod:`bench.paths`):
 the online gain per sample, delay compensation's cost per sample, the ``mu_hat`` design, the transport's one-way latency (with what
 a decode costs a node that slept), the control-loop delay in wall time, the smallest period
 that holds (with its floor: raw Zenoh's CPU for one period's messages), and the sim-time
@@ -9,7 +9,10 @@ period and each node's memory from the same runs), and what security costs (a si
 with authentication and access rules, ``skytow run``'s default, against ``--insecure``), and what
 node processes that serve many parts buy (``node_pool``: the main job's wall time against its
 parts' clock-driven time, sweep cells per minute against a process start per node per cell,
-:mod:`bench.pool`), and what recording the bus costs (``bus_record``, :mod:`bench.busrecord`).
+:mod:`bench.pool`), and what recording the bus costs (``bus_record``, :mod:`bench.busrecord`), and what the dynamic
+plant's control costs (``dynamic_control``: the online planner per sample with the dynamic
+plant's cap and shaping against the kinematic planner, and the dynamic stability analysis
+once per plant against its cached lookup, :mod:`bench.dynamic`).
 Every figure is a median (and p99 where it is a distribution) and its baseline is measured
 in the same invocation: the machine is shared and noisy, so ratios mean more than absolute
 times. ``--quick`` uses fewer repeats and a shorter period sweep. Nothing here asserts a time.
@@ -24,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench import busrecord, loop, numerics, paths, pool, prediction, skeleton, sweeps, transport
+from bench import busrecord, dynamic, loop, numerics, paths, pool, prediction, skeleton, sweeps, transport
 from bench.figures import Figure, table
 from orchestrator.run import RunFailure
 from plant.model import FlyCrane
@@ -40,7 +43,8 @@ def _say(quiet: bool, text: str) -> None:
 
 # The figure groups, in the issue's order, as ``skytow bench --only`` names them.
 GROUPS = ("online_gain", "prediction", "mu_hat", "transport", "loop_delay", "smallest_period", "sim_throughput",
-          "plant", "paths", "secure", "soak", "node_pool", "sweep", "bus_record")
+          "plant", "paths", "secure", "soak", "node_pool", "sweep", "bus_record",
+          "dynamic_control")
 
 
 def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUPS,
@@ -80,6 +84,11 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
     if "plant" in only:
         _say(quiet, "bench: the plant's period, dynamic vs kinematic")
         figures.append(_plant_figure(model, repeats=size(5, 1)))
+    if "dynamic_control" in only:
+        _say(quiet, "bench: the online planner on the dynamic plant per sample (cap and shaping, vs kinematic)")
+        figures.append(dynamic.dynamic_planner(periods=size(100, 40, 10), rounds=size(5, 2, 1)))
+        _say(quiet, "bench: the dynamic plant's stability analysis, uncached, vs its cached lookup")
+        figures.append(dynamic.dynamic_stability(repeats=size(3, 1), lookups=size(20, 5, 2)))
     if "transport" in only:
         _say(quiet, "bench: decode after idle")
         figures.append(transport.decode_after_idle(count=size(1000, 300, 20)))

@@ -542,7 +542,7 @@ def parser() -> argparse.ArgumentParser:
     bench.add_argument("--json", action="store_true", help="print one JSON object keyed by figure name")
     bench.add_argument("--only", metavar="GROUPS", help="comma-separated figure groups to run: online_gain, prediction, "
                                                         "mu_hat, transport, loop_delay, smallest_period, sim_throughput, plant, paths, "
-                                                        "secure, sweep, bus_record")
+                                                        "secure, soak, node_pool, sweep, bus_record, dynamic_control")
     bench.set_defaults(func=cmd_bench)
 
     stab = command("stability", "the largest stable kT and the rate against the loop delay, with and without "

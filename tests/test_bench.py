@@ -258,3 +258,48 @@ def test_soak_run_looks_at_every_process(tmp_path):
                                                  "agent-1", "agent-2", "agent-3"}
     assert all(entry["start_mb"] > 10 for entry in figure.detail["per_process"].values())
     assert figure.detail["journal_bytes"] > 400 * 100  # the trace went to disk as it came
+
+
+def test_bench_only_help_names_every_figure_group():
+    """``skytow bench --only``'s help lists every group ``run_bench`` knows (it once lacked
+    soak and node_pool)."""
+    from bench import GROUPS
+
+    bench = next(action for action in parser()._subparsers._group_actions[0].choices["bench"]._actions
+                 if "--only" in action.option_strings)
+    listed = {name.strip() for name in bench.help.split(":", 1)[1].split(",")}
+    assert listed == set(GROUPS)
+
+
+def test_the_dynamic_planner_figure_times_the_capped_shaped_planner_against_the_kinematic_on_the_same_samples():
+    """Both planners get the same measurements; the dynamic one's gain is the kinematic one's
+    capped at the dynamic plant's cap where q_h is (DynamicPlannerLaw), and the far start is
+    above the cap, so the figure times the cap at work (not a plain planner twice)."""
+    from bench import dynamic
+    from system import build, simulate
+
+    scenario = dynamic.far_scenario(4)
+    trace, _ = simulate.simulate_sampled(scenario, "online", build.design_gain(scenario).gain_per_s)
+    measurements = [(h, t, np.asarray(q)) for h, (t, q) in enumerate(zip(trace.t_s, trace.q))]
+    dynamic_s, kinematic_s, applied = dynamic.planner_times(scenario, measurements, rounds=2)
+    assert len(dynamic_s) == len(kinematic_s) == 2 * len(measurements) == len(applied["dynamic"])
+    schedule = build.dynamic_gain(scenario, "online")
+    period_s = scenario.control.period_s
+    for index, (_, _, q) in enumerate(measurements * 2):
+        cap = schedule.cap_at(q, online=True) / period_s
+        assert applied["dynamic"][index] == pytest.approx(min(applied["kinematic"][index], cap), rel=1e-12)
+    assert applied["dynamic"][0] < applied["kinematic"][0]
+
+
+def test_the_stability_figure_computes_in_a_fresh_cache_and_then_looks_up_the_same_entry(tmp_path, monkeypatch):
+    """The uncached analysis runs in a folder of its own (the user's cache untouched, the
+    variable restored), and every lookup after it is the cached entry with the same caps."""
+    from bench import dynamic
+
+    monkeypatch.setenv("SKYTOW_CACHE_DIR", str(tmp_path))
+    times = dynamic.stability_times(dynamic.far_scenario(1), repeats=1, lookups=2)
+    assert len(times["uncached_s"]) == 1 and len(times["cached_s"]) == 2
+    assert os.environ["SKYTOW_CACHE_DIR"] == str(tmp_path) and not any(tmp_path.iterdir())
+    for computed, looked_up in times["results"]:
+        assert not computed.cached and looked_up.cached
+        assert looked_up.kt_online == computed.kt_online and looked_up.kt_dyn == computed.kt_dyn
