@@ -164,8 +164,12 @@ def cmd_simulate(args) -> int:
                                 "slack_events": plant["slack_events"]}
     if trace.reference is not None:
         result["tracking"] = report.tracking_summary(trace.tracking_error, cover_s=trace.time_to_cover_s())
+    if build.waypoints_of(scenario) is not None:
+        result["waypoints"] = report.waypoint_summary(trace.q, trace.t_s, *build.waypoints_of(scenario))
     # The verdict skytow run gives a strategy (results.report.strategy_status), and its exit status.
-    result["status"], result["status_reason"] = report.strategy_status(trace.error_norm, trace.events)
+    # (in waypoint mode on the error to the active waypoint, as there)
+    result["status"], result["status_reason"] = report.strategy_status(
+        result["waypoints"]["error"] if "waypoints" in result else trace.error_norm, trace.events)
     result["events"] = trace.events
     exit_status = 0
     if result["status"] == report.STATUS_DIVERGED:
@@ -210,6 +214,8 @@ def cmd_simulate(args) -> int:
         figures = result["tracking"]
         print(f"  tracking |q - q^d|: rms {figures['rms']:.3g}, max {figures['max']:.3g}, steady {figures['steady']:.3g}, "
               f"time to cover the path: {_seconds(figures['cover_s'])}")
+    if "waypoints" in result:
+        print("  " + report.waypoint_line(result["waypoints"]))
     if plant["model"] == "dynamic":
         smallest = min(t for t in plant["min_tension_n"] if t is not None)
         print(f"  min tension {smallest:.3g} N, thrust saturated {100 * max(plant['thrust_saturated_fraction']):.0f}% "

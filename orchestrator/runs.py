@@ -267,7 +267,8 @@ def _part_summary(path: Path, resolved, design, results: dict, out: Path, run_di
         "strategies": {s: report.strategy_summary(r, period_s=control.period_s, periods=control.periods,
                                                   clock=resolved.run.clock, compensation=control.compensation,
                                                   delay_budget_s=build.delay_budget_s(resolved, s),
-                                                  model=build.model_for(resolved))
+                                                  model=build.model_for(resolved),
+                                                  waypoints=build.waypoints_of(resolved))
                        | {"deaths": r.deaths, "rejoins": r.rejoins, "pids": r.pids, "clock_s": r.clock_s}
                        for s, r in results.items()},
         "plot": shown(out / "comparison.png", run_dir.parent),

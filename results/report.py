@@ -13,6 +13,8 @@ from system.trace import CONVERGED_ERROR
 #   diverged  it ended farther from q^r than it started, |e| grew past DIVERGENCE_BOUND at
 #             some sample, or the plant stopped the robots because the load left the
 #             Fly-Crane's workspace (its inverse kinematics failed).
+# With a path |e| is |q - q^d|; in waypoint mode the error to the active waypoint
+# (:func:`waypoint_summary`).
 STATUS_OK = "ok"
 STATUS_DIVERGED = "diverged"
 # |e| that far above |e(0)| at the end is "farther than it started" (the convergence threshold,
@@ -143,14 +145,20 @@ def compensation_summary(counters: dict, *, mode: str, delay_budget_s: float) ->
 
 
 def strategy_summary(result, *, period_s: float, periods: int, clock: str, compensation: str = "none",
-                     delay_budget_s: float = 0.0, model=None) -> dict:
+                     delay_budget_s: float = 0.0, model=None, waypoints=None) -> dict:
     """One strategy's figures: the true ``|e(hT)|``, what crossed the network, and the plant
-    (:func:`plant_summary`; ``model`` the :class:`plant.model.FlyCrane` for the static tensions)."""
+    (:func:`plant_summary`; ``model`` the :class:`plant.model.FlyCrane` for the static tensions).
+    ``waypoints``: in waypoint mode ``(waypoints, switch_radius)`` (``system.build.waypoints_of``),
+    which adds the block ``waypoints`` (:func:`waypoint_summary`)."""
     trace, counters = result.trace, result.counters
     errors = trace.error_norm
     plant = counters.get("plant", {}).get("behaviour", {})
     applied = plant.get("commands_applied", [])
-    status, why = strategy_status(errors, trace.events, getattr(model, "divergence_bound", DIVERGENCE_BOUND))
+    figures = None if waypoints is None else waypoint_summary(trace.q, trace.t_s, *waypoints)
+    # In waypoint mode the verdict is on the error to the active waypoint (the law's error), not
+    # to the last one: a route longer than the bound is not a divergence.
+    status, why = strategy_status(errors if figures is None else figures["error"], trace.events,
+                                  getattr(model, "divergence_bound", DIVERGENCE_BOUND))
     summary = {
         "strategy": result.strategy,
         "status": status,
@@ -176,6 +184,8 @@ def strategy_summary(result, *, period_s: float, periods: int, clock: str, compe
         summary["reference"] = trace.reference
         summary["tracking_error"] = trace.tracking_error
         summary["tracking"] = tracking_summary(trace.tracking_error, cover_s=trace.time_to_cover_s())
+    if figures is not None:
+        summary["waypoints"] = figures
     summary["plant"] = plant_summary(plant, trace.q, model, p=trace.p, t_s=trace.t_s)
     summary["tensions_n"] = summary["plant"]["tensions_n"]
     summary["slack_events"] = summary["plant"]["slack_events"]
@@ -215,6 +225,53 @@ def tracking_summary(errors: list[float], *, cover_s: float | None = None) -> di
             "cover_s": cover_s}
 
 
+def waypoint_summary(q: list, t_s: list, waypoints, switch_radius: float, *,
+                     tolerance: float = CONVERGED_ERROR) -> dict:
+    """Waypoint mode's tracking figures (docs/paths.md), measured on the true ``q(t_h)``
+    against the waypoints ``w_0..w_{n-1}`` with the law's switching rule
+    (``agents.laws.WaypointSequence``): waypoint ``i`` is *reached* at the first sample, once
+    ``w_0..w_{i-1}`` are, with ``|q - w_i| < switch_radius`` (several in one sample if they are that
+    close), and the active waypoint of sample ``h`` is the first one not reached by then (the last
+    one once all are). Without sensor noise or loss the agents, which switch on the measurement,
+    switch at those samples.
+
+    ``active`` (per sample, 0-based), ``error`` ``|q(t_h) - w_active|`` per sample and its ``rms``
+    and ``max``; ``reached_s`` per waypoint (None: not reached) and ``reached`` how many;
+    ``final_error`` ``|q(t_N) - w_{n-1}|``; ``arrived_s`` the first sample with every earlier
+    waypoint reached and ``|q - w_{n-1}| < tolerance`` (1e-6, the convergence threshold), the
+    time to cover the waypoints (None: never)."""
+    w = np.asarray(waypoints, dtype=float)
+    radius = float(switch_radius)
+    index, active, errors, arrived = 0, [], [], None
+    reached: list[float | None] = [None] * len(w)
+    for t, row in zip(t_s, q):
+        x = np.asarray(row, dtype=float)
+        while index < len(w) and np.linalg.norm(x - w[index]) < radius:
+            reached[index] = float(t)
+            index += 1
+        current = min(index, len(w) - 1)
+        error = float(np.linalg.norm(x - w[current]))
+        active.append(current)
+        errors.append(error)
+        if arrived is None and index >= len(w) - 1 and error < tolerance:
+            arrived = float(t)
+    values = np.asarray(errors)
+    return {"count": len(w), "switch_radius": radius, "tolerance": tolerance, "active": active, "error": errors,
+            "rms": float(np.sqrt(np.mean(values**2))), "max": float(values.max()),
+            "reached_s": reached, "reached": sum(r is not None for r in reached),
+            "final_error": float(np.linalg.norm(np.asarray(q[-1], dtype=float) - w[-1])), "arrived_s": arrived}
+
+
+def waypoint_line(figures: dict) -> str:
+    """The waypoint figures in words (``skytow simulate`` prints it)."""
+    times = ", ".join(fmt(t, ".2f") for t in figures["reached_s"])
+    n = figures["count"]
+    return (f"waypoints |q - w|: reached {figures['reached']}/{n} (within {figures['switch_radius']:g}) at {times} s, "
+            f"rms {figures['rms']:.3g}, max {figures['max']:.3g}, final |q - w_{n}| {figures['final_error']:.3g}, "
+            f"arrived (< {figures['tolerance']:g}): {fmt(figures['arrived_s'], '.2f')}"
+            + ("" if figures["arrived_s"] is None else " s"))
+
+
 def fmt(value, spec: str = ".3g", none: str = "never") -> str:
     """``value`` formatted by ``spec``, or ``none`` where there is no value."""
     return none if value is None else format(value, spec)
@@ -239,6 +296,9 @@ def comparison_table(rows: list[tuple[str, dict]]) -> str:
     tracking = any("tracking" in summary for _, summary in rows)
     if tracking:
         header += ["rms |q-q^d|", "max |q-q^d|", "steady", "t(cover)"]
+    waypoint = any("waypoints" in summary for _, summary in rows)
+    if waypoint:
+        header += ["reached", "t(reached)", "max |q-w|", "t(arrive)"]
     lines = []
     for name, summary in rows:
         planner = summary.get("planner")
@@ -248,7 +308,8 @@ def comparison_table(rows: list[tuple[str, dict]]) -> str:
                       fmt(summary["time_to_1e-6_s"], ".2f") + ("" if summary["time_to_1e-6_s"] is None else " s"),
                       str(samples["sent"]), str(samples["lost"]), str(samples["late"]),
                       str(summary["commands_applied"]), timing] + (_plant_cells(summary) if dynamic else [])
-                     + (_tracking_cells(summary) if tracking else []))
+                     + (_tracking_cells(summary) if tracking else [])
+                     + (_waypoint_cells(summary) if waypoint else []))
     return text_table(header, lines)
 
 
@@ -259,6 +320,15 @@ def _tracking_cells(summary: dict) -> list[str]:
     cover = figures.get("cover_s")
     return [f"{figures['rms']:.3g}", f"{figures['max']:.3g}", f"{figures['steady']:.3g}",
             fmt(cover, ".2f") + ("" if cover is None else " s")]
+
+
+def _waypoint_cells(summary: dict) -> list[str]:
+    figures = summary.get("waypoints")
+    if figures is None:
+        return ["-", "-", "-", "-"]
+    arrived = figures["arrived_s"]
+    return [f"{figures['reached']}/{figures['count']}", "/".join(fmt(t, ".2f") for t in figures["reached_s"]) + " s",
+            f"{figures['max']:.3g}", fmt(arrived, ".2f") + ("" if arrived is None else " s")]
 
 
 def _plant_cells(summary: dict) -> list[str]:

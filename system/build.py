@@ -336,6 +336,14 @@ def dynamic_law(scenario: Scenario, law, *, planner: bool = False):
     return law if accel is None else ShapedAgentLaw(law, accel)
 
 
+def waypoints_of(scenario: Scenario):
+    """In waypoint mode ``(waypoints, switch_radius)``, what its tracking figures are measured
+    against (``results.report.waypoint_summary``); otherwise None."""
+    if scenario.has_path and scenario.path.mode == "waypoints":
+        return [list(w) for w in scenario.path.waypoints], scenario.path.switch_radius
+    return None
+
+
 def trace_target(scenario: Scenario):
     """What a trace measures the error against: ``(q_ref, reference)``: ``q^r``, or with a
     tracked path the reference ``q^d(t)``, or in waypoint mode the last waypoint."""

@@ -557,3 +557,97 @@ def test_the_off_path_results_table_has_its_time_to_cover_as_simulate_prints_it(
     assert row[-1] == f"{trace.time_to_cover_s():.2f} s" == "5.00 s"
     assert float(row[2]) == pytest.approx(float(np.sqrt(np.mean(np.square(trace.tracking_error)))), rel=5e-3)
     assert all(cells[-1] == "never" or cells[-1].endswith(" s") for cells in body.values())
+
+
+# -- waypoint mode's tracking figures (issue 28 item 9) -----------------------------------------
+
+def _line(xs):
+    """Configurations that differ from START only in x (so |q - w| is the difference in x)."""
+    return [START[:3] + [x] + START[4:] for x in xs]
+
+
+def test_waypoint_figures_are_the_hand_count_of_a_small_case():
+    """Waypoints at x = 0, 0.3, 0.5, radius 0.05, eight samples 0.1 s apart, by hand: x = 0 is
+    within 0.05 of w_0 (reached at 0.0, active w_1, error 0.3); 0.2: 0.1 from w_1; 0.26: within
+    0.04 of w_1 (reached at 0.2, active w_2, error 0.24); 0.29: 0.21 (w_1 is behind it); 0.4:
+    0.1; 0.47: within 0.03 of w_2 (reached at 0.5); 0.4999999: 1e-7 < 1e-6, arrived at 0.6;
+    0.5: 0."""
+    from results import report
+
+    t_s = [0.1 * h for h in range(8)]
+    q = _line([0.5, 0.7, 0.76, 0.79, 0.9, 0.97, 0.9999999, 1.0])
+    figures = report.waypoint_summary(q, t_s, _line([0.5, 0.8, 1.0]), 0.05)
+    assert figures["active"] == [1, 1, 2, 2, 2, 2, 2, 2]
+    np.testing.assert_allclose(figures["error"], [0.3, 0.1, 0.24, 0.21, 0.1, 0.03, 1e-7, 0.0], rtol=0, atol=1e-12)
+    assert figures["reached_s"] == [0.0, t_s[2], t_s[5]] and figures["reached"] == 3 and figures["count"] == 3
+    assert figures["arrived_s"] == t_s[6]
+    assert figures["max"] == pytest.approx(0.3, abs=1e-12)
+    squares = 0.09 + 0.01 + 0.0576 + 0.0441 + 0.01 + 0.0009 + 1e-14
+    assert figures["rms"] == pytest.approx((squares / 8) ** 0.5, abs=1e-12)
+    assert figures["final_error"] == pytest.approx(0.0, abs=1e-12)
+    table = report.comparison_table([("w", {"strategy": "offline", "error_norm": [0.5], "final_error": 0.0,
+                                           "time_to_1e-6_s": 0.6, "samples": {"sent": 8, "lost": 0, "late": 0},
+                                           "commands_applied": 21, "waypoints": figures})]).splitlines()
+    import re
+
+    assert re.split(r"\s{2,}", table[0])[-4:] == ["reached", "t(reached)", "max |q-w|", "t(arrive)"]
+    assert re.split(r"\s{2,}", table[2])[-4:] == ["3/3", "0.00/0.20/0.50 s", "0.3", "0.60 s"]
+
+
+def test_the_last_waypoint_counts_only_after_the_others_and_unreached_ones_say_never():
+    """A route out and back (x = 0.5 -> 0.8 -> 0.5): the start is at the last waypoint too, but
+    w_1 is not reached yet, so it has not arrived; a load that never gets within 0.05 of w_1
+    reaches 1 of 3 and its error stays the one to w_1. Two waypoints within the radius of one
+    sample are both reached at it."""
+    from results import report
+
+    t_s = [0.0, 0.1, 0.2]
+    stuck = report.waypoint_summary(_line([0.5, 0.6, 0.5]), t_s, _line([0.5, 0.8, 0.5]), 0.05)
+    assert stuck["reached_s"] == [0.0, None, None] and stuck["reached"] == 1 and stuck["arrived_s"] is None
+    assert stuck["active"] == [1, 1, 1]
+    np.testing.assert_allclose(stuck["error"], [0.3, 0.2, 0.3], rtol=0, atol=1e-12)
+    assert report._waypoint_cells({"waypoints": stuck}) == ["1/3", "0.00/never/never s", "0.3", "never"]
+    close = report.waypoint_summary(_line([0.5, 0.79, 0.8]), t_s, _line([0.5, 0.78, 0.8]), 0.05)
+    assert close["reached_s"] == [0.0, 0.1, 0.1] and close["active"] == [1, 2, 2] and close["arrived_s"] == 0.2
+
+
+@pytest.mark.parametrize("strategy", ["offline", "online"])
+def test_waypoint_mode_reports_its_figures_with_the_agents_switching_instants_and_an_ok_status(strategy):
+    """The shipped waypoint scenario: its route is 1.2 long, so |q - w_4| starts at 1.12, past the
+    divergence bound 1; the verdict is on the error to the active waypoint (at most 0.5) and is
+    ok. Without noise or loss the instants w_0..w_2 are reached are the agents' own switches (the
+    law's record), the start is reached at 0, and the figures are the run's."""
+    from types import SimpleNamespace
+
+    from results import report
+
+    scenario = load(SCENARIOS / "path-waypoints.toml", control={"periods": 80})
+    gain = build.design_gain(scenario).gain_per_s
+    trace, runners = simulate.simulate_sampled(scenario, strategy, gain)
+    law = runners["agent-1" if strategy == "offline" else "planner"].behaviour.law
+    result = SimpleNamespace(trace=trace, counters={}, strategy=strategy, wall_s=0.0)
+    summary = report.strategy_summary(result, period_s=0.01, periods=80, clock="sim", model=build.model_for(scenario),
+                                      waypoints=build.waypoints_of(scenario))
+    assert trace.error_norm[0] > 1.0 and summary["status"] == "ok", summary["status_reason"]
+    figures = summary["waypoints"]
+    # The law's record: (t, new index), the switch away from a waypoint once it is reached; none past the last.
+    assert [index for _, index in law.sequence.switches] == [1, 2, 3]
+    assert figures["reached_s"][:3] == [t for t, _ in law.sequence.switches] and figures["reached_s"][0] == 0.0
+    assert figures["reached_s"][2] < figures["reached_s"][3] < figures["arrived_s"]
+    assert figures["reached"] == 4 and figures["max"] < 0.51
+    assert figures["final_error"] == trace.error_norm[-1] < 1e-6
+    assert figures["arrived_s"] == trace.time_to_error_s()
+    if strategy == "online":  # dead-beat: each waypoint one period after the last
+        assert figures["reached_s"] == pytest.approx([0.0, 0.01, 0.02, 0.03], abs=1e-12)
+    else:  # |1 - k* T| = 0.748 per period: 0.316, 0.436, 0.458 apart, about 7, 8, 8 periods to within 0.05
+        assert figures["reached_s"] == pytest.approx([0.0, 0.07, 0.15, 0.23], abs=1e-12)
+    assert build.waypoints_of(load(R3)) is None and "waypoints" not in report.strategy_summary(
+        SimpleNamespace(trace=trace, counters={}, strategy=strategy, wall_s=0.0), period_s=0.01, periods=80, clock="sim")
+
+
+def test_simulate_prints_the_waypoint_figures_and_says_ok():
+    result = subprocess.run([sys.executable, "-m", "cli.main", "simulate", str(SCENARIOS / "path-waypoints.toml"),
+                             "--periods", "80"], capture_output=True, text=True, timeout=RUN_TIMEOUT_S, cwd=ROOT)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "  status: ok\n" in result.stdout
+    assert "waypoints |q - w|: reached 4/4 (within 0.05) at 0.00, 0.07, 0.15, 0.23 s" in result.stdout
