@@ -228,17 +228,17 @@ def tracking_summary(errors: list[float], *, cover_s: float | None = None) -> di
 def waypoint_summary(q: list, t_s: list, waypoints, switch_radius: float, *,
                      tolerance: float = CONVERGED_ERROR) -> dict:
     """Waypoint mode's tracking figures (docs/paths.md), measured on the true ``q(t_h)``
-    against the waypoints ``w_0..w_{n-1}`` with the law's switching rule
-    (``agents.laws.WaypointSequence``): waypoint ``i`` is *reached* at the first sample, once
-    ``w_0..w_{i-1}`` are, with ``|q - w_i| < switch_radius`` (several in one sample if they are that
+    against the waypoints ``w_1..w_n`` (the docs' names; ``active`` and the lists are 0-based) with
+    the law's switching rule (``agents.laws.WaypointSequence``): waypoint ``i`` is *reached* at the
+    first sample, once ``w_1..w_{i-1}`` are, with ``|q - w_i| < switch_radius`` (several in one sample if they are that
     close), and the active waypoint of sample ``h`` is the first one not reached by then (the last
     one once all are). Without sensor noise or loss the agents, which switch on the measurement,
     switch at those samples.
 
     ``active`` (per sample, 0-based), ``error`` ``|q(t_h) - w_active|`` per sample and its ``rms``
     and ``max``; ``reached_s`` per waypoint (None: not reached) and ``reached`` how many;
-    ``final_error`` ``|q(t_N) - w_{n-1}|``; ``arrived_s`` the first sample with every earlier
-    waypoint reached and ``|q - w_{n-1}| < tolerance`` (1e-6, the convergence threshold), the
+    ``final_error`` ``|q(t_N) - w_n|``; ``arrived_s`` the first sample with every earlier
+    waypoint reached and ``|q - w_n| < tolerance`` (1e-6, the convergence threshold), the
     time to cover the waypoints (None: never)."""
     w = np.asarray(waypoints, dtype=float)
     radius = float(switch_radius)
