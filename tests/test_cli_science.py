@@ -195,7 +195,7 @@ def test_simulate_gives_runs_verdict_diverged_with_runs_exit_status(run_cli):
     assert data["error_norm"][-1] > data["error_norm"][0] > 0.3
     status, why = strategy_status(data["error_norm"], data["events"])
     assert (data["status"], data["status_reason"]) == (status, why) and status == "diverged"
-    assert why.startswith("the load left the workspace: robots stopped: ")
+    assert why.startswith("the load left the workspace: robots stopped at t = ")
     text = run_cli(*args)
     assert text.returncode == EXIT_DIVERGED, text.stderr[-2000:]
     assert f"  status: diverged: {why}" in text.stdout.splitlines()

@@ -367,7 +367,9 @@ def test_in_wall_time_on_a_loaded_machine_prediction_holds_the_online_strategy(t
     assert wall["delay_budget_ms"] == compensation["delay_budget_ms"] == pytest.approx(400.0)
     # Every command applied at its instant (issue 28): the loop delay is the budget, its spread
     # 0, so no cap (it was capped at 0.5 while a period of uncertainty was assumed).
-    assert wall["loop_delay_ms"]["p50"] == wall["loop_delay_ms"]["max"] == pytest.approx(400.0, abs=1e-9)
+    # (each to rounding: a delay is an instant minus t_h, 400.0000000000001 ms at some h)
+    assert wall["loop_delay_ms"]["p50"] == pytest.approx(400.0, abs=1e-9)
+    assert wall["loop_delay_ms"]["max"] == pytest.approx(400.0, abs=1e-9)
     assert wall["loop_delay_spread_ms"] == pytest.approx(0.0, abs=1e-9)
     assert compensation["capped_gains"] == 0
     assert wall["late"] == compensation["late"] >= 0
