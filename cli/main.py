@@ -169,7 +169,8 @@ def cmd_simulate(args) -> int:
     # The verdict skytow run gives a strategy (results.report.strategy_status), and its exit status.
     # (in waypoint mode on the error to the active waypoint, as there)
     result["status"], result["status_reason"] = report.strategy_status(
-        result["waypoints"]["error"] if "waypoints" in result else trace.error_norm, trace.events)
+        result["waypoints"]["error"] if "waypoints" in result else trace.error_norm, trace.events,
+        build.system_for(scenario).divergence_bound)  # the system's bound, as run's report takes it
     result["events"] = trace.events
     exit_status = 0
     if result["status"] == report.STATUS_DIVERGED:
