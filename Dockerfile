@@ -25,7 +25,7 @@ RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml
     && rm -f /tmp/requirements.txt
 
 # Then the project itself. Editable, so the scenarios/ folder next to the packages is found
-# (orchestrator.runs looks for the paper's scenarios there).
+# (system/scenario.py looks for the shipped scenarios there, installed as skytow.scenarios).
 COPY . .
 RUN pip install --no-deps -e .
 

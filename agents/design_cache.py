@@ -27,8 +27,8 @@ from typing import Callable
 
 import numpy as np
 
-from agents import gain
-from plant.model import FlyCrane
+from skytow.agents import gain
+from skytow.plant.model import FlyCrane
 
 CACHE_DIR_ENV = "SKYTOW_CACHE_DIR"
 NO_CACHE_ENV = "SKYTOW_NO_CACHE"

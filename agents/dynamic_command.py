@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents.laws import OnlinePlan
+from skytow.agents.laws import OnlinePlan
 
 # The command acceleration as a fraction of the plant's setpoint limit (the inner loop keeps
 # the rest to track with: the shaping's own lag and the cables' swing).

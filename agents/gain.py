@@ -15,7 +15,7 @@ from typing import Callable
 
 import numpy as np
 
-from plant.model import BRANCH_QUANTITIES, FlyCrane, N_COORDS, leaving_robot, star_kinematics
+from skytow.plant.model import BRANCH_QUANTITIES, FlyCrane, N_COORDS, leaving_robot, star_kinematics
 
 # The grid on which e'(tau) is followed for (19). The ratio in (19) is smooth in tau, so a
 # step of 0.01 resolves its maximum to well below the sampling error of mu_hat itself.

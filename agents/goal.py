@@ -9,7 +9,7 @@ import dataclasses
 
 import numpy as np
 
-from transport.behaviour import event
+from skytow.transport.behaviour import event
 
 
 def retarget(law, load) -> object | None:

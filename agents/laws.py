@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plant.model import FlyCrane, KinematicsError, N_COORDS, robot_position_and_rows
+from skytow.plant.model import FlyCrane, KinematicsError, N_COORDS, robot_position_and_rows
 
 # Below this |e_h| (mixed rad/m) the configuration is the reference to float64 precision:
 # u = 0 and k_h takes its limit 1/T (Prop. 7).

@@ -48,12 +48,12 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from agents.goal import apply_references
-from agents.laws import OfflineAgentLaw
-from agents.predict import COMPENSATIONS, FILL_IN_LIMIT, CommandPredictor, FillIns, is_late
-from plant.model import KinematicsError
-from transport.behaviour import Behaviour, Outgoing, Received, event
-from transport.graph import GRAPH, agent_name, graph_for
+from skytow.agents.goal import apply_references
+from skytow.agents.laws import OfflineAgentLaw
+from skytow.agents.predict import COMPENSATIONS, FILL_IN_LIMIT, CommandPredictor, FillIns, is_late
+from skytow.plant.model import KinematicsError
+from skytow.transport.behaviour import Behaviour, Outgoing, Received, event
+from skytow.transport.graph import GRAPH, agent_name, graph_for
 
 
 class AgentBehaviour(Behaviour):

@@ -39,12 +39,12 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from agents.goal import apply_references
-from agents.laws import OnlinePlannerLaw
-from agents.predict import COMPENSATIONS, CommandPredictor, FillIns, is_late
-from plant.model import KinematicsError
-from transport.behaviour import Behaviour, Outgoing, Received, event
-from transport.graph import GRAPH
+from skytow.agents.goal import apply_references
+from skytow.agents.laws import OnlinePlannerLaw
+from skytow.agents.predict import COMPENSATIONS, CommandPredictor, FillIns, is_late
+from skytow.plant.model import KinematicsError
+from skytow.transport.behaviour import Behaviour, Outgoing, Received, event
+from skytow.transport.graph import GRAPH
 
 
 UNCERTAIN_DELAY_MAX_KT = 0.5

@@ -31,8 +31,8 @@ from typing import Callable
 
 import numpy as np
 
-from agents.laws import _solve  # the laws' LAPACK solve, without numpy's wrapper
-from plant.model import (IK_CONTINUATION_STEP_M, IK_MAX_ITERATIONS, IK_MAX_JUMP, IK_TOLERANCE_M, FlyCrane, N_COORDS,
+from skytow.agents.laws import _solve  # the laws' LAPACK solve, without numpy's wrapper
+from skytow.plant.model import (IK_CONTINUATION_STEP_M, IK_MAX_ITERATIONS, IK_MAX_JUMP, IK_TOLERANCE_M, FlyCrane, N_COORDS,
                          branch_signature)
 
 # A warm start (the configuration a plan's line search ended at) is used only this close to the

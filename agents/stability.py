@@ -52,7 +52,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents.predict import COMPENSATIONS  # defined once, beside the predictor it names
+from skytow.agents.predict import COMPENSATIONS  # defined once, beside the predictor it names
 # Coefficients that cancel mathematically (the exact predictor's z^N factor) leave float
 # residues of about 1e-17; left in, a D-fold zero root would read as eps^(1/D), 0.03 at D = 10.
 CANCELLATION_TOLERANCE = 1e-13

@@ -27,10 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from bench import busrecord, dynamic, loop, numerics, paths, pool, prediction, skeleton, sweeps, transport
-from bench.figures import Figure, table
-from orchestrator.run import RunFailure
-from plant.model import FlyCrane
+from skytow.bench import busrecord, dynamic, loop, numerics, paths, pool, prediction, skeleton, sweeps, transport
+from skytow.bench.figures import Figure, table
+from skytow.orchestrator.run import RunFailure
+from skytow.plant.model import FlyCrane
 
 Q_REF = np.array([np.deg2rad(75.0)] * 3 + [0.5, 0.5, 0.0, 0.0, 0.0, 0.0])
 PERIOD_S = 0.01
@@ -155,9 +155,9 @@ def run_bench(*, quick: bool, quiet: bool = False, only: tuple[str, ...] = GROUP
 
 
 def _plant_figure(model: FlyCrane, *, repeats: int):
-    from system import build, simulate
-    from system import scenario as scenarios
-    from bench import plant
+    from skytow.system import build, simulate
+    from skytow.system import scenario as scenarios
+    from skytow.bench import plant
 
     far = scenarios.SCENARIO_DIR / "paper-far-online.toml"
     scenario = scenarios.with_overrides(scenarios.load(far), {"control": {"periods": 60}})

@@ -12,12 +12,12 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from bench.figures import Figure, failed
-from bench.loop import PAPER_SCENARIO, _MeasuredRun
-from orchestrator.run import RunFailure
-from results import busrecord
-from system import build
-from system import scenario as scenarios
+from skytow.bench.figures import Figure, failed
+from skytow.bench.loop import PAPER_SCENARIO, _MeasuredRun
+from skytow.orchestrator.run import RunFailure
+from skytow.results import busrecord
+from skytow.system import build
+from skytow.system import scenario as scenarios
 
 GOAL_RATIO = 1.15
 PERIODS = 300

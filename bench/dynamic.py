@@ -22,9 +22,9 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from bench.figures import Figure, percentiles
-from system import build, simulate
-from system import scenario as scenarios
+from skytow.bench.figures import Figure, percentiles
+from skytow.system import build, simulate
+from skytow.system import scenario as scenarios
 
 # The issue's goals: the planner per sample within a quarter of T = 10 ms; the analysis of one
 # plant within 5 s.
@@ -108,7 +108,7 @@ def stability_times(scenario: scenarios.Scenario, *, repeats: int, lookups: int)
     fresh cache folder (s), each followed by ``lookups`` lookups of the entry it wrote (s each).
     The plant's compiled kernel is loaded first (one linearisation, timed on its own): a run
     loads it for its plant anyway, and the first call in a process pays it."""
-    from plant.dynamic_stability import dynamic_gain, linearise
+    from skytow.plant.dynamic_stability import dynamic_gain, linearise
 
     model, params = build.model_for(scenario), build.dynamic_params(scenario)
     start = time.perf_counter()

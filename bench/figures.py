@@ -7,7 +7,7 @@ from typing import Iterable
 
 import numpy as np
 
-from results.report import text_table
+from skytow.results.report import text_table
 
 
 @dataclass

@@ -10,13 +10,13 @@ import threading
 import time
 from pathlib import Path
 
-from system import build
+from skytow.system import build
 
-from results import report
-from system import scenario as scenarios
-from bench.figures import Figure, failed
-from orchestrator.run import BusRun, RunFailure, secure_access
-from transport.graph import GRAPH
+from skytow.results import report
+from skytow.system import scenario as scenarios
+from skytow.bench.figures import Figure, failed
+from skytow.orchestrator.run import BusRun, RunFailure, secure_access
+from skytow.transport.graph import GRAPH
 
 SCENARIO_DIR = scenarios.SCENARIO_DIR
 PAPER_SCENARIO = SCENARIO_DIR / "paper-far-online.toml"

@@ -10,10 +10,10 @@ import time
 
 import numpy as np
 
-from agents import gain
-from agents.laws import OnlinePlannerLaw, tau_o_ivp
-from bench.figures import Figure, percentiles
-from plant.model import FlyCrane
+from skytow.agents import gain
+from skytow.agents.laws import OnlinePlannerLaw, tau_o_ivp
+from skytow.bench.figures import Figure, percentiles
+from skytow.plant.model import FlyCrane
 
 # The online gain's goals (issue: "median <= 0.3 ms, p99 <= 1 ms, >= 20x, tau_o to 1e-8").
 ONLINE_MEDIAN_GOAL_MS = 0.3

@@ -14,10 +14,10 @@ import time
 
 import numpy as np
 
-from agents.laws import OfflineAgentLaw, OnlinePlannerLaw, TrackingAgentLaw, TrackingPlannerLaw
-from system import build
-from system import scenario as scenarios
-from bench.figures import Figure, percentiles
+from skytow.agents.laws import OfflineAgentLaw, OnlinePlannerLaw, TrackingAgentLaw, TrackingPlannerLaw
+from skytow.system import build
+from skytow.system import scenario as scenarios
+from skytow.bench.figures import Figure, percentiles
 
 AGENT_MEDIAN_GOAL_MS = 0.2
 COMPARATOR_MEDIAN_GOAL_MS = 1.0

@@ -12,9 +12,9 @@ import time
 
 import numpy as np
 
-from bench.figures import Figure, percentiles
-from plant.model import FlyCrane
-from plant.physics import KinematicPhysics
+from skytow.bench.figures import Figure, percentiles
+from skytow.plant.model import FlyCrane
+from skytow.plant.physics import KinematicPhysics
 
 # The issue's goal: one period of the dynamic plant in at most 1 ms at the median.
 PLANT_PERIOD_GOAL_MS = 1.0
@@ -34,7 +34,7 @@ def _period_times_s(physics, commands: np.ndarray, period_s: float, repeats: int
 
 def plant_period(model: FlyCrane, q0: np.ndarray, commands: np.ndarray, period_s: float, *, repeats: int) -> Figure:
     """``commands`` (N, 9): the velocity command of each period (m/s)."""
-    from plant.dynamic_plant import DynamicParams, DynamicPhysics
+    from skytow.plant.dynamic_plant import DynamicParams, DynamicPhysics
 
     params = DynamicParams()
     DynamicPhysics(model, q0, params, period_s=period_s).advance(period_s, commands[0])  # compile (or load)

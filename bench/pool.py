@@ -22,11 +22,11 @@ import sys
 import time
 from pathlib import Path
 
-from agents import design_cache
-from bench.figures import Figure, failed
-from orchestrator.launch import NodePool
-from orchestrator.runs import RunOptions, run_in_process
-from system import scenario as scenarios
+from skytow.agents import design_cache
+from skytow.bench.figures import Figure, failed
+from skytow.orchestrator.launch import NodePool
+from skytow.orchestrator.runs import RunOptions, run_in_process
+from skytow.system import scenario as scenarios
 
 ROOT = Path(__file__).resolve().parents[1]
 MAIN_JOB_GOAL = 1.5
@@ -43,7 +43,7 @@ def _skytow_run(work: Path, cache: Path) -> tuple[float, dict]:
     """One ``skytow run`` (no arguments) with the gain design's cache in ``cache``: its wall
     time from start to exit, and its summary (a RuntimeError saying why if it did not finish ok)."""
     start = time.perf_counter()
-    completed = subprocess.run([sys.executable, "-m", "cli.main", "run", "--out", str(work / "main-job"),
+    completed = subprocess.run([sys.executable, "-m", "skytow.cli.main", "run", "--out", str(work / "main-job"),
                                 "--json", "--quiet"], capture_output=True, text=True, cwd=ROOT,
                                timeout=MAIN_JOB_TIMEOUT_S, env=os.environ | {design_cache.CACHE_DIR_ENV: str(cache)},
                                stdin=subprocess.DEVNULL)

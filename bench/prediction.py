@@ -16,10 +16,10 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from agents import gain
-from system import build, simulate
-from system import scenario as scenarios
-from bench.figures import Figure, percentiles
+from skytow.agents import gain
+from skytow.system import build, simulate
+from skytow.system import scenario as scenarios
+from skytow.bench.figures import Figure, percentiles
 
 PLANNER_RATIO_GOAL = 1.3
 AGENT_MEDIAN_GOAL_MS = 0.2

@@ -30,13 +30,13 @@ from typing import Callable
 import msgpack
 import zenoh
 
-from system import build, simulate
-from system import scenario as scenarios
-from bench.figures import Figure, failed
-from bench.children import close_logs, spawn, stop_all, wait_until, why
-from transport import control
-from transport.process import grant_key
-from transport.session import (LivelinessWatcher, declare_liveliness_token, declare_reliable_publisher,
+from skytow.system import build, simulate
+from skytow.system import scenario as scenarios
+from skytow.bench.figures import Figure, failed
+from skytow.bench.children import close_logs, spawn, stop_all, wait_until, why
+from skytow.transport import control
+from skytow.transport.process import grant_key
+from skytow.transport.session import (LivelinessWatcher, declare_liveliness_token, declare_reliable_publisher,
                                free_tcp_port, init_quiet_logging, loopback_endpoint, make_config, run_prefix)
 
 READY_TIMEOUT_S = 60.0
@@ -165,7 +165,7 @@ def ceiling(scenario_path: Path, work: Path, *, repeats: int = 3, between: Calla
                 spec.write_text(json.dumps({"subscriptions": list(streams), "publishes": publishes[node],
                                             "payloads": {s: payloads[s].hex() for s in publishes[node]}}))
                 children.append(spawn(
-                    [sys.executable, "-m", "bench.skeleton", "node", "--name", node, "--connect", endpoint,
+                    [sys.executable, "-m", "skytow.bench.skeleton", "node", "--name", node, "--connect", endpoint,
                      "--run-id", run_id, "--spec", str(spec)], name=f"skeleton node {node}", stdout=subprocess.DEVNULL))
             for node in subscriptions:
                 wait_until(lambda timeout, key=prefix + f"alive/{node}": watcher.wait_for(key, alive=True, timeout_s=timeout),

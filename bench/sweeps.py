@@ -12,11 +12,11 @@ import subprocess
 import sys
 from pathlib import Path
 
-from bench.figures import Figure, failed
-from orchestrator.dask_backend import LocalDaskCluster
+from skytow.bench.figures import Figure, failed
+from skytow.orchestrator.dask_backend import LocalDaskCluster
 
 SCENARIO = Path(__file__).resolve().parents[1] / "scenarios" / "paper-far-online.toml"
-CLI = [sys.executable, "-m", "cli.main"]
+CLI = [sys.executable, "-m", "skytow.cli.main"]
 THROUGHPUT_GOAL = 1.5  # x the sequential runs per minute, the best backend (issue 17)
 OVERHEAD_GOAL = 0.10  # of a run's wall time, per run through Dask
 SWEEP_TIMEOUT_S = 1800.0

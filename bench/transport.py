@@ -29,12 +29,12 @@ import msgpack
 import numpy as np
 import zenoh
 
-from bench.children import close_logs, spawn, stop_all, wait_until, why
-from bench.figures import Figure, failed, percentiles
-from transport import control
-from transport.codec import CodecError, decode, encode_outgoing
-from transport.behaviour import Behaviour, Outgoing
-from transport.session import (LivelinessWatcher, declare_reliable_publisher, free_tcp_port, init_quiet_logging,
+from skytow.bench.children import close_logs, spawn, stop_all, wait_until, why
+from skytow.bench.figures import Figure, failed, percentiles
+from skytow.transport import control
+from skytow.transport.codec import CodecError, decode, encode_outgoing
+from skytow.transport.behaviour import Behaviour, Outgoing
+from skytow.transport.session import (LivelinessWatcher, declare_reliable_publisher, free_tcp_port, init_quiet_logging,
                                loopback_endpoint, make_config, run_prefix, wait_for_matching)
 
 OVERHEAD_GOAL = 1.2
@@ -86,8 +86,8 @@ class SinkBehaviour(Behaviour):
 
 # -- the child processes ------------------------------------------------------------------
 def _node(args) -> int:
-    from transport.process import NodeProcess
-    from transport.runner import NodeRunner
+    from skytow.transport.process import NodeProcess
+    from skytow.transport.runner import NodeRunner
 
     period_s = 1.0 / args.rate_hz
     behaviour = (SourceBehaviour(period_s=period_s, count=args.count) if args.role == "source" else SinkBehaviour())
@@ -153,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
 
 # -- the parent -----------------------------------------------------------------------------
 def _child(role: str, endpoint: str, **options) -> subprocess.Popen:
-    command = [sys.executable, "-m", "bench.transport", role, "--connect", endpoint]
+    command = [sys.executable, "-m", "skytow.bench.transport", role, "--connect", endpoint]
     for name, value in options.items():
         command += [f"--{name.replace('_', '-')}", str(value)]
     return spawn(command, name=role)

@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from nodes.main import add_arguments as node_arguments
-from results.progress import Progress
-from system.scenario import DEFAULT_SCENARIO, ScenarioError
+from skytow.nodes.main import add_arguments as node_arguments
+from skytow.results.progress import Progress
+from skytow.system.scenario import DEFAULT_SCENARIO, ScenarioError
 
 EXIT_USAGE = 2
 # Where `skytow access` writes (from the folder of docker-compose.yml) and the override looks.
@@ -83,15 +83,15 @@ def _system_of(path: str | None):
 
 
 def load_scenario(path: str | None, overrides: dict):
-    from system.scenario import load_with_overrides
+    from skytow.system.scenario import load_with_overrides
 
     return load_with_overrides(path, overrides)
 
 
 # -- skytow gain --------------------------------------------------------------------------
 def cmd_gain(args) -> int:
-    from agents.gain import estimate_mu, offline_gain_per_s, rho, tau_o_bar, tau_s_bar
-    from plant.model import FlyCrane
+    from skytow.agents.gain import estimate_mu, offline_gain_per_s, rho, tau_o_bar, tau_s_bar
+    from skytow.plant.model import FlyCrane
 
     for name, value, ok in (("--radius", args.radius, args.radius > 0), ("--samples", args.samples, args.samples >= 1),
                             ("--period", args.period, args.period > 0), ("--seed", args.seed, args.seed >= 0)):
@@ -103,7 +103,7 @@ def cmd_gain(args) -> int:
         estimate = estimate_mu(FlyCrane(), scenario.q_ref, radius=args.radius, samples=args.samples,
                                seed=args.seed, progress=progress)
     else:
-        from agents.gain import estimate_mu_system
+        from skytow.agents.gain import estimate_mu_system
 
         estimate = estimate_mu_system(scenario.system_model, scenario.q_ref, radius=args.radius,
                                       samples=args.samples, seed=args.seed, progress=progress)
@@ -128,9 +128,9 @@ def cmd_gain(args) -> int:
 
 # -- skytow simulate -----------------------------------------------------------------------
 def cmd_simulate(args) -> int:
-    from system import build, simulate
-    from results import plots, report
-    from system.trace import write_json
+    from skytow.system import build, simulate
+    from skytow.results import plots, report
+    from skytow.system.trace import write_json
 
     control = {"strategy": args.strategy, "periods": args.periods, "period_s": args.period,
                "mu": args.mu, "radius": args.radius, "compensation": args.compensation,
@@ -140,7 +140,7 @@ def cmd_simulate(args) -> int:
     scenario = load_scenario(args.scenario, {"control": control, "initial": initial, "network": network,
                                              "plant": {"model": args.plant}})
     strategy = scenario.control.strategy
-    from results.pathcheck import require_feasible
+    from skytow.results.pathcheck import require_feasible
 
     require_feasible(scenario, source=args.scenario or "scenario")
     design, plant_stats = None, {}
@@ -174,7 +174,7 @@ def cmd_simulate(args) -> int:
     result["events"] = trace.events
     exit_status = 0
     if result["status"] == report.STATUS_DIVERGED:
-        from orchestrator.runs import EXIT_DIVERGED
+        from skytow.orchestrator.runs import EXIT_DIVERGED
 
         exit_status = EXIT_DIVERGED
         print(f"skytow simulate: diverged: {scenario.scenario.name} {strategy} ({result['status_reason']})",
@@ -230,7 +230,7 @@ def cmd_simulate(args) -> int:
 
 # -- skytow path check --------------------------------------------------------------------
 def cmd_path(args) -> int:
-    from results import pathcheck
+    from skytow.results import pathcheck
 
     scenario = load_scenario(args.scenario, {})
     report = pathcheck.check_path(scenario)
@@ -247,9 +247,9 @@ def _seconds(value: float | None) -> str:
 
 # -- skytow figures ------------------------------------------------------------------------
 def cmd_figures(args) -> int:
-    from system import build, simulate
-    from results import plots
-    from system import scenario as scenarios
+    from skytow.system import build, simulate
+    from skytow.results import plots
+    from skytow.system import scenario as scenarios
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -269,35 +269,35 @@ def cmd_figures(args) -> int:
 
 # -- skytow bench --------------------------------------------------------------------------
 def cmd_bench(args) -> int:
-    from bench import BenchOptions, bench_command
+    from skytow.bench import BenchOptions, bench_command
 
     return bench_command(options_of(BenchOptions, args))
 
 
 # -- skytow stability ----------------------------------------------------------------------
 def cmd_stability(args) -> int:
-    from results.stability import StabilityOptions, stability_command
+    from skytow.results.stability import StabilityOptions, stability_command
 
     return stability_command(options_of(StabilityOptions, args), progress=lambda label: Progress(label, quiet=args.json))
 
 
 # -- skytow node ---------------------------------------------------------------------------
 def cmd_node(args) -> int:
-    from nodes.main import NodeOptions, run_node
+    from skytow.nodes.main import NodeOptions, run_node
 
     return run_node(NodeOptions.from_arguments(args))
 
 
 # -- skytow view ---------------------------------------------------------------------------
 def cmd_view(args) -> int:
-    from results.view import view_command
+    from skytow.results.view import view_command
 
     return view_command(args.run_dir, screenshot=args.screenshot, window_size=args.window_size)
 
 
 # -- skytow access -------------------------------------------------------------------------
 def cmd_access(args) -> int:
-    from orchestrator.external import write_compose_access
+    from skytow.orchestrator.external import write_compose_access
 
     owner = None
     if args.owner is not None:
@@ -319,28 +319,28 @@ def cmd_access(args) -> int:
 
 # -- skytow run ----------------------------------------------------------------------------
 def cmd_run(args) -> int:
-    from orchestrator.runs import RunOptions, run_command
+    from skytow.orchestrator.runs import RunOptions, run_command
 
     return run_command(options_of(RunOptions, args))
 
 
 # -- skytow replay ---------------------------------------------------------------------------
 def cmd_replay(args) -> int:
-    from orchestrator.replay import replay_command
+    from skytow.orchestrator.replay import replay_command
 
     return replay_command(args.run_dir, node=args.node, part=args.part, as_json=args.json)
 
 
 # -- skytow bag ----------------------------------------------------------------------------
 def cmd_bag(args) -> int:
-    from results.rosbag import bag_command
+    from skytow.results.rosbag import bag_command
 
     return bag_command(args.run_dir, args.out)
 
 
 # -- skytow sweep --------------------------------------------------------------------------
 def cmd_sweep(args) -> int:
-    from orchestrator.sweep import SweepOptions, sweep_command
+    from skytow.orchestrator.sweep import SweepOptions, sweep_command
 
     return sweep_command(options_of(SweepOptions, args))
 
@@ -351,8 +351,8 @@ def version_text() -> str:
     node and its orchestrator must share."""
     from importlib import metadata
 
-    from transport.codec import SCHEMA_VERSION
-    from transport.control import CONTROL_VERSION
+    from skytow.transport.codec import SCHEMA_VERSION
+    from skytow.transport.control import CONTROL_VERSION
 
     try:
         version = metadata.version("skytow")

@@ -1,6 +1,6 @@
 """The command that starts one node process, and stopping a process we started.
 
-A node is ``python -m nodes.main KIND ...`` (what ``skytow node KIND ...`` runs): it imports
+A node is ``python -m skytow.nodes.main KIND ...`` (what ``skytow node KIND ...`` runs): it imports
 no orchestrator code.
 """
 
@@ -16,11 +16,11 @@ STOP_GRACE_S = 5.0
 
 def _node_argv(name: str) -> list[str]:
     kind, _, index = name.partition("-")
-    return [sys.executable, "-m", "nodes.main", kind, *(["--index", index] if index else [])]
+    return [sys.executable, "-m", "skytow.nodes.main", kind, *(["--index", index] if index else [])]
 
 
 def pool_command(name: str) -> list[str]:
-    """``python -m nodes.main KIND [--index i] --pool``: a node that serves part after part
+    """``python -m skytow.nodes.main KIND [--index i] --pool``: a node that serves part after part
     given on its stdin (:mod:`transport.pool`, :class:`orchestrator.launch.NodePool`)."""
     return [*_node_argv(name), "--pool"]
 

@@ -1,6 +1,6 @@
 """``skytow node KIND``: one node process (the orchestrator starts these; so can you).
 
-Run as ``python -m nodes.main KIND ...`` (what the orchestrator's launcher starts) or as
+Run as ``python -m skytow.nodes.main KIND ...`` (what the orchestrator's launcher starts) or as
 ``skytow node KIND ...``: the same arguments either way. A node builds its behaviour from the
 scenario (:mod:`system.build`) and runs it in a :class:`transport.process.NodeProcess`; with
 ``--external`` it is a node service that takes each part from the orchestrator's plan board
@@ -15,8 +15,8 @@ import argparse
 import sys
 from dataclasses import dataclass, fields
 
-from results.progress import Progress
-from system.scenario import ScenarioError
+from skytow.results.progress import Progress
+from skytow.system.scenario import ScenarioError
 
 EXIT_USAGE = 2
 KINDS = ("plant", "sensor", "agent", "planner")
@@ -53,7 +53,7 @@ class NodeOptions:
 
 
 def add_arguments(node: argparse.ArgumentParser) -> None:
-    """The node's options, on ``skytow node`` and on ``python -m nodes.main`` alike."""
+    """The node's options, on ``skytow node`` and on ``python -m skytow.nodes.main`` alike."""
     node.add_argument("kind", choices=KINDS)
     node.add_argument("--index", type=int, help="the robot of an agent: 1, 2 or 3 (the Fly-Crane's; 1..n for another system)")
     node.add_argument("--scenario", help="scenario TOML or a run's resolved scenario.json (not with --external)")
@@ -76,10 +76,10 @@ def add_arguments(node: argparse.ArgumentParser) -> None:
 
 def run_node(options: NodeOptions) -> int:
     """Run one node until its run ends; its exit status."""
-    from system import build, scenario as scenarios
-    from transport import access
-    from transport.process import NodeProcess
-    from transport.session import make_config
+    from skytow.system import build, scenario as scenarios
+    from skytow.transport import access
+    from skytow.transport.process import NodeProcess
+    from skytow.transport.session import make_config
 
     if options.kind == "agent" and (options.index is None or options.index < 1):
         # The scenario's system says how many agents there are (build.behaviour refuses one beyond them).
@@ -110,11 +110,11 @@ def run_node(options: NodeOptions) -> int:
 
 def _serve_pool(name: str) -> int:
     """``skytow node KIND --pool``: part after part from stdin (:mod:`transport.pool`)."""
-    from system import build, scenario as scenarios
-    from transport.access import PASSWORD_ENV, USER_ENV
-    from transport.pool import serve_parts
-    from transport.process import NodeProcess
-    from transport.session import make_config
+    from skytow.system import build, scenario as scenarios
+    from skytow.transport.access import PASSWORD_ENV, USER_ENV
+    from skytow.transport.pool import serve_parts
+    from skytow.transport.process import NodeProcess
+    from skytow.transport.session import make_config
 
     def make_process(part: dict) -> NodeProcess:
         scenario = scenarios.load(part["scenario"])
@@ -129,7 +129,7 @@ def _serve_pool(name: str) -> int:
 
 
 def _serve_external(name: str, options: NodeOptions) -> int:
-    from nodes.service import ExternalError, serve_node
+    from skytow.nodes.service import ExternalError, serve_node
 
     try:
         return serve_node(name, run_id=options.run_id, router=(options.connect or (None,))[0])

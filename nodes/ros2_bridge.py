@@ -1,6 +1,6 @@
 """The ROS 2 bridge: a run's streams as ROS 2 topics over rmw_zenoh (docs/ros2.md).
 
-``python -m nodes.ros2_bridge --connect ENDPOINT [--ros2-router tcp/127.0.0.1:7447]
+``python -m skytow.nodes.ros2_bridge --connect ENDPOINT [--ros2-router tcp/127.0.0.1:7447]
 [--ros-domain-id N] [--run-id PATTERN]`` (``skytow run --ros2`` starts it). Two Zenoh
 sessions, never one:
 
@@ -51,11 +51,11 @@ from collections import Counter
 
 import zenoh
 
-from transport import ros2_wire as wire
-from transport.access import credentials_from_env
-from transport.codec import CodecError, SequenceFilter, decode, encode_outgoing
-from transport.graph import ROBOTS, ROS2_BRIDGE
-from transport.session import KEY_ROOT, ZenohEndpoints, init_quiet_logging, make_config
+from skytow.transport import ros2_wire as wire
+from skytow.transport.access import credentials_from_env
+from skytow.transport.codec import CodecError, SequenceFilter, decode, encode_outgoing
+from skytow.transport.graph import ROBOTS, ROS2_BRIDGE
+from skytow.transport.session import KEY_ROOT, ZenohEndpoints, init_quiet_logging, make_config
 
 POLL_S = 0.1
 # Goals listed one by one in the exit line (the count is always exact).
@@ -249,7 +249,7 @@ def run(connect: str, router: str, domain: int, run_pattern: str = "*") -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m nodes.ros2_bridge", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m skytow.nodes.ros2_bridge", description=__doc__.split("\n")[0])
     parser.add_argument("--connect", required=True, help="the run's Zenoh endpoint (the orchestrator's listener)")
     parser.add_argument("--ros2-router", default=wire.DEFAULT_ROUTER,
                         help=f"the ROS 2 Zenoh router (default {wire.DEFAULT_ROUTER}, rmw_zenohd's)")

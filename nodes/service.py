@@ -17,9 +17,9 @@ from pathlib import Path
 
 import zenoh
 
-from nodes.commands import node_command, terminate
-from transport.access import credentials_from_env
-from transport.session import (ROUTER_ENV, LivelinessWatcher, declare_liveliness_token, init_quiet_logging,
+from skytow.nodes.commands import node_command, terminate
+from skytow.transport.access import credentials_from_env
+from skytow.transport.session import (ROUTER_ENV, LivelinessWatcher, declare_liveliness_token, init_quiet_logging,
                                install_sigterm_exit, make_config, run_prefix)
 
 PLAN_KEY = "plan"

@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from system.scenario import ScenarioError
+from skytow.system.scenario import ScenarioError
 
 # How long the client waits for the scheduler to answer before it gives up.
 CONNECT_TIMEOUT_S = 10.0
@@ -93,7 +93,7 @@ def on_every_worker(client, function: Callable, *args) -> None:
 
 # -- a cluster on this machine: the tests and the bench -----------------------------------------
 def _free_port() -> int:
-    from transport.session import free_tcp_port
+    from skytow.transport.session import free_tcp_port
 
     return free_tcp_port()
 

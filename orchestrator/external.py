@@ -47,11 +47,11 @@ from pathlib import Path
 
 import zenoh
 
-from nodes.service import (ORCHESTRATOR, PLAN_KEY, PLAN_POLL_S, client_config,
+from skytow.nodes.service import (ORCHESTRATOR, PLAN_KEY, PLAN_POLL_S, client_config,
                            open_session)
-from transport.graph import GRAPH
-from transport.access import Access
-from transport.session import LivelinessWatcher, declare_liveliness_token, init_quiet_logging, run_prefix
+from skytow.transport.graph import GRAPH
+from skytow.transport.access import Access
+from skytow.transport.session import LivelinessWatcher, declare_liveliness_token, init_quiet_logging, run_prefix
 
 # At the end of a compose run the orchestrator waits this long at most for the node services
 # to leave, and then for the router (PlanBoard.finish).

@@ -1,6 +1,6 @@
 """Starting and stopping node processes: no orphans, whatever happens.
 
-Each node is ``python -m nodes.main KIND ...`` (:func:`nodes.commands.node_command`), started with :class:`subprocess.Popen`
+Each node is ``python -m skytow.nodes.main KIND ...`` (:func:`nodes.commands.node_command`), started with :class:`subprocess.Popen`
 (fork-and-exec before anything else runs in the child: never a Python-level fork after a
 Zenoh session is open). Its stdout and stderr go to ``<run>/logs/<node>.log``. Stopping is
 SIGTERM, a grace period, then SIGKILL, always by the pid we started. The nodes also exit on
@@ -21,7 +21,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from nodes.commands import STOP_GRACE_S, pool_command
+from skytow.nodes.commands import STOP_GRACE_S, pool_command
 
 
 @dataclass

@@ -30,9 +30,9 @@ from typing import Any
 
 import msgspec
 
-from results.busrecord import GRANT_TOPIC, MCAP_NAME, BusRecordError, read_parts
-from system import build
-from system import scenario as scenarios
+from skytow.results.busrecord import GRANT_TOPIC, MCAP_NAME, BusRecordError, read_parts
+from skytow.system import build
+from skytow.system import scenario as scenarios
 
 EXIT_EQUAL = 0
 EXIT_DIFFERENT = 1

@@ -19,9 +19,9 @@ import sys
 from pathlib import Path
 from typing import Iterator
 
-from transport.access import PASSWORD_ENV, USER_ENV
-from transport.graph import GRAPH, ROS2_BRIDGE
-from transport.session import free_tcp_port, loopback_endpoint
+from skytow.transport.access import PASSWORD_ENV, USER_ENV
+from skytow.transport.graph import GRAPH, ROS2_BRIDGE
+from skytow.transport.session import free_tcp_port, loopback_endpoint
 
 BRIDGE_USER = ROS2_BRIDGE
 # Below a part's prefix: the bridge subscribes here after its data subscriptions; the part's
@@ -46,7 +46,7 @@ def bridge(*, router: str | None, domain: int | None, secure: bool, log_dir: Pat
         password = secrets.token_urlsafe(24)
         readers[BRIDGE_USER] = (password, BRIDGE_STREAMS, BRIDGE_PUTS)
         env.update({USER_ENV: BRIDGE_USER, PASSWORD_ENV: password})
-    command = [sys.executable, "-m", "nodes.ros2_bridge", "--connect", endpoint]
+    command = [sys.executable, "-m", "skytow.nodes.ros2_bridge", "--connect", endpoint]
     if router:
         command += ["--ros2-router", router]
     if domain is not None:

@@ -52,17 +52,17 @@ from typing import Callable
 import numpy as np
 import zenoh
 
-from system import build
-from orchestrator.launch import NodePool, PartSpec, ProcessGroup
-from system.scenario import Scenario
-from system.trace import Trace, TraceJournal, TraceRecorder
-from transport import control
-from transport.access import AUTH_FILE_ENV, Access, credentials_from_env
-from transport.codec import CodecError, decode
-from transport.graph import GRAPH  # the streams outside every schedule (the same in every system's graph)
-from transport.process import grant_key
-from transport.runner import ClockStuck, Scheduler
-from transport.session import (LivelinessWatcher, declare_reliable_publisher, free_tcp_port, init_quiet_logging,
+from skytow.system import build
+from skytow.orchestrator.launch import NodePool, PartSpec, ProcessGroup
+from skytow.system.scenario import Scenario
+from skytow.system.trace import Trace, TraceJournal, TraceRecorder
+from skytow.transport import control
+from skytow.transport.access import AUTH_FILE_ENV, Access, credentials_from_env
+from skytow.transport.codec import CodecError, decode
+from skytow.transport.graph import GRAPH  # the streams outside every schedule (the same in every system's graph)
+from skytow.transport.process import grant_key
+from skytow.transport.runner import ClockStuck, Scheduler
+from skytow.transport.session import (LivelinessWatcher, declare_reliable_publisher, free_tcp_port, init_quiet_logging,
                                loopback_endpoint, make_config, run_prefix, wait_for_matching)
 
 READY_TIMEOUT_S = 60.0
@@ -257,7 +257,7 @@ class BusRun:
         with contextlib.ExitStack() as stack:
             self.journal = stack.enter_context(TraceJournal(self.journal_path))
             if getattr(self.scenario, "record", None) is not None and self.scenario.record.bus and self.clock == "sim":
-                from results.busrecord import JOURNAL_NAME as BUS_JOURNAL, BusJournal
+                from skytow.results.busrecord import JOURNAL_NAME as BUS_JOURNAL, BusJournal
                 self.bus_journal = stack.enter_context(BusJournal(self.log_dir / BUS_JOURNAL, header={
                     "part": self.run_id, "scenario": self.scenario.scenario.name, "strategy": self.strategy,
                     "clock": self.clock, "gain_per_s": self.gain_per_s, "nodes": list(self.nodes),

@@ -22,19 +22,19 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from agents import design_cache
-from system import build
+from skytow.agents import design_cache
+from skytow.system import build
 
-from orchestrator.launch import NodePool
-from results import busrecord, recording, report  # results.plots (matplotlib) only once a plot is drawn
-from system import scenario as scenarios
-from orchestrator.options import LengthAndOutput
-from orchestrator.run import BusRun, Fault, RunFailure, new_run_id, secure_access
-from results.progress import Progress, StatusLine
-from system.scenario import SCENARIO_DIR, ScenarioError
-from system.trace import write_json
-from transport import access
-from transport.session import ROUTER_ENV, SessionConfigError, node_key
+from skytow.orchestrator.launch import NodePool
+from skytow.results import busrecord, recording, report  # results.plots (matplotlib) only once a plot is drawn
+from skytow.system import scenario as scenarios
+from skytow.orchestrator.options import LengthAndOutput
+from skytow.orchestrator.run import BusRun, Fault, RunFailure, new_run_id, secure_access
+from skytow.results.progress import Progress, StatusLine
+from skytow.system.scenario import SCENARIO_DIR, ScenarioError
+from skytow.system.trace import write_json
+from skytow.transport import access
+from skytow.transport.session import ROUTER_ENV, SessionConfigError, node_key
 
 PAPER_SCENARIOS = ("paper-near-online", "paper-far-online")
 # Exit statuses (README, "Exit status"): 0 every strategy ok, 1 failed, 2 a usage error (cli),
@@ -234,7 +234,7 @@ def run_scenario(path: Path, args: RunOptions, run_dir: Path, status, recorded: 
 
 
 def _write_plots(out: Path, name: str, title: str, traces: list, tracking: bool) -> None:
-    from results import plots  # matplotlib: a second of import, paid only here
+    from skytow.results import plots  # matplotlib: a second of import, paid only here
 
     with OUTPUT_LOCK:  # pyplot keeps its figures in one table: one thread at a time
         plots.figure_5(out / "comparison.png", [(title, traces)])
@@ -315,7 +315,7 @@ def _strategies(args: RunOptions) -> tuple[str, ...]:
 def stability_warnings(scenario, design, strategies) -> dict[str, str]:
     """Strategy -> what the linearised loop (``skytow stability``) says of its gain and delay,
     for the strategies it calls unstable or marginal with the scenario's compensation."""
-    from results import stability
+    from skytow.results import stability
 
     compensation = scenario.control.compensation
     points = stability.operating_points(scenario, design.tau_o_bar, "k* T = tau_o_bar(mu) (22)")
@@ -406,7 +406,7 @@ def run_command(args: RunOptions) -> int:
 
 def _run_command(args: RunOptions) -> int:
     paths = _scenario_paths(args)
-    from results.pathcheck import require_feasible
+    from skytow.results.pathcheck import require_feasible
 
     for path in paths:
         # A typo, or a path through a singularity or a negative tension, fails now, before anything starts.
@@ -420,7 +420,7 @@ def _run_command(args: RunOptions) -> int:
     run_dir = Path(args.out) / run_id
     prepare_run_dir(run_dir)
     if args.external_nodes:
-        from orchestrator.external import PlanBoard
+        from skytow.orchestrator.external import PlanBoard
 
         # The board's token goes last: the node services exit once the results are written,
         # and the orchestrator once they (and the router) are gone.
@@ -433,7 +433,7 @@ def _run_command(args: RunOptions) -> int:
     with NodePool() as pool, contextlib.ExitStack() as stack:
         readers = None
         if args.ros2:  # the ROS 2 bridge beside the run (docs/ros2.md)
-            from orchestrator import ros2
+            from skytow.orchestrator import ros2
 
             endpoint, readers = stack.enter_context(ros2.bridge(router=args.ros2_router, domain=args.ros_domain_id,
                                                                 secure=_secure(args), log_dir=run_dir / "logs"))
@@ -450,7 +450,7 @@ def run_in_process(args: RunOptions, pool: NodePool, cancel: threading.Event | N
     (a thread of a sweep) on the node processes of ``pool``, printing nothing (a stability
     warning goes to the trace's events only); ``cancel`` set ends it (failed, "stopped").
     The run folder is the one the command would write."""
-    from results.pathcheck import require_feasible
+    from skytow.results.pathcheck import require_feasible
 
     paths = _scenario_paths(args)
     for path in paths:
@@ -536,7 +536,7 @@ def _execute_parts(args: RunOptions, paths: list[Path], run_id: str, run_dir: Pa
 
 def cap_text(gain: dict) -> str:
     """The dynamic plant's gain cap as the status line says it (``system.build.GainDesign.cap_text``)."""
-    from system.build import GainDesign
+    from skytow.system.build import GainDesign
 
     return GainDesign(**gain).cap_text()
 

@@ -46,17 +46,17 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from system import build
-from orchestrator.launch import NodePool
-from results.progress import Progress, StatusLine
-from results.report import fmt, text_table
-from system import scenario as scenarios
-from orchestrator.options import LengthAndOutput
-from orchestrator.run import new_run_id
-from orchestrator.runs import RunOptions, run_in_process
-from system.scenario import COMPENSATIONS, HOLD_POLICIES, LOSS_MODELS, Scenario, ScenarioError
-from system.trace import CONVERGED_ERROR, write_json
-from transport.link import LinkConfigError, LinkModel
+from skytow.system import build
+from skytow.orchestrator.launch import NodePool
+from skytow.results.progress import Progress, StatusLine
+from skytow.results.report import fmt, text_table
+from skytow.system import scenario as scenarios
+from skytow.orchestrator.options import LengthAndOutput
+from skytow.orchestrator.run import new_run_id
+from skytow.orchestrator.runs import RunOptions, run_in_process
+from skytow.system.scenario import COMPENSATIONS, HOLD_POLICIES, LOSS_MODELS, Scenario, ScenarioError
+from skytow.system.trace import CONVERGED_ERROR, write_json
+from skytow.transport.link import LinkConfigError, LinkModel
 
 DEFAULT_SCENARIO = scenarios.DEFAULT_SCENARIO
 CELL_ATTEMPTS = 2
@@ -968,7 +968,7 @@ def sweep_command(args: SweepOptions) -> int:
         axes, base = _grid(args)
     client = None
     if args.scheduler:
-        from orchestrator import dask_backend
+        from skytow.orchestrator import dask_backend
 
         client = dask_backend.connect(args.scheduler)  # no scheduler: an error before anything is written
     try:
@@ -1012,7 +1012,7 @@ def _run_plan(plan: SweepPlan, args: SweepOptions, *, jobs: int, client) -> int:
     previous = signal.signal(signal.SIGTERM, stop_signal)
     try:
         if todo and client is not None:
-            from orchestrator import dask_backend
+            from skytow.orchestrator import dask_backend
 
             payloads = [task_payload(*tasks[i], radius=base.control.radius, cells_dir=sweep_dir / "cells",
                                      insecure=plan.insecure) for i in todo]

@@ -24,8 +24,8 @@ import math
 
 import numpy as np
 
-from plant.model import GRAVITY_M_S2, KinematicsError
-from plant.system import Coordinate, System
+from skytow.plant.model import GRAVITY_M_S2, KinematicsError
+from skytow.plant.system import Coordinate, System
 
 ANCHORS_M = ((30.0, 20.0, 25.0), (-30.0, 20.0, 25.0), (-30.0, -20.0, 25.0), (30.0, -20.0, 25.0))
 Q_REF = (5.0, -3.0, 10.0)

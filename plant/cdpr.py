@@ -21,8 +21,8 @@ import math
 
 import numpy as np
 
-from plant.model import GRAVITY_M_S2, rotation_entries
-from plant.system import Coordinate, SquareContinuation, System
+from skytow.plant.model import GRAVITY_M_S2, rotation_entries
+from skytow.plant.system import Coordinate, SquareContinuation, System
 
 ANCHOR_RADIUS_M, ANCHOR_HEIGHT_M = 2.0, 3.0
 ANCHOR_ANGLES_DEG = (-15.0, 15.0, 105.0, 135.0, 225.0, 255.0)

@@ -57,7 +57,7 @@ except ImportError:  # pragma: no cover - the project depends on numba
     def njit(*_args, **_kwargs):
         return lambda function: function
 
-from plant.params import (N_PARAMS, PAR_ACCEL_FLOOR, PAR_ACCEL_MAX, PAR_CABLE, PAR_CAP, PAR_DAMPING,  # noqa: F401
+from skytow.plant.params import (N_PARAMS, PAR_ACCEL_FLOOR, PAR_ACCEL_MAX, PAR_CABLE, PAR_CAP, PAR_DAMPING,  # noqa: F401
                           PAR_FMAX, PAR_FXY, PAR_FZMIN, PAR_GRAVITY, PAR_J1, PAR_J2, PAR_J3, PAR_JERK_MAX, PAR_KP,
                           PAR_KV, PAR_LOAD_MASS, PAR_OBSERVER, PAR_PASSIVE, PAR_PASSIVE_FZ, PAR_RAMP,
                           PAR_ROBOT_MASS, PAR_SHAPING_TAU, PAR_STATIC_FF, PAR_STIFFNESS, PAR_TENSION_MARGIN,

@@ -9,10 +9,10 @@ from __future__ import annotations
 import math
 import numpy as np
 
-from plant import dynamic
-from plant.model import FlyCrane, KinematicsError, N_ROBOTS, rotation_matrix
-from plant.params import DynamicParams, PlantParams  # noqa: F401 - DynamicParams re-exported
-from plant.physics import KinematicPhysics
+from skytow.plant import dynamic
+from skytow.plant.model import FlyCrane, KinematicsError, N_ROBOTS, rotation_matrix
+from skytow.plant.params import DynamicParams, PlantParams  # noqa: F401 - DynamicParams re-exported
+from skytow.plant.physics import KinematicPhysics
 
 # The largest number of slack/taut transitions kept per run (the rest are counted).
 MAX_CABLE_EVENTS = 4096

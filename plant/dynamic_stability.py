@@ -62,8 +62,8 @@ class Linearisation:
 
 def linearise(model, q_ref, params) -> Linearisation:
     """``A_c, B_c, C`` of the dynamic plant at rest at ``q_ref`` (central differences)."""
-    from plant import dynamic
-    from plant.dynamic_plant import configuration, rest_state
+    from skytow.plant import dynamic
+    from skytow.plant.dynamic_plant import configuration, rest_state
 
     par, verts = params.packed(model), np.ascontiguousarray(model.vertices_b, dtype=float)
     rest, _ = rest_state(model, q_ref, params)
@@ -365,8 +365,8 @@ def dynamic_gain(model, q_ref, q0, params, period_s: float, delay_s: float = 0.0
 def rk4_period_map_radius(model, q_ref, params, period_s: float, kt: float) -> float:
     """The same radius from the kernel's own RK4 over one period (the cross-check): the
     one-period map of the sampled closed loop differentiated by central differences."""
-    from plant import dynamic
-    from plant.dynamic_plant import configuration, rest_state
+    from skytow.plant import dynamic
+    from skytow.plant.dynamic_plant import configuration, rest_state
 
     par, verts = params.packed(model), np.ascontiguousarray(model.vertices_b, dtype=float)
     steps = int(round(period_s / params.step_s))

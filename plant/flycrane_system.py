@@ -8,8 +8,8 @@ import math
 
 import numpy as np
 
-from plant.model import FlyCrane, robot_position_and_rows
-from plant.system import Coordinate, System
+from skytow.plant.model import FlyCrane, robot_position_and_rows
+from skytow.plant.system import Coordinate, System
 
 _PI = math.pi
 
@@ -56,7 +56,7 @@ class FlyCraneSystem(System):
         return np.concatenate([np.deg2rad([75.0, 75.0, 75.0]), [0.5, 0.5, 0.0, 0.0, 0.0, 0.0]])
 
     def drawing(self, q, p) -> dict:
-        from plant.model import rotation_matrix
+        from skytow.plant.model import rotation_matrix
 
         q, p = np.asarray(q, dtype=float), np.asarray(p, dtype=float)
         vertices = q[3:6] + self.crane.vertices_b @ rotation_matrix(*q[6:9]).T

@@ -36,10 +36,10 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from plant.model import FlyCrane, KinematicsError
-from plant.physics import KinematicPhysics
-from transport.behaviour import Behaviour, Outgoing, Received, event
-from transport.graph import GRAPH, graph_for
+from skytow.plant.model import FlyCrane, KinematicsError
+from skytow.plant.physics import KinematicPhysics
+from skytow.transport.behaviour import Behaviour, Outgoing, Received, event
+from skytow.transport.graph import GRAPH, graph_for
 
 # Warn (once per crossing) when A_q gets this close to singular, or a cable goes slack.
 SIGMA_MIN_WARNING = 0.05

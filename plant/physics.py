@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from plant.model import FlyCrane
+from skytow.plant.model import FlyCrane
 
 
 class KinematicPhysics:

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plant.model import IK_CONTINUATION_STEP_M, IK_MAX_ITERATIONS, IK_MAX_JUMP, IK_TOLERANCE_M, KinematicsError
+from skytow.plant.model import IK_CONTINUATION_STEP_M, IK_MAX_ITERATIONS, IK_MAX_JUMP, IK_TOLERANCE_M, KinematicsError
 
 
 @dataclass(frozen=True)
@@ -190,7 +190,7 @@ class System:
     def wire_layout(self):
         """The codec's vector sizes and bounds for a run of this system
         (:class:`transport.codec.WireLayout`)."""
-        from transport.codec import WireLayout
+        from skytow.transport.codec import WireLayout
 
         return WireLayout(n_q=self.n_q, n_p=self.n_p, agents=self.agents, rows_per_agent=self.rows_per_agent,
                           q_names=self.q_names, q_bounds=tuple((c.limit, c.strict, c.unit) for c in self.coordinates))
@@ -257,9 +257,9 @@ class SquareContinuation:
 
 # kind -> (module, class). "cdpr" is the issue's spelling of "cdpr6".
 REGISTRY = {
-    "flycrane": ("plant.flycrane_system", "FlyCraneSystem"),
-    "cdpr6": ("plant.cdpr", "Cdpr6"),
-    "camera4": ("plant.camera", "Camera4"),
+    "flycrane": ("skytow.plant.flycrane_system", "FlyCraneSystem"),
+    "cdpr6": ("skytow.plant.cdpr", "Cdpr6"),
+    "camera4": ("skytow.plant.camera", "Camera4"),
 }
 ALIASES = {"cdpr": "cdpr6"}
 KINDS = tuple(REGISTRY)

@@ -21,7 +21,7 @@ import math
 
 import numpy as np
 
-from plant.model import GRAVITY_M_S2, FlyCrane, rotation_matrix
+from skytow.plant.model import GRAVITY_M_S2, FlyCrane, rotation_matrix
 
 # Central differences of A_q along qd (m per unit of q): dA qd to about 1e-10.
 DIRECTIONAL_STEP = 1e-6

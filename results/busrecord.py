@@ -38,9 +38,9 @@ from typing import Any, BinaryIO, Iterator
 import msgpack
 import msgspec
 
-from transport import codec
-from transport.codec import CodecError, SequenceFilter, decode, split_sender
-from transport.graph import GRAPH
+from skytow.transport import codec
+from skytow.transport.codec import CodecError, SequenceFilter, decode, split_sender
+from skytow.transport.graph import GRAPH
 
 JOURNAL_NAME = "bus.journal"
 MCAP_NAME = "bus.mcap"

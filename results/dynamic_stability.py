@@ -14,7 +14,7 @@ import numpy as np
 
 
 def report(scenario, out: Path, *, as_json: bool = False) -> int:
-    from system import build
+    from skytow.system import build
 
     lines, result = [], {"scenario": scenario.scenario.name, "period_s": scenario.control.period_s, "strategies": {}}
     for strategy in ("offline", "online"):

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from system import build, simulate
-from system import scenario as scenarios
+from skytow.system import build, simulate
+from skytow.system import scenario as scenarios
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 # (label, [plant] overrides, [control] overrides): the paper's plant, and the dynamic plant
@@ -71,8 +71,8 @@ DESIGNS = (("before issue 23: observer 20 rad/s, no shaping, ramp 1e-4 m", dict(
 
 
 def design_table() -> str:
-    from plant.dynamic_plant import DynamicParams
-    from plant import dynamic_stability as ds
+    from skytow.plant.dynamic_plant import DynamicParams
+    from skytow.plant import dynamic_stability as ds
 
     far = scenarios.load(SCENARIO_DIR / "paper-far-online.toml")
     model = build.model_for(far)
@@ -131,9 +131,9 @@ def period_map_radius(w_n: float, k_t: float, *, step_s: float = 1e-4, **plant) 
     angle of its dominant eigenvalue (rad per period): the one-period map of the dynamic plant
     (49 states) under ``u = -(k_t / T) A_q (q - q^r)``, differentiated by central differences.
     Eigenvalues at exactly 1 are the observer's states when it is off (``w_obs = 0``: unused)."""
-    from plant import dynamic
-    from plant.dynamic_plant import DynamicParams, configuration, rest_state
-    from plant.model import FlyCrane
+    from skytow.plant import dynamic
+    from skytow.plant.dynamic_plant import DynamicParams, configuration, rest_state
+    from skytow.plant.model import FlyCrane
 
     model, period_s = FlyCrane(), 0.01
     q_ref = np.array([np.deg2rad(75.0)] * 3 + [0.5, 0.5, 0.0, 0.0, 0.0, 0.0])

@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from plant.model import BRANCH_QUANTITIES, KinematicsError, branch_signature, leaving_robot
-from system.scenario import Scenario, ScenarioError
+from skytow.plant.model import BRANCH_QUANTITIES, KinematicsError, branch_signature, leaving_robot
+from skytow.system.scenario import Scenario, ScenarioError
 
 POINTS_PER_PERIOD = 10
 # Waypoint mode: points per straight segment between two waypoints.
@@ -83,7 +83,7 @@ def check_path(scenario: Scenario, *, intersample: bool = True) -> PathReport:
     """The report for ``scenario``'s path (which it must have)."""
     if not scenario.has_path:
         raise ScenarioError("[path]: this scenario has no path (give [path] waypoints and times_s)")
-    from system.build import model_for
+    from skytow.system.build import model_for
 
     model = model_for(scenario)
     reference = scenario.trajectory()

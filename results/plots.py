@@ -11,7 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from agents.gain import rho, tau_o_bar, tau_s_bar  # noqa: E402
+from skytow.agents.gain import rho, tau_o_bar, tau_s_bar  # noqa: E402
 
 STRATEGY_STYLE = {
     "offline": {"color": "tab:blue", "marker": "o", "label": "offline, k* = tau_o_bar(mu_hat)/T (22)"},

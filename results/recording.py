@@ -47,8 +47,8 @@ from pathlib import Path
 
 import numpy as np
 
-from plant.model import FlyCrane, rotation_matrix
-from transport.graph import GRAPH
+from skytow.plant.model import FlyCrane, rotation_matrix
+from skytow.transport.graph import GRAPH
 
 RECORDING_NAME = "recording.rrd"
 APPLICATION_ID = "skytow"

@@ -14,9 +14,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from system import build
-from system import scenario as scenarios
-from system.trace import TraceRecorder
+from skytow.system import build
+from skytow.system import scenario as scenarios
+from skytow.system.trace import TraceRecorder
 
 JOURNAL_NAME = "trace.journal"
 

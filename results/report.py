@@ -6,7 +6,7 @@ from typing import Iterable
 
 import numpy as np
 
-from system.trace import CONVERGED_ERROR
+from skytow.system.trace import CONVERGED_ERROR
 
 # A strategy's outcome (``status`` in summary.json and the table):
 #   ok        it ended no farther from q^r than it started (within DIVERGENCE_SLACK);

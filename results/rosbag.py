@@ -20,8 +20,8 @@ from pathlib import Path
 
 import msgspec
 
-from transport import ros2_wire as wire
-from results.busrecord import GRANT_TOPIC, MCAP_NAME, BusRecordError, ns, read_parts
+from skytow.transport import ros2_wire as wire
+from skytow.results.busrecord import GRANT_TOPIC, MCAP_NAME, BusRecordError, ns, read_parts
 
 
 def _messages(part: dict):

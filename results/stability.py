@@ -23,9 +23,9 @@ from typing import Callable
 
 import numpy as np
 
-from agents import stability
-from system import scenario as scenarios
-from system.scenario import Scenario, ScenarioError
+from skytow.agents import stability
+from skytow.system import scenario as scenarios
+from skytow.system.scenario import Scenario, ScenarioError
 
 HOP_NAMES = {"offline": "measurement", "online": "measurement + command"}
 # Near q^r the online gain k_h T = tau_o(e_h) is 1 (mu(e) < 1/2 there, (25)).
@@ -66,7 +66,7 @@ def loop_delays_s(scenario: Scenario, strategy: str) -> dict[str, tuple[float, f
     applies at ``t_h`` plus the delay budget (``system.build.delay_budget_s``, what
     ``skytow run`` uses), uncertain by ``[control] delay_uncertainty_ms``.
     """
-    from system import build
+    from skytow.system import build
 
     hops, network = build.LOOP_HOPS[strategy], scenario.network
     return {"none": (1e-3 * hops * network.latency_ms, 1e-3 * hops * network.jitter_ms),
@@ -87,11 +87,11 @@ def delay_source(scenario: Scenario) -> list[str]:
 
 def operating_points(scenario: Scenario, offline_kt: float, offline_source: str) -> list[OperatingPoint]:
     """The offline and online strategies of ``scenario`` with both compensations' verdicts."""
-    from agents.planner import UNCERTAIN_DELAY_MAX_KT
+    from skytow.agents.planner import UNCERTAIN_DELAY_MAX_KT
 
     period_s = scenario.control.period_s
     online_kt, online_source = ONLINE_KT, "k_h T = tau_o(e_h) (23), 1 near q^r"
-    from system import build
+    from skytow.system import build
 
     if build.delay_uncertainty_s(scenario) >= period_s:
         online_kt = UNCERTAIN_DELAY_MAX_KT
@@ -145,7 +145,7 @@ def plot(path: Path, lines: dict, rows: list[dict], points: list[OperatingPoint]
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from results.plots import STRATEGY_STYLE
+    from skytow.results.plots import STRATEGY_STYLE
 
     delays = np.asarray(lines["delay_periods"])
     fig, (left, right) = plt.subplots(1, 2, figsize=(13, 4.8), layout="constrained")
@@ -212,7 +212,7 @@ class StabilityOptions:
 
 def stability_command(args: StabilityOptions, *, progress: Callable[[str], Callable[[int, int], None]]) -> int:
     """``skytow stability``; ``progress(label)`` gives a ``(done, total)`` callback."""
-    from system import build
+    from skytow.system import build
 
     for name, value, positive in (("--delay-budget-ms", args.delay_budget_ms, False),
                                   ("--delay-uncertainty-ms", args.delay_uncertainty_ms, False),
@@ -223,7 +223,7 @@ def stability_command(args: StabilityOptions, *, progress: Callable[[str], Calla
     scenario = scenarios.load_with_overrides(args.scenario, {"control": control, "network": {"latency_ms": args.latency_ms},
                                                              "plant": {"model": args.plant}})
     if scenario.plant.model == "dynamic":
-        from results.dynamic_stability import report
+        from skytow.results.dynamic_stability import report
 
         return report(scenario, Path(args.out), as_json=args.json)
     design = build.design_gain(scenario, progress=progress("mu_hat (19)"))

@@ -14,10 +14,10 @@ from __future__ import annotations
 
 import sys
 
-from agents.gain import offline_gain_per_s
-from results import report
-from system import build, simulate
-from system.scenario import SCENARIO_DIR, load, with_overrides
+from skytow.agents.gain import offline_gain_per_s
+from skytow.results import report
+from skytow.system import build, simulate
+from skytow.system.scenario import SCENARIO_DIR, load, with_overrides
 
 PERIODS_S = (0.005, 0.01, 0.02, 0.05)
 MUS = (0.2, 0.8917, 2.0)
@@ -46,7 +46,7 @@ def figures(out_dir) -> list:
     ``fig5-cdpr6.png`` and ``fig5-camera4.png`` (docs/systems.md)."""
     from pathlib import Path
 
-    from results import plots
+    from skytow.results import plots
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

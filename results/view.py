@@ -16,9 +16,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-from results.recording import RECORDING_NAME
-from system.scenario import ScenarioError
-from transport.session import free_tcp_port
+from skytow.results.recording import RECORDING_NAME
+from skytow.system.scenario import ScenarioError
+from skytow.transport.session import free_tcp_port
 
 # Software rendering of the first frames takes a while on a small machine.
 SCREENSHOT_TIMEOUT_S = 180.0

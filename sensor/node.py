@@ -16,8 +16,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from transport.behaviour import Behaviour, Outgoing, Received
-from transport.graph import GRAPH
+from skytow.transport.behaviour import Behaviour, Outgoing, Received
+from skytow.transport.graph import GRAPH
 
 # The sampling jitter is kept below half a period so the instants stay in order.
 MAX_JITTER_FRACTION = 0.5

@@ -15,20 +15,20 @@ import numpy as np
 from dataclasses import dataclass
 from typing import Callable
 
-from agents import design_cache
-from agents.gain import offline_gain_per_s, rho, tau_o_bar, tau_s_bar
-from agents.laws import (ForwardLinePlannerLaw, OfflineAgentLaw, OnlinePlannerLaw, TrackingAgentLaw, TrackingPlannerLaw, WaypointAgentLaw,
+from skytow.agents import design_cache
+from skytow.agents.gain import offline_gain_per_s, rho, tau_o_bar, tau_s_bar
+from skytow.agents.laws import (ForwardLinePlannerLaw, OfflineAgentLaw, OnlinePlannerLaw, TrackingAgentLaw, TrackingPlannerLaw, WaypointAgentLaw,
                          WaypointPlannerLaw)
-from agents.node import AgentBehaviour
-from agents.planner import PlannerBehaviour
-from system.scenario import Scenario, ScenarioError
-from plant.model import FlyCrane
-from plant.node import PlantBehaviour
-from sensor.node import SensorBehaviour, sample_time_s
-from transport.behaviour import Behaviour
-from transport.graph import GRAPH, StreamGraph, agent_name, graph_for
-from transport.link import LinkModel, LinkSpec
-from transport.runner import NodeRunner
+from skytow.agents.node import AgentBehaviour
+from skytow.agents.planner import PlannerBehaviour
+from skytow.system.scenario import Scenario, ScenarioError
+from skytow.plant.model import FlyCrane
+from skytow.plant.node import PlantBehaviour
+from skytow.sensor.node import SensorBehaviour, sample_time_s
+from skytow.transport.behaviour import Behaviour
+from skytow.transport.graph import GRAPH, StreamGraph, agent_name, graph_for
+from skytow.transport.link import LinkModel, LinkSpec
+from skytow.transport.runner import NodeRunner
 
 def graph_of(scenario: Scenario | None) -> StreamGraph:
     """The stream graph of the scenario's system (one agent per agent of it; the paper's three
@@ -118,8 +118,8 @@ def _estimate(edge_m, cable_m, load_mass_kg, q_ref, radius, samples, seed):
 
 @functools.lru_cache(maxsize=16)
 def _estimate_system(kind, edge_m, cable_m, load_mass_kg, q_ref, radius, samples, seed):
-    from agents.gain import estimate_mu_system
-    from plant.system import make_system
+    from skytow.agents.gain import estimate_mu_system
+    from skytow.plant.system import make_system
 
     system = make_system(kind, edge_m=edge_m, cable_m=cable_m, load_mass_kg=load_mass_kg)
     return estimate_mu_system(system, list(q_ref), radius=radius, samples=samples, seed=seed)
@@ -164,7 +164,7 @@ def design_gain(scenario: Scenario, *, progress: Callable[[int, int], None] | No
 
 def dynamic_params(scenario: Scenario):
     """The dynamic plant's :class:`plant.params.DynamicParams` of ``[plant]`` (light: no kernel)."""
-    from plant.params import DynamicParams, PlantParams
+    from skytow.plant.params import DynamicParams, PlantParams
 
     plant = scenario.plant
     return DynamicParams(**{f.name: getattr(plant, f.name) for f in dataclasses.fields(PlantParams)})
@@ -213,7 +213,7 @@ def dynamic_gain(scenario: Scenario, strategy: str = "offline", *, periods: bool
 
 @functools.lru_cache(maxsize=8)
 def _dynamic_gain(system, q_ref, q0, params, period_s, delay_s, periods):
-    from plant.dynamic_stability import dynamic_gain as analyse
+    from skytow.plant.dynamic_stability import dynamic_gain as analyse
 
     edge_m, cable_m, load_mass_kg = system
     model = FlyCrane(edge_m=edge_m, cable_m=cable_m, load_mass_kg=load_mass_kg)
@@ -278,7 +278,7 @@ def physics_for(scenario: Scenario, model: FlyCrane | None = None):
     plant = scenario.plant
     if plant.model == "kinematic":
         return None
-    from plant.dynamic_plant import DynamicPhysics
+    from skytow.plant.dynamic_plant import DynamicPhysics
 
     return DynamicPhysics(model or model_for(scenario), scenario.q0, dynamic_params(scenario),
                           period_s=scenario.control.period_s)
@@ -315,7 +315,7 @@ def planner_law(scenario: Scenario, model: FlyCrane):
 def command_accel_m_s2(scenario: Scenario) -> float | None:
     """The acceleration the laws shape their commands to on the dynamic plant (a fraction of
     ``[plant] accel_max_m_s2``; agents.dynamic_command), None without shaping."""
-    from agents.dynamic_command import COMMAND_ACCEL_FRACTION
+    from skytow.agents.dynamic_command import COMMAND_ACCEL_FRACTION
 
     plant = scenario.plant
     if plant.model == "kinematic" or not plant.accel_max_m_s2:
@@ -328,7 +328,7 @@ def dynamic_law(scenario: Scenario, law, *, planner: bool = False):
     dynamic one its commands shaped and (the planner's) its gain capped at ``k_dyn``."""
     if scenario.plant.model == "kinematic":
         return law
-    from agents.dynamic_command import DynamicPlannerLaw, ShapedAgentLaw
+    from skytow.agents.dynamic_command import DynamicPlannerLaw, ShapedAgentLaw
 
     accel = command_accel_m_s2(scenario)
     if planner:

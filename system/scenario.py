@@ -43,11 +43,11 @@ from typing import Any
 
 import numpy as np
 
-from agents.predict import COMPENSATIONS
-from agents.reference import INTERPOLATIONS
-from plant.params import SATURATIONS, TENSION_FEEDFORWARDS, PlantParams
-from transport.codec import MAX_SAMPLE_INDEX
-from transport.link import JITTER_DISTRIBUTIONS, LOSS_MODELS
+from skytow.agents.predict import COMPENSATIONS
+from skytow.agents.reference import INTERPOLATIONS
+from skytow.plant.params import SATURATIONS, TENSION_FEEDFORWARDS, PlantParams
+from skytow.transport.codec import MAX_SAMPLE_INDEX
+from skytow.transport.link import JITTER_DISTRIBUTIONS, LOSS_MODELS
 
 # The shipped scenarios (the paper's four), found from here by every command.
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
@@ -198,7 +198,7 @@ class Scenario:
     @functools.cached_property
     def system_model(self):
         """The run's system (:mod:`plant.system`), from ``[system]``."""
-        from plant.system import make_system
+        from skytow.plant.system import make_system
 
         system = self.system
         return make_system(system.kind, edge_m=system.edge_m, cable_m=system.cable_m,
@@ -232,7 +232,7 @@ class Scenario:
         """The reference ``q^d(t)`` of ``[path]`` (:class:`agents.reference.Reference`), or None."""
         if not self.has_path:
             return None
-        from agents.reference import Reference
+        from skytow.agents.reference import Reference
 
         if self.path.times_s is None:  # waypoint mode: the order matters, not the times
             return Reference(self.path.waypoints, list(range(len(self.path.waypoints))), interpolation="spline")
@@ -356,7 +356,7 @@ def _check_ranges(scenario: Scenario) -> None:
 def _vector_lengths(data: dict, source: str) -> dict:
     """The vector lengths of the scenario's system: ``q0``, ``e0`` and ``[reference] q`` have
     its ``n_q`` numbers."""
-    from plant.system import canonical_kind, system_class
+    from skytow.plant.system import canonical_kind, system_class
 
     table = data.get("system", {})
     kind = table.get("kind", "flycrane") if isinstance(table, dict) else "flycrane"

@@ -14,11 +14,11 @@ from typing import Callable
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from agents.laws import ContinuousLaw
-from system import build
-from system.scenario import Scenario
-from system.trace import Trace, TraceRecorder
-from transport.runner import Grant, NodeRunner, Scheduler, Sent
+from skytow.agents.laws import ContinuousLaw
+from skytow.system import build
+from skytow.system.scenario import Scenario
+from skytow.system.trace import Trace, TraceRecorder
+from skytow.transport.runner import Grant, NodeRunner, Scheduler, Sent
 
 CONTINUOUS_RTOL = 1e-10
 CONTINUOUS_ATOL = 1e-12

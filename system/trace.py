@@ -18,8 +18,8 @@ from typing import Iterator
 
 import numpy as np
 
-from transport.codec import CodecError, decode
-from transport.graph import GRAPH
+from skytow.transport.codec import CodecError, decode
+from skytow.transport.graph import GRAPH
 
 # |e| below which a run counts as converged (the "time to |e| < 1e-6").
 # The streams the trace is built from: the plant's truth and the commands it applies.

@@ -18,9 +18,9 @@ import time
 import msgpack
 import zenoh
 
-from transport import control
-from transport.codec import make_message
-from transport.session import make_config
+from skytow.transport import control
+from skytow.transport.codec import make_message
+from skytow.transport.session import make_config
 
 SEQ = 10**6
 PAUSE_S = 0.02

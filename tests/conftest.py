@@ -14,7 +14,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from plant.model import FlyCrane
+# Under mutmut (docs/development.md) the tests run in its mutants/ copy of the folders: there
+# `skytow.<folder>` must be that copy's folder, not the checkout's that the editable install
+# maps it to, or no mutant is ever imported. A namespace whose path is the copy's root does it.
+if os.environ.get("MUTANT_UNDER_TEST") is not None and "skytow" not in sys.modules:
+    _namespace = types.ModuleType("skytow")
+    _namespace.__path__ = [os.getcwd()]
+    sys.modules["skytow"] = _namespace
+
+from skytow.plant.model import FlyCrane  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SCENARIOS = REPO / "scenarios"
@@ -57,13 +65,13 @@ def rng() -> np.random.Generator:
 
 @pytest.fixture(scope="session")
 def run_cli():
-    """``run_cli(*args)`` runs ``python -m cli.main *args`` in the repository root
+    """``run_cli(*args)`` runs ``python -m skytow.cli.main *args`` in the repository root
     and returns the ``CompletedProcess`` (text stdout/stderr), never waiting longer than
     ``CLI_TIMEOUT_S``."""
 
     def run(*args: str, timeout_s: float = CLI_TIMEOUT_S) -> subprocess.CompletedProcess:
         return subprocess.run(
-            [sys.executable, "-m", "cli.main", *map(str, args)],
+            [sys.executable, "-m", "skytow.cli.main", *map(str, args)],
             cwd=REPO, capture_output=True, text=True, timeout=timeout_s,
         )
 
@@ -77,7 +85,7 @@ FAR_MU = 1.983
 @pytest.fixture(scope="session")
 def far_scenario(tmp_path_factory):
     """The paper's far initial condition with ``mu`` given (a resolved scenario JSON)."""
-    from system import scenario as scenarios
+    from skytow.system import scenario as scenarios
 
     path = tmp_path_factory.mktemp("scenario") / "far.json"
     far = scenarios.with_overrides(scenarios.load(SCENARIOS / "paper-far-online.toml"), {"control": {"mu": FAR_MU}})

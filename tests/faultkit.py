@@ -11,10 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
-from system import build, scenario as scenarios
-from orchestrator.run import BusRun, Fault, StrategyResult
-from transport.codec import CodecError, decode
-from transport.session import free_tcp_port, loopback_endpoint
+from skytow.system import build, scenario as scenarios
+from skytow.orchestrator.run import BusRun, Fault, StrategyResult
+from skytow.transport.codec import CodecError, decode
+from skytow.transport.session import free_tcp_port, loopback_endpoint
 
 ROOT = Path(__file__).resolve().parent.parent
 FAR = ROOT / "scenarios" / "paper-far-online.toml"

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from plant.model import GRAVITY_M_S2, FlyCrane, N_COORDS, N_ROBOTS
+from skytow.plant.model import GRAVITY_M_S2, FlyCrane, N_COORDS, N_ROBOTS
 
 
 def rotation_and_derivatives(phi, theta, psi) -> tuple[np.ndarray, np.ndarray]:

@@ -8,9 +8,9 @@ import math
 
 import numpy as np
 
-from agents.laws import (LINE_GATE_M, LINE_SEARCH_MAX_ITERATIONS, LINE_SEARCH_TOLERANCE, LINEAR_REGIME_ERROR,
+from skytow.agents.laws import (LINE_GATE_M, LINE_SEARCH_MAX_ITERATIONS, LINE_SEARCH_TOLERANCE, LINEAR_REGIME_ERROR,
                          ZERO_ERROR, LineSearchResult)
-from plant.model import KinematicsError
+from skytow.plant.model import KinematicsError
 
 
 def solve(jac: np.ndarray, rhs: np.ndarray) -> np.ndarray:

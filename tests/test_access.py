@@ -15,12 +15,12 @@ import pytest
 import zenoh
 
 from faultkit import bus_run, execute_beside, scenario_file
-from system import build
-from orchestrator.run import secure_access
-from transport.access import AUTH_FILE_ENV, ORCHESTRATOR, Access
-from transport import control
-from transport.codec import make_message
-from transport.session import declare_reliable_publisher, make_config
+from skytow.system import build
+from skytow.orchestrator.run import secure_access
+from skytow.transport.access import AUTH_FILE_ENV, ORCHESTRATOR, Access
+from skytow.transport import control
+from skytow.transport.codec import make_message
+from skytow.transport.session import declare_reliable_publisher, make_config
 
 INTRUDER_SEQ = 10**6
 CONNECT_TIMEOUT_S = 60.0

@@ -14,10 +14,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
-from agents.laws import OfflineAgentLaw
-from agents.node import AgentBehaviour
-from agents.predict import FILL_IN_LIMIT
-from transport.codec import make_message
+from skytow.agents.laws import OfflineAgentLaw
+from skytow.agents.node import AgentBehaviour
+from skytow.agents.predict import FILL_IN_LIMIT
+from skytow.transport.codec import make_message
 
 T = 0.01
 K = 25.0  # 1/s
@@ -405,8 +405,8 @@ def test_the_defaults_are_no_compensation_no_budget_and_no_age_limit(model, q_re
 
 
 def test_a_prediction_the_cables_cannot_follow_is_an_error_event_and_no_command(model, q_ref, monkeypatch):
-    from agents.predict import CommandPredictor
-    from plant.model import KinematicsError
+    from skytow.agents.predict import CommandPredictor
+    from skytow.plant.model import KinematicsError
 
     def out_of_reach(self, q, t_s, to_s, **kwargs):
         raise KinematicsError("out of reach")

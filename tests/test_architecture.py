@@ -39,6 +39,7 @@ def _imports() -> dict[str, set[str]]:
                 targets = [node.module] + [f"{node.module}.{alias.name}" for alias in node.names]
             else:
                 continue
+            targets = [target.removeprefix("skytow.") for target in targets]
             edges[name].update(target for target in targets if target in modules and target != name)
     return edges
 
@@ -84,14 +85,14 @@ def test_no_package_holds_more_than_its_share_of_the_code():
     assert not over, f"packages over {LARGEST_SHARE:.0%} of the {total} non-test lines: {over}"
 
 
-@pytest.mark.parametrize("command", [["-m", "nodes.main", "plant", "--help"], ["-m", "cli.main", "node", "plant", "--help"],
-                                     ["-c", "import nodes.main, nodes.service, system.build, transport.process"]],
-                         ids=["python -m nodes.main --help", "skytow node --help", "what a node runs"])
+@pytest.mark.parametrize("command", [["-m", "skytow.nodes.main", "plant", "--help"], ["-m", "skytow.cli.main", "node", "plant", "--help"],
+                                     ["-c", "import skytow.nodes.main, skytow.nodes.service, skytow.system.build, skytow.transport.process"]],
+                         ids=["python -m skytow.nodes.main --help", "skytow node --help", "what a node runs"])
 def test_a_node_process_imports_no_orchestrator_code(command):
     done = subprocess.run([sys.executable, "-X", "importtime", *command], cwd=ROOT, capture_output=True, text=True,
                           timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
-    imported = {line.rsplit("|", 1)[-1].strip() for line in done.stderr.splitlines() if line.startswith("import time:")}
+    imported = {line.rsplit("|", 1)[-1].strip().removeprefix("skytow.") for line in done.stderr.splitlines() if line.startswith("import time:")}
     assert "system.scenario" in imported, "the walk of what was imported missed the project"
     reached = sorted(name for name in imported if name.split(".")[0] in ("orchestrator", "bench"))
     assert not reached, f"{' '.join(command)} imported {reached}"
@@ -118,7 +119,8 @@ def test_zenoh_is_imported_by_the_modules_that_talk_to_the_bus_and_no_other():
 
 
 def test_the_pure_layers_never_pull_zenoh_in():
-    pure = "import transport.codec, transport.link, transport.runner, transport.graph, system.build, system.simulate"
+    pure = ("import skytow.transport.codec, skytow.transport.link, skytow.transport.runner, skytow.transport.graph, "
+            "skytow.system.build, skytow.system.simulate")
     done = subprocess.run([sys.executable, "-c", f"{pure}\nimport sys\nprint('zenoh' in sys.modules)"], cwd=ROOT,
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]

@@ -11,12 +11,12 @@ import os
 import numpy as np
 import pytest
 
-from agents import gain
-from bench import figures, numerics
-from bench.transport import SinkBehaviour, SourceBehaviour
-from cli.main import parser
+from skytow.agents import gain
+from skytow.bench import figures, numerics
+from skytow.bench.transport import SinkBehaviour, SourceBehaviour
+from skytow.cli.main import parser
 from kinematics_reference import positions_and_jacobian as reference_kinematics
-from plant.model import FlyCrane, star_kinematics
+from skytow.plant.model import FlyCrane, star_kinematics
 
 Q_REF = np.array([np.deg2rad(75.0)] * 3 + [0.5, 0.5, 0.0, 0.0, 0.0, 0.0])
 MODEL = FlyCrane()
@@ -70,7 +70,7 @@ def test_figure_json_has_the_required_keys_and_the_table_a_row_each():
 
 
 def test_cpu_time_of_a_process_comes_from_proc_and_a_gone_one_is_none():
-    from bench import loop
+    from skytow.bench import loop
 
     spent = loop._cpu_time_s(os.getpid())
     busy = sum(i * i for i in range(2_000_000))  # some CPU of our own, so the count moves on
@@ -79,7 +79,7 @@ def test_cpu_time_of_a_process_comes_from_proc_and_a_gone_one_is_none():
 
 
 def test_decode_after_idle_times_the_same_decode_both_ways():
-    from bench import transport
+    from skytow.bench import transport
 
     figure = transport.decode_after_idle(count=5, idle_s=0.0005)
     assert figure.value > 0 and figure.baseline > 0 and figure.ratio == figure.value / figure.baseline
@@ -104,7 +104,7 @@ def test_the_transport_bench_behaviours_have_every_method_a_node_process_calls()
 
 
 def test_bench_only_refuses_an_unknown_group_by_name_and_runs_nothing(capsys):
-    from bench import BenchOptions, bench_command
+    from skytow.bench import BenchOptions, bench_command
 
     assert bench_command(BenchOptions(only="mu_hat,transprot")) == 2
     assert "no figure group 'transprot'; the groups are online_gain, prediction, mu_hat, transport" in capsys.readouterr().err
@@ -119,8 +119,8 @@ def test_bench_subcommand_parses(argv):
 def test_the_sim_ceiling_replays_a_runs_messages_with_no_work(tmp_path):
     """The skeleton's pattern is the simulated run's grants, and its six processes replay it
     to the end and exit (a figure, not a failure)."""
-    from system import scenario as scenarios
-    from bench import loop, skeleton
+    from skytow.system import scenario as scenarios
+    from skytow.bench import loop, skeleton
 
     path = tmp_path / "short.json"
     path.write_text(scenarios.with_overrides(scenarios.load(loop.PAPER_SCENARIO), {"control": {"periods": 4}}).to_json())
@@ -142,7 +142,7 @@ def test_the_sim_ceiling_replays_a_runs_messages_with_no_work(tmp_path):
 def test_cpu_per_period_sums_every_process_over_every_run():
     from types import SimpleNamespace
 
-    from bench import loop
+    from skytow.bench import loop
 
     run = lambda periods, drive_s, **cpu: SimpleNamespace(  # noqa: E731
         scenario=SimpleNamespace(control=SimpleNamespace(periods=periods)), drive_s=drive_s, cpu_s=cpu)
@@ -158,9 +158,9 @@ def test_cpu_per_period_sums_every_process_over_every_run():
 def test_messages_per_period_count_each_copy_at_every_subscriber_and_the_orchestrator():
     from types import SimpleNamespace
 
-    from system import build
-    from system import scenario as scenarios
-    from bench import loop
+    from skytow.system import build
+    from skytow.system import scenario as scenarios
+    from skytow.bench import loop
 
     scenario = scenarios.with_overrides(scenarios.load(loop.PAPER_SCENARIO), {"control": {"periods": 10}})
     link = lambda sent, lost=0, duplicated=0: {"sent": sent, "lost": lost, "duplicated": duplicated}  # noqa: E731
@@ -178,7 +178,7 @@ def test_messages_per_period_count_each_copy_at_every_subscriber_and_the_orchest
 
 
 def test_period_floor_is_puts_at_both_ends_and_deliveries_at_the_subscriber():
-    from bench import loop
+    from skytow.bench import loop
 
     raw = {"pub_s": 100e-6, "peer_s": 50e-6, "sub_s": 80e-6, "messages": 900, "rate_hz": 500.0}
     floor = loop.period_floor(raw, {"puts": 8.0, "deliveries": 19.0})
@@ -191,7 +191,7 @@ def test_period_floor_is_puts_at_both_ends_and_deliveries_at_the_subscriber():
 
 
 def test_raw_message_cpu_is_measured_at_each_end():
-    from bench import transport
+    from skytow.bench import transport
 
     raw = transport.raw_message_cpu(500.0, count=60)
     assert "error" not in raw, raw
@@ -200,7 +200,7 @@ def test_raw_message_cpu_is_measured_at_each_end():
 
 
 def test_sim_throughput_without_runs_says_why_in_all_three_figures():
-    from bench import loop
+    from skytow.bench import loop
 
     for figures, reason in ((loop.sim_throughput([]), "no sim-time run was made"),
                             (loop.sim_throughput([], error="node plant exited with status 1"), "status 1")):
@@ -210,8 +210,8 @@ def test_sim_throughput_without_runs_says_why_in_all_three_figures():
 
 
 def test_goals_against_the_limits_are_ratios_of_the_same_runs_figures():
-    from bench import loop
-    from bench.figures import Figure
+    from skytow.bench import loop
+    from skytow.bench.figures import Figure
 
     cores = os.cpu_count() or 1
     floor = Figure("period_floor", "floor", 4.0, "ms")  # CPU for one period's messages
@@ -229,7 +229,7 @@ def test_goals_against_the_limits_are_ratios_of_the_same_runs_figures():
 
 
 def test_soak_figure_scales_each_processs_growth_to_10k_periods():
-    from bench import loop
+    from skytow.bench import loop
 
     series = [(0.0, {"orchestrator": 90.0, "plant": 50.0}),  # before the settle: not the start
               (2.5, {"orchestrator": 100.0, "plant": 50.0}),
@@ -250,7 +250,7 @@ def test_soak_figure_scales_each_processs_growth_to_10k_periods():
 @pytest.mark.live
 def test_soak_run_looks_at_every_process(tmp_path):
     """A short soak for real: the orchestrator and the six nodes, each with its RSS at both ends."""
-    from bench import loop
+    from skytow.bench import loop
 
     figure = loop.soak(tmp_path, periods=400)
     assert "error" not in figure.detail, figure.detail
@@ -263,7 +263,7 @@ def test_soak_run_looks_at_every_process(tmp_path):
 def test_bench_only_help_names_every_figure_group():
     """``skytow bench --only``'s help lists every group ``run_bench`` knows (it once lacked
     soak and node_pool)."""
-    from bench import GROUPS
+    from skytow.bench import GROUPS
 
     bench = next(action for action in parser()._subparsers._group_actions[0].choices["bench"]._actions
                  if "--only" in action.option_strings)
@@ -275,8 +275,8 @@ def test_the_dynamic_planner_figure_times_the_capped_shaped_planner_against_the_
     """Both planners get the same measurements; the dynamic one's gain is the kinematic one's
     capped at the dynamic plant's cap where q_h is (DynamicPlannerLaw), and the far start is
     above the cap, so the figure times the cap at work (not a plain planner twice)."""
-    from bench import dynamic
-    from system import build, simulate
+    from skytow.bench import dynamic
+    from skytow.system import build, simulate
 
     scenario = dynamic.far_scenario(4)
     trace, _ = simulate.simulate_sampled(scenario, "online", build.design_gain(scenario).gain_per_s)
@@ -294,7 +294,7 @@ def test_the_dynamic_planner_figure_times_the_capped_shaped_planner_against_the_
 def test_the_stability_figure_computes_in_a_fresh_cache_and_then_looks_up_the_same_entry(tmp_path, monkeypatch):
     """The uncached analysis runs in a folder of its own (the user's cache untouched, the
     variable restored), and every lookup after it is the cached entry with the same caps."""
-    from bench import dynamic
+    from skytow.bench import dynamic
 
     monkeypatch.setenv("SKYTOW_CACHE_DIR", str(tmp_path))
     times = dynamic.stability_times(dynamic.far_scenario(1), repeats=1, lookups=2)

@@ -10,8 +10,8 @@ import sys
 
 import pytest
 
-from bench import GROUPS, run_bench
-from bench.children import close_logs, spawn, stop_all, wait_until, why
+from skytow.bench import GROUPS, run_bench
+from skytow.bench.children import close_logs, spawn, stop_all, wait_until, why
 
 
 @pytest.mark.timeout(1800)  # the sweep group starts two Dask clusters: minutes on a busy machine

@@ -14,13 +14,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agents import gain
-from agents.predict import CommandPredictor
-from plant.model import BranchError, KinematicsError, rotation_matrix
-from plant.node import PlantBehaviour
-from results.pathcheck import check_path
-from system import scenario as scenarios
-from transport.codec import make_message
+from skytow.agents import gain
+from skytow.agents.predict import CommandPredictor
+from skytow.plant.model import BranchError, KinematicsError, rotation_matrix
+from skytow.plant.node import PlantBehaviour
+from skytow.results.pathcheck import check_path
+from skytow.system import scenario as scenarios
+from skytow.transport.codec import make_message
 
 T = 0.01
 
@@ -131,7 +131,7 @@ def test_the_gain_design_abandons_lines_that_leave_their_branch(model, q_ref):
 
 def test_the_gain_designs_determinant_sign_is_minus_the_dense_one(model, q_ref):
     """4000 configurations of a ball of radius 1.5 (both signs of det A_q occur)."""
-    from plant.model import star_kinematics
+    from skytow.plant.model import star_kinematics
 
     q = np.ascontiguousarray((q_ref + gain.sample_ball(1.5, 4000, 3)).T)
     _, (d_alpha, d_orient) = star_kinematics(model, q)

@@ -16,10 +16,10 @@ from pathlib import Path
 import msgspec
 import pytest
 
-from orchestrator import replay
-from results import busrecord
-from system import scenario as scenarios
-from system.trace import read_journal as read_trace_journal
+from skytow.orchestrator import replay
+from skytow.results import busrecord
+from skytow.system import scenario as scenarios
+from skytow.system.trace import read_journal as read_trace_journal
 
 RUN_ARGS = ("run", "scenarios/paper-far-online.toml", "--periods", "10", "--record-bus", "--insecure",
             "--loss", "0.2", "--duplicate", "0.3", "--latency-ms", "3", "--jitter-ms", "2", "--json", "--quiet")
@@ -132,7 +132,7 @@ def test_replay_of_the_recorded_run_is_equal_for_every_node(recorded, run_cli):
 
 
 def test_replay_with_a_changed_gain_reports_the_first_differing_command(recorded, monkeypatch, capsys):
-    import agents.laws as laws
+    import skytow.agents.laws as laws
 
     run_dir, _ = recorded
     original = laws.OfflineAgentLaw.command

@@ -9,9 +9,9 @@ import json
 import numpy as np
 import pytest
 
-from agents.gain import estimate_mu, rho, tau_o_bar, tau_s_bar
+from skytow.agents.gain import estimate_mu, rho, tau_o_bar, tau_s_bar
 from conftest import PERIOD_S, SCENARIOS, reference_q
-from plant.model import FlyCrane
+from skytow.plant.model import FlyCrane
 
 GAIN_KEYS = {"mu_hat", "tau_s_bar", "tau_o_bar", "rho", "k", "period_s", "samples", "seed", "radius"}
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -186,8 +186,8 @@ def test_simulate_gives_runs_verdict_diverged_with_runs_exit_status(run_cli):
     0.386 to 6.3): `skytow run` calls it diverged (exit status 4); `skytow simulate` says the
     same, in its text, on stderr and in its JSON, with the same reason (it used to print the
     numbers and exit 0). The verdict is the report's own rule on the same trace."""
-    from orchestrator.runs import EXIT_DIVERGED
-    from results.report import strategy_status
+    from skytow.orchestrator.runs import EXIT_DIVERGED
+    from skytow.results.report import strategy_status
 
     far = SCENARIOS / "paper-far-online.toml"
     args = ("simulate", far, "--strategy", "online", "--latency-ms", "20", "--mu", "1.983")

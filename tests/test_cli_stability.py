@@ -8,8 +8,8 @@ import json
 
 import pytest
 
-from agents import stability
-from agents.gain import tau_o_bar
+from skytow.agents import stability
+from skytow.agents.gain import tau_o_bar
 from conftest import SCENARIOS
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

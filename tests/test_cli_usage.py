@@ -7,9 +7,9 @@ import re
 
 import pytest
 
-from cli import main as cli
-from transport.codec import SCHEMA_VERSION
-from transport.control import CONTROL_VERSION
+from skytow.cli import main as cli
+from skytow.transport.codec import SCHEMA_VERSION
+from skytow.transport.control import CONTROL_VERSION
 
 
 def test_a_bare_skytow_lists_every_command_with_one_line_each(run_cli):
@@ -60,7 +60,7 @@ def test_a_fault_the_run_cannot_carry_out_is_a_one_line_usage_error(run_cli, tmp
 
 
 def test_a_planner_fault_is_accepted_when_the_run_is_online_only():
-    from orchestrator.runs import RunOptions, _faults
+    from skytow.orchestrator.runs import RunOptions, _faults
 
     args = cli.options_of(RunOptions, cli.parser().parse_args(["run", "--strategy", "online", "--fault", "kill:planner@0.1"]))
 
@@ -68,10 +68,10 @@ def test_a_planner_fault_is_accepted_when_the_run_is_online_only():
     assert (fault.action, fault.node, fault.at_s) == ("kill", "planner", 0.1)
 
 
-@pytest.mark.parametrize("command, kind", [("run", "orchestrator.runs:RunOptions"),
-                                           ("sweep", "orchestrator.sweep:SweepOptions"),
-                                           ("stability", "results.stability:StabilityOptions"),
-                                           ("bench", "bench:BenchOptions"), ("node plant --run-id r", "nodes.main:NodeOptions")])
+@pytest.mark.parametrize("command, kind", [("run", "skytow.orchestrator.runs:RunOptions"),
+                                           ("sweep", "skytow.orchestrator.sweep:SweepOptions"),
+                                           ("stability", "skytow.results.stability:StabilityOptions"),
+                                           ("bench", "skytow.bench:BenchOptions"), ("node plant --run-id r", "skytow.nodes.main:NodeOptions")])
 def test_every_option_of_a_command_reaches_its_options_object(command, kind):
     """The CLI hands the layer below a frozen options object, not argparse: each option the
     command parses is a field of it, and each field an option (none dropped, none invented)."""

@@ -100,7 +100,7 @@ def test_docker_compose_config_accepts_it():
 
 
 def test_services_are_the_documented_ones():
-    from orchestrator.external import SERVICE_UIDS
+    from skytow.orchestrator.external import SERVICE_UIDS
 
     services = load_compose()["services"]
     assert {name for name, service in services.items() if "profiles" not in service} == {
@@ -234,7 +234,7 @@ def await_orchestrator_then_services(processes: dict[str, subprocess.Popen], log
 
 
 def test_compose_services_complete_a_run_as_local_processes(tmp_path):
-    from transport.session import free_tcp_port
+    from skytow.transport.session import free_tcp_port
 
     services = load_compose()["services"]
     scenario = tmp_path / "compose-check.toml"

@@ -13,11 +13,11 @@ from types import SimpleNamespace
 
 import pytest
 
-from results import report
-from orchestrator.run import BusRun, RunFailure
+from skytow.results import report
+from skytow.orchestrator.run import BusRun, RunFailure
 
 REPO = Path(__file__).resolve().parents[1]
-SKYTOW = [sys.executable, "-m", "cli.main"]
+SKYTOW = [sys.executable, "-m", "skytow.cli.main"]
 RUN_TIMEOUT_S = 300.0
 
 
@@ -30,8 +30,8 @@ def skytow(*args: str, env: dict | None = None, cwd: Path = REPO) -> subprocess.
 def test_status_without_a_tty_prints_every_few_seconds_even_under_a_steady_stream(capsys, monkeypatch):
     """Updates came every 0.25 s and each one moved the 'last printed' time, so nothing after
     the first line ever printed (a death among them neither)."""
-    from results.progress import StatusLine
-    from orchestrator.runs import _status
+    from skytow.results.progress import StatusLine
+    from skytow.orchestrator.runs import _status
 
     now = [0.0]
     line = StatusLine()
@@ -69,7 +69,7 @@ class _NoProcesses:
 
 
 def _bus(tmp_path: Path, **options) -> BusRun:
-    from system import scenario as scenarios
+    from skytow.system import scenario as scenarios
 
     scenario = scenarios.load(REPO / "scenarios" / "paper-near-online.toml")
     return BusRun(scenario, "offline", gain_per_s=100.0, clock="sim", run_id="defects", scenario_path=tmp_path / "s.json",
@@ -101,7 +101,7 @@ def test_a_gone_node_service_fails_the_part_at_once_naming_it_and_no_log_path(tm
 
 
 def test_the_plan_board_knows_a_service_that_came_and_went():
-    from orchestrator.external import PlanBoard
+    from skytow.orchestrator.external import PlanBoard
 
     board = PlanBoard("r")
     board.services = _AllAlive({"skytow/r/alive/plant", "skytow/r/alive/agent-2", "skytow/r/alive/orchestrator"})
@@ -112,8 +112,8 @@ def test_the_plan_board_knows_a_service_that_came_and_went():
 
 def test_a_failed_part_keeps_what_finished_and_the_deaths(monkeypatch, tmp_path):
     """The finished offline part and its death were lost ("scenarios": [], "deaths": [])."""
-    from orchestrator import runs
-    from system.trace import Trace
+    from skytow.orchestrator import runs
+    from skytow.system.trace import Trace
 
     def fake_execute(self):
         if self.strategy == "online":
@@ -142,7 +142,7 @@ def test_a_failed_part_keeps_what_finished_and_the_deaths(monkeypatch, tmp_path)
 
 
 def runs_args(tmp_path: Path, *, scenario: str):
-    from orchestrator.runs import RunOptions
+    from skytow.orchestrator.runs import RunOptions
 
     return RunOptions(scenario=scenario, out=str(tmp_path / "out"), run_id="r1", quiet=True)
 
@@ -158,7 +158,7 @@ def test_fault_with_external_nodes_is_refused_clearly():
 
 # -- 5: a fixed run id replaces the previous run -------------------------------------------
 def test_a_fixed_run_id_replaces_the_previous_runs_folder(tmp_path):
-    from orchestrator.runs import RUN_MARKER, prepare_run_dir
+    from skytow.orchestrator.runs import RUN_MARKER, prepare_run_dir
 
     run_dir = tmp_path / "compose"
     prepare_run_dir(run_dir)
@@ -170,8 +170,8 @@ def test_a_fixed_run_id_replaces_the_previous_runs_folder(tmp_path):
 
 
 def test_a_folder_skytow_did_not_make_is_never_emptied(tmp_path):
-    from orchestrator.runs import prepare_run_dir
-    from system.scenario import ScenarioError
+    from skytow.orchestrator.runs import prepare_run_dir
+    from skytow.system.scenario import ScenarioError
 
     mine = tmp_path / "thesis"
     mine.mkdir()
@@ -183,7 +183,7 @@ def test_a_folder_skytow_did_not_make_is_never_emptied(tmp_path):
 
 # -- 7: the paths a user sees are the host's -----------------------------------------------
 def test_paths_under_the_results_mount_are_shown_as_the_hosts(monkeypatch):
-    from orchestrator.runs import OUT_AS_ENV, shown
+    from skytow.orchestrator.runs import OUT_AS_ENV, shown
 
     monkeypatch.setenv(OUT_AS_ENV, "./runs")
     assert shown(Path("/runs/compose/recording.rrd"), Path("/runs")) == "runs/compose/recording.rrd"
@@ -195,7 +195,7 @@ def test_paths_under_the_results_mount_are_shown_as_the_hosts(monkeypatch):
 # -- 9: a failed start does not keep the node services waiting -----------------------------
 def test_a_node_service_stops_waiting_once_the_orchestrator_wrote_its_exit_status(tmp_path):
     """The nodes waited 300 s for an orchestrator that had exited at once (a usage error)."""
-    from nodes.service import ExternalError, NodeService
+    from skytow.nodes.service import ExternalError, NodeService
 
     exit_file = tmp_path / "orchestrator-exit"
     service = NodeService("plant", run_id="r", router="tcp/127.0.0.1:9", workdir=tmp_path, exit_file=str(exit_file),
@@ -254,9 +254,9 @@ def test_a_diverging_run_reports_diverged_in_the_table_the_summary_and_exit_stat
 
 # -- 12: secure by default -----------------------------------------------------------------
 def test_run_and_sweep_are_secure_unless_told_otherwise(monkeypatch):
-    from cli.main import options_of, parser
-    from orchestrator.runs import RunOptions, _secure
-    from system.scenario import ScenarioError
+    from skytow.cli.main import options_of, parser
+    from skytow.orchestrator.runs import RunOptions, _secure
+    from skytow.system.scenario import ScenarioError
 
     monkeypatch.delenv("SKYTOW_SECURE", raising=False)
     assert _secure(options_of(RunOptions, parser().parse_args(["run"]))) is True
@@ -271,7 +271,7 @@ def test_run_and_sweep_are_secure_unless_told_otherwise(monkeypatch):
 
 
 def test_credentials_come_from_the_services_own_file(tmp_path, monkeypatch):
-    from transport.access import AccessConfigError, credentials_from_env
+    from skytow.transport.access import AccessConfigError, credentials_from_env
 
     for name in ("SKYTOW_ZENOH_USER", "SKYTOW_ZENOH_PASSWORD"):
         monkeypatch.delenv(name, raising=False)
@@ -291,7 +291,7 @@ def test_credentials_come_from_the_services_own_file(tmp_path, monkeypatch):
 def test_the_secrets_volume_gives_each_service_its_own_file(tmp_path):
     if os.geteuid() != 0:
         pytest.skip("writing files for other users (chown) needs root, as the secrets service has in its container")
-    from orchestrator.external import SERVICE_UIDS, write_compose_access
+    from skytow.orchestrator.external import SERVICE_UIDS, write_compose_access
 
     write_compose_access(tmp_path, volume=True, owner=(1234, 1234))
     for name, uid in SERVICE_UIDS.items():

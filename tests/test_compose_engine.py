@@ -24,7 +24,7 @@ from pathlib import Path
 
 import pytest
 
-from nodes.commands import terminate
+from skytow.nodes.commands import terminate
 
 REPO = Path(__file__).resolve().parents[1]
 ENABLE_ENV = "SKYTOW_COMPOSE_ENGINE"
@@ -188,8 +188,8 @@ def finish(process: subprocess.Popen) -> int:
 
 def reference_errors(compose, summary: dict, scenario: str) -> dict[str, list[float]]:
     """``|e|`` of the in-process simulation of the run's resolved scenario, per strategy."""
-    from system import scenario as scenarios
-    from system.simulate import simulate_sampled
+    from skytow.system import scenario as scenarios
+    from skytow.system.simulate import simulate_sampled
 
     part = next(part for part in summary["scenarios"] if part["scenario"] == scenario)
     resolved = scenarios.load(compose.project / "runs" / "compose" / scenario / "scenario.json")

@@ -22,10 +22,10 @@ import zenoh
 from test_compose import (COMPOSE_FILE, CONFIG_TIMEOUT_S, NODE_SERVICES, REPO, ROUTER_CONFIG, SCENARIO,
                           await_orchestrator_then_services, compose_client, interpolate, load_compose, start_router,
                           start_service, stop_all)
-from transport.access import PASSWORD_ENV, USER_ENV
-from transport import control
-from transport.codec import make_message
-from transport.session import make_config
+from skytow.transport.access import PASSWORD_ENV, USER_ENV
+from skytow.transport import control
+from skytow.transport.codec import make_message
+from skytow.transport.session import make_config
 
 SECURE_FILE = REPO / "docker-compose.secure.yml"
 RUN_ID = "compose-secure"
@@ -189,8 +189,8 @@ class Intruders:
 
 def reference_errors(run_dir: Path, summary: dict) -> dict[str, list[float]]:
     """``|e|`` of the in-process simulation of the run's resolved scenario, per strategy."""
-    from system import scenario as scenarios
-    from system.simulate import simulate_sampled
+    from skytow.system import scenario as scenarios
+    from skytow.system.simulate import simulate_sampled
 
     part = summary["scenarios"][0]
     resolved = scenarios.load(run_dir / part["scenario"] / "scenario.json")
@@ -199,7 +199,7 @@ def reference_errors(run_dir: Path, summary: dict) -> dict[str, list[float]]:
 
 
 def test_secure_compose_services_complete_a_run_and_intruders_reach_no_robot(tmp_path):
-    from transport.session import free_tcp_port
+    from skytow.transport.session import free_tcp_port
 
     secrets = tmp_path / "secure"
     write_access(secrets)

@@ -6,11 +6,11 @@ from __future__ import annotations
 import msgpack
 import pytest
 
-from orchestrator import run as run_module
-from orchestrator.run import RunFailure
+from skytow.orchestrator import run as run_module
+from skytow.orchestrator.run import RunFailure
 from faultkit import bus_run
-from transport import control
-from transport.codec import CodecError
+from skytow.transport import control
+from skytow.transport.codec import CodecError
 
 
 def test_control_messages_carry_their_own_version():

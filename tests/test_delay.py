@@ -16,11 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.node import AgentBehaviour
-from agents.predict import CommandPredictor
-from system import build, simulate
-from system import scenario as scenarios
-from transport.link import LinkModel
+from skytow.agents.node import AgentBehaviour
+from skytow.agents.predict import CommandPredictor
+from skytow.system import build, simulate
+from skytow.system import scenario as scenarios
+from skytow.transport.link import LinkModel
 
 ROOT = Path(__file__).resolve().parent.parent
 FAR = ROOT / "scenarios" / "paper-far-online.toml"
@@ -96,7 +96,7 @@ def test_as_processes_in_sim_time_the_shift_holds_and_equals_the_in_process_run(
     scenario = far(control={"periods": periods}, network={"latency_ms": 10.0})
     path = tmp_path / "scenario.json"
     path.write_text(scenario.to_json())
-    result = subprocess.run([sys.executable, "-m", "cli.main", "run", str(path), "--json", "--quiet",
+    result = subprocess.run([sys.executable, "-m", "skytow.cli.main", "run", str(path), "--json", "--quiet",
                              "--out", str(tmp_path / "runs")], capture_output=True, text=True, cwd=ROOT, timeout=240)
     assert result.returncode == 0, result.stderr[-3000:]
     (part,) = json.loads(result.stdout)["scenarios"]
@@ -314,7 +314,7 @@ def test_in_wall_time_the_delay_uncertainty_is_the_measured_one_not_a_period_mor
 
 
 def test_the_loop_delays_spread_is_max_minus_min_over_every_robot():
-    from results.report import loop_delay_spread_ms
+    from skytow.results.report import loop_delay_spread_ms
 
     assert loop_delay_spread_ms([[[0, 0.06], [1, 0.06]], [[0, 0.061]], []]) == pytest.approx(1.0)
     assert loop_delay_spread_ms([[[3, 0.06]]]) == 0.0 and loop_delay_spread_ms([[], []]) is None
@@ -342,7 +342,7 @@ def test_in_wall_time_on_a_loaded_machine_prediction_holds_the_online_strategy(t
     spin = "import time\nend = time.monotonic() + 240\nwhile time.monotonic() < end:\n    pass\n"
     busy = [subprocess.Popen([sys.executable, "-c", spin]) for _ in range(2)]
     try:
-        result = subprocess.run([sys.executable, "-m", "cli.main", "run", str(FAR), "--clock", "wall",
+        result = subprocess.run([sys.executable, "-m", "skytow.cli.main", "run", str(FAR), "--clock", "wall",
                                  "--strategy", "online", "--compensation", "predict", "--delay-budget-ms", "400",
                                  "--periods", "150",
                                  "--json", "--quiet",

@@ -15,8 +15,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agents.predict import CommandPredictor
-from system import build, scenario as scenarios, simulate
+from skytow.agents.predict import CommandPredictor
+from skytow.system import build, scenario as scenarios, simulate
 
 FAR = scenarios.SCENARIO_DIR / "paper-far-online.toml"
 T = 0.01
@@ -100,8 +100,8 @@ def _may(acl: dict, user: str, message: str, key: str, flow: str = "ingress") ->
 
 @pytest.mark.parametrize("plan_board", [False, True])
 def test_each_node_may_declare_its_own_liveliness_token_and_no_other(plan_board):
-    from transport.access import ORCHESTRATOR, Access
-    from transport.graph import GRAPH
+    from skytow.transport.access import ORCHESTRATOR, Access
+    from skytow.transport.graph import GRAPH
 
     access = Access.generate(GRAPH.publications("online"), GRAPH.subscriptions("online"), run_pattern="r1",
                              plan_board=plan_board)
@@ -127,7 +127,7 @@ def test_every_heatmap_label_is_written_on_its_own_cell(tmp_path, monkeypatch):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from orchestrator import sweep
+    from skytow.orchestrator import sweep
 
     axes = sweep.SweepAxes(latencies_ms=(0.0, 10.0), losses=(0.0, 0.1, 0.3), loss_models=("bernoulli",),
                            holds=("period",), seeds=(0,), strategies=("online",))

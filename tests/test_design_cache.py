@@ -9,8 +9,8 @@ import json
 import numpy as np
 import pytest
 
-from agents import design_cache, gain
-from plant.model import FlyCrane
+from skytow.agents import design_cache, gain
+from skytow.plant.model import FlyCrane
 
 OPTIONS = {"radius": 0.08, "samples": 40, "seed": 0}
 

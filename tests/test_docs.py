@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from cli.main import parser
+from skytow.cli.main import parser
 
 ROOT = Path(__file__).resolve().parents[1]
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]

@@ -21,10 +21,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from system import build, scenario as scenarios, simulate
-from transport.codec import encode, make_message
-from transport.link import LinkModel, LinkSpec
-from transport.runner import NodeRunner, Scheduler
+from skytow.system import build, scenario as scenarios, simulate
+from skytow.transport.codec import encode, make_message
+from skytow.transport.link import LinkModel, LinkSpec
+from skytow.transport.runner import NodeRunner, Scheduler
 
 ROOT = Path(__file__).resolve().parent.parent
 FAR = ROOT / "scenarios" / "paper-far-online.toml"
@@ -160,7 +160,7 @@ def test_in_process_duplication_without_jitter_changes_nothing_but_the_counts(st
 def test_skytow_run_with_duplication_and_no_jitter_converges_with_no_node_dead(tmp_path):
     """The command of issue 19, which exited 3 with all three agents dead at t = 0.074 s."""
     result = subprocess.run(
-        [sys.executable, "-m", "cli.main", "run", str(FAR), "--strategy", "offline", "--periods", "20",
+        [sys.executable, "-m", "skytow.cli.main", "run", str(FAR), "--strategy", "offline", "--periods", "20",
          "--duplicate", "0.3", "--latency-ms", "4", "--out", str(tmp_path), "--json", "--quiet"],
         cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert result.returncode == 0, result.stderr[-3000:]

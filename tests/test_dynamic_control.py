@@ -9,14 +9,14 @@ import json
 import numpy as np
 import pytest
 
-from agents.dynamic_command import shape, sqrt_speed
-from cli.main import main
-from plant import dynamic
-from plant import dynamic_stability as ds
-from plant.dynamic_plant import DynamicParams, DynamicPhysics, rest_state
-from plant.model import FlyCrane
-from system import build, simulate
-from system import scenario as scenarios
+from skytow.agents.dynamic_command import shape, sqrt_speed
+from skytow.cli.main import main
+from skytow.plant import dynamic
+from skytow.plant import dynamic_stability as ds
+from skytow.plant.dynamic_plant import DynamicParams, DynamicPhysics, rest_state
+from skytow.plant.model import FlyCrane
+from skytow.system import build, simulate
+from skytow.system import scenario as scenarios
 
 MODEL = FlyCrane()
 Q_REF = np.array([np.deg2rad(75.0)] * 3 + [0.5, 0.5, 0.0, 0.0, 0.0, 0.0])
@@ -259,8 +259,8 @@ def test_a_node_that_does_not_need_the_kernel_does_not_load_the_compiler(plant, 
     code = ("import sys\nfrom system import build, scenario as scenarios\n"
             f"s = scenarios.with_overrides(scenarios.load({FAR!r}), {{'plant': {{'model': {plant!r}}}}})\n"
             f"build.behaviour({node!r}, s, 'online', 1.0)\n"
-            "assert 'numba' not in sys.modules and 'plant.dynamic' not in sys.modules, sorted(m for m in sys.modules "
-            "if 'numba' in m or m == 'plant.dynamic')[:5]\n")
+            "assert 'numba' not in sys.modules and 'skytow.plant.dynamic' not in sys.modules, sorted(m for m in sys.modules "
+            "if 'numba' in m or m == 'skytow.plant.dynamic')[:5]\n")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
 
 
@@ -273,7 +273,7 @@ def test_the_dynamic_plant_s_parameters_are_light():
     code = ("import sys\nfrom plant.params import DynamicParams\nfrom system.scenario import PlantConfig\n"
             "from plant.model import FlyCrane\n"
             "assert issubclass(PlantConfig, DynamicParams.__mro__[1]) and DynamicParams().packed(FlyCrane()).size == 26\n"
-            "assert 'numba' not in sys.modules and 'plant.dynamic' not in sys.modules\n")
+            "assert 'numba' not in sys.modules and 'skytow.plant.dynamic' not in sys.modules\n")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
 
 

@@ -7,15 +7,15 @@ import json
 import numpy as np
 import pytest
 
-from system import build, simulate
+from skytow.system import build, simulate
 
-from results import dynamics_study
-from system import scenario as scenarios
-from cli.main import main
-from system.scenario import ScenarioError
-from plant import dynamic
-from plant.dynamic_plant import DynamicParams, DynamicPhysics, configuration, energy_j, rest_state
-from plant.model import FlyCrane
+from skytow.results import dynamics_study
+from skytow.system import scenario as scenarios
+from skytow.cli.main import main
+from skytow.system.scenario import ScenarioError
+from skytow.plant import dynamic
+from skytow.plant.dynamic_plant import DynamicParams, DynamicPhysics, configuration, energy_j, rest_state
+from skytow.plant.model import FlyCrane
 
 MODEL = FlyCrane()
 Q_REF = np.array([np.deg2rad(75.0)] * 3 + [0.5, 0.5, 0.0, 0.0, 0.0, 0.0])
@@ -312,7 +312,7 @@ def test_run_as_processes_gives_the_in_process_bits(tmp_path):
 
 # -- the cross-check model D1 (all cables taut, reduced coordinates) ---------------------------
 def _taut():
-    from plant.taut import TautModel
+    from skytow.plant.taut import TautModel
 
     return TautModel(MODEL, robot_mass_kg=1.145, inertia_kg_m2=DynamicParams().inertia(MODEL))
 
@@ -331,7 +331,7 @@ def _hover_thrust(q):
 
 
 def _rotation(q):
-    from plant.model import rotation_matrix
+    from skytow.plant.model import rotation_matrix
 
     return rotation_matrix(q[6], q[7], q[8])
 
@@ -345,7 +345,7 @@ def test_d1_at_rest_holds_still_with_model_md_s_tensions():
 def test_d2_approaches_d1_as_its_cables_stiffen():
     """Passive robots (thrust = their weight), a kick, 0.2 s: |q_D2 - q_D1| shrinks with k_c
     (measured 1.2e-5, 1.0e-6, 6.1e-7 at 0.2 s; 2.7e-5, 6.1e-6, 1.3e-7 at 0.3 s)."""
-    from plant.taut import euler_rate_matrix
+    from skytow.plant.taut import euler_rate_matrix
 
     taut, qd0, end_s = _taut(), np.random.default_rng(3).normal(0.0, 0.05, 9), 0.2
     q, qd = Q_REF.copy(), qd0.copy()
@@ -374,8 +374,8 @@ def test_d1_flags_a_cable_that_would_have_to_push():
 
 @pytest.mark.parametrize("command", [["sweep", FAR], ["run", FAR], ["simulate", FAR]])
 def test_every_command_takes_plant(command):
-    from orchestrator import runs, sweep
-    from cli.main import parser
+    from skytow.orchestrator import runs, sweep
+    from skytow.cli.main import parser
 
     args = parser().parse_args(command + ["--plant", "dynamic"])
     assert args.plant == "dynamic"

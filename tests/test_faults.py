@@ -124,7 +124,7 @@ def test_restarted_agent_rejoins_and_the_run_converges_but_ends_failed(tmp_path)
     """Through the command line: exit status 3, the death and the rejoin in summary.json."""
     _, path = scenario_file(tmp_path, periods=60)
     completed = subprocess.run(
-        [sys.executable, "-m", "cli.main", "run", str(path), "--strategy", "offline", "--out", str(tmp_path),
+        [sys.executable, "-m", "skytow.cli.main", "run", str(path), "--strategy", "offline", "--out", str(tmp_path),
          "--json", "--quiet", "--fault", "kill:agent-2@0.05", "--fault", "restart:agent-2@0.08"],
         capture_output=True, text=True, timeout=CLI_TIMEOUT_S, cwd=ROOT)
     assert completed.returncode == 3, completed.stderr[-2000:]
@@ -144,7 +144,7 @@ def test_restarted_agent_rejoins_and_the_run_converges_but_ends_failed(tmp_path)
 
 
 def build_gain(scenario) -> float:
-    from system import build
+    from skytow.system import build
 
     return build.design_gain(scenario).gain_per_s
 
@@ -178,7 +178,7 @@ def test_a_death_seen_by_its_token_before_its_process_is_reaped_gets_its_exit_st
     its liveliness token go before its exit: the death is recorded then, and its exit status
     filled in when the process is reaped within the wait; a process still alive past the
     wait (a node cut off, not killed) leaves it unknown."""
-    from orchestrator import run as run_module
+    from skytow.orchestrator import run as run_module
 
     bus, _ = bus_run(tmp_path)
     group = _Group(bus.nodes)

@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents import predict, stability
-from agents.predict import FILL_IN_LIMIT, FillIns
-from system import scenario as scenarios
+from skytow.agents import predict, stability
+from skytow.agents.predict import FILL_IN_LIMIT, FillIns
+from skytow.system import scenario as scenarios
 
 ROOT = Path(__file__).resolve().parents[1]
 T = 0.01

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agents.gain import (
+from skytow.agents.gain import (
     MU_BLOCK,
     _mu_batch,
     _StarFactor,
@@ -27,11 +27,11 @@ from agents.gain import (
     tau_o_bar,
     tau_s_bar,
 )
-from agents.laws import auxiliary_trajectory_ivp
+from skytow.agents.laws import auxiliary_trajectory_ivp
 from conftest import PERIOD_S
 from kinematics_reference import positions_and_jacobian as reference_kinematics
-from bench.numerics import mu_batch_baseline
-from plant.model import star_kinematics
+from skytow.bench.numerics import mu_batch_baseline
+from skytow.plant.model import star_kinematics
 
 # (0, 3] with both branches of (21) (mu < 1, mu >= 1) and of (25)-(26) (mu < 1/2, >= 1/2).
 MU_GRID = np.concatenate([np.linspace(0.05, 3.0, 30), [0.25, 0.5, 0.75, 1.0, 2.0, 3.0]])
@@ -230,7 +230,7 @@ def test_newton_batch_says_per_sample_whether_it_reached_its_target(model, q_ref
     kinematics of the tests put its answer on the target to the tolerance) and one with robot 1
     10 m from where the cables and the platform let it be (not reached in ``NEWTON_MAX_ITERATIONS``: False, the batch still
     returns, and the other sample's answer is kept)."""
-    from agents.gain import NEWTON_TOLERANCE_M, _newton_batch
+    from skytow.agents.gain import NEWTON_TOLERANCE_M, _newton_batch
 
     def h(q):
         return reference_kinematics(model, q[None, :])[0][0]

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import pytest
 
-from plant.model import N_ROBOTS
-from system import build
-from system import scenario as scenarios
-from transport.graph import GRAPH, ROBOTS, NodeSpec, Stream, StreamGraph
-from transport.runner import Scheduler
+from skytow.plant.model import N_ROBOTS
+from skytow.system import build
+from skytow.system import scenario as scenarios
+from skytow.transport.graph import GRAPH, ROBOTS, NodeSpec, Stream, StreamGraph
+from skytow.transport.runner import Scheduler
 
 SCENARIO = scenarios.load(scenarios.SCENARIO_DIR / "paper-far-online.toml")
 
@@ -53,7 +53,7 @@ def test_the_sim_clock_and_the_wiring_read_the_graph():
 
 
 def test_compose_access_covers_every_node_of_either_strategy():
-    from orchestrator.external import compose_streams
+    from skytow.orchestrator.external import compose_streams
 
     publications, subscriptions = compose_streams()
     assert set(publications) == set(subscriptions) == set(GRAPH.node_names("online"))

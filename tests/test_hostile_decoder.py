@@ -9,7 +9,7 @@ import msgpack
 import numpy as np
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from transport.codec import KINDS, CodecError, Message, decode, encode, make_message, validate
+from skytow.transport.codec import KINDS, CodecError, Message, decode, encode, make_message, validate
 
 FUZZ = settings(max_examples=250, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 Q_REF = [1.309, 1.309, 1.309, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0]

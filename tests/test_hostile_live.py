@@ -14,11 +14,11 @@ import numpy as np
 import zenoh
 
 from faultkit import bus_run, execute_beside, scenario_file
-from system import build
-from transport import control
-from transport.codec import decode, make_message
-from transport.process import grant_key
-from transport.session import declare_reliable_publisher, make_config, run_prefix, subscribe_to_queue
+from skytow.system import build
+from skytow.transport import control
+from skytow.transport.codec import decode, make_message
+from skytow.transport.process import grant_key
+from skytow.transport.session import declare_reliable_publisher, make_config, run_prefix, subscribe_to_queue
 
 Q_REF = [1.309, 1.309, 1.309, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0]
 NODES = build.node_names("offline")

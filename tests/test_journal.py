@@ -14,9 +14,9 @@ from pathlib import Path
 
 import pytest
 
-from system import build, scenario as scenarios, simulate
-from results.recover import recover
-from system.trace import JOURNAL_FLUSH_S, JOURNAL_MAGIC, TraceJournal, TraceRecorder, read_journal
+from skytow.system import build, scenario as scenarios, simulate
+from skytow.results.recover import recover
+from skytow.system.trace import JOURNAL_FLUSH_S, JOURNAL_MAGIC, TraceJournal, TraceRecorder, read_journal
 
 ROOT = Path(__file__).resolve().parent.parent
 FAR = ROOT / "scenarios" / "paper-far-online.toml"
@@ -159,7 +159,7 @@ def test_kill_9_of_the_orchestrator_loses_at_most_the_last_second(tmp_path):
     """A wall-time run killed with ``kill -9`` mid-run: its journal holds the trace up to less
     than a second before the kill (the records' arrival times say so), reads back whole, and the
     nodes go away on their own (they watch their parent)."""
-    command = [sys.executable, "-m", "cli.main", "run", str(FAR), "--strategy", "offline", "--clock", "wall",
+    command = [sys.executable, "-m", "skytow.cli.main", "run", str(FAR), "--strategy", "offline", "--clock", "wall",
                "--periods", "2000", "--out", str(tmp_path), "--run-id", "killed", "--quiet", "--insecure"]
     process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     journal = tmp_path / "killed" / "paper-far-online" / "logs" / "offline" / "trace.journal"

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from agents.gain import sample_ball
-from agents.laws import (
+from skytow.agents.gain import sample_ball
+from skytow.agents.laws import (
     ZERO_ERROR,
     ContinuousLaw,
     OfflineAgentLaw,
@@ -30,8 +30,8 @@ from agents.laws import (
     tau_o_line_search,
 )
 from conftest import PERIOD_S, SCENARIOS
-from system import scenario as scenarios
-from system import simulate
+from skytow.system import scenario as scenarios
+from skytow.system import simulate
 
 IVP_RTOL = 1e-10
 IVP_ATOL = 1e-12
@@ -246,7 +246,7 @@ def test_online_loop_steps_to_the_line_search_point(model, far_online_trace):
 
 @pytest.fixture(scope="module")
 def far_offline_run(model):
-    from agents.gain import estimate_mu, offline_gain_per_s, rho
+    from skytow.agents.gain import estimate_mu, offline_gain_per_s, rho
 
     scenario = scenarios.load(SCENARIOS / "paper-far-offline.toml")
     mu = estimate_mu(model, scenario.q_ref, radius=scenario.control.radius, samples=300, seed=0).mu_hat
@@ -376,7 +376,7 @@ def test_the_plain_float_line_search_is_the_numpy_iteration_bit_for_bit(model, q
     asks for 1e-12 on tau_o); the planner law's plan, which starts from its kept h(q^r) and
     A_(q^r), gives the same."""
     import line_search_reference
-    from agents import gain
+    from skytow.agents import gain
 
     law = OnlinePlannerLaw(model, q_ref, 0.01)
     statuses = set()

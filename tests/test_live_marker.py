@@ -9,8 +9,8 @@ SAMPLES = '''
 import subprocess, zenoh
 import numpy as np
 from faultkit import bus_run
-from plant.model import FlyCrane
-from transport.session import make_config
+from skytow.plant.model import FlyCrane
+from skytow.transport.session import make_config
 
 
 def starts_a_process():

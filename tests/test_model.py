@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from plant.model import (
+from skytow.plant.model import (
     GRAVITY_M_S2,
     FlyCrane,
     KinematicsError,
@@ -381,7 +381,7 @@ def test_bad_input_to_the_tensions_names_q(model):
 def test_newton_from_the_answer_or_within_the_tolerance_returns_it(model, q_ref):
     """From the answer itself the residual is 0 <= IK_TOLERANCE_M: converged at once, one
     polishing step, the answer unchanged to rounding."""
-    from plant.model import IK_TOLERANCE_M
+    from skytow.plant.model import IK_TOLERANCE_M
 
     target = model.positions(q_ref)
     np.testing.assert_allclose(model.newton(target, q_ref.copy()), q_ref, rtol=0, atol=1e-14)

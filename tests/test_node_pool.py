@@ -18,11 +18,11 @@ import pytest
 
 from conftest import SCENARIOS
 from faultkit import ROOT, bus_run
-from system import build
-from system import scenario as scenarios
-from nodes.commands import pool_command
-from orchestrator.launch import NodePool
-from transport.pool import PartError, parse_part
+from skytow.system import build
+from skytow.system import scenario as scenarios
+from skytow.nodes.commands import pool_command
+from skytow.orchestrator.launch import NodePool
+from skytow.transport.pool import PartError, parse_part
 
 CLI_TIMEOUT_S = 240
 POOL_TIMEOUT_S = 30
@@ -97,7 +97,7 @@ def test_a_node_killed_in_a_part_is_reported_there_and_replaced_for_the_next(tmp
 
 
 def test_skytow_run_with_no_arguments_starts_six_node_processes(tmp_path):
-    completed = subprocess.run([sys.executable, "-m", "cli.main", "run", "--out", str(tmp_path), "--json",
+    completed = subprocess.run([sys.executable, "-m", "skytow.cli.main", "run", "--out", str(tmp_path), "--json",
                                 "--quiet"], capture_output=True, text=True, timeout=CLI_TIMEOUT_S, cwd=ROOT)
     assert completed.returncode == 0, completed.stderr[-3000:]
     summary = json.loads(completed.stdout)
@@ -147,7 +147,7 @@ def test_a_pooled_node_refuses_a_bad_command_serves_on_and_ends_with_its_stdin(t
 def test_the_bench_sweep_figure_states_its_goal_as_a_ratio(tmp_path):
     """The figure is measured, not asserted: its ratio is its value over its baseline, and
     ``met`` is that ratio against the goal (no time is asserted)."""
-    from bench.pool import SWEEP_GOAL, sweep_cells
+    from skytow.bench.pool import SWEEP_GOAL, sweep_cells
 
     figure = sweep_cells(tmp_path, cells=1, rounds=1)
     assert "error" not in figure.detail, figure.detail

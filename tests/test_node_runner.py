@@ -12,11 +12,11 @@ import math
 import msgpack
 import pytest
 
-from transport.behaviour import Outgoing
-from transport.codec import decode, encode, make_message, sender_id
-from transport.graph import NodeSpec, Stream, StreamGraph
-from transport.link import LinkModel, LinkSpec
-from transport.runner import (
+from skytow.transport.behaviour import Outgoing
+from skytow.transport.codec import decode, encode, make_message, sender_id
+from skytow.transport.graph import NodeSpec, Stream, StreamGraph
+from skytow.transport.link import LinkModel, LinkSpec
+from skytow.transport.runner import (
     MAX_LOST_EVENTS, NodeRunner, Scheduler,
 )
 
@@ -89,7 +89,7 @@ def test_a_lossy_link_loses_and_lists_each_loss():
 
 
 def test_the_list_of_losses_is_bounded_and_the_count_is_not(monkeypatch):
-    monkeypatch.setattr("transport.runner.MAX_LOST_EVENTS", 2)
+    monkeypatch.setattr("skytow.transport.runner.MAX_LOST_EVENTS", 2)
     runner = runner_of(Recorder([[say()]] * 3), links={"event": link(loss=1.0)})
     for t in (0.0, 1.0, 2.0):
         runner.step(t, [])
@@ -299,7 +299,7 @@ def test_raw_msgpack_garbage_in_a_map_is_a_rejection_not_a_crash():
 
 # -- issue 19: survivors of the mutation run on transport/runner.py -------------------------------
 def test_the_refused_keys_are_remembered_up_to_the_bound_then_the_oldest_is_forgotten(monkeypatch):
-    monkeypatch.setattr("transport.runner.MAX_REFUSED_KEPT", 3)
+    monkeypatch.setattr("skytow.transport.runner.MAX_REFUSED_KEPT", 3)
     runner = runner_of(Recorder())
     keys = [("measurement", "sensor", seq, 0.5) for seq in range(4)]
     for key in keys[:3]:

@@ -30,16 +30,16 @@ import msgpack
 import numpy as np
 import pytest
 
-from agents import gain
-from agents.laws import OfflineAgentLaw
-from agents.node import AgentBehaviour
-from system import build, scenario as scenarios, simulate
-from results import report
-from orchestrator import sweep
-from system.trace import Trace
-from plant.model import FlyCrane, KinematicsError
-from transport.codec import SCHEMA_VERSION, CodecError, decode, encode, make_message
-from transport.runner import ClockStuck, Scheduler
+from skytow.agents import gain
+from skytow.agents.laws import OfflineAgentLaw
+from skytow.agents.node import AgentBehaviour
+from skytow.system import build, scenario as scenarios, simulate
+from skytow.results import report
+from skytow.orchestrator import sweep
+from skytow.system.trace import Trace
+from skytow.plant.model import FlyCrane, KinematicsError
+from skytow.transport.codec import SCHEMA_VERSION, CodecError, decode, encode, make_message
+from skytow.transport.runner import ClockStuck, Scheduler
 
 ROOT = Path(__file__).resolve().parent.parent
 FAR = ROOT / "scenarios" / "paper-far-online.toml"
@@ -216,7 +216,7 @@ def test_the_watchdog_alone_stops_every_robot_of_a_run_whose_sensor_goes_silent(
     """In-process loop, the command hold set to 1 s (out of the way) and the sensor silent
     from t = 0.1 s: every robot stops by the watchdog, 2 periods after the last measurement
     (hand count: the truth's velocities are zero from t = 0.12 s on, and not before)."""
-    from sensor.node import SensorBehaviour
+    from skytow.sensor.node import SensorBehaviour
 
     monkeypatch.setattr(build, "hold_s", lambda scenario: 1.0)
     step = SensorBehaviour.step

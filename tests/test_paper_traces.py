@@ -59,7 +59,7 @@ def test_the_impaired_cell_lost_something_and_the_online_gain_converged(fixture)
 
 def test_a_real_multiprocess_run_gives_the_fixture_bits(fixture, tmp_path):
     result = subprocess.run(
-        [sys.executable, "-m", "cli.main", "run", str(ROOT / "scenarios" / "paper-far-online.toml"),
+        [sys.executable, "-m", "skytow.cli.main", "run", str(ROOT / "scenarios" / "paper-far-online.toml"),
          "--out", str(tmp_path), "--json", "--quiet",
          "--latency-ms", str(CELLS["impaired"]["latency_ms"]), "--loss", str(CELLS["impaired"]["loss"])],
         capture_output=True, text=True, timeout=RUN_TIMEOUT_S, cwd=ROOT,

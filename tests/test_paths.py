@@ -11,11 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.laws import TrackingAgentLaw, TrackingPlannerLaw
-from agents.reference import Reference
-from system import build, scenario as scenarios, simulate
-from results import pathcheck
-from system.scenario import ScenarioError
+from skytow.agents.laws import TrackingAgentLaw, TrackingPlannerLaw
+from skytow.agents.reference import Reference
+from skytow.system import build, scenario as scenarios, simulate
+from skytow.results import pathcheck
+from skytow.system.scenario import ScenarioError
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
@@ -254,7 +254,7 @@ def test_simulate_and_run_refuse_an_infeasible_path_before_anything_starts(tmp_p
     path.write_text(f"[path]\nwaypoints = [{START}, {rolled}]\ntimes_s = [0.0, 1.0]\ninterpolation = \"quintic\"\n"
                     "[control]\nperiods = 100\nmu = 1.98\n")
     for command in ("simulate", "run"):
-        result = subprocess.run([sys.executable, "-m", "cli.main", command, str(path), "--out",
+        result = subprocess.run([sys.executable, "-m", "skytow.cli.main", command, str(path), "--out",
                                  str(tmp_path / command)], capture_output=True, text=True, timeout=120, cwd=ROOT)
         assert result.returncode == 2, result.stderr
         assert "rejected before any process starts: negative tension" in result.stderr
@@ -313,7 +313,7 @@ def test_waypoints_farther_apart_than_the_design_radius_are_rejected():
 # -- as processes ---------------------------------------------------------------------------------
 
 def test_r1_as_processes_equals_the_in_process_run(tmp_path):
-    result = subprocess.run([sys.executable, "-m", "cli.main", "run", str(R1), "--periods", "40",
+    result = subprocess.run([sys.executable, "-m", "skytow.cli.main", "run", str(R1), "--periods", "40",
                              "--out", str(tmp_path), "--json"], capture_output=True, text=True,
                             timeout=RUN_TIMEOUT_S, cwd=ROOT)
     assert result.returncode == 0, result.stderr[-3000:]
@@ -371,7 +371,7 @@ def test_comparator_gauss_newton_finds_the_bounded_search_s_minimum():
 # -- time to cover the path, the 3D plot -------------------------------------------------
 
 def _trace(t_s, errors, end_s):
-    from system.trace import Trace
+    from skytow.system.trace import Trace
 
     return Trace(strategy="offline", period_s=0.1, t_s=t_s, q=[[0.0] * 9] * len(t_s), error_norm=errors,
                  gain_per_s=[None] * (len(t_s) - 1), u=[[0.0] * 9] * (len(t_s) - 1),
@@ -395,7 +395,7 @@ def test_time_to_cover_r1_is_its_last_waypoint_time_or_never(strategy):
     path is covered at the first sample at t >= 5 s, h = 500: 5.00 s; with its own 200 periods
     (2 s) never. From off the path (|e(0)| = 0.0735) the offline error is below 1e-6 from
     0.39 s on, long before 5 s: again 5.00 s."""
-    from results import report
+    from skytow.results import report
 
     scenario = load(R1, control={"periods": 520})
     gain = 25.2164
@@ -419,9 +419,9 @@ def test_simulate_out_writes_the_3d_path_plot_and_prints_the_time_to_cover(tmp_p
     import matplotlib.colors
     import matplotlib.image
 
-    from results import plots
+    from skytow.results import plots
 
-    result = subprocess.run([sys.executable, "-m", "cli.main", "simulate", str(R1), "--periods", "520",
+    result = subprocess.run([sys.executable, "-m", "skytow.cli.main", "simulate", str(R1), "--periods", "520",
                              "--q0", "1.3289969389957472,1.2989969389957472,1.3189969389957472,0.55,0.47,0.02,"
                              "0.01,0.0,0.03", "--out", str(tmp_path)],
                             capture_output=True, text=True, timeout=RUN_TIMEOUT_S, cwd=ROOT)
@@ -460,7 +460,7 @@ def _waypoints():
 
 
 def test_the_waypoint_sequence_switches_strictly_within_the_radius_and_on_newer_samples_only():
-    from agents.laws import WaypointSequence
+    from skytow.agents.laws import WaypointSequence
     _, w = _waypoints()
     sequence = WaypointSequence(w, 0.25)
     assert sequence.observe(w[0], None).tolist() == w[0].tolist() and sequence.index == 0  # no instant: no switch
@@ -472,7 +472,7 @@ def test_the_waypoint_sequence_switches_strictly_within_the_radius_and_on_newer_
 
 
 def test_the_waypoint_agents_command_all_is_the_offline_law_to_the_current_waypoint():
-    from agents.laws import WaypointAgentLaw
+    from skytow.agents.laws import WaypointAgentLaw
     model, w = _waypoints()
     law = WaypointAgentLaw(model, w, 20.0, 2, 0.02)
     q = w[0] + 0.01  # 0.03 from w[0]: not within 0.02
@@ -507,7 +507,7 @@ def test_the_comparators_default_instant_is_t_zero():
 
 
 def test_the_comparators_search_reports_its_gain_and_prediction_and_a_failure_the_first_order_plan():
-    from plant.model import KinematicsError
+    from skytow.plant.model import KinematicsError
     scenario = load(R3)
     model, reference, period = build.model_for(scenario), scenario.trajectory(), scenario.control.period_s
     t = 1.0
@@ -539,7 +539,7 @@ def test_the_off_path_results_table_has_its_time_to_cover_as_simulate_prints_it(
     and its R2 offline row is what the in-process run gives (time to cover, rms, steady)."""
     from pathlib import Path
 
-    from system import build, scenario as scenarios, simulate
+    from skytow.system import build, scenario as scenarios, simulate
 
     text = (Path(__file__).resolve().parents[1] / "docs" / "paths.md").read_text()
     start = text.index("| path | law |")
@@ -572,7 +572,7 @@ def test_waypoint_figures_are_the_hand_count_of_a_small_case():
     0.04 of w_1 (reached at 0.2, active w_2, error 0.24); 0.29: 0.21 (w_1 is behind it); 0.4:
     0.1; 0.47: within 0.03 of w_2 (reached at 0.5); 0.4999999: 1e-7 < 1e-6, arrived at 0.6;
     0.5: 0."""
-    from results import report
+    from skytow.results import report
 
     t_s = [0.1 * h for h in range(8)]
     q = _line([0.5, 0.7, 0.76, 0.79, 0.9, 0.97, 0.9999999, 1.0])
@@ -599,7 +599,7 @@ def test_the_last_waypoint_counts_only_after_the_others_and_unreached_ones_say_n
     w_1 is not reached yet, so it has not arrived; a load that never gets within 0.05 of w_1
     reaches 1 of 3 and its error stays the one to w_1. Two waypoints within the radius of one
     sample are both reached at it."""
-    from results import report
+    from skytow.results import report
 
     t_s = [0.0, 0.1, 0.2]
     stuck = report.waypoint_summary(_line([0.5, 0.6, 0.5]), t_s, _line([0.5, 0.8, 0.5]), 0.05)
@@ -619,7 +619,7 @@ def test_waypoint_mode_reports_its_figures_with_the_agents_switching_instants_an
     law's record), the start is reached at 0, and the figures are the run's."""
     from types import SimpleNamespace
 
-    from results import report
+    from skytow.results import report
 
     scenario = load(SCENARIOS / "path-waypoints.toml", control={"periods": 80})
     gain = build.design_gain(scenario).gain_per_s
@@ -646,7 +646,7 @@ def test_waypoint_mode_reports_its_figures_with_the_agents_switching_instants_an
 
 
 def test_simulate_prints_the_waypoint_figures_and_says_ok():
-    result = subprocess.run([sys.executable, "-m", "cli.main", "simulate", str(SCENARIOS / "path-waypoints.toml"),
+    result = subprocess.run([sys.executable, "-m", "skytow.cli.main", "simulate", str(SCENARIOS / "path-waypoints.toml"),
                              "--periods", "80"], capture_output=True, text=True, timeout=RUN_TIMEOUT_S, cwd=ROOT)
     assert result.returncode == 0, result.stderr[-3000:]
     assert "  status: ok\n" in result.stdout

@@ -14,12 +14,12 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from agents import planner as planner_module
-from agents.laws import LineSearchResult, OnlinePlan
-from agents.predict import FILL_IN_LIMIT
-from agents.planner import UNCERTAIN_DELAY_MAX_KT, PlannerBehaviour
-from system import build
-from system import scenario as scenarios
+from skytow.agents import planner as planner_module
+from skytow.agents.laws import LineSearchResult, OnlinePlan
+from skytow.agents.predict import FILL_IN_LIMIT
+from skytow.agents.planner import UNCERTAIN_DELAY_MAX_KT, PlannerBehaviour
+from skytow.system import build
+from skytow.system import scenario as scenarios
 
 ROOT = Path(__file__).resolve().parent.parent
 FAR = ROOT / "scenarios" / "paper-far-online.toml"

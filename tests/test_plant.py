@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from plant.node import SIGMA_MIN_WARNING, PlantBehaviour
-from transport.codec import make_message
+from skytow.plant.node import SIGMA_MIN_WARNING, PlantBehaviour
+from skytow.transport.codec import make_message
 
 PERIOD_S = 0.01
 

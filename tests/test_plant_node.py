@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from plant.node import PlantBehaviour
-from transport.codec import make_message
+from skytow.plant.node import PlantBehaviour
+from skytow.transport.codec import make_message
 
 T = 0.01
 ROUNDING = 1e-9
@@ -315,7 +315,7 @@ def test_a_scheduled_command_that_comes_after_the_plant_passed_its_instant_is_la
 def test_the_sensor_labels_a_truth_with_its_sampling_instant_not_its_send_time(model, q_ref):
     """A plant that woke late sends sample 3's truth (exact at t_3) at 37 ms: the measurement's
     t_sample_s is t_3 from the schedule; without a schedule, the truth's send time."""
-    from sensor.node import SensorBehaviour
+    from skytow.sensor.node import SensorBehaviour
 
     truth = make_message("truth", sender="plant", seq=3, t_s=0.037, deliver_s=0.037,
                          body={"h": 3, "q": q_ref.tolist(), "p": [0.0] * 9, "u": [0.0] * 9})
@@ -328,8 +328,8 @@ def test_the_trace_times_a_late_sent_truth_at_its_instant(model, q_ref):
     """The orchestrator's trace, like the sensor, times truth h by the schedule: a plant that woke
     late sends the truth of t_3 at 37 ms, and the trace's t of sample 3 is 30 ms (the instant q
     is of), so a tracked path's q^d is taken there too."""
-    from system.trace import TraceRecorder
-    from transport.codec import encode
+    from skytow.system.trace import TraceRecorder
+    from skytow.transport.codec import encode
 
     def truth(h, sent_s):
         return encode(make_message("truth", sender="plant", seq=h, t_s=sent_s, deliver_s=sent_s,

@@ -16,7 +16,7 @@ import pytest
 
 from faultkit import short_far_toml
 
-from results.recording import RECORDING_NAME
+from skytow.results.recording import RECORDING_NAME
 
 REPO = Path(__file__).resolve().parents[1]
 RUN_TIMEOUT_S = 240.0
@@ -37,7 +37,7 @@ def run_dir(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("recording")
     scenario = root / "rec-lossy.toml"
     scenario.write_text(SCENARIO)
-    done = subprocess.run([sys.executable, "-m", "cli.main", "run", str(scenario), "--out", str(root / "runs"),
+    done = subprocess.run([sys.executable, "-m", "skytow.cli.main", "run", str(scenario), "--out", str(root / "runs"),
                            "--json", "--quiet"], cwd=REPO, capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
     assert done.returncode == 0, done.stderr[-3000:]
     summary = json.loads(done.stdout)
@@ -118,7 +118,7 @@ def test_robots_move_and_losses_are_counted(run_dir):
 
 
 def test_view_names_a_missing_recording(tmp_path):
-    done = subprocess.run([sys.executable, "-m", "cli.main", "view", str(tmp_path)], cwd=REPO,
+    done = subprocess.run([sys.executable, "-m", "skytow.cli.main", "view", str(tmp_path)], cwd=REPO,
                           capture_output=True, text=True, timeout=VERIFY_TIMEOUT_S)
     assert done.returncode == 2
     assert f"no recording at {tmp_path / RECORDING_NAME}" in done.stderr
@@ -126,7 +126,7 @@ def test_view_names_a_missing_recording(tmp_path):
 
 def test_view_without_a_display_says_so(run_dir):
     env = {key: value for key, value in os.environ.items() if key not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    done = subprocess.run([sys.executable, "-m", "cli.main", "view", str(run_dir)], cwd=REPO, env=env,
+    done = subprocess.run([sys.executable, "-m", "skytow.cli.main", "view", str(run_dir)], cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=VERIFY_TIMEOUT_S)
     assert done.returncode == 1
     assert "no display here" in done.stderr and "--screenshot" in done.stderr
@@ -136,7 +136,7 @@ def test_view_without_a_display_says_so(run_dir):
 def test_view_screenshot_renders_headless(run_dir, tmp_path):
     png = tmp_path / "view.png"
     env = {key: value for key, value in os.environ.items() if key not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    done = subprocess.run([sys.executable, "-m", "cli.main", "view", str(run_dir), "--screenshot", str(png),
+    done = subprocess.run([sys.executable, "-m", "skytow.cli.main", "view", str(run_dir), "--screenshot", str(png),
                            "--window-size", "1200x700"], cwd=REPO, env=env, capture_output=True, text=True,
                           timeout=SCREENSHOT_TIMEOUT_S)
     assert done.returncode == 0, done.stderr[-2000:]
@@ -156,9 +156,9 @@ def _strips(chunks: list, column: str) -> list:
 
 
 def test_a_path_records_the_reference_path_and_a_ghost_platform_moving_along_it(tmp_path):
-    from system import build, scenario as scenarios, simulate
-    from results import recording
-    from results.recording import geometry
+    from skytow.system import build, scenario as scenarios, simulate
+    from skytow.results import recording
+    from skytow.results.recording import geometry
 
     periods = 30
     scenario = scenarios.with_overrides(scenarios.load(REPO / "scenarios" / "path-r1-constant-velocity.toml"),
@@ -214,8 +214,8 @@ def test_the_recording_is_written_scenario_by_scenario_with_one_blueprint_at_the
     traces need not stay in memory; the blueprint comes at close; nothing added, no file."""
     from rerun.chunk import RrdReader
 
-    from system import build, scenario as scenarios, simulate
-    from results import recording
+    from skytow.system import build, scenario as scenarios, simulate
+    from skytow.results import recording
 
     path = tmp_path / RECORDING_NAME
     writer = recording.RecordingWriter(path, recording_id="by-parts")

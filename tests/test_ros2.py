@@ -17,8 +17,8 @@ import msgspec
 import numpy as np
 import pytest
 
-from transport import ros2_wire as wire
-from plant.model import rotation_matrix
+from skytow.transport import ros2_wire as wire
+from skytow.plant.model import rotation_matrix
 
 REPO = Path(__file__).resolve().parents[1]
 # x, y, z m; phi, theta, psi rad: where /skytow/goal sends the load (q^r's load: 0.5, 0.5, 0, 0, 0, 0)
@@ -120,7 +120,7 @@ def bridged(tmp_path_factory):
     """A secure sim-time run with --ros2 --record-bus against a plain Zenoh router on a free
     port, and an independent client on that router (tokens, poses, attachments)."""
     import zenoh
-    from transport.session import free_tcp_port
+    from skytow.transport.session import free_tcp_port
 
     out = tmp_path_factory.mktemp("ros2")
     port = free_tcp_port()
@@ -146,7 +146,7 @@ def bridged(tmp_path_factory):
     putter = threading.Thread(target=put_goals, daemon=True)
     putter.start()
     try:
-        run = subprocess.run([sys.executable, "-m", "cli.main", "run", "scenarios/paper-far-online.toml", "--periods",
+        run = subprocess.run([sys.executable, "-m", "skytow.cli.main", "run", "scenarios/paper-far-online.toml", "--periods",
                               str(PERIODS), "--strategy", "online", "--ros2", "--ros2-router", f"tcp/127.0.0.1:{port}",
                               "--record-bus", "--out", out, "--run-id", "r", "--json", "--quiet"],
                              cwd=REPO, capture_output=True, text=True, timeout=180)
@@ -178,7 +178,7 @@ def test_an_independent_client_finds_the_node_and_publisher_tokens(bridged):
 
 def test_the_load_pose_topic_carries_the_measurements(bridged):
     run_dir, _, poses = bridged
-    from results.busrecord import read_parts
+    from skytow.results.busrecord import read_parts
 
     [part] = read_parts(run_dir / "bus.mcap").values()
     measurements = {}
@@ -255,8 +255,8 @@ def test_skytow_bag_writes_a_rosbag2_that_anyreader_opens(bridged, run_cli, tmp_
 
 
 def test_a_reference_retargets_the_regulation_laws_and_not_a_tracking_one(model, q_ref):
-    from agents import goal
-    from agents.laws import OfflineAgentLaw, OnlinePlannerLaw
+    from skytow.agents import goal
+    from skytow.agents.laws import OfflineAgentLaw, OnlinePlannerLaw
 
     target = np.array(GOAL)
     for law in (OfflineAgentLaw(model, q_ref, 25.0, 2), OnlinePlannerLaw(model, q_ref, 0.01)):
@@ -273,9 +273,9 @@ def test_a_reference_retargets_the_regulation_laws_and_not_a_tracking_one(model,
 
 
 def test_an_agent_applies_a_reference_before_the_measurement_of_the_same_step(model, q_ref):
-    from system import build
-    from system import scenario as scenarios
-    from transport.codec import decode, encode_outgoing
+    from skytow.system import build
+    from skytow.system import scenario as scenarios
+    from skytow.transport.codec import decode, encode_outgoing
 
     scenario = scenarios.load(scenarios.SCENARIO_DIR / "paper-far-online.toml")
     node = build.behaviour("agent-1", scenario, "offline", 25.0)
@@ -291,8 +291,8 @@ def test_an_agent_applies_a_reference_before_the_measurement_of_the_same_step(mo
 
 
 def test_an_injected_message_is_due_now_never_in_the_past():
-    from transport.graph import GRAPH
-    from transport.runner import Scheduler
+    from skytow.transport.graph import GRAPH
+    from skytow.transport.runner import Scheduler
 
     scheduler = Scheduler.for_graph(GRAPH, "offline", end_s=1.0)
     first = scheduler.next_grant()

@@ -9,7 +9,7 @@ import sys
 import pytest
 
 from conftest import REPO
-from orchestrator.runs import OutputWorker
+from skytow.orchestrator.runs import OutputWorker
 
 
 def test_the_output_worker_runs_its_jobs_in_order_in_another_thread():
@@ -35,7 +35,7 @@ def test_the_first_failure_is_raised_by_finish_and_the_jobs_after_it_are_not_run
 
 
 def test_skytow_run_imports_no_matplotlib_until_it_draws():
-    code = "import sys, cli.main, orchestrator.runs; print('matplotlib' in sys.modules)"
+    code = "import sys, skytow.cli.main, skytow.orchestrator.runs; print('matplotlib' in sys.modules)"
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=120)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "False"

@@ -16,9 +16,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from system import build, scenario as scenarios, simulate
-from transport.codec import SCHEMA_VERSION, encode, make_message
-from transport.runner import NodeRunner, Scheduler
+from skytow.system import build, scenario as scenarios, simulate
+from skytow.transport.codec import SCHEMA_VERSION, encode, make_message
+from skytow.transport.runner import NodeRunner, Scheduler
 
 ROOT = Path(__file__).resolve().parent.parent
 FAR = ROOT / "scenarios" / "paper-far-online.toml"
@@ -26,7 +26,7 @@ RUN_TIMEOUT_S = 240
 
 
 def skytow(*args: str, timeout: float = RUN_TIMEOUT_S) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "cli.main", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "skytow.cli.main", *args], capture_output=True, text=True,
                           timeout=timeout, cwd=ROOT)
 
 
@@ -205,7 +205,7 @@ def test_missed_periods_of_a_wall_run_is_the_hand_count_of_its_loop_delays(tmp_p
     """A period h < N closed when every robot had sample h's command applied less than T after
     t_h: counted here from the plant's own record of each applied command."""
     from faultkit import bus_run, scenario_file
-    from results import report
+    from skytow.results import report
 
     scenario, path = scenario_file(tmp_path, periods=40, clock="wall")
     bus, _ = bus_run(tmp_path, scenario=scenario, scenario_path=path)
@@ -243,7 +243,7 @@ def _alive(pid: int) -> bool:
 @pytest.mark.parametrize("stop_signal", [signal.SIGTERM, signal.SIGINT])
 def test_stopping_the_orchestrator_mid_run_leaves_no_node(tmp_path, stop_signal):
     orchestrator = subprocess.Popen(
-        [sys.executable, "-m", "cli.main", "run", str(FAR), "--clock", "wall", "--periods", "2000",
+        [sys.executable, "-m", "skytow.cli.main", "run", str(FAR), "--clock", "wall", "--periods", "2000",
          "--strategy", "offline", "--out", str(tmp_path), "--quiet"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     nodes: list[int] = []

@@ -10,8 +10,8 @@ import pytest
 from pathlib import Path
 
 from conftest import SCENARIOS, reference_q
-from system import scenario as scenarios
-from system.scenario import ScenarioError
+from skytow.system import scenario as scenarios
+from skytow.system.scenario import ScenarioError
 
 # The paper's four; the path scenarios (path-*.toml) are tests/test_paths.py's.
 SHIPPED = sorted(SCENARIOS.glob("paper-*.toml"))
@@ -192,7 +192,7 @@ def test_the_shipped_scenarios_are_installed_with_the_package():
     import tomllib
 
     config = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())["tool"]["setuptools"]
-    assert "scenarios" in config["packages"] and config["package-data"]["scenarios"] == ["*.toml"]
+    assert "skytow.scenarios" in config["packages"] and config["package-data"]["skytow.scenarios"] == ["*.toml"]
     assert scenarios.SCENARIO_DIR == Path(scenarios.__file__).resolve().parent.parent / "scenarios"
 
 
@@ -219,12 +219,12 @@ def test_skytow_run_and_simulate_take_a_shipped_name_from_any_folder(tmp_path, m
     import subprocess
     import sys
 
-    from orchestrator.runs import RunOptions, _scenario_paths
+    from skytow.orchestrator.runs import RunOptions, _scenario_paths
 
     monkeypatch.chdir(tmp_path)
     folder = Path(__file__).resolve().parents[1] / "scenarios"
     assert _scenario_paths(RunOptions(scenario="paper-far-online")) == [folder / "paper-far-online.toml"]
-    result = subprocess.run([sys.executable, "-m", "cli.main", "simulate", "paper-far-online", "--strategy", "offline",
+    result = subprocess.run([sys.executable, "-m", "skytow.cli.main", "simulate", "paper-far-online", "--strategy", "offline",
                              "--mu", "1.983", "--periods", "3"], capture_output=True, text=True, cwd=tmp_path,
                             timeout=120)
     assert result.returncode == 0, result.stderr

@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from agents import stability
-from agents.stability import (StabilityError, characteristic_polynomial, delay_table, largest_stable_kt, rate,
+from skytow.agents import stability
+from skytow.agents.stability import (StabilityError, characteristic_polynomial, delay_table, largest_stable_kt, rate,
                               verdict)
 
 # The delay table of the design notes (docs/delay.md) as printed there: d/T, largest stable
@@ -278,6 +278,6 @@ def test_bad_arguments_name_the_parameter(call, match):
 
 
 def test_compensations_are_the_runtimes():
-    from agents.predict import COMPENSATIONS
+    from skytow.agents.predict import COMPENSATIONS
 
     assert stability.COMPENSATIONS is COMPENSATIONS

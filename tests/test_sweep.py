@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cli.main import main
-from orchestrator.sweep import ROW_KEYS, Cell, _row
+from skytow.cli.main import main
+from skytow.orchestrator.sweep import ROW_KEYS, Cell, _row
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 USAGE = 2

@@ -19,9 +19,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from conftest import REPO
-from cli.main import main
-from orchestrator.dask_backend import LocalDaskCluster
-from orchestrator.sweep import JOURNAL_FILE, Journal, cell_stats, quantile, stats_text
+from skytow.cli.main import main
+from skytow.orchestrator.dask_backend import LocalDaskCluster
+from skytow.orchestrator.sweep import JOURNAL_FILE, Journal, cell_stats, quantile, stats_text
 
 USAGE = 2
 PERIODS = 8
@@ -118,7 +118,7 @@ def test_bad_resume_or_scheduler_exits_2_with_one_line(args, message, tmp_path, 
 
 @pytest.mark.live
 def test_no_scheduler_at_the_address_is_a_clear_error_before_anything_is_written(far_scenario, tmp_path, capsys):
-    from transport.session import free_tcp_port
+    from skytow.transport.session import free_tcp_port
 
     address = f"tcp://127.0.0.1:{free_tcp_port()}"
     assert main(["sweep", str(far_scenario), *GRID, "--out", str(tmp_path), "--scheduler", address]) == USAGE
@@ -130,7 +130,7 @@ def test_no_scheduler_at_the_address_is_a_clear_error_before_anything_is_written
 
 # -- the live layer: real sweeps -------------------------------------------------------------------
 def sweep(*args, timeout_s: float = SWEEP_TIMEOUT_S) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "cli.main", "sweep", *map(str, args)], cwd=REPO,
+    return subprocess.run([sys.executable, "-m", "skytow.cli.main", "sweep", *map(str, args)], cwd=REPO,
                           capture_output=True, text=True, timeout=timeout_s)
 
 
@@ -249,7 +249,7 @@ def test_a_stopped_sweep_resumes_and_redoes_nothing_that_finished(far_scenario, 
     runs only the others (the finished runs keep their one run folder) and the rows equal the
     uninterrupted sweep's."""
     _, local_dir = local_sweep
-    process = subprocess.Popen([sys.executable, "-m", "cli.main", "sweep", str(far_scenario), *GRID,
+    process = subprocess.Popen([sys.executable, "-m", "skytow.cli.main", "sweep", str(far_scenario), *GRID,
                                 "--jobs", "1", "--out", str(tmp_path)], cwd=REPO, stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True)
     try:
@@ -295,7 +295,7 @@ def test_a_worker_killed_mid_sweep_loses_no_result(far_scenario, local_sweep, cl
     every row is there, equal to the local backend's. The killed worker's run (an orphan now)
     ends by itself."""
     _, local_dir = local_sweep
-    process = subprocess.Popen([sys.executable, "-m", "cli.main", "sweep", str(far_scenario), *GRID,
+    process = subprocess.Popen([sys.executable, "-m", "skytow.cli.main", "sweep", str(far_scenario), *GRID,
                                 "--out", str(tmp_path), "--scheduler", cluster.address], cwd=REPO,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     orphans: list[int] = []
@@ -305,7 +305,7 @@ def test_a_worker_killed_mid_sweep_loses_no_result(far_scenario, local_sweep, cl
         # taken a run and not handed its row back yet.
         def busy_worker():
             for worker in cluster.worker_processes:
-                nodes = [c for c in _children(worker.pid) if " nodes.main " in _cmdline(c)]
+                nodes = [c for c in _children(worker.pid) if " skytow.nodes.main " in _cmdline(c)]
                 if worker.poll() is None and nodes:
                     return worker, nodes
             return None
@@ -330,7 +330,7 @@ def test_a_worker_killed_mid_sweep_loses_no_result(far_scenario, local_sweep, cl
 def test_the_bench_figures_compare_median_rates_side_by_side(monkeypatch, tmp_path):
     """The sweep figures from made-up sweeps: the best backend's median runs/min over --jobs 1's,
     and Dask's overhead per run as the one-worker cluster's median wall per run minus --jobs 1's."""
-    from bench import sweeps
+    from skytow.bench import sweeps
 
     class FakeCluster:
         count = 0

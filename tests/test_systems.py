@@ -13,16 +13,16 @@ import pytest
 from scipy.optimize import least_squares, minimize, minimize_scalar
 from scipy.spatial.transform import Rotation
 
-from cli.main import main as skytow
-from cli.main import parse_q0
-from plant.camera import Camera4
-from plant.cdpr import Cdpr6
-from plant.flycrane_system import FlyCraneSystem
-from plant.model import FlyCrane, robot_position_and_rows
-from plant.system import KINDS, make_system
-from system import build
-from system.scenario import SCENARIO_DIR, ScenarioError, load, with_overrides
-from transport.codec import CodecError, decode, encode_outgoing
+from skytow.cli.main import main as skytow
+from skytow.cli.main import parse_q0
+from skytow.plant.camera import Camera4
+from skytow.plant.cdpr import Cdpr6
+from skytow.plant.flycrane_system import FlyCraneSystem
+from skytow.plant.model import FlyCrane, robot_position_and_rows
+from skytow.plant.system import KINDS, make_system
+from skytow.system import build
+from skytow.system.scenario import SCENARIO_DIR, ScenarioError, load, with_overrides
+from skytow.transport.codec import CodecError, decode, encode_outgoing
 
 # -- independent geometry (the words, with scipy's rotations) ---------------------------
 
@@ -249,7 +249,7 @@ def test_simulate_the_camera_converges_and_reports_its_slack_cable(capsys, strat
 
 
 def test_the_camera_plant_node_says_when_a_cable_goes_slack_and_the_trace_has_its_columns(tmp_path):
-    from system import simulate
+    from skytow.system import simulate
 
     scenario = with_overrides(load(SCENARIO_DIR / "camera4-far.toml"), {"control": {"mu": 0.8917, "periods": 10}})
     trace, _ = simulate.simulate_sampled(scenario, "offline", build.design_gain(scenario).gain_per_s)
@@ -275,8 +275,8 @@ def test_a_camera_run_is_recorded_with_its_drawing_and_the_recording_verifies(tm
     import sys
     from pathlib import Path
 
-    from results import recording
-    from system import simulate
+    from skytow.results import recording
+    from skytow.system import simulate
 
     scenario = with_overrides(load(SCENARIO_DIR / "camera4-near.toml"), {"control": {"mu": 0.3929, "periods": 8}})
     trace, _ = simulate.simulate_sampled(scenario, "offline", build.design_gain(scenario).gain_per_s)

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from transport.codec import (
+from skytow.transport.codec import (
     KINDS,
     MAX_SAMPLE_INDEX,
     MAX_SEQ,
@@ -29,7 +29,7 @@ from transport.codec import (
     validate,
     validate_fields,
 )
-from transport.codec import _validate_fast
+from skytow.transport.codec import _validate_fast
 
 Q_OK = [0.1, -0.2, 0.3, 1.0, 2.0, 3.0, 0.01, 0.02, 0.03]
 
@@ -237,7 +237,7 @@ def test_ints_on_the_wire_are_bounded_by_what_a_run_can_reach_and_beyond_is_refu
 
 
 def test_a_scenario_refuses_more_periods_than_the_wire_has_sample_indices():
-    from system import scenario as scenarios
+    from skytow.system import scenario as scenarios
 
     with pytest.raises(scenarios.ScenarioError,
                        match=r"\[control\] periods: expected at most 1000000000 \(the largest sample index the wire "
@@ -486,7 +486,7 @@ def test_a_number_too_large_for_a_float_is_out_of_range_named():
 def test_the_field_by_field_path_takes_the_bounds_themselves():
     """Closed bounds hold at the bound on the full path too: t_s = 0, a gain of exactly
     MAX_GAIN_PER_S, alpha = pi."""
-    from transport.codec import MAX_GAIN_PER_S
+    from skytow.transport.codec import MAX_GAIN_PER_S
     at_bounds = command(t_s=0.0, deliver_s=0.0, gain_per_s=MAX_GAIN_PER_S)
     message = validate_fields(at_bounds)
     assert (message.t_s, message.body["gain_per_s"]) == (0.0, MAX_GAIN_PER_S)
@@ -513,7 +513,7 @@ def test_describe_kinds_prints_the_event_levels_in_their_order_in_every_process(
     import subprocess
     import sys
 
-    from transport.codec import EVENT_LEVELS
+    from skytow.transport.codec import EVENT_LEVELS
 
     code = "from transport.codec import describe_kinds; print(describe_kinds())"
     outputs = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
@@ -531,7 +531,7 @@ def test_the_full_path_refuses_what_is_not_a_map_or_has_other_keys_naming_it():
 
 
 def test_decode_names_size_garbage_int_keys_and_anything_unexpected(monkeypatch):
-    from transport import codec
+    from skytow.transport import codec
     def refusal(data):
         with pytest.raises(CodecError) as caught:
             decode(data)

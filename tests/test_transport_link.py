@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from transport.link import (
+from skytow.transport.link import (
     GilbertElliott,
     CLEAN_LINK,
     Draw,

@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from transport.codec import decode, encode, make_message
-from transport.session import (
+from skytow.transport.codec import decode, encode, make_message
+from skytow.transport.session import (
     ROUTER_ENV,
     LivelinessWatcher,
     SessionConfigError,
@@ -42,7 +42,7 @@ NEGATIVE_TIMEOUT_S = 3.0
 ECHO_NODE = """
 import json, queue, sys
 import zenoh
-from transport.session import *
+from skytow.transport.session import *
 install_sigterm_exit()
 init_quiet_logging()
 run_id, endpoints = sys.argv[1], ZenohEndpoints(**json.loads(sys.argv[2]))
@@ -61,7 +61,7 @@ with zenoh.open(endpoints.to_config()) as session:
 HUB_NODE = """
 import json, sys, time
 import zenoh
-from transport.session import *
+from skytow.transport.session import *
 install_sigterm_exit()
 init_quiet_logging()
 with zenoh.open(ZenohEndpoints(**json.loads(sys.argv[2])).to_config()) as session:

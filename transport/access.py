@@ -52,8 +52,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from transport.control import DONE_KEY, FINAL_KEY, GRANT_KEY
-from transport.session import KEY_ROOT, ZenohEndpoints
+from skytow.transport.control import DONE_KEY, FINAL_KEY, GRANT_KEY
+from skytow.transport.session import KEY_ROOT, ZenohEndpoints
 
 USER_ENV = "SKYTOW_ZENOH_USER"
 PASSWORD_ENV = "SKYTOW_ZENOH_PASSWORD"

@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Mapping, Protocol, Sequence
 
-from transport.codec import Message
+from skytow.transport.codec import Message
 
 
 @dataclass(frozen=True)

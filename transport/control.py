@@ -38,7 +38,7 @@ from typing import Any
 
 import msgpack
 
-from transport.codec import MAX_MESSAGE_BYTES, CodecError
+from skytow.transport.codec import MAX_MESSAGE_BYTES, CodecError
 
 # The control plane's version (module docstring); bump it with any change of its fields.
 CONTROL_VERSION = 2

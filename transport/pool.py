@@ -36,7 +36,7 @@ import signal
 import sys
 from typing import Callable
 
-from transport.process import NodeProcess, _raise_stop, _Stop
+from skytow.transport.process import NodeProcess, _raise_stop, _Stop
 
 # What a part's command must carry (module docstring).
 PART_FIELDS = ("part", "scenario", "strategy", "clock", "connect", "gain_per_s", "incarnation", "env", "log")

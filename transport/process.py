@@ -37,10 +37,10 @@ from typing import Any
 
 import zenoh
 
-from transport import control
-from transport.codec import CodecError
-from transport.runner import NodeRunner, Sent
-from transport.session import declare_liveliness_token, declare_reliable_publisher, init_quiet_logging, run_prefix
+from skytow.transport import control
+from skytow.transport.codec import CodecError
+from skytow.transport.runner import NodeRunner, Sent
+from skytow.transport.session import declare_liveliness_token, declare_reliable_publisher, init_quiet_logging, run_prefix
 
 # How long a granted node waits for the messages the grant lists before it gives up:
 # far above any loopback delivery, short enough that a lost message fails the run clearly.

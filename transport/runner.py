@@ -43,12 +43,12 @@ from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from typing import Iterable, Mapping, Sequence
 
-from transport.behaviour import Behaviour
-from transport.codec import (
+from skytow.transport.behaviour import Behaviour
+from skytow.transport.codec import (
     CodecError, Message, RejectCounter, SequenceFilter, decode, encode_outgoing, sender_id, split_sender,
 )
-from transport.graph import StreamGraph
-from transport.link import LinkModel
+from skytow.transport.graph import StreamGraph
+from skytow.transport.link import LinkModel
 
 MessageKey = tuple[str, str, int, float]
 # Refused keys remembered for the grants that may list them; far above a run's late copies.
