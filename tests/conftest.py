@@ -25,6 +25,12 @@ if os.environ.get("MUTANT_UNDER_TEST") is not None and "skytow" not in sys.modul
 from skytow.plant.model import FlyCrane  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
+# The editable install maps skytow.<folder> to one checkout's folders by absolute path: a venv
+# made in another checkout (or worktree) would test that checkout's code, silently.
+_TESTED = Path(sys.modules["skytow.plant.model"].__file__).resolve().parents[1]
+if _TESTED != REPO and os.environ.get("MUTANT_UNDER_TEST") is None:
+    raise pytest.UsageError(f"these tests are in {REPO} but this Python's skytow is installed from {_TESTED}: "
+                            f"make a venv here (make test, or pip install -e '.[test]' in {REPO})")
 SCENARIOS = REPO / "scenarios"
 # MODEL.md, "Reference configuration": alpha^r = 75 deg each, q_L^r = [0.5, 0.5, 0, 0, 0, 0].
 ALPHA_REF_DEG = 75.0
