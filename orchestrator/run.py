@@ -27,7 +27,7 @@ the dead node is dropped from the schedule: it is granted nothing more and whate
 due to it is gone, so the clock keeps moving for the others. A node whose token comes
 back (restarted by hand, or by a ``restart`` fault) rejoins: in sim time it is stepped from
 the current instant on. A restarted node signs its messages with its incarnation
-(``agent-2@1``, :func:`transport.codec.split_sender`), so receivers accept its fresh
+(``agent-2@1``, :func:`transport.receipt.split_sender`), so receivers accept its fresh
 sequence numbers and refuse anything from its earlier life.
 
 :class:`Fault` schedules a fault for experiments and tests: ``kill`` (``kill -9`` by pid) or

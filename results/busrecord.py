@@ -19,7 +19,7 @@ A stream's channel holds three events, each one MCAP message:
   its send instant;
 - ``delivered``: one per copy and receiver, at the instant the clock granted it, with the
   receiver's verdict (``applied``, or ``duplicate`` / ``stale``: refused by its sequence
-  filter, :class:`transport.codec.SequenceFilter`, exactly as the receiver refuses it);
+  filter, :class:`transport.receipt.SequenceFilter`, exactly as the receiver refuses it);
 - ``lost``: one per message the link model lost (it has no bytes: it never went on the bus).
 
 Each carries the Zenoh key, the sender, its node and incarnation, seq, the send instant
@@ -39,7 +39,8 @@ import msgpack
 import msgspec
 
 from skytow.transport import codec
-from skytow.transport.codec import CodecError, SequenceFilter, decode, split_sender
+from skytow.transport.codec import CodecError, decode
+from skytow.transport.receipt import SequenceFilter, split_sender
 from skytow.transport.graph import GRAPH
 
 JOURNAL_NAME = "bus.journal"

@@ -13,7 +13,8 @@ import msgpack
 import pytest
 
 from skytow.transport.behaviour import Outgoing
-from skytow.transport.codec import decode, encode, make_message, sender_id
+from skytow.transport.codec import decode, encode, make_message
+from skytow.transport.receipt import sender_id
 from skytow.transport.graph import NodeSpec, Stream, StreamGraph
 from skytow.transport.link import LinkModel, LinkSpec
 from skytow.transport.runner import (

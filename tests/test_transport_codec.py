@@ -19,8 +19,6 @@ from skytow.transport.codec import (
     SCHEMA_VERSION,
     CodecError,
     Message,
-    RejectCounter,
-    SequenceFilter,
     decode,
     describe_kinds,
     encode,
@@ -29,6 +27,7 @@ from skytow.transport.codec import (
     validate,
     validate_fields,
 )
+from skytow.transport.receipt import RejectCounter, SequenceFilter
 from skytow.transport.codec import _validate_fast
 
 Q_OK = [0.1, -0.2, 0.3, 1.0, 2.0, 3.0, 0.01, 0.02, 0.03]

@@ -28,7 +28,7 @@ Delay semantics
 The clip at 0 only acts when ``jitter_s`` exceeds ``latency_s`` (uniform) or in the normal
 tail; it then raises the mean delay slightly above ``latency_s``. Each copy of a duplicated
 message draws its own delay, so the copies may arrive in either order. Jitter reorders
-messages; the receiver's :class:`transport.codec.SequenceFilter` then drops the late ones.
+messages; the receiver's :class:`transport.receipt.SequenceFilter` then drops the late ones.
 
 Loss models
 -----------

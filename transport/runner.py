@@ -44,9 +44,8 @@ from dataclasses import dataclass, field
 from typing import Iterable, Mapping, Sequence
 
 from skytow.transport.behaviour import Behaviour
-from skytow.transport.codec import (
-    CodecError, Message, RejectCounter, SequenceFilter, decode, encode_outgoing, sender_id, split_sender,
-)
+from skytow.transport.codec import CodecError, Message, decode, encode_outgoing
+from skytow.transport.receipt import RejectCounter, SequenceFilter, sender_id, split_sender
 from skytow.transport.graph import StreamGraph
 from skytow.transport.link import LinkModel
 
