@@ -16,6 +16,7 @@ from skytow.results import report
 from skytow.system import scenario as scenarios
 from skytow.bench.figures import Figure, failed
 from skytow.orchestrator.run import BusRun, RunFailure, secure_access
+import skytow.plant  # noqa: F401  (its system registry installs the default wire layout: transport names no system)
 from skytow.transport.graph import GRAPH
 
 SCENARIO_DIR = scenarios.SCENARIO_DIR

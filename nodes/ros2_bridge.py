@@ -55,6 +55,7 @@ from skytow.transport import ros2_wire as wire
 from skytow.transport.access import credentials_from_env
 from skytow.transport.codec import CodecError, decode, encode_outgoing
 from skytow.transport.receipt import SequenceFilter
+import skytow.plant  # noqa: F401  (its system registry installs the default wire layout: transport names no system)
 from skytow.transport.graph import ROBOTS, ROS2_BRIDGE
 from skytow.transport.session import KEY_ROOT, ZenohEndpoints, init_quiet_logging, make_config
 

@@ -49,6 +49,7 @@ import zenoh
 
 from skytow.nodes.service import (ORCHESTRATOR, PLAN_KEY, PLAN_POLL_S, client_config,
                            open_session)
+import skytow.plant  # noqa: F401  (its system registry installs the default wire layout: transport names no system)
 from skytow.transport.graph import GRAPH
 from skytow.transport.access import Access
 from skytow.transport.session import LivelinessWatcher, declare_liveliness_token, init_quiet_logging, run_prefix

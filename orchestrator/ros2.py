@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Iterator
 
 from skytow.transport.access import PASSWORD_ENV, USER_ENV
+import skytow.plant  # noqa: F401  (its system registry installs the default wire layout: transport names no system)
 from skytow.transport.graph import GRAPH, ROS2_BRIDGE
 from skytow.transport.session import free_tcp_port, loopback_endpoint
 

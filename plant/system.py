@@ -22,6 +22,7 @@ a line in :data:`REGISTRY` (docs/systems.md).
 
 from __future__ import annotations
 
+import functools
 import importlib
 import math
 from dataclasses import dataclass
@@ -192,8 +193,7 @@ class System:
         (:class:`transport.codec.WireLayout`)."""
         from skytow.transport.codec import WireLayout
 
-        return WireLayout(n_q=self.n_q, n_p=self.n_p, agents=self.agents, rows_per_agent=self.rows_per_agent,
-                          q_names=self.q_names, q_bounds=tuple((c.limit, c.strict, c.unit) for c in self.coordinates))
+        return WireLayout.of(self)
 
 
 class SquareContinuation:
@@ -263,6 +263,10 @@ REGISTRY = {
 }
 ALIASES = {"cdpr": "cdpr6"}
 KINDS = tuple(REGISTRY)
+# The system of a scenario with no [system] table, and the one the transport layer takes when
+# it is given none (the codec's default layout, transport.codec.DEFAULT_LAYOUT, and so the
+# stream graph's default agents, transport.graph.GRAPH; installed below): the paper's.
+DEFAULT_KIND = "flycrane"
 
 
 def canonical_kind(kind: str) -> str:
@@ -277,7 +281,21 @@ def system_class(kind: str):
     return getattr(importlib.import_module(module), name)
 
 
-def make_system(kind: str = "flycrane", **parameters) -> System:
+def make_system(kind: str = DEFAULT_KIND, **parameters) -> System:
     """The system ``kind`` with its scenario parameters (``[system]`` keys other than kind;
     each class takes the ones it uses, see its ``from_config``)."""
     return system_class(kind).from_config(**parameters)
+
+
+@functools.lru_cache(maxsize=1)
+def default_system() -> System:
+    """The :data:`DEFAULT_KIND` system with its default parameters (built once)."""
+    return make_system(DEFAULT_KIND)
+
+
+def install_default() -> None:
+    """Install :func:`default_system`'s wire layout as the codec's default (the transport layer
+    names no system; ``skytow.plant``'s ``__init__`` calls this once)."""
+    from skytow.transport.codec import install_default_layout
+
+    install_default_layout(default_system().wire_layout())

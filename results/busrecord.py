@@ -38,6 +38,7 @@ from typing import Any, BinaryIO, Iterator
 import msgpack
 import msgspec
 
+import skytow.plant  # noqa: F401  (its system registry installs the default wire layout: transport names no system)
 from skytow.transport import codec
 from skytow.transport.codec import CodecError, decode
 from skytow.transport.receipt import SequenceFilter, split_sender

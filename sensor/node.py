@@ -17,6 +17,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from skytow.transport.behaviour import Behaviour, Outgoing, Received
+import skytow.plant  # noqa: F401  (its system registry installs the default wire layout: transport names no system)
 from skytow.transport.graph import GRAPH
 
 # The sampling jitter is kept below half a period so the instants stay in order.

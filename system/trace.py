@@ -19,6 +19,7 @@ from typing import Iterator
 import numpy as np
 
 from skytow.transport.codec import CodecError, decode
+import skytow.plant  # noqa: F401  (its system registry installs the default wire layout: transport names no system)
 from skytow.transport.graph import GRAPH
 
 # |e| below which a run counts as converged (the "time to |e| < 1e-6").

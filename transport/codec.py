@@ -20,8 +20,12 @@ key            type     meaning
 =============  =======  ==============================================================
 
 Payload fields per kind are in the table :data:`KINDS` (printed by :func:`describe_kinds`).
-Vectors are msgpack arrays of floats (ints are accepted and converted). The load
-configuration is ``q = [alpha_1, alpha_2, alpha_3, x, y, z, phi, theta, psi]`` (rad, m).
+Vectors are msgpack arrays of floats (ints are accepted and converted). Their sizes, the
+names and bounds of ``q``'s coordinates and the ids a command's ``robot`` may carry are the run's
+system's (:class:`WireLayout`, from :mod:`plant.system`: the run's scenario names the system);
+without a layout, the default layout: the codec names no system, and the system registry
+(:mod:`plant.system`) installs its default system's layout when the plant package is imported
+(:func:`install_default_layout`; :data:`DEFAULT_LAYOUT` and :data:`KINDS` are then that layout's).
 Simulated time travels here, never in Zenoh's own timestamp.
 
 Decoded representation
@@ -85,7 +89,6 @@ _INT_BOUNDS_WHY = {"h": "a sample index a run can reach", "seq": "a sequence num
 MAX_ROBOT_SPEED_M_PER_S = 1000.0
 MAX_GAIN_PER_S = 1.0e6
 MAX_POSITION_M = 1.0e3
-ROBOT_IDS = (1, 2, 3)
 EVENT_LEVELS = ("info", "warning", "error")
 
 REJECT_REASONS = (
@@ -156,13 +159,11 @@ def _one_of(choices: tuple):
 SAMPLE_INDEX = Annotated[int, Meta(ge=0, le=MAX_SAMPLE_INDEX)]
 _TIME = _float(ge=0.0)
 _FINITE = _float()
-_ALPHA = _magnitude(math.pi, unit="rad")
 _POSITION = _magnitude(MAX_POSITION_M, unit="m")
 _ROLL_YAW = _magnitude(2.0 * math.pi, unit="rad")
 _PITCH = _magnitude(math.pi / 2.0, strict=True, unit="rad")
 _SPEED = _magnitude(MAX_ROBOT_SPEED_M_PER_S, unit="m/s")
-Q_NAMES = ("alpha_1", "alpha_2", "alpha_3", "x", "y", "z", "phi", "theta", "psi")
-Q = _vector(_ALPHA, _ALPHA, _ALPHA, _POSITION, _POSITION, _POSITION, _ROLL_YAW, _PITCH, _ROLL_YAW, names=Q_NAMES)
+LOAD_POSE_NAMES = ("x", "y", "z", "phi", "theta", "psi")
 _GAIN = _float(ge=0.0, le=MAX_GAIN_PER_S)
 _HOLD = _float(gt=0.0)
 
@@ -180,45 +181,6 @@ class _Header(msgspec.Struct, tag_field="kind", forbid_unknown_fields=True, froz
             raise ValueError("see validate_fields")
 
 
-class Truth(_Header, tag="truth"):
-    h: SAMPLE_INDEX
-    q: Q
-    p: _vector(*(_FINITE,) * 9)
-    u: _vector(*(_FINITE,) * 9)
-
-
-class Measurement(_Header, tag="measurement"):
-    h: SAMPLE_INDEX
-    t_sample_s: _TIME
-    q: Q
-
-
-class Command(_Header, tag="command"):
-    """Robot i's velocity (command/robot/<i>) and the instant it applies at: with compensation
-    "predict" the plan's (t_sample_s plus the delay budget), which the plant keeps to; with
-    "none" the instant it was sent, applied on arrival."""
-
-    robot: _one_of(ROBOT_IDS)
-    h: SAMPLE_INDEX
-    u: _vector(*(_SPEED,) * 3)
-    gain_per_s: _GAIN
-    hold_s: _HOLD
-    apply_at_s: _TIME
-
-
-class Plan(_Header, tag="plan"):
-    """The online planner's one broadcast per sample (command/planner): every robot's
-    velocity, and the instant it applies at (t_sample_s plus the loop's delay budget; with
-    compensation "none" the instant it was computed, applied on arrival)."""
-
-    h: SAMPLE_INDEX
-    t_sample_s: _TIME
-    apply_at_s: _TIME
-    u: _vector(*(_SPEED,) * 9)
-    gain_per_s: _GAIN
-    hold_s: _HOLD
-
-
 class Event(_Header, tag="event"):
     level: _one_of(EVENT_LEVELS)
     text: Annotated[str, Meta(max_length=MAX_EVENT_TEXT_CHARS)]
@@ -229,7 +191,7 @@ class Reference(_Header, tag="reference"):
     """A new regulation target for the load (stream ``reference``, from the ROS 2 bridge's
     ``/skytow/goal``, docs/ros2.md): the load pose of ``q^r``; the cable angles stay."""
 
-    load: _vector(_POSITION, _POSITION, _POSITION, _ROLL_YAW, _PITCH, _ROLL_YAW, names=Q_NAMES[3:])
+    load: _vector(_POSITION, _POSITION, _POSITION, _ROLL_YAW, _PITCH, _ROLL_YAW, names=LOAD_POSE_NAMES)
 
 
 def _bare(info):
@@ -246,7 +208,8 @@ class WireLayout:
     plan's ``u`` of ``n_p``, the agents (the ``robot`` ids a command may carry) and the entries of
     ``u`` each agent's command has (``rows_per_agent``). A node decodes with its run's layout
     (the run's scenario says which system), so a message of another system's sizes is refused
-    (reason ``shape``). The default, :data:`DEFAULT_LAYOUT`, is the paper's system's."""
+    (reason ``shape``). The default, :data:`DEFAULT_LAYOUT`, is the one the system registry
+    installs (:func:`install_default_layout`)."""
 
     n_q: int
     n_p: int
@@ -255,11 +218,12 @@ class WireLayout:
     q_names: tuple[str, ...]
     q_bounds: tuple[tuple[float, bool, str], ...]
 
+    @classmethod
+    def of(cls, system) -> "WireLayout":
+        """The layout of a :class:`plant.system.System`: its sizes, agents and coordinates."""
+        return cls(n_q=system.n_q, n_p=system.n_p, agents=tuple(system.agents), rows_per_agent=system.rows_per_agent,
+                   q_names=system.q_names, q_bounds=tuple((c.limit, c.strict, c.unit) for c in system.coordinates))
 
-DEFAULT_LAYOUT = WireLayout(
-    n_q=9, n_p=9, agents=ROBOT_IDS, rows_per_agent=3, q_names=Q_NAMES,
-    q_bounds=((math.pi, False, "rad"),) * 3 + ((MAX_POSITION_M, False, "m"),) * 3
-    + ((2.0 * math.pi, False, "rad"), (math.pi / 2.0, True, "rad"), (2.0 * math.pi, False, "rad")))
 
 _INT_FIELDS: dict[type, tuple[str, ...]] = {}
 # Struct -> (kind, its payload fields in wire order, each with whether it is a vector), every layout's.
@@ -288,33 +252,80 @@ class _Schema:
         self.wire_order = {kind: ("v", "kind") + HEADER_FIELDS[2:] + tuple(fields) for kind, fields in self.kinds.items()}
 
 
+_COMMAND_DOC = """Robot i's velocity (command/robot/<i>) and the instant it applies at: with compensation
+"predict" the plan's (t_sample_s plus the delay budget), which the plant keeps to; with
+"none" the instant it was sent, applied on arrival."""
+_PLAN_DOC = """The online planner's one broadcast per sample (command/planner): every robot's
+velocity, and the instant it applies at (t_sample_s plus the loop's delay budget; with
+compensation "none" the instant it was computed, applied on arrival)."""
+
+
 def _layout_structs(layout: WireLayout) -> tuple[type, ...]:
-    """The six kinds' Structs for ``layout`` (the default layout's are the classes above)."""
+    """The six kinds' Structs for ``layout``: ``truth``, ``measurement``, ``command`` and ``plan``
+    of its sizes, then ``event`` and ``reference`` (every layout's)."""
     q = _vector(*(_magnitude(limit, strict=strict, unit=unit) for limit, strict, unit in layout.q_bounds),
                 names=layout.q_names)
     p = _vector(*(_FINITE,) * layout.n_p)
     speeds = _vector(*(_SPEED,) * layout.n_p)
     make = functools.partial(msgspec.defstruct, bases=(_Header,), module=__name__)
+    command = make("Command", [("robot", _one_of(tuple(layout.agents))), ("h", SAMPLE_INDEX),
+                               ("u", _vector(*(_SPEED,) * layout.rows_per_agent)), ("gain_per_s", _GAIN),
+                               ("hold_s", _HOLD), ("apply_at_s", _TIME)], tag="command")
+    plan = make("Plan", [("h", SAMPLE_INDEX), ("t_sample_s", _TIME), ("apply_at_s", _TIME), ("u", speeds),
+                         ("gain_per_s", _GAIN), ("hold_s", _HOLD)], tag="plan")
+    command.__doc__, plan.__doc__ = _COMMAND_DOC, _PLAN_DOC  # the bus recording's schemas carry them
     return (
         make("Truth", [("h", SAMPLE_INDEX), ("q", q), ("p", p), ("u", p)], tag="truth"),
         make("Measurement", [("h", SAMPLE_INDEX), ("t_sample_s", _TIME), ("q", q)], tag="measurement"),
-        make("Command", [("robot", _one_of(tuple(layout.agents))), ("h", SAMPLE_INDEX),
-                         ("u", _vector(*(_SPEED,) * layout.rows_per_agent)), ("gain_per_s", _GAIN),
-                         ("hold_s", _HOLD), ("apply_at_s", _TIME)], tag="command"),
-        make("Plan", [("h", SAMPLE_INDEX), ("t_sample_s", _TIME), ("apply_at_s", _TIME), ("u", speeds),
-                      ("gain_per_s", _GAIN), ("hold_s", _HOLD)], tag="plan"),
+        command,
+        plan,
         Event,
-        Reference,  # the Fly-Crane's load pose (the ROS 2 bridge's goal, docs/ros2.md), every layout's
+        Reference,  # a load pose (the ROS 2 bridge's goal, docs/ros2.md), every layout's
     )
 
 
-_DEFAULT = _Schema(DEFAULT_LAYOUT, (Truth, Measurement, Command, Plan, Event, Reference))
-_SCHEMAS: dict[WireLayout, _Schema] = {DEFAULT_LAYOUT: _DEFAULT}
+_SCHEMAS: dict[WireLayout, _Schema] = {}
+_DEFAULT: list[WireLayout] = []  # the default layout, once installed
+
+
+def install_default_layout(layout: WireLayout) -> None:
+    """Make ``layout`` the one a call that names none uses (:mod:`plant.system` installs its
+    default system's; installing another one later is refused: every message of a process that
+    names no layout must have the same sizes)."""
+    if _DEFAULT and _DEFAULT[0] != layout:
+        raise ValueError(f"transport.codec: the default wire layout is installed already ({_DEFAULT[0].n_q} "
+                         f"coordinates, agents {_DEFAULT[0].agents}); pass the run's layout instead")
+    _schema_of(layout)
+    _DEFAULT[:] = [layout]
+
+
+def _default_schema() -> _Schema:
+    if not _DEFAULT:
+        raise RuntimeError("transport.codec: no default wire layout: import skytow.plant (its system registry "
+                           "installs the default system's) or pass the run's layout (System.wire_layout())")
+    return _SCHEMAS[_DEFAULT[0]]
+
+
+# The default layout's tables by name (the bus recording's schemas, results/busrecord.py; the docs).
+_DEFAULT_NAMES = {"Truth": "truth", "Measurement": "measurement", "Command": "command", "Plan": "plan"}
+
+
+def __getattr__(name: str):
+    """``DEFAULT_LAYOUT``, ``KINDS`` (read-only: kind -> {payload field name -> its
+    ``msgspec.inspect`` type}, in wire order, printed by :func:`describe_kinds`) and the Structs
+    ``Truth``, ``Measurement``, ``Command``, ``Plan``: the default layout's."""
+    if name == "DEFAULT_LAYOUT":
+        return _default_schema().layout
+    if name == "KINDS":
+        return _default_schema().kinds
+    if name in _DEFAULT_NAMES:
+        return _default_schema().structs[_DEFAULT_NAMES[name]]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _schema_of(layout: WireLayout | None) -> _Schema:
     if layout is None:
-        return _DEFAULT
+        return _default_schema()
     found = _SCHEMAS.get(layout)
     if found is None:
         if len(layout.q_bounds) != layout.n_q or len(layout.q_names) != layout.n_q:
@@ -323,17 +334,13 @@ def _schema_of(layout: WireLayout | None) -> _Schema:
     return found
 
 
-_STRUCTS, _INFO, KINDS = _DEFAULT.structs, _DEFAULT.info, _DEFAULT.kinds
-"""``KINDS``: read-only view of the kinds table: kind -> {payload field name -> its ``msgspec.inspect``
-type}, in wire order (printed by :func:`describe_kinds`), the default layout's."""
-_UNION, _DECODER = _DEFAULT.union, _DEFAULT.decoder
 _ENCODER = msgspec.msgpack.Encoder()
 _MSGSPEC_ERRORS = (msgspec.ValidationError, msgspec.DecodeError)
 
 
-def describe_kinds() -> str:
+def describe_kinds(layout: WireLayout | None = None) -> str:
     """The kinds table as text, one ``kind.field: spec`` line per field (for docs)."""
-    return "\n".join(f"{kind}.{name}: {_describe(info)}" for kind, fields in KINDS.items()
+    return "\n".join(f"{kind}.{name}: {_describe(info)}" for kind, fields in _schema_of(layout).kinds.items()
                      for name, info in fields.items())
 
 
@@ -473,8 +480,6 @@ def encode_outgoing(kind: str, *, sender: str, seq: int, t_s: float, deliver_s: 
     return encode(make_message(kind, sender=sender, seq=seq, t_s=t_s, deliver_s=deliver_s, body=body, layout=layout))
 
 
-_WIRE_ORDER = _DEFAULT.wire_order
-
 
 def encode(msg: Mapping[str, Any] | Message, layout: WireLayout | None = None) -> bytes:
     """Validate a message (a flat map with ``v``, or a Message) and pack it to msgpack bytes."""
@@ -542,9 +547,9 @@ def validate_fields(msg: Mapping[str, Any], layout: WireLayout | None = None) ->
     non_str_keys = [key for key in msg if not isinstance(key, str)]
     if non_str_keys:
         raise CodecError("malformed", f"message: expected str keys, got {non_str_keys[0]!r}")
-    kind = _check_version_and_kind(msg)
-    _check_field_set(kind, msg)
     table = _schema_of(layout)
+    kind = _check_version_and_kind(msg, table.kinds)
+    _check_field_set(kind, msg, table.kinds)
     fields = table.info[kind]
     sender = _check(f"{kind}.sender", msg["sender"], fields["sender"])
     seq = _check(f"{kind}.seq", msg["seq"], fields["seq"])
@@ -556,21 +561,21 @@ def validate_fields(msg: Mapping[str, Any], layout: WireLayout | None = None) ->
     return Message(kind, sender, seq, t_s, deliver_s, MappingProxyType(body))
 
 
-def _check_version_and_kind(msg: Mapping[str, Any]) -> str:
+def _check_version_and_kind(msg: Mapping[str, Any], kinds: Mapping[str, Any]) -> str:
     version = msg.get("v")
     if not _is_int(version) or int(version) != SCHEMA_VERSION:
         why = RETIRED_VERSIONS.get(int(version)) if _is_int(version) else None
         hint = f" ({why}); run every node from the same skytow build" if why else ""
         raise CodecError("version", f"message.v: expected schema version {SCHEMA_VERSION}, got {version!r}{hint}")
     kind = msg.get("kind")
-    if not isinstance(kind, str) or kind not in KINDS:
+    if not isinstance(kind, str) or kind not in kinds:
         shown = kind[:80] if isinstance(kind, str) else kind
-        raise CodecError("kind", f"message.kind: expected one of {sorted(KINDS)}, got {shown!r}")
+        raise CodecError("kind", f"message.kind: expected one of {sorted(kinds)}, got {shown!r}")
     return kind
 
 
-def _check_field_set(kind: str, msg: Mapping[str, Any]) -> None:
-    expected = set(HEADER_FIELDS) | set(KINDS[kind])
+def _check_field_set(kind: str, msg: Mapping[str, Any], kinds: Mapping[str, Any]) -> None:
+    expected = set(HEADER_FIELDS) | set(kinds[kind])
     missing = sorted(expected - set(msg))
     if missing:
         raise CodecError("field", f"{kind}: missing fields {missing}; a {kind} needs {sorted(expected)}")

@@ -24,7 +24,8 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Mapping
 
-ROBOTS = (1, 2, 3)
+from skytow.transport import codec
+
 ROS2_BRIDGE = "ros2-bridge"
 STRATEGIES = ("offline", "online")
 
@@ -64,8 +65,8 @@ class NodeSpec:
 class StreamGraph:
     """The nodes and streams of a run (module docstring); checked whole when built."""
 
-    def __init__(self, nodes: tuple[NodeSpec, ...], streams: tuple[Stream, ...], agents: tuple[int, ...] = ROBOTS):
-        self.agents = tuple(agents)
+    def __init__(self, nodes: tuple[NodeSpec, ...], streams: tuple[Stream, ...], agents: tuple[int, ...] | None = None):
+        self.agents = default_agents() if agents is None else tuple(agents)
         self.nodes = MappingProxyType({node.name: node for node in nodes})
         self.streams = MappingProxyType({stream.key: stream for stream in streams})
         self._check()
@@ -127,7 +128,7 @@ class StreamGraph:
         return tuple(key for key, stream in self.streams.items() if stream.wireless)
 
     def robot_commands(self) -> tuple[str, ...]:
-        """The streams the plant applies, one per agent (robot 1, 2, 3 for the paper's system)."""
+        """The streams the plant applies, one per agent of the graph's system."""
         return tuple(f"command/robot/{i}" for i in self.agents)
 
 
@@ -135,10 +136,17 @@ def agent_name(robot: int) -> str:
     return f"agent-{robot}"
 
 
-def graph_for(agents: tuple[int, ...] = ROBOTS) -> StreamGraph:
-    """The stream graph of a run whose agents are ``agents`` (the system's, :mod:`plant.system`):
-    one ``agent-<i>`` node and one ``command/robot/<i>`` stream per agent. Built once per agent set."""
-    agents = tuple(agents)
+def default_agents() -> tuple[int, ...]:
+    """The agents of a graph built with none named: the default wire layout's (the transport
+    layer names no system: :mod:`plant.system`'s registry installs its default system's)."""
+    return codec.DEFAULT_LAYOUT.agents
+
+
+def graph_for(agents: tuple[int, ...] | None = None) -> StreamGraph:
+    """The stream graph of a run whose agents are ``agents`` (the system's, :mod:`plant.system`;
+    none: :func:`default_agents`): one ``agent-<i>`` node and one ``command/robot/<i>`` stream per
+    agent. Built once per agent set."""
+    agents = default_agents() if agents is None else tuple(agents)
     graph = _GRAPHS.get(agents)
     if graph is None:
         graph = _GRAPHS[agents] = _build_graph(agents)
@@ -185,4 +193,13 @@ def _build_graph(agents: tuple[int, ...]) -> StreamGraph:
 
 
 _GRAPHS: dict[tuple[int, ...], StreamGraph] = {}
-GRAPH = graph_for(ROBOTS)
+
+
+def __getattr__(name: str):
+    """``GRAPH``, the default system's graph (:func:`graph_for` of :func:`default_agents`), and
+    ``ROBOTS``, its agents."""
+    if name == "GRAPH":
+        return graph_for()
+    if name == "ROBOTS":
+        return default_agents()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

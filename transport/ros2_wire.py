@@ -210,7 +210,7 @@ class Topic:
     msgtype: str
 
 
-def topics(robots=(1, 2, 3)) -> tuple[Topic, ...]:
+def topics(robots: tuple[int, ...]) -> tuple[Topic, ...]:
     """What the bridge publishes (docs/ros2.md)."""
     return (Topic("/skytow/load/pose", POSE),
             *(Topic(f"/skytow/robot_{i}/cmd_vel", TWIST) for i in robots),
