@@ -10,6 +10,11 @@ key: it enters only ``k* = tau_o_bar(mu) / T`` (22), which is computed from ``mu
 time. A stored estimate is the same bits as a computed one (JSON keeps a float's shortest
 repr, which reads back exactly), so nothing downstream can tell them apart.
 
+Another system's (:mod:`plant.system`: ``cdpr6``, ``camera4``) design,
+:func:`agents.gain.estimate_mu_system`, is kept the same way (:func:`estimate_mu_system`), keyed by
+its kind, ``q^r``, the ball, the samples, the seed, and the code of the estimate, of the system's
+own module (its geometry is there) and of the seam under it.
+
 Clear the cache by removing the folder (``rm -r ~/.cache/skytow``); set ``SKYTOW_NO_CACHE=1``
 to neither read nor write it. A folder that cannot be written, or a file that does not parse
 or does not match its key, is passed over: the estimate is then computed as without a cache.
@@ -20,6 +25,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
 import threading
 import time
 from pathlib import Path
@@ -55,9 +61,9 @@ def cache_dir() -> Path:
     return (Path(xdg) if xdg else Path.home() / ".cache") / "skytow"
 
 
-def _code_digest() -> str:
+def _code_digest(sources=_SOURCES) -> str:
     digest = hashlib.sha256()
-    for path in _SOURCES:
+    for path in sources:
         digest.update(path.read_bytes())
     digest.update(np.__version__.encode())
     return digest.hexdigest()
@@ -68,6 +74,16 @@ def inputs(model: FlyCrane, q_ref, *, radius: float, samples: int, seed: int) ->
     return {"format": FORMAT, "edge_m": float(model.edge_m), "cable_m": float(model.cable_m),
             "q_ref": [float(v) for v in np.asarray(q_ref, dtype=float)], "radius": float(radius),
             "samples": int(samples), "seed": int(seed), "code": _code_digest()}
+
+
+def system_inputs(system, q_ref, *, radius: float, samples: int, seed: int) -> dict:
+    """Everything another system's ``mu_hat`` depends on (:func:`estimate_mu_system`), as the
+    JSON the key is the hash of: ``h`` is the system's module (its geometry and kinematics) over
+    the seam (``plant/system.py``), so their code is in the key with the estimate's."""
+    sources = (Path(gain.__file__), Path(sys.modules[type(system).__module__].__file__),
+               Path(__file__).resolve().parents[1] / "plant" / "system.py")
+    return {"format": FORMAT, "kind": system.kind, "q_ref": [float(v) for v in np.asarray(q_ref, dtype=float)],
+            "radius": float(radius), "samples": int(samples), "seed": int(seed), "code": _code_digest(sources)}
 
 
 def key(content: dict) -> str:
@@ -113,18 +129,36 @@ def estimate_mu(model: FlyCrane, q_ref, *, radius: float, samples: int, seed: in
     """:func:`agents.gain.estimate_mu`, from the cache when it holds these inputs (module
     docstring). The estimate returned is the stored one, except ``elapsed_s``: what it took
     now (the lookup, or the computation)."""
-    if not enabled():
+    def compute():
         return gain.estimate_mu(model, q_ref, radius=radius, samples=samples, seed=seed, progress=progress)
+
+    if not enabled():
+        return compute()
+    return _cached(inputs(model, q_ref, radius=radius, samples=samples, seed=seed), compute)
+
+
+def estimate_mu_system(system, q_ref, *, radius: float, samples: int, seed: int = 0,
+                       progress: Callable[[int, int], None] | None = None) -> gain.MuEstimate:
+    """:func:`agents.gain.estimate_mu_system` (a :mod:`plant.system` system's design), from the
+    cache as :func:`estimate_mu` (keyed by :func:`system_inputs`)."""
+    def compute():
+        return gain.estimate_mu_system(system, q_ref, radius=radius, samples=samples, seed=seed, progress=progress)
+
+    if not enabled():
+        return compute()
+    return _cached(system_inputs(system, q_ref, radius=radius, samples=samples, seed=seed), compute)
+
+
+def _cached(content: dict, compute: Callable[[], gain.MuEstimate]) -> gain.MuEstimate:
     start = time.perf_counter()
-    content = inputs(model, q_ref, radius=radius, samples=samples, seed=seed)
     path = path_for(content)
     found = _read(path, content)
     if found is not None:
         return gain.MuEstimate(**{**found.__dict__, "elapsed_s": time.perf_counter() - start})
-    estimate = gain.estimate_mu(model, q_ref, radius=radius, samples=samples, seed=seed, progress=progress)
+    estimate = compute()
     stored = _write(path, content, estimate)
     with _lock:
-        _computed.append({"radius": float(radius), "samples": int(samples), "seed": int(seed),
+        _computed.append({"radius": content["radius"], "samples": content["samples"], "seed": content["seed"],
                           "elapsed_s": estimate.elapsed_s, "path": str(path) if stored else None})
     return gain.MuEstimate(**{**estimate.__dict__, "elapsed_s": time.perf_counter() - start})
 

@@ -171,7 +171,9 @@ class CommandPredictor:
         """Whether ``x`` (``A`` there ``jacobian_x``, to rounding) is on the branch of ``q``."""
         if jacobian_q is None:
             jacobian_q = self.model.positions_and_jacobian_single(q)[1]
-        start, end = branch_signature(q, jacobian_q), branch_signature(x, jacobian_x)
+        # The Fly-Crane's model signs det A_q and cos(phi) cos(theta); another system names its own.
+        signature = getattr(self.model, "branch_signature", branch_signature)
+        start, end = signature(q, jacobian_q), signature(x, jacobian_x)
         return all((a > 0.0) == (b > 0.0) for a, b in zip(start, end))
 
     def _forget_before(self, t_s: float) -> None:

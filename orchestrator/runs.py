@@ -404,8 +404,19 @@ def run_command(args: RunOptions) -> int:
     return status
 
 
+def _ros2_systems(args: RunOptions, paths) -> None:
+    """--ros2 bridges the Fly-Crane's topics (a load pose, three robots: docs/ros2.md): refuse
+    another system's scenario before anything starts."""
+    for path in paths if args.ros2 else ():
+        kind = scenarios.load(path).system.kind
+        if kind != "flycrane":
+            raise ScenarioError(f"--ros2: the ROS 2 bridge's topics are the Fly-Crane's (its load pose and three "
+                                f"robots, docs/ros2.md); {Path(path).name} is a {kind}: run it without --ros2")
+
+
 def _run_command(args: RunOptions) -> int:
     paths = _scenario_paths(args)
+    _ros2_systems(args, paths)
     from skytow.results.pathcheck import require_feasible
 
     for path in paths:

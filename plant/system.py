@@ -117,6 +117,12 @@ class System:
         rows = self.agent_rows(agent)
         return p[rows], jac[rows]
 
+    def branch_signature(self, q, jacobian) -> tuple[float, ...]:
+        """Numbers whose signs name the branch of ``h^-1`` that ``q`` (``A_q`` there
+        ``jacobian``) is on: a prediction (agents.predict) that changes one left the branch.
+        A square system's default: ``(det A_q,)``."""
+        return (float(np.linalg.det(jacobian)),)
+
     def sigma_min(self, q) -> float:
         """Smallest singular value of ``A_q`` (distance to a singularity)."""
         return float(np.linalg.svd(self.model.jacobian(q), compute_uv=False)[-1])

@@ -118,11 +118,10 @@ def _estimate(edge_m, cable_m, load_mass_kg, q_ref, radius, samples, seed):
 
 @functools.lru_cache(maxsize=16)
 def _estimate_system(kind, edge_m, cable_m, load_mass_kg, q_ref, radius, samples, seed):
-    from skytow.agents.gain import estimate_mu_system
     from skytow.plant.system import make_system
 
     system = make_system(kind, edge_m=edge_m, cable_m=cable_m, load_mass_kg=load_mass_kg)
-    return estimate_mu_system(system, list(q_ref), radius=radius, samples=samples, seed=seed)
+    return design_cache.estimate_mu_system(system, list(q_ref), radius=radius, samples=samples, seed=seed)  # on disk
 
 
 def design_gain(scenario: Scenario, *, progress: Callable[[int, int], None] | None = None) -> GainDesign:

@@ -6,6 +6,7 @@ codec without the registry is told to pass its run's layout."""
 from __future__ import annotations
 
 import hashlib
+import json
 import re
 import subprocess
 import sys
@@ -97,3 +98,34 @@ def test_the_codec_alone_asks_for_a_layout_until_the_registry_installs_one():
     assert done.returncode == 0, done.stderr[-2000:]
     assert "refused: transport.codec: no default wire layout: import skytow.plant" in done.stdout
     assert "installed 9 (1, 2, 3)" in done.stdout
+
+
+# -- the gain design of another system is cached on disk as the Fly-Crane's is -------------------
+
+
+@pytest.mark.parametrize("kind, radius", [("camera4", 7.0), ("cdpr6", 0.36)])
+def test_another_systems_gain_design_is_cached_by_content(tmp_path, monkeypatch, kind, radius):
+    from skytow.agents import design_cache, gain
+
+    monkeypatch.setenv(design_cache.CACHE_DIR_ENV, str(tmp_path))
+    monkeypatch.delenv(design_cache.NO_CACHE_ENV, raising=False)
+    design_cache.take_computed()
+    system = make_system(kind)
+    q_ref, options = system.q_ref_default(), {"radius": radius, "samples": 30, "seed": 0}
+    direct = gain.estimate_mu_system(system, q_ref, **options)
+    first = design_cache.estimate_mu_system(system, q_ref, **options)
+    assert [item["samples"] for item in design_cache.take_computed()] == [30]
+    second = design_cache.estimate_mu_system(make_system(kind), q_ref, **options)
+    assert design_cache.take_computed() == []  # read from the file
+    for estimate in (first, second):
+        assert estimate.mu_hat.hex() == direct.mu_hat.hex()
+        assert estimate.e_h_at_max.tobytes() == direct.e_h_at_max.tobytes()
+    stored = json.loads(next((tmp_path / design_cache.SUBFOLDER).glob("*.json")).read_text())
+    assert stored["inputs"]["kind"] == kind and stored["estimate"]["mu_hat"] == direct.mu_hat
+    for change in ({"radius": radius * 1.01}, {"seed": 1}):  # every input is in the key
+        design_cache.estimate_mu_system(system, q_ref, **(options | change))
+    design_cache.estimate_mu_system(system, q_ref + 1e-3, **options)
+    assert len(design_cache.take_computed()) == 3
+    monkeypatch.setenv(design_cache.NO_CACHE_ENV, "1")
+    design_cache.estimate_mu_system(system, q_ref, **options)
+    assert design_cache.take_computed() == []  # computed, neither read nor recorded as cached
