@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -306,7 +307,7 @@ def cmd_access(args) -> int:
             raise ScenarioError(f"--owner: expected UID:GID in digits, like 1000:1000, got {args.owner!r}")
         owner = (int(uid), int(gid))
     written = write_compose_access(args.directory, new_passwords=args.new_passwords, volume=args.compose_volume,
-                                   owner=owner)
+                                   owner=owner, system=args.system)
     if args.compose_volume:
         return 0
     for path in written:
@@ -542,6 +543,9 @@ def parser() -> argparse.ArgumentParser:
                         help="write DIR as docker-compose.yml's secrets volume (its 'secrets' service, as root): "
                              "each service's file readable by that service's user only")
     access.add_argument("--owner", metavar="UID:GID", help="with --compose-volume: the orchestrator's user")
+    access.add_argument("--system", choices=("flycrane", "cdpr6"), default=os.environ.get("SKYTOW_SYSTEM") or None,
+                        help="the nodes of this system's runs (default $SKYTOW_SYSTEM, else the Fly-Crane's): cdpr6 "
+                             "adds agent-4..6 (docker-compose.cdpr6.yml)")
     access.set_defaults(func=cmd_access)
 
     bench = command("bench", "the performance figures, each against its baseline (README, Performance)")

@@ -72,6 +72,16 @@ VOLUME_ROUTER_DIR = "router"
 VOLUME_DICTIONARY_PATH = "/secrets/router/auth.txt"
 SERVICE_UIDS = {"plant": 10001, "sensor": 10002, "planner": 10003, "agent-1": 10004, "agent-2": 10005,
                 "agent-3": 10006}
+# An agent beyond the Fly-Crane's three (docker-compose.cdpr6.yml: agent-4..6) runs as 10003 + i.
+AGENT_UID_BASE = 10003
+
+
+def service_uid(name: str) -> int:
+    """The uid a node service's container runs as (its secret file's owner); 0 for none."""
+    if name in SERVICE_UIDS:
+        return SERVICE_UIDS[name]
+    prefix, _, index = name.partition("-")
+    return AGENT_UID_BASE + int(index) if prefix == "agent" and index.isdigit() and int(index) > 0 else 0
 
 
 class PlanBoard:
@@ -156,32 +166,39 @@ class PlanBoard:
 
 
 # -- access control under compose ------------------------------------------------------------
-def compose_streams() -> tuple[dict[str, tuple[str, ...]], dict[str, tuple[str, ...]]]:
-    """Node -> the streams it puts on, and subscribes to, in either strategy."""
-    names = [name for name in GRAPH.all_node_names() if GRAPH.node(name).strategies]  # not the ROS 2 bridge
-    return ({name: GRAPH.node(name).publishes for name in names}, {name: GRAPH.node(name).subscribes for name in names})
+def compose_streams(system: str | None = None) -> tuple[dict[str, tuple[str, ...]], dict[str, tuple[str, ...]]]:
+    """Node -> the streams it puts on, and subscribes to, in either strategy, in a run of the
+    system ``system`` (a ``[system] kind``; None: the default system's graph)."""
+    from skytow.plant.system import system_class
+    from skytow.transport.graph import graph_for
+
+    graph = GRAPH if system is None else graph_for(system_class(system).agents)
+    names = [name for name in graph.all_node_names() if graph.node(name).strategies]  # not the ROS 2 bridge
+    return ({name: graph.node(name).publishes for name in names}, {name: graph.node(name).subscribes for name in names})
 
 
 def write_compose_access(directory: str | Path, *, new_passwords: bool = False,
                          dictionary_path: str = ROUTER_DICTIONARY_PATH, volume: bool = False,
-                         owner: tuple[int, int] | None = None) -> list[Path]:
+                         owner: tuple[int, int] | None = None, system: str | None = None) -> list[Path]:
     """The secure compose deployment's files in ``directory`` (module docstring); the paths.
 
     Passwords already in ``directory``'s dictionary are kept unless ``new_passwords``; the
     router config names the dictionary by its path inside the router container. With
     ``volume`` (the ``secrets`` service, as root) the router's files go in ``router/`` (mode
     0700) and each ``<service>.env`` is made read-only for that service's user
-    (:data:`SERVICE_UIDS`; the orchestrator's for ``owner``, uid and gid).
+    (:func:`service_uid`; the orchestrator's for ``owner``, uid and gid). ``system`` (a
+    ``[system] kind``, None: the default system) says which nodes there are: ``cdpr6`` adds
+    agent-4..6 (docker-compose.cdpr6.yml); a node the kept dictionary lacks gets a new password.
     """
     if volume:
-        return _write_volume(Path(directory), new_passwords=new_passwords, owner=owner)
+        return _write_volume(Path(directory), new_passwords=new_passwords, owner=owner, system=system)
     directory = Path(directory)
-    publications, subscriptions = compose_streams()
+    publications, subscriptions = compose_streams(system)
     dictionary = directory / DICTIONARY_NAME
+    access = Access.generate(publications, subscriptions, plan_board=True)
     if dictionary.exists() and not new_passwords:
-        access = Access.from_dictionary(dictionary, publications, subscriptions, plan_board=True)
-    else:
-        access = Access.generate(publications, subscriptions, plan_board=True)
+        kept = Access.from_dictionary(dictionary, {}, {}, plan_board=True).passwords
+        access = Access({**access.passwords, **kept}, publications, subscriptions, plan_board=True)
     directory.mkdir(parents=True, exist_ok=True)
     (directory / ".gitignore").write_text("# Secrets written by 'skytow access': never commit them.\n*\n")
     written = [access.write_dictionary(dictionary)]
@@ -193,7 +210,8 @@ def write_compose_access(directory: str | Path, *, new_passwords: bool = False,
     return written
 
 
-def _write_volume(directory: Path, *, new_passwords: bool, owner: tuple[int, int] | None) -> list[Path]:
+def _write_volume(directory: Path, *, new_passwords: bool, owner: tuple[int, int] | None,
+                  system: str | None = None) -> list[Path]:
     """The secrets volume, each file replaced atomically (the router may be reading its
     configuration from an earlier start while this runs)."""
     router = directory / VOLUME_ROUTER_DIR
@@ -207,9 +225,10 @@ def _write_volume(directory: Path, *, new_passwords: bool, owner: tuple[int, int
     os.chmod(router, 0o700)
     directory.chmod(0o755)
     written = []
-    for path in write_compose_access(staging, new_passwords=new_passwords, dictionary_path=VOLUME_DICTIONARY_PATH):
+    for path in write_compose_access(staging, new_passwords=new_passwords, dictionary_path=VOLUME_DICTIONARY_PATH,
+                                     system=system):
         if path.suffix == ".env":  # the services' files live beside the router's folder, not in it
-            uid, gid = owner if path.stem == ORCHESTRATOR and owner else (SERVICE_UIDS.get(path.stem, 0),) * 2
+            uid, gid = owner if path.stem == ORCHESTRATOR and owner else (service_uid(path.stem),) * 2
             os.chown(path, uid, gid)
             os.chmod(path, 0o400)
             target = directory / path.name
