@@ -327,6 +327,16 @@ def _mu_batch_with_branches(model: FlyCrane, q_ref: np.ndarray,
     return best, best_tau, failed, left, note
 
 
+def _design_inputs(radius: float, samples: int, q_ref) -> tuple[float, np.ndarray]:
+    """(19)'s inputs checked (a positive radius, a positive whole number of samples): the start
+    time and ``q_ref`` as an array."""
+    if not (np.isfinite(radius) and radius > 0):
+        raise ValueError(f"radius: expected a positive number, got {radius!r}")
+    if int(samples) != samples or samples < 1:
+        raise ValueError(f"samples: expected a positive integer, got {samples!r}")
+    return time.perf_counter(), np.asarray(q_ref, dtype=float)
+
+
 def estimate_mu(
     model: FlyCrane,
     q_ref,
@@ -340,12 +350,7 @@ def estimate_mu(
 
     ``progress(done, total)`` is called after each block of samples.
     """
-    if not (np.isfinite(radius) and radius > 0):
-        raise ValueError(f"radius: expected a positive number, got {radius!r}")
-    if int(samples) != samples or samples < 1:
-        raise ValueError(f"samples: expected a positive integer, got {samples!r}")
-    start = time.perf_counter()
-    q_ref = np.asarray(q_ref, dtype=float)
+    start, q_ref = _design_inputs(radius, samples, q_ref)
     points = sample_ball(radius, int(samples), int(seed))
     best, best_tau, failed, left, note = np.zeros(0), np.zeros(0), 0, 0, ""
     chunk = MU_CHUNK
@@ -412,12 +417,7 @@ def estimate_mu_system(system, q_ref, *, radius: float, samples: int, seed: int 
     the ``n_q``-ball ``B_radius(q_ref)``, the Euclidean norm of ``q`` (docs/systems.md says why
     for the non-square camera). The Fly-Crane's own :func:`estimate_mu` is the same definition
     with its star-structured batch (its digits are the paper's)."""
-    if not (np.isfinite(radius) and radius > 0):
-        raise ValueError(f"radius: expected a positive number, got {radius!r}")
-    if int(samples) != samples or samples < 1:
-        raise ValueError(f"samples: expected a positive integer, got {samples!r}")
-    start = time.perf_counter()
-    q_ref = np.asarray(q_ref, dtype=float)
+    start, q_ref = _design_inputs(radius, samples, q_ref)
     points = sample_ball(radius, int(samples), int(seed), dim=len(q_ref))
     best, best_tau, failed = [], [], 0
     for first in range(0, len(points), MU_CHUNK):

@@ -83,6 +83,34 @@ def branch_signature(q: np.ndarray, jacobian: np.ndarray) -> tuple[float, float]
     return float(np.linalg.det(jacobian)), math.cos(float(q[6])) * math.cos(float(q[7]))
 
 
+def newton_solve(positions_and_jacobian, p: np.ndarray, q0: np.ndarray, *, context: str = "",
+                 name: str = "inverse kinematics") -> np.ndarray:
+    """Newton's method for ``h(q) = p`` from ``q0`` (no continuation), ``h`` and ``A_q`` from
+    ``positions_and_jacobian(q, with_jacobian=...)``; :class:`KinematicsError` names ``name``
+    and ``context`` when the Jacobian is singular or it does not converge. The Fly-Crane's
+    (:meth:`FlyCrane.newton`) and every square system's (:class:`plant.system.SquareContinuation`)."""
+    q = np.array(q0, dtype=float)
+    for _ in range(IK_MAX_ITERATIONS):
+        position, jac = positions_and_jacobian(q)
+        residual = position - p
+        converged = np.max(np.abs(residual)) <= IK_TOLERANCE_M
+        try:
+            q -= np.linalg.solve(jac, residual)
+        except np.linalg.LinAlgError as error:
+            raise KinematicsError(f"{name} ({context}): singular Jacobian at q={q.tolist()}") from error
+        if converged:
+            # One more step after convergence polishes q to rounding level, so that
+            # motions far below the tolerance (the last samples of a converging run)
+            # still move q instead of stalling at the tolerance.
+            return q
+    position = positions_and_jacobian(q, with_jacobian=False)[0]
+    raise KinematicsError(
+        f"{name} ({context}) did not converge in {IK_MAX_ITERATIONS} Newton "
+        f"iterations: residual {np.max(np.abs(position - p)):.3g} m at q={q.tolist()}; "
+        "the target is probably near a singularity or out of reach"
+    )
+
+
 def leaving_robot(p_from: np.ndarray, p_to: np.ndarray) -> int:
     """The robot (1..3) that moves farthest from ``p_from`` to ``p_to`` (shape (9,))."""
     moves = np.abs(np.asarray(p_to, dtype=float) - np.asarray(p_from, dtype=float)).reshape(N_ROBOTS, 3)
@@ -284,28 +312,7 @@ class FlyCrane:
 
     def newton(self, p: np.ndarray, q0: np.ndarray, *, context: str = "") -> np.ndarray:
         """Newton's method for ``h(q) = p`` from ``q0`` (no continuation)."""
-        q = q0.copy()
-        for _ in range(IK_MAX_ITERATIONS):
-            position, jac = self.positions_and_jacobian_single(q)
-            residual = position - p
-            converged = np.max(np.abs(residual)) <= IK_TOLERANCE_M
-            try:
-                q -= np.linalg.solve(jac, residual)
-            except np.linalg.LinAlgError as error:
-                raise KinematicsError(
-                    f"inverse kinematics ({context}): singular Jacobian at q={q.tolist()}"
-                ) from error
-            if converged:
-                # One more step after convergence polishes q to rounding level, so that
-                # motions far below the tolerance (the last samples of a converging run)
-                # still move q instead of stalling at the tolerance.
-                return q
-        position = self.positions_and_jacobian_single(q, with_jacobian=False)[0]
-        raise KinematicsError(
-            f"inverse kinematics ({context}) did not converge in {IK_MAX_ITERATIONS} Newton "
-            f"iterations: residual {np.max(np.abs(position - p)):.3g} m at q={q.tolist()}; "
-            "the target is probably near a singularity or out of reach"
-        )
+        return newton_solve(self.positions_and_jacobian_single, p, q0, context=context)
 
     # -- statics ------------------------------------------------------------------------
     def cable_tensions(self, q) -> np.ndarray:

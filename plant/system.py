@@ -29,7 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from skytow.plant.model import IK_CONTINUATION_STEP_M, IK_MAX_ITERATIONS, IK_MAX_JUMP, IK_TOLERANCE_M, KinematicsError
+from skytow.plant.model import (IK_CONTINUATION_STEP_M, IK_MAX_ITERATIONS, IK_MAX_JUMP, IK_TOLERANCE_M, KinematicsError,
+                                _as_vector, newton_solve)
 
 
 @dataclass(frozen=True)
@@ -187,12 +188,8 @@ class System:
     # -- helpers -------------------------------------------------------------------------
     @staticmethod
     def vector(name: str, value, length: int) -> np.ndarray:
-        array = np.asarray(value, dtype=float)
-        if array.shape != (length,):
-            raise ValueError(f"{name}: expected shape ({length},), got {array.shape}")
-        if not np.all(np.isfinite(array)):
-            raise ValueError(f"{name}: expected finite numbers, got {array.tolist()}")
-        return array
+        """``value`` as a float array of shape (length,), finite (a ValueError naming ``name``)."""
+        return _as_vector(name, value, length)
 
     def wire_layout(self):
         """The codec's vector sizes and bounds for a run of this system
@@ -243,22 +240,8 @@ class SquareContinuation:
         return q, converged
 
     def newton(self, p: np.ndarray, q0: np.ndarray, *, context: str = "") -> np.ndarray:
-        q = np.array(q0, dtype=float)
-        for _ in range(IK_MAX_ITERATIONS):
-            position, jac = self.positions_and_jacobian_single(q)
-            residual = position - p
-            converged = np.max(np.abs(residual)) <= IK_TOLERANCE_M
-            try:
-                q -= np.linalg.solve(jac, residual)
-            except np.linalg.LinAlgError as error:
-                raise KinematicsError(f"{self.kind} inverse kinematics ({context}): singular Jacobian at "
-                                      f"q={q.tolist()}") from error
-            if converged:
-                return q  # one more step polishes q to rounding level (as FlyCrane.newton)
-        position = self.positions_and_jacobian_single(q, with_jacobian=False)[0]
-        raise KinematicsError(
-            f"{self.kind} inverse kinematics ({context}) did not converge in {IK_MAX_ITERATIONS} Newton iterations: "
-            f"residual {np.max(np.abs(position - p)):.3g} m at q={q.tolist()}")
+        return newton_solve(self.positions_and_jacobian_single, p, q0, context=context,
+                            name=f"{self.kind} inverse kinematics")
 
 
 # kind -> (module, class). "cdpr" is the issue's spelling of "cdpr6".
