@@ -129,3 +129,20 @@ def test_another_systems_gain_design_is_cached_by_content(tmp_path, monkeypatch,
     monkeypatch.setenv(design_cache.NO_CACHE_ENV, "1")
     design_cache.estimate_mu_system(system, q_ref, **options)
     assert design_cache.take_computed() == []  # computed, neither read nor recorded as cached
+
+
+# -- delay prediction needs only h, A_q and the continued inverse: it works for the CDPR --------
+
+
+def test_prediction_makes_the_cdpr_online_gain_converge_at_half_a_period_of_latency(capsys):
+    from skytow.cli.main import main as skytow
+    from skytow.system.scenario import SCENARIO_DIR
+
+    def final(*options):
+        assert skytow(["simulate", str(SCENARIO_DIR / "cdpr6-far.toml"), "--strategy", "online", "--latency-ms", "5",
+                       "--periods", "30", "--json", *options]) == 0
+        return json.loads(capsys.readouterr().out)["error_norm"]
+
+    stalled, predicted = final(), final("--compensation", "predict")
+    assert stalled[-1] > 0.1  # applied on arrival, half a period late: the online gain stalls
+    assert predicted[-1] < 1e-12 and predicted[0] == stalled[0]
