@@ -42,7 +42,7 @@ import skytow.plant  # noqa: F401  (its system registry installs the default wir
 from skytow.transport import codec
 from skytow.transport.codec import CodecError, decode
 from skytow.transport.receipt import SequenceFilter, split_sender
-from skytow.transport.graph import GRAPH
+from skytow.transport.graph import GRAPH, graph_for
 
 JOURNAL_NAME = "bus.journal"
 MCAP_NAME = "bus.mcap"
@@ -146,8 +146,9 @@ GRANT_SCHEMA = {
 }
 
 
-def stream_kind(stream: str) -> str:
-    return EVENT_STREAM if stream == EVENT_STREAM else GRAPH.streams[stream].kind
+def stream_kind(stream: str, graph=None) -> str:
+    """The codec kind ``stream`` carries in ``graph`` (a part's; default the default system's)."""
+    return EVENT_STREAM if stream == EVENT_STREAM else (graph or GRAPH).streams[stream].kind
 
 
 def topic(scenario: str, strategy: str, stream: str) -> str:
@@ -161,6 +162,22 @@ def _delivery_order(key) -> tuple:
     return (key[3], key[0], key[1], key[2])
 
 
+def _system_of(header: dict[str, Any]):
+    """The part's system (:mod:`plant.system`; its scenario file names it), or None (the
+    default system's layout and graph) when the file is gone."""
+    from skytow.system.scenario import ScenarioError, load
+
+    try:
+        return load(header["scenario_file"]).system_model
+    except (KeyError, OSError, ScenarioError):
+        return None
+
+
+def _layout_of(header: dict[str, Any]):
+    system = _system_of(header)
+    return None if system is None else system.wire_layout()
+
+
 def part_events(journal: Path) -> tuple[dict[str, Any], list[tuple[str, int, dict]]]:
     """A part's header and its bus events ``(channel stream, log_time ns, event)``, from its
     journal; the grant channel's stream is :data:`GRANT_TOPIC`."""
@@ -170,12 +187,13 @@ def part_events(journal: Path) -> tuple[dict[str, Any], list[tuple[str, int, dic
     seen_copies: Counter = Counter()
     filters: dict[str, SequenceFilter] = defaultdict(SequenceFilter)
     delivered: dict[str, set] = defaultdict(set)
-    prefix = ""
+    prefix, layout = "", None
     for record in read_journal(journal):
         tag = record[0]
         if tag == "header":
             header = record[1]
             prefix = f"skytow/{header['part']}/"
+            layout = _layout_of(header)
         elif tag == "grant":
             _, step, t_s, until_s, node, keys = record
             events.append((GRANT_TOPIC, ns(t_s), {"step": step, "t_s": t_s, "until_s": until_s, "node": node,
@@ -204,7 +222,7 @@ def part_events(journal: Path) -> tuple[dict[str, Any], list[tuple[str, int, dic
                 key = tuple(key)
                 stream = key[0]
                 try:
-                    message = decode(data)
+                    message = decode(data, layout)
                 except CodecError:
                     message = None
                 base = (stream, key[1], key[2])
@@ -264,13 +282,15 @@ def write_mcap(path: Path, journals) -> Path:
 
         for journal in journals:
             header, events = part_events(journal)
+            system = _system_of(header)
+            graph = None if system is None else graph_for(system.agents)
             writer.add_metadata(PART_METADATA, {key: json.dumps(value) for key, value in header.items()})
             channels: dict[str, int] = {}
             for stream in sorted({stream for stream, _, _ in events}):
                 if stream == GRANT_TOPIC:
                     sid = schema_id("skytow.grant", GRANT_SCHEMA)
                 else:
-                    kind = stream_kind(stream)
+                    kind = stream_kind(stream, graph)
                     sid = schema_id(f"skytow.{kind}", message_schema(kind))
                 channels[stream] = writer.register_channel(
                     topic=topic(header["scenario"], header["strategy"], stream), message_encoding="json",

@@ -146,3 +146,18 @@ def test_prediction_makes_the_cdpr_online_gain_converge_at_half_a_period_of_late
     stalled, predicted = final(), final("--compensation", "predict")
     assert stalled[-1] > 0.1  # applied on arrival, half a period late: the online gain stalls
     assert predicted[-1] < 1e-12 and predicted[0] == stalled[0]
+
+
+@pytest.mark.live
+def test_a_cdpr_runs_bus_is_recorded_and_replays_bit_for_bit(tmp_path, capsys):
+    """--record-bus decodes each part's messages with its system's layout and graph (a six-agent
+    run's commands on command/robot/4..6), and skytow replay finds every node equal."""
+    from skytow.cli.main import main as skytow
+    from skytow.system.scenario import SCENARIO_DIR
+
+    assert skytow(["run", str(SCENARIO_DIR / "cdpr6-near.toml"), "--strategy", "offline", "--periods", "5",
+                   "--record-bus", "--quiet", "--out", str(tmp_path), "--run-id", "bus"]) == 0
+    capsys.readouterr()
+    assert skytow(["replay", str(tmp_path / "bus")]) == 0
+    out = capsys.readouterr().out
+    assert "8 of 8 nodes equal bit for bit" in out and "agent-6" in out, out[-2000:]
