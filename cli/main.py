@@ -306,6 +306,13 @@ def cmd_access(args) -> int:
         if not (uid.isdigit() and gid.isdigit()):
             raise ScenarioError(f"--owner: expected UID:GID in digits, like 1000:1000, got {args.owner!r}")
         owner = (int(uid), int(gid))
+    if args.system is not None:  # $SKYTOW_SYSTEM is not checked by argparse's choices
+        from skytow.plant.system import canonical_kind
+
+        try:
+            canonical_kind(args.system)
+        except ValueError as error:
+            raise ScenarioError(f"--system (or $SKYTOW_SYSTEM): {error}") from None
     written = write_compose_access(args.directory, new_passwords=args.new_passwords, volume=args.compose_volume,
                                    owner=owner, system=args.system)
     if args.compose_volume:
@@ -543,7 +550,9 @@ def parser() -> argparse.ArgumentParser:
                         help="write DIR as docker-compose.yml's secrets volume (its 'secrets' service, as root): "
                              "each service's file readable by that service's user only")
     access.add_argument("--owner", metavar="UID:GID", help="with --compose-volume: the orchestrator's user")
-    access.add_argument("--system", choices=("flycrane", "cdpr6"), default=os.environ.get("SKYTOW_SYSTEM") or None,
+    from skytow.plant.system import KINDS as SYSTEM_KINDS
+
+    access.add_argument("--system", choices=SYSTEM_KINDS, default=os.environ.get("SKYTOW_SYSTEM") or None,
                         help="the nodes of this system's runs (default $SKYTOW_SYSTEM, else the Fly-Crane's): cdpr6 "
                              "adds agent-4..6 (docker-compose.cdpr6.yml)")
     access.set_defaults(func=cmd_access)

@@ -100,3 +100,12 @@ def test_the_secrets_volume_gives_the_new_agents_their_own_files(tmp_path):
     for i in range(4, 7):
         stat = (tmp_path / f"agent-{i}.env").stat()
         assert (stat.st_uid, stat.st_mode & 0o777) == (10003 + i, 0o400), i
+
+
+def test_an_unknown_system_is_refused_naming_the_known_ones(tmp_path, monkeypatch, capsys):
+    from skytow.cli.main import main as skytow
+
+    monkeypatch.setenv("SKYTOW_SYSTEM", "hexapod")
+    assert skytow(["access", str(tmp_path)]) == 2
+    assert "$SKYTOW_SYSTEM): [system] kind: expected one of flycrane, cdpr6, camera4" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
