@@ -1,16 +1,18 @@
-# The six-cable parallel robot (`[system] kind = "cdpr6"`, docs/systems.md) under docker
-# compose: an override of docker-compose.yml that adds the winch agents 4..6 (the base file has
-# agent-1..3, the Fly-Crane's three), one service each, and tells the secrets service to write
-# their credentials and access rules (`skytow access --system cdpr6`, through SKYTOW_SYSTEM):
+# The cdpr6 system (`[system] kind = "cdpr6"`, docs/systems.md) under docker compose: an
+# override of docker-compose.yml that adds its agents agent-4..6 (the base file has
+# agent-1..3, the Fly-Crane's), one service each, and tells the secrets service to write their
+# credentials and access rules (`skytow access --system cdpr6`, through SKYTOW_SYSTEM).
+# Written by `skytow access --system cdpr6 --compose-override` (orchestrator/external.py):
+# regenerate it, do not edit it.
 #
 #   SKYTOW_SCENARIO=scenarios/cdpr6-far.toml docker compose -f docker-compose.yml -f docker-compose.cdpr6.yml run --build --rm orchestrator
 #
-# (or SKYTOW_SCENARIO=scenarios/cdpr6-near.toml). Each agent service is the base file's
-# agent-3 but for its index, its own user (10003 + i, orchestrator/external.py service_uid) and
-# its own secret file; the orchestrator waits for them as for the others. A secrets volume
-# written for the Fly-Crane is completed (agent-4..6 get new passwords, the others are kept).
-# With the secrets in a host folder (docker-compose.secure.yml) this file is not enough: that
-# override gives agent-1..3 their env files only.
+# Each agent service is the base file's agent-3 but for its index, its own user (10003 + i,
+# orchestrator/external.py service_uid) and its own secret file; the orchestrator waits for
+# them as for the others. A secrets volume written for the Fly-Crane is completed (the new
+# agents get new passwords, the others are kept). With the secrets in a host folder
+# (docker-compose.secure.yml) this file is not enough: that override gives agent-1..3 their env
+# files only.
 
 x-cdpr6-agent: &cdpr6-agent
   image: skytow:local

@@ -306,13 +306,26 @@ def cmd_access(args) -> int:
         if not (uid.isdigit() and gid.isdigit()):
             raise ScenarioError(f"--owner: expected UID:GID in digits, like 1000:1000, got {args.owner!r}")
         owner = (int(uid), int(gid))
-    if args.system is not None:  # $SKYTOW_SYSTEM is not checked by argparse's choices
-        from skytow.plant.system import canonical_kind
+    from skytow.plant.system import canonical_kind
 
+    if args.system is not None:  # $SKYTOW_SYSTEM is not checked by argparse's choices
         try:
             canonical_kind(args.system)
         except ValueError as error:
             raise ScenarioError(f"--system (or $SKYTOW_SYSTEM): {error}") from None
+    if args.compose_override:  # the override that runs the system's agents beyond docker-compose.yml's
+        from skytow.orchestrator.external import compose_override, compose_override_name
+
+        if args.system is None:
+            raise ScenarioError("--compose-override: name the system, --system KIND (or $SKYTOW_SYSTEM)")
+        try:
+            text = compose_override(args.system)
+        except ValueError as error:
+            raise ScenarioError(f"--compose-override: {error}") from None
+        path = Path(compose_override_name(canonical_kind(args.system)))
+        path.write_text(text)
+        print(f"wrote {path}\nthen: " + text.split("#   ", 1)[1].split("\n", 1)[0])
+        return 0
     written = write_compose_access(args.directory, new_passwords=args.new_passwords, volume=args.compose_volume,
                                    owner=owner, system=args.system)
     if args.compose_volume:
@@ -555,6 +568,9 @@ def parser() -> argparse.ArgumentParser:
     access.add_argument("--system", choices=SYSTEM_KINDS, default=os.environ.get("SKYTOW_SYSTEM") or None,
                         help="the nodes of this system's runs (default $SKYTOW_SYSTEM, else the Fly-Crane's): cdpr6 "
                              "adds agent-4..6 (docker-compose.cdpr6.yml)")
+    access.add_argument("--compose-override", action="store_true",
+                        help="write docker-compose.KIND.yml here instead: the services of the system's agents beyond "
+                             "docker-compose.yml's three, and say the command that runs it")
     access.set_defaults(func=cmd_access)
 
     bench = command("bench", "the performance figures, each against its baseline (README, Performance)")

@@ -177,6 +177,81 @@ def compose_streams(system: str | None = None) -> tuple[dict[str, tuple[str, ...
     return ({name: graph.node(name).publishes for name in names}, {name: graph.node(name).subscribes for name in names})
 
 
+_OVERRIDE_HEAD = """\
+# The {kind} system (`[system] kind = "{kind}"`, docs/systems.md) under docker compose: an
+# override of docker-compose.yml that adds its agents {names} (the base file has
+# {base}, the Fly-Crane's), one service each, and tells the secrets service to write their
+# credentials and access rules (`skytow access --system {kind}`, through SKYTOW_SYSTEM).
+# Written by `skytow access --system {kind} --compose-override` (orchestrator/external.py):
+# regenerate it, do not edit it.
+#
+#   SKYTOW_SCENARIO={scenario} docker compose -f docker-compose.yml -f {file} run --build --rm orchestrator
+#
+# Each agent service is the base file's {last} but for its index, its own user (10003 + i,
+# orchestrator/external.py service_uid) and its own secret file; the orchestrator waits for
+# them as for the others. A secrets volume written for the Fly-Crane is completed (the new
+# agents get new passwords, the others are kept). With the secrets in a host folder
+# (docker-compose.secure.yml) this file is not enough: that override gives {base} their env
+# files only.
+
+x-{kind}-agent: &{kind}-agent
+  image: skytow:local
+  depends_on:
+    secrets:
+      condition: service_healthy
+    router:
+      condition: service_started
+  volumes:
+    - secrets:/secrets:ro
+    - control:/control:ro
+  init: true
+  restart: "no"
+
+services:
+  secrets:
+    environment:
+      SKYTOW_SYSTEM: {kind}
+"""
+_OVERRIDE_AGENT = """
+  agent-{i}:
+    <<: *{kind}-agent
+    user: "{uid}:{uid}"
+    environment:
+      SKYTOW_ZENOH_ROUTER: tcp/router:7447
+      SKYTOW_ORCHESTRATOR_EXIT_FILE: /control/orchestrator-exit
+      PYTHONUNBUFFERED: "1"
+      SKYTOW_ZENOH_CREDENTIALS_FILE: /secrets/agent-{i}.env
+    command: skytow node agent --index {i} --external --run-id ${{SKYTOW_RUN_ID:-compose}}
+"""
+
+
+def compose_override_name(system: str) -> str:
+    return f"docker-compose.{system}.yml"
+
+
+def compose_override(system: str) -> str:
+    """The docker compose override that runs ``system`` (a ``[system] kind``): a service for each
+    of its agents beyond docker-compose.yml's (the default system's), the orchestrator waiting
+    for them, the secrets service told the system. ValueError for a system with no agent beyond."""
+    from skytow.plant.system import canonical_kind, system_class
+    from skytow.system.scenario import SCENARIO_DIR
+
+    kind = canonical_kind(system)
+    base = GRAPH.agents
+    extra = [i for i in system_class(kind).agents if i not in base]
+    if not extra:
+        raise ValueError(f"{kind}: docker-compose.yml has its agents already ({', '.join(map(str, base))}): "
+                         "no override is needed")
+    scenario = f"scenarios/{kind}-far.toml" if (SCENARIO_DIR / f"{kind}-far.toml").exists() else "<a scenario>"
+    names = (f"agent-{extra[0]}..{extra[-1]}" if len(extra) > 2 else " and ".join(f"agent-{i}" for i in extra))
+    text = _OVERRIDE_HEAD.format(kind=kind, names=names, base=f"agent-{base[0]}..{base[-1]}", scenario=scenario,
+                                 file=compose_override_name(kind), last=f"agent-{base[-1]}")
+    text += "".join(_OVERRIDE_AGENT.format(kind=kind, i=i, uid=service_uid(f"agent-{i}")) for i in extra)
+    text += "\n  orchestrator:\n    depends_on:\n" + "".join(
+        f"      agent-{i}:\n        condition: service_started\n" for i in extra)
+    return text
+
+
 def write_compose_access(directory: str | Path, *, new_passwords: bool = False,
                          dictionary_path: str = ROUTER_DICTIONARY_PATH, volume: bool = False,
                          owner: tuple[int, int] | None = None, system: str | None = None) -> list[Path]:

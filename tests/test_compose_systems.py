@@ -1,7 +1,8 @@
-"""docker-compose.cdpr6.yml without a Docker engine: it is valid Compose, merged over
-docker-compose.yml it has one agent service per winch of the six-cable robot, each the base
-file's agent but for its index, user and secret file, the orchestrator waits for all of them,
-and the secrets it asks for (`skytow access --system cdpr6`) are exactly those services'."""
+"""docker-compose.cdpr6.yml without a Docker engine: it is what `skytow access --system cdpr6
+--compose-override` writes, valid Compose, merged over docker-compose.yml it has one agent
+service per winch of the six-cable robot, each the base file's agent but for its index, user
+and secret file, the orchestrator waits for all of them, and the secrets it asks for (`skytow
+access --system cdpr6`) are exactly those services'. The camera's generated override likewise."""
 
 from __future__ import annotations
 
@@ -33,24 +34,50 @@ def _merge(base, override):
     return override
 
 
+def _override(kind: str) -> dict:
+    from skytow.orchestrator.external import compose_override
+
+    from ruamel.yaml import YAML
+
+    return YAML(typ="safe").load(compose_override(kind))
+
+
 @pytest.fixture(scope="module")
 def merged() -> dict:
     return _merge(_yaml(REPO / "docker-compose.yml"), _yaml(OVERRIDE))
 
 
-def test_the_override_matches_the_compose_specification():
+def test_the_shipped_override_is_the_generated_one(tmp_path, monkeypatch, capsys):
+    from skytow.cli.main import main as skytow
+
+    monkeypatch.chdir(tmp_path)
+    assert skytow(["access", "--system", "cdpr6", "--compose-override"]) == 0
+    assert (tmp_path / OVERRIDE.name).read_text() == OVERRIDE.read_text()
+    assert capsys.readouterr().out.splitlines()[-1] == (
+        "then: SKYTOW_SCENARIO=scenarios/cdpr6-far.toml docker compose -f docker-compose.yml -f "
+        "docker-compose.cdpr6.yml run --build --rm orchestrator")
+    assert skytow(["access", "--system", "flycrane", "--compose-override"]) == 2
+    assert "docker-compose.yml has its agents already (1, 2, 3)" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("kind", ["cdpr6", "camera4"])
+def test_the_override_matches_the_compose_specification(kind):
     import jsonschema
 
     schema_path = Path(__import__("check_jsonschema").__file__).parent / "builtin_schemas" / "vendor" / "compose-spec.json"
-    jsonschema.validate(_yaml(OVERRIDE), json.loads(schema_path.read_text()))
+    jsonschema.validate(_override(kind), json.loads(schema_path.read_text()))
 
 
-def test_every_winch_has_a_service_like_the_base_files_agents(merged):
+@pytest.mark.parametrize("kind, scenario", [("cdpr6", "cdpr6-far.toml"), ("camera4", "camera4-far.toml")])
+def test_every_winch_has_a_service_like_the_base_files_agents(kind, scenario):
     from skytow.orchestrator.external import service_uid
 
+    merged = _merge(_yaml(REPO / "docker-compose.yml"), _override(kind))
     services = merged["services"]
     base = services["agent-3"]
-    for i in range(1, 7):
+    agents = build.system_for(load(SCENARIO_DIR / scenario)).agents
+    assert {name for name in services if name.startswith("agent-")} == {f"agent-{i}" for i in agents}
+    for i in agents:
         service = services[f"agent-{i}"]
         assert service["user"] == f"{service_uid(f'agent-{i}')}:{service_uid(f'agent-{i}')}"
         assert service["command"] == base["command"].replace("--index 3", f"--index {i}")
@@ -60,9 +87,9 @@ def test_every_winch_has_a_service_like_the_base_files_agents(merged):
             assert service[key] == base[key], (i, key)
     users = [service["user"] for name, service in services.items() if "user" in service and service["user"] != "root"]
     assert len(users) == len(set(users)), "two services share a user"
-    for name in build.node_names("online", load(SCENARIO_DIR / "cdpr6-far.toml")):
+    for name in build.node_names("online", load(SCENARIO_DIR / scenario)):
         assert merged["services"]["orchestrator"]["depends_on"][name] == {"condition": "service_started"}, name
-    assert services["secrets"]["environment"] == {"SKYTOW_SYSTEM": "cdpr6"}
+    assert services["secrets"]["environment"] == {"SKYTOW_SYSTEM": kind}
 
 
 def test_the_secrets_it_asks_for_are_its_services(tmp_path, merged, monkeypatch, capsys):
