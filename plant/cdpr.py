@@ -37,6 +37,17 @@ def _ring(radius: float, angles_deg, z: float) -> np.ndarray:
     return np.stack([radius * np.cos(angles), radius * np.sin(angles), np.full(len(angles), z)], axis=1)
 
 
+def _cross(a: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """``np.cross(a, w)`` for ``a`` (3,) and ``w`` (k, 3): the same products and differences in the
+    same order, so the same bits, at under half its cost on these small arrays (the plant and every
+    agent evaluate ``A_q`` each period)."""
+    out = np.empty_like(w)
+    out[:, 0] = a[1] * w[:, 2] - a[2] * w[:, 1]
+    out[:, 1] = a[2] * w[:, 0] - a[0] * w[:, 2]
+    out[:, 2] = a[0] * w[:, 1] - a[1] * w[:, 0]
+    return out
+
+
 class Cdpr6(SquareContinuation, System):
     kind = "cdpr6"
     coordinates = (
@@ -81,7 +92,7 @@ class Cdpr6(SquareContinuation, System):
         jac[:, :3] = n
         axes = (r[:, 0], np.array([-math.sin(psi), math.cos(psi), 0.0]), np.array([0.0, 0.0, 1.0]))
         for k, axis in enumerate(axes):
-            jac[:, 3 + k] = np.einsum("ij,ij->i", n, np.cross(axis, w))
+            jac[:, 3 + k] = np.einsum("ij,ij->i", n, _cross(axis, w))
         return lengths, jac
 
     def positions_and_jacobian_batch(self, q: np.ndarray, *, with_jacobian: bool = True):
