@@ -12,6 +12,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from skytow.plant.system import DEFAULT_KIND, make_system
@@ -161,3 +162,12 @@ def test_a_cdpr_runs_bus_is_recorded_and_replays_bit_for_bit(tmp_path, capsys):
     assert skytow(["replay", str(tmp_path / "bus")]) == 0
     out = capsys.readouterr().out
     assert "8 of 8 nodes equal bit for bit" in out and "agent-6" in out, out[-2000:]
+
+
+def test_the_cdprs_cross_product_is_numpys_to_the_bit():
+    from skytow.plant.cdpr import _cross
+
+    rng = np.random.default_rng(3)
+    for _ in range(500):
+        a, w = rng.normal(size=3) * 10.0 ** rng.uniform(-3, 3), rng.normal(size=(6, 3)) * 10.0 ** rng.uniform(-3, 3)
+        assert np.cross(a, w).tobytes() == _cross(a, w).tobytes()
