@@ -68,11 +68,8 @@ class _MeasuredRun(BusRun):
         return {"orchestrator": usage.ru_utime + usage.ru_stime,
                 **{name: _cpu_time_s(process.pid) for name, process in group.processes.items()}}
 
-    def _drive_sim(self, session, watcher, group) -> None:
-        self._measure(super()._drive_sim, session, watcher, group)
-
-    def _drive_wall(self, session, watcher, group) -> None:
-        self._measure(super()._drive_wall, session, watcher, group)
+    def drive(self, session, watcher, group) -> None:
+        self._measure(super().drive, session, watcher, group)
 
 
 def _cpu_time_s(pid: int) -> float | None:
@@ -102,7 +99,7 @@ class _SoakRun(_MeasuredRun):
 
     rss_series: list = []
 
-    def _drive_wall(self, session, watcher, group) -> None:
+    def drive(self, session, watcher, group) -> None:
         self.rss_series = []
         stop = threading.Event()
         began = time.monotonic()
@@ -117,7 +114,7 @@ class _SoakRun(_MeasuredRun):
         looker = threading.Thread(target=look, name="soak-rss", daemon=True)
         looker.start()
         try:
-            super()._drive_wall(session, watcher, group)
+            super().drive(session, watcher, group)
         finally:
             stop.set()
             looker.join()
@@ -139,7 +136,7 @@ def soak(work: Path, *, periods: int = SOAK_PERIODS, period_ms: float = SOAK_PER
         return failed(name, title, SOAK_UNIT, goal, str(error))
     return soak_figure(bus.rss_series, name=name, title=title, goal=goal, periods=periods, period_ms=period_ms,
                        missed_periods=summary["wall"]["missed_periods"],
-                       journal_bytes=bus.journal_path.stat().st_size if bus.journal_path.exists() else None)
+                       journal_bytes=bus.recorder.journal_path.stat().st_size if bus.recorder.journal_path.exists() else None)
 
 
 def soak_figure(series: list, *, name: str, title: str, goal: str, periods: int, period_ms: float,

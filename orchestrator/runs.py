@@ -29,7 +29,7 @@ from skytow.orchestrator.launch import NodePool
 from skytow.results import busrecord, recording, report  # results.plots (matplotlib) only once a plot is drawn
 from skytow.system import scenario as scenarios
 from skytow.orchestrator.options import LengthAndOutput
-from skytow.orchestrator.run import BusRun, Fault, RunFailure, new_run_id, secure_access
+from skytow.orchestrator.run import BusRun, ExternalNodes, Fault, LocalNodes, RunFailure, new_run_id, secure_access
 from skytow.results.progress import Progress, StatusLine
 from skytow.system.scenario import SCENARIO_DIR, ScenarioError
 from skytow.system.trace import write_json
@@ -200,21 +200,21 @@ def run_scenario(path: Path, args: RunOptions, run_dir: Path, status, recorded: 
         recorded.append(recording.RecordedScenario(name, model, resolved.q_ref))
     for strategy in strategies:
         part = f"{run_dir.name}-{name}-{strategy}"
-        external, access = {}, None
+        nodes, access = LocalNodes(job.pool), None
         if board is not None:
             board.announce(part=part, strategy=strategy, clock=resolved.run.clock, nodes=build.node_names(strategy, resolved),
                            gain_per_s=design.gain_per_s, scenario_json=resolved.to_json())
             # Not launching: BusRun connects to this endpoint (the router) as a client; the
             # router's configuration decides authentication and access there.
-            external = {"launch": False, "listen": os.environ[ROUTER_ENV], "gone": board.gone}
+            nodes = ExternalNodes(os.environ[ROUTER_ENV], board.gone)
         elif _secure(args):
             access = secure_access(resolved, strategy, gain_per_s=design.gain_per_s, run_id=part,
                                    readers=job.readers)
         bus = BusRun(resolved, strategy, gain_per_s=design.gain_per_s, clock=resolved.run.clock,
                      run_id=part, scenario_path=scenario_path,
                      log_dir=out / "logs" / strategy, status=lambda text, n=name: status(f"{n} {text}"),
-                     extra_listen=args.listen, faults=_faults(args), access=access, pool=job.pool,
-                     cancel=job.cancel, readers_ready=job.readers_ready, **external)
+                     extra_listen=args.listen, faults=_faults(args), access=access, nodes=nodes,
+                     cancel=job.cancel, readers_ready=job.readers_ready)
         try:
             result = bus.execute()
         except (RunFailure, _Terminated, KeyboardInterrupt) as error:

@@ -89,13 +89,13 @@ def bus_run(tmp_path: Path, strategy: str = "offline", *, faults=(), gain_per_s:
                  faults=[Fault.parse(f) if isinstance(f, str) else f for f in faults], **kwargs)
     assert scenario.sensor.sampling_jitter_ms == 0.0, "the tap times a truth by h T"
     tap = Tap(scenario.control.period_s)
-    original = bus._record
+    original = bus.recorder.record
 
     def record(stream: str, data: bytes) -> None:
         tap.receive(stream, data)
         original(stream, data)
 
-    bus._record = record
+    bus.recorder.record = record
     return bus, tap
 
 

@@ -90,8 +90,8 @@ def secure_run(tmp_path, monkeypatch, *, intruders: bool, secure: bool = True):
 
     # What reached the orchestrator's own subscriptions (its reports and finals in sim time).
     report["orchestrator_took"] = taken = []
-    dispatch = bus._dispatch
-    bus._dispatch = lambda item, data: (taken.append((item, bytes(data))), dispatch(item, data))
+    dispatch = bus.dispatch
+    bus.dispatch = lambda item, data: (taken.append((item, bytes(data))), dispatch(item, data))
     result = execute_beside(bus, intrude, enabled=intruders, join_timeout_s=CONNECT_TIMEOUT_S)
     return result, bus, report
 
@@ -109,7 +109,7 @@ def test_intruders_reach_no_robot_under_access_control(tmp_path, monkeypatch):
     forged_report = forged_puts()["clock/done/plant"]
     assert any(item == "clock/done/plant" for item, _ in taken)
     assert all(data != forged_report for _, data in taken)
-    assert all(seq != INTRUDER_SEQ for _, _, seq, _, _ in bus.recorder.deliveries)
+    assert all(seq != INTRUDER_SEQ for _, _, seq, _, _ in bus.recorder.tracer.deliveries)
     for node, counters in attacked.counters.items():
         assert counters["rejected"] == {}, node
         assert counters["control_rejected"] == 0, node

@@ -14,7 +14,7 @@ from types import SimpleNamespace
 import pytest
 
 from skytow.results import report
-from skytow.orchestrator.run import BusRun, RunFailure
+from skytow.orchestrator.run import BusRun, ExternalNodes, RunFailure
 
 REPO = Path(__file__).resolve().parents[1]
 SKYTOW = [sys.executable, "-m", "skytow.cli.main"]
@@ -78,12 +78,14 @@ def _bus(tmp_path: Path, **options) -> BusRun:
 
 def test_external_nodes_are_waited_for_not_started(tmp_path):
     said = []
-    bus = _bus(tmp_path, launch=False, status=said.append)
-    bus._wait_ready(_AllAlive({bus._alive_key(name) for name in bus.nodes}), _NoProcesses())
+    bus = _bus(tmp_path, nodes=ExternalNodes("tcp/127.0.0.1:7447"), status=said.append)
+    bus.membership.wait_ready(_AllAlive({bus.membership.alive_key(name) for name in bus.nodes}), _NoProcesses(),
+                              bus.node_set, log_dir=bus.log_dir)
     assert said == ["offline: waiting for 5 external nodes: plant, sensor, agent-1, agent-2, agent-3"]
     said.clear()
     local = _bus(tmp_path, status=said.append)
-    local._wait_ready(_AllAlive({local._alive_key(name) for name in local.nodes}), _NoProcesses())
+    local.membership.wait_ready(_AllAlive({local.membership.alive_key(name) for name in local.nodes}), _NoProcesses(),
+                                local.node_set, log_dir=local.log_dir)
     assert said == ["offline: starting 5 node processes"]
 
 
@@ -91,10 +93,10 @@ def test_external_nodes_are_waited_for_not_started(tmp_path):
 def test_a_gone_node_service_fails_the_part_at_once_naming_it_and_no_log_path(tmp_path):
     """It waited READY_TIMEOUT_S (60 s) for a container that had stopped, then quoted a log
     path that only exists for nodes the orchestrator starts itself."""
-    bus = _bus(tmp_path, launch=False, gone=lambda: {"agent-2"})
-    up = {bus._alive_key(name) for name in bus.nodes if name != "agent-2"}
+    bus = _bus(tmp_path, nodes=ExternalNodes("tcp/127.0.0.1:7447", lambda: {"agent-2"}))
+    up = {bus.membership.alive_key(name) for name in bus.nodes if name != "agent-2"}
     with pytest.raises(RunFailure) as failure:
-        bus._wait_ready(_AllAlive(up), _NoProcesses())
+        bus.membership.wait_ready(_AllAlive(up), _NoProcesses(), bus.node_set, log_dir=bus.log_dir)
     text = str(failure.value)
     assert "agent-2 has gone" in text and "docker compose logs agent-2" in text, text
     assert str(tmp_path) not in text

@@ -6,7 +6,7 @@ from __future__ import annotations
 import msgpack
 import pytest
 
-from skytow.orchestrator import run as run_module
+from skytow.orchestrator import clocks as clocks_module
 from skytow.orchestrator.run import RunFailure
 from faultkit import bus_run
 from skytow.transport import control
@@ -40,18 +40,18 @@ def test_a_control_message_that_is_not_a_map_is_malformed():
 def test_the_orchestrator_names_the_version_of_a_report_it_refused(tmp_path):
     bus, _ = bus_run(tmp_path)
     old = msgpack.packb({"v": 1, "kind": "done", "node": "sensor", "step": 1, "sent": [], "next_wakeup_s": None})
-    bus._dispatch("clock/done/sensor", old)
+    bus.dispatch("clock/done/sensor", old)
     assert bus.dones == {}  # refused: nothing of it is used
-    note = bus._foreign_note({"sensor", "plant"})
+    note = bus.foreign_note({"sensor", "plant"})
     assert "sensor: control: version 1, this build speaks" in note and "plant" not in note
-    assert bus._foreign_note({"plant"}) == ""
+    assert bus.foreign_note({"plant"}) == ""
 
 
 def test_nodes_of_another_build_say_so_and_the_run_fails_with_their_words(tmp_path, monkeypatch):
     """An orchestrator that speaks control version 1 (an older build) grants; the real node
     processes (this build) refuse every grant, log why once, and the run fails naming it."""
     monkeypatch.setattr(control, "CONTROL_VERSION", 1)
-    monkeypatch.setattr(run_module, "STEP_TIMEOUT_S", 3.0)
+    monkeypatch.setattr(clocks_module, "STEP_TIMEOUT_S", 3.0)
     bus, _ = bus_run(tmp_path)
     with pytest.raises(RunFailure) as failure:
         bus.execute()

@@ -178,28 +178,28 @@ def test_a_death_seen_by_its_token_before_its_process_is_reaped_gets_its_exit_st
     its liveliness token go before its exit: the death is recorded then, and its exit status
     filled in when the process is reaped within the wait; a process still alive past the
     wait (a node cut off, not killed) leaves it unknown."""
-    from skytow.orchestrator import run as run_module
+    from skytow.orchestrator import membership as membership_module
 
     bus, _ = bus_run(tmp_path)
     group = _Group(bus.nodes)
-    watcher = _Watcher(bus._alive_key(name) for name in bus.nodes)
-    assert bus._watch(watcher, group, 0.10) == ([], [])
-    watcher.keys.discard(bus._alive_key("sensor"))
-    assert bus._watch(watcher, group, 0.11) == (["sensor"], [])
-    assert bus.deaths == [{"node": "sensor", "t_s": 0.11, "clock": "sim", "exit_status": None}]
-    bus._watch(watcher, group, 0.12)
-    assert bus.deaths[0]["exit_status"] is None  # not reaped yet
+    watcher = _Watcher(bus.membership.alive_key(name) for name in bus.nodes)
+    assert bus.membership.watch(watcher, group, 0.10) == ([], [])
+    watcher.keys.discard(bus.membership.alive_key("sensor"))
+    assert bus.membership.watch(watcher, group, 0.11) == (["sensor"], [])
+    assert bus.membership.deaths == [{"node": "sensor", "t_s": 0.11, "clock": "sim", "exit_status": None}]
+    bus.membership.watch(watcher, group, 0.12)
+    assert bus.membership.deaths[0]["exit_status"] is None  # not reaped yet
     group.processes["sensor"].returncode = -signal.SIGKILL
-    bus._watch(watcher, group, 0.13)
-    assert bus.deaths == [{"node": "sensor", "t_s": 0.11, "clock": "sim", "exit_status": -signal.SIGKILL}]
+    bus.membership.watch(watcher, group, 0.13)
+    assert bus.membership.deaths == [{"node": "sensor", "t_s": 0.11, "clock": "sim", "exit_status": -signal.SIGKILL}]
     # The death's event says the status too, as a death reaped at once does (issue 28).
     (said,) = [e["text"] for e in bus.events if e["text"].startswith("node sensor died")]
     assert said == (f"node sensor died at t = 0.1100 s (sim time, exit status {-signal.SIGKILL}); "
                     "the others go on, the run will end failed")
     # Past the wait: the process that exits later is not this death's.
-    monkeypatch.setattr(run_module, "UNREAPED_WAIT_S", -1.0)
-    watcher.keys.discard(bus._alive_key("agent-1"))
-    assert bus._watch(watcher, group, 0.14) == (["agent-1"], [])
+    monkeypatch.setattr(membership_module, "UNREAPED_WAIT_S", -1.0)
+    watcher.keys.discard(bus.membership.alive_key("agent-1"))
+    assert bus.membership.watch(watcher, group, 0.14) == (["agent-1"], [])
     group.processes["agent-1"].returncode = 0
-    bus._watch(watcher, group, 0.15)
-    assert bus.deaths[1] == {"node": "agent-1", "t_s": 0.14, "clock": "sim", "exit_status": None}
+    bus.membership.watch(watcher, group, 0.15)
+    assert bus.membership.deaths[1] == {"node": "agent-1", "t_s": 0.14, "clock": "sim", "exit_status": None}

@@ -22,6 +22,7 @@ from skytow.system import build
 from skytow.system import scenario as scenarios
 from skytow.nodes.commands import pool_command
 from skytow.orchestrator.launch import NodePool
+from skytow.orchestrator.nodeset import LocalNodes
 from skytow.transport.pool import PartError, parse_part
 
 CLI_TIMEOUT_S = 240
@@ -46,7 +47,7 @@ def _impaired(tmp_path, periods: int = 25):
 
 def _part(tmp_path, pool, name: str, strategy: str, scenario, path, faults=()):
     bus, _ = bus_run(tmp_path / name, strategy, scenario=scenario, scenario_path=path, faults=faults,
-                     gain_per_s=build.design_gain(scenario).gain_per_s, pool=pool)
+                     gain_per_s=build.design_gain(scenario).gain_per_s, nodes=LocalNodes(pool))
     return bus.execute()
 
 

@@ -66,11 +66,13 @@ DRIVER = textwrap.dedent('''
     sys.path.insert(0, {tests!r})
     from pathlib import Path
     from faultkit import applied_s, bus_run, scenario_file
+    from skytow.orchestrator.run import LocalNodes, Placement
     hub, sensor, veth, out = {hub!r}, {sensor!r}, {veth!r}, Path({out!r})
     endpoint = "tcp/{address}:{port}"
     scenario, path = scenario_file(out, periods={periods}, clock="wall")
-    bus, tap = bus_run(out, scenario=scenario, scenario_path=path, extra_listen=[endpoint],
-                       wrappers={{"sensor": ["ip", "netns", "exec", sensor]}}, connect_of={{"sensor": endpoint}})
+    # The sensor placed as a user would place it: in its namespace, connected over the veth.
+    nodes = LocalNodes(placement={{"sensor": Placement(wrapper=("ip", "netns", "exec", sensor), connect=endpoint)}})
+    bus, tap = bus_run(out, scenario=scenario, scenario_path=path, extra_listen=[endpoint], nodes=nodes)
     marks = {{}}
 
     def partition():
@@ -80,9 +82,9 @@ DRIVER = textwrap.dedent('''
         # Marked on the nodes' own clock, not by the last truth the orchestrator saw (it lags
         # under load): the instants below are all the plant's.
         subprocess.run(["ip", "-n", hub, "link", "set", veth, "down"], check=True)
-        marks["cut_s"] = time.time() - bus.wall_t0_unix_s
+        marks["cut_s"] = time.time() - bus.driver.t0_unix_s
         time.sleep({down})
-        marks["restore_s"] = time.time() - bus.wall_t0_unix_s
+        marks["restore_s"] = time.time() - bus.driver.t0_unix_s
         subprocess.run(["ip", "-n", hub, "link", "set", veth, "up"], check=True)
 
     threading.Thread(target=partition, daemon=True).start()
