@@ -52,6 +52,7 @@ from skytow.agents.goal import apply_references
 from skytow.agents.laws import OfflineAgentLaw
 from skytow.agents.predict import COMPENSATIONS, FILL_IN_LIMIT, CommandPredictor, FillIns, is_late
 from skytow.plant.model import KinematicsError
+from skytow.transport import strategy as strategies
 from skytow.transport.behaviour import Behaviour, Outgoing, Received, event
 from skytow.transport.graph import GRAPH, agent_name, graph_for
 
@@ -71,8 +72,8 @@ class AgentBehaviour(Behaviour):
         sample_time_s: Callable[[int], float] | None = None,
         system=None,
     ):
-        if mode not in ("offline", "online"):
-            raise ValueError(f"mode: expected 'offline' or 'online', got {mode!r}")
+        if mode not in strategies.names():
+            raise ValueError(f"mode: expected {strategies.choice_text()}, got {mode!r}")
         if compensation not in COMPENSATIONS:
             raise ValueError(f"compensation: expected one of {', '.join(COMPENSATIONS)}, got {compensation!r}")
         if not delay_budget_s >= 0.0:
@@ -87,6 +88,8 @@ class AgentBehaviour(Behaviour):
         spec = graph.node(agent_name(self.robot))
         self.subscriptions, self.publications = spec.subscribes, spec.publishes
         self.mode = mode
+        # The agents of a relaying strategy (online) apply the planner's command for their robot.
+        self.relay = strategies.get(mode).relay
         self.hold_s = hold_s
         self.watchdog_s = watchdog_s
         self.fallback_after_s = fallback_after_s
@@ -152,7 +155,7 @@ class AgentBehaviour(Behaviour):
         return out
 
     def _from_planner(self, now_s: float, message: Received) -> list[Outgoing]:
-        if self.mode != "online":
+        if not self.relay:
             return []
         out = []
         if self.falling_back:
@@ -174,7 +177,7 @@ class AgentBehaviour(Behaviour):
         return out
 
     def _from_measurement(self, now_s: float, message: Received) -> list[Outgoing]:
-        if self.mode == "online":
+        if self.relay:
             silent_since = self.last_planner_s if self.last_planner_s is not None else 0.0
             # With scheduled application the planner's answer is due only at its instant, a
             # delay budget after the sample: silence is counted from then.
@@ -183,7 +186,7 @@ class AgentBehaviour(Behaviour):
             if patience is None or now_s - silent_since < patience:
                 return []
         out = []
-        if self.mode == "online" and not self.falling_back:
+        if self.relay and not self.falling_back:
             self.falling_back = True
             out.append(event(self.name, "warning",
                              f"planner silent for {now_s - silent_since:.3g} s: falling back to the offline gain"))
@@ -224,7 +227,7 @@ class AgentBehaviour(Behaviour):
     def _fill_in_due_s(self) -> float | None:
         """The instant by which the next sample's command must exist, when this agent computes
         commands (offline, or falling back) and would fill a missing one in: None otherwise."""
-        if self.mode == "online" and not self.falling_back:
+        if self.relay and not self.falling_back:
             return None
         return self.fill_ins.due_s(self.last_h + 1)
 

@@ -37,7 +37,7 @@ def _runs(strategy: str, count: int, periods: int) -> list[tuple[scenarios.Scena
     (``h``, ``t_sample_s``, ``q``) as the nodes received them (the sensor adds no noise)."""
     base = scenarios.load(_scenario_path())
     period = base.control.period_s
-    latency_ms = 1e3 * DELAY_PERIODS * period / build.LOOP_HOPS[strategy]
+    latency_ms = 1e3 * DELAY_PERIODS * period / build.loop_hops(strategy)
     errors = gain.sample_ball(RADIUS * 0.8, count, seed=7)
     runs = []
     for e0 in errors:
@@ -64,7 +64,7 @@ def _replay(strategy: str, node: str, runs) -> tuple[list[float], list[float]]:
                  "none": build.behaviour(node, plain, strategy, gain_per_s)}
         for behaviour in nodes.values():
             behaviour.warm_up()
-        hop_s = build.delay_budget_s(scenario, strategy) / build.LOOP_HOPS[strategy]
+        hop_s = build.delay_budget_s(scenario, strategy) / build.loop_hops(strategy)
         for index, (h, t_s, q) in enumerate(measurements):
             arrival = t_s + hop_s
             order = ("predict", "none") if index % 2 == 0 else ("none", "predict")

@@ -27,7 +27,8 @@ import numpy as np
 
 from skytow.nodes.main import add_arguments as node_arguments
 from skytow.results.progress import Progress
-from skytow.system.scenario import DEFAULT_SCENARIO, ScenarioError
+from skytow.system.scenario import DEFAULT_SCENARIO, ScenarioError, strategies as scenario_strategies
+from skytow.transport import strategy as strategies
 
 EXIT_USAGE = 2
 # Where `skytow access` writes (from the folder of docker-compose.yml) and the override looks.
@@ -427,7 +428,7 @@ def parser() -> argparse.ArgumentParser:
 
     sim = command("simulate", "the closed loop in one process")
     sim.add_argument("scenario", nargs="?", help=f"scenario TOML (default {DEFAULT_SCENARIO.name})")
-    sim.add_argument("--strategy", choices=("continuous", "offline", "online"))
+    sim.add_argument("--strategy", choices=scenario_strategies())
     sim.add_argument("--q0", help="initial configuration: comma-separated numbers in the order and units of the "
                                   "scenario's system (the Fly-Crane's nine, rad and m)")
     gain_source = sim.add_mutually_exclusive_group()
@@ -450,7 +451,7 @@ def parser() -> argparse.ArgumentParser:
 
     run = command("run", "a scenario as real processes over Zenoh (default: the paper's comparison)")
     run.add_argument("scenario", nargs="?", help="scenario TOML (default: the paper's two initial conditions)")
-    run.add_argument("--strategy", choices=("offline", "online", "both"), default="both")
+    run.add_argument("--strategy", choices=(*strategies.names(), "both"), default="both")
     run.add_argument("--clock", choices=("sim", "wall"), help="sim (deterministic, fast) or wall (real time)")
     run.add_argument("--latency-ms", type=float, help="wireless latency, fixed part (ms)")
     run.add_argument("--jitter-ms", type=float, help="wireless latency jitter (ms)")
@@ -518,7 +519,7 @@ def parser() -> argparse.ArgumentParser:
                        help="bernoulli, gilbert-elliott or both comma-separated (default bernoulli)")
     sweep.add_argument("--hold", help="command hold: period, last or period,last (default period)")
     _compensation_arguments(sweep, axis=True)
-    sweep.add_argument("--strategy", choices=("offline", "online", "both"), help="(default both)")
+    sweep.add_argument("--strategy", choices=(*strategies.names(), "both"), help="(default both)")
     sweep.add_argument("--seeds", type=int, help="network seeds 0..N-1, a row each; with more than one the tables "
                                                  "and heatmaps show each cell's median and spread (default 1)")
     sweep.add_argument("--jobs", type=int, help="runs at once on this machine (default: the number of CPUs)")

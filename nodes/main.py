@@ -17,6 +17,7 @@ from dataclasses import dataclass, fields
 
 from skytow.results.progress import Progress
 from skytow.system.scenario import ScenarioError
+from skytow.transport import strategy as strategies
 
 EXIT_USAGE = 2
 KINDS = ("plant", "sensor", "agent", "planner")
@@ -62,7 +63,7 @@ def add_arguments(node: argparse.ArgumentParser) -> None:
                            "(skytow run --external-nodes) and serve every part of that run")
     node.add_argument("--pool", action="store_true",
                       help="serve part after part, each a JSON line on stdin (how skytow run starts its nodes)")
-    node.add_argument("--strategy", choices=("offline", "online"), help="default: the scenario's")
+    node.add_argument("--strategy", choices=strategies.names(), help="default: the scenario's")
     node.add_argument("--run-id", default="", help="the run's id: keys live under skytow/<run-id>/ (not with --pool)")
     node.add_argument("--clock", choices=("sim", "wall"), default="sim")
     node.add_argument("--mode", choices=("peer", "client"),

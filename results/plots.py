@@ -12,12 +12,20 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from skytow.agents.gain import rho, tau_o_bar, tau_s_bar  # noqa: E402
+from skytow.transport import strategy as strategies  # noqa: E402
 
-STRATEGY_STYLE = {
-    "offline": {"color": "tab:blue", "marker": "o", "label": "offline, k* = tau_o_bar(mu_hat)/T (22)"},
-    "online": {"color": "tab:red", "marker": "s", "label": "online, k_h = tau_o(e_h)/T (23)"},
-    "continuous": {"color": "tab:gray", "marker": None, "label": "continuous time (8)"},
-}
+# The unsampled reference's style; a sampled strategy's is its registry entry's (transport.strategy).
+CONTINUOUS_STYLE = {"color": "tab:gray", "marker": None, "label": "continuous time (8)",
+                    "tracking_label": "continuous"}
+
+
+def strategy_style(strategy: str) -> dict:
+    """``color``, ``marker``, ``label`` and ``tracking_label`` of ``strategy``'s traces."""
+    if strategy == "continuous":
+        return CONTINUOUS_STYLE
+    spec = strategies.get(strategy)
+    return {"color": spec.color, "marker": spec.marker, "label": spec.label or strategy,
+            "tracking_label": spec.tracking_label or strategy}
 # |e| is plotted down to about float64 resolution of q; below it the curve is rounding noise.
 ERROR_FLOOR = 1e-16
 
@@ -45,7 +53,7 @@ def figure_4(path: Path, *, mu_max: float = 3.0, mu_marks: Mapping[str, float] |
 
 def error_panel(ax, traces: Sequence, title: str) -> None:
     for trace in traces:
-        style = STRATEGY_STYLE[trace.strategy]
+        style = strategy_style(trace.strategy)
         error = np.maximum(np.asarray(trace.error_norm), ERROR_FLOOR)
         ax.semilogy(trace.t_s, error, color=style["color"], marker=style["marker"], markersize=3,
                     linewidth=1.2, label=style["label"])
@@ -67,20 +75,16 @@ def figure_5(path: Path, panels: Sequence[tuple[str, Sequence]]) -> Path:
     return path
 
 
-TRACKING_LABELS = {"offline": "offline: secant feedforward + k* feedback",
-                   "online": "online: comparator k_h = argmin |e_h+1(k)|"}
-
-
 def tracking_error(path: Path, panels: Sequence[tuple[str, Sequence]]) -> Path:
     """Tracking along a path: ``|q(t_h) - q^d(t_h)|`` against time (log scale) and the load's
     (x, y) against the reference's, one row per ``(title, traces)``."""
     fig, axes = plt.subplots(len(panels), 2, figsize=(12, 4.2 * len(panels)), layout="constrained", squeeze=False)
     for (ax_error, ax_path), (title, traces) in zip(axes, panels):
         for trace in traces:
-            style = STRATEGY_STYLE[trace.strategy]
+            style = strategy_style(trace.strategy)
             error = np.maximum(np.asarray(trace.tracking_error), ERROR_FLOOR)
             ax_error.semilogy(trace.t_s, error, color=style["color"], linewidth=1.2,
-                              label=TRACKING_LABELS.get(trace.strategy, trace.strategy))
+                              label=style["tracking_label"])
             q = np.asarray(trace.q)
             ax_path.plot(q[:, 3], q[:, 4], color=style["color"], linewidth=1.2, label=f"load, {trace.strategy}")
         reference = np.asarray(traces[0].reference)
@@ -112,7 +116,7 @@ def path_3d(path: Path, title: str, traces: Sequence) -> Path:
     extent[2] = max(extent[2], PATH_Z_MIN_SHARE * extent[:2].max())
     for index, trace in enumerate(traces):
         ax = fig.add_subplot(1, len(traces), index + 1, projection="3d")
-        style = STRATEGY_STYLE[trace.strategy]
+        style = strategy_style(trace.strategy)
         centroid = np.asarray(trace.q)[:, 3:6]
         ax.plot(*centroid.T, color=style["color"], linewidth=2.4, alpha=0.8, label=f"load centroid q, {trace.strategy}")
         ax.plot(*reference.T, color="k", linestyle="--", linewidth=1.0, label="reference centroid q^d")

@@ -48,6 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from skytow.plant.model import FlyCrane, rotation_matrix
+from skytow.transport import strategy as strategies
 from skytow.transport.graph import GRAPH
 
 RECORDING_NAME = "recording.rrd"
@@ -55,7 +56,6 @@ APPLICATION_ID = "skytow"
 TIMELINE = "sim_time"
 # log10 of an exact zero would be -inf; the plots floor |e| here (far below 1e-16 round-off).
 LOG_FLOOR = 1e-20
-COLORS = {"offline": (31, 119, 180), "online": (214, 39, 40)}
 GHOST_COLOR = (160, 160, 160, 110)
 CABLE_COLOR = (90, 90, 90)
 ARROW_COLOR = (40, 160, 40)
@@ -123,7 +123,7 @@ def _log_system_world(rec, scenario: RecordedScenario, strategy: str, trace) -> 
     rec.log(f"{world}/reference/cables", rr.LineStrips3D(ghost["segments"], colors=[GHOST_COLOR], radii=scale),
             static=True)
     _style(rec, f"{world}/cables", CABLE_COLOR, scale)
-    rec.log(f"{world}/points", rr.Points3D.from_fields(colors=[COLORS[strategy]], radii=3 * scale), static=True)
+    rec.log(f"{world}/points", rr.Points3D.from_fields(colors=[strategies.get(strategy).rgb], radii=3 * scale), static=True)
     lengths = trace.p if trace.p is not None else [system.positions(q) for q in trace.q]
     drawings = [system.drawing(q, p) for q, p in zip(trace.q, lengths)]
     samples = len(drawings)
@@ -157,7 +157,7 @@ def _log_world(rec, scenario: RecordedScenario, strategy: str, trace, *, dynamic
                                                              colors=[GHOST_COLOR], radii=0.003), static=True)
         rec.log(f"{world}/reference/robots", rr.Points3D(ghost_robots[0], colors=[GHOST_COLOR],
                                                          radii=ROBOT_RADIUS_M), static=True)
-    color = COLORS[strategy]
+    color = strategies.get(strategy).rgb
     _style(rec, f"{world}/platform", color, 0.015)
     _style(rec, f"{world}/cables", CABLE_COLOR, 0.004)
     _style(rec, f"{world}/robots", color, ROBOT_RADIUS_M, points=True)
@@ -240,7 +240,7 @@ def _log_dynamic(rec, scenario: RecordedScenario, strategy: str, trace, dynamic:
         origins=robots.reshape(-1, 3), vectors=thrust, colors=colors).partition([3] * samples))
     for cable in range(6):
         _series(rec, f"/{scenario.name}/tension_n/{strategy}/cable_{cable + 1}", trace.t_s[:samples],
-                tensions[:, cable], name=f"{strategy} cable {cable + 1} (N)", color=COLORS[strategy])
+                tensions[:, cable], name=f"{strategy} cable {cable + 1} (N)", color=strategies.get(strategy).rgb)
 
 
 def _series(rec, path: str, times_s, values, *, name: str, color, points: bool = False) -> None:
@@ -261,7 +261,7 @@ def _log_links(rec, scenario: RecordedScenario, strategy: str, trace) -> None:
             times, values = latencies.setdefault(stream, ([], []))
             times.append(t_s)
             values.append((deliver_s - t_s) * 1e3)
-    color = COLORS[strategy]
+    color = strategies.get(strategy).rgb
     for stream, (times, values) in sorted(latencies.items()):
         _series(rec, f"/{scenario.name}/latency_ms/{strategy}/{stream}", times, values,
                 name=f"{strategy} {stream}", color=color, points=True)
@@ -288,7 +288,7 @@ def _log_events(rec, scenario: RecordedScenario, strategy: str, trace) -> None:
 
 
 def _log_series(rec, scenario: RecordedScenario, strategy: str, trace) -> None:
-    color = COLORS[strategy]
+    color = strategies.get(strategy).rgb
     errors = np.asarray(trace.error_norm, dtype=float)
     _series(rec, f"/{scenario.name}/error_norm/{strategy}", trace.t_s, errors, name=f"|e| {strategy}", color=color)
     _series(rec, f"/{scenario.name}/log10_error_norm/{strategy}", trace.t_s, np.log10(np.maximum(errors, LOG_FLOOR)),

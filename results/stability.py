@@ -24,10 +24,10 @@ from typing import Callable
 import numpy as np
 
 from skytow.agents import stability
+from skytow.transport import strategy as strategies
 from skytow.system import scenario as scenarios
 from skytow.system.scenario import Scenario, ScenarioError
 
-HOP_NAMES = {"offline": "measurement", "online": "measurement + command"}
 # Near q^r the online gain k_h T = tau_o(e_h) is 1 (mu(e) < 1/2 there, (25)).
 ONLINE_KT = 1.0
 # The plot's curves: this many steps of d/T over [0, 10] (or to past the operating point), plus
@@ -68,7 +68,7 @@ def loop_delays_s(scenario: Scenario, strategy: str) -> dict[str, tuple[float, f
     """
     from skytow.system import build
 
-    hops, network = build.LOOP_HOPS[strategy], scenario.network
+    hops, network = build.loop_hops(strategy), scenario.network
     return {"none": (1e-3 * hops * network.latency_ms, 1e-3 * hops * network.jitter_ms),
             "predict": (build.delay_budget_s(scenario, strategy), build.delay_uncertainty_s(scenario))}
 
@@ -79,7 +79,7 @@ def delay_source(scenario: Scenario) -> list[str]:
     budget = (f"[control] delay_budget_ms {control.delay_budget_ms:g} ms" if control.delay_budget_ms is not None
               else "the network's bound, hops x (latency + jitter bound), as skytow run sets it")
     return [f"none:    applied on arrival: d = [network] latency_ms {network.latency_ms:g} ms x the wireless hops "
-            f"(offline 1: {HOP_NAMES['offline']}; online 2: {HOP_NAMES['online']}), "
+            f"({'; '.join(f'{s.name} {s.loop_hops}: {s.hops_text}' for s in map(strategies.get, strategies.PAPER))}), "
             f"+- jitter_ms {network.jitter_ms:g} ms x the hops",
             f"predict: applied at t_h + the delay budget: d = {budget}, "
             f"+- [control] delay_uncertainty_ms {control.delay_uncertainty_ms:g} ms"]
@@ -145,7 +145,7 @@ def plot(path: Path, lines: dict, rows: list[dict], points: list[OperatingPoint]
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from skytow.results.plots import STRATEGY_STYLE
+    from skytow.results.plots import strategy_style
 
     delays = np.asarray(lines["delay_periods"])
     fig, (left, right) = plt.subplots(1, 2, figsize=(13, 4.8), layout="constrained")
@@ -155,7 +155,7 @@ def plot(path: Path, lines: dict, rows: list[dict], points: list[OperatingPoint]
     left.plot(table_delays, [row["predict+-1T"]["kt_max"] for row in rows], color="tab:green", linestyle=":",
               marker="^", markersize=4, label="prediction, true delay in d +- T (worst; at the table's delays)")
     for point in points:
-        style = STRATEGY_STYLE[point.strategy]
+        style = strategy_style(point.strategy)
         for compensation, fill, size in MARKERS:
             d = _delay_periods(point.verdicts[compensation])
             left.plot([d], [point.kt], linestyle="none", marker=style["marker"], markersize=size, color=style["color"],
@@ -166,7 +166,7 @@ def plot(path: Path, lines: dict, rows: list[dict], points: list[OperatingPoint]
              title="stable below the curve")
     right.axhline(1.0, color="0.5", linewidth=0.8)
     for point in points:
-        style = STRATEGY_STYLE[point.strategy]
+        style = strategy_style(point.strategy)
         label = f"kT = {point.kt:.3g} ({point.strategy})"
         right.plot(delays, lines["none"]["rates"][point.strategy], color=style["color"],
                    label=f"{label}, no prediction")

@@ -25,6 +25,7 @@ from skytow.system.scenario import Scenario, ScenarioError
 from skytow.plant.model import FlyCrane
 from skytow.plant.node import PlantBehaviour
 from skytow.sensor.node import SensorBehaviour, sample_time_s
+from skytow.transport import strategy as strategies
 from skytow.transport.behaviour import Behaviour
 from skytow.transport.graph import GRAPH, StreamGraph, agent_name, graph_for
 from skytow.transport.link import LinkModel, LinkSpec
@@ -196,7 +197,7 @@ def command_delay_s(scenario: Scenario, strategy: str) -> float:
     if scenario.control.compensation == "predict":
         delay = delay_budget_s(scenario, strategy)
     else:
-        delay = LOOP_HOPS[strategy] * scenario.network.latency_ms * 1e-3
+        delay = loop_hops(strategy) * scenario.network.latency_ms * 1e-3
     return min(delay, 0.9 * scenario.control.period_s)
 
 
@@ -227,8 +228,12 @@ def hold_s(scenario: Scenario) -> float:
     return periods * control.period_s
 
 
-# Wireless hops between a sample and its command: the measurement, then (online) the plan.
-LOOP_HOPS = {"offline": 1, "online": 2}
+def loop_hops(strategy: str) -> int:
+    """Wireless hops between a sample and its command (the strategy's, :mod:`transport.strategy`):
+    the measurement, then (online) the plan."""
+    return strategies.get(strategy).loop_hops
+
+
 # A per-hop delay bound for the unbounded jitters: the quantile 0.99865 (normal: 3 standard
 # deviations; exponential: ln(1/0.00135) = 6.6 means). Copies beyond it are late and dropped.
 WALL_ALLOWANCE_PERIODS = 2
@@ -246,7 +251,7 @@ def delay_budget_s(scenario: Scenario, strategy: str) -> float:
     if control.delay_budget_ms is not None:
         return control.delay_budget_ms * 1e-3
     hop_ms = network.latency_ms + _JITTER_BOUND[network.jitter_dist] * network.jitter_ms
-    budget = LOOP_HOPS[strategy] * hop_ms * 1e-3
+    budget = loop_hops(strategy) * hop_ms * 1e-3
     return budget + (WALL_ALLOWANCE_PERIODS * control.period_s if scenario.run.clock == "wall" else 0.0)
 
 
@@ -323,16 +328,17 @@ def command_accel_m_s2(scenario: Scenario) -> float | None:
     return COMMAND_ACCEL_FRACTION * plant.accel_max_m_s2
 
 
-def dynamic_law(scenario: Scenario, law, *, planner: bool = False):
+def dynamic_law(scenario: Scenario, law, *, planner: bool = False, strategy: str = "online"):
     """``law`` as it runs on the scenario's plant: unchanged on the kinematic plant; on the
-    dynamic one its commands shaped and (the planner's) its gain capped at ``k_dyn``."""
+    dynamic one its commands shaped and (the planner's) its gain capped at ``k_dyn`` (for
+    ``strategy``'s loop delay)."""
     if scenario.plant.model == "kinematic":
         return law
     from skytow.agents.dynamic_command import DynamicPlannerLaw, ShapedAgentLaw
 
     accel = command_accel_m_s2(scenario)
     if planner:
-        return DynamicPlannerLaw(law, dynamic_gain(scenario, "online"), accel if accel is not None else math.inf)
+        return DynamicPlannerLaw(law, dynamic_gain(scenario, strategy), accel if accel is not None else math.inf)
     return law if accel is None else ShapedAgentLaw(law, accel)
 
 
@@ -355,8 +361,11 @@ def trace_target(scenario: Scenario):
 
 
 def behaviour(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -> Behaviour:
-    """The behaviour of node ``name`` (``plant``, ``sensor``, ``agent-<i>``, ``planner``)."""
+    """The behaviour of node ``name`` (``plant``, ``sensor``, ``agent-<i>``, ``planner``) in a
+    run of ``strategy``, whose law factories (:mod:`transport.strategy`; None: this module's
+    :func:`agent_law` and :func:`planner_law`) make the agents' and the planner's laws."""
     model, control = model_for(scenario), scenario.control
+    spec = strategies.get(strategy) if strategy in strategies.names() else None  # continuous: no node law
     if name == "plant":
         return PlantBehaviour(model, scenario.q0, periods=control.periods, sample_time_s=sample_schedule(scenario),
                               physics=physics_for(scenario, model), scheduled=control.compensation == "predict",
@@ -365,13 +374,15 @@ def behaviour(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -
         return SensorBehaviour(noise_std=scenario.sensor.noise_std, seed=scenario.sensor.seed,
                                sample_time_s=sample_schedule(scenario))
     if name == "planner":
-        law = dynamic_law(scenario, planner_law(scenario, model), planner=True)
+        make = (spec.planner_law if spec is not None else None) or planner_law
+        law = dynamic_law(scenario, make(scenario, model), planner=True, strategy=strategy)
         return PlannerBehaviour(law, hold_s=hold_s(scenario), compensation=control.compensation,
-                                delay_budget_s=delay_budget_s(scenario, "online"),
+                                delay_budget_s=delay_budget_s(scenario, strategy),
                                 delay_uncertainty_s=delay_uncertainty_s(scenario),
                                 sample_time_s=sample_schedule(scenario))
     if name in {agent_name(i) for i in system_for(scenario).agents}:
-        law = dynamic_law(scenario, agent_law(scenario, model, gain_per_s, int(name[6:])))
+        make = (spec.agent_law if spec is not None else None) or agent_law
+        law = dynamic_law(scenario, make(scenario, model, gain_per_s, int(name[6:])))
         fallback = control.fallback_periods * control.period_s if control.fallback else None
         return AgentBehaviour(
             law, mode=strategy, hold_s=hold_s(scenario),

@@ -47,13 +47,21 @@ from skytow.agents.predict import COMPENSATIONS
 from skytow.agents.reference import INTERPOLATIONS
 from skytow.plant.params import SATURATIONS, TENSION_FEEDFORWARDS, PlantParams
 from skytow.transport.codec import MAX_SAMPLE_INDEX
+from skytow.transport import strategy as strategy_registry
 from skytow.transport.link import JITTER_DISTRIBUTIONS, LOSS_MODELS
 
 # The shipped scenarios (the paper's four), found from here by every command.
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 # What a command given no scenario runs: the paper's far initial condition.
 DEFAULT_SCENARIO = SCENARIO_DIR / "paper-far-online.toml"
-STRATEGIES = ("continuous", "offline", "online")
+
+
+def strategies() -> tuple[str, ...]:
+    """What ``[control] strategy`` may be: ``continuous`` (the unsampled reference) and every
+    registered strategy (:mod:`transport.strategy`)."""
+    return ("continuous", *strategy_registry.names())
+
+
 HOLD_POLICIES = ("period", "last")
 CLOCKS = ("sim", "wall")
 PLANT_MODELS = ("kinematic", "dynamic")
@@ -253,7 +261,7 @@ _SECTION_TYPES = {
 }
 _VECTOR_LENGTHS = {("reference", "alpha_deg"): 3, ("reference", "load"): 6,
                    ("initial", "q0"): 9, ("initial", "e0"): 9, ("plant", "load_inertia_kg_m2"): 3}
-_CHOICES = {("control", "strategy"): STRATEGIES, ("control", "hold"): HOLD_POLICIES,
+_CHOICES = {("control", "strategy"): strategies, ("control", "hold"): HOLD_POLICIES,
             ("control", "compensation"): COMPENSATIONS,
             ("run", "clock"): CLOCKS, ("network", "jitter_dist"): JITTER_DISTRIBUTIONS,
             ("network", "loss_model"): LOSS_MODELS, ("plant", "model"): PLANT_MODELS,
@@ -327,8 +335,10 @@ def _check_ranges(scenario: Scenario) -> None:
     for section, key in _POSITIVE | _NON_NEGATIVE | _PROBABILITIES | set(_CHOICES):
         value = getattr(getattr(scenario, section), key)
         where = f"[{section}] {key}"
-        if (section, key) in _CHOICES and value not in _CHOICES[(section, key)]:
-            choices = ", ".join(_CHOICES[(section, key)])
+        allowed = _CHOICES.get((section, key), ())
+        allowed = allowed() if callable(allowed) else allowed
+        if (section, key) in _CHOICES and value not in allowed:
+            choices = ", ".join(allowed)
             raise ScenarioError(f"{where}: expected one of {choices}, got {value!r}")
         if value is None or isinstance(value, str):
             continue

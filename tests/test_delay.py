@@ -49,7 +49,7 @@ def with_error(norm: float, **tables) -> scenarios.Scenario:
 
 
 def per_hop_ms(d_s: float, strategy: str) -> float:
-    return 1e3 * d_s / build.LOOP_HOPS[strategy]
+    return 1e3 * d_s / build.loop_hops(strategy)
 
 
 def undelayed_q_at(model, trace, t_s: float, q0: np.ndarray) -> np.ndarray:

@@ -435,7 +435,7 @@ def test_simulate_out_writes_the_3d_path_plot_and_prints_the_time_to_cover(tmp_p
     rgb = image[..., :3]
     assert rgb.std() > 0.05 and len(np.unique(rgb.reshape(-1, 3), axis=0)) > 100
     # The load's line (the strategy colour) is drawn, not only axes.
-    offline = np.asarray(matplotlib.colors.to_rgb(plots.STRATEGY_STYLE["offline"]["color"]))
+    offline = np.asarray(matplotlib.colors.to_rgb(plots.strategy_style("offline")["color"]))
     assert (np.abs(rgb - offline).max(axis=2) < 0.15).sum() > 200
     summary = json.loads((tmp_path / "trace.json").read_text())
     assert summary["tracking"]["cover_s"] == pytest.approx(5.0, abs=1e-12)

@@ -24,9 +24,12 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Mapping
 
+from skytow.transport import strategy as strategies
+
 ROBOTS = (1, 2, 3)
 ROS2_BRIDGE = "ros2-bridge"
-STRATEGIES = ("offline", "online")
+# NodeSpec.runs: in every strategy's runs, only in those whose strategy needs it, in none.
+RUNS = ("every", "needed", "none")
 
 
 @dataclass(frozen=True)
@@ -46,15 +49,28 @@ class Stream:
 
 @dataclass(frozen=True)
 class NodeSpec:
-    """One node: the strategies it runs in, what it subscribes to and publishes, and its
-    same-instant reactions (subscribed stream -> the publications it may cause at once; a
-    stream not named may cause every publication)."""
+    """One node: the runs it is in (``runs``: every strategy's; ``"needed"``: those whose
+    :class:`transport.strategy.Strategy` needs it; ``"none"``: outside every schedule), what
+    it subscribes to and publishes, and its same-instant reactions (subscribed stream -> the
+    publications it may cause at once; a stream not named may cause every publication)."""
 
     name: str
     subscribes: tuple[str, ...]
     publishes: tuple[str, ...]
-    strategies: tuple[str, ...] = STRATEGIES
+    runs: str = "every"
     reactions: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.runs not in RUNS:
+            raise ValueError(f"stream graph: {self.name}'s runs: expected one of {RUNS}, got {self.runs!r}")
+
+    @property
+    def strategies(self) -> tuple[str, ...]:
+        """The registered strategies whose runs have this node."""
+        if self.runs == "none":
+            return ()
+        return tuple(name for name in strategies.names()
+                     if self.runs == "every" or self.name in strategies.get(name).needs)
 
     def reacts(self) -> dict[str, tuple[str, ...]]:
         """Every subscribed stream -> the publications a message on it may cause at once."""
@@ -98,9 +114,13 @@ class StreamGraph:
 
     def node_names(self, strategy: str) -> tuple[str, ...]:
         """The nodes a run of ``strategy`` needs, in launch order."""
-        if strategy not in STRATEGIES:
-            raise ValueError(f"strategy: a run needs one of {', '.join(STRATEGIES)}, got {strategy!r}")
-        return tuple(name for name, node in self.nodes.items() if strategy in node.strategies)
+        needs = strategies.get(strategy).needs
+        unknown = [name for name in needs if name not in self.nodes or self.nodes[name].runs != "needed"]
+        if unknown:
+            raise ValueError(f"strategy {strategy}: needs {unknown[0]!r}, which is no node a strategy may need "
+                             f"({', '.join(n for n, node in self.nodes.items() if node.runs == 'needed')})")
+        return tuple(name for name, node in self.nodes.items()
+                     if node.runs == "every" or (node.runs == "needed" and name in needs))
 
     def all_node_names(self) -> tuple[str, ...]:
         return tuple(self.nodes)
@@ -158,14 +178,14 @@ def _build_graph(agents: tuple[int, ...]) -> StreamGraph:
                        # a new reference changes the law; the next command answers the next sample
                        reactions={"reference": ("event",)}) for i in agents),
             NodeSpec("planner", subscribes=("measurement", "reference", *(f"fallback/{i}" for i in agents)),
-                     publishes=("command/planner", "event"), strategies=("online",),
+                     publishes=("command/planner", "event"), runs="needed",
                      # a fallback report is recorded for later predictions, never answered at once;
                      # a new reference changes the law, the next command answers the next sample
                      reactions={"reference": ("event",), **{f"fallback/{i}": ("event",) for i in agents}}),
             # Outside every run's schedule (no strategy): ``skytow run --ros2`` starts it beside the
             # run (docs/ros2.md); it reads what it bridges and puts only a new reference.
             NodeSpec(ROS2_BRIDGE, subscribes=("measurement", "truth", *commands),
-                     publishes=("reference",), strategies=()),
+                     publishes=("reference",), runs="none"),
         ),
         streams=(
             Stream("truth", "truth", "plant"),
