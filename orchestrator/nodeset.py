@@ -41,12 +41,15 @@ class NodeSet:
     """What a bus run needs of its nodes (module docstring)."""
 
     launches = True
+    # The endpoint the run's session listens on (launched nodes; None: a free loopback port
+    # when the run starts) or connects to (external nodes: the router).
+    listen: str | None = None
 
-    def endpoint(self, listen: str | None) -> str:
-        """The endpoint the run's session listens on (launched nodes) or connects to (external)."""
+    def endpoint(self) -> str:
         raise NotImplementedError
 
-    def config(self, endpoint: str, extra_listen: Sequence[str], access, log_dir: Path):
+    def config(self, endpoint: str, access, log_dir: Path):
+        """The Zenoh configuration of the run's own session (``access``: a secure run's rules, or None)."""
         raise NotImplementedError
 
     def open(self, stack: contextlib.ExitStack, log_dir: Path):
@@ -73,18 +76,21 @@ class NodeSet:
 
 class LocalNodes(NodeSet):
     """Node processes on this machine: those of ``pool`` (a job's, serving its parts in turn)
-    or, with no pool, of a pool of this part's own, stopped at its end; each node where its
+    or, with no pool, of a pool of this part's own, stopped at its end; the run listens on
+    ``listen`` (default: a free loopback port) and on ``extra_listen`` (``skytow run --listen``:
+    a veth address a namespaced node connects to, say); each node runs where its
     :class:`Placement` says (by default: here, connected to the run's endpoint)."""
 
-    def __init__(self, pool: NodePool | None = None, *, placement: Mapping[str, Placement] | None = None):
-        self.pool = pool
+    def __init__(self, pool: NodePool | None = None, *, listen: str | None = None, extra_listen: Sequence[str] = (),
+                 placement: Mapping[str, Placement] | None = None):
+        self.pool, self.listen, self.extra_listen = pool, listen, tuple(extra_listen)
         self.placement = dict(placement or {})
 
-    def endpoint(self, listen: str | None) -> str:
-        return listen or loopback_endpoint(free_tcp_port())
+    def endpoint(self) -> str:
+        return self.listen or loopback_endpoint(free_tcp_port())
 
-    def config(self, endpoint: str, extra_listen: Sequence[str], access, log_dir: Path):
-        listen = [endpoint, *extra_listen]
+    def config(self, endpoint: str, access, log_dir: Path):
+        listen = [endpoint, *self.extra_listen]
         if access is None:
             return make_config("peer", listen=listen)
         dictionary = access.write_dictionary(log_dir / AUTH_DICTIONARY_NAME)
@@ -119,13 +125,13 @@ class ExternalNodes(NodeSet):
     launches = False
 
     def __init__(self, router: str, gone: Callable[[], set[str]] | None = None):
-        self.router = router
+        self.listen = router
         self._gone = gone or (lambda: set())
 
-    def endpoint(self, listen: str | None) -> str:
-        return self.router
+    def endpoint(self) -> str:
+        return self.listen
 
-    def config(self, endpoint: str, extra_listen: Sequence[str], access, log_dir: Path):
+    def config(self, endpoint: str, access, log_dir: Path):
         user, password = credentials_from_env()  # a client of the router (compose): its credentials
         return make_config(connect=[endpoint], user=user, password=password)
 

@@ -107,24 +107,22 @@ class BusRun:
     """One strategy of one scenario on the bus (see the module docstring).
 
     ``nodes`` is who runs the nodes (:class:`LocalNodes`: launched here, from the job's pool
-    if it has one, each where its :class:`Placement` says; :class:`ExternalNodes`: joined
-    through a router); ``listen`` the endpoint the run listens on for launched nodes (default:
-    a free loopback port) and ``extra_listen`` more (a veth address a namespaced node
-    connects to); ``access`` the secure run's rules (:func:`secure_access`) or None;
+    if it has one, listening where it says, each node where its :class:`Placement` says;
+    :class:`ExternalNodes`: joined through a router); ``access`` the secure run's rules
+    (:func:`secure_access`) or None;
     ``cancel``, set by whoever runs the part in a thread (a sweep being stopped), ends it
     failed; ``readers_ready`` keys (below the prefix) a reader outside the run subscribes to
     once its data subscriptions are in place (the ROS 2 bridge): the clock waits for them."""
 
     def __init__(self, scenario: Scenario, strategy: str, *, gain_per_s: float, clock: str, run_id: str,
                  scenario_path: Path, log_dir: Path, status: Callable[[str], None] | None = None,
-                 nodes: NodeSet | None = None, listen: str | None = None, extra_listen: Sequence[str] = (),
-                 faults: Sequence[Fault] = (), access=None, cancel: threading.Event | None = None,
-                 readers_ready: Sequence[str] = ()):
+                 nodes: NodeSet | None = None, faults: Sequence[Fault] = (), access=None,
+                 cancel: threading.Event | None = None, readers_ready: Sequence[str] = ()):
         self.scenario, self.strategy, self.gain_per_s, self.clock = scenario, strategy, gain_per_s, clock
         self.run_id, self.scenario_path, self.log_dir = run_id, scenario_path, log_dir
         self.status = status or (lambda text: None)
         self.node_set = nodes if nodes is not None else LocalNodes()
-        self.listen, self.extra_listen, self.access, self.cancel = listen, tuple(extra_listen), access, cancel
+        self.access, self.cancel = access, cancel
         self.readers_ready = tuple(readers_ready)
         self.nodes = build.node_names(strategy, scenario)
         self.faults = FaultPlan(faults, self.nodes, strategy)
@@ -146,20 +144,24 @@ class BusRun:
         # Wall time the clock was driven (first grant or the start message, to the end).
         self.clock_s: float | None = None
 
+    @property
+    def listen(self) -> str | None:
+        """The endpoint the run listens on (launched nodes) or connects to (external), if set before the run."""
+        return self.node_set.listen
+
     def _on_sample(self, sample: zenoh.Sample) -> None:
         self.inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
 
     def execute(self) -> StrategyResult:
         init_quiet_logging()
-        endpoint = self.endpoint = self.node_set.endpoint(self.listen)
+        endpoint = self.endpoint = self.node_set.endpoint()
         start = time.perf_counter()
         with contextlib.ExitStack() as stack:
             self.recorder.open(stack, header={
                 "part": self.run_id, "scenario": self.scenario.scenario.name, "strategy": self.strategy,
                 "clock": self.clock, "gain_per_s": self.gain_per_s, "nodes": list(self.nodes),
                 "scenario_file": str(self.scenario_path)})
-            session = stack.enter_context(zenoh.open(self.node_set.config(endpoint, self.extra_listen, self.access,
-                                                                          self.log_dir)))
+            session = stack.enter_context(zenoh.open(self.node_set.config(endpoint, self.access, self.log_dir)))
             group = self.group = self.node_set.open(stack, self.log_dir)
             subscribers = [session.declare_subscriber(self.prefix + key, self._on_sample)
                            for key in self.driver.subscriptions]

@@ -200,7 +200,7 @@ def run_scenario(path: Path, args: RunOptions, run_dir: Path, status, recorded: 
         recorded.append(recording.RecordedScenario(name, model, resolved.q_ref))
     for strategy in strategies:
         part = f"{run_dir.name}-{name}-{strategy}"
-        nodes, access = LocalNodes(job.pool), None
+        nodes, access = LocalNodes(job.pool, extra_listen=args.listen), None
         if board is not None:
             board.announce(part=part, strategy=strategy, clock=resolved.run.clock, nodes=build.node_names(strategy, resolved),
                            gain_per_s=design.gain_per_s, scenario_json=resolved.to_json())
@@ -213,7 +213,7 @@ def run_scenario(path: Path, args: RunOptions, run_dir: Path, status, recorded: 
         bus = BusRun(resolved, strategy, gain_per_s=design.gain_per_s, clock=resolved.run.clock,
                      run_id=part, scenario_path=scenario_path,
                      log_dir=out / "logs" / strategy, status=lambda text, n=name: status(f"{n} {text}"),
-                     extra_listen=args.listen, faults=_faults(args), access=access, nodes=nodes,
+                     faults=_faults(args), access=access, nodes=nodes,
                      cancel=job.cancel, readers_ready=job.readers_ready)
         try:
             result = bus.execute()

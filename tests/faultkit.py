@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from skytow.system import build, scenario as scenarios
-from skytow.orchestrator.run import BusRun, Fault, StrategyResult
+from skytow.orchestrator.run import BusRun, Fault, LocalNodes, StrategyResult
 from skytow.transport.codec import CodecError, decode
 from skytow.transport.session import free_tcp_port, loopback_endpoint
 
@@ -77,7 +77,7 @@ class Tap:
 
 def bus_run(tmp_path: Path, strategy: str = "offline", *, faults=(), gain_per_s: float | None = None,
             scenario=None, scenario_path=None, **kwargs) -> tuple[BusRun, Tap]:
-    """A :class:`BusRun` listening on a free loopback port, with a :class:`Tap` on what it
+    """A :class:`BusRun` listening on a free loopback port (unless ``nodes`` says otherwise), with a :class:`Tap` on what it
     records as the run goes (the messages it journals: the recorder reads them back at the end)."""
     if scenario is None:
         scenario, scenario_path = scenario_file(tmp_path)
@@ -85,7 +85,7 @@ def bus_run(tmp_path: Path, strategy: str = "offline", *, faults=(), gain_per_s:
     bus = BusRun(scenario, strategy, gain_per_s=gain, clock=scenario.run.clock,
                  run_id=f"t{os.getpid()}-{tmp_path.name[-24:]}-{strategy}".replace("_", "-"),
                  scenario_path=scenario_path, log_dir=tmp_path / "logs" / strategy,
-                 listen=kwargs.pop("listen", None) or loopback_endpoint(free_tcp_port()),
+                 nodes=kwargs.pop("nodes", None) or LocalNodes(listen=loopback_endpoint(free_tcp_port())),
                  faults=[Fault.parse(f) if isinstance(f, str) else f for f in faults], **kwargs)
     assert scenario.sensor.sampling_jitter_ms == 0.0, "the tap times a truth by h T"
     tap = Tap(scenario.control.period_s)

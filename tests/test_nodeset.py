@@ -40,11 +40,12 @@ def test_a_placed_node_gets_its_wrapper_and_endpoint_and_the_others_the_runs():
 
 def test_external_nodes_are_joined_through_the_router_never_started():
     nodes = ExternalNodes("tcp/router:7447", lambda: {"agent-2"})
-    assert nodes.endpoint("tcp/127.0.0.1:1") == "tcp/router:7447" and not nodes.launches
+    assert nodes.endpoint() == nodes.listen == "tcp/router:7447" and not nodes.launches
     assert nodes.gone() == {"agent-2"}
     with pytest.raises(RuntimeError, match="node plant is external: the run does not start it"):
         nodes.start(_Group(), _spec("plant"))
     assert nodes.logs_text(Path("/x"), ["plant", "sensor"]) == "see their services' output (docker compose logs plant sensor)"
-    local = LocalNodes()
-    assert local.endpoint("tcp/127.0.0.1:9") == "tcp/127.0.0.1:9" and local.launches and local.gone() == set()
+    local = LocalNodes(listen="tcp/127.0.0.1:9")
+    assert local.endpoint() == "tcp/127.0.0.1:9" and local.launches and local.gone() == set()
+    assert LocalNodes().endpoint().startswith("tcp/127.0.0.1:")  # a free loopback port
     assert local.logs_text(Path("/x"), ["plant"]) == "see their logs in /x"

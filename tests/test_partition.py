@@ -71,8 +71,9 @@ DRIVER = textwrap.dedent('''
     endpoint = "tcp/{address}:{port}"
     scenario, path = scenario_file(out, periods={periods}, clock="wall")
     # The sensor placed as a user would place it: in its namespace, connected over the veth.
-    nodes = LocalNodes(placement={{"sensor": Placement(wrapper=("ip", "netns", "exec", sensor), connect=endpoint)}})
-    bus, tap = bus_run(out, scenario=scenario, scenario_path=path, extra_listen=[endpoint], nodes=nodes)
+    nodes = LocalNodes(extra_listen=[endpoint],
+                       placement={{"sensor": Placement(wrapper=("ip", "netns", "exec", sensor), connect=endpoint)}})
+    bus, tap = bus_run(out, scenario=scenario, scenario_path=path, nodes=nodes)
     marks = {{}}
 
     def partition():
