@@ -27,9 +27,10 @@ import numpy as np
 
 from skytow.nodes.main import add_arguments as node_arguments
 from skytow.results.progress import Progress
+from skytow.system.errors import UsageError
 from skytow.system.scenario import DEFAULT_SCENARIO, ScenarioError
 
-EXIT_USAGE = 2
+EXIT_USAGE = 2  # system.errors.EXIT_USAGE: a UsageError or a ScenarioError
 # Where `skytow access` writes (from the folder of docker-compose.yml) and the override looks.
 DEFAULT_ACCESS_DIR = "deploy/secure"
 PAPER_SCENARIOS = ("paper-near", "paper-far")
@@ -67,11 +68,11 @@ def parse_q0(text: str, system=None) -> list[float]:
     try:
         values = [float(part) for part in parts]
     except ValueError:
-        raise ScenarioError(
+        raise UsageError(
             f"--q0: expected {spelled} comma-separated numbers ({names} in {units}), got {text!r}"
         ) from None
     if len(values) != count or not all(np.isfinite(values)):
-        raise ScenarioError(f"--q0: expected {spelled} finite numbers ({'rad, m' if system is None else units}), "
+        raise UsageError(f"--q0: expected {spelled} finite numbers ({'rad, m' if system is None else units}), "
                             f"got {len(values)}: {text!r}")
     return values
 
@@ -96,7 +97,7 @@ def cmd_gain(args) -> int:
     for name, value, ok in (("--radius", args.radius, args.radius > 0), ("--samples", args.samples, args.samples >= 1),
                             ("--period", args.period, args.period > 0), ("--seed", args.seed, args.seed >= 0)):
         if not (ok and np.isfinite(value)):
-            raise ScenarioError(f"{name}: expected a positive number{' or 0' if name == '--seed' else ''}, got {value}")
+            raise UsageError(f"{name}: expected a positive number{' or 0' if name == '--seed' else ''}, got {value}")
     scenario = load_scenario(getattr(args, "scenario", None), {})
     progress = Progress("mu_hat (19)", quiet=args.json)
     if scenario.system.kind == "flycrane":
@@ -145,11 +146,11 @@ def cmd_simulate(args) -> int:
     require_feasible(scenario, source=args.scenario or "scenario")
     design, plant_stats = None, {}
     if strategy == "continuous" and scenario.has_path:
-        raise ScenarioError("--strategy continuous: the continuous law (8) regulates to [reference] and has no path "
+        raise UsageError("--strategy continuous: the continuous law (8) regulates to [reference] and has no path "
                             "tracking; use --strategy offline or online with [path]")
     if strategy == "continuous":
         if scenario.plant.model != "kinematic":
-            raise ScenarioError("--plant dynamic: the continuous strategy (8) is the kinematic plant's; "
+            raise UsageError("--plant dynamic: the continuous strategy (8) is the kinematic plant's; "
                                 "use --strategy offline or online")
         trace = simulate.simulate_continuous(scenario)
     else:
@@ -303,7 +304,7 @@ def cmd_access(args) -> int:
     if args.owner is not None:
         uid, _, gid = args.owner.partition(":")
         if not (uid.isdigit() and gid.isdigit()):
-            raise ScenarioError(f"--owner: expected UID:GID in digits, like 1000:1000, got {args.owner!r}")
+            raise UsageError(f"--owner: expected UID:GID in digits, like 1000:1000, got {args.owner!r}")
         owner = (int(uid), int(gid))
     written = write_compose_access(args.directory, new_passwords=args.new_passwords, volume=args.compose_volume,
                                    owner=owner)
@@ -592,7 +593,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     try:
         return args.func(args)
-    except ScenarioError as error:
+    except (UsageError, ScenarioError) as error:
         print(f"skytow {args.command}: {error}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

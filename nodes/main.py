@@ -16,6 +16,7 @@ import sys
 from dataclasses import dataclass, fields
 
 from skytow.results.progress import Progress
+from skytow.system.errors import UsageError
 from skytow.system.scenario import ScenarioError
 
 EXIT_USAGE = 2
@@ -83,17 +84,17 @@ def run_node(options: NodeOptions) -> int:
 
     if options.kind == "agent" and (options.index is None or options.index < 1):
         # The scenario's system says how many agents there are (build.behaviour refuses one beyond them).
-        raise ScenarioError("skytow node agent: give --index i, i >= 1 (which robot this agent flies: "
+        raise UsageError("skytow node agent: give --index i, i >= 1 (which robot this agent flies: "
                             "1, 2 or 3 for the Fly-Crane, 1..6 for cdpr6, 1..4 for camera4)")
     name = options.name
     if options.pool:
         return _serve_pool(name)
     if not options.run_id:
-        raise ScenarioError("skytow node: give --run-id ID (the run's id: keys live under skytow/<ID>/)")
+        raise UsageError("skytow node: give --run-id ID (the run's id: keys live under skytow/<ID>/)")
     if options.external:
         return _serve_external(name, options)
     if options.scenario is None:
-        raise ScenarioError("skytow node: give --scenario FILE (or --external to take it from the orchestrator)")
+        raise UsageError("skytow node: give --scenario FILE (or --external to take it from the orchestrator)")
     scenario = scenarios.load(options.scenario)
     strategy = options.strategy or scenario.control.strategy
     gain = options.gain_per_s
@@ -144,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return run_node(NodeOptions.from_arguments(args))
-    except ScenarioError as error:
+    except (UsageError, ScenarioError) as error:
         print(f"skytow node: {error}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

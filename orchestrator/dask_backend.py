@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from skytow.system.scenario import ScenarioError
+from skytow.system.errors import UsageError
 
 # How long the client waits for the scheduler to answer before it gives up.
 CONNECT_TIMEOUT_S = 10.0
@@ -43,15 +43,15 @@ CLUSTER_READY_TIMEOUT_S = 90.0
 CLUSTER_STOP_GRACE_S = 10.0
 
 def connect(address: str):
-    """A Dask client of the scheduler at ``address``; a clear :class:`ScenarioError` if none answers."""
+    """A Dask client of the scheduler at ``address``; a clear :class:`UsageError` if none answers."""
     from distributed import Client
 
     if "://" not in address:
-        raise ScenarioError(f"--scheduler: expected a Dask scheduler address like tcp://HOST:8786, got {address!r}")
+        raise UsageError(f"--scheduler: expected a Dask scheduler address like tcp://HOST:8786, got {address!r}")
     try:
         return Client(address, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
     except (OSError, TimeoutError) as error:
-        raise ScenarioError(f"--scheduler {address}: no Dask scheduler answered within {CONNECT_TIMEOUT_S:.0f} s "
+        raise UsageError(f"--scheduler {address}: no Dask scheduler answered within {CONNECT_TIMEOUT_S:.0f} s "
                             f"({type(error).__name__}); start one with: dask scheduler --port 8786, and a worker "
                             f"with: dask worker {address} --nthreads 1") from None
 

@@ -33,6 +33,7 @@ import msgspec
 from skytow.results.busrecord import GRANT_TOPIC, MCAP_NAME, BusRecordError, read_parts
 from skytow.system import build
 from skytow.system import scenario as scenarios
+from skytow.system.errors import UsageError
 
 EXIT_EQUAL = 0
 EXIT_DIFFERENT = 1
@@ -223,7 +224,7 @@ def replay_run(run_dir: Path, *, node: str | None = None, part: str | None = Non
 def replay_command(run_dir: str, *, node: str | None = None, part: str | None = None, as_json: bool = False) -> int:
     try:
         results = replay_run(Path(run_dir), node=node, part=part)
-    except (BusRecordError, scenarios.ScenarioError) as error:
+    except (BusRecordError, scenarios.ScenarioError, UsageError) as error:
         print(f"skytow replay: {error}", file=sys.stderr)
         return EXIT_USAGE
     if as_json:

@@ -31,6 +31,7 @@ from skytow.system import scenario as scenarios
 from skytow.orchestrator.options import LengthAndOutput
 from skytow.orchestrator.run import BusRun, Fault, RunFailure, new_run_id, secure_access
 from skytow.results.progress import Progress, StatusLine
+from skytow.system.errors import UsageError
 from skytow.system.scenario import SCENARIO_DIR, ScenarioError
 from skytow.system.trace import write_json
 from skytow.transport import access
@@ -293,10 +294,10 @@ def prepare_run_dir(run_dir: Path) -> None:
     so nothing of the previous run stays beside the new one; any other folder is refused."""
     if run_dir.exists():
         if not run_dir.is_dir():
-            raise ScenarioError(f"--run-id: {run_dir} exists and is not a folder; remove it or pick another id")
+            raise UsageError(f"--run-id: {run_dir} exists and is not a folder; remove it or pick another id")
         entries = list(run_dir.iterdir())
         if entries and not (run_dir / RUN_MARKER).exists() and not (run_dir / "summary.json").exists():
-            raise ScenarioError(f"--run-id: {run_dir} exists and is not a skytow run folder; "
+            raise UsageError(f"--run-id: {run_dir} exists and is not a skytow run folder; "
                                 "remove it or pick another id")
         # The folder itself stays (under compose it may be a mount point); its contents go.
         for entry in entries:
@@ -328,22 +329,22 @@ def _faults(args: RunOptions) -> list[Fault]:
     error otherwise, before anything starts)."""
     texts = args.fault
     if texts and args.external_nodes:
-        raise ScenarioError("--fault: with --external-nodes this orchestrator starts no node, so it cannot kill "
+        raise UsageError("--fault: with --external-nodes this orchestrator starts no node, so it cannot kill "
                             "one; stop or kill its container instead (docker compose kill agent-2)")
     faults = []
     for text in texts:
         try:
             fault = Fault.parse(text)
         except ValueError as error:
-            raise ScenarioError(str(error)) from None
+            raise UsageError(str(error)) from None
         for strategy in _strategies(args):
             nodes = build.node_names(strategy)
             if fault.node in nodes:
                 continue
             if fault.node in build.node_names("online"):
-                raise ScenarioError(f"--fault {text}: there is no {fault.node} in an {strategy} run; "
+                raise UsageError(f"--fault {text}: there is no {fault.node} in an {strategy} run; "
                                     "add --strategy online")
-            raise ScenarioError(f"--fault {text}: no node {fault.node!r}; the nodes are "
+            raise UsageError(f"--fault {text}: no node {fault.node!r}; the nodes are "
                                 f"{', '.join(build.node_names('online'))} (planner: online only)")
         faults.append(fault)
     return faults
@@ -358,7 +359,7 @@ def _secure(args: RunOptions) -> bool:
     try:
         return access.secure_from_env()
     except access.AccessConfigError as error:
-        raise ScenarioError(str(error)) from None
+        raise UsageError(str(error)) from None
 
 
 def _deaths_failure(parts: list[dict]) -> str | None:
@@ -376,11 +377,11 @@ def _external_run_id(args: RunOptions) -> str | None:
         try:
             node_key(run_id)
         except SessionConfigError:
-            raise ScenarioError(f"--run-id: expected one word of letters, digits, '-' or '_', got {run_id!r}") from None
+            raise UsageError(f"--run-id: expected one word of letters, digits, '-' or '_', got {run_id!r}") from None
     if external and run_id is None:
-        raise ScenarioError("--external-nodes: give --run-id ID, the id the node services were started with")
+        raise UsageError("--external-nodes: give --run-id ID, the id the node services were started with")
     if external and not os.environ.get(ROUTER_ENV, "").strip():
-        raise ScenarioError(f"--external-nodes: set {ROUTER_ENV}=tcp/HOST:7447, the Zenoh router the nodes connect to")
+        raise UsageError(f"--external-nodes: set {ROUTER_ENV}=tcp/HOST:7447, the Zenoh router the nodes connect to")
     return run_id
 
 
@@ -393,7 +394,7 @@ def run_command(args: RunOptions) -> int:
     status = EXIT_FAILED
     try:
         status = _run_command(args)
-    except ScenarioError:
+    except (UsageError, ScenarioError):
         status = 2  # cli.EXIT_USAGE: main() prints the error
         raise
     except KeyboardInterrupt:
@@ -413,7 +414,7 @@ def _run_command(args: RunOptions) -> int:
         require_feasible(scenarios.with_overrides(scenarios.load(path), _overrides(args)), source=str(path))
     _faults(args)
     if args.ros2 and args.external_nodes:
-        raise ScenarioError("--ros2 with --external-nodes: the bridge joins a run's own listener; under compose "
+        raise UsageError("--ros2 with --external-nodes: the bridge joins a run's own listener; under compose "
                             "use the ros2 profile (docs/ros2.md)")
     fixed_id = _external_run_id(args)
     run_id = fixed_id or new_run_id("paper" if not args.scenario else Path(args.scenario).stem)
@@ -590,4 +591,4 @@ def _print_human(summary: dict) -> None:
     print(f"run {summary['run_id']}: {summary['wall_s']:.1f} s, results in {summary['run_dir']}/ (summary.json)")
 
 
-__all__ = ["RunOptions", "run_command", "ScenarioError"]
+__all__ = ["RunOptions", "run_command", "ScenarioError", "UsageError"]

@@ -54,6 +54,7 @@ from skytow.system import scenario as scenarios
 from skytow.orchestrator.options import LengthAndOutput
 from skytow.orchestrator.run import new_run_id
 from skytow.orchestrator.runs import RunOptions, run_in_process
+from skytow.system.errors import UsageError
 from skytow.system.scenario import COMPENSATIONS, HOLD_POLICIES, LOSS_MODELS, Scenario, ScenarioError
 from skytow.system.trace import CONVERGED_ERROR, write_json
 from skytow.transport.link import LinkConfigError, LinkModel
@@ -95,13 +96,13 @@ def _numbers(option: str, text: str, *, low: float, high: float, what: str) -> t
         try:
             value = float(part)
         except ValueError:
-            raise ScenarioError(f"{option}: expected comma-separated {what}, got {part.strip()!r} in {text!r} "
+            raise UsageError(f"{option}: expected comma-separated {what}, got {part.strip()!r} in {text!r} "
                                 f"(for example {option} 0,0.1,0.3)") from None
         if not (math.isfinite(value) and low <= value <= high):
-            raise ScenarioError(f"{option}: expected {what}, got {value:g} in {text!r}")
+            raise UsageError(f"{option}: expected {what}, got {value:g} in {text!r}")
         values.append(value)
     if len(set(values)) != len(values):
-        raise ScenarioError(f"{option}: a value is given twice in {text!r}; give each once")
+        raise UsageError(f"{option}: a value is given twice in {text!r}; give each once")
     return tuple(values)
 
 
@@ -109,10 +110,10 @@ def _choices(option: str, text: str, known: tuple[str, ...]) -> tuple[str, ...]:
     values = tuple(part.strip() for part in text.split(","))
     for value in values:
         if value not in known:
-            raise ScenarioError(f"{option}: expected one or more of {', '.join(known)} (comma-separated), "
+            raise UsageError(f"{option}: expected one or more of {', '.join(known)} (comma-separated), "
                                 f"got {value!r}")
     if len(set(values)) != len(values):
-        raise ScenarioError(f"{option}: a value is given twice in {text!r}; give each once")
+        raise UsageError(f"{option}: a value is given twice in {text!r}; give each once")
     return values
 
 
@@ -153,11 +154,11 @@ class SweepAxes:
     @classmethod
     def from_args(cls, args: SweepOptions) -> "SweepAxes":
         """The axes from the command line (:data:`GRID_DEFAULTS` for those not given); a bad
-        value raises :class:`ScenarioError`."""
+        value raises :class:`UsageError`."""
         given = {key: getattr(args, key, None) for key in GRID_DEFAULTS}
         grid = {key: default if given[key] is None else given[key] for key, default in GRID_DEFAULTS.items()}
         if grid["seeds"] < 1:
-            raise ScenarioError(f"--seeds: expected a number of seeds >= 1, got {grid['seeds']}")
+            raise UsageError(f"--seeds: expected a number of seeds >= 1, got {grid['seeds']}")
         strategies = ("offline", "online") if grid["strategy"] == "both" else (grid["strategy"],)
         return cls(
             latencies_ms=_numbers("--latency-ms", grid["latency_ms"], low=0.0, high=math.inf,
@@ -198,7 +199,7 @@ class SweepAxes:
 
 def _budget(value: float | None) -> float | None:
     if value is not None and not (math.isfinite(value) and value >= 0):
-        raise ScenarioError(f"--delay-budget-ms: expected a number of ms >= 0, got {value!r}")
+        raise UsageError(f"--delay-budget-ms: expected a number of ms >= 0, got {value!r}")
     return value
 
 
@@ -237,7 +238,7 @@ def cell_scenario(base: Scenario, cell: Cell) -> Scenario:
         scenario = scenarios.with_overrides(base, cell.overrides())
         LinkModel(build.wireless_link(scenario), scenario.network.seed, "measurement")
     except (ScenarioError, LinkConfigError) as error:
-        raise ScenarioError(f"cell latency {cell.latency_ms:g} ms, loss {cell.loss:g}, {cell.loss_model}: "
+        raise UsageError(f"cell latency {cell.latency_ms:g} ms, loss {cell.loss:g}, {cell.loss_model}: "
                             f"{error}") from None
     return scenario
 
@@ -915,11 +916,11 @@ def _resume_plan(args: SweepOptions) -> SweepPlan:
     journal, or of its ``sweep.json`` for a sweep written before there was a journal."""
     for key in GRID_DEFAULTS:
         if getattr(args, key, None) is not None:
-            raise ScenarioError(f"--resume takes the grid from {args.resume}/{PLAN_FILE}; "
+            raise UsageError(f"--resume takes the grid from {args.resume}/{PLAN_FILE}; "
                                 f"drop --{key.replace('_', '-')}")
     for key, option in SCENARIO_OPTIONS.items():
         if getattr(args, key, None) is not None:
-            raise ScenarioError(f"--resume takes the scenario from {args.resume}/{BASE_FILE}; drop {option}")
+            raise UsageError(f"--resume takes the scenario from {args.resume}/{BASE_FILE}; drop {option}")
     sweep_dir = Path(args.resume)
     plan_path, summary_path = sweep_dir / PLAN_FILE, sweep_dir / "sweep.json"
     done: dict[str, dict] = {}
@@ -936,14 +937,14 @@ def _resume_plan(args: SweepOptions) -> SweepPlan:
                             row.get("compensation", "none"), axes.delay_budget_ms)
                 done[task_key(cell, row["strategy"])] = row
         else:
-            raise ScenarioError(f"--resume {sweep_dir}: not a sweep folder (no {PLAN_FILE}); give the folder "
+            raise UsageError(f"--resume {sweep_dir}: not a sweep folder (no {PLAN_FILE}); give the folder "
                                 "skytow sweep printed, runs/sweep-<name>-<time>-<id>")
         base = scenarios.load(sweep_dir / BASE_FILE)
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as error:
-        raise ScenarioError(f"--resume {sweep_dir}: its {PLAN_FILE} is unreadable ({type(error).__name__}: "
+        raise UsageError(f"--resume {sweep_dir}: its {PLAN_FILE} is unreadable ({type(error).__name__}: "
                             f"{error}); start the sweep anew") from None
     if args.insecure and not insecure:
-        raise ScenarioError(f"--resume {sweep_dir}: the sweep ran with authentication; drop --insecure")
+        raise UsageError(f"--resume {sweep_dir}: the sweep ran with authentication; drop --insecure")
     done.update(Journal.read(sweep_dir / JOURNAL_FILE))
     # Only results are kept: a failed run (or one a stop cut short) is run again.
     done = {key: row for key, row in done.items() if row["status"] in ("ok", "diverged")}
@@ -953,9 +954,9 @@ def _resume_plan(args: SweepOptions) -> SweepPlan:
 def _jobs(args: SweepOptions) -> int:
     jobs = args.jobs if args.jobs is not None else default_jobs()
     if jobs < 1:
-        raise ScenarioError(f"--jobs: expected a number of parallel cells >= 1, got {jobs}")
+        raise UsageError(f"--jobs: expected a number of parallel cells >= 1, got {jobs}")
     if args.jobs is not None and args.scheduler:
-        raise ScenarioError("--jobs: with --scheduler the cluster's workers decide how many runs go at once "
+        raise UsageError("--jobs: with --scheduler the cluster's workers decide how many runs go at once "
                             "(dask worker --nthreads); drop --jobs")
     return jobs
 

@@ -25,7 +25,8 @@ import numpy as np
 
 from skytow.agents import stability
 from skytow.system import scenario as scenarios
-from skytow.system.scenario import Scenario, ScenarioError
+from skytow.system.errors import UsageError
+from skytow.system.scenario import Scenario
 
 HOP_NAMES = {"offline": "measurement", "online": "measurement + command"}
 # Near q^r the online gain k_h T = tau_o(e_h) is 1 (mu(e) < 1/2 there, (25)).
@@ -55,7 +56,7 @@ def _check_option(name: str, value: float | None, *, positive: bool = False) -> 
     if value is None:
         return
     if not math.isfinite(value) or value < 0 or (positive and value == 0):
-        raise ScenarioError(f"{name}: expected a finite number {'> 0' if positive else '>= 0'}, got {value}")
+        raise UsageError(f"{name}: expected a finite number {'> 0' if positive else '>= 0'}, got {value}")
 
 
 def loop_delays_s(scenario: Scenario, strategy: str) -> dict[str, tuple[float, float]]:

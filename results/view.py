@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 from skytow.results.recording import RECORDING_NAME
-from skytow.system.scenario import ScenarioError
+from skytow.system.errors import UsageError
 from skytow.transport.session import free_tcp_port
 
 # Software rendering of the first frames takes a while on a small machine.
@@ -30,7 +30,7 @@ def recording_path(run_dir: str | Path) -> Path:
     path = Path(run_dir)
     rrd = path if path.suffix == ".rrd" else path / RECORDING_NAME
     if not rrd.is_file():
-        raise ScenarioError(f"no recording at {rrd}; give a run folder written by 'skytow run' "
+        raise UsageError(f"no recording at {rrd}; give a run folder written by 'skytow run' "
                             f"(runs/<run-id>) or an .rrd file")
     return rrd
 
@@ -39,7 +39,7 @@ def viewer() -> str:
     beside = Path(sys.executable).parent / "rerun"
     found = str(beside) if beside.exists() else shutil.which("rerun")
     if found is None:
-        raise ScenarioError("the 'rerun' viewer was not found; install rerun-sdk==0.41.0 in this environment")
+        raise UsageError("the 'rerun' viewer was not found; install rerun-sdk==0.41.0 in this environment")
     return found
 
 
@@ -51,7 +51,7 @@ def _parse_size(window_size: str) -> tuple[int, int]:
     try:
         width, height = (int(part) for part in window_size.lower().split("x"))
     except ValueError:
-        raise ScenarioError(f"--window-size: expected WIDTHxHEIGHT like 1600x900, got {window_size!r}") from None
+        raise UsageError(f"--window-size: expected WIDTHxHEIGHT like 1600x900, got {window_size!r}") from None
     return width, height
 
 

@@ -85,3 +85,29 @@ def test_every_option_of_a_command_reaches_its_options_object(command, kind):
     assert given == {field.name for field in dataclasses.fields(options_type)}
     options = cli.options_of(options_type, args)
     assert dataclasses.is_dataclass(options) and options_type.__dataclass_params__.frozen
+
+
+def test_a_flag_s_mistake_and_a_scenario_file_s_are_errors_of_two_kinds(tmp_path, capsys):
+    """A mistake on the command line is a UsageError, one in a scenario file a ScenarioError:
+    neither is the other, and both end the command with its one line and exit status 2."""
+    from skytow.orchestrator.runs import RunOptions, _faults
+    from skytow.orchestrator.sweep import SweepAxes, SweepOptions
+    from skytow.system import scenario as scenarios
+    from skytow.system.errors import EXIT_USAGE, UsageError
+
+    assert not issubclass(UsageError, scenarios.ScenarioError) and not issubclass(scenarios.ScenarioError, UsageError)
+    with pytest.raises(UsageError, match=r"^--fault kill:agent-9@0.1: no node 'agent-9'"):
+        _faults(RunOptions(fault=("kill:agent-9@0.1",)))
+    with pytest.raises(UsageError, match=r"^--seeds: expected a number of seeds >= 1, got 0$"):
+        SweepAxes.from_args(SweepOptions(seeds=0))
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[control]\ngain = 3\n")
+    with pytest.raises(scenarios.ScenarioError, match=r"bad.toml: unknown key 'gain' in \[control\]"):
+        scenarios.load(bad)
+
+    assert cli.EXIT_USAGE == EXIT_USAGE == 2
+    assert cli.main(["sweep", "--jobs", "0", "--out", str(tmp_path)]) == EXIT_USAGE
+    assert capsys.readouterr().err == "skytow sweep: --jobs: expected a number of parallel cells >= 1, got 0\n"
+    assert cli.main(["simulate", str(bad)]) == EXIT_USAGE
+    err = capsys.readouterr().err
+    assert err.startswith(f"skytow simulate: {bad}: unknown key 'gain' in [control]") and err.count("\n") == 1, err

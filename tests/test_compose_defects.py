@@ -171,12 +171,12 @@ def test_a_fixed_run_id_replaces_the_previous_runs_folder(tmp_path):
 
 def test_a_folder_skytow_did_not_make_is_never_emptied(tmp_path):
     from skytow.orchestrator.runs import prepare_run_dir
-    from skytow.system.scenario import ScenarioError
+    from skytow.system.errors import UsageError
 
     mine = tmp_path / "thesis"
     mine.mkdir()
     (mine / "chapter1.tex").write_text("keep me")
-    with pytest.raises(ScenarioError, match="not a skytow run folder"):
+    with pytest.raises(UsageError, match="not a skytow run folder"):
         prepare_run_dir(mine)
     assert (mine / "chapter1.tex").read_text() == "keep me"
 
@@ -256,7 +256,7 @@ def test_a_diverging_run_reports_diverged_in_the_table_the_summary_and_exit_stat
 def test_run_and_sweep_are_secure_unless_told_otherwise(monkeypatch):
     from skytow.cli.main import options_of, parser
     from skytow.orchestrator.runs import RunOptions, _secure
-    from skytow.system.scenario import ScenarioError
+    from skytow.system.errors import UsageError
 
     monkeypatch.delenv("SKYTOW_SECURE", raising=False)
     assert _secure(options_of(RunOptions, parser().parse_args(["run"]))) is True
@@ -265,7 +265,7 @@ def test_run_and_sweep_are_secure_unless_told_otherwise(monkeypatch):
     assert _secure(options_of(RunOptions, parser().parse_args(["run"]))) is False
     assert _secure(options_of(RunOptions, parser().parse_args(["run", "--secure"]))) is True
     monkeypatch.setenv("SKYTOW_SECURE", "maybe")
-    with pytest.raises(ScenarioError, match="SKYTOW_SECURE"):
+    with pytest.raises(UsageError, match="SKYTOW_SECURE"):
         _secure(options_of(RunOptions, parser().parse_args(["run"])))
     assert parser().parse_args(["sweep", "--insecure"]).insecure is True
 

@@ -21,6 +21,7 @@ from skytow.plant.flycrane_system import FlyCraneSystem
 from skytow.plant.model import FlyCrane, robot_position_and_rows
 from skytow.plant.system import KINDS, make_system
 from skytow.system import build
+from skytow.system.errors import UsageError
 from skytow.system.scenario import SCENARIO_DIR, ScenarioError, load, with_overrides
 from skytow.transport.codec import CodecError, decode, encode_outgoing
 
@@ -188,7 +189,7 @@ def test_scenario_errors_name_the_system():
         with_overrides(scenario, {"initial": {"q0": [0.0] * 9}})
     with pytest.raises(ScenarioError, match="the dynamic plant is the Fly-Crane's"):
         with_overrides(scenario, {"plant": {"model": "dynamic"}})
-    with pytest.raises(ScenarioError, match="expected six finite numbers"):
+    with pytest.raises(UsageError, match="expected six finite numbers"):  # --q0: the command line's
         parse_q0("1,2,3", Cdpr6())
     assert parse_q0("1,2,3", Camera4()) == [1.0, 2.0, 3.0]
 
