@@ -25,7 +25,8 @@ from pathlib import Path
 from skytow.agents import design_cache
 from skytow.bench.figures import Figure, failed
 from skytow.orchestrator.launch import NodePool
-from skytow.orchestrator.runs import RunOptions, run_in_process
+from skytow.orchestrator.run import new_run_id
+from skytow.orchestrator.runs import ExecuteOptions, Job, execute, prepare_run_dir, secure_of
 from skytow.system import scenario as scenarios
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -97,34 +98,33 @@ def main_job(work: Path, *, runs: int = 1) -> list[Figure]:
     return [warm, first]
 
 
-def _cell_scenarios(work: Path, count: int) -> list[Path]:
+def _cell_scenarios(count: int) -> list:
+    """The cells' scenarios, each as a sweep hands it to a run (no file between)."""
     base = scenarios.with_overrides(scenarios.load(SWEEP_SCENARIO),
                                     {"control": {"mu": SWEEP_MU, "periods": SWEEP_PERIODS}})
-    paths = []
-    for latency_ms, loss in SWEEP_CELLS[:count]:
-        path = work / f"cell-{latency_ms:g}ms-{loss:g}.json"
-        path.write_text(scenarios.with_overrides(base, {"network": {"latency_ms": latency_ms, "loss": loss}}).to_json())
-        paths.append(path)
-    return paths
+    return [scenarios.with_overrides(base, {"network": {"latency_ms": latency_ms, "loss": loss}})
+            for latency_ms, loss in SWEEP_CELLS[:count]]
 
 
-def _cells(paths: list[Path], out: Path, *, pooled: bool) -> float:
+def _cells(cells: list, out: Path, *, pooled: bool) -> float:
     """Wall time of the cells in turn, on one pool (its start counted) or a fresh pool each."""
-    def one(path: Path, pool: NodePool) -> None:
-        summary = run_in_process(RunOptions(scenario=str(path), strategy="offline", clock="sim", out=str(out),
-                                            json=True, quiet=True), pool)
-        if summary["status"] != "ok":
-            raise RuntimeError(f"cell {path.stem}: {summary['status']}: {summary['error']}")
+    def one(index: int, scenario, pool: NodePool) -> None:
+        run_dir = out / new_run_id(f"cell-{index}")
+        prepare_run_dir(run_dir)
+        result = execute(scenario, ("offline",), ExecuteOptions(run_dir=run_dir, secure=secure_of()),
+                         Job(pool, warn=False))
+        if result.status != "ok":
+            raise RuntimeError(f"cell {index}: {result.status}: {result.error}")
 
     start = time.perf_counter()
     if pooled:
         with NodePool() as pool:
-            for path in paths:
-                one(path, pool)
+            for index, scenario in enumerate(cells):
+                one(index, scenario, pool)
     else:
-        for path in paths:
+        for index, scenario in enumerate(cells):
             with NodePool() as pool:
-                one(path, pool)
+                one(index, scenario, pool)
     return time.perf_counter() - start
 
 
@@ -132,7 +132,7 @@ def sweep_cells(work: Path, *, cells: int, rounds: int) -> Figure:
     """Cells per minute with the job's pool against a process start per node per cell."""
     name, title = "sweep_cells", f"sweep cells per minute ({cells} cells, offline, {SWEEP_PERIODS} periods)"
     goal = f">= {SWEEP_GOAL:g}x"
-    paths = _cell_scenarios(work, cells)
+    paths = _cell_scenarios(cells)
     times: dict[bool, list[float]] = {True: [], False: []}
     try:
         for round_ in range(rounds):

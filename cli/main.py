@@ -131,15 +131,14 @@ def cmd_gain(args) -> int:
 def cmd_simulate(args) -> int:
     from skytow.system import build, simulate
     from skytow.results import plots, report
-    from skytow.system.trace import write_json
+    from skytow.results.writers import write_json, write_trace_csv
 
-    control = {"strategy": args.strategy, "periods": args.periods, "period_s": args.period,
-               "mu": args.mu, "radius": args.radius, "compensation": args.compensation,
-               "delay_budget_ms": args.delay_budget_ms}
-    network = {"latency_ms": args.latency_ms, "loss": args.loss, "seed": args.seed}
-    initial = {"q0": tuple(parse_q0(args.q0, _system_of(args.scenario)))} if args.q0 else {}
-    scenario = load_scenario(args.scenario, {"control": control, "initial": initial, "network": network,
-                                             "plant": {"model": args.plant}})
+    from skytow.orchestrator.options import SIMULATE_FLAGS, overrides_of
+
+    overrides = overrides_of(args, SIMULATE_FLAGS)
+    if args.q0:
+        overrides["initial"] = {"q0": tuple(parse_q0(args.q0, _system_of(args.scenario)))}
+    scenario = load_scenario(args.scenario, overrides)
     strategy = scenario.control.strategy
     from skytow.results.pathcheck import require_feasible
 
@@ -185,7 +184,7 @@ def cmd_simulate(args) -> int:
         out.mkdir(parents=True, exist_ok=True)
         (out / "scenario.json").write_text(scenario.to_json())
         write_json(out / "trace.json", result)
-        trace.write_csv(out / "trace.csv", dynamic=plant.get("dynamic"))
+        write_trace_csv(trace, out / "trace.csv", dynamic=plant.get("dynamic"))
         plots.figure_5(out / "error.png", [(scenario.scenario.name, [trace])])
     if args.out and trace.reference is not None:
         plots.tracking_error(out / "tracking.png", [(scenario.scenario.name, [trace])])

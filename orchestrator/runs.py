@@ -21,19 +21,20 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 from skytow.agents import design_cache
 from skytow.system import build
 
 from skytow.orchestrator.launch import NodePool
-from skytow.results import busrecord, recording, report  # results.plots (matplotlib) only once a plot is drawn
+from skytow.results import busrecord, recording, report, writers  # results.plots (matplotlib) only once a plot is drawn
+from skytow.results.run_result import RunResult, ScenarioReport, StrategyReport
 from skytow.system import scenario as scenarios
-from skytow.orchestrator.options import LengthAndOutput
+from skytow.orchestrator.options import RUN_FLAGS, LengthAndOutput, overrides_of
 from skytow.orchestrator.run import BusRun, Fault, RunFailure, new_run_id, secure_access
 from skytow.results.progress import Progress, StatusLine
 from skytow.system.errors import UsageError
-from skytow.system.scenario import SCENARIO_DIR, ScenarioError
-from skytow.system.trace import write_json
+from skytow.system.scenario import SCENARIO_DIR, Scenario, ScenarioError
 from skytow.transport import access
 from skytow.transport.session import ROUTER_ENV, SessionConfigError, node_key
 
@@ -152,17 +153,6 @@ def _terminate(_signum, _frame):
     raise _Terminated()
 
 
-def _overrides(args: RunOptions) -> dict:
-    network = {"latency_ms": args.latency_ms, "jitter_ms": args.jitter_ms, "jitter_dist": args.jitter_dist,
-               "loss": args.loss, "loss_model": args.loss_model, "duplicate": args.duplicate, "seed": args.seed}
-    control = {"periods": args.periods, "period_s": args.period, "hold": args.hold,
-               "compensation": args.compensation, "delay_budget_ms": args.delay_budget_ms}
-    run = {"clock": args.clock}
-    tables = {"network": network, "control": control, "run": run, "plant": {"model": args.plant},
-              "record": {"bus": True if getattr(args, "record_bus", False) else None}}
-    return {name: {k: v for k, v in table.items() if v is not None} for name, table in tables.items()}
-
-
 def _scenario_paths(args: RunOptions) -> list[Path]:
     if args.scenario:
         return [scenarios.resolve(args.scenario)]
@@ -174,24 +164,82 @@ def _status(line):
     return lambda text: line.show(text, final=" died at " in text)
 
 
-def run_scenario(path: Path, args: RunOptions, run_dir: Path, status, recorded: list | None = None, board=None,
-                 job: Job | None = None, outputs: OutputWorker | None = None) -> dict:
-    """Both (or one) strategies of one scenario; returns its part of the summary and appends
-    what the recording needs to ``recorded``. With a ``board``
-    (:class:`orchestrator.external.PlanBoard`) the nodes are external: each part is announced
-    on it and the orchestrator joins them through the router instead of launching them.
-    Otherwise the node processes of ``job.pool`` (the job's) serve each part in turn."""
+@dataclass(frozen=True)
+class RunPlan:
+    """What ``skytow run``'s options resolve to before anything starts: each scenario loaded and
+    overridden once by the flags (:func:`orchestrator.options.overrides_of`), with the file it
+    came from; the strategies; the faults; whether the run is secure; its id and folder."""
+
+    scenarios: tuple[Scenario, ...]
+    sources: tuple[str, ...]
+    strategies: tuple[str, ...]
+    faults: tuple[Fault, ...]
+    secure: bool
+    run_id: str
+    run_dir: Path
+
+
+@dataclass(frozen=True)
+class ExecuteOptions:
+    """How :func:`execute` carries a run out and where it leaves it: the run's folder (its name
+    is the run id), the file each scenario came from (the summary's ``scenario_file``), the
+    faults to inject, extra Zenoh listeners, authentication and access rules, and what it
+    prints on stderr (the gain design's progress unless ``quiet``; the live ``status`` line)."""
+
+    run_dir: Path
+    sources: tuple[str, ...] = ()
+    faults: tuple[Fault, ...] = ()
+    listen: tuple[str, ...] = ()
+    secure: bool = True
+    quiet: bool = True
+    status: bool = False
+
+    @property
+    def run_id(self) -> str:
+        return Path(self.run_dir).name
+
+
+def plan_run(args: RunOptions) -> RunPlan:
+    """``args`` checked and resolved: every mistake (a typo in a scenario, a path through a
+    singularity or a negative tension, a fault naming no node, a bad ``--run-id``) fails now,
+    before anything starts or is written."""
+    from skytow.results.pathcheck import require_feasible
+
+    overrides = overrides_of(args, RUN_FLAGS)
+    paths = _scenario_paths(args)
+    loaded = []
+    for path in paths:
+        scenario = scenarios.with_overrides(scenarios.load(path), overrides)
+        require_feasible(scenario, source=str(path))
+        loaded.append(scenario)
+    faults = _faults(args)
+    if args.ros2 and args.external_nodes:
+        raise UsageError("--ros2 with --external-nodes: the bridge joins a run's own listener; under compose "
+                         "use the ros2 profile (docs/ros2.md)")
+    run_id = _external_run_id(args) or new_run_id("paper" if not args.scenario else Path(args.scenario).stem)
+    secure = False if args.external_nodes else _secure(args)  # external nodes: the router's rules
+    return RunPlan(tuple(loaded), tuple(str(path) for path in paths), _strategies(args), tuple(faults), secure,
+                   run_id, Path(args.out) / run_id)
+
+
+def run_scenario(scenario: Scenario, source: str, strategies: tuple[str, ...], options: ExecuteOptions, status,
+                 recorded: list | None = None, board=None, job: Job | None = None,
+                 outputs: OutputWorker | None = None) -> ScenarioReport:
+    """The strategies of one (loaded, overridden) scenario in turn; appends what the recording
+    needs to ``recorded``. With a ``board`` (:class:`orchestrator.external.PlanBoard`) the nodes
+    are external: each part is announced on it and the orchestrator joins them through the
+    router instead of launching them. Otherwise the node processes of ``job.pool`` (the job's)
+    serve each part in turn. The nodes get the resolved scenario (the offline ``mu`` in it) once,
+    as the part's ``scenario.json``."""
     job = job or Job()
-    scenario = scenarios.with_overrides(scenarios.load(path), _overrides(args))
+    run_dir = Path(options.run_dir)
     name = scenario.scenario.name
     out = run_dir / name
     out.mkdir(parents=True, exist_ok=True)
-    design = build.design_gain(scenario, progress=Progress(f"{name}: mu_hat (19)", quiet=args.quiet))
+    design = build.design_gain(scenario, progress=Progress(f"{name}: mu_hat (19)", quiet=options.quiet))
     resolved = scenarios.with_overrides(scenario, {"control": {"mu": design.mu}})
     build.dynamic_gain(resolved, "online")  # the planner's analysis into the cache before its process starts
-    scenario_path = out / "scenario.json"
-    scenario_path.write_text(resolved.to_json())
-    strategies = _strategies(args)
+    scenario_path = writers.write_scenario(out / "scenario.json", resolved)
     warnings = stability_warnings(resolved, design, strategies)
     for text in warnings.values() if job.warn else ():  # else in the trace's events only
         print(f"skytow run: warning: {name} {text}", file=sys.stderr, flush=True)
@@ -208,30 +256,30 @@ def run_scenario(path: Path, args: RunOptions, run_dir: Path, status, recorded: 
             # Not launching: BusRun connects to this endpoint (the router) as a client; the
             # router's configuration decides authentication and access there.
             external = {"launch": False, "listen": os.environ[ROUTER_ENV], "gone": board.gone}
-        elif _secure(args):
+        elif options.secure:
             access = secure_access(resolved, strategy, gain_per_s=design.gain_per_s, run_id=part,
                                    readers=job.readers)
         bus = BusRun(resolved, strategy, gain_per_s=design.gain_per_s, clock=resolved.run.clock,
                      run_id=part, scenario_path=scenario_path,
                      log_dir=out / "logs" / strategy, status=lambda text, n=name: status(f"{n} {text}"),
-                     extra_listen=args.listen, faults=_faults(args), access=access, pool=job.pool,
+                     extra_listen=options.listen, faults=list(options.faults), access=access, pool=job.pool,
                      cancel=job.cancel, readers_ready=job.readers_ready, **external)
         try:
             result = bus.execute()
         except (RunFailure, _Terminated, KeyboardInterrupt) as error:
             # What finished (an earlier strategy, its deaths) stays in the summary.
-            error.part = _part_summary(path, resolved, design, results, out, run_dir) if results else None
+            error.part = _scenario_report(source, resolved, design, results, out, run_dir) if results else None
             raise
         if strategy in warnings:
             result.trace.events.insert(0, {"t_s": None, "node": "orchestrator", "level": "warning",
                                            "text": warnings[strategy]})
-        result.trace.write_csv(out / f"trace-{strategy}.csv",
-                               dynamic=result.counters.get("plant", {}).get("behaviour", {}).get("dynamic"))
+        writers.write_trace_csv(result.trace, out / f"trace-{strategy}.csv",
+                                dynamic=result.counters.get("plant", {}).get("behaviour", {}).get("dynamic"))
         results[strategy] = result
         if recorded is not None:
             recorded[-1].traces[strategy] = result.trace
             recorded[-1].counters[strategy] = result.counters
-    return _part_summary(path, resolved, design, results, out, run_dir, outputs)
+    return _scenario_report(source, resolved, design, results, out, run_dir, outputs)
 
 
 def _write_plots(out: Path, name: str, title: str, traces: list, tracking: bool) -> None:
@@ -244,10 +292,10 @@ def _write_plots(out: Path, name: str, title: str, traces: list, tracking: bool)
             plots.path_3d(out / "path3d.png", name, traces)
 
 
-def _part_summary(path: Path, resolved, design, results: dict, out: Path, run_dir: Path,
-                  outputs: OutputWorker | None = None) -> dict:
-    """One scenario's part of the summary, from the strategies that finished; its plots are
-    written now or (``outputs``) by the output thread."""
+def _scenario_report(source: str, resolved, design, results: dict, out: Path, run_dir: Path,
+                     outputs: OutputWorker | None = None) -> ScenarioReport:
+    """One scenario's report, from the strategies that finished; its plots are written now or
+    (``outputs``) by the output thread."""
     name = resolved.scenario.name
     first = next(iter(results.values())).trace
     title = f"{name}: |e(0)| = {first.error_norm[0]:.3g}, {resolved.run.clock} time"
@@ -257,24 +305,25 @@ def _part_summary(path: Path, resolved, design, results: dict, out: Path, run_di
         tracking_plot, path_plot = str(out / "tracking.png"), str(out / "path3d.png")
     _output(outputs, lambda: _write_plots(out, name, title, traces, tracking_plot is not None))
     control = resolved.control
-    return {
+    strategies = {s: StrategyReport.from_summary(
+        report.strategy_summary(r, period_s=control.period_s, periods=control.periods, clock=resolved.run.clock,
+                                compensation=control.compensation, delay_budget_s=build.delay_budget_s(resolved, s),
+                                model=build.model_for(resolved), waypoints=build.waypoints_of(resolved))
+        | {"deaths": r.deaths, "rejoins": r.rejoins, "pids": r.pids, "clock_s": r.clock_s}) for s, r in results.items()}
+    summary = {
         "scenario": name,
-        "scenario_file": str(path),
+        "scenario_file": source,
         "clock": resolved.run.clock,
         "network": resolved.to_dict()["network"],
         "offline_gain": design.to_dict(),
         **({"online_gain_cap": build.online_cap(resolved)} if resolved.plant.model == "dynamic" else {}),
         "period_s": control.period_s,
-        "strategies": {s: report.strategy_summary(r, period_s=control.period_s, periods=control.periods,
-                                                  clock=resolved.run.clock, compensation=control.compensation,
-                                                  delay_budget_s=build.delay_budget_s(resolved, s),
-                                                  model=build.model_for(resolved),
-                                                  waypoints=build.waypoints_of(resolved))
-                       | {"deaths": r.deaths, "rejoins": r.rejoins, "pids": r.pids, "clock_s": r.clock_s}
-                       for s, r in results.items()},
+        "strategies": None,  # its place among the keys; ScenarioReport.to_dict fills it
         "plot": shown(out / "comparison.png", run_dir.parent),
     } | ({"tracking_plot": shown(Path(tracking_plot), run_dir.parent),
           "path_plot": shown(Path(path_plot), run_dir.parent)} if tracking_plot else {})
+    return ScenarioReport(name=name, source=source, clock=resolved.run.clock, period_s=control.period_s,
+                                 offline_gain=summary["offline_gain"], strategies=strategies, summary=summary)
 
 
 def shown(path: Path, out: Path) -> str:
@@ -352,9 +401,15 @@ def _faults(args: RunOptions) -> list[Fault]:
 
 def _secure(args: RunOptions) -> bool:
     """Authentication and access rules unless ``--insecure`` (or ``$SKYTOW_SECURE=0``)."""
-    if args.insecure:
+    return secure_of(insecure=args.insecure, secure=args.secure)
+
+
+def secure_of(*, insecure: bool = False, secure: bool | None = None) -> bool:
+    """Authentication and access rules unless ``insecure`` (or ``$SKYTOW_SECURE=0``); ``secure``
+    forces them."""
+    if insecure:
         return False
-    if args.secure:
+    if secure:
         return True
     try:
         return access.secure_from_env()
@@ -362,11 +417,10 @@ def _secure(args: RunOptions) -> bool:
         raise UsageError(str(error)) from None
 
 
-def _deaths_failure(parts: list[dict]) -> str | None:
+def _deaths_failure(parts: list[ScenarioReport]) -> str | None:
     """One line naming every node that died, and when; None if none did."""
-    deaths = [f"{death['node']} at t = {death['t_s']:.4f} s ({part['scenario']} {strategy}, {death['clock']} time)"
-              for part in parts for strategy, summary in part["strategies"].items()
-              for death in summary.get("deaths", ())]
+    deaths = [f"{death['node']} at t = {death['t_s']:.4f} s ({part.name} {strategy}, {death['clock']} time)"
+              for part in parts for strategy, one in part.strategies.items() for death in one.deaths]
     return f"node(s) died: {'; '.join(deaths)}" if deaths else None
 
 
@@ -406,27 +460,17 @@ def run_command(args: RunOptions) -> int:
 
 
 def _run_command(args: RunOptions) -> int:
-    paths = _scenario_paths(args)
-    from skytow.results.pathcheck import require_feasible
-
-    for path in paths:
-        # A typo, or a path through a singularity or a negative tension, fails now, before anything starts.
-        require_feasible(scenarios.with_overrides(scenarios.load(path), _overrides(args)), source=str(path))
-    _faults(args)
-    if args.ros2 and args.external_nodes:
-        raise UsageError("--ros2 with --external-nodes: the bridge joins a run's own listener; under compose "
-                            "use the ros2 profile (docs/ros2.md)")
-    fixed_id = _external_run_id(args)
-    run_id = fixed_id or new_run_id("paper" if not args.scenario else Path(args.scenario).stem)
-    run_dir = Path(args.out) / run_id
-    prepare_run_dir(run_dir)
+    plan = plan_run(args)
+    prepare_run_dir(plan.run_dir)
+    options = ExecuteOptions(run_dir=plan.run_dir, sources=plan.sources, faults=plan.faults, listen=args.listen,
+                             secure=plan.secure, quiet=args.quiet, status=not (args.quiet or args.json))
     if args.external_nodes:
         from skytow.orchestrator.external import PlanBoard
 
         # The board's token goes last: the node services exit once the results are written,
         # and the orchestrator once they (and the router) are gone.
-        with PlanBoard(run_id) as board:
-            status = _run_parts(args, paths, run_id, run_dir, board)
+        with PlanBoard(plan.run_id) as board:
+            status = _report(args, execute(plan.scenarios, plan.strategies, options, board=board))
             board.finish(status, args.exit_file)
             return status
     # One process per node kind for the whole job, started now (their imports overlap with
@@ -437,46 +481,53 @@ def _run_command(args: RunOptions) -> int:
             from skytow.orchestrator import ros2
 
             endpoint, readers = stack.enter_context(ros2.bridge(router=args.ros2_router, domain=args.ros_domain_id,
-                                                                secure=_secure(args), log_dir=run_dir / "logs"))
-            args = dataclasses.replace(args, listen=(*args.listen, endpoint))
-        systems = [scenarios.load(path) for path in paths]  # one agent per agent of each scenario's system
-        pool.prestart(dict.fromkeys(name for scenario in systems for strategy in _strategies(args)
-                                    for name in build.node_names(strategy, scenario)), run_dir / "logs")
+                                                                secure=plan.secure, log_dir=plan.run_dir / "logs"))
+            options = dataclasses.replace(options, listen=(*options.listen, endpoint))
+        # One agent per agent of each scenario's system.
+        pool.prestart(dict.fromkeys(name for scenario in plan.scenarios for strategy in plan.strategies
+                                    for name in build.node_names(strategy, scenario)), plan.run_dir / "logs")
         ready = (ros2.READY_KEY,) if args.ros2 else ()
-        return _run_parts(args, paths, run_id, run_dir, None, Job(pool, readers=readers, readers_ready=ready))
+        job = Job(pool, readers=readers, readers_ready=ready)
+        return _report(args, execute(plan.scenarios, plan.strategies, options, job))
 
 
-def run_in_process(args: RunOptions, pool: NodePool, cancel: threading.Event | None = None) -> dict:
-    """``skytow run``'s summary (what ``--json`` prints) for ``args``, run inside this process
-    (a thread of a sweep) on the node processes of ``pool``, printing nothing (a stability
-    warning goes to the trace's events only); ``cancel`` set ends it (failed, "stopped").
-    The run folder is the one the command would write."""
-    from skytow.results.pathcheck import require_feasible
-
-    paths = _scenario_paths(args)
-    for path in paths:
-        require_feasible(scenarios.with_overrides(scenarios.load(path), _overrides(args)), source=str(path))
-    _faults(args)
-    run_id = _external_run_id(args) or new_run_id("paper" if not args.scenario else Path(args.scenario).stem)
-    run_dir = Path(args.out) / run_id
-    prepare_run_dir(run_dir)
-    return _execute_parts(args, paths, run_id, run_dir, None, Job(pool, cancel, warn=False))
+def run_in_process(args: RunOptions, pool: NodePool, cancel: threading.Event | None = None) -> RunResult:
+    """What ``skytow run`` does for ``args``, run inside this process (a thread of a sweep, the
+    bench) on the node processes of ``pool``, printing nothing but the gain design's progress
+    (unless ``quiet``; a stability warning goes to the trace's events only); ``cancel`` set ends
+    it (failed, "stopped"). The run folder is the one the command would write."""
+    plan = plan_run(args)
+    prepare_run_dir(plan.run_dir)
+    options = ExecuteOptions(run_dir=plan.run_dir, sources=plan.sources, faults=plan.faults, listen=args.listen,
+                             secure=plan.secure, quiet=args.quiet)
+    return execute(plan.scenarios, plan.strategies, options, Job(pool, cancel, warn=False))
 
 
-def _run_parts(args: RunOptions, paths: list[Path], run_id: str, run_dir: Path, board, job: Job | None = None) -> int:
-    summary = _execute_parts(args, paths, run_id, run_dir, board, job or Job())
+def _report(args: RunOptions, result: RunResult) -> int:
+    """The run's table (or with ``--json`` its summary) on stdout, its error on stderr; its exit status."""
     if args.json:
-        print(json.dumps(summary))
+        print(json.dumps(result.to_dict()))
     else:
-        _print_human(summary)
-    if summary["error"]:
-        print(f"skytow run: {summary['error']}", file=sys.stderr)
-    return summary["exit_status"]
+        _print_human(result.to_dict())
+    if result.error:
+        print(f"skytow run: {result.error}", file=sys.stderr)
+    return result.exit_status
 
 
-def _execute_parts(args: RunOptions, paths: list[Path], run_id: str, run_dir: Path, board, job: Job) -> dict:
-    """The parts of the run in turn; the summary (also written to ``summary.json``)."""
-    line = StatusLine(quiet=args.quiet or args.json)
+def execute(scenario: Scenario | Sequence[Scenario], strategies: Sequence[str], options: ExecuteOptions,
+            job: Job | None = None, *, board=None) -> RunResult:
+    """A run as a library call: each scenario (loaded and overridden: :func:`plan_run`, or a
+    sweep's cell) with each of ``strategies``, as real node processes over Zenoh, leaving
+    ``options.run_dir`` (made by :func:`prepare_run_dir`) as ``skytow run`` does; the typed
+    result. ``job``: whose node processes serve the parts (None: each part starts its own), a
+    cancel event, readers; ``board``: the nodes are external (compose)."""
+    job = job or Job()
+    loaded = [scenario] if isinstance(scenario, Scenario) else list(scenario)
+    sources = tuple(options.sources) or tuple("(given)" for _ in loaded)
+    strategies = tuple(strategies)
+    run_dir = Path(options.run_dir)
+    run_id = options.run_id
+    line = StatusLine(quiet=not options.status)
     status, clear = _status(line), line.clear
     # A signal stops the run in the main thread; a sweep's thread is stopped by its cancel event.
     main_thread = threading.current_thread() is threading.main_thread()
@@ -488,13 +539,13 @@ def _execute_parts(args: RunOptions, paths: list[Path], run_id: str, run_dir: Pa
     writer = recording.RecordingWriter(run_dir / recording.RECORDING_NAME, recording_id=run_id)
     outputs = OutputWorker()  # the plots and the recording, while the next scenario runs
 
-    def record(scenario) -> None:
+    def record(part) -> None:
         with OUTPUT_LOCK:  # one thread of a sweep at a time through rerun and pyplot
-            writer.add(scenario)
+            writer.add(part)
 
     try:
-        for path in paths:
-            parts.append(run_scenario(path, args, run_dir, status, recorded, board, job, outputs))
+        for one, source in zip(loaded, sources):
+            parts.append(run_scenario(one, source, strategies, options, status, recorded, board, job, outputs))
             while recorded:
                 outputs.submit(functools.partial(record, recorded.pop(0)))
     except RunFailure as error:
@@ -511,8 +562,8 @@ def _execute_parts(args: RunOptions, paths: list[Path], run_id: str, run_dir: Pa
     died = _deaths_failure(parts)
     if died:
         failure = died if failure is None else f"{died}; then: {failure}"
-    diverged = [f"{part['scenario']} {strategy} ({summary['status_reason']})" for part in parts
-                for strategy, summary in part["strategies"].items() if summary["status"] == report.STATUS_DIVERGED]
+    diverged = [f"{part.name} {strategy} ({one.status_reason})" for part in parts
+                for strategy, one in part.strategies.items() if one.status == report.STATUS_DIVERGED]
     status_word = "failed" if failure else report.STATUS_DIVERGED if diverged else report.STATUS_OK
     # What completed is recorded even when a later part failed.
     with OUTPUT_LOCK:
@@ -521,18 +572,17 @@ def _execute_parts(args: RunOptions, paths: list[Path], run_id: str, run_dir: Pa
         rrd = writer.close()
     bus = busrecord.write_run_mcap(run_dir)  # the parts that recorded their bus, even when a later one failed
     out = run_dir.parent
-    summary = {"run_id": run_id, "run_dir": shown(run_dir, out), "wall_s": time.perf_counter() - start,
-               "status": status_word, "exit_status": EXIT_NODE_DIED if died else EXIT_FAILED if failure
-               else EXIT_DIVERGED if diverged else 0,
-               "error": failure or (f"diverged: {'; '.join(diverged)}" if diverged else None), "scenarios": parts,
-               "deaths": [death | {"scenario": part["scenario"], "strategy": strategy} for part in parts
-                          for strategy, summary in part["strategies"].items() for death in summary["deaths"]],
-               "recording": None if rrd is None else shown(rrd, out),
-               "gain_design": _gain_design_note(design_cache.take_computed())}
-    if bus is not None:
-        summary["bus_recording"] = shown(bus, out)
-    write_json(run_dir / "summary.json", summary)
-    return summary
+    seen = {"run_dir": shown(run_dir, out)} | ({} if rrd is None else {"recording": shown(rrd, out)}) \
+        | ({} if bus is None else {"bus_recording": shown(bus, out)})
+    result = RunResult(run_id=run_id, run_dir=run_dir, wall_s=time.perf_counter() - start, status=status_word,
+                       exit_status=EXIT_NODE_DIED if died else EXIT_FAILED if failure else EXIT_DIVERGED if diverged
+                       else 0, error=failure or (f"diverged: {'; '.join(diverged)}" if diverged else None),
+                       scenarios=parts, recording=rrd, bus_recording=bus,
+                       gain_design=_gain_design_note(design_cache.take_computed()), shown=seen)
+    writers.write_summary(run_dir, result)
+    return result
+
+
 
 
 def cap_text(gain: dict) -> str:
@@ -591,4 +641,5 @@ def _print_human(summary: dict) -> None:
     print(f"run {summary['run_id']}: {summary['wall_s']:.1f} s, results in {summary['run_dir']}/ (summary.json)")
 
 
-__all__ = ["RunOptions", "run_command", "ScenarioError", "UsageError"]
+__all__ = ["RunOptions", "RunPlan", "ExecuteOptions", "plan_run", "execute", "run_in_process", "run_command",
+           "RunResult", "ScenarioError", "UsageError"]

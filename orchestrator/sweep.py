@@ -34,7 +34,6 @@ Results, in ``<out>/<sweep-id>/``:
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import os
@@ -51,12 +50,16 @@ from skytow.orchestrator.launch import NodePool
 from skytow.results.progress import Progress, StatusLine
 from skytow.results.report import fmt, text_table
 from skytow.system import scenario as scenarios
-from skytow.orchestrator.options import LengthAndOutput
+from skytow.orchestrator.options import SWEEP_FLAGS, LengthAndOutput, overrides_of
 from skytow.orchestrator.run import new_run_id
-from skytow.orchestrator.runs import RunOptions, run_in_process
+from skytow.orchestrator.runs import ExecuteOptions, Job, execute, prepare_run_dir, secure_of
+from skytow.results.pathcheck import require_feasible
+from skytow.results.run_result import RunResult, StrategyReport
 from skytow.system.errors import UsageError
 from skytow.system.scenario import COMPENSATIONS, HOLD_POLICIES, LOSS_MODELS, Scenario, ScenarioError
-from skytow.system.trace import CONVERGED_ERROR, write_json
+from skytow.system.trace import CONVERGED_ERROR
+from skytow.results import writers
+from skytow.results.writers import write_json
 from skytow.transport.link import LinkConfigError, LinkModel
 
 DEFAULT_SCENARIO = scenarios.DEFAULT_SCENARIO
@@ -244,36 +247,36 @@ def cell_scenario(base: Scenario, cell: Cell) -> Scenario:
 
 
 # -- one run --------------------------------------------------------------------------------
-def _row(cell: Cell, strategy: str, summary: dict | None, *, radius: float, run_dir: str | None,
+def _row(cell: Cell, strategy: str, report: StrategyReport | None, *, radius: float, run_dir: str | None,
          error: str | None) -> dict:
-    """One row from a strategy's run summary (:func:`results.report.strategy_summary`)."""
+    """One row from a strategy's report in its run's :class:`RunResult`."""
     row = dict.fromkeys(ROW_KEYS)
     row.update(strategy=strategy, latency_ms=cell.latency_ms, loss=cell.loss, loss_model=cell.loss_model,
                hold=cell.hold, compensation=cell.compensation, seed=cell.seed, run_dir=run_dir,
-               status="failed" if summary is None else "ok",
+               status="failed" if report is None else "ok",
                error=error)
-    if summary is None:
+    if report is None:
         return row
     # The plant's only error event: the cables could not follow the robots (inverse kinematics
     # failed), so it stopped them. The load has left the workspace: the run diverged.
-    failure = next((e for e in summary.get("events", []) if e["node"] == "plant" and e["level"] == "error"), None)
+    failure = next((e for e in report.events if e["node"] == "plant" and e["level"] == "error"), None)
     if failure is not None:
         row.update(status="diverged", diverged_after_s=failure["t_s"], error=failure["text"])
-    samples, planner = summary["samples"], summary.get("planner_commands")
-    agents = list(summary.get("agents", {}).values())
+    samples, planner = report.samples, report.planner_commands
+    agents = list(report.agents.values())
     row.update({
-        "error_0": summary["error_norm"][0], "final_error": summary["final_error"],
-        "time_to_1e-6_s": summary["time_to_1e-6_s"], "max_error": summary["max_error"],
-        "left_ball": summary["left_ball"], "outside_radius": summary["max_error"] > radius,
-        "converged": summary["converged"], "sent": samples["sent"], "lost": samples["lost"],
-        "late": samples["late"], "duplicated": samples["duplicated"],
-        "commands_lost": planner["lost"] if planner else None,
-        "commands_applied": summary["commands_applied"],
+        "error_0": report.error_norm[0], "final_error": report.final_error,
+        "time_to_1e-6_s": report.time_to_converge_s, "max_error": report.max_error,
+        "left_ball": report.left_ball, "outside_radius": report.max_error > radius,
+        "converged": report.converged, "sent": samples.sent, "lost": samples.lost,
+        "late": samples.late, "duplicated": samples.duplicated,
+        "commands_lost": planner.lost if planner else None,
+        "commands_applied": report.commands_applied,
         "watchdog_stops": sum(a.get("watchdog_stops", 0) for a in agents),
         "fallback_commands": sum(a.get("fallback_commands", 0) for a in agents),
-        "wall_s": summary.get("wall_s"),
+        "wall_s": report.wall_s,
     })
-    compensation = summary.get("compensation") or {}
+    compensation = report.compensation
     if compensation:
         row.update(delay_budget_ms=compensation["delay_budget_ms"], late_inputs=compensation["late"],
                    filled_in=compensation["filled_in"])
@@ -312,39 +315,43 @@ class CellRunner:
         for pool in pools:
             pool.close()
 
-    def run(self, cell: Cell, strategy: str, scenario_path: Path) -> dict:
-        """The row of one strategy in one cell; whatever goes wrong, a row with the reason."""
+    def run(self, cell: Cell, strategy: str, scenario: Scenario, source: Path) -> dict:
+        """The row of one strategy in one cell (its ``scenario``, recorded at ``source``);
+        whatever goes wrong, a row with the reason."""
         try:
-            return self._run(cell, strategy, scenario_path)
+            return self._run(cell, strategy, scenario, source)
         except Exception as error:  # noqa: BLE001 - one broken run must not end the sweep
             return _row(cell, strategy, None, radius=self.radius, run_dir=None,
                         error=f"{type(error).__name__}: {error}")
 
-    def _run(self, cell: Cell, strategy: str, scenario_path: Path) -> dict:
+    def _run(self, cell: Cell, strategy: str, scenario: Scenario, source: Path) -> dict:
         """The row of one strategy in one cell, after up to :data:`CELL_ATTEMPTS` tries."""
         error = "not started"
         out = self.cells_dir / f"{cell.label}-{strategy}"
         for _attempt in range(CELL_ATTEMPTS):
-            summary, error = self._attempt(scenario_path, strategy, out)
-            if summary is not None:
-                return _row(cell, strategy, summary["scenarios"][0]["strategies"][strategy], radius=self.radius,
-                            run_dir=summary["run_dir"], error=None)
+            result, error = self._attempt(scenario, source, strategy, out)
+            if result is not None:
+                return _row(cell, strategy, result.strategy(strategy), radius=self.radius,
+                            run_dir=result.to_dict()["run_dir"], error=None)
             if self.stopped:
                 break
         return _row(cell, strategy, None, radius=self.radius, run_dir=None, error=error)
 
-    def _attempt(self, scenario_path: Path, strategy: str, out: Path) -> tuple[dict | None, str]:
-        options = RunOptions(scenario=str(scenario_path), strategy=strategy, clock="sim", out=str(out), json=True,
-                             quiet=True, insecure=self.insecure)
+    def _attempt(self, scenario: Scenario, source: Path, strategy: str, out: Path) -> tuple[RunResult | None, str]:
+        """One run of the cell's scenario as it is (no file read back): ``execute`` in this thread."""
         if self.stopped:
             return None, STOPPED_ERROR
+        require_feasible(scenario, source=str(source))
+        run_dir = Path(out) / new_run_id(Path(source).stem)
+        prepare_run_dir(run_dir)
+        options = ExecuteOptions(run_dir=run_dir, sources=(str(source),), secure=secure_of(insecure=self.insecure))
         # Every step of the run is bounded (a node that stops answering fails it): no cell hangs.
-        summary = run_in_process(options, self._pool(), self.cancel)
+        result = execute(scenario, (strategy,), options, Job(self._pool(), self.cancel, warn=False))
         if self.stopped:
             return None, STOPPED_ERROR
-        if summary["status"] not in ("ok", "diverged"):  # a diverged run is a result (its row says so)
-            return None, summary["error"]
-        return summary, ""
+        if result.status not in ("ok", "diverged"):  # a diverged run is a result (its row says so)
+            return None, result.error
+        return result, ""
 
     def stop(self) -> None:
         with self.lock:
@@ -359,11 +366,12 @@ _WORKER_RUNNERS: dict[tuple, CellRunner] = {}
 _WORKER_RUNNERS_LOCK = threading.Lock()
 
 
-def task_payload(cell: Cell, strategy: str, scenario_path: Path, *, radius: float, cells_dir: Path,
+def task_payload(cell: Cell, strategy: str, scenario: Scenario, source: Path, *, radius: float, cells_dir: Path,
                  insecure: bool) -> dict:
-    """Everything a Dask worker needs for one run, as plain data (absolute paths)."""
-    return {"cell": asdict(cell), "strategy": strategy, "scenario_path": str(Path(scenario_path).resolve()),
-            "scenario_json": Path(scenario_path).read_text(), "radius": radius,
+    """Everything a Dask worker needs for one run, as plain data (absolute paths; the cell's
+    scenario as its JSON, the one crossing of a process boundary)."""
+    return {"cell": asdict(cell), "strategy": strategy, "scenario_path": str(Path(source).resolve()),
+            "scenario_json": scenario.to_json(), "radius": radius,
             "cells_dir": str(Path(cells_dir).resolve()), "insecure": insecure}
 
 
@@ -371,18 +379,14 @@ def run_on_worker(payload: dict) -> dict:
     """The Dask task: one run on this worker through :meth:`CellRunner.run` (the same seam as
     the local pool), its row back; it never raises for a failed run."""
     path = Path(payload["scenario_path"])
-    if not path.is_file():  # another host: write the cell's scenario where the run expects it
-        path.parent.mkdir(parents=True, exist_ok=True)
-        partial = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}")
-        partial.write_text(payload["scenario_json"])
-        os.replace(partial, path)
+    scenario = scenarios.from_json(payload["scenario_json"], source=str(path))
     key = (payload["radius"], payload["cells_dir"], payload["insecure"])
     with _WORKER_RUNNERS_LOCK:
         runner = _WORKER_RUNNERS.get(key)
         if runner is None:
             runner = _WORKER_RUNNERS[key] = CellRunner(radius=payload["radius"], cells_dir=Path(payload["cells_dir"]),
                                                        insecure=payload["insecure"])
-    return runner.run(Cell(**payload["cell"]), payload["strategy"], path)
+    return runner.run(Cell(**payload["cell"]), payload["strategy"], scenario, path)
 
 
 def release_on_worker(cells_dir: str) -> int:
@@ -445,7 +449,7 @@ def _brief(row: dict) -> str:
     return f"|e| {row['final_error']:.2g}" + (f" at {t:.2f} s" if t is not None else ", never < 1e-6")
 
 
-def run_cells(runner: CellRunner, tasks: list[tuple[Cell, str, Path]], *, jobs: int,
+def run_cells(runner: CellRunner, tasks: list[tuple[Cell, str, Scenario, Path]], *, jobs: int,
               on_row) -> None:
     """Every (cell, strategy) on this machine, ``jobs`` at a time, each row handed to
     ``on_row(index, row)`` as it finishes. SIGTERM or Ctrl-C stops every live run and raises
@@ -501,12 +505,7 @@ def task_key(cell: Cell, strategy: str) -> str:
 
 # -- outputs ------------------------------------------------------------------------------------
 def write_csv(path: Path, rows: list[dict]) -> None:
-    with open(path, "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=ROW_KEYS)
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({k: ("" if row[k] is None else repr(row[k]) if isinstance(row[k], float) else row[k])
-                             for k in ROW_KEYS})
+    writers.write_rows_csv(path, rows, ROW_KEYS)
 
 
 
@@ -860,10 +859,9 @@ def _heatmap(path: Path, block: list[dict], axes: SweepAxes, *, error_range, tim
 # -- the command --------------------------------------------------------------------------------
 def _base_scenario(args: SweepOptions) -> Scenario:
     """The scenario every cell starts from; its offline ``mu`` is designed by :func:`_with_gain`."""
-    base = scenarios.load(args.scenario or DEFAULT_SCENARIO)
-    control = {k: v for k, v in {"periods": args.periods, "period_s": args.period}.items() if v is not None}
-    plant = {"model": args.plant} if args.plant else {}
-    return scenarios.with_overrides(base, {"control": control, "run": {"clock": "sim"}, "plant": plant})
+    overrides = overrides_of(args, SWEEP_FLAGS)
+    overrides["run"] = {"clock": "sim"}
+    return scenarios.with_overrides(scenarios.load(args.scenario or DEFAULT_SCENARIO), overrides)
 
 
 def _with_gain(base: Scenario, *, quiet: bool) -> Scenario:
@@ -871,13 +869,14 @@ def _with_gain(base: Scenario, *, quiet: bool) -> Scenario:
     return scenarios.with_overrides(base, {"control": {"mu": design.mu}})
 
 
-def _prepare_cells(base: Scenario, axes: SweepAxes, cells_dir: Path) -> list[tuple[Cell, Path]]:
+def _prepare_cells(base: Scenario, axes: SweepAxes, cells_dir: Path) -> list[tuple[Cell, Scenario, Path]]:
+    """Each cell with its scenario, which is also written to ``cells/<label>.json`` (for a
+    closer look; the runs take the scenario itself)."""
     cells_dir.mkdir(parents=True, exist_ok=True)
     prepared = []
     for cell in axes.cells():
-        path = cells_dir / f"{cell.label}.json"
-        path.write_text(cell_scenario(base, cell).to_json())
-        prepared.append((cell, path))
+        scenario = cell_scenario(base, cell)
+        prepared.append((cell, scenario, writers.write_scenario(cells_dir / f"{cell.label}.json", scenario)))
     return prepared
 
 
@@ -906,7 +905,7 @@ def _new_plan(args: SweepOptions, axes: SweepAxes, base: Scenario) -> SweepPlan:
     sweep_dir = Path(args.out) / new_run_id(f"sweep-{base.scenario.name}")
     sweep_dir.mkdir(parents=True)
     insecure = args.insecure
-    (sweep_dir / BASE_FILE).write_text(base.to_json())
+    writers.write_scenario(sweep_dir / BASE_FILE, base)
     write_json(sweep_dir / PLAN_FILE, {"axes": axes.to_dict(), "insecure": insecure, "base_scenario": BASE_FILE})
     return SweepPlan(sweep_dir, base, axes, insecure, {})
 
@@ -984,9 +983,9 @@ def sweep_command(args: SweepOptions) -> int:
 def _run_plan(plan: SweepPlan, args: SweepOptions, *, jobs: int, client) -> int:
     sweep_dir, base, axes = plan.sweep_dir, plan.base, plan.axes
     quiet = args.json or args.quiet
-    tasks = [(cell, strategy, path) for cell, path in _prepare_cells(base, axes, sweep_dir / "cells")
+    tasks = [(cell, strategy, scenario, path) for cell, scenario, path in _prepare_cells(base, axes, sweep_dir / "cells")
              for strategy in axes.strategies]
-    keys = [task_key(cell, strategy) for cell, strategy, _ in tasks]
+    keys = [task_key(cell, strategy) for cell, strategy, _, _ in tasks]
     results = {i: plan.done[key] for i, key in enumerate(keys) if key in plan.done}
     kept = len(results)
     todo = [i for i in range(len(tasks)) if i not in results]
@@ -1019,7 +1018,7 @@ def _run_plan(plan: SweepPlan, args: SweepOptions, *, jobs: int, client) -> int:
                                      insecure=plan.insecure) for i in todo]
 
             def failed_row(j: int, reason: str) -> dict:
-                cell, strategy, _ = tasks[todo[j]]
+                cell, strategy, _, _ = tasks[todo[j]]
                 return _row(cell, strategy, None, radius=base.control.radius, run_dir=None, error=reason)
 
             try:

@@ -14,6 +14,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from skytow.results.writers import write_trace_csv
 from skytow.system import build
 from skytow.system import scenario as scenarios
 from skytow.system.trace import TraceRecorder
@@ -38,7 +39,7 @@ def recover(run_dir: Path) -> list[tuple[Path, int, int]]:
         recorder.replay(journal)
         periods = scenario.control.periods
         trace = recorder.trace_so_far()
-        trace.write_csv(out)
+        write_trace_csv(trace, out)
         written.append((out, len(trace.t_s) - 1, periods))
     return written
 

@@ -518,6 +518,16 @@ def _drop_nones(data: dict) -> dict:
     return {section: {k: v for k, v in table.items() if v is not None} for section, table in data.items()}
 
 
+def from_json(text: str, *, source: str = "scenario.json") -> Scenario:
+    """A scenario from its resolved JSON (:meth:`Scenario.to_json`), read as :func:`load` reads a
+    ``.json`` file: what crosses to another process (a Dask worker) as text."""
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise ScenarioError(f"{source}: not valid JSON: {error}") from None
+    return from_dict(_drop_nones(data), source=source)
+
+
 def with_overrides(scenario: Scenario, overrides: dict[str, dict[str, Any]]) -> Scenario:
     """A new scenario with ``{section: {key: value}}`` replaced and everything re-validated."""
     data = _drop_nones(scenario.to_dict())

@@ -7,8 +7,6 @@ bus or Zenoh: the same bytes) and builds the :class:`Trace` from ``truth`` and
 
 from __future__ import annotations
 
-import csv
-import json
 import math
 import struct
 import time
@@ -90,42 +88,6 @@ class Trace:
             "u": [[None if math.isnan(x) else x for x in row] for row in self.u],
         } | ({} if self.reference is None else {"reference": self.reference, "tracking_error": self.tracking_error}) \
           | ({} if self.p is None else {"p": self.p, "q_names": list(self.q_names)})
-
-    def write_csv(self, path: Path, *, dynamic: dict | None = None) -> None:
-        """One row per sample. With the dynamic plant's report (``dynamic``, the plant's
-        ``stats()["dynamic"]``) the row also has the six tensions (N), the thrusts (N), which
-        robots were saturated at the sample and ``|q - q_kin|``."""
-        names = list(self.q_names)
-        extra = [] if dynamic is None else [
-            *[f"tension_{j}_n" for j in range(1, 7)], *[f"thrust_{i}_{a}_n" for i in (1, 2, 3) for a in "xyz"],
-            *[f"saturated_{i}" for i in (1, 2, 3)], "kinematic_distance"]
-        if self.reference is not None:
-            extra = [*extra, *[f"qd_{n}" for n in names]]
-        if self.p is not None:  # a system other than the Fly-Crane: the robots' coordinates (cable lengths) too
-            extra = [*extra, *[f"p_{i}" for i in range(1, len(self.p[0]) + 1)]]
-        with_reference = self.reference is not None
-        writer_header = ["h", "t_s", "error_norm", "gain_per_s", *[f"q_{n}" for n in names],
-                         *self.u_names, *extra]
-        with open(path, "w", newline="") as handle:
-            writer = csv.writer(handle)
-            writer.writerow(writer_header)
-            for h, (t, q, error) in enumerate(zip(self.t_s, self.q, self.error_norm)):
-                gain = self.gain_per_s[h] if h < len(self.gain_per_s) else None
-                u = self.u[h] if h < len(self.u) else [math.nan] * len(self.u_names)
-                writer.writerow([h, repr(t), repr(error), "" if gain is None else repr(gain),
-                                 *map(repr, q), *map(repr, u), *_dynamic_cells(dynamic, h),
-                                 *(map(repr, self.reference[h]) if with_reference else ()),
-                                 *(map(repr, self.p[h]) if self.p is not None else ())])
-
-
-def _dynamic_cells(dynamic: dict | None, h: int) -> list[str]:
-    if dynamic is None:
-        return []
-    if h >= len(dynamic["tensions_n"]):
-        return [""] * 19
-    distance = dynamic["kinematic_distance"][h]
-    return [*map(repr, dynamic["tensions_n"][h]), *map(repr, dynamic["thrust_n"][h]),
-            *(str(int(x)) for x in dynamic["saturated"][h]), "" if distance is None else repr(distance)]
 
 
 class TraceRecorder:
@@ -296,6 +258,3 @@ def read_journal(path: Path) -> Iterator[tuple[float, str, bytes]]:
                 return
             yield arrival, body[:name_length].decode(), body[name_length:]
 
-
-def write_json(path: Path, data) -> None:
-    path.write_text(json.dumps(data, indent=2, allow_nan=False))

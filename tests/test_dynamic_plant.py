@@ -374,7 +374,8 @@ def test_d1_flags_a_cable_that_would_have_to_push():
 
 @pytest.mark.parametrize("command", [["sweep", FAR], ["run", FAR], ["simulate", FAR]])
 def test_every_command_takes_plant(command):
-    from skytow.orchestrator import runs, sweep
+    from skytow.orchestrator import sweep
+    from skytow.orchestrator.options import RUN_FLAGS, SIMULATE_FLAGS, overrides_of
     from skytow.cli.main import parser
 
     args = parser().parse_args(command + ["--plant", "dynamic"])
@@ -382,7 +383,9 @@ def test_every_command_takes_plant(command):
     if command[0] == "sweep":
         assert sweep._base_scenario(args).plant.model == "dynamic"
     if command[0] == "run":
-        assert runs._overrides(args)["plant"] == {"model": "dynamic"}
+        assert overrides_of(args, RUN_FLAGS)["plant"] == {"model": "dynamic"}
+    if command[0] == "simulate":
+        assert overrides_of(args, SIMULATE_FLAGS)["plant"] == {"model": "dynamic"}
     with pytest.raises(SystemExit):
         parser().parse_args(command + ["--plant", "rigid"])
 

@@ -15,6 +15,7 @@ import pytest
 
 from skytow.cli.main import main
 from skytow.orchestrator.sweep import ROW_KEYS, Cell, _row
+from skytow.results.run_result import StrategyReport
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 USAGE = 2
@@ -120,12 +121,14 @@ def test_a_plant_error_event_marks_the_row_diverged():
                "agents": {"agent-1": {"watchdog_stops": 1, "fallback_commands": 0}},
                "events": [{"t_s": 0.0, "node": "plant", "level": "warning", "text": "near a singularity"},
                           {"t_s": 0.17, "node": "plant", "level": "error", "text": "robots stopped: ..."}]}
-    row = _row(Cell(10.0, 0.0, "bernoulli", "period", 0), "online", summary, radius=0.5, run_dir="x", error=None)
+    summary |= {"strategy": "online", "status": "ok", "status_reason": None, "plant": {}}
+    row = _row(Cell(10.0, 0.0, "bernoulli", "period", 0), "online", StrategyReport.from_summary(summary),
+               radius=0.5, run_dir="x", error=None)
     assert (row["status"], row["diverged_after_s"], row["error"]) == ("diverged", 0.17, "robots stopped: ...")
     assert (row["outside_radius"], row["commands_lost"], row["watchdog_stops"]) == (True, 0, 1)
     summary["events"] = summary["events"][:1]
-    assert _row(Cell(10.0, 0.0, "bernoulli", "period", 0), "online", summary, radius=0.5, run_dir="x",
-                error=None)["status"] == "ok"
+    assert _row(Cell(10.0, 0.0, "bernoulli", "period", 0), "online", StrategyReport.from_summary(summary),
+                radius=0.5, run_dir="x", error=None)["status"] == "ok"
 
 
 @pytest.mark.parametrize("args, message", [

@@ -21,6 +21,7 @@ from skytow.plant.flycrane_system import FlyCraneSystem
 from skytow.plant.model import FlyCrane, robot_position_and_rows
 from skytow.plant.system import KINDS, make_system
 from skytow.system import build
+from skytow.results.writers import write_trace_csv
 from skytow.system.errors import UsageError
 from skytow.system.scenario import SCENARIO_DIR, ScenarioError, load, with_overrides
 from skytow.transport.codec import CodecError, decode, encode_outgoing
@@ -256,7 +257,7 @@ def test_the_camera_plant_node_says_when_a_cable_goes_slack_and_the_trace_has_it
     trace, _ = simulate.simulate_sampled(scenario, "offline", build.design_gain(scenario).gain_per_s)
     slack_events = [e["text"] for e in trace.events if e["node"] == "plant" and "slack by" in e["text"]]
     assert slack_events and slack_events[0].startswith("cable 3 slack by "), trace.events
-    trace.write_csv(tmp_path / "trace.csv")
+    write_trace_csv(trace, tmp_path / "trace.csv")
     header = (tmp_path / "trace.csv").read_text().splitlines()[0].split(",")
     assert header == ["h", "t_s", "error_norm", "gain_per_s", "q_x", "q_y", "q_z", "u_1", "u_2", "u_3", "u_4",
                       "p_1", "p_2", "p_3", "p_4"]
