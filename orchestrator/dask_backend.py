@@ -1,14 +1,14 @@
 """``skytow sweep --scheduler tcp://HOST:PORT``: a sweep's runs on a Dask distributed cluster.
 
 Each run of a sweep (one strategy of one cell) is one Dask task. The task is
-:func:`orchestrator.sweep.run_on_worker`: on the worker that takes it, it calls the same
-:meth:`orchestrator.sweep.CellRunner.run` as the local pool, so a run is the same real
+:func:`orchestrator.sweep_executor.run_on_worker`: on the worker that takes it, it calls the same
+:meth:`orchestrator.sweep_executor.CellRunner.run` as the local pool, so a run is the same real
 multi-process ``skytow run`` over Zenoh (its own free ports, on node processes the worker
 started and keeps for the sweep's later runs, as a local job does: stopped when the sweep
 ends, through :func:`on_every_worker`), and its row is the same bits whichever backend ran it. Only the scheduling and the
 collection differ: the client submits every run, takes the rows back in the order they finish
 and hands each to the sweep (which writes it to its journal at once, see
-:mod:`orchestrator.sweep`).
+:mod:`orchestrator.sweep`, its :class:`orchestrator.sweep_executor.DaskExecutor`).
 
 A worker lost mid-run (killed, its host gone) loses nothing: the scheduler gives its runs to
 another worker (:data:`ALLOWED_FAILURES` losses of one run's worker before the run is given up
@@ -17,7 +17,7 @@ cancels the runs not yet started; the runs under way finish on their workers, an
 are not collected (``--resume`` runs them again).
 
 Workers need the project installed (the same skytow as the client) and a folder at the sweep
-folder's path: each run writes its scenario file and its run folder there, on the worker's
+folder's path: each run writes its run folder there, on the worker's
 host (one shared folder, or the same path on every host).
 
 :class:`LocalDaskCluster` starts a scheduler and workers as processes on 127.0.0.1 (the tests
@@ -58,7 +58,7 @@ def connect(address: str):
 
 def run_dask(client, task: Callable[[dict], dict], keys: list[str], payloads: list[dict], *,
              on_row: Callable[[int, dict], None], failed_row: Callable[[int, str], dict], sweep_id: str) -> None:
-    """Submit ``task(payload)`` for every run (:func:`orchestrator.sweep.run_on_worker`: a
+    """Submit ``task(payload)`` for every run (:func:`orchestrator.sweep_executor.run_on_worker`: a
     function the workers import by name), hand each row to ``on_row(index, row)`` as it comes back. A run the
     cluster gave up on (its worker died :data:`ALLOWED_FAILURES` times) comes back as
     ``failed_row(index, reason)``. Raises what stopped it (SweepStopped, KeyboardInterrupt)

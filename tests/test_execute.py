@@ -88,7 +88,8 @@ def test_execute_returns_the_typed_result_and_summary_json_is_its_edge(tmp_path)
 
 
 def test_a_sweep_row_is_read_from_the_typed_report():
-    from skytow.orchestrator.sweep import Cell, _row
+    from skytow.orchestrator.sweep_plan import Cell
+    from skytow.results.sweep_report import row_of as _row
 
     summary = {"strategy": "online", "status": "ok", "status_reason": None, "error_norm": [0.4, 0.1, 1e-9],
                "final_error": 1e-9, "time_to_1e-6_s": 0.02, "max_error": 0.4, "left_ball": False, "converged": True,

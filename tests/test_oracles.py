@@ -36,6 +36,7 @@ from skytow.agents.node import AgentBehaviour
 from skytow.system import build, scenario as scenarios, simulate
 from skytow.results import report
 from skytow.orchestrator import sweep
+from skytow.results import sweep_heatmaps
 from skytow.system.trace import Trace
 from skytow.plant.model import FlyCrane, KinematicsError
 from skytow.transport.codec import SCHEMA_VERSION, CodecError, decode, encode, make_message
@@ -360,7 +361,7 @@ def test_the_heatmap_grid_is_latency_by_loss():
     block = [row(lat, loss, 0, final=f, reach=None if f > 1e-6 else 0.01 * (1 + 3 * i + j))
              for (i, lat) in enumerate(axes.latencies_ms) for (j, loss) in enumerate(axes.losses)
              for f in [finals[(lat, loss)]]]
-    final, reach, words, times = sweep._grid_values(block, axes)
+    final, reach, words, times = sweep_heatmaps._grid_values(block, axes)
     assert final.shape == (2, 3)
     for i, lat in enumerate(axes.latencies_ms):
         for j, loss in enumerate(axes.losses):

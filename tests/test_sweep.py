@@ -14,7 +14,9 @@ import numpy as np
 import pytest
 
 from skytow.cli.main import main
-from skytow.orchestrator.sweep import ROW_KEYS, Cell, _row
+from skytow.orchestrator.sweep_plan import Cell
+from skytow.results.sweep_report import ROW_KEYS
+from skytow.results.sweep_report import row_of as _row
 from skytow.results.run_result import StrategyReport
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
