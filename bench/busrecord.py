@@ -15,7 +15,7 @@ from pathlib import Path
 from skytow.bench.figures import Figure, failed
 from skytow.bench.loop import PAPER_SCENARIO, _MeasuredRun
 from skytow.orchestrator.run import RunFailure
-from skytow.results import busrecord
+from skytow.results import busrecord, writers
 from skytow.system import build
 from skytow.system import scenario as scenarios
 
@@ -30,7 +30,7 @@ def _run(work: Path, *, record: bool, periods: int, index: int) -> tuple[float, 
     resolved = scenarios.with_overrides(scenario, {"control": {"mu": design.mu}})
     tag = f"bus-{'rec' if record else 'plain'}-{index}"
     scenario_path = work / f"{tag}.json"
-    scenario_path.write_text(resolved.to_json())
+    writers.write_scenario(scenario_path, resolved)
     bus = _MeasuredRun(resolved, "online", gain_per_s=design.gain_per_s, clock="sim",
                        run_id=f"bench-{tag}-{int(time.time())}", scenario_path=scenario_path, log_dir=work / tag)
     bus.execute()

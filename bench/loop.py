@@ -12,7 +12,7 @@ from pathlib import Path
 
 from skytow.system import build
 
-from skytow.results import report
+from skytow.results import report, writers
 from skytow.system import scenario as scenarios
 from skytow.bench.figures import Figure, failed
 from skytow.orchestrator.run import BusRun, RunFailure, secure_access
@@ -184,7 +184,7 @@ def _run(path: Path, strategy: str, clock: str, work: Path, *, initial: dict | N
     resolved = scenarios.with_overrides(scenario, {"control": {"mu": design.mu}})
     tag = f"{strategy}-{clock}-{len(list(work.iterdir()))}"
     scenario_path = work / f"{tag}.json"
-    scenario_path.write_text(resolved.to_json())
+    writers.write_scenario(scenario_path, resolved)
     run_id = f"bench-{tag}-{int(time.time())}"
     access = secure_access(resolved, strategy, gain_per_s=design.gain_per_s, run_id=run_id) if secure else None
     bus = (run_class or _MeasuredRun)(resolved, strategy, gain_per_s=design.gain_per_s, clock=clock,

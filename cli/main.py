@@ -131,7 +131,7 @@ def cmd_gain(args) -> int:
 def cmd_simulate(args) -> int:
     from skytow.system import build, simulate
     from skytow.results import plots, report
-    from skytow.results.writers import write_json, write_trace_csv
+    from skytow.results.writers import write_json, write_scenario, write_trace_csv
 
     from skytow.orchestrator.options import SIMULATE_FLAGS, overrides_of
 
@@ -182,7 +182,7 @@ def cmd_simulate(args) -> int:
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "scenario.json").write_text(scenario.to_json())
+        write_scenario(out / "scenario.json", scenario)
         write_json(out / "trace.json", result)
         write_trace_csv(trace, out / "trace.csv", dynamic=plant.get("dynamic"))
         plots.figure_5(out / "error.png", [(scenario.scenario.name, [trace])])

@@ -12,7 +12,6 @@ closer look: the runs take the scenario itself, :class:`Task`).
 from __future__ import annotations
 
 import json
-import os
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -213,15 +212,13 @@ class Journal:
 
     def __init__(self, path: Path):
         self.path = path
-        self.handle = open(path, "a", encoding="utf-8")
+        self.lines = writers.JsonLines(path)
 
     def add(self, key: str, row: dict) -> None:
-        self.handle.write(json.dumps({"task": key, "row": row}, allow_nan=False) + "\n")
-        self.handle.flush()
-        os.fsync(self.handle.fileno())
+        self.lines.add({"task": key, "row": row})
 
     def close(self) -> None:
-        self.handle.close()
+        self.lines.close()
 
     @staticmethod
     def read(path: Path) -> dict[str, dict]:
@@ -317,7 +314,7 @@ def _resume_plan(args: SweepOptions) -> SweepPlan:
         elif summary_path.is_file():
             summary = json.loads(summary_path.read_text())
             axes, insecure = SweepAxes.from_dict(summary["axes"]), args.insecure
-            (sweep_dir / BASE_FILE).write_text(json.dumps(summary["scenario"], indent=2))
+            write_json(sweep_dir / BASE_FILE, summary["scenario"])
             for row in summary["rows"]:
                 cell = Cell(row["latency_ms"], row["loss"], row["loss_model"], row["hold"], row["seed"],
                             row.get("compensation", "none"), axes.delay_budget_ms)

@@ -5,7 +5,9 @@ rows the reports build; nothing below ``results/`` writes JSON or CSV.
 - :func:`write_json`: one JSON document (``summary.json``, ``trace.json``, ``sweep.json``, ``plan.json``);
 - :func:`write_summary`: a run's ``summary.json``, from its :class:`results.run_result.RunResult`;
 - :func:`write_trace_csv`: a strategy's ``trace-<strategy>.csv`` (or ``skytow simulate``'s ``trace.csv``);
-- :func:`write_rows_csv`: rows of fixed columns (a sweep's ``sweep.csv``).
+- :func:`write_rows_csv`: rows of fixed columns (a sweep's ``sweep.csv``);
+- :func:`write_scenario`: a resolved scenario (``scenario.json``, a sweep's cells and base);
+- :class:`JsonLines`: a journal of one JSON object a line (a sweep's ``rows.jsonl``).
 """
 
 from __future__ import annotations
@@ -13,11 +15,28 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 from pathlib import Path
 
 
 def write_json(path: Path, data) -> None:
     Path(path).write_text(json.dumps(data, indent=2, allow_nan=False))
+
+
+class JsonLines:
+    """A file of one JSON object a line, appended to: each line written and flushed to disk the
+    moment it is added (a crash loses at most the line being written: a sweep's journal)."""
+
+    def __init__(self, path: Path):
+        self.handle = open(path, "a", encoding="utf-8")
+
+    def add(self, data) -> None:
+        self.handle.write(json.dumps(data, allow_nan=False) + "\n")
+        self.handle.flush()
+        os.fsync(self.handle.fileno())
+
+    def close(self) -> None:
+        self.handle.close()
 
 
 def write_summary(run_dir: Path, result) -> Path:
