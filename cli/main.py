@@ -27,10 +27,11 @@ import numpy as np
 
 from skytow.nodes.main import add_arguments as node_arguments
 from skytow.results.progress import Progress
+from skytow.system.errors import UsageError
 from skytow.system.scenario import DEFAULT_SCENARIO, ScenarioError, strategies as scenario_strategies
 from skytow.transport import strategy as strategies
 
-EXIT_USAGE = 2
+EXIT_USAGE = 2  # system.errors.EXIT_USAGE: a UsageError or a ScenarioError
 # Where `skytow access` writes (from the folder of docker-compose.yml) and the override looks.
 DEFAULT_ACCESS_DIR = "deploy/secure"
 PAPER_SCENARIOS = ("paper-near", "paper-far")
@@ -68,11 +69,11 @@ def parse_q0(text: str, system=None) -> list[float]:
     try:
         values = [float(part) for part in parts]
     except ValueError:
-        raise ScenarioError(
+        raise UsageError(
             f"--q0: expected {spelled} comma-separated numbers ({names} in {units}), got {text!r}"
         ) from None
     if len(values) != count or not all(np.isfinite(values)):
-        raise ScenarioError(f"--q0: expected {spelled} finite numbers ({'rad, m' if system is None else units}), "
+        raise UsageError(f"--q0: expected {spelled} finite numbers ({'rad, m' if system is None else units}), "
                             f"got {len(values)}: {text!r}")
     return values
 
@@ -97,7 +98,7 @@ def cmd_gain(args) -> int:
     for name, value, ok in (("--radius", args.radius, args.radius > 0), ("--samples", args.samples, args.samples >= 1),
                             ("--period", args.period, args.period > 0), ("--seed", args.seed, args.seed >= 0)):
         if not (ok and np.isfinite(value)):
-            raise ScenarioError(f"{name}: expected a positive number{' or 0' if name == '--seed' else ''}, got {value}")
+            raise UsageError(f"{name}: expected a positive number{' or 0' if name == '--seed' else ''}, got {value}")
     scenario = load_scenario(getattr(args, "scenario", None), {})
     progress = Progress("mu_hat (19)", quiet=args.json)
     if scenario.system.kind == "flycrane":
@@ -131,26 +132,25 @@ def cmd_gain(args) -> int:
 def cmd_simulate(args) -> int:
     from skytow.system import build, simulate
     from skytow.results import plots, report
-    from skytow.system.trace import write_json
+    from skytow.results.writers import write_json, write_scenario, write_trace_csv
 
-    control = {"strategy": args.strategy, "periods": args.periods, "period_s": args.period,
-               "mu": args.mu, "radius": args.radius, "compensation": args.compensation,
-               "delay_budget_ms": args.delay_budget_ms}
-    network = {"latency_ms": args.latency_ms, "loss": args.loss, "seed": args.seed}
-    initial = {"q0": tuple(parse_q0(args.q0, _system_of(args.scenario)))} if args.q0 else {}
-    scenario = load_scenario(args.scenario, {"control": control, "initial": initial, "network": network,
-                                             "plant": {"model": args.plant}})
+    from skytow.orchestrator.options import SIMULATE_FLAGS, overrides_of
+
+    overrides = overrides_of(args, SIMULATE_FLAGS)
+    if args.q0:
+        overrides["initial"] = {"q0": tuple(parse_q0(args.q0, _system_of(args.scenario)))}
+    scenario = load_scenario(args.scenario, overrides)
     strategy = scenario.control.strategy
     from skytow.results.pathcheck import require_feasible
 
     require_feasible(scenario, source=args.scenario or "scenario")
     design, plant_stats = None, {}
     if strategy == "continuous" and scenario.has_path:
-        raise ScenarioError("--strategy continuous: the continuous law (8) regulates to [reference] and has no path "
+        raise UsageError("--strategy continuous: the continuous law (8) regulates to [reference] and has no path "
                             "tracking; use --strategy offline or online with [path]")
     if strategy == "continuous":
         if scenario.plant.model != "kinematic":
-            raise ScenarioError("--plant dynamic: the continuous strategy (8) is the kinematic plant's; "
+            raise UsageError("--plant dynamic: the continuous strategy (8) is the kinematic plant's; "
                                 "use --strategy offline or online")
         trace = simulate.simulate_continuous(scenario)
     else:
@@ -183,9 +183,9 @@ def cmd_simulate(args) -> int:
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "scenario.json").write_text(scenario.to_json())
+        write_scenario(out / "scenario.json", scenario)
         write_json(out / "trace.json", result)
-        trace.write_csv(out / "trace.csv", dynamic=plant.get("dynamic"))
+        write_trace_csv(trace, out / "trace.csv", dynamic=plant.get("dynamic"))
         plots.figure_5(out / "error.png", [(scenario.scenario.name, [trace])])
     if args.out and trace.reference is not None:
         plots.tracking_error(out / "tracking.png", [(scenario.scenario.name, [trace])])
@@ -304,7 +304,7 @@ def cmd_access(args) -> int:
     if args.owner is not None:
         uid, _, gid = args.owner.partition(":")
         if not (uid.isdigit() and gid.isdigit()):
-            raise ScenarioError(f"--owner: expected UID:GID in digits, like 1000:1000, got {args.owner!r}")
+            raise UsageError(f"--owner: expected UID:GID in digits, like 1000:1000, got {args.owner!r}")
         owner = (int(uid), int(gid))
     written = write_compose_access(args.directory, new_passwords=args.new_passwords, volume=args.compose_volume,
                                    owner=owner)
@@ -593,7 +593,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     try:
         return args.func(args)
-    except ScenarioError as error:
+    except (UsageError, ScenarioError) as error:
         print(f"skytow {args.command}: {error}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
