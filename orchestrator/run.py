@@ -124,6 +124,7 @@ class BusRun:
         self.node_set = nodes if nodes is not None else LocalNodes()
         self.access, self.cancel = access, cancel
         self.readers_ready = tuple(readers_ready)
+        self.recorder = Recorder(scenario, strategy, clock, log_dir)
         self.nodes = build.node_names(strategy, scenario)
         self.faults = FaultPlan(faults, self.nodes, strategy)
         self.graph = build.graph_of(scenario)  # the run's system's (plant.system)
@@ -131,7 +132,6 @@ class BusRun:
         # SimpleQueue: a C queue whose blocking get wakes faster than queue.Queue's Condition.
         self.inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
         self.events: list[dict] = []
-        self.recorder = Recorder(scenario, strategy, clock, log_dir)
         self.membership = Membership(self.nodes, prefix=self.prefix, clock=clock, strategy=strategy,
                                      event=self.event, status=lambda text: self.status(text))
         self.driver = clock_for(clock)
