@@ -111,7 +111,7 @@ def _node(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bench.skeleton")
+    parser = argparse.ArgumentParser(prog="python -m skytow.bench.skeleton")
     parser.add_argument("role", choices=("node",))
     parser.add_argument("--name", required=True)
     parser.add_argument("--connect", required=True)

@@ -138,7 +138,7 @@ def _raw_pub(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bench.transport")
+    parser = argparse.ArgumentParser(prog="python -m skytow.bench.transport")
     parser.add_argument("role", choices=("source", "sink", "raw-pub", "raw-sub"))
     parser.add_argument("--connect", required=True)
     parser.add_argument("--run-id", default="bench")

@@ -297,7 +297,7 @@ def network_table(periods: int = 500) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m results.dynamics_study")
+    parser = argparse.ArgumentParser(prog="python -m skytow.results.dynamics_study")
     parser.add_argument("--out", default="runs/dynamics", help="where the figure goes")
     parser.add_argument("--only", choices=("paper", "design", "saturation", "network"), help="one table only")
     args = parser.parse_args(argv)

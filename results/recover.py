@@ -45,7 +45,7 @@ def recover(run_dir: Path) -> list[tuple[Path, int, int]]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m results.recover", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m skytow.results.recover", description=__doc__.splitlines()[0])
     parser.add_argument("run_dir", help="the run's folder, runs/<run-id>")
     args = parser.parse_args(argv)
     run_dir = Path(args.run_dir)
