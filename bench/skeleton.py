@@ -10,7 +10,7 @@ reported. The nodes' Zenoh callbacks queue what arrives for the main thread, as 
 nodes' do. Nothing is decoded, checked, computed or recorded: what is left is what the
 design's messages cost on this machine, so the real run can be no faster than this.
 
-Run as ``python -m bench.skeleton node ...``: that is a child process;
+Run as ``python -m skytow.bench.skeleton node ...``: that is a child process;
 :func:`ceiling` is the parent.
 """
 

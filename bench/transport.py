@@ -11,7 +11,7 @@ rounds (:func:`latency`):
   numbered, passed through the link model (clean: no injected delay), validated and encoded,
   queued from the callback, decoded and validated, and its latency taken on arrival.
 
-Run as ``python -m bench.transport ROLE ...``: the roles are the child
+Run as ``python -m skytow.bench.transport ROLE ...``: the roles are the child
 processes; :func:`latency` is the parent.
 """
 

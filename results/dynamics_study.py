@@ -1,6 +1,6 @@
 """The kinematic plant against the dynamic one (docs/dynamic.md): the paper's two scenarios,
 offline and online, on each plant, and the small-error decay per period against the inner
-loop's bandwidth. ``python -m results.dynamics_study --out DIR`` prints both tables
+loop's bandwidth. ``python -m skytow.results.dynamics_study --out DIR`` prints both tables
 (markdown) and writes ``dynamic-vs-kinematic.png``; every number comes from
 :func:`system.simulate.simulate_sampled` runs, the same node objects as ``skytow run``.
 """

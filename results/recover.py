@@ -1,4 +1,4 @@
-"""``python -m results.recover RUNS/<run-id>``: the traces of a run whose orchestrator died.
+"""``python -m skytow.results.recover RUNS/<run-id>``: the traces of a run whose orchestrator died.
 
 The orchestrator streams each part's trace to ``<scenario>/logs/<strategy>/trace.journal`` as
 the run goes (:class:`system.trace.TraceJournal`, flushed at least every half second), and

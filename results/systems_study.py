@@ -1,8 +1,8 @@
 """The camera's study (issue 25, docs/systems.md): the non-square system's convergence, its slack
 cables and the inconsistency of the four lengths, against the period T and the step k T.
 
-    python -m results.systems_study [SCENARIO]   (default scenarios/camera4-far.toml)
-    python -m results.systems_study --figures [DIR]   (Fig. 5 of cdpr6 and camera4; default runs/figures)
+    python -m skytow.results.systems_study [SCENARIO]   (default scenarios/camera4-far.toml)
+    python -m skytow.results.systems_study --figures [DIR]   (Fig. 5 of cdpr6 and camera4; default runs/figures)
 
 Each row is one in-process simulation (``system.simulate``: the node objects of a run, in sim
 time) of the scenario with ``[control] period_s = T`` and the offline gain from ``mu`` (so
