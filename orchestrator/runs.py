@@ -36,6 +36,7 @@ from skytow.results.progress import Progress, StatusLine
 from skytow.system.errors import UsageError
 from skytow.system.scenario import SCENARIO_DIR, Scenario, ScenarioError
 from skytow.transport import access
+from skytow.transport import strategy as strategy_registry
 from skytow.transport.session import ROUTER_ENV, SessionConfigError, node_key
 
 PAPER_SCENARIOS = ("paper-near-online", "paper-far-online")
@@ -359,7 +360,7 @@ def prepare_run_dir(run_dir: Path) -> None:
 
 
 def _strategies(args: RunOptions) -> tuple[str, ...]:
-    return ("offline", "online") if args.strategy == "both" else (args.strategy,)
+    return strategy_registry.PAPER if args.strategy == "both" else (args.strategy,)
 
 
 def stability_warnings(scenario, design, strategies) -> dict[str, str]:

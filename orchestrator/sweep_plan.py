@@ -26,6 +26,7 @@ from skytow.system import build
 from skytow.system import scenario as scenarios
 from skytow.system.errors import UsageError
 from skytow.system.scenario import COMPENSATIONS, HOLD_POLICIES, LOSS_MODELS, Scenario, ScenarioError
+from skytow.transport import strategy as strategy_registry
 from skytow.transport.link import LinkConfigError, LinkModel
 
 DEFAULT_SCENARIO = scenarios.DEFAULT_SCENARIO
@@ -110,7 +111,7 @@ class SweepAxes:
         grid = {key: default if given[key] is None else given[key] for key, default in GRID_DEFAULTS.items()}
         if grid["seeds"] < 1:
             raise UsageError(f"--seeds: expected a number of seeds >= 1, got {grid['seeds']}")
-        strategies = ("offline", "online") if grid["strategy"] == "both" else (grid["strategy"],)
+        strategies = strategy_registry.PAPER if grid["strategy"] == "both" else (grid["strategy"],)
         return cls(
             latencies_ms=_numbers("--latency-ms", grid["latency_ms"], low=0.0, high=math.inf,
                                   what="latencies in ms (numbers >= 0)"),
