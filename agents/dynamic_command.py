@@ -82,6 +82,9 @@ class DynamicPlannerLaw:
     law: object
     schedule: object  # plant.dynamic_stability.GainSchedule
     accel_m_s2: float
+    # agents.dynamic_response.ResponsePredictor: near q^r the command from the predicted
+    # dynamic response (None: the capped kinematic law throughout)
+    predictor: object = None
 
     def __getattr__(self, name):  # the wrapped law's fields (model, q_ref, robot, gain_per_s, ...)
         if name.startswith("__") or name == "law":
@@ -92,9 +95,25 @@ class DynamicPlannerLaw:
         return self.schedule.cap_at(q_h, online=True) / self.law.period_s
 
     def plan(self, q_h: np.ndarray, t_s: float = 0.0) -> OnlinePlan:
+        """The plan of the sample taken at ``t_s`` (its index ``round(t_s / T)`` for the
+        predictor's count of lost samples)."""
         plan = self.law.plan(q_h, t_s)
         gain, u = plan.gain_per_s, plan.u
         cap = self.cap_per_s(q_h)
         if gain > cap:
             u, gain = u * (cap / gain), cap
-        return OnlinePlan(gain, plan.search, shape(u, gain, self.accel_m_s2))
+        u = shape(u, gain, self.accel_m_s2)
+        if self.predictor is not None:
+            self.predictor.measure(int(round(t_s / self.law.period_s)), q_h)
+            if self.predictor.active():
+                u = self.predictor.command()
+                # the gain along the kinematic direction w = -A e that this command amounts to
+                w = -(np.asarray(self.law.model.jacobian(q_h)) @ (np.asarray(q_h) - self.law.q_ref))
+                gain = float(u @ w / (w @ w)) if float(w @ w) > 0 else 0.0
+            self.predictor.sent(u)
+        return OnlinePlan(gain, plan.search, u)
+
+    def reset(self) -> None:
+        """Forget every sample planned so far (after a warm-up plan)."""
+        if self.predictor is not None:
+            self.predictor.reset()

@@ -86,6 +86,8 @@ class PlannerBehaviour(Behaviour):
     def warm_up(self) -> None:
         """One plan away from the reference, so the first real sample pays no first-call costs."""
         self.law.plan(self.law.q_ref + 0.01)
+        if hasattr(self.law, "reset"):  # a law that keeps state (the dynamic plant's predictor)
+            self.law.reset()
         if self.predictor is not None:
             CommandPredictor(self.law.model).predict(self.law.q_ref + 0.01, 0.0, 0.0)
 

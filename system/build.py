@@ -332,8 +332,39 @@ def dynamic_law(scenario: Scenario, law, *, planner: bool = False):
 
     accel = command_accel_m_s2(scenario)
     if planner:
-        return DynamicPlannerLaw(law, dynamic_gain(scenario, "online"), accel if accel is not None else math.inf)
+        return DynamicPlannerLaw(law, dynamic_gain(scenario, "online"), accel if accel is not None else math.inf,
+                                 predictor=response_predictor(scenario))
     return law if accel is None else ShapedAgentLaw(law, accel)
+
+
+def response_predictor(scenario: Scenario):
+    """The online planner's prediction of the dynamic response (agents.dynamic_response) for a
+    regulation run without delay compensation on the dynamic plant; None otherwise (a path,
+    or ``compensation = "predict"``: the kinematic predictor of docs/delay.md then moves the
+    instant the plan is for, which the dynamic one does not model)."""
+    if (scenario.plant.model == "kinematic" or scenario.has_path or scenario.control.compensation != "none"
+            or not system_for(scenario).square):
+        return None
+    from skytow.agents.dynamic_response import ResponsePredictor
+
+    return ResponsePredictor(response_design(scenario), scenario.q_ref)
+
+
+def response_design(scenario: Scenario):
+    """:func:`agents.dynamic_response.design` for the scenario's plant, q^r, T and the online
+    loop's delay (cached per process and on disk, as the gain analysis)."""
+    system = scenario.system
+    return _response_design((system.edge_m, system.cable_m, system.load_mass_kg), tuple(scenario.q_ref.tolist()),
+                            dynamic_params(scenario), scenario.control.period_s, command_delay_s(scenario, "online"))
+
+
+@functools.lru_cache(maxsize=8)
+def _response_design(system, q_ref, params, period_s, delay_s):
+    from skytow.agents.dynamic_response import cached_design
+
+    edge_m, cable_m, load_mass_kg = system
+    model = FlyCrane(edge_m=edge_m, cable_m=cable_m, load_mass_kg=load_mass_kg)
+    return cached_design(model, q_ref, params, period_s, delay_s)
 
 
 def waypoints_of(scenario: Scenario):
