@@ -44,7 +44,7 @@ PROCESS_NOISE = 1e-6
 COMMAND_NOISE = 1e-4
 MEASUREMENT_NOISE = 1e-8
 # Below this |e| (the linear regime) the planner commands from the predicted response.
-SWITCH_ERROR = 3e-3
+SWITCH_ERROR = 1e-3
 SETTLE_SAMPLES = 10
 # A bump of this invalidates every cached design.
 DESIGN_VERSION = 1

@@ -11,6 +11,7 @@ is an error that names the key and says what was expected.
     [reference]  alpha_deg (3 numbers), load (x, y, z m; phi, theta, psi rad): the Fly-Crane's;
                  or q (the system's n_q numbers, any system)
     [initial]    q0 (n_q numbers: 9 for the Fly-Crane, rad and m)  or  e0 (q0 = q_ref + e0)
+                 or  random_radius (e0 drawn uniformly in the ball of that radius) and seed
     [control]    strategy, period_s, periods, mu, radius, samples, seed, hold,
                  watchdog_periods, fallback, fallback_periods, max_age_periods,
                  continuous_gain_per_s, compensation, delay_budget_ms,
@@ -91,6 +92,10 @@ class ReferenceConfig:
 class InitialConfig:
     q0: tuple[float, ...] | None = None
     e0: tuple[float, ...] | None = None
+    # A start nobody chose: e0 uniform in the ball of this radius about q^r (the units of q),
+    # drawn from ``seed`` (random_initial_error: redrawn while a cable could not hang).
+    random_radius: float | None = None
+    seed: int = 0
 
 
 @dataclass(frozen=True)
@@ -220,6 +225,9 @@ class Scenario:
             return np.asarray(self.initial.q0, dtype=float)
         if self.initial.e0 is not None:
             return self.q_ref + np.asarray(self.initial.e0, dtype=float)
+        if self.initial.random_radius is not None:
+            return self.q_ref + random_initial_error(self.system_model, tuple(self.q_ref.tolist()),
+                                                     self.initial.random_radius, self.initial.seed)
         if self.has_path:
             return self.trajectory().q(0.0)  # on the path: e(0) = 0
         raise ScenarioError("[initial]: give q0 (9 numbers) or e0 (9 numbers)")
@@ -259,7 +267,7 @@ _CHOICES = {("control", "strategy"): STRATEGIES, ("control", "hold"): HOLD_POLIC
             ("network", "loss_model"): LOSS_MODELS, ("plant", "model"): PLANT_MODELS,
             ("path", "interpolation"): INTERPOLATIONS, ("path", "mode"): PATH_MODES,
             ("plant", "tension_feedforward"): TENSION_FEEDFORWARDS, ("plant", "thrust_saturation"): SATURATIONS}
-_POSITIVE = {("system", "edge_m"), ("system", "cable_m"), ("system", "load_mass_kg"),
+_POSITIVE = {("initial", "random_radius"), ("system", "edge_m"), ("system", "cable_m"), ("system", "load_mass_kg"),
              ("control", "period_s"), ("control", "periods"), ("control", "radius"),
              ("control", "samples"), ("control", "watchdog_periods"),
              ("control", "fallback_periods"), ("control", "max_age_periods"), ("control", "continuous_gain_per_s"),
@@ -273,7 +281,7 @@ _POSITIVE = {("system", "edge_m"), ("system", "cable_m"), ("system", "load_mass_
 _NON_NEGATIVE = {("control", "mu"), ("control", "delay_budget_ms"), ("control", "delay_uncertainty_ms"),
                  ("network", "latency_ms"), ("network", "jitter_ms"),
                  ("sensor", "noise_std"), ("sensor", "sampling_jitter_ms"),
-                 ("control", "seed"), ("network", "seed"), ("sensor", "seed"),
+                 ("control", "seed"), ("network", "seed"), ("sensor", "seed"), ("initial", "seed"),
                  ("plant", "cable_damping_n_s_per_m"), ("plant", "tension_warning_n"),
                  ("plant", "tension_observer_rad_s"), ("plant", "tension_margin_n"), ("plant", "accel_max_m_s2"),
                  ("path", "circle_radius_m"), ("path", "min_sigma")}
@@ -317,6 +325,38 @@ def _coerce(section: str, key: str, value: Any, default: Any, lengths=None) -> A
     return _number(where, value)
 
 
+# A random start is redrawn while a cable's static tension would be below this (N; it could not
+# hold the load's share there, or only just), or the draw is not a configuration at all.
+RANDOM_MIN_TENSION_N = 0.4
+RANDOM_DRAWS = 1000
+
+
+@functools.lru_cache(maxsize=32)
+def random_initial_error(system_model, q_ref: tuple, radius: float, seed: int) -> np.ndarray:
+    """``e0`` uniform in the ball ``|e0| <= radius`` (numpy's PCG64 from ``seed``: a normal
+    direction, the radius as ``radius U^(1/n)``), redrawn while ``q^r + e0`` is not admissible
+    (the system's own check, and for a system with cable tensions every static tension at
+    least :data:`RANDOM_MIN_TENSION_N`)."""
+    rng = np.random.default_rng(seed)
+    q_ref = np.asarray(q_ref, dtype=float)
+    for _ in range(RANDOM_DRAWS):
+        direction = rng.standard_normal(q_ref.size)
+        e0 = radius * rng.random() ** (1.0 / q_ref.size) * direction / np.linalg.norm(direction)
+        q0 = q_ref + e0
+        try:
+            if system_model.check(q0) is not None:
+                continue
+            tensions = getattr(system_model, "cable_tensions", None)
+            if tensions is not None and float(np.min(tensions(q0))) < RANDOM_MIN_TENSION_N:
+                continue
+        except Exception:  # noqa: BLE001 - a draw the model cannot evaluate is not a start
+            continue
+        e0.flags.writeable = False
+        return e0
+    raise ScenarioError(f"[initial] random_radius = {radius}: no admissible start in {RANDOM_DRAWS} draws "
+                        f"(seed {seed}); use a smaller radius")
+
+
 def _number(where: str, value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise ScenarioError(f"{where}: expected a finite number, got {value!r}")
@@ -341,8 +381,9 @@ def _check_ranges(scenario: Scenario) -> None:
     if scenario.control.periods > MAX_SAMPLE_INDEX:
         raise ScenarioError(f"[control] periods: expected at most {MAX_SAMPLE_INDEX} (the largest sample index "
                             f"the wire carries), got {scenario.control.periods}")
-    if scenario.initial.q0 is not None and scenario.initial.e0 is not None:
-        raise ScenarioError("[initial]: give q0 or e0, not both")
+    given = [key for key in ("q0", "e0", "random_radius") if getattr(scenario.initial, key) is not None]
+    if len(given) > 1:
+        raise ScenarioError(f"[initial]: give one of q0, e0 or random_radius, not {' and '.join(given)}")
     _check_system(scenario)
     _check_plant(scenario)
     _check_path(scenario)
@@ -524,8 +565,8 @@ def with_overrides(scenario: Scenario, overrides: dict[str, dict[str, Any]]) -> 
     for section, table in overrides.items():
         data.setdefault(section, {}).update(table)
         if section == "initial":
-            # q0 and e0 are alternatives: an override of one replaces the other.
-            for key in ("q0", "e0"):
+            # q0, e0 and random_radius are alternatives: an override of one replaces the others.
+            for key in ("q0", "e0", "random_radius"):
                 if key not in table:
                     data["initial"].pop(key, None)
     return from_dict(data, source="overrides")
