@@ -256,7 +256,7 @@ def test_a_node_that_does_not_need_the_kernel_does_not_load_the_compiler(plant, 
     import subprocess
     import sys
 
-    code = ("import sys\nfrom system import build, scenario as scenarios\n"
+    code = ("import sys\nfrom skytow.system import build, scenario as scenarios\n"
             f"s = scenarios.with_overrides(scenarios.load({FAR!r}), {{'plant': {{'model': {plant!r}}}}})\n"
             f"build.behaviour({node!r}, s, 'online', 1.0)\n"
             "assert 'numba' not in sys.modules and 'skytow.plant.dynamic' not in sys.modules, sorted(m for m in sys.modules "
@@ -270,8 +270,8 @@ def test_the_dynamic_plant_s_parameters_are_light():
     import subprocess
     import sys
 
-    code = ("import sys\nfrom plant.params import DynamicParams\nfrom system.scenario import PlantConfig\n"
-            "from plant.model import FlyCrane\n"
+    code = ("import sys\nfrom skytow.plant.params import DynamicParams\nfrom skytow.system.scenario import PlantConfig\n"
+            "from skytow.plant.model import FlyCrane\n"
             "assert issubclass(PlantConfig, DynamicParams.__mro__[1]) and DynamicParams().packed(FlyCrane()).size == 26\n"
             "assert 'numba' not in sys.modules and 'skytow.plant.dynamic' not in sys.modules\n")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)

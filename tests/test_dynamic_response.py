@@ -72,19 +72,21 @@ def test_the_reduced_model_leaves_out_only_the_quaternion_norm_and_the_unread_ob
 
 def test_the_filter_recovers_the_linear_plant_s_state(design_6ms):
     """Fed the linear model's own output and commands, the prediction converges to its state
-    (from a wrong start of 1e-3) to 1e-9 within 100 samples."""
+    from a wrong start (|y| 6.6e-3) at the filter's rate (0.907 per sample): 9.5e-11 after
+    200 samples, its predicted output to about 1e-12."""
     d = design_6ms
     rng = np.random.default_rng(1)
     y = rng.standard_normal(d.a.shape[0]) * 1e-3
     predictor = dr.ResponsePredictor(d, Q_REF)
     u_prev = np.zeros(9)
-    for h in range(100):
+    for h in range(200):
         predictor.measure(h, Q_REF + d.c @ y)
         u = rng.standard_normal(9) * 1e-3
         predictor.sent(u)
         y = d.a @ y + d.b_1 @ u_prev + d.b_2 @ u
         u_prev = u
-    assert np.linalg.norm(predictor.y - y) < 1e-9
+    assert np.linalg.norm(predictor.y - y) < 1e-9 and np.linalg.norm(d.c @ (predictor.y - y)) < 1e-11
+    assert d.rate_filter == pytest.approx(0.907, abs=0.001)
 
 
 def test_a_lost_sample_is_predicted_through_with_no_command(design_6ms):
