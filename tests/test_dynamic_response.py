@@ -173,3 +173,40 @@ def test_a_random_start_refuses_a_second_initial_condition_and_a_bad_radius():
         scenarios.with_overrides(base, {"initial": {"random_radius": -0.1}})
     with pytest.raises(scenarios.ScenarioError, match=r"\[initial\] seed: expected an integer"):
         scenarios.with_overrides(base, {"initial": {"random_radius": 0.1, "seed": 1.5}})
+
+
+RANDOM_START = """[scenario]
+name = "dynamic-random"
+[initial]
+random_radius = 0.4
+seed = 5
+[control]
+periods = 400
+mu = 0.5
+[plant]
+model = "dynamic"
+"""
+
+
+@pytest.mark.live
+def test_both_strategies_as_processes_reach_the_reference_from_a_random_start(tmp_path):
+    """Issue 23's "Done when": from a start drawn by the scenario (|e0| = 0.400, seed 5) and a
+    scenario gain above the dynamic limit (mu = 0.5: kT 1, capped), both strategies as six
+    processes over Zenoh (sim time) reach |e| < 1e-6 within 4 s of simulated time (in process
+    2.65 s offline, 2.27 s online), no slack, no saturation, every tension above the margin."""
+    from skytow.cli.main import main
+
+    path = tmp_path / "dynamic-random.toml"
+    path.write_text(RANDOM_START)
+    assert main(["run", str(path), "--quiet", "--out", str(tmp_path), "--run-id", "random-start"]) == 0
+    import json
+
+    summary = json.loads((tmp_path / "random-start" / "summary.json").read_text())["scenarios"][0]
+    gain = summary["offline_gain"]
+    assert gain["requested_gain_per_s"] == pytest.approx(100.0) and gain["dynamic_cap_per_s"] < 50.0
+    for strategy in ("offline", "online"):
+        run = summary["strategies"][strategy]
+        plant = run["plant"]
+        assert run["time_to_1e-6_s"] is not None and run["time_to_1e-6_s"] <= 4.0, strategy
+        assert plant["slack_events"] == [] and max(plant["thrust_saturated_fraction"]) == 0.0
+        assert min(plant["min_tension_n"]) > 0.2 and plant["feasible"]
