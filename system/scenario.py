@@ -382,6 +382,8 @@ def _check_ranges(scenario: Scenario) -> None:
         raise ScenarioError(f"[control] periods: expected at most {MAX_SAMPLE_INDEX} (the largest sample index "
                             f"the wire carries), got {scenario.control.periods}")
     given = [key for key in ("q0", "e0", "random_radius") if getattr(scenario.initial, key) is not None]
+    if given == ["q0", "e0"]:
+        raise ScenarioError("[initial]: give q0 or e0, not both")
     if len(given) > 1:
         raise ScenarioError(f"[initial]: give one of q0, e0 or random_radius, not {' and '.join(given)}")
     _check_system(scenario)
