@@ -173,6 +173,8 @@ class ResponsePredictor:
         return self.near > self.settle_samples
 
     def command(self) -> np.ndarray:
+        """``u_h = -K [y_hat_h; u_(h-1)]`` (counted in ``predicted_samples``)."""
+        self.predicted_samples += 1
         return -self.d.k @ np.concatenate([self.y, self.u_prev])
 
     def sent(self, u: np.ndarray) -> None:

@@ -149,7 +149,9 @@ def test_the_far_online_run_meets_the_goal_at_3_ms_and_5_percent_loss():
     assert trace.time_to_error_s() <= 3.0
     assert stats["slack_events"] == [] and max(stats["thrust_saturated_fraction"]) == 0.0
     assert min(stats["min_tension_n"]) > s.plant.tension_margin_n and stats["feasible"]
-    assert runners["planner"].behaviour.law.predictor.lost_samples > 0  # the loss reached the planner
+    predictor = runners["planner"].behaviour.law.predictor
+    assert predictor.lost_samples > 0  # the loss reached the planner
+    assert 50 < predictor.predicted_samples < 250  # the tail, from |e| < 1e-3 on (1.86 s of 3 s)
 
 
 # -- starts nobody chose ----------------------------------------------------------------------------------
