@@ -99,8 +99,10 @@ def reduced_basis(model, q_ref, params, lin) -> np.ndarray:
     return np.array(columns).T
 
 
-def design(model, q_ref, params, period_s: float, delay_s: float = 0.0, *, rho: float = RHO) -> ResponseDesign:
-    """The filter and the gain of the module for the plant ``params`` at ``q_ref``."""
+def design(model, q_ref, params, period_s: float, delay_s: float = 0.0, *, rho: float = RHO,
+           noise_std: float = 0.0) -> ResponseDesign:
+    """The filter and the gain of the module for the plant ``params`` at ``q_ref``, the
+    measurement's noise ``noise_std`` per coordinate (``[sensor] noise_std``)."""
     from scipy.linalg import solve_discrete_are
 
     from skytow.plant import dynamic_stability as ds
@@ -121,8 +123,9 @@ def design(model, q_ref, params, period_s: float, delay_s: float = 0.0, *, rho: 
     p = solve_discrete_are(big_a, big_b, weight, rho * np.eye(m))
     k = np.linalg.solve(rho * np.eye(m) + big_b.T @ p @ big_b, big_b.T @ p @ big_a)
     noise = PROCESS_NOISE * np.eye(n) + COMMAND_NOISE * (b_2 @ b_2.T)
-    p_f = solve_discrete_are(a.T, c.T, noise, MEASUREMENT_NOISE * np.eye(9))
-    l_gain = p_f @ c.T @ np.linalg.inv(c @ p_f @ c.T + MEASUREMENT_NOISE * np.eye(9))
+    measurement = max(MEASUREMENT_NOISE, noise_std ** 2) * np.eye(9)
+    p_f = solve_discrete_are(a.T, c.T, noise, measurement)
+    l_gain = p_f @ c.T @ np.linalg.inv(c @ p_f @ c.T + measurement)
     rate_control = float(np.max(np.abs(np.linalg.eigvals(big_a - big_b @ k))))
     filter_eigs = np.linalg.eigvals(a - a @ l_gain @ c)
     rate_filter = float(np.max(np.abs(filter_eigs[np.abs(filter_eigs - 1) > ds.NEUTRAL])))
@@ -183,7 +186,8 @@ class ResponsePredictor:
         self.h = self.h + 1
 
 
-def cached_design(model, q_ref, params, period_s: float, delay_s: float = 0.0, *, use_cache: bool = True) -> ResponseDesign:
+def cached_design(model, q_ref, params, period_s: float, delay_s: float = 0.0, *, noise_std: float = 0.0,
+                  use_cache: bool = True) -> ResponseDesign:
     """:func:`design`, from the dynamic plant's on-disk cache when this plant was designed for
     before (:func:`plant.dynamic_stability.cache_dir`, keyed by the plant, q^r, T, d and this
     module's weights)."""
@@ -195,7 +199,7 @@ def cached_design(model, q_ref, params, period_s: float, delay_s: float = 0.0, *
 
     key = hashlib.sha256(json.dumps({
         "analysis": ds.cache_key(model, q_ref, params, period_s, delay_s), "version": DESIGN_VERSION,
-        "weights": [RHO, PROCESS_NOISE, COMMAND_NOISE, MEASUREMENT_NOISE]}).encode()).hexdigest()[:20]
+        "weights": [RHO, PROCESS_NOISE, COMMAND_NOISE, MEASUREMENT_NOISE, noise_std]}).encode()).hexdigest()[:20]
     path = ds.cache_dir() / f"response-{key}.json"
     if use_cache and path.is_file():
         try:
@@ -204,7 +208,7 @@ def cached_design(model, q_ref, params, period_s: float, delay_s: float = 0.0, *
                                      for name, value in data.items()})
         except (ValueError, TypeError, KeyError):
             pass  # a damaged or older entry: designed again and rewritten
-    result = design(model, q_ref, params, period_s, delay_s)
+    result = design(model, q_ref, params, period_s, delay_s, noise_std=noise_std)
     if use_cache:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)

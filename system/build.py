@@ -355,16 +355,17 @@ def response_design(scenario: Scenario):
     loop's delay (cached per process and on disk, as the gain analysis)."""
     system = scenario.system
     return _response_design((system.edge_m, system.cable_m, system.load_mass_kg), tuple(scenario.q_ref.tolist()),
-                            dynamic_params(scenario), scenario.control.period_s, command_delay_s(scenario, "online"))
+                            dynamic_params(scenario), scenario.control.period_s, command_delay_s(scenario, "online"),
+                            scenario.sensor.noise_std)
 
 
 @functools.lru_cache(maxsize=8)
-def _response_design(system, q_ref, params, period_s, delay_s):
+def _response_design(system, q_ref, params, period_s, delay_s, noise_std):
     from skytow.agents.dynamic_response import cached_design
 
     edge_m, cable_m, load_mass_kg = system
     model = FlyCrane(edge_m=edge_m, cable_m=cable_m, load_mass_kg=load_mass_kg)
-    return cached_design(model, q_ref, params, period_s, delay_s)
+    return cached_design(model, q_ref, params, period_s, delay_s, noise_std=noise_std)
 
 
 def waypoints_of(scenario: Scenario):
