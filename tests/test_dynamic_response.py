@@ -212,3 +212,12 @@ def test_both_strategies_as_processes_reach_the_reference_from_a_random_start(tm
         assert run["time_to_1e-6_s"] is not None and run["time_to_1e-6_s"] <= 4.0, strategy
         assert plant["slack_events"] == [] and max(plant["thrust_saturated_fraction"]) == 0.0
         assert min(plant["min_tension_n"]) > 0.2 and plant["feasible"]
+
+
+def test_a_noisy_sensor_makes_the_filter_trust_its_model_more(design_6ms):
+    """[sensor] noise_std is the filter's measurement noise: at 1e-3 its gain is smaller and
+    its error decays more slowly than with the exact sensor's."""
+    noisy = dr.design(MODEL, Q_REF, DynamicParams(), T, 0.006, noise_std=1e-3)
+    assert np.linalg.norm(noisy.l) < np.linalg.norm(design_6ms.l)
+    assert noisy.rate_filter > design_6ms.rate_filter
+    assert np.array_equal(noisy.k, design_6ms.k)  # the gain is the model's, not the sensor's
