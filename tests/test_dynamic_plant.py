@@ -283,6 +283,7 @@ def test_simulate_continuous_refuses_the_dynamic_plant(capsys):
     assert "--plant dynamic: the continuous strategy" in capsys.readouterr().err
 
 
+@pytest.mark.live
 def test_run_as_processes_gives_the_in_process_bits(tmp_path):
     """``skytow run --plant dynamic`` (six processes over Zenoh, sim time) against
     ``simulate_sampled`` on the same scenario: the same |e(hT)| and tensions, bit for bit."""
