@@ -12,7 +12,7 @@ from pathlib import Path
 
 from skytow.system import build
 
-from skytow.results import report
+from skytow.results import report, writers
 from skytow.system import scenario as scenarios
 from skytow.bench.figures import Figure, failed
 from skytow.orchestrator.run import BusRun, RunFailure, secure_access
@@ -69,11 +69,8 @@ class _MeasuredRun(BusRun):
         return {"orchestrator": usage.ru_utime + usage.ru_stime,
                 **{name: _cpu_time_s(process.pid) for name, process in group.processes.items()}}
 
-    def _drive_sim(self, session, watcher, group) -> None:
-        self._measure(super()._drive_sim, session, watcher, group)
-
-    def _drive_wall(self, session, watcher, group) -> None:
-        self._measure(super()._drive_wall, session, watcher, group)
+    def drive(self, session, watcher, group) -> None:
+        self._measure(super().drive, session, watcher, group)
 
 
 def _cpu_time_s(pid: int) -> float | None:
@@ -103,7 +100,7 @@ class _SoakRun(_MeasuredRun):
 
     rss_series: list = []
 
-    def _drive_wall(self, session, watcher, group) -> None:
+    def drive(self, session, watcher, group) -> None:
         self.rss_series = []
         stop = threading.Event()
         began = time.monotonic()
@@ -118,7 +115,7 @@ class _SoakRun(_MeasuredRun):
         looker = threading.Thread(target=look, name="soak-rss", daemon=True)
         looker.start()
         try:
-            super()._drive_wall(session, watcher, group)
+            super().drive(session, watcher, group)
         finally:
             stop.set()
             looker.join()
@@ -140,7 +137,7 @@ def soak(work: Path, *, periods: int = SOAK_PERIODS, period_ms: float = SOAK_PER
         return failed(name, title, SOAK_UNIT, goal, str(error))
     return soak_figure(bus.rss_series, name=name, title=title, goal=goal, periods=periods, period_ms=period_ms,
                        missed_periods=summary["wall"]["missed_periods"],
-                       journal_bytes=bus.journal_path.stat().st_size if bus.journal_path.exists() else None)
+                       journal_bytes=bus.recorder.journal_path.stat().st_size if bus.recorder.journal_path.exists() else None)
 
 
 def soak_figure(series: list, *, name: str, title: str, goal: str, periods: int, period_ms: float,
@@ -185,7 +182,7 @@ def _run(path: Path, strategy: str, clock: str, work: Path, *, initial: dict | N
     resolved = scenarios.with_overrides(scenario, {"control": {"mu": design.mu}})
     tag = f"{strategy}-{clock}-{len(list(work.iterdir()))}"
     scenario_path = work / f"{tag}.json"
-    scenario_path.write_text(resolved.to_json())
+    writers.write_scenario(scenario_path, resolved)
     run_id = f"bench-{tag}-{int(time.time())}"
     access = secure_access(resolved, strategy, gain_per_s=design.gain_per_s, run_id=run_id) if secure else None
     bus = (run_class or _MeasuredRun)(resolved, strategy, gain_per_s=design.gain_per_s, clock=clock,

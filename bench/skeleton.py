@@ -10,7 +10,7 @@ reported. The nodes' Zenoh callbacks queue what arrives for the main thread, as 
 nodes' do. Nothing is decoded, checked, computed or recorded: what is left is what the
 design's messages cost on this machine, so the real run can be no faster than this.
 
-Run as ``python -m bench.skeleton node ...``: that is a child process;
+Run as ``python -m skytow.bench.skeleton node ...``: that is a child process;
 :func:`ceiling` is the parent.
 """
 
@@ -111,7 +111,7 @@ def _node(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bench.skeleton")
+    parser = argparse.ArgumentParser(prog="python -m skytow.bench.skeleton")
     parser.add_argument("role", choices=("node",))
     parser.add_argument("--name", required=True)
     parser.add_argument("--connect", required=True)

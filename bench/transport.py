@@ -11,7 +11,7 @@ rounds (:func:`latency`):
   numbered, passed through the link model (clean: no injected delay), validated and encoded,
   queued from the callback, decoded and validated, and its latency taken on arrival.
 
-Run as ``python -m bench.transport ROLE ...``: the roles are the child
+Run as ``python -m skytow.bench.transport ROLE ...``: the roles are the child
 processes; :func:`latency` is the parent.
 """
 
@@ -138,7 +138,7 @@ def _raw_pub(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bench.transport")
+    parser = argparse.ArgumentParser(prog="python -m skytow.bench.transport")
     parser.add_argument("role", choices=("source", "sink", "raw-pub", "raw-sub"))
     parser.add_argument("--connect", required=True)
     parser.add_argument("--run-id", default="bench")

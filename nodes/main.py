@@ -16,7 +16,9 @@ import sys
 from dataclasses import dataclass, fields
 
 from skytow.results.progress import Progress
+from skytow.system.errors import UsageError
 from skytow.system.scenario import ScenarioError
+from skytow.transport import strategy as strategies
 
 EXIT_USAGE = 2
 KINDS = ("plant", "sensor", "agent", "planner")
@@ -62,7 +64,7 @@ def add_arguments(node: argparse.ArgumentParser) -> None:
                            "(skytow run --external-nodes) and serve every part of that run")
     node.add_argument("--pool", action="store_true",
                       help="serve part after part, each a JSON line on stdin (how skytow run starts its nodes)")
-    node.add_argument("--strategy", choices=("offline", "online"), help="default: the scenario's")
+    node.add_argument("--strategy", choices=strategies.names(), help="default: the scenario's")
     node.add_argument("--run-id", default="", help="the run's id: keys live under skytow/<run-id>/ (not with --pool)")
     node.add_argument("--clock", choices=("sim", "wall"), default="sim")
     node.add_argument("--mode", choices=("peer", "client"),
@@ -83,17 +85,17 @@ def run_node(options: NodeOptions) -> int:
 
     if options.kind == "agent" and (options.index is None or options.index < 1):
         # The scenario's system says how many agents there are (build.behaviour refuses one beyond them).
-        raise ScenarioError("skytow node agent: give --index i, i >= 1 (which robot this agent flies: "
+        raise UsageError("skytow node agent: give --index i, i >= 1 (which robot this agent flies: "
                             "1, 2 or 3 for the Fly-Crane, 1..6 for cdpr6, 1..4 for camera4)")
     name = options.name
     if options.pool:
         return _serve_pool(name)
     if not options.run_id:
-        raise ScenarioError("skytow node: give --run-id ID (the run's id: keys live under skytow/<ID>/)")
+        raise UsageError("skytow node: give --run-id ID (the run's id: keys live under skytow/<ID>/)")
     if options.external:
         return _serve_external(name, options)
     if options.scenario is None:
-        raise ScenarioError("skytow node: give --scenario FILE (or --external to take it from the orchestrator)")
+        raise UsageError("skytow node: give --scenario FILE (or --external to take it from the orchestrator)")
     scenario = scenarios.load(options.scenario)
     strategy = options.strategy or scenario.control.strategy
     gain = options.gain_per_s
@@ -144,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return run_node(NodeOptions.from_arguments(args))
-    except ScenarioError as error:
+    except (UsageError, ScenarioError) as error:
         print(f"skytow node: {error}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

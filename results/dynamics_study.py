@@ -1,6 +1,6 @@
 """The kinematic plant against the dynamic one (docs/dynamic.md): the paper's two scenarios,
 offline and online, on each plant, and the small-error decay per period against the inner
-loop's bandwidth. ``python -m results.dynamics_study --out DIR`` prints both tables
+loop's bandwidth. ``python -m skytow.results.dynamics_study --out DIR`` prints both tables
 (markdown) and writes ``dynamic-vs-kinematic.png``; every number comes from
 :func:`system.simulate.simulate_sampled` runs, the same node objects as ``skytow run``.
 """
@@ -297,7 +297,7 @@ def network_table(periods: int = 500) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m results.dynamics_study")
+    parser = argparse.ArgumentParser(prog="python -m skytow.results.dynamics_study")
     parser.add_argument("--out", default="runs/dynamics", help="where the figure goes")
     parser.add_argument("--only", choices=("paper", "design", "saturation", "network"), help="one table only")
     args = parser.parse_args(argv)

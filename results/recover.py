@@ -1,4 +1,4 @@
-"""``python -m results.recover RUNS/<run-id>``: the traces of a run whose orchestrator died.
+"""``python -m skytow.results.recover RUNS/<run-id>``: the traces of a run whose orchestrator died.
 
 The orchestrator streams each part's trace to ``<scenario>/logs/<strategy>/trace.journal`` as
 the run goes (:class:`system.trace.TraceJournal`, flushed at least every half second), and
@@ -14,6 +14,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from skytow.results.writers import write_trace_csv
 from skytow.system import build
 from skytow.system import scenario as scenarios
 from skytow.system.trace import TraceRecorder
@@ -38,13 +39,13 @@ def recover(run_dir: Path) -> list[tuple[Path, int, int]]:
         recorder.replay(journal)
         periods = scenario.control.periods
         trace = recorder.trace_so_far()
-        trace.write_csv(out)
+        write_trace_csv(trace, out)
         written.append((out, len(trace.t_s) - 1, periods))
     return written
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m results.recover", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m skytow.results.recover", description=__doc__.splitlines()[0])
     parser.add_argument("run_dir", help="the run's folder, runs/<run-id>")
     args = parser.parse_args(argv)
     run_dir = Path(args.run_dir)

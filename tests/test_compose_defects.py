@@ -14,7 +14,7 @@ from types import SimpleNamespace
 import pytest
 
 from skytow.results import report
-from skytow.orchestrator.run import BusRun, RunFailure
+from skytow.orchestrator.run import BusRun, ExternalNodes, RunFailure
 
 REPO = Path(__file__).resolve().parents[1]
 SKYTOW = [sys.executable, "-m", "skytow.cli.main"]
@@ -78,12 +78,14 @@ def _bus(tmp_path: Path, **options) -> BusRun:
 
 def test_external_nodes_are_waited_for_not_started(tmp_path):
     said = []
-    bus = _bus(tmp_path, launch=False, status=said.append)
-    bus._wait_ready(_AllAlive({bus._alive_key(name) for name in bus.nodes}), _NoProcesses())
+    bus = _bus(tmp_path, nodes=ExternalNodes("tcp/127.0.0.1:7447"), status=said.append)
+    bus.membership.wait_ready(_AllAlive({bus.membership.alive_key(name) for name in bus.nodes}), _NoProcesses(),
+                              bus.node_set, log_dir=bus.log_dir)
     assert said == ["offline: waiting for 5 external nodes: plant, sensor, agent-1, agent-2, agent-3"]
     said.clear()
     local = _bus(tmp_path, status=said.append)
-    local._wait_ready(_AllAlive({local._alive_key(name) for name in local.nodes}), _NoProcesses())
+    local.membership.wait_ready(_AllAlive({local.membership.alive_key(name) for name in local.nodes}), _NoProcesses(),
+                                local.node_set, log_dir=local.log_dir)
     assert said == ["offline: starting 5 node processes"]
 
 
@@ -91,10 +93,10 @@ def test_external_nodes_are_waited_for_not_started(tmp_path):
 def test_a_gone_node_service_fails_the_part_at_once_naming_it_and_no_log_path(tmp_path):
     """It waited READY_TIMEOUT_S (60 s) for a container that had stopped, then quoted a log
     path that only exists for nodes the orchestrator starts itself."""
-    bus = _bus(tmp_path, launch=False, gone=lambda: {"agent-2"})
-    up = {bus._alive_key(name) for name in bus.nodes if name != "agent-2"}
+    bus = _bus(tmp_path, nodes=ExternalNodes("tcp/127.0.0.1:7447", lambda: {"agent-2"}))
+    up = {bus.membership.alive_key(name) for name in bus.nodes if name != "agent-2"}
     with pytest.raises(RunFailure) as failure:
-        bus._wait_ready(_AllAlive(up), _NoProcesses())
+        bus.membership.wait_ready(_AllAlive(up), _NoProcesses(), bus.node_set, log_dir=bus.log_dir)
     text = str(failure.value)
     assert "agent-2 has gone" in text and "docker compose logs agent-2" in text, text
     assert str(tmp_path) not in text
@@ -171,12 +173,12 @@ def test_a_fixed_run_id_replaces_the_previous_runs_folder(tmp_path):
 
 def test_a_folder_skytow_did_not_make_is_never_emptied(tmp_path):
     from skytow.orchestrator.runs import prepare_run_dir
-    from skytow.system.scenario import ScenarioError
+    from skytow.system.errors import UsageError
 
     mine = tmp_path / "thesis"
     mine.mkdir()
     (mine / "chapter1.tex").write_text("keep me")
-    with pytest.raises(ScenarioError, match="not a skytow run folder"):
+    with pytest.raises(UsageError, match="not a skytow run folder"):
         prepare_run_dir(mine)
     assert (mine / "chapter1.tex").read_text() == "keep me"
 
@@ -256,7 +258,7 @@ def test_a_diverging_run_reports_diverged_in_the_table_the_summary_and_exit_stat
 def test_run_and_sweep_are_secure_unless_told_otherwise(monkeypatch):
     from skytow.cli.main import options_of, parser
     from skytow.orchestrator.runs import RunOptions, _secure
-    from skytow.system.scenario import ScenarioError
+    from skytow.system.errors import UsageError
 
     monkeypatch.delenv("SKYTOW_SECURE", raising=False)
     assert _secure(options_of(RunOptions, parser().parse_args(["run"]))) is True
@@ -265,7 +267,7 @@ def test_run_and_sweep_are_secure_unless_told_otherwise(monkeypatch):
     assert _secure(options_of(RunOptions, parser().parse_args(["run"]))) is False
     assert _secure(options_of(RunOptions, parser().parse_args(["run", "--secure"]))) is True
     monkeypatch.setenv("SKYTOW_SECURE", "maybe")
-    with pytest.raises(ScenarioError, match="SKYTOW_SECURE"):
+    with pytest.raises(UsageError, match="SKYTOW_SECURE"):
         _secure(options_of(RunOptions, parser().parse_args(["run"])))
     assert parser().parse_args(["sweep", "--insecure"]).insecure is True
 

@@ -283,6 +283,7 @@ def test_simulate_continuous_refuses_the_dynamic_plant(capsys):
     assert "--plant dynamic: the continuous strategy" in capsys.readouterr().err
 
 
+@pytest.mark.live
 def test_run_as_processes_gives_the_in_process_bits(tmp_path):
     """``skytow run --plant dynamic`` (six processes over Zenoh, sim time) against
     ``simulate_sampled`` on the same scenario: the same |e(hT)| and tensions, bit for bit."""
@@ -374,7 +375,8 @@ def test_d1_flags_a_cable_that_would_have_to_push():
 
 @pytest.mark.parametrize("command", [["sweep", FAR], ["run", FAR], ["simulate", FAR]])
 def test_every_command_takes_plant(command):
-    from skytow.orchestrator import runs, sweep
+    from skytow.orchestrator import sweep
+    from skytow.orchestrator.options import RUN_FLAGS, SIMULATE_FLAGS, overrides_of
     from skytow.cli.main import parser
 
     args = parser().parse_args(command + ["--plant", "dynamic"])
@@ -382,7 +384,9 @@ def test_every_command_takes_plant(command):
     if command[0] == "sweep":
         assert sweep._base_scenario(args).plant.model == "dynamic"
     if command[0] == "run":
-        assert runs._overrides(args)["plant"] == {"model": "dynamic"}
+        assert overrides_of(args, RUN_FLAGS)["plant"] == {"model": "dynamic"}
+    if command[0] == "simulate":
+        assert overrides_of(args, SIMULATE_FLAGS)["plant"] == {"model": "dynamic"}
     with pytest.raises(SystemExit):
         parser().parse_args(command + ["--plant", "rigid"])
 
