@@ -46,6 +46,9 @@ class SimClock:
     """The conservative discrete-event clock (module docstring)."""
 
     name = "sim"
+    # Lookahead on the wireless links' smallest delay (transport.runner, module docstring):
+    # fewer grants, the same trace. False: the schedule without it (a test compares the two).
+    lookahead = True
     # The reports carry what each node sent, so the orchestrator takes only the control plane.
     # Were it to take every data stream too, its callbacks would hold up the very messages its
     # peer routes between the nodes (measured: twice the time per grant).
@@ -62,7 +65,8 @@ class SimClock:
     def drive(self, run, session, watcher, group) -> None:
         subscriptions = run.graph.subscriptions(run.strategy)
         end_s = build.end_time_s(run.scenario)
-        scheduler = Scheduler.for_graph(run.graph, run.strategy, end_s=end_s)
+        scheduler = Scheduler.for_graph(run.graph, run.strategy, end_s=end_s,
+                                        wireless=build.wireless_link(run.scenario) if self.lookahead else None)
         grant_publishers = {name: declare_reliable_publisher(session, run.prefix + grant_key(name))
                             for name in run.nodes}
         bus_journal = run.recorder.bus_journal

@@ -25,7 +25,7 @@ CONTINUOUS_ATOL = 1e-12
 
 
 def simulate_sampled(scenario: Scenario, strategy: str, gain_per_s: float, *, lone_horizon: bool = True,
-                     same_instant_graph: bool = True,
+                     same_instant_graph: bool = True, lookahead: bool = True,
                      observe: Callable[[Grant, dict[str, list[Sent]]], None] | None = None,
                      ) -> tuple[Trace, dict[str, NodeRunner]]:
     """Run ``strategy`` (offline or online) in sim time, all nodes in this process.
@@ -35,7 +35,9 @@ def simulate_sampled(scenario: Scenario, strategy: str, gain_per_s: float, *, lo
     one, the plain schedule it must equal. ``same_instant_graph`` holds a node back while
     another node due at the same instant may still send it something, as the node processes'
     clock does; False grants every due node at once (a further grant per zero-delay hop).
-    ``observe`` is called after each grant with what each granted node sent."""
+    ``lookahead`` lets that graph stop at the wireless links when their smallest delay is
+    positive, as the node processes' clock does; False: every link may deliver at once (the
+    same trace, more grants). ``observe`` is called after each grant with what each granted node sent."""
     runners = {name: build.runner(name, scenario, strategy, gain_per_s) for name in build.node_names(strategy, scenario)}
     control = scenario.control
     system = None if scenario.system.kind == "flycrane" else build.system_for(scenario)
@@ -43,7 +45,8 @@ def simulate_sampled(scenario: Scenario, strategy: str, gain_per_s: float, *, lo
                              reference=build.trace_target(scenario)[1], system=system)
     end_s = build.end_time_s(scenario)
     graph = build.graph_of(scenario)
-    scheduler = (Scheduler.for_graph(graph, strategy, end_s=end_s) if same_instant_graph
+    wireless = build.wireless_link(scenario) if lookahead else None
+    scheduler = (Scheduler.for_graph(graph, strategy, end_s=end_s, wireless=wireless) if same_instant_graph
                  else Scheduler(graph.subscriptions(strategy), end_s=end_s))
     receivers: dict[str, list[NodeRunner]] = {}
     for node in runners.values():

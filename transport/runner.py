@@ -27,6 +27,14 @@ it send on any of its publications, unless the stream graph narrows that
 goes out at its sample instants, which are wake-ups). Where the nodes due at ``t`` could all
 feed each other, all of them are granted together, as without the graph.
 
+The link model narrows it further (lookahead, as in Chandy-Misra-Bryant simulation): a stream
+whose smallest delay is positive (:func:`smallest_delay_s`: a latency larger than any jitter
+below it) cannot carry anything sent at ``t`` to a receiver at ``t``, so the walk of what may
+cause what at one instant stops there. With a latency on the wireless links, the plant's
+scheduled application at ``t`` then waits for the agents' commands at ``t`` (its truth reaches
+the sensor at ``t``, but the sensor's measurement reaches no one before ``t`` plus the latency),
+and both are applied in one grant instead of two.
+
 A node granted alone also gets a horizon ``until_s``: the earliest instant at which anything
 else could happen (another node's wake-up, a message due, the end, a fault). As long as it
 sends nothing, it may step again at each of its own wake-ups before the horizon without
@@ -47,7 +55,7 @@ from skytow.transport.behaviour import Behaviour
 from skytow.transport.codec import CodecError, Message, decode, encode_outgoing
 from skytow.transport.receipt import RejectCounter, SequenceFilter, sender_id, split_sender
 from skytow.transport.graph import StreamGraph
-from skytow.transport.link import LinkModel
+from skytow.transport.link import LinkModel, LinkSpec
 
 MessageKey = tuple[str, str, int, float]
 # Refused keys remembered for the grants that may list them; far above a run's late copies.
@@ -291,6 +299,23 @@ class Grant:
     until_s: float | None = None
 
 
+def smallest_delay_s(spec: LinkSpec) -> float:
+    """The smallest delay a copy on a link of ``spec`` can draw (:meth:`LinkModel._delay_s`):
+    the latency less a uniform jitter, 0 under a normal jitter (its tail is unbounded), the
+    latency under an exponential one (it only adds); never below 0."""
+    if spec.jitter_s == 0.0 or spec.jitter_dist == "exponential":
+        return max(0.0, float(spec.latency_s))
+    if spec.jitter_dist == "uniform":
+        return max(0.0, float(spec.latency_s - spec.jitter_s))
+    return 0.0
+
+
+def _surely_later(delay_s: float, end_s: float) -> bool:
+    """Whether ``t + delay_s`` lies strictly after ``t`` in floating point for every ``t`` up to
+    ``end_s`` (a delay below half an ulp of ``t`` would round back onto ``t``)."""
+    return delay_s > 0.0 and abs(end_s) + delay_s > abs(end_s)
+
+
 class Scheduler:
     """The conservative sim-time clock: see the module docstring.
 
@@ -305,13 +330,22 @@ class Scheduler:
         may cause at one instant (module docstring; :meth:`transport.graph.NodeSpec.reacts`).
         Without them every node due at an instant is granted at once. :meth:`for_graph` gives
         all three.
+    delayed : Iterable[str]
+        The streams on which nothing sent at ``t`` can be due at ``t`` (smallest delay > 0,
+        module docstring): the same-instant walk does not cross them. Empty (the default):
+        every stream may deliver at once, the schedule without lookahead.
     """
 
     def __init__(self, subscriptions: Mapping[str, Sequence[str]], *, end_s: float,
                  publications: Mapping[str, Sequence[str]] | None = None,
-                 reactions: Mapping[str, Mapping[str, Sequence[str]]] | None = None):
+                 reactions: Mapping[str, Mapping[str, Sequence[str]]] | None = None,
+                 delayed: Iterable[str] = ()):
         if (publications is None) != (reactions is None):
             raise ValueError("Scheduler: give publications and reactions together, or neither")
+        self.delayed = frozenset(delayed)
+        if self.delayed and reactions is None:
+            raise ValueError("Scheduler: delayed streams narrow the same-instant reactions; give publications "
+                             "and reactions too (Scheduler.for_graph)")
         self.publications = {node: tuple(streams) for node, streams in (publications or {}).items()}
         self.reactions = {node: {stream: tuple(out) for stream, out in table.items()}
                           for node, table in (reactions or {}).items()}
@@ -332,10 +366,16 @@ class Scheduler:
         self._reach: dict[frozenset[str], frozenset[str]] = {}  # :meth:`_reached`
 
     @classmethod
-    def for_graph(cls, graph: StreamGraph, strategy: str, *, end_s: float) -> "Scheduler":
-        """The scheduler of a run of ``strategy``, with the same-instant reactions of ``graph``."""
+    def for_graph(cls, graph: StreamGraph, strategy: str, *, end_s: float,
+                  wireless: LinkSpec | None = None) -> "Scheduler":
+        """The scheduler of a run of ``strategy``, with the same-instant reactions of ``graph``;
+        with ``wireless`` (the link spec of ``graph``'s wireless streams), lookahead on them too
+        (module docstring). None: no lookahead, every stream may deliver at once."""
+        delayed = ()
+        if wireless is not None and _surely_later(smallest_delay_s(wireless), end_s):
+            delayed = graph.wireless()
         return cls(graph.subscriptions(strategy), end_s=end_s, publications=graph.publications(strategy),
-                   reactions=graph.reactions(strategy))
+                   reactions=graph.reactions(strategy), delayed=delayed)
 
     def _reached(self, streams: frozenset[str]) -> frozenset[str]:
         """The nodes that sending on ``streams`` may lead to a message for at this instant.
@@ -351,6 +391,8 @@ class Scheduler:
         frontier = list(streams)
         while frontier:
             stream = frontier.pop()
+            if stream in self.delayed:
+                continue  # what goes out on it now is due later: no one is fed at this instant
             for receiver in self.receivers.get(stream, ()):
                 if (receiver, stream) not in seen:
                     seen.add((receiver, stream))
