@@ -115,3 +115,28 @@ def test_a_delayed_stream_ends_the_same_instant_walk_and_a_tiny_delay_does_not()
     assert tiny.delayed == frozenset()
     with pytest.raises(ValueError, match="reactions"):
         Scheduler({"a": ["x"]}, end_s=1.0, delayed=["x"])
+
+
+@pytest.mark.live
+def test_as_processes_the_run_with_lookahead_is_the_run_without(tmp_path, monkeypatch):
+    """The node processes under the orchestrator's clock, ``SimClock.lookahead`` on and off (a
+    5 ms latency: the plant's scheduled step waits for the agents' commands): the same trace
+    bit for bit, and that trace is the in-process one."""
+    from faultkit import MU, bus_run
+
+    from skytow.orchestrator import clocks
+    scenario = scenarios.with_overrides(scenarios.load(FAR), {
+        "control": {"mu": MU, "periods": 30}, "run": {"clock": "sim"}, "network": {"latency_ms": 5.0}})
+    path = tmp_path / "scenario.json"
+    path.write_text(scenario.to_json())
+    traces = {}
+    for lookahead in (True, False):
+        monkeypatch.setattr(clocks.SimClock, "lookahead", lookahead)
+        bus, _ = bus_run(tmp_path / str(lookahead), "online", scenario=scenario, scenario_path=path)
+        traces[lookahead] = bus.execute().trace
+    ahead, plain = traces[True], traces[False]
+    assert ahead.t_s == plain.t_s and ahead.q == plain.q and ahead.error_norm == plain.error_norm
+    np.testing.assert_array_equal(np.asarray(ahead.u), np.asarray(plain.u))
+    assert sorted(ahead.deliveries) == sorted(plain.deliveries)  # the orchestrator hears them in its own order
+    in_process, _ = simulate.simulate_sampled(scenario, "online", build.design_gain(scenario).gain_per_s)
+    assert ahead.q == in_process.q and ahead.error_norm == in_process.error_norm
