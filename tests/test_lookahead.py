@@ -112,7 +112,9 @@ def test_a_delayed_stream_ends_the_same_instant_walk_and_a_tiny_delay_does_not()
     assert delayed._walk(["truth"]) == {"sensor"}
     # A delay below half an ulp of the run's instants would round back onto the instant.
     tiny = Scheduler.for_graph(graph, "online", end_s=1.0, wireless=LinkSpec(latency_s=1e-17))
-    assert tiny.delayed == frozenset()
+    assert tiny.delayed == frozenset() and 1.0 + 1e-17 == 1.0
+    assert 0.5 + 2.3e-16 > 0.5 and Scheduler.for_graph(graph, "online", end_s=0.5, wireless=LinkSpec(
+        latency_s=2.3e-16)).delayed == frozenset(graph.wireless())
     with pytest.raises(ValueError, match="reactions"):
         Scheduler({"a": ["x"]}, end_s=1.0, delayed=["x"])
 

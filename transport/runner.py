@@ -311,9 +311,10 @@ def smallest_delay_s(spec: LinkSpec) -> float:
 
 
 def _surely_later(delay_s: float, end_s: float) -> bool:
-    """Whether ``t + delay_s`` lies strictly after ``t`` in floating point for every ``t`` up to
-    ``end_s`` (a delay below half an ulp of ``t`` would round back onto ``t``)."""
-    return delay_s > 0.0 and abs(end_s) + delay_s > abs(end_s)
+    """Whether ``t + delay_s`` lies strictly after ``t`` in floating point for every ``t`` in
+    ``[0, end_s]``: a delay of more than an ulp of ``end_s`` is (one below half an ulp of ``t``
+    would round back onto ``t``)."""
+    return delay_s > math.ulp(abs(end_s))
 
 
 class Scheduler:
