@@ -80,8 +80,12 @@ def _node(args) -> int:
 
     init_quiet_logging()
     granted, stop_key = prefix + grant_key(args.name), prefix + "ctl/stop"
+    chain = _Chain(spec["chain"]) if spec.get("chain") is not None else None
+    done_prefix = prefix + control.DONE_KEY.format(node="")
     with zenoh.open(make_config("client", connect=[args.connect])) as session:
         keys = [prefix + stream for stream in spec["subscriptions"]] + [granted, stop_key]
+        if chain is not None:  # the reports of the nodes whose turns come just before ours
+            keys += [prefix + control.DONE_KEY.format(node=name) for name in chain.predecessors()]
         subscribers = [session.declare_subscriber(key, on_sample) for key in keys]
         publishers = {stream: declare_reliable_publisher(session, prefix + stream) for stream in spec["publishes"]}
         done = declare_reliable_publisher(session, prefix + control.DONE_KEY.format(node=args.name))
@@ -96,6 +100,21 @@ def _node(args) -> int:
                 continue
             if key == stop_key:
                 break
+            if chain is not None:
+                if key == granted:
+                    chain.go(msgpack.unpackb(data)["base"])
+                elif key.startswith(done_prefix):
+                    chain.heard(key.rsplit("/", 1)[-1], msgpack.unpackb(data)["step"])
+                else:
+                    received += 1
+                    continue
+                while (turn := chain.ready()) is not None:
+                    step, streams = turn
+                    sent = [payloads[stream] for stream in streams]
+                    for stream, payload in zip(streams, sent):
+                        publishers[stream].put(payload)
+                    done.put(msgpack.packb({"step": step, "data": sent, "received": received}))
+                continue
             if key != granted:
                 received += 1  # data: held for a grant that would apply it
                 continue
@@ -108,6 +127,38 @@ def _node(args) -> int:
         for subscriber in subscribers:
             subscriber.undeclare()
     return 0
+
+
+class _Chain:
+    """A node's turns in a chained replay (:func:`chained_ceiling`): each turn is
+    ``[index, streams, waits]``, taken once every node in ``waits`` has reported the turn before
+    (``index - 1``, counted from the replay's base step), the first on the parent's go."""
+
+    def __init__(self, turns: list) -> None:
+        self.turns = [(int(index), list(streams), set(waits)) for index, streams, waits in turns]
+        self.base: int | None = None
+        self.next = 0
+        self.seen: dict[int, set[str]] = {}
+
+    def predecessors(self) -> set[str]:
+        return {name for _, _, waits in self.turns for name in waits}
+
+    def go(self, base: int) -> None:
+        self.base, self.next = base, 0
+        self.seen = {step: names for step, names in self.seen.items() if step >= base}
+
+    def heard(self, name: str, step: int) -> None:
+        self.seen.setdefault(step, set()).add(name)
+
+    def ready(self) -> tuple[int, list[str]] | None:
+        if self.base is None or self.next >= len(self.turns):
+            return None
+        index, streams, waits = self.turns[self.next]
+        step = self.base + index
+        if waits and not waits <= self.seen.get(step - 1, set()):
+            return None
+        self.next += 1
+        return step, streams
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -136,13 +187,40 @@ def _replay(grants: list[Grant], reports: queue.SimpleQueue, publishers: dict, f
     return step
 
 
+def _replay_chained(grants: list[Grant], reports: queue.SimpleQueue, publishers: dict, first_step: int) -> int:
+    """One go to every node, then each node takes its turns on the reports of the turn before
+    (:class:`_Chain`); the last step, once the last grant's nodes reported it."""
+    base = first_step + 1
+    for publisher in publishers.values():
+        publisher.put(msgpack.packb({"base": base}))
+    last = base + len(grants) - 1
+    waiting = {name for name, _ in grants[-1]}
+    while waiting:
+        key, data = reports.get(timeout=REPORT_TIMEOUT_S)
+        if msgpack.unpackb(data)["step"] == last:
+            waiting.discard(key.rsplit("/", 1)[-1])
+    return last
+
+
+def _chain_of(grants: list[Grant], node: str) -> list:
+    return [[index, streams, [] if index == 0 else [other for other, _ in grants[index - 1]]]
+            for index, grant in enumerate(grants) for name, streams in grant if name == node]
+
+
 def ceiling(scenario_path: Path, work: Path, *, repeats: int = 3, between: Callable[[], None] | None = None,
-            every: int = 1) -> Figure:
+            every: int = 1, chained: bool = False) -> Figure:
     """Simulated s per wall s of ``scenario_path``'s message pattern with no work (module
     docstring): the median of ``repeats`` replays. ``between()`` is called after every
     ``every`` replays (the real runs, so that a shared machine's slow spells weigh on both
-    alike); the skeleton's processes wait meanwhile."""
+    alike); the skeleton's processes wait meanwhile.
+
+    ``chained``: the same grants, but no grant message after the first: each node takes its
+    turn when the nodes of the grant before have reported (it hears their reports itself),
+    as it would if every node ran the scheduler on the reports it hears (docs/performance.md,
+    "Sim time by lookahead"): one message per hop instead of a grant and a report."""
     name, title = "sim_ceiling", "sim-time ceiling: the same messages, raw Zenoh, no work"
+    if chained:
+        name, title = "sim_ceiling_chained", "sim-time ceiling, chained: reports as the next grants, raw Zenoh, no work"
     try:
         grants, payloads, subscriptions, simulated_s = pattern(scenario_path)
     except (OSError, ValueError) as error:
@@ -163,7 +241,8 @@ def ceiling(scenario_path: Path, work: Path, *, repeats: int = 3, between: Calla
             for node, streams in subscriptions.items():
                 spec = work / f"skeleton-{node}.json"
                 spec.write_text(json.dumps({"subscriptions": list(streams), "publishes": publishes[node],
-                                            "payloads": {s: payloads[s].hex() for s in publishes[node]}}))
+                                            "payloads": {s: payloads[s].hex() for s in publishes[node]},
+                                            "chain": _chain_of(grants, node) if chained else None}))
                 children.append(spawn(
                     [sys.executable, "-m", "skytow.bench.skeleton", "node", "--name", node, "--connect", endpoint,
                      "--run-id", run_id, "--spec", str(spec)], name=f"skeleton node {node}", stdout=subprocess.DEVNULL))
@@ -176,7 +255,7 @@ def ceiling(scenario_path: Path, work: Path, *, repeats: int = 3, between: Calla
             step, speeds = 0, []
             for replay in range(1, repeats + 1):
                 start = time.perf_counter()
-                step = _replay(grants, reports, publishers, step)
+                step = (_replay_chained if chained else _replay)(grants, reports, publishers, step)
                 speeds.append(simulated_s / (time.perf_counter() - start))
                 if between is not None and replay % every == 0:
                     between()

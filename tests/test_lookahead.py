@@ -142,3 +142,27 @@ def test_as_processes_the_run_with_lookahead_is_the_run_without(tmp_path, monkey
     assert sorted(ahead.deliveries) == sorted(plain.deliveries)  # the orchestrator hears them in its own order
     in_process, _ = simulate.simulate_sampled(scenario, "online", build.design_gain(scenario).gain_per_s)
     assert ahead.q == in_process.q and ahead.error_norm == in_process.error_norm
+
+
+def test_the_chained_ceiling_takes_each_turn_on_the_reports_of_the_turn_before():
+    """bench.skeleton's chained replay (docs/performance.md, "Sim time by lookahead"): a node
+    takes its turn once every node of the grant before has reported it, and not sooner."""
+    from skytow.bench.skeleton import _Chain, _chain_of
+    grants = [[("sensor", ["measurement"])], [("planner", ["command/planner"])],
+              [("agent-1", ["command/robot/1"]), ("agent-2", ["command/robot/2"])], [("plant", ["truth"])],
+              [("sensor", ["measurement"])]]
+    assert _chain_of(grants, "plant") == [[3, ["truth"], ["agent-1", "agent-2"]]]
+    sensor, plant = _Chain(_chain_of(grants, "sensor")), _Chain(_chain_of(grants, "plant"))
+    assert sensor.predecessors() == {"plant"} and plant.predecessors() == {"agent-1", "agent-2"}
+    assert sensor.ready() is None  # no go yet
+    sensor.go(10)
+    assert sensor.ready() == (10, ["measurement"]) and sensor.ready() is None
+    plant.go(10)
+    plant.heard("agent-1", 12)
+    assert plant.ready() is None  # agent-2 has not reported
+    plant.heard("agent-2", 11)
+    assert plant.ready() is None  # a report of another step does not count
+    plant.heard("agent-2", 12)
+    assert plant.ready() == (13, ["truth"])
+    sensor.heard("plant", 13)
+    assert sensor.ready() == (14, ["measurement"]) and sensor.ready() is None
