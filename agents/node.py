@@ -35,6 +35,8 @@ Compensation (``[control] compensation``, docs/delay.md):
   has not come by its instant (lost, or late) is filled in: predicted from the last
   measurement over the longer horizon (exact for the kinematic plant), at most
   :data:`agents.predict.FILL_IN_LIMIT` in a row (:class:`agents.predict.FillIns`, shared with the planner).
+  A fill-in is decided ``fill_in_allowance_s`` before its instant (in wall time half a period:
+  decided at the instant, its command reached the plant after it and was dropped as late).
 
 Either way the agent owns safety. A measurement older than ``max_age_s`` when it arrives
 (a backlog after a partition) is dropped, not acted on. A command lives for ``hold_s`` (one period by default: a
@@ -70,6 +72,7 @@ class AgentBehaviour(Behaviour):
         delay_budget_s: float = 0.0,
         sample_time_s: Callable[[int], float] | None = None,
         system=None,
+        fill_in_allowance_s: float = 0.0,
     ):
         if mode not in ("offline", "online"):
             raise ValueError(f"mode: expected 'offline' or 'online', got {mode!r}")
@@ -98,8 +101,11 @@ class AgentBehaviour(Behaviour):
         # sample whose measurement has not come by its instant t_h + d is filled in, open loop
         # from a measurement no older than the budget and the fill-ins allow.
         self.sample_time_s = sample_time_s
+        # A fill-in applies at t_h + d, and is decided fill_in_allowance_s before (wall time:
+        # its command must still reach the plant before the plant moves past that instant).
         self.fill_ins = FillIns(sample_time_s if self.predictor is not None else None, self.delay_budget_s,
-                                horizon_s=self.delay_budget_s + (FILL_IN_LIMIT + 1) * hold_s)
+                                horizon_s=self.delay_budget_s + (FILL_IN_LIMIT + 1) * hold_s,
+                                allowance_s=fill_in_allowance_s if self.predictor is not None else 0.0)
         # When the last command sent to the robot applies (with prediction, its apply_at_s):
         # the watchdog counts from there.
         self.last_input_s: float | None = None
@@ -142,7 +148,7 @@ class AgentBehaviour(Behaviour):
                     continue
                 out.extend(self._from_measurement(now_s, message))
         while (due := self._fill_in_due_s()) is not None and not is_late(due, now_s):
-            out.extend(self._fill_in(now_s, due))
+            out.extend(self._fill_in(now_s))
         if self.moving and self.last_input_s is not None and now_s >= self.last_input_s + self.watchdog_s:
             self.moving = False
             self.counts["watchdog_stops"] += 1
@@ -228,12 +234,14 @@ class AgentBehaviour(Behaviour):
             return None
         return self.fill_ins.due_s(self.last_h + 1)
 
-    def _fill_in(self, now_s: float, apply_at_s: float) -> list[Outgoing]:
+    def _fill_in(self, now_s: float) -> list[Outgoing]:
         """The command of a sample whose measurement did not come in time (lost, or late):
         predicted from the last measurement over the longer horizon, exact for the kinematic
-        plant, so the robots go on as if it had come and the agents stay in agreement."""
+        plant, so the robots go on as if it had come and the agents stay in agreement. It
+        applies at its sample's instant ``t_h + d``, which may still be ahead (the allowance)."""
         h = self.last_h + 1
         self.last_h = h
+        apply_at_s = self.sample_time_s(h) + self.delay_budget_s
         t_sample, q = self.fill_ins.take()
         try:
             q_hat = self.predictor.predict(q, t_sample, apply_at_s)

@@ -203,13 +203,25 @@ class FillIns:
     horizon_s : float or None
         The longest open loop: a fill-in due more than this after the last measurement is not
         made (None: no bound but the limit).
+    allowance_s : float
+        How long before ``t_h + due_after_s`` the fill-in is decided (0 <= allowance_s <
+        due_after_s; 0: at that instant). An agent's fill-in applies at ``t_h + d``, the instant
+        it is due: decided then, its command still has to reach the plant, which in wall time is
+        past the instant by then and drops it as late. The agent decides it an onboard allowance
+        earlier (:func:`system.build.fill_in_allowance_s`: half a period in wall time, 0 in sim
+        time, where the onboard link takes no time). A measurement that comes after the fill-in
+        was decided is newer knowledge for the next samples, not a command for its own.
     """
 
     def __init__(self, sample_time_s: Callable[[int], float] | None, due_after_s: float,
-                 horizon_s: float | None = None):
+                 horizon_s: float | None = None, allowance_s: float = 0.0):
+        if not (allowance_s == 0.0 or 0.0 < allowance_s < due_after_s):
+            raise ValueError(f"fill-in allowance_s: expected a number >= 0 and below the delay it is taken from "
+                             f"({due_after_s!r} s), got {allowance_s!r}")
         self.sample_time_s = sample_time_s
         self.due_after_s = float(due_after_s)
         self.horizon_s = horizon_s
+        self.allowance_s = float(allowance_s)
         self.last_measurement: tuple[float, np.ndarray] | None = None  # (t_sample_s, q)
         self.in_a_row = 0
         self.count = 0
@@ -222,15 +234,15 @@ class FillIns:
             self.in_a_row = 0
 
     def due_s(self, h: int) -> float | None:
-        """The instant by which sample ``h`` (the one after the last handled) must be filled in,
-        or None when it would not be."""
+        """The instant at which sample ``h`` (the one after the last handled) is filled in
+        (``t_h + due_after_s - allowance_s``), or None when it would not be."""
         if (self.sample_time_s is None or self.last_measurement is None or self.due_after_s <= 0.0
                 or self.in_a_row >= FILL_IN_LIMIT):
             return None
         due = self.sample_time_s(h) + self.due_after_s
         if self.horizon_s is not None and due - self.last_measurement[0] > self.horizon_s:
             return None
-        return due
+        return due - self.allowance_s if self.allowance_s else due
 
     def take(self) -> tuple[float, np.ndarray]:
         """Count one fill-in; the measurement ``(t_sample_s, q)`` it is predicted from."""

@@ -250,6 +250,22 @@ def delay_budget_s(scenario: Scenario, strategy: str) -> float:
     return budget + (WALL_ALLOWANCE_PERIODS * control.period_s if scenario.run.clock == "wall" else 0.0)
 
 
+# In wall time an agent decides a fill-in this many periods before the instant its command
+# applies at (at most half the budget): its command still has to reach the plant, which stops
+# at the instants due (the next within a period) whatever the load. Decided at the instant, the
+# command came after the plant had moved on and was dropped as late (issue 28).
+FILL_IN_ALLOWANCE_PERIODS = 0.5
+
+
+def fill_in_allowance_s(scenario: Scenario, strategy: str) -> float:
+    """How long before its instant an agent decides a fill-in (s): 0 in sim time (the onboard
+    link takes no time there, so the digits are those of a fill-in decided at its instant); in
+    wall time :data:`FILL_IN_ALLOWANCE_PERIODS` periods, at most half the delay budget."""
+    if scenario.run.clock != "wall":
+        return 0.0
+    return min(FILL_IN_ALLOWANCE_PERIODS * scenario.control.period_s, 0.5 * delay_budget_s(scenario, strategy))
+
+
 def delay_uncertainty_s(scenario: Scenario) -> float:
     """How far the real loop delay may be from the budget (s): ``[control]
     delay_uncertainty_ms``. Wall time adds nothing since the robots apply every command at its
@@ -379,6 +395,7 @@ def behaviour(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -
             max_age_s=control.max_age_periods * control.period_s,
             compensation=control.compensation, delay_budget_s=delay_budget_s(scenario, strategy),
             sample_time_s=sample_schedule(scenario), system=system_for(scenario),
+            fill_in_allowance_s=fill_in_allowance_s(scenario, strategy),
         )
     agents = ", ".join(agent_name(i) for i in system_for(scenario).agents)
     raise ScenarioError(f"node: expected plant, sensor, {agents} or planner, got {name!r}")
