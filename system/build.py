@@ -231,23 +231,30 @@ def hold_s(scenario: Scenario) -> float:
 LOOP_HOPS = {"offline": 1, "online": 2}
 # A per-hop delay bound for the unbounded jitters: the quantile 0.99865 (normal: 3 standard
 # deviations; exponential: ln(1/0.00135) = 6.6 means). Copies beyond it are late and dropped.
-WALL_ALLOWANCE_PERIODS = 2
 _JITTER_BOUND = {"uniform": 1.0, "normal": 3.0, "exponential": 6.6}
+# Wall time, per wireless hop: what the processes add to the link's latency, the operating
+# system's scheduling first (docs/delay.md, "Under load, measured"). With two busy processes on
+# the 2-core machine (and other work beside them) a hop's wake-ups took up to 30 ms beyond its
+# latency: the plant's truth after t_h and the sensor's step after it (measurement hop), the
+# sender's wake-up to put a held copy on the bus, the receiver's to take it. The old allowance,
+# two periods for the whole loop (20 ms at T = 10 ms), left most plans late under that load.
+# It is milliseconds, not periods: the scheduling does not scale with the period.
+WALL_ALLOWANCE_MS_PER_HOP = 30.0
 
 
 def delay_budget_s(scenario: Scenario, strategy: str) -> float:
     """The loop's delay budget ``d`` (s): ``[control] delay_budget_ms`` if given, else the
     network's bound for the loop: ``hops x (latency + jitter bound)`` (1 hop offline, 2
     online; the jitter bound is ``jitter_ms`` for uniform jitter, 3 standard deviations for
-    normal, 6.6 means for exponential), plus two periods in wall time for the processing and
-    the operating system's scheduling (a loaded 2-core machine here: the online loop's own
-    processing was 14 ms at p50 with T = 10 ms)."""
+    normal, 6.6 means for exponential), plus in wall time :data:`WALL_ALLOWANCE_MS_PER_HOP`
+    per hop for the processing and the operating system's scheduling."""
     control, network = scenario.control, scenario.network
     if control.delay_budget_ms is not None:
         return control.delay_budget_ms * 1e-3
     hop_ms = network.latency_ms + _JITTER_BOUND[network.jitter_dist] * network.jitter_ms
-    budget = LOOP_HOPS[strategy] * hop_ms * 1e-3
-    return budget + (WALL_ALLOWANCE_PERIODS * control.period_s if scenario.run.clock == "wall" else 0.0)
+    if scenario.run.clock == "wall":
+        hop_ms += WALL_ALLOWANCE_MS_PER_HOP
+    return LOOP_HOPS[strategy] * hop_ms * 1e-3
 
 
 # In wall time an agent decides a fill-in this many periods before the instant its command

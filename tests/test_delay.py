@@ -295,7 +295,13 @@ def test_the_default_budget_is_the_networks_bound_for_the_loop():
     s = far(network={"latency_ms": 4.0, "jitter_ms": 1.0, "jitter_dist": "normal"})
     assert build.delay_budget_s(s, "online") == pytest.approx(0.014)
     s = far(network={"latency_ms": 4.0}, run={"clock": "wall"})
-    assert build.delay_budget_s(s, "offline") == pytest.approx(0.004 + 2 * T)  # two periods for the processing
+    # Wall time: 30 ms per hop for the processing and the scheduling (measured under load,
+    # docs/delay.md), whatever the period (it was two periods for the loop: 20 ms at T = 10 ms).
+    assert build.delay_budget_s(s, "offline") == pytest.approx(0.004 + 0.030)
+    assert build.delay_budget_s(s, "online") == pytest.approx(2 * (0.004 + 0.030))
+    slow = far(network={"latency_ms": 4.0}, run={"clock": "wall"}, control={"period_s": 0.1})
+    assert build.delay_budget_s(slow, "online") == pytest.approx(2 * (0.004 + 0.030))
+    assert build.delay_budget_s(far(network={"latency_ms": 20.0}, run={"clock": "wall"}), "online") == pytest.approx(0.1)
     s = far(control={"delay_budget_ms": 30.0}, network={"latency_ms": 4.0})
     assert build.delay_budget_s(s, "online") == pytest.approx(0.030)
 
