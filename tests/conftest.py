@@ -146,6 +146,16 @@ def _codes(code: types.CodeType):
             yield from _codes(const)
 
 
+def _tests_module(name: str) -> types.ModuleType | None:
+    """The helper module ``tests/<name>.py`` (imported), or None: the import inside a test
+    finds it there, so the live mark has to look there too."""
+    if not name.isidentifier() or name.startswith("test_") or not (REPO / "tests" / f"{name}.py").is_file():
+        return None
+    import importlib
+
+    return importlib.import_module(name)
+
+
 class _LiveFinder:
     def __init__(self) -> None:
         self.known: dict[int, bool] = {}
@@ -176,8 +186,12 @@ class _LiveFinder:
             names = set(code.co_names)
             for name in names:
                 # A global, or a module imported inside the function (``import subprocess``,
-                # ``from bench import transport``: both names are in co_names).
+                # ``from bench import transport``: both names are in co_names), or one of this
+                # folder's helper modules imported inside it before anything imported it
+                # (``from faultkit import bus_run`` in a file run alone: issue 28).
                 target = obj.__globals__.get(name, sys.modules.get(name))
+                if target is None:
+                    target = _tests_module(name)
                 if isinstance(target, types.ModuleType):
                     yield from self._module_targets(target, names)
                 elif target is not None and target is not _LIVE:  # the finder's own sentinel is no use

@@ -379,6 +379,11 @@ def test_in_wall_time_on_a_loaded_machine_prediction_holds_the_online_strategy(t
     assert wall["loop_delay_spread_ms"] == pytest.approx(0.0, abs=1e-9)
     assert compensation["capped_gains"] == 0
     assert wall["late"] == compensation["late"] >= 0
+    # Load-proof where it can be: a run in which no input came after its instant applied every
+    # command at its instant, and then the prediction is exact and the run converges as in sim
+    # time (load decides only whether that happened; the bounds above hold either way).
+    if wall["late"] == 0 and wall["applied_after_budget"] == 0:
+        assert online["final_error"] < 1e-6, online["final_error"]
 
 
 @pytest.mark.parametrize("strategy", ["offline", "online"])

@@ -69,3 +69,19 @@ def test_this_suite_s_process_tests_are_marked(request):
             assert live, nodeid
         if nodeid.startswith("tests/test_model.py"):
             assert not live, nodeid
+
+
+def test_a_helper_module_imported_inside_a_test_is_followed_before_anything_imported_it(monkeypatch):
+    """Issue 28: ``from faultkit import bus_run`` inside a test, in a file run alone (nothing had
+    imported faultkit yet), left the test in the fast layer: the finder looked only in the
+    loaded modules (tests/test_runtime.py's hand count of a wall run's missed periods)."""
+    import sys
+
+    monkeypatch.delitem(sys.modules, "faultkit", raising=False)
+    namespace: dict = {"__name__": __name__}
+    exec(compile("def inside(tmp_path):\n    from faultkit import bus_run\n    return bus_run(tmp_path)\n",
+                 "<inside>", "exec"), namespace)
+    assert conftest._LiveFinder().reaches(namespace["inside"])
+    exec(compile("def pure():\n    from kinematics_reference import __name__ as n\n    return n\n", "<pure>", "exec"),
+         namespace)
+    assert not conftest._LiveFinder().reaches(namespace["pure"])  # a helper that starts nothing
