@@ -88,9 +88,9 @@ DRIVER = textwrap.dedent('''
     threading.Thread(target=partition, daemon=True).start()
     result = bus.execute()
     samples = [[t, [float(x) for x in u]] for t, _, u in tap.samples()]
-    applied = [t for robot in (1, 2, 3) for _, t in applied_s(result, robot)]
+    applied = [[t for _, t in applied_s(result, robot)] for robot in (1, 2, 3)]
     behaviours = {{node: c.get("behaviour") for node, c in result.counters.items()}}
-    print(json.dumps({{"marks": marks, "samples": samples, "applied": applied, "error_norm": result.trace.error_norm,
+    print(json.dumps({{"marks": marks, "gain_per_s": bus.gain_per_s, "samples": samples, "applied": applied, "error_norm": result.trace.error_norm,
                       "behaviours": behaviours, "events": result.trace.events,
                       "deaths": result.deaths, "pids": result.pids, "measurements": tap.measurements}}))
 ''')
@@ -111,7 +111,7 @@ def test_partition_stops_the_robots_and_the_run_resumes(namespaces, tmp_path):
     # applied before the restore (the answers to what was in flight at the cut), until the
     # restore; all on the plant's own clock, so the machine's load moves none of it (timed
     # from the orchestrator's last truth sample, which lags under load, it did).
-    last_applied = max(t for t in report["applied"] if t < restore_s)
+    last_applied = max(t for robot in report["applied"] for t in robot if t < restore_s)
     assert last_applied < restore_s - 0.5, "the answers to what was in flight at the cut took half the partition"
     down = [(t, u) for t, u in report["samples"] if last_applied + 2 * PERIOD_S <= t <= restore_s]
     moving = [round(t - cut_s, 4) for t, u in down if any(u)]
@@ -124,16 +124,22 @@ def test_partition_stops_the_robots_and_the_run_resumes(namespaces, tmp_path):
     # The backlog queued in TCP during the cut arrives as a burst of old samples, acted on as
     # if fresh: a transient (measured up to |e| ~ 0.25), which stays inside the ball.
     assert max(errors) <= errors[0] and max(errors) < BALL_RADIUS
-    # Converges: at the end at 1e-6, or still falling by half over the last 50 samples. How fast
-    # depends on the load, not on the code: in wall time with commands applied on arrival, the
-    # measurements of a loaded machine come in bursts and the commands of one burst supersede
-    # each other at once (the plant applied several within 0.1 ms; 88 of the 188 samples after
-    # the restore had no command in force), so |e| fell by 0.94 per sample instead of 0.75 and
-    # ended at 3.2e-6 with two busy processes on both cores (issue 28). A loop that stopped or
-    # went unstable fails either way.
-    tail = errors[-51:]
-    assert errors[-1] < 1e-6 or errors[-1] < 0.5 * tail[0], \
-        f"|e| over the last 50 samples: {tail[0]:.3g} -> {errors[-1]:.3g}"
+    # Converges: how fast is the load's, not the code's. In wall time with commands applied on
+    # arrival, a loaded machine delays the loop by several periods and its measurements come in
+    # bursts whose commands supersede each other at once: with two busy processes on both cores
+    # the delayed offline loop fell 0.94 per sample instead of 0.75 and ended at 3.2e-6; at a
+    # load average of 15 to 18 the loop delay after the restore was 58 ms at p50 (119 ms at
+    # most), beyond the agents' max_age (5 periods), so most measurements were dropped as too
+    # old and |e| went from 0.368 to 0.184 only. So: the run resumes and |e| falls (by a tenth
+    # of its largest value after the restore at least), whatever the load; and where every
+    # command after the restore applied within a period of its sample (the paper's setting,
+    # an idle machine), to 1e-6. Both on the plant's own records (issue 28).
+    after = errors[int(restore_s / PERIOD_S) + 1:]
+    assert errors[-1] < 0.9 * max(after), f"|e| after the restore: {max(after):.3g} at most, {errors[-1]:.3g} at the end"
+    delays = [delay for robot in report["behaviours"]["plant"]["loop_delay_s"] for h, delay in robot
+              if h * PERIOD_S > restore_s]
+    if max(delays) < PERIOD_S:
+        assert errors[-1] < 1e-6, f"|e| {errors[-1]:.3g} with every loop delay after the restore within a period"
     for pids in report["pids"].values():
         for pid in pids:
             assert not os.path.exists(f"/proc/{pid}")
