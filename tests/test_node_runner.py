@@ -106,6 +106,34 @@ def test_a_copy_delayed_beyond_one_period_is_late_and_one_of_exactly_one_period_
         assert runner.counters()["links"]["event"]["late"] == late
 
 
+class Sensor(Recorder):
+    name = "sensor"
+    subscriptions = ("truth",)
+    publications = ("measurement",)
+
+
+def taken(t_sample_s: float) -> Outgoing:
+    return Outgoing("measurement", "measurement", {"h": 3, "t_sample_s": t_sample_s, "q": Q})
+
+
+def test_a_measurement_s_link_delay_counts_from_its_sampling_instant_not_from_a_late_send():
+    """Issue 28: in wall time a loaded machine hands the plant's truth of t_h to the sensor late;
+    the measurement left the sensor when it was taken, so it is due ``latency`` after t_h (it
+    was due that long after the late send, on top of the lateness: the loop's inputs came late).
+    Sent later than that, it is due at once, and its t_s says when it was sent. In sim time the
+    send is at t_h: nothing moves. Other kinds count from their send."""
+    spec = {"latency_s": 0.02}
+    for now_s, due_s in ((0.035, 0.05), (0.04, 0.05), (0.062, 0.062), (0.03, 0.05)):
+        runner = NodeRunner(Sensor([[taken(0.03)]]), links={"measurement": LinkModel(LinkSpec(**spec), 7, "measurement")},
+                            senders={"truth": ["plant"]}, late_after_s=0.01)
+        (copy,) = runner.step(now_s, [])
+        message = decode(copy.data)
+        assert (copy.key[3], message.deliver_s, message.t_s) == (due_s, due_s, now_s), now_s
+    runner = runner_of(Recorder([[say()]]), links={"event": link(latency_s=0.02)})
+    (copy,) = runner.step(0.035, [])
+    assert copy.key[3] == 0.035 + 0.02
+
+
 def test_a_duplicated_message_goes_out_twice_and_counts_one_duplicate():
     runner = runner_of(Recorder([[say()], [say()]]), links={"event": link(duplicate=1.0, latency_s=0.25)},
                        late_after_s=0.125)

@@ -249,9 +249,16 @@ class NodeRunner:
             return []
         stats.duplicated += len(delays) - 1
         copies = []
+        # A measurement leaves the sensor when it is taken: its link delay counts from its
+        # sampling instant, not from when this process got round to sending it. In sim time the
+        # two are the same instant; in wall time a loaded machine hands the plant's truth to the
+        # sensor late, and that lateness is the simulation's, not the link's (it came on top of
+        # the latency and made the loop's inputs late: issue 28). Sent later than its delay, it
+        # goes at once (its t_s is still when it was sent).
+        start_s = float(body["t_sample_s"]) if kind == "measurement" else now_s
         for delay in map(float, delays):
             stats.late += int(delay > self.late_after_s)
-            deliver_s = float(now_s + delay)
+            deliver_s = float(start_s + delay) if start_s == now_s else max(now_s, float(start_s + delay))
             try:
                 data = encode_outgoing(kind, sender=self.sender, seq=seq, t_s=now_s, deliver_s=deliver_s, body=body,
                                        layout=self.layout)
