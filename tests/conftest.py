@@ -16,11 +16,37 @@ import pytest
 
 # Under mutmut (docs/development.md) the tests run in its mutants/ copy of the folders: there
 # `skytow.<folder>` must be that copy's folder, not the checkout's that the editable install
-# maps it to, or no mutant is ever imported. A namespace whose path is the copy's root does it.
+# maps it to, or no mutant is ever imported. And mutmut picks a mutant by the module's own
+# name, which it takes from the file's path (`plant.model` for plant/model.py): a function of
+# a module imported as `skytow.plant.model` never matched, so no mutant was ever switched on
+# and every one survived (issue 28; mutmut 3.10 stops and says so). So `skytow.<name>` is the
+# copy's top-level module `<name>`, the one module under both names.
+class _MutantsCopy:
+    """``import skytow.X`` is ``import X`` from mutmut's copy (the current folder)."""
+
+    def find_spec(self, fullname, path=None, target=None):
+        if not fullname.startswith("skytow."):
+            return None
+        import importlib.util
+
+        return importlib.util.spec_from_loader(fullname, self)
+
+    def create_module(self, spec):
+        import importlib
+
+        return importlib.import_module(spec.name[len("skytow."):])
+
+    def exec_module(self, module):
+        pass  # executed under its own name by create_module
+
+
 if os.environ.get("MUTANT_UNDER_TEST") is not None and "skytow" not in sys.modules:
+    if os.getcwd() not in sys.path:
+        sys.path.insert(0, os.getcwd())
     _namespace = types.ModuleType("skytow")
-    _namespace.__path__ = [os.getcwd()]
+    _namespace.__path__ = []
     sys.modules["skytow"] = _namespace
+    sys.meta_path.insert(0, _MutantsCopy())
 
 from skytow.plant.model import FlyCrane  # noqa: E402
 
