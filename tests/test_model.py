@@ -333,6 +333,11 @@ def test_inverse_out_of_reach_raises_kinematics_error(model, q_ref, move):
 def test_geometry_errors_name_the_parameter():
     with pytest.raises(ValueError, match=r"^FlyCrane.cable_m: a cable of 0.4 m cannot reach both ends"):
         FlyCrane(cable_m=0.4)
+    # Exactly half the edge is refused too: the robot's circle about the edge has radius 0
+    # (a mutation survivor of issue 28: `<` for `<=` passed every test).
+    with pytest.raises(ValueError, match=r"^FlyCrane.cable_m: a cable of 0.5 m cannot reach both ends of a 1.0 m"):
+        FlyCrane(edge_m=1.0, cable_m=0.5)
+    assert FlyCrane(edge_m=1.0, cable_m=np.nextafter(0.5, 1.0)).radius_m > 0.0
     with pytest.raises(ValueError, match=r"^FlyCrane.load_mass_kg: expected a positive number, got 0"):
         FlyCrane(load_mass_kg=0)
     with pytest.raises(ValueError, match=r"^robot: expected 1, 2 or 3, got 4"):
