@@ -18,6 +18,7 @@ import time
 import msgpack
 import zenoh
 
+import skytow.plant  # noqa: F401  (installs the default system's wire layout, which the codec reads)
 from skytow.transport import control
 from skytow.transport.codec import make_message
 from skytow.transport.session import make_config

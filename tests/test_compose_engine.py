@@ -399,6 +399,31 @@ def test_the_dask_profile_runs_a_sweep_on_two_workers(compose):
     say(f"dask profile: a sweep of 4 runs on 2 workers, status ok, in {sweep_dir.name}")
 
 
+def test_the_six_cable_robot_runs_under_compose_with_its_six_winch_agents(compose):
+    """docs/compose.md's command for another system: the cdpr6 override adds agent-4..6 (and
+    their credentials to the secrets already written); both strategies converge as containers."""
+    files = ("docker-compose.yml", "docker-compose.cdpr6.yml")
+    done = compose("run", "--rm", "orchestrator", files=files,
+                   extra={"SKYTOW_SCENARIO": "scenarios/cdpr6-far.toml", "SKYTOW_RUN_ARGS": "--periods 60"})
+    try:
+        if done.returncode != 0:
+            logs = compose("logs", "--no-color", "--tail", "30", "agent-4", "agent-1", files=files, timeout=60)
+            pytest.fail((done.stdout + done.stderr)[-3000:] + "\n--- agent logs ---\n" + (logs.stdout + logs.stderr)[-4000:])
+        summary = summary_of(compose)
+        (part,) = summary["scenarios"]
+        assert part["scenario"] == "cdpr6-far"
+        for strategy in ("offline", "online"):
+            result = part["strategies"][strategy]
+            assert result["status"] == "ok" and result["error_norm"][-1] < 1e-6, (strategy, result["status"])
+        agents = sorted(service for service in (f"agent-{i}" for i in range(1, 7)) if containers(compose, service))
+        assert agents == [f"agent-{i}" for i in range(1, 7)], agents
+    finally:
+        down = compose("down", "-t", "5", "--remove-orphans", files=files, timeout=120)
+        say(f"cdpr6 override: exit {done.returncode}; down: exit status {down.returncode}")
+    say(f"cdpr6 under compose: six winch agents, final |e| "
+        f"{ {s: r['error_norm'][-1] for s, r in part['strategies'].items()} }")
+
+
 def test_the_results_belong_to_the_checkouts_owner(compose):
     runs = compose.project / "runs"
     owners = {(path.stat().st_uid, path.stat().st_gid) for path in [runs, *runs.rglob("*")]}
