@@ -32,6 +32,14 @@ services:
     environment:
       SKYTOW_SYSTEM: cdpr6
 
+  # The router reads its configuration once: from a volume written for the Fly-Crane it would
+  # start before the secrets service has added agent-4..6 and refuse them. So here it waits for
+  # the secrets service of this run (the base file's router does not, and needs not).
+  router:
+    depends_on:
+      secrets:
+        condition: service_healthy
+
   agent-4:
     <<: *cdpr6-agent
     user: "10007:10007"

@@ -211,6 +211,14 @@ services:
   secrets:
     environment:
       SKYTOW_SYSTEM: {kind}
+
+  # The router reads its configuration once: from a volume written for the Fly-Crane it would
+  # start before the secrets service has added {names} and refuse them. So here it waits for
+  # the secrets service of this run (the base file's router does not, and needs not).
+  router:
+    depends_on:
+      secrets:
+        condition: service_healthy
 """
 _OVERRIDE_AGENT = """
   agent-{i}:
