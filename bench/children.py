@@ -8,6 +8,7 @@ failing child wrote (a traceback ends there).
 
 from __future__ import annotations
 
+import os
 import subprocess
 import tempfile
 import time
@@ -29,9 +30,12 @@ def stderr_tail(child: subprocess.Popen, lines: int = TAIL_LINES) -> str:
     log = getattr(child, "bench_log", None)
     if log is None or log.closed:
         return ""
-    log.flush()
-    log.seek(0)
-    text = log.read().decode("utf-8", errors="replace")
+    # pread, not seek and read: the child writes through the same open file (its stderr is a
+    # dup of this descriptor), so the two share one offset. A seek(0) here between two of its
+    # writes made its next one land at the start, over what it wrote first ("still loading"
+    # then "\n" read back as "till loading").
+    fd = log.fileno()
+    text = os.pread(fd, os.fstat(fd).st_size, 0).decode("utf-8", errors="replace")
     return "\n".join(text.strip().splitlines()[-lines:])
 
 

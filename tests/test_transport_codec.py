@@ -412,8 +412,8 @@ def test_the_pure_transport_modules_keep_zenoh_out():
     import sys
     from pathlib import Path
 
-    code = ("import sys, transport.codec, transport.link, transport.runner, transport.behaviour; "
-            "assert 'zenoh' not in sys.modules; import transport.session; assert 'zenoh' in sys.modules")
+    code = ("import sys, skytow.transport.codec, skytow.transport.link, skytow.transport.runner, skytow.transport.behaviour; "
+            "assert 'zenoh' not in sys.modules; import skytow.transport.session; assert 'zenoh' in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60, cwd=Path(__file__).resolve().parents[1])
 
 
@@ -514,7 +514,7 @@ def test_describe_kinds_prints_the_event_levels_in_their_order_in_every_process(
 
     from skytow.transport.codec import EVENT_LEVELS
 
-    code = "from transport.codec import describe_kinds; print(describe_kinds())"
+    code = "import skytow.plant; from skytow.transport.codec import describe_kinds; print(describe_kinds())"
     outputs = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                               env={**os.environ, "PYTHONHASHSEED": str(seed)}).stdout for seed in range(6)}
     assert len(outputs) == 1

@@ -72,7 +72,7 @@ def test_draws_are_pure_across_processes():
     import sys
 
     code = (
-        "from transport.link import LinkModel, LinkSpec;"
+        "from skytow.transport.link import LinkModel, LinkSpec;"
         "m = LinkModel(LinkSpec(latency_s=0.02, jitter_s=0.01, jitter_dist='normal', loss=0.2, duplicate=0.1), 1, 'sensor->agent-1');"
         "print(repr([m.draw(s) for s in range(50)]))"
     )
