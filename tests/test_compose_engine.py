@@ -415,7 +415,7 @@ def test_the_six_cable_robot_runs_under_compose_with_its_six_winch_agents(compos
         for strategy in ("offline", "online"):
             result = part["strategies"][strategy]
             assert result["status"] == "ok" and result["error_norm"][-1] < 1e-6, (strategy, result["status"])
-        agents = sorted(service for service in (f"agent-{i}" for i in range(1, 7)) if containers(compose, service))
+        agents = sorted(service for service in (f"agent-{i}" for i in range(1, 7)) if containers(compose, service, all_=True))
         assert agents == [f"agent-{i}" for i in range(1, 7)], agents
     finally:
         down = compose("down", "-t", "5", "--remove-orphans", files=files, timeout=120)
