@@ -193,7 +193,6 @@ def cached_design(model, q_ref, params, period_s: float, delay_s: float = 0.0, *
     module's weights)."""
     import hashlib
     import json
-    import os
 
     from skytow.plant import dynamic_stability as ds
 
@@ -210,11 +209,5 @@ def cached_design(model, q_ref, params, period_s: float, delay_s: float = 0.0, *
             pass  # a damaged or older entry: designed again and rewritten
     result = design(model, q_ref, params, period_s, delay_s, noise_std=noise_std)
     if use_cache:
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(f".{os.getpid()}.tmp")
-            tmp.write_text(json.dumps(result.to_dict()))
-            tmp.replace(path)
-        except OSError:
-            pass  # a read-only home: the design is simply not kept
+        ds.keep_json(path, result.to_dict())
     return result

@@ -352,14 +352,20 @@ def dynamic_gain(model, q_ref, q0, params, period_s: float, delay_s: float = 0.0
             pass  # a damaged or older entry: computed again and rewritten
     result = dataclasses.replace(schedule(model, q_ref, q0, params, period_s, delay_s, periods=periods), key=key)
     if use_cache:
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(f".{os.getpid()}.tmp")
-            tmp.write_text(json.dumps(result.to_dict()))
-            tmp.replace(path)
-        except OSError:
-            pass  # a read-only home: the analysis is simply not kept
+        keep_json(path, result.to_dict())
     return result
+
+
+def keep_json(path: Path, data: dict) -> None:
+    """Write a cache entry whole or not at all (a reader meanwhile sees the old one or none); a
+    read-only home keeps nothing, and the analysis is simply done again next time."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(data))
+        tmp.replace(path)
+    except OSError:
+        pass
 
 
 def rk4_period_map_radius(model, q_ref, params, period_s: float, kt: float) -> float:
