@@ -151,9 +151,9 @@ def _sqrt_controller(error, gain, second_order_limit):  # pragma: no cover - com
 
 
 @njit(cache=True)
-def _rhs(y, u, par, verts, dy, diag, work):  # pragma: no cover - compiled; tested through rhs()
-    """``dy = f(y, u)`` and the diagnostics; ``verts`` (3, 3) the vertices in B; ``work``
-    (N_WORK,) scratch space (so that an evaluation allocates nothing)."""
+def _rotation(y, work):  # pragma: no cover - compiled
+    """The load's rotation matrix from its unit quaternion ``y[6:10]`` (w, x, y, z), written
+    into ``work[0:9]`` as a (3, 3) view (no allocation)."""
     qw, qx, qy, qz = y[6], y[7], y[8], y[9]
     rot = work[0:9].reshape((3, 3))
     rot[0, 0] = 1 - 2 * (qy * qy + qz * qz)
@@ -165,6 +165,15 @@ def _rhs(y, u, par, verts, dy, diag, work):  # pragma: no cover - compiled; test
     rot[2, 0] = 2 * (qx * qz - qw * qy)
     rot[2, 1] = 2 * (qy * qz + qw * qx)
     rot[2, 2] = 1 - 2 * (qx * qx + qy * qy)
+    return rot
+
+
+@njit(cache=True)
+def _rhs(y, u, par, verts, dy, diag, work):  # pragma: no cover - compiled; tested through rhs()
+    """``dy = f(y, u)`` and the diagnostics; ``verts`` (3, 3) the vertices in B; ``work``
+    (N_WORK,) scratch space (so that an evaluation allocates nothing)."""
+    qw, qx, qy, qz = y[6], y[7], y[8], y[9]
+    rot = _rotation(y, work)
     r00, r01, r02 = rot[0, 0], rot[0, 1], rot[0, 2]
     r10, r11, r12 = rot[1, 0], rot[1, 1], rot[1, 2]
     r20, r21, r22 = rot[2, 0], rot[2, 1], rot[2, 2]
@@ -395,17 +404,7 @@ def _integrate(y, u, par, verts, t0, dt, steps, acc, events, n_events, taut):  #
 @njit(cache=True)
 def _limit_at(y, par, verts, work):  # pragma: no cover - compiled
     """The shaping's acceleration limit at ``y`` (what :func:`_rhs` writes to ``diag[18]``)."""
-    qw, qx, qy, qz = y[6], y[7], y[8], y[9]
-    rot = work[0:9].reshape((3, 3))
-    rot[0, 0] = 1 - 2 * (qy * qy + qz * qz)
-    rot[0, 1] = 2 * (qx * qy - qw * qz)
-    rot[0, 2] = 2 * (qx * qz + qw * qy)
-    rot[1, 0] = 2 * (qx * qy + qw * qz)
-    rot[1, 1] = 1 - 2 * (qx * qx + qz * qz)
-    rot[1, 2] = 2 * (qy * qz - qw * qx)
-    rot[2, 0] = 2 * (qx * qz - qw * qy)
-    rot[2, 1] = 2 * (qy * qz + qw * qx)
-    rot[2, 2] = 1 - 2 * (qx * qx + qy * qy)
+    rot = _rotation(y, work)
     anchors = work[24:42].reshape((6, 3))
     dirs = work[42:60].reshape((6, 3))
     for j in range(6):
