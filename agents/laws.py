@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from skytow.plant.model import FlyCrane, KinematicsError, N_COORDS, robot_position_and_rows
+from skytow.plant.system import Kinematics
 
 # Below this |e_h| (mixed rad/m) the configuration is the reference to float64 precision:
 # u = 0 and k_h takes its limit 1/T (Prop. 7).
@@ -42,7 +43,7 @@ class ContinuousLaw:
     its own ``alpha_i`` and on ``q_L`` only (10).
     """
 
-    model: FlyCrane
+    model: Kinematics
     q_ref: np.ndarray
     gains_per_s: np.ndarray
 
@@ -56,7 +57,7 @@ class ContinuousLaw:
         """All robots' velocities (m/s), shape (n_p,), each from its own rows."""
         error = self.gains_per_s * (q - self.q_ref)
         return -np.concatenate(
-            [self.model.agent_position_and_rows(q, robot)[1] @ error for robot in getattr(self.model, "agents", (1, 2, 3))]
+            [self.model.agent_position_and_rows(q, robot)[1] @ error for robot in self.model.agents]
         )
 
 
@@ -68,7 +69,7 @@ class OfflineAgentLaw:
     the three agents need no communication among themselves.
     """
 
-    model: FlyCrane
+    model: Kinematics
     q_ref: np.ndarray
     gain_per_s: float
     robot: int
@@ -117,7 +118,7 @@ def _solve(jac: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     return solution
 
 
-def tau_o_line_search(model: FlyCrane, q_h: np.ndarray, q_ref: np.ndarray) -> LineSearchResult:
+def tau_o_line_search(model: Kinematics, q_h: np.ndarray, q_ref: np.ndarray) -> LineSearchResult:
     """``tau_o(e_h) = argmin |e'(tau; e_h)|`` on the inverse-kinematics line.
 
     Solves, together, ``h(q) = h(q_h) + tau w`` (the line, ``w = -A_(q_h) e_h``) and
@@ -133,7 +134,7 @@ def tau_o_line_search(model: FlyCrane, q_h: np.ndarray, q_ref: np.ndarray) -> Li
     return _line_search(model, q_h, q_ref, p_h, -(a_h @ (q_h - q_ref)))
 
 
-def _line_search(model: FlyCrane, q_h, q_ref, p_h: np.ndarray, w: np.ndarray, at_reference=None) -> LineSearchResult:
+def _line_search(model: Kinematics, q_h, q_ref, p_h: np.ndarray, w: np.ndarray, at_reference=None) -> LineSearchResult:
     """:func:`tau_o_line_search` given ``p_h = h(q_h)`` and ``w = -A_(q_h) e_h``;
     ``at_reference``, if given, is ``(h(q^r) as a list, A_(q^r))``, where the first iteration
     starts (:class:`OnlinePlannerLaw` keeps it).
@@ -219,7 +220,7 @@ class OnlinePlannerLaw:
     Centralized: it needs the whole measurement ``q_h``.
     """
 
-    model: FlyCrane
+    model: Kinematics
     q_ref: np.ndarray
     period_s: float
 
@@ -284,7 +285,7 @@ class ForwardLinePlannerLaw:
     ``tau_o`` from :func:`forward_line_search`, and ``u_h = -k_h A_(q_h) e_h`` for all robots
     (each winch's entry its own row of the 4 x 3 ``A_q``)."""
 
-    model: object
+    model: Kinematics
     q_ref: np.ndarray
     period_s: float
 
@@ -299,7 +300,7 @@ class ForwardLinePlannerLaw:
 
 
 def auxiliary_trajectory_ivp(
-    model: FlyCrane, q_h: np.ndarray, q_ref: np.ndarray, tau_end: float, *, rtol=1e-9, atol=1e-12
+    model: Kinematics, q_h: np.ndarray, q_ref: np.ndarray, tau_end: float, *, rtol=1e-9, atol=1e-12
 ):
     """Integrate (12), ``de'/dtau = -A_(e')^-1 A_(e_h) e_h`` from ``e'(0) = e_h``, to
     ``tau_end`` with RK45; returns scipy's ``OdeResult`` (``dense_output`` on, ``y`` is ``e'``)
@@ -319,7 +320,7 @@ def auxiliary_trajectory_ivp(
 
 
 def tau_o_ivp(
-    model: FlyCrane, q_h: np.ndarray, q_ref: np.ndarray, *, tau_end: float = 2.5, rtol=1e-9, atol=1e-12
+    model: Kinematics, q_h: np.ndarray, q_ref: np.ndarray, *, tau_end: float = 2.5, rtol=1e-9, atol=1e-12
 ) -> float:
     """The baseline ``tau_o``: integrate (12) with ``solve_ivp`` and minimise ``|e'|`` over its
     dense output: the first sign change of ``d|e'|^2/dtau = 2 e' . f(e')`` on a grid, refined

@@ -58,13 +58,14 @@ _COUNTS = {3: "three", 6: "six", 9: "nine"}
 
 
 def parse_q0(text: str, system=None) -> list[float]:
-    """``--q0``: the configuration of the scenario's system (``system``; None: the Fly-Crane's
-    nine numbers), in the order and units of its coordinates."""
+    """``--q0``: the configuration of the scenario's system (``system``; None: the default
+    system's), in the order and units of its coordinates."""
     if system is None:
-        count, names, units = 9, "alpha_1,alpha_2,alpha_3,x,y,z,phi,theta,psi", "rad and m"
-    else:
-        count, names = system.n_q, ",".join(system.q_names)
-        units = " and ".join(dict.fromkeys(system.q_units))
+        from skytow.plant.system import default_system
+
+        system = default_system()
+    count, names = system.n_q, ",".join(system.q_names)
+    units = " and ".join(dict.fromkeys(system.q_units))
     spelled = _COUNTS.get(count, str(count))
     parts = [part.strip() for part in text.split(",")]
     try:
@@ -74,15 +75,14 @@ def parse_q0(text: str, system=None) -> list[float]:
             f"--q0: expected {spelled} comma-separated numbers ({names} in {units}), got {text!r}"
         ) from None
     if len(values) != count or not all(np.isfinite(values)):
-        raise UsageError(f"--q0: expected {spelled} finite numbers ({'rad, m' if system is None else units}), "
+        raise UsageError(f"--q0: expected {spelled} finite numbers ({', '.join(dict.fromkeys(system.q_units))}), "
                             f"got {len(values)}: {text!r}")
     return values
 
 
 def _system_of(path: str | None):
-    """The system of the scenario at ``path`` (None for the Fly-Crane's), for ``--q0``."""
-    scenario = load_scenario(path, {})
-    return None if scenario.system.kind == "flycrane" else scenario.system_model
+    """The system of the scenario at ``path``, for ``--q0``."""
+    return load_scenario(path, {}).system_model
 
 
 def load_scenario(path: str | None, overrides: dict):
@@ -93,8 +93,8 @@ def load_scenario(path: str | None, overrides: dict):
 
 # -- skytow gain --------------------------------------------------------------------------
 def cmd_gain(args) -> int:
-    from skytow.agents.gain import estimate_mu, offline_gain_per_s, rho, tau_o_bar, tau_s_bar
-    from skytow.plant.model import FlyCrane
+    from skytow.agents.gain import estimate_mu, estimate_mu_system, offline_gain_per_s, rho, tau_o_bar, tau_s_bar
+    from skytow.plant.system import DEFAULT_KIND
 
     for name, value, ok in (("--radius", args.radius, args.radius > 0), ("--samples", args.samples, args.samples >= 1),
                             ("--period", args.period, args.period > 0), ("--seed", args.seed, args.seed >= 0)):
@@ -102,13 +102,12 @@ def cmd_gain(args) -> int:
             raise UsageError(f"{name}: expected a positive number{' or 0' if name == '--seed' else ''}, got {value}")
     scenario = load_scenario(getattr(args, "scenario", None), {})
     progress = Progress("mu_hat (19)", quiet=args.json)
-    if scenario.system.kind == "flycrane":
-        estimate = estimate_mu(FlyCrane(), scenario.q_ref, radius=args.radius, samples=args.samples,
+    system = scenario.system_model
+    if system.mu_kernel is not None:  # the system's own batch of (19) (the Fly-Crane's: the paper's digits)
+        estimate = estimate_mu(system.mu_kernel, scenario.q_ref, radius=args.radius, samples=args.samples,
                                seed=args.seed, progress=progress)
     else:
-        from skytow.agents.gain import estimate_mu_system
-
-        estimate = estimate_mu_system(scenario.system_model, scenario.q_ref, radius=args.radius,
+        estimate = estimate_mu_system(system, scenario.q_ref, radius=args.radius,
                                       samples=args.samples, seed=args.seed, progress=progress)
     mu = estimate.mu_hat
     result = {
@@ -119,7 +118,7 @@ def cmd_gain(args) -> int:
     if args.json:
         print(json.dumps(result))
         return 0
-    system = "" if scenario.system.kind == "flycrane" else f" ({scenario.system.kind}, q^r = {scenario.q_ref.tolist()})"
+    system = "" if scenario.system.kind == DEFAULT_KIND else f" ({scenario.system.kind}, q^r = {scenario.q_ref.tolist()})"
     print(f"offline gain design (Sec. IV-A) for the ball of radius r = {args.radius} around q^r{system}")
     print(f"  mu_hat     = {mu:.6f}   (19), {args.samples} samples, seed {args.seed}, {estimate.elapsed_s:.1f} s")
     print(f"  tau_s_bar  = {result['tau_s_bar']:.6f}   (21)")

@@ -32,9 +32,9 @@ class Recorder:
     def __init__(self, scenario: Scenario, strategy: str, clock: str, log_dir: Path):
         self.scenario, self.strategy, self.clock, self.log_dir = scenario, strategy, clock, log_dir
         control = scenario.control
-        system = None if scenario.system.kind == "flycrane" else build.system_for(scenario)
         # The run's system (plant.system): the sizes its messages have.
-        self.layout = None if system is None else system.wire_layout()
+        system = build.system_for(scenario)
+        self.layout = system.wire_layout()
         q_ref, reference = build.trace_target(scenario)
         self.tracer = TraceRecorder(strategy=strategy, period_s=control.period_s, periods=control.periods,
                                     q_ref=q_ref, reference=reference, sample_time_s=build.sample_schedule(scenario),

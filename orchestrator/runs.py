@@ -218,7 +218,7 @@ def plan_run(args: RunOptions) -> RunPlan:
         raise UsageError("--ros2 with --external-nodes: the bridge joins a run's own listener; under compose "
                          "use the ros2 profile (docs/ros2.md)")
     for path, scenario in zip(paths, loaded) if args.ros2 else ():
-        if scenario.system.kind != "flycrane":  # the bridge's topics: a load pose, three robots
+        if not scenario.system_model.ros2_bridge:  # the bridge's topics (a capability of the system)
             raise UsageError(f"--ros2: the ROS 2 bridge's topics are the Fly-Crane's (its load pose and three "
                              f"robots, docs/ros2.md); {Path(path).name} is a {scenario.system.kind}: run it without --ros2")
     run_id = _external_run_id(args) or new_run_id("paper" if not args.scenario else Path(args.scenario).stem)
@@ -250,7 +250,7 @@ def run_scenario(scenario: Scenario, source: str, strategies: tuple[str, ...], o
         print(f"skytow run: warning: {name} {text}", file=sys.stderr, flush=True)
     results = {}
     if recorded is not None:  # another system records its own drawing (plant.system.System.drawing)
-        model = build.model_for(resolved) if resolved.system.kind == "flycrane" else build.system_for(resolved)
+        model = build.model_for(resolved)  # the Fly-Crane's plant.model.FlyCrane, else the system object
         recorded.append(recording.RecordedScenario(name, model, resolved.q_ref))
     for strategy in strategies:
         part = f"{run_dir.name}-{name}-{strategy}"

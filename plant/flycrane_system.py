@@ -25,6 +25,12 @@ class FlyCraneSystem(System):
     agents = (1, 2, 3)
     rows_per_agent = 3
     p_name = "robot position"
+    # What only the Fly-Crane has (plant.system.System's capabilities): the dynamic plant, the
+    # paths, the ROS 2 bridge's topics; its traces keep their bytes (no p: it is h(q)).
+    dynamic_plant = True
+    paths = True
+    ros2_bridge = True
+    trace_keeps_p = False
 
     def __init__(self, crane: FlyCrane | None = None):
         self.crane = crane if crane is not None else FlyCrane()
@@ -36,6 +42,13 @@ class FlyCraneSystem(System):
     @property
     def model(self) -> FlyCrane:
         return self.crane
+
+    @property
+    def mu_kernel(self) -> FlyCrane:
+        return self.crane
+
+    def reference_from(self, alpha_deg, load) -> np.ndarray:
+        return np.concatenate([np.deg2rad(alpha_deg), load])
 
     def positions_and_jacobian_single(self, q, *, with_jacobian: bool = True):
         return self.crane.positions_and_jacobian_single(q, with_jacobian=with_jacobian)

@@ -186,6 +186,9 @@ class FlyCrane:
     _planar: tuple = field(init=False, repr=False)
     _planar_columns: np.ndarray = field(init=False, repr=False)
     _vertices_xy: tuple = field(init=False, repr=False)
+    # The robots, 1-based: each an agent owning three rows of A_q (not a field: the
+    # kinematics object's name for them, as every system's, plant.system).
+    agents = tuple(range(1, N_ROBOTS + 1))
 
     def __post_init__(self):
         for name in ("edge_m", "cable_m", "load_mass_kg"):

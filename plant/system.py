@@ -10,14 +10,15 @@ load in), where the model holds (:meth:`System.check`, the static tensions), the
 configuration, the names and units of ``q``, and what to draw.
 
 The laws (:mod:`agents.laws`) use :attr:`System.model`, a kinematics object with
-``positions_and_jacobian_single(q)``, ``positions(q)``, ``jacobian(q)``, ``inverse(p, q_near)``
-and ``agent_position_and_rows(q, agent)``; for the Fly-Crane it is :class:`plant.model.FlyCrane`
+``agents``, ``positions_and_jacobian_single(q)``, ``positions(q)``, ``jacobian(q)``,
+``inverse(p, q_near)`` and ``agent_position_and_rows(q, agent)``; for the Fly-Crane it is :class:`plant.model.FlyCrane`
 itself (its numbers unchanged), for a new system usually the system object.
 
 The systems: ``flycrane`` (:mod:`plant.flycrane_system`, the paper's), ``cdpr6`` (also
 ``cdpr``; :mod:`plant.cdpr`, a six-cable parallel robot), ``camera4`` (:mod:`plant.camera`, a
-four-cable camera, the first non-square one). Adding one is a module with a class like these and
-a line in :data:`REGISTRY` (docs/systems.md).
+four-cable camera, the first non-square one). Any other system is a module with a class like
+these, named in its scenarios by import path, ``[system] kind = "package.module:ClassName"``: no
+line here (docs/systems.md).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ import functools
 import importlib
 import math
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -44,6 +46,23 @@ class Coordinate:
     strict: bool = False
 
 
+class Kinematics(Protocol):
+    """What the laws and the plant call on :attr:`System.model` (the module docstring): the
+    Fly-Crane's :class:`plant.model.FlyCrane`, another system's usually the system itself."""
+
+    agents: tuple[int, ...]
+
+    def positions_and_jacobian_single(self, q, *, with_jacobian: bool = True): ...
+
+    def positions(self, q) -> np.ndarray: ...
+
+    def jacobian(self, q) -> np.ndarray: ...
+
+    def inverse(self, p, q_near) -> np.ndarray: ...
+
+    def agent_position_and_rows(self, q, agent: int): ...
+
+
 class System:
     """The interface every system implements (see the module docstring). Subclasses set the
     class attributes and implement :meth:`positions_and_jacobian_single` and :meth:`forward`;
@@ -59,6 +78,36 @@ class System:
     divergence_bound: float = 1.0
     p_unit: str = "m"
     p_name: str = "p"  # what an entry of p is ("robot position", "cable length")
+
+    # -- capabilities: what only some systems have (each layer asks these, never the kind) --
+    # The dynamic plant (plant/dynamic*.py: thrusts, the cables' elasticity, the stability
+    # analysis; [plant] model = "dynamic") is built for this system.
+    dynamic_plant: bool = False
+    # [path] (agents.reference: waypoints, tracking, `skytow path check`) is written for it.
+    paths: bool = False
+    # The ROS 2 bridge's topics (docs/ros2.md: a load pose and its robots) publish it.
+    ros2_bridge: bool = False
+    # The trace keeps the robots' coordinates p per sample (and names q's columns in its JSON);
+    # a system whose traces predate the seam (the Fly-Crane's) keeps its bytes without them.
+    trace_keeps_p: bool = True
+
+    @classmethod
+    def from_config(cls, **_unused):
+        """The system with its scenario's ``[system]`` keys (a class takes the ones it uses)."""
+        return cls()
+
+    def reference_from(self, alpha_deg, load) -> np.ndarray | None:
+        """``q^r`` from ``[reference] alpha_deg`` and ``load`` (the Fly-Crane's own spelling of
+        its reference), or None: this system takes only ``[reference] q`` (default
+        :meth:`q_ref_default`)."""
+        return None
+
+    @property
+    def mu_kernel(self):
+        """The kinematics object the star-structured batch of (19) (``agents.gain.estimate_mu``)
+        runs on, whose digits are the paper's, or None: the gain design is the generic
+        ``agents.gain.estimate_mu_system`` over this system's own ``h``."""
+        return None
 
     # -- sizes and names ---------------------------------------------------------------
     @property
@@ -244,7 +293,9 @@ class SquareContinuation:
                             name=f"{self.kind} inverse kinematics")
 
 
-# kind -> (module, class). "cdpr" is the issue's spelling of "cdpr6".
+# kind -> (module, class): the built-in systems' short names. "cdpr" is the issue's spelling of
+# "cdpr6". Any other system is named by its import path, "package.module:ClassName" (no line
+# here: a new system is its module and its scenarios; see :func:`canonical_kind`).
 REGISTRY = {
     "flycrane": ("skytow.plant.flycrane_system", "FlyCraneSystem"),
     "cdpr6": ("skytow.plant.cdpr", "Cdpr6"),
@@ -256,24 +307,74 @@ KINDS = tuple(REGISTRY)
 # it is given none (the codec's default layout, transport.codec.DEFAULT_LAYOUT, and so the
 # stream graph's default agents, transport.graph.GRAPH; installed below): the paper's.
 DEFAULT_KIND = "flycrane"
+# How to name a system, the end of every SystemKindError.
+_HOW = ('expected one of {kinds} (cdpr for cdpr6) or the import path "package.module:ClassName" of a '
+        'class deriving from skytow.plant.system.System, its module importable by the orchestrator and '
+        'by every node process (put its folder on PYTHONPATH)')
+
+
+class SystemKindError(ValueError):
+    """A ``[system] kind`` that names no system; the message names the key, the value and the fix."""
+
+
+def _kind_error(kind, why: str) -> SystemKindError:
+    return SystemKindError(f"[system] kind = {kind!r}: {why}; {_HOW.format(kinds=', '.join(KINDS))}")
+
+
+def _split_path(kind: str) -> tuple[str, str]:
+    module, _, name = (part.strip() for part in kind.partition(":"))
+    if not module or not name or not all(part.isidentifier() for part in module.split(".")) \
+            or not name.isidentifier():
+        raise _kind_error(kind, "not a known system, and not an import path \"package.module:ClassName\"")
+    return module, name
 
 
 def canonical_kind(kind: str) -> str:
+    """``kind`` as the registry keys it: a built-in short name (an alias resolved), or an import
+    path ``"package.module:ClassName"`` (white space around its parts dropped; its module is not
+    imported here, :func:`system_class` does)."""
+    if not isinstance(kind, str):
+        raise _kind_error(kind, "expected a string")
     kind = ALIASES.get(kind, kind)
-    if kind not in REGISTRY:
-        raise ValueError(f"[system] kind: expected one of {', '.join(KINDS)} (or cdpr for cdpr6), got {kind!r}")
-    return kind
+    if kind in REGISTRY:
+        return kind
+    if ":" not in kind:
+        raise _kind_error(kind, "not a known system")
+    return ":".join(_split_path(kind))
+
+
+@functools.lru_cache(maxsize=None)
+def _load_class(kind: str):
+    module_name, name = REGISTRY[kind] if kind in REGISTRY else _split_path(kind)
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as error:
+        raise _kind_error(kind, f"cannot import module {module_name!r} ({error})") from None
+    except Exception as error:  # noqa: BLE001 - the module's own failure, shown with the key that loaded it
+        raise _kind_error(kind, f"importing module {module_name!r} raised {type(error).__name__}: {error}") from error
+    cls = getattr(module, name, None)
+    if cls is None:
+        raise _kind_error(kind, f"module {module_name!r} ({getattr(module, '__file__', None)}) has no {name!r}")
+    if not isinstance(cls, type):
+        raise _kind_error(kind, f"{module_name}.{name} is a {type(cls).__name__}, not a class")
+    if not issubclass(cls, System):
+        raise _kind_error(kind, f"the class {module_name}.{name} does not derive from skytow.plant.system.System")
+    return cls
 
 
 def system_class(kind: str):
-    module, name = REGISTRY[canonical_kind(kind)]
-    return getattr(importlib.import_module(module), name)
+    """The class of the system ``kind`` (a short name or an import path; :func:`canonical_kind`),
+    imported on first use; a :class:`SystemKindError` says what is missing and how to fix it."""
+    return _load_class(canonical_kind(kind))
 
 
 def make_system(kind: str = DEFAULT_KIND, **parameters) -> System:
     """The system ``kind`` with its scenario parameters (``[system]`` keys other than kind;
     each class takes the ones it uses, see its ``from_config``)."""
-    return system_class(kind).from_config(**parameters)
+    system = system_class(kind).from_config(**parameters)
+    if not system.kind:  # a system named by its import path that gives itself no short name
+        system.kind = canonical_kind(kind)
+    return system
 
 
 @functools.lru_cache(maxsize=1)

@@ -52,11 +52,9 @@ def system_for(scenario: Scenario):
 
 
 def model_for(scenario: Scenario):
-    """The kinematics the laws and the plant use: the Fly-Crane's :class:`FlyCrane`, or the
-    system object of another system."""
-    if scenario.system.kind == "flycrane":
-        system = scenario.system
-        return FlyCrane(edge_m=system.edge_m, cable_m=system.cable_m, load_mass_kg=system.load_mass_kg)
+    """The kinematics the laws and the plant use: the system's ``model`` (:mod:`plant.system`;
+    the Fly-Crane's is its :class:`plant.model.FlyCrane` of ``[system]``, another system's
+    usually the system object itself)."""
     return scenario.system_model.model
 
 
@@ -112,8 +110,10 @@ class GainDesign:
 
 
 @functools.lru_cache(maxsize=16)
-def _estimate(edge_m, cable_m, load_mass_kg, q_ref, radius, samples, seed):
-    model = FlyCrane(edge_m=edge_m, cable_m=cable_m, load_mass_kg=load_mass_kg)
+def _estimate(kind, edge_m, cable_m, load_mass_kg, q_ref, radius, samples, seed):
+    from skytow.plant.system import make_system
+
+    model = make_system(kind, edge_m=edge_m, cable_m=cable_m, load_mass_kg=load_mass_kg).mu_kernel
     return design_cache.estimate_mu(model, list(q_ref), radius=radius, samples=samples, seed=seed)  # on disk: agents/design_cache.py
 
 
@@ -136,7 +136,7 @@ def design_gain(scenario: Scenario, *, progress: Callable[[int, int], None] | No
                control.radius, control.samples, control.seed)
         if progress is not None and _estimate.cache_info().currsize == 0:
             progress(0, control.samples)
-        estimate = _estimate(*key) if system.kind == "flycrane" else _estimate_system(system.kind, *key)
+        estimate = (_estimate if scenario.system_model.mu_kernel is not None else _estimate_system)(system.kind, *key)
         mu, source, elapsed = estimate.mu_hat, "estimate", estimate.elapsed_s
         samples, seed, radius = control.samples, control.seed, control.radius
         if progress is not None:
@@ -430,10 +430,15 @@ def behaviour(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -
     if name == "planner":
         make = (spec.planner_law if spec is not None else None) or planner_law
         law = dynamic_law(scenario, make(scenario, model), planner=True, strategy=strategy)
-        return PlannerBehaviour(law, hold_s=hold_s(scenario), compensation=control.compensation,
-                                delay_budget_s=delay_budget_s(scenario, strategy),
-                                delay_uncertainty_s=delay_uncertainty_s(scenario),
-                                sample_time_s=sample_schedule(scenario))
+        planner = PlannerBehaviour(law, hold_s=hold_s(scenario), compensation=control.compensation,
+                                   delay_budget_s=delay_budget_s(scenario, strategy),
+                                   delay_uncertainty_s=delay_uncertainty_s(scenario),
+                                   sample_time_s=sample_schedule(scenario))
+        # Its streams are its run's graph's (a fallback/<i> per agent of the system); the
+        # class's own are the default graph's, the paper's three.
+        streams = graph_of(scenario).node("planner")
+        planner.subscriptions, planner.publications = streams.subscribes, streams.publishes
+        return planner
     if name in {agent_name(i) for i in system_for(scenario).agents}:
         make = (spec.agent_law if spec is not None else None) or agent_law
         law = dynamic_law(scenario, make(scenario, model, gain_per_s, int(name[6:])))

@@ -7,7 +7,8 @@ an error that names it and lists the known ones; a value of the wrong type or ou
 is an error that names the key and says what was expected.
 
     [scenario]   name, description
-    [system]     kind (flycrane | cdpr6 | camera4; cdpr is cdpr6), edge_m, cable_m, load_mass_kg
+    [system]     kind (flycrane | cdpr6 | camera4; cdpr is cdpr6; or any system's import path,
+                 "package.module:ClassName"), edge_m, cable_m, load_mass_kg
     [reference]  alpha_deg (3 numbers), load (x, y, z m; phi, theta, psi rad): the Fly-Crane's;
                  or q (the system's n_q numbers, any system)
     [initial]    q0 (n_q numbers: 9 for the Fly-Crane, rad and m)  or  e0 (q0 = q_ref + e0)
@@ -47,6 +48,7 @@ import numpy as np
 from skytow.agents.predict import COMPENSATIONS
 from skytow.agents.reference import INTERPOLATIONS
 from skytow.plant.params import SATURATIONS, TENSION_FEEDFORWARDS, PlantParams
+from skytow.plant.system import DEFAULT_KIND
 from skytow.transport.codec import MAX_SAMPLE_INDEX
 from skytow.transport import strategy as strategy_registry
 from skytow.transport.link import JITTER_DISTRIBUTIONS, LOSS_MODELS
@@ -83,7 +85,7 @@ class ScenarioInfo:
 
 @dataclass(frozen=True)
 class SystemConfig:
-    kind: str = "flycrane"
+    kind: str = DEFAULT_KIND
     edge_m: float = 1.0
     cable_m: float = 1.5
     load_mass_kg: float = 1.0
@@ -222,9 +224,8 @@ class Scenario:
         """``q^r``, shape (n_q,) (the Fly-Crane's (9,), rad and m)."""
         if self.reference.q is not None:
             return np.asarray(self.reference.q, dtype=float)
-        if self.system.kind != "flycrane":
-            return self.system_model.q_ref_default()
-        return np.concatenate([np.deg2rad(self.reference.alpha_deg), self.reference.load])
+        q_ref = self.system_model.reference_from(self.reference.alpha_deg, self.reference.load)
+        return self.system_model.q_ref_default() if q_ref is None else q_ref
 
     @property
     def q0(self) -> np.ndarray:
@@ -396,14 +397,14 @@ def _check_ranges(scenario: Scenario) -> None:
         raise ScenarioError("[initial]: give q0 or e0, not both")
     if len(given) > 1:
         raise ScenarioError(f"[initial]: give one of q0, e0 or random_radius, not {' and '.join(given)}")
-    _check_system(scenario)
-    _check_plant(scenario)
-    _check_path(scenario)
-    if scenario.system.cable_m <= scenario.system.edge_m / 2:
+    if scenario.system.cable_m <= scenario.system.edge_m / 2:  # before the system is built of them
         raise ScenarioError(
             f"[system] cable_m = {scenario.system.cable_m} cannot reach both ends of a "
             f"{scenario.system.edge_m} m edge: use cable_m > edge_m / 2"
         )
+    _check_system(scenario)
+    _check_plant(scenario)
+    _check_path(scenario)
 
 
 def _vector_lengths(data: dict, source: str) -> dict:
@@ -412,35 +413,36 @@ def _vector_lengths(data: dict, source: str) -> dict:
     from skytow.plant.system import canonical_kind, system_class
 
     table = data.get("system", {})
-    kind = table.get("kind", "flycrane") if isinstance(table, dict) else "flycrane"
+    kind = table.get("kind", DEFAULT_KIND) if isinstance(table, dict) else DEFAULT_KIND
     try:
-        kind = canonical_kind(kind) if isinstance(kind, str) else canonical_kind(repr(kind))
+        kind = canonical_kind(kind)
+        n_q = len(system_class(kind).coordinates)  # an import path's module is imported here
     except ValueError as error:
         raise ScenarioError(f"{source}: {error}") from None
     if isinstance(table, dict) and "kind" in table:
         table["kind"] = kind
-    n_q = len(system_class(kind).coordinates)
     return _VECTOR_LENGTHS | {("initial", "q0"): n_q, ("initial", "e0"): n_q, ("reference", "q"): n_q}
 
 
 def _check_system(scenario: Scenario) -> None:
-    """What only the Fly-Crane has: its reference angles, a path, the dynamic plant."""
-    kind = scenario.system.kind
-    if kind == "flycrane":
-        return
+    """What the scenario asks of its system that the system does not have (its capabilities,
+    :class:`plant.system.System`): reference angles, a path, the dynamic plant, prediction."""
+    system = scenario.system_model
+    kind = system.kind or scenario.system.kind
     defaults = ReferenceConfig()
-    if (scenario.reference.alpha_deg, scenario.reference.load) != (defaults.alpha_deg, defaults.load):
+    if (scenario.reference.alpha_deg, scenario.reference.load) != (defaults.alpha_deg, defaults.load) \
+            and system.reference_from(defaults.alpha_deg, defaults.load) is None:
         raise ScenarioError(f"[reference] alpha_deg and load are the Fly-Crane's; a {kind} takes "
-                            f"q = [{', '.join(scenario.system_model.q_names)}]")
-    if scenario.path.waypoints is not None:
+                            f"q = [{', '.join(system.q_names)}]")
+    if scenario.path.waypoints is not None and not system.paths:
         raise ScenarioError(f"[path]: paths are the Fly-Crane's so far; a {kind} scenario regulates to [reference] q")
-    if scenario.plant.model != "kinematic":
+    if scenario.plant.model != "kinematic" and not system.dynamic_plant:
         raise ScenarioError(f"[plant] model = {scenario.plant.model!r}: the dynamic plant is the Fly-Crane's; "
                             f"a {kind} runs the kinematic plant")
-    if scenario.control.compensation != "none" and not scenario.system_model.square:
+    if scenario.control.compensation != "none" and not system.square:
         raise ScenarioError(f"[control] compensation = {scenario.control.compensation!r}: prediction needs a "
                             f"square system's inverse kinematics; the {kind} takes compensation = \"none\"")
-    reason = scenario.system_model.check(scenario.q0)
+    reason = system.check(scenario.q0)
     if reason is not None:
         raise ScenarioError(f"[initial]: {reason}")
 

@@ -40,7 +40,7 @@ def simulate_sampled(scenario: Scenario, strategy: str, gain_per_s: float, *, lo
     same trace, more grants). ``observe`` is called after each grant with what each granted node sent."""
     runners = {name: build.runner(name, scenario, strategy, gain_per_s) for name in build.node_names(strategy, scenario)}
     control = scenario.control
-    system = None if scenario.system.kind == "flycrane" else build.system_for(scenario)
+    system = build.system_for(scenario)
     recorder = TraceRecorder(strategy=strategy, period_s=control.period_s, periods=control.periods, q_ref=build.trace_target(scenario)[0],
                              reference=build.trace_target(scenario)[1], system=system)
     end_s = build.end_time_s(scenario)
@@ -88,6 +88,5 @@ def simulate_continuous(scenario: Scenario) -> Trace:
         error_norm=np.linalg.norm(q - scenario.q_ref, axis=1).tolist(),
         gain_per_s=[control.continuous_gain_per_s] * control.periods,
         u=[law.velocity(row).tolist() for row in q[:-1]],
-        **({} if scenario.system.kind == "flycrane" else {
-            "q_names": build.system_for(scenario).q_names, "u_names": build.system_for(scenario).u_names()}),
+        q_names=build.system_for(scenario).q_names, u_names=build.system_for(scenario).u_names(),
     )

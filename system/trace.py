@@ -18,11 +18,12 @@ import numpy as np
 
 from skytow.transport.codec import CodecError, decode
 import skytow.plant  # noqa: F401  (its system registry installs the default wire layout: transport names no system)
-from skytow.transport.graph import GRAPH
+from skytow.plant.system import default_system
 
+# The stream of the plant's truth, which the trace is built from with the commands it applies
+# (the run's system's command/robot/<i>, TraceRecorder).
+TRUTH = "truth"
 # |e| below which a run counts as converged (the issue's "time to |e| < 1e-6").
-# The streams the trace is built from: the plant's truth and the commands it applies.
-TRUTH, ROBOT_COMMANDS = "truth", frozenset(GRAPH.robot_commands())
 CONVERGED_ERROR = 1e-6
 # The trace journal (:class:`TraceJournal`): its first line, and each record's head (the
 # orchestrator's wall clock when the message came, Unix s; the stream name's and the
@@ -58,10 +59,11 @@ class Trace:
     tracking_error: list[float] | None = None
     # With a path: the reference's last waypoint time (s), where q^d comes to rest.
     reference_end_s: float | None = None
-    # The column names of q and u (the system's, plant.system; the Fly-Crane's by default) and,
-    # per sample, the robots' coordinates p the plant reported (N+1, n_p).
-    q_names: tuple[str, ...] = ("alpha_1", "alpha_2", "alpha_3", "x", "y", "z", "phi", "theta", "psi")
-    u_names: tuple[str, ...] = tuple(f"u_{i}_{a}" for i in (1, 2, 3) for a in "xyz")
+    # The column names of q and u (the system's, plant.system; the default system's by default)
+    # and, per sample, the robots' coordinates p the plant reported (N+1, n_p; None where the
+    # system's traces do not keep them, System.trace_keeps_p).
+    q_names: tuple[str, ...] = field(default_factory=lambda: default_system().q_names)
+    u_names: tuple[str, ...] = field(default_factory=lambda: default_system().u_names())
     p: list[list[float]] | None = None
 
     def time_to_error_s(self, threshold: float = CONVERGED_ERROR) -> float | None:
@@ -100,20 +102,20 @@ class TraceRecorder:
         the error is then ``q(t_h) - q^d(t_h)`` at the true sampling instants. ``sample_time_s``
         (the schedule ``h -> t_h``, optional): the instant of truth ``h``, which a plant that woke
         late sends after it (without it, the truth's send time, the same in sim time). ``system``
-        (a :class:`plant.system.System`; None: the paper's) gives the sizes, the agents and the
-        wire layout of the messages."""
+        (a :class:`plant.system.System`; None: the default system, the paper's) gives the sizes,
+        the agents, the wire layout of the messages and the trace's columns."""
         self.strategy, self.period_s, self.periods = strategy, period_s, periods
         self.sample_time_s = sample_time_s
         self.reference = reference
-        self.system = system
-        self.layout = None if system is None else system.wire_layout()
-        self.rows = 3 if system is None else system.rows_per_agent
-        self.robot_commands = ROBOT_COMMANDS if system is None else frozenset(f"command/robot/{i}" for i in system.agents)
+        self.system = system = default_system() if system is None else system
+        self.layout = system.wire_layout()
+        self.rows = system.rows_per_agent
+        self.robot_commands = frozenset(f"command/robot/{i}" for i in system.agents)
         self.q_ref = np.asarray(q_ref, dtype=float)
         self.truth: dict[int, tuple[float, np.ndarray]] = {}
         self.p: dict[int, np.ndarray] = {}
         self.gain: dict[int, float] = {}
-        self.u = np.full((periods, 9 if system is None else system.n_p), np.nan)
+        self.u = np.full((periods, system.n_p), np.nan)
         self.events: list[dict] = []
         self.deliveries: list[tuple[str, str, int, float, float]] = []
         self.undecodable = 0
@@ -178,9 +180,8 @@ class TraceRecorder:
             gain_per_s=[self.gain.get(h) for h in range(self.periods)],
             u=self.u.tolist(), events=self.events,
             deliveries=sorted(self.deliveries, key=lambda d: (d[3], d[0], d[1], d[2], d[4])),
-            **({} if self.system is None else {
-                "q_names": self.system.q_names, "u_names": self.system.u_names(),
-                "p": [np.asarray(self.p[h]).tolist() for h in range(self.periods + 1)]}),
+            q_names=self.system.q_names, u_names=self.system.u_names(),
+            p=[np.asarray(self.p[h]).tolist() for h in range(self.periods + 1)] if self.system.trace_keeps_p else None,
         )
 
 

@@ -134,5 +134,6 @@ def test_an_unknown_system_is_refused_naming_the_known_ones(tmp_path, monkeypatc
 
     monkeypatch.setenv("SKYTOW_SYSTEM", "hexapod")
     assert skytow(["access", str(tmp_path)]) == 2
-    assert "$SKYTOW_SYSTEM): [system] kind: expected one of flycrane, cdpr6, camera4" in capsys.readouterr().err
+    assert ("$SKYTOW_SYSTEM): [system] kind = 'hexapod': not a known system; expected one of flycrane, cdpr6, "
+            "camera4") in capsys.readouterr().err
     assert not list(tmp_path.iterdir())
