@@ -35,7 +35,7 @@ def recover(run_dir: Path) -> list[tuple[Path, int, int]]:
         q_ref, reference = build.trace_target(scenario)
         recorder = TraceRecorder(strategy=strategy, period_s=scenario.control.period_s,
                                  periods=scenario.control.periods, q_ref=q_ref, reference=reference,
-                                 sample_time_s=build.sample_schedule(scenario))
+                                 sample_time_s=build.sample_schedule(scenario), system=build.system_for(scenario))
         recorder.replay(journal)
         periods = scenario.control.periods
         trace = recorder.trace_so_far()
