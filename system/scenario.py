@@ -405,6 +405,9 @@ def _check_ranges(scenario: Scenario) -> None:
     _check_system(scenario)
     _check_plant(scenario)
     _check_path(scenario)
+    reason = scenario.system_model.check(scenario.q0)  # after the path: a path's start is its q0
+    if reason is not None:
+        raise ScenarioError(f"[initial]: {reason}")
 
 
 def _vector_lengths(data: dict, source: str) -> dict:
@@ -426,7 +429,8 @@ def _vector_lengths(data: dict, source: str) -> dict:
 
 def _check_system(scenario: Scenario) -> None:
     """What the scenario asks of its system that the system does not have (its capabilities,
-    :class:`plant.system.System`): reference angles, a path, the dynamic plant, prediction."""
+    :class:`plant.system.System`): reference angles, a path, the dynamic plant, prediction
+    (the start's own check, :meth:`plant.system.System.check`, comes after the path's)."""
     system = scenario.system_model
     kind = system.kind or scenario.system.kind
     defaults = ReferenceConfig()
@@ -442,9 +446,6 @@ def _check_system(scenario: Scenario) -> None:
     if scenario.control.compensation != "none" and not system.square:
         raise ScenarioError(f"[control] compensation = {scenario.control.compensation!r}: prediction needs a "
                             f"square system's inverse kinematics; the {kind} takes compensation = \"none\"")
-    reason = system.check(scenario.q0)
-    if reason is not None:
-        raise ScenarioError(f"[initial]: {reason}")
 
 
 def _check_path(scenario: Scenario) -> None:
