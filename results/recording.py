@@ -48,6 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from skytow.plant.model import FlyCrane, rotation_matrix
+from skytow.plant.system import System
 from skytow.transport import strategy as strategies
 from skytow.transport.graph import GRAPH
 
@@ -77,7 +78,7 @@ class RecordedScenario:
     the trace (``system.trace.Trace``) and the nodes' final counters."""
 
     name: str
-    model: FlyCrane
+    model: FlyCrane | System  # the Fly-Crane's drawn from its geometry, another system by System.drawing
     q_ref: np.ndarray
     traces: dict = field(default_factory=dict)
     counters: dict = field(default_factory=dict)

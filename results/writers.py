@@ -67,7 +67,7 @@ def write_trace_csv(trace, path: Path, *, dynamic: dict | None = None) -> None:
         *[f"saturated_{i}" for i in (1, 2, 3)], "kinematic_distance"]
     if trace.reference is not None:
         extra = [*extra, *[f"qd_{n}" for n in names]]
-    if trace.p is not None:  # a system other than the Fly-Crane: the robots' coordinates (cable lengths) too
+    if trace.p is not None:  # its system keeps p (System.trace_keeps_p): the robots' coordinates (cable lengths) too
         extra = [*extra, *[f"p_{i}" for i in range(1, len(trace.p[0]) + 1)]]
     with_reference = trace.reference is not None
     header = ["h", "t_s", "error_norm", "gain_per_s", *[f"q_{n}" for n in names], *trace.u_names, *extra]

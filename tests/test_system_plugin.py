@@ -233,3 +233,17 @@ def test_skytow_run_refuses_an_unimportable_module_before_starting_any_node(plug
     assert f"[system] kind = '{KIND}': cannot import module '{MODULE}'" in done.stderr
     assert "PYTHONPATH" in done.stderr and "starting" not in done.stderr
     assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())
+
+
+@pytest.mark.parametrize(("command", "message"), [
+    (("run", "--ros2"), f"--ros2: the ROS 2 bridge's topics are the Fly-Crane's (its load pose and three robots, "
+                        f"docs/ros2.md); {{name}} is a {KIND}: run it without --ros2"),
+    (("simulate", "--plant", "dynamic"), f"overrides: [plant] model = 'dynamic': the dynamic plant is the "
+                                         f"Fly-Crane's; a {KIND} runs the kinematic plant"),
+])
+def test_the_command_line_refuses_what_the_system_does_not_declare(plugin, tmp_path, command, message):
+    _, scenario, env, cwd = plugin
+    path = scenario()
+    done = skytow(command[0], path, *command[1:], "--out", tmp_path / "runs", env=env, cwd=cwd,
+                  timeout_s=SIMULATE_TIMEOUT_S)
+    assert done.returncode == 2 and message.format(name=path.name) in done.stderr, done.stderr
