@@ -16,7 +16,9 @@ Clocks:
   applies each message as it arrives and wakes at its behaviour's wake-up times. The link
   delay is served at the sender, which holds each copy until its delivery time.
 
-A Zenoh callback only queues ``(key, bytes)``; all work happens in the main thread. SIGTERM
+A Zenoh callback only queues ``(key, bytes)``; all work happens in the main thread. The callback
+runs on Zenoh's receiving thread (:func:`direct_callback`), not on a Python thread of its own
+that a sample would have to wake first (docs/delay.md, "Under load, measured"). SIGTERM
 and SIGINT end the loop, and the ``with`` block closes the session (a callback subscriber on a
 session never closed would keep the process alive). The node also exits when its parent
 (the orchestrator) goes away, so a ``kill -9`` of the orchestrator leaves no orphans.
@@ -55,6 +57,17 @@ MAX_LATENCY_SAMPLES = 100_000
 # The control keys a node obeys, each with the one kind it may carry; grants come on
 # ``clock/grant/<node>``, so a node wakes only for the instants it works at.
 _CONTROL_KEYS = {"ctl/start": "start", "ctl/stop": "stop"}
+
+
+def direct_callback(on_sample):
+    """``on_sample`` called on Zenoh's receiving thread (it takes the GIL there).
+
+    A plain Python callable is run by zenoh-python on a Python thread of its own, fed through a
+    channel: each sample then wakes that thread, which queues it and wakes the main thread, two
+    wake-ups where one will do. On a loaded machine every wake-up waits for a core; with the
+    direct callback the plans reached the agents late less often (docs/delay.md). The
+    callback must stay short: it holds up the session's receiving while it runs."""
+    return zenoh.handlers.Callback(on_sample, indirect=False)
 
 
 def grant_key(node: str) -> str:
@@ -136,7 +149,7 @@ class NodeProcess:
             return EXIT_NO_NETWORK
         try:
             with session_context as session:
-                on_sample = self._on_sample
+                on_sample = direct_callback(self._on_sample)
                 subscribers = [session.declare_subscriber(self.prefix + stream, on_sample)
                                for stream in self.runner.behaviour.subscriptions]
                 subscribers.append(session.declare_subscriber(self.prefix + self.grant_item, on_sample))
