@@ -8,6 +8,7 @@ import select
 import signal
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from collections.abc import Iterator
@@ -17,6 +18,7 @@ import pytest
 import zenoh
 
 from skytow.transport.codec import decode, encode, make_message
+from skytow.transport.process import direct_callback
 from skytow.transport.session import (
     ROUTER_ENV,
     LivelinessWatcher,
@@ -215,6 +217,32 @@ def test_free_tcp_port_is_bindable():
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", port))
     assert loopback_endpoint(port) == f"tcp/127.0.0.1:{port}"
+
+
+def _thread_that_heard(callback_of) -> threading.Thread | None:
+    """The thread a subscriber's callback ran on for a sample from another session."""
+    threads: queue.SimpleQueue[threading.Thread] = queue.SimpleQueue()
+    endpoint = loopback_endpoint(free_tcp_port())
+    with zenoh.open(make_config("peer", listen=[endpoint])) as listener, \
+            zenoh.open(make_config("client", connect=[endpoint])) as sender:
+        subscriber = listener.declare_subscriber("probe/thread", callback_of(
+            lambda _sample: threads.put(threading.current_thread())))
+        publisher = sender.declare_publisher("probe/thread")
+        deadline = time.monotonic() + MESSAGE_TIMEOUT_S
+        while threads.empty() and time.monotonic() < deadline:
+            publisher.put(b"x")  # again until the subscription has reached the sender
+            time.sleep(0.05)
+        subscriber.undeclare()
+    return None if threads.empty() else threads.get()
+
+
+def test_a_node_callback_runs_on_zenohs_receiving_thread_not_a_python_thread_of_its_own():
+    # A plain callable runs on a thread zenoh-python starts for it (one more wake-up a sample,
+    # docs/delay.md); the node's runs on Zenoh's own thread, which Python sees as a dummy.
+    init_quiet_logging()
+    plain = _thread_that_heard(lambda on_sample: on_sample)
+    assert type(plain) is threading.Thread and plain is not threading.main_thread()
+    assert isinstance(_thread_that_heard(direct_callback), threading._DummyThread)
 
 
 # --------------------------------------------------------------------------- real processes
