@@ -44,7 +44,7 @@ from skytow.agents.laws import OnlinePlannerLaw
 from skytow.agents.predict import COMPENSATIONS, CommandPredictor, FillIns, is_late
 from skytow.plant.model import KinematicsError
 from skytow.transport.behaviour import Behaviour, Outgoing, Received, event
-from skytow.transport.graph import GRAPH
+from skytow.transport.graph import GRAPH, graph_for
 
 
 UNCERTAIN_DELAY_MAX_KT = 0.5
@@ -56,9 +56,14 @@ class PlannerBehaviour(Behaviour):
 
     def __init__(self, law: OnlinePlannerLaw, *, hold_s: float, compensation: str = "none",
                  delay_budget_s: float = 0.0, delay_uncertainty_s: float = 0.0,
-                 sample_time_s: Callable[[int], float] | None = None):
+                 sample_time_s: Callable[[int], float] | None = None, agents: Sequence[int] | None = None):
         if compensation not in COMPENSATIONS:
             raise ValueError(f"compensation: expected one of {', '.join(COMPENSATIONS)}, got {compensation!r}")
+        # Its streams are its run's graph's (a fallback/<i> per agent of the system, ``agents``);
+        # the class's own, without agents, are the default graph's: the paper's three.
+        if agents is not None:
+            streams = graph_for(tuple(agents)).node("planner")
+            self.subscriptions, self.publications = streams.subscribes, streams.publishes
         self.law = law
         self.hold_s = hold_s
         self.compensation = compensation

@@ -433,11 +433,8 @@ def behaviour(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -
         planner = PlannerBehaviour(law, hold_s=hold_s(scenario), compensation=control.compensation,
                                    delay_budget_s=delay_budget_s(scenario, strategy),
                                    delay_uncertainty_s=delay_uncertainty_s(scenario),
-                                   sample_time_s=sample_schedule(scenario))
-        # Its streams are its run's graph's (a fallback/<i> per agent of the system); the
-        # class's own are the default graph's, the paper's three.
-        streams = graph_of(scenario).node("planner")
-        planner.subscriptions, planner.publications = streams.subscribes, streams.publishes
+                                   sample_time_s=sample_schedule(scenario),
+                                   agents=scenario.system_model.agents)
         return planner
     if name in {agent_name(i) for i in system_for(scenario).agents}:
         make = (spec.agent_law if spec is not None else None) or agent_law
