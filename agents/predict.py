@@ -26,14 +26,14 @@ there too.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
 
 from skytow.agents.laws import _solve  # the laws' LAPACK solve, without numpy's wrapper
 from skytow.plant.model import (IK_CONTINUATION_STEP_M, IK_MAX_ITERATIONS, IK_MAX_JUMP, IK_TOLERANCE_M, FlyCrane, N_COORDS,
-                         branch_signature)
+                         branch_signature, max_abs)
 
 # A warm start (the configuration a plan's line search ended at) is used only this close to the
 # target: farther, it may not be on the branch of q, and the plain solve starts from q.
@@ -64,6 +64,9 @@ class Piece:
     hold_s: float
     u: np.ndarray
     applied: bool = False  # reported as applied (see CommandPredictor.record)
+    # ``u`` as plain floats, or None where every entry is 0 (a piece that moves nothing): the
+    # displacement sums them in plain floats, numpy's per-call cost being most of a 9-vector's.
+    values: tuple[float, ...] | None = field(default=None, compare=False, repr=False)
 
 
 class CommandPredictor:
@@ -88,7 +91,9 @@ class CommandPredictor:
         agent's fallback report): it takes the place of any other piece for that instant, and
         one recorded later for that instant without ``applied`` is ignored, whatever order the
         two came in."""
-        piece = Piece(float(start_s), float(hold_s), np.array(u, dtype=float).reshape(self.n_p), applied)
+        u = np.array(u, dtype=float).reshape(self.n_p)
+        values = tuple(u.tolist())
+        piece = Piece(float(start_s), float(hold_s), u, applied, values if any(values) else None)
         same = ([p for p in self.pieces if p.start_s == piece.start_s]
                 if self.pieces and self.pieces[-1].start_s >= piece.start_s else None)
         if same:
@@ -105,14 +110,24 @@ class CommandPredictor:
 
     def displacement(self, from_s: float, to_s: float) -> np.ndarray:
         """``integral of u dt`` over ``[from_s, to_s)`` (m, shape (9,))."""
-        total = np.zeros(self.n_p)
-        for index, piece in enumerate(self.pieces):
+        return np.array(self._moved(from_s, to_s))
+
+    def _moved(self, from_s: float, to_s: float) -> list[float]:
+        """:meth:`displacement` as plain floats: the same sums in the same order (``total +=
+        overlap * u`` entry by entry, which is what numpy rounds too). A piece that moves
+        nothing is skipped: adding its zeros to a total that starts at +0.0 leaves every entry's
+        bits as they are (a sum of floats is -0.0 only if both terms are)."""
+        total = [0.0] * self.n_p
+        pieces = self.pieces
+        for index, piece in enumerate(pieces):
+            if piece.values is None:
+                continue
             end = piece.start_s + piece.hold_s
-            if index + 1 < len(self.pieces):
-                end = min(end, self.pieces[index + 1].start_s)
+            if index + 1 < len(pieces):
+                end = min(end, pieces[index + 1].start_s)
             overlap = min(end, to_s) - max(piece.start_s, from_s)
             if overlap > 0.0:
-                total += overlap * piece.u
+                total = [sum_ + overlap * value for sum_, value in zip(total, piece.values)]
         return total
 
     def predict(self, q: np.ndarray, t_s: float, to_s: float, *, guess: np.ndarray | None = None) -> np.ndarray:
@@ -125,40 +140,37 @@ class CommandPredictor:
         """
         self._forget_before(t_s)
         q = np.asarray(q, dtype=float)
-        moved = self.displacement(t_s, to_s)
+        moved = self._moved(t_s, to_s)
         self.predictions += 1
-        if not np.any(moved):
+        if not any(moved):
             return q.copy()
         return self._inverse(q, moved, guess)
 
-    def _inverse(self, q: np.ndarray, moved: np.ndarray, guess: np.ndarray | None) -> np.ndarray:
+    def _inverse(self, q: np.ndarray, moved: list[float], guess: np.ndarray | None) -> np.ndarray:
         """``h^-1(h(q) + moved)`` on the branch of ``q``: what :meth:`FlyCrane.inverse` gives (to
         rounding), with less work. A move within one continuation step is solved by Newton's
-        method from ``q`` reusing ``A_q`` (the model's would evaluate ``h(q)`` twice), or from
-        ``guess`` when that is within :data:`GUESS_RESIDUAL_M` of the target (a plan's end point
-        is within rounding of it when the model is exact: one Newton step); anything longer, or
-        a Newton that fails or leaves the branch, goes to the model's continuation."""
-        if float(np.max(np.abs(moved))) > IK_CONTINUATION_STEP_M:
-            return self.model.inverse(self.model.positions(q) + moved, q)
-        target = self.model.positions_and_jacobian_single(q, with_jacobian=False)[0] + moved
-        x = None
+        method from ``q`` reusing ``h(q)`` and ``A_q`` (evaluated once, for the target, the
+        start and the branch), or from ``guess`` when that is within :data:`GUESS_RESIDUAL_M`
+        of the target (a plan's end point is within rounding of it when the model is exact: one
+        Newton step); anything longer, or a Newton that fails or leaves the branch, goes to the
+        model's continuation."""
+        if max_abs(moved) > IK_CONTINUATION_STEP_M:
+            return self.model.inverse(self.model.positions(q) + np.array(moved), q)
+        start_position, start_jacobian = self.model.positions_and_jacobian_single(q)
+        target = start_position + np.array(moved)
+        x, position, jacobian = q, start_position, start_jacobian
         if guess is not None:
             guess = np.asarray(guess, dtype=float)
-            position, jacobian = self.model.positions_and_jacobian_single(guess)
-            if float(np.max(np.abs(position - target))) <= GUESS_RESIDUAL_M:
-                x = guess
-        start_jacobian = None
-        if x is None:
-            x = q
-            position, jacobian = self.model.positions_and_jacobian_single(q)
-            start_jacobian = jacobian
+            at_guess = self.model.positions_and_jacobian_single(guess)
+            if max_abs((at_guess[0] - target).tolist()) <= GUESS_RESIDUAL_M:
+                x, (position, jacobian) = guess, at_guess
         try:
             for _ in range(IK_MAX_ITERATIONS):
                 residual = position - target
-                converged = float(np.max(np.abs(residual))) <= IK_TOLERANCE_M
+                converged = max_abs(residual.tolist()) <= IK_TOLERANCE_M
                 x = x - _solve(jacobian, residual[:, None])[:, 0]
                 if converged:  # one more step polishes to rounding, as FlyCrane.newton does
-                    if float(np.max(np.abs(x - q))) <= IK_MAX_JUMP and self._same_branch(q, start_jacobian, x, jacobian):
+                    if max_abs((x - q).tolist()) <= IK_MAX_JUMP and self._same_branch(q, start_jacobian, x, jacobian):
                         return x
                     break
                 position, jacobian = self.model.positions_and_jacobian_single(x)
@@ -167,10 +179,8 @@ class CommandPredictor:
         # The model's continuation: it refuses a branch change (plant.model.BranchError) naming it.
         return self.model.inverse(target, q)
 
-    def _same_branch(self, q: np.ndarray, jacobian_q: np.ndarray | None, x: np.ndarray, jacobian_x: np.ndarray) -> bool:
+    def _same_branch(self, q: np.ndarray, jacobian_q: np.ndarray, x: np.ndarray, jacobian_x: np.ndarray) -> bool:
         """Whether ``x`` (``A`` there ``jacobian_x``, to rounding) is on the branch of ``q``."""
-        if jacobian_q is None:
-            jacobian_q = self.model.positions_and_jacobian_single(q)[1]
         # The Fly-Crane's model signs det A_q and cos(phi) cos(theta); another system names its own.
         signature = getattr(self.model, "branch_signature", branch_signature)
         start, end = signature(q, jacobian_q), signature(x, jacobian_x)

@@ -78,22 +78,43 @@ class BranchError(KinematicsError):
         self.robot, self.step, self.steps = robot, step, steps
 
 
+try:  # numpy's gufunc behind np.linalg.det, without the Python wrapper's checks: the same bits
+    from numpy.linalg._umath_linalg import det as _determinant
+except ImportError:  # pragma: no cover - other numpy layouts
+    _determinant = np.linalg.det
+
+
 def branch_signature(q: np.ndarray, jacobian: np.ndarray) -> tuple[float, float]:
     """``(det A_q, cos(phi) cos(theta))`` at ``q`` given ``A_q``: their signs name the branch."""
-    return float(np.linalg.det(jacobian)), math.cos(float(q[6])) * math.cos(float(q[7]))
+    return float(_determinant(jacobian)), math.cos(float(q[6])) * math.cos(float(q[7]))
+
+
+def max_abs(values) -> float:
+    """``max |v|`` over plain floats (a list), NaN if any is NaN: ``float(np.max(np.abs(v)))``
+    without numpy's per-call cost (for a 9-vector, most of it)."""
+    largest = 0.0
+    for value in values:
+        size = abs(value)
+        if not size <= largest:
+            if size != size:
+                return size
+            largest = size
+    return largest
 
 
 def newton_solve(positions_and_jacobian, p: np.ndarray, q0: np.ndarray, *, context: str = "",
-                 name: str = "inverse kinematics") -> np.ndarray:
+                 name: str = "inverse kinematics", at_start: tuple | None = None) -> np.ndarray:
     """Newton's method for ``h(q) = p`` from ``q0`` (no continuation), ``h`` and ``A_q`` from
     ``positions_and_jacobian(q, with_jacobian=...)``; :class:`KinematicsError` names ``name``
     and ``context`` when the Jacobian is singular or it does not converge. The Fly-Crane's
-    (:meth:`FlyCrane.newton`) and every square system's (:class:`plant.system.SquareContinuation`)."""
+    (:meth:`FlyCrane.newton`) and every square system's (:class:`plant.system.SquareContinuation`).
+    ``at_start``, if given, is ``positions_and_jacobian(q0)`` already evaluated (a continuation
+    has it from its branch check): the first iteration uses it instead of evaluating again."""
     q = np.array(q0, dtype=float)
-    for _ in range(IK_MAX_ITERATIONS):
-        position, jac = positions_and_jacobian(q)
+    for iteration in range(IK_MAX_ITERATIONS):
+        position, jac = at_start if iteration == 0 and at_start is not None else positions_and_jacobian(q)
         residual = position - p
-        converged = np.max(np.abs(residual)) <= IK_TOLERANCE_M
+        converged = max_abs(residual.tolist()) <= IK_TOLERANCE_M
         try:
             q -= np.linalg.solve(jac, residual)
         except np.linalg.LinAlgError as error:
@@ -249,7 +270,7 @@ class FlyCrane:
         p, jac = flat_kinematics(self, q, (0, 1, 2), with_jacobian)
         if jac is None:
             return np.array(p), None
-        return np.array(p), np.array(jac).reshape(N_COORDS, N_COORDS)
+        return np.array(p), np.fromiter(jac, float, N_COORDS * N_COORDS).reshape(N_COORDS, N_COORDS)
 
     def positions(self, q) -> np.ndarray:
         """``p = h(q)``, shape (9,), for ``q`` of shape (9,)."""
@@ -291,28 +312,30 @@ class FlyCrane:
         q = _as_vector("q_near", q_near).copy()
         start, jacobian = self.positions_and_jacobian_single(q)
         signature = branch_signature(q, jacobian)
-        distance = float(np.max(np.abs(p - start)))
+        distance = max_abs((p - start).tolist())
         steps = max(1, int(np.ceil(distance / max_step_m)))
         robot = leaving_robot(start, p)
+        at_q = (start, jacobian)  # h and A_q where the next Newton starts: evaluated once
         for step in range(1, steps + 1):
             target = start + (step / steps) * (p - start)
             previous = q
             context = f"continuation step {step}/{steps}"
-            q = self.newton(target, q, context=context)
-            jump = float(np.max(np.abs(q - previous)))
+            q = self.newton(target, q, context=context, at_start=at_q)
+            jump = max_abs((q - previous).tolist())
             if jump > IK_MAX_JUMP:
                 raise KinematicsError(
                     f"inverse kinematics (continuation step {step}/{steps}) jumped by {jump:.3g} in q for a "
                     f"robot step of at most {max_step_m} m: another branch, near a singularity "
                     f"(sigma_min(A_q) = {self.sigma_min(previous):.3g} where it left)"
                 )
-            check_branch(signature, branch_signature(q, self.positions_and_jacobian_single(q)[1]),
-                         robot=robot, step=step, steps=steps, context=context)
+            at_q = self.positions_and_jacobian_single(q)
+            check_branch(signature, branch_signature(q, at_q[1]), robot=robot, step=step, steps=steps, context=context)
         return q
 
-    def newton(self, p: np.ndarray, q0: np.ndarray, *, context: str = "") -> np.ndarray:
-        """Newton's method for ``h(q) = p`` from ``q0`` (no continuation)."""
-        return newton_solve(self.positions_and_jacobian_single, p, q0, context=context)
+    def newton(self, p: np.ndarray, q0: np.ndarray, *, context: str = "", at_start: tuple | None = None) -> np.ndarray:
+        """Newton's method for ``h(q) = p`` from ``q0`` (no continuation); ``at_start``: ``h(q0)``
+        and ``A_(q0)`` if already evaluated (:func:`newton_solve`)."""
+        return newton_solve(self.positions_and_jacobian_single, p, q0, context=context, at_start=at_start)
 
     # -- statics ------------------------------------------------------------------------
     def cable_tensions(self, q) -> np.ndarray:
