@@ -26,14 +26,13 @@ there too.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
 from skytow.agents.laws import _solve  # the laws' LAPACK solve, without numpy's wrapper
 from skytow.plant.model import (IK_CONTINUATION_STEP_M, IK_MAX_ITERATIONS, IK_MAX_JUMP, IK_TOLERANCE_M, FlyCrane, N_COORDS,
-                         branch_signature, max_abs)
+                         branch_signature, branch_signature_angles, max_abs)
 
 # A warm start (the configuration a plan's line search ended at) is used only this close to the
 # target: farther, it may not be on the branch of q, and the plain solve starts from q.
@@ -56,8 +55,7 @@ def is_late(now_s: float, apply_at_s: float) -> bool:
     return now_s > apply_at_s + ON_TIME_TOLERANCE_S
 
 
-@dataclass(frozen=True)
-class Piece:
+class Piece(NamedTuple):
     """All robots' velocities ``u`` (m/s, shape (9,)) applied from ``start_s`` for ``hold_s``."""
 
     start_s: float
@@ -66,7 +64,8 @@ class Piece:
     applied: bool = False  # reported as applied (see CommandPredictor.record)
     # ``u`` as plain floats, or None where every entry is 0 (a piece that moves nothing): the
     # displacement sums them in plain floats, numpy's per-call cost being most of a 9-vector's.
-    values: tuple[float, ...] | None = field(default=None, compare=False, repr=False)
+    values: tuple[float, ...] | None = None
+    end_s: float = 0.0  # start_s + hold_s: the hold's end (the next piece may start before)
 
 
 class CommandPredictor:
@@ -82,6 +81,8 @@ class CommandPredictor:
         self.model = model
         # Entries of u: the system's n_p (plant.system); the Fly-Crane model's is N_COORDS.
         self.n_p = getattr(model, "n_p", N_COORDS)
+        # The Fly-Crane's model signs det A_q and cos(phi) cos(theta); another system names its own.
+        self._signature = getattr(model, "branch_signature", branch_signature)
         self.pieces: list[Piece] = []  # by start, ascending
         self.predictions = 0
 
@@ -93,9 +94,12 @@ class CommandPredictor:
         two came in."""
         u = np.array(u, dtype=float).reshape(self.n_p)
         values = tuple(u.tolist())
-        piece = Piece(float(start_s), float(hold_s), u, applied, values if any(values) else None)
-        same = ([p for p in self.pieces if p.start_s == piece.start_s]
-                if self.pieces and self.pieces[-1].start_s >= piece.start_s else None)
+        start_s, hold_s = float(start_s), float(hold_s)
+        piece = Piece(start_s, hold_s, u, applied, values if any(values) else None, start_s + hold_s)
+        if not self.pieces or self.pieces[-1].start_s < piece.start_s:
+            self.pieces.append(piece)  # the usual order: a sample after the last
+            return
+        same = [p for p in self.pieces if p.start_s == piece.start_s]
         if same:
             if any(p.applied for p in same) and not applied:
                 return
@@ -119,12 +123,13 @@ class CommandPredictor:
         bits as they are (a sum of floats is -0.0 only if both terms are)."""
         total = [0.0] * self.n_p
         pieces = self.pieces
+        last = len(pieces) - 1
         for index, piece in enumerate(pieces):
             if piece.values is None:
                 continue
-            end = piece.start_s + piece.hold_s
-            if index + 1 < len(pieces):
-                end = min(end, pieces[index + 1].start_s)
+            end = piece.end_s
+            if index < last and pieces[index + 1].start_s < end:  # min(end, the next start)
+                end = pieces[index + 1].start_s
             overlap = min(end, to_s) - max(piece.start_s, from_s)
             if overlap > 0.0:
                 total = [sum_ + overlap * value for sum_, value in zip(total, piece.values)]
@@ -181,22 +186,27 @@ class CommandPredictor:
 
     def _same_branch(self, q: np.ndarray, jacobian_q: np.ndarray, x: np.ndarray, jacobian_x: np.ndarray) -> bool:
         """Whether ``x`` (``A`` there ``jacobian_x``, to rounding) is on the branch of ``q``."""
-        # The Fly-Crane's model signs det A_q and cos(phi) cos(theta); another system names its own.
-        signature = getattr(self.model, "branch_signature", branch_signature)
-        start, end = signature(q, jacobian_q), signature(x, jacobian_x)
-        return all((a > 0.0) == (b > 0.0) for a, b in zip(start, end))
+        start = self._signature(q, jacobian_q)
+        if jacobian_x is jacobian_q and self._signature is branch_signature:
+            # One Newton step from q (a move within the tolerance): the same A, its det once.
+            end = (start[0], branch_signature_angles(x))
+        else:
+            end = self._signature(x, jacobian_x)
+        return [a > 0.0 for a in start] == [b > 0.0 for b in end]
 
     def _forget_before(self, t_s: float) -> None:
+        pieces = self.pieces
+        last = len(pieces) - 1
         keep = 0
-        for index, piece in enumerate(self.pieces):
-            end = piece.start_s + piece.hold_s
-            if index + 1 < len(self.pieces):
-                end = min(end, self.pieces[index + 1].start_s)
+        for index, piece in enumerate(pieces):
+            end = piece.end_s
+            if index < last and pieces[index + 1].start_s < end:  # min(end, the next start)
+                end = pieces[index + 1].start_s
             if end > t_s:
                 break
             keep = index + 1
         if keep:
-            del self.pieces[:keep]
+            del pieces[:keep]
 
 
 class FillIns:

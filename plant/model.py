@@ -86,7 +86,12 @@ except ImportError:  # pragma: no cover - other numpy layouts
 
 def branch_signature(q: np.ndarray, jacobian: np.ndarray) -> tuple[float, float]:
     """``(det A_q, cos(phi) cos(theta))`` at ``q`` given ``A_q``: their signs name the branch."""
-    return float(_determinant(jacobian)), math.cos(float(q[6])) * math.cos(float(q[7]))
+    return float(_determinant(jacobian)), branch_signature_angles(q)
+
+
+def branch_signature_angles(q: np.ndarray) -> float:
+    """``cos(phi) cos(theta)`` at ``q``: the second entry of :func:`branch_signature`."""
+    return math.cos(float(q[6])) * math.cos(float(q[7]))
 
 
 def max_abs(values) -> float:
