@@ -60,11 +60,11 @@ class Piece(NamedTuple):
 
     start_s: float
     hold_s: float
-    u: np.ndarray
+    # As plain floats, a copy of what was recorded: the displacement sums them so (for a
+    # 9-vector numpy's per-call cost is most of the work).
+    u: tuple[float, ...]
     applied: bool = False  # reported as applied (see CommandPredictor.record)
-    # ``u`` as plain floats, or None where every entry is 0 (a piece that moves nothing): the
-    # displacement sums them in plain floats, numpy's per-call cost being most of a 9-vector's.
-    values: tuple[float, ...] | None = None
+    values: tuple[float, ...] | None = None  # ``u``, or None where every entry is 0 (it moves nothing)
     end_s: float = 0.0  # start_s + hold_s: the hold's end (the next piece may start before)
 
 
@@ -92,10 +92,9 @@ class CommandPredictor:
         agent's fallback report): it takes the place of any other piece for that instant, and
         one recorded later for that instant without ``applied`` is ignored, whatever order the
         two came in."""
-        u = np.array(u, dtype=float).reshape(self.n_p)
-        values = tuple(u.tolist())
+        values = tuple(np.asarray(u, dtype=float).reshape(self.n_p).tolist())  # a copy, as floats
         start_s, hold_s = float(start_s), float(hold_s)
-        piece = Piece(start_s, hold_s, u, applied, values if any(values) else None, start_s + hold_s)
+        piece = Piece(start_s, hold_s, values, applied, values if any(values) else None, start_s + hold_s)
         if not self.pieces or self.pieces[-1].start_s < piece.start_s:
             self.pieces.append(piece)  # the usual order: a sample after the last
             return
