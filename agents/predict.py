@@ -26,14 +26,13 @@ there too.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
 from skytow.agents.laws import _solve  # the laws' LAPACK solve, without numpy's wrapper
 from skytow.plant.model import (IK_CONTINUATION_STEP_M, IK_MAX_ITERATIONS, IK_MAX_JUMP, IK_TOLERANCE_M, FlyCrane, N_COORDS,
-                         branch_signature)
+                         branch_signature, branch_signature_angles, max_abs)
 
 # A warm start (the configuration a plan's line search ended at) is used only this close to the
 # target: farther, it may not be on the branch of q, and the plain solve starts from q.
@@ -56,14 +55,17 @@ def is_late(now_s: float, apply_at_s: float) -> bool:
     return now_s > apply_at_s + ON_TIME_TOLERANCE_S
 
 
-@dataclass(frozen=True)
-class Piece:
+class Piece(NamedTuple):
     """All robots' velocities ``u`` (m/s, shape (9,)) applied from ``start_s`` for ``hold_s``."""
 
     start_s: float
     hold_s: float
-    u: np.ndarray
+    # As plain floats, a copy of what was recorded: the displacement sums them so (for a
+    # 9-vector numpy's per-call cost is most of the work).
+    u: tuple[float, ...]
     applied: bool = False  # reported as applied (see CommandPredictor.record)
+    values: tuple[float, ...] | None = None  # ``u``, or None where every entry is 0 (it moves nothing)
+    end_s: float = 0.0  # start_s + hold_s: the hold's end (the next piece may start before)
 
 
 class CommandPredictor:
@@ -79,6 +81,8 @@ class CommandPredictor:
         self.model = model
         # Entries of u: the system's n_p (plant.system); the Fly-Crane model's is N_COORDS.
         self.n_p = getattr(model, "n_p", N_COORDS)
+        # The Fly-Crane's model signs det A_q and cos(phi) cos(theta); another system names its own.
+        self._signature = getattr(model, "branch_signature", branch_signature)
         self.pieces: list[Piece] = []  # by start, ascending
         self.predictions = 0
 
@@ -88,9 +92,13 @@ class CommandPredictor:
         agent's fallback report): it takes the place of any other piece for that instant, and
         one recorded later for that instant without ``applied`` is ignored, whatever order the
         two came in."""
-        piece = Piece(float(start_s), float(hold_s), np.array(u, dtype=float).reshape(self.n_p), applied)
-        same = ([p for p in self.pieces if p.start_s == piece.start_s]
-                if self.pieces and self.pieces[-1].start_s >= piece.start_s else None)
+        values = tuple(np.asarray(u, dtype=float).reshape(self.n_p).tolist())  # a copy, as floats
+        start_s, hold_s = float(start_s), float(hold_s)
+        piece = Piece(start_s, hold_s, values, applied, values if any(values) else None, start_s + hold_s)
+        if not self.pieces or self.pieces[-1].start_s < piece.start_s:
+            self.pieces.append(piece)  # the usual order: a sample after the last
+            return
+        same = [p for p in self.pieces if p.start_s == piece.start_s]
         if same:
             if any(p.applied for p in same) and not applied:
                 return
@@ -105,14 +113,25 @@ class CommandPredictor:
 
     def displacement(self, from_s: float, to_s: float) -> np.ndarray:
         """``integral of u dt`` over ``[from_s, to_s)`` (m, shape (9,))."""
-        total = np.zeros(self.n_p)
-        for index, piece in enumerate(self.pieces):
-            end = piece.start_s + piece.hold_s
-            if index + 1 < len(self.pieces):
-                end = min(end, self.pieces[index + 1].start_s)
+        return np.array(self._moved(from_s, to_s))
+
+    def _moved(self, from_s: float, to_s: float) -> list[float]:
+        """:meth:`displacement` as plain floats: the same sums in the same order (``total +=
+        overlap * u`` entry by entry, which is what numpy rounds too). A piece that moves
+        nothing is skipped: adding its zeros to a total that starts at +0.0 leaves every entry's
+        bits as they are (a sum of floats is -0.0 only if both terms are)."""
+        total = [0.0] * self.n_p
+        pieces = self.pieces
+        last = len(pieces) - 1
+        for index, piece in enumerate(pieces):
+            if piece.values is None:
+                continue
+            end = piece.end_s
+            if index < last and pieces[index + 1].start_s < end:  # min(end, the next start)
+                end = pieces[index + 1].start_s
             overlap = min(end, to_s) - max(piece.start_s, from_s)
             if overlap > 0.0:
-                total += overlap * piece.u
+                total = [sum_ + overlap * value for sum_, value in zip(total, piece.values)]
         return total
 
     def predict(self, q: np.ndarray, t_s: float, to_s: float, *, guess: np.ndarray | None = None) -> np.ndarray:
@@ -125,40 +144,37 @@ class CommandPredictor:
         """
         self._forget_before(t_s)
         q = np.asarray(q, dtype=float)
-        moved = self.displacement(t_s, to_s)
+        moved = self._moved(t_s, to_s)
         self.predictions += 1
-        if not np.any(moved):
+        if not any(moved):
             return q.copy()
         return self._inverse(q, moved, guess)
 
-    def _inverse(self, q: np.ndarray, moved: np.ndarray, guess: np.ndarray | None) -> np.ndarray:
+    def _inverse(self, q: np.ndarray, moved: list[float], guess: np.ndarray | None) -> np.ndarray:
         """``h^-1(h(q) + moved)`` on the branch of ``q``: what :meth:`FlyCrane.inverse` gives (to
         rounding), with less work. A move within one continuation step is solved by Newton's
-        method from ``q`` reusing ``A_q`` (the model's would evaluate ``h(q)`` twice), or from
-        ``guess`` when that is within :data:`GUESS_RESIDUAL_M` of the target (a plan's end point
-        is within rounding of it when the model is exact: one Newton step); anything longer, or
-        a Newton that fails or leaves the branch, goes to the model's continuation."""
-        if float(np.max(np.abs(moved))) > IK_CONTINUATION_STEP_M:
-            return self.model.inverse(self.model.positions(q) + moved, q)
-        target = self.model.positions_and_jacobian_single(q, with_jacobian=False)[0] + moved
-        x = None
+        method from ``q`` reusing ``h(q)`` and ``A_q`` (evaluated once, for the target, the
+        start and the branch), or from ``guess`` when that is within :data:`GUESS_RESIDUAL_M`
+        of the target (a plan's end point is within rounding of it when the model is exact: one
+        Newton step); anything longer, or a Newton that fails or leaves the branch, goes to the
+        model's continuation."""
+        if max_abs(moved) > IK_CONTINUATION_STEP_M:
+            return self.model.inverse(self.model.positions(q) + np.array(moved), q)
+        start_position, start_jacobian = self.model.positions_and_jacobian_single(q)
+        target = start_position + np.array(moved)
+        x, position, jacobian = q, start_position, start_jacobian
         if guess is not None:
             guess = np.asarray(guess, dtype=float)
-            position, jacobian = self.model.positions_and_jacobian_single(guess)
-            if float(np.max(np.abs(position - target))) <= GUESS_RESIDUAL_M:
-                x = guess
-        start_jacobian = None
-        if x is None:
-            x = q
-            position, jacobian = self.model.positions_and_jacobian_single(q)
-            start_jacobian = jacobian
+            at_guess = self.model.positions_and_jacobian_single(guess)
+            if max_abs((at_guess[0] - target).tolist()) <= GUESS_RESIDUAL_M:
+                x, (position, jacobian) = guess, at_guess
         try:
             for _ in range(IK_MAX_ITERATIONS):
                 residual = position - target
-                converged = float(np.max(np.abs(residual))) <= IK_TOLERANCE_M
+                converged = max_abs(residual.tolist()) <= IK_TOLERANCE_M
                 x = x - _solve(jacobian, residual[:, None])[:, 0]
                 if converged:  # one more step polishes to rounding, as FlyCrane.newton does
-                    if float(np.max(np.abs(x - q))) <= IK_MAX_JUMP and self._same_branch(q, start_jacobian, x, jacobian):
+                    if max_abs((x - q).tolist()) <= IK_MAX_JUMP and self._same_branch(q, start_jacobian, x, jacobian):
                         return x
                     break
                 position, jacobian = self.model.positions_and_jacobian_single(x)
@@ -167,26 +183,29 @@ class CommandPredictor:
         # The model's continuation: it refuses a branch change (plant.model.BranchError) naming it.
         return self.model.inverse(target, q)
 
-    def _same_branch(self, q: np.ndarray, jacobian_q: np.ndarray | None, x: np.ndarray, jacobian_x: np.ndarray) -> bool:
+    def _same_branch(self, q: np.ndarray, jacobian_q: np.ndarray, x: np.ndarray, jacobian_x: np.ndarray) -> bool:
         """Whether ``x`` (``A`` there ``jacobian_x``, to rounding) is on the branch of ``q``."""
-        if jacobian_q is None:
-            jacobian_q = self.model.positions_and_jacobian_single(q)[1]
-        # The Fly-Crane's model signs det A_q and cos(phi) cos(theta); another system names its own.
-        signature = getattr(self.model, "branch_signature", branch_signature)
-        start, end = signature(q, jacobian_q), signature(x, jacobian_x)
-        return all((a > 0.0) == (b > 0.0) for a, b in zip(start, end))
+        start = self._signature(q, jacobian_q)
+        if jacobian_x is jacobian_q and self._signature is branch_signature:
+            # One Newton step from q (a move within the tolerance): the same A, its det once.
+            end = (start[0], branch_signature_angles(x))
+        else:
+            end = self._signature(x, jacobian_x)
+        return [a > 0.0 for a in start] == [b > 0.0 for b in end]
 
     def _forget_before(self, t_s: float) -> None:
+        pieces = self.pieces
+        last = len(pieces) - 1
         keep = 0
-        for index, piece in enumerate(self.pieces):
-            end = piece.start_s + piece.hold_s
-            if index + 1 < len(self.pieces):
-                end = min(end, self.pieces[index + 1].start_s)
+        for index, piece in enumerate(pieces):
+            end = piece.end_s
+            if index < last and pieces[index + 1].start_s < end:  # min(end, the next start)
+                end = pieces[index + 1].start_s
             if end > t_s:
                 break
             keep = index + 1
         if keep:
-            del self.pieces[:keep]
+            del pieces[:keep]
 
 
 class FillIns:
