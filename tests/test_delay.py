@@ -454,3 +454,19 @@ def test_a_reported_piece_is_what_the_predictor_holds_for_its_instant_whatever_t
         call()
     np.testing.assert_allclose(predictor.displacement(0.0, 0.05), reported * T, rtol=1e-12)
     assert len(predictor.pieces) == 1
+
+
+def test_the_predictor_refuses_a_command_of_another_length_and_forgets_what_ended():
+    """The commands' own length sizes the predictor (a system's n_p); a command of another
+    length is refused naming both. A prediction forgets the pieces that ended by its
+    measurement, and over pieces that move nothing it is the measurement itself."""
+    predictor = CommandPredictor(build.model_for(scenarios.load(FAR)))
+    assert predictor.displacement(0.0, 1.0).shape == (0,)
+    predictor.record(0.0, T, np.zeros(9))
+    predictor.record(T, T, np.zeros(9))
+    with pytest.raises(ValueError, match=r"u: expected 9 velocities \(as the commands recorded before\), got 8"):
+        predictor.record(2 * T, T, np.zeros(8))
+    q = scenarios.load(FAR).q0
+    q_hat = predictor.predict(q, T, 3 * T)
+    assert q_hat.tobytes() == np.asarray(q, dtype=float).tobytes() and len(predictor.pieces) == 1
+    np.testing.assert_array_equal(predictor.displacement(0.0, 1.0), np.zeros(9))
