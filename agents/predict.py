@@ -71,6 +71,7 @@ class Piece(NamedTuple):
 
 
 def _piece(start_s: float, hold_s: float, values: tuple[float, ...], applied: bool) -> Piece:
+    """The piece of a command (``values`` its plain floats), its moving values and its end."""
     return Piece(start_s, hold_s, values, applied, values if any(values) else None, start_s + hold_s)
 
 
