@@ -16,7 +16,7 @@ import pytest
 
 from skytow.agents import gain
 from skytow.agents.predict import CommandPredictor
-from skytow.plant.model import BranchError, KinematicsError, rotation_matrix
+from skytow.plant.model import BranchError, KinematicsError, check_branch, leaving_robot, rotation_matrix
 from skytow.plant.node import PlantBehaviour
 from skytow.results.pathcheck import check_path
 from skytow.system import scenario as scenarios
@@ -138,3 +138,41 @@ def test_the_gain_designs_determinant_sign_is_minus_the_dense_one(model, q_ref):
     dense = np.sign(np.linalg.det(model.positions_and_jacobian_batch(np.ascontiguousarray(q.T))[1]))
     assert 0.05 < np.mean(dense > 0) < 0.95
     np.testing.assert_array_equal(np.sign(gain._star_determinant(d_alpha, d_orient)), -dense)
+
+
+# -- mutation survivors of plant/model.py's branch checks worth a test (docs/development.md) ---
+def test_the_leaving_robot_is_the_one_whose_largest_coordinate_move_is_largest():
+    """Robot r moves 0.5 m back along one axis; the others move 0.3 m along all three (more in
+    sum, less in max), from a start that is not the origin."""
+    p_from = np.arange(9.0) / 10.0
+    for robot in (1, 2, 3):
+        for axis in range(3):
+            move = np.full(9, 0.3)
+            move[3 * (robot - 1):3 * robot] = 0.0
+            move[3 * (robot - 1) + axis] = -0.5
+            assert leaving_robot(p_from, p_from + move) == robot
+            assert leaving_robot(p_from + move, p_from) == robot
+
+
+def test_the_branch_check_names_the_quantity_that_changes_sign_the_robot_and_the_step():
+    check_branch((2.0, 0.5), (0.1, 0.9), robot=2, step=1, steps=3, context="c")  # both keep their sign
+    check_branch((-2.0, -0.5), (-0.1, -0.9), robot=2, step=1, steps=3, context="c")
+    with pytest.raises(BranchError) as caught:
+        check_branch((-2.0, 0.5), (0.3, 0.4), robot=3, step=2, steps=5, context="here")
+    error = caught.value
+    assert (error.quantity, error.before, error.after, error.robot, error.step, error.steps) == (
+        "det A_q", -2.0, 0.3, 3, 2, 5)
+    assert str(error) == ("inverse kinematics (here): robot 3's path leaves the branch it started on, across a "
+                          "singular surface: det A_q changes sign (-2 -> 0.3); refused, the robots' motion would "
+                          "put the load on another branch of h^-1")
+    with pytest.raises(BranchError) as caught:
+        check_branch((1.5, 0.5), (1.0, -0.25), robot=1, step=4, steps=4, context="there")
+    error = caught.value
+    assert (error.quantity, error.before, error.after, error.robot, error.step, error.steps) == (
+        "cos(phi) cos(theta)", 0.5, -0.25, 1, 4, 4)
+    assert str(error) == ("inverse kinematics (there): robot 1's path leaves the branch it started on, the load "
+                          "turning over: cos(phi) cos(theta) changes sign (0.5 -> -0.25); refused, the robots' "
+                          "motion would put the load on another branch of h^-1")
+    with pytest.raises(BranchError) as caught:  # both change: the determinant is named
+        check_branch((1.0, 1.0), (-1.0, -1.0), robot=1, step=1, steps=1, context="")
+    assert caught.value.quantity == "det A_q"

@@ -12,6 +12,7 @@ Tolerances:
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -20,9 +21,11 @@ from scipy.optimize import brentq
 from skytow.plant.model import (
     GRAVITY_M_S2,
     FlyCrane,
+    IK_CONTINUATION_STEP_M,
     KinematicsError,
     ModelShapeError,
     flat_kinematics,
+    max_abs,
     robot_position_and_rows,
     rotation_matrix,
     star_kinematics,
@@ -159,6 +162,20 @@ def test_rotation_matrix_takes_arrays_of_angles_too(rng):
     for k in range(7):
         np.testing.assert_allclose(batch[k], rotation_matrix(*angles[:, k]), rtol=0, atol=1e-16)
     np.testing.assert_allclose(batch, reference.rotation_and_derivatives(*angles)[0], rtol=0, atol=1e-15)
+
+
+def test_rotation_matrix_of_angle_arrays_of_any_shape_is_one_matrix_per_entry(rng):
+    """Angles of shape (2, 5), and a scalar broadcast against them: shape (2, 5, 3, 3), entry
+    (j, k) the matrix of angles (j, k) (a mutation survivor of issue 28: the entries stacked on
+    axis +1 instead of -1 is the same for a 1-D batch only)."""
+    phi, theta, psi = rng.uniform(-np.pi, np.pi, size=(3, 2, 5))
+    for angles in ((phi, theta, psi), (phi, 0.3, psi)):
+        batch = rotation_matrix(*angles)
+        assert batch.shape == (2, 5, 3, 3)
+        for j in range(2):
+            for k in range(5):
+                one = [angle if np.ndim(angle) == 0 else angle[j, k] for angle in angles]
+                np.testing.assert_allclose(batch[j, k], rotation_matrix(*one), rtol=0, atol=1e-16)
 
 
 def test_robot_position_and_rows_stack_to_positions_and_jacobian(model, q_ref, rng):
@@ -394,3 +411,83 @@ def test_newton_from_the_answer_or_within_the_tolerance_returns_it(model, q_ref)
     nudged = target + IK_TOLERANCE_M / 2
     q = model.newton(nudged, q_ref.copy())
     assert np.max(np.abs(model.positions(q) - nudged)) < IK_TOLERANCE_M / 100
+
+
+def test_max_abs_is_the_largest_size_and_nan_if_any_is_nan():
+    assert max_abs([]) == 0.0
+    assert max_abs([-3.0, 2.0, 1.0]) == 3.0 and max_abs([0.25, -0.5, 0.5]) == 0.5
+    values = np.random.default_rng(3).normal(size=9)
+    assert max_abs(values.tolist()) == float(np.max(np.abs(values)))
+    for spoilt in ([float("nan")], [1.0, float("nan"), 5.0], [5.0, 1.0, float("nan")]):
+        assert np.isnan(max_abs(spoilt))
+
+
+def test_newtons_failure_without_a_context_says_so_in_empty_brackets(model, q_ref):
+    p = model.positions(q_ref) + np.array([10.0] + [0.0] * 8)
+    with pytest.raises(KinematicsError, match=r"^inverse kinematics \(\) did not converge in 30 Newton iterations"):
+        model.newton(p, q_ref.copy())
+
+
+class _CountingFlyCrane(FlyCrane):
+    """The Fly-Crane counting its evaluations of h (True: with A_q)."""
+
+    calls: list = []
+
+    def positions_and_jacobian_single(self, q, *, with_jacobian: bool = True):
+        self.calls.append(with_jacobian)
+        return super().positions_and_jacobian_single(q, with_jacobian=with_jacobian)
+
+
+def test_inverse_is_the_plain_continuation_bit_for_bit_and_evaluates_h_once_per_newton_iteration(q_ref):
+    """The continuation hands each Newton solve the evaluation its branch check made at the
+    step's start (issue 27's speed-up): the same q to the bit as plain Newton from point to point
+    of the straight path in ceil(max |dp| / 0.05) steps, with one evaluation fewer per step, and
+    that one spent on the branch check. (Mutation survivors of issue 28: the evaluation dropped or
+    used at the wrong iteration, the step count, the path's points.)"""
+    counting = _CountingFlyCrane()
+    q_end = q_ref + np.array([0.3, -0.2, 0.25, 0.1, 0.05, -0.1, 0.1, 0.05, -0.1])
+    p, start = counting.positions(q_end), counting.positions(q_ref)
+    steps = int(np.ceil(np.max(np.abs(p - start)) / IK_CONTINUATION_STEP_M))
+    assert steps > 3
+    counting.calls.clear()
+    q = q_ref.copy()
+    for step in range(1, steps + 1):
+        q = counting.newton(start + (step / steps) * (p - start), q)
+    plain = len(counting.calls)
+    assert plain > 2 * steps  # more than one Newton iteration a step
+    counting.calls.clear()
+    np.testing.assert_array_equal(counting.inverse(p, q_ref), q)
+    assert counting.calls == [True] * (1 + plain)
+    # a move within one step is one Newton solve from q_near
+    near = start + 0.01
+    counting.calls.clear()
+    q = counting.newton(near, q_ref.copy())
+    plain = len(counting.calls)
+    counting.calls.clear()
+    np.testing.assert_array_equal(counting.inverse(near, q_ref), q)
+    assert counting.calls == [True] * (1 + plain)
+    at_start = counting.positions_and_jacobian_single(q_ref)
+    counting.calls.clear()
+    given = counting.newton(start + (1 / steps) * (p - start), q_ref.copy(), at_start=at_start)
+    with_given = len(counting.calls)
+    np.testing.assert_array_equal(given, counting.newton(start + (1 / steps) * (p - start), q_ref.copy()))
+    assert len(counting.calls) == 2 * with_given + 1 and with_given > 0
+
+
+def test_a_continuation_step_that_jumps_to_another_branch_is_refused_naming_it(model, q_ref):
+    """h(q^r + 1.2 in alpha_1) in three robot steps of at most 0.5 m: Newton's second solve
+    leaves the branch by more than IK_MAX_JUMP; the text names the step, the jump, the step
+    size and sigma_min where it left (the first step's q)."""
+    q_far = q_ref.copy()
+    q_far[0] += 1.2
+    p, start = model.positions(q_far), model.positions(q_ref)
+    with pytest.raises(KinematicsError) as caught:
+        model.inverse(p, q_ref, max_step_m=0.5)
+    text = str(caught.value)
+    left = model.newton(start + (1 / 3) * (p - start), q_ref.copy())
+    assert re.fullmatch(
+        r"inverse kinematics \(continuation step 2/3\) jumped by ([0-9.e+]+) in q for a robot step of at most 0\.5 m: "
+        r"another branch, near a singularity \(sigma_min\(A_q\) = "
+        + re.escape(f"{model.sigma_min(left):.3g}") + r" where it left\)", text), text
+    assert float(re.search(r"jumped by ([0-9.e+]+)", text).group(1)) > 1.0
+    assert f"{model.sigma_min(left):.3g}" != f"{model.sigma_min(q_ref):.3g}"
