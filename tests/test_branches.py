@@ -176,3 +176,15 @@ def test_the_branch_check_names_the_quantity_that_changes_sign_the_robot_and_the
     with pytest.raises(BranchError) as caught:  # both change: the determinant is named
         check_branch((1.0, 1.0), (-1.0, -1.0), robot=1, step=1, steps=1, context="")
     assert caught.value.quantity == "det A_q"
+
+
+def test_the_refusal_names_the_robot_that_moves_and_newtons_failure_names_the_step(model, q_ref):
+    q = q_ref.copy()
+    q[1] += 1.2  # robot 2's turn: the far alpha of the first test, for alpha_2
+    with pytest.raises(BranchError) as caught:
+        model.inverse(model.positions(q), q_ref)
+    assert caught.value.robot == 2 and "robot 2's path" in str(caught.value)
+    q = q_ref.copy()
+    q[0] += 1.3  # one robot step of at most 10 m: Newton from q^r does not converge
+    with pytest.raises(KinematicsError, match=r"^inverse kinematics \(continuation step 1/1\) did not converge in 30 "):
+        model.inverse(model.positions(q), q_ref, max_step_m=10.0)
