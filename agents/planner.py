@@ -41,7 +41,7 @@ import numpy as np
 
 from skytow.agents.goal import apply_references
 from skytow.agents.laws import OnlinePlannerLaw
-from skytow.agents.predict import COMPENSATIONS, ON_TIME_TOLERANCE_S, CommandPredictor, FillIns, is_late
+from skytow.agents.predict import COMPENSATIONS, CommandPredictor, FillIns, is_late
 from skytow.plant.model import KinematicsError
 from skytow.transport.behaviour import Behaviour, Outgoing, Received, event
 from skytow.transport.graph import GRAPH, graph_for
@@ -134,7 +134,7 @@ class PlannerBehaviour(Behaviour):
         start = time.perf_counter()
         if self.predictor is not None:
             apply_at = t_sample + self.delay_budget_s
-            if now_s > apply_at + ON_TIME_TOLERANCE_S:  # is_late(now_s, apply_at), inline
+            if is_late(now_s, apply_at):
                 self.late += 1
                 if self.late == 1:
                     out.append(event(self.name, "warning",

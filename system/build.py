@@ -23,6 +23,7 @@ from skytow.agents.node import AgentBehaviour
 from skytow.agents.planner import PlannerBehaviour
 from skytow.system.scenario import Scenario, ScenarioError
 from skytow.plant.model import FlyCrane
+from skytow.plant.system import Kinematics
 from skytow.plant.node import PlantBehaviour
 from skytow.sensor.node import SensorBehaviour, sample_time_s
 from skytow.transport import strategy as strategies
@@ -316,7 +317,7 @@ def tracks(scenario: Scenario) -> bool:
     return scenario.has_path and scenario.path.mode == "track"
 
 
-def agent_law(scenario: Scenario, model: FlyCrane, gain_per_s: float, robot: int):
+def agent_law(scenario: Scenario, model: Kinematics, gain_per_s: float, robot: int):
     """Robot ``robot``'s law: the regulation law (11) to ``[reference]``, or with a path to
     track the tracking law of docs/paths.md (secant feedforward plus sampled feedback)."""
     if tracks(scenario):
@@ -327,7 +328,7 @@ def agent_law(scenario: Scenario, model: FlyCrane, gain_per_s: float, robot: int
     return OfflineAgentLaw(model, scenario.q_ref, gain_per_s, robot)
 
 
-def planner_law(scenario: Scenario, model: FlyCrane):
+def planner_law(scenario: Scenario, model: Kinematics):
     """The online planner's law: (23), or with a path the centralized comparator of 3.4."""
     if tracks(scenario):
         return TrackingPlannerLaw(model, scenario.trajectory(), scenario.control.period_s,
@@ -430,12 +431,10 @@ def behaviour(name: str, scenario: Scenario, strategy: str, gain_per_s: float) -
     if name == "planner":
         make = (spec.planner_law if spec is not None else None) or planner_law
         law = dynamic_law(scenario, make(scenario, model), planner=True, strategy=strategy)
-        planner = PlannerBehaviour(law, hold_s=hold_s(scenario), compensation=control.compensation,
-                                   delay_budget_s=delay_budget_s(scenario, strategy),
-                                   delay_uncertainty_s=delay_uncertainty_s(scenario),
-                                   sample_time_s=sample_schedule(scenario),
-                                   agents=scenario.system_model.agents)
-        return planner
+        return PlannerBehaviour(law, hold_s=hold_s(scenario), compensation=control.compensation,
+                                delay_budget_s=delay_budget_s(scenario, strategy),
+                                delay_uncertainty_s=delay_uncertainty_s(scenario),
+                                sample_time_s=sample_schedule(scenario), agents=scenario.system_model.agents)
     if name in {agent_name(i) for i in system_for(scenario).agents}:
         make = (spec.agent_law if spec is not None else None) or agent_law
         law = dynamic_law(scenario, make(scenario, model, gain_per_s, int(name[6:])))

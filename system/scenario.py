@@ -432,7 +432,7 @@ def _check_system(scenario: Scenario) -> None:
     :class:`plant.system.System`): reference angles, a path, the dynamic plant, prediction
     (the start's own check, :meth:`plant.system.System.check`, comes after the path's)."""
     system = scenario.system_model
-    kind = system.kind or scenario.system.kind
+    kind = system.kind  # make_system names a system by its import path where it gives itself no kind
     defaults = ReferenceConfig()
     if (scenario.reference.alpha_deg, scenario.reference.load) != (defaults.alpha_deg, defaults.load) \
             and system.reference_from(defaults.alpha_deg, defaults.load) is None:

@@ -72,7 +72,8 @@ def simulate_continuous(scenario: Scenario) -> Trace:
     model = build.model_for(scenario)
     control = scenario.control
     law = ContinuousLaw(model, scenario.q_ref, np.full(len(scenario.q_ref), control.continuous_gain_per_s))
-    square = build.system_for(scenario).square
+    system = build.system_for(scenario)
+    square = system.square
 
     def q_dot(_t, q):
         # A non-square system (the camera) with every cable taut: q_dot = A^+ u.
@@ -88,5 +89,5 @@ def simulate_continuous(scenario: Scenario) -> Trace:
         error_norm=np.linalg.norm(q - scenario.q_ref, axis=1).tolist(),
         gain_per_s=[control.continuous_gain_per_s] * control.periods,
         u=[law.velocity(row).tolist() for row in q[:-1]],
-        q_names=build.system_for(scenario).q_names, u_names=build.system_for(scenario).u_names(),
+        q_names=system.q_names, u_names=system.u_names(),
     )

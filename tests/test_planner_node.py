@@ -276,7 +276,6 @@ def test_a_prediction_the_cables_cannot_follow_is_an_error_event_and_no_plan(far
     assert error["text"].startswith("sample 1: no prediction (") and error["text"].endswith("); no plan")
 
 
-
 def test_the_planner_listens_to_every_agent_of_its_system_and_the_default_to_the_papers_three():
     """A six-winch system's planner hears fallback/4..6 (its run's graph), the default three only
     (before, the class's streams were the default graph's whatever the system: a two-agent
@@ -288,6 +287,7 @@ def test_the_planner_listens_to_every_agent_of_its_system_and_the_default_to_the
     six = PlannerBehaviour(FixedLaw(), hold_s=HOLD, agents=(1, 2, 3, 4, 5, 6))
     assert fallbacks(six) == [f"fallback/{i}" for i in range(1, 7)]
     assert fallbacks(PlannerBehaviour(FixedLaw(), hold_s=HOLD, agents=(1, 2))) == ["fallback/1", "fallback/2"]
+    # The instances' own streams left the class's alone: a planner made after them has the default three.
     assert fallbacks(PlannerBehaviour(FixedLaw(), hold_s=HOLD)) == ["fallback/1", "fallback/2", "fallback/3"]
     scenario = scenarios.load(scenarios.resolve("cdpr6-far"))
     built = build.behaviour("planner", scenario, "online", 1.0)

@@ -265,7 +265,7 @@ class NodeRunner:
         start_s = float(body["t_sample_s"]) if kind == "measurement" else now_s
         for delay in map(float, delays):
             stats.late += int(delay > self.late_after_s)
-            deliver_s = float(start_s + delay) if start_s == now_s else max(now_s, float(start_s + delay))
+            deliver_s = max(now_s, float(start_s + delay))  # start_s + delay when start_s is now (delay >= 0)
             try:
                 data = encode_outgoing(kind, sender=self.sender, seq=seq, t_s=now_s, deliver_s=deliver_s, body=body,
                                        layout=self.layout)
